@@ -1,0 +1,174 @@
+"""Configuration: TOML files -> frozen dataclasses, with unknown keys rejected.
+
+Every parameter set in the project (airframe, controller gains, DOB, link, stub
+personality) is a frozen dataclass whose field names carry their unit
+(``mass_kg``, ``rate_hz``, ``thrust_norm``). This module is the one place that
+turns a mapping (from a TOML file or a command line) into such a dataclass, so
+the same validation rules apply everywhere:
+
+* unknown keys are an error that names the key and the accepted ones;
+* nested dataclasses are built from nested tables;
+* tuples are built from lists;
+* numbers are coerced to the annotated ``float``/``int``/``bool`` type with a clear
+  error for anything else.
+
+Examples
+--------
+>>> from dataclasses import dataclass
+>>> @dataclass(frozen=True)
+... class Gains:
+...     kp: float = 1.0
+...     kd: float = 1.0
+>>> from_mapping(Gains, {"kp": 2})
+Gains(kp=2.0, kd=1.0)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from pathlib import Path
+from typing import Any, Mapping, TypeVar
+
+T = TypeVar("T")
+
+__all__ = ["ConfigError", "from_mapping", "load_toml", "replace_checked", "to_mapping"]
+
+
+class ConfigError(ValueError):
+    """A configuration value or key is invalid (the message says which and why)."""
+
+
+def _coerce(name: str, annotation: Any, value: Any) -> Any:
+    origin = typing.get_origin(annotation)
+    if dataclasses.is_dataclass(annotation) and isinstance(annotation, type):
+        if dataclasses.is_dataclass(value):
+            return value
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{name}: expected a table, got {type(value).__name__}")
+        return from_mapping(annotation, value, _prefix=f"{name}.")
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{name}: expected a list, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(f"{name}[{i}]", args[0], v) for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{name}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(f"{name}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value)))
+    if origin is typing.Union or origin is getattr(__import__("types"), "UnionType", None):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(name, args[0], value)
+    if origin is typing.Literal:
+        allowed = typing.get_args(annotation)
+        if value not in allowed:
+            raise ConfigError(f"{name}: {value!r} is not one of {', '.join(map(repr, allowed))}")
+        return value
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name}: expected true or false, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{name}: expected a finite number, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        return value
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{name}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def from_mapping(cls: type[T], mapping: Mapping[str, Any], *, _prefix: str = "") -> T:
+    """Build the frozen dataclass ``cls`` from ``mapping``.
+
+    Parameters
+    ----------
+    cls : dataclass type
+        The parameter class; fields absent from ``mapping`` keep their defaults.
+    mapping : mapping of str to value
+        Typically a TOML table.
+
+    Returns
+    -------
+    instance of ``cls``
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key, a wrong type, or a value the dataclass's own
+        ``__post_init__`` validation refuses.
+    """
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls!r} is not a dataclass")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(mapping) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"unknown key(s) {', '.join(_prefix + k for k in unknown)} for {cls.__name__}; "
+            f"accepted: {', '.join(sorted(fields))}"
+        )
+    hints = typing.get_type_hints(cls)
+    kwargs = {k: _coerce(_prefix + k, hints[k], v) for k, v in mapping.items()}
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{_prefix or cls.__name__}: {exc}") from None
+
+
+def load_toml(cls: type[T], path: str | Path, *, table: str | None = None) -> T:
+    """Load ``cls`` from a TOML file (optionally from one of its tables).
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, is not valid TOML, or holds invalid values.
+    """
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    if table is not None:
+        data = data.get(table, {})
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{path}: [{table}] is not a table")
+    return from_mapping(cls, data)
+
+
+def replace_checked(instance: T, **changes: Any) -> T:
+    """``dataclasses.replace`` with the same key and type checks as :func:`from_mapping`."""
+    merged = {**to_mapping(instance, shallow=True), **changes}
+    return from_mapping(type(instance), merged)
+
+
+def to_mapping(instance: Any, *, shallow: bool = False) -> dict[str, Any]:
+    """The dataclass as a plain dict (tuples become lists unless ``shallow``)."""
+    if shallow:
+        return {f.name: getattr(instance, f.name) for f in dataclasses.fields(instance) if f.init}
+    out = dataclasses.asdict(instance)
+
+    def fix(v: Any) -> Any:
+        if isinstance(v, tuple):
+            return [fix(x) for x in v]
+        if isinstance(v, dict):
+            return {k: fix(x) for k, x in v.items()}
+        return v
+
+    return fix(out)

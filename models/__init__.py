@@ -1,0 +1,1 @@
+"""Perception networks (CNN weight classifier, LSTM disturbance model), data generators, training."""
