@@ -1,0 +1,220 @@
+"""Flight records, metrics and figures.
+
+A :class:`FlightRecord` is the per-control-step history of one flight (what ``signals.csv``
+holds). Metrics follow the paper's scenario: z error in the paper frame (ENU, z up), the grasp
+window [5, 7] s and the release window [15, 17] s of mission time (both configurable through the
+mission's grasp/release times). Figures are written with matplotlib's Agg backend.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+__all__ = [
+    "COLUMNS", "FlightRecord", "FlightRecorder", "box_induced_peaks", "flight_metrics",
+    "plot_flight", "plot_comparison", "read_signals_csv",
+]
+
+_LOG = logging.getLogger(__name__)
+
+#: Columns of ``signals.csv``, in order. Positions and velocities are paper frame (ENU, z up).
+COLUMNS: tuple[str, ...] = (
+    "time_s", "t_mission_s", "phase",
+    "ref_x_m", "ref_y_m", "ref_z_m",
+    "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s",
+    "roll_rad", "pitch_rad", "yaw_rad",
+    "u_bar_n", "d_hat_n", "d_f_n", "u1_n", "thrust_norm", "e_z_m", "valid",
+)
+_NUMERIC = tuple(c for c in COLUMNS if c != "phase")
+_INDEX = {name: i for i, name in enumerate(COLUMNS)}
+
+
+@dataclass
+class FlightRecord:
+    """Arrays of one flight, one entry per control step (see :data:`COLUMNS`)."""
+
+    data: dict[str, np.ndarray]
+    phase: list[str] = field(default_factory=list)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[name]
+
+    def __len__(self) -> int:
+        return len(self.phase)
+
+
+class FlightRecorder:
+    """Accumulates rows during a flight; cheap per step (one tuple append)."""
+
+    def __init__(self) -> None:
+        self._rows: list[tuple] = []
+
+    def append(self, row: Sequence) -> None:
+        """Append one row, ordered as :data:`COLUMNS`."""
+        self._rows.append(tuple(row))
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def record(self) -> FlightRecord:
+        if not self._rows:
+            return FlightRecord({c: np.zeros(0) for c in _NUMERIC}, [])
+        cols = list(zip(*self._rows))
+        data = {name: np.asarray(cols[_INDEX[name]], dtype=float) for name in _NUMERIC}
+        return FlightRecord(data, [str(p) for p in cols[_INDEX["phase"]]])
+
+    def write_csv(self, path: Path) -> None:
+        """Write ``signals.csv`` with full float precision (``repr``)."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(COLUMNS)
+            for row in self._rows:
+                writer.writerow([v if isinstance(v, str) else repr(float(v)) for v in row])
+
+
+def read_signals_csv(path: str | Path) -> FlightRecord:
+    """Read a ``signals.csv`` written by :class:`FlightRecorder`.
+
+    Raises
+    ------
+    ValueError
+        If the file lacks required columns.
+    """
+    path = Path(path)
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = [c for c in ("time_s", "t_mission_s", "z_m", "e_z_m", "d_hat_n") if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"{path}: not a flight signals file (missing columns {', '.join(missing)})")
+        rows = list(reader)
+    data = {c: np.array([float(r[c]) for r in rows]) for c in _NUMERIC if c in (rows[0] if rows else {})}
+    return FlightRecord(data, [r.get("phase", "") for r in rows])
+
+
+def _window_peak(t: np.ndarray, e: np.ndarray, lo: float, hi: float) -> float:
+    sel = (t >= lo) & (t <= hi) & np.isfinite(e)
+    return float(np.max(np.abs(e[sel]))) if np.any(sel) else math.nan
+
+
+def flight_metrics(rec: FlightRecord, *, mode: str, crashed: bool, grasp_time_s: float = 5.0,
+                   release_time_s: float = 15.0, window_s: float = 2.0, takeoff_duration_s: float = 3.0,
+                   land_time_s: float = 19.0) -> dict:
+    """The ``companion fly`` metrics.
+
+    Keys: ``mode``, ``crashed``, ``min_z_m`` (lowest altitude between the end of take-off and the
+    start of the descent), ``peak_err_grasp_m`` / ``peak_err_release_m`` (max |e_z| over
+    [t_grasp, t_grasp + window] and [t_release, t_release + window]), ``rms_err_m`` (RMS of e_z over
+    the same span as ``min_z_m``), ``samples``, ``duration_s``.
+    """
+    t = rec["t_mission_s"] if len(rec) else np.zeros(0)
+    e = rec["e_z_m"] if len(rec) else np.zeros(0)
+    z = rec["z_m"] if len(rec) else np.zeros(0)
+    span = (t >= takeoff_duration_s) & (t <= land_time_s) & np.isfinite(z)
+    min_z = float(np.min(z[span])) if np.any(span) else math.nan
+    rms = float(np.sqrt(np.mean(e[span] ** 2))) if np.any(span) else math.nan
+    return {
+        "mode": mode,
+        "crashed": bool(crashed),
+        "min_z_m": min_z,
+        "peak_err_grasp_m": _window_peak(t, e, grasp_time_s, grasp_time_s + window_s),
+        "peak_err_release_m": _window_peak(t, e, release_time_s, release_time_s + window_s),
+        "rms_err_m": rms,
+        "samples": int(len(rec)),
+        "duration_s": float(t[np.isfinite(t)].max()) if np.any(np.isfinite(t)) else 0.0,
+    }
+
+
+def box_induced_peaks(rec: FlightRecord, nobox: FlightRecord, *, grasp_time_s: float = 5.0,
+                      release_time_s: float = 15.0, window_s: float = 2.0) -> tuple[float, float]:
+    """Peaks of |e_z(t) - e_z_nobox(t)| over the grasp and release windows.
+
+    The no-box run is interpolated onto this run's mission time (in lockstep the grids coincide).
+    """
+    t = rec["t_mission_s"]
+    tn = nobox["t_mission_s"]
+    ok = np.isfinite(tn)
+    if not np.any(ok) or len(t) == 0:
+        return math.nan, math.nan
+    e_nobox = np.interp(t, tn[ok], nobox["e_z_m"][ok], left=np.nan, right=np.nan)
+    diff = rec["e_z_m"] - e_nobox
+    return (_window_peak(t, diff, grasp_time_s, grasp_time_s + window_s),
+            _window_peak(t, diff, release_time_s, release_time_s + window_s))
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_flight(rec: FlightRecord, out_dir: Path, *, title: str = "") -> list[Path]:
+    """Write ``z.png`` (altitude and reference) and ``disturbance.png`` (d_hat, d_f) for one flight."""
+    plt = _pyplot()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t = rec["t_mission_s"]
+    paths = []
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.plot(t, rec["ref_z_m"], "k--", lw=1, label="reference")
+    ax.plot(t, rec["z_m"], lw=1.2, label="z (telemetry)")
+    ax.set_xlabel("mission time [s]")
+    ax.set_ylabel("z, up [m]")
+    ax.set_title(title or "altitude")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best")
+    fig.tight_layout()
+    paths.append(out_dir / "z.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.plot(t, rec["d_hat_n"], lw=1.2, label="DOB estimate d_hat")
+    if np.any(rec["d_f_n"] != 0):
+        ax.plot(t, rec["d_f_n"], lw=1.0, label="feed-forward d_f")
+        ax.plot(t, rec["d_hat_n"] + rec["d_f_n"], lw=1.0, label="d_hat + d_f")
+    ax.set_xlabel("mission time [s]")
+    ax.set_ylabel("disturbance, z up [N]")
+    ax.set_title((title + ": " if title else "") + "disturbance estimate")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best")
+    fig.tight_layout()
+    paths.append(out_dir / "disturbance.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+def plot_comparison(records: dict[str, FlightRecord], out_path: Path, *, signals: Iterable[str],
+                    ylabel: str, title: str, truth: tuple[np.ndarray, np.ndarray] | None = None,
+                    xlim: tuple[float, float] | None = None) -> Path:
+    """One figure, one subplot per signal, one line per labelled record."""
+    plt = _pyplot()
+    signals = list(signals)
+    fig, axes = plt.subplots(len(signals), 1, figsize=(8, 2.6 * len(signals)), sharex=True, squeeze=False)
+    for ax, sig in zip(axes[:, 0], signals):
+        if truth is not None and sig.startswith("d_"):
+            ax.plot(truth[0], truth[1], "k--", lw=1, label="actual disturbance")
+        for label, rec in records.items():
+            ax.plot(rec["t_mission_s"], rec[sig], lw=1.1, label=label)
+        ax.set_ylabel(f"{sig}\n{ylabel}")
+        ax.grid(alpha=0.3)
+        if xlim:
+            ax.set_xlim(*xlim)
+    axes[0, 0].set_title(title)
+    axes[0, 0].legend(loc="best", fontsize=8)
+    axes[-1, 0].set_xlabel("mission time [s]")
+    fig.tight_layout()
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+    return out_path
