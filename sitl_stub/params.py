@@ -1,0 +1,349 @@
+"""Parameters of the SITL stub: airframe, attitude loop, payload, sensors, clock and PX4 personality.
+
+Every parameter set is a frozen dataclass whose field names carry their unit. Each field's
+docstring line gives its default, accepted range and unit; ``__post_init__`` enforces the range
+(so a TOML file with a bad value fails with a message naming the field). Load a TOML file with
+:func:`load_stub_params`; unknown keys are rejected by :mod:`companion.config`.
+
+TOML layout (every key optional; absent keys keep their defaults)::
+
+    com_of_loss_t_s = 1.0          # PX4 parameters live at the top level
+    [airframe]
+    mass_kg = 1.2
+    [attitude_gains]
+    k1 = 25.0
+    [payload]
+    mass_kg = 0.5
+    [sensors]
+    enabled = false                # the ``none`` preset: estimates equal the truth
+    [sim]
+    physics_rate_hz = 1000.0
+
+Frames and conventions follow ``docs/interfaces.md``: NED world, FRD body, normalised thrust
+``thrust_n = thrust_norm * max_total_thrust_n``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from companion.config import ConfigError, from_mapping, load_toml
+
+__all__ = [
+    "AirframeParams",
+    "AttitudeGains",
+    "PayloadParams",
+    "SensorNoise",
+    "SimParams",
+    "StubParams",
+    "ObLossAction",
+    "load_stub_params",
+]
+
+
+def _check(name: str, value: float, lo: float, hi: float, *, lo_open: bool = False) -> None:
+    ok = (lo < value if lo_open else lo <= value) and value <= hi and math.isfinite(value)
+    if not ok:
+        bracket = "(" if lo_open else "["
+        raise ConfigError(f"{name} = {value!r} is outside {bracket}{lo}, {hi}]")
+
+
+@dataclass(frozen=True)
+class AirframeParams:
+    """The quadrotor's rigid body, rotors and ground contact (plus layout, as in the paper).
+
+    Rotors: 1 front, 2 left, 3 back, 4 right (the paper's numbering); rotors 1 and 3 turn one
+    way, 2 and 4 the other.
+
+    Attributes
+    ----------
+    mass_kg : float
+        Vehicle mass. Default 1.2, range (0, 100], kg.
+    inertia_kg_m2 : tuple of 3 float
+        Principal moments of inertia (J_x, J_y, J_z) about the FRD axes. Default
+        (0.0123, 0.0123, 0.0224), each in (0, 10], kg m^2.
+    arm_length_m : float
+        Distance d from each rotor to the centre of mass. Default 0.23, range (0, 5], m.
+    max_thrust_per_rotor_n : float
+        Thrust of one rotor at full command (k_F * omega_max^2). Default 5.886, range (0, 1000], N.
+        With the default mass the hover thrust is 0.5 of the total 23.544 N.
+    yaw_moment_per_thrust_m : float
+        Rotor drag torque per newton of thrust, k_M / k_F. Default 0.016, range (0, 1], m.
+    motor_time_constant_s : float
+        First-order lag of every rotor's thrust. Default 0.03, range [0, 1], s (0: no lag).
+    linear_drag_n_s_per_m : float
+        Isotropic linear aerodynamic drag, force = -c v. Default 0.0, range [0, 100], N s/m.
+    gravity_m_s2 : float
+        Gravitational acceleration (NED +z). Default 9.81, range [0, 30], m/s^2.
+    crash_speed_m_s : float
+        A touchdown with a downward speed above this marks the vehicle crashed (sticky).
+        Default 1.0, range (0, 100], m/s.
+    """
+
+    mass_kg: float = 1.2
+    inertia_kg_m2: tuple[float, float, float] = (0.0123, 0.0123, 0.0224)
+    arm_length_m: float = 0.23
+    max_thrust_per_rotor_n: float = 5.886
+    yaw_moment_per_thrust_m: float = 0.016
+    motor_time_constant_s: float = 0.03
+    linear_drag_n_s_per_m: float = 0.0
+    gravity_m_s2: float = 9.81
+    crash_speed_m_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check("mass_kg", self.mass_kg, 0.0, 100.0, lo_open=True)
+        if len(self.inertia_kg_m2) != 3:
+            raise ConfigError("inertia_kg_m2 needs three values (J_x, J_y, J_z)")
+        for i, j in enumerate(self.inertia_kg_m2):
+            _check(f"inertia_kg_m2[{i}]", j, 0.0, 10.0, lo_open=True)
+        _check("arm_length_m", self.arm_length_m, 0.0, 5.0, lo_open=True)
+        _check("max_thrust_per_rotor_n", self.max_thrust_per_rotor_n, 0.0, 1000.0, lo_open=True)
+        _check("yaw_moment_per_thrust_m", self.yaw_moment_per_thrust_m, 0.0, 1.0, lo_open=True)
+        _check("motor_time_constant_s", self.motor_time_constant_s, 0.0, 1.0)
+        _check("linear_drag_n_s_per_m", self.linear_drag_n_s_per_m, 0.0, 100.0)
+        _check("gravity_m_s2", self.gravity_m_s2, 0.0, 30.0)
+        _check("crash_speed_m_s", self.crash_speed_m_s, 0.0, 100.0, lo_open=True)
+
+    @property
+    def max_total_thrust_n(self) -> float:
+        """Total thrust at thrust_norm = 1 (four rotors at full command), N."""
+        return 4.0 * self.max_thrust_per_rotor_n
+
+    @property
+    def hover_thrust_norm(self) -> float:
+        """Normalised thrust that balances the vehicle's own weight (0.5 by default)."""
+        return self.mass_kg * self.gravity_m_s2 / self.max_total_thrust_n
+
+
+@dataclass(frozen=True)
+class AttitudeGains:
+    """Gains of the paper's backstepping attitude laws u2..u4 (Sec. 4, eqs. for u_2, u_3, u_4).
+
+    Per axis the closed loop (ignoring motor lag) is ``e'' + (k_a + k_b) e' + k_a k_b e = 0``,
+    i.e. poles at ``-k_a`` and ``-k_b``. The defaults put roll and pitch at about 22 rad/s
+    bandwidth with the 30 ms motor lag included and less than 5 % overshoot; yaw is slower
+    (rotor drag torque is small), as on PX4.
+
+    Attributes
+    ----------
+    k1, k2 : float
+        Roll angle and roll-rate gains. Default 18.0 and 30.0, range (0, 1000], 1/s.
+    k3, k4 : float
+        Pitch angle and pitch-rate gains. Default 18.0 and 30.0, range (0, 1000], 1/s.
+    k5, k6 : float
+        Yaw angle and yaw-rate gains. Default 4.0 and 12.0, range (0, 1000], 1/s.
+    """
+
+    k1: float = 18.0
+    k2: float = 30.0
+    k3: float = 18.0
+    k4: float = 30.0
+    k5: float = 4.0
+    k6: float = 12.0
+
+    def __post_init__(self) -> None:
+        for name in ("k1", "k2", "k3", "k4", "k5", "k6"):
+            _check(name, getattr(self, name), 0.0, 1000.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class PayloadParams:
+    """The box the gripper grasps (treated as an external force, as the paper does).
+
+    Attributes
+    ----------
+    mass_kg : float
+        Box mass used by ``grab()`` without an argument. Default 0.5, range [0, 50], kg.
+    transient_s : float
+        Time over which the box's weight builds up after a grab (and falls off after a
+        release). Default 1.0, range (0, 60], s.
+    mass_adds_inertia : bool
+        If true, the attached fraction of the box's mass also adds to the vehicle's
+        translational inertia (the force stays m_box g along NED +z). Default false (the
+        paper's pure external-force model).
+    """
+
+    mass_kg: float = 0.5
+    transient_s: float = 1.0
+    mass_adds_inertia: bool = False
+
+    def __post_init__(self) -> None:
+        _check("mass_kg", self.mass_kg, 0.0, 50.0)
+        _check("transient_s", self.transient_s, 0.0, 60.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Errors of the estimates the stub publishes (what PX4's EKF2 would output).
+
+    Each channel's error is an independent first-order Gauss-Markov process
+    ``dx = -x / tau dt + sigma sqrt(2 / tau) dW`` (stationary standard deviation ``sigma``,
+    correlation time ``tau``), sampled exactly at the times estimates are taken. EKF outputs
+    are low-pass, so their errors are coloured, not white. Attitude error is a small rotation
+    (body axes) with the same sigma on each axis.
+
+    Attributes
+    ----------
+    enabled : bool
+        False is the ``none`` preset: estimates equal the truth exactly. Default true.
+    pos_sigma_m : float
+        Position error per NED axis. Default 0.003, range [0, 10], m.
+    pos_tau_s : float
+        Its correlation time. Default 1.0, range (0, 1000], s.
+    vel_sigma_m_s : float
+        Velocity error per NED axis. Default 0.015, range [0, 10], m/s.
+    vel_tau_s : float
+        Its correlation time. Default 0.2, range (0, 1000], s.
+    att_sigma_rad : float
+        Attitude error per body axis. Default 0.0035 (0.2 deg), range [0, 1], rad.
+    att_tau_s : float
+        Its correlation time. Default 0.5, range (0, 1000], s.
+    rate_sigma_rad_s : float
+        Body-rate error per axis (filtered gyro). Default 0.005, range [0, 10], rad/s.
+    rate_tau_s : float
+        Its correlation time. Default 0.02, range (0, 1000], s.
+    accel_sigma_m_s2 : float
+        NED acceleration error per axis. Default 0.05, range [0, 100], m/s^2.
+    accel_tau_s : float
+        Its correlation time. Default 0.02, range (0, 1000], s.
+    """
+
+    enabled: bool = True
+    pos_sigma_m: float = 0.003
+    pos_tau_s: float = 1.0
+    vel_sigma_m_s: float = 0.015
+    vel_tau_s: float = 0.2
+    att_sigma_rad: float = 0.0035
+    att_tau_s: float = 0.5
+    rate_sigma_rad_s: float = 0.005
+    rate_tau_s: float = 0.02
+    accel_sigma_m_s2: float = 0.05
+    accel_tau_s: float = 0.02
+
+    def __post_init__(self) -> None:
+        limits = {"pos_sigma_m": 10.0, "vel_sigma_m_s": 10.0, "att_sigma_rad": 1.0,
+                  "rate_sigma_rad_s": 10.0, "accel_sigma_m_s2": 100.0}
+        for name, hi in limits.items():
+            _check(name, getattr(self, name), 0.0, hi)
+        for name in ("pos_tau_s", "vel_tau_s", "att_tau_s", "rate_tau_s", "accel_tau_s"):
+            _check(name, getattr(self, name), 0.0, 1000.0, lo_open=True)
+
+    @classmethod
+    def none(cls) -> "SensorNoise":
+        """The ``none`` preset: no noise, estimates are the truth."""
+        return cls(enabled=False)
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Integration settings.
+
+    Attributes
+    ----------
+    physics_rate_hz : float
+        Fixed RK4 step rate; the attitude loop and mixer run at the same rate.
+        Default 1000.0, range [100, 20000], Hz.
+    """
+
+    physics_rate_hz: float = 1000.0
+
+    def __post_init__(self) -> None:
+        _check("physics_rate_hz", self.physics_rate_hz, 100.0, 20000.0)
+
+    @property
+    def dt_s(self) -> float:
+        """The fixed integration step, s."""
+        return 1.0 / self.physics_rate_hz
+
+
+class ObLossAction:
+    """PX4's ``COM_OBL_RC_ACT`` enum (mode to switch to when offboard setpoints stop)."""
+
+    POSITION = 0
+    ALTITUDE = 1
+    MANUAL = 2
+    RETURN = 3
+    LAND = 4
+    HOLD = 5
+    TERMINATE = 6
+    DISARM = 7
+
+
+@dataclass(frozen=True)
+class StubParams:
+    """Everything the stub is configured with: physics parts plus the PX4 parameters it copies.
+
+    Attributes
+    ----------
+    airframe, attitude_gains, payload, sensors, sim
+        See the respective classes.
+    com_of_loss_t_s : float
+        PX4 ``COM_OF_LOSS_T``: offboard setpoint timeout. Default 1.0, range (0, 60], s.
+    com_obl_rc_act : int
+        PX4 ``COM_OBL_RC_ACT`` (see :class:`ObLossAction`): 0 Position hold (default),
+        1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm.
+    com_disarm_prflt_s : float
+        PX4 ``COM_DISARM_PRFLT``: auto-disarm after arming without take-off. Default 10.0,
+        range [-1, 3600] (negative disables), s.
+    com_disarm_land_s : float
+        PX4 ``COM_DISARM_LAND``: auto-disarm after landing. Default 2.0, range [-1, 3600]
+        (negative disables), s.
+    mpc_thr_hover : float
+        PX4 ``MPC_THR_HOVER``: the hover thrust the autopilot's own position modes assume.
+        Default 0.5, range [0.1, 0.8], normalised.
+    lockstep_period_s : float
+        Simulated time advanced per received setpoint in lockstep mode. Default 0.01,
+        range (0, 1], s; a multiple of the physics step.
+    """
+
+    airframe: AirframeParams = field(default_factory=AirframeParams)
+    attitude_gains: AttitudeGains = field(default_factory=AttitudeGains)
+    payload: PayloadParams = field(default_factory=PayloadParams)
+    sensors: SensorNoise = field(default_factory=SensorNoise)
+    sim: SimParams = field(default_factory=SimParams)
+    com_of_loss_t_s: float = 1.0
+    com_obl_rc_act: int = ObLossAction.POSITION
+    com_disarm_prflt_s: float = 10.0
+    com_disarm_land_s: float = 2.0
+    mpc_thr_hover: float = 0.5
+    lockstep_period_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        _check("com_of_loss_t_s", self.com_of_loss_t_s, 0.0, 60.0, lo_open=True)
+        if self.com_obl_rc_act not in range(8):
+            raise ConfigError(f"com_obl_rc_act = {self.com_obl_rc_act!r} is not a PX4 COM_OBL_RC_ACT value (0..7)")
+        _check("com_disarm_prflt_s", self.com_disarm_prflt_s, -1.0, 3600.0)
+        _check("com_disarm_land_s", self.com_disarm_land_s, -1.0, 3600.0)
+        _check("mpc_thr_hover", self.mpc_thr_hover, 0.1, 0.8)
+        _check("lockstep_period_s", self.lockstep_period_s, 0.0, 1.0, lo_open=True)
+        ticks = self.lockstep_period_s * self.sim.physics_rate_hz
+        if abs(ticks - round(ticks)) > 1e-6:
+            raise ConfigError(
+                f"lockstep_period_s = {self.lockstep_period_s} is not a multiple of the physics step "
+                f"{self.sim.dt_s} s"
+            )
+
+
+def load_stub_params(path: str | Path | None = None) -> StubParams:
+    """Load :class:`StubParams` from a TOML file (``None``: the defaults).
+
+    Parameters
+    ----------
+    path : str, Path or None
+        TOML file; see the module docstring for its layout.
+
+    Returns
+    -------
+    StubParams
+
+    Raises
+    ------
+    companion.config.ConfigError
+        Missing file, invalid TOML, an unknown key (named, with the accepted ones) or a value
+        out of range.
+    """
+    if path is None:
+        return from_mapping(StubParams, {})
+    return load_toml(StubParams, path)

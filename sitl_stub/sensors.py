@@ -1,0 +1,131 @@
+"""What PX4's estimator would publish: the truth plus seeded, coloured (Gauss-Markov) errors.
+
+Noise model (parameters in :class:`sitl_stub.params.SensorNoise`). Every channel's error ``n``
+is an independent first-order Gauss-Markov process, the continuous-time
+``dn = -n / tau dt + sigma sqrt(2 / tau) dW``, started from its stationary distribution
+``N(0, sigma^2)`` and advanced exactly between samples::
+
+    a = exp(-dt / tau)
+    n(t + dt) = a n(t) + sigma sqrt(1 - a^2) w,   w ~ N(0, 1)
+
+so the error's statistics do not depend on how often estimates are taken. Channels (each per
+axis): NED position, NED velocity, attitude (a small rotation about the FRD axes applied to the
+true attitude: ``q_est = q_true * dq(n_att)``), FRD body rates, NED acceleration. The Euler
+angles published are those of ``q_est``. Draws come from ``numpy.random.default_rng(seed)``,
+so the same seed and the same sequence of sample times give identical estimates. The preset
+``SensorNoise.none()`` returns the truth exactly and draws nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sitl_stub.attitude import quat_to_euler
+from sitl_stub.params import SensorNoise
+
+__all__ = ["EstimateSample", "EstimatorNoise", "quat_multiply"]
+
+
+@dataclass(frozen=True)
+class EstimateSample:
+    """One estimate as PX4's EKF would publish it (NED world, FRD body).
+
+    Attributes
+    ----------
+    time_s : float
+        Simulated time since boot, s.
+    pos_ned_m, vel_ned_m_s, accel_ned_m_s2 : numpy.ndarray, shape (3,)
+        Position (m), velocity (m/s) and kinematic acceleration (m/s^2, gravity removed) in NED.
+    q_ned_frd : numpy.ndarray, shape (4,)
+        Attitude quaternion (w, x, y, z), unit norm.
+    euler_rad : numpy.ndarray, shape (3,)
+        Roll, pitch, yaw of ``q_ned_frd`` (Z-Y-X), rad; yaw in [-pi, pi].
+    omega_frd_rad_s : numpy.ndarray, shape (3,)
+        Body rates p, q, r, rad/s.
+    """
+
+    time_s: float
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    accel_ned_m_s2: np.ndarray
+    q_ned_frd: np.ndarray
+    euler_rad: np.ndarray
+    omega_frd_rad_s: np.ndarray
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` of quaternions (w, x, y, z)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ])
+
+
+def _rotvec_quat(v: np.ndarray) -> np.ndarray:
+    angle = math.sqrt(float(v @ v))
+    if angle < 1e-12:
+        return np.array([1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2]])
+    s = math.sin(0.5 * angle) / angle
+    return np.array([math.cos(0.5 * angle), s * v[0], s * v[1], s * v[2]])
+
+
+class EstimatorNoise:
+    """Seeded Gauss-Markov errors for the 15 estimate channels (see the module docstring).
+
+    Parameters
+    ----------
+    noise : SensorNoise
+        Sigmas and correlation times (``enabled=False``: no errors).
+    seed : int
+        Seed of the random generator.
+    """
+
+    def __init__(self, noise: SensorNoise, seed: int) -> None:
+        self._enabled = noise.enabled
+        self._rng = np.random.default_rng(seed)
+        self._sigma = np.repeat([noise.pos_sigma_m, noise.vel_sigma_m_s, noise.att_sigma_rad,
+                                 noise.rate_sigma_rad_s, noise.accel_sigma_m_s2], 3).astype(np.float64)
+        self._tau = np.repeat([noise.pos_tau_s, noise.vel_tau_s, noise.att_tau_s,
+                               noise.rate_tau_s, noise.accel_tau_s], 3).astype(np.float64)
+        self._state = np.zeros(15)
+        self._last_time_s: float | None = None
+
+    @property
+    def errors(self) -> np.ndarray:
+        """Current errors (pos 3, vel 3, att 3, rate 3, accel 3); a copy."""
+        return self._state.copy()
+
+    def advance_to(self, time_s: float) -> np.ndarray:
+        """Advance the processes to ``time_s`` and return the 15 errors (a view; do not modify)."""
+        if not self._enabled:
+            return self._state
+        if self._last_time_s is None:
+            self._state = self._sigma * self._rng.standard_normal(15)
+        else:
+            dt = time_s - self._last_time_s
+            if dt > 0.0:
+                a = np.exp(-dt / self._tau)
+                self._state = a * self._state + self._sigma * np.sqrt(1.0 - a * a) * self._rng.standard_normal(15)
+        self._last_time_s = time_s
+        return self._state
+
+    def sample(self, time_s: float, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, accel_ned_m_s2: np.ndarray,
+               q_ned_frd: np.ndarray, euler_rad: np.ndarray, omega_frd_rad_s: np.ndarray) -> EstimateSample:
+        """The estimate at ``time_s`` of the given true quantities."""
+        n = self.advance_to(time_s)
+        if not self._enabled:
+            return EstimateSample(time_s, pos_ned_m.copy(), vel_ned_m_s.copy(), accel_ned_m_s2.copy(),
+                                  q_ned_frd.copy(), euler_rad.copy(), omega_frd_rad_s.copy())
+        q = quat_multiply(q_ned_frd, _rotvec_quat(n[6:9]))
+        q /= math.sqrt(float(q @ q))
+        if q[0] < 0.0:
+            q = -q
+        return EstimateSample(time_s, pos_ned_m + n[0:3], vel_ned_m_s + n[3:6], accel_ned_m_s2 + n[12:15],
+                              q, np.array(quat_to_euler(q)), omega_frd_rad_s + n[9:12])

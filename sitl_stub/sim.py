@@ -1,0 +1,417 @@
+"""The stub's simulator: rigid body + attitude loop + motors + gripper + estimator noise, no I/O.
+
+``Simulator(params, seed)`` is the API of ``docs/interfaces.md``. Inputs are held between
+calls (an attitude setpoint, armed state, gripper); :meth:`Simulator.step` advances simulated
+time in fixed physics steps (1 kHz by default), running the attitude loop, mixer, motor lag,
+RK4 and ground contact for all of them inside one compiled call. Time is kept as an integer
+count of physics steps, so it never drifts; a ``step`` whose duration is not a multiple of the
+physics step carries the remainder to the next call.
+
+Determinism: the physics is plain float64 arithmetic and the estimator noise comes from a
+generator seeded with ``seed``; the same seed and the same call sequence give bit-identical
+results.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from sitl_stub import dynamics as dyn
+from sitl_stub.attitude import N_SETPOINT, SP_PITCH, SP_ROLL, SP_THRUST, SP_YAW, control, euler_to_quat, pack_gains, quat_to_euler
+from sitl_stub.params import StubParams
+from sitl_stub.payload import Gripper, fraction_kernel
+from sitl_stub.sensors import EstimateSample, EstimatorNoise
+
+__all__ = ["Simulator", "TruthState", "EstimateSample", "run_bare_benchmark"]
+
+# Payload array layout for the kernel.
+PL_F0, PL_F1, PL_T_EVENT, PL_TRANSIENT, PL_M0, PL_M1 = range(6)
+
+
+@dataclass(frozen=True)
+class TruthState:
+    """The true state of the simulated vehicle (NED world, FRD body).
+
+    Attributes
+    ----------
+    time_s : float
+        Simulated time since boot, s.
+    pos_ned_m, vel_ned_m_s, accel_ned_m_s2 : numpy.ndarray, shape (3,)
+        Position, velocity and kinematic acceleration (mean over the last physics step) in NED.
+    q_ned_frd : numpy.ndarray, shape (4,)
+        Attitude quaternion (w, x, y, z), w >= 0.
+    euler_rad : numpy.ndarray, shape (3,)
+        Roll, pitch, yaw (Z-Y-X), rad; yaw wrapped to [-pi, pi).
+    euler_rates_rad_s : numpy.ndarray, shape (3,)
+        Their time derivatives, rad/s.
+    omega_frd_rad_s : numpy.ndarray, shape (3,)
+        Body rates p, q, r, rad/s.
+    rotor_thrust_n : numpy.ndarray, shape (4,)
+        Thrust of rotors 1..4 (front, left, back, right), N.
+    on_ground, crashed, armed, payload_attached : bool
+        Resting on the floor; crashed (sticky); motors armed; gripper closed on a box.
+    payload_force_n : float
+        Current box force along NED +z, N.
+    """
+
+    time_s: float
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    accel_ned_m_s2: np.ndarray
+    q_ned_frd: np.ndarray
+    euler_rad: np.ndarray
+    euler_rates_rad_s: np.ndarray
+    omega_frd_rad_s: np.ndarray
+    rotor_thrust_n: np.ndarray
+    on_ground: bool
+    crashed: bool
+    armed: bool
+    payload_attached: bool
+    payload_force_n: float
+
+
+@njit(cache=True)
+def _run(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, flags, acc, f_cmd, work):
+    """``n_steps`` physics steps in place; ``flags`` = [on_ground, crashed], ``acc`` = last accel."""
+    on_ground = flags[0] != 0
+    k1 = work[0]
+    k2 = work[1]
+    k3 = work[2]
+    k4 = work[3]
+    tmp = work[4]
+    for i in range(n_steps):
+        t_mid = (tick0 + i + 0.5) * dt
+        frac = fraction_kernel(t_mid - pay[PL_T_EVENT], pay[PL_TRANSIENT])
+        f_ext = pay[PL_F0] + (pay[PL_F1] - pay[PL_F0]) * frac
+        extra_mass = pay[PL_M0] + (pay[PL_M1] - pay[PL_M0]) * frac
+        control(x, sp, gains, pp, armed, f_cmd)
+        if on_ground and dyn.lifts_off(x, f_ext, pp):
+            on_ground = False
+        was_on_ground = on_ground
+        yaw0 = x[dyn.YAW]
+        vn0 = x[dyn.VEL_N]
+        ve0 = x[dyn.VEL_E]
+        vd0 = x[dyn.VEL_D]
+        dyn.rk4_step(x, f_cmd, f_ext, extra_mass, pp, dt, k1, k2, k3, k4, tmp)
+        on_ground, crashed_now = dyn.ground_contact(x, on_ground, pp)
+        if was_on_ground:
+            x[dyn.YAW] = yaw0
+        if crashed_now:
+            flags[1] = 1
+        acc[0] = (x[dyn.VEL_N] - vn0) / dt
+        acc[1] = (x[dyn.VEL_E] - ve0) / dt
+        acc[2] = (x[dyn.VEL_D] - vd0) / dt
+    flags[0] = 1 if on_ground else 0
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class Simulator:
+    """The simulated vehicle (see the module docstring and ``docs/interfaces.md``).
+
+    Parameters
+    ----------
+    params : StubParams
+        Airframe, gains, payload, sensors and physics rate (``None``: the defaults).
+    seed : int
+        Seed of the estimator noise.
+
+    Notes
+    -----
+    Boots disarmed, resting on the floor at the origin, level, facing north, with the setpoint
+    level at zero thrust.
+    """
+
+    def __init__(self, params: StubParams | None = None, seed: int = 0) -> None:
+        if params is None:
+            params = StubParams()
+        if not isinstance(params, StubParams):
+            raise TypeError(f"params must be a StubParams, got {type(params).__name__}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise TypeError(f"seed must be an integer, got {seed!r}")
+        self.params = params
+        self._seed = int(seed)
+        self._dt = params.sim.dt_s
+        self._pp = dyn.pack_airframe(params.airframe)
+        self._gains = pack_gains(params.attitude_gains)
+        self._max_total_thrust_n = params.airframe.max_total_thrust_n
+        self._x = np.zeros(dyn.N_STATE)
+        self._sp = np.zeros(N_SETPOINT)
+        self._q_sp = (1.0, 0.0, 0.0, 0.0)
+        self._thrust_norm_sp = 0.0
+        self._armed = False
+        self._flags = np.array([1, 0], dtype=np.int64)
+        self._acc = np.zeros(3)
+        self._f_cmd = np.zeros(4)
+        self._work = np.zeros((5, dyn.N_STATE))
+        self._pay = np.zeros(6)
+        self._ticks = 0
+        self._requested_s = 0.0
+        pl = params.payload
+        self._gripper = Gripper(pl.mass_kg, pl.transient_s, params.airframe.gravity_m_s2)
+        self._noise = EstimatorNoise(params.sensors, self._seed)
+        self._sync_payload()
+
+    # ----------------------------------------------------------------- inputs
+    @property
+    def time_s(self) -> float:
+        """Simulated time since boot, s (an exact multiple of the physics step)."""
+        return self._ticks * self._dt
+
+    @property
+    def dt_s(self) -> float:
+        """Physics step, s."""
+        return self._dt
+
+    @property
+    def armed(self) -> bool:
+        """Whether the motors are armed."""
+        return self._armed
+
+    def set_armed(self, armed: bool) -> None:
+        """Arm or disarm the motors (disarmed: the rotors spin down to zero with the motor lag)."""
+        self._armed = bool(armed)
+
+    def set_attitude_target(self, q_ned_frd, thrust_norm: float) -> None:
+        """Hold an attitude setpoint and normalised thrust until the next call.
+
+        Parameters
+        ----------
+        q_ned_frd : sequence of 4 float
+            Quaternion (w, x, y, z) NED -> FRD; its norm must be within 1 % of 1 (it is
+            normalised).
+        thrust_norm : float
+            In [0, 1]; ``thrust_n = thrust_norm * 4 * max_thrust_per_rotor_n``.
+
+        Raises
+        ------
+        ValueError
+            On a NaN, a non-unit quaternion or a thrust outside [0, 1]; the previous setpoint
+            is kept.
+        """
+        try:
+            q = tuple(float(v) for v in q_ned_frd)
+            thrust = float(thrust_norm)
+        except (TypeError, ValueError):
+            raise ValueError(f"bad attitude setpoint q={q_ned_frd!r} thrust={thrust_norm!r}") from None
+        if len(q) != 4 or not all(math.isfinite(v) for v in q):
+            raise ValueError(f"quaternion must be 4 finite numbers, got {q_ned_frd!r}")
+        norm = math.sqrt(sum(v * v for v in q))
+        if abs(norm - 1.0) > 0.01:
+            raise ValueError(f"quaternion norm {norm:.4f} is not 1")
+        if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
+            raise ValueError(f"thrust_norm must be in [0, 1], got {thrust_norm!r}")
+        q = tuple(v / norm for v in q)
+        roll, pitch, yaw = quat_to_euler(q)
+        self._q_sp = q
+        self._thrust_norm_sp = thrust
+        self._sp[SP_ROLL] = roll
+        self._sp[SP_PITCH] = pitch
+        self._sp[SP_YAW] = yaw
+        self._sp[SP_THRUST] = thrust * self._max_total_thrust_n
+
+    @property
+    def attitude_target(self) -> tuple[tuple[float, float, float, float], float]:
+        """The held setpoint: (quaternion, thrust_norm)."""
+        return self._q_sp, self._thrust_norm_sp
+
+    def grab(self, payload_mass_kg: float | None = None) -> None:
+        """Close the gripper on a box (default mass from ``params.payload``); its weight builds up
+        over ``transient_s``.
+
+        Raises
+        ------
+        ValueError
+            If the mass is negative or not finite (nothing changes).
+        """
+        self._gripper.grab(self.time_s, payload_mass_kg)
+        self._sync_payload()
+
+    def release(self) -> None:
+        """Open the gripper; the load falls off over ``transient_s``."""
+        self._gripper.release(self.time_s)
+        self._sync_payload()
+
+    def _sync_payload(self) -> None:
+        g = self._gripper
+        self._pay[PL_F0] = g.force_start_n
+        self._pay[PL_F1] = g.force_target_n
+        self._pay[PL_T_EVENT] = g.event_time_s
+        self._pay[PL_TRANSIENT] = g.transient_s
+        adds = self.params.payload.mass_adds_inertia
+        self._pay[PL_M0] = g.mass_start_kg if adds else 0.0
+        self._pay[PL_M1] = g.mass_target_kg if adds else 0.0
+
+    def place(self, pos_ned_m=(0.0, 0.0, 0.0), vel_ned_m_s=(0.0, 0.0, 0.0), euler_rad=(0.0, 0.0, 0.0)) -> None:
+        """Put the vehicle at a state (for tests and scenarios); rotors at the current command.
+
+        A position with ``z >= 0`` rests the vehicle on the floor. Rates are zero.
+
+        Raises
+        ------
+        ValueError
+            On non-finite values.
+        """
+        vals = [float(v) for v in (*pos_ned_m, *vel_ned_m_s, *euler_rad)]
+        if len(vals) != 9 or not all(math.isfinite(v) for v in vals):
+            raise ValueError("place() needs three finite values each for position, velocity and Euler angles")
+        x = self._x
+        x[:] = 0.0
+        x[dyn.POS_N], x[dyn.POS_E], x[dyn.POS_D] = vals[0:3]
+        x[dyn.VEL_N], x[dyn.VEL_E], x[dyn.VEL_D] = vals[3:6]
+        x[dyn.ROLL], x[dyn.PITCH], x[dyn.YAW] = vals[6:9]
+        on_ground = x[dyn.POS_D] >= 0.0
+        if on_ground:
+            dyn.ground_contact(x, True, self._pp)
+        control(x, self._sp, self._gains, self._pp, self._armed, self._f_cmd)
+        x[dyn.ROTOR0:] = self._f_cmd
+        self._flags[0] = 1 if on_ground else 0
+        self._acc[:] = 0.0
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, duration_s: float) -> None:
+        """Advance simulated time by ``duration_s`` in fixed physics steps.
+
+        Raises
+        ------
+        ValueError
+            If ``duration_s`` is negative or not finite (nothing happens).
+        """
+        duration_s = float(duration_s)
+        if not (math.isfinite(duration_s) and duration_s >= 0.0):
+            raise ValueError(f"duration_s must be a finite number >= 0, got {duration_s!r}")
+        self._requested_s += duration_s
+        target = int(math.floor(self._requested_s / self._dt + 1e-6))
+        n = target - self._ticks
+        if n <= 0:
+            return
+        _run(self._x, n, self._ticks, self._dt, self._pp, self._gains, self._sp, self._armed,
+             self._pay, self._flags, self._acc, self._f_cmd, self._work)
+        self._ticks = target
+
+    # ------------------------------------------------------------------ outputs
+    @property
+    def landed(self) -> bool:
+        """Resting on the floor."""
+        return bool(self._flags[0])
+
+    @property
+    def crashed(self) -> bool:
+        """A touchdown faster than ``crash_speed_m_s`` happened (sticky)."""
+        return bool(self._flags[1])
+
+    @property
+    def payload_attached(self) -> bool:
+        """The gripper is closed on a box."""
+        return self._gripper.attached
+
+    @property
+    def payload_force_n(self) -> float:
+        """Current box force along NED +z (down), N."""
+        return self._gripper.force_n(self.time_s)
+
+    def state_vector(self) -> np.ndarray:
+        """A copy of the raw 16-element state (layout in :mod:`sitl_stub.dynamics`)."""
+        return self._x.copy()
+
+    def _attitude(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        x = self._x
+        roll, pitch, yaw = x[dyn.ROLL], x[dyn.PITCH], _wrap_pi(x[dyn.YAW])
+        euler = np.array([roll, pitch, yaw])
+        rates = np.array([x[dyn.ROLL_RATE], x[dyn.PITCH_RATE], x[dyn.YAW_RATE]])
+        q = np.array(euler_to_quat(roll, pitch, yaw))
+        if q[0] < 0.0:
+            q = -q
+        return euler, rates, q, dyn.euler_rates_to_body_rates(roll, pitch, rates)
+
+    def truth(self) -> TruthState:
+        """The true state now."""
+        x = self._x
+        euler, rates, q, omega = self._attitude()
+        return TruthState(
+            time_s=self.time_s,
+            pos_ned_m=x[[dyn.POS_N, dyn.POS_E, dyn.POS_D]].copy(),
+            vel_ned_m_s=x[[dyn.VEL_N, dyn.VEL_E, dyn.VEL_D]].copy(),
+            accel_ned_m_s2=self._acc.copy(),
+            q_ned_frd=q,
+            euler_rad=euler,
+            euler_rates_rad_s=rates,
+            omega_frd_rad_s=omega,
+            rotor_thrust_n=x[dyn.ROTOR0:].copy(),
+            on_ground=self.landed,
+            crashed=self.crashed,
+            armed=self._armed,
+            payload_attached=self.payload_attached,
+            payload_force_n=self.payload_force_n,
+        )
+
+    def measure(self) -> EstimateSample:
+        """The estimate PX4's EKF would publish now (truth plus the seeded noise model)."""
+        x = self._x
+        euler, _rates, q, omega = self._attitude()
+        return self._noise.sample(self.time_s, x[[dyn.POS_N, dyn.POS_E, dyn.POS_D]], x[[dyn.VEL_N, dyn.VEL_E, dyn.VEL_D]],
+                                  self._acc, q, euler, omega)
+
+
+def run_bare_benchmark(duration_s: float = 20.0, params: StubParams | None = None, seed: int = 0) -> dict:
+    """Real-time factor of the bare simulator on a closed hover with attitude steps.
+
+    Lockstep-style loop at the default 100 Hz control period: each period reads
+    :meth:`Simulator.measure`, computes a thrust from a PD altitude hold at 5 m and an
+    attitude setpoint that steps roll, pitch and yaw every second, then calls
+    :meth:`Simulator.step`. The compile warm-up is excluded.
+
+    Returns
+    -------
+    dict
+        ``rtf`` (simulated s / wall s), ``sim_s``, ``wall_s``, ``physics_steps``,
+        ``control_steps``, ``final_alt_m`` and ``crashed``.
+    """
+    duration_s = float(duration_s)
+    if not (math.isfinite(duration_s) and duration_s > 0.0):
+        raise ValueError(f"duration_s must be a positive number, got {duration_s!r}")
+    params = params or StubParams()
+    warm = Simulator(params, seed)
+    warm.set_armed(True)
+    warm.set_attitude_target((1.0, 0.0, 0.0, 0.0), 0.5)
+    warm.step(0.02)
+    warm.measure()
+    warm.truth()
+
+    sim = Simulator(params, seed)
+    period = params.lockstep_period_s
+    n = int(round(duration_s / period))
+    hover = params.airframe.hover_thrust_norm
+    step_rad = math.radians(5.0)
+    pattern = ((step_rad, 0.0, 0.0), (0.0, step_rad, 0.0), (-step_rad, 0.0, 0.5), (0.0, -step_rad, 0.0))
+    sim.set_armed(True)
+    sim.set_attitude_target((1.0, 0.0, 0.0, 0.0), hover)
+    sim.place((0.0, 0.0, -5.0))
+    per_phase = max(1, int(round(1.0 / period)))
+    t0 = time.perf_counter()
+    for k in range(n):
+        est = sim.measure()
+        alt_err = -5.0 - est.pos_ned_m[2]
+        thrust = hover * (1.0 - 0.4 * alt_err + 0.3 * est.vel_ned_m_s[2])
+        thrust = min(max(thrust, 0.0), 1.0)
+        roll, pitch, yaw = pattern[(k // per_phase) % len(pattern)]
+        sim.set_attitude_target(euler_to_quat(roll, pitch, yaw), thrust)
+        sim.step(period)
+    wall = time.perf_counter() - t0
+    sim_s = n * period
+    return {
+        "rtf": sim_s / wall,
+        "sim_s": sim_s,
+        "wall_s": wall,
+        "physics_steps": int(round(sim_s / sim.dt_s)),
+        "control_steps": n,
+        "final_alt_m": float(-sim.truth().pos_ned_m[2]),
+        "crashed": sim.crashed,
+    }
