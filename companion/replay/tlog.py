@@ -1,0 +1,331 @@
+"""MAVLink ``.tlog`` source: the records of any autopilot reduced to :class:`LogData`.
+
+A ``.tlog`` is a sequence of records, each an 8-byte big-endian microsecond stamp followed by one
+raw MAVLink packet (see :mod:`companion.mavlink.tlog`). This reader frames the records itself and
+hands only the packets it needs to pymavlink's decoder (which checks the CRC): HEARTBEAT,
+ATTITUDE, LOCAL_POSITION_NED, EXTENDED_SYS_STATE, ATTITUDE_TARGET from the vehicle, and
+SET_ATTITUDE_TARGET and COMMAND_LONG sent to it. Every other message is counted and skipped
+without decoding, which is why replay reads a log faster than a plain ``recv_match`` loop.
+
+Damaged files are read as far as possible: a record whose framing or CRC is wrong is dropped,
+the reader resynchronises on the next record whose packet decodes, and a truncated tail is
+ignored, each with a warning in :attr:`LogData.warnings`.
+
+Time is the vehicle's own clock (``time_boot_ms / 1000``). Messages that carry no time
+(HEARTBEAT, EXTENDED_SYS_STATE, the companion's setpoints) take the vehicle time of the latest
+timed vehicle message before them.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from pathlib import Path
+from typing import Iterator
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.replay.logdata import ControlStep, LogData, ReplayError, make_series
+
+__all__ = ["AUTOPILOT_NAMES", "frame_records", "looks_like_tlog", "read_tlog"]
+
+_LOG = logging.getLogger(__name__)
+_STAMP = struct.Struct(">Q")
+
+_ID_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+_ID_ATTITUDE = mavlink.MAVLINK_MSG_ID_ATTITUDE
+_ID_LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_ID_SAT = mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+_ID_AT = mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET
+_ID_CMD = mavlink.MAVLINK_MSG_ID_COMMAND_LONG
+_ID_ESS = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+_WANTED = frozenset((_ID_HEARTBEAT, _ID_ATTITUDE, _ID_LPN, _ID_SAT, _ID_AT, _ID_CMD, _ID_ESS))
+
+_MAV_AUTOPILOT_INVALID = 8
+_MAV_TYPE_GCS = 6
+_MAV_TYPE_ONBOARD_CONTROLLER = 18
+_COMP_AUTOPILOT = 1
+_ARMED_FLAG = 128
+_IGNORE_THRUST_BIT = 64
+_CMD_DO_GRIPPER = 211
+_EVENT_DEDUP_S = 1.5
+
+#: MAV_AUTOPILOT values the report names.
+AUTOPILOT_NAMES = {12: "PX4", 3: "ArduPilot", 0: "generic", 4: "OpenPilot", 13: "SMACCMPilot"}
+
+#: Largest stamp step (s) a resynchronisation candidate may have from the last good record.
+_RESYNC_WINDOW_S = 3600.0
+
+
+def looks_like_tlog(head: bytes) -> bool:
+    """Whether the first bytes of a file frame as a ``.tlog`` record with a valid packet."""
+    if len(head) < 16 or head[8] not in (0xFD, 0xFE):
+        return False
+    end = _record_end(head, 0)
+    if end < 0 or end > len(head):
+        return False
+    return _decodes(mavlink.MAVLink(None), head, 0, end)
+
+
+def _record_end(data: bytes, pos: int) -> int:
+    """End offset of the record at ``pos``, or -1 if its header is not a MAVLink header."""
+    n = len(data)
+    if pos + 16 > n:
+        return -1
+    magic = data[pos + 8]
+    if magic == 0xFD:
+        return pos + 8 + data[pos + 9] + (25 if data[pos + 10] & 1 else 12)
+    if magic == 0xFE:
+        return pos + 16 + data[pos + 9]
+    return -1
+
+
+def _decodes(mav: "mavlink.MAVLink", data: bytes, pos: int, end: int) -> bool:
+    try:
+        msg = mav.decode(bytearray(data[pos + 8:end]))
+    except Exception:  # pymavlink raises MAVError and struct errors on damaged packets
+        return False
+    return not isinstance(msg, mavlink.MAVLink_unknown)
+
+
+def _resync(mav: "mavlink.MAVLink", data: bytes, start: int, last_stamp_us: int | None) -> int:
+    """Offset of the next record at or after ``start`` that decodes, or -1."""
+    n = len(data)
+    pos = start
+    while pos + 16 <= n:
+        a = data.find(b"\xfd", pos + 8)
+        b = data.find(b"\xfe", pos + 8)
+        cands = [c for c in (a, b) if c >= 0]
+        if not cands:
+            return -1
+        cand = min(cands) - 8
+        end = _record_end(data, cand)
+        if 0 <= end <= n:
+            stamp = _STAMP.unpack_from(data, cand)[0]
+            plausible = last_stamp_us is None or abs(stamp - last_stamp_us) <= _RESYNC_WINDOW_S * 1e6
+            if plausible and _decodes(mav, data, cand, end):
+                return cand
+        pos = cand + 1
+    return -1
+
+
+def frame_records(data: bytes, warnings: list[str], mav: "mavlink.MAVLink | None" = None
+                  ) -> Iterator[tuple[int, int, int, int, int]]:
+    """Split a ``.tlog`` into its records, stepping over damage.
+
+    Parameters
+    ----------
+    data : bytes
+        The whole file.
+    warnings : list of str
+        Receives one line per kind of damage found (appended when the generator finishes).
+    mav : pymavlink MAVLink, optional
+        Decoder used to confirm resynchronisation candidates.
+
+    Yields
+    ------
+    (pos, end, msgid, src_system, src_component)
+        ``data[pos:pos + 8]`` is the stamp, ``data[pos + 8:end]`` the raw packet. Packets are not
+        CRC-checked here (decode them for that); a record whose length does not lead to another
+        record is treated as damaged.
+    """
+    mav = mav or mavlink.MAVLink(None)
+    n = len(data)
+    bad = 0
+    pos = 0
+    end0 = _record_end(data, 0)
+    if end0 < 0 or end0 > n or not _decodes(mav, data, 0, end0):
+        first = _resync(mav, data, 0, None)
+        if first < 0:
+            warnings.append("no MAVLink record found")
+            return
+        warnings.append(f"skipped {first} bytes of damaged data at the start of the file")
+        pos = first
+    prev = pos
+    try:
+        while pos < n:
+            end = _record_end(data, pos)
+            if end > n or (end < 0 and n - pos < 16):
+                warnings.append(f"truncated record at byte {pos} of {n} (file cut short); ignored")
+                return
+            if end < 0 or (end + 8 < n and data[end + 8] not in (0xFD, 0xFE)):
+                bad += 1
+                nxt = _resync(mav, data, pos + 1, _STAMP.unpack_from(data, prev)[0])
+                if nxt < 0:
+                    warnings.append(f"damaged data from byte {pos} to the end; ignored")
+                    return
+                pos = nxt
+                continue
+            if data[pos + 8] == 0xFD:
+                yield (pos, end, data[pos + 15] | (data[pos + 16] << 8) | (data[pos + 17] << 16),
+                       data[pos + 13], data[pos + 14])
+            else:
+                yield pos, end, data[pos + 13], data[pos + 11], data[pos + 12]
+            prev = pos
+            pos = end
+    finally:
+        if bad:
+            warnings.append(f"{bad} damaged record(s) skipped (bad framing)")
+
+
+def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
+    """Read a ``.tlog`` file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+    data : bytes, optional
+        Its content when already in memory (the path is then only used in messages).
+
+    Returns
+    -------
+    LogData
+
+    Raises
+    ------
+    ReplayError
+        If the file is missing, empty, or holds no MAVLink record at all.
+    """
+    path = Path(path)
+    if data is None:
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise ReplayError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if not data:
+        raise ReplayError(f"{path}: the file is empty")
+    out = LogData(path=path, format="tlog")
+    mav = mavlink.MAVLink(None)
+
+    counts: dict[int, int] = {}
+    t_pos, z, vz = [], [], []
+    t_att, tilt = [], []
+    t_thr_sat, thr_sat, t_thr_at, thr_at = [], [], [], []
+    t_arm, arm, t_air, air = [], [], [], []
+    events: list[tuple[float, str]] = []
+    steps: list[ControlStep] = []
+
+    vehicle_sys = -1
+    autopilot = -1
+    t_now = math.nan
+    t_first = math.nan
+    last_z = math.nan
+    last_z_t = math.nan
+    bad_records = 0
+    clock_jumps = 0
+    last_armed = -1.0
+    last_air = -1.0
+
+    framing: list[str] = []
+    for pos, end, msgid, src_sys, src_comp in frame_records(data, framing, mav):
+        counts[msgid] = counts.get(msgid, 0) + 1
+        if msgid not in _WANTED:
+            continue
+        try:
+            msg = mav.decode(bytearray(data[pos + 8:end]))
+        except Exception:
+            bad_records += 1
+            counts[msgid] -= 1
+            continue
+        from_vehicle = src_comp == _COMP_AUTOPILOT and (vehicle_sys < 0 or src_sys == vehicle_sys)
+
+        if msgid == _ID_LPN or msgid == _ID_ATTITUDE or msgid == _ID_AT:
+            if not from_vehicle:
+                continue
+            t = msg.time_boot_ms * 1e-3
+            if t < t_now - 1.0:
+                clock_jumps += 1
+            t_now = t
+            if t_first != t_first:
+                t_first = t
+            if msgid == _ID_LPN:
+                t_pos.append(t)
+                z.append(msg.z)
+                vz.append(msg.vz)
+                last_z, last_z_t = msg.z, t
+            elif msgid == _ID_ATTITUDE:
+                t_att.append(t)
+                tilt.append(math.cos(msg.roll) * math.cos(msg.pitch))
+            elif not (msg.type_mask & _IGNORE_THRUST_BIT):
+                t_thr_at.append(t)
+                thr_at.append(msg.thrust)
+        elif msgid == _ID_HEARTBEAT:
+            if vehicle_sys < 0:
+                if (src_comp != _COMP_AUTOPILOT or msg.autopilot == _MAV_AUTOPILOT_INVALID
+                        or msg.type in (_MAV_TYPE_GCS, _MAV_TYPE_ONBOARD_CONTROLLER)):
+                    continue
+                vehicle_sys, autopilot = src_sys, msg.autopilot
+            elif not from_vehicle:
+                continue
+            armed = 1.0 if msg.base_mode & _ARMED_FLAG else 0.0
+            if armed != last_armed:
+                last_armed = armed
+                t_arm.append(t_now)
+                arm.append(armed)
+        elif msgid == _ID_ESS:
+            if not from_vehicle or msg.landed_state == 0:
+                continue
+            state = 1.0 if msg.landed_state in (2, 3, 4) else 0.0
+            if state != last_air:
+                last_air = state
+                t_air.append(t_now)
+                air.append(state)
+        elif msgid == _ID_SAT:
+            if from_vehicle or (vehicle_sys >= 0 and msg.target_system != vehicle_sys):
+                continue
+            if msg.type_mask & _IGNORE_THRUST_BIT:
+                continue
+            t_thr_sat.append(t_now)
+            thr_sat.append(msg.thrust)
+            if last_z == last_z:
+                steps.append(ControlStep(last_z_t, last_z, msg.thrust))
+        elif msgid == _ID_CMD:
+            if from_vehicle or msg.command != _CMD_DO_GRIPPER or not math.isfinite(msg.param2):
+                continue
+            kind = "grab" if msg.param2 >= 0.5 else "release"
+            if events and events[-1][1] == kind and t_now - events[-1][0] < _EVENT_DEDUP_S:
+                continue  # a client's retry of the same command
+            events.append((t_now, kind))
+
+    # samples stamped before the first vehicle time: give them the first vehicle time
+    def _fix(ts: list[float]) -> list[float]:
+        return [t_first if t != t else t for t in ts]
+
+    t_arm, t_air, t_thr_sat = _fix(t_arm), _fix(t_air), _fix(t_thr_sat)
+    events = [(t_first if t != t else t, k) for t, k in events]
+
+    out.warnings.extend(framing)
+    if bad_records:
+        out.warnings.append(f"{bad_records} damaged record(s) dropped (bad CRC)")
+    if clock_jumps:
+        out.warnings.append(f"the vehicle clock jumped back {clock_jumps} time(s) (reboot?); samples sorted by time")
+    if vehicle_sys < 0:
+        out.warnings.append("no autopilot HEARTBEAT: armed state unknown")
+    out.autopilot = AUTOPILOT_NAMES.get(autopilot, f"MAV_AUTOPILOT {autopilot}" if autopilot >= 0 else "unknown")
+    out.z_ned_m = make_series(t_pos, z)
+    out.vz_ned_m_s = make_series(t_pos, vz)
+    out.tilt_cos = make_series(t_att, tilt)
+    if thr_sat:
+        out.thrust_norm, out.thrust_source = make_series(t_thr_sat, thr_sat), "SET_ATTITUDE_TARGET (sent to the vehicle)"
+    elif thr_at:
+        out.thrust_norm, out.thrust_source = make_series(t_thr_at, thr_at), "ATTITUDE_TARGET (published by the vehicle)"
+    out.armed = make_series(t_arm, arm)
+    out.in_air = make_series(t_air, air) if t_air else None
+    out.events = events
+    out.steps = steps
+    names = {}
+    for msgid, count in counts.items():
+        cls = mavlink.mavlink_map.get(msgid)
+        names[cls.msgname if cls is not None else f"MSG_ID_{msgid}"] = count
+    out.message_counts = dict(sorted(names.items()))
+    times = [t for t in (t_first, t_now) if t == t]
+    all_t = [s[0] for s in (t_pos, t_att, t_thr_at) if s] + [s[-1] for s in (t_pos, t_att, t_thr_at) if s]
+    if all_t:
+        out.t_first_s, out.t_last_s = min(all_t), max(all_t)
+    elif times:
+        out.t_first_s, out.t_last_s = min(times), max(times)
+    if not any(counts.values()):
+        raise ReplayError(f"{path}: no MAVLink message could be decoded: not a .tlog (or fully corrupted)")
+    return out
