@@ -1,0 +1,919 @@
+"""A PX4 session for a companion computer: heartbeat, telemetry, commands, offboard, link watch.
+
+:class:`Px4Session` sits on one :class:`~companion.mavlink.transport.MavlinkTransport`. It
+introduces itself as an onboard controller (HEARTBEAT type MAV_TYPE_ONBOARD_CONTROLLER,
+autopilot MAV_AUTOPILOT_INVALID, 1 Hz) sharing the vehicle's system id, waits for the PX4
+autopilot (HEARTBEAT from component 1 with autopilot MAV_AUTOPILOT_PX4), keeps typed vehicle
+state, and delivers one :class:`~companion.mavlink.messages.TelemetrySample` per
+LOCAL_POSITION_NED (with the latest attitude) to callbacks, called inside the read handler so
+that a control law can answer with a setpoint at once, and to an async iterator.
+
+Safety behaviour
+----------------
+* **Failsafe.** If the vehicle leaves OFFBOARD without this session asking (PX4's offboard-loss
+  or any other failsafe), the session stops commanding (setpoints are dropped) and reports
+  :class:`~companion.mavlink.messages.Failsafe`.
+* **Link loss.** If no packet arrives from the autopilot for ``link_loss_timeout_s`` (monotonic
+  clock), the session stops commanding and reports
+  :class:`~companion.mavlink.messages.LinkLost`. PX4 then runs its own offboard-loss failsafe.
+* **Reconnection.** When packets return, the session waits for the next HEARTBEAT (the
+  vehicle's fresh mode) and applies :class:`ReconnectPolicy` if offboard was active at the
+  loss; it never resumes offboard blindly:
+
+  ``hold`` (default)
+      Do not re-enter OFFBOARD. Leave the vehicle in the mode its failsafe chose; if it is still
+      in OFFBOARD (a short outage), command AUTO.LOITER. Commanding stays stopped until the
+      operator calls :meth:`Px4Session.allow_commanding`.
+  ``land``
+      Command AUTO.LAND. Commanding stays stopped.
+  ``resume``
+      Only if ``operator_allows_resume``: accept setpoints again and, after
+      ``resume_after_setpoints`` of them have been sent, re-enter OFFBOARD with the normal
+      handshake. Without the operator's permission it behaves as ``hold``.
+
+  The action taken is reported in :class:`~companion.mavlink.messages.LinkRestored`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import AsyncIterator, Callable, Literal
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from companion.mavlink.messages import (
+    PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_OFFBOARD, AttitudeSample, CommandAck, Failsafe,
+    FlightMode, LandedState, LinkLost, LinkRestored, ModeChanged, SessionEvent, StatusText,
+    SysStatus, TelemetrySample, VehicleState, decode_px4_mode,
+)
+from companion.mavlink.transport import MavlinkTransport, open_transport
+
+__all__ = [
+    "CommandRejected", "CommandTimeout", "ConnectTimeout", "OffboardError", "Px4Session",
+    "ReconnectPolicy", "SessionClosed", "SessionConfig", "SessionError", "SessionStats",
+]
+
+_LOG = logging.getLogger(__name__)
+
+_ML = mavlink2
+_MSG_HEARTBEAT = _ML.MAVLINK_MSG_ID_HEARTBEAT
+_MSG_LOCAL_POSITION_NED = _ML.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_MSG_ATTITUDE = _ML.MAVLINK_MSG_ID_ATTITUDE
+_MSG_ATTITUDE_QUATERNION = _ML.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+_MSG_COMMAND_ACK = _ML.MAVLINK_MSG_ID_COMMAND_ACK
+_MSG_EXTENDED_SYS_STATE = _ML.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+_MSG_SYS_STATUS = _ML.MAVLINK_MSG_ID_SYS_STATUS
+_MSG_STATUSTEXT = _ML.MAVLINK_MSG_ID_STATUSTEXT
+_RESULT_IN_PROGRESS = _ML.MAV_RESULT_IN_PROGRESS
+_ARM_FORCE_MAGIC = 21196.0
+_IGNORE_BODY_RATES = 1 | 2 | 4
+_STATUSTEXT_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITICAL, 3: logging.ERROR,
+                     4: logging.WARNING, 5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
+
+
+class SessionError(RuntimeError):
+    """Base class of the session's errors."""
+
+
+class ConnectTimeout(SessionError):
+    """No PX4 autopilot HEARTBEAT within the connect timeout."""
+
+
+class CommandTimeout(SessionError):
+    """A command got no final COMMAND_ACK after all attempts."""
+
+
+class CommandRejected(SessionError):
+    """A command was acknowledged with a result other than ACCEPTED (``ack`` holds it)."""
+
+    def __init__(self, message: str, ack: CommandAck) -> None:
+        super().__init__(message)
+        self.ack = ack
+
+
+class OffboardError(SessionError):
+    """The offboard handshake could not be done (no setpoint stream, or the mode did not change)."""
+
+
+class SessionClosed(SessionError):
+    """The session was closed while waiting."""
+
+
+@dataclass(frozen=True)
+class ReconnectPolicy:
+    """What to do when the link returns after a loss during OFFBOARD (see the module docstring).
+
+    Attributes
+    ----------
+    action : {"hold", "land", "resume"}
+        Default ``"hold"``.
+    resume_after_setpoints : int
+        ``resume`` only: setpoints to stream after reconnection before re-entering OFFBOARD.
+        Default 20 (0.2 s at 100 Hz); range 1..10000.
+    operator_allows_resume : bool
+        ``resume`` only: the operator's permission; without it ``resume`` acts as ``hold``.
+        Default False.
+    """
+
+    action: Literal["hold", "land", "resume"] = "hold"
+    resume_after_setpoints: int = 20
+    operator_allows_resume: bool = False
+
+    def __post_init__(self) -> None:
+        if self.action not in ("hold", "land", "resume"):
+            raise ValueError(f"action must be hold, land or resume, got {self.action!r}")
+        if not 1 <= self.resume_after_setpoints <= 10000:
+            raise ValueError(f"resume_after_setpoints must be in 1..10000, got {self.resume_after_setpoints}")
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """Settings of a :class:`Px4Session` (all times in seconds, monotonic clock).
+
+    Attributes
+    ----------
+    url : str
+        Link, e.g. ``"udpin:0.0.0.0:14540"`` (default, PX4 SITL's offboard link),
+        ``"udpout:127.0.0.1:14580"``, ``"serial:/dev/ttyAMA0:921600"``.
+    system_id : int
+        Our system id; companions share the vehicle's. Default 1, range 1..255.
+    component_id : int
+        Our component id. Default 191 (MAV_COMP_ID_ONBOARD_COMPUTER); 195 is MAVSDK's. 1..255.
+    autopilot_system_id, autopilot_component_id : int
+        The autopilot's ids. Default 1 and 1.
+    require_px4 : bool
+        Accept only an autopilot whose HEARTBEAT says MAV_AUTOPILOT_PX4. Default True.
+    heartbeat_rate_hz : float
+        Our HEARTBEAT rate. Default 1.0, range (0, 50].
+    connect_timeout_s : float
+        :meth:`Px4Session.wait_ready` default timeout. Default 10.0.
+    command_timeout_s : float
+        Wait for a COMMAND_ACK per attempt. Default 0.5.
+    command_attempts : int
+        Sends of one COMMAND_LONG before giving up (confirmation 0, 1, 2...). Default 3, 1..20.
+    in_progress_timeout_s : float
+        After an IN_PROGRESS ack, how long to wait for the final ack. Default 10.0.
+    mode_confirm_timeout_s : float
+        How long a requested mode may take to appear in HEARTBEAT. Default 3.0.
+    link_loss_timeout_s : float
+        Silence of the autopilot that counts as link loss. Default 0.5, range (0, 60].
+    offboard_min_setpoints : int
+        Setpoints streamed without a gap before :meth:`Px4Session.start_offboard` may ask for
+        OFFBOARD. Default 10, range 1..10000.
+    offboard_stream_max_gap_s : float
+        A longer gap between setpoints restarts that count (PX4 wants > 2 Hz). Default 0.3.
+    telemetry_queue_len, event_queue_len : int
+        Capacity of the async iterators' queues; the oldest item is dropped when full.
+        Default 256 and 256.
+    statustext_keep : int
+        STATUSTEXT messages kept in :attr:`VehicleState.statustexts`. Default 200.
+    tlog_path : str
+        Record every packet sent and received here (``""``: no recording). Default ``""``.
+    reconnect : ReconnectPolicy
+        Behaviour after a link loss during OFFBOARD. Default ``hold``.
+    """
+
+    url: str = "udpin:0.0.0.0:14540"
+    system_id: int = 1
+    component_id: int = 191
+    autopilot_system_id: int = 1
+    autopilot_component_id: int = 1
+    require_px4: bool = True
+    heartbeat_rate_hz: float = 1.0
+    connect_timeout_s: float = 10.0
+    command_timeout_s: float = 0.5
+    command_attempts: int = 3
+    in_progress_timeout_s: float = 10.0
+    mode_confirm_timeout_s: float = 3.0
+    link_loss_timeout_s: float = 0.5
+    offboard_min_setpoints: int = 10
+    offboard_stream_max_gap_s: float = 0.3
+    telemetry_queue_len: int = 256
+    event_queue_len: int = 256
+    statustext_keep: int = 200
+    tlog_path: str = ""
+    reconnect: ReconnectPolicy = field(default_factory=ReconnectPolicy)
+
+    def __post_init__(self) -> None:
+        for name in ("system_id", "component_id", "autopilot_system_id", "autopilot_component_id"):
+            v = getattr(self, name)
+            if not 1 <= v <= 255:
+                raise ValueError(f"{name} must be in 1..255, got {v}")
+        if not 0.0 < self.heartbeat_rate_hz <= 50.0:
+            raise ValueError(f"heartbeat_rate_hz must be in (0, 50], got {self.heartbeat_rate_hz}")
+        for name in ("connect_timeout_s", "command_timeout_s", "in_progress_timeout_s",
+                     "mode_confirm_timeout_s", "offboard_stream_max_gap_s"):
+            v = getattr(self, name)
+            if not 0.0 < v <= 3600.0:
+                raise ValueError(f"{name} must be in (0, 3600] s, got {v}")
+        if not 0.0 < self.link_loss_timeout_s <= 60.0:
+            raise ValueError(f"link_loss_timeout_s must be in (0, 60] s, got {self.link_loss_timeout_s}")
+        if not 1 <= self.command_attempts <= 20:
+            raise ValueError(f"command_attempts must be in 1..20, got {self.command_attempts}")
+        if not 1 <= self.offboard_min_setpoints <= 10000:
+            raise ValueError(f"offboard_min_setpoints must be in 1..10000, got {self.offboard_min_setpoints}")
+        for name in ("telemetry_queue_len", "event_queue_len", "statustext_keep"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class SessionStats:
+    """Counters of the session (mutable; read only)."""
+
+    setpoints_sent: int = 0
+    setpoints_dropped: int = 0
+    setpoints_rejected: int = 0
+    telemetry_samples: int = 0
+    telemetry_queue_overflows: int = 0
+    commands_sent: int = 0
+    link_losses: int = 0
+    failsafes: int = 0
+
+
+class _Pending:
+    __slots__ = ("future", "in_progress", "progress")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.future: asyncio.Future = loop.create_future()
+        self.in_progress = False
+        self.progress = 0
+
+
+TelemetryCallback = Callable[[TelemetrySample], None]
+EventCallback = Callable[[SessionEvent], None]
+
+
+class Px4Session:
+    """A companion computer's session with one PX4 autopilot.
+
+    Parameters
+    ----------
+    config : SessionConfig, optional
+        Defaults to ``SessionConfig()``.
+
+    Examples
+    --------
+    >>> async def fly(url):                                   # doctest: +SKIP
+    ...     async with Px4Session(SessionConfig(url=url)) as s:
+    ...         await s.wait_ready()
+    ...         await s.set_message_interval(32, 100.0)      # LOCAL_POSITION_NED
+    ...         s.add_telemetry_callback(lambda t: s.send_attitude_target(t.time_boot_ms, q, 0.5))
+    ...         await s.arm()
+    ...         await asyncio.sleep(0.2)                    # stream before asking
+    ...         await s.start_offboard()
+    """
+
+    def __init__(self, config: SessionConfig | None = None) -> None:
+        self.config = config or SessionConfig()
+        self.state = VehicleState()
+        self.stats = SessionStats()
+        self.statustexts: collections.deque[StatusText] = collections.deque(maxlen=self.config.statustext_keep)
+        self._transport: MavlinkTransport | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._tasks: list[asyncio.Task] = []
+        self._ready: asyncio.Future | None = None
+        self._pending: dict[int, _Pending] = {}
+        self._command_locks: dict[int, asyncio.Lock] = {}
+        self._mode_waiters: list[tuple[FlightMode, asyncio.Future]] = []
+        self._telemetry_callbacks: list[TelemetryCallback] = []
+        self._event_callbacks: list[EventCallback] = []
+        self._telemetry_queue: asyncio.Queue | None = None
+        self._event_queue: asyncio.Queue | None = None
+        self._closed = False
+        # link watch
+        self._last_rx_s = 0.0
+        self._link_lost = False
+        self._link_lost_at_s = 0.0
+        self._link_timer: asyncio.TimerHandle | None = None
+        self._restore_pending: tuple[float, bool] | None = None
+        # commanding
+        self._suspended = ""  # why commanding is stopped ("" = allowed)
+        self._offboard_active = False
+        self._requested_mode: FlightMode | None = None
+        self._last_setpoint_s = -math.inf
+        self._stream_count = 0
+        self._resume_countdown = 0
+
+    # ================================================================== lifecycle
+    async def start(self) -> None:
+        """Open the link and start the heartbeat (does not wait for the autopilot).
+
+        Raises
+        ------
+        companion.mavlink.transport.TransportError, companion.mavlink.url.UrlError
+            If the link cannot be opened.
+        """
+        if self._transport is not None:
+            return
+        self._loop = asyncio.get_running_loop()
+        cfg = self.config
+        self._ready = self._loop.create_future()
+        self._telemetry_queue = asyncio.Queue(cfg.telemetry_queue_len)
+        self._event_queue = asyncio.Queue(cfg.event_queue_len)
+        self._transport = await open_transport(
+            cfg.url, self._on_message, source_system=cfg.system_id, source_component=cfg.component_id,
+            tlog_path=cfg.tlog_path or None)
+        self._tasks.append(self._loop.create_task(self._heartbeat_loop(), name="px4-session-heartbeat"))
+
+    async def wait_ready(self, timeout_s: float | None = None) -> VehicleState:
+        """Wait for the autopilot's first HEARTBEAT.
+
+        Raises
+        ------
+        ConnectTimeout
+            With the link's receive counters, if none arrives within ``timeout_s``
+            (default ``config.connect_timeout_s``).
+        """
+        if self._transport is None or self._ready is None:
+            raise SessionError("session not started: call start() first")
+        timeout_s = self.config.connect_timeout_s if timeout_s is None else timeout_s
+        try:
+            await asyncio.wait_for(asyncio.shield(self._ready), timeout_s)
+        except TimeoutError:
+            st = self._transport.stats
+            raise ConnectTimeout(
+                f"no PX4 autopilot heartbeat on {self._transport.url} within {timeout_s:g} s "
+                f"(received {st.rx_packets} packets, {st.rx_bad_packets} malformed)") from None
+        return self.state
+
+    async def connect(self, timeout_s: float | None = None) -> VehicleState:
+        """:meth:`start` then :meth:`wait_ready`."""
+        await self.start()
+        return await self.wait_ready(timeout_s)
+
+    async def close(self) -> None:
+        """Stop the heartbeat, fail pending waits with :class:`SessionClosed`, close the link and tlog."""
+        if self._closed:
+            return
+        self._closed = True
+        self._suspended = "closed"
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            try:
+                await task
+            except (asyncio.CancelledError, Exception):
+                pass
+        self._tasks.clear()
+        if self._link_timer is not None:
+            self._link_timer.cancel()
+        err = SessionClosed("session closed")
+        for pending in self._pending.values():
+            if not pending.future.done():
+                pending.future.set_exception(err)
+        for _, fut in self._mode_waiters:
+            if not fut.done():
+                fut.set_exception(err)
+        if self._ready is not None and not self._ready.done():
+            self._ready.set_exception(err)
+            self._ready.exception()  # mark retrieved
+        for queue in (self._telemetry_queue, self._event_queue):
+            if queue is not None:
+                _put_dropping_oldest(queue, None)
+        if self._transport is not None:
+            await self._transport.close()
+
+    async def __aenter__(self) -> "Px4Session":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    @property
+    def transport(self) -> MavlinkTransport:
+        if self._transport is None:
+            raise SessionError("session not started")
+        return self._transport
+
+    @property
+    def commanding(self) -> bool:
+        """True while setpoints are sent (False after a failsafe, a link loss, or close)."""
+        return not self._suspended
+
+    @property
+    def suspended_reason(self) -> str:
+        """Why commanding is stopped (``""`` if it is not)."""
+        return self._suspended
+
+    @property
+    def link_lost(self) -> bool:
+        return self._link_lost
+
+    @property
+    def offboard_active(self) -> bool:
+        """True between a confirmed :meth:`start_offboard` and leaving OFFBOARD."""
+        return self._offboard_active
+
+    def allow_commanding(self) -> None:
+        """The operator's decision to send setpoints again after a failsafe or link loss.
+
+        It does not change the flight mode; call :meth:`start_offboard` for that.
+        """
+        if self._closed:
+            return
+        if self._link_lost:
+            raise SessionError("cannot allow commanding while the link is lost")
+        self._suspended = ""
+
+    # ================================================================== subscriptions
+    def add_telemetry_callback(self, callback: TelemetryCallback) -> None:
+        """Call ``callback(sample)`` for every LOCAL_POSITION_NED, inside the read handler.
+
+        Keep it short (it delays reading); exceptions are logged and swallowed.
+        """
+        self._telemetry_callbacks.append(callback)
+
+    def remove_telemetry_callback(self, callback: TelemetryCallback) -> None:
+        self._telemetry_callbacks.remove(callback)
+
+    def add_event_callback(self, callback: EventCallback) -> None:
+        """Call ``callback(event)`` for every session event (synchronously)."""
+        self._event_callbacks.append(callback)
+
+    async def telemetry(self) -> AsyncIterator[TelemetrySample]:
+        """Telemetry samples as an async iterator (one consumer; ends when the session closes)."""
+        queue = self._telemetry_queue
+        if queue is None:
+            raise SessionError("session not started")
+        while True:
+            item = await queue.get()
+            if item is None:
+                return
+            yield item
+
+    async def events(self) -> AsyncIterator[SessionEvent]:
+        """Session events as an async iterator (one consumer; ends when the session closes)."""
+        queue = self._event_queue
+        if queue is None:
+            raise SessionError("session not started")
+        while True:
+            item = await queue.get()
+            if item is None:
+                return
+            yield item
+
+    async def next_event(self, timeout_s: float) -> SessionEvent | None:
+        """The next event from the queue, or None after ``timeout_s`` (or when closed)."""
+        if self._event_queue is None:
+            raise SessionError("session not started")
+        try:
+            return await asyncio.wait_for(self._event_queue.get(), timeout_s)
+        except TimeoutError:
+            return None
+
+    def _emit(self, event: SessionEvent) -> None:
+        _LOG.info("event: %s", event)
+        if self._event_queue is not None:
+            _put_dropping_oldest(self._event_queue, event)
+        for cb in self._event_callbacks:
+            try:
+                cb(event)
+            except Exception:
+                _LOG.exception("event callback failed on %s", event)
+
+    # ================================================================== receiving
+    def _on_message(self, msg: mavlink2.MAVLink_message) -> None:
+        cfg = self.config
+        if msg._header.srcSystem != cfg.autopilot_system_id or msg._header.srcComponent != cfg.autopilot_component_id:
+            return
+        mid = msg._header.msgId
+        now = self._loop.time()  # monotonic
+        self._last_rx_s = now
+        if self._link_lost:
+            self._on_link_back(now)
+        if mid == _MSG_LOCAL_POSITION_NED:
+            self._on_position(msg, now)
+        elif mid == _MSG_ATTITUDE:
+            self.state.attitude = AttitudeSample(msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw,
+                                                 msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        elif mid == _MSG_ATTITUDE_QUATERNION:
+            self.state.q_ned_frd = (msg.q1, msg.q2, msg.q3, msg.q4)
+            self.state.q_time_boot_ms = msg.time_boot_ms
+        elif mid == _MSG_HEARTBEAT:
+            self._on_heartbeat(msg)
+        elif mid == _MSG_COMMAND_ACK:
+            self._on_ack(msg)
+        elif mid == _MSG_EXTENDED_SYS_STATE:
+            try:
+                self.state.landed_state = LandedState(msg.landed_state)
+            except ValueError:
+                self.state.landed_state = LandedState.UNDEFINED
+        elif mid == _MSG_SYS_STATUS:
+            self.state.sys_status = SysStatus(msg.onboard_control_sensors_present, msg.onboard_control_sensors_enabled,
+                                              msg.onboard_control_sensors_health, msg.load,
+                                              msg.voltage_battery, msg.battery_remaining)
+        elif mid == _MSG_STATUSTEXT:
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
+            text = text.rstrip("\x00")
+            self.statustexts.append(StatusText(msg.severity, text, now))
+            _LOG.log(_STATUSTEXT_LEVEL.get(msg.severity, logging.INFO), "autopilot: %s", text)
+
+    def _on_position(self, msg: mavlink2.MAVLink_message, now: float) -> None:
+        st = self.state
+        sample = TelemetrySample(msg.time_boot_ms, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
+                                 st.attitude, st.q_ned_frd, st.q_time_boot_ms, now)
+        st.last_position = sample
+        self.stats.telemetry_samples += 1
+        for cb in self._telemetry_callbacks:
+            try:
+                cb(sample)
+            except Exception:
+                _LOG.exception("telemetry callback failed")
+        queue = self._telemetry_queue
+        if queue is not None and not _put_dropping_oldest(queue, sample):
+            self.stats.telemetry_queue_overflows += 1
+
+    def _on_heartbeat(self, msg: mavlink2.MAVLink_message) -> None:
+        cfg = self.config
+        if cfg.require_px4 and msg.autopilot != _ML.MAV_AUTOPILOT_PX4:
+            if self.state.heartbeats == 0:
+                _LOG.warning("component %d.%d is not a PX4 autopilot (autopilot=%d); ignored",
+                             cfg.autopilot_system_id, cfg.autopilot_component_id, msg.autopilot)
+            return
+        st = self.state
+        st.heartbeats += 1
+        st.connected = True
+        st.armed = bool(msg.base_mode & _ML.MAV_MODE_FLAG_SAFETY_ARMED)
+        st.system_status = msg.system_status
+        new = decode_px4_mode(msg.custom_mode)
+        old = st.mode
+        st.mode = new
+        if st.heartbeats == 1:
+            self._arm_link_timer()
+            if self._ready is not None and not self._ready.done():
+                self._ready.set_result(True)
+        if new != old:
+            requested = self._requested_mode == new
+            if requested:
+                self._requested_mode = None
+            if old is not None:
+                self._emit(ModeChanged(old, new, requested))
+            if old == PX4_OFFBOARD and self._offboard_active and not requested:
+                self._offboard_active = False
+                self._resume_countdown = 0
+                self._suspended = self._suspended or "failsafe"
+                self.stats.failsafes += 1
+                reason = "critical system status" if msg.system_status == _ML.MAV_STATE_CRITICAL else "mode changed by the autopilot"
+                self._emit(Failsafe(old, new, msg.system_status, f"left OFFBOARD to {new.name}: {reason}"))
+        for wanted, fut in self._mode_waiters:
+            if wanted == new and not fut.done():
+                fut.set_result(True)
+        if self._restore_pending is not None:
+            outage_s, was_offboard = self._restore_pending
+            self._restore_pending = None
+            self._apply_reconnect_policy(outage_s, was_offboard)
+
+    def _on_ack(self, msg: mavlink2.MAVLink_message) -> None:
+        cfg = self.config
+        if msg.target_system not in (0, cfg.system_id) or msg.target_component not in (0, cfg.component_id):
+            return
+        pending = self._pending.get(msg.command)
+        if pending is None or pending.future.done():
+            return
+        if msg.result == _RESULT_IN_PROGRESS:
+            pending.in_progress = True
+            pending.progress = msg.progress
+            return
+        pending.future.set_result(CommandAck(msg.command, msg.result, msg.progress, msg.result_param2))
+
+    # ================================================================== link watch
+    def _arm_link_timer(self) -> None:
+        if self._closed:
+            return
+        self._link_timer = self._loop.call_at(self._last_rx_s + self.config.link_loss_timeout_s, self._check_link)
+
+    def _check_link(self) -> None:
+        now = self._loop.time()
+        silence = now - self._last_rx_s
+        if silence >= self.config.link_loss_timeout_s:
+            if not self._link_lost:
+                self._link_lost = True
+                self._link_lost_at_s = self._last_rx_s
+                self.state.connected = False
+                self._restore_pending = None
+                self._suspended = "link lost"
+                self._resume_countdown = 0
+                self.stats.link_losses += 1
+                self._emit(LinkLost(silence, self._offboard_active))
+            self._link_timer = self._loop.call_at(now + self.config.link_loss_timeout_s, self._check_link)
+        else:
+            self._arm_link_timer()
+
+    def _on_link_back(self, now: float) -> None:
+        self._link_lost = False
+        self.state.connected = True
+        outage = now - self._link_lost_at_s
+        self._restore_pending = (outage, self._offboard_active)
+        if self._link_timer is not None:
+            self._link_timer.cancel()
+        self._arm_link_timer()
+
+    def _apply_reconnect_policy(self, outage_s: float, was_offboard: bool) -> None:
+        policy = self.config.reconnect
+        mode = self.state.mode
+        if not was_offboard:
+            if self._suspended == "link lost":
+                self._suspended = ""
+            action = "none (offboard was not active)"
+        elif policy.action == "land":
+            self._offboard_active = False
+            self._spawn(self.set_mode(PX4_AUTO_LAND), "reconnect-land")
+            action = "land"
+        elif policy.action == "resume" and policy.operator_allows_resume:
+            if self._suspended == "link lost":
+                self._suspended = ""
+            self._offboard_active = False
+            self._resume_countdown = policy.resume_after_setpoints
+            action = f"resume after {policy.resume_after_setpoints} setpoints"
+        else:
+            action = "hold"
+            if policy.action == "resume":
+                action = "hold (resume not allowed by the operator)"
+            if mode == PX4_OFFBOARD:
+                self._offboard_active = False
+                self._spawn(self.set_mode(PX4_AUTO_LOITER), "reconnect-hold")
+                action += ": commanded AUTO.LOITER"
+        self._emit(LinkRestored(outage_s, action, mode))
+
+    def _spawn(self, coro, name: str) -> None:
+        task = self._loop.create_task(coro, name=f"px4-session-{name}")
+        self._tasks.append(task)
+
+        def done(t: asyncio.Task) -> None:
+            if t in self._tasks:
+                self._tasks.remove(t)
+            if not t.cancelled() and t.exception() is not None:
+                _LOG.error("%s failed: %s", name, t.exception())
+
+        task.add_done_callback(done)
+
+    # ================================================================== sending
+    async def _heartbeat_loop(self) -> None:
+        period = 1.0 / self.config.heartbeat_rate_hz
+        mav = self._transport.mav
+        while True:
+            self._transport.send(mav.heartbeat_encode(_ML.MAV_TYPE_ONBOARD_CONTROLLER, _ML.MAV_AUTOPILOT_INVALID,
+                                                      0, 0, _ML.MAV_STATE_ACTIVE))
+            await asyncio.sleep(period)
+
+    def send_attitude_target(self, time_boot_ms: int, q_ned_frd: tuple[float, float, float, float],
+                             thrust_norm: float) -> bool:
+        """Send one SET_ATTITUDE_TARGET (attitude + thrust, body rates ignored) without blocking.
+
+        Parameters
+        ----------
+        time_boot_ms : int
+            Vehicle time the setpoint belongs to (the telemetry time it answers), >= 0.
+        q_ned_frd : 4 floats
+            Attitude setpoint ``(w, x, y, z)`` rotating NED into FRD; unit norm (within 1e-3;
+            it is renormalised before sending).
+        thrust_norm : float
+            Collective thrust in [0, 1].
+
+        Returns
+        -------
+        bool
+            True if sent. False if commanding is stopped (failsafe, link loss, closed: counted in
+            ``stats.setpoints_dropped``) or the setpoint is invalid (NaN, non-unit quaternion,
+            thrust outside [0, 1]: logged and counted in ``stats.setpoints_rejected``).
+        """
+        if self._suspended or self._transport is None:
+            self.stats.setpoints_dropped += 1
+            return False
+        try:
+            w, x, y, z = (float(v) for v in q_ned_frd)
+            thrust = float(thrust_norm)
+            t_ms = int(time_boot_ms)
+        except (TypeError, ValueError):
+            return self._reject("setpoint is not (time_boot_ms, 4 quaternion floats, thrust)")
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        if not (abs(norm - 1.0) <= 1e-3):  # also catches NaN
+            return self._reject(f"quaternion norm {norm!r} is not 1")
+        if not (0.0 <= thrust <= 1.0):
+            return self._reject(f"thrust_norm {thrust!r} is outside [0, 1]")
+        if t_ms < 0:
+            return self._reject(f"time_boot_ms {t_ms} is negative")
+        cfg = self.config
+        msg = self._transport.mav.set_attitude_target_encode(
+            t_ms & 0xFFFFFFFF, cfg.autopilot_system_id, cfg.autopilot_component_id, _IGNORE_BODY_RATES,
+            (w / norm, x / norm, y / norm, z / norm), 0.0, 0.0, 0.0, thrust)
+        if not self._transport.send(msg):
+            self.stats.setpoints_dropped += 1
+            return False
+        self.stats.setpoints_sent += 1
+        now = self._loop.time()
+        if now - self._last_setpoint_s > cfg.offboard_stream_max_gap_s:
+            self._stream_count = 0
+        self._stream_count += 1
+        self._last_setpoint_s = now
+        if self._resume_countdown:
+            self._resume_countdown -= 1
+            if self._resume_countdown == 0:
+                self._spawn(self.start_offboard(), "reconnect-resume")
+        return True
+
+    def _reject(self, why: str) -> bool:
+        self.stats.setpoints_rejected += 1
+        n = self.stats.setpoints_rejected
+        if n == 1 or n % 100 == 0:
+            _LOG.warning("setpoint rejected (%d so far): %s", n, why)
+        return False
+
+    async def command_long(self, command: int, p1: float = 0.0, p2: float = 0.0, p3: float = 0.0,
+                           p4: float = 0.0, p5: float = 0.0, p6: float = 0.0, p7: float = 0.0, *,
+                           timeout_s: float | None = None, attempts: int | None = None) -> CommandAck:
+        """Send a COMMAND_LONG to the autopilot and wait for its ACK.
+
+        Resends (``confirmation`` 1, 2, ...) every ``timeout_s`` up to ``attempts`` times. After an
+        IN_PROGRESS ack it stops resending and waits up to ``config.in_progress_timeout_s`` for
+        the final ack. One command id is in flight at a time (calls queue up).
+
+        Returns
+        -------
+        CommandAck
+            The final ack, whatever its result (see :meth:`command_checked`).
+
+        Raises
+        ------
+        CommandTimeout
+            No final ack.
+        SessionClosed
+            The session closed while waiting.
+        """
+        if self._transport is None:
+            raise SessionError("session not started")
+        cfg = self.config
+        timeout_s = cfg.command_timeout_s if timeout_s is None else timeout_s
+        attempts = cfg.command_attempts if attempts is None else attempts
+        lock = self._command_locks.setdefault(command, asyncio.Lock())
+        async with lock:
+            if self._closed:
+                raise SessionClosed("session closed")
+            pending = _Pending(self._loop)
+            self._pending[command] = pending
+            try:
+                sent = 0
+                while sent < attempts and not pending.in_progress:
+                    msg = self._transport.mav.command_long_encode(
+                        cfg.autopilot_system_id, cfg.autopilot_component_id, command, sent,
+                        p1, p2, p3, p4, p5, p6, p7)
+                    self._transport.send(msg)
+                    self.stats.commands_sent += 1
+                    sent += 1
+                    if await _wait_future(pending.future, timeout_s):
+                        return _with_attempts(pending.future.result(), sent)
+                if pending.in_progress and await _wait_future(pending.future, cfg.in_progress_timeout_s):
+                    return _with_attempts(pending.future.result(), sent)
+                state = f"IN_PROGRESS ({pending.progress} %) but no final ack" if pending.in_progress else "no ack"
+                raise CommandTimeout(f"command {_command_name(command)}: {state} after {sent} attempt(s)")
+            finally:
+                if self._pending.get(command) is pending:
+                    del self._pending[command]
+
+    async def command_checked(self, command: int, *params: float, what: str = "") -> CommandAck:
+        """:meth:`command_long`, raising :class:`CommandRejected` unless the result is ACCEPTED."""
+        ack = await self.command_long(command, *params)
+        if not ack.accepted:
+            raise CommandRejected(f"{what or _command_name(command)} rejected: {_result_name(ack.result)}", ack)
+        return ack
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float) -> CommandAck:
+        """Ask for message ``msg_id`` at ``rate_hz`` (> 0), or stop it (``rate_hz == 0``).
+
+        Raises
+        ------
+        ValueError
+            For a negative or non-finite rate.
+        CommandRejected, CommandTimeout
+        """
+        if not math.isfinite(rate_hz) or rate_hz < 0.0:
+            raise ValueError(f"rate_hz must be finite and >= 0, got {rate_hz!r}")
+        interval_us = -1.0 if rate_hz == 0.0 else 1e6 / rate_hz
+        return await self.command_checked(_ML.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us,
+                                          what=f"SET_MESSAGE_INTERVAL({msg_id}, {rate_hz:g} Hz)")
+
+    async def arm(self, *, force: bool = False) -> CommandAck:
+        """Arm (``force`` bypasses PX4's pre-arm checks). Raises CommandRejected / CommandTimeout."""
+        return await self.command_checked(_ML.MAV_CMD_COMPONENT_ARM_DISARM, 1.0,
+                                          _ARM_FORCE_MAGIC if force else 0.0, what="arm")
+
+    async def disarm(self, *, force: bool = False) -> CommandAck:
+        """Disarm (``force`` also in the air: the vehicle falls). Raises CommandRejected / CommandTimeout."""
+        return await self.command_checked(_ML.MAV_CMD_COMPONENT_ARM_DISARM, 0.0,
+                                          _ARM_FORCE_MAGIC if force else 0.0, what="disarm")
+
+    async def set_mode(self, mode: FlightMode, *, confirm: bool = True) -> CommandAck:
+        """Send DO_SET_MODE for a PX4 mode; with ``confirm``, wait until HEARTBEAT shows it.
+
+        Raises
+        ------
+        CommandRejected, CommandTimeout
+        OffboardError
+            If the mode does not appear in HEARTBEAT within ``config.mode_confirm_timeout_s``.
+        """
+        if mode != PX4_OFFBOARD:
+            self._offboard_active = False
+        self._requested_mode = mode
+        waiter = self._loop.create_future()
+        entry = (mode, waiter)
+        self._mode_waiters.append(entry)
+        try:
+            ack = await self.command_checked(_ML.MAV_CMD_DO_SET_MODE, float(_ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+                                             float(mode.main), float(mode.sub), what=f"set mode {mode.name}")
+            if confirm and self.state.mode != mode:
+                if not await _wait_future(waiter, self.config.mode_confirm_timeout_s):
+                    raise OffboardError(f"mode {mode.name} acknowledged but HEARTBEAT still shows "
+                                        f"{self.state.mode} after {self.config.mode_confirm_timeout_s:g} s")
+            return ack
+        except BaseException:
+            if self._requested_mode == mode:
+                self._requested_mode = None
+            raise
+        finally:
+            self._mode_waiters.remove(entry)
+
+    async def start_offboard(self) -> CommandAck:
+        """Enter OFFBOARD: the caller must already be streaming setpoints (PX4 requires it).
+
+        Checks that at least ``config.offboard_min_setpoints`` setpoints were sent without a gap
+        longer than ``config.offboard_stream_max_gap_s``, sends DO_SET_MODE (custom main 6) and
+        confirms OFFBOARD from HEARTBEAT. From then on, leaving OFFBOARD without
+        :meth:`set_mode` is reported as a :class:`Failsafe`.
+
+        Raises
+        ------
+        OffboardError
+            Not streaming, or the mode was not confirmed.
+        CommandRejected, CommandTimeout
+        """
+        if self._suspended:
+            raise OffboardError(f"commanding is stopped ({self._suspended}); call allow_commanding() first")
+        age = self._loop.time() - self._last_setpoint_s
+        if self._stream_count < self.config.offboard_min_setpoints or age > self.config.offboard_stream_max_gap_s:
+            raise OffboardError(
+                f"stream setpoints before starting offboard: {self._stream_count} sent in the current stream "
+                f"(need {self.config.offboard_min_setpoints}), last {age:.3g} s ago")
+        ack = await self.set_mode(PX4_OFFBOARD)
+        self._offboard_active = True
+        return ack
+
+    async def stop_offboard(self, mode: FlightMode = PX4_AUTO_LOITER) -> CommandAck:
+        """Leave OFFBOARD on purpose (default to AUTO.LOITER, i.e. Hold)."""
+        self._offboard_active = False
+        return await self.set_mode(mode)
+
+    async def land(self) -> CommandAck:
+        """Switch to AUTO.LAND (confirmed from HEARTBEAT)."""
+        return await self.set_mode(PX4_AUTO_LAND)
+
+    async def send_gripper(self, grab: bool, *, instance: int = 1) -> CommandAck:
+        """DO_GRIPPER (211) as a plain COMMAND_LONG: p1 instance, p2 1 grab / 0 release.
+
+        IN_PROGRESS acks (real PX4 while the gripper moves) are waited through.
+        """
+        return await self.command_checked(_ML.MAV_CMD_DO_GRIPPER, float(instance), 1.0 if grab else 0.0,
+                                          what="grab" if grab else "release")
+
+
+def _put_dropping_oldest(queue: asyncio.Queue, item: object) -> bool:
+    """Put without blocking; when full drop the oldest item. False if something was dropped."""
+    try:
+        queue.put_nowait(item)
+        return True
+    except asyncio.QueueFull:
+        try:
+            queue.get_nowait()
+        except asyncio.QueueEmpty:
+            pass
+        queue.put_nowait(item)
+        return False
+
+
+async def _wait_future(fut: asyncio.Future, timeout_s: float) -> bool:
+    """True if ``fut`` completes within ``timeout_s`` (its exception, if any, propagates)."""
+    done, _ = await asyncio.wait({fut}, timeout=timeout_s)
+    if fut in done:
+        fut.result()
+        return True
+    return False
+
+
+def _with_attempts(ack: CommandAck, attempts: int) -> CommandAck:
+    return CommandAck(ack.command, ack.result, ack.progress, ack.result_param2, attempts)
+
+
+def _command_name(command: int) -> str:
+    entry = _ML.enums["MAV_CMD"].get(command)
+    return entry.name if entry is not None else str(command)
+
+
+def _result_name(result: int) -> str:
+    entry = _ML.enums["MAV_RESULT"].get(result)
+    return entry.name if entry is not None else str(result)
+

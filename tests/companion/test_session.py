@@ -1,0 +1,488 @@
+"""Px4Session against real autopilot processes over real UDP.
+
+Two peers are used:
+
+* a small pymavlink autopilot written here (run as ``python test_session.py --port P ...``) that
+  can misbehave on purpose: lose ACKs, answer IN_PROGRESS, go silent, send garbage;
+* the project's SITL stub (``sitl_stub.launch.StubProcess``), the PX4 stand-in, for the full
+  handshake, the stub's own offboard-loss failsafe, link loss and the reconnect policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from companion.config import ConfigError, from_mapping
+from companion.mavlink.messages import (
+    PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_OFFBOARD, PX4_POSCTL, Failsafe, LinkLost, LinkRestored,
+    ModeChanged, decode_px4_mode, encode_px4_mode,
+)
+from companion.mavlink.session import (
+    CommandRejected, CommandTimeout, ConnectTimeout, OffboardError, Px4Session, ReconnectPolicy,
+    SessionConfig,
+)
+
+LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
+
+
+# ====================================================================== the test autopilot process
+def _peer_main(argv: list[str]) -> int:
+    """A PX4-like autopilot on one UDP socket (blocking pymavlink code: it is not the product)."""
+    from pymavlink.dialects.v20 import common as ml
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--port", type=int, required=True, help="companion's udpin port (we send first)")
+    ap.add_argument("--summary", type=Path, required=True)
+    ap.add_argument("--drop-acks", type=int, default=0, help="ignore the first N copies of each command")
+    ap.add_argument("--gripper-in-progress", action="store_true")
+    ap.add_argument("--garbage", action="store_true", help="send a garbage datagram before each packet burst")
+    ap.add_argument("--silence-at-s", type=float, default=-1.0, help="go silent this long after offboard")
+    ap.add_argument("--silence-for-s", type=float, default=0.0)
+    ap.add_argument("--offboard-loss-s", type=float, default=1.0)
+    ap.add_argument("--autopilot", type=int, default=ml.MAV_AUTOPILOT_PX4)
+    args = ap.parse_args(argv)
+
+    mav = ml.MAVLink(None, srcSystem=1, srcComponent=1)
+    mav.robust_parsing = True
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    dest = ("127.0.0.1", args.port)
+    summary = {"companion_heartbeats": [], "commands": [], "setpoints": 0, "intervals": {},
+               "offboard_requests": 0, "bad": 0}
+    stop = False
+
+    def on_term(*_a: object) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    mode = (3, 0)
+    armed = False
+    status = 3
+    t0 = time.monotonic()
+    last_sp = -1e9
+    sp_count_window: list[float] = []
+    pos_period = 1 / 50.0
+    next_pos = next_hb = t0
+    copies: dict[tuple[int, int], int] = {}
+    grip_done_at = None
+    offboard_at = None
+
+    def send(msg) -> None:
+        buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        try:
+            sock.sendto(buf, dest)
+        except OSError:
+            pass
+
+    def ack(cmd: int, result: int, progress: int = 0, tsys: int = 0, tcomp: int = 0) -> None:
+        send(mav.command_ack_encode(cmd, result, progress, 0, tsys, tcomp))
+
+    while True:
+        exiting = stop  # one more pass after SIGTERM drains what was sent before it
+        now = time.monotonic()
+        silent = (offboard_at is not None and args.silence_at_s >= 0
+                  and offboard_at + args.silence_at_s <= now < offboard_at + args.silence_at_s + args.silence_for_s)
+        try:
+            while True:
+                data, addr = sock.recvfrom(4096)
+                dest = addr
+                if silent:
+                    continue
+                for m in mav.parse_buffer(data) or []:
+                    t = m.get_type()
+                    if t == "BAD_DATA":
+                        summary["bad"] += 1
+                    elif t == "HEARTBEAT":
+                        summary["companion_heartbeats"].append([m.get_srcSystem(), m.get_srcComponent(), m.type, m.autopilot])
+                    elif t == "SET_ATTITUDE_TARGET":
+                        summary["setpoints"] += 1
+                        last_sp = now
+                        sp_count_window.append(now)
+                    elif t == "COMMAND_LONG":
+                        if m.target_system != 1 or m.target_component not in (0, 1):
+                            continue
+                        key = (m.command, int(m.param1 * 1000 + m.param2))
+                        copies[key] = copies.get(key, 0) + 1
+                        summary["commands"].append([m.command, m.confirmation, m.param1, m.param2, m.param3])
+                        if copies[key] <= args.drop_acks:
+                            continue
+                        src = (m.get_srcSystem(), m.get_srcComponent())
+                        res = ml.MAV_RESULT_ACCEPTED
+                        if m.command == ml.MAV_CMD_COMPONENT_ARM_DISARM:
+                            armed = m.param1 > 0.5
+                        elif m.command == ml.MAV_CMD_DO_SET_MODE:
+                            want = (int(m.param2), int(m.param3) if int(m.param2) == 4 else 0)
+                            recent = [s for s in sp_count_window if now - s < 0.5]
+                            if want == (6, 0):
+                                summary["offboard_requests"] += 1
+                                if len(recent) < 2 or now - last_sp > args.offboard_loss_s:
+                                    res = ml.MAV_RESULT_TEMPORARILY_REJECTED
+                            if res == ml.MAV_RESULT_ACCEPTED:
+                                mode = want
+                                status = 4 if armed else 3
+                                offboard_at = now if want == (6, 0) and offboard_at is None else offboard_at
+                                next_hb = now  # publish the new mode at once
+                        elif m.command == ml.MAV_CMD_SET_MESSAGE_INTERVAL:
+                            summary["intervals"][str(int(m.param1))] = m.param2
+                            if int(m.param1) == ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED and m.param2 > 0:
+                                pos_period = m.param2 * 1e-6
+                        elif m.command == ml.MAV_CMD_DO_GRIPPER:
+                            if args.gripper_in_progress:
+                                ack(m.command, ml.MAV_RESULT_IN_PROGRESS, 10, *src)
+                                grip_done_at = (now + 0.3, src)
+                                continue
+                        else:
+                            res = ml.MAV_RESULT_UNSUPPORTED
+                        ack(m.command, res, 0, *src)
+        except BlockingIOError:
+            pass
+        sp_count_window = [s for s in sp_count_window if now - s < 1.0]
+        if mode == (6, 0) and now - last_sp > args.offboard_loss_s:
+            mode, status = (4, 3), 5
+            send(mav.statustext_encode(4, b"Failsafe enabled: No offboard"))
+            next_hb = now
+        if grip_done_at is not None and now >= grip_done_at[0]:
+            ack(ml.MAV_CMD_DO_GRIPPER, ml.MAV_RESULT_ACCEPTED, 100, *grip_done_at[1])
+            grip_done_at = None
+        if not silent:
+            if args.garbage and now >= next_pos:
+                sock.sendto(b"\xfd\x09garbage-not-mavlink" + os.urandom(8), dest)
+            if now >= next_hb:
+                base = 1 | (128 if armed else 0)
+                send(mav.heartbeat_encode(2, args.autopilot, base, mode[0] << 16 | mode[1] << 24, status))
+                send(mav.extended_sys_state_encode(0, 1))
+                next_hb = now + 1.0
+            if now >= next_pos:
+                tb = int((now - t0) * 1000)
+                send(mav.attitude_encode(tb, 0.01, -0.02, 0.3, 0.0, 0.0, 0.0))
+                send(mav.local_position_ned_encode(tb, 0.1, 0.2, -0.3, 0.0, 0.0, 0.0))
+                next_pos = now + pos_period
+        if exiting:
+            break
+        time.sleep(0.001)
+    args.summary.write_text(json.dumps(summary))
+    return 0
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Peer:
+    """Runs the test autopilot as a real process; ``summary()`` returns what it saw."""
+
+    def __init__(self, tmp_path: Path, *extra: str) -> None:
+        self.port = _free_udp_port()
+        self.summary_path = tmp_path / f"peer-{self.port}.json"
+        self.proc = subprocess.Popen([sys.executable, __file__, "--port", str(self.port),
+                                      "--summary", str(self.summary_path), *extra])
+
+    def summary(self) -> dict:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            self.proc.wait(timeout=10)
+        return json.loads(self.summary_path.read_text())
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture
+def peer_factory(tmp_path):
+    peers: list[_Peer] = []
+
+    def make(*extra: str) -> _Peer:
+        p = _Peer(tmp_path, *extra)
+        peers.append(p)
+        return p
+
+    yield make
+    for p in peers:
+        p.close()
+
+
+def _config(port: int, **kw) -> SessionConfig:
+    return SessionConfig(url=f"udpin:127.0.0.1:{port}", **kw)
+
+
+async def _stream(session: Px4Session, stop: asyncio.Event, period_s: float = 0.01) -> None:
+    t_ms = 0
+    while not stop.is_set():
+        session.send_attitude_target(t_ms, LEVEL_Q, 0.5)
+        t_ms += 10
+        await asyncio.sleep(period_s)
+
+
+async def _wait_for_event(session: Px4Session, kind: type, timeout_s: float):
+    deadline = time.monotonic() + timeout_s
+    seen = []
+    while time.monotonic() < deadline:
+        ev = await session.next_event(deadline - time.monotonic())
+        if ev is None:
+            break
+        seen.append(ev)
+        if isinstance(ev, kind):
+            return ev, seen
+    raise AssertionError(f"no {kind.__name__} within {timeout_s} s; saw {seen}")
+
+
+# ====================================================================== pure pieces
+@pytest.mark.parametrize("main,sub,name", [(3, 0, "POSCTL"), (6, 0, "OFFBOARD"), (4, 3, "AUTO.LOITER"),
+                                           (4, 6, "AUTO.LAND"), (99, 0, "UNKNOWN(99.0)")])
+def test_px4_mode_round_trip(main, sub, name):
+    # GIVEN a PX4 main/sub mode WHEN encoded into custom_mode and decoded THEN it is unchanged and named
+    from companion.mavlink.messages import FlightMode
+    mode = FlightMode(main, sub)
+    assert decode_px4_mode(encode_px4_mode(mode)) == mode
+    assert mode.name == name
+
+
+def test_decode_ignores_sub_mode_outside_auto():
+    # GIVEN a custom_mode with a sub-mode byte but a non-AUTO main mode THEN the sub-mode is dropped
+    assert decode_px4_mode(6 << 16 | 3 << 24) == PX4_OFFBOARD
+
+
+@pytest.mark.parametrize("kw,match", [
+    ({"component_id": 0}, "component_id"),
+    ({"link_loss_timeout_s": 0.0}, "link_loss_timeout_s"),
+    ({"command_attempts": 0}, "command_attempts"),
+    ({"heartbeat_rate_hz": -1.0}, "heartbeat_rate_hz"),
+])
+def test_session_config_rejects_bad_values(kw, match):
+    # GIVEN an out-of-range setting WHEN the config is built THEN it is refused with the field named
+    with pytest.raises(ValueError, match=match):
+        SessionConfig(**kw)
+
+
+def test_session_config_from_mapping():
+    # GIVEN a TOML-like mapping with a nested reconnect policy THEN it loads; an unknown key is refused
+    cfg = from_mapping(SessionConfig, {"component_id": 195, "reconnect": {"action": "land"}})
+    assert cfg.component_id == 195 and cfg.reconnect == ReconnectPolicy(action="land")
+    with pytest.raises(ConfigError, match="unknown key"):
+        from_mapping(SessionConfig, {"link_loss_s": 1.0})
+    with pytest.raises(ConfigError, match="resume"):
+        from_mapping(SessionConfig, {"reconnect": {"action": "fly-away"}})
+
+
+# ====================================================================== against the test autopilot
+async def test_connect_heartbeat_and_telemetry(peer_factory, tmp_path):
+    # GIVEN the test autopilot sending first to our udpin port
+    peer = peer_factory()
+    async with Px4Session(_config(peer.port, component_id=195, heartbeat_rate_hz=5.0)) as s:
+        # WHEN the session waits for it and reads telemetry samples
+        state = await s.wait_ready(10.0)
+        samples = []
+        async for sample in s.telemetry():
+            samples.append(sample)
+            if len(samples) == 5 and s.state.attitude is not None:
+                break
+        await asyncio.sleep(0.5)
+    summary = peer.summary()
+    # THEN the vehicle state is decoded and samples carry position and the latest attitude
+    assert state.mode == PX4_POSCTL and not state.armed
+    assert samples[-1].pos_ned_m == pytest.approx((0.1, 0.2, -0.3))
+    assert samples[-1].attitude is not None and samples[-1].attitude.yaw_rad == pytest.approx(0.3)
+    assert [a.time_boot_ms for a in samples] == sorted(a.time_boot_ms for a in samples)
+    assert s.state.landed_state == 1
+    # AND the autopilot saw our heartbeat as an onboard controller on system 1, component 195
+    assert summary["companion_heartbeats"], "no companion heartbeat reached the autopilot"
+    assert all(hb == [1, 195, 18, 8] for hb in summary["companion_heartbeats"])
+
+
+async def test_no_autopilot_gives_connect_timeout():
+    # GIVEN nobody on the other side WHEN waiting for the autopilot THEN a clear ConnectTimeout
+    async with Px4Session(_config(_free_udp_port())) as s:
+        with pytest.raises(ConnectTimeout, match="no PX4 autopilot heartbeat"):
+            await s.wait_ready(0.3)
+
+
+async def test_non_px4_autopilot_is_not_accepted(peer_factory):
+    # GIVEN an autopilot announcing ArduPilot (3) WHEN waiting THEN the session does not call it ready
+    peer = peer_factory("--autopilot", "3")
+    async with Px4Session(_config(peer.port)) as s:
+        with pytest.raises(ConnectTimeout):
+            await s.wait_ready(1.5)
+        assert s.transport.stats.rx_packets > 0
+
+
+@pytest.mark.parametrize("drop,attempts_expected", [(0, 1), (2, 3)])
+async def test_command_retries_until_acked(peer_factory, drop, attempts_expected):
+    # GIVEN an autopilot that ignores the first `drop` copies of each command
+    peer = peer_factory("--drop-acks", str(drop))
+    async with Px4Session(_config(peer.port, command_timeout_s=0.2)) as s:
+        await s.wait_ready(10.0)
+        # WHEN we set a message interval
+        ack = await s.set_message_interval(32, 100.0)
+    summary = peer.summary()
+    # THEN it is acked after the expected number of sends, with increasing confirmation numbers
+    assert ack.accepted and ack.attempts == attempts_expected
+    confirmations = [c[1] for c in summary["commands"] if c[0] == 511]
+    assert confirmations == list(range(attempts_expected))
+    assert summary["intervals"]["32"] == pytest.approx(10000.0)
+
+
+async def test_command_timeout_after_all_attempts(peer_factory):
+    # GIVEN an autopilot that never answers the first 5 copies WHEN commanding with 3 attempts
+    peer = peer_factory("--drop-acks", "5")
+    async with Px4Session(_config(peer.port, command_timeout_s=0.1)) as s:
+        await s.wait_ready(10.0)
+        # THEN CommandTimeout names the command and the attempts
+        with pytest.raises(CommandTimeout, match="COMPONENT_ARM_DISARM: no ack after 3"):
+            await s.arm()
+
+
+async def test_unsupported_command_is_rejected(peer_factory):
+    # GIVEN the autopilot answers UNSUPPORTED to unknown commands THEN command_checked raises with the result
+    peer = peer_factory()
+    async with Px4Session(_config(peer.port)) as s:
+        await s.wait_ready(10.0)
+        with pytest.raises(CommandRejected, match="UNSUPPORTED") as info:
+            await s.command_checked(31000, 1.0)
+        assert info.value.ack.result == 3
+
+
+async def test_gripper_in_progress_then_accepted(peer_factory):
+    # GIVEN a PX4-faithful gripper: IN_PROGRESS, then ACCEPTED 0.3 s later (longer than one retry period)
+    peer = peer_factory("--gripper-in-progress")
+    async with Px4Session(_config(peer.port, command_timeout_s=0.1)) as s:
+        await s.wait_ready(10.0)
+        # WHEN we grab
+        ack = await s.send_gripper(True)
+    summary = peer.summary()
+    # THEN the final ACCEPTED is returned and the command was not resent after IN_PROGRESS
+    assert ack.accepted and ack.progress == 100
+    grips = [c for c in summary["commands"] if c[0] == 211]
+    assert len(grips) == 1 and grips[0][3] == 1.0
+
+
+@pytest.mark.parametrize("q,thrust", [((math.nan, 0, 0, 0), 0.5), ((1.0, 0.5, 0, 0), 0.5),
+                                      (LEVEL_Q, 1.5), (LEVEL_Q, -0.1), (LEVEL_Q, math.inf), ((1, 0, 0), 0.5)])
+async def test_invalid_setpoints_are_rejected_not_sent(peer_factory, q, thrust):
+    # GIVEN a connected session WHEN asked to send an invalid setpoint THEN it is refused and counted
+    peer = peer_factory()
+    async with Px4Session(_config(peer.port)) as s:
+        await s.wait_ready(10.0)
+        assert s.send_attitude_target(100, q, thrust) is False
+        assert s.stats.setpoints_rejected == 1 and s.stats.setpoints_sent == 0
+        assert s.send_attitude_target(100, LEVEL_Q, 0.5) is True
+    assert peer.summary()["setpoints"] == 1
+
+
+async def test_offboard_needs_a_stream_first(peer_factory):
+    # GIVEN a connected session that has not streamed WHEN starting offboard THEN OffboardError, no request sent
+    peer = peer_factory()
+    async with Px4Session(_config(peer.port)) as s:
+        await s.wait_ready(10.0)
+        with pytest.raises(OffboardError, match="stream setpoints"):
+            await s.start_offboard()
+    assert peer.summary()["offboard_requests"] == 0
+
+
+async def test_offboard_handshake_and_failsafe(peer_factory):
+    # GIVEN an armed vehicle and a 100 Hz setpoint stream
+    peer = peer_factory()
+    async with Px4Session(_config(peer.port)) as s:
+        await s.wait_ready(10.0)
+        await s.arm()
+        stop = asyncio.Event()
+        streamer = asyncio.create_task(_stream(s, stop))
+        await asyncio.sleep(0.3)
+        # WHEN offboard is started
+        await s.start_offboard()
+        # THEN HEARTBEAT confirms it
+        assert s.state.mode == PX4_OFFBOARD and s.offboard_active
+        ev, _ = await _wait_for_event(s, ModeChanged, 2.0)
+        assert ev.new == PX4_OFFBOARD and ev.requested
+        # WHEN the stream stops (the autopilot's offboard-loss failsafe fires after 1 s)
+        stop.set()
+        await streamer
+        fs, _ = await _wait_for_event(s, Failsafe, 5.0)
+        # THEN a Failsafe is reported, commanding stops and setpoints are no longer sent
+        assert fs.old == PX4_OFFBOARD and fs.new == PX4_AUTO_LOITER and fs.system_status == 5
+        assert not s.commanding and not s.offboard_active
+        assert s.send_attitude_target(0, LEVEL_Q, 0.5) is False
+        assert any("No offboard" in t.text for t in s.statustexts)
+        # AND the operator may allow commanding again, explicitly
+        s.allow_commanding()
+        assert s.send_attitude_target(0, LEVEL_Q, 0.5) is True
+
+
+@pytest.mark.parametrize("policy,final_mode,offboard_requests", [
+    (ReconnectPolicy(), PX4_AUTO_LOITER, 1),
+    (ReconnectPolicy(action="land"), PX4_AUTO_LAND, 1),
+    (ReconnectPolicy(action="resume", operator_allows_resume=False), PX4_AUTO_LOITER, 1),
+    (ReconnectPolicy(action="resume", operator_allows_resume=True, resume_after_setpoints=20), PX4_OFFBOARD, 2),
+])
+async def test_link_loss_and_reconnect_policy(peer_factory, policy, final_mode, offboard_requests):
+    # GIVEN an autopilot that goes silent 0.5 s after offboard starts, for 1.5 s (its failsafe fires meanwhile)
+    peer = peer_factory("--silence-at-s", "0.5", "--silence-for-s", "1.5")
+    async with Px4Session(_config(peer.port, reconnect=policy)) as s:
+        await s.wait_ready(10.0)
+        await s.arm()
+        stop = asyncio.Event()
+        streamer = asyncio.create_task(_stream(s, stop))
+        await asyncio.sleep(0.3)
+        await s.start_offboard()
+        # WHEN the link goes quiet
+        lost, _ = await _wait_for_event(s, LinkLost, 3.0)
+        # THEN LinkLost is reported with offboard active, and setpoints stop
+        assert lost.was_offboard and lost.silence_s >= 0.5
+        assert not s.commanding
+        sent_at_loss = s.stats.setpoints_sent
+        await asyncio.sleep(0.2)
+        assert s.stats.setpoints_sent == sent_at_loss
+        # WHEN it returns THEN the policy decides, and offboard is re-entered only if allowed
+        restored, seen = await _wait_for_event(s, LinkRestored, 5.0)
+        assert restored.action.split()[0] == {"hold": "hold", "land": "land", "resume": "resume"}[
+            "resume" if policy.operator_allows_resume else policy.action if policy.action != "resume" else "hold"]
+        deadline = time.monotonic() + 4.0
+        while time.monotonic() < deadline and s.state.mode != final_mode:
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.3)
+        stop.set()
+        await streamer
+        assert s.state.mode == final_mode
+    assert peer.summary()["offboard_requests"] == offboard_requests
+
+
+async def test_garbage_from_the_peer_is_counted_and_survived(peer_factory):
+    # GIVEN an autopilot that sends a garbage datagram with every telemetry burst
+    peer = peer_factory("--garbage")
+    async with Px4Session(_config(peer.port)) as s:
+        # WHEN connecting and reading telemetry THEN all works and the garbage is counted
+        await s.wait_ready(10.0)
+        n = 0
+        async for _ in s.telemetry():
+            n += 1
+            if n == 10:
+                break
+        assert s.transport.stats.rx_bad_packets >= 10
+        ack = await s.set_message_interval(30, 50.0)
+        assert ack.accepted
+
+
+if __name__ == "__main__":
+    raise SystemExit(_peer_main(sys.argv[1:]))
