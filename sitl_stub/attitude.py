@@ -14,6 +14,13 @@ error wrapped to [-pi, pi). The setpoint is piecewise constant between messages,
 derivatives are taken as zero: ``phi*' = phi*'' = 0`` and ``e1' = phi'``. The closed loop per
 axis is then ``e1'' + (k1 + k2) e1' + k1 k2 e1 = 0`` (before motor lag and saturation).
 
+One addition to the paper: the virtual rate ``x2* = -k1 e1`` is limited to PX4's maximum
+rates (``MC_ROLLRATE_MAX``/``MC_PITCHRATE_MAX`` 220 deg/s, ``MC_YAWRATE_MAX`` 60 deg/s by
+default); while it is limited its derivative is zero and the law reduces to rate tracking.
+Without the limit a large yaw step (rotor drag torque is small, so yaw saturates) overshoots by
+about 14 %; with it, large steps approach at the maximum rate and settle without overshoot.
+Small steps never reach the limit and follow the paper's law exactly.
+
 Mixer: the inverse of the rotor mixing with a saturation priority. Total thrust is kept
 first (clipped to [0, 4 F_max]), then roll and pitch (clipped to what the rotors can give
 around that thrust; the plus layout puts roll on rotors 2/4 and pitch on 1/3, so clipping each
@@ -58,9 +65,13 @@ SP_ROLL, SP_PITCH, SP_YAW, SP_THRUST = 0, 1, 2, 3
 N_SETPOINT = 4
 
 
+G_RP_RATE_MAX, G_YAW_RATE_MAX = 6, 7
+
+
 def pack_gains(g: AttitudeGains) -> np.ndarray:
-    """Gains k1..k6 as a float64 array."""
-    return np.array([g.k1, g.k2, g.k3, g.k4, g.k5, g.k6], dtype=np.float64)
+    """Gains k1..k6 and the two rate limits as a float64 array."""
+    return np.array([g.k1, g.k2, g.k3, g.k4, g.k5, g.k6, g.max_roll_pitch_rate_rad_s, g.max_yaw_rate_rad_s],
+                    dtype=np.float64)
 
 
 def quat_to_euler(q) -> tuple[float, float, float]:
@@ -106,16 +117,24 @@ def attitude_torques(x, sp, gains, pp):
     q = x[PITCH_RATE]
     r = x[YAW_RATE]
     k1, k2, k3, k4, k5, k6 = gains[0], gains[1], gains[2], gains[3], gains[4], gains[5]
-    e1 = x[ROLL] - sp[SP_ROLL]
-    e2 = p + k1 * e1
-    u2 = (-k1 * p - k2 * e2 - c1 * q * r) / c4
-    e3 = x[PITCH] - sp[SP_PITCH]
-    e4 = q + k3 * e3
-    u3 = (-k3 * q - k4 * e4 - c2 * p * r) / c5
-    e5 = _wrap_pi(x[YAW] - sp[SP_YAW])
-    e6 = r + k5 * e5
-    u4 = (-k5 * r - k6 * e6 - c3 * p * q) / c6
+    rp_max = gains[G_RP_RATE_MAX]
+    y_max = gains[G_YAW_RATE_MAX]
+    u2 = (_desired_accel(x[ROLL] - sp[SP_ROLL], p, k1, k2, rp_max) - c1 * q * r) / c4
+    u3 = (_desired_accel(x[PITCH] - sp[SP_PITCH], q, k3, k4, rp_max) - c2 * p * r) / c5
+    u4 = (_desired_accel(_wrap_pi(x[YAW] - sp[SP_YAW]), r, k5, k6, y_max) - c3 * p * q) / c6
     return u2, u3, u4
+
+
+@njit(cache=True)
+def _desired_accel(e_a, rate, ka, kb, rate_max):
+    # Virtual rate x* = -ka e_a, limited to +-rate_max; desired acceleration x*' - kb (rate - x*).
+    # Unlimited: x*' = -ka e_a' = -ka rate (constant setpoint). Limited: x* is constant, x*' = 0.
+    v = -ka * e_a
+    if v > rate_max:
+        return -kb * (rate - rate_max)
+    if v < -rate_max:
+        return -kb * (rate + rate_max)
+    return -ka * rate - kb * (rate - v)
 
 
 @njit(cache=True)

@@ -11,7 +11,7 @@ TOML layout (every key optional; absent keys keep their defaults)::
     [airframe]
     mass_kg = 1.2
     [attitude_gains]
-    k1 = 25.0
+    k1 = 20.0
     [payload]
     mass_kg = 0.5
     [sensors]
@@ -122,30 +122,42 @@ class AttitudeGains:
     """Gains of the paper's backstepping attitude laws u2..u4 (Sec. 4, eqs. for u_2, u_3, u_4).
 
     Per axis the closed loop (ignoring motor lag) is ``e'' + (k_a + k_b) e' + k_a k_b e = 0``,
-    i.e. poles at ``-k_a`` and ``-k_b``. The defaults put roll and pitch at about 22 rad/s
-    bandwidth with the 30 ms motor lag included and less than 5 % overshoot; yaw is slower
-    (rotor drag torque is small), as on PX4.
+    i.e. poles at ``-k_a`` and ``-k_b``. With the 30 ms motor lag the roll/pitch loop is
+    ``k1 k2 / (tau s^3 + s^2 + (k1 + k2) s + k1 k2)``; the defaults (20, 20) give a -3 dB
+    bandwidth of 21.6 rad/s, no resonant peak (|T| <= 1), no step overshoot, 90 % rise in
+    0.14 s and 2 % settling in 0.31 s. Yaw is slower (rotor drag torque is small, so large yaw
+    steps saturate), as on PX4: (6, 20) settles a 30 deg step in about 0.85 s.
 
     Attributes
     ----------
     k1, k2 : float
-        Roll angle and roll-rate gains. Default 18.0 and 30.0, range (0, 1000], 1/s.
+        Roll angle and roll-rate gains. Default 20.0 and 20.0, range (0, 1000], 1/s.
     k3, k4 : float
-        Pitch angle and pitch-rate gains. Default 18.0 and 30.0, range (0, 1000], 1/s.
+        Pitch angle and pitch-rate gains. Default 20.0 and 20.0, range (0, 1000], 1/s.
     k5, k6 : float
-        Yaw angle and yaw-rate gains. Default 4.0 and 12.0, range (0, 1000], 1/s.
+        Yaw angle and yaw-rate gains. Default 6.0 and 20.0, range (0, 1000], 1/s.
+    max_roll_pitch_rate_rad_s : float
+        Limit of the virtual roll and pitch rates (PX4 ``MC_ROLLRATE_MAX``). Default 3.84
+        (220 deg/s), range (0, 50], rad/s.
+    max_yaw_rate_rad_s : float
+        Limit of the virtual yaw rate (PX4 ``MC_YAWRATE_MAX``). Default 1.047 (60 deg/s),
+        range (0, 50], rad/s.
     """
 
-    k1: float = 18.0
-    k2: float = 30.0
-    k3: float = 18.0
-    k4: float = 30.0
-    k5: float = 4.0
-    k6: float = 12.0
+    k1: float = 20.0
+    k2: float = 20.0
+    k3: float = 20.0
+    k4: float = 20.0
+    k5: float = 6.0
+    k6: float = 20.0
+    max_roll_pitch_rate_rad_s: float = 3.84
+    max_yaw_rate_rad_s: float = 1.047
 
     def __post_init__(self) -> None:
         for name in ("k1", "k2", "k3", "k4", "k5", "k6"):
             _check(name, getattr(self, name), 0.0, 1000.0, lo_open=True)
+        _check("max_roll_pitch_rate_rad_s", self.max_roll_pitch_rate_rad_s, 0.0, 50.0, lo_open=True)
+        _check("max_yaw_rate_rad_s", self.max_yaw_rate_rad_s, 0.0, 50.0, lo_open=True)
 
 
 @dataclass(frozen=True)
