@@ -1,0 +1,5 @@
+"""``python -m sitl_stub``: same as the ``sitl-stub`` console script."""
+
+from sitl_stub.cli import main
+
+raise SystemExit(main())

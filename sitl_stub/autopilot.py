@@ -1,0 +1,694 @@
+"""PX4's personality as a pure state machine: modes, arming, offboard, failsafes, commands, params.
+
+No sockets, no clocks: every method takes the simulated time ``now_s`` and returns the MAVLink
+messages to send (pymavlink message objects, encoded by :mod:`sitl_stub.server`). The behaviour
+copies PX4 as described in ``PX4_INTERFACE.md``:
+
+* custom_mode ``main << 16 | sub << 24``; base_mode flags as PX4's ``get_mavlink_mode_state``;
+* boot disarmed in POSCTL; arming refused after a crash; disarm refused in the air unless
+  forced (param2 21196); a same-state request is ACCEPTED; a refusal is TEMPORARILY_REJECTED;
+* OFFBOARD entry only while setpoints arrive faster than 2 Hz and the newest is younger than
+  ``COM_OF_LOSS_T``; offboard loss switches to the ``COM_OBL_RC_ACT`` mode, which the stub then
+  flies itself (:class:`HoldController`: position hold, or land at ``MPC_LAND_SPEED``);
+* auto-disarm ``COM_DISARM_PRFLT`` after arming without take-off, ``COM_DISARM_LAND`` after
+  landing; landed state ground / takeoff / air / landing;
+* duplicated commands (client retries) are answered again without acting twice.
+
+The parameter protocol (bytewise int32 encoding, as PX4) lives in :class:`ParamTable`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from dataclasses import dataclass
+from typing import Callable, Literal, Protocol
+
+from pymavlink.dialects.v20 import common as mav
+
+from sitl_stub.params import ObLossAction, StubParams
+
+__all__ = [
+    "Autopilot", "AutopilotOptions", "Mode", "ParamTable", "LandedState",
+    "encode_custom_mode", "decode_custom_mode", "FORCE_MAGIC", "HoldController",
+]
+
+_LOG = logging.getLogger(__name__)
+
+FORCE_MAGIC = 21196
+_GRIPPER_ACTUATION_S = 0.5
+_MIN_SETPOINT_RATE_HZ = 2.0
+_QUAT_TOLERANCE = 1e-3
+
+
+class Mode:
+    """Flight modes as (main, sub) custom-mode pairs (PX4 ``px4_custom_mode``)."""
+
+    MANUAL = (1, 0)
+    ALTCTL = (2, 0)
+    POSCTL = (3, 0)
+    AUTO_READY = (4, 1)
+    AUTO_TAKEOFF = (4, 2)
+    AUTO_LOITER = (4, 3)
+    AUTO_MISSION = (4, 4)
+    AUTO_RTL = (4, 5)
+    AUTO_LAND = (4, 6)
+    ACRO = (5, 0)
+    OFFBOARD = (6, 0)
+    STABILIZED = (7, 0)
+
+    NAMES = {MANUAL: "MANUAL", ALTCTL: "ALTCTL", POSCTL: "POSCTL", AUTO_READY: "AUTO_READY",
+             AUTO_TAKEOFF: "AUTO_TAKEOFF", AUTO_LOITER: "HOLD", AUTO_MISSION: "MISSION",
+             AUTO_RTL: "RTL", AUTO_LAND: "LAND", ACRO: "ACRO", OFFBOARD: "OFFBOARD",
+             STABILIZED: "STABILIZED"}
+    #: Modes the stub flies with its own position-hold controller (no RC: sticks centred).
+    HOLDING = frozenset({MANUAL, ALTCTL, POSCTL, STABILIZED, AUTO_LOITER})
+    #: Modes the stub cannot fly; a request is DENIED.
+    UNFLOWN = frozenset({AUTO_READY, AUTO_TAKEOFF, AUTO_MISSION, AUTO_RTL, ACRO})
+
+
+class LandedState:
+    """MAV_LANDED_STATE values."""
+
+    ON_GROUND = mav.MAV_LANDED_STATE_ON_GROUND
+    IN_AIR = mav.MAV_LANDED_STATE_IN_AIR
+    TAKEOFF = mav.MAV_LANDED_STATE_TAKEOFF
+    LANDING = mav.MAV_LANDED_STATE_LANDING
+
+
+def encode_custom_mode(mode: tuple[int, int]) -> int:
+    """PX4's custom_mode word: ``main << 16 | sub << 24``."""
+    return (mode[0] << 16) | (mode[1] << 24)
+
+
+def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
+    """Inverse of :func:`encode_custom_mode`: ``(main, sub)``."""
+    return ((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
+
+
+def _mode_flags(mode: tuple[int, int]) -> int:
+    f = mav
+    if mode[0] in (4, 6):
+        return f.MAV_MODE_FLAG_AUTO_ENABLED | f.MAV_MODE_FLAG_STABILIZE_ENABLED | f.MAV_MODE_FLAG_GUIDED_ENABLED
+    if mode == Mode.ACRO:
+        return f.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+    return f.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | f.MAV_MODE_FLAG_STABILIZE_ENABLED
+
+
+@dataclass(frozen=True)
+class AutopilotOptions:
+    """Behaviour switches of the personality that are not PX4 parameters.
+
+    Attributes
+    ----------
+    gripper_ack : {"immediate", "px4"}
+        ``immediate`` (default): DO_GRIPPER is ACKed ACCEPTED at once (MAVSDK 4.1's Gripper
+        plugin hangs on IN_PROGRESS). ``px4``: IN_PROGRESS at once, ACCEPTED when actuation ends
+        (0.5 s of simulated time later), as real PX4.
+    payload_mass_kg : float or None
+        Box mass passed to ``Simulator.grab``; None uses ``StubParams.payload.mass_kg``. kg.
+    """
+
+    gripper_ack: Literal["immediate", "px4"] = "immediate"
+    payload_mass_kg: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.gripper_ack not in ("immediate", "px4"):
+            raise ValueError(f"gripper_ack = {self.gripper_ack!r}: use 'immediate' or 'px4'")
+        if self.payload_mass_kg is not None and not (0.0 <= self.payload_mass_kg <= 50.0):
+            raise ValueError(f"payload_mass_kg = {self.payload_mass_kg!r} is outside [0, 50] kg")
+
+
+class _Sim(Protocol):  # the part of sitl_stub.sim.Simulator the personality drives
+    time_s: float
+    landed: bool
+    crashed: bool
+
+    def set_armed(self, armed: bool) -> None: ...
+    def set_attitude_target(self, q_ned_frd: tuple[float, float, float, float], thrust_norm: float) -> None: ...
+    def grab(self, payload_mass_kg: float | None = None) -> None: ...
+    def release(self) -> None: ...
+    def truth(self): ...
+
+
+class ParamTable:
+    """PX4-named parameters with PX4's types, served over the MAVLink parameter protocol.
+
+    Values are kept as attributes for the hot path (``table.com_of_loss_t_s``); the protocol
+    side looks them up by PX4 name. Int32 values travel bytewise in the float field, as PX4
+    does (``MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE``).
+    """
+
+    #: (PX4 name, attribute, MAV_PARAM_TYPE, lower bound, upper bound)
+    SPEC = (
+        ("COM_DISARM_LAND", "com_disarm_land_s", mav.MAV_PARAM_TYPE_REAL32, -1.0, 3600.0),
+        ("COM_DISARM_PRFLT", "com_disarm_prflt_s", mav.MAV_PARAM_TYPE_REAL32, -1.0, 3600.0),
+        ("COM_OBL_RC_ACT", "com_obl_rc_act", mav.MAV_PARAM_TYPE_INT32, 0, 7),
+        ("COM_OF_LOSS_T", "com_of_loss_t_s", mav.MAV_PARAM_TYPE_REAL32, 0.001, 60.0),
+        ("MAV_SYS_ID", "mav_sys_id", mav.MAV_PARAM_TYPE_INT32, 1, 1),
+        ("MPC_LAND_SPEED", "mpc_land_speed_m_s", mav.MAV_PARAM_TYPE_REAL32, 0.1, 5.0),
+        ("MPC_THR_HOVER", "mpc_thr_hover", mav.MAV_PARAM_TYPE_REAL32, 0.1, 0.8),
+        ("MPC_TILTMAX_AIR", "mpc_tiltmax_air_deg", mav.MAV_PARAM_TYPE_REAL32, 20.0, 89.0),
+    )
+
+    def __init__(self, params: StubParams) -> None:
+        self.com_disarm_land_s = float(params.com_disarm_land_s)
+        self.com_disarm_prflt_s = float(params.com_disarm_prflt_s)
+        self.com_obl_rc_act = int(params.com_obl_rc_act)
+        self.com_of_loss_t_s = float(params.com_of_loss_t_s)
+        self.mav_sys_id = 1
+        self.mpc_land_speed_m_s = 0.7
+        self.mpc_thr_hover = float(params.mpc_thr_hover)
+        self.mpc_tiltmax_air_deg = 45.0
+        self._index = {name: i for i, (name, *_rest) in enumerate(self.SPEC)}
+
+    def __len__(self) -> int:
+        return len(self.SPEC)
+
+    def index_of(self, name: str) -> int | None:
+        return self._index.get(name)
+
+    def value_message(self, index: int) -> mav.MAVLink_param_value_message:
+        """The PARAM_VALUE for parameter ``index`` (0-based)."""
+        name, attr, ptype, _lo, _hi = self.SPEC[index]
+        value = getattr(self, attr)
+        if ptype == mav.MAV_PARAM_TYPE_INT32:
+            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        else:
+            wire = float(value)
+        return mav.MAVLink_param_value_message(name.encode(), wire, ptype, len(self.SPEC), index)
+
+    def set_from_wire(self, index: int, wire_value: float, wire_type: int) -> str | None:
+        """Apply a PARAM_SET; returns None on success or the reason it was refused."""
+        name, attr, ptype, lo, hi = self.SPEC[index]
+        if ptype == mav.MAV_PARAM_TYPE_INT32:
+            if wire_type in (mav.MAV_PARAM_TYPE_REAL32, 0):
+                # a client that does not encode bytewise: accept integral floats
+                if not math.isfinite(wire_value) or wire_value != int(wire_value):
+                    return f"{name}: {wire_value!r} is not an integer"
+                value: float | int = int(wire_value)
+            else:
+                value = struct.unpack("<i", struct.pack("<f", wire_value))[0]
+        else:
+            if not math.isfinite(wire_value):
+                return f"{name}: {wire_value!r} is not a finite number"
+            value = float(wire_value)
+        if not lo <= value <= hi:
+            return f"{name}: {value!r} is outside [{lo}, {hi}]"
+        setattr(self, attr, value)
+        return None
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _as_int(value: float, default: int = -1) -> int:
+    """``int(value)`` for finite values; ``default`` for NaN/inf (MAVSDK sends NaN for unused)."""
+    return int(value) if math.isfinite(value) else default
+
+
+class Autopilot:
+    """The PX4 personality driving a :class:`sitl_stub.sim.Simulator`.
+
+    Parameters
+    ----------
+    sim : Simulator
+        The vehicle; the personality arms it, sets its attitude target and grabs/releases.
+    params : StubParams
+        Initial values of the PX4 parameters (COM_OF_LOSS_T ...).
+    options : AutopilotOptions, optional
+    request_message : callable, optional
+        ``request_message(msg_id) -> message or None``: builds one message on demand for
+        REQUEST_MESSAGE (512), 520 and 410. Provided by the telemetry side.
+    set_message_interval : callable, optional
+        ``set_message_interval(msg_id, interval_us) -> bool`` for command 511.
+    """
+
+    def __init__(self, sim: _Sim, params: StubParams, options: AutopilotOptions | None = None, *,
+                 request_message: Callable[[int], object] | None = None,
+                 set_message_interval: Callable[[int, float], bool] | None = None) -> None:
+        self.sim = sim
+        self.stub_params = params
+        self.options = options or AutopilotOptions()
+        self.params = ParamTable(params)
+        self._request_message = request_message or (lambda _id: None)
+        self._set_interval = set_message_interval or (lambda _id, _us: False)
+        self.mode: tuple[int, int] = Mode.POSCTL
+        self.armed = False
+        self.failsafe = False
+        self.landed_state = LandedState.ON_GROUND
+        self.crash_reported = False
+        self.gripper_closed = False
+        self._gripper_done_s: float | None = None
+        self._gripper_requester: tuple[int, int] = (0, 0)
+        self._armed_at_s = 0.0
+        self._took_off = False
+        self._ground_since_s: float | None = 0.0
+        self._liftoff_s = 0.0
+        # offboard proof of life: times of the newest two valid setpoints (sim time, s)
+        self.last_setpoint_s = -math.inf
+        self._prev_setpoint_s = -math.inf
+        self.setpoint_q: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+        self.setpoint_thrust = 0.0
+        self.setpoint_type_mask = 0
+        self.valid_setpoints = 0
+        self.applied_q: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+        self.applied_thrust = 0.0
+        self.rejected_setpoints = 0
+        self.ignored_setpoints = 0
+        self.mode_changed = False   # set on every mode/arming change; the server clears it
+        self.hold = HoldController()
+        self._pending: list = []
+
+    # ------------------------------------------------------------------ state words
+    @property
+    def custom_mode(self) -> int:
+        return encode_custom_mode(self.mode)
+
+    @property
+    def base_mode(self) -> int:
+        flags = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _mode_flags(self.mode)
+        return flags | (mav.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+
+    @property
+    def system_status(self) -> int:
+        if self.failsafe or self.sim.crashed:
+            return mav.MAV_STATE_CRITICAL
+        return mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
+
+    @property
+    def mode_name(self) -> str:
+        return Mode.NAMES.get(self.mode, str(self.mode))
+
+    def heartbeat(self) -> mav.MAVLink_heartbeat_message:
+        return mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, self.base_mode,
+                                             self.custom_mode, self.system_status, 3)
+
+    # ------------------------------------------------------------------ helpers
+    def _text(self, severity: int, text: str) -> None:
+        _LOG.debug("statustext: %s", text)
+        self._pending.append(mav.MAVLink_statustext_message(severity, text.encode()[:50]))
+
+    def _take(self) -> list:
+        out, self._pending = self._pending, []
+        return out
+
+    def _offboard_signal_ok(self, now_s: float) -> bool:
+        fresh = now_s - self.last_setpoint_s <= self.params.com_of_loss_t_s
+        fast = self.last_setpoint_s - self._prev_setpoint_s < 1.0 / _MIN_SETPOINT_RATE_HZ
+        return fresh and fast
+
+    def _set_mode(self, mode: tuple[int, int], now_s: float, *, reason: str = "") -> None:
+        if mode == self.mode:
+            return
+        self.mode = mode
+        self.mode_changed = True
+        if mode in Mode.HOLDING or mode == Mode.AUTO_LAND:
+            self.hold.engage(self.sim.truth(), landing=(mode == Mode.AUTO_LAND),
+                             on_ground=self.landed_state == LandedState.ON_GROUND)
+        self._text(mav.MAV_SEVERITY_INFO, f"{reason}Switched to {self.mode_name}")
+
+    def _arm(self, now_s: float, how: str) -> None:
+        self.armed = True
+        self.mode_changed = True
+        self._armed_at_s = now_s
+        self._took_off = False
+        self.sim.set_armed(True)
+        if self.mode in Mode.HOLDING or self.mode == Mode.AUTO_LAND:
+            self.hold.engage(self.sim.truth(), landing=self.mode == Mode.AUTO_LAND,
+                             on_ground=self.landed_state == LandedState.ON_GROUND)
+        self._text(mav.MAV_SEVERITY_INFO, f"Armed by {how}")
+
+    def _disarm(self, how: str) -> None:
+        self.armed = False
+        self.mode_changed = True
+        self.failsafe = False
+        self.sim.set_armed(False)
+        self._text(mav.MAV_SEVERITY_INFO, f"Disarmed by {how}")
+
+    # ------------------------------------------------------------------ per-tick behaviour
+    def control(self, now_s: float) -> None:
+        """Before a physics step: fly the stub's own modes and finish gripper actuation."""
+        if self._gripper_done_s is not None and now_s >= self._gripper_done_s:
+            self._gripper_done_s = None
+            sysid, compid = self._gripper_requester
+            self._pending.append(mav.MAVLink_command_ack_message(
+                mav.MAV_CMD_DO_GRIPPER, mav.MAV_RESULT_ACCEPTED, 100, 0, sysid, compid))
+        if not self.armed:
+            self.applied_thrust = 0.0
+            return
+        if self.mode == Mode.OFFBOARD:
+            q, thrust = self.setpoint_q, self.setpoint_thrust
+        else:
+            q, thrust = self.hold.update(self.sim.truth(), self.params, self.stub_params.lockstep_period_s,
+                                         on_ground=self.landed_state == LandedState.ON_GROUND)
+        self.applied_q, self.applied_thrust = q, thrust
+        self.sim.set_attitude_target(q, thrust)
+
+    def update(self, now_s: float) -> list:
+        """After a physics step: landed state, failsafe, auto-disarm, crash. Returns messages."""
+        sim = self.sim
+        truth = sim.truth()
+        on_ground = bool(sim.landed)
+        height_m = -float(truth.pos_ned_m[2])
+        vz = float(truth.vel_ned_m_s[2])
+        if on_ground:
+            state = LandedState.ON_GROUND
+            if self._ground_since_s is None:
+                self._ground_since_s = now_s
+        else:
+            self._ground_since_s = None
+            if self.landed_state == LandedState.ON_GROUND:
+                self._liftoff_s = now_s
+                state = LandedState.TAKEOFF
+            elif self.landed_state == LandedState.TAKEOFF and height_m < 0.5 and now_s - self._liftoff_s < 3.0:
+                state = LandedState.TAKEOFF
+            elif (self.mode == Mode.AUTO_LAND and self.armed) or (vz > 0.3 and height_m < 1.5):
+                state = LandedState.LANDING
+            else:
+                state = LandedState.IN_AIR
+            if self.armed:
+                self._took_off = True
+        self.landed_state = state
+
+        if sim.crashed and not self.crash_reported:
+            self.crash_reported = True
+            self._text(mav.MAV_SEVERITY_CRITICAL, "Crash detected")
+            if self.armed:
+                self._disarm("crash detection")
+        if self.mode == Mode.OFFBOARD and now_s - self.last_setpoint_s > self.params.com_of_loss_t_s:
+            self._offboard_lost(now_s)
+        if self.armed:
+            p = self.params
+            if not self._took_off and p.com_disarm_prflt_s > 0 and now_s - self._armed_at_s > p.com_disarm_prflt_s:
+                self._disarm("auto preflight disarming")
+            elif (self._took_off and self._ground_since_s is not None and p.com_disarm_land_s > 0
+                  and now_s - self._ground_since_s > p.com_disarm_land_s):
+                self._disarm("landing")
+        return self._take()
+
+    def _offboard_lost(self, now_s: float) -> None:
+        act = self.params.com_obl_rc_act
+        self.failsafe = True
+        self._text(mav.MAV_SEVERITY_WARNING, "Failsafe activated: no offboard signal")
+        if act in (ObLossAction.TERMINATE, ObLossAction.DISARM):
+            self._set_mode(Mode.POSCTL, now_s, reason="Failsafe: ")
+            if self.armed:
+                self._disarm("failsafe")
+            self.failsafe = True
+            return
+        target = {ObLossAction.LAND: Mode.AUTO_LAND, ObLossAction.RETURN: Mode.AUTO_LAND,
+                  ObLossAction.HOLD: Mode.AUTO_LOITER, ObLossAction.ALTITUDE: Mode.ALTCTL,
+                  ObLossAction.MANUAL: Mode.POSCTL}.get(act, Mode.POSCTL)
+        self._set_mode(target, now_s, reason="Failsafe: ")
+
+    # ------------------------------------------------------------------ incoming messages
+    def handle(self, msg, now_s: float) -> list:
+        """React to one decoded message; returns the messages to send back."""
+        kind = msg.get_msgId()
+        if kind == mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+            self._on_setpoint(msg, now_s)
+        elif kind == mav.MAVLINK_MSG_ID_COMMAND_LONG:
+            self._on_command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
+                                                msg.param5, msg.param6, msg.param7), now_s)
+        elif kind == mav.MAVLINK_MSG_ID_COMMAND_INT:
+            self._on_command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
+                                                float(msg.x), float(msg.y), msg.z), now_s)
+        elif kind == mav.MAVLINK_MSG_ID_SET_MODE:
+            if msg.target_system == self.params.mav_sys_id:
+                result = self._request_mode(float(msg.base_mode), *decode_custom_mode(msg.custom_mode), now_s=now_s)
+                self._pending.append(self._ack(msg, mav.MAV_CMD_DO_SET_MODE, result))
+        elif kind == mav.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
+            if self._for_me(msg.target_system, msg.target_component):
+                self._pending.extend(self.params.value_message(i) for i in range(len(self.params)))
+        elif kind == mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
+            if self._for_me(msg.target_system, msg.target_component):
+                index = self._param_index(msg.param_id, msg.param_index)
+                if index is not None:
+                    self._pending.append(self.params.value_message(index))
+        elif kind == mav.MAVLINK_MSG_ID_PARAM_SET:
+            if self._for_me(msg.target_system, msg.target_component):
+                self._on_param_set(msg)
+        return self._take()
+
+    def _for_me(self, target_system: int, target_component: int) -> bool:
+        return target_system in (0, self.params.mav_sys_id) and target_component in (0, 1)
+
+    def _param_index(self, param_id, param_index: int) -> int | None:
+        if 0 <= param_index < len(self.params):
+            return param_index
+        name = param_id.decode("ascii", "replace") if isinstance(param_id, bytes) else str(param_id)
+        return self.params.index_of(name.rstrip("\x00"))
+
+    def _on_param_set(self, msg) -> None:
+        index = self._param_index(msg.param_id, -1)
+        if index is None:
+            _LOG.info("PARAM_SET of unknown parameter %r ignored", msg.param_id)
+            return
+        refusal = self.params.set_from_wire(index, msg.param_value, msg.param_type)
+        if refusal is not None:
+            self._text(mav.MAV_SEVERITY_WARNING, f"Param rejected: {refusal}"[:50])
+        self._pending.append(self.params.value_message(index))
+
+    def _on_setpoint(self, msg, now_s: float) -> None:
+        if not (msg.target_system in (0, self.params.mav_sys_id) and msg.target_component in (0, 1)):
+            self.ignored_setpoints += 1
+            return
+        mask = int(msg.type_mask)
+        ignore_att = bool(mask & mav.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
+        ignore_thrust = bool(mask & mav.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE)
+        rates_ignored = (mask & 7) == 7
+        q = tuple(float(v) for v in msg.q)
+        thrust = float(msg.thrust)
+        valid = True
+        if not ignore_att:
+            norm = math.sqrt(sum(v * v for v in q)) if _finite(*q) else math.nan
+            valid = math.isfinite(norm) and abs(norm - 1.0) <= _QUAT_TOLERANCE
+        elif not rates_ignored:
+            valid = False  # body-rate control is not flown by the stub
+        if not ignore_thrust and not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
+            valid = False
+        if not rates_ignored and not _finite(msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate):
+            valid = False
+        if not valid:
+            self.rejected_setpoints += 1
+            if self.rejected_setpoints == 1 or self.rejected_setpoints % 100 == 0:
+                self._text(mav.MAV_SEVERITY_WARNING, f"Setpoint rejected ({self.rejected_setpoints} total)")
+            return
+        self.valid_setpoints += 1
+        if now_s > self.last_setpoint_s:
+            self._prev_setpoint_s = self.last_setpoint_s
+        self.last_setpoint_s = now_s
+        if not ignore_att:
+            norm = math.sqrt(sum(v * v for v in q))
+            self.setpoint_q = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
+        if not ignore_thrust:
+            self.setpoint_thrust = thrust
+        self.setpoint_type_mask = mask
+        if self.armed and self.mode == Mode.OFFBOARD:
+            self.sim.set_attitude_target(self.setpoint_q, self.setpoint_thrust)
+
+    # ------------------------------------------------------------------ commands
+    def _ack(self, msg, command: int, result: int, progress: int = 0):
+        return mav.MAVLink_command_ack_message(command, result, progress, 0, msg.get_srcSystem(),
+                                               msg.get_srcComponent())
+
+    def _on_command(self, msg, command: int, p: tuple, now_s: float) -> None:
+        if msg.target_system != self.params.mav_sys_id and not (
+                msg.target_system == 0 and command in (mav.MAV_CMD_REQUEST_MESSAGE,
+                                                      mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES)):
+            return
+        if msg.target_component not in (0, 1):
+            return
+        if command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            result = self._cmd_arm(p, now_s)
+        elif command == mav.MAV_CMD_DO_SET_MODE:
+            result = self._request_mode(p[0], _as_int(p[1], 0), _as_int(p[2], 0), now_s=now_s)
+        elif command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id = _as_int(p[0])
+            ok = msg_id >= 0 and math.isfinite(p[1]) and self._set_interval(msg_id, float(p[1]))
+            result = mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_DENIED
+        elif command in (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+                         mav.MAV_CMD_GET_HOME_POSITION):
+            msg_id = {mav.MAV_CMD_REQUEST_MESSAGE: _as_int(p[0]),
+                      mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                      mav.MAV_CMD_GET_HOME_POSITION: mav.MAVLINK_MSG_ID_HOME_POSITION}[command]
+            reply = self._request_message(msg_id) if msg_id >= 0 else None
+            if reply is not None:
+                self._pending.append(reply)
+            result = mav.MAV_RESULT_ACCEPTED if reply is not None else mav.MAV_RESULT_DENIED
+        elif command == mav.MAV_CMD_DO_GRIPPER:
+            self._cmd_gripper(msg, p, now_s)
+            return
+        else:
+            result = mav.MAV_RESULT_UNSUPPORTED
+        self._pending.append(self._ack(msg, command, result))
+
+    def _cmd_arm(self, p: tuple, now_s: float) -> int:
+        if not math.isfinite(p[0]) or p[0] not in (0.0, 1.0):
+            return mav.MAV_RESULT_DENIED
+        want = p[0] == 1.0
+        forced = math.isfinite(p[1]) and int(p[1]) == FORCE_MAGIC
+        if want == self.armed:
+            return mav.MAV_RESULT_ACCEPTED
+        if want:
+            if self.sim.crashed and not forced:
+                self._text(mav.MAV_SEVERITY_CRITICAL, "Arming denied: crash detected")
+                return mav.MAV_RESULT_TEMPORARILY_REJECTED
+            if self.mode == Mode.OFFBOARD and not self._offboard_signal_ok(now_s) and not forced:
+                self._text(mav.MAV_SEVERITY_CRITICAL, "Arming denied: no offboard signal")
+                return mav.MAV_RESULT_TEMPORARILY_REJECTED
+            self._arm(now_s, "external command")
+            return mav.MAV_RESULT_ACCEPTED
+        if self.landed_state != LandedState.ON_GROUND and not forced:
+            self._text(mav.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
+            return mav.MAV_RESULT_TEMPORARILY_REJECTED
+        self._disarm("external command" if not forced else "forced external command")
+        return mav.MAV_RESULT_ACCEPTED
+
+    def _request_mode(self, base_mode: float, main: int, sub: int, *, now_s: float) -> int:
+        if not math.isfinite(base_mode) or not int(base_mode) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mav.MAV_RESULT_DENIED
+        if main == 4 and sub == 0:
+            sub = 3  # PX4 treats AUTO without a sub mode as Hold
+        mode = (main, sub if main == 4 else 0)
+        if mode not in Mode.NAMES:
+            return mav.MAV_RESULT_UNSUPPORTED
+        if mode == self.mode:
+            return mav.MAV_RESULT_ACCEPTED
+        if mode in Mode.UNFLOWN:
+            self._text(mav.MAV_SEVERITY_WARNING, f"{Mode.NAMES[mode]} is not available in this simulator")
+            return mav.MAV_RESULT_DENIED
+        if mode == Mode.OFFBOARD and not self._offboard_signal_ok(now_s):
+            self._text(mav.MAV_SEVERITY_CRITICAL, "Switching to OFFBOARD denied: no setpoints")
+            return mav.MAV_RESULT_TEMPORARILY_REJECTED
+        self.failsafe = False
+        self._set_mode(mode, now_s)
+        return mav.MAV_RESULT_ACCEPTED
+
+    def _cmd_gripper(self, msg, p: tuple, now_s: float) -> None:
+        action = _as_int(p[1])
+        if action not in (mav.GRIPPER_ACTION_RELEASE, mav.GRIPPER_ACTION_GRAB):
+            self._pending.append(self._ack(msg, mav.MAV_CMD_DO_GRIPPER, mav.MAV_RESULT_DENIED))
+            return
+        grab = action == mav.GRIPPER_ACTION_GRAB
+        px4 = self.options.gripper_ack == "px4"
+        if grab != self.gripper_closed:
+            self.gripper_closed = grab
+            if grab:
+                self.sim.grab(self.options.payload_mass_kg)
+                self._text(mav.MAV_SEVERITY_INFO, "Gripper: grabbing")
+            else:
+                self.sim.release()
+                self._text(mav.MAV_SEVERITY_INFO, "Gripper: releasing")
+            if px4:
+                self._gripper_done_s = now_s + _GRIPPER_ACTUATION_S
+                self._gripper_requester = (msg.get_srcSystem(), msg.get_srcComponent())
+        if px4 and self._gripper_done_s is not None:
+            self._pending.append(self._ack(msg, mav.MAV_CMD_DO_GRIPPER, mav.MAV_RESULT_IN_PROGRESS))
+        else:
+            self._pending.append(self._ack(msg, mav.MAV_CMD_DO_GRIPPER, mav.MAV_RESULT_ACCEPTED))
+
+
+def _yaw_of(q: tuple[float, float, float, float]) -> float:
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _quat_from_axes(zb: tuple[float, float, float], yaw_rad: float) -> tuple[float, float, float, float]:
+    """Attitude (w, x, y, z, NED -> FRD) whose body z axis is ``zb`` (unit, NED) with heading ``yaw_rad``."""
+    xc = (math.cos(yaw_rad), math.sin(yaw_rad), 0.0)
+    yb = (zb[1] * xc[2] - zb[2] * xc[1], zb[2] * xc[0] - zb[0] * xc[2], zb[0] * xc[1] - zb[1] * xc[0])
+    n = math.sqrt(yb[0] ** 2 + yb[1] ** 2 + yb[2] ** 2) or 1.0
+    yb = (yb[0] / n, yb[1] / n, yb[2] / n)
+    xb = (yb[1] * zb[2] - yb[2] * zb[1], yb[2] * zb[0] - yb[0] * zb[2], yb[0] * zb[1] - yb[1] * zb[0])
+    # rotation matrix with body axes as columns: R = [xb yb zb]
+    r00, r10, r20 = xb
+    r01, r11, r21 = yb
+    r02, r12, r22 = zb
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    if q[0] < 0.0:
+        q = (-q[0], -q[1], -q[2], -q[3])
+    return q
+
+
+class HoldController:
+    """The stub's own position controller for Position/Hold and Land (PX4's behaviour, simplified).
+
+    Cascaded P position -> PI velocity (integral on the vertical axis only, which absorbs a
+    payload or a hover-thrust mismatch) -> thrust vector -> attitude and normalised thrust
+    with ``MPC_THR_HOVER``. Engaged on the ground it idles (sticks centred, no take-off).
+    Landing descends at ``MPC_LAND_SPEED`` holding the horizontal position, and spools down on
+    touchdown.
+
+    Attributes
+    ----------
+    kp_pos_1_s : float
+        Position gain, 1/s. kv_1_s : velocity gain, 1/s. ki_1_s2 : vertical integral gain, 1/s^2.
+    """
+
+    kp_pos_1_s = 1.0
+    kv_1_s = 3.0
+    ki_1_s2 = 2.0
+    max_speed_xy_m_s = 2.0
+    max_speed_z_m_s = 1.0
+    gravity_m_s2 = 9.81
+
+    def __init__(self) -> None:
+        self.target_ned_m = (0.0, 0.0, 0.0)
+        self.yaw_rad = 0.0
+        self.landing = False
+        self.idle = True
+        self.integral_z_m_s2 = 0.0
+
+    def engage(self, truth, *, landing: bool, on_ground: bool) -> None:
+        """Capture the current position and heading as the hold target."""
+        pos = truth.pos_ned_m
+        self.target_ned_m = (float(pos[0]), float(pos[1]), float(pos[2]))
+        self.yaw_rad = _yaw_of(tuple(float(v) for v in truth.q_ned_frd))
+        self.landing = landing
+        self.idle = on_ground
+        self.integral_z_m_s2 = 0.0
+
+    def update(self, truth, params: ParamTable, dt_s: float, *, on_ground: bool) -> tuple[tuple[float, float, float, float], float]:
+        """One control period: ``(q_ned_frd, thrust_norm)``."""
+        level = _quat_from_axes((0.0, 0.0, 1.0), self.yaw_rad)
+        if self.idle or (self.landing and on_ground):
+            self.idle = True
+            return level, 0.0
+        pos = truth.pos_ned_m
+        vel = truth.vel_ned_m_s
+        tgt = self.target_ned_m
+        vsp = [self.kp_pos_1_s * (tgt[i] - float(pos[i])) for i in range(3)]
+        sxy = math.hypot(vsp[0], vsp[1])
+        if sxy > self.max_speed_xy_m_s:
+            vsp[0] *= self.max_speed_xy_m_s / sxy
+            vsp[1] *= self.max_speed_xy_m_s / sxy
+        vsp[2] = params.mpc_land_speed_m_s if self.landing else max(-self.max_speed_z_m_s, min(self.max_speed_z_m_s, vsp[2]))
+        ev = [vsp[i] - float(vel[i]) for i in range(3)]
+        self.integral_z_m_s2 = max(-5.0, min(5.0, self.integral_z_m_s2 + self.ki_1_s2 * ev[2] * dt_s))
+        ax, ay = self.kv_1_s * ev[0], self.kv_1_s * ev[1]
+        az = self.kv_1_s * ev[2] + self.integral_z_m_s2 - self.gravity_m_s2   # thrust acceleration, NED
+        az = min(az, -0.2 * self.gravity_m_s2)
+        max_xy = -az * math.tan(math.radians(params.mpc_tiltmax_air_deg))
+        hxy = math.hypot(ax, ay)
+        if hxy > max_xy:
+            ax, ay = ax * max_xy / hxy, ay * max_xy / hxy
+        norm = math.sqrt(ax * ax + ay * ay + az * az)
+        q = _quat_from_axes((-ax / norm, -ay / norm, -az / norm), self.yaw_rad)
+        thrust = min(1.0, max(0.0, norm / self.gravity_m_s2 * params.mpc_thr_hover))
+        return q, thrust
