@@ -40,7 +40,11 @@ __all__ = [
     "StubParams",
     "ObLossAction",
     "load_stub_params",
+    "DEFAULT_TOML_PATH",
 ]
+
+#: A TOML file listing every key with its default value (a template for users).
+DEFAULT_TOML_PATH = Path(__file__).with_name("default.toml")
 
 
 def _check(name: str, value: float, lo: float, hi: float, *, lo_open: bool = False) -> None:
