@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Mapping, Sequence
 
-__all__ = ["StubProcess", "StubProcessError", "free_udp_port"]
+__all__ = ["LockstepDriver", "StubProcess", "StubProcessError", "free_udp_port"]
 
 _READY_MARK = "sitl-stub listening on"
 
@@ -152,3 +152,82 @@ class StubProcess:
 
     async def __aexit__(self, exc_type, exc, tb) -> None:
         await asyncio.get_running_loop().run_in_executor(None, self._finish, exc_type is not None)
+
+
+class LockstepDriver:
+    """A minimal pymavlink client that drives a ``--lockstep`` stub one control period at a time.
+
+    Each :meth:`step` sends one SET_ATTITUDE_TARGET and returns the telemetry of the new
+    simulated time (LOCAL_POSITION_NED is switched to 100 Hz so that every period has one).
+
+    Parameters
+    ----------
+    listen_port : int
+        The port the stub sends to (its ``--connect`` destination); bound on 127.0.0.1.
+    timeout_s : float
+        Wall-time limit for each expected reply. Default 5.
+    """
+
+    def __init__(self, listen_port: int, *, timeout_s: float = 5.0, source_system: int = 255) -> None:
+        from pymavlink import mavutil
+
+        self._mavutil = mavutil
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{listen_port}", source_system=source_system,
+                                               source_component=190)
+        self.timeout_s = float(timeout_s)
+        self.mav = self.conn.mav
+        self.texts: list[tuple[int, str]] = []      # (time_boot_ms of the latest telemetry, text)
+        self.heartbeats: list[tuple[int, object]] = []
+        self.latest: dict[str, object] = {}
+        self.time_boot_ms = 0
+        hb = self.conn.wait_heartbeat(timeout=self.timeout_s)
+        if hb is None:
+            raise StubProcessError(f"no heartbeat from the stub on port {listen_port} within {timeout_s} s")
+        self._note(hb)
+        self.conn.target_system, self.conn.target_component = 1, 1
+
+    def _note(self, msg) -> None:
+        kind = msg.get_type()
+        self.latest[kind] = msg
+        if hasattr(msg, "time_boot_ms") and kind in ("ATTITUDE", "LOCAL_POSITION_NED"):
+            self.time_boot_ms = max(self.time_boot_ms, int(msg.time_boot_ms))
+        if kind == "STATUSTEXT":
+            self.texts.append((self.time_boot_ms, msg.text))
+        elif kind == "HEARTBEAT":
+            self.heartbeats.append((self.time_boot_ms, msg))
+
+    def recv(self, kind: str, predicate=None, timeout_s: float | None = None):
+        """The next message of type ``kind`` (satisfying ``predicate``), noting everything on the way."""
+        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise StubProcessError(f"no {kind} within the timeout")
+            msg = self.conn.recv_match(blocking=True, timeout=min(left, 0.5))
+            if msg is None:
+                continue
+            self._note(msg)
+            if msg.get_type() == kind and (predicate is None or predicate(msg)):
+                return msg
+
+    def command(self, command: int, *params: float) -> int:
+        """COMMAND_LONG to the autopilot; returns the final ACK result (skipping IN_PROGRESS)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        self.mav.command_long_send(1, 1, command, 0, *p)
+        ack = self.recv("COMMAND_ACK", lambda m: m.command == command and m.result != 5)
+        return int(ack.result)
+
+    def set_interval(self, msg_id: int, interval_us: float) -> int:
+        return self.command(511, msg_id, interval_us)
+
+    def send_setpoint(self, q=(1.0, 0.0, 0.0, 0.0), thrust: float = 0.0, type_mask: int = 7) -> None:
+        self.mav.set_attitude_target_send(self.time_boot_ms, 1, 1, type_mask, list(q), 0.0, 0.0, 0.0, thrust)
+
+    def step(self, q=(1.0, 0.0, 0.0, 0.0), thrust: float = 0.0, period_ms: int = 10):
+        """Send one setpoint; return the LOCAL_POSITION_NED of the next period."""
+        expected = self.time_boot_ms + period_ms
+        self.send_setpoint(q, thrust)
+        return self.recv("LOCAL_POSITION_NED", lambda m: m.time_boot_ms >= expected)
+
+    def close(self) -> None:
+        self.conn.close()
