@@ -69,7 +69,7 @@ def run(quick: bool) -> list[Row]:
     t_period = median_time_s(lambda: [period() for _ in range(n)], repeats=repeats) / n
     rows.append(Row(BENCH, "one 10 ms control period (measure + setpoint + step)", t_period * 1e6, "us"))
     t_measure = median_time_s(lambda: [sim.measure() for _ in range(n)], repeats=repeats) / n
-    rows.append(Row(BENCH, "one measure() call", t_measure * 1e6, "us"))
+    rows.append(Row(BENCH, "one measure() call (repeated at one time: no noise draws)", t_measure * 1e6, "us"))
 
     base = _probe_rss_bytes("bare")
     with_sim = _probe_rss_bytes("sim")

@@ -74,9 +74,7 @@ def pack_gains(g: AttitudeGains) -> np.ndarray:
                     dtype=np.float64)
 
 
-def quat_to_euler(q) -> tuple[float, float, float]:
-    """Z-Y-X Euler angles (roll, pitch, yaw) in rad of a unit quaternion (w, x, y, z) NED -> FRD."""
-    w, x, y, z = (float(v) for v in q)
+def _quat_to_euler_math(w, x, y, z):
     roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     s = max(-1.0, min(1.0, 2.0 * (w * y - z * x)))
     pitch = math.asin(s)
@@ -84,15 +82,30 @@ def quat_to_euler(q) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float, float]:
-    """Unit quaternion (w, x, y, z) NED -> FRD from Z-Y-X Euler angles in rad."""
-    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
-    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
-    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+def _euler_to_quat_math(roll, pitch, yaw):
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
     return (cr * cp * cy + sr * sp * sy,
             sr * cp * cy - cr * sp * sy,
             cr * sp * cy + sr * cp * sy,
             cr * cp * sy - sr * sp * cy)
+
+
+#: The same conversions compiled for kernels (identical arithmetic).
+quat_to_euler_kernel = njit(cache=True)(_quat_to_euler_math)
+euler_to_quat_kernel = njit(cache=True)(_euler_to_quat_math)
+
+
+def quat_to_euler(q) -> tuple[float, float, float]:
+    """Z-Y-X Euler angles (roll, pitch, yaw) in rad of a unit quaternion (w, x, y, z) NED -> FRD."""
+    w, x, y, z = (float(v) for v in q)
+    return _quat_to_euler_math(w, x, y, z)
+
+
+def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) NED -> FRD from Z-Y-X Euler angles in rad."""
+    return _euler_to_quat_math(float(roll_rad), float(pitch_rad), float(yaw_rad))
 
 
 @njit(cache=True)

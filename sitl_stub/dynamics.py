@@ -257,13 +257,19 @@ def derivative_reference(x: np.ndarray, f_cmd: np.ndarray, f_ext_d_n: float, ext
     return out
 
 
-def euler_rates_to_body_rates(roll_rad: float, pitch_rad: float, euler_rates: np.ndarray) -> np.ndarray:
+def _body_rates_math(roll, pitch, droll, dpitch, dyaw):
+    sphi, cphi = math.sin(roll), math.cos(roll)
+    sth, cth = math.sin(pitch), math.cos(pitch)
+    return (droll - sth * dyaw,
+            cphi * dpitch + sphi * cth * dyaw,
+            -sphi * dpitch + cphi * cth * dyaw)
+
+
+#: The same kinematics compiled for kernels.
+body_rates_kernel = njit(cache=True)(_body_rates_math)
+
+
+def euler_rates_to_body_rates(roll_rad: float, pitch_rad: float, euler_rates) -> np.ndarray:
     """FRD body rates (p, q, r) from Z-Y-X Euler angle rates (phi', theta', psi'), rad/s."""
-    dphi, dth, dpsi = euler_rates
-    sphi, cphi = math.sin(roll_rad), math.cos(roll_rad)
-    sth, cth = math.sin(pitch_rad), math.cos(pitch_rad)
-    return np.array([
-        dphi - sth * dpsi,
-        cphi * dth + sphi * cth * dpsi,
-        -sphi * dth + cphi * cth * dpsi,
-    ])
+    dphi, dth, dpsi = (float(v) for v in euler_rates)
+    return np.array(_body_rates_math(float(roll_rad), float(pitch_rad), dphi, dth, dpsi))

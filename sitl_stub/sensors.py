@@ -23,7 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sitl_stub.attitude import quat_to_euler
+from numba import njit
+
+from sitl_stub.attitude import quat_to_euler_kernel
 from sitl_stub.params import SensorNoise
 
 __all__ = ["EstimateSample", "EstimatorNoise", "quat_multiply"]
@@ -56,24 +58,56 @@ class EstimateSample:
     omega_frd_rad_s: np.ndarray
 
 
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _quat_multiply_math(aw, ax, ay, az, bw, bx, by, bz):
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
+_quat_multiply_kernel = njit(cache=True)(_quat_multiply_math)
+
+
+def quat_multiply(a, b) -> np.ndarray:
     """Hamilton product ``a * b`` of quaternions (w, x, y, z)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ])
+    return np.array(_quat_multiply_math(*(float(v) for v in a), *(float(v) for v in b)))
 
 
-def _rotvec_quat(v: np.ndarray) -> np.ndarray:
-    angle = math.sqrt(float(v @ v))
+# Layout of the kinematic truth array (``kinematics`` in sitl_stub.sim) and of the estimate array.
+K_EULER, K_Q, K_OMEGA, N_KIN = 0, 3, 7, 10
+E_POS, E_VEL, E_ACC, E_Q, E_EULER, E_OMEGA, N_EST = 0, 3, 6, 9, 13, 16, 19
+
+
+@njit(cache=True)
+def apply_errors(kin, pos, vel, acc, n, out):
+    """Estimate array ``out`` (layout ``E_*``) from the truth and the 15 errors ``n``.
+
+    The attitude error is the rotation vector ``n[6:9]`` (FRD axes): ``q_est = q_true * dq``.
+    """
+    for i in range(3):
+        out[E_POS + i] = pos[i] + n[i]
+        out[E_VEL + i] = vel[i] + n[3 + i]
+        out[E_ACC + i] = acc[i] + n[12 + i]
+        out[E_OMEGA + i] = kin[K_OMEGA + i] + n[9 + i]
+    vx, vy, vz = n[6], n[7], n[8]
+    angle = math.sqrt(vx * vx + vy * vy + vz * vz)
     if angle < 1e-12:
-        return np.array([1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2]])
-    s = math.sin(0.5 * angle) / angle
-    return np.array([math.cos(0.5 * angle), s * v[0], s * v[1], s * v[2]])
+        dw, s = 1.0, 0.5
+    else:
+        dw, s = math.cos(0.5 * angle), math.sin(0.5 * angle) / angle
+    w, x, y, z = _quat_multiply_kernel(kin[K_Q], kin[K_Q + 1], kin[K_Q + 2], kin[K_Q + 3], dw, s * vx, s * vy, s * vz)
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        norm = -norm
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    out[E_Q] = w
+    out[E_Q + 1] = x
+    out[E_Q + 2] = y
+    out[E_Q + 3] = z
+    r, p, yw = quat_to_euler_kernel(w, x, y, z)
+    out[E_EULER] = r
+    out[E_EULER + 1] = p
+    out[E_EULER + 2] = yw
 
 
 class EstimatorNoise:
@@ -116,16 +150,15 @@ class EstimatorNoise:
         self._last_time_s = time_s
         return self._state
 
-    def sample(self, time_s: float, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, accel_ned_m_s2: np.ndarray,
-               q_ned_frd: np.ndarray, euler_rad: np.ndarray, omega_frd_rad_s: np.ndarray) -> EstimateSample:
-        """The estimate at ``time_s`` of the given true quantities."""
+    def sample(self, time_s: float, kin: np.ndarray, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray,
+               accel_ned_m_s2: np.ndarray) -> EstimateSample:
+        """The estimate at ``time_s`` of the truth (``kin`` has the layout ``K_*``)."""
         n = self.advance_to(time_s)
         if not self._enabled:
             return EstimateSample(time_s, pos_ned_m.copy(), vel_ned_m_s.copy(), accel_ned_m_s2.copy(),
-                                  q_ned_frd.copy(), euler_rad.copy(), omega_frd_rad_s.copy())
-        q = quat_multiply(q_ned_frd, _rotvec_quat(n[6:9]))
-        q /= math.sqrt(float(q @ q))
-        if q[0] < 0.0:
-            q = -q
-        return EstimateSample(time_s, pos_ned_m + n[0:3], vel_ned_m_s + n[3:6], accel_ned_m_s2 + n[12:15],
-                              q, np.array(quat_to_euler(q)), omega_frd_rad_s + n[9:12])
+                                  kin[K_Q:K_Q + 4].copy(), kin[K_EULER:K_EULER + 3].copy(),
+                                  kin[K_OMEGA:K_OMEGA + 3].copy())
+        out = np.empty(N_EST)
+        apply_errors(kin, pos_ned_m, vel_ned_m_s, accel_ned_m_s2, n, out)
+        return EstimateSample(time_s, out[E_POS:E_POS + 3], out[E_VEL:E_VEL + 3], out[E_ACC:E_ACC + 3],
+                              out[E_Q:E_Q + 4], out[E_EULER:E_EULER + 3], out[E_OMEGA:E_OMEGA + 3])

@@ -22,10 +22,21 @@ import numpy as np
 from numba import njit
 
 from sitl_stub import dynamics as dyn
-from sitl_stub.attitude import N_SETPOINT, SP_PITCH, SP_ROLL, SP_THRUST, SP_YAW, control, euler_to_quat, pack_gains, quat_to_euler
+from sitl_stub.attitude import (
+    N_SETPOINT,
+    SP_PITCH,
+    SP_ROLL,
+    SP_THRUST,
+    SP_YAW,
+    control,
+    euler_to_quat,
+    euler_to_quat_kernel,
+    pack_gains,
+    quat_to_euler,
+)
 from sitl_stub.params import StubParams
 from sitl_stub.payload import Gripper, fraction_kernel
-from sitl_stub.sensors import EstimateSample, EstimatorNoise
+from sitl_stub.sensors import K_EULER, K_OMEGA, K_Q, N_KIN, EstimateSample, EstimatorNoise
 
 __all__ = ["Simulator", "TruthState", "EstimateSample", "run_bare_benchmark"]
 
@@ -103,14 +114,37 @@ def _run(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, flags, acc, f_cmd, wo
             x[dyn.YAW] = yaw0
         if crashed_now:
             flags[1] = 1
-        acc[0] = (x[dyn.VEL_N] - vn0) / dt
-        acc[1] = (x[dyn.VEL_E] - ve0) / dt
-        acc[2] = (x[dyn.VEL_D] - vd0) / dt
+        if on_ground:  # resting (the touchdown impulse is not reported)
+            acc[0] = 0.0
+            acc[1] = 0.0
+            acc[2] = 0.0
+        else:
+            acc[0] = (x[dyn.VEL_N] - vn0) / dt
+            acc[1] = (x[dyn.VEL_E] - ve0) / dt
+            acc[2] = (x[dyn.VEL_D] - vd0) / dt
     flags[0] = 1 if on_ground else 0
 
 
-def _wrap_pi(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+@njit(cache=True)
+def _kinematics(x, out):
+    """Euler angles (yaw wrapped), quaternion (w >= 0) and body rates of ``x`` (layout ``K_*``)."""
+    roll = x[dyn.ROLL]
+    pitch = x[dyn.PITCH]
+    yaw = (x[dyn.YAW] + math.pi) % (2.0 * math.pi) - math.pi
+    out[K_EULER] = roll
+    out[K_EULER + 1] = pitch
+    out[K_EULER + 2] = yaw
+    w, qx, qy, qz = euler_to_quat_kernel(roll, pitch, yaw)
+    if w < 0.0:
+        w, qx, qy, qz = -w, -qx, -qy, -qz
+    out[K_Q] = w
+    out[K_Q + 1] = qx
+    out[K_Q + 2] = qy
+    out[K_Q + 3] = qz
+    p, q, r = dyn.body_rates_kernel(roll, pitch, x[dyn.ROLL_RATE], x[dyn.PITCH_RATE], x[dyn.YAW_RATE])
+    out[K_OMEGA] = p
+    out[K_OMEGA + 1] = q
+    out[K_OMEGA + 2] = r
 
 
 class Simulator:
@@ -321,29 +355,20 @@ class Simulator:
         """A copy of the raw 16-element state (layout in :mod:`sitl_stub.dynamics`)."""
         return self._x.copy()
 
-    def _attitude(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        x = self._x
-        roll, pitch, yaw = x[dyn.ROLL], x[dyn.PITCH], _wrap_pi(x[dyn.YAW])
-        euler = np.array([roll, pitch, yaw])
-        rates = np.array([x[dyn.ROLL_RATE], x[dyn.PITCH_RATE], x[dyn.YAW_RATE]])
-        q = np.array(euler_to_quat(roll, pitch, yaw))
-        if q[0] < 0.0:
-            q = -q
-        return euler, rates, q, dyn.euler_rates_to_body_rates(roll, pitch, rates)
-
     def truth(self) -> TruthState:
         """The true state now."""
         x = self._x
-        euler, rates, q, omega = self._attitude()
+        kin = np.empty(N_KIN)
+        _kinematics(x, kin)
         return TruthState(
             time_s=self.time_s,
-            pos_ned_m=x[[dyn.POS_N, dyn.POS_E, dyn.POS_D]].copy(),
-            vel_ned_m_s=x[[dyn.VEL_N, dyn.VEL_E, dyn.VEL_D]].copy(),
+            pos_ned_m=x[dyn.POS_N:dyn.POS_D + 1:2].copy(),
+            vel_ned_m_s=x[dyn.VEL_N:dyn.VEL_D + 1:2].copy(),
             accel_ned_m_s2=self._acc.copy(),
-            q_ned_frd=q,
-            euler_rad=euler,
-            euler_rates_rad_s=rates,
-            omega_frd_rad_s=omega,
+            q_ned_frd=kin[K_Q:K_Q + 4],
+            euler_rad=kin[K_EULER:K_EULER + 3],
+            euler_rates_rad_s=x[dyn.ROLL_RATE:dyn.YAW_RATE + 1:2].copy(),
+            omega_frd_rad_s=kin[K_OMEGA:K_OMEGA + 3],
             rotor_thrust_n=x[dyn.ROTOR0:].copy(),
             on_ground=self.landed,
             crashed=self.crashed,
@@ -355,9 +380,10 @@ class Simulator:
     def measure(self) -> EstimateSample:
         """The estimate PX4's EKF would publish now (truth plus the seeded noise model)."""
         x = self._x
-        euler, _rates, q, omega = self._attitude()
-        return self._noise.sample(self.time_s, x[[dyn.POS_N, dyn.POS_E, dyn.POS_D]], x[[dyn.VEL_N, dyn.VEL_E, dyn.VEL_D]],
-                                  self._acc, q, euler, omega)
+        kin = np.empty(N_KIN)
+        _kinematics(x, kin)
+        return self._noise.sample(self.time_s, kin, x[dyn.POS_N:dyn.POS_D + 1:2], x[dyn.VEL_N:dyn.VEL_D + 1:2],
+                                  self._acc)
 
 
 def run_bare_benchmark(duration_s: float = 20.0, params: StubParams | None = None, seed: int = 0) -> dict:
