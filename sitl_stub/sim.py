@@ -10,6 +10,12 @@ physics step carries the remainder to the next call.
 Determinism: the physics is plain float64 arithmetic and the estimator noise comes from a
 generator seeded with ``seed``; the same seed and the same call sequence give bit-identical
 results.
+
+Compiled kernels are cached on disk by numba (``cache=True``): a cold start compiles for about
+4 s, a warm one loads in well under a second. Numba does not notice edits to kernels in other
+modules that a cached kernel calls: after changing ``dynamics``, ``attitude``, ``payload`` or
+``sensors``, delete ``sitl_stub/__pycache__/*.nbi`` (the test
+``test_compiled_loop_equals_its_parts_run_one_by_one`` fails on a stale cache).
 """
 
 from __future__ import annotations
@@ -53,7 +59,8 @@ class TruthState:
     time_s : float
         Simulated time since boot, s.
     pos_ned_m, vel_ned_m_s, accel_ned_m_s2 : numpy.ndarray, shape (3,)
-        Position, velocity and kinematic acceleration (mean over the last physics step) in NED.
+        Position, velocity and kinematic acceleration (mean over the last physics step, zero
+        while resting on the floor) in NED.
     q_ned_frd : numpy.ndarray, shape (4,)
         Attitude quaternion (w, x, y, z), w >= 0.
     euler_rad : numpy.ndarray, shape (3,)
@@ -187,7 +194,7 @@ class Simulator:
         self._work = np.zeros((5, dyn.N_STATE))
         self._pay = np.zeros(6)
         self._ticks = 0
-        self._requested_s = 0.0
+        self._remainder_steps = 0.0
         pl = params.payload
         self._gripper = Gripper(pl.mass_kg, pl.transient_s, params.airframe.gravity_m_s2)
         self._noise = EstimatorNoise(params.sensors, self._seed)
@@ -321,14 +328,18 @@ class Simulator:
         duration_s = float(duration_s)
         if not (math.isfinite(duration_s) and duration_s >= 0.0):
             raise ValueError(f"duration_s must be a finite number >= 0, got {duration_s!r}")
-        self._requested_s += duration_s
-        target = int(math.floor(self._requested_s / self._dt + 1e-6))
-        n = target - self._ticks
+        steps = duration_s / self._dt + self._remainder_steps
+        nearest = round(steps)
+        if abs(steps - nearest) < 1e-6:  # a whole number of steps up to rounding
+            n, self._remainder_steps = int(nearest), 0.0
+        else:
+            n = int(math.floor(steps))
+            self._remainder_steps = steps - n
         if n <= 0:
             return
         _run(self._x, n, self._ticks, self._dt, self._pp, self._gains, self._sp, self._armed,
              self._pay, self._flags, self._acc, self._f_cmd, self._work)
-        self._ticks = target
+        self._ticks += n
 
     # ------------------------------------------------------------------ outputs
     @property
