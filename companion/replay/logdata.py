@@ -74,11 +74,18 @@ class ControlStep:
         The ``LOCAL_POSITION_NED.z`` the loop read (float32 as transmitted), metres, NED.
     thrust_norm : float
         The ``SET_ATTITUDE_TARGET.thrust`` the loop sent in answer (float32 as transmitted), 0..1.
+    tilt_factor : float
+        ``R33 = 1 - 2 (qx^2 + qy^2)`` of the setpoint quaternion sent (``cos(roll) cos(pitch)``):
+        the share of the commanded thrust that points up.
+    vz_ned_m_s : float
+        The ``LOCAL_POSITION_NED.vz`` of the same sample, m/s, NED.
     """
 
     t_s: float
     z_ned_m: float
     thrust_norm: float
+    tilt_factor: float = 1.0
+    vz_ned_m_s: float = 0.0
 
 
 @dataclass

@@ -54,6 +54,9 @@ _EVENT_DEDUP_S = 1.5
 #: MAV_AUTOPILOT values the report names.
 AUTOPILOT_NAMES = {12: "PX4", 3: "ArduPilot", 0: "generic", 4: "OpenPilot", 13: "SMACCMPilot"}
 
+#: How many recent LOCAL_POSITION_NED samples a setpoint may answer.
+_PAIRING_DEPTH = 8
+
 #: Largest stamp step (s) a resynchronisation candidate may have from the last good record.
 _RESYNC_WINDOW_S = 3600.0
 
@@ -211,8 +214,7 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
     autopilot = -1
     t_now = math.nan
     t_first = math.nan
-    last_z = math.nan
-    last_z_t = math.nan
+    recent: list[tuple[int, float, float]] = []  # the last few (time_boot_ms, z, vz) of LOCAL_POSITION_NED
     bad_records = 0
     clock_jumps = 0
     last_armed = -1.0
@@ -244,7 +246,9 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
                 t_pos.append(t)
                 z.append(msg.z)
                 vz.append(msg.vz)
-                last_z, last_z_t = msg.z, t
+                recent.append((msg.time_boot_ms, msg.z, msg.vz))
+                if len(recent) > _PAIRING_DEPTH:
+                    del recent[0]
             elif msgid == _ID_ATTITUDE:
                 t_att.append(t)
                 tilt.append(math.cos(msg.roll) * math.cos(msg.pitch))
@@ -279,8 +283,16 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
                 continue
             t_thr_sat.append(t_now)
             thr_sat.append(msg.thrust)
-            if last_z == last_z:
-                steps.append(ControlStep(last_z_t, last_z, msg.thrust))
+            if recent:
+                # the sample this setpoint answers: same time_boot_ms if the sender stamped it so,
+                # else the newest one received before it
+                ms, z_ned, vz_ned = recent[-1]
+                for item in reversed(recent):
+                    if item[0] == msg.time_boot_ms:
+                        ms, z_ned, vz_ned = item
+                        break
+                qx, qy = msg.q[1], msg.q[2]
+                steps.append(ControlStep(ms * 1e-3, z_ned, msg.thrust, 1.0 - 2.0 * (qx * qx + qy * qy), vz_ned))
         elif msgid == _ID_CMD:
             if from_vehicle or msg.command != _CMD_DO_GRIPPER or not math.isfinite(msg.param2):
                 continue

@@ -1,0 +1,336 @@
+"""Replay one log: find the airborne segments, run the estimators, compare, summarise.
+
+:func:`replay_log` is the whole replay as one call (no files written); :func:`write_report`
+writes ``replay.json`` and the plots; :func:`summary_text` is the short text for the terminal.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import replace_checked
+from companion.control.pipeline import ControlPipeline, PipelineConfig
+from companion.control.thrust import ThrustModel
+from companion.replay.estimate import EstimateTrace, run_dob_resampled, run_dob_steps, run_hte
+from companion.replay.logdata import LogData, ReplayError
+from companion.replay.segments import Segment, SegmentParams, airborne_segments
+from companion.replay.sources import FlightSignals, open_log
+
+__all__ = ["ESTIMATORS", "ReplayOptions", "ReplayResult", "replay_log", "summary_text", "write_report"]
+
+_LOG = logging.getLogger(__name__)
+
+#: Estimators replay can run, best first.
+ESTIMATORS = ("cdob", "hte")
+#: Largest relative deviation of a recording's step interval from the control period for its
+#: steps to be fed one for one (otherwise the log is resampled onto the control period).
+_STEP_PERIOD_TOLERANCE = 0.05
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What to replay and with which vehicle model.
+
+    Attributes
+    ----------
+    mass_kg : float or None
+        Vehicle mass. When given, disturbance estimates are also reported in newtons. Range
+        (0, 100], kg. Default None (the DOB then uses the flight configuration's nominal mass;
+        its hover-thrust output does not depend on the mass).
+    hover_thrust_norm : float or None
+        Hover-thrust parameter of the thrust model (normalised). Default None: the log's
+        ``MPC_THR_HOVER`` when it has one, else the flight configuration's. Range (0, 1).
+    estimators : tuple of str
+        Any of :data:`ESTIMATORS`. Default both.
+    segments : SegmentParams
+        How airborne spans are found.
+    config : PipelineConfig
+        The flight's control configuration (DOB, HTE, vehicle model, control period): the
+        estimators are built exactly as :class:`ControlPipeline` builds them. Default: the
+        flight defaults.
+    """
+
+    mass_kg: float | None = None
+    hover_thrust_norm: float | None = None
+    estimators: tuple[str, ...] = ESTIMATORS
+    segments: SegmentParams = field(default_factory=SegmentParams)
+    config: PipelineConfig = field(default_factory=PipelineConfig)
+
+    def __post_init__(self) -> None:
+        if self.mass_kg is not None and not (0.0 < self.mass_kg <= 100.0):
+            raise ValueError(f"mass_kg must be in (0, 100] kg, got {self.mass_kg!r}")
+        if self.hover_thrust_norm is not None and not (0.0 < self.hover_thrust_norm < 1.0):
+            raise ValueError(f"hover_thrust_norm must be in (0, 1), got {self.hover_thrust_norm!r}")
+        unknown = [e for e in self.estimators if e not in ESTIMATORS]
+        if unknown or not self.estimators:
+            raise ValueError(f"unknown estimator(s) {', '.join(unknown) or '(none given)'}; "
+                             f"choose from {', '.join(ESTIMATORS)}")
+
+
+@dataclass
+class ReplayResult:
+    """Everything replay found and computed for one log."""
+
+    log: LogData
+    options: ReplayOptions
+    segments: list[Segment]
+    rejected: list[Segment]
+    notes: list[str]
+    traces: dict[str, list[EstimateTrace]]
+    hover_thrust_norm_param: float
+    mass_kg: float
+    mass_known: bool
+    live_comparison: dict | None = None
+    px4_comparison: dict[str, dict] = field(default_factory=dict)
+    cannot: list[str] = field(default_factory=list)
+
+    @property
+    def best(self) -> str | None:
+        """The best estimator that produced output (cdob before hte)."""
+        for name in ESTIMATORS:
+            if any(len(tr.t_s) for tr in self.traces.get(name, [])):
+                return name
+        return None
+
+    def joined(self, name: str) -> EstimateTrace:
+        """One estimator's traces over all segments, concatenated."""
+        parts = self.traces.get(name, [])
+        if not parts:
+            return EstimateTrace(np.zeros(0), np.zeros(0))
+        d = [p.d_hat_n for p in parts if p.d_hat_n is not None]
+        v = [p.valid for p in parts if p.valid is not None]
+        return EstimateTrace(np.concatenate([p.t_s for p in parts]),
+                             np.concatenate([p.hover_thrust_norm for p in parts]),
+                             d_hat_n=np.concatenate(d) if d else None, valid=np.concatenate(v) if v else None)
+
+
+def _steps_at_period(log: LogData, period_s: float) -> bool:
+    """Whether the log's control steps were taken at the control period (so can be fed one for one)."""
+    if len(log.steps) < 10:
+        return False
+    t = np.array([s.t_s for s in log.steps])
+    dt = np.diff(t)
+    dt = dt[dt > 0]
+    if dt.size == 0:
+        return False
+    ok = abs(float(np.median(dt)) - period_s) <= _STEP_PERIOD_TOLERANCE * period_s
+    if not ok and log.format == "flight":
+        log.warnings.append(f"control steps every {float(np.median(dt)):.4f} s, not the control period "
+                            f"{period_s:g} s: resampled instead of replayed step for step")
+    return ok
+
+
+def _in_segments(t: np.ndarray, segments: list[Segment]) -> np.ndarray:
+    keep = np.zeros(t.shape[0], dtype=bool)
+    for s in segments:
+        keep |= (t >= s.t_start_s) & (t <= s.t_end_s)
+    return keep
+
+
+def _diff_stats(a: np.ndarray, b: np.ndarray) -> dict:
+    diff = np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64))
+    diff = diff[np.isfinite(diff)]
+    if diff.size == 0:
+        return {"samples": 0, "median_abs_diff": None, "max_abs_diff": None}
+    return {"samples": int(diff.size), "median_abs_diff": float(np.median(diff)), "max_abs_diff": float(diff.max())}
+
+
+def _compare_live(trace: EstimateTrace, signals: FlightSignals) -> dict:
+    """Replayed ``d_hat`` against the live loop's ``signals.csv`` (same steps, same order)."""
+    n = min(len(trace.t_s), len(signals.time_s))
+    out = {"replayed_steps": int(len(trace.t_s)), "live_steps": int(len(signals.time_s))}
+    if n == 0 or trace.d_hat_n is None:
+        out.update(_diff_stats(np.zeros(0), np.zeros(0)))
+        return out
+    time_offset = float(np.nanmax(np.abs(trace.t_s[:n] - signals.time_s[:n])))
+    out.update(_diff_stats(trace.d_hat_n[:n], signals.d_hat_n[:n]))
+    out["max_abs_diff_n"] = out.pop("max_abs_diff")
+    out["median_abs_diff_n"] = out.pop("median_abs_diff")
+    out["max_time_offset_s"] = time_offset
+    return out
+
+
+def replay_log(path: str | Path, options: ReplayOptions | None = None) -> ReplayResult:
+    """Read ``path`` and replay its airborne segments through the estimators.
+
+    Raises
+    ------
+    ReplayError
+        The log cannot be read at all (missing, empty, unknown format, fully damaged).
+    """
+    options = options or ReplayOptions()
+    log, signals = open_log(path)
+    base = options.config
+    hover = options.hover_thrust_norm or log.hover_thrust_param_norm or base.vehicle.hover_thrust_norm
+    if not (0.0 < hover < 1.0):
+        log.warnings.append(f"logged hover thrust {hover!r} out of (0, 1): {base.vehicle.hover_thrust_norm} used")
+        hover = base.vehicle.hover_thrust_norm
+    mass = options.mass_kg or base.vehicle.mass_kg
+    config = replace_checked(base, vehicle=replace_checked(base.vehicle, mass_kg=mass, hover_thrust_norm=hover))
+    model = ControlPipeline(config).thrust_model
+    t_end = log.t_last_s if math.isfinite(log.t_last_s) else 0.0
+    segments, rejected, notes = airborne_segments(log.armed, log.in_air, t_end, options.segments)
+    result = ReplayResult(log=log, options=options, segments=segments, rejected=rejected, notes=notes,
+                          traces={}, hover_thrust_norm_param=hover, mass_kg=mass,
+                          mass_known=options.mass_kg is not None)
+    if not segments:
+        result.cannot.append("no airborne segment: " + (
+            "; ".join(s.reason for s in rejected) if rejected else
+            "the vehicle was never armed and in the air" if len(log.armed) else "no armed-state information"))
+        return result
+    if len(log.z_ned_m) == 0:
+        result.cannot.append("no local-position height in the log (LOCAL_POSITION_NED / vehicle_local_position)")
+    if len(log.thrust_norm) == 0:
+        result.cannot.append("no thrust setpoint in the log (SET_ATTITUDE_TARGET / ATTITUDE_TARGET / "
+                             "vehicle_thrust_setpoint / actuator_controls_0)")
+    if result.cannot:
+        return result
+
+    if "cdob" in options.estimators:
+        dob = ControlPipeline(config).dob  # built exactly as the live loop builds it
+        if _steps_at_period(log, config.sample_time_s):
+            # the live loop's own sequence, from its first step: the live d_hat depends on all of it
+            full = run_dob_steps(log.steps, dob, model, min_height_m=config.observer_min_height_m)
+            if signals is not None:
+                result.live_comparison = _compare_live(full, signals)
+            keep = _in_segments(full.t_s, segments)
+            result.traces["cdob"] = [EstimateTrace(full.t_s[keep], full.hover_thrust_norm[keep],
+                                                   d_hat_n=full.d_hat_n[keep])]
+        else:
+            result.traces["cdob"] = [run_dob_resampled(log.z_ned_m, log.thrust_norm, log.tilt_cos, s, dob, model)
+                                     for s in segments]
+    if "hte" in options.estimators:
+        result.traces["hte"] = [run_hte(log.z_ned_m, log.vz_ned_m_s, log.az_ned_m_s2, log.thrust_norm,
+                                        log.tilt_cos, s, config.hte, hover_thrust_norm=hover,
+                                        accel_lpf_hz=config.hte_accel_lpf_hz) for s in segments]
+    px4 = log.px4_hover_thrust
+    if len(px4):
+        keep = _in_segments(px4.t_s, segments)
+        for name in result.traces:
+            tr = result.joined(name)
+            if len(tr.t_s) < 2 or not keep.any():
+                continue
+            t = px4.t_s[keep]
+            inside = (t >= tr.t_s[0]) & (t <= tr.t_s[-1])
+            ours = np.interp(t[inside], tr.t_s, tr.hover_thrust_norm)
+            result.px4_comparison[name] = _diff_stats(ours, px4.value[keep][inside])
+    return result
+
+
+def _floats(a: np.ndarray | None) -> list | None:
+    if a is None:
+        return None
+    return [None if not math.isfinite(x) else float(x) for x in np.asarray(a, dtype=np.float64)]
+
+
+def to_json(result: ReplayResult) -> dict:
+    """The content of ``replay.json``."""
+    log = result.log
+    best = result.best
+    estimators = {}
+    for name in result.traces:
+        tr = result.joined(name)
+        entry = {"t_s": _floats(tr.t_s), "hover_thrust_norm": _floats(tr.hover_thrust_norm)}
+        if tr.d_hat_n is not None:
+            # the thrust that holds the disturbance, normalised (positive for a hanging box)
+            entry["disturbance_thrust_norm"] = _floats(-tr.d_hat_n / ThrustModel(
+                result.mass_kg, result.hover_thrust_norm_param).newtons_per_norm)
+            if result.mass_known:
+                entry["d_hat_n"] = _floats(tr.d_hat_n)
+        if tr.valid is not None:
+            entry["valid"] = [bool(v) for v in tr.valid]
+        estimators[name] = entry
+    best_trace = result.joined(best) if best else None
+    return {
+        "log": {
+            "path": str(log.path), "format": log.format, "autopilot": log.autopilot,
+            "duration_s": log.duration_s, "t_first_s": _floats(np.array([log.t_first_s]))[0],
+            "t_last_s": _floats(np.array([log.t_last_s]))[0], "messages": log.total_messages,
+            "message_counts": log.message_counts, "thrust_source": log.thrust_source,
+            "armed_time_s": armed_time_s(log), "events": [{"t_s": t, "kind": k} for t, k in log.events],
+            "warnings": log.warnings,
+        },
+        "model": {"mass_kg": result.mass_kg if result.mass_known else None,
+                  "hover_thrust_param_norm": result.hover_thrust_norm_param,
+                  "control_period_s": result.options.config.sample_time_s},
+        "segments": [{"t_start_s": s.t_start_s, "t_end_s": s.t_end_s} for s in result.segments],
+        "rejected_segments": [{"t_start_s": s.t_start_s, "t_end_s": s.t_end_s, "reason": s.reason}
+                              for s in result.rejected],
+        "notes": result.notes,
+        "cannot_estimate": result.cannot,
+        "hover_thrust_estimate": {
+            "estimator": best,
+            "t_s": _floats(best_trace.t_s) if best_trace is not None else [],
+            "value": _floats(best_trace.hover_thrust_norm) if best_trace is not None else [],
+        },
+        "estimators": estimators,
+        "px4_hover_thrust_comparison": result.px4_comparison or None,
+        "live_comparison": result.live_comparison,
+    }
+
+
+def armed_time_s(log: LogData) -> float:
+    """Total armed time in the log, s."""
+    if len(log.armed) == 0:
+        return 0.0
+    t_end = log.t_last_s if math.isfinite(log.t_last_s) else float(log.armed.t_s[-1])
+    edges = np.append(log.armed.t_s, max(t_end, float(log.armed.t_s[-1])))
+    return float(np.sum(np.diff(edges) * (log.armed.value > 0.5)))
+
+
+def write_report(result: ReplayResult, out_dir: str | Path) -> list[Path]:
+    """Write ``replay.json`` and the PNG plots into ``out_dir``; returns the paths written."""
+    from companion.replay.plots import plot_replay
+
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / "replay.json"
+        path.write_text(json.dumps(to_json(result), indent=1, allow_nan=False))
+    except OSError as exc:
+        raise ReplayError(f"cannot write to {out}: {exc.strerror or exc}") from None
+    return [path, *plot_replay(result, out)]
+
+
+def summary_text(result: ReplayResult) -> str:
+    """A few lines for the terminal."""
+    log = result.log
+    lines = [f"{log.path}: {log.format}, autopilot {log.autopilot}, {log.duration_s:.1f} s, "
+             f"{log.total_messages} messages of {len(log.message_counts)} kinds, armed {armed_time_s(log):.1f} s"]
+    for w in log.warnings:
+        lines.append(f"warning: {w}")
+    lines.extend(f"note: {n}" for n in result.notes)
+    for s in result.rejected:
+        lines.append(f"not a flight: {s.t_start_s:.2f}-{s.t_end_s:.2f} s ({s.reason})")
+    lines.append(f"airborne segments: {len(result.segments)}" + "".join(
+        f"\n  {s.t_start_s:.2f} - {s.t_end_s:.2f} s ({s.duration_s:.1f} s)" for s in result.segments))
+    for c in result.cannot:
+        lines.append(f"cannot estimate: {c}")
+    if result.cannot:
+        topics = ", ".join(list(log.message_counts)[:40])
+        lines.append(f"the log holds: {topics}{' ...' if len(log.message_counts) > 40 else ''}")
+    for name in result.traces:
+        tr = result.joined(name)
+        if len(tr.t_s) == 0:
+            lines.append(f"{name}: no output")
+            continue
+        last = tr.hover_thrust_norm[-1]
+        text = f"{name}: {len(tr.t_s)} estimates, hover thrust {np.min(tr.hover_thrust_norm):.3f} .. " \
+               f"{np.max(tr.hover_thrust_norm):.3f} (last {last:.3f})"
+        if tr.d_hat_n is not None and result.mass_known:
+            text += f", d_hat {np.min(tr.d_hat_n):.2f} .. {np.max(tr.d_hat_n):.2f} N"
+        lines.append(text)
+    for name, cmp in result.px4_comparison.items():
+        if cmp["samples"]:
+            lines.append(f"{name} vs PX4 hover_thrust_estimate: median |diff| {cmp['median_abs_diff']:.4f}, "
+                         f"max {cmp['max_abs_diff']:.4f} ({cmp['samples']} samples)")
+    if result.live_comparison is not None and result.live_comparison.get("samples"):
+        c = result.live_comparison
+        lines.append(f"replayed d_hat vs live signals.csv: max |diff| {c['max_abs_diff_n']:.3g} N over {c['samples']} steps")
+    return "\n".join(lines)
