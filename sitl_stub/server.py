@@ -125,6 +125,9 @@ class StubEndpoint:
         self._transmit = transmit or (lambda _pkt, _delay: None)
         self._codec = mav.MAVLink(None, srcSystem=1, srcComponent=1)
         self._codec.robust_parsing = True
+        # wall-clock heartbeats before the lockstep clock starts use their own sequence numbers and
+        # are not logged, so that what happens on simulated time is repeatable byte for byte
+        self._snapshot_codec = mav.MAVLink(None, srcSystem=1, srcComponent=1)
         self._tlog: TlogWriter | None = None
         if config.tlog_path is not None:
             clock = (lambda: LOCKSTEP_EPOCH_US + int(round(self.sim.time_s * 1e6))) if config.lockstep else None
@@ -152,15 +155,19 @@ class StubEndpoint:
             _LOG.warning(text + " (further ones counted, not logged)", *args)
 
     # ------------------------------------------------------------------ output
-    def send(self, msg) -> None:
+    def send(self, msg, *, snapshot: bool = False) -> None:
         """Encode and transmit one message (through the fault injector)."""
+        codec = self._snapshot_codec if snapshot else self._codec
         try:
-            packet = msg.pack(self._codec)
+            packet = msg.pack(codec)
         except Exception as exc:  # a builder bug must not stop the loop
             self._log_once(f"pack-{type(msg).__name__}", "could not encode %s: %s", type(msg).__name__, exc)
             return
-        self._codec.seq = (self._codec.seq + 1) % 256
+        codec.seq = (codec.seq + 1) % 256
         self.stats["sent"] += 1
+        if snapshot:  # outside simulated time: no log record, no fault draws
+            self._transmit(packet, 0.0)
+            return
         if self._tlog is not None:
             self._tlog.write(packet)
         for delay in self.faults.plan(DOWNLINK, self.sim.time_s):
@@ -177,7 +184,7 @@ class StubEndpoint:
         """Heartbeat plus the state streams once (lockstep, before the clock starts)."""
         ms = self.time_boot_ms
         for msg_id in _SNAPSHOT_IDS:
-            self.send(self.telemetry.build(msg_id, ms))
+            self.send(self.telemetry.build(msg_id, ms), snapshot=True)
 
     # ------------------------------------------------------------------ input
     def receive(self, data: bytes) -> int:
