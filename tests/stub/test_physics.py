@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hst
 
 from sitl_stub import dynamics as dyn
 from sitl_stub.attitude import euler_to_quat, mix, quat_to_euler
@@ -357,3 +359,58 @@ def test_rk4_is_fourth_order():
     e2 = np.abs(run(0.002) - run(0.0005)).max()
     # THEN halving the step cuts the error by about 2^4
     assert 10.0 < e1 / e2 < 25.0
+
+
+# --------------------------------------------------------------------------- frames
+def _rotate(q, v):
+    w, x, y, z = q
+    r = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+    return r @ np.asarray(v)
+
+
+@pytest.mark.parametrize("euler_deg, accel_dir_ned", [
+    ((5.0, 0.0, 0.0), (0.0, 1.0, 0.0)),    # right wing down: accelerates east
+    ((0.0, 5.0, 0.0), (-1.0, 0.0, 0.0)),   # nose up: accelerates south (backwards)
+    ((0.0, -5.0, 90.0), (0.0, 1.0, 0.0)),  # facing east, nose down: accelerates east
+])
+def test_tilt_accelerates_the_vehicle_the_ned_frd_way(euler_deg, accel_dir_ned):
+    # GIVEN a hovering vehicle held at a small tilt
+    euler = tuple(math.radians(v) for v in euler_deg)
+    sim = airborne(quiet_params(), 0.5, q=euler_to_quat(*euler))
+    sim.place((0.0, 0.0, -100.0), euler_rad=euler)
+    # WHEN time passes
+    sim.step(0.5)
+    st = sim.truth()
+    # THEN it accelerates horizontally along the thrust's tilt
+    horiz = st.vel_ned_m_s * np.array([1.0, 1.0, 0.0])
+    np.testing.assert_allclose(horiz / np.linalg.norm(horiz), accel_dir_ned, atol=1e-6)
+    # AND the published quaternion maps the FRD thrust axis (-z) onto that tilt: v_ned = R(q) v_frd
+    up_ned = _rotate(st.q_ned_frd, [0.0, 0.0, -1.0])
+    np.testing.assert_allclose(up_ned[:2] / np.linalg.norm(up_ned[:2]), accel_dir_ned[:2], atol=1e-6)
+
+
+def test_body_x_axis_points_along_the_yaw():
+    # GIVEN a vehicle facing east WHEN its body x axis is mapped by q THEN it points east
+    sim = Simulator(quiet_params(), seed=0)
+    sim.place((0.0, 0.0, 0.0), euler_rad=(0.0, 0.0, math.pi / 2))
+    np.testing.assert_allclose(_rotate(sim.truth().q_ned_frd, [1.0, 0.0, 0.0]), [0.0, 1.0, 0.0], atol=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(thrust=hst.floats(-5.0, 30.0), u2=hst.floats(-20.0, 20.0), u3=hst.floats(-20.0, 20.0), u4=hst.floats(-2.0, 2.0))
+def test_mixer_output_is_always_feasible_and_keeps_feasible_thrust(thrust, u2, u3, u4):
+    # GIVEN any wrench demand WHEN mixed
+    a = AirframeParams()
+    f = np.zeros(4)
+    mix(thrust, u2, u3, u4, dyn.pack_airframe(a), f)
+    w = _wrench(f, a)
+    # THEN every rotor is within [0, F_max], total thrust is kept when it is feasible,
+    # and no axis gets a torque of the wrong sign
+    assert f.min() >= 0.0 and f.max() <= a.max_thrust_per_rotor_n + 1e-12
+    assert w[0] == pytest.approx(min(max(thrust, 0.0), a.max_total_thrust_n), abs=1e-9)
+    for got, want in zip(w[1:], (u2, u3, u4)):
+        assert got * want >= -1e-12 and abs(got) <= abs(want) + 1e-9
