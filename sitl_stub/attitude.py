@@ -21,6 +21,9 @@ Without the limit a large yaw step (rotor drag torque is small, so yaw saturates
 about 14 %; with it, large steps approach at the maximum rate and settle without overshoot.
 Small steps never reach the limit and follow the paper's law exactly.
 
+The loop reads the true state at the physics rate (PX4's runs on its own attitude estimate,
+whose error is far smaller than the position-loop errors this product studies).
+
 Mixer: the inverse of the rotor mixing with a saturation priority. Total thrust is kept
 first (clipped to [0, 4 F_max]), then roll and pitch (clipped to what the rotors can give
 around that thrust; the plus layout puts roll on rotors 2/4 and pitch on 1/3, so clipping each

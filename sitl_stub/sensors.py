@@ -8,8 +8,9 @@ is an independent first-order Gauss-Markov process, the continuous-time
     a = exp(-dt / tau)
     n(t + dt) = a n(t) + sigma sqrt(1 - a^2) w,   w ~ N(0, 1)
 
-so the error's statistics do not depend on how often estimates are taken. Channels (each per
-axis): NED position, NED velocity, attitude (a small rotation about the FRD axes applied to the
+so the error's statistics do not depend on how often estimates are taken (but the draws, and
+so the realisation, follow the sequence of sample times). Channels (each per axis, all
+independent: the position error is not the integral of the velocity error): NED position, NED velocity, attitude (a small rotation about the FRD axes applied to the
 true attitude: ``q_est = q_true * dq(n_att)``), FRD body rates, NED acceleration. The Euler
 angles published are those of ``q_est``. Draws come from ``numpy.random.default_rng(seed)``,
 so the same seed and the same sequence of sample times give identical estimates. The preset
