@@ -1,0 +1,597 @@
+"""Nominal tracking system, error system E and learning-filter synthesis (paper section 5).
+
+Pure math, no I/O. Everything is written in the paper frame (z up), in deviations
+about hover: the constant hover thrust ``m g`` and the constant reference cancel
+out of every signal used here.
+
+Signals and signs
+-----------------
+* ``d_p`` : predicted input disturbance, newtons, z up; a box is negative
+  (``-m_box g``); zero before the grasp.
+* ``e_p = r - z_p`` : predicted tracking error of the *nominal* tracking system
+  (nominal plant ``G_n``, controller ``C``, DOB ``Q`` and ``D``) driven by ``d_p``;
+  with ``r`` constant it is the deviation that ``d_p`` causes, in metres.
+* ``d_f = L e_p`` : the learning signal (feed-forward), newtons, subtracted from the
+  thrust command exactly like the DOB estimate: ``u1 = u_bar - d_hat - d_f``.
+* ``E`` : the error system from ``e_p`` to the actual error ``e`` when ``d_f`` is
+  applied and the real disturbance equals ``d_p``.  With ``T`` the closed-loop map
+  from ``d_f`` to ``e``, ``E = 1 + T L`` (and ``e_p = -T d_p``).
+
+The learning filter
+-------------------
+``L(z) = z^p F(z)`` where ``F`` is an FIR of ``N`` taps fitted here and ``p >= 0``
+is the look-ahead (legitimate because ``e_p`` is known before the flight).  Note
+that ``T`` is *not* the map from ``d_p`` to ``-e_p``: the DOB cancels ``d`` at low
+frequency (``d`` reaches the plant through ``1 - Q``) but leaves ``d_f`` alone
+(the DOB's ``Q`` sees the applied thrust, ``d_f`` included), so ``T(1) = 1/C(1)``
+while ``e_p`` holds no DC.  The ideal ``L = -1/T`` is the model inverse of the
+closed loop (double-difference action through ``G_n^-1``); it is improper by
+``G_n``'s relative degree and has a pole at ``z = -1`` (``G_n``'s sampling zero),
+so a causal FIR approximates it over ``e_p``'s band only, and a look-ahead FIR
+approximates it everywhere except near ``z = -1``.  ``E`` is linear in the taps
+for a fixed ``p``, so they come from one linear programme (minimax of ``|E|``
+over ``e_p``'s energy band, with ``|E|`` capped elsewhere).
+
+For ``p > 0``, ``E`` itself is not causal; this module works with the causal
+``E_p = z^-p E = z^-p + T F`` (same magnitude response, same H-infinity norm),
+and the time-domain error is ``e(k) = y(k + p)`` where ``y = E_p e_p``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import control
+import numpy as np
+from scipy.optimize import linprog
+
+from companion.config import ConfigError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "LearningFilter",
+    "SynthesisParams",
+    "TrackingLoop",
+    "as_discrete_ss",
+    "energy_band",
+    "error_system",
+    "error_system_paper",
+    "box_disturbance",
+    "flight_tracking_loop",
+    "feedback_response",
+    "freq_response",
+    "linearised_z_controller",
+    "nominal_plant",
+    "predicted_error",
+    "simulate",
+    "synthesize_filter",
+]
+
+
+# ---------------------------------------------------------------------------
+# Systems
+# ---------------------------------------------------------------------------
+
+def as_discrete_ss(sys: Any, ts_s: float, *, name: str) -> control.StateSpace:
+    """Return ``sys`` as a discrete python-control state space at ``ts_s``.
+
+    Parameters
+    ----------
+    sys : tuple (A, B, C, D) of array-likes, or control.StateSpace / TransferFunction
+        The system. Tuples are taken to be at sample time ``ts_s``.
+    ts_s : float
+        Sample time, s (> 0).
+    name : str
+        Name used in error messages and as the python-control system name.
+
+    Raises
+    ------
+    ValueError
+        If the matrices are inconsistent, non-finite, or the sample time differs.
+    """
+    if isinstance(sys, (tuple, list)):
+        if len(sys) != 4:
+            raise ValueError(f"{name}: expected (A, B, C, D), got {len(sys)} items")
+        a, b, c, d = (np.atleast_2d(np.asarray(m, dtype=float)) for m in sys)
+        d = d.reshape(-1, 1) if d.size == 1 else d
+        n = 0 if a.size == 0 else a.shape[0]
+        a = a.reshape(n, n)
+        b = b.reshape(n, -1) if n else np.zeros((0, d.shape[1]))
+        c = c.reshape(-1, n) if n else np.zeros((d.shape[0], 0))
+        for label, m in (("A", a), ("B", b), ("C", c), ("D", d)):
+            if not np.all(np.isfinite(m)):
+                raise ValueError(f"{name}: {label} holds non-finite values")
+        if b.shape[1] != d.shape[1] or c.shape[0] != d.shape[0]:
+            raise ValueError(f"{name}: inconsistent shapes A{a.shape} B{b.shape} C{c.shape} D{d.shape}")
+        return control.ss(a, b, c, d, ts_s, name=name)
+    if isinstance(sys, control.TransferFunction):
+        sys = control.tf2ss(sys)
+    if not isinstance(sys, control.StateSpace):
+        raise ValueError(f"{name}: expected (A, B, C, D) or a python-control system, got {type(sys).__name__}")
+    if sys.dt is None or sys.dt == 0 or (sys.dt is not True and not math.isclose(sys.dt, ts_s, rel_tol=1e-9)):
+        raise ValueError(f"{name}: sample time {sys.dt!r} differs from {ts_s} s")
+    return control.ss(sys.A, sys.B, sys.C, sys.D, ts_s, name=name)
+
+
+def nominal_plant(mass_kg: float, ts_s: float) -> control.StateSpace:
+    """ZOH-discretised vertical double integrator ``G_n``: force (N) -> [z (m), vz (m/s)].
+
+    ``m z'' = f``: ``A = [[1, Ts], [0, 1]]``, ``B = [Ts^2/(2m), Ts/m]``, ``C = I``.
+    """
+    if not (mass_kg > 0 and ts_s > 0):
+        raise ValueError(f"mass_kg and ts_s must be > 0, got {mass_kg}, {ts_s}")
+    a = np.array([[1.0, ts_s], [0.0, 1.0]])
+    b = np.array([[ts_s**2 / (2.0 * mass_kg)], [ts_s / mass_kg]])
+    return control.ss(a, b, np.eye(2), np.zeros((2, 1)), ts_s, name="G_n")
+
+
+def linearised_z_controller(mass_kg: float, kp_1_s2: float, kd_1_s: float, ts_s: float) -> control.StateSpace:
+    """The baseline's z channel about hover, ``u_bar = m (kp e_z + kd e_vz)``: [e_z, e_vz] -> N."""
+    return control.ss(np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)),
+                      [[mass_kg * kp_1_s2, mass_kg * kd_1_s]], ts_s, name="C")
+
+
+@dataclass(frozen=True, eq=False)
+class TrackingLoop:
+    """The nominal tracking system's blocks, exactly as used in flight.
+
+    Attributes
+    ----------
+    plant : control.StateSpace
+        ``G_n``: force (N) -> position z (m) as output 0 [, vz (m/s) as output 1].
+    controller : control.StateSpace
+        ``C``: error(s) -> ``u_bar`` (N). One input: ``e_z``; two inputs: ``[e_z, e_vz]``.
+    q_filter : control.StateSpace
+        DOB ``Q``: applied thrust deviation (N) -> ``beta`` (N).
+    plant_inverse : control.StateSpace
+        DOB ``D``: position z (m) -> ``alpha`` (N).
+    ts_s : float
+        Sample time, s.
+    """
+
+    plant: control.StateSpace
+    controller: control.StateSpace
+    q_filter: control.StateSpace
+    plant_inverse: control.StateSpace
+    ts_s: float
+
+    @classmethod
+    def build(cls, *, plant: Any, controller: Any, q_filter: Any, plant_inverse: Any, ts_s: float) -> "TrackingLoop":
+        """Validate and convert the four blocks (tuples or python-control systems)."""
+        g = as_discrete_ss(plant, ts_s, name="G_n")
+        c = as_discrete_ss(controller, ts_s, name="C")
+        q = as_discrete_ss(q_filter, ts_s, name="Q")
+        d = as_discrete_ss(plant_inverse, ts_s, name="D")
+        if g.ninputs != 1 or c.noutputs != 1 or q.ninputs != 1 or q.noutputs != 1:
+            raise ValueError("G_n, Q must be single-input; C, Q single-output")
+        if d.ninputs != 1 or d.noutputs != 1:
+            raise ValueError("D must map z to one force")
+        if c.ninputs not in (1, 2) or c.ninputs > g.noutputs:
+            raise ValueError(f"C has {c.ninputs} inputs; G_n provides {g.noutputs} outputs (z[, vz])")
+        if np.any(g.D != 0):
+            raise ValueError("G_n must be strictly proper (zero feedthrough)")
+        return cls(g, c, q, d, float(ts_s))
+
+    def interconnect(self, extra: list[control.StateSpace], inplist: list[str], outlist: list[str]) -> control.StateSpace:
+        """The DOB loop with named signals, plus ``extra`` blocks feeding ``df``/reading ``e``.
+
+        Signals: ``f = u + w`` into ``G_n``; ``u = u_bar - alpha + beta - df``;
+        ``e = -z`` (deviation of ``r - z``) and ``ev = -vz``.
+        """
+        ts = self.ts_s
+        nz = self.plant.noutputs
+        g = control.ss(self.plant.A, self.plant.B, self.plant.C, self.plant.D, ts, inputs=["f"],
+                       outputs=["z", "vz"][:nz] + [f"gy{i}" for i in range(2, nz)], name="G")
+        cin = ["e", "ev"][: self.controller.ninputs]
+        c = control.ss(self.controller.A, self.controller.B, self.controller.C, self.controller.D, ts,
+                       inputs=cin, outputs=["ubar"], name="C")
+        q = control.ss(self.q_filter.A, self.q_filter.B, self.q_filter.C, self.q_filter.D, ts,
+                       inputs=["u"], outputs=["beta"], name="Q")
+        d = control.ss(self.plant_inverse.A, self.plant_inverse.B, self.plant_inverse.C, self.plant_inverse.D,
+                       ts, inputs=["z"], outputs=["alpha"], name="D")
+        sums = [
+            control.summing_junction(["ubar", "-alpha", "beta", "-df"], "u", dt=ts, name="sum_u"),
+            control.summing_junction(["u", "w"], "f", dt=ts, name="sum_f"),
+            control.summing_junction(["-z"], "e", dt=ts, name="neg_z"),
+        ]
+        if nz >= 2:
+            sums.append(control.summing_junction(["-vz"], "ev", dt=ts, name="neg_vz"))
+        return control.interconnect([g, c, q, d, *sums, *extra], inplist=inplist, outlist=outlist,
+                                    check_unused=False, dt=ts)
+
+    def closed_loop(self) -> control.StateSpace:
+        """The nominal tracking system: inputs ``[w, df]`` (N) -> outputs ``[e (m), u (N)]``."""
+        sys = self.interconnect([], ["w", "df"], ["e", "u"])
+        return control.ss(sys.A, sys.B, sys.C, sys.D, self.ts_s, name="nominal")
+
+
+def flight_tracking_loop(config: Any = None) -> TrackingLoop:
+    """The nominal tracking system built from the flight's own blocks.
+
+    ``C`` is the baseline's z channel (:meth:`BacksteppingPositionController.z_channel`),
+    ``Q`` and ``D`` are :meth:`ConventionalDob.q_filter` / :meth:`ConventionalDob.plant_inverse`
+    of the DOB that :class:`~companion.control.pipeline.ControlPipeline` builds from
+    ``config``, and ``G_n`` is the DOB's own ZOH double integrator with outputs ``[z, vz]``.
+
+    Parameters
+    ----------
+    config : PipelineConfig, optional
+        Defaults to ``PipelineConfig()`` (1.2 kg airframe, default DOB).
+    """
+    from companion.control.pipeline import ControlPipeline, PipelineConfig
+
+    pipe = ControlPipeline(config if config is not None else PipelineConfig())
+    ts = pipe.config.sample_time_s
+    a, b, _, _ = pipe.dob.nominal_plant()
+    return TrackingLoop.build(
+        plant=(a, b, np.eye(2), np.zeros((2, 1))),
+        controller=pipe.baseline.z_channel().controller_matrices(),
+        q_filter=pipe.dob.q_filter(), plant_inverse=pipe.dob.plant_inverse(), ts_s=ts)
+
+
+def box_disturbance(box_mass_kg: float, *, ts_s: float = 0.01, grasp_s: float = 0.0, release_s: float = 10.0,
+                    duration_s: float = 11.0, transient_s: float = 1.0, gravity_m_s2: float = 9.81) -> np.ndarray:
+    """Input-disturbance profile of a box (N, z up, negative), sample 0 at time 0.
+
+    ``d(t) = -m_box g f(t)`` with ``f`` rising by :func:`sitl_stub.payload.load_fraction`
+    after ``grasp_s`` and falling back the same way after ``release_s`` (from the
+    fraction reached at the release).  Used when no learned prediction is given.
+    """
+    from sitl_stub.payload import load_fraction
+
+    if not (box_mass_kg >= 0 and ts_s > 0 and duration_s > 0 and release_s >= grasp_s):
+        raise ValueError("need box_mass_kg >= 0, ts_s > 0, duration_s > 0 and release_s >= grasp_s")
+    t = np.arange(int(round(duration_s / ts_s))) * ts_s
+    held = load_fraction(release_s - grasp_s, transient_s)
+    frac = np.where(t < release_s, load_fraction(t - grasp_s, transient_s),
+                    held * (1.0 - load_fraction(t - release_s, transient_s)))
+    return -box_mass_kg * gravity_m_s2 * frac
+
+
+def simulate(sys: control.StateSpace, u: np.ndarray) -> np.ndarray:
+    """Zero-initial-state response of a discrete state space (inputs: rows of ``u``)."""
+    u = np.asarray(u, dtype=float)
+    u2 = u.reshape(-1, 1) if u.ndim == 1 else u
+    a, b, c, d = (np.asarray(m) for m in (sys.A, sys.B, sys.C, sys.D))
+    x = np.zeros(a.shape[0])
+    bu = u2 @ b.T
+    y = u2 @ d.T
+    xs = np.empty((u2.shape[0], a.shape[0]))
+    for k in range(u2.shape[0]):
+        xs[k] = x
+        x = a @ x + bu[k]
+    y += xs @ c.T
+    return y[:, 0] if y.shape[1] == 1 and u.ndim == 1 else y
+
+
+def predicted_error(loop: TrackingLoop, d_p_n: np.ndarray) -> np.ndarray:
+    """``e_p`` (m): the nominal tracking system's error driven by ``d_p`` (N), zero initial state."""
+    d_p_n = np.asarray(d_p_n, dtype=float)
+    if d_p_n.ndim != 1 or d_p_n.size == 0 or not np.all(np.isfinite(d_p_n)):
+        raise ValueError("d_p must be a non-empty 1-D sequence of finite newtons")
+    cl = loop.closed_loop()
+    w_only = control.ss(cl.A, cl.B[:, :1], cl.C[:1, :], cl.D[:1, :1], loop.ts_s)
+    return simulate(w_only, d_p_n)
+
+
+def feedback_response(loop: TrackingLoop) -> control.StateSpace:
+    """``T``: the closed-loop map from ``d_f`` (N) to ``e`` (m), so that ``E = 1 + T L``."""
+    cl = loop.closed_loop()
+    return control.ss(cl.A, cl.B[:, 1:2], cl.C[:1, :], cl.D[:1, 1:2], loop.ts_s, name="T")
+
+
+def freq_response(sys: control.StateSpace, omega_rad: np.ndarray) -> np.ndarray:
+    """Complex response of a SISO discrete system at ``omega_rad`` (rad per sample)."""
+    omega = np.asarray(omega_rad, dtype=float).reshape(-1)
+    order = np.argsort(omega, kind="stable")       # python-control returns sorted frequencies
+    fr = np.asarray(sys.frequency_response(omega[order] / sys.dt).complex).reshape(-1)
+    out = np.empty(omega.size, dtype=complex)
+    out[order] = fr
+    return out
+
+
+# ---------------------------------------------------------------------------
+# The learning filter
+# ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LearningFilter:
+    """``L(z) = z^p * sum_j taps[j] z^-j``, i.e. ``d_f(k) = sum_j taps[j] e_p(k + p - j)``.
+
+    Attributes
+    ----------
+    taps : tuple of float
+        FIR taps, N/m (newtons of feed-forward per metre of ``e_p``).
+    lookahead_steps : int
+        ``p`` >= 0, samples of look-ahead (0: causal).
+    ts_s : float
+        Sample time, s (> 0).
+    """
+
+    taps: tuple[float, ...]
+    lookahead_steps: int
+    ts_s: float
+
+    def __post_init__(self) -> None:
+        if not self.taps or not all(math.isfinite(t) for t in self.taps):
+            raise ValueError("taps must be a non-empty tuple of finite numbers")
+        if self.lookahead_steps < 0:
+            raise ValueError(f"lookahead_steps must be >= 0, got {self.lookahead_steps}")
+        if not self.ts_s > 0:
+            raise ValueError(f"ts_s must be > 0, got {self.ts_s}")
+
+    @property
+    def kind(self) -> str:
+        """``"causal"`` or ``"lookahead"``."""
+        return "lookahead" if self.lookahead_steps else "causal"
+
+    def causal_part(self) -> control.StateSpace:
+        """``F(z)`` and ``z^-p`` sharing one shift register: input ``ep``, outputs ``[df, ep_delayed]``.
+
+        ``df = F ep`` is ``L`` without its ``z^p`` advance; ``ep_delayed = z^-p ep``.
+        """
+        taps = np.asarray(self.taps, dtype=float)
+        p = self.lookahead_steps
+        n = max(taps.size - 1, p)              # x_i = input(k - i - 1), i = 0..n-1
+        a = np.eye(n, k=-1)
+        b = np.zeros((n, 1))
+        if n:
+            b[0, 0] = 1.0
+        c = np.zeros((2, n))
+        c[0, : taps.size - 1] = taps[1:]
+        d = np.array([[taps[0]], [1.0 if p == 0 else 0.0]])
+        if p:
+            c[1, p - 1] = 1.0
+        return control.ss(a, b, c, d, self.ts_s, inputs=["ep"], outputs=["df", "ep_delayed"], name="L")
+
+    def apply(self, e_p_m: np.ndarray, *, extra_samples: int = 0) -> tuple[int, np.ndarray]:
+        """The feed-forward ``d_f(k) = sum_j taps[j] e_p(k + p - j)`` (N).
+
+        ``e_p`` is taken as zero before its sample 0 and after its end.
+
+        Returns
+        -------
+        first_step : int
+            ``-p``: the step (relative to ``e_p``'s sample 0) of ``d_f``'s first sample.
+        d_f_n : ndarray
+            ``len(e_p) + p + extra_samples`` samples, the first at ``first_step``.
+        """
+        e = np.asarray(e_p_m, dtype=float)
+        p = self.lookahead_steps
+        padded = np.concatenate([e, np.zeros(extra_samples + p)])
+        # out[i] is d_f at step i - p = sum_j taps_j e_p(i - j).
+        return -p, np.convolve(padded, np.asarray(self.taps, dtype=float))[: padded.size]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready mapping."""
+        return {"kind": self.kind, "taps": list(self.taps), "lookahead_steps": self.lookahead_steps,
+                "ts_s": self.ts_s}
+
+
+def error_system(loop: TrackingLoop, filt: LearningFilter) -> control.StateSpace:
+    """``E_p = z^-p E`` from ``e_p`` to ``e`` by interconnection (python-control).
+
+    The deviation loop (``G_n``, ``C``, ``Q``, ``D``) is driven by ``-d_f`` with
+    ``d_f = F e_p`` (the look-ahead advance moved onto the direct path as a
+    ``p``-step delay), and ``e = z^-p e_p + e~``.  For a causal filter this is ``E``.
+    """
+    tot = control.summing_junction(["ep_delayed", "e"], "e_total", dt=loop.ts_s, name="sum_e")
+    sys = loop.interconnect([filt.causal_part(), tot], ["ep"], ["e_total"])
+    return control.ss(sys.A, sys.B, sys.C, sys.D, loop.ts_s, name="E")
+
+
+def error_system_paper(loop: TrackingLoop, l_filter: "LearningFilter | control.StateSpace") -> control.StateSpace:
+    """``E`` from the paper's closed form (section 5), for a causal ``L`` (filter or SISO state space).
+
+    Generalised to a controller acting on several plant outputs: ``C_G`` in the
+    ``C`` rows is the plant outputs ``C`` reads, ``C_G`` in the ``D`` rows and in
+    ``C_E`` is the z output.  Requires ``D_G = 0`` and ``D_Q = 0`` (as the paper).
+    """
+    if isinstance(l_filter, LearningFilter):
+        if l_filter.lookahead_steps:
+            raise ValueError("the paper's closed form is for a causal L (lookahead_steps = 0)")
+        full = l_filter.causal_part()
+        filt_ss = control.ss(full.A, full.B, full.C[:1, :], full.D[:1, :], loop.ts_s)
+    else:
+        filt_ss = as_discrete_ss(l_filter, loop.ts_s, name="L")
+    if filt_ss.ninputs != 1 or filt_ss.noutputs != 1:
+        raise ValueError("L must be SISO (e_p -> d_f)")
+    g, c, q, d = loop.plant, loop.controller, loop.q_filter, loop.plant_inverse
+    if np.any(q.D != 0):
+        raise ValueError("the paper's closed form assumes D_Q = 0")
+    ag, bg = np.asarray(g.A), np.asarray(g.B)
+    cgz = np.asarray(g.C)[:1, :]
+    cgc = np.asarray(g.C)[: c.ninputs, :]
+    ad, bd, cd, dd = (np.asarray(m) for m in (d.A, d.B, d.C, d.D))
+    aq, bq, cq = (np.asarray(m) for m in (q.A, q.B, q.C))
+    ac, bc, cc, dc = (np.asarray(m) for m in (c.A, c.B, c.C, c.D))
+    al, bl, cl, dl = (np.asarray(m) for m in (filt_ss.A, filt_ss.B, filt_ss.C, filt_ss.D))
+    ng, nd, nq, nc, nl = ag.shape[0], ad.shape[0], aq.shape[0], ac.shape[0], al.shape[0]
+    # u - u_p = K x + (-D_L) e_p with K the first row of the paper's A_E divided by B_G.
+    k_g = -(dc @ cgc + dd @ cgz)
+    k = np.hstack([k_g, -cd, cq, cc, -cl])                     # 1 x n
+    z = np.zeros
+    rows = [
+        np.hstack([ag, z((ng, nd + nq + nc + nl))]) + bg @ k,
+        np.hstack([bd @ cgz, ad, z((nd, nq + nc + nl))]),
+        np.hstack([z((nq, ng + nd)), aq, z((nq, nc + nl))]) + bq @ k,
+        np.hstack([-bc @ cgc, z((nc, nd + nq)), ac, z((nc, nl))]),
+        np.hstack([z((nl, ng + nd + nq + nc)), al]),
+    ]
+    a_e = np.vstack(rows)
+    b_e = np.vstack([-bg @ dl, z((nd, 1)), -bq @ dl, z((nc, 1)), bl])
+    c_e = np.hstack([-cgz, z((1, nd + nq + nc + nl))])
+    return control.ss(a_e, b_e, c_e, [[1.0]], loop.ts_s, name="E_paper")
+
+
+# ---------------------------------------------------------------------------
+# Energy band and synthesis
+# ---------------------------------------------------------------------------
+
+def energy_band(signal: np.ndarray, fraction: float, ts_s: float) -> tuple[float, float]:
+    """The band ``[f_lo, f_hi]`` (Hz) holding ``fraction`` of the signal's energy.
+
+    The excluded energy is split evenly: ``(1 - fraction)/2`` lies below ``f_lo``
+    and as much above ``f_hi``.  The spectrum is the zero-padded FFT (16x length).
+    """
+    x = np.asarray(signal, dtype=float)
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"fraction must be in (0, 1), got {fraction}")
+    if x.size < 2 or not np.any(x):
+        raise ValueError("e_p is empty or identically zero: nothing to compensate")
+    n_fft = 1 << int(math.ceil(math.log2(16 * x.size)))
+    spec = np.abs(np.fft.rfft(x, n_fft)) ** 2
+    spec[1:-1] *= 2.0
+    cum = np.cumsum(spec) / np.sum(spec)
+    freqs = np.fft.rfftfreq(n_fft, ts_s)
+    tail = (1.0 - fraction) / 2.0
+    i_lo = int(np.searchsorted(cum, tail))
+    i_hi = int(np.searchsorted(cum, 1.0 - tail))
+    return float(freqs[max(i_lo - 1, 0)]), float(freqs[min(i_hi, freqs.size - 1)])
+
+
+@dataclass(frozen=True)
+class SynthesisParams:
+    """Learning-filter synthesis settings.
+
+    Attributes
+    ----------
+    taps : int
+        FIR taps N, default 40, range 2..200 (with the default DOB, e_p's band reaches about
+        1.1 Hz; 30 taps leave an in-band |E| near 0.04, 40 taps near 0.02).
+    lookahead_steps : int or None
+        Look-ahead p in samples, default None: 0 for ``kind="causal"`` and ``taps // 2``
+        for ``kind="lookahead"``; range 0..taps.
+    kind : {"causal", "lookahead"}
+        Filter kind, default "causal".
+    energy_fraction : float
+        Fraction of ``e_p``'s energy defining the band, default 0.999, range (0, 1).
+    gamma_cap : float
+        Bound imposed on ``|E|`` outside the band, default 1.2, range >= 1.
+    band_points : int
+        Frequency grid points inside the band, default 160.
+    out_points : int
+        Frequency grid points outside the band, default 240.
+    polygon_sides : int
+        Sides of the polygon approximating ``|.|`` in the band (twice as many outside),
+        default 16, >= 4.
+    band_slack : float
+        The second stage minimises the out-of-band peak while keeping the in-band bound
+        within ``band_slack`` times the first stage's optimum; default 1.1, >= 1.
+    rank_tolerance : float
+        Relative singular-value cut of the tap basis (bounds the taps' size), default 1e-7.
+    """
+
+    taps: int = 40
+    lookahead_steps: int | None = None
+    kind: str = "causal"
+    energy_fraction: float = 0.999
+    gamma_cap: float = 1.2
+    band_points: int = 160
+    out_points: int = 240
+    polygon_sides: int = 16
+    band_slack: float = 1.1
+    rank_tolerance: float = 1e-7
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("causal", "lookahead"):
+            raise ConfigError(f"kind must be 'causal' or 'lookahead', got {self.kind!r}")
+        if not 2 <= self.taps <= 200:
+            raise ConfigError(f"taps must be in 2..200, got {self.taps}")
+        if self.lookahead_steps is not None and not 0 <= self.lookahead_steps <= self.taps:
+            raise ConfigError(f"lookahead_steps must be in 0..taps, got {self.lookahead_steps}")
+        if self.kind == "causal" and self.lookahead_steps:
+            raise ConfigError("a causal filter has lookahead_steps = 0")
+        if not 0.0 < self.energy_fraction < 1.0:
+            raise ConfigError(f"energy_fraction must be in (0, 1), got {self.energy_fraction}")
+        if self.gamma_cap < 1.0:
+            raise ConfigError("gamma_cap must be >= 1 (|E(-1)| = 1 for every L)")
+        if self.band_points < 8 or self.out_points < 8 or self.polygon_sides < 4:
+            raise ConfigError("band_points, out_points >= 8 and polygon_sides >= 4")
+        if self.band_slack < 1.0 or not 0.0 < self.rank_tolerance < 1.0:
+            raise ConfigError("band_slack must be >= 1 and rank_tolerance in (0, 1)")
+
+    @property
+    def lookahead(self) -> int:
+        """The look-ahead actually used, samples."""
+        if self.lookahead_steps is not None:
+            return self.lookahead_steps
+        return self.taps // 2 if self.kind == "lookahead" else 0
+
+
+
+def _grid(w_lo: float, w_hi: float, params: SynthesisParams) -> tuple[np.ndarray, np.ndarray]:
+    band = np.linspace(w_lo, w_hi, params.band_points)
+    n_below = max(params.out_points // 6, 4) if w_lo > 0 else 0
+    below = np.linspace(0.0, w_lo, n_below, endpoint=False) if n_below else np.zeros(0)
+    above = np.geomspace(w_hi, math.pi, params.out_points - n_below + 1)[1:]
+    return band, np.concatenate([below, above])
+
+
+def _polygon_rows(a: np.ndarray, sides: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``R`` and offsets ``c`` with ``Re(e^-j theta (1 + a y)) = c + R y`` for ``sides`` angles."""
+    rot = np.exp(-2j * math.pi * np.arange(sides) / sides)
+    rows = (rot[None, :, None] * a[:, None, :]).real.reshape(-1, a.shape[1])
+    offsets = np.broadcast_to(rot.real[None, :], (a.shape[0], sides)).reshape(-1)
+    return rows, offsets
+
+
+def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisParams) -> LearningFilter:
+    """Fit the FIR taps of ``L`` by linear programming.
+
+    Minimise ``t`` subject to ``|E(e^jw)| <= t`` on a grid over ``e_p``'s energy band
+    and ``|E(e^jw)| <= gamma_cap`` on a grid outside it, with ``|.|`` replaced by
+    an outer polygon (exact up to ``1/cos(pi/M)``; the out-of-band cap is tightened
+    by that factor so the bound holds on the grid).
+
+    Raises
+    ------
+    ValueError
+        If ``e_p`` is zero, or if the programme has no solution.
+    """
+    ts = loop.ts_s
+    f_lo, f_hi = energy_band(e_p_m, params.energy_fraction, ts)
+    w_lo, w_hi = 2 * math.pi * f_lo * ts, max(2 * math.pi * f_hi * ts, 1e-4)
+    band, out = _grid(w_lo, w_hi, params)
+    omega = np.concatenate([band, out])
+    t_resp = freq_response(feedback_response(loop), omega)
+    p = params.lookahead
+    zinv = np.exp(-1j * omega)
+    taps_idx = np.arange(params.taps)
+    a = (t_resp * np.exp(1j * omega * p))[:, None] * zinv[:, None] ** taps_idx[None, :]
+    # Over a narrow low-frequency band the delay basis z^-j is nearly collinear
+    # (condition number ~1e17); solve in orthonormal coordinates of the grid
+    # responses instead, dropping directions that do not move E on the grid.
+    _, sv, vt = np.linalg.svd(np.vstack([a.real, a.imag]), full_matrices=False)
+    keep = sv > sv[0] * params.rank_tolerance
+    basis = vt[keep].T / sv[keep]                      # taps = basis @ y
+    a = a @ basis
+    n_var = basis.shape[1]
+    nb = band.size
+    rows_b, rc_b = _polygon_rows(a[:nb], params.polygon_sides)
+    rows_o, rc_o = _polygon_rows(a[nb:], 2 * params.polygon_sides)
+    cap = params.gamma_cap * math.cos(math.pi / (2 * params.polygon_sides))
+    free = [(None, None)] * n_var
+    # Stage 1: the smallest in-band bound t with |E| <= gamma_cap outside the band.
+    res = linprog(np.r_[np.zeros(n_var), 1.0],
+                  A_ub=np.block([[rows_b, -np.ones((rows_b.shape[0], 1))], [rows_o, np.zeros((rows_o.shape[0], 1))]]),
+                  b_ub=np.r_[-rc_b, cap - rc_o], bounds=[*free, (0, None)], method="highs")
+    if res.status != 0:
+        raise ValueError(f"learning-filter synthesis failed: {res.message}")
+    t_band = float(res.x[-1])
+    # Stage 2: the smallest out-of-band peak keeping the in-band bound within band_slack.
+    res2 = linprog(np.r_[np.zeros(n_var), 1.0],
+                   A_ub=np.block([[rows_b, np.zeros((rows_b.shape[0], 1))], [rows_o, -np.ones((rows_o.shape[0], 1))]]),
+                   b_ub=np.r_[params.band_slack * t_band - rc_b, -rc_o], bounds=[*free, (0, cap)], method="highs")
+    if res2.status == 0:
+        res = res2
+    else:
+        log.warning("learning-filter synthesis: second stage failed (%s); keeping the first", res2.message)
+    taps = tuple(float(v) for v in basis @ res.x[:-1])
+    log.debug("synthesised %s filter: %d taps, p=%d, in-band bound %.4g", params.kind, params.taps, p, t_band)
+    return LearningFilter(taps=taps, lookahead_steps=p, ts_s=ts)
