@@ -160,7 +160,10 @@ class SessionConfig:
     mode_confirm_timeout_s : float
         How long a requested mode may take to appear in HEARTBEAT. Default 3.0.
     link_loss_timeout_s : float
-        Silence of the autopilot that counts as link loss. Default 0.5, range (0, 60].
+        Silence of the autopilot that counts as link loss. Default 0.5, range (0, 60]. Against
+        a lockstep simulator, which is silent while it waits for setpoints (the SITL stub: until
+        the first setpoint, and for ``--lockstep-idle-s`` after the last one), use more than
+        that silence, e.g. 2.0.
     offboard_min_setpoints : int
         Setpoints streamed without a gap before :meth:`Px4Session.start_offboard` may ask for
         OFFBOARD. Default 10, range 1..10000.
@@ -313,7 +316,6 @@ class Px4Session:
         self._loop = asyncio.get_running_loop()
         cfg = self.config
         self._ready = self._loop.create_future()
-        self._telemetry_queue = asyncio.Queue(cfg.telemetry_queue_len)
         self._event_queue = asyncio.Queue(cfg.event_queue_len)
         self._transport = await open_transport(
             cfg.url, self._on_message, source_system=cfg.system_id, source_component=cfg.component_id,
@@ -437,15 +439,31 @@ class Px4Session:
         self._event_callbacks.append(callback)
 
     async def telemetry(self) -> AsyncIterator[TelemetrySample]:
-        """Telemetry samples as an async iterator (one consumer; ends when the session closes)."""
-        queue = self._telemetry_queue
-        if queue is None:
+        """Telemetry samples as an async iterator (ends when the session closes).
+
+        One consumer at a time: a new call ends the previous iterator.
+
+        Samples are queued from the moment iteration starts (capacity
+        ``config.telemetry_queue_len``; when the consumer falls behind, the oldest sample is
+        dropped and ``stats.telemetry_queue_overflows`` counts it).
+        """
+        if self._transport is None:
             raise SessionError("session not started")
-        while True:
-            item = await queue.get()
-            if item is None:
-                return
-            yield item
+        if self._telemetry_queue is not None:  # a new consumer replaces (and ends) the previous one
+            _put_dropping_oldest(self._telemetry_queue, None)
+        if self._closed:
+            return
+        queue: asyncio.Queue = asyncio.Queue(self.config.telemetry_queue_len)
+        self._telemetry_queue = queue  # samples are queued only while someone iterates
+        try:
+            while True:
+                item = await queue.get()
+                if item is None:
+                    return
+                yield item
+        finally:
+            if self._telemetry_queue is queue:
+                self._telemetry_queue = None
 
     async def events(self) -> AsyncIterator[SessionEvent]:
         """Session events as an async iterator (one consumer; ends when the session closes)."""

@@ -34,6 +34,7 @@ import errno
 import logging
 import os
 import socket
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -122,6 +123,7 @@ class MavlinkTransport:
         self._closed = False
         self._closed_event = asyncio.Event()
         self.close_reason = ""
+        self._last_rx_ns = 0
         # UDP state
         self._dgram: asyncio.DatagramTransport | None = None
         self._peer: tuple | None = None
@@ -140,6 +142,15 @@ class MavlinkTransport:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    @property
+    def last_rx_ns(self) -> int:
+        """``time.perf_counter_ns()`` when the last datagram or serial chunk was read (0 before any).
+
+        Taken before decoding, so ``perf_counter_ns() - last_rx_ns`` inside a message handler is
+        the time this process has spent on the packet so far.
+        """
+        return self._last_rx_ns
 
     @property
     def peer(self) -> tuple | None:
@@ -235,6 +246,7 @@ class MavlinkTransport:
 
     # ------------------------------------------------------------------ UDP plumbing
     def _datagram_received(self, data: bytes, addr: tuple) -> None:
+        self._last_rx_ns = time.perf_counter_ns()
         if self.url.kind == "udpin":
             self._peer = addr
         self._feed(data, datagram=True)
@@ -261,6 +273,7 @@ class MavlinkTransport:
             _LOG.error("%s: %s", self.url, self.close_reason)
             self._teardown()
             return
+        self._last_rx_ns = time.perf_counter_ns()
         self._feed(data, datagram=False)
 
     def _serial_write(self, buf: bytes) -> bool:

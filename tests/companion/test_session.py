@@ -12,17 +12,22 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import math
 import os
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.config import ConfigError, from_mapping
 from companion.mavlink.messages import (
@@ -482,6 +487,118 @@ async def test_garbage_from_the_peer_is_counted_and_survived(peer_factory):
         assert s.transport.stats.rx_bad_packets >= 10
         ack = await s.set_message_interval(30, 50.0)
         assert ack.accepted
+
+
+
+# ====================================================================== against the SITL stub
+@contextlib.asynccontextmanager
+async def _stub_session(tmp_path: Path, *stub_args: str, **cfg_kw):
+    """The real stub process on free ports, speaking first to our udpin port, and a ready session."""
+    from sitl_stub.launch import StubProcess, free_udp_port
+
+    bind, peer = free_udp_port(), free_udp_port()
+    args = ["--bind", f"127.0.0.1:{bind}", "--connect", f"udpout:127.0.0.1:{peer}", "--seed", "3", *stub_args]
+    async with StubProcess(args) as stub:
+        cfg = SessionConfig(url=f"udpin:127.0.0.1:{peer}", tlog_path=str(tmp_path / "companion.tlog"), **cfg_kw)
+        async with Px4Session(cfg) as session:
+            await session.wait_ready(30.0)
+            yield stub, session
+
+
+async def _arm_stream_offboard(s: Px4Session) -> Callable:
+    """100 Hz streams, arm, answer every position with a level hover setpoint, enter OFFBOARD."""
+    await s.set_message_interval(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100.0)
+    await s.set_message_interval(mavlink2.MAVLINK_MSG_ID_ATTITUDE, 100.0)
+    await s.arm()
+
+    def answer(sample) -> None:
+        s.send_attitude_target(sample.time_boot_ms, LEVEL_Q, 0.5)
+
+    s.add_telemetry_callback(answer)
+    deadline = time.monotonic() + 10.0
+    while s.stats.setpoints_sent < 20 and time.monotonic() < deadline:
+        await asyncio.sleep(0.02)
+    await s.start_offboard()
+    return answer
+
+
+def _tlog_messages(path: Path, kind: str) -> list:
+    log = mavutil.mavlink_connection(str(path))
+    out = []
+    while (m := log.recv_match(type=kind)) is not None:
+        out.append(m)
+    return out
+
+
+@pytest.mark.parametrize("clock,link_loss_timeout_s", [([], 0.5), (["--lockstep"], 2.0)], ids=["realtime", "lockstep"])
+async def test_stub_handshake_stream_and_failsafe(tmp_path, clock, link_loss_timeout_s):
+    # GIVEN the SITL stub (real time, or lockstep: silent for up to 1 s while it waits for setpoints,
+    # so the link-loss timeout must be longer) and a ready session
+    async with _stub_session(tmp_path, *clock, link_loss_timeout_s=link_loss_timeout_s) as (_stub, s):
+        assert s.state.mode == PX4_POSCTL and not s.state.armed
+        # WHEN we ask for 100 Hz telemetry, arm, stream and start offboard
+        answer = await _arm_stream_offboard(s)
+        # THEN HEARTBEAT confirms OFFBOARD, armed
+        assert s.state.mode == PX4_OFFBOARD and s.state.armed and s.offboard_active
+        samples = []
+        async for sample in s.telemetry():
+            samples.append(sample)
+            if len(samples) == 100:
+                break
+        steps = [b.time_boot_ms - a.time_boot_ms for a, b in zip(samples, samples[1:])]
+        assert all(step > 0 for step in steps) and statistics.median(steps) == 10
+        assert samples[-1].attitude is not None
+        grab = await s.send_gripper(True)
+        assert grab.accepted
+        # WHEN we stop streaming (the stub's offboard-loss failsafe after COM_OF_LOSS_T)
+        s.remove_telemetry_callback(answer)
+        fs, seen = await _wait_for_event(s, Failsafe, 10.0)
+        # THEN the autopilot-initiated mode change is reported and commanding stops
+        assert fs.old == PX4_OFFBOARD and fs.new != PX4_OFFBOARD
+        assert any(isinstance(e, ModeChanged) and not e.requested and e.new == fs.new for e in seen)
+        assert not s.commanding and s.send_attitude_target(0, LEVEL_Q, 0.5) is False
+        assert s.stats.link_losses == 0
+    # AND the companion's tlog holds our attitude setpoints with body rates ignored
+    targets = _tlog_messages(tmp_path / "companion.tlog", "SET_ATTITUDE_TARGET")
+    assert len(targets) >= 100 and {t.type_mask for t in targets} == {7}
+    assert {(t.target_system, t.target_component) for t in targets} == {(1, 1)}
+
+
+@pytest.mark.parametrize("cut", ["stub-cut", "sigstop"])
+async def test_stub_link_loss_and_default_policy(tmp_path, cut):
+    # GIVEN offboard flight against the real-time stub, the link cut for 2 s a little later
+    stub_args = ["--cut-at-s", "6", "--cut-for-s", "2"] if cut == "stub-cut" else []
+    async with _stub_session(tmp_path, *stub_args) as (stub, s):
+        await _arm_stream_offboard(s)
+        # WHEN the link dies (the stub's own cut, or the stub process frozen with SIGSTOP)
+        if cut == "sigstop":
+            await asyncio.sleep(0.5)
+            os.kill(stub.pid, signal.SIGSTOP)
+            try:
+                lost, _ = await _wait_for_event(s, LinkLost, 5.0)
+                sent_at_loss = s.stats.setpoints_sent
+                await asyncio.sleep(2.0)
+            finally:
+                os.kill(stub.pid, signal.SIGCONT)
+        else:
+            lost, _ = await _wait_for_event(s, LinkLost, 15.0)
+            sent_at_loss = s.stats.setpoints_sent
+        # THEN LinkLost is reported during offboard and commanding stops
+        assert lost.was_offboard and lost.silence_s >= s.config.link_loss_timeout_s
+        assert not s.commanding
+        # WHEN the link returns THEN the default policy holds: offboard is not re-entered
+        restored, _ = await _wait_for_event(s, LinkRestored, 10.0)
+        assert restored.action.startswith("hold") and restored.outage_s >= 1.0
+        assert s.stats.setpoints_sent == sent_at_loss
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and s.state.mode == PX4_OFFBOARD:
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(1.5)  # a chance for a wrong resume to show
+        assert s.state.mode != PX4_OFFBOARD and not s.offboard_active and not s.commanding
+    # AND the tlog shows a single OFFBOARD request: the one of the handshake
+    set_modes = [m for m in _tlog_messages(tmp_path / "companion.tlog", "COMMAND_LONG")
+                 if m.command == 176 and m.param2 == 6.0 and m.get_srcComponent() == 191]
+    assert {m.confirmation for m in set_modes} == {0}
 
 
 if __name__ == "__main__":

@@ -1,0 +1,133 @@
+"""Telemetry-to-setpoint latency of ``Px4Session`` against the real-time SITL stub, and the companion's RSS.
+
+For every LOCAL_POSITION_NED the stub streams at 100 Hz, a trivial control law answers with a
+level hover SET_ATTITUDE_TARGET. Latency is ``perf_counter_ns()`` right after the setpoint's
+``sendto`` returned, minus ``MavlinkTransport.last_rx_ns`` (taken when the datagram was read,
+before decoding): decoding, the session's dispatch, the control law, encoding and the send.
+Two ways of consuming telemetry are measured side by side in one run:
+
+* ``callback``: :meth:`Px4Session.add_telemetry_callback` (inside the read handler);
+* ``iterator``: a task iterating :meth:`Px4Session.telemetry` (one more event-loop hop);
+* ``callback, SCHED_FIFO``: the callback path with this process at real-time priority (as a
+  companion's control process should run), when the OS permits it.
+
+The figures start when this process reads the datagram: the kernel's wake-up delay before the
+read is not included.
+
+Usage: ``python -m bench.run companion_latency [--quick]``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import time
+
+import psutil
+
+from bench.common import Row, percentile
+
+BENCH = "companion_latency"
+_LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
+_WARMUP_SAMPLES = 50
+_GOAL_P99_MS = 2.0
+
+_LOG = logging.getLogger(__name__)
+
+
+async def _measure(phase_s: float) -> dict[str, list[float] | float]:
+    from pymavlink.dialects.v20 import common as ml
+
+    from companion.mavlink.session import Px4Session, SessionConfig
+    from sitl_stub.launch import StubProcess, free_udp_port
+
+    bind, peer = free_udp_port(), free_udp_port()
+    stub_args = ["--bind", f"127.0.0.1:{bind}", "--connect", f"udpout:127.0.0.1:{peer}", "--seed", "1"]
+    results: dict[str, list[float] | float] = {}
+    async with StubProcess(stub_args):
+        async with Px4Session(SessionConfig(url=f"udpin:127.0.0.1:{peer}")) as s:
+            await s.wait_ready(30.0)
+            await s.set_message_interval(ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100.0)
+            await s.set_message_interval(ml.MAVLINK_MSG_ID_ATTITUDE, 100.0)
+            transport = s.transport
+            perf_ns = time.perf_counter_ns
+            latencies: list[float] = []
+
+            def control(sample) -> None:
+                s.send_attitude_target(sample.time_boot_ms, _LEVEL_Q, 0.5)
+                latencies.append((perf_ns() - transport.last_rx_ns) * 1e-6)
+
+            s.add_telemetry_callback(control)
+            await s.arm()
+            await asyncio.sleep(0.3)
+            await s.start_offboard()
+            latencies.clear()
+            t0 = time.monotonic()
+            await asyncio.sleep(phase_s)
+            rate_hz = len(latencies) / (time.monotonic() - t0)
+            results["callback"] = latencies[_WARMUP_SAMPLES:]
+            if _set_fifo(True):
+                latencies = []
+                await asyncio.sleep(phase_s)
+                _set_fifo(False)
+                results["callback, SCHED_FIFO"] = latencies[_WARMUP_SAMPLES:]
+            s.remove_telemetry_callback(control)
+
+            iterator_ms: list[float] = []
+            deadline = time.monotonic() + phase_s
+            async for sample in s.telemetry():
+                s.send_attitude_target(sample.time_boot_ms, _LEVEL_Q, 0.5)
+                iterator_ms.append((perf_ns() - transport.last_rx_ns) * 1e-6)
+                if time.monotonic() > deadline:
+                    break
+            results["iterator"] = iterator_ms[_WARMUP_SAMPLES:]
+            results["rate_hz"] = rate_hz
+            results["rss_mb"] = psutil.Process().memory_info().rss / 2**20
+            results["dropped"] = float(s.stats.setpoints_dropped + s.stats.setpoints_rejected)
+            results["failsafes"] = float(s.stats.failsafes + s.stats.link_losses)
+    return results
+
+
+def _set_fifo(on: bool) -> bool:
+    """Real-time priority for this process (as a companion's control process would run), or back."""
+    try:
+        if on:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+def run(quick: bool) -> list[Row]:
+    """Measure (3 phases of 3 s when ``quick``, of 15 s otherwise, plus the stub's start-up)."""
+    got = asyncio.run(_measure(3.0 if quick else 15.0))
+    rows: list[Row] = []
+    for path in ("callback", "iterator", "callback, SCHED_FIFO"):
+        if path not in got:
+            _LOG.warning("SCHED_FIFO not permitted here: real-time priority phase skipped")
+            continue
+        values = got[path]
+        assert isinstance(values, list)
+        p50, p99 = percentile(values, 50), percentile(values, 99)
+        rows.append(Row(BENCH, f"telemetry->setpoint median ({path})", p50, "ms"))
+        rows.append(Row(BENCH, f"telemetry->setpoint p99 ({path})", p99, "ms", f"<= {_GOAL_P99_MS:g}",
+                        bool(p99 <= _GOAL_P99_MS)))
+        rows.append(Row(BENCH, f"telemetry->setpoint max ({path})", max(values, default=float("nan")), "ms"))
+        rows.append(Row(BENCH, f"samples ({path})", float(len(values)), "n"))
+    rows.append(Row(BENCH, "setpoint rate (callback)", float(got["rate_hz"]), "Hz", ">= 90",
+                    bool(float(got["rate_hz"]) >= 90.0)))
+    rows.append(Row(BENCH, "setpoints dropped or rejected", float(got["dropped"]), "n", "== 0",
+                    got["dropped"] == 0))
+    rows.append(Row(BENCH, "failsafes + link losses during run", float(got["failsafes"]), "n", "== 0",
+                    got["failsafes"] == 0))
+    rows.append(Row(BENCH, "companion RSS", float(got["rss_mb"]), "MB"))
+    return rows
+
+
+if __name__ == "__main__":
+    from bench.common import print_table
+
+    print_table(run(quick=True))
