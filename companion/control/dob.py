@@ -16,15 +16,27 @@ the zero at ``-1``:
   ``D = (m/Ts^2)(1 - z^-1)^2`` (DESIGN.md). This pair is matched only approximately
   (``D G_zoh = (z^-1 + z^-2)/2``, half a sample off ``Q``), and it is noisy: ``D`` is a raw
   double difference (gain ``4 m/Ts^2 = 48000 N/m`` at Nyquist).
-* ``q_kind = "binomial"`` / ``"butterworth"``: a low-pass prototype ``Q_c(s)`` of order
-  ``q_order >= 2`` (continuous relative degree >= 2, so ``Q_c m s^2`` is proper) and -3 dB
-  bandwidth ``q_bandwidth_hz``, discretised with a zero-order hold to ``Q_lp(z)`` (DC gain 1,
-  strictly proper), and::
+* ``q_kind = "binomial"`` / ``"butterworth"`` (low pass). With ``w = z^-1``::
 
-      Q(z) = Q_lp(z) (1 + z^-1)/2                      (strictly proper: D_Q = 0, no algebraic loop)
-      D(z) = Q(z) G_zoh(z)^-1 = Q_lp(z) z (m/Ts^2)(1 - z^-1)^2   (proper, stable)
+      Q(w) = w (1 + w)/2 * B(w)/A(w)           (strictly proper: D_Q = 0, no algebraic loop)
+      D(w) = Q G_zoh^-1 = (m/Ts^2)(1 - w)^2 * B(w)/A(w)    (proper, stable, causal)
 
-  so that ``D G_zoh = Q`` exactly: with the nominal plant the estimate is ``d_hat = Q d``.
+  so ``D G_zoh = Q`` exactly: with the nominal plant the estimate is ``d_hat = Q d``.
+  ``A(w) = prod(1 - p_i w)`` holds ``q_order`` poles ``p_i = exp(s_i Ts)`` (an n-fold pole at
+  ``-2 pi q_bandwidth_hz`` or Butterworth poles); ``B(w) = ((1 + w)/2)^r B'(w)`` carries
+  ``r = q_nyquist_zeros`` extra zeros at z = -1 (less Nyquist-band noise) and ``B'`` of degree
+  ``q_type - 1`` is solved so that ``1 - Q`` has a ``q_type``-fold zero at z = 1: type 1 rejects a
+  constant disturbance, type 2 a ramp, type 3 a parabola. ``q_type <= q_order - 1`` keeps the
+  continuous relative degree of Q at >= 2 (``m s^2 Q`` proper).
+
+Tuning of the default (binomial, order 4, type 3, 0.9 Hz, one Nyquist zero), measured with
+:func:`companion.offline.simulate_payload_hover` on the stub's default sensor noise (position
+3 mm / 1 s Gauss-Markov, velocity 15 mm/s / 0.2 s): hover thrust noise std(u1) = 1.7-1.8 % of
+hover thrust (limit 2 %), lowest height 0.936 m with the 0.5 kg box at 1 m. The noise grows
+roughly as bandwidth^1.5: 1.0 Hz reaches 0.95 m but costs 2.1 %. Type 3 is what makes a
+low-noise Q fast enough for a 1 s grasp transient (type 1 at 2 % noise only holds ~0.80 m).
+Its price is a peak |Q| = 1.66 near 5 rad/s, i.e. robust to a multiplicative plant error below
+0.6 (a 0.5 kg box's inertia on 1.2 kg is 0.29).
 
 The realisations returned by :meth:`ConventionalDob.q_filter` and
 :meth:`ConventionalDob.plant_inverse` are exactly the matrices :meth:`ConventionalDob.update`
@@ -59,13 +71,23 @@ class DobParams:
     Attributes
     ----------
     q_kind : {"binomial", "butterworth", "delay"}
-        Shape of Q. Default "binomial" (no overshoot in the estimate).
+        Shape of Q's poles: an n-fold real pole ("binomial", no overshoot for ``q_type = 1``),
+        Butterworth poles, or the paper's one-step delay. Default "binomial".
     q_order : int
-        Order of the low-pass prototype (ignored for "delay"). Default 3, range [2, 8].
+        Number of poles n (ignored for "delay"). Default 3, range [2, 8].
     q_bandwidth_hz : float
-        -3 dB bandwidth of the continuous prototype (ignored for "delay"). Default 2.0
-        (the fastest setting that keeps hover thrust noise under 2 % of hover thrust with the
-        stub's default sensor noise; see tests/companion/test_dob.py), range (0, 20], Hz.
+        Pole frequency: the n-fold pole of "binomial" sits at ``-2 pi f`` (z = exp(-2 pi f Ts));
+        the cut-off of the "butterworth" prototype. Ignored for "delay". Default 6.0 (tuned: see
+        the module docstring), range (0, 20], Hz.
+    q_type : int
+        Number of zeros of ``1 - Q`` at DC (at z = 1): 1 is the classic low pass (a constant
+        disturbance is rejected exactly); 2 also rejects a ramp exactly, so a box's weight
+        building up over the grasp transient leaves almost no residual. Must be <= q_order - 1
+        (continuous relative degree >= 2). Ignored for "delay". Default 2, range [1, 3].
+    q_nyquist_zeros : int
+        Extra zeros of Q (and D) at z = -1, each a ``(1 + z^-1)/2`` factor: they remove the
+        Nyquist-band noise a proper D would otherwise pass (half a sample of delay each).
+        Default 1, range [0, 4].
     d_hat_min_n : float
         Lower clamp of the estimate (N, z up; a hanging box is negative). Default -12.0.
     d_hat_max_n : float
@@ -73,8 +95,10 @@ class DobParams:
     """
 
     q_kind: Literal["binomial", "butterworth", "delay"] = "binomial"
-    q_order: int = 3
-    q_bandwidth_hz: float = 2.0
+    q_order: int = 4
+    q_bandwidth_hz: float = 0.9
+    q_type: int = 3
+    q_nyquist_zeros: int = 1
     d_hat_min_n: float = -12.0
     d_hat_max_n: float = 12.0
 
@@ -85,6 +109,10 @@ class DobParams:
             raise ValueError(f"q_order must be in [2, 8], got {self.q_order}")
         if not (0.0 < self.q_bandwidth_hz <= 20.0):
             raise ValueError(f"q_bandwidth_hz must be in (0, 20], got {self.q_bandwidth_hz}")
+        if not (1 <= self.q_type <= min(3, self.q_order - 1)):
+            raise ValueError(f"q_type must be in [1, min(3, q_order - 1)] = [1, {min(3, self.q_order - 1)}], got {self.q_type}")
+        if not (0 <= self.q_nyquist_zeros <= 4):
+            raise ValueError(f"q_nyquist_zeros must be in [0, 4], got {self.q_nyquist_zeros}")
         if not (self.d_hat_min_n < self.d_hat_max_n):
             raise ValueError(f"need d_hat_min_n < d_hat_max_n, got {self.d_hat_min_n}, {self.d_hat_max_n}")
 
@@ -123,21 +151,55 @@ def _series(first: StateSpace, second: StateSpace) -> StateSpace:
     return a, b, c, d2 @ d1
 
 
-def _lowpass_prototype(kind: str, order: int, bandwidth_hz: float) -> tuple[NDArray[np.float64], ...]:
-    """Continuous ``(A, B, C)`` of a unit-DC-gain low pass with -3 dB at ``bandwidth_hz``."""
+def q_denominator(kind: str, order: int, bandwidth_hz: float, ts_s: float) -> NDArray[np.float64]:
+    """Coefficients of ``A(w) = prod (1 - p_i w)`` in ascending powers of ``w = z^-1``.
+
+    The poles are ``p_i = exp(s_i Ts)`` of the continuous prototype: an n-fold pole at
+    ``-2 pi f`` ("binomial") or the analog Butterworth poles of cut-off ``2 pi f``.
+    """
     wc = 2.0 * math.pi * bandwidth_hz
     if kind == "binomial":
-        # (s/w0 + 1)^-n with the -3 dB point at wc: w0 = wc / sqrt(2^(1/n) - 1).
-        w0 = wc / math.sqrt(2.0 ** (1.0 / order) - 1.0)
-        a = -w0 * np.eye(order) + w0 * np.eye(order, k=-1)  # cascade of first-order sections
-        b = np.zeros((order, 1))
-        b[0, 0] = w0
-        c = np.zeros((1, order))
-        c[0, -1] = 1.0
-        return a, b, c
-    z, p, k = scipy.signal.butter(order, wc, analog=True, output="zpk")
-    a, b, c, d = scipy.signal.zpk2ss(z, p, k)
-    return np.asarray(a, float), np.asarray(b, float), np.asarray(c, float)
+        poles_s = np.full(order, -wc, dtype=complex)
+    else:
+        _, poles_s, _ = scipy.signal.butter(order, wc, analog=True, output="zpk")
+    poles_z = np.exp(np.asarray(poles_s) * ts_s)
+    coeffs = np.array([1.0 + 0j])
+    for p in poles_z:
+        coeffs = np.convolve(coeffs, [1.0, -p])
+    return coeffs.real.copy()
+
+
+def q_numerator(den_w: NDArray[np.float64], q_type: int, nyquist_zeros: int = 0) -> NDArray[np.float64]:
+    """``B(w)`` (ascending powers) such that ``Q = w (1 + w)/2 B / A`` has ``1 - Q`` with a
+    ``q_type``-fold zero at ``w = 1`` (z = 1); ``B = ((1 + w)/2)^r B'(w)`` with ``r = nyquist_zeros``
+    extra zeros at z = -1 and ``B'`` of degree ``q_type - 1``."""
+    from numpy.polynomial import polynomial as P
+
+    k = q_type
+    extra = np.array([1.0])
+    for _ in range(nyquist_zeros):
+        extra = P.polymul(extra, [0.5, 0.5])
+    # P(w) = A(w) - sum_i b_i w^(i+1) (1 + w)/2 extra(w); its derivatives 0..k-1 vanish at w = 1.
+    basis = [P.polymul(P.polymul(np.eye(1, i + 2, i + 1)[0], [0.5, 0.5]), extra) for i in range(k)]
+    m = np.empty((k, k))
+    rhs = np.empty(k)
+    for j in range(k):
+        rhs[j] = P.polyval(1.0, P.polyder(den_w, j) if j else den_w)
+        for i in range(k):
+            m[j, i] = P.polyval(1.0, P.polyder(basis[i], j) if j else basis[i])
+    return P.polymul(np.linalg.solve(m, rhs), extra)
+
+
+def _iir(num_w: NDArray[np.float64], den_w: NDArray[np.float64]) -> StateSpace:
+    """State space of ``B(w)/A(w)`` (ascending powers of ``w = z^-1``, ``A(0) = 1``)."""
+    n = max(len(num_w), len(den_w)) - 1
+    num = np.zeros(n + 1)
+    den = np.zeros(n + 1)
+    num[: len(num_w)] = num_w
+    den[: len(den_w)] = den_w
+    # In powers of z (descending) the coefficient lists are the same arrays.
+    a, b, c, d = scipy.signal.tf2ss(num, den)
+    return np.asarray(a, float), np.asarray(b, float), np.asarray(c, float), np.asarray(d, float)
 
 
 class ConventionalDob:
@@ -201,18 +263,17 @@ class ConventionalDob:
         if p.q_kind == "delay":
             q: StateSpace = (np.zeros((1, 1)), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))
             return q, ddiff
-        ac, bc, cc = _lowpass_prototype(p.q_kind, p.q_order, p.q_bandwidth_hz)
-        ad, bd = zoh_discretize(ac, bc, ts)
-        dc = float((cc @ np.linalg.solve(np.eye(ad.shape[0]) - ad, bd))[0, 0])
-        cd = cc / dc  # exact unit DC gain despite rounding
-        q_lp: StateSpace = (ad, bd, cd, np.zeros((1, 1)))
-        # (1 + z^-1)/2 with state u_{k-1}.
-        avg: StateSpace = (np.zeros((1, 1)), np.ones((1, 1)), np.full((1, 1), 0.5), np.full((1, 1), 0.5))
-        q = _series(avg, q_lp)
-        # z Q_lp(z) = C B + C A (zI - A)^-1 B, then after the double difference.
-        z_q_lp: StateSpace = (ad, bd, cd @ ad, cd @ bd)
-        d = _series(ddiff, z_q_lp)
-        return q, d
+        den = q_denominator(p.q_kind, p.q_order, p.q_bandwidth_hz, ts)
+        num = q_numerator(den, p.q_type, p.q_nyquist_zeros)
+        iir = _iir(num, den)
+        # w (1 + w)/2 with states [u_{k-1}, u_{k-2}].
+        delay_avg: StateSpace = (
+            np.array([[0.0, 0.0], [1.0, 0.0]]),
+            np.array([[1.0], [0.0]]),
+            np.array([[0.5, 0.5]]),
+            np.zeros((1, 1)),
+        )
+        return _series(delay_avg, iir), _series(ddiff, iir)
 
     def q_filter(self) -> StateSpace:
         """``(A, B, C, D)`` of Q (input ``u_applied - m g`` in N, output beta in N); ``D = 0``."""

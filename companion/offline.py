@@ -1,0 +1,265 @@
+"""In-process closed-loop simulation: ControlPipeline on the stub's Simulator, no MAVLink.
+
+The same :class:`~companion.control.pipeline.ControlPipeline` the live loop uses is stepped once
+per control period with ``Simulator.measure()``; its setpoint is held by the simulator for that
+period (what lockstep does over UDP, minus the transport). Used for DOB tuning, for generating
+disturbance sequences (training data) and for checking the learning filter.
+
+Time: the simulation starts at mission time 0 (the simulator's boot). The box is grabbed at the
+first control step at or after ``t_grasp_s`` and released likewise at ``t_release_s``; the load
+then builds up over the stub's ``payload.transient_s``.
+
+Feed-forward sequences (the learning filter's ``d_f``) are indexed from those events: element
+``i`` of ``feedforward_grasp_n`` is added at control step ``k_grasp - feedforward_lead_steps + i``
+(and the same for release), so a non-causal filter may start before the event.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from companion import frames
+from companion.control.baseline import Reference
+from companion.control.pipeline import ControlPipeline, PipelineConfig, VehicleSample
+
+__all__ = ["OfflineResult", "simulate_payload_hover", "min_jerk"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class OfflineResult:
+    """Recorded signals of one offline flight (paper frame, z up, SI units), one row per control step.
+
+    Attributes
+    ----------
+    t_s : (N,) array
+        Mission time of each control step.
+    ref_pos_m, ref_vel_m_s : (N, 3) arrays
+        Reference.
+    pos_m, vel_m_s : (N, 3) arrays
+        True state at the step (ENU).
+    z_meas_m : (N,) array
+        Measured height fed to the pipeline.
+    u_bar_n, d_hat_n, d_f_n, u1_n, u_applied_n : (N,) arrays
+        Pipeline signals (``u1 = u_bar - d_hat - d_f``; ``u_applied`` is what the DOB is fed next).
+    thrust_norm : (N,) array
+        Normalised thrust sent.
+    box_force_n : (N,) array
+        True box force along z up (the paper's ``d``; a hanging box is negative).
+    e_z_m : (N,) array
+        True height error ``z_ref - z``.
+    valid : (N,) bool array
+        Whether the pipeline produced a setpoint.
+    k_grasp, k_release : int
+        Control-step indices of the grab and the release (-1 if none).
+    crashed : bool
+        The stub flagged a crash.
+    """
+
+    t_s: Array
+    ref_pos_m: Array
+    ref_vel_m_s: Array
+    pos_m: Array
+    vel_m_s: Array
+    z_meas_m: Array
+    u_bar_n: Array
+    d_hat_n: Array
+    d_f_n: Array
+    u1_n: Array
+    u_applied_n: Array
+    thrust_norm: Array
+    box_force_n: Array
+    e_z_m: Array
+    valid: NDArray[np.bool_]
+    k_grasp: int
+    k_release: int
+    crashed: bool
+
+
+def min_jerk(t_s: float, duration_s: float) -> tuple[float, float, float]:
+    """Minimum-jerk blend from 0 to 1 over ``duration_s``: ``(s, s', s'')`` at ``t_s``."""
+    if t_s <= 0.0:
+        return 0.0, 0.0, 0.0
+    if t_s >= duration_s:
+        return 1.0, 0.0, 0.0
+    u = t_s / duration_s
+    s = u * u * u * (10.0 - 15.0 * u + 6.0 * u * u)
+    ds = 30.0 * u * u * (1.0 - u) * (1.0 - u) / duration_s
+    dds = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u) / (duration_s * duration_s)
+    return s, ds, dds
+
+
+def _sequence(values: ArrayLike | None, name: str) -> Array:
+    if values is None:
+        return np.zeros(0)
+    a = np.asarray(values, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains non-finite values")
+    return a
+
+
+def simulate_payload_hover(
+    pipeline_config: PipelineConfig | None = None,
+    stub_params: object | None = None,
+    seed: int = 0,
+    *,
+    duration_s: float = 20.0,
+    reference_m: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    yaw_rad: float = 0.5 * math.pi,
+    t_grasp_s: float | None = 5.0,
+    t_release_s: float | None = 15.0,
+    payload_mass_kg: float | None = None,
+    takeoff_s: float | None = None,
+    feedforward_grasp_n: ArrayLike | None = None,
+    feedforward_release_n: ArrayLike | None = None,
+    feedforward_lead_steps: int = 0,
+) -> OfflineResult:
+    """Fly a hover with a box grab and release, offline.
+
+    Parameters
+    ----------
+    pipeline_config : PipelineConfig, optional
+        Controller configuration (defaults: conventional DOB).
+    stub_params : sitl_stub.params.StubParams, optional
+        Simulated vehicle (defaults; sensor noise on).
+    seed : int
+        Seed of the stub's estimator noise.
+    duration_s : float
+        Flight length (s, > 0).
+    reference_m : tuple of 3 float
+        Hover point, paper frame ENU (m).
+    yaw_rad : float
+        Reference yaw, ENU (default pi/2: facing north, the stub's boot heading).
+    t_grasp_s, t_release_s : float or None
+        Mission times of the grab and the release (None: no such event).
+    payload_mass_kg : float, optional
+        Box mass (default: the stub's ``payload.mass_kg``).
+    takeoff_s : float, optional
+        If given, start on the floor at the origin and climb to ``reference_m`` along a
+        minimum-jerk profile of this duration; otherwise start hovering at ``reference_m``.
+    feedforward_grasp_n, feedforward_release_n : array_like, optional
+        Feed-forward ``d_f`` sequences (N) indexed from the grab / release step.
+    feedforward_lead_steps : int
+        How many steps before each event the sequences start (>= 0).
+
+    Returns
+    -------
+    OfflineResult
+
+    Raises
+    ------
+    ValueError
+        On a non-positive duration, non-finite reference or feed-forward values, or a negative lead.
+    """
+    from sitl_stub import dynamics as dyn
+    from sitl_stub.params import StubParams
+    from sitl_stub.sim import Simulator
+
+    if not (math.isfinite(duration_s) and duration_s > 0.0):
+        raise ValueError(f"duration_s must be a positive number, got {duration_s}")
+    ref_p = tuple(float(v) for v in reference_m)
+    if len(ref_p) != 3 or not all(math.isfinite(v) for v in ref_p) or not math.isfinite(yaw_rad):
+        raise ValueError(f"reference_m must be three finite numbers and yaw_rad finite, got {reference_m}, {yaw_rad}")
+    if feedforward_lead_steps < 0:
+        raise ValueError(f"feedforward_lead_steps must be >= 0, got {feedforward_lead_steps}")
+    if takeoff_s is not None and not (math.isfinite(takeoff_s) and takeoff_s > 0.0):
+        raise ValueError(f"takeoff_s must be a positive number, got {takeoff_s}")
+    cfg = pipeline_config if pipeline_config is not None else PipelineConfig()
+    params = stub_params if stub_params is not None else StubParams()
+    ff_g = _sequence(feedforward_grasp_n, "feedforward_grasp_n")
+    ff_r = _sequence(feedforward_release_n, "feedforward_release_n")
+
+    ts = cfg.sample_time_s
+    n = int(round(duration_s / ts))
+    k_grasp = -1 if t_grasp_s is None else int(math.ceil(t_grasp_s / ts - 1e-9))
+    k_release = -1 if t_release_s is None else int(math.ceil(t_release_s / ts - 1e-9))
+
+    sim = Simulator(params, seed)
+    pipeline = ControlPipeline(cfg)
+    q_hold = tuple(float(v) for v in frames.q_enu_flu_to_ned_frd(frames.euler_to_quat(0.0, 0.0, yaw_rad)))
+    sim.set_armed(True)
+    if takeoff_s is None:
+        sim.set_attitude_target(q_hold, params.airframe.hover_thrust_norm)
+        sim.place(tuple(frames.enu_to_ned(ref_p)), (0.0, 0.0, 0.0),
+                  tuple(float(v) for v in frames.quat_to_euler(q_hold)))
+        start = ref_p
+    else:
+        sim.set_attitude_target(q_hold, 0.0)
+        start = (0.0, 0.0, 0.0)
+
+    out = {name: np.empty(n) for name in ("t", "zm", "ub", "dh", "df", "u1", "ua", "th", "box")}
+    ref_pos = np.empty((n, 3))
+    ref_vel = np.empty((n, 3))
+    pos = np.empty((n, 3))
+    vel = np.empty((n, 3))
+    valid = np.zeros(n, dtype=bool)
+    still = Reference(ref_p, yaw_rad=yaw_rad)
+    delta = tuple(r - s for r, s in zip(ref_p, start))
+
+    for k in range(n):
+        t = k * ts
+        if takeoff_s is not None and t < takeoff_s:
+            s, ds, dds = min_jerk(t, takeoff_s)
+            ref = Reference(tuple(a + s * b for a, b in zip(start, delta)), tuple(ds * b for b in delta),
+                            tuple(dds * b for b in delta), yaw_rad)
+        else:
+            ref = still
+        if k == k_grasp:
+            sim.grab(payload_mass_kg)
+        if k == k_release:
+            sim.release()
+        d_f = 0.0
+        if k_grasp >= 0 and ff_g.size:
+            i = k - k_grasp + feedforward_lead_steps
+            if 0 <= i < ff_g.size:
+                d_f += ff_g[i]
+        if k_release >= 0 and ff_r.size:
+            i = k - k_release + feedforward_lead_steps
+            if 0 <= i < ff_r.size:
+                d_f += ff_r[i]
+        est = sim.measure()
+        x = sim.state_vector()
+        res = pipeline.step(sim.time_s, VehicleSample.from_estimate(est), ref, d_f)
+        if res.valid:
+            sim.set_attitude_target(res.q_ned_frd, res.thrust_norm)
+        valid[k] = res.valid
+        out["t"][k] = t
+        out["zm"][k] = -est.pos_ned_m[2]
+        out["ub"][k] = res.u_bar_n
+        out["dh"][k] = res.d_hat_n
+        out["df"][k] = res.d_f_n
+        out["u1"][k] = res.u1_n
+        out["ua"][k] = res.u_applied_n
+        out["th"][k] = res.thrust_norm
+        out["box"][k] = -sim.payload_force_n
+        ref_pos[k] = ref.pos_m
+        ref_vel[k] = ref.vel_m_s
+        pos[k] = frames.ned_to_enu_float(x[dyn.POS_N], x[dyn.POS_E], x[dyn.POS_D])
+        vel[k] = frames.ned_to_enu_float(x[dyn.VEL_N], x[dyn.VEL_E], x[dyn.VEL_D])
+        sim.step(ts)
+
+    return OfflineResult(
+        t_s=out["t"],
+        ref_pos_m=ref_pos,
+        ref_vel_m_s=ref_vel,
+        pos_m=pos,
+        vel_m_s=vel,
+        z_meas_m=out["zm"],
+        u_bar_n=out["ub"],
+        d_hat_n=out["dh"],
+        d_f_n=out["df"],
+        u1_n=out["u1"],
+        u_applied_n=out["ua"],
+        thrust_norm=out["th"],
+        box_force_n=out["box"],
+        e_z_m=ref_pos[:, 2] - pos[:, 2],
+        valid=valid,
+        k_grasp=k_grasp,
+        k_release=k_release,
+        crashed=sim.crashed,
+    )
