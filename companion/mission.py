@@ -29,6 +29,8 @@ import enum
 import math
 from dataclasses import dataclass
 
+from companion.control.baseline import Reference
+
 __all__ = ["Action", "DeliveryMission", "MissionConfig", "Phase", "Reference", "min_jerk"]
 
 
@@ -85,11 +87,12 @@ class MissionConfig:
     release_time_s : float
         Mission time at which the release command is sent, s. Default 15.0.
     land_time_s : float
-        Mission time at which the descent starts, s. Default 19.0.
+        Mission time at which the descent starts, s. Default 18.0.
     landing_speed_m_s : float
-        Descent speed of the landing reference, m/s. Default 0.5, range (0, 1.5].
+        Descent speed of the landing reference, m/s. Default 0.3, range (0, 1.5].
     touchdown_alt_m : float
-        Altitude below which the vehicle counts as touched down while landing, m. Default 0.08.
+        While landing, an altitude below this for 1 s counts as touchdown when the autopilot's
+        land detector has not said so (it normally does first), m. Default 0.05.
     geofence_radius_m : float
         Horizontal distance from the hover point that aborts the mission, m. Default 5.
     geofence_max_alt_m : float
@@ -101,6 +104,9 @@ class MissionConfig:
         Consecutive invalid control outputs (non-finite state...) that abort the mission. Default 5.
     ready_timeout_s : float
         Vehicle-time allowance for arming and the offboard handshake, s. Default 15.
+    offboard_prestream_s : float
+        Vehicle time of setpoint streaming after arming before OFFBOARD is requested, s
+        (PX4 wants a live stream first). Default 0.3, range [0, 5].
     """
 
     target_enu_m: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -108,14 +114,15 @@ class MissionConfig:
     capture_time_s: float = 3.5
     grasp_time_s: float = 5.0
     release_time_s: float = 15.0
-    land_time_s: float = 19.0
-    landing_speed_m_s: float = 0.5
-    touchdown_alt_m: float = 0.08
+    land_time_s: float = 18.0
+    landing_speed_m_s: float = 0.3
+    touchdown_alt_m: float = 0.05
     geofence_radius_m: float = 5.0
     geofence_max_alt_m: float = 4.0
     crash_alt_m: float = 0.05
     max_invalid_steps: int = 5
     ready_timeout_s: float = 15.0
+    offboard_prestream_s: float = 0.3
 
     def __post_init__(self) -> None:
         if not 0.0 < self.takeoff_duration_s <= 20.0:
@@ -126,18 +133,10 @@ class MissionConfig:
                              "release_time_s <= land_time_s")
         if not 0.0 < self.landing_speed_m_s <= 1.5:
             raise ValueError("landing_speed_m_s must be in (0, 1.5]")
+        if not 0.0 <= self.offboard_prestream_s <= 5.0:
+            raise ValueError("offboard_prestream_s must be in [0, 5]")
         if self.target_enu_m[2] <= self.touchdown_alt_m:
             raise ValueError("target altitude must be above touchdown_alt_m")
-
-
-@dataclass(frozen=True)
-class Reference:
-    """Position-loop reference, paper frame (ENU, z up)."""
-
-    pos_m: tuple[float, float, float]
-    vel_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    acc_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    yaw_rad: float = 0.0
 
 
 def min_jerk(s: float) -> tuple[float, float, float]:
@@ -169,6 +168,9 @@ class DeliveryMission:
         self._ready_since_s: float | None = None
         self._land_start: tuple[float, float, float] | None = None
         self._land_t_s = 0.0
+        self._armed_at_s = math.inf
+        self._low_since_s: float | None = None
+        self._disarm_tries_s = 0.0
         self.events: list[tuple[float, str]] = []
 
     # ------------------------------------------------------------------ queries
@@ -201,9 +203,9 @@ class DeliveryMission:
             x, y, z0 = self._land_start
             dz = cfg.landing_speed_m_s * (t - self._land_t_s)
             z = z0 - dz
-            if z > -0.2:
+            if z > -0.1:
                 return Reference((x, y, z), (0.0, 0.0, -cfg.landing_speed_m_s))
-            return Reference((x, y, -0.2))
+            return Reference((x, y, -0.1))
         if t >= cfg.takeoff_duration_s:
             return Reference(target)
         p, dp, ddp = min_jerk(t / cfg.takeoff_duration_s)
@@ -246,6 +248,8 @@ class DeliveryMission:
                 self._go(Phase.FAILED, t_vehicle_s, f"{ph.value} did not complete within {cfg.ready_timeout_s} s")
                 return actions
             self.start_enu_m = (pos_enu_m[0], pos_enu_m[1], max(pos_enu_m[2], 0.0))
+            if ph is Phase.START_OFFBOARD and t_vehicle_s - self._armed_at_s >= cfg.offboard_prestream_s:
+                actions += self._issue(Action.START_OFFBOARD)
         elif ph in FLYING:
             t = t_vehicle_s - (self.t0_vehicle_s or t_vehicle_s)
             if not offboard:
@@ -271,12 +275,26 @@ class DeliveryMission:
                 self._land_start = self.reference(t_vehicle_s).pos_m
                 self._land_t_s = t
                 self._go(Phase.LAND, t_vehicle_s)
-            if self.phase is Phase.LAND and (on_ground or pos_enu_m[2] < cfg.touchdown_alt_m) and t > self._land_t_s + 0.5:
-                self._go(Phase.DISARM, t_vehicle_s, "touchdown")
-                actions += self._issue(Action.DISARM)
+            if self.phase is Phase.LAND:
+                low = pos_enu_m[2] < cfg.touchdown_alt_m
+                if low and self._low_since_s is None:
+                    self._low_since_s = t_vehicle_s
+                elif not low:
+                    self._low_since_s = None
+                settled = self._low_since_s is not None and t_vehicle_s - self._low_since_s >= 1.0
+                if on_ground or settled:
+                    # keep the descent setpoint until the vehicle is down; only then cut thrust
+                    self._go(Phase.DISARM, t_vehicle_s, "touchdown" if on_ground else "touchdown (altitude)")
+                    self._disarm_tries_s = t_vehicle_s
+                    self._issued.discard(Action.DISARM)
+                    actions += self._issue(Action.DISARM)
         elif ph is Phase.DISARM:
             if not armed:
                 self._go(Phase.DONE, t_vehicle_s)
+            elif Action.DISARM not in self._pending and t_vehicle_s - self._disarm_tries_s >= 1.0:
+                self._disarm_tries_s = t_vehicle_s  # refused (land detector not yet sure): ask again
+                self._issued.discard(Action.DISARM)
+                actions += self._issue(Action.DISARM)
         elif ph is Phase.CRASHED:
             pass
         return actions
@@ -300,7 +318,8 @@ class DeliveryMission:
                 self._go(Phase.FAILED, t_vehicle_s, f"arming refused: {detail}")
                 return []
             self._go(Phase.START_OFFBOARD, t_vehicle_s)
-            return self._issue(Action.START_OFFBOARD)
+            self._armed_at_s = t_vehicle_s
+            return []
         if action is Action.START_OFFBOARD:
             if not ok:
                 self._go(Phase.FAILED, t_vehicle_s, f"offboard refused: {detail}")

@@ -106,7 +106,7 @@ def _window_peak(t: np.ndarray, e: np.ndarray, lo: float, hi: float) -> float:
 
 def flight_metrics(rec: FlightRecord, *, mode: str, crashed: bool, grasp_time_s: float = 5.0,
                    release_time_s: float = 15.0, window_s: float = 2.0, takeoff_duration_s: float = 3.0,
-                   land_time_s: float = 19.0) -> dict:
+                   land_time_s: float = 18.0) -> dict:
     """The ``companion fly`` metrics.
 
     Keys: ``mode``, ``crashed``, ``min_z_m`` (lowest altitude between the end of take-off and the

@@ -11,7 +11,10 @@ from companion.mission import Action, DeliveryMission, MissionConfig, Phase, min
 def _fly_to_offboard(m: DeliveryMission, t: float = 0.0) -> float:
     acts = m.step(t, (0.0, 0.0, 0.0), armed=False, offboard=False, on_ground=True)
     assert acts == [Action.ARM]
-    acts = m.action_done(Action.ARM, True, t + 0.1)
+    assert m.action_done(Action.ARM, True, t + 0.1) == []
+    # the offboard request waits for the pre-stream (0.3 s of vehicle time)
+    assert m.step(t + 0.2, (0.0, 0.0, 0.0), armed=True, offboard=False, on_ground=True) == []
+    acts = m.step(t + 0.45, (0.0, 0.0, 0.0), armed=True, offboard=False, on_ground=True)
     assert acts == [Action.START_OFFBOARD]
     m.action_done(Action.START_OFFBOARD, True, t + 0.5)
     return t + 0.5

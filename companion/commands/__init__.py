@@ -1,0 +1,1 @@
+"""Subcommands of ``companion`` (one module each: ``register(subparsers)``, ``run(args)``)."""

@@ -1,0 +1,151 @@
+"""``companion fly``: fly the delivery mission against PX4 or the SITL stub."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["register", "run", "build_flight_options"]
+
+_LOG = logging.getLogger(__name__)
+
+MODES = ("none", "cdob", "hte", "idob")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "fly", help="fly the delivery mission (take off, grasp, carry, release, land)",
+        description=(
+            "Fly the warehouse delivery mission over MAVLink: take off to the hover point, grasp the "
+            "box at --grasp-time-s, release it at --release-time-s, land and disarm. Writes "
+            "DIR/flight.tlog, DIR/signals.csv, DIR/metrics.json, DIR/events.json and PNG figures."),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--connect", default="udpin://0.0.0.0:14540", metavar="URL",
+                   help="MAVLink link: udpin://HOST:PORT (listen; PX4 SITL and sitl-stub speak first), "
+                        "udpout:HOST:PORT, serial:/dev/ttyAMA0:921600")
+    p.add_argument("--dob", choices=MODES, default="cdob",
+                   help="disturbance compensation: none, conventional DOB, PX4-style hover-thrust "
+                        "estimator, or image-based DOB (needs --image or --camera)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="output folder (default ./runs/fly-<mode>-<timestamp>)")
+    p.add_argument("--config", type=Path, default=None, metavar="TOML",
+                   help="tables [pipeline] (control law, DOB, vehicle model) and [mission]")
+    p.add_argument("--mass-kg", type=float, default=None, help="nominal vehicle mass for the controller (default 1.2)")
+    p.add_argument("--hover-thrust", type=float, default=None, help="nominal hover thrust, 0..1 (default 0.5)")
+    p.add_argument("--grasp-time-s", type=float, default=None, help="mission time of the grasp (default 5)")
+    p.add_argument("--release-time-s", type=float, default=None, help="mission time of the release (default 15)")
+    p.add_argument("--rate-hz", type=float, default=100.0, help="control / telemetry rate")
+    p.add_argument("--reconnect", choices=("hold", "land", "resume"), default="hold",
+                   help="after a link loss: leave the autopilot's failsafe in charge (hold), command "
+                        "AUTO.LAND (land), or re-enter offboard (resume, only with --allow-resume)")
+    p.add_argument("--allow-resume", action="store_true", help="operator permission for --reconnect resume")
+    p.add_argument("--timeout-s", type=float, default=300.0, help="wall-clock limit of the flight")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    idob = p.add_argument_group("image-based DOB (--dob idob)")
+    idob.add_argument("--image", action="append", default=[], metavar="PATH",
+                      help="photo(s) of the box, or a folder of them (repeatable)")
+    idob.add_argument("--camera", default=None, metavar="SPEC",
+                      help="camera: V4L2 index (0), video file, RTSP/GStreamer URL")
+    idob.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
+    idob.add_argument("--min-confidence", type=float, default=None,
+                      help="below this prediction confidence fly the conventional DOB")
+    idob.add_argument("--force-class", type=int, default=None, metavar="K",
+                      help="override the predicted weight class (misclassification studies)")
+    idob.add_argument("--filter", choices=("causal", "lookahead"), default="causal",
+                      help="learning filter used for the feed-forward")
+    p.set_defaults(func=run)
+
+
+def build_flight_options(args: argparse.Namespace, out_dir: Path):
+    """FlightOptions from the parsed arguments (shared with ``companion demo``)."""
+    import dataclasses
+    import tomllib
+
+    from companion.config import ConfigError, from_mapping
+    from companion.control.pipeline import PipelineConfig
+    from companion.flight import FlightOptions
+    from companion.mavlink.session import ReconnectPolicy
+    from companion.mission import MissionConfig
+
+    pipeline_table, mission_table = {}, {}
+    if args.config is not None:
+        try:
+            with Path(args.config).open("rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {args.config}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{args.config}: not valid TOML ({exc})") from None
+        unknown = sorted(set(data) - {"pipeline", "mission"})
+        if unknown:
+            raise ConfigError(f"{args.config}: unknown table(s) {', '.join(unknown)}; accepted: pipeline, mission")
+        pipeline_table, mission_table = data.get("pipeline", {}), data.get("mission", {})
+    observer = "cdob" if args.dob == "idob" else args.dob
+    pipeline_table = {**pipeline_table, "observer": observer}
+    vehicle = dict(pipeline_table.get("vehicle", {}))
+    if args.mass_kg is not None:
+        vehicle["mass_kg"] = args.mass_kg
+    if args.hover_thrust is not None:
+        vehicle["hover_thrust_norm"] = args.hover_thrust
+    if vehicle:
+        pipeline_table["vehicle"] = vehicle
+    if args.grasp_time_s is not None:
+        mission_table["grasp_time_s"] = args.grasp_time_s
+    if args.release_time_s is not None:
+        mission_table["release_time_s"] = args.release_time_s
+    pipeline = from_mapping(PipelineConfig, pipeline_table)
+    mission = from_mapping(MissionConfig, mission_table)
+    reconnect = ReconnectPolicy(action=args.reconnect, operator_allows_resume=args.allow_resume)
+    return FlightOptions(connect_url=args.connect, mode=args.dob, pipeline=pipeline, mission=mission,
+                         control_rate_hz=args.rate_hz, reconnect=reconnect,
+                         tlog_path=str(out_dir / "flight.tlog"), wall_timeout_s=args.timeout_s)
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.config import ConfigError
+    from companion.flight import fly, write_flight_outputs
+    from companion.mavlink.session import ConnectTimeout
+    from companion.mavlink.url import UrlError, parse_url
+
+    try:
+        parse_url(args.connect)
+    except UrlError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.dob == "idob" and not args.image and args.camera is None:
+        print("error: --dob idob needs --image PATH or --camera SPEC (the photo of the box)", file=sys.stderr)
+        return 2
+    out_dir = args.out or Path("runs") / f"fly-{args.dob}-{time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        options = build_flight_options(args, out_dir)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    capture = None
+    certificate = None
+    if args.dob == "idob":
+        from companion.idob import ImageFeedforwardError, prepare_image_dob
+
+        try:
+            capture, certificate = prepare_image_dob(args, options)
+        except ImageFeedforwardError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        result = asyncio.run(fly(options, capture=capture))
+    except ConnectTimeout as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if certificate is not None:
+        result.metrics["certificate"] = certificate()
+    write_flight_outputs(result, out_dir, figures=not args.no_figures, title=f"companion fly --dob {args.dob}")
+    m = result.metrics
+    print(f"{args.dob}: final phase {result.phase}{' (' + result.reason + ')' if result.reason else ''}; "
+          f"crashed={m['crashed']} min_z={m['min_z_m']:.3f} m peak_err_grasp={m['peak_err_grasp_m']:.4f} m "
+          f"peak_err_release={m['peak_err_release_m']:.4f} m rms_err={m['rms_err_m']:.4f} m -> {out_dir}")
+    return 0 if result.phase == "done" or result.crashed else 1
