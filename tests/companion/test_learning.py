@@ -1,0 +1,350 @@
+"""Nominal tracking system, error system E, learning-filter synthesis and certificate."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import control
+import numpy as np
+import pytest
+
+from companion.config import ConfigError, from_mapping
+from companion.control import certificate as cert_mod
+from companion.control.certificate import CertificateThresholds, certify, design_feedforward, error_sequence
+from companion.control.learning import (
+    LearningFilter,
+    SynthesisParams,
+    TrackingLoop,
+    box_disturbance,
+    error_system,
+    error_system_paper,
+    feedback_response,
+    flight_tracking_loop,
+    freq_response,
+    linearised_z_controller,
+    nominal_plant,
+    predicted_error,
+    simulate,
+)
+
+M_KG = 1.2
+TS_S = 0.01
+
+
+# --------------------------------------------------------------------------- fixtures
+def delay_q() -> tuple:
+    """The paper's Q = z^-1."""
+    return (np.zeros((1, 1)), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))
+
+
+def double_difference_d() -> tuple:
+    """D = (m/Ts^2)(1 - z^-1)^2 (DESIGN.md), states [z(k-1), z(k-2)]."""
+    k = M_KG / TS_S**2
+    return (np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[1.0], [0.0]]), np.array([[-2 * k, k]]), np.array([[k]]))
+
+
+def lowpass_q(a: float = 0.9) -> control.TransferFunction:
+    """Q = z^-1 ((1 - a)/(1 - a z^-1))^2 (unit DC gain, strictly proper)."""
+    den = np.polymul(np.polymul([1, -a], [1, -a]), [1, 0])
+    return control.tf([(1 - a) ** 2], den, TS_S)
+
+
+def lowpass_d(a: float = 0.9) -> control.TransferFunction:
+    """D = (m/Ts^2)(1 - z^-1)^2 ((1 - a)/(1 - a z^-1))^2, matched to :func:`lowpass_q`."""
+    k = M_KG / TS_S**2
+    return control.tf(np.polymul([k, -2 * k, k], [(1 - a) ** 2]), np.polymul([1, -a], [1, -a]), TS_S)
+
+
+def pd_controller_siso() -> control.StateSpace:
+    """A dynamic SISO C on e_z only: m (kp e + kd (e(k) - e(k-1)) / Ts)."""
+    kp, kd = 1.0, 1.0
+    # state x = e(k-1): x+ = e; u = m (kp + kd/Ts) e - m kd/Ts x
+    return control.ss([[0.0]], [[1.0]], [[-M_KG * kd / TS_S]], [[M_KG * (kp + kd / TS_S)]], TS_S)
+
+
+def make_loop(kind: str) -> TrackingLoop:
+    plant = nominal_plant(M_KG, TS_S)
+    if kind == "delay":
+        return TrackingLoop.build(plant=plant, controller=linearised_z_controller(M_KG, 1.0, 1.0, TS_S),
+                                  q_filter=delay_q(), plant_inverse=double_difference_d(), ts_s=TS_S)
+    if kind == "lowpass":
+        return TrackingLoop.build(plant=plant, controller=linearised_z_controller(M_KG, 1.0, 1.0, TS_S),
+                                  q_filter=lowpass_q(), plant_inverse=lowpass_d(), ts_s=TS_S)
+    if kind == "siso_pd":
+        return TrackingLoop.build(plant=plant, controller=pd_controller_siso(), q_filter=lowpass_q(),
+                                  plant_inverse=lowpass_d(), ts_s=TS_S)
+    if kind == "flight":
+        return flight_tracking_loop()
+    raise AssertionError(kind)
+
+
+def random_filter(seed: int, taps: int, lookahead: int = 0) -> LearningFilter:
+    rng = np.random.default_rng(seed)
+    return LearningFilter(taps=tuple(float(x) for x in rng.normal(0.0, 50.0, taps)),
+                          lookahead_steps=lookahead, ts_s=TS_S)
+
+
+@pytest.fixture(scope="module")
+def box_dp() -> np.ndarray:
+    return box_disturbance(0.5)
+
+
+@pytest.fixture(scope="module")
+def causal_plan(box_dp):
+    return design_feedforward(box_dp, flight_tracking_loop(), params=SynthesisParams(kind="causal"))
+
+
+@pytest.fixture(scope="module")
+def lookahead_plan(box_dp):
+    return design_feedforward(box_dp, flight_tracking_loop(), params=SynthesisParams(kind="lookahead"))
+
+
+OMEGA = np.geomspace(1e-4, math.pi, 300)
+
+
+def dense_response(sys: control.StateSpace, omega: np.ndarray) -> np.ndarray:
+    """C (zI - A)^-1 B + D by dense solves (slycot's Hessenberg evaluation is less accurate on the
+    paper's realisation, ~1e-5 relative, which would blur the comparison)."""
+    a, b, c, d = (np.asarray(m) for m in (sys.A, sys.B, sys.C, sys.D))
+    eye = np.eye(a.shape[0])
+    return np.array([(c @ np.linalg.solve(np.exp(1j * w) * eye - a, b) + d)[0, 0] for w in omega])
+
+
+# --------------------------------------------------------------------------- nominal system
+def test_predicted_error_is_zero_before_the_grasp_and_the_box_makes_the_drone_dip(box_dp):
+    # GIVEN a box disturbance that starts at sample 100 (1 s of hover first)
+    loop = make_loop("flight")
+    d_p = np.concatenate([np.zeros(100), box_dp])
+    # WHEN the nominal tracking system runs on it
+    e_p = predicted_error(loop, d_p)
+    # THEN nothing happens before the grasp, and the box (negative force) makes z drop: e_p = r - z > 0
+    assert np.all(e_p[:101] == 0.0)
+    first_big = np.flatnonzero(np.abs(e_p) > 1e-3 * np.abs(e_p).max())[0]
+    assert e_p[first_big] > 0.0
+    # AND the DOB rejects the held box: e_p is back near zero before the release
+    assert abs(e_p[100 + 900]) < 0.05 * np.abs(e_p).max()
+
+
+def test_flight_loop_uses_the_flight_blocks():
+    # GIVEN the pipeline's own DOB and baseline
+    from companion.control.pipeline import ControlPipeline
+
+    pipe = ControlPipeline()
+    loop = flight_tracking_loop()
+    # THEN Q, D and C are exactly the flight matrices
+    for got, want in ((loop.q_filter, pipe.dob.q_filter()), (loop.plant_inverse, pipe.dob.plant_inverse()),
+                      (loop.controller, pipe.baseline.z_channel().controller_matrices())):
+        for g, w in zip((got.A, got.B, got.C, got.D), want):
+            np.testing.assert_array_equal(np.asarray(g).reshape(np.shape(w)), w)
+
+
+def test_feedforward_bypasses_the_dob_but_the_disturbance_does_not():
+    # GIVEN the nominal loop with a DOB whose Q has unit DC gain
+    loop = make_loop("lowpass")
+    cl = loop.closed_loop()
+    # WHEN comparing the DC gains from w (disturbance) and from d_f (feed-forward) to e
+    dc = np.asarray(cl.dcgain())
+    # THEN a constant disturbance leaves no error (DOB) while a constant d_f acts through C only
+    assert abs(dc[0, 0]) < 1e-6
+    assert dc[0, 1] == pytest.approx(1.0 / M_KG, rel=1e-6)
+
+
+# --------------------------------------------------------------------------- error system
+@pytest.mark.parametrize("loop_kind", ["delay", "lowpass", "siso_pd", "flight"])
+@pytest.mark.parametrize("seed,taps", [(0, 1), (1, 3), (2, 12)])
+def test_interconnection_matches_the_paper_closed_form(loop_kind, seed, taps):
+    # GIVEN a loop and a causal filter
+    loop = make_loop(loop_kind)
+    filt = random_filter(seed, taps)
+    # WHEN E is built by interconnection and by the paper's formula
+    e_ic = error_system(loop, filt)
+    e_paper = error_system_paper(loop, filt)
+    # THEN they are the same system up to a similarity transform: same order, same response
+    assert e_ic.nstates == e_paper.nstates
+    r_ic, r_paper = dense_response(e_ic, OMEGA), dense_response(e_paper, OMEGA)
+    tol = 1e-8 * np.abs(r_paper).max()
+    np.testing.assert_allclose(r_ic, r_paper, rtol=0, atol=tol)
+    # AND both equal 1 + T L
+    l_resp = np.polyval(np.array(filt.taps)[::-1], np.exp(-1j * OMEGA))
+    np.testing.assert_allclose(r_ic, 1 + freq_response(feedback_response(loop), OMEGA) * l_resp, rtol=0, atol=tol)
+    # AND the same poles: compared through the characteristic polynomial (repeated poles of Q and of
+    # the FIR's shift register are ill-conditioned as roots, not as coefficients)
+    np.testing.assert_allclose(np.poly(np.asarray(e_ic.A)), np.poly(np.asarray(e_paper.A)), atol=1e-7)
+
+
+def test_paper_closed_form_rejects_a_lookahead_filter():
+    with pytest.raises(ValueError, match="causal L"):
+        error_system_paper(make_loop("delay"), random_filter(0, 4, lookahead=2))
+
+
+@pytest.mark.parametrize("loop_kind", ["delay", "lowpass", "flight"])
+@pytest.mark.parametrize("seed,taps,lookahead", [(3, 1, 0), (4, 8, 0), (5, 8, 4), (6, 30, 15)])
+def test_e_at_minus_one_is_one_for_any_filter(loop_kind, seed, taps, lookahead):
+    # GIVEN any filter (random taps, causal or look-ahead)
+    loop = make_loop(loop_kind)
+    filt = random_filter(seed, taps, lookahead)
+    # WHEN E (or z^-p E) is evaluated at z = -1
+    value = complex(error_system(loop, filt)(-1.0)) * (-1.0) ** lookahead
+    # THEN E(-1) = 1: the sampling zero of the double integrator, whatever L is
+    assert value.real == pytest.approx(1.0, abs=1e-8)
+    assert abs(value.imag) < 1e-8
+
+
+def test_lookahead_error_system_matches_the_time_shifted_filter(box_dp):
+    # GIVEN a look-ahead filter and e_p
+    loop = make_loop("delay")
+    filt = random_filter(7, 10, lookahead=5)
+    e_p = predicted_error(loop, box_dp)
+    # WHEN the feed-forward d_f(k) = sum_j l_j e_p(k + p - j) is applied to the nominal loop with w = d_p
+    first, d_f = filt.apply(e_p)
+    n = d_f.size
+    w = np.concatenate([np.zeros(-first), box_dp, np.zeros(n + first - box_dp.size)])
+    e_direct = simulate(loop.closed_loop(), np.column_stack([w, d_f]))[:, 0]
+    # THEN it reproduces the error system's prediction sample for sample
+    np.testing.assert_allclose(error_sequence(error_system(loop, filt), filt, e_p), e_direct, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- synthesis and certificate
+def test_causal_certificate_meets_the_acceptance_thresholds(causal_plan):
+    c = causal_plan.certificate
+    assert c.filter_kind == "causal" and c.lookahead_steps == 0
+    assert c.stable and c.max_abs_eig < 1.0
+    assert c.gamma <= 1.25
+    assert c.in_band_max_abs_e <= 0.05
+    assert c.predicted_ratio <= 0.05
+    assert c.passed and c.failures == ()
+    # the two H-infinity computations agree
+    assert c.gamma_slycot is not None and abs(c.gamma_slycot - c.gamma_grid) <= 1e-3
+
+
+def test_lookahead_filter_beats_the_causal_one(causal_plan, lookahead_plan):
+    c, la = causal_plan.certificate, lookahead_plan.certificate
+    assert la.passed
+    assert la.gamma <= 1.02
+    assert la.predicted_ratio < 0.1 * c.predicted_ratio
+    assert lookahead_plan.first_step == -la.lookahead_steps < 0
+
+
+@pytest.mark.parametrize("plan_name", ["causal_plan", "lookahead_plan"])
+def test_certificate_states_the_in_band_bound_not_gamma_below_one(plan_name, request):
+    c = request.getfixturevalue(plan_name).certificate
+    # THEN E(-1) = 1 and gamma >= 1: the paper's gamma < 1 is impossible, and the note says so
+    assert c.e_at_minus_one == pytest.approx(1.0, abs=1e-8)
+    assert c.gamma >= 1.0 - 1e-9
+    assert "gamma < 1 cannot hold" in c.note and "in-band" in c.note
+    # AND the band holds e_p's energy below ~1-2 Hz
+    assert 0.0 <= c.band_low_hz < c.band_high_hz < 5.0
+
+
+def test_plan_reproduces_the_predicted_error_in_the_nominal_loop(causal_plan):
+    # GIVEN the plan's d_f on the grasp-indexed steps
+    loop = flight_tracking_loop()
+    n = len(causal_plan.d_p_n)
+    d_f = causal_plan.feedforward_window(0, n)
+    # WHEN the nominal loop flies d_p with it
+    e = simulate(loop.closed_loop(), np.column_stack([np.asarray(causal_plan.d_p_n), d_f]))[:, 0]
+    # THEN the error is the certificate's prediction, far below e_p
+    np.testing.assert_allclose(e, np.asarray(causal_plan.e_m)[:n], atol=1e-9)
+    ratio = np.linalg.norm(e) / np.linalg.norm(causal_plan.e_p_m)
+    assert ratio == pytest.approx(causal_plan.certificate.predicted_ratio, rel=1e-6)
+
+
+def test_feedforward_indexing(lookahead_plan):
+    p = lookahead_plan
+    assert p.feedforward_at(p.first_step - 1) == 0.0
+    assert p.feedforward_at(p.last_step + 1) == 0.0
+    assert p.feedforward_at(p.first_step) == p.d_f_n[0]
+    assert p.feedforward_at(0) == p.d_f_n[-p.first_step]
+    window = p.feedforward_window(p.first_step - 3, 6)
+    np.testing.assert_array_equal(window, [0.0, 0.0, 0.0, *p.d_f_n[:3]])
+    # the grasp-side feed-forward pushes up (d_f negative, like the box) during the grasp transient
+    assert min(p.d_f_n[: 150 - p.first_step]) < -0.05
+
+
+def test_certificate_json_round_trip(causal_plan):
+    data = json.loads(causal_plan.certificate.to_json())
+    assert data["passed"] is True
+    assert data["thresholds"] == {"gamma_max": 1.25, "in_band_max_abs_e": 0.05, "ratio_max": 0.05}
+    assert data["e_at_minus_one"] == pytest.approx(1.0)
+    plan = json.loads(json.dumps(causal_plan.to_dict()))
+    assert plan["first_step"] == 0 and len(plan["d_f_n"]) == len(causal_plan.d_f_n)
+
+
+def test_tightened_thresholds_fail_with_reasons(causal_plan):
+    # GIVEN the causal filter and thresholds it cannot meet
+    loop = flight_tracking_loop()
+    thr = CertificateThresholds(gamma_max=1.0, in_band_max_abs_e=1e-4, ratio_max=1e-4)
+    # WHEN certified
+    c = certify(loop, causal_plan.filter, np.asarray(causal_plan.e_p_m), thresholds=thr)
+    # THEN it fails and says why, check by check
+    assert not c.passed
+    assert [f.split(" ")[0] for f in c.failures] == ["gamma", "in-band", "predicted"]
+
+
+def test_slycot_failure_falls_back_to_the_grid(monkeypatch, causal_plan):
+    # GIVEN slycot's norm raising
+    def broken(*args, **kwargs):
+        raise RuntimeError("ab13dd: simulated failure")
+
+    monkeypatch.setattr(cert_mod.control, "linfnorm", broken)
+    # WHEN certified
+    c = certify(flight_tracking_loop(), causal_plan.filter, np.asarray(causal_plan.e_p_m))
+    # THEN gamma comes from the grid, and the certificate says so
+    assert c.gamma_slycot is None
+    assert c.gamma == c.gamma_grid == pytest.approx(causal_plan.certificate.gamma, abs=1e-3)
+    assert "grid only" in c.gamma_method and "simulated failure" in c.gamma_method
+
+
+def test_an_unstable_loop_is_reported_not_certified(box_dp):
+    # GIVEN a destabilising controller (negative gains)
+    loop = TrackingLoop.build(plant=nominal_plant(M_KG, TS_S), controller=linearised_z_controller(M_KG, -1.0, -1.0, TS_S),
+                              q_filter=delay_q(), plant_inverse=double_difference_d(), ts_s=TS_S)
+    filt = random_filter(0, 4)
+    # WHEN certified on a short e_p
+    c = certify(loop, filt, np.sin(np.arange(200) * 0.05))
+    # THEN it fails on stability
+    assert not c.stable and not c.passed
+    assert c.failures[0].startswith("E unstable")
+
+
+# --------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("d_p,match", [
+    (np.array([0.0, np.nan, 1.0]), "finite"),
+    (np.zeros(100), "identically zero"),
+    (np.array([1.0]), "at least 2"),
+])
+def test_design_feedforward_rejects_bad_disturbances(d_p, match):
+    with pytest.raises(ValueError, match=match):
+        design_feedforward(d_p, make_loop("delay"))
+
+
+@pytest.mark.parametrize("mapping,match", [
+    ({"kind": "acausal"}, "kind"),
+    ({"taps": 1}, "taps"),
+    ({"kind": "causal", "lookahead_steps": 3}, "causal"),
+    ({"gamma_cap": 0.9}, "gamma_cap"),
+    ({"bogus": 1}, "unknown key"),
+])
+def test_synthesis_params_are_validated(mapping, match):
+    with pytest.raises(ConfigError, match=match):
+        from_mapping(SynthesisParams, mapping)
+
+
+def test_tracking_loop_rejects_inconsistent_blocks():
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        TrackingLoop.build(plant=nominal_plant(M_KG, TS_S), controller=linearised_z_controller(M_KG, 1, 1, TS_S),
+                           q_filter=(np.zeros((1, 1)), np.ones((2, 1)), np.ones((1, 1)), np.zeros((1, 1))),
+                           plant_inverse=double_difference_d(), ts_s=TS_S)
+    with pytest.raises(ValueError, match="sample time"):
+        TrackingLoop.build(plant=nominal_plant(M_KG, 0.02), controller=linearised_z_controller(M_KG, 1, 1, TS_S),
+                           q_filter=delay_q(), plant_inverse=double_difference_d(), ts_s=TS_S)
+
+
+def test_box_disturbance_profile_shape():
+    d = box_disturbance(0.5)
+    assert d.shape == (1100,)
+    assert d[0] == 0.0
+    assert d[500] == pytest.approx(-0.5 * 9.81)
+    assert abs(d[-1]) < 0.01 * 0.5 * 9.81
+    assert np.all(np.diff(d[:100]) <= 0) and np.all(np.diff(d[1000:]) >= 0)
