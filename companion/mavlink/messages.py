@@ -1,4 +1,4 @@
-"""Typed views of PX4 telemetry and the session's events (plain data, no I/O).
+"""Plain data of the PX4 session (no I/O): telemetry views, events, settings, errors.
 
 PX4 flight modes travel in HEARTBEAT ``custom_mode`` as ``main << 16 | sub << 24``
 (``px4_custom_mode.h``). :func:`decode_px4_mode` and :func:`encode_px4_mode` convert
@@ -9,15 +9,15 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 __all__ = [
-    "AttitudeSample", "CommandAck", "Failsafe", "FlightMode", "LandedState", "LinkLost",
-    "LinkRestored", "ModeChanged", "PX4_AUTO_LAND", "PX4_AUTO_LOITER", "PX4_OFFBOARD",
-    "PX4_POSCTL", "SessionEvent", "StatusText", "SysStatus", "TelemetrySample", "VehicleState",
-    "decode_px4_mode", "encode_px4_mode",
+    "AttitudeSample", "CommandAck", "CommandRejected", "CommandTimeout", "ConnectTimeout", "Failsafe",
+    "FlightMode", "LandedState", "LinkLost", "LinkRestored", "ModeChanged", "OffboardError",
+    "PX4_AUTO_LAND", "PX4_AUTO_LOITER", "PX4_OFFBOARD", "PX4_POSCTL", "ReconnectPolicy",
+    "SessionClosed", "SessionConfig", "SessionError", "SessionEvent", "SessionStats", "StatusText",
+    "SysStatus", "TelemetrySample", "VehicleState", "decode_px4_mode", "encode_px4_mode",
 ]
-
 _MAIN_NAMES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
                7: "STABILIZED", 8: "RATTITUDE"}
 _AUTO_SUB_NAMES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
@@ -189,6 +189,8 @@ class VehicleState:
     last_position : TelemetrySample or None
     heartbeats : int
         Autopilot HEARTBEATs received.
+
+    The STATUSTEXT log is ``Px4Session.statustexts`` (a bounded deque).
     """
 
     connected: bool = False
@@ -202,7 +204,6 @@ class VehicleState:
     q_time_boot_ms: int = 0
     last_position: TelemetrySample | None = None
     heartbeats: int = 0
-    statustexts: list[StatusText] = field(default_factory=list)
 
 
 # ---------------------------------------------------------------------- events
@@ -243,3 +244,167 @@ class Failsafe:
 
 
 SessionEvent = LinkLost | LinkRestored | ModeChanged | Failsafe
+
+
+# ---------------------------------------------------------------------- settings and errors
+class SessionError(RuntimeError):
+    """Base class of the session's errors."""
+
+
+class ConnectTimeout(SessionError):
+    """No PX4 autopilot HEARTBEAT within the connect timeout."""
+
+
+class CommandTimeout(SessionError):
+    """A command got no final COMMAND_ACK after all attempts."""
+
+
+class CommandRejected(SessionError):
+    """A command was acknowledged with a result other than ACCEPTED (``ack`` holds it)."""
+
+    def __init__(self, message: str, ack: CommandAck) -> None:
+        super().__init__(message)
+        self.ack = ack
+
+
+class OffboardError(SessionError):
+    """The offboard handshake could not be done (no setpoint stream, or the mode did not change)."""
+
+
+class SessionClosed(SessionError):
+    """The session was closed while waiting."""
+
+
+@dataclass(frozen=True)
+class ReconnectPolicy:
+    """What to do when the link returns after a loss during OFFBOARD (see the module docstring).
+
+    Attributes
+    ----------
+    action : {"hold", "land", "resume"}
+        Default ``"hold"``.
+    resume_after_setpoints : int
+        ``resume`` only: setpoints to stream after reconnection before re-entering OFFBOARD.
+        Default 20 (0.2 s at 100 Hz); range 1..10000.
+    operator_allows_resume : bool
+        ``resume`` only: the operator's permission; without it ``resume`` acts as ``hold``.
+        Default False.
+    """
+
+    action: Literal["hold", "land", "resume"] = "hold"
+    resume_after_setpoints: int = 20
+    operator_allows_resume: bool = False
+
+    def __post_init__(self) -> None:
+        if self.action not in ("hold", "land", "resume"):
+            raise ValueError(f"action must be hold, land or resume, got {self.action!r}")
+        if not 1 <= self.resume_after_setpoints <= 10000:
+            raise ValueError(f"resume_after_setpoints must be in 1..10000, got {self.resume_after_setpoints}")
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """Settings of a :class:`Px4Session` (all times in seconds, monotonic clock).
+
+    Attributes
+    ----------
+    url : str
+        Link, e.g. ``"udpin:0.0.0.0:14540"`` (default, PX4 SITL's offboard link),
+        ``"udpout:127.0.0.1:14580"``, ``"serial:/dev/ttyAMA0:921600"``.
+    system_id : int
+        Our system id; companions share the vehicle's. Default 1, range 1..255.
+    component_id : int
+        Our component id. Default 191 (MAV_COMP_ID_ONBOARD_COMPUTER); 195 is MAVSDK's. 1..255.
+    autopilot_system_id, autopilot_component_id : int
+        The autopilot's ids. Default 1 and 1.
+    require_px4 : bool
+        Accept only an autopilot whose HEARTBEAT says MAV_AUTOPILOT_PX4. Default True.
+    heartbeat_rate_hz : float
+        Our HEARTBEAT rate. Default 1.0, range (0, 50].
+    connect_timeout_s : float
+        :meth:`Px4Session.wait_ready` default timeout. Default 10.0.
+    command_timeout_s : float
+        Wait for a COMMAND_ACK per attempt. Default 0.5.
+    command_attempts : int
+        Sends of one COMMAND_LONG before giving up (confirmation 0, 1, 2...). Default 3, 1..20.
+    in_progress_timeout_s : float
+        After an IN_PROGRESS ack, how long to wait for the final ack. Default 10.0.
+    mode_confirm_timeout_s : float
+        How long a requested mode may take to appear in HEARTBEAT. Default 3.0.
+    link_loss_timeout_s : float
+        Silence of the autopilot that counts as link loss. Default 0.5, range (0, 60]. Against
+        a lockstep simulator, which is silent while it waits for setpoints (the SITL stub: until
+        the first setpoint, and for ``--lockstep-idle-s`` after the last one), use more than
+        that silence, e.g. 2.0.
+    offboard_min_setpoints : int
+        Setpoints streamed without a gap before :meth:`Px4Session.start_offboard` may ask for
+        OFFBOARD. Default 10, range 1..10000.
+    offboard_stream_max_gap_s : float
+        A longer gap between setpoints restarts that count (PX4 wants > 2 Hz). Default 0.3.
+    telemetry_queue_len, event_queue_len : int
+        Capacity of the async iterators' queues; the oldest item is dropped when full.
+        Default 256 and 256.
+    statustext_keep : int
+        STATUSTEXT messages kept in :attr:`Px4Session.statustexts`. Default 200.
+    tlog_path : str
+        Record every packet sent and received here (``""``: no recording). Default ``""``.
+    reconnect : ReconnectPolicy
+        Behaviour after a link loss during OFFBOARD. Default ``hold``.
+    """
+
+    url: str = "udpin:0.0.0.0:14540"
+    system_id: int = 1
+    component_id: int = 191
+    autopilot_system_id: int = 1
+    autopilot_component_id: int = 1
+    require_px4: bool = True
+    heartbeat_rate_hz: float = 1.0
+    connect_timeout_s: float = 10.0
+    command_timeout_s: float = 0.5
+    command_attempts: int = 3
+    in_progress_timeout_s: float = 10.0
+    mode_confirm_timeout_s: float = 3.0
+    link_loss_timeout_s: float = 0.5
+    offboard_min_setpoints: int = 10
+    offboard_stream_max_gap_s: float = 0.3
+    telemetry_queue_len: int = 256
+    event_queue_len: int = 256
+    statustext_keep: int = 200
+    tlog_path: str = ""
+    reconnect: ReconnectPolicy = field(default_factory=ReconnectPolicy)
+
+    def __post_init__(self) -> None:
+        for name in ("system_id", "component_id", "autopilot_system_id", "autopilot_component_id"):
+            v = getattr(self, name)
+            if not 1 <= v <= 255:
+                raise ValueError(f"{name} must be in 1..255, got {v}")
+        if not 0.0 < self.heartbeat_rate_hz <= 50.0:
+            raise ValueError(f"heartbeat_rate_hz must be in (0, 50], got {self.heartbeat_rate_hz}")
+        for name in ("connect_timeout_s", "command_timeout_s", "in_progress_timeout_s",
+                     "mode_confirm_timeout_s", "offboard_stream_max_gap_s"):
+            v = getattr(self, name)
+            if not 0.0 < v <= 3600.0:
+                raise ValueError(f"{name} must be in (0, 3600] s, got {v}")
+        if not 0.0 < self.link_loss_timeout_s <= 60.0:
+            raise ValueError(f"link_loss_timeout_s must be in (0, 60] s, got {self.link_loss_timeout_s}")
+        if not 1 <= self.command_attempts <= 20:
+            raise ValueError(f"command_attempts must be in 1..20, got {self.command_attempts}")
+        if not 1 <= self.offboard_min_setpoints <= 10000:
+            raise ValueError(f"offboard_min_setpoints must be in 1..10000, got {self.offboard_min_setpoints}")
+        for name in ("telemetry_queue_len", "event_queue_len", "statustext_keep"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class SessionStats:
+    """Counters of the session (mutable; read only)."""
+
+    setpoints_sent: int = 0
+    setpoints_dropped: int = 0
+    setpoints_rejected: int = 0
+    telemetry_samples: int = 0
+    telemetry_queue_overflows: int = 0
+    commands_sent: int = 0
+    link_losses: int = 0
+    failsafes: int = 0
