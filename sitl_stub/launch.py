@@ -185,6 +185,8 @@ class LockstepDriver:
             raise StubProcessError(f"no heartbeat from the stub on port {listen_port} within {timeout_s} s")
         self._note(hb)
         self.conn.target_system, self.conn.target_component = 1, 1
+        if self.set_interval(32, 10_000) != 0:  # LOCAL_POSITION_NED at 100 Hz: one per period
+            raise StubProcessError("the stub refused a 100 Hz LOCAL_POSITION_NED stream")
 
     def _note(self, msg) -> None:
         kind = msg.get_type()
