@@ -35,7 +35,8 @@ from companion.control.thrust import ThrustModel
 from companion.replay.logdata import ControlStep, Series
 from companion.replay.segments import Segment
 
-__all__ = ["EstimateTrace", "accel_from_velocity", "cdob_step", "hover_from_d_hat", "run_dob_resampled", "run_dob_steps", "run_hte"]
+__all__ = ["EstimateTrace", "accel_from_velocity", "cdob_step", "hover_from_d_hat", "run_dob_resampled", "run_dob_steps", "run_hte",
+           "smooth_zero_phase"]
 
 
 @dataclass(frozen=True)
@@ -52,12 +53,15 @@ class EstimateTrace:
         The DOB estimate in newtons (cdob only).
     valid : ndarray of bool or None
         The HTE's validity flag (hte only).
+    smoothed_norm : ndarray or None
+        ``hover_thrust_norm`` through a zero-phase low pass (see :func:`smooth_zero_phase`).
     """
 
     t_s: np.ndarray
     hover_thrust_norm: np.ndarray
     d_hat_n: np.ndarray | None = None
     valid: np.ndarray | None = None
+    smoothed_norm: np.ndarray | None = None
 
 
 def hover_from_d_hat(d_hat_n: np.ndarray, model: ThrustModel) -> np.ndarray:
@@ -74,6 +78,28 @@ def _interp(series: Series, t: np.ndarray, default: float) -> np.ndarray:
 def _hold(series: Series, t: np.ndarray) -> np.ndarray:
     idx = np.clip(np.searchsorted(series.t_s, t, side="right") - 1, 0, None)
     return series.value[idx]
+
+
+def smooth_zero_phase(trace: EstimateTrace, cutoff_hz: float) -> EstimateTrace:
+    """Add a zero-phase (forward-backward) low-passed copy of the hover-thrust estimate.
+
+    Only possible offline: each sample is smoothed with the samples after it as well as those
+    before it, so the smoothed estimate has no lag (the DOB's own output lags by Q's group
+    delay) and much less noise. A 2nd-order Butterworth run forwards and backwards
+    (``scipy.signal.sosfiltfilt``) at the trace's median sample rate; a trace too short for
+    the filter, or a cut-off at or above 0.45 of its sample rate, is returned unsmoothed.
+    """
+    import scipy.signal
+
+    t, h = trace.t_s, trace.hover_thrust_norm
+    smoothed = h.copy()
+    if t.shape[0] > 2:
+        dt = np.diff(t)
+        fs = 1.0 / float(np.median(dt[dt > 0])) if np.any(dt > 0) else 0.0
+        sos = scipy.signal.butter(2, cutoff_hz, fs=fs, output="sos") if 0 < cutoff_hz < 0.45 * fs else None
+        if sos is not None and t.shape[0] > 3 * (2 * sos.shape[0] + 1):
+            smoothed = scipy.signal.sosfiltfilt(sos, h)
+    return EstimateTrace(t, h, d_hat_n=trace.d_hat_n, valid=trace.valid, smoothed_norm=smoothed)
 
 
 def cdob_step(dob: ConventionalDob, z_up_m: float, u_applied_prev_n: float, active: bool,

@@ -30,6 +30,13 @@ def _shade(ax, result: "ReplayResult") -> None:
         ax.text(t, 1.0, f" {kind}", transform=ax.get_xaxis_transform(), fontsize=7, va="top")
 
 
+def _legend(ax) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no data in the log", transform=ax.transAxes, ha="center", va="center")
+
+
 def plot_replay(result: "ReplayResult", out_dir: Path) -> list[Path]:
     """Write ``hover_thrust.png`` (thrust and estimates), ``z.png`` (height) and, when the DOB ran,
     ``disturbance.png``; returns the paths. Nothing is drawn for a log without airborne data
@@ -54,7 +61,10 @@ def plot_replay(result: "ReplayResult", out_dir: Path) -> list[Path]:
     for name in result.traces:
         tr = result.joined(name)
         if len(tr.t_s):
-            ax.plot(tr.t_s, tr.hover_thrust_norm, lw=1.3, label=f"{name} hover-thrust estimate")
+            ax.plot(tr.t_s, tr.hover_thrust_norm, lw=1.0 if tr.smoothed_norm is not None else 1.3,
+                    label=f"{name} hover-thrust estimate")
+        if tr.smoothed_norm is not None and len(tr.t_s):
+            ax.plot(tr.t_s, tr.smoothed_norm, lw=1.6, label=f"{name}, zero-phase smoothed")
     if len(log.px4_hover_thrust):
         ax.plot(*clip(log.px4_hover_thrust.t_s, log.px4_hover_thrust.value), lw=1.1, ls="--",
                 label="PX4 hover_thrust_estimate")
@@ -63,7 +73,7 @@ def plot_replay(result: "ReplayResult", out_dir: Path) -> list[Path]:
     ax.set_ylabel("normalised thrust")
     ax.set_title(f"{log.path.name}: thrust and hover-thrust estimates")
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax)
     fig.tight_layout()
     paths.append(out_dir / "hover_thrust.png")
     fig.savefig(paths[-1], dpi=110)
@@ -78,7 +88,7 @@ def plot_replay(result: "ReplayResult", out_dir: Path) -> list[Path]:
     ax.set_ylabel("height, up [m]")
     ax.set_title("height")
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax)
     fig.tight_layout()
     paths.append(out_dir / "z.png")
     fig.savefig(paths[-1], dpi=110)

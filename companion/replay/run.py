@@ -17,7 +17,7 @@ import numpy as np
 from companion.config import replace_checked
 from companion.control.pipeline import ControlPipeline, PipelineConfig
 from companion.control.thrust import ThrustModel
-from companion.replay.estimate import EstimateTrace, run_dob_resampled, run_dob_steps, run_hte
+from companion.replay.estimate import EstimateTrace, run_dob_resampled, run_dob_steps, run_hte, smooth_zero_phase
 from companion.replay.logdata import LogData, ReplayError
 from companion.replay.segments import Segment, SegmentParams, airborne_segments
 from companion.replay.sources import FlightSignals, open_log
@@ -48,6 +48,9 @@ class ReplayOptions:
         ``MPC_THR_HOVER`` when it has one, else the flight configuration's. Range (0, 1).
     estimators : tuple of str
         Any of :data:`ESTIMATORS`. Default both.
+    smooth_hz : float
+        Cut-off of the zero-phase low pass applied offline to the DOB's hover-thrust estimate
+        (0: off). Default 0.5, range [0, 10], Hz.
     segments : SegmentParams
         How airborne spans are found.
     config : PipelineConfig
@@ -59,6 +62,7 @@ class ReplayOptions:
     mass_kg: float | None = None
     hover_thrust_norm: float | None = None
     estimators: tuple[str, ...] = ESTIMATORS
+    smooth_hz: float = 0.5
     segments: SegmentParams = field(default_factory=SegmentParams)
     config: PipelineConfig = field(default_factory=PipelineConfig)
 
@@ -67,6 +71,8 @@ class ReplayOptions:
             raise ValueError(f"mass_kg must be in (0, 100] kg, got {self.mass_kg!r}")
         if self.hover_thrust_norm is not None and not (0.0 < self.hover_thrust_norm < 1.0):
             raise ValueError(f"hover_thrust_norm must be in (0, 1), got {self.hover_thrust_norm!r}")
+        if not (0.0 <= self.smooth_hz <= 10.0):
+            raise ValueError(f"smooth_hz must be in [0, 10] Hz, got {self.smooth_hz!r}")
         unknown = [e for e in self.estimators if e not in ESTIMATORS]
         if unknown or not self.estimators:
             raise ValueError(f"unknown estimator(s) {', '.join(unknown) or '(none given)'}; "
@@ -105,16 +111,40 @@ class ReplayResult:
             return EstimateTrace(np.zeros(0), np.zeros(0))
         d = [p.d_hat_n for p in parts if p.d_hat_n is not None]
         v = [p.valid for p in parts if p.valid is not None]
+        sm = [p.smoothed_norm for p in parts if p.smoothed_norm is not None]
         return EstimateTrace(np.concatenate([p.t_s for p in parts]),
                              np.concatenate([p.hover_thrust_norm for p in parts]),
-                             d_hat_n=np.concatenate(d) if d else None, valid=np.concatenate(v) if v else None)
+                             d_hat_n=np.concatenate(d) if d else None, valid=np.concatenate(v) if v else None,
+                             smoothed_norm=np.concatenate(sm) if len(sm) == len(parts) else None)
+
+    def primary(self, name: str) -> np.ndarray:
+        """The estimate reported for ``name``: the smoothed one where it exists."""
+        tr = self.joined(name)
+        return tr.smoothed_norm if tr.smoothed_norm is not None else tr.hover_thrust_norm
 
 
-def _steps_at_period(log: LogData, period_s: float) -> bool:
-    """Whether the log's control steps were taken at the control period (so can be fed one for one)."""
-    if len(log.steps) < 10:
+def _pipeline_steps(log: LogData, signals: FlightSignals | None) -> list:
+    """The recorded setpoints that came out of the control pipeline.
+
+    With the live loop's ``signals.csv``: exactly the steps it recorded as valid (matched on the
+    vehicle time of the sample each answers). Otherwise every setpoint with thrust: a zero-thrust,
+    level setpoint is the proof-of-life stream sent before take-off, not a control step (the
+    pipeline never sends less than its minimum thrust).
+    """
+    if signals is not None and signals.time_s.size:
+        ok = np.isfinite(signals.time_s)
+        if signals.valid is not None:
+            ok &= signals.valid > 0.5
+        wanted = {int(round(t * 1000.0)) for t in signals.time_s[ok]}
+        return [s for s in log.steps if int(round(s.t_s * 1000.0)) in wanted]
+    return [s for s in log.steps if s.thrust_norm > 0.0]
+
+
+def _steps_at_period(log: LogData, steps: list, period_s: float) -> bool:
+    """Whether the control steps were taken at the control period (so can be fed one for one)."""
+    if len(steps) < 10:
         return False
-    t = np.array([s.t_s for s in log.steps])
+    t = np.array([s.t_s for s in steps])
     dt = np.diff(t)
     dt = dt[dt > 0]
     if dt.size == 0:
@@ -143,13 +173,19 @@ def _diff_stats(a: np.ndarray, b: np.ndarray) -> dict:
 
 def _compare_live(trace: EstimateTrace, signals: FlightSignals) -> dict:
     """Replayed ``d_hat`` against the live loop's ``signals.csv`` (same steps, same order)."""
-    n = min(len(trace.t_s), len(signals.time_s))
-    out = {"replayed_steps": int(len(trace.t_s)), "live_steps": int(len(signals.time_s))}
+    live_t, live_d = signals.time_s, signals.d_hat_n
+    if signals.valid is not None:
+        keep = signals.valid > 0.5
+        live_t, live_d = live_t[keep], live_d[keep]
+    n = min(len(trace.t_s), len(live_t))
+    out = {"replayed_steps": int(len(trace.t_s)), "live_steps": int(len(live_t))}
     if n == 0 or trace.d_hat_n is None:
         out.update(_diff_stats(np.zeros(0), np.zeros(0)))
+        out["max_abs_diff_n"] = out.pop("max_abs_diff")
+        out["median_abs_diff_n"] = out.pop("median_abs_diff")
         return out
-    time_offset = float(np.nanmax(np.abs(trace.t_s[:n] - signals.time_s[:n])))
-    out.update(_diff_stats(trace.d_hat_n[:n], signals.d_hat_n[:n]))
+    time_offset = float(np.nanmax(np.abs(trace.t_s[:n] - live_t[:n])))
+    out.update(_diff_stats(trace.d_hat_n[:n], live_d[:n]))
     out["max_abs_diff_n"] = out.pop("max_abs_diff")
     out["median_abs_diff_n"] = out.pop("median_abs_diff")
     out["max_time_offset_s"] = time_offset
@@ -178,7 +214,7 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None) -> Replay
     segments, rejected, notes = airborne_segments(log.armed, log.in_air, t_end, options.segments)
     result = ReplayResult(log=log, options=options, segments=segments, rejected=rejected, notes=notes,
                           traces={}, hover_thrust_norm_param=hover, mass_kg=mass,
-                          mass_known=options.mass_kg is not None)
+                          mass_known=options.mass_kg is not None or log.format == "flight")
     if not segments:
         result.cannot.append("no airborne segment: " + (
             "; ".join(s.reason for s in rejected) if rejected else
@@ -194,17 +230,21 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None) -> Replay
 
     if "cdob" in options.estimators:
         dob = ControlPipeline(config).dob  # built exactly as the live loop builds it
-        if _steps_at_period(log, config.sample_time_s):
+        steps = _pipeline_steps(log, signals)
+        if _steps_at_period(log, steps, config.sample_time_s):
             # the live loop's own sequence, from its first step: the live d_hat depends on all of it
-            full = run_dob_steps(log.steps, dob, model, min_height_m=config.observer_min_height_m)
+            full = run_dob_steps(steps, dob, model, min_height_m=config.observer_min_height_m)
             if signals is not None:
                 result.live_comparison = _compare_live(full, signals)
-            keep = _in_segments(full.t_s, segments)
-            result.traces["cdob"] = [EstimateTrace(full.t_s[keep], full.hover_thrust_norm[keep],
-                                                   d_hat_n=full.d_hat_n[keep])]
+            parts = []
+            for seg in segments:
+                keep = (full.t_s >= seg.t_start_s) & (full.t_s <= seg.t_end_s)
+                parts.append(EstimateTrace(full.t_s[keep], full.hover_thrust_norm[keep], d_hat_n=full.d_hat_n[keep]))
         else:
-            result.traces["cdob"] = [run_dob_resampled(log.z_ned_m, log.thrust_norm, log.tilt_cos, s, dob, model)
-                                     for s in segments]
+            parts = [run_dob_resampled(log.z_ned_m, log.thrust_norm, log.tilt_cos, s, dob, model) for s in segments]
+        if options.smooth_hz > 0:
+            parts = [smooth_zero_phase(p, options.smooth_hz) for p in parts]
+        result.traces["cdob"] = parts
     if "hte" in options.estimators:
         result.traces["hte"] = [run_hte(log.z_ned_m, log.vz_ned_m_s, log.az_ned_m_s2, log.thrust_norm,
                                         log.tilt_cos, s, config.hte, hover_thrust_norm=hover,
@@ -218,7 +258,7 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None) -> Replay
                 continue
             t = px4.t_s[keep]
             inside = (t >= tr.t_s[0]) & (t <= tr.t_s[-1])
-            ours = np.interp(t[inside], tr.t_s, tr.hover_thrust_norm)
+            ours = np.interp(t[inside], tr.t_s, result.primary(name))
             result.px4_comparison[name] = _diff_stats(ours, px4.value[keep][inside])
     return result
 
@@ -245,8 +285,14 @@ def to_json(result: ReplayResult) -> dict:
                 entry["d_hat_n"] = _floats(tr.d_hat_n)
         if tr.valid is not None:
             entry["valid"] = [bool(v) for v in tr.valid]
+        if tr.smoothed_norm is not None:
+            entry["hover_thrust_norm_smoothed"] = _floats(tr.smoothed_norm)
         estimators[name] = entry
     best_trace = result.joined(best) if best else None
+    method = {"cdob": "conventional DOB (the flight code) expressed as hover thrust",
+              "hte": "PX4-style hover-thrust estimator (the flight code)"}.get(best or "", "")
+    if best_trace is not None and best_trace.smoothed_norm is not None:
+        method += f", zero-phase {result.options.smooth_hz:g} Hz low pass (offline)"
     return {
         "log": {
             "path": str(log.path), "format": log.format, "autopilot": log.autopilot,
@@ -266,8 +312,9 @@ def to_json(result: ReplayResult) -> dict:
         "cannot_estimate": result.cannot,
         "hover_thrust_estimate": {
             "estimator": best,
+            "method": method,
             "t_s": _floats(best_trace.t_s) if best_trace is not None else [],
-            "value": _floats(best_trace.hover_thrust_norm) if best_trace is not None else [],
+            "value": _floats(result.primary(best)) if best_trace is not None else [],
         },
         "estimators": estimators,
         "px4_hover_thrust_comparison": result.px4_comparison or None,
@@ -320,9 +367,9 @@ def summary_text(result: ReplayResult) -> str:
         if len(tr.t_s) == 0:
             lines.append(f"{name}: no output")
             continue
-        last = tr.hover_thrust_norm[-1]
-        text = f"{name}: {len(tr.t_s)} estimates, hover thrust {np.min(tr.hover_thrust_norm):.3f} .. " \
-               f"{np.max(tr.hover_thrust_norm):.3f} (last {last:.3f})"
+        est = result.primary(name)
+        text = f"{name}: {len(tr.t_s)} estimates, hover thrust {np.min(est):.3f} .. {np.max(est):.3f} " \
+               f"(last {est[-1]:.3f}{', zero-phase smoothed' if tr.smoothed_norm is not None else ''})"
         if tr.d_hat_n is not None and result.mass_known:
             text += f", d_hat {np.min(tr.d_hat_n):.2f} .. {np.max(tr.d_hat_n):.2f} N"
         lines.append(text)

@@ -40,12 +40,15 @@ class FlightSignals:
         The thrust sent, 0..1.
     z_m : ndarray
         Altitude used, paper frame (z up), m.
+    valid : ndarray or None
+        1 where the step produced a setpoint, 0 where not (None if the column is missing).
     """
 
     time_s: np.ndarray
     d_hat_n: np.ndarray
     thrust_norm: np.ndarray
     z_m: np.ndarray
+    valid: np.ndarray | None = None
 
 
 def _read_signals(path: Path) -> FlightSignals:
@@ -60,7 +63,8 @@ def _read_signals(path: Path) -> FlightSignals:
     def col(name: str) -> np.ndarray:
         return rec.data[name] if name in rec.data else np.full(n, np.nan)
 
-    return FlightSignals(col("time_s"), col("d_hat_n"), col("thrust_norm"), col("z_m"))
+    return FlightSignals(col("time_s"), col("d_hat_n"), col("thrust_norm"), col("z_m"),
+                         rec.data.get("valid"))
 
 
 def open_log(path: str | Path) -> tuple[LogData, FlightSignals | None]:
