@@ -265,7 +265,10 @@ class ConventionalDob:
             return q, ddiff
         den = q_denominator(p.q_kind, p.q_order, p.q_bandwidth_hz, ts)
         num = q_numerator(den, p.q_type, p.q_nyquist_zeros)
-        iir = _iir(num, den)
+        ai, bi, ci, di = _iir(num, den)
+        # B(1)/A(1) = 1 analytically; remove the realisation's rounding so Q(1) = 1 to the last bits.
+        dc = float((ci @ np.linalg.solve(np.eye(ai.shape[0]) - ai, bi) + di)[0, 0])
+        iir: StateSpace = (ai, bi, ci / dc, di / dc)
         # w (1 + w)/2 with states [u_{k-1}, u_{k-2}].
         delay_avg: StateSpace = (
             np.array([[0.0, 0.0], [1.0, 0.0]]),

@@ -361,7 +361,12 @@ class ControlPipeline:
             self.dob.reset(z_up, 0.0)
             self._prev_vz_up = vz_up
         active = observer_enabled and z_up >= cfg.observer_min_height_m
-        d_f = feedforward_n if math.isfinite(feedforward_n) else 0.0
+        try:
+            d_f = float(feedforward_n)
+        except (TypeError, ValueError):
+            d_f = 0.0
+        if not math.isfinite(d_f):
+            d_f = 0.0
 
         # Observers, fed with what was sent over the previous period.
         d_hat = 0.0
