@@ -624,6 +624,9 @@ class Px4Session:
         async with lock:
             if self._closed:
                 raise SessionClosed("session closed")
+            if self._transport.closed:
+                raise SessionError(f"command {_command_name(command)}: link {self._transport.url} is closed "
+                                   f"({self._transport.close_reason or 'closed'})")
             pending = _Pending(self._loop)
             self._pending[command] = pending
             try:

@@ -36,7 +36,7 @@ from companion.mavlink.messages import (
 )
 from companion.mavlink.session import (
     CommandRejected, CommandTimeout, ConnectTimeout, OffboardError, Px4Session, ReconnectPolicy,
-    SessionConfig,
+    SessionConfig, SessionError,
 )
 
 LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
@@ -490,6 +490,36 @@ async def test_garbage_from_the_peer_is_counted_and_survived(peer_factory):
 
 
 
+async def test_link_closed_under_the_session_is_reported_not_crashed(peer_factory):
+    # GIVEN a connected session
+    peer = peer_factory()
+    async with Px4Session(_config(peer.port, command_timeout_s=0.1)) as s:
+        await s.wait_ready(10.0)
+        events = []
+        s.add_event_callback(events.append)
+        # WHEN its socket is closed underneath it
+        await s.transport.close()
+        lost, _ = await _wait_for_event(s, LinkLost, 3.0)
+        # THEN link loss is reported (to the queue and the callback), setpoints are dropped,
+        # and commands fail at once with a clear error
+        assert events and events[0] == lost and not s.commanding
+        assert s.send_attitude_target(0, LEVEL_Q, 0.5) is False
+        with pytest.raises(SessionError, match="is closed"):
+            await s.arm()
+
+
+async def test_wait_for_a_vehicle_state(peer_factory):
+    # GIVEN a connected, disarmed vehicle WHEN waiting for "armed" after arming THEN it is seen in HEARTBEAT;
+    # a condition that never holds times out with False
+    peer = peer_factory()
+    async with Px4Session(_config(peer.port)) as s:
+        await s.wait_ready(10.0)
+        assert await s.wait_for(lambda st: st.armed, 0.2) is False
+        await s.arm()
+        assert await s.wait_for(lambda st: st.armed, 3.0) is True
+        await s.disarm()
+        assert await s.wait_for(lambda st: not st.armed, 3.0) is True
+
 # ====================================================================== against the SITL stub
 @contextlib.asynccontextmanager
 async def _stub_session(tmp_path: Path, *stub_args: str, **cfg_kw):
@@ -600,6 +630,20 @@ async def test_stub_link_loss_and_default_policy(tmp_path, cut):
                  if m.command == 176 and m.param2 == 6.0 and m.get_srcComponent() == 191]
     assert {m.confirmation for m in set_modes} == {0}
 
+
+
+@pytest.mark.parametrize("gripper_ack", ["immediate", "px4"])
+async def test_stub_gripper_acks(tmp_path, gripper_ack):
+    # GIVEN the stub acking DO_GRIPPER at once, or as real PX4 (IN_PROGRESS, then ACCEPTED when done)
+    async with _stub_session(tmp_path, "--gripper-ack", gripper_ack, command_timeout_s=0.2) as (_stub, s):
+        # WHEN we grab and release THEN both end ACCEPTED, each sent once (no resend after IN_PROGRESS)
+        grab = await s.send_gripper(True)
+        release = await s.send_gripper(False)
+        assert grab.accepted and release.accepted and grab.attempts == 1 and release.attempts == 1
+    grips = [m for m in _tlog_messages(tmp_path / "companion.tlog", "COMMAND_LONG") if m.command == 211]
+    assert [m.param2 for m in grips] == [1.0, 0.0]
+    acks = [m.result for m in _tlog_messages(tmp_path / "companion.tlog", "COMMAND_ACK") if m.command == 211]
+    assert (5 in acks) == (gripper_ack == "px4") and acks.count(0) == 2
 
 if __name__ == "__main__":
     raise SystemExit(_peer_main(sys.argv[1:]))
