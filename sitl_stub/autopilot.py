@@ -296,8 +296,12 @@ class Autopilot:
         return out
 
     def _offboard_signal_ok(self, now_s: float) -> bool:
-        fresh = now_s - self.last_setpoint_s <= self.params.com_of_loss_t_s
-        fast = self.last_setpoint_s - self._prev_setpoint_s < 1.0 / _MIN_SETPOINT_RATE_HZ
+        # Faster than 2 Hz: the newest setpoint is younger than 0.5 s (and than COM_OF_LOSS_T) and,
+        # unless it opened a new stream (MAVSDK sets one setpoint, then starts), follows the
+        # previous one by less than 0.5 s.
+        min_period = 1.0 / _MIN_SETPOINT_RATE_HZ
+        fresh = now_s - self.last_setpoint_s <= min(self.params.com_of_loss_t_s, min_period)
+        fast = self._prev_setpoint_s == -math.inf or self.last_setpoint_s - self._prev_setpoint_s < min_period
         return fresh and fast
 
     def _set_mode(self, mode: tuple[int, int], now_s: float, *, reason: str = "") -> None:
@@ -478,7 +482,9 @@ class Autopilot:
                 self._text(mav.MAV_SEVERITY_WARNING, f"Setpoint rejected ({self.rejected_setpoints} total)")
             return
         self.valid_setpoints += 1
-        if now_s > self.last_setpoint_s:
+        if now_s - self.last_setpoint_s > self.params.com_of_loss_t_s:
+            self._prev_setpoint_s = -math.inf          # a new stream begins
+        elif now_s > self.last_setpoint_s:
             self._prev_setpoint_s = self.last_setpoint_s
         self.last_setpoint_s = now_s
         if not ignore_att:

@@ -137,13 +137,17 @@ def test_nan_parameters_are_answered_not_crashed(h, command, params):
 def test_offboard_needs_a_fresh_fast_stream(h):
     # GIVEN no setpoints WHEN OFFBOARD is requested THEN TEMPORARILY_REJECTED
     assert h.ack(176, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED
-    # GIVEN setpoints at 1 Hz (slower than PX4's 2 Hz) THEN still rejected
+    # GIVEN setpoints at 1.25 Hz (slower than PX4's 2 Hz) THEN still rejected
     for _ in range(3):
         h.setpoint()
-        h.tick(100)
+        h.tick(80)
     h.setpoint()
     assert h.ack(176, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    # GIVEN one setpoint 0.6 s old THEN rejected too
+    h.tick(60)
+    assert h.ack(176, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED
     # GIVEN a 100 Hz stream THEN accepted (disarmed is fine) and the mode really changes
+    h.tick(120)
     h.stream(5)
     assert h.ack(176, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
     assert h.ap.mode == Mode.OFFBOARD
@@ -151,6 +155,10 @@ def test_offboard_needs_a_fresh_fast_stream(h):
     assert h.ack(176, 1, 4, 3) == mav.MAV_RESULT_ACCEPTED
     h.tick(120)
     assert h.ack(176, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    # GIVEN a single fresh setpoint opening a new stream (MAVSDK: set once, then start) THEN accepted
+    h.setpoint()
+    h.tick(5)
+    assert h.ack(176, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
 
 
 def test_set_mode_requires_custom_mode_bit(h):
