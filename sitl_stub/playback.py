@@ -190,8 +190,9 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
         sock.close()
         raise PlaybackError(f"cannot bind UDP {local[0]}:{local[1]}: {exc.strerror or exc}") from None
     sock.setblocking(False)
-    _LOG.info("playing %d packets of %s at %gx from %s to %s", len(packets), log_path, speed,
-              "%s:%d" % sock.getsockname(), peer)
+    # the same start line as the simulating stub, which StubProcess waits for
+    _LOG.info("sitl-stub listening on %s:%d (playback of %d packets of %s at %gx, speaking to %s)",
+              *sock.getsockname()[:2], len(packets), log_path, speed, "nobody yet" if peer is None else "%s:%d" % peer)
 
     sent = heartbeats = received = 0
     stopped = False

@@ -54,6 +54,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="hover-thrust parameter of the thrust model, 0..1 (default: the log's MPC_THR_HOVER, else 0.5)")
     p.add_argument("--estimators", type=_estimators, default=("cdob", "hte"),
                    help="comma-separated subset of cdob,hte (default both)")
+    p.add_argument("--config", type=Path, default=None, metavar="TOML",
+                   help="the flight's configuration (the [pipeline] table, as for `companion fly --config`); "
+                        "default: DIR/pipeline.json of a flight folder, else the flight defaults")
+    p.add_argument("--smooth-hz", type=float, default=0.5,
+                   help="zero-phase low pass applied offline to the DOB's hover-thrust estimate, Hz (0: off; default 0.5)")
     p.add_argument("--min-airborne-s", type=float, default=2.0,
                    help="shortest armed-and-in-air span accepted as a flight (default 2 s)")
     p.set_defaults(func=run)
@@ -66,10 +71,24 @@ def run(args: argparse.Namespace) -> int:
     from companion.replay.run import ReplayOptions, replay_log, summary_text, write_report
     from companion.replay.segments import SegmentParams
 
+    from companion.config import from_mapping
+    from companion.control.pipeline import PipelineConfig
+
     try:
+        config = PipelineConfig()
+        if args.config is not None:
+            import tomllib
+
+            try:
+                data = tomllib.loads(args.config.read_text())
+            except OSError as exc:
+                raise ConfigError(f"cannot read {args.config}: {exc.strerror or exc}") from None
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"{args.config}: not valid TOML ({exc})") from None
+            config = from_mapping(PipelineConfig, data.get("pipeline", {}))
         options = ReplayOptions(mass_kg=args.mass_kg, hover_thrust_norm=args.hover_thrust,
-                                estimators=tuple(args.estimators),
-                                segments=SegmentParams(min_duration_s=args.min_airborne_s))
+                                estimators=tuple(args.estimators), smooth_hz=args.smooth_hz,
+                                segments=SegmentParams(min_duration_s=args.min_airborne_s), config=config)
     except (ValueError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

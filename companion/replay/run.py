@@ -140,6 +140,24 @@ def _pipeline_steps(log: LogData, signals: FlightSignals | None) -> list:
     return [s for s in log.steps if s.thrust_norm > 0.0]
 
 
+#: File in a ``companion fly`` folder holding the flight's PipelineConfig as JSON, when written.
+FLIGHT_CONFIG = "pipeline.json"
+
+
+def _flight_config(folder: Path, log: LogData) -> PipelineConfig | None:
+    """The flight's own control configuration from ``DIR/pipeline.json`` (None if absent)."""
+    from companion.config import ConfigError, from_mapping
+
+    path = folder / FLIGHT_CONFIG
+    if not path.is_file():
+        return None
+    try:
+        return from_mapping(PipelineConfig, json.loads(path.read_text()))
+    except (OSError, ValueError, ConfigError) as exc:
+        log.warnings.append(f"{path}: not a usable pipeline configuration ({exc}); defaults used")
+        return None
+
+
 def _steps_at_period(log: LogData, steps: list, period_s: float) -> bool:
     """Whether the control steps were taken at the control period (so can be fed one for one)."""
     if len(steps) < 10:
@@ -203,6 +221,8 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None) -> Replay
     options = options or ReplayOptions()
     log, signals = open_log(path)
     base = options.config
+    if log.format == "flight" and options.config == PipelineConfig():
+        base = _flight_config(Path(path), log) or base
     hover = options.hover_thrust_norm or log.hover_thrust_param_norm or base.vehicle.hover_thrust_norm
     if not (0.0 < hover < 1.0):
         log.warnings.append(f"logged hover thrust {hover!r} out of (0, 1): {base.vehicle.hover_thrust_norm} used")
