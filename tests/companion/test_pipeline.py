@@ -1,0 +1,207 @@
+"""Control pipeline: robustness to any input, float32 round trip, replay exactness, modes."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion import frames
+from companion.config import ConfigError, from_mapping
+from companion.control.baseline import BaselineParams, Reference
+from companion.control.dob import ConventionalDob
+from companion.control.pipeline import ControlPipeline, PipelineConfig, VehicleSample
+
+REF = Reference((1.0, 1.0, 1.0), yaw_rad=math.pi / 2)
+HOVER_Q = (1.0, 0.0, 0.0, 0.0)
+
+any_float = st.one_of(
+    st.floats(-50.0, 50.0),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([math.nan, math.inf, -math.inf, 1e30, -1e30]),
+)
+sample_st = st.builds(
+    lambda p, v, q: VehicleSample(p, v, q),
+    st.tuples(any_float, any_float, any_float),
+    st.tuples(any_float, any_float, any_float),
+    st.one_of(
+        st.tuples(any_float, any_float, any_float, any_float),
+        st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(
+            lambda q: sum(c * c for c in q) > 0.01).map(lambda q: tuple(c / math.sqrt(sum(x * x for x in q)) for c in q)),
+    ),
+)
+
+
+def f32(x: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", x))[0]
+
+
+def check_output(out, cfg: PipelineConfig) -> None:
+    if out.valid:
+        vals = (*out.q_ned_frd, out.thrust_norm, out.u1_n, out.d_hat_n, out.u_bar_n, out.thrust_n)
+        assert all(math.isfinite(v) for v in vals)
+        assert abs(math.sqrt(sum(c * c for c in out.q_ned_frd)) - 1.0) < 1e-6
+        assert 0.0 <= cfg.thrust_limits.min_thrust_norm <= out.thrust_norm <= cfg.thrust_limits.max_thrust_norm <= 1.0
+        roll, pitch, _ = frames.quat_to_euler(frames.q_ned_frd_to_enu_flu(out.q_ned_frd))
+        assert math.hypot(float(roll), float(pitch)) <= cfg.baseline.max_tilt_rad + 1e-5
+        assert out.thrust_norm == f32(out.thrust_norm) and all(c == f32(c) for c in out.q_ned_frd)
+        assert out.reason == ""
+    else:
+        assert out.reason
+        assert all(math.isnan(c) for c in out.q_ned_frd) and math.isnan(out.thrust_norm)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(sample_st, min_size=1, max_size=25), st.sampled_from(["cdob", "hte", "none"]),
+       st.lists(any_float, min_size=25, max_size=25))
+def test_any_input_gives_a_safe_setpoint_or_none(samples, observer, ff):
+    # GIVEN a pipeline and a stream of arbitrary (finite, absurd or non-finite) telemetry and feed-forward
+    cfg = PipelineConfig(observer=observer)
+    pipeline = ControlPipeline(cfg)
+    for k, sample in enumerate(samples):
+        # WHEN each is stepped THEN the output is either a safe setpoint or explicitly invalid
+        out = pipeline.step(0.01 * (k + 1), sample, REF, ff[k])
+        check_output(out, cfg)
+
+
+@pytest.mark.parametrize(
+    ("sample", "reason"),
+    [
+        (VehicleSample((0.0, 0.0, math.nan), (0.0, 0.0, 0.0), HOVER_Q), "non-finite"),
+        (VehicleSample((0.0, 0.0, -1.0), (0.0, 0.0, 1e4), HOVER_Q), "velocity"),
+        (VehicleSample((1e7, 0.0, -1.0), (0.0, 0.0, 0.0), HOVER_Q), "position"),
+        (VehicleSample((0.0, 0.0, -1.0), (0.0, 0.0, 0.0), (0.5, 0.0, 0.0, 0.0)), "quaternion"),
+        (VehicleSample((0.0, 0.0), (0.0, 0.0, 0.0), HOVER_Q), "malformed"),
+    ],
+)
+def test_bad_samples_name_the_reason(sample, reason):
+    # GIVEN a bad sample WHEN stepped THEN no setpoint and the reason says why
+    out = ControlPipeline().step(1.0, sample, REF)
+    assert not out.valid and reason in out.reason
+
+
+def test_time_must_increase_and_state_is_kept_on_rejection():
+    # GIVEN two pipelines fed the same good samples, one also fed a repeated time stamp
+    s1 = VehicleSample((1.0, 1.0, -1.0), (0.0, 0.0, 0.0), HOVER_Q)
+    s2 = VehicleSample((1.0, 1.0, -1.01), (0.0, 0.0, -0.1), HOVER_Q)
+    a, b = ControlPipeline(), ControlPipeline()
+    a.step(0.01, s1, REF)
+    b.step(0.01, s1, REF)
+    bad = a.step(0.01, s2, REF)
+    # THEN the repeat is refused, and the next sample gives exactly what it would have without it
+    assert not bad.valid and "time" in bad.reason
+    assert a.step(0.02, s2, REF) == b.step(0.02, s2, REF)
+
+
+def test_reference_not_finite_is_refused():
+    out = ControlPipeline().step(0.01, VehicleSample((1.0, 1.0, -1.0), (0.0, 0.0, 0.0), HOVER_Q),
+                                 Reference((1.0, math.nan, 1.0)))
+    assert not out.valid and "reference" in out.reason
+
+
+def test_level_hover_on_reference_sends_hover_setpoint():
+    # GIVEN the vehicle still at the reference (1, 1, 1) ENU facing north
+    out = ControlPipeline().step(0.01, VehicleSample((1.0, 1.0, -1.0), (0.0, 0.0, 0.0), HOVER_Q), REF)
+    # THEN the setpoint is level facing north with the hover thrust, and the errors are zero
+    assert out.valid and np.allclose(out.q_ned_frd, HOVER_Q, atol=1e-7)
+    assert out.thrust_norm == pytest.approx(0.5, abs=1e-6)
+    assert out.e_z_m == 0.0 and out.d_hat_n == pytest.approx(0.0, abs=1e-9)
+
+
+def test_frame_direction_of_corrections():
+    # GIVEN the vehicle 0.5 m south (NED x = 0.5 instead of 1) and 0.2 m low, facing north
+    out = ControlPipeline().step(0.01, VehicleSample((0.5, 1.0, -0.8), (0.0, 0.0, 0.0), HOVER_Q), REF)
+    roll, pitch, yaw = (float(a) for a in frames.quat_to_euler(out.q_ned_frd))
+    # THEN PX4 sees nose down (negative FRD pitch accelerates north) and more than hover thrust
+    assert pitch < 0.0 and abs(roll) < 1e-7 and abs(yaw) < 1e-7
+    assert out.thrust_norm > 0.5 and out.e_z_m == pytest.approx(0.2, abs=1e-6)
+
+
+def test_feedforward_moves_u1_by_exactly_d_f():
+    # GIVEN two identical pipelines WHEN one gets d_f = -3 N THEN its u1 is 3 N higher, all else equal
+    s = VehicleSample((1.0, 1.0, -1.0), (0.0, 0.0, 0.0), HOVER_Q)
+    a = ControlPipeline().step(0.01, s, REF)
+    b = ControlPipeline().step(0.01, s, REF, feedforward_n=-3.0)
+    assert b.u1_n - a.u1_n == pytest.approx(3.0, abs=1e-12)
+    assert b.d_f_n == -3.0 and b.u_bar_n == a.u_bar_n
+
+
+def test_observer_held_out_on_the_ground():
+    # GIVEN the vehicle resting on the floor (height 0) WHEN stepped THEN the DOB is not in the loop
+    pipeline = ControlPipeline()
+    for k in range(50):
+        out = pipeline.step(0.01 * (k + 1), VehicleSample((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), HOVER_Q),
+                            Reference((0.0, 0.0, 0.0), yaw_rad=math.pi / 2))
+    assert out.valid and not out.observer_active and out.d_hat_n == 0.0
+
+
+def recorded_flight(observer: str = "cdob"):
+    from sitl_stub.sim import Simulator
+
+    sim = Simulator(seed=7)
+    sim.set_armed(True)
+    sim.set_attitude_target(HOVER_Q, 0.5)
+    sim.place((1.0, 1.0, -1.0))
+    pipeline = ControlPipeline(PipelineConfig(observer=observer))
+    samples, outs = [], []
+    for k in range(400):
+        if k == 100:
+            sim.grab(0.3)
+        s = VehicleSample.from_estimate(sim.measure())
+        out = pipeline.step(sim.time_s, s, REF)
+        samples.append((sim.time_s, s))
+        outs.append(out)
+        sim.set_attitude_target(out.q_ned_frd, out.thrust_norm)
+        sim.step(0.01)
+    return samples, outs
+
+
+@pytest.mark.parametrize("observer", ["cdob", "hte"])
+def test_replay_through_a_new_pipeline_is_exact(observer):
+    # GIVEN a recorded closed-loop flight WHEN its samples are replayed through a fresh pipeline
+    samples, outs = recorded_flight(observer)
+    replay = ControlPipeline(PipelineConfig(observer=observer))
+    again = [replay.step(t, s, REF) for t, s in samples]
+    # THEN every output is identical
+    assert again == outs
+
+
+def test_dob_alone_reproduces_d_hat_from_logged_float32_signals():
+    # GIVEN what a log holds: float32 heights and the setpoints sent (their vertical force)
+    samples, outs = recorded_flight()
+    dob = ConventionalDob()
+    z0 = -f32(samples[0][1].pos_ned_m[2])
+    dob.reset(z0, 0.0)
+    u_prev = dob.steady_input_n(0.0)
+    got = []
+    for (_, s), out in zip(samples, outs):
+        got.append(dob.update(-f32(s.pos_ned_m[2]), u_prev))
+        u_prev = out.u_applied_n
+    # THEN a standalone DOB reproduces the flight's d_hat within 1e-9 N
+    assert np.max(np.abs(np.array(got) - np.array([o.d_hat_n for o in outs]))) <= 1e-9
+    # AND the grab shows up as a negative estimate
+    assert outs[-1].d_hat_n < -2.0
+
+
+def test_hte_mode_raises_hover_thrust_with_a_payload():
+    # GIVEN HTE mode with stiffer z gains and a 0.2 kg box
+    from companion.offline import simulate_payload_hover
+
+    cfg = PipelineConfig(observer="hte", baseline=BaselineParams(kp_z_1_s2=4.0, kd_z_1_s=3.0))
+    res = simulate_payload_hover(cfg, seed=3, payload_mass_kg=0.2, duration_s=25.0, t_grasp_s=5.0, t_release_s=None)
+    # THEN its equivalent estimate moves towards the box force (negative), slowly, and it stays airborne
+    assert res.d_hat_n[400] == pytest.approx(0.0, abs=0.3)
+    assert res.d_hat_n[-1] < 0.5 * res.box_force_n[-1]
+    assert not res.crashed and res.pos_m[:, 2].min() > 0.5
+
+
+@pytest.mark.parametrize(("mapping", "match"), [({"observer": "kalman"}, "observer"),
+                                                ({"dob": {"q_order": 0}}, "q_order"),
+                                                ({"gains": {}}, "unknown key")])
+def test_bad_config_is_refused(mapping, match):
+    with pytest.raises(ConfigError, match=match):
+        from_mapping(PipelineConfig, mapping)
