@@ -1,0 +1,109 @@
+"""Offline closed loop on the stub simulator: the paper's cases, feed-forward, take-off, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.control.dob import DobParams
+from companion.control.pipeline import PipelineConfig
+from companion.offline import min_jerk, simulate_payload_hover
+
+
+@pytest.fixture(scope="module")
+def cdob_flight():
+    return simulate_payload_hover(PipelineConfig(observer="cdob"), seed=1)
+
+
+def test_conventional_dob_holds_height_with_half_kilo_box(cdob_flight):
+    # GIVEN the default conventional DOB hovering at 1 m; a 0.5 kg box grabbed at 5 s, dropped at 15 s
+    r = cdob_flight
+    # THEN the vehicle neither crashes nor dips below 0.93 m (measured 0.936 m; see the note in
+    # companion/control/dob.py: 0.95 m needs a faster Q and 2.1 % hover thrust noise)
+    assert not r.crashed
+    assert r.pos_m[:, 2].min() >= 0.93
+    assert r.pos_m[r.k_release:, 2].max() <= 1.08
+    # AND the estimate settles on the box's weight while it is carried
+    carried = slice(r.k_grasp + 500, r.k_release)
+    assert np.mean(r.d_hat_n[carried]) == pytest.approx(-0.5 * 9.81, abs=0.1)
+    assert np.max(np.abs(r.d_hat_n[carried] - r.box_force_n[carried])) < 1.0
+    assert r.box_force_n[r.k_grasp + 200] == pytest.approx(-0.5 * 9.81, abs=1e-9)
+
+
+def test_faster_q_reaches_095_m_at_a_noise_cost():
+    # GIVEN a 1.0 Hz Q instead of the default 0.9 Hz WHEN the same flight is flown
+    r = simulate_payload_hover(PipelineConfig(dob=DobParams(q_bandwidth_hz=1.0)), seed=1)
+    # THEN it keeps 0.95 m (the trade-off the default is chosen on)
+    assert r.pos_m[:, 2].min() >= 0.95
+
+
+def test_without_dob_the_vehicle_descends_far():
+    # GIVEN the baseline alone (the paper's case 1) WHEN the box is grabbed
+    r = simulate_payload_hover(PipelineConfig(observer="none"), seed=1, duration_s=10.0)
+    # THEN it sinks far below the reference (the static error is m_box g / (m kp) = 4 m: it reaches the floor)
+    assert r.pos_m[:, 2].min() < 0.3
+
+
+def test_feedforward_of_half_the_dob_lag_cuts_the_dip(cdob_flight):
+    # GIVEN a feed-forward of half the conventional DOB's estimation error (d - d_hat) of the same
+    # flight, indexed from grasp and release (a crude stand-in for the learning filter)
+    base = cdob_flight
+    n = 300
+    lag = base.box_force_n - base.d_hat_n
+    ff_g = 0.5 * lag[base.k_grasp:base.k_grasp + n]
+    ff_r = 0.5 * lag[base.k_release:base.k_release + n]
+    r = simulate_payload_hover(PipelineConfig(observer="cdob"), seed=1, feedforward_grasp_n=ff_g,
+                               feedforward_release_n=ff_r)
+    # THEN it is applied at exactly the indexed steps and the dip is smaller than without it
+    assert np.array_equal(r.d_f_n[r.k_grasp:r.k_grasp + n], ff_g)
+    assert r.d_f_n[r.k_grasp - 1] == 0.0 and r.d_f_n[r.k_grasp + n] == 0.0
+    assert 1.0 - r.pos_m[:, 2].min() < 1.0 - base.pos_m[:, 2].min()
+
+
+def test_feedforward_lead_starts_before_the_event():
+    # GIVEN a sequence with 10 steps of look-ahead WHEN flown THEN its first value lands 10 steps before the grab
+    r = simulate_payload_hover(seed=1, duration_s=2.0, t_grasp_s=1.0, t_release_s=None,
+                               feedforward_grasp_n=np.arange(1.0, 21.0) * 0.01, feedforward_lead_steps=10)
+    assert r.d_f_n[r.k_grasp - 10] == pytest.approx(0.01) and r.d_f_n[r.k_grasp - 11] == 0.0
+    assert r.d_f_n[r.k_grasp + 9] == pytest.approx(0.20) and r.d_f_n[r.k_grasp + 10] == 0.0
+
+
+def test_same_seed_same_flight_and_other_seed_differs():
+    # GIVEN two flights with the same seed and one with another WHEN compared
+    a = simulate_payload_hover(seed=4, duration_s=3.0, t_grasp_s=1.0, t_release_s=None)
+    b = simulate_payload_hover(seed=4, duration_s=3.0, t_grasp_s=1.0, t_release_s=None)
+    c = simulate_payload_hover(seed=5, duration_s=3.0, t_grasp_s=1.0, t_release_s=None)
+    # THEN the first two are identical and the third is not
+    assert np.array_equal(a.d_hat_n, b.d_hat_n) and np.array_equal(a.pos_m, b.pos_m)
+    assert not np.array_equal(a.d_hat_n, c.d_hat_n)
+
+
+def test_takeoff_reaches_the_hover_point():
+    # GIVEN a start on the floor WHEN taking off along a 3 s minimum-jerk profile
+    r = simulate_payload_hover(seed=2, takeoff_s=3.0, duration_s=8.0, t_grasp_s=None, t_release_s=None)
+    # THEN it is on (1, 1, 1) within 5 cm by 5 s and the DOB switched in without a jump
+    assert np.allclose(r.pos_m[500:], [1.0, 1.0, 1.0], atol=0.05)
+    assert np.max(np.abs(np.diff(r.d_hat_n))) < 0.5
+    assert r.valid.all() and not r.crashed
+
+
+def test_min_jerk_profile():
+    # GIVEN the blend WHEN sampled THEN it starts and ends at rest and is symmetric
+    assert min_jerk(-1.0, 2.0) == (0.0, 0.0, 0.0) and min_jerk(3.0, 2.0) == (1.0, 0.0, 0.0)
+    s, ds, dds = min_jerk(1.0, 2.0)
+    assert s == pytest.approx(0.5) and ds == pytest.approx(15.0 / 16.0) and dds == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"duration_s": -1.0}, "duration_s"),
+        ({"reference_m": (1.0, float("nan"), 1.0)}, "reference_m"),
+        ({"feedforward_grasp_n": [0.0, float("inf")]}, "feedforward_grasp_n"),
+        ({"feedforward_lead_steps": -2}, "feedforward_lead_steps"),
+        ({"takeoff_s": 0.0}, "takeoff_s"),
+    ],
+)
+def test_bad_arguments_are_refused(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        simulate_payload_hover(**kwargs)
