@@ -380,8 +380,10 @@ def summary_text(result: ReplayResult) -> str:
     for c in result.cannot:
         lines.append(f"cannot estimate: {c}")
     if result.cannot:
-        topics = ", ".join(list(log.message_counts)[:40])
-        lines.append(f"the log holds: {topics}{' ...' if len(log.message_counts) > 40 else ''}")
+        lines.append(f"inputs found: height {len(log.z_ned_m)} samples, thrust {len(log.thrust_norm)} samples"
+                     f"{' (' + log.thrust_source + ')' if log.thrust_source else ''}, armed-state changes "
+                     f"{len(log.armed)}, land detector {'none' if log.in_air is None else len(log.in_air)} changes")
+        lines.append(f"the log holds: {', '.join(log.message_counts)}")
     for name in result.traces:
         tr = result.joined(name)
         if len(tr.t_s) == 0:

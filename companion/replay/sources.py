@@ -103,7 +103,7 @@ def open_log(path: str | Path) -> tuple[LogData, FlightSignals | None]:
         raise ReplayError(f"{path}: no such file or folder")
     try:
         with path.open("rb") as fh:
-            head = fh.read(512)
+            head = fh.read(4096)
     except OSError as exc:
         raise ReplayError(f"cannot read {path}: {exc.strerror or exc}") from None
     if not head:

@@ -62,13 +62,15 @@ _RESYNC_WINDOW_S = 3600.0
 
 
 def looks_like_tlog(head: bytes) -> bool:
-    """Whether the first bytes of a file frame as a ``.tlog`` record with a valid packet."""
-    if len(head) < 16 or head[8] not in (0xFD, 0xFE):
+    """Whether the first bytes of a file hold a ``.tlog`` record with a valid (CRC-checked) packet,
+    at the start or after some damaged bytes."""
+    if len(head) < 16:
         return False
+    mav = mavlink.MAVLink(None)
     end = _record_end(head, 0)
-    if end < 0 or end > len(head):
-        return False
-    return _decodes(mavlink.MAVLink(None), head, 0, end)
+    if head[8] in (0xFD, 0xFE) and 0 <= end <= len(head) and _decodes(mav, head, 0, end):
+        return True
+    return _resync(mav, head, 0, None) >= 0
 
 
 def _record_end(data: bytes, pos: int) -> int:
