@@ -336,6 +336,9 @@ class SessionConfig:
         a lockstep simulator, which is silent while it waits for setpoints (the SITL stub: until
         the first setpoint, and for ``--lockstep-idle-s`` after the last one), use more than
         that silence, e.g. 2.0.
+    reconnect_heartbeat_wait_s : float
+        After a link loss, the reconnect policy waits for a fresh HEARTBEAT (the vehicle's mode);
+        if none comes within this time it acts on the last known mode. Default 2.0.
     offboard_min_setpoints : int
         Setpoints streamed without a gap before :meth:`Px4Session.start_offboard` may ask for
         OFFBOARD. Default 10, range 1..10000.
@@ -365,6 +368,7 @@ class SessionConfig:
     in_progress_timeout_s: float = 10.0
     mode_confirm_timeout_s: float = 3.0
     link_loss_timeout_s: float = 0.5
+    reconnect_heartbeat_wait_s: float = 2.0
     offboard_min_setpoints: int = 10
     offboard_stream_max_gap_s: float = 0.3
     telemetry_queue_len: int = 256
@@ -381,7 +385,7 @@ class SessionConfig:
         if not 0.0 < self.heartbeat_rate_hz <= 50.0:
             raise ValueError(f"heartbeat_rate_hz must be in (0, 50], got {self.heartbeat_rate_hz}")
         for name in ("connect_timeout_s", "command_timeout_s", "in_progress_timeout_s",
-                     "mode_confirm_timeout_s", "offboard_stream_max_gap_s"):
+                     "mode_confirm_timeout_s", "offboard_stream_max_gap_s", "reconnect_heartbeat_wait_s"):
             v = getattr(self, name)
             if not 0.0 < v <= 3600.0:
                 raise ValueError(f"{name} must be in (0, 3600] s, got {v}")

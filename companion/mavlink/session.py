@@ -131,6 +131,7 @@ class Px4Session:
         self._link_lost_at_s = 0.0
         self._link_timer: asyncio.TimerHandle | None = None
         self._restore_pending: tuple[float, bool] | None = None
+        self._restore_timer: asyncio.TimerHandle | None = None
         # commanding
         self._suspended = ""  # why commanding is stopped ("" = allowed)
         self._offboard_active = False
@@ -213,8 +214,9 @@ class Px4Session:
             except (asyncio.CancelledError, Exception):
                 pass
         self._tasks.clear()
-        if self._link_timer is not None:
-            self._link_timer.cancel()
+        for timer in (self._link_timer, self._restore_timer):
+            if timer is not None:
+                timer.cancel()
         err = SessionClosed("session closed")
         for pending in self._pending.values():
             if not pending.future.done():
@@ -433,9 +435,16 @@ class Px4Session:
         for wanted, fut in self._mode_waiters:
             if wanted == new and not fut.done():
                 fut.set_result(True)
-        if self._restore_pending is not None:
+        self._restore_after_heartbeat()
+
+    def _restore_after_heartbeat(self) -> None:
+        """Apply the reconnect policy once, on the first HEARTBEAT after a loss (or its timeout)."""
+        if self._restore_pending is not None and not self._link_lost and not self._closed:
             outage_s, was_offboard = self._restore_pending
             self._restore_pending = None
+            if self._restore_timer is not None:
+                self._restore_timer.cancel()
+                self._restore_timer = None
             self._apply_reconnect_policy(outage_s, was_offboard)
 
     def _on_ack(self, msg: mavlink2.MAVLink_message) -> None:
@@ -479,6 +488,10 @@ class Px4Session:
         self.state.connected = True
         outage = now - self._link_lost_at_s
         self._restore_pending = (outage, self._offboard_active)
+        if self._restore_timer is not None:
+            self._restore_timer.cancel()
+        self._restore_timer = self._loop.call_later(self.config.reconnect_heartbeat_wait_s,
+                                                    self._restore_after_heartbeat)
         if self._link_timer is not None:
             self._link_timer.cancel()
         self._arm_link_timer()

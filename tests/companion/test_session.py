@@ -55,6 +55,8 @@ def _peer_main(argv: list[str]) -> int:
     ap.add_argument("--garbage", action="store_true", help="send a garbage datagram before each packet burst")
     ap.add_argument("--silence-at-s", type=float, default=-1.0, help="go silent this long after offboard")
     ap.add_argument("--silence-for-s", type=float, default=0.0)
+    ap.add_argument("--no-heartbeat-after-silence-s", type=float, default=0.0,
+                    help="after the silence, send telemetry but no HEARTBEAT for this long")
     ap.add_argument("--offboard-loss-s", type=float, default=1.0)
     ap.add_argument("--autopilot", type=int, default=ml.MAV_AUTOPILOT_PX4)
     args = ap.parse_args(argv)
@@ -167,7 +169,10 @@ def _peer_main(argv: list[str]) -> int:
         if not silent:
             if args.garbage and now >= next_pos:
                 sock.sendto(b"\xfd\x09garbage-not-mavlink" + os.urandom(8), dest)
-            if now >= next_hb:
+            hb_paused = (offboard_at is not None and args.silence_at_s >= 0
+                         and 0 <= now - (offboard_at + args.silence_at_s + args.silence_for_s)
+                         < args.no_heartbeat_after_silence_s)
+            if now >= next_hb and not hb_paused:
                 base = 1 | (128 if armed else 0)
                 send(mav.heartbeat_encode(2, args.autopilot, base, mode[0] << 16 | mode[1] << 24, status))
                 send(mav.extended_sys_state_encode(0, 1))
@@ -472,6 +477,25 @@ async def test_link_loss_and_reconnect_policy(peer_factory, policy, final_mode, 
         assert s.state.mode == final_mode
     assert peer.summary()["offboard_requests"] == offboard_requests
 
+
+async def test_reconnect_policy_acts_without_a_fresh_heartbeat(peer_factory):
+    # GIVEN an autopilot that, after a 1 s silence, sends telemetry but no HEARTBEAT for 3 s
+    peer = peer_factory("--silence-at-s", "0.5", "--silence-for-s", "1.0", "--no-heartbeat-after-silence-s", "3")
+    async with Px4Session(_config(peer.port, reconnect_heartbeat_wait_s=0.5, mode_confirm_timeout_s=0.5)) as s:
+        await s.wait_ready(10.0)
+        stop = asyncio.Event()
+        streamer = asyncio.create_task(_stream(s, stop))
+        await asyncio.sleep(0.3)
+        await s.start_offboard()
+        await _wait_for_event(s, LinkLost, 3.0)
+        heartbeats_at_loss = s.state.heartbeats
+        # WHEN the link returns THEN the policy acts after reconnect_heartbeat_wait_s on the last known mode
+        restored, _ = await _wait_for_event(s, LinkRestored, 3.0)
+        assert s.state.heartbeats == heartbeats_at_loss
+        assert restored.mode == PX4_OFFBOARD and restored.action == "hold: commanded AUTO.LOITER"
+        stop.set()
+        await streamer
+        assert not s.commanding
 
 async def test_garbage_from_the_peer_is_counted_and_survived(peer_factory):
     # GIVEN an autopilot that sends a garbage datagram with every telemetry burst
