@@ -30,6 +30,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.config import ConfigError, from_mapping
+from companion.mavlink.transport import TransportError
+from companion.mavlink.url import UrlError
 from companion.mavlink.messages import (
     PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_OFFBOARD, PX4_POSCTL, Failsafe, LinkLost, LinkRestored,
     ModeChanged, decode_px4_mode, encode_px4_mode,
@@ -321,6 +323,18 @@ async def test_connect_heartbeat_and_telemetry(peer_factory, tmp_path):
     assert summary["companion_heartbeats"], "no companion heartbeat reached the autopilot"
     assert all(hb == [1, 195, 18, 8] for hb in summary["companion_heartbeats"])
 
+
+@pytest.mark.parametrize("url,error,match", [
+    ("serial:/dev/does-not-exist:57600", TransportError, "cannot open serial port"),
+    ("carrier-pigeon:1", UrlError, "unknown scheme"),
+])
+async def test_session_on_a_link_that_cannot_open(url, error, match):
+    # GIVEN a session on a link that does not exist WHEN started THEN a clear error; close stays safe
+    s = Px4Session(SessionConfig(url=url))
+    with pytest.raises(error, match=match):
+        await s.start()
+    await s.close()
+    assert s.send_attitude_target(0, LEVEL_Q, 0.5) is False
 
 async def test_no_autopilot_gives_connect_timeout():
     # GIVEN nobody on the other side WHEN waiting for the autopilot THEN a clear ConnectTimeout

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import random
 import socket
 import sys
 import textwrap
@@ -252,3 +253,32 @@ async def test_bad_source_ids_are_refused(sysid, compid):
     with pytest.raises(ValueError, match="must be an integer in 1..255"):
         await open_transport("udpin:127.0.0.1:1", lambda m: None, source_system=sysid, source_component=compid)
 
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+async def test_random_datagrams_never_break_decoding(seed):
+    # GIVEN 300 random datagrams (some starting with a MAVLink magic byte), each followed by a valid packet
+    rng = random.Random(seed)
+    port = _free_udp_port()
+    got = []
+    a = await open_transport(f"udpin:127.0.0.1:{port}", got.append)
+    b = await open_transport(f"udpout:127.0.0.1:{port}", lambda m: None)
+    try:
+        for i in range(300):
+            junk = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300)))
+            if rng.random() < 0.5:
+                junk = bytes([rng.choice((0xFD, 0xFE))]) + junk
+            b.send_bytes(junk)
+            b.send(b.mav.system_time_encode(i, i))
+            if i % 50 == 0:
+                await asyncio.sleep(0.01)  # let the receiver keep up (no socket-buffer overflow)
+        deadline = time.monotonic() + 5
+        while len(got) < 300 and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+    finally:
+        await a.close()
+        await b.close()
+    # THEN every valid packet is delivered in order, and the junk is counted, not raised
+    good = [m.time_boot_ms for m in got if m.get_type() == "SYSTEM_TIME"]
+    assert good == list(range(300))
+    assert a.stats.rx_bad_packets + a.stats.rx_unknown >= 250
