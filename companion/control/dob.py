@@ -55,11 +55,11 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import scipy.linalg
 import scipy.signal
+from numpy.polynomial import polynomial as P
 from numpy.typing import NDArray
 
-__all__ = ["DobParams", "StateSpace", "ConventionalDob", "nominal_plant_zoh", "zoh_discretize"]
+__all__ = ["DobParams", "StateSpace", "ConventionalDob", "nominal_plant_zoh", "q_denominator", "q_numerator"]
 
 StateSpace = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
 
@@ -74,16 +74,16 @@ class DobParams:
         Shape of Q's poles: an n-fold real pole ("binomial", no overshoot for ``q_type = 1``),
         Butterworth poles, or the paper's one-step delay. Default "binomial".
     q_order : int
-        Number of poles n (ignored for "delay"). Default 3, range [2, 8].
+        Number of poles n (ignored for "delay"). Default 4, range [2, 8].
     q_bandwidth_hz : float
         Pole frequency: the n-fold pole of "binomial" sits at ``-2 pi f`` (z = exp(-2 pi f Ts));
-        the cut-off of the "butterworth" prototype. Ignored for "delay". Default 6.0 (tuned: see
+        the cut-off of the "butterworth" prototype. Ignored for "delay". Default 0.9 (tuned: see
         the module docstring), range (0, 20], Hz.
     q_type : int
         Number of zeros of ``1 - Q`` at DC (at z = 1): 1 is the classic low pass (a constant
-        disturbance is rejected exactly); 2 also rejects a ramp exactly, so a box's weight
-        building up over the grasp transient leaves almost no residual. Must be <= q_order - 1
-        (continuous relative degree >= 2). Ignored for "delay". Default 2, range [1, 3].
+        disturbance is rejected exactly); 2 also a ramp, 3 also a parabola, so a box's weight
+        building up over the grasp transient leaves little residual. Must be <= q_order - 1
+        (continuous relative degree >= 2). Ignored for "delay". Default 3, range [1, 3].
     q_nyquist_zeros : int
         Extra zeros of Q (and D) at z = -1, each a ``(1 + z^-1)/2`` factor: they remove the
         Nyquist-band noise a proper D would otherwise pass (half a sample of delay each).
@@ -115,16 +115,6 @@ class DobParams:
             raise ValueError(f"q_nyquist_zeros must be in [0, 4], got {self.q_nyquist_zeros}")
         if not (self.d_hat_min_n < self.d_hat_max_n):
             raise ValueError(f"need d_hat_min_n < d_hat_max_n, got {self.d_hat_min_n}, {self.d_hat_max_n}")
-
-
-def zoh_discretize(a: NDArray[np.float64], b: NDArray[np.float64], ts_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Zero-order-hold discretisation ``(A_d, B_d)`` of ``x' = a x + b u`` (matrix exponential)."""
-    n, m = a.shape[0], b.shape[1]
-    big = np.zeros((n + m, n + m))
-    big[:n, :n] = a * ts_s
-    big[:n, n:] = b * ts_s
-    e = scipy.linalg.expm(big)
-    return e[:n, :n], e[:n, n:]
 
 
 def nominal_plant_zoh(mass_kg: float, ts_s: float) -> StateSpace:
@@ -173,8 +163,6 @@ def q_numerator(den_w: NDArray[np.float64], q_type: int, nyquist_zeros: int = 0)
     """``B(w)`` (ascending powers) such that ``Q = w (1 + w)/2 B / A`` has ``1 - Q`` with a
     ``q_type``-fold zero at ``w = 1`` (z = 1); ``B = ((1 + w)/2)^r B'(w)`` with ``r = nyquist_zeros``
     extra zeros at z = -1 and ``B'`` of degree ``q_type - 1``."""
-    from numpy.polynomial import polynomial as P
-
     k = q_type
     extra = np.array([1.0])
     for _ in range(nyquist_zeros):

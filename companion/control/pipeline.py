@@ -277,32 +277,47 @@ class ControlPipeline:
         self._accel_up_lpf = 0.0
         self._observer_active = False
         self._hover_thrust_norm = self.thrust_model.hover_thrust_norm
+        self._checked_ref: Reference | None = None
         self.hte.reset()
 
     # ------------------------------------------------------------------ checks
     def _check(self, time_s: float, sample: VehicleSample, ref: Reference) -> str:
+        """Empty string if the inputs are usable, else the reason (fast path first)."""
         lim = self.config.safety
         try:
             p, v, q = sample.pos_ned_m, sample.vel_ned_m_s, sample.q_ned_frd
-            vals = (float(time_s), *(float(x) for x in p), *(float(x) for x in v), *(float(x) for x in q))
+            if len(p) != 3 or len(v) != 3 or len(q) != 4:
+                return "malformed sample"
+            t = float(time_s)
+            pn, pe, pd = float(p[0]), float(p[1]), float(p[2])
+            vn, ve, vd = float(v[0]), float(v[1]), float(v[2])
+            qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
         except (TypeError, ValueError, AttributeError):
             return "malformed sample"
-        if len(vals) != 11:
-            return "malformed sample"
-        if not all(math.isfinite(x) for x in vals):
-            return "non-finite state or time"
-        if any(abs(x) > lim.max_abs_position_m for x in vals[1:4]):
+        # One sum detects any NaN or infinity (huge finite values are refused below anyway).
+        if not math.isfinite(t + pn + pe + pd + vn + ve + vd + qw + qx + qy + qz):
+            vals = (t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz)
+            if not all(math.isfinite(x) for x in vals):
+                return "non-finite state or time"
+        pmax, vmax = lim.max_abs_position_m, lim.max_speed_m_s
+        if abs(pn) > pmax or abs(pe) > pmax or abs(pd) > pmax:
             return "position out of range"
-        if any(abs(x) > lim.max_speed_m_s for x in vals[4:7]):
+        if abs(vn) > vmax or abs(ve) > vmax or abs(vd) > vmax:
             return "velocity out of range"
-        qn = math.sqrt(sum(x * x for x in vals[7:11]))
-        if abs(qn - 1.0) > lim.quat_norm_tolerance:
+        if abs(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) - 1.0) > lim.quat_norm_tolerance:
             return "quaternion not unit norm"
-        if self._started and not time_s > self._last_time_s:
+        if self._started and not t > self._last_time_s:
             return "time not increasing"
-        if not isinstance(ref, Reference) or not ref.is_finite():
-            return "reference not finite"
-        if any(abs(r - x) > lim.max_reference_offset_m for r, x in zip(ref.pos_m, frames.ned_to_enu_float(*vals[1:4]))):
+        if not isinstance(ref, Reference):
+            return "reference not a Reference"
+        if ref is not self._checked_ref:
+            if not ref.is_finite():
+                return "reference not finite"
+            self._checked_ref = ref  # frozen: finite once, finite for good
+        e, n, u = frames.ned_to_enu_float(pn, pe, pd)
+        rmax = lim.max_reference_offset_m
+        rp = ref.pos_m
+        if abs(rp[0] - e) > rmax or abs(rp[1] - n) > rmax or abs(rp[2] - u) > rmax:
             return "reference too far from position"
         return ""
 
