@@ -238,7 +238,7 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
         if msgid == _ID_LPN or msgid == _ID_ATTITUDE or msgid == _ID_AT:
             if not from_vehicle:
                 continue
-            t = msg.time_boot_ms * 1e-3
+            t = msg.time_boot_ms / 1000.0
             if t < t_now - 1.0:
                 clock_jumps += 1
             t_now = t
@@ -294,7 +294,7 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
                         ms, z_ned, vz_ned = item
                         break
                 qx, qy = msg.q[1], msg.q[2]
-                steps.append(ControlStep(ms * 1e-3, z_ned, msg.thrust, 1.0 - 2.0 * (qx * qx + qy * qy), vz_ned))
+                steps.append(ControlStep(ms / 1000.0, z_ned, msg.thrust, 1.0 - 2.0 * (qx * qx + qy * qy), vz_ned))
         elif msgid == _ID_CMD:
             if from_vehicle or msg.command != _CMD_DO_GRIPPER or not math.isfinite(msg.param2):
                 continue

@@ -56,10 +56,10 @@ def fly_recorded(out_dir: Path, *, seed: int = 3, payload_mass_kg: float = 0.5, 
             assert d.set_interval(mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 10_000) == mav.MAV_RESULT_ACCEPTED
             lp = d.latest["LOCAL_POSITION_NED"]
             log.write(lp.get_msgbuf())  # received before recording began: the first step reads it
-            t0 = lp.time_boot_ms * 1e-3 + 0.1  # arm after 10 periods of setpoints (offboard needs them)
+            t0 = lp.time_boot_ms / 1000.0 + 0.1  # arm after 10 periods of setpoints (offboard needs them)
             grabbed = armed = False
-            while lp.time_boot_ms * 1e-3 - t0 < duration_s:
-                t = lp.time_boot_ms * 1e-3
+            while lp.time_boot_ms / 1000.0 - t0 < duration_s:
+                t = lp.time_boot_ms / 1000.0
                 aq = d.latest.get("ATTITUDE_QUATERNION")
                 q = (aq.q1, aq.q2, aq.q3, aq.q4) if aq is not None else (1.0, 0.0, 0.0, 0.0)  # level, at boot
                 s, ds, dds = min_jerk(t - t0, takeoff_s)
