@@ -12,7 +12,9 @@ Two ways of consuming telemetry are measured side by side in one run:
   companion's control process should run), when the OS permits it.
 
 The figures start when this process reads the datagram: the kernel's wake-up delay before the
-read is not included.
+read is not included. For that, the stub's own tlog gives the round trip seen by the vehicle
+(LOCAL_POSITION_NED written -> the setpoint carrying its ``time_boot_ms`` decoded, wall clock),
+which also includes both kernels' delivery and the stub's own read delay (information only).
 
 Usage: ``python -m bench.run companion_latency [--quick]``.
 """
@@ -22,7 +24,9 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import tempfile
 import time
+from pathlib import Path
 
 import psutil
 
@@ -36,15 +40,17 @@ _GOAL_P99_MS = 2.0
 _LOG = logging.getLogger(__name__)
 
 
-async def _measure(phase_s: float) -> dict[str, list[float] | float]:
+async def _measure(phase_s: float, stub_tlog: Path) -> dict[str, list[float] | float]:
     from pymavlink.dialects.v20 import common as ml
 
     from companion.mavlink.session import Px4Session, SessionConfig
     from sitl_stub.launch import StubProcess, free_udp_port
 
     bind, peer = free_udp_port(), free_udp_port()
-    stub_args = ["--bind", f"127.0.0.1:{bind}", "--connect", f"udpout:127.0.0.1:{peer}", "--seed", "1"]
+    stub_args = ["--bind", f"127.0.0.1:{bind}", "--connect", f"udpout:127.0.0.1:{peer}", "--seed", "1",
+                 "--tlog", str(stub_tlog)]
     results: dict[str, list[float] | float] = {}
+    windows: dict[str, tuple[float, float]] = {}  # phase -> wall-clock span, to sort the stub's records
     async with StubProcess(stub_args):
         async with Px4Session(SessionConfig(url=f"udpin:127.0.0.1:{peer}")) as s:
             await s.wait_ready(30.0)
@@ -62,31 +68,59 @@ async def _measure(phase_s: float) -> dict[str, list[float] | float]:
             await s.arm()
             await asyncio.sleep(0.3)
             await s.start_offboard()
+            await asyncio.sleep(0.5)  # warm-up
             latencies.clear()
-            t0 = time.monotonic()
+            t0, w0 = time.monotonic(), time.time()
             await asyncio.sleep(phase_s)
             rate_hz = len(latencies) / (time.monotonic() - t0)
-            results["callback"] = latencies[_WARMUP_SAMPLES:]
+            results["callback"] = latencies
+            windows["callback"] = (w0, time.time())
             if _set_fifo(True):
                 latencies = []
+                w0 = time.time()
                 await asyncio.sleep(phase_s)
                 _set_fifo(False)
-                results["callback, SCHED_FIFO"] = latencies[_WARMUP_SAMPLES:]
+                results["callback, SCHED_FIFO"] = latencies
+                windows["callback, SCHED_FIFO"] = (w0, time.time())
             s.remove_telemetry_callback(control)
 
             iterator_ms: list[float] = []
             deadline = time.monotonic() + phase_s
+            w0 = time.time()
             async for sample in s.telemetry():
                 s.send_attitude_target(sample.time_boot_ms, _LEVEL_Q, 0.5)
                 iterator_ms.append((perf_ns() - transport.last_rx_ns) * 1e-6)
                 if time.monotonic() > deadline:
                     break
+            windows["iterator"] = (w0, time.time())
             results["iterator"] = iterator_ms[_WARMUP_SAMPLES:]
             results["rate_hz"] = rate_hz
             results["rss_mb"] = psutil.Process().memory_info().rss / 2**20
             results["dropped"] = float(s.stats.setpoints_dropped + s.stats.setpoints_rejected)
             results["failsafes"] = float(s.stats.failsafes + s.stats.link_losses)
+    for phase, rtt in _stub_round_trips(stub_tlog, windows).items():
+        results[f"stub round trip, {phase}"] = rtt
     return results
+
+
+def _stub_round_trips(tlog: Path, windows: dict[str, tuple[float, float]]) -> dict[str, list[float]]:
+    """From the stub's tlog: LOCAL_POSITION_NED sent -> the setpoint with its time_boot_ms received (ms)."""
+    from pymavlink import mavutil
+
+    sent: dict[int, float] = {}
+    out: dict[str, list[float]] = {phase: [] for phase in windows}
+    log = mavutil.mavlink_connection(str(tlog))
+    while (m := log.recv_match(type=["LOCAL_POSITION_NED", "SET_ATTITUDE_TARGET"])) is not None:
+        if m.get_type() == "LOCAL_POSITION_NED":
+            sent.setdefault(m.time_boot_ms, m._timestamp)
+            continue
+        t_tx = sent.pop(m.time_boot_ms, None)
+        if t_tx is None:
+            continue
+        for phase, (w0, w1) in windows.items():
+            if w0 <= t_tx <= w1:
+                out[phase].append((m._timestamp - t_tx) * 1e3)
+    return out
 
 
 def _set_fifo(on: bool) -> bool:
@@ -103,7 +137,8 @@ def _set_fifo(on: bool) -> bool:
 
 def run(quick: bool) -> list[Row]:
     """Measure (3 phases of 3 s when ``quick``, of 15 s otherwise, plus the stub's start-up)."""
-    got = asyncio.run(_measure(3.0 if quick else 15.0))
+    with tempfile.TemporaryDirectory(prefix="bench-companion-") as tmp:
+        got = asyncio.run(_measure(3.0 if quick else 15.0, Path(tmp) / "stub.tlog"))
     rows: list[Row] = []
     for path in ("callback", "iterator", "callback, SCHED_FIFO"):
         if path not in got:
@@ -117,6 +152,11 @@ def run(quick: bool) -> list[Row]:
                         bool(p99 <= _GOAL_P99_MS)))
         rows.append(Row(BENCH, f"telemetry->setpoint max ({path})", max(values, default=float("nan")), "ms"))
         rows.append(Row(BENCH, f"samples ({path})", float(len(values)), "n"))
+    for phase in ("callback", "iterator", "callback, SCHED_FIFO"):
+        rtt = got.get(f"stub round trip, {phase}")
+        if isinstance(rtt, list) and rtt:
+            rows.append(Row(BENCH, f"stub-side round trip median ({phase})", percentile(rtt, 50), "ms"))
+            rows.append(Row(BENCH, f"stub-side round trip p99 ({phase})", percentile(rtt, 99), "ms"))
     rows.append(Row(BENCH, "setpoint rate (callback)", float(got["rate_hz"]), "Hz", ">= 90",
                     bool(float(got["rate_hz"]) >= 90.0)))
     rows.append(Row(BENCH, "setpoints dropped or rejected", float(got["dropped"]), "n", "== 0",
