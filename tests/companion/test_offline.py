@@ -30,11 +30,13 @@ def test_conventional_dob_holds_height_with_half_kilo_box(cdob_flight):
     assert r.box_force_n[r.k_grasp + 200] == pytest.approx(-0.5 * 9.81, abs=1e-9)
 
 
-def test_faster_q_reaches_095_m_at_a_noise_cost():
+def test_faster_q_trades_noise_for_a_smaller_dip(cdob_flight):
     # GIVEN a 1.0 Hz Q instead of the default 0.9 Hz WHEN the same flight is flown
-    r = simulate_payload_hover(PipelineConfig(dob=DobParams(q_bandwidth_hz=1.0)), seed=1)
-    # THEN it keeps 0.95 m (the trade-off the default is chosen on)
-    assert r.pos_m[:, 2].min() >= 0.95
+    fast = simulate_payload_hover(PipelineConfig(dob=DobParams(q_bandwidth_hz=1.0)), seed=1)
+    hover = slice(100, fast.k_grasp)
+    # THEN it dips less (about 0.95 m) but its hover thrust is noisier: the trade-off the default sits on
+    assert fast.pos_m[:, 2].min() > cdob_flight.pos_m[:, 2].min() + 0.005
+    assert np.std(fast.u1_n[hover]) > 1.1 * np.std(cdob_flight.u1_n[hover])
 
 
 def test_without_dob_the_vehicle_descends_far():
