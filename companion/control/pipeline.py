@@ -217,6 +217,9 @@ class ControlOutput:
         Whether the compensator was in the loop.
     saturated : bool
         Thrust clipped, tilt limited or ``u_bar`` limited.
+    z_m, vz_m_s : float
+        Height and vertical velocity used (paper frame, after the float32 round trip): the
+        DOB's input ``z`` this step.
     """
 
     valid: bool
@@ -240,6 +243,8 @@ class ControlOutput:
     hover_thrust_norm: float
     observer_active: bool
     saturated: bool
+    z_m: float = _NAN
+    vz_m_s: float = _NAN
 
 
 def _invalid(time_s: float, reason: str) -> ControlOutput:
@@ -450,4 +455,6 @@ class ControlPipeline:
             hover_thrust_norm=hover,
             observer_active=active,
             saturated=tc.saturated or cmd.tilt_limited or cmd.accel_limited,
+            z_m=z_up,
+            vz_m_s=vz_up,
         )

@@ -173,6 +173,7 @@ def test_replay_through_a_new_pipeline_is_exact(observer):
 def test_dob_alone_reproduces_d_hat_from_logged_float32_signals():
     # GIVEN what a log holds: float32 heights and the setpoints sent (their vertical force)
     samples, outs = recorded_flight()
+    assert all(o.z_m == -f32(s.pos_ned_m[2]) for (_, s), o in zip(samples, outs))
     dob = ConventionalDob()
     z0 = -f32(samples[0][1].pos_ned_m[2])
     dob.reset(z0, 0.0)
