@@ -206,3 +206,25 @@ def test_hte_mode_raises_hover_thrust_with_a_payload():
 def test_bad_config_is_refused(mapping, match):
     with pytest.raises(ConfigError, match=match):
         from_mapping(PipelineConfig, mapping)
+
+
+def test_thrust_model_maps_and_clips():
+    from companion.control.thrust import ThrustLimits, ThrustModel
+
+    # GIVEN the default airframe's model (1.2 kg at hover 0.5)
+    model = ThrustModel(1.2, 0.5, 9.81)
+    # THEN its weight maps to the hover thrust and back, linearly through zero
+    assert model.newtons_to_norm(1.2 * 9.81) == pytest.approx(0.5)
+    assert model.norm_to_newtons(model.newtons_to_norm(7.3)) == pytest.approx(7.3)
+    assert model.norm_to_newtons(0.0) == 0.0
+    # AND commands outside the limits are clipped and reported; NaN becomes the minimum
+    assert model.command(100.0).thrust_norm == 1.0 and model.command(100.0).saturated
+    assert model.command(-5.0).thrust_norm == 0.05 and model.command(-5.0).saturated
+    assert model.command(float("nan")).thrust_norm == 0.05 and model.command(float("nan")).saturated
+    assert not model.command(11.772).saturated
+    # AND another hover thrust (an estimate) rescales the map
+    assert model.with_hover_thrust(0.6).newtons_to_norm(1.2 * 9.81) == pytest.approx(0.6)
+    with pytest.raises(ValueError, match="hover_thrust_norm"):
+        ThrustModel(1.2, 1.5)
+    with pytest.raises(ValueError, match="min_thrust_norm"):
+        ThrustLimits(0.5, 0.4)
