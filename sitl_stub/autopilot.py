@@ -129,7 +129,7 @@ class _Sim(Protocol):  # the part of sitl_stub.sim.Simulator the personality dri
     def set_attitude_target(self, q_ned_frd: tuple[float, float, float, float], thrust_norm: float) -> None: ...
     def grab(self, payload_mass_kg: float | None = None) -> None: ...
     def release(self) -> None: ...
-    def truth(self): ...
+    def measure(self): ...
 
 
 class ParamTable:
@@ -224,12 +224,17 @@ class Autopilot:
         REQUEST_MESSAGE (512), 520 and 410. Provided by the telemetry side.
     set_message_interval : callable, optional
         ``set_message_interval(msg_id, interval_us) -> bool`` for command 511.
+    estimate : callable, optional
+        ``estimate() -> EstimateSample``: the state estimate the personality flies on (landed
+        detection, position hold), as PX4 flies on its EKF. Default ``sim.measure``.
     """
 
     def __init__(self, sim: _Sim, params: StubParams, options: AutopilotOptions | None = None, *,
                  request_message: Callable[[int], object] | None = None,
-                 set_message_interval: Callable[[int, float], bool] | None = None) -> None:
+                 set_message_interval: Callable[[int, float], bool] | None = None,
+                 estimate: Callable[[], object] | None = None) -> None:
         self.sim = sim
+        self._estimate = estimate or sim.measure
         self.stub_params = params
         self.options = options or AutopilotOptions()
         self.params = ParamTable(params)
@@ -310,7 +315,7 @@ class Autopilot:
         self.mode = mode
         self.mode_changed = True
         if mode in Mode.HOLDING or mode == Mode.AUTO_LAND:
-            self.hold.engage(self.sim.truth(), landing=(mode == Mode.AUTO_LAND),
+            self.hold.engage(self._estimate(), landing=(mode == Mode.AUTO_LAND),
                              on_ground=self.landed_state == LandedState.ON_GROUND)
         self._text(mav.MAV_SEVERITY_INFO, f"{reason}Switched to {self.mode_name}")
 
@@ -321,7 +326,7 @@ class Autopilot:
         self._took_off = False
         self.sim.set_armed(True)
         if self.mode in Mode.HOLDING or self.mode == Mode.AUTO_LAND:
-            self.hold.engage(self.sim.truth(), landing=self.mode == Mode.AUTO_LAND,
+            self.hold.engage(self._estimate(), landing=self.mode == Mode.AUTO_LAND,
                              on_ground=self.landed_state == LandedState.ON_GROUND)
         self._text(mav.MAV_SEVERITY_INFO, f"Armed by {how}")
 
@@ -346,7 +351,7 @@ class Autopilot:
         if self.mode == Mode.OFFBOARD:
             q, thrust = self.setpoint_q, self.setpoint_thrust
         else:
-            q, thrust = self.hold.update(self.sim.truth(), self.params, self.stub_params.lockstep_period_s,
+            q, thrust = self.hold.update(self._estimate(), self.params, self.stub_params.lockstep_period_s,
                                          on_ground=self.landed_state == LandedState.ON_GROUND)
         self.applied_q, self.applied_thrust = q, thrust
         self.sim.set_attitude_target(q, thrust)
@@ -354,10 +359,10 @@ class Autopilot:
     def update(self, now_s: float) -> list:
         """After a physics step: landed state, failsafe, auto-disarm, crash. Returns messages."""
         sim = self.sim
-        truth = sim.truth()
+        est = self._estimate()
         on_ground = bool(sim.landed)
-        height_m = -float(truth.pos_ned_m[2])
-        vz = float(truth.vel_ned_m_s[2])
+        height_m = -float(est.pos_ned_m[2])
+        vz = float(est.vel_ned_m_s[2])
         if on_ground:
             state = LandedState.ON_GROUND
             if self._ground_since_s is None:
@@ -492,9 +497,7 @@ class Autopilot:
             self.setpoint_q = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
         if not ignore_thrust:
             self.setpoint_thrust = thrust
-        self.setpoint_type_mask = mask
-        if self.armed and self.mode == Mode.OFFBOARD:
-            self.sim.set_attitude_target(self.setpoint_q, self.setpoint_thrust)
+        self.setpoint_type_mask = mask  # applied by control() before the next physics step
 
     # ------------------------------------------------------------------ commands
     def _ack(self, msg, command: int, result: int, progress: int = 0):
@@ -661,23 +664,23 @@ class HoldController:
         self.idle = True
         self.integral_z_m_s2 = 0.0
 
-    def engage(self, truth, *, landing: bool, on_ground: bool) -> None:
+    def engage(self, est, *, landing: bool, on_ground: bool) -> None:
         """Capture the current position and heading as the hold target."""
-        pos = truth.pos_ned_m
+        pos = est.pos_ned_m
         self.target_ned_m = (float(pos[0]), float(pos[1]), float(pos[2]))
-        self.yaw_rad = _yaw_of(tuple(float(v) for v in truth.q_ned_frd))
+        self.yaw_rad = _yaw_of(tuple(float(v) for v in est.q_ned_frd))
         self.landing = landing
         self.idle = on_ground
         self.integral_z_m_s2 = 0.0
 
-    def update(self, truth, params: ParamTable, dt_s: float, *, on_ground: bool) -> tuple[tuple[float, float, float, float], float]:
+    def update(self, est, params: ParamTable, dt_s: float, *, on_ground: bool) -> tuple[tuple[float, float, float, float], float]:
         """One control period: ``(q_ned_frd, thrust_norm)``."""
         level = _quat_from_axes((0.0, 0.0, 1.0), self.yaw_rad)
         if self.idle or (self.landing and on_ground):
             self.idle = True
             return level, 0.0
-        pos = truth.pos_ned_m
-        vel = truth.vel_ned_m_s
+        pos = est.pos_ned_m
+        vel = est.vel_ned_m_s
         tgt = self.target_ned_m
         vsp = [self.kp_pos_1_s * (tgt[i] - float(pos[i])) for i in range(3)]
         sxy = math.hypot(vsp[0], vsp[1])

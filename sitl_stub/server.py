@@ -119,7 +119,8 @@ class StubEndpoint:
         self.scheduler = StreamScheduler()
         self.autopilot = Autopilot(self.sim, params, options,
                                    request_message=lambda msg_id: self.telemetry.build(msg_id, self.time_boot_ms),
-                                   set_message_interval=self.scheduler.set_interval)
+                                   set_message_interval=self.scheduler.set_interval,
+                                   estimate=lambda: self._sample)
         self.telemetry = Telemetry(self.autopilot, lambda: self._sample)
         self.faults = FaultInjector(config.faults, config.seed)
         self._transmit = transmit or (lambda _pkt, _delay: None)

@@ -105,9 +105,10 @@ def test_bad_setpoints_rejected_counted_and_offboard_refused(start_stub):
             "STATUSTEXT", lambda m: "Setpoint rejected" in m.text)
         for _ in range(110):
             d.step(thrust=0.0)
-        counter = d.recv("NAMED_VALUE_INT", lambda m: m.name == "SP_REJ")
-        assert counter.value == len(bad)
+        counter = d.latest["NAMED_VALUE_INT"]
+        assert counter.name == "SP_REJ" and counter.value == len(bad)
         # WHEN a valid stream follows THEN offboard is granted
+        d.step(thrust=0.0)
         assert d.command(176, 29, 6, 0) == mav.MAV_RESULT_ACCEPTED
     finally:
         d.close()
