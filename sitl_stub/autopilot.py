@@ -258,6 +258,7 @@ class Autopilot:
         self.setpoint_q: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
         self.setpoint_thrust = 0.0
         self.setpoint_type_mask = 0
+        self.offboard_position = False   # the newest offboard setpoint was a position (flown by HoldController)
         self.valid_setpoints = 0
         self.applied_q: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
         self.applied_thrust = 0.0
@@ -348,7 +349,7 @@ class Autopilot:
         if not self.armed:
             self.applied_thrust = 0.0
             return
-        if self.mode == Mode.OFFBOARD:
+        if self.mode == Mode.OFFBOARD and not self.offboard_position:
             q, thrust = self.setpoint_q, self.setpoint_thrust
         else:
             q, thrust = self.hold.update(self._estimate(), self.params, self.stub_params.lockstep_period_s,
@@ -419,6 +420,8 @@ class Autopilot:
         kind = msg.get_msgId()
         if kind == mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
             self._on_setpoint(msg, now_s)
+        elif kind == mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+            self._on_position_setpoint(msg, now_s)
         elif kind == mav.MAVLINK_MSG_ID_COMMAND_LONG:
             self._on_command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
                                                 msg.param5, msg.param6, msg.param7), now_s)
@@ -461,6 +464,35 @@ class Autopilot:
             self._text(mav.MAV_SEVERITY_WARNING, f"Param rejected: {refusal}"[:50])
         self._pending.append(self.params.value_message(index))
 
+    def _reject_setpoint(self) -> None:
+        self.rejected_setpoints += 1
+        if self.rejected_setpoints == 1 or self.rejected_setpoints % 100 == 0:
+            self._text(mav.MAV_SEVERITY_WARNING, f"Setpoint rejected ({self.rejected_setpoints} total)")
+
+    def _proof_of_life(self, now_s: float) -> None:
+        self.valid_setpoints += 1
+        if now_s - self.last_setpoint_s > self.params.com_of_loss_t_s:
+            self._prev_setpoint_s = -math.inf          # a new stream begins
+        elif now_s > self.last_setpoint_s:
+            self._prev_setpoint_s = self.last_setpoint_s
+        self.last_setpoint_s = now_s
+
+    def _on_position_setpoint(self, msg, now_s: float) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED: position (+ yaw) in MAV_FRAME_LOCAL_NED is flown; velocity-,
+        acceleration- and force-only setpoints are not (rejected and counted)."""
+        if not (msg.target_system in (0, self.params.mav_sys_id) and msg.target_component in (0, 1)):
+            self.ignored_setpoints += 1
+            return
+        mask = int(msg.type_mask)
+        yaw_ignored = bool(mask & mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
+        if (msg.coordinate_frame != mav.MAV_FRAME_LOCAL_NED or mask & 7 or not _finite(msg.x, msg.y, msg.z)
+                or (not yaw_ignored and not math.isfinite(msg.yaw))):
+            self._reject_setpoint()
+            return
+        self._proof_of_life(now_s)
+        self.offboard_position = True
+        self.hold.track((float(msg.x), float(msg.y), float(msg.z)), None if yaw_ignored else float(msg.yaw))
+
     def _on_setpoint(self, msg, now_s: float) -> None:
         if not (msg.target_system in (0, self.params.mav_sys_id) and msg.target_component in (0, 1)):
             self.ignored_setpoints += 1
@@ -482,16 +514,10 @@ class Autopilot:
         if not rates_ignored and not _finite(msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate):
             valid = False
         if not valid:
-            self.rejected_setpoints += 1
-            if self.rejected_setpoints == 1 or self.rejected_setpoints % 100 == 0:
-                self._text(mav.MAV_SEVERITY_WARNING, f"Setpoint rejected ({self.rejected_setpoints} total)")
+            self._reject_setpoint()
             return
-        self.valid_setpoints += 1
-        if now_s - self.last_setpoint_s > self.params.com_of_loss_t_s:
-            self._prev_setpoint_s = -math.inf          # a new stream begins
-        elif now_s > self.last_setpoint_s:
-            self._prev_setpoint_s = self.last_setpoint_s
-        self.last_setpoint_s = now_s
+        self._proof_of_life(now_s)
+        self.offboard_position = False
         if not ignore_att:
             norm = math.sqrt(sum(v * v for v in q))
             self.setpoint_q = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
@@ -672,6 +698,14 @@ class HoldController:
         self.landing = landing
         self.idle = on_ground
         self.integral_z_m_s2 = 0.0
+
+    def track(self, target_ned_m: tuple[float, float, float], yaw_rad: float | None) -> None:
+        """Follow an offboard position setpoint (and heading, unless None)."""
+        self.target_ned_m = target_ned_m
+        if yaw_rad is not None:
+            self.yaw_rad = yaw_rad
+        self.landing = False
+        self.idle = False
 
     def update(self, est, params: ParamTable, dt_s: float, *, on_ground: bool) -> tuple[tuple[float, float, float, float], float]:
         """One control period: ``(q_ned_frd, thrust_norm)``."""

@@ -165,15 +165,20 @@ def _run_bench(args) -> int:
 
 def _run_replay(args, bind, remote) -> int:
     try:
-        from sitl_stub.playback import run_playback
+        from sitl_stub.playback import PlaybackError, run_playback
     except ImportError as exc:
         print(f"error: --replay is not available in this build ({exc})", file=sys.stderr)
         return 1
-    if not args.replay.is_file():
-        print(f"error: replay log not found: {args.replay}", file=sys.stderr)
+    connect = args.connect or f"udpout:{remote[0]}:{remote[1]}"
+    try:
+        stats = run_playback(args.replay, speed=args.speed, connect_url=connect, bind=f"{bind[0]}:{bind[1]}")
+    except PlaybackError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 1
-    result = run_playback(args.replay, args.speed, f"udpout:{remote[0]}:{remote[1]}", f"{bind[0]}:{bind[1]}")
-    return int(result) if isinstance(result, int) else 0
+    except KeyboardInterrupt:
+        return 0
+    _LOG.info("replay done: %s", stats)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -186,9 +191,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not 0 <= args.instance <= 1000:
             raise UrlError(f"--instance {args.instance} is outside 0..1000")
-        bind, remote = _addresses(args)
         if args.replay is not None:
+            bind, remote = _addresses(argparse.Namespace(**{**vars(args), "connect": None}))
             return _run_replay(args, bind, remote)
+        bind, remote = _addresses(args)
         from sitl_stub.autopilot import AutopilotOptions
         from sitl_stub.faults import FaultConfig
         from sitl_stub.server import ServerConfig, serve

@@ -324,3 +324,34 @@ def test_position_hold_holds_altitude_with_a_payload(wire):
     h.tick(600)
     assert -h.sim.truth().pos_ned_m[2] == pytest.approx(alt0, abs=0.1)
     assert h.ap.applied_thrust == pytest.approx(0.5 * 1.7 / 1.2, abs=0.03)
+
+
+def test_offboard_position_setpoints_are_flown(h):
+    # GIVEN a stream of SET_POSITION_TARGET_LOCAL_NED to (1, -0.5, -1.2) m NED with yaw 0.3 rad
+    def send():
+        return h.send(mav.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0b0000_1111_1111_1000 & ~1024, 1.0, -0.5, -1.2,
+            0, 0, 0, 0, 0, 0, 0.3, 0))
+    for _ in range(5):
+        send()
+        h.tick()
+    # WHEN offboard is entered and the vehicle armed, and 6 s pass
+    assert h.ack(176, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    assert h.ack(400, 1) == mav.MAV_RESULT_ACCEPTED
+    for _ in range(600):
+        send()
+        h.tick()
+    # THEN it is at the target with the heading, and no setpoint was rejected
+    t = h.sim.truth()
+    assert t.pos_ned_m == pytest.approx([1.0, -0.5, -1.2], abs=0.05)
+    assert t.euler_rad[2] == pytest.approx(0.3, abs=0.02)
+    assert h.ap.rejected_setpoints == 0
+
+
+@pytest.mark.parametrize("frame, mask, xyz", [(mav.MAV_FRAME_BODY_NED, 0, (0.0, 0.0, -1.0)),
+                                              (mav.MAV_FRAME_LOCAL_NED, 0b111, (0.0, 0.0, -1.0)),
+                                              (mav.MAV_FRAME_LOCAL_NED, 0, (math.nan, 0.0, -1.0))])
+def test_unflown_position_setpoints_are_rejected(h, frame, mask, xyz):
+    # GIVEN a body-frame, velocity-only or NaN position setpoint WHEN it arrives THEN rejected and counted
+    h.send(mav.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask | 1024, *xyz, 0, 0, 0, 0, 0, 0, 0, 0))
+    assert h.ap.rejected_setpoints == 1 and h.ap.valid_setpoints == 0
