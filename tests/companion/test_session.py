@@ -454,13 +454,14 @@ async def test_offboard_handshake_and_failsafe(peer_factory):
         assert s.send_attitude_target(0, LEVEL_Q, 0.5) is True
 
 
-@pytest.mark.parametrize("policy,final_mode,offboard_requests", [
-    (ReconnectPolicy(), PX4_AUTO_LOITER, 1),
-    (ReconnectPolicy(action="land"), PX4_AUTO_LAND, 1),
-    (ReconnectPolicy(action="resume", operator_allows_resume=False), PX4_AUTO_LOITER, 1),
-    (ReconnectPolicy(action="resume", operator_allows_resume=True, resume_after_setpoints=20), PX4_OFFBOARD, 2),
-])
-async def test_link_loss_and_reconnect_policy(peer_factory, policy, final_mode, offboard_requests):
+@pytest.mark.parametrize("policy,action,final_mode,offboard_requests", [
+    (ReconnectPolicy(), "hold", PX4_AUTO_LOITER, 1),
+    (ReconnectPolicy(action="land"), "land", PX4_AUTO_LAND, 1),
+    (ReconnectPolicy(action="resume", operator_allows_resume=False), "hold", PX4_AUTO_LOITER, 1),
+    (ReconnectPolicy(action="resume", operator_allows_resume=True, resume_after_setpoints=20), "resume",
+     PX4_OFFBOARD, 2),
+], ids=["hold", "land", "resume-not-allowed", "resume-allowed"])
+async def test_link_loss_and_reconnect_policy(peer_factory, policy, action, final_mode, offboard_requests):
     # GIVEN an autopilot that goes silent 0.5 s after offboard starts, for 1.5 s (its failsafe fires meanwhile)
     peer = peer_factory("--silence-at-s", "0.5", "--silence-for-s", "1.5")
     async with Px4Session(_config(peer.port, reconnect=policy)) as s:
@@ -480,8 +481,7 @@ async def test_link_loss_and_reconnect_policy(peer_factory, policy, final_mode, 
         assert s.stats.setpoints_sent == sent_at_loss
         # WHEN it returns THEN the policy decides, and offboard is re-entered only if allowed
         restored, seen = await _wait_for_event(s, LinkRestored, 5.0)
-        assert restored.action.split()[0] == {"hold": "hold", "land": "land", "resume": "resume"}[
-            "resume" if policy.operator_allows_resume else policy.action if policy.action != "resume" else "hold"]
+        assert restored.action.split()[0] == action
         deadline = time.monotonic() + 4.0
         while time.monotonic() < deadline and s.state.mode != final_mode:
             await asyncio.sleep(0.05)
