@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ from pathlib import Path
 import psutil
 
 from bench.common import Row, percentile
+from companion.mavlink.transport import set_realtime_priority
 
 BENCH = "companion_latency"
 _LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
@@ -75,11 +75,11 @@ async def _measure(phase_s: float, stub_tlog: Path) -> dict[str, list[float] | f
             rate_hz = len(latencies) / (time.monotonic() - t0)
             results["callback"] = latencies
             windows["callback"] = (w0, time.time())
-            if _set_fifo(True):
+            if set_realtime_priority(True):
                 latencies = []
                 w0 = time.time()
                 await asyncio.sleep(phase_s)
-                _set_fifo(False)
+                set_realtime_priority(False)
                 results["callback, SCHED_FIFO"] = latencies
                 windows["callback, SCHED_FIFO"] = (w0, time.time())
             s.remove_telemetry_callback(control)
@@ -121,18 +121,6 @@ def _stub_round_trips(tlog: Path, windows: dict[str, tuple[float, float]]) -> di
             if w0 <= t_tx <= w1:
                 out[phase].append((m._timestamp - t_tx) * 1e3)
     return out
-
-
-def _set_fifo(on: bool) -> bool:
-    """Real-time priority for this process (as a companion's control process would run), or back."""
-    try:
-        if on:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-        else:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        return True
-    except (OSError, AttributeError):
-        return False
 
 
 def run(quick: bool) -> list[Row]:

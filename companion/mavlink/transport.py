@@ -44,7 +44,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from companion.mavlink.tlog import TlogWriter
 from companion.mavlink.url import ConnectionUrl, parse_url
 
-__all__ = ["LinkStats", "MavlinkTransport", "TransportError", "open_transport"]
+__all__ = ["LinkStats", "MavlinkTransport", "TransportError", "open_transport", "set_realtime_priority"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -444,3 +444,28 @@ def _open_serial(transport: MavlinkTransport, url: ConnectionUrl, loop: asyncio.
         raise TransportError(errno.EIO, f"{url}: serial port cannot be polled: {exc}") from None
     transport._serial = port
     transport._fd = fd
+
+
+def set_realtime_priority(enabled: bool, priority: int = 10) -> bool:
+    """Run this process under ``SCHED_FIFO`` at ``priority`` (1..99), or back under ``SCHED_OTHER``.
+
+    On a loaded machine the telemetry-to-setpoint latency's tail is set by the OS scheduler, not
+    by this code (see ``bench/bench_companion_latency.py``); a companion's control process should
+    run at real-time priority. Needs CAP_SYS_NICE (or root).
+
+    Returns
+    -------
+    bool
+        True if the scheduler was changed; False (logged) if the OS refused.
+    """
+    if not 1 <= int(priority) <= 99:
+        raise ValueError(f"priority must be in 1..99, got {priority!r}")
+    try:
+        if enabled:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError) as exc:
+        _LOG.warning("could not change the scheduler (%s): running at normal priority", exc)
+        return False
+    return True

@@ -14,7 +14,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from companion.mavlink.transport import TransportError, open_transport
+from companion.mavlink.transport import TransportError, open_transport, set_realtime_priority
 from companion.mavlink.url import UrlError
 
 # A peer that talks plain pymavlink (mavutil): it sends N heartbeats from (1, 1) interleaved
@@ -282,3 +282,15 @@ async def test_random_datagrams_never_break_decoding(seed):
     good = [m.time_boot_ms for m in got if m.get_type() == "SYSTEM_TIME"]
     assert good == list(range(300))
     assert a.stats.rx_bad_packets + a.stats.rx_unknown >= 250
+
+
+def test_realtime_priority_round_trip_or_clear_refusal():
+    # GIVEN this process WHEN asking for SCHED_FIFO THEN it is granted and undone, or refused with False
+    granted = set_realtime_priority(True, 5)
+    try:
+        assert os.sched_getscheduler(0) == (os.SCHED_FIFO if granted else os.SCHED_OTHER)
+    finally:
+        set_realtime_priority(False)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    with pytest.raises(ValueError, match="1..99"):
+        set_realtime_priority(True, 0)
