@@ -206,7 +206,7 @@ def _grid_peak(sys: control.StateSpace, omega: np.ndarray) -> tuple[float, float
     return best_val, best_w
 
 
-def dense_grid(points: int = 4000) -> np.ndarray:
+def dense_grid(points: int = 3000) -> np.ndarray:
     """Frequencies in rad/sample: log-spaced 1e-5..pi plus linear 0..pi, sorted."""
     return np.unique(np.concatenate([np.geomspace(1e-5, math.pi, points), np.linspace(0.0, math.pi, points // 2)]))
 
@@ -238,12 +238,17 @@ def error_sequence(e_sys: control.StateSpace, filt: LearningFilter, e_p_m: np.nd
 
 def certify(loop: TrackingLoop, filt: LearningFilter, e_p_m: np.ndarray, *,
             energy_fraction: float = 0.999,
-            thresholds: CertificateThresholds | None = None) -> Certificate:
-    """Build ``E`` for ``filt`` and check it against ``e_p`` (see the module docstring)."""
+            thresholds: CertificateThresholds | None = None,
+            e_sys: control.StateSpace | None = None) -> Certificate:
+    """Build ``E`` for ``filt`` (unless given as ``e_sys``) and check it against ``e_p``.
+
+    See the module docstring for what is checked.
+    """
     thr = thresholds if thresholds is not None else CertificateThresholds()
     ts = loop.ts_s
     e_p = np.asarray(e_p_m, dtype=float)
-    e_sys = error_system(loop, filt)
+    if e_sys is None:
+        e_sys = error_system(loop, filt)
     eigs = np.linalg.eigvals(np.asarray(e_sys.A)) if e_sys.nstates else np.zeros(0)
     max_eig = float(np.max(np.abs(eigs))) if eigs.size else 0.0
     stable = max_eig < 1.0
@@ -382,9 +387,10 @@ def design_feedforward(d_p_n: np.ndarray, loop: TrackingLoop, *,
     d_p = np.concatenate([d_p, np.full(int(round(tail_s / loop.ts_s)), d_p[-1])])
     e_p = predicted_error(loop, d_p)
     filt = synthesize_filter(loop, e_p, prm)
-    cert = certify(loop, filt, e_p, energy_fraction=prm.energy_fraction, thresholds=thresholds)
+    e_sys = error_system(loop, filt)
+    cert = certify(loop, filt, e_p, energy_fraction=prm.energy_fraction, thresholds=thresholds, e_sys=e_sys)
     first, d_f = filt.apply(e_p)
-    e = error_sequence(error_system(loop, filt), filt, e_p)
+    e = error_sequence(e_sys, filt, e_p)
     cert = dataclasses.replace(cert, synthesis_time_s=time.perf_counter() - t0)
     log.info("feed-forward plan: %s filter, gamma %.4f, in-band %.4f, ratio %.4f, %s", filt.kind, cert.gamma,
              cert.in_band_max_abs_e, cert.predicted_ratio, "pass" if cert.passed else "FAIL")

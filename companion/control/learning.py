@@ -40,6 +40,7 @@ and the time-domain error is ``e(k) = y(k + p)`` where ``y = E_p e_p``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -204,10 +205,14 @@ class TrackingLoop:
         return control.interconnect([g, c, q, d, *sums, *extra], inplist=inplist, outlist=outlist,
                                     check_unused=False, dt=ts)
 
-    def closed_loop(self) -> control.StateSpace:
-        """The nominal tracking system: inputs ``[w, df]`` (N) -> outputs ``[e (m), u (N)]``."""
+    @functools.cached_property
+    def _closed_loop(self) -> control.StateSpace:
         sys = self.interconnect([], ["w", "df"], ["e", "u"])
         return control.ss(sys.A, sys.B, sys.C, sys.D, self.ts_s, name="nominal")
+
+    def closed_loop(self) -> control.StateSpace:
+        """The nominal tracking system: inputs ``[w, df]`` (N) -> outputs ``[e (m), u (N)]``."""
+        return self._closed_loop
 
 
 def flight_tracking_loop(config: Any = None) -> TrackingLoop:
@@ -573,21 +578,27 @@ def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisPa
     a = a @ basis
     n_var = basis.shape[1]
     nb = band.size
-    rows_b, rc_b = _polygon_rows(a[:nb], params.polygon_sides)
-    rows_o, rc_o = _polygon_rows(a[nb:], 2 * params.polygon_sides)
-    cap = params.gamma_cap * math.cos(math.pi / (2 * params.polygon_sides))
+    m = params.polygon_sides
     free = [(None, None)] * n_var
-    # Stage 1: the smallest in-band bound t with |E| <= gamma_cap outside the band.
+    # Stage 1: the smallest in-band bound t with |E| <= gamma_cap outside the band (the cap
+    # only needs to be safe here: M-gon outside, tightened by cos(pi/M)).
+    rows_b, rc_b = _polygon_rows(a[:nb], m)
+    rows_o, rc_o = _polygon_rows(a[nb:], m)
     res = linprog(np.r_[np.zeros(n_var), 1.0],
                   A_ub=np.block([[rows_b, -np.ones((rows_b.shape[0], 1))], [rows_o, np.zeros((rows_o.shape[0], 1))]]),
-                  b_ub=np.r_[-rc_b, cap - rc_o], bounds=[*free, (0, None)], method="highs")
+                  b_ub=np.r_[-rc_b, params.gamma_cap * math.cos(math.pi / m) - rc_o], bounds=[*free, (0, None)],
+                  method="highs")
     if res.status != 0:
         raise ValueError(f"learning-filter synthesis failed: {res.message}")
     t_band = float(res.x[-1])
-    # Stage 2: the smallest out-of-band peak keeping the in-band bound within band_slack.
+    # Stage 2: the smallest out-of-band peak (2M-gon) keeping the in-band bound within band_slack
+    # (M/2-gon: a relaxed bound, its polygon error is part of the slack).
+    rows_b, rc_b = _polygon_rows(a[:nb], max(m // 2, 4))
+    rows_o, rc_o = _polygon_rows(a[nb:], 2 * m)
+    cap = params.gamma_cap * math.cos(math.pi / (2 * m))
     res2 = linprog(np.r_[np.zeros(n_var), 1.0],
                    A_ub=np.block([[rows_b, np.zeros((rows_b.shape[0], 1))], [rows_o, -np.ones((rows_o.shape[0], 1))]]),
-                   b_ub=np.r_[params.band_slack * t_band - rc_b, -rc_o], bounds=[*free, (0, cap)], method="highs")
+                   b_ub=np.r_[params.band_slack * t_band + 1e-9 - rc_b, -rc_o], bounds=[*free, (0, cap)], method="highs")
     if res2.status == 0:
         res = res2
     else:
