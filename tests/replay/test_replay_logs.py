@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from replay_logbuild import ARDUPILOT, Hover, write_hover_tlog
+from replay_ulogbuild import write_payload_hover_ulog
 
 from companion.cli import main as companion_main
 from companion.replay.logdata import ReplayError, make_series
@@ -198,3 +199,27 @@ def test_airborne_segments(armed, in_air, expected):
     segs, rejected, _ = airborne_segments(make_series(*armed), make_series(*in_air), 12.0)
     assert [(s.t_start_s, s.t_end_s) for s in segs] == expected
     assert all(r.reason for r in rejected)
+
+
+@pytest.mark.parametrize("thrust_topic", ["vehicle_thrust_setpoint", "actuator_controls_0"])
+def test_px4_ulog_flight_is_replayed_and_compared_with_px4s_own_estimate(tmp_path, thrust_topic):
+    # GIVEN a PX4 ULog (new or old thrust topic) of a hover whose hover thrust steps 0.45 -> 0.6 at
+    # 10 s, with PX4's own hover_thrust_estimate following slowly (time constant 5 s)
+    path = write_payload_hover_ulog(tmp_path / "flight.ulg", thrust_topic=thrust_topic)
+    # WHEN it is replayed
+    result = replay_log(path)
+    # THEN one segment on the ULog clock, the thrust topic named, MPC_THR_HOVER used
+    assert [(s.t_start_s, s.t_end_s) for s in result.segments] == [(2.0, 23.0)]
+    assert result.log.thrust_source.startswith(thrust_topic)
+    assert result.hover_thrust_norm_param == pytest.approx(0.45, abs=1e-6)
+    # AND the DOB's hover thrust settles on the new value within 2 s of the (instant) step, while
+    # the comparison with PX4's estimate is reported (PX4's lags, so the differences are large early on)
+    t, value = result.joined("cdob").t_s, result.primary("cdob")
+    settled = (t >= 12.0) & (t <= 22.0)
+    assert np.max(np.abs(value[settled] - 0.6)) <= 0.006
+    before = (t >= 3.0) & (t <= 8.0)  # the zero-phase smoothing sees the step ~1 s ahead
+    assert np.max(np.abs(value[before] - 0.45)) <= 0.0045
+    cmp = result.px4_comparison["cdob"]
+    assert cmp["samples"] > 150
+    assert 0.0 < cmp["median_abs_diff"] < cmp["max_abs_diff"] < 0.2
+    assert result.px4_comparison["hte"]["samples"] == cmp["samples"]
