@@ -144,3 +144,65 @@ def test_link_cut_triggers_failsafe_and_recovers(start_stub):
         assert any(m == Mode.POSCTL and t >= 5000 for t, m in modes)
     finally:
         conn.close()
+
+
+def _listen(port: int):
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+    assert conn.wait_heartbeat(timeout=10) is not None
+    return conn
+
+
+def test_duplicated_link_is_handled_idempotently(start_stub):
+    # GIVEN every packet duplicated in both directions
+    stub = start_stub("--duplicate", "1.0", "--seed", "3")
+    conn = _listen(stub.peer_port)
+    try:
+        # WHEN one ARM command is sent
+        conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+        acks, armed_texts = [], set()
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline:
+            msg = conn.recv_match(blocking=True, timeout=0.2)
+            if msg is None:
+                continue
+            if msg.get_type() == "COMMAND_ACK" and msg.command == 400:
+                acks.append(msg.result)
+            elif msg.get_type() == "STATUSTEXT" and msg.text.startswith("Armed"):
+                armed_texts.add(msg.get_seq())
+        # THEN both copies are ACCEPTED (each ACK arriving twice) but the vehicle armed only once
+        assert acks == [mav.MAV_RESULT_ACCEPTED] * 4
+        assert len(armed_texts) == 1
+    finally:
+        conn.close()
+
+
+def test_loss_drops_about_the_configured_share(start_stub):
+    # GIVEN 50 % seeded loss WHEN listening for 2 s of ATTITUDE (100 Hz)
+    stub = start_stub("--loss", "0.5", "--seed", "8")
+    conn = _listen(stub.peer_port)
+    try:
+        times = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.0:
+            msg = conn.recv_match(type="ATTITUDE", blocking=True, timeout=0.2)
+            if msg is not None:
+                times.append(msg.time_boot_ms)
+        # THEN roughly half of the samples in the span arrived
+        share = len(times) / ((times[-1] - times[0]) / 10 + 1)
+        assert 0.35 < share < 0.65
+    finally:
+        conn.close()
+
+
+def test_latency_delays_both_directions(start_stub):
+    # GIVEN 150 ms one-way latency WHEN a PING is echoed THEN the round trip takes at least 300 ms
+    stub = start_stub("--latency-ms", "150", "--jitter-ms", "20")
+    conn = _listen(stub.peer_port)
+    try:
+        t0 = time.monotonic()
+        conn.mav.ping_send(5, 5, 0, 0)
+        ping = conn.recv_match(type="PING", blocking=True, timeout=5)
+        assert ping is not None and ping.time_usec == 5
+        assert time.monotonic() - t0 >= 0.3
+    finally:
+        conn.close()

@@ -156,3 +156,58 @@ def test_running_stub_answers_after_fuzz(running_stub):
         assert "error handling" not in proc.stderr_text()
     finally:
         conn.close()
+
+
+def _cli(*args: str, timeout_s: float = 60.0):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "sitl_stub", *args], capture_output=True, text=True, timeout=timeout_s)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--loss", "1.5"], "not a probability"),
+    (["--latency-ms", "-3"], "must be a finite number >= 0"),
+    (["--connect", "udpin:0.0.0.0:14540"], "use udpout"),
+    (["--connect", "serial:/dev/ttyS0"], "use udpout"),
+    (["--bind", "localhost:99999"], "out of range"),
+    (["--instance", "-1"], "outside 0..1000"),
+    (["--sensor-noise", "loud"], "invalid choice"),
+    (["--no-such-flag"], "unrecognized arguments"),
+    (["--params", "/nonexistent/stub.toml"], "config file not found"),
+])
+def test_cli_bad_flags_give_one_line_error(args, message):
+    # GIVEN a bad flag WHEN sitl-stub starts THEN exit code 2 and a single "error: ..." line, no traceback
+    result = _cli(*args)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0]
+
+
+def test_cli_bad_params_file_names_the_key(tmp_path):
+    # GIVEN a TOML file with an unknown key WHEN passed with --params THEN the key is named
+    bad = tmp_path / "stub.toml"
+    bad.write_text("com_of_loss_t_s = 1.0\nwarp_drive = true\n")
+    result = _cli("--params", str(bad))
+    assert result.returncode == 2 and "warp_drive" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_cli_port_in_use_is_a_runtime_error():
+    # GIVEN a UDP port already bound by someone else WHEN the stub binds it THEN exit 1 with one error line
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        result = _cli("--bind", f"127.0.0.1:{port}", "--duration-s", "1")
+    error_lines = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert result.returncode == 1 and len(error_lines) == 1 and "could not open UDP" in error_lines[0]
+    assert "Traceback" not in result.stderr
+
+
+def test_cli_help_documents_every_flag():
+    # GIVEN the CLI WHEN --help THEN every flag of the stub is listed
+    text = _cli("--help").stdout
+    for flag in ("--lockstep", "--lockstep-idle-s", "--seed", "--params", "--payload-mass-kg", "--payload-transient-s",
+                 "--sensor-noise", "--connect", "--bind", "--tlog", "--truth-csv", "--loss", "--latency-ms",
+                 "--jitter-ms", "--duplicate", "--cut-at-s", "--cut-for-s", "--instance", "--gripper-ack",
+                 "--duration-s", "--replay", "--speed", "-v", "bench"):
+        assert flag in text

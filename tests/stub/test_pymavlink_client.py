@@ -199,3 +199,32 @@ def test_instance_offset_ports():
             assert "udp 0.0.0.0:%d" % (14580 + n) in stub.stderr_text()
     finally:
         conn.close()
+
+
+def test_duration_truth_csv_and_tlog_readable(tmp_path):
+    # GIVEN a real-time stub asked to run 1.5 s of simulated time with truth and tlog recording
+    truth, tlog = tmp_path / "truth.csv", tmp_path / "out.tlog"
+    bind, peer = free_udp_port(), free_udp_port()
+    proc = StubProcess(["--bind", f"127.0.0.1:{bind}", "--connect", f"udpout:127.0.0.1:{peer}", "--duration-s", "1.5",
+                        "--truth-csv", str(truth), "--tlog", str(tlog)])
+    proc.start()
+    try:
+        # WHEN it runs THEN it exits by itself with code 0
+        assert proc.wait(30) == 0
+    finally:
+        proc.stop()
+        proc.cleanup()
+    # THEN the truth has one row per 10 ms with the documented columns, vehicle resting on the floor
+    rows = truth.read_text().strip().splitlines()
+    assert rows[0].split(",")[:4] == ["t_s", "pos_n_m", "pos_e_m", "pos_d_m"] and rows[0].endswith("crashed")
+    times = [float(r.split(",")[0]) for r in rows[1:]]
+    assert len(times) == 150 and times[0] == pytest.approx(0.01) and times[-1] == pytest.approx(1.5)
+    assert all(abs(float(r.split(",")[3])) < 1e-3 for r in rows[1:])
+    # AND pymavlink reads the tlog back: heartbeats and attitude at PX4's rates
+    log = mavutil.mavlink_connection(str(tlog))
+    counts: dict[str, int] = {}
+    while (msg := log.recv_match()) is not None:
+        counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
+    # (each stream is anchored at t = 0; its t = 0 sample goes out with the first period)
+    assert counts["HEARTBEAT"] == 2 and counts["ATTITUDE"] == 150 and counts["ATTITUDE_QUATERNION"] == 76
+    assert counts["LOCAL_POSITION_NED"] == 46 and counts["EXTENDED_SYS_STATE"] == 8
