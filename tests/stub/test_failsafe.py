@@ -148,7 +148,7 @@ def test_link_cut_triggers_failsafe_and_recovers(start_stub):
 
 def _listen(port: int):
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
-    assert conn.wait_heartbeat(timeout=10) is not None
+    assert conn.recv_match(blocking=True, timeout=10) is not None  # the stub spoke: its address is known
     return conn
 
 
