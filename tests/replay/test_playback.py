@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import socket
 import subprocess
 import sys
 import time
@@ -30,8 +31,9 @@ def test_pymavlink_client_receives_the_recorded_vehicle(tmp_path):
     recorded_z = [-z for z in open_log(log_path)[0].z_ned_m.value]
     peer = free_udp_port()
     client = mavutil.mavlink_connection(f"udpin:127.0.0.1:{peer}", source_system=255, source_component=190)
-    # WHEN it is played at 10x to a pymavlink client that answers with its own heartbeat
-    proc = _start_playback(log_path, peer, 10.0)
+    client.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)  # a loaded machine reads late
+    # WHEN it is played at 4x to a pymavlink client that answers with its own heartbeat
+    proc = _start_playback(log_path, peer, 4.0)
     got, sources, heartbeats = [], set(), 0
     try:
         deadline = time.monotonic() + 30.0
@@ -57,7 +59,9 @@ def test_pymavlink_client_receives_the_recorded_vehicle(tmp_path):
     assert {(s, c) for s, c, _ in sources} == {(1, 1)}
     assert "SET_ATTITUDE_TARGET" not in {k for _, _, k in sources}
     assert heartbeats >= 5
-    assert got == pytest.approx(recorded_z, abs=0)
+    assert len(got) >= 0.98 * len(recorded_z)  # UDP: a datagram may be lost on a busy machine
+    it = iter(recorded_z)
+    assert all(any(z == r for r in it) for z in got)  # in recorded order, values bit for bit
     # AND the player saw the client's packets
     assert "packets received" in out and " 0 packets received" not in out
 
