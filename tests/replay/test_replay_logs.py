@@ -122,6 +122,12 @@ def _bad(tmp_path: Path, kind: str) -> Path:
         path.write_bytes(bytes(data))
     elif kind == "ulog_header_only":
         path.write_bytes(ulog[:10])
+    elif kind == "folder_without_tlog":
+        path = tmp_path / "not_a_flight"
+        path.mkdir()
+        (path / "signals.csv").write_text("time_s\n")
+    elif kind == "missing":
+        path = tmp_path / "nope.tlog"
     return path
 
 
@@ -130,6 +136,8 @@ def _bad(tmp_path: Path, kind: str) -> Path:
     ("text", 1, "unknown log format"),
     ("random", 1, "unknown log format"),
     ("ulog_header_only", 1, "not a readable ULog"),
+    ("folder_without_tlog", 1, "holding flight.tlog"),
+    ("missing", 1, "no such file"),
     ("tlog_truncated", 0, "truncated record"),
     ("tlog_corrupted", 0, "damaged record"),
     ("tlog_garbage_head", 0, "damaged data at the start"),
@@ -223,3 +231,23 @@ def test_px4_ulog_flight_is_replayed_and_compared_with_px4s_own_estimate(tmp_pat
     assert cmp["samples"] > 150
     assert 0.0 < cmp["median_abs_diff"] < cmp["max_abs_diff"] < 0.2
     assert result.px4_comparison["hte"]["samples"] == cmp["samples"]
+
+
+def test_tlog_without_position_says_what_is_missing(tmp_path, capsys):
+    # GIVEN a tlog of a flight whose LOCAL_POSITION_NED messages were not recorded
+    full = write_hover_tlog(tmp_path / "full.tlog", Hover(duration_s=5.0, land_s=4.5))
+    log = open_log(full)[0]
+    assert len(log.z_ned_m) > 0
+    from companion.replay.tlog import frame_records
+
+    data = full.read_bytes()
+    kept = b"".join(data[pos:end] for pos, end, msgid, _, _ in frame_records(data, []) if msgid != 32)
+    path = tmp_path / "no_position.tlog"
+    path.write_bytes(kept)
+    # WHEN it is replayed
+    rc, out, err = _run_cli(capsys, str(path), "--out", str(tmp_path / "out"))
+    # THEN it finds the flight but states that no height was logged, and exits 0
+    assert rc == 0, err
+    assert "airborne segments: 1" in out
+    assert "cannot estimate: no local-position height" in out
+    assert json.loads((tmp_path / "out" / "replay.json").read_text())["hover_thrust_estimate"]["value"] == []
