@@ -38,6 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--mass-kg", type=float, default=None,
                    help="nominal vehicle mass of G_n, C and the DOB (default: the pipeline's, 1.2)")
+    p.add_argument("--actuator-tau-s", type=float, default=0.0,
+                   help="motor time constant modelled in G_n (0: the paper's double integrator; the default "
+                        "airframe's motors have 0.03)")
     p.add_argument("--config", type=Path, default=None, metavar="TOML",
                    help="the flight's configuration file; its [pipeline] table sets C, Q and D")
     src = p.add_mutually_exclusive_group()
@@ -136,7 +139,7 @@ def format_certificate(cert, header: list[str]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.config import ConfigError, load_toml, replace_checked
+    from companion.config import ConfigError, from_mapping, load_toml, replace_checked
     from companion.control.certificate import design_feedforward
     from companion.control.learning import SynthesisParams, box_disturbance, flight_tracking_loop
     from companion.control.pipeline import PipelineConfig
@@ -152,8 +155,6 @@ def run(args: argparse.Namespace) -> int:
             params_map["taps"] = args.taps
         if args.lookahead_steps is not None:
             params_map["lookahead_steps"] = args.lookahead_steps
-        from companion.config import from_mapping
-
         params = from_mapping(SynthesisParams, params_map)
         ts = cfg.sample_time_s
         if args.dp_csv is not None:
@@ -166,7 +167,9 @@ def run(args: argparse.Namespace) -> int:
                                   transient_s=args.transient_s, gravity_m_s2=cfg.vehicle.gravity_m_s2)
             source = (f"box class {k} ({box_kg:.1f} kg): grasp at step 0, release after {args.release_after_s:g} s, "
                       f"ramps {args.transient_s:g} s, {d_p.size} samples")
-        loop = flight_tracking_loop(cfg)
+        if not (math.isfinite(args.actuator_tau_s) and 0.0 <= args.actuator_tau_s <= 1.0):
+            raise ConfigError(f"--actuator-tau-s must be in [0, 1] s, got {args.actuator_tau_s}")
+        loop = flight_tracking_loop(cfg, actuator_time_constant_s=args.actuator_tau_s)
         plan = design_feedforward(d_p, loop, params=params)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -186,7 +189,8 @@ def run(args: argparse.Namespace) -> int:
         header = [
             f"learning-filter certificate: {cert.filter_kind} FIR, {cert.taps} taps, look-ahead "
             f"{cert.lookahead_steps} samples, Ts = {cert.ts_s} s, E of order {cert.e_states}",
-            f"vehicle {cfg.vehicle.mass_kg} kg; C = m [{cfg.baseline.kp_z_1_s2}, {cfg.baseline.kd_z_1_s}] on [e_z, e_vz]; "
+            f"vehicle {cfg.vehicle.mass_kg} kg, G_n motor lag {args.actuator_tau_s:g} s; "
+            f"C = m [{cfg.baseline.kp_z_1_s2}, {cfg.baseline.kd_z_1_s}] on [e_z, e_vz]; "
             f"DOB {dob.q_kind} Q ({dob.q_bandwidth_hz} Hz); {source}",
         ]
         if args.out is not None:

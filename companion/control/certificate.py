@@ -5,8 +5,9 @@ Pure math, no I/O.  See :mod:`companion.control.learning` for the signals and si
 Why not the paper's condition
 -----------------------------
 The paper asks for ``sup |E| < 1`` outside the unit disc.  That cannot hold: ``E`` has a
-direct term ``D_E = 1``, and the ZOH double integrator has a sampling zero at ``z = -1``,
-so ``E(-1) = 1`` for *every* ``L``.  The certificate therefore states what can be shown
+direct term ``D_E = 1`` (``|E| -> 1`` as ``|z| -> infinity``), and the ZOH double
+integrator has a sampling zero at ``z = -1``, so ``E(-1) = 1`` for *every* ``L``
+(with a modelled actuator lag the sampling zeros move and ``E(-1)`` is reported as is).  The certificate therefore states what can be shown
 and what matters for the flight:
 
 * ``E`` is stable (largest ``|eig(A_E)|`` < 1);
@@ -69,10 +70,10 @@ __all__ = [
 ]
 
 PAPER_CONDITION_NOTE = (
-    "The paper's condition gamma < 1 cannot hold: E has direct term 1 and E(-1) = 1 for every L "
-    "(sampling zero of the ZOH double integrator at z = -1). Certified instead: E stable, "
-    "|E| <= in-band bound over the band holding e_p's energy, gamma modest, and the predicted "
-    "||e||/||e_p|| on the actual e_p."
+    "The paper's condition gamma < 1 cannot hold: E has direct term D_E = 1, so |E| tends to 1 as "
+    "|z| grows, and with the ZOH double integrator E(-1) = 1 for every L (sampling zero at z = -1). "
+    "Certified instead: E stable, |E| <= in-band bound over the band holding e_p's energy, gamma "
+    "modest, and the predicted ||e||/||e_p|| on the actual e_p."
 )
 GAMMA_AGREEMENT = 1e-3
 
@@ -140,7 +141,7 @@ class Certificate:
     predicted_ratio : float
         ``e_norm_m / e_p_norm_m``.
     e_at_minus_one : float
-        ``E(-1)`` (real part; 1 for every L).
+        ``E(-1)`` (real part; 1 for every L with the double-integrator ``G_n``).
     e_at_dc_abs : float
         ``|E(1)|``.
     thresholds : CertificateThresholds

@@ -48,6 +48,7 @@ from typing import Any
 
 import control
 import numpy as np
+import scipy.linalg
 from scipy.optimize import linprog
 
 from companion.config import ConfigError
@@ -119,16 +120,30 @@ def as_discrete_ss(sys: Any, ts_s: float, *, name: str) -> control.StateSpace:
     return control.ss(sys.A, sys.B, sys.C, sys.D, ts_s, name=name)
 
 
-def nominal_plant(mass_kg: float, ts_s: float) -> control.StateSpace:
-    """ZOH-discretised vertical double integrator ``G_n``: force (N) -> [z (m), vz (m/s)].
+def nominal_plant(mass_kg: float, ts_s: float, actuator_time_constant_s: float = 0.0) -> control.StateSpace:
+    """ZOH-discretised vertical dynamics ``G_n``: force (N) -> [z (m), vz (m/s)].
 
-    ``m z'' = f``: ``A = [[1, Ts], [0, 1]]``, ``B = [Ts^2/(2m), Ts/m]``, ``C = I``.
+    Without actuator lag (the paper): ``m z'' = f``, one input ``f = u + d``,
+    ``A = [[1, Ts], [0, 1]]``, ``B = [Ts^2/(2m), Ts/m]``, ``C = I``.
+
+    With ``actuator_time_constant_s = tau > 0``: the commanded thrust reaches the body
+    through ``1/(tau s + 1)`` (the motors) while the disturbance acts on the body
+    directly; two inputs ``[u, d]``, states ``[z, vz, thrust]``.
     """
-    if not (mass_kg > 0 and ts_s > 0):
-        raise ValueError(f"mass_kg and ts_s must be > 0, got {mass_kg}, {ts_s}")
-    a = np.array([[1.0, ts_s], [0.0, 1.0]])
-    b = np.array([[ts_s**2 / (2.0 * mass_kg)], [ts_s / mass_kg]])
-    return control.ss(a, b, np.eye(2), np.zeros((2, 1)), ts_s, name="G_n")
+    if not (mass_kg > 0 and ts_s > 0 and actuator_time_constant_s >= 0):
+        raise ValueError(f"need mass_kg > 0, ts_s > 0, actuator_time_constant_s >= 0, got "
+                         f"{mass_kg}, {ts_s}, {actuator_time_constant_s}")
+    if actuator_time_constant_s == 0:
+        a = np.array([[1.0, ts_s], [0.0, 1.0]])
+        b = np.array([[ts_s**2 / (2.0 * mass_kg)], [ts_s / mass_kg]])
+        return control.ss(a, b, np.eye(2), np.zeros((2, 1)), ts_s, name="G_n")
+    tau = actuator_time_constant_s
+    ac = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0 / mass_kg], [0.0, 0.0, -1.0 / tau]])
+    bc = np.array([[0.0, 0.0], [0.0, 1.0 / mass_kg], [1.0 / tau, 0.0]])
+    big = np.zeros((5, 5))
+    big[:3, :3], big[:3, 3:] = ac * ts_s, bc * ts_s
+    e = scipy.linalg.expm(big)
+    return control.ss(e[:3, :3], e[:3, 3:], np.eye(3)[:2], np.zeros((2, 2)), ts_s, name="G_n")
 
 
 def linearised_z_controller(mass_kg: float, kp_1_s2: float, kd_1_s: float, ts_s: float) -> control.StateSpace:
@@ -144,7 +159,8 @@ class TrackingLoop:
     Attributes
     ----------
     plant : control.StateSpace
-        ``G_n``: force (N) -> position z (m) as output 0 [, vz (m/s) as output 1].
+        ``G_n``: force ``f = u + d`` (N), or ``[u, d]`` (N, N) when the actuator is modelled,
+        -> position z (m) as output 0 [, vz (m/s) as output 1].
     controller : control.StateSpace
         ``C``: error(s) -> ``u_bar`` (N). One input: ``e_z``; two inputs: ``[e_z, e_vz]``.
     q_filter : control.StateSpace
@@ -168,8 +184,8 @@ class TrackingLoop:
         c = as_discrete_ss(controller, ts_s, name="C")
         q = as_discrete_ss(q_filter, ts_s, name="Q")
         d = as_discrete_ss(plant_inverse, ts_s, name="D")
-        if g.ninputs != 1 or c.noutputs != 1 or q.ninputs != 1 or q.noutputs != 1:
-            raise ValueError("G_n, Q must be single-input; C, Q single-output")
+        if g.ninputs not in (1, 2) or c.noutputs != 1 or q.ninputs != 1 or q.noutputs != 1:
+            raise ValueError("G_n takes f = u + d or [u, d]; Q is SISO; C has one output")
         if d.ninputs != 1 or d.noutputs != 1:
             raise ValueError("D must map z to one force")
         if c.ninputs not in (1, 2) or c.ninputs > g.noutputs:
@@ -186,7 +202,8 @@ class TrackingLoop:
         """
         ts = self.ts_s
         nz = self.plant.noutputs
-        g = control.ss(self.plant.A, self.plant.B, self.plant.C, self.plant.D, ts, inputs=["f"],
+        g_in = ["f"] if self.plant.ninputs == 1 else ["u", "w"]
+        g = control.ss(self.plant.A, self.plant.B, self.plant.C, self.plant.D, ts, inputs=g_in,
                        outputs=["z", "vz"][:nz] + [f"gy{i}" for i in range(2, nz)], name="G")
         cin = ["e", "ev"][: self.controller.ninputs]
         c = control.ss(self.controller.A, self.controller.B, self.controller.C, self.controller.D, ts,
@@ -197,9 +214,10 @@ class TrackingLoop:
                        ts, inputs=["z"], outputs=["alpha"], name="D")
         sums = [
             control.summing_junction(["ubar", "-alpha", "beta", "-df"], "u", dt=ts, name="sum_u"),
-            control.summing_junction(["u", "w"], "f", dt=ts, name="sum_f"),
             control.summing_junction(["-z"], "e", dt=ts, name="neg_z"),
         ]
+        if self.plant.ninputs == 1:
+            sums.append(control.summing_junction(["u", "w"], "f", dt=ts, name="sum_f"))
         if nz >= 2:
             sums.append(control.summing_junction(["-vz"], "ev", dt=ts, name="neg_vz"))
         return control.interconnect([g, c, q, d, *sums, *extra], inplist=inplist, outlist=outlist,
@@ -215,26 +233,30 @@ class TrackingLoop:
         return self._closed_loop
 
 
-def flight_tracking_loop(config: Any = None) -> TrackingLoop:
+def flight_tracking_loop(config: Any = None, *, actuator_time_constant_s: float = 0.0) -> TrackingLoop:
     """The nominal tracking system built from the flight's own blocks.
 
     ``C`` is the baseline's z channel (:meth:`BacksteppingPositionController.z_channel`),
     ``Q`` and ``D`` are :meth:`ConventionalDob.q_filter` / :meth:`ConventionalDob.plant_inverse`
     of the DOB that :class:`~companion.control.pipeline.ControlPipeline` builds from
-    ``config``, and ``G_n`` is the DOB's own ZOH double integrator with outputs ``[z, vz]``.
+    ``config``, and ``G_n`` is the ZOH double integrator of the DOB's nominal mass with
+    outputs ``[z, vz]``.
 
     Parameters
     ----------
     config : PipelineConfig, optional
         Defaults to ``PipelineConfig()`` (1.2 kg airframe, default DOB).
+    actuator_time_constant_s : float
+        Motor lag included in ``G_n`` (s, default 0: the paper's double integrator; the
+        default airframe's motors have 0.03).  The lag is the largest gap between the
+        double integrator and the vehicle; modelling it makes ``d_f`` lead the motors.
     """
     from companion.control.pipeline import ControlPipeline, PipelineConfig
 
     pipe = ControlPipeline(config if config is not None else PipelineConfig())
     ts = pipe.config.sample_time_s
-    a, b, _, _ = pipe.dob.nominal_plant()
     return TrackingLoop.build(
-        plant=(a, b, np.eye(2), np.zeros((2, 1))),
+        plant=nominal_plant(pipe.dob.mass_kg, ts, actuator_time_constant_s),
         controller=pipe.baseline.z_channel().controller_matrices(),
         q_filter=pipe.dob.q_filter(), plant_inverse=pipe.dob.plant_inverse(), ts_s=ts)
 
@@ -407,6 +429,8 @@ def error_system_paper(loop: TrackingLoop, l_filter: "LearningFilter | control.S
     if filt_ss.ninputs != 1 or filt_ss.noutputs != 1:
         raise ValueError("L must be SISO (e_p -> d_f)")
     g, c, q, d = loop.plant, loop.controller, loop.q_filter, loop.plant_inverse
+    if g.ninputs != 1:
+        raise ValueError("the paper's closed form has u and d share G_n's input (no actuator model)")
     if np.any(q.D != 0):
         raise ValueError("the paper's closed form assumes D_Q = 0")
     ag, bg = np.asarray(g.A), np.asarray(g.B)

@@ -348,3 +348,81 @@ def test_box_disturbance_profile_shape():
     assert d[500] == pytest.approx(-0.5 * 9.81)
     assert abs(d[-1]) < 0.01 * 0.5 * 9.81
     assert np.all(np.diff(d[:100]) <= 0) and np.all(np.diff(d[1000:]) >= 0)
+
+
+# --------------------------------------------------------------------------- actuator lag in G_n
+def test_lagged_plant_error_system_is_one_plus_t_l():
+    # GIVEN G_n with a 30 ms motor lag (inputs [u, d]) and a filter
+    loop = flight_tracking_loop(actuator_time_constant_s=0.03)
+    filt = random_filter(8, 6)
+    # WHEN E is built by interconnection
+    e_sys = error_system(loop, filt)
+    # THEN it is 1 + T L (T from d_f through the motors), and the paper's closed form, which has
+    # u and d share G_n's input, refuses this plant
+    l_resp = np.polyval(np.array(filt.taps)[::-1], np.exp(-1j * OMEGA))
+    t_resp = dense_response(feedback_response(loop), OMEGA)
+    np.testing.assert_allclose(dense_response(e_sys, OMEGA), 1 + t_resp * l_resp, rtol=0,
+                               atol=1e-8 * np.abs(1 + t_resp * l_resp).max())
+    with pytest.raises(ValueError, match="closed form"):
+        error_system_paper(loop, filt)
+
+
+def test_lagged_plant_steady_state_and_lag():
+    # GIVEN the lagged plant, WHEN a unit thrust step is applied for 1 s
+    g = nominal_plant(M_KG, TS_S, 0.03)
+    y = simulate(g, np.column_stack([np.ones(100), np.zeros(100)]))
+    # THEN vz ends near t/m minus the lag's 30 ms, and the disturbance input acts without lag
+    assert y[-1, 1] == pytest.approx((1.0 - 0.03) / M_KG, rel=0.02)
+    y_d = simulate(g, np.column_stack([np.zeros(100), np.ones(100)]))
+    assert y_d[-1, 1] == pytest.approx(1.0 / M_KG, rel=0.02)
+    with pytest.raises(ValueError, match="actuator_time_constant_s"):
+        nominal_plant(M_KG, TS_S, -0.01)
+
+
+# --------------------------------------------------------------------------- the stub's nonlinear dynamics
+@pytest.fixture(scope="module")
+def offline_runs(box_dp):
+    import dataclasses
+
+    from companion.offline import simulate_payload_hover
+    from sitl_stub.params import SensorNoise, StubParams
+
+    # Noise-free stub: the comparison is about the disturbance response, not sensor noise.
+    stub = dataclasses.replace(StubParams(), sensors=SensorNoise.none())
+    tau = stub.airframe.motor_time_constant_s
+    fly = dict(duration_s=20.0, t_grasp_s=5.0, t_release_s=15.0, payload_mass_kg=0.5)
+    base = simulate_payload_hover(None, stub, 0, **fly)
+    out = {"base": base}
+    for kind in ("causal", "lookahead"):
+        plan = design_feedforward(box_dp, flight_tracking_loop(actuator_time_constant_s=tau),
+                                  params=SynthesisParams(kind=kind))
+        run = simulate_payload_hover(None, stub, 0, feedforward_grasp_n=plan.d_f_n,
+                                     feedforward_lead_steps=-plan.first_step, **fly)
+        out[kind] = (plan, run)
+    return out
+
+
+def test_nominal_system_predicts_the_stub_flight(offline_runs):
+    # GIVEN the conventional-DOB flight of the stub (nonlinear, motors, attitude loop) with a 0.5 kg box
+    base = offline_runs["base"]
+    plan, _ = offline_runs["causal"]
+    k = base.k_grasp
+    e_meas = base.e_z_m[k:]
+    e_pred = np.asarray(plan.e_p_m)[: e_meas.size]
+    # THEN the nominal tracking system (with the motor lag) predicts e_p to a few per cent
+    assert np.linalg.norm(e_meas - e_pred) < 0.05 * np.linalg.norm(e_meas)
+
+
+@pytest.mark.parametrize("kind", ["causal", "lookahead"])
+def test_offline_flight_ratio_is_within_a_factor_two_of_the_prediction(offline_runs, kind):
+    # GIVEN the plan flown on the stub
+    base = offline_runs["base"]
+    plan, run = offline_runs[kind]
+    window = slice(base.k_grasp + plan.first_step, None)
+    # WHEN the measured ||e|| / ||e_p|| is formed from the flights with and without d_f
+    measured = np.linalg.norm(run.e_z_m[window]) / np.linalg.norm(base.e_z_m[window])
+    predicted = plan.certificate.predicted_ratio
+    # THEN it is within a factor 2 of the certificate's prediction, and the dip is mostly gone
+    assert predicted / 2 <= measured <= 2 * predicted
+    assert np.abs(run.e_z_m[window]).max() < 0.15 * np.abs(base.e_z_m[window]).max()
+    assert not run.crashed
