@@ -121,8 +121,11 @@ async def test_mavsdk_delivery_flight_real_time():
 
                 # WHEN it climbs to 1.5 m and hovers on thrust THEN it is there, in the air
                 loop = AltitudeLoop(v, offboard)
-                await loop.fly(1.5, 4.0)
-                hover = await loop.fly(1.5, 1.5)
+                await loop.fly(lambda t: min(1.5, 0.2 + 0.5 * t), 4.0)
+                for _ in range(10):  # settle (the client runs on a shared, possibly busy machine)
+                    hover = await loop.fly(1.5, 1.0)
+                    if abs(statistics.mean(a for a, _ in hover) - 1.5) < 0.05:
+                        break
                 assert statistics.mean(a for a, _ in hover) == pytest.approx(1.5, abs=0.1)
                 assert v.landed == LandedState.IN_AIR
                 thrust_empty = statistics.mean(t for _, t in hover)

@@ -228,3 +228,18 @@ def test_duration_truth_csv_and_tlog_readable(tmp_path):
     # (each stream is anchored at t = 0; its t = 0 sample goes out with the first period)
     assert counts["HEARTBEAT"] == 2 and counts["ATTITUDE"] == 150 and counts["ATTITUDE_QUATERNION"] == 76
     assert counts["LOCAL_POSITION_NED"] == 46 and counts["EXTENDED_SYS_STATE"] == 8
+
+
+def test_companion_sharing_system_id_1_is_served(start_stub):
+    # GIVEN a companion computer that shares system id 1 (component 195, as MAVSDK's companion type)
+    stub = start_stub()
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{stub.peer_port}", source_system=1, source_component=195)
+    try:
+        assert conn.wait_heartbeat(timeout=10) is not None
+        # WHEN it arms THEN the stub does not drop it as its own echo: ACCEPTED, addressed to 1/195
+        conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+        ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+        assert ack is not None and (ack.command, ack.result) == (400, mav.MAV_RESULT_ACCEPTED)
+        assert (ack.target_system, ack.target_component) == (1, 195)
+    finally:
+        conn.close()
