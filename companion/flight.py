@@ -79,6 +79,13 @@ class FlightOptions:
     capture_wait_s : float
         How long the grasp may wait for the capture hook (wall time) before flying without
         feed-forward. Default 3.
+    pause_for_capture : bool
+        Lockstep simulators only: hold the setpoint stream (so simulated time stands still) while
+        the capture, prediction and synthesis run, making the flight repeatable whatever the
+        machine's speed. Never use it with a real vehicle. Default False.
+    link_loss_timeout_s : float
+        Silence of the autopilot that counts as link loss, s. Default 0.5. With
+        ``pause_for_capture`` it must exceed the capture's wall time.
     """
 
     connect_url: str = "udpin:0.0.0.0:14540"
@@ -91,6 +98,8 @@ class FlightOptions:
     connect_timeout_s: float = 15.0
     wall_timeout_s: float = 300.0
     capture_wait_s: float = 3.0
+    pause_for_capture: bool = False
+    link_loss_timeout_s: float = 0.5
 
     def __post_init__(self) -> None:
         if self.mode not in ("none", "cdob", "hte", "idob"):
@@ -143,6 +152,8 @@ class _Flight:
         self.crash_reported = False
         self.last_t_s = 0.0
         self.invalid_logged = 0
+        self.paused = False
+        self.capture_started_monotonic = 0.0
 
     # ------------------------------------------------------------------ telemetry
     def on_sample(self, s: TelemetrySample) -> None:
@@ -170,8 +181,29 @@ class _Flight:
         st = self.session.state
         pos_enu = frames.ned_to_enu_float(*s.pos_ned_m)
         m = self.mission
+        if self.paused:
+            return  # lockstep capture pause: time stands still until the capture is done
         actions = m.step(t, pos_enu, armed=st.armed, offboard=st.mode == PX4_OFFBOARD,
                          on_ground=st.landed_state == LandedState.ON_GROUND)
+        if Action.CAPTURE in actions and self.opt.pause_for_capture and self.capture_hook is not None:
+            actions.remove(Action.CAPTURE)
+            self._start_capture()
+            self.paused = True
+            self.capture_task.add_done_callback(lambda _t: self._resume(s, q, pos_enu, actions))
+            return
+        self._control(s, t, q, pos_enu, actions)
+
+    def _resume(self, s: TelemetrySample, q, pos_enu, actions: list[Action]) -> None:
+        self.paused = False
+        try:
+            self._control(s, s.time_boot_ms / 1000.0, q, pos_enu, actions)
+        except Exception:
+            _LOG.exception("control step failed; handing back to the autopilot")
+            self.mission._go(Phase.FAILED, self.last_t_s, "internal error in the control step")
+            self.done.set()
+
+    def _control(self, s: TelemetrySample, t: float, q, pos_enu, actions: list[Action]) -> None:
+        m = self.mission
         if m.flying:
             ref = m.reference(t)
             d_f = 0.0
@@ -210,12 +242,16 @@ class _Flight:
             return
         if action is Action.CAPTURE:
             if self.capture_hook is not None:
-                self.capture_task = asyncio.get_running_loop().create_task(self.capture_hook())
+                self._start_capture()
             return
         if action is Action.RELEASE:
             self.release_step = self.step_index
             self.release_sent_s = t
         self._spawn(self._run_action(action))
+
+    def _start_capture(self) -> None:
+        self.capture_started_monotonic = time.monotonic()
+        self.capture_task = asyncio.get_running_loop().create_task(self.capture_hook())
 
     def _maybe_send_grab(self, t: float) -> None:
         """Send the grab once the capture (if any) is done, or after ``capture_wait_s``."""
@@ -299,7 +335,8 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None) -> 
     companion.mavlink.session.ConnectTimeout
         If no autopilot answers within ``options.connect_timeout_s``.
     """
-    cfg = SessionConfig(url=options.connect_url, tlog_path=options.tlog_path, reconnect=options.reconnect)
+    cfg = SessionConfig(url=options.connect_url, tlog_path=options.tlog_path, reconnect=options.reconnect,
+                        link_loss_timeout_s=options.link_loss_timeout_s)
     session = Px4Session(cfg)
     flight = _Flight(session, options, capture)
     try:

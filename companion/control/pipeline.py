@@ -130,6 +130,15 @@ class PipelineConfig:
     observer_min_height_m : float
         The compensator is held out of the loop below this paper-frame height (on the ground).
         Default 0.05, range [-1000, 1000], m.
+    hte_vel_i_gain_1_s : float
+        ``hte`` mode only: PX4's vertical-velocity integral gain (MPC_Z_VEL_I_ACC, default 2.0,
+        range [0, 20], 1/s). PX4 never flies on the hover-thrust estimate alone: its velocity
+        controller's integrator takes a payload step within seconds while the estimator (10-20 s)
+        slowly takes it over. The integral acts on PX4's velocity-setpoint error,
+        ``(kp/kd) e_z + e_vz``, scaled to newtons by the mass. 0 disables it (estimator alone).
+    hte_vel_i_limit_n : float
+        ``hte`` mode only: clamp of that integral term, N. Default 6.0 (about half the hover
+        thrust), range [0, 100].
     hte_accel_lpf_hz : float
         Cut-off of the first-order low pass on the velocity-difference vertical acceleration fed
         to the HTE. Default 5.0, range (0, 50], Hz.
@@ -141,6 +150,8 @@ class PipelineConfig:
     sample_time_s: float = 0.01
     observer_min_height_m: float = 0.05
     hte_accel_lpf_hz: float = 5.0
+    hte_vel_i_gain_1_s: float = 2.0
+    hte_vel_i_limit_n: float = 6.0
     vehicle: VehicleModel = field(default_factory=VehicleModel)
     baseline: BaselineParams = field(default_factory=BaselineParams)
     dob: DobParams = field(default_factory=DobParams)
@@ -155,6 +166,10 @@ class PipelineConfig:
             raise ValueError(f"sample_time_s must be in [0.001, 0.1], got {self.sample_time_s}")
         if not (-1000.0 <= self.observer_min_height_m <= 1000.0):
             raise ValueError(f"observer_min_height_m must be in [-1000, 1000], got {self.observer_min_height_m}")
+        if not (0.0 <= self.hte_vel_i_gain_1_s <= 20.0):
+            raise ValueError(f"hte_vel_i_gain_1_s must be in [0, 20], got {self.hte_vel_i_gain_1_s}")
+        if not (0.0 <= self.hte_vel_i_limit_n <= 100.0):
+            raise ValueError(f"hte_vel_i_limit_n must be in [0, 100], got {self.hte_vel_i_limit_n}")
         if not (0.0 < self.hte_accel_lpf_hz <= 50.0):
             raise ValueError(f"hte_accel_lpf_hz must be in (0, 50], got {self.hte_accel_lpf_hz}")
 
@@ -280,6 +295,7 @@ class ControlPipeline:
         self._prev_u_applied_n = self._weight_n
         self._prev_vz_up = 0.0
         self._accel_up_lpf = 0.0
+        self._vel_integral_n = 0.0
         self._observer_active = False
         self._hover_thrust_norm = self.thrust_model.hover_thrust_norm
         self._checked_ref: Reference | None = None
@@ -408,9 +424,16 @@ class ControlPipeline:
                     self._hover_thrust_norm = self.hte.hover_thrust_norm
             hover = self._hover_thrust_norm
             d_hat = self._weight_n * (1.0 - hover / self.thrust_model.hover_thrust_norm)
+            if active and cfg.hte_vel_i_gain_1_s > 0.0:
+                z_gains = cfg.baseline
+                e_v_sp = (z_gains.kp_z_1_s2 / z_gains.kd_z_1_s) * cmd.e_pos_m[2] + cmd.e_vel_m_s[2]
+                lim = cfg.hte_vel_i_limit_n
+                self._vel_integral_n = min(max(self._vel_integral_n + self.thrust_model.mass_kg
+                                               * cfg.hte_vel_i_gain_1_s * e_v_sp * dt, -lim), lim)
+            d_hat -= self._vel_integral_n  # the integrator's share, in the DOB's sign
         self._observer_active = active
 
-        u1 = cmd.u_bar_n - (d_hat if cfg.observer == "cdob" else 0.0) - d_f
+        u1 = cmd.u_bar_n - (d_hat if cfg.observer == "cdob" else 0.0) + self._vel_integral_n - d_f
         phi, theta = cmd.roll_sp_rad, cmd.pitch_sp_rad
         cos_tilt = math.cos(phi) * math.cos(theta)
         thrust_n_cmd = u1 / cos_tilt if cfg.baseline.tilt_compensation else u1

@@ -1,0 +1,182 @@
+"""The image-based DOB's glue: photo -> prediction -> certified feed-forward plan -> flight.
+
+:func:`plan_from_image` runs the perception chain (CNN class -> mass -> output-disturbance
+profile -> LSTM -> predicted input disturbance ``d_p``) and the learning-filter synthesis on
+the flight's own nominal tracking system (the same C, Q and D the flight uses), and returns
+a :class:`PlanFeedforward` together with a JSON-ready summary. It refuses (returns ``None``
+with the reason) when the prediction's confidence is below the threshold or the certificate
+fails: the caller then flies the conventional DOB, and says so.
+
+:func:`prepare_image_dob` builds the capture hook ``companion fly --dob idob`` runs in the
+mission's image-capture slot.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["ImageFeedforwardError", "PlanFeedforward", "ImagePlan", "plan_from_image", "prepare_image_dob"]
+
+_LOG = logging.getLogger(__name__)
+
+
+class ImageFeedforwardError(RuntimeError):
+    """The image-based DOB cannot be set up at all (no checkpoint, no image source)."""
+
+
+class PlanFeedforward:
+    """A :class:`~companion.control.certificate.FeedforwardPlan` as the flight loop's feed-forward.
+
+    The plan is one sequence from the grasp through the release, indexed from the control step
+    at which the grasp command is sent. After the release command is sent, the release part is
+    re-indexed from that step (``carry_steps`` after the planned grasp), so a late release does
+    not misalign it either.
+    """
+
+    def __init__(self, plan: Any, carry_steps: int) -> None:
+        self.plan = plan
+        self.carry_steps = int(carry_steps)
+
+    def value(self, steps_since_grasp: int | None, steps_since_release: int | None) -> float:
+        if steps_since_grasp is None:
+            return 0.0
+        if steps_since_release is None:
+            return self.plan.feedforward_at(steps_since_grasp)
+        return self.plan.feedforward_at(self.carry_steps + steps_since_release)
+
+
+@dataclass(frozen=True)
+class ImagePlan:
+    """The outcome of one capture: a feed-forward, or the reason there is none."""
+
+    feedforward: PlanFeedforward | None
+    summary: dict
+    reason: str = ""
+
+
+def _class_mass_kg(k: int) -> float:
+    return 0.1 * k
+
+
+def plan_from_image(image_paths: list[Path], *, predictor: Any, pipeline_config: Any, carry_s: float,
+                    force_class: int | None = None, min_confidence: float | None = None,
+                    filter_kind: str = "causal") -> ImagePlan:
+    """Predict from the photo(s) and synthesise the certified feed-forward (blocking; ~1-2 s).
+
+    Parameters
+    ----------
+    image_paths : list of Path
+        Photo file(s) of the box; several are voted over.
+    predictor : companion.perception.predictor.Predictor
+    pipeline_config : companion.control.pipeline.PipelineConfig
+        The flight's control law (the nominal tracking system is built from it).
+    carry_s : float
+        Planned time between the grasp and the release commands, s.
+    force_class : int, optional
+        Replace the predicted class (misclassification studies).
+    min_confidence : float, optional
+        Override the predictor's fallback threshold.
+    filter_kind : {"causal", "lookahead"}
+    """
+    from companion.control.certificate import design_feedforward
+    from companion.control.learning import SynthesisParams, flight_tracking_loop
+
+    t0 = time.perf_counter()
+    pred = predictor.predict_files(image_paths, carry_s=carry_s, force_class=force_class,
+                                   min_confidence=min_confidence)
+    summary: dict = {
+        "images": [str(p) for p in image_paths],
+        "predicted_class": int(pred.class_k),
+        "forced_class": force_class,
+        "mass_kg": float(pred.mass_kg),
+        "confidence": float(pred.confidence),
+        "probabilities": [float(p) for p in pred.probabilities],
+        "prediction_ms": float(pred.latency_ms),
+    }
+    if pred.fallback:
+        reason = f"prediction confidence {pred.confidence:.2f} below threshold: flying the conventional DOB"
+        _LOG.warning(reason)
+        return ImagePlan(None, {**summary, "fallback": reason}, reason)
+    loop = flight_tracking_loop(pipeline_config)
+    ts = loop.ts_s
+    try:
+        plan = design_feedforward(np.asarray(pred.d_p_n, dtype=float), loop,
+                                  params=SynthesisParams(kind=filter_kind))
+    except ValueError as exc:
+        reason = f"learning-filter synthesis failed ({exc}): flying the conventional DOB"
+        _LOG.warning(reason)
+        return ImagePlan(None, {**summary, "fallback": reason}, reason)
+    cert = plan.certificate.to_dict()
+    summary["certificate"] = cert
+    summary["capture_to_plan_s"] = time.perf_counter() - t0
+    if not plan.certificate.passed:
+        reason = f"certificate failed ({'; '.join(plan.certificate.failures)}): flying the conventional DOB"
+        _LOG.warning(reason)
+        return ImagePlan(None, {**summary, "fallback": reason}, reason)
+    _LOG.info("image-based DOB: class %d (%.2f kg, confidence %.2f), %s filter, gamma %.3f, in-band %.4f, "
+              "predicted ratio %.4f, ready in %.2f s", pred.class_k, pred.mass_kg, pred.confidence, filter_kind,
+              plan.certificate.gamma, plan.certificate.in_band_max_abs_e, plan.certificate.predicted_ratio,
+              summary["capture_to_plan_s"])
+    return ImagePlan(PlanFeedforward(plan, round(carry_s / ts)), summary)
+
+
+def _image_files(paths: list[str]) -> list[Path]:
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            out += sorted(q for q in p.iterdir() if q.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"))
+        else:
+            out.append(p)
+    return out
+
+
+def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], dict | None]]:
+    """The capture hook for ``companion fly --dob idob`` and a getter of the capture summary.
+
+    Raises
+    ------
+    ImageFeedforwardError
+        If the checkpoints cannot be loaded or no image source is usable.
+    """
+    from companion.perception.predictor import Predictor
+
+    try:
+        predictor = Predictor.load(args.weights)
+    except Exception as exc:
+        raise ImageFeedforwardError(f"cannot load the perception checkpoints: {exc}") from None
+    carry_s = options.mission.release_time_s - options.mission.grasp_time_s
+    state: dict = {}
+
+    def capture_paths() -> list[Path]:
+        if args.image:
+            files = _image_files(args.image)
+            if not files:
+                raise ImageFeedforwardError(f"no image files in {', '.join(args.image)}")
+            return files
+        from companion.perception.camera import capture_to_files
+
+        return capture_to_files(args.camera, Path(options.tlog_path).parent / "capture")
+
+    async def capture():
+        def work():
+            return plan_from_image(capture_paths(), predictor=predictor, pipeline_config=options.pipeline,
+                                   carry_s=carry_s, force_class=args.force_class,
+                                   min_confidence=args.min_confidence, filter_kind=args.filter)
+        result = await asyncio.to_thread(work)
+        state["summary"] = result.summary
+        return result.feedforward
+
+    return capture, lambda: state.get("summary")
+
+
+def image_digest(path: Path) -> str:
+    """sha256 of a file (cache key for repeated captures of the same photo)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
