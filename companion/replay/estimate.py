@@ -36,7 +36,7 @@ from companion.replay.logdata import ControlStep, Series
 from companion.replay.segments import Segment
 
 __all__ = ["EstimateTrace", "accel_from_velocity", "cdob_step", "hover_from_d_hat", "run_dob_resampled", "run_dob_steps", "run_hte",
-           "smooth_zero_phase"]
+           "run_hte_steps", "smooth_zero_phase"]
 
 
 @dataclass(frozen=True)
@@ -175,6 +175,36 @@ def run_dob_resampled(z_ned_m: Series, thrust_norm: Series, tilt_cos: Series, se
         d[k] = update(float(z_up[k]), u_prev)
         u_prev = float(u[k])
     return EstimateTrace(t, hover_from_d_hat(d, model), d_hat_n=d)
+
+
+def run_hte_steps(steps: list[ControlStep], hte: HoverThrustEstimator, *, sample_time_s: float,
+                  accel_lpf_hz: float, min_height_m: float) -> EstimateTrace:
+    """Feed recorded control steps to the HTE as the live loop's ``hte`` mode feeds it.
+
+    Per step: the vertical acceleration from the velocity difference since the previous step
+    through a first-order low pass at ``accel_lpf_hz``; the vertical normalised thrust of the
+    setpoint sent at the previous step (thrust times ``R33`` of its quaternion); fused only while
+    the height is at or above ``min_height_m``.
+    """
+    n = len(steps)
+    t = np.empty(n)
+    out = np.empty(n)
+    valid = np.zeros(n, dtype=bool)
+    acc = 0.0
+    prev_vz_up = 0.0
+    prev_t = 0.0
+    prev_thrust = hte.hover_thrust_param_norm
+    prev_tilt = 1.0
+    for k, step in enumerate(steps):
+        vz_up = -step.vz_ned_m_s
+        dt = step.t_s - prev_t if k else sample_time_s
+        a_raw = (vz_up - prev_vz_up) / dt if k and dt > 0 else 0.0
+        acc += (1.0 - math.exp(-2.0 * math.pi * accel_lpf_hz * dt)) * (a_raw - acc)
+        if -step.z_ned_m >= min_height_m:
+            hte.update(dt, prev_thrust * prev_tilt, acc, vel_up_m_s=vz_up, speed_xy_m_s=step.speed_xy_m_s)
+        t[k], out[k], valid[k] = step.t_s, hte.hover_thrust_norm, hte.valid
+        prev_vz_up, prev_t, prev_thrust, prev_tilt = vz_up, step.t_s, step.thrust_norm, step.tilt_factor
+    return EstimateTrace(t, out, valid=valid)
 
 
 def accel_from_velocity(t_s: np.ndarray, vz_up_m_s: np.ndarray, lpf_hz: float) -> np.ndarray:

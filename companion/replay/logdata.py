@@ -79,6 +79,8 @@ class ControlStep:
         the share of the commanded thrust that points up.
     vz_ned_m_s : float
         The ``LOCAL_POSITION_NED.vz`` of the same sample, m/s, NED.
+    speed_xy_m_s : float
+        Horizontal speed of the same sample, m/s.
     """
 
     t_s: float
@@ -86,6 +88,7 @@ class ControlStep:
     thrust_norm: float
     tilt_factor: float = 1.0
     vz_ned_m_s: float = 0.0
+    speed_xy_m_s: float = 0.0
 
 
 @dataclass

@@ -17,7 +17,8 @@ import numpy as np
 from companion.config import replace_checked
 from companion.control.pipeline import ControlPipeline, PipelineConfig
 from companion.control.thrust import ThrustModel
-from companion.replay.estimate import EstimateTrace, run_dob_resampled, run_dob_steps, run_hte, smooth_zero_phase
+from companion.replay.estimate import (EstimateTrace, run_dob_resampled, run_dob_steps, run_hte, run_hte_steps,
+                                      smooth_zero_phase)
 from companion.replay.logdata import LogData, ReplayError
 from companion.replay.segments import Segment, SegmentParams, airborne_segments
 from companion.replay.sources import FlightSignals, open_log
@@ -158,6 +159,15 @@ def _flight_config(folder: Path, log: LogData) -> PipelineConfig | None:
         return None
 
 
+def _flight_mode(folder: Path) -> str:
+    """The compensator a ``companion fly`` flight flew with (``metrics.json`` ``mode``), or ``""``."""
+    try:
+        mode = json.loads((folder / "metrics.json").read_text()).get("mode", "")
+    except (OSError, ValueError, AttributeError):
+        return ""
+    return mode if isinstance(mode, str) else ""
+
+
 def _steps_at_period(log: LogData, steps: list, period_s: float) -> bool:
     """Whether the control steps were taken at the control period (so can be fed one for one)."""
     if len(steps) < 10:
@@ -248,14 +258,17 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None) -> Replay
     if result.cannot:
         return result
 
+    steps = _pipeline_steps(log, signals)
+    stepwise = _steps_at_period(log, steps, config.sample_time_s)
+    flight_mode = _flight_mode(Path(path)) if log.format == "flight" else ""
     if "cdob" in options.estimators:
         dob = ControlPipeline(config).dob  # built exactly as the live loop builds it
-        steps = _pipeline_steps(log, signals)
-        if _steps_at_period(log, steps, config.sample_time_s):
+        if stepwise:
             # the live loop's own sequence, from its first step: the live d_hat depends on all of it
             full = run_dob_steps(steps, dob, model, min_height_m=config.observer_min_height_m)
-            if signals is not None:
+            if signals is not None and flight_mode != "hte":
                 result.live_comparison = _compare_live(full, signals)
+                result.live_comparison["estimator"] = "cdob"
             parts = []
             for seg in segments:
                 keep = (full.t_s >= seg.t_start_s) & (full.t_s <= seg.t_end_s)
@@ -266,9 +279,24 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None) -> Replay
             parts = [smooth_zero_phase(p, options.smooth_hz) for p in parts]
         result.traces["cdob"] = parts
     if "hte" in options.estimators:
-        result.traces["hte"] = [run_hte(log.z_ned_m, log.vz_ned_m_s, log.az_ned_m_s2, log.thrust_norm,
-                                        log.tilt_cos, s, config.hte, hover_thrust_norm=hover,
-                                        accel_lpf_hz=config.hte_accel_lpf_hz) for s in segments]
+        if stepwise:
+            full = run_hte_steps(steps, ControlPipeline(config).hte, sample_time_s=config.sample_time_s,
+                                 accel_lpf_hz=config.hte_accel_lpf_hz, min_height_m=config.observer_min_height_m)
+            if signals is not None and flight_mode == "hte":
+                # the live loop's d_hat in hte mode: m g (1 - hover / hover_nominal), with the estimate
+                # taken into the thrust model only while PX4 would call it valid
+                used = np.maximum.accumulate(np.where(full.valid, np.arange(len(full.t_s)), -1))
+                hover_used = np.where(used >= 0, full.hover_thrust_norm[np.maximum(used, 0)], hover)
+                weight = config.vehicle.mass_kg * config.vehicle.gravity_m_s2
+                implied = EstimateTrace(full.t_s, hover_used, d_hat_n=weight * (1.0 - hover_used / hover))
+                result.live_comparison = _compare_live(implied, signals)
+                result.live_comparison["estimator"] = "hte"
+            result.traces["hte"] = [EstimateTrace(full.t_s[k], full.hover_thrust_norm[k], valid=full.valid[k])
+                                    for k in ((full.t_s >= s.t_start_s) & (full.t_s <= s.t_end_s) for s in segments)]
+        else:
+            result.traces["hte"] = [run_hte(log.z_ned_m, log.vz_ned_m_s, log.az_ned_m_s2, log.thrust_norm,
+                                            log.tilt_cos, s, config.hte, hover_thrust_norm=hover,
+                                            accel_lpf_hz=config.hte_accel_lpf_hz) for s in segments]
     px4 = log.px4_hover_thrust
     if len(px4):
         keep = _in_segments(px4.t_s, segments)
@@ -401,5 +429,6 @@ def summary_text(result: ReplayResult) -> str:
                          f"max {cmp['max_abs_diff']:.4f} ({cmp['samples']} samples)")
     if result.live_comparison is not None and result.live_comparison.get("samples"):
         c = result.live_comparison
-        lines.append(f"replayed d_hat vs live signals.csv: max |diff| {c['max_abs_diff_n']:.3g} N over {c['samples']} steps")
+        lines.append(f"replayed d_hat ({c['estimator']}) vs live signals.csv: max |diff| {c['max_abs_diff_n']:.3g} N "
+                     f"over {c['samples']} steps")
     return "\n".join(lines)

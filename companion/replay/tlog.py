@@ -216,7 +216,7 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
     autopilot = -1
     t_now = math.nan
     t_first = math.nan
-    recent: list[tuple[int, float, float]] = []  # the last few (time_boot_ms, z, vz) of LOCAL_POSITION_NED
+    recent: list[tuple[int, float, float, float]] = []  # the last few (time_boot_ms, z, vz, |v_xy|) of LPN
     bad_records = 0
     clock_jumps = 0
     last_armed = -1.0
@@ -248,7 +248,7 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
                 t_pos.append(t)
                 z.append(msg.z)
                 vz.append(msg.vz)
-                recent.append((msg.time_boot_ms, msg.z, msg.vz))
+                recent.append((msg.time_boot_ms, msg.z, msg.vz, math.hypot(msg.vx, msg.vy)))
                 if len(recent) > _PAIRING_DEPTH:
                     del recent[0]
             elif msgid == _ID_ATTITUDE:
@@ -288,13 +288,14 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
             if recent:
                 # the sample this setpoint answers: same time_boot_ms if the sender stamped it so,
                 # else the newest one received before it
-                ms, z_ned, vz_ned = recent[-1]
+                ms, z_ned, vz_ned, v_xy = recent[-1]
                 for item in reversed(recent):
                     if item[0] == msg.time_boot_ms:
-                        ms, z_ned, vz_ned = item
+                        ms, z_ned, vz_ned, v_xy = item
                         break
                 qx, qy = msg.q[1], msg.q[2]
-                steps.append(ControlStep(ms / 1000.0, z_ned, msg.thrust, 1.0 - 2.0 * (qx * qx + qy * qy), vz_ned))
+                steps.append(ControlStep(ms / 1000.0, z_ned, msg.thrust, 1.0 - 2.0 * (qx * qx + qy * qy),
+                                         vz_ned, v_xy))
         elif msgid == _ID_CMD:
             if from_vehicle or msg.command != _CMD_DO_GRIPPER or not math.isfinite(msg.param2):
                 continue

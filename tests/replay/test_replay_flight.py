@@ -18,16 +18,14 @@ BOX_KG = 0.5
 SEED = 5
 
 
-@pytest.fixture(scope="module")
-def flown(tmp_path_factory):
-    """One `companion fly --dob cdob` delivery against the lockstep stub, then `companion replay` of it."""
-    base = tmp_path_factory.mktemp("flight")
+def _fly_and_replay(base, mode: str):
+    """One `companion fly --dob MODE` delivery against the lockstep stub, then `companion replay` of it."""
     bind, peer = free_udp_port(), free_udp_port()
     stub_args = ["--lockstep", "--bind", f"127.0.0.1:{bind}", "--connect", f"udpout:127.0.0.1:{peer}",
                  "--seed", str(SEED), "--payload-mass-kg", str(BOX_KG)]
     with StubProcess(stub_args):
         fly = subprocess.run([sys.executable, "-m", "companion.cli", "fly", "--connect", f"udpin://127.0.0.1:{peer}",
-                              "--dob", "cdob", "--out", str(base / "fly"), "--no-figures", "--timeout-s", "120"],
+                              "--dob", mode, "--out", str(base / "fly"), "--no-figures", "--timeout-s", "120"],
                              capture_output=True, text=True, timeout=180)
     assert fly.returncode == 0, fly.stderr
     rep = subprocess.run([sys.executable, "-m", "companion.cli", "replay", str(base / "fly"), "--out", str(base / "replay")],
@@ -36,17 +34,33 @@ def flown(tmp_path_factory):
     return base, json.loads((base / "replay" / "replay.json").read_text()), rep.stdout
 
 
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory):
+    """A `companion fly --dob cdob` delivery and its replay."""
+    return _fly_and_replay(tmp_path_factory.mktemp("flight_cdob"), "cdob")
+
+
 def test_replay_reproduces_the_live_d_hat_of_companion_fly(flown):
     # GIVEN a flight recorded by `companion fly --dob cdob` (flight.tlog + signals.csv)
     _, report, stdout = flown
     live = report["live_comparison"]
     # WHEN it is replayed THEN every live control step is replayed and d_hat matches to 1e-9 N
-    assert live is not None
+    assert live is not None and live["estimator"] == "cdob"
     assert live["replayed_steps"] == live["live_steps"] > 1000
     assert live["samples"] == live["live_steps"]
     assert live["max_time_offset_s"] == 0.0
     assert live["max_abs_diff_n"] <= 1e-9
-    assert "replayed d_hat vs live signals.csv" in stdout
+    assert "replayed d_hat (cdob) vs live signals.csv" in stdout
+
+
+def test_replay_reproduces_the_live_estimate_of_an_hte_flight(tmp_path):
+    # GIVEN a flight recorded by `companion fly --dob hte` (PX4's hover-thrust estimator in the loop)
+    _, report, _ = _fly_and_replay(tmp_path, "hte")
+    live = report["live_comparison"]
+    # WHEN it is replayed THEN the HTE fed as the live loop fed it gives the live estimate to 1e-9 N
+    assert live is not None and live["estimator"] == "hte"
+    assert live["replayed_steps"] == live["live_steps"] == live["samples"] > 300
+    assert live["max_abs_diff_n"] <= 1e-9
 
 
 def test_replayed_hover_thrust_follows_the_box(flown):
