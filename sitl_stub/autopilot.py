@@ -317,7 +317,9 @@ class Autopilot:
         self.mode_changed = True
         if mode in Mode.HOLDING or mode == Mode.AUTO_LAND:
             self.hold.engage(self._estimate(), landing=(mode == Mode.AUTO_LAND),
-                             on_ground=self.landed_state == LandedState.ON_GROUND)
+                             on_ground=self.landed_state == LandedState.ON_GROUND,
+                             thrust_norm=self.applied_thrust if self.armed else None,
+                             hover_thrust_norm=self.params.mpc_thr_hover)
         self._text(mav.MAV_SEVERITY_INFO, f"{reason}Switched to {self.mode_name}")
 
     def _arm(self, now_s: float, how: str) -> None:
@@ -401,13 +403,12 @@ class Autopilot:
 
     def _offboard_lost(self, now_s: float) -> None:
         act = self.params.com_obl_rc_act
-        self.failsafe = True
+        self.failsafe = self.armed   # disarmed, OFFBOARD is just left (no critical state)
         self._text(mav.MAV_SEVERITY_WARNING, "Failsafe activated: no offboard signal")
         if act in (ObLossAction.TERMINATE, ObLossAction.DISARM):
             self._set_mode(Mode.POSCTL, now_s, reason="Failsafe: ")
             if self.armed:
                 self._disarm("failsafe")
-            self.failsafe = True
             return
         target = {ObLossAction.LAND: Mode.AUTO_LAND, ObLossAction.RETURN: Mode.AUTO_LAND,
                   ObLossAction.HOLD: Mode.AUTO_LOITER, ObLossAction.ALTITUDE: Mode.ALTCTL,
@@ -690,14 +691,23 @@ class HoldController:
         self.idle = True
         self.integral_z_m_s2 = 0.0
 
-    def engage(self, est, *, landing: bool, on_ground: bool) -> None:
-        """Capture the current position and heading as the hold target."""
+    def engage(self, est, *, landing: bool, on_ground: bool, thrust_norm: float | None = None,
+               hover_thrust_norm: float = 0.5) -> None:
+        """Capture the current position and heading as the hold target.
+
+        With ``thrust_norm`` (the thrust applied until now, in flight) the vertical integrator
+        starts where that thrust is reproduced, so a payload carried at the switch does not
+        make the vehicle sag (bumpless transfer).
+        """
         pos = est.pos_ned_m
         self.target_ned_m = (float(pos[0]), float(pos[1]), float(pos[2]))
         self.yaw_rad = _yaw_of(tuple(float(v) for v in est.q_ned_frd))
         self.landing = landing
         self.idle = on_ground
         self.integral_z_m_s2 = 0.0
+        if thrust_norm is not None and not on_ground and thrust_norm > 0.0:
+            g = self.gravity_m_s2
+            self.integral_z_m_s2 = max(-5.0, min(5.0, g * (1.0 - thrust_norm / hover_thrust_norm)))
 
     def track(self, target_ned_m: tuple[float, float, float], yaw_rad: float | None) -> None:
         """Follow an offboard position setpoint (and heading, unless None)."""

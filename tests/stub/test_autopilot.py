@@ -355,3 +355,34 @@ def test_unflown_position_setpoints_are_rejected(h, frame, mask, xyz):
     # GIVEN a body-frame, velocity-only or NaN position setpoint WHEN it arrives THEN rejected and counted
     h.send(mav.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask | 1024, *xyz, 0, 0, 0, 0, 0, 0, 0, 0))
     assert h.ap.rejected_setpoints == 1 and h.ap.valid_setpoints == 0
+
+
+def test_failsafe_hold_with_payload_is_bumpless(wire):
+    # GIVEN offboard hover at 1.5 m carrying a 0.5 kg box, on a PI thrust loop
+    h = Harness(wire)
+    h.offboard_airborne(1.5)
+    assert h.ack(211, 1, 1) == mav.MAV_RESULT_ACCEPTED
+    integral = 0.0
+    for _ in range(800):
+        t = h.sim.truth()
+        err = -1.5 - t.pos_ned_m[2]
+        integral += 0.01 * err
+        h.setpoint(min(1.0, max(0.0, 0.5 - 0.25 * err + 0.2 * t.vel_ned_m_s[2] - 0.3 * integral)))
+        h.tick()
+    alt0 = -h.sim.truth().pos_ned_m[2]
+    # WHEN the stream stops and Position hold takes over
+    lowest = alt0
+    for _ in range(300):
+        h.tick()
+        lowest = min(lowest, -h.sim.truth().pos_ned_m[2])
+    # THEN it takes over from the thrust in use: the box does not make it sag
+    assert h.ap.mode == Mode.POSCTL
+    assert alt0 - lowest < 0.05
+
+
+def test_offboard_loss_while_disarmed_leaves_offboard_without_critical_state(h):
+    # GIVEN a disarmed vehicle in OFFBOARD WHEN its stream stops THEN POSCTL, standby (not critical)
+    h.stream(5)
+    assert h.ack(176, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    h.tick(110)
+    assert h.ap.mode == Mode.POSCTL and h.ap.system_status == mav.MAV_STATE_STANDBY
