@@ -55,6 +55,16 @@ def _non_negative(text: str) -> float:
     return value
 
 
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"{text!r} must be an integer in [0, 2**63)")
+    return value
+
+
 def _positive(text: str) -> float:
     value = _non_negative(text)
     if value == 0.0:
@@ -73,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     clock.add_argument("--duration-s", type=_positive, default=None, metavar="S",
                        help="exit after S seconds of simulated time (default: run until Ctrl-C)")
     sim = p.add_argument_group("vehicle")
-    sim.add_argument("--seed", type=int, default=0, help="seed of sensor noise and link faults (default 0)")
+    sim.add_argument("--seed", type=_seed, default=0, help="seed of sensor noise and link faults (default 0)")
     sim.add_argument("--params", type=Path, default=None, metavar="TOML",
                      help="stub parameters (airframe, gains, payload, sensors, PX4 COM_* ...); see sitl_stub.params")
     sim.add_argument("--payload-mass-kg", type=_non_negative, default=None, metavar="KG",
@@ -195,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
             bind, remote = _addresses(argparse.Namespace(**{**vars(args), "connect": None}))
             return _run_replay(args, bind, remote)
         bind, remote = _addresses(args)
+        if args.cut_for_s and args.cut_at_s is None:
+            raise UrlError("--cut-for-s needs --cut-at-s (when the cut starts)")
         from sitl_stub.autopilot import AutopilotOptions
         from sitl_stub.faults import FaultConfig
         from sitl_stub.server import ServerConfig, serve
@@ -214,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
         asyncio.run(serve(config, params, options))
     except OSError as exc:
         print(f"error: could not open UDP {bind[0]}:{bind[1]}: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:  # a setting the simulator refuses at start
+        print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         pass

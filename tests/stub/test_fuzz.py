@@ -174,6 +174,8 @@ def _cli(*args: str, timeout_s: float = 60.0):
     (["--instance", "-1"], "outside 0..1000"),
     (["--sensor-noise", "loud"], "invalid choice"),
     (["--no-such-flag"], "unrecognized arguments"),
+    (["--seed", "-1"], "must be an integer in [0, 2**63)"),
+    (["--cut-for-s", "2"], "needs --cut-at-s"),
     (["--params", "/nonexistent/stub.toml"], "config file not found"),
 ])
 def test_cli_bad_flags_give_one_line_error(args, message):
