@@ -266,6 +266,7 @@ class Autopilot:
         self.ignored_setpoints = 0
         self.mode_changed = False   # set on every mode/arming change; the server clears it
         self.hold = HoldController()
+        self.hold.gravity_m_s2 = params.airframe.gravity_m_s2
         self._pending: list = []
 
     # ------------------------------------------------------------------ state words
