@@ -4,10 +4,11 @@ Pure math, no I/O.  See :mod:`companion.control.learning` for the signals and si
 
 Why not the paper's condition
 -----------------------------
-The paper asks for ``sup |E| < 1`` outside the unit disc.  That cannot hold: ``E`` has a
-direct term ``D_E = 1`` (``|E| -> 1`` as ``|z| -> infinity``), and the ZOH double
-integrator has a sampling zero at ``z = -1``, so ``E(-1) = 1`` for *every* ``L``
-(with a modelled actuator lag the sampling zeros move and ``E(-1)`` is reported as is).  The certificate therefore states what can be shown
+The paper asks for ``sup |E| < 1`` outside the unit disc.  That cannot hold: a causal
+``E`` has a direct term ``D_E = 1`` (``|E| -> 1`` as ``|z| -> infinity``), and the ZOH
+double integrator has a sampling zero at ``z = -1``, so ``E(-1) = 1`` for *every* ``L``.
+(A look-ahead ``E`` is not causal, and with a modelled actuator lag the sampling zeros
+move; ``E(-1)`` and ``gamma`` are then reported as they are, see :func:`paper_condition_note`.)  The certificate therefore states what can be shown
 and what matters for the flight:
 
 * ``E`` is stable (largest ``|eig(A_E)|`` < 1);
@@ -49,6 +50,7 @@ from companion.control.learning import (
     LearningFilter,
     SynthesisParams,
     TrackingLoop,
+    dense_grid,
     energy_band,
     error_system,
     freq_response,
@@ -67,14 +69,26 @@ __all__ = [
     "design_feedforward",
     "error_sequence",
     "hinf_norm",
+    "paper_condition_note",
 ]
 
-PAPER_CONDITION_NOTE = (
-    "The paper's condition gamma < 1 cannot hold: E has direct term D_E = 1, so |E| tends to 1 as "
-    "|z| grows, and with the ZOH double integrator E(-1) = 1 for every L (sampling zero at z = -1). "
-    "Certified instead: E stable, |E| <= in-band bound over the band holding e_p's energy, gamma "
-    "modest, and the predicted ||e||/||e_p|| on the actual e_p."
-)
+CERTIFIED = ("Certified instead: E stable, |E| <= in-band bound over the band holding e_p's energy, "
+             "gamma modest, and the predicted ||e||/||e_p|| on the actual e_p.")
+
+
+def paper_condition_note(causal: bool, e_at_minus_one: float, gamma: float) -> str:
+    """Why the paper's ``gamma < 1`` is, or is not, the criterion for this ``E``."""
+    reasons = []
+    if causal:
+        reasons.append("E has direct term D_E = 1, so by the maximum modulus principle ||E||_inf >= |E(inf)| = 1")
+    if abs(e_at_minus_one - 1.0) < 1e-6:
+        reasons.append("E(-1) = 1 for every L (sampling zero of the ZOH double integrator at z = -1)")
+    if reasons:
+        return "The paper's condition gamma < 1 cannot hold: " + "; ".join(reasons) + ". " + CERTIFIED
+    return (f"gamma = {gamma:.4f}: the paper's condition gamma < 1 {'holds' if gamma < 1 else 'fails'} on the "
+            "unit circle for this look-ahead filter (E is not causal, so D_E = 1 does not bound it). " + CERTIFIED)
+
+
 GAMMA_AGREEMENT = 1e-3
 
 
@@ -149,9 +163,11 @@ class Certificate:
     failures : tuple of str
         One line per failed check (empty when ``passed``).
     synthesis_time_s : float
-        Wall time of synthesis plus certificate, s (filled by :func:`design_feedforward`).
+        Wall time of synthesis plus certificate, s (filled by :func:`design_feedforward`; 0 from
+        :func:`certify` alone).
     note : str
-        Why the paper's ``gamma < 1`` is not the criterion.
+        Why the paper's ``gamma < 1`` is not the criterion (or, for a look-ahead filter on a
+        plant without the sampling zero at -1, whether it holds).
     """
 
     filter_kind: str
@@ -178,8 +194,8 @@ class Certificate:
     thresholds: CertificateThresholds
     passed: bool
     failures: tuple[str, ...]
-    synthesis_time_s: float = 0.0
-    note: str = PAPER_CONDITION_NOTE
+    synthesis_time_s: float
+    note: str
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready mapping."""
@@ -205,11 +221,6 @@ def _grid_peak(sys: control.StateSpace, omega: np.ndarray) -> tuple[float, float
         if -res.fun > best_val:
             best_val, best_w = float(-res.fun), float(res.x)
     return best_val, best_w
-
-
-def dense_grid(points: int = 3000) -> np.ndarray:
-    """Frequencies in rad/sample: log-spaced 1e-5..pi plus linear 0..pi, sorted."""
-    return np.unique(np.concatenate([np.geomspace(1e-5, math.pi, points), np.linspace(0.0, math.pi, points // 2)]))
 
 
 def hinf_norm(sys: control.StateSpace) -> tuple[float, float | None, float, str, float]:
@@ -282,6 +293,7 @@ def certify(loop: TrackingLoop, filt: LearningFilter, e_p_m: np.ndarray, *,
         band_high_hz=f_hi, band_energy_fraction=energy_fraction, in_band_max_abs_e=in_band,
         e_p_norm_m=n_ep, e_norm_m=n_e, predicted_ratio=ratio, e_at_minus_one=float(e_m1.real),
         e_at_dc_abs=float(e_dc), thresholds=thr, passed=not failures, failures=tuple(failures),
+        synthesis_time_s=0.0, note=paper_condition_note(p == 0, float(e_m1.real), float(gamma)),
     )
 
 

@@ -60,6 +60,7 @@ __all__ = [
     "SynthesisParams",
     "TrackingLoop",
     "as_discrete_ss",
+    "dense_grid",
     "energy_band",
     "error_system",
     "error_system_paper",
@@ -312,6 +313,11 @@ def feedback_response(loop: TrackingLoop) -> control.StateSpace:
     return control.ss(cl.A, cl.B[:, 1:2], cl.C[:1, :], cl.D[:1, 1:2], loop.ts_s, name="T")
 
 
+def dense_grid(points: int = 3000) -> np.ndarray:
+    """Frequencies in rad/sample: log-spaced 1e-5..pi plus linear 0..pi, sorted."""
+    return np.unique(np.concatenate([np.geomspace(1e-5, math.pi, points), np.linspace(0.0, math.pi, points // 2)]))
+
+
 def freq_response(sys: control.StateSpace, omega_rad: np.ndarray) -> np.ndarray:
     """Complex response of a SISO discrete system at ``omega_rad`` (rad per sample)."""
     omega = np.asarray(omega_rad, dtype=float).reshape(-1)
@@ -514,6 +520,8 @@ class SynthesisParams:
         within ``band_slack`` times the first stage's optimum; default 1.1, >= 1.
     rank_tolerance : float
         Relative singular-value cut of the tap basis (bounds the taps' size), default 1e-7.
+    repair_rounds : int
+        Re-solves with the dense grid's violations of the cap added, default 2, range 0..10.
     """
 
     taps: int = 40
@@ -526,6 +534,7 @@ class SynthesisParams:
     polygon_sides: int = 16
     band_slack: float = 1.1
     rank_tolerance: float = 1e-7
+    repair_rounds: int = 2
 
     def __post_init__(self) -> None:
         if self.kind not in ("causal", "lookahead"):
@@ -544,6 +553,8 @@ class SynthesisParams:
             raise ConfigError("band_points, out_points >= 8 and polygon_sides >= 4")
         if self.band_slack < 1.0 or not 0.0 < self.rank_tolerance < 1.0:
             raise ConfigError("band_slack must be >= 1 and rank_tolerance in (0, 1)")
+        if not 0 <= self.repair_rounds <= 10:
+            raise ConfigError(f"repair_rounds must be in 0..10, got {self.repair_rounds}")
 
     @property
     def lookahead(self) -> int:
@@ -570,29 +581,14 @@ def _polygon_rows(a: np.ndarray, sides: int) -> tuple[np.ndarray, np.ndarray]:
     return rows, offsets
 
 
-def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisParams) -> LearningFilter:
-    """Fit the FIR taps of ``L`` by linear programming.
+def _fir_response(omega: np.ndarray, taps: int, lookahead: int) -> np.ndarray:
+    """``z^p z^-j`` at ``z = e^{j omega}``: rows are frequencies, columns taps."""
+    return np.exp(1j * omega[:, None] * (lookahead - np.arange(taps)[None, :]))
 
-    Minimise ``t`` subject to ``|E(e^jw)| <= t`` on a grid over ``e_p``'s energy band
-    and ``|E(e^jw)| <= gamma_cap`` on a grid outside it, with ``|.|`` replaced by
-    an outer polygon (exact up to ``1/cos(pi/M)``; the out-of-band cap is tightened
-    by that factor so the bound holds on the grid).
 
-    Raises
-    ------
-    ValueError
-        If ``e_p`` is zero, or if the programme has no solution.
-    """
-    ts = loop.ts_s
-    f_lo, f_hi = energy_band(e_p_m, params.energy_fraction, ts)
-    w_lo, w_hi = 2 * math.pi * f_lo * ts, max(2 * math.pi * f_hi * ts, 1e-4)
-    band, out = _grid(w_lo, w_hi, params)
-    omega = np.concatenate([band, out])
-    t_resp = freq_response(feedback_response(loop), omega)
-    p = params.lookahead
-    zinv = np.exp(-1j * omega)
-    taps_idx = np.arange(params.taps)
-    a = (t_resp * np.exp(1j * omega * p))[:, None] * zinv[:, None] ** taps_idx[None, :]
+def _solve_on_grid(t_resp: np.ndarray, omega: np.ndarray, nb: int, params: SynthesisParams) -> tuple[np.ndarray, float]:
+    """Both LP stages on one grid (the first ``nb`` points are the band); returns taps and t."""
+    a = t_resp[:, None] * _fir_response(omega, params.taps, params.lookahead)
     # Over a narrow low-frequency band the delay basis z^-j is nearly collinear
     # (condition number ~1e17); solve in orthonormal coordinates of the grid
     # responses instead, dropping directions that do not move E on the grid.
@@ -601,7 +597,6 @@ def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisPa
     basis = vt[keep].T / sv[keep]                      # taps = basis @ y
     a = a @ basis
     n_var = basis.shape[1]
-    nb = band.size
     m = params.polygon_sides
     free = [(None, None)] * n_var
     # Stage 1: the smallest in-band bound t with |E| <= gamma_cap outside the band (the cap
@@ -627,6 +622,47 @@ def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisPa
         res = res2
     else:
         log.warning("learning-filter synthesis: second stage failed (%s); keeping the first", res2.message)
-    taps = tuple(float(v) for v in basis @ res.x[:-1])
-    log.debug("synthesised %s filter: %d taps, p=%d, in-band bound %.4g", params.kind, params.taps, p, t_band)
-    return LearningFilter(taps=taps, lookahead_steps=p, ts_s=ts)
+    return basis @ res.x[:-1], t_band
+
+
+def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisParams) -> LearningFilter:
+    """Fit the FIR taps of ``L`` by linear programming.
+
+    Stage 1 minimises ``t`` subject to ``|E(e^jw)| <= t`` on a grid over ``e_p``'s energy
+    band and ``|E(e^jw)| <= gamma_cap`` on a grid outside it; stage 2 minimises the
+    out-of-band peak with the in-band bound relaxed to ``band_slack * t``.  ``|.|`` is
+    replaced by an outer polygon (the cap is tightened by ``cos(pi/M)`` so that it holds
+    on the grid).  The result is then checked on a dense grid; frequencies where
+    ``|E|`` still exceeds the cap between grid points are added and the programme is
+    solved again (at most ``repair_rounds`` times).
+
+    Raises
+    ------
+    ValueError
+        If ``e_p`` is zero, or if the programme has no solution.
+    """
+    ts = loop.ts_s
+    f_lo, f_hi = energy_band(e_p_m, params.energy_fraction, ts)
+    w_lo, w_hi = 2 * math.pi * f_lo * ts, max(2 * math.pi * f_hi * ts, 1e-4)
+    band, out = _grid(w_lo, w_hi, params)
+    t_sys = feedback_response(loop)
+    omega = np.concatenate([band, out])
+    t_resp = freq_response(t_sys, omega)
+    check = dense_grid()
+    check = check[(check < w_lo) | (check > w_hi)]
+    t_check = freq_response(t_sys, check)
+    for round_ in range(params.repair_rounds + 1):
+        taps, t_band = _solve_on_grid(t_resp, omega, band.size, params)
+        mag = np.abs(1.0 + t_check * (_fir_response(check, params.taps, params.lookahead) @ taps))
+        over = np.flatnonzero(mag > params.gamma_cap * (1.0 + 1e-3))
+        if over.size == 0 or round_ == params.repair_rounds:
+            break
+        # the worst point of every run of consecutive violations
+        runs = np.split(over, np.flatnonzero(np.diff(over) > 1) + 1)
+        worst = np.array([r[np.argmax(mag[r])] for r in runs])
+        log.debug("synthesis: |E| up to %.4f off the grid; adding %d frequencies", mag.max(), worst.size)
+        omega = np.concatenate([omega, check[worst]])
+        t_resp = np.concatenate([t_resp, t_check[worst]])
+    log.debug("synthesised %s filter: %d taps, p=%d, in-band bound %.4g", params.kind, params.taps,
+              params.lookahead, t_band)
+    return LearningFilter(taps=tuple(float(v) for v in taps), lookahead_steps=params.lookahead, ts_s=ts)

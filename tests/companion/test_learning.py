@@ -426,3 +426,16 @@ def test_offline_flight_ratio_is_within_a_factor_two_of_the_prediction(offline_r
     assert predicted / 2 <= measured <= 2 * predicted
     assert np.abs(run.e_z_m[window]).max() < 0.15 * np.abs(base.e_z_m[window]).max()
     assert not run.crashed
+
+
+def test_paper_condition_note_follows_the_error_system(offline_runs):
+    # GIVEN a look-ahead filter on the lagged plant (non-causal E, no sampling zero at -1)
+    plan, _ = offline_runs["lookahead"]
+    c = plan.certificate
+    # THEN E(-1) is not forced to 1, and the note reports the paper's condition as it is
+    assert abs(c.e_at_minus_one - 1.0) > 1e-3
+    assert "cannot hold" not in c.note
+    assert ("holds" if c.gamma < 1 else "fails") in c.note
+    # AND for the causal filter on the same plant the direct term still rules gamma < 1 out
+    causal, _ = offline_runs["causal"]
+    assert "D_E = 1" in causal.certificate.note and causal.certificate.gamma >= 1.0
