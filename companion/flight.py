@@ -28,7 +28,7 @@ from companion.mavlink.messages import (
 )
 from companion.mavlink.session import Px4Session, ReconnectPolicy, SessionConfig, SessionError
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase
-from companion.report import FlightRecorder, FlightRecord, flight_metrics
+from companion.report import FlightRecord, FlightRecorder, flight_metrics, jsonable
 
 __all__ = ["Feedforward", "FlightOptions", "FlightResult", "fly", "write_flight_outputs"]
 
@@ -395,7 +395,7 @@ def write_flight_outputs(result: FlightResult, out_dir: Path, *, figures: bool =
 
     out_dir.mkdir(parents=True, exist_ok=True)
     result.recorder.write_csv(out_dir / "signals.csv")
-    (out_dir / "metrics.json").write_text(json.dumps(_jsonable(result.metrics), indent=2))
+    (out_dir / "metrics.json").write_text(json.dumps(jsonable(result.metrics), indent=2))
     (out_dir / "events.json").write_text(json.dumps({
         "phase": result.phase, "reason": result.reason, "events": result.events,
         "statustexts": result.statustexts, "grasp_sent_s": result.grasp_sent_s,
@@ -403,12 +403,3 @@ def write_flight_outputs(result: FlightResult, out_dir: Path, *, figures: bool =
     if figures and len(result.record):
         plot_flight(result.record, out_dir, title=title or result.metrics.get("mode", ""))
 
-
-def _jsonable(obj):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    return obj

@@ -14,7 +14,6 @@ mission's image-capture slot.
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import logging
 import time
 from dataclasses import dataclass
@@ -23,7 +22,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["ImageFeedforwardError", "PlanFeedforward", "ImagePlan", "plan_from_image", "prepare_image_dob"]
+__all__ = ["ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "load_predictor", "plan_from_image",
+           "prepare_image_dob"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -62,10 +62,6 @@ class ImagePlan:
     reason: str = ""
 
 
-def _class_mass_kg(k: int) -> float:
-    return 0.1 * k
-
-
 def plan_from_image(image_paths: list[Path], *, predictor: Any, pipeline_config: Any, carry_s: float,
                     force_class: int | None = None, min_confidence: float | None = None,
                     filter_kind: str = "causal") -> ImagePlan:
@@ -89,9 +85,11 @@ def plan_from_image(image_paths: list[Path], *, predictor: Any, pipeline_config:
     from companion.control.certificate import design_feedforward
     from companion.control.learning import SynthesisParams, flight_tracking_loop
 
+    from models.cnn import decode_image
+
     t0 = time.perf_counter()
-    pred = predictor.predict_files(image_paths, carry_s=carry_s, force_class=force_class,
-                                   min_confidence=min_confidence)
+    frames = [decode_image(Path(p).read_bytes(), name=str(p)) for p in image_paths]
+    pred = predictor.predict_frames(frames, source=", ".join(str(p) for p in image_paths), _t0=t0)
     summary: dict = {
         "images": [str(p) for p in image_paths],
         "predicted_class": int(pred.class_k),
@@ -101,14 +99,27 @@ def plan_from_image(image_paths: list[Path], *, predictor: Any, pipeline_config:
         "probabilities": [float(p) for p in pred.probabilities],
         "prediction_ms": float(pred.latency_ms),
     }
-    if pred.fallback:
-        reason = f"prediction confidence {pred.confidence:.2f} below threshold: flying the conventional DOB"
+    d_p = np.asarray(pred.d_p_n, dtype=float)
+    if force_class is not None:
+        if force_class not in predictor.classes:
+            raise ImageFeedforwardError(f"--force-class {force_class}: classes are {list(predictor.classes)}")
+        mass = predictor.class_mass_kg[predictor.classes.index(force_class)]
+        d_p = np.asarray(predictor.disturbance(mass)[1], dtype=float)
+        summary["flown_class"], summary["flown_mass_kg"] = force_class, float(mass)
+        _LOG.warning("class forced to %d (%.2f kg) instead of the predicted %d", force_class, mass, pred.class_k)
+    else:
+        summary["flown_class"], summary["flown_mass_kg"] = int(pred.class_k), float(pred.mass_kg)
+    threshold = predictor.config.confidence_threshold if min_confidence is None else min_confidence
+    fallback = pred.confidence < threshold
+    if fallback:
+        reason = (f"prediction confidence {pred.confidence:.2f} below the threshold {threshold:.2f}: "
+                  "flying the conventional DOB")
         _LOG.warning(reason)
         return ImagePlan(None, {**summary, "fallback": reason}, reason)
     loop = flight_tracking_loop(pipeline_config)
     ts = loop.ts_s
     try:
-        plan = design_feedforward(np.asarray(pred.d_p_n, dtype=float), loop,
+        plan = design_feedforward(d_p, loop,
                                   params=SynthesisParams(kind=filter_kind))
     except ValueError as exc:
         reason = f"learning-filter synthesis failed ({exc}): flying the conventional DOB"
@@ -126,6 +137,22 @@ def plan_from_image(image_paths: list[Path], *, predictor: Any, pipeline_config:
               plan.certificate.gamma, plan.certificate.in_band_max_abs_e, plan.certificate.predicted_ratio,
               summary["capture_to_plan_s"])
     return ImagePlan(PlanFeedforward(plan, round(carry_s / ts)), summary)
+
+
+def load_predictor(weights: Path | None, carry_s: float) -> Any:
+    """Load the shipped (or given) checkpoints for a mission whose grasp-to-release time is ``carry_s``.
+
+    Raises
+    ------
+    ImageFeedforwardError
+        Missing, corrupt or mismatched checkpoints (the message says which and why).
+    """
+    from companion.perception.predictor import Predictor, PredictorConfig
+
+    try:
+        return Predictor.load(weights, PredictorConfig(t_carry_s=carry_s))
+    except Exception as exc:
+        raise ImageFeedforwardError(f"cannot load the perception checkpoints: {exc}") from None
 
 
 def _image_files(paths: list[str]) -> list[Path]:
@@ -146,13 +173,8 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
     ImageFeedforwardError
         If the checkpoints cannot be loaded or no image source is usable.
     """
-    from companion.perception.predictor import Predictor
-
-    try:
-        predictor = Predictor.load(args.weights)
-    except Exception as exc:
-        raise ImageFeedforwardError(f"cannot load the perception checkpoints: {exc}") from None
     carry_s = options.mission.release_time_s - options.mission.grasp_time_s
+    predictor = load_predictor(args.weights, carry_s)
     state: dict = {}
 
     def capture_paths() -> list[Path]:
@@ -176,7 +198,3 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
 
     return capture, lambda: state.get("summary")
 
-
-def image_digest(path: Path) -> str:
-    """sha256 of a file (cache key for repeated captures of the same photo)."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

@@ -19,7 +19,7 @@ import numpy as np
 
 __all__ = [
     "COLUMNS", "FlightRecord", "FlightRecorder", "box_induced_peaks", "flight_metrics",
-    "plot_flight", "plot_comparison", "read_signals_csv",
+    "jsonable", "plot_flight", "plot_comparison", "read_signals_csv",
 ]
 
 _LOG = logging.getLogger(__name__)
@@ -218,3 +218,16 @@ def plot_comparison(records: dict[str, FlightRecord], out_path: Path, *, signals
     fig.savefig(out_path, dpi=110)
     plt.close(fig)
     return out_path
+
+
+def jsonable(obj):
+    """``obj`` with non-finite floats as None and numpy scalars as Python numbers (for JSON)."""
+    if isinstance(obj, (np.floating, np.integer)):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    return obj

@@ -1,0 +1,116 @@
+"""``companion demo``: the paper's scenario on the bundled stub, every mode side by side.
+
+For each seed the demo starts the stub (lockstep, seeded, default sensor noise) as its own
+process per flight and flies the delivery mission over UDP:
+
+* ``none``, ``cdob``, ``hte``: no compensation, the conventional DOB, PX4's hover-thrust estimator;
+* ``idob``: the image-based DOB, from a photo of the stub's true box rendered for the demo;
+* ``idob-misclassified``: the same, with the class forced one class off;
+* a no-box run for ``none``, ``cdob`` and ``hte`` (``idob`` without a box is ``cdob``'s), so that the
+  box-induced error ``|e_z(t) - e_z_nobox(t)|`` separates the box from the take-off transient.
+
+Writes ``DIR/report.md``, ``DIR/metrics.json``, the paper's figures as PNG and each flight's own
+folder; prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["register", "run", "run_demo", "DemoSettings"]
+
+_LOG = logging.getLogger(__name__)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "demo", help="the paper's three cases (and PX4's estimator) on the bundled stub",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (default ./runs/<timestamp>)")
+    p.add_argument("--seeds", default="1", metavar="LIST", help="comma-separated stub seeds (default 1)")
+    p.add_argument("--box-mass-kg", type=float, default=0.5, help="true mass of the stub's box (default 0.5 = class 5)")
+    p.add_argument("--sensor-noise", choices=("default", "none"), default="default", help="stub estimate noise")
+    p.add_argument("--vehicle-mass-scale", type=float, default=1.0,
+                   help="true vehicle mass / the companion's nominal 1.2 kg (e.g. 1.2 for 20%% heavier)")
+    p.add_argument("--filter", choices=("causal", "lookahead"), default="causal", help="learning filter")
+    p.add_argument("--modes", default="none,cdob,hte,idob,idob-misclassified",
+                   help="runs per seed (default all)")
+    p.add_argument("--jobs", type=int, default=2, help="flights flown at once (default 2)")
+    p.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=run)
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoSettings:
+    """What the demo flies (see ``companion demo --help``)."""
+
+    out_dir: Path
+    seeds: tuple[int, ...] = (1,)
+    box_mass_kg: float = 0.5
+    sensor_noise: str = "default"
+    vehicle_mass_scale: float = 1.0
+    filter_kind: str = "causal"
+    modes: tuple[str, ...] = ("none", "cdob", "hte", "idob", "idob-misclassified")
+    jobs: int = 2
+    weights: Path | None = None
+    figures: bool = True
+
+    def __post_init__(self) -> None:
+        allowed = {"none", "cdob", "hte", "idob", "idob-misclassified"}
+        bad = [m for m in self.modes if m not in allowed]
+        if bad:
+            raise ValueError(f"unknown mode(s) {', '.join(bad)}; choose from {', '.join(sorted(allowed))}")
+        if not self.seeds:
+            raise ValueError("at least one seed is needed")
+        if not 0.0 <= self.box_mass_kg <= 2.0:
+            raise ValueError("box_mass_kg must be in [0, 2]")
+        if not 0.5 <= self.vehicle_mass_scale <= 2.0:
+            raise ValueError("vehicle_mass_scale must be in [0.5, 2]")
+        if not 1 <= self.jobs <= 8:
+            raise ValueError("jobs must be in 1..8")
+
+
+def _parse_seeds(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise ValueError(f"--seeds must be comma-separated integers, got {text!r}") from None
+    if not seeds:
+        raise ValueError("--seeds is empty")
+    return seeds
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        settings = DemoSettings(
+            out_dir=args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S"),
+            seeds=_parse_seeds(args.seeds), box_mass_kg=args.box_mass_kg, sensor_noise=args.sensor_noise,
+            vehicle_mass_scale=args.vehicle_mass_scale, filter_kind=args.filter,
+            modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()), jobs=args.jobs,
+            weights=args.weights, figures=not args.no_figures)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from companion.demo import run_demo
+
+    summary = run_demo(settings)
+    print(summary["table"])
+    print(f"\nwrote {settings.out_dir / 'report.md'}, {settings.out_dir / 'metrics.json'} and figures "
+          f"in {time.perf_counter() - summary['t0']:.1f} s")
+    return 0 if summary["ok"] else 1
+
+
+def run_demo(settings: DemoSettings) -> dict:
+    """Programmatic entry (tests); see :func:`companion.demo.run_demo`."""
+    from companion.demo import run_demo as _run
+
+    return _run(settings)

@@ -1,0 +1,277 @@
+"""The demo engine behind ``companion demo`` (see :mod:`companion.commands.demo`).
+
+Every flight is a real stub process and a real MAVLink session over UDP; flights are flown
+``jobs`` at a time (each stub runs lockstep, so concurrency does not change any result).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import dataclasses
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.commands.demo import DemoSettings
+from companion.control.pipeline import PipelineConfig, VehicleModel
+from companion.flight import FlightOptions, FlightResult, write_flight_outputs
+from companion.report import FlightRecord, box_induced_peaks, jsonable, plot_comparison
+from companion.simflight import StubSettings, fly_against_stub
+
+__all__ = ["run_demo", "DemoRun"]
+
+_LOG = logging.getLogger(__name__)
+
+NOMINAL_MASS_KG = VehicleModel().mass_kg
+CLASS_MASS_STEP_KG = 0.1
+N_CLASSES = 5
+
+
+@dataclass
+class DemoRun:
+    """One flight of the demo."""
+
+    name: str
+    mode: str
+    seed: int
+    box: bool
+    force_class: int | None = None
+    result: FlightResult | None = None
+    plan_summary: dict | None = None
+    truth: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def true_class(box_mass_kg: float) -> int:
+    """The weight class of a box (mass_kg = 0.1 k), clipped to 1..5."""
+    return int(min(max(round(box_mass_kg / CLASS_MASS_STEP_KG), 1), N_CLASSES))
+
+
+def _plan_cache(photo: Path, settings: DemoSettings, pipeline: PipelineConfig, carry_s: float):
+    """Capture hooks sharing one prediction + synthesis per forced class (same photo every seed)."""
+    from companion.idob import load_predictor, plan_from_image
+
+    predictor = load_predictor(settings.weights, carry_s)
+    cache: dict[int | None, Any] = {}
+    lock = asyncio.Lock()
+
+    def hook_for(force_class: int | None, run: DemoRun):
+        async def capture():
+            async with lock:
+                if force_class not in cache:
+                    cache[force_class] = await asyncio.to_thread(
+                        plan_from_image, [photo], predictor=predictor, pipeline_config=pipeline, carry_s=carry_s,
+                        force_class=force_class, filter_kind=settings.filter_kind)
+            plan = cache[force_class]
+            run.plan_summary = plan.summary
+            return plan.feedforward
+        return capture
+
+    return hook_for
+
+
+def _read_truth(path: Path, rec: FlightRecord) -> tuple[np.ndarray, np.ndarray] | None:
+    """Actual box disturbance (paper sign, N) on mission time, from the stub's truth CSV."""
+    try:
+        with path.open() as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError:
+        return None
+    if not rows or len(rec) == 0:
+        return None
+    t = np.array([float(r["t_s"]) for r in rows])
+    f = np.array([-float(r["payload_force_n"]) for r in rows])
+    offset = float(np.nanmedian(rec["time_s"] - rec["t_mission_s"]))
+    return t - offset, f
+
+
+async def _fly_all(settings: DemoSettings, runs: list[DemoRun], photo: Path | None) -> None:
+    out = settings.out_dir
+    pipeline_by_mode = {m: PipelineConfig(observer="cdob" if m.startswith("idob") else m)
+                        for m in ("none", "cdob", "hte", "idob", "idob-misclassified")}
+    base = FlightOptions()
+    carry_s = base.mission.release_time_s - base.mission.grasp_time_s
+    hook_for = None
+    if photo is not None and any(r.mode.startswith("idob") for r in runs):
+        hook_for = _plan_cache(photo, settings, pipeline_by_mode["idob"], carry_s)
+    params_toml = ""
+    if settings.vehicle_mass_scale != 1.0:
+        params_toml = str(out / "stub_params.toml")
+        Path(params_toml).write_text(f"[airframe]\nmass_kg = {NOMINAL_MASS_KG * settings.vehicle_mass_scale!r}\n")
+    sem = asyncio.Semaphore(settings.jobs)
+
+    async def one(run: DemoRun) -> None:
+        async with sem:
+            run_dir = out / "flights" / run.name
+            run_dir.mkdir(parents=True, exist_ok=True)
+            mode = "idob" if run.mode.startswith("idob") else run.mode
+            opts = dataclasses.replace(base, mode=mode, pipeline=pipeline_by_mode[run.mode],
+                                       tlog_path=str(run_dir / "flight.tlog"), pause_for_capture=True,
+                                       link_loss_timeout_s=10.0)
+            stub = StubSettings(seed=run.seed, payload_mass_kg=settings.box_mass_kg if run.box else 0.0,
+                                sensor_noise=settings.sensor_noise, params_toml=params_toml, lockstep_idle_s=15.0)
+            capture = hook_for(run.force_class, run) if (hook_for and mode == "idob") else None
+            truth_csv = run_dir / "truth.csv"
+            result, _log = await fly_against_stub(opts, stub, capture=capture, truth_csv=truth_csv)
+            run.result = result
+            run.truth = _read_truth(truth_csv, result.record)
+            write_flight_outputs(result, run_dir, figures=False, title=run.name)  # the demo draws its own
+            _LOG.info("%s: %s", run.name, result.phase)
+
+    await asyncio.gather(*(one(r) for r in runs))
+
+
+def _fmt(v: Any, digits: int = 4) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def run_demo(settings: DemoSettings) -> dict:
+    """Fly every run, write the report, metrics and figures; returns a summary dict."""
+    t0 = time.perf_counter()
+    out = settings.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    k_true = true_class(settings.box_mass_kg)
+    k_wrong = k_true - 1 if k_true > 1 else k_true + 1
+    photo = None
+    if any(m.startswith("idob") for m in settings.modes):
+        import cv2
+
+        from models.boxes import render_box
+
+        photo = out / "box.png"
+        if not cv2.imwrite(str(photo), render_box(k_true, seed=int(settings.seeds[0]) + 1000)):
+            raise RuntimeError(f"could not write {photo}")
+    runs: list[DemoRun] = []
+    for seed in settings.seeds:
+        for mode in settings.modes:
+            force = k_wrong if mode == "idob-misclassified" else None
+            runs.append(DemoRun(f"{mode}-seed{seed}", mode, seed, True, force))
+        for mode in sorted({"cdob" if m.startswith("idob") else m for m in settings.modes}):
+            runs.append(DemoRun(f"{mode}-nobox-seed{seed}", mode, seed, False))
+    asyncio.run(_fly_all(settings, runs, photo))
+
+    nobox = {(r.mode, r.seed): r for r in runs if not r.box}
+    rows = []
+    for r in runs:
+        if not r.box or r.result is None:
+            continue
+        ref = nobox.get(("cdob" if r.mode.startswith("idob") else r.mode, r.seed))
+        bg, br = (box_induced_peaks(r.result.record, ref.result.record) if ref and ref.result else (math.nan, math.nan))
+        ps = r.plan_summary or {}
+        row = {**r.result.metrics, "run": r.name, "mode": r.mode, "seed": r.seed, "true_class": k_true,
+               "predicted_class": ps.get("predicted_class"), "flown_class": ps.get("flown_class"),
+               "prediction_confidence": ps.get("confidence"),
+               "box_induced_peak_grasp_m": bg, "box_induced_peak_release_m": br,
+               "feedforward_used": r.result.feedforward_used}
+        if ps.get("fallback"):
+            row["fallback"] = ps["fallback"]
+        rows.append(row)
+    # ratios against the conventional DOB of the same seed
+    cdob = {row["seed"]: row for row in rows if row["mode"] == "cdob"}
+    hte = {row["seed"]: row for row in rows if row["mode"] == "hte"}
+    for row in rows:
+        for ref_name, ref in (("cdob", cdob), ("hte", hte)):
+            c = ref.get(row["seed"])
+            for w in ("grasp", "release"):
+                key = f"box_induced_peak_{w}_m"
+                row[f"ratio_to_{ref_name}_{w}"] = (row[key] / c[key]) if c and c[key] and math.isfinite(c[key]) else math.nan
+    certificate = next((r.plan_summary.get("certificate") for r in runs
+                        if r.mode == "idob" and r.plan_summary and r.plan_summary.get("certificate")), None)
+    table = _table(rows)
+    elapsed = time.perf_counter() - t0
+    metrics = {
+        "runs": rows,
+        "certificate": certificate,
+        "settings": {"seeds": list(settings.seeds), "box_mass_kg": settings.box_mass_kg, "true_class": k_true,
+                     "misclassified_as": k_wrong, "sensor_noise": settings.sensor_noise,
+                     "vehicle_mass_scale": settings.vehicle_mass_scale, "filter": settings.filter_kind,
+                     "modes": list(settings.modes)},
+        "nobox_runs": [{**r.result.metrics, "run": r.name, "seed": r.seed} for r in runs if not r.box and r.result],
+        "elapsed_s": elapsed,
+    }
+    (out / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=2))
+    figures = _figures(runs, out) if settings.figures else []
+    (out / "report.md").write_text(_report_md(settings, table, certificate, figures, rows, elapsed, photo))
+    ok = all(r.result is not None for r in runs)
+    return {"table": table, "metrics": metrics, "ok": ok, "t0": t0}
+
+
+def _table(rows: list[dict]) -> str:
+    head = ["run", "pred", "crashed", "min z [m]", "peak grasp [m]", "peak release [m]",
+            "box-induced grasp [m]", "box-induced release [m]", "vs CDOB grasp", "vs CDOB release"]
+    body = [[r["run"], _fmt(r.get("flown_class")), _fmt(r["crashed"]), _fmt(r["min_z_m"], 3),
+             _fmt(r["peak_err_grasp_m"]), _fmt(r["peak_err_release_m"]), _fmt(r["box_induced_peak_grasp_m"]),
+             _fmt(r["box_induced_peak_release_m"]), _fmt(r["ratio_to_cdob_grasp"], 3),
+             _fmt(r["ratio_to_cdob_release"], 3)] for r in rows]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    lines += ["| " + " | ".join(b) + " |" for b in body]
+    return "\n".join(lines)
+
+
+def _figures(runs: list[DemoRun], out: Path) -> list[Path]:
+    seed0 = runs[0].seed
+    by = {r.name: r for r in runs if r.result is not None}
+    figs: list[Path] = []
+    cd, idb = by.get(f"cdob-seed{seed0}"), by.get(f"idob-seed{seed0}")
+    if cd:
+        figs.append(plot_comparison({"CDOB d_hat": cd.result.record}, out / "fig_disturbance_cdob.png",
+                                    signals=["d_hat_n"], ylabel="[N]", truth=cd.truth,
+                                    title="Disturbance estimation with the conventional DOB", xlim=(3, 19)))
+    if idb:
+        rec = idb.result.record
+        total = FlightRecord({**rec.data, "d_hat_n": rec["d_hat_n"] + rec["d_f_n"]}, rec.phase)
+        figs.append(plot_comparison({"IDOB d_hat + d_f": total, "IDOB d_hat": rec}, out / "fig_disturbance_idob.png",
+                                    signals=["d_hat_n"], ylabel="[N]", truth=idb.truth,
+                                    title="Disturbance estimation with the image-based DOB", xlim=(3, 19)))
+    compare = {lab: by[n].result.record for lab, n in (("no DOB", f"none-seed{seed0}"), ("PX4 HTE", f"hte-seed{seed0}"),
+                                                         ("CDOB", f"cdob-seed{seed0}"), ("IDOB", f"idob-seed{seed0}"))
+               if n in by}
+    if compare:
+        figs.append(plot_comparison(compare, out / "fig_position.png", signals=["x_m", "y_m", "z_m"], ylabel="[m]",
+                                    title="Position response", xlim=(0, 20)))
+        figs.append(plot_comparison(compare, out / "fig_velocity.png", signals=["vx_m_s", "vy_m_s", "vz_m_s"],
+                                    ylabel="[m/s]", title="Linear velocity response", xlim=(0, 20)))
+        close = {k: v for k, v in compare.items() if k in ("CDOB", "IDOB")}
+        figs.append(plot_comparison(close, out / "fig_z_cdob_idob.png", signals=["z_m"], ylabel="[m]",
+                                    title="Altitude through grasp (5 s) and release (15 s): CDOB vs IDOB", xlim=(3, 19)))
+    return figs
+
+
+def _report_md(settings: DemoSettings, table: str, cert: dict | None, figures: list[Path], rows: list[dict],
+               elapsed: float, photo: Path | None) -> str:
+    lines = ["# Image-based DOB demo", "",
+             f"Stub: lockstep, seeds {', '.join(map(str, settings.seeds))}, sensor noise `{settings.sensor_noise}`, "
+             f"box {settings.box_mass_kg} kg (class {true_class(settings.box_mass_kg)}), vehicle mass x{settings.vehicle_mass_scale}. "
+             f"Grasp at 5 s, release at 15 s (mission time). Box-induced error: |e_z(t) - e_z_nobox(t)| against the "
+             f"same mode's no-box flight with the same seed (idob against cdob's). Wall time {elapsed:.1f} s.", "",
+             table, ""]
+    if photo is not None:
+        lines += [f"![the box]({photo.name})", ""]
+    if cert:
+        lines += ["## Learning-filter certificate (causal filter unless stated)", "",
+                  "| item | value |", "|---|---|"]
+        for k in ("filter_kind", "taps", "lookahead_steps", "stable", "max_abs_eig", "gamma", "gamma_slycot", "gamma_grid",
+                  "band_low_hz", "band_high_hz", "in_band_max_abs_e", "predicted_ratio", "e_at_minus_one", "passed",
+                  "synthesis_time_s"):
+            if k in cert:
+                lines.append(f"| {k} | {_fmt(cert[k], 5)} |")
+        lines += ["", cert.get("note", ""), ""]
+    fallbacks = [r for r in rows if r.get("fallback")]
+    for r in fallbacks:
+        lines.append(f"- {r['run']}: {r['fallback']}")
+    for f in figures:
+        lines += [f"![{f.stem}]({f.name})", ""]
+    return "\n".join(lines) + "\n"
+
