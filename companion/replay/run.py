@@ -199,21 +199,27 @@ def _diff_stats(a: np.ndarray, b: np.ndarray) -> dict:
     return {"samples": int(diff.size), "median_abs_diff": float(np.median(diff)), "max_abs_diff": float(diff.max())}
 
 
-def _compare_live(trace: EstimateTrace, signals: FlightSignals) -> dict:
-    """Replayed ``d_hat`` against the live loop's ``signals.csv`` (same steps, same order)."""
-    live_t, live_d = signals.time_s, signals.d_hat_n
+def _compare_live(trace: EstimateTrace, signals: FlightSignals, *, replayed: np.ndarray | None = None,
+                  live: np.ndarray | None = None) -> dict:
+    """Replayed estimate against the live loop's ``signals.csv`` (same steps, same order).
+
+    By default the DOB's ``d_hat`` (N); ``replayed``/``live`` compare other columns instead (the
+    ``_n`` suffix of the keys then still names the figure, in the column's unit).
+    """
+    live_t, live_d = signals.time_s, signals.d_hat_n if live is None else live
+    replayed = trace.d_hat_n if replayed is None else replayed
     if signals.valid is not None:
         keep = signals.valid > 0.5
         live_t, live_d = live_t[keep], live_d[keep]
     n = min(len(trace.t_s), len(live_t))
     out = {"replayed_steps": int(len(trace.t_s)), "live_steps": int(len(live_t))}
-    if n == 0 or trace.d_hat_n is None:
+    if n == 0 or replayed is None:
         out.update(_diff_stats(np.zeros(0), np.zeros(0)))
         out["max_abs_diff_n"] = out.pop("max_abs_diff")
         out["median_abs_diff_n"] = out.pop("median_abs_diff")
         return out
     time_offset = float(np.nanmax(np.abs(trace.t_s[:n] - live_t[:n])))
-    out.update(_diff_stats(trace.d_hat_n[:n], live_d[:n]))
+    out.update(_diff_stats(replayed[:n], live_d[:n]))
     out["max_abs_diff_n"] = out.pop("max_abs_diff")
     out["median_abs_diff_n"] = out.pop("median_abs_diff")
     out["max_time_offset_s"] = time_offset
@@ -282,14 +288,13 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None) -> Replay
         if stepwise:
             full = run_hte_steps(steps, ControlPipeline(config).hte, sample_time_s=config.sample_time_s,
                                  accel_lpf_hz=config.hte_accel_lpf_hz, min_height_m=config.observer_min_height_m)
-            if signals is not None and flight_mode == "hte":
-                # the live loop's d_hat in hte mode: m g (1 - hover / hover_nominal), with the estimate
-                # taken into the thrust model only while PX4 would call it valid
+            if signals is not None and flight_mode == "hte" and np.isfinite(signals.hover_thrust_norm).any():
+                # the hover thrust the live loop used in hte mode: the estimate, taken into the
+                # thrust model only while PX4 would call it valid
                 used = np.maximum.accumulate(np.where(full.valid, np.arange(len(full.t_s)), -1))
                 hover_used = np.where(used >= 0, full.hover_thrust_norm[np.maximum(used, 0)], hover)
-                weight = config.vehicle.mass_kg * config.vehicle.gravity_m_s2
-                implied = EstimateTrace(full.t_s, hover_used, d_hat_n=weight * (1.0 - hover_used / hover))
-                result.live_comparison = _compare_live(implied, signals)
+                result.live_comparison = _compare_live(
+                    EstimateTrace(full.t_s, hover_used), signals, replayed=hover_used, live=signals.hover_thrust_norm)
                 result.live_comparison["estimator"] = "hte"
             result.traces["hte"] = [EstimateTrace(full.t_s[k], full.hover_thrust_norm[k], valid=full.valid[k])
                                     for k in ((full.t_s >= s.t_start_s) & (full.t_s <= s.t_end_s) for s in segments)]

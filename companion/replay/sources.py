@@ -9,7 +9,7 @@ can be checked against it.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +42,8 @@ class FlightSignals:
         Altitude used, paper frame (z up), m.
     valid : ndarray or None
         1 where the step produced a setpoint, 0 where not (None if the column is missing).
+    hover_thrust_norm : ndarray
+        Hover thrust the thrust model used (the HTE's in hte mode); NaN if not recorded.
     """
 
     time_s: np.ndarray
@@ -49,6 +51,7 @@ class FlightSignals:
     thrust_norm: np.ndarray
     z_m: np.ndarray
     valid: np.ndarray | None = None
+    hover_thrust_norm: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def _read_signals(path: Path) -> FlightSignals:
@@ -64,7 +67,7 @@ def _read_signals(path: Path) -> FlightSignals:
         return rec.data[name] if name in rec.data else np.full(n, np.nan)
 
     return FlightSignals(col("time_s"), col("d_hat_n"), col("thrust_norm"), col("z_m"),
-                         rec.data.get("valid"))
+                         rec.data.get("valid"), col("hover_thrust_norm"))
 
 
 def open_log(path: str | Path) -> tuple[LogData, FlightSignals | None]:
