@@ -266,54 +266,78 @@ def replay_log(path: str | Path, options: ReplayOptions | None = None) -> Replay
 
     steps = _pipeline_steps(log, signals)
     stepwise = _steps_at_period(log, steps, config.sample_time_s)
-    flight_mode = _flight_mode(Path(path)) if log.format == "flight" else ""
+    live_mode = _flight_mode(Path(path)) if signals is not None else ""
     if "cdob" in options.estimators:
-        dob = ControlPipeline(config).dob  # built exactly as the live loop builds it
-        if stepwise:
-            # the live loop's own sequence, from its first step: the live d_hat depends on all of it
-            full = run_dob_steps(steps, dob, model, min_height_m=config.observer_min_height_m)
-            if signals is not None and flight_mode != "hte":
-                result.live_comparison = _compare_live(full, signals)
-                result.live_comparison["estimator"] = "cdob"
-            parts = []
-            for seg in segments:
-                keep = (full.t_s >= seg.t_start_s) & (full.t_s <= seg.t_end_s)
-                parts.append(EstimateTrace(full.t_s[keep], full.hover_thrust_norm[keep], d_hat_n=full.d_hat_n[keep]))
-        else:
-            parts = [run_dob_resampled(log.z_ned_m, log.thrust_norm, log.tilt_cos, s, dob, model) for s in segments]
-        if options.smooth_hz > 0:
-            parts = [smooth_zero_phase(p, options.smooth_hz) for p in parts]
-        result.traces["cdob"] = parts
+        _run_cdob(result, config, model, steps if stepwise else None, signals if live_mode != "hte" else None)
     if "hte" in options.estimators:
-        if stepwise:
-            full = run_hte_steps(steps, ControlPipeline(config).hte, sample_time_s=config.sample_time_s,
-                                 accel_lpf_hz=config.hte_accel_lpf_hz, min_height_m=config.observer_min_height_m)
-            if signals is not None and flight_mode == "hte" and np.isfinite(signals.hover_thrust_norm).any():
-                # the hover thrust the live loop used in hte mode: the estimate, taken into the
-                # thrust model only while PX4 would call it valid
-                used = np.maximum.accumulate(np.where(full.valid, np.arange(len(full.t_s)), -1))
-                hover_used = np.where(used >= 0, full.hover_thrust_norm[np.maximum(used, 0)], hover)
-                result.live_comparison = _compare_live(
-                    EstimateTrace(full.t_s, hover_used), signals, replayed=hover_used, live=signals.hover_thrust_norm)
-                result.live_comparison["estimator"] = "hte"
-            result.traces["hte"] = [EstimateTrace(full.t_s[k], full.hover_thrust_norm[k], valid=full.valid[k])
-                                    for k in ((full.t_s >= s.t_start_s) & (full.t_s <= s.t_end_s) for s in segments)]
-        else:
-            result.traces["hte"] = [run_hte(log.z_ned_m, log.vz_ned_m_s, log.az_ned_m_s2, log.thrust_norm,
-                                            log.tilt_cos, s, config.hte, hover_thrust_norm=hover,
-                                            accel_lpf_hz=config.hte_accel_lpf_hz) for s in segments]
-    px4 = log.px4_hover_thrust
-    if len(px4):
-        keep = _in_segments(px4.t_s, segments)
-        for name in result.traces:
-            tr = result.joined(name)
-            if len(tr.t_s) < 2 or not keep.any():
-                continue
-            t = px4.t_s[keep]
-            inside = (t >= tr.t_s[0]) & (t <= tr.t_s[-1])
-            ours = np.interp(t[inside], tr.t_s, result.primary(name))
-            result.px4_comparison[name] = _diff_stats(ours, px4.value[keep][inside])
+        _run_hte(result, config, steps if stepwise else None, signals if live_mode == "hte" else None)
+    _compare_px4(result)
     return result
+
+
+def _split(full: EstimateTrace, segments: list[Segment]) -> list[EstimateTrace]:
+    """One trace per segment, cut from a trace over the whole log."""
+    out = []
+    for seg in segments:
+        k = (full.t_s >= seg.t_start_s) & (full.t_s <= seg.t_end_s)
+        out.append(EstimateTrace(full.t_s[k], full.hover_thrust_norm[k],
+                                 d_hat_n=None if full.d_hat_n is None else full.d_hat_n[k],
+                                 valid=None if full.valid is None else full.valid[k]))
+    return out
+
+
+def _run_cdob(result: ReplayResult, config: PipelineConfig, model: ThrustModel, steps: list | None,
+              signals: FlightSignals | None) -> None:
+    """The DOB, step for step when the log holds the control steps, else resampled per segment."""
+    log = result.log
+    dob = ControlPipeline(config).dob  # built exactly as the live loop builds it
+    if steps is not None:
+        # the live loop's own sequence, from its first step: the live d_hat depends on all of it
+        full = run_dob_steps(steps, dob, model, min_height_m=config.observer_min_height_m)
+        if signals is not None:
+            result.live_comparison = {**_compare_live(full, signals), "estimator": "cdob"}
+        parts = _split(full, result.segments)
+    else:
+        parts = [run_dob_resampled(log.z_ned_m, log.thrust_norm, log.tilt_cos, s, dob, model) for s in result.segments]
+    if result.options.smooth_hz > 0:
+        parts = [smooth_zero_phase(p, result.options.smooth_hz) for p in parts]
+    result.traces["cdob"] = parts
+
+
+def _run_hte(result: ReplayResult, config: PipelineConfig, steps: list | None, signals: FlightSignals | None) -> None:
+    """The HTE, step for step as the live hte mode feeds it, else at the local-position rate."""
+    log, hover = result.log, result.hover_thrust_norm_param
+    if steps is None:
+        result.traces["hte"] = [run_hte(log.z_ned_m, log.vz_ned_m_s, log.az_ned_m_s2, log.thrust_norm, log.tilt_cos,
+                                        s, config.hte, hover_thrust_norm=hover, accel_lpf_hz=config.hte_accel_lpf_hz)
+                                for s in result.segments]
+        return
+    full = run_hte_steps(steps, ControlPipeline(config).hte, sample_time_s=config.sample_time_s,
+                         accel_lpf_hz=config.hte_accel_lpf_hz, min_height_m=config.observer_min_height_m)
+    if signals is not None and np.isfinite(signals.hover_thrust_norm).any():
+        # the hover thrust the live loop used in hte mode: the estimate, taken into the thrust
+        # model only while PX4 would call it valid
+        last_valid = np.maximum.accumulate(np.where(full.valid, np.arange(len(full.t_s)), -1))
+        used = np.where(last_valid >= 0, full.hover_thrust_norm[np.maximum(last_valid, 0)], hover)
+        result.live_comparison = {**_compare_live(EstimateTrace(full.t_s, used), signals, replayed=used,
+                                                  live=signals.hover_thrust_norm), "estimator": "hte"}
+    result.traces["hte"] = _split(full, result.segments)
+
+
+def _compare_px4(result: ReplayResult) -> None:
+    """Median and max |ours - PX4's hover_thrust_estimate| at PX4's samples inside the segments."""
+    px4 = result.log.px4_hover_thrust
+    if not len(px4):
+        return
+    keep = _in_segments(px4.t_s, result.segments)
+    for name in result.traces:
+        tr = result.joined(name)
+        if len(tr.t_s) < 2 or not keep.any():
+            continue
+        t = px4.t_s[keep]
+        inside = (t >= tr.t_s[0]) & (t <= tr.t_s[-1])
+        ours = np.interp(t[inside], tr.t_s, result.primary(name))
+        result.px4_comparison[name] = _diff_stats(ours, px4.value[keep][inside])
 
 
 def _floats(a: np.ndarray | None) -> list | None:
