@@ -150,3 +150,32 @@ def test_stub_process_launcher_serves_a_playback(tmp_path):
         client.close()
         stub.stop()
         stub.cleanup()
+
+
+def test_playback_waits_for_a_peer_in_udpin_mode_and_stops_on_request(tmp_path):
+    import threading
+
+    # GIVEN a recording played in udpin mode (bind and wait for a peer) in a background thread
+    log_path = write_hover_tlog(tmp_path / "rec.tlog", Hover(duration_s=30.0, land_s=29.0))
+    port = free_udp_port()
+    stop = threading.Event()
+    stats = {}
+    player = threading.Thread(target=lambda: stats.update(
+        result=run_playback(log_path, speed=1.0, connect_url=f"udpin:127.0.0.1:{port}", stop=stop)))
+    player.start()
+    client = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+    try:
+        # WHEN a client speaks first THEN the vehicle answers it; WHEN stopped THEN playback ends early
+        hb = None
+        for _ in range(50):
+            client.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            hb = client.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            if hb is not None:
+                break
+        assert hb is not None and hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
+    finally:
+        stop.set()
+        player.join(timeout=10)
+        client.close()
+    result = stats["result"]
+    assert result.stopped and result.received >= 1 and result.sent >= 1
