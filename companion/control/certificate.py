@@ -33,6 +33,7 @@ plan the feed-forward is zero (:meth:`FeedforwardPlan.feedforward_at`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -44,6 +45,11 @@ from typing import Any
 import control
 import numpy as np
 from scipy.optimize import minimize_scalar
+
+try:
+    from threadpoolctl import threadpool_limits
+except ImportError:  # optional: only a speed-up
+    threadpool_limits = None
 
 from companion.config import ConfigError
 from companion.control.learning import (
@@ -388,6 +394,14 @@ def design_feedforward(d_p_n: np.ndarray, loop: TrackingLoop, *,
     ValueError
         For an empty, non-finite or identically zero ``d_p``, or a failed synthesis.
     """
+    # The matrices are small (<= ~10^4 x 60): BLAS threads only cost synchronisation here,
+    # and on a shared 2-core companion board they double the wall time.
+    with threadpool_limits(1) if threadpool_limits is not None else contextlib.nullcontext():
+        return _design_feedforward(d_p_n, loop, params, thresholds, tail_s)
+
+
+def _design_feedforward(d_p_n: np.ndarray, loop: TrackingLoop, params: SynthesisParams | None,
+                        thresholds: CertificateThresholds | None, tail_s: float) -> FeedforwardPlan:
     t0 = time.perf_counter()
     prm = params if params is not None else SynthesisParams()
     d_p = np.asarray(d_p_n, dtype=float).reshape(-1)
