@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,7 +69,3 @@ def write_hover_tlog(path: Path, spec: Hover = Hover()) -> Path:
                     w.write(comp.command_long_encode(1, 1, mavlink.MAV_CMD_DO_GRIPPER, 0, 1, 1, 0, 0, 0, 0, 0).pack(comp),
                             stamp + 30)
     return path
-
-
-def yaw_only_tilt() -> float:
-    return math.cos(0.0) * math.cos(0.0)

@@ -12,7 +12,7 @@ from replay_logbuild import ARDUPILOT, Hover, write_hover_tlog
 from replay_ulogbuild import write_payload_hover_ulog
 
 from companion.cli import main as companion_main
-from companion.replay.logdata import ReplayError, make_series
+from companion.replay.logdata import make_series
 from companion.replay.run import ReplayOptions, replay_log
 from companion.replay.segments import SegmentParams, airborne_segments
 from companion.replay.sources import open_log
