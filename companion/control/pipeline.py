@@ -37,6 +37,7 @@ within the baseline's ``max_tilt_rad``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import struct
@@ -130,15 +131,18 @@ class PipelineConfig:
     observer_min_height_m : float
         The compensator is held out of the loop below this paper-frame height (on the ground).
         Default 0.05, range [-1000, 1000], m.
-    hte_vel_i_gain_1_s : float
-        ``hte`` mode only: PX4's vertical-velocity integral gain (MPC_Z_VEL_I_ACC, default 2.0,
-        range [0, 20], 1/s). PX4 never flies on the hover-thrust estimate alone: its velocity
-        controller's integrator takes a payload step within seconds while the estimator (10-20 s)
-        slowly takes it over. The integral acts on PX4's velocity-setpoint error,
-        ``(kp/kd) e_z + e_vz``, scaled to newtons by the mass. 0 disables it (estimator alone).
-    hte_vel_i_limit_n : float
-        ``hte`` mode only: clamp of that integral term, N. Default 6.0 (about half the hover
-        thrust), range [0, 100].
+    hte_px4_z_loop : bool
+        ``hte`` mode only: fly the z axis as PX4 does (default True): PX4's default vertical gains
+        (MPC_Z_P 1.0 1/s, MPC_Z_VEL_P_ACC 4.0 1/s, MPC_Z_VEL_I_ACC 2.0 1/s^2, i.e. kp_z = 4,
+        kd_z = 4 and an integrator on the velocity-setpoint error ``MPC_Z_P e_z + e_vz``) with the
+        hover thrust from the estimator. PX4 never flies on the estimator alone: its integrator
+        takes a payload step within seconds while the estimator (10-20 s) slowly takes it over.
+        This is the stack PX4 users fly today. False: the paper's baseline gains and the estimator
+        alone (with kp = kd = 1 a 0.5 kg box then reaches the floor, like no DOB).
+    px4_mpc_z_p_1_s, px4_mpc_z_vel_p_acc_1_s, px4_mpc_z_vel_i_acc_1_s2 : float
+        Those PX4 gains (defaults 1.0, 4.0, 2.0; ranges (0, 10], (0, 20], [0, 20]).
+    px4_vel_i_limit_n : float
+        Clamp of the integrator's force, N. Default 6.0 (about half the hover thrust), range [0, 100].
     hte_accel_lpf_hz : float
         Cut-off of the first-order low pass on the velocity-difference vertical acceleration fed
         to the HTE. Default 5.0, range (0, 50], Hz.
@@ -150,8 +154,11 @@ class PipelineConfig:
     sample_time_s: float = 0.01
     observer_min_height_m: float = 0.05
     hte_accel_lpf_hz: float = 5.0
-    hte_vel_i_gain_1_s: float = 2.0
-    hte_vel_i_limit_n: float = 6.0
+    hte_px4_z_loop: bool = True
+    px4_mpc_z_p_1_s: float = 1.0
+    px4_mpc_z_vel_p_acc_1_s: float = 4.0
+    px4_mpc_z_vel_i_acc_1_s2: float = 2.0
+    px4_vel_i_limit_n: float = 6.0
     vehicle: VehicleModel = field(default_factory=VehicleModel)
     baseline: BaselineParams = field(default_factory=BaselineParams)
     dob: DobParams = field(default_factory=DobParams)
@@ -166,10 +173,13 @@ class PipelineConfig:
             raise ValueError(f"sample_time_s must be in [0.001, 0.1], got {self.sample_time_s}")
         if not (-1000.0 <= self.observer_min_height_m <= 1000.0):
             raise ValueError(f"observer_min_height_m must be in [-1000, 1000], got {self.observer_min_height_m}")
-        if not (0.0 <= self.hte_vel_i_gain_1_s <= 20.0):
-            raise ValueError(f"hte_vel_i_gain_1_s must be in [0, 20], got {self.hte_vel_i_gain_1_s}")
-        if not (0.0 <= self.hte_vel_i_limit_n <= 100.0):
-            raise ValueError(f"hte_vel_i_limit_n must be in [0, 100], got {self.hte_vel_i_limit_n}")
+        for name, lo, hi in (("px4_mpc_z_p_1_s", 0.0, 10.0), ("px4_mpc_z_vel_p_acc_1_s", 0.0, 20.0)):
+            if not (lo < getattr(self, name) <= hi):
+                raise ValueError(f"{name} must be in ({lo}, {hi}], got {getattr(self, name)}")
+        if not (0.0 <= self.px4_mpc_z_vel_i_acc_1_s2 <= 20.0):
+            raise ValueError(f"px4_mpc_z_vel_i_acc_1_s2 must be in [0, 20], got {self.px4_mpc_z_vel_i_acc_1_s2}")
+        if not (0.0 <= self.px4_vel_i_limit_n <= 100.0):
+            raise ValueError(f"px4_vel_i_limit_n must be in [0, 100], got {self.px4_vel_i_limit_n}")
         if not (0.0 < self.hte_accel_lpf_hz <= 50.0):
             raise ValueError(f"hte_accel_lpf_hz must be in (0, 50], got {self.hte_accel_lpf_hz}")
 
@@ -279,7 +289,12 @@ class ControlPipeline:
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = cfg = config if config is not None else PipelineConfig()
         v = cfg.vehicle
-        self.baseline = BacksteppingPositionController(cfg.baseline, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2)
+        baseline = cfg.baseline
+        self._px4_z = cfg.observer == "hte" and cfg.hte_px4_z_loop
+        if self._px4_z:  # PX4's cascaded z loop: acc = VEL_P (Z_P e_z + e_vz) + VEL_I integral
+            baseline = dataclasses.replace(baseline, kp_z_1_s2=cfg.px4_mpc_z_p_1_s * cfg.px4_mpc_z_vel_p_acc_1_s,
+                                           kd_z_1_s=cfg.px4_mpc_z_vel_p_acc_1_s)
+        self.baseline = BacksteppingPositionController(baseline, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2)
         self.thrust_model = ThrustModel(v.mass_kg, v.hover_thrust_norm, v.gravity_m_s2, limits=cfg.thrust_limits)
         self.dob = ConventionalDob(cfg.dob, mass_kg=v.mass_kg, sample_time_s=cfg.sample_time_s, gravity_m_s2=v.gravity_m_s2)
         self.hte = HoverThrustEstimator(cfg.hte, hover_thrust_norm=v.hover_thrust_norm)
@@ -424,12 +439,11 @@ class ControlPipeline:
                     self._hover_thrust_norm = self.hte.hover_thrust_norm
             hover = self._hover_thrust_norm
             d_hat = self._weight_n * (1.0 - hover / self.thrust_model.hover_thrust_norm)
-            if active and cfg.hte_vel_i_gain_1_s > 0.0:
-                z_gains = cfg.baseline
-                e_v_sp = (z_gains.kp_z_1_s2 / z_gains.kd_z_1_s) * cmd.e_pos_m[2] + cmd.e_vel_m_s[2]
-                lim = cfg.hte_vel_i_limit_n
+            if active and self._px4_z and cfg.px4_mpc_z_vel_i_acc_1_s2 > 0.0:
+                e_v_sp = cfg.px4_mpc_z_p_1_s * cmd.e_pos_m[2] + cmd.e_vel_m_s[2]
+                lim = cfg.px4_vel_i_limit_n
                 self._vel_integral_n = min(max(self._vel_integral_n + self.thrust_model.mass_kg
-                                               * cfg.hte_vel_i_gain_1_s * e_v_sp * dt, -lim), lim)
+                                               * cfg.px4_mpc_z_vel_i_acc_1_s2 * e_v_sp * dt, -lim), lim)
             d_hat -= self._vel_integral_n  # the integrator's share, in the DOB's sign
         self._observer_active = active
 
