@@ -6,6 +6,12 @@ default settings. The time goal is on the median wall time of ``design_feedforwa
 system, LP synthesis, E by interconnection, slycot and grid H-infinity norms, simulation);
 CPU time is reported beside it because the machines are shared.
 
+It then flies each plan offline on the stub's nonlinear dynamics (``companion.offline``,
+sensor noise off so that the figure is the box-induced error) and compares the measured
+``||e|| / ||e_p||`` (flights with and without ``d_f``, same seed) with the certificate's
+prediction, for the default nominal model (the paper's double integrator) and for ``G_n``
+with the airframe's 30 ms motor lag.
+
 Run: ``python -m bench.run synthesis`` (``--quick`` for 3 repeats instead of 7).
 """
 
@@ -55,6 +61,45 @@ def run(quick: bool) -> list[Row]:
                 c.predicted_ratio <= thr.ratio_max),
             Row(NAME, f"{kind}: |slycot - grid| gamma", abs((c.gamma_slycot or c.gamma_grid) - c.gamma_grid), "",
                 "<= 0.001", c.gamma_slycot is not None and abs(c.gamma_slycot - c.gamma_grid) <= 1e-3),
+        ]
+    rows += _offline_rows(d_p)
+    return rows
+
+
+def _offline_rows(d_p) -> list[Row]:
+    import dataclasses
+
+    import numpy as np
+
+    from companion.control.certificate import design_feedforward
+    from companion.control.learning import SynthesisParams, flight_tracking_loop
+    from companion.offline import simulate_payload_hover
+    from sitl_stub.params import SensorNoise, StubParams
+
+    stub = dataclasses.replace(StubParams(), sensors=SensorNoise.none())
+    tau = stub.airframe.motor_time_constant_s
+    fly = dict(duration_s=20.0, t_grasp_s=5.0, t_release_s=15.0, payload_mass_kg=0.5)
+    base = simulate_payload_hover(None, stub, 0, **fly)
+    cases = (
+        ("causal, G_n double integrator", 0.0, SynthesisParams()),
+        ("lookahead, G_n double integrator", 0.0, SynthesisParams(kind="lookahead")),
+        ("lookahead, G_n with motor lag", tau, SynthesisParams(kind="lookahead")),
+        ("causal 60 taps, G_n with motor lag", tau,
+         SynthesisParams(taps=60, gamma_cap=1.24, band_slack=1.0, out_points=400)),
+    )
+    rows = []
+    for label, lag, params in cases:
+        plan = design_feedforward(d_p, flight_tracking_loop(actuator_time_constant_s=lag), params=params)
+        run_ff = simulate_payload_hover(None, stub, 0, feedforward_grasp_n=plan.d_f_n,
+                                        feedforward_lead_steps=-plan.first_step, **fly)
+        window = slice(base.k_grasp + plan.first_step, None)
+        measured = float(np.linalg.norm(run_ff.e_z_m[window]) / np.linalg.norm(base.e_z_m[window]))
+        quotient = measured / plan.certificate.predicted_ratio
+        rows += [
+            Row(NAME, f"offline {label}: certificate passes", float(plan.certificate.passed), "bool"),
+            Row(NAME, f"offline {label}: predicted ratio", plan.certificate.predicted_ratio, ""),
+            Row(NAME, f"offline {label}: measured ratio", measured, "", "<= 0.05", measured <= 0.05),
+            Row(NAME, f"offline {label}: measured / predicted", quotient, "x", "0.5..2", 0.5 <= quotient <= 2.0),
         ]
     return rows
 
