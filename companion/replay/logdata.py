@@ -53,9 +53,13 @@ def empty_series() -> Series:
 
 
 def make_series(t_s: list[float] | np.ndarray, value: list[float] | np.ndarray) -> Series:
-    """A :class:`Series` from two equal-length sequences, sorted by time (stable)."""
+    """A :class:`Series` from two equal-length sequences, sorted by time (stable); samples with a
+    non-finite time or value are dropped (a NaN in a log is a missing sample)."""
     t = np.asarray(t_s, dtype=np.float64)
     v = np.asarray(value, dtype=np.float64)
+    finite = np.isfinite(t) & np.isfinite(v)
+    if not finite.all():
+        t, v = t[finite], v[finite]
     if t.shape[0] and np.any(np.diff(t) < 0):
         order = np.argsort(t, kind="stable")
         t, v = t[order], v[order]

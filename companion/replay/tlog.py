@@ -294,6 +294,8 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
                         ms, z_ned, vz_ned, v_xy = item
                         break
                 qx, qy = msg.q[1], msg.q[2]
+                if not (math.isfinite(z_ned) and math.isfinite(msg.thrust) and math.isfinite(qx + qy)):
+                    continue  # a setpoint the vehicle would reject, or telemetry without a height
                 steps.append(ControlStep(ms / 1000.0, z_ned, msg.thrust, 1.0 - 2.0 * (qx * qx + qy * qy),
                                          vz_ned, v_xy))
         elif msgid == _ID_CMD:

@@ -251,3 +251,24 @@ def test_tlog_without_position_says_what_is_missing(tmp_path, capsys):
     assert "airborne segments: 1" in out
     assert "cannot estimate: no local-position height" in out
     assert json.loads((tmp_path / "out" / "replay.json").read_text())["hover_thrust_estimate"]["value"] == []
+
+
+def test_nan_samples_in_a_ulog_are_dropped_not_fatal(tmp_path):
+    # GIVEN a PX4 ULog whose height and thrust carry NaN samples (an estimator reset, a logger gap)
+    from replay_ulogbuild import UlogWriter
+
+    w = UlogWriter(tmp_path / "nan.ulg")
+    for k in range(1500):
+        t = 0.01 * k
+        if k % 50 == 0:
+            w.add(t, "vehicle_status", 2, 14)
+            w.add(t, "vehicle_land_detected", 0 if t >= 1.0 else 1, 0)
+        bad = k % 97 == 0
+        w.add(t, "vehicle_local_position", float("nan") if bad else -1.0, 0.0, 0.0, 1)
+        w.add(t + 0.001, "vehicle_thrust_setpoint", 0.0, 0.0, float("nan") if k % 89 == 0 else -0.5)
+    path = w.write()
+    # WHEN it is replayed THEN the NaN samples are skipped and the estimate is the hover thrust
+    result = replay_log(path)
+    assert len(result.segments) == 1
+    assert np.all(np.isfinite(result.primary("cdob")))
+    assert np.median(result.primary("cdob")) == pytest.approx(0.5, abs=0.005)
