@@ -204,14 +204,14 @@ class Certificate:
     note: str
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready mapping."""
+        """Plain JSON-ready mapping (non-finite numbers, e.g. gamma of an unstable E, become None)."""
         out = dataclasses.asdict(self)
         out["failures"] = list(self.failures)
-        return out
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
 
     def to_json(self) -> str:
-        """JSON text (indent 2)."""
-        return json.dumps(self.to_dict(), indent=2)
+        """Strict JSON text (indent 2)."""
+        return json.dumps(self.to_dict(), indent=2, allow_nan=False)
 
 
 def _grid_peak(sys: control.StateSpace, omega: np.ndarray) -> tuple[float, float]:

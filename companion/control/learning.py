@@ -39,7 +39,6 @@ and the time-domain error is ``e(k) = y(k + p)`` where ``y = E_p e_p``.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import logging
 import math

@@ -303,9 +303,10 @@ def test_an_unstable_loop_is_reported_not_certified(box_dp):
     filt = random_filter(0, 4)
     # WHEN certified on a short e_p
     c = certify(loop, filt, np.sin(np.arange(200) * 0.05))
-    # THEN it fails on stability
+    # THEN it fails on stability, and its JSON stays strict (gamma not computed: null)
     assert not c.stable and not c.passed
     assert c.failures[0].startswith("E unstable")
+    assert json.loads(c.to_json())["gamma"] is None
 
 
 # --------------------------------------------------------------------------- bad input
