@@ -272,3 +272,32 @@ def test_nan_samples_in_a_ulog_are_dropped_not_fatal(tmp_path):
     assert len(result.segments) == 1
     assert np.all(np.isfinite(result.primary("cdob")))
     assert np.median(result.primary("cdob")) == pytest.approx(0.5, abs=0.005)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_randomly_damaged_tlogs_never_raise_anything_but_a_replay_error(tmp_path, seed):
+    from companion.replay.logdata import ReplayError
+
+    # GIVEN a tlog with random bytes overwritten, inserted or cut (seeded)
+    rng = random.Random(seed)
+    data = bytearray(write_hover_tlog(tmp_path / "good.tlog", Hover(duration_s=4.0, land_s=3.5)).read_bytes())
+    for _ in range(rng.randrange(1, 40)):
+        i = rng.randrange(len(data))
+        action = rng.choice(("flip", "insert", "delete"))
+        if action == "flip":
+            data[i] ^= 1 << rng.randrange(8)
+        elif action == "insert":
+            data[i:i] = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 30)))
+        else:
+            del data[i:i + rng.randrange(1, 30)]
+    path = tmp_path / "damaged.tlog"
+    path.write_bytes(bytes(data[: rng.randrange(len(data) // 2, len(data) + 1)]))
+    # WHEN it is replayed THEN a result (with warnings) or a ReplayError, nothing else
+    try:
+        result = replay_log(path)
+    except ReplayError as exc:
+        assert str(exc)
+        return
+    # (damage inside a message replay does not decode cannot be seen, so no warning is promised)
+    for name in result.traces:
+        assert np.all(np.isfinite(result.primary(name)))
