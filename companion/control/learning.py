@@ -15,7 +15,7 @@ Signals and signs
   thrust command exactly like the DOB estimate: ``u1 = u_bar - d_hat - d_f``.
 * ``E`` : the error system from ``e_p`` to the actual error ``e`` when ``d_f`` is
   applied and the real disturbance equals ``d_p``.  With ``T`` the closed-loop map
-  from ``d_f`` to ``e``, ``E = 1 + T L`` (and ``e_p = -T d_p``).
+  from ``d_f`` to ``e``, ``E = 1 + T L``.
 
 The learning filter
 -------------------
@@ -26,8 +26,8 @@ frequency (``d`` reaches the plant through ``1 - Q``) but leaves ``d_f`` alone
 (the DOB's ``Q`` sees the applied thrust, ``d_f`` included), so ``T(1) = 1/C(1)``
 while ``e_p`` holds no DC.  The ideal ``L = -1/T`` is the model inverse of the
 closed loop (double-difference action through ``G_n^-1``); it is improper by
-``G_n``'s relative degree and has a pole at ``z = -1`` (``G_n``'s sampling zero),
-so a causal FIR approximates it over ``e_p``'s band only, and a look-ahead FIR
+``G_n``'s relative degree and, for the ZOH double integrator, has a pole at ``z = -1``
+(the sampling zero), so a causal FIR approximates it over ``e_p``'s band only, and a look-ahead FIR
 approximates it everywhere except near ``z = -1``.  ``E`` is linear in the taps
 for a fixed ``p``, so they come from one linear programme (minimax of ``|E|``
 over ``e_p``'s energy band, with ``|E|`` capped elsewhere).
