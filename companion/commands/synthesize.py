@@ -33,11 +33,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Run the nominal tracking system on the predicted input disturbance d_p, synthesise the "
             "learning filter L (causal FIR or look-ahead FIR, by linear programming) and print the "
             "certificate of the error system E: stability, H-infinity norm (slycot and a dense grid), "
-            "|E| over the band holding 99.9 %% of e_p's energy, the predicted ||e||/||e_p||, E(-1). "
+            "|E| over the band holding 99.9 % of e_p's energy, the predicted ||e||/||e_p||, E(-1). "
             "Exit 0 if it passes, 1 if not."),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--mass-kg", type=float, default=None,
-                   help="nominal vehicle mass of G_n, C and the DOB (default: the pipeline's, 1.2)")
+                   help="nominal vehicle mass of G_n, C and the DOB, kg (None: the pipeline's, 1.2)")
     p.add_argument("--actuator-tau-s", type=float, default=0.0,
                    help="motor time constant modelled in G_n (0: the paper's double integrator; the default "
                         "airframe's motors have 0.03)")
@@ -45,17 +45,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the flight's configuration file; its [pipeline] table sets C, Q and D")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--box-class", type=int, choices=BOX_CLASSES, default=None, metavar="K",
-                     help=f"box weight class 1..5 (mass 0.1 K kg); default {DEFAULT_BOX_CLASS}")
+                     help=f"box weight class 1..5, mass 0.1 K kg (None: class {DEFAULT_BOX_CLASS} unless --dp-csv)")
     src.add_argument("--dp-csv", type=Path, default=None, metavar="FILE",
                      help="d_p in newtons, z up (box negative), one row per control step, row 0 at the grasp "
                           "command; one column, or two (time_s, d_p_n) with uniform spacing Ts; header optional")
     p.add_argument("--release-after-s", type=float, default=10.0, help="box profile: release time after the grasp")
-    p.add_argument("--duration-s", type=float, default=11.0, help="box profile: length of d_p")
+    p.add_argument("--duration-s", type=float, default=11.0, help="box profile: length of d_p, at most 600 s")
     p.add_argument("--transient-s", type=float, default=1.0, help="box profile: grasp/release ramp length")
     p.add_argument("--filter", choices=("causal", "lookahead"), default="causal", help="learning-filter kind")
-    p.add_argument("--taps", type=int, default=None, help="FIR taps (default 40)")
+    p.add_argument("--taps", type=int, default=None, help="FIR taps (None: the synthesis default, 40)")
     p.add_argument("--lookahead-steps", type=int, default=None,
-                   help="look-ahead in samples for --filter lookahead (default taps // 2)")
+                   help="look-ahead in samples for --filter lookahead (None: taps // 2)")
     p.add_argument("--json", action="store_true", help="print the certificate as JSON")
     p.add_argument("--out", type=Path, default=None, metavar="FILE",
                    help="also write the whole feed-forward plan (d_f, d_p, e_p, e, filter, certificate) as JSON")
@@ -161,6 +161,8 @@ def run(args: argparse.Namespace) -> int:
             d_p = read_dp_csv(args.dp_csv, ts)
             source = f"d_p from {args.dp_csv} ({d_p.size} samples)"
         else:
+            if not 0.0 < args.duration_s <= 600.0:
+                raise ConfigError(f"--duration-s must be in (0, 600] s, got {args.duration_s}")
             k = args.box_class if args.box_class is not None else DEFAULT_BOX_CLASS
             box_kg = 0.1 * k
             d_p = box_disturbance(box_kg, ts_s=ts, release_s=args.release_after_s, duration_s=args.duration_s,

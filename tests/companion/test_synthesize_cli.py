@@ -93,6 +93,9 @@ def test_bad_csv_is_one_clear_error_line(tmp_path, capsys, content, match):
     (["--mass-kg", "-1"], "mass"),
     (["--actuator-tau-s", "5"], "actuator"),
     (["--filter", "causal", "--lookahead-steps", "3"], "causal"),
+    (["--duration-s", "1e9"], "duration"),
+    (["--transient-s", "0"], "transient_s"),
+    (["--release-after-s", "nan"], "release_s"),
 ])
 def test_bad_settings_are_one_clear_error_line(capsys, argv, match):
     rc, _, err = run_cli(capsys, *argv)
