@@ -22,8 +22,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "load_predictor", "plan_from_image",
-           "prepare_image_dob"]
+__all__ = ["ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "load_predictor", "plan_from_frames",
+           "plan_from_image", "prepare_image_dob"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -62,15 +62,26 @@ class ImagePlan:
     reason: str = ""
 
 
-def plan_from_image(image_paths: list[Path], *, predictor: Any, pipeline_config: Any, carry_s: float,
-                    force_class: int | None = None, min_confidence: float | None = None,
-                    filter_kind: str = "causal") -> ImagePlan:
-    """Predict from the photo(s) and synthesise the certified feed-forward (blocking; ~1-2 s).
+def plan_from_image(image_paths: list[Path], **kwargs: Any) -> ImagePlan:
+    """Decode the photo file(s) with OpenCV, then :func:`plan_from_frames`."""
+    from models.cnn import decode_image
+
+    t0 = time.perf_counter()
+    frames = [decode_image(Path(p).read_bytes(), name=str(p)) for p in image_paths]
+    return plan_from_frames(frames, source=", ".join(str(p) for p in image_paths), t0=t0, **kwargs)
+
+
+def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, pipeline_config: Any, carry_s: float,
+                     force_class: int | None = None, min_confidence: float | None = None,
+                     filter_kind: str = "causal", t0: float | None = None) -> ImagePlan:
+    """Predict from decoded frame(s) and synthesise the certified feed-forward (blocking; ~1-2 s).
 
     Parameters
     ----------
-    image_paths : list of Path
-        Photo file(s) of the box; several are voted over.
+    frames : list of numpy.ndarray
+        Decoded photo(s) of the box (OpenCV BGR, gray or BGRA); several are voted over.
+    source : str
+        Where they came from (for the summary and logs).
     predictor : companion.perception.predictor.Predictor
     pipeline_config : companion.control.pipeline.PipelineConfig
         The flight's control law (the nominal tracking system is built from it).
@@ -81,17 +92,17 @@ def plan_from_image(image_paths: list[Path], *, predictor: Any, pipeline_config:
     min_confidence : float, optional
         Override the predictor's fallback threshold.
     filter_kind : {"causal", "lookahead"}
+    t0 : float, optional
+        ``time.perf_counter()`` at the capture (default: now).
     """
     from companion.control.certificate import design_feedforward
     from companion.control.learning import SynthesisParams, flight_tracking_loop
 
-    from models.cnn import decode_image
-
-    t0 = time.perf_counter()
-    frames = [decode_image(Path(p).read_bytes(), name=str(p)) for p in image_paths]
-    pred = predictor.predict_frames(frames, source=", ".join(str(p) for p in image_paths), _t0=t0)
+    t0 = time.perf_counter() if t0 is None else t0
+    pred = predictor.predict_frames(frames, source=source, _t0=t0)
     summary: dict = {
-        "images": [str(p) for p in image_paths],
+        "source": source,
+        "frames": len(frames),
         "predicted_class": int(pred.class_k),
         "forced_class": force_class,
         "mass_kg": float(pred.mass_kg),
@@ -177,22 +188,37 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
     predictor = load_predictor(args.weights, carry_s)
     state: dict = {}
 
-    def capture_paths() -> list[Path]:
+    def frames_and_source() -> tuple[list[np.ndarray], str]:
         if args.image:
             files = _image_files(args.image)
             if not files:
                 raise ImageFeedforwardError(f"no image files in {', '.join(args.image)}")
-            return files
-        from companion.perception.camera import capture_to_files
+            from models.cnn import decode_image
 
-        return capture_to_files(args.camera, Path(options.tlog_path).parent / "capture")
+            return [decode_image(f.read_bytes(), name=str(f)) for f in files], ", ".join(map(str, files))
+        from companion.perception.camera import capture as camera_capture
+
+        got = camera_capture(args.camera)
+        keep = Path(options.tlog_path).parent / "capture"  # nothing lost: keep what the decision used
+        keep.mkdir(parents=True, exist_ok=True)
+        import cv2
+
+        for i, frame in enumerate(got.frames):
+            cv2.imwrite(str(keep / f"frame{i:02d}.png"), frame)
+        return got.frames, f"camera {args.camera} ({len(got.frames)} sharp frames, {got.rejected} rejected)"
 
     async def capture():
         def work():
-            return plan_from_image(capture_paths(), predictor=predictor, pipeline_config=options.pipeline,
-                                   carry_s=carry_s, force_class=args.force_class,
-                                   min_confidence=args.min_confidence, filter_kind=args.filter)
-        result = await asyncio.to_thread(work)
+            frames, source = frames_and_source()
+            return plan_from_frames(frames, source=source, predictor=predictor, pipeline_config=options.pipeline,
+                                    carry_s=carry_s, force_class=args.force_class,
+                                    min_confidence=args.min_confidence, filter_kind=args.filter)
+        try:
+            result = await asyncio.to_thread(work)
+        except Exception as exc:  # a bad frame, a dead camera: fly the conventional DOB, say why
+            _LOG.warning("capture failed (%s): flying the conventional DOB", exc)
+            state["summary"] = {"fallback": f"capture failed: {exc}"}
+            return None
         state["summary"] = result.summary
         return result.feedforward
 
