@@ -8,6 +8,8 @@ import math
 import control
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from companion.config import ConfigError, from_mapping
 from companion.control import certificate as cert_mod
@@ -440,3 +442,25 @@ def test_paper_condition_note_follows_the_error_system(offline_runs):
     # AND for the causal filter on the same plant the direct term still rules gamma < 1 out
     causal, _ = offline_runs["causal"]
     assert "D_E = 1" in causal.certificate.note and causal.certificate.gamma >= 1.0
+
+
+# --------------------------------------------------------------------------- properties
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(taps=st.lists(st.floats(-1e4, 1e4, allow_nan=False), min_size=1, max_size=16),
+       lookahead=st.integers(0, 8))
+def test_property_e_at_minus_one_and_filter_application(taps, lookahead):
+    # GIVEN any FIR and look-ahead on the paper's loop (delay Q, double-difference D)
+    loop = make_loop("delay")
+    filt = LearningFilter(taps=tuple(taps), lookahead_steps=lookahead, ts_s=TS_S)
+    e_sys = error_system(loop, filt)
+    # THEN E(-1) = 1
+    assert complex(e_sys(-1.0)) * (-1.0) ** lookahead == pytest.approx(1.0, abs=1e-6 * (1 + max(map(abs, taps))))
+    # AND applying the filter in time matches its definition d_f(k) = sum_j l_j e_p(k + p - j)
+    e_p = np.sin(np.arange(40) * 0.3) * np.exp(-np.arange(40) / 15.0)
+    first, d_f = filt.apply(e_p)
+    assert first == -lookahead and d_f.size == e_p.size + lookahead
+    for i in (0, 7, d_f.size - 1):
+        k = i + first
+        want = sum(l * (e_p[k + lookahead - j] if 0 <= k + lookahead - j < e_p.size else 0.0)
+                   for j, l in enumerate(taps))
+        assert d_f[i] == pytest.approx(want, abs=1e-9 * (1 + sum(map(abs, taps))))
