@@ -156,25 +156,43 @@ def run_dob_steps(steps: list[ControlStep], dob: ConventionalDob, model: ThrustM
     return EstimateTrace(t, hover_from_d_hat(raw, model), d_hat_n=used)
 
 
+#: Longest gap in the height samples the DOB's resampling bridges by interpolation, s. Longer
+#: gaps (logger drop-outs, damaged timestamps) split a segment; the DOB restarts after them.
+MAX_SAMPLE_GAP_S = 0.5
+
+
 def run_dob_resampled(z_ned_m: Series, thrust_norm: Series, tilt_cos: Series, segment: Segment,
-                      dob: ConventionalDob, model: ThrustModel) -> EstimateTrace:
-    """Run the DOB on a uniform grid at its control period over one segment."""
+                      dob: ConventionalDob, model: ThrustModel) -> list[EstimateTrace]:
+    """Run the DOB on a uniform grid at its control period over one segment.
+
+    Returns one trace per stretch of the segment without a gap longer than
+    :data:`MAX_SAMPLE_GAP_S` in the height samples (usually one).
+    """
     ts = dob.sample_time_s
-    lo = max(segment.t_start_s, z_ned_m.t_s[0], thrust_norm.t_s[0])
-    hi = min(segment.t_end_s, z_ned_m.t_s[-1])
-    if hi - lo < 2 * ts:
-        return EstimateTrace(np.zeros(0), np.zeros(0), d_hat_n=np.zeros(0))
-    t = lo + ts * np.arange(int(math.floor((hi - lo) / ts)) + 1)
-    z_up = -np.interp(t, z_ned_m.t_s, z_ned_m.value)
-    u = model.norm_to_newtons(1.0) * _hold(thrust_norm, t) * _interp(tilt_cos, t, 1.0)
-    d = np.empty(t.shape[0])
-    dob.reset(float(z_up[0]), 0.0)
-    u_prev = dob.steady_input_n(0.0)
-    update = dob.update
-    for k in range(t.shape[0]):
-        d[k] = update(float(z_up[k]), u_prev)
-        u_prev = float(u[k])
-    return EstimateTrace(t, hover_from_d_hat(d, model), d_hat_n=d)
+    z = z_ned_m.window(segment.t_start_s, segment.t_end_s)
+    if len(z) < 2 or len(thrust_norm) == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(z.t_s) > MAX_SAMPLE_GAP_S)
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks, [len(z) - 1]])
+    out = []
+    for i0, i1 in zip(starts, ends):
+        lo = max(float(z.t_s[i0]), float(thrust_norm.t_s[0]))
+        hi = float(z.t_s[i1])
+        if hi - lo < 2 * ts:
+            continue
+        t = lo + ts * np.arange(int(math.floor((hi - lo) / ts)) + 1)
+        z_up = -np.interp(t, z.t_s[i0:i1 + 1], z.value[i0:i1 + 1])
+        u = model.norm_to_newtons(1.0) * _hold(thrust_norm, t) * _interp(tilt_cos, t, 1.0)
+        d = np.empty(t.shape[0])
+        dob.reset(float(z_up[0]), 0.0)
+        u_prev = dob.steady_input_n(0.0)
+        update = dob.update
+        for k in range(t.shape[0]):
+            d[k] = update(float(z_up[k]), u_prev)
+            u_prev = float(u[k])
+        out.append(EstimateTrace(t, hover_from_d_hat(d, model), d_hat_n=d))
+    return out
 
 
 def run_hte_steps(steps: list[ControlStep], hte: HoverThrustEstimator, *, sample_time_s: float,

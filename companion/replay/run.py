@@ -17,7 +17,7 @@ import numpy as np
 from companion.config import replace_checked
 from companion.control.pipeline import ControlPipeline, PipelineConfig
 from companion.control.thrust import ThrustModel
-from companion.replay.estimate import (EstimateTrace, run_dob_resampled, run_dob_steps, run_hte, run_hte_steps,
+from companion.replay.estimate import (MAX_SAMPLE_GAP_S, EstimateTrace, run_dob_resampled, run_dob_steps, run_hte, run_hte_steps,
                                       smooth_zero_phase)
 from companion.replay.logdata import LogData, ReplayError
 from companion.replay.segments import Segment, SegmentParams, airborne_segments
@@ -298,7 +298,11 @@ def _run_cdob(result: ReplayResult, config: PipelineConfig, model: ThrustModel, 
             result.live_comparison = {**_compare_live(full, signals), "estimator": "cdob"}
         parts = _split(full, result.segments)
     else:
-        parts = [run_dob_resampled(log.z_ned_m, log.thrust_norm, log.tilt_cos, s, dob, model) for s in result.segments]
+        parts = [p for s in result.segments
+                 for p in run_dob_resampled(log.z_ned_m, log.thrust_norm, log.tilt_cos, s, dob, model)]
+        if len(parts) > len(result.segments):
+            log.warnings.append(f"gaps over {MAX_SAMPLE_GAP_S:g} s in the height samples: the DOB restarted "
+                                f"after each ({len(parts)} stretches in {len(result.segments)} segment(s))")
     if result.options.smooth_hz > 0:
         parts = [smooth_zero_phase(p, result.options.smooth_hz) for p in parts]
     result.traces["cdob"] = parts

@@ -301,3 +301,24 @@ def test_randomly_damaged_tlogs_never_raise_anything_but_a_replay_error(tmp_path
     # (damage inside a message replay does not decode cannot be seen, so no warning is promised)
     for name in result.traces:
         assert np.all(np.isfinite(result.primary(name)))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_randomly_damaged_ulogs_never_raise_anything_but_a_replay_error(tmp_path, seed):
+    from companion.replay.logdata import ReplayError
+
+    # GIVEN a PX4 ULog flight with random bytes overwritten (seeded), possibly cut short
+    rng = random.Random(100 + seed)
+    data = bytearray(write_payload_hover_ulog(tmp_path / "good.ulg").read_bytes())
+    for _ in range(rng.randrange(1, 25)):
+        data[rng.randrange(len(data))] = rng.randrange(256)
+    path = tmp_path / "damaged.ulg"
+    path.write_bytes(bytes(data[: rng.randrange(len(data) // 3, len(data) + 1)]))
+    # WHEN it is replayed THEN a result or a ReplayError, nothing else
+    try:
+        result = replay_log(path)
+    except ReplayError as exc:
+        assert str(exc)
+        return
+    for name in result.traces:
+        assert np.all(np.isfinite(result.primary(name)))
