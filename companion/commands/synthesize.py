@@ -124,7 +124,8 @@ def format_certificate(cert, header: list[str]) -> str:
         ("predicted ||e|| / ||e_p||", f"{cert.predicted_ratio:.4g}", f"<= {thr.ratio_max}",
          yes(cert.predicted_ratio <= thr.ratio_max)),
         ("  ||e_p||, ||e|| (m)", f"{cert.e_p_norm_m:.4g}, {cert.e_norm_m:.3g}", "", ""),
-        ("E(-1)", f"{cert.e_at_minus_one:.6f}", "= 1 for any L", ""),
+        ("E(-1)", f"{cert.e_at_minus_one:.6f}",
+         "= 1 for any L" if abs(cert.e_at_minus_one - 1.0) < 1e-6 else "no zero at -1", ""),
         ("synthesis + certificate", f"{cert.synthesis_time_s:.2f} s", "", ""),
     ]
     widths = [max(len(r[i]) for r in rows + [("check", "value", "threshold", "ok")]) for i in range(4)]
