@@ -4,8 +4,10 @@ The vehicle's own packets (system 1, component 1: heartbeats, telemetry, acks) a
 byte for byte as recorded, re-timed by their recording stamps divided by ``speed``. Like PX4's
 offboard link, the player binds a local port and speaks first to ``connect_url``; once a peer
 talks to it, it answers that peer instead. Packets the peer sends are read and counted, never
-acted on: a recording cannot obey commands. So the companion, MAVSDK or a ground station can
-connect to recorded data exactly as to a vehicle.
+acted on: a recording cannot obey commands, so a COMMAND_LONG / COMMAND_INT addressed to the
+vehicle is answered at once with ``MAV_RESULT_DENIED`` (clients fail fast instead of retrying
+into a timeout). So the companion, MAVSDK or a ground station can connect to recorded data
+exactly as to a vehicle.
 
 Run it with ``sitl-stub --replay LOG [--speed X]`` or ``python -m sitl_stub.playback LOG``.
 """
@@ -194,6 +196,7 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
     _LOG.info("sitl-stub listening on %s:%d (playback of %d packets of %s at %gx, speaking to %s)",
               *sock.getsockname()[:2], len(packets), log_path, speed, "nobody yet" if peer is None else "%s:%d" % peer)
 
+    denier = _CommandDenier()
     sent = heartbeats = received = 0
     stopped = False
     t_wall0 = time.monotonic()
@@ -210,7 +213,7 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
                 wait = t_wall0 + due - time.monotonic()
                 readable, _, _ = select.select([sock], [], [], max(0.0, min(wait, 0.1)))
                 if readable:
-                    got, peer = _drain(sock, peer)
+                    got, peer = _drain(sock, peer, denier)
                     received += got
                 if wait <= 0.0:
                     break
@@ -234,18 +237,56 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
                          peer="" if peer is None else f"{peer[0]}:{peer[1]}", stopped=stopped)
 
 
-def _drain(sock: socket.socket, peer: tuple[str, int] | None) -> tuple[int, tuple[str, int] | None]:
-    """Read every waiting datagram; the last sender becomes the peer."""
+class _CommandDenier:
+    """Answers commands addressed to the vehicle with MAV_RESULT_DENIED, as system 1 component 1."""
+
+    def __init__(self) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+        self._mavlink = mavlink
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+        self._codec = mavlink.MAVLink(None, srcSystem=_VEHICLE[0], srcComponent=_VEHICLE[1])
+        self.denied = 0
+
+    def answers(self, datagram: bytes) -> list[bytes]:
+        """ACK packets for the commands in one received datagram (none for anything else)."""
+        ml = self._mavlink
+        try:
+            msgs = self._parser.parse_buffer(datagram) or []
+        except Exception:  # a malformed datagram: nothing to answer
+            return []
+        out = []
+        for msg in msgs:
+            if msg.get_type() not in ("COMMAND_LONG", "COMMAND_INT"):
+                continue
+            if msg.target_system != _VEHICLE[0] or msg.target_component not in (0, _VEHICLE[1]):
+                continue
+            ack = self._codec.command_ack_encode(msg.command, ml.MAV_RESULT_DENIED, 0, 0,
+                                                 msg.get_srcSystem(), msg.get_srcComponent())
+            out.append(bytes(ack.pack(self._codec)))
+            self.denied += 1
+        return out
+
+
+def _drain(sock: socket.socket, peer: tuple[str, int] | None,
+           denier: "_CommandDenier") -> tuple[int, tuple[str, int] | None]:
+    """Read every waiting datagram; the last sender becomes the peer; commands are denied."""
     got = 0
     while True:
         try:
-            _, addr = sock.recvfrom(65535)
+            data, addr = sock.recvfrom(65535)
         except (BlockingIOError, InterruptedError):
             return got, peer
         except OSError:  # e.g. ICMP port unreachable reported on a UDP socket
             return got, peer
         got += 1
         peer = (addr[0], addr[1])
+        for ack in denier.answers(data):
+            try:
+                sock.sendto(ack, peer)
+            except OSError:
+                pass
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -179,3 +179,31 @@ def test_playback_waits_for_a_peer_in_udpin_mode_and_stops_on_request(tmp_path):
         client.close()
     result = stats["result"]
     assert result.stopped and result.received >= 1 and result.sent >= 1
+
+
+def test_commands_to_a_recording_are_denied_at_once(tmp_path):
+    import threading
+
+    # GIVEN a recording being played to a pymavlink client
+    log_path = write_hover_tlog(tmp_path / "rec.tlog", Hover(duration_s=30.0, land_s=29.0))
+    peer = free_udp_port()
+    client = mavutil.mavlink_connection(f"udpin:127.0.0.1:{peer}", source_system=255, source_component=190)
+    stop = threading.Event()
+    player = threading.Thread(target=run_playback, args=(log_path,),
+                              kwargs={"speed": 1.0, "connect_url": f"udpout:127.0.0.1:{peer}", "bind": "127.0.0.1:0",
+                                      "stop": stop})
+    player.start()
+    try:
+        assert client.wait_heartbeat(timeout=10) is not None
+        # WHEN the client asks the vehicle to arm
+        client.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        ack = client.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+    finally:
+        stop.set()
+        player.join(timeout=10)
+        client.close()
+    # THEN the recording answers DENIED, to the sender, from the vehicle's ids
+    assert ack is not None
+    assert (ack.command, ack.result) == (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_RESULT_DENIED)
+    assert (ack.target_system, ack.target_component) == (255, 190)
+    assert (ack.get_srcSystem(), ack.get_srcComponent()) == (1, 1)
