@@ -74,13 +74,14 @@ class PlaybackStats:
     stopped: bool
 
 
-def load_vehicle_packets(log_path: str | Path) -> tuple[list[tuple[int, bytes, int]], int, list[str]]:
+def load_vehicle_packets(log_path: str | Path) -> tuple[list[tuple[int, bytes, int, int]], int, list[str]]:
     """The vehicle's packets of a ``.tlog``, checked, with their stamps.
 
     Returns
     -------
-    packets : list of (stamp_us, packet, msgid)
-        In file order; each packet decodes with a valid CRC.
+    packets : list of (stamp_us, packet, msgid, vehicle_us)
+        In file order; each packet decodes with a valid CRC. ``vehicle_us`` is the vehicle clock
+        (``time_boot_ms`` of the packet, or of the latest one before it that has one).
     skipped : int
         Records left out.
     warnings : list of str
@@ -104,22 +105,28 @@ def load_vehicle_packets(log_path: str | Path) -> tuple[list[tuple[int, bytes, i
         raise PlaybackError(f"{path}: the file is empty")
     mav = mavlink.MAVLink(None)
     warnings: list[str] = []
-    packets: list[tuple[int, bytes, int]] = []
+    packets: list[tuple[int, bytes, int, int]] = []
     skipped = 0
+    vehicle_us = -1
     for pos, end, msgid, src_sys, src_comp in frame_records(data, warnings, mav):
         if (src_sys, src_comp) != _VEHICLE:
             skipped += 1
             continue
         raw = data[pos + 8:end]
         try:
-            mav.decode(bytearray(raw))
+            msg = mav.decode(bytearray(raw))
         except Exception:  # damaged packet: a client would drop it too
             skipped += 1
             continue
-        packets.append((_STAMP.unpack_from(data, pos)[0], raw, msgid))
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if isinstance(boot_ms, int):
+            vehicle_us = boot_ms * 1000
+        packets.append((_STAMP.unpack_from(data, pos)[0], raw, msgid, vehicle_us))
     if not packets:
         why = "; ".join(warnings) or "no packet from system 1 / component 1"
         raise PlaybackError(f"{path}: nothing to play ({why})")
+    first_us = next((p[3] for p in packets if p[3] >= 0), 0)
+    packets = [(a, b, c, first_us if d < 0 else d) for a, b, c, d in packets]
     return packets, skipped, warnings
 
 
@@ -141,7 +148,8 @@ def _parse_bind(bind: str) -> tuple[str, int]:
 
 
 def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str = "udpout:127.0.0.1:14540",
-                 bind: str = "0.0.0.0:14580", stop: threading.Event | None = None) -> PlaybackStats:
+                 bind: str = "0.0.0.0:14580", stop: threading.Event | None = None,
+                 clock: str = "stamps") -> PlaybackStats:
     """Play a recorded ``.tlog`` as a live vehicle until its end.
 
     Parameters
@@ -157,6 +165,10 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
         ``HOST:PORT`` the player sends from and listens on (port 0: any free port).
     stop : threading.Event, optional
         Set it to end the playback early.
+    clock : {"stamps", "vehicle"}
+        Pace by the recording stamps (default: the wall clock of the recording) or by the
+        vehicle's own clock (``time_boot_ms``): use ``"vehicle"`` for a recording made in lockstep,
+        whose wall-clock stamps run faster than the flight.
 
     Returns
     -------
@@ -169,6 +181,9 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
     """
     if not (isinstance(speed, (int, float)) and math.isfinite(speed) and 0.0 < speed <= 1000.0):
         raise PlaybackError(f"speed must be in (0, 1000], got {speed!r}")
+    if clock not in ("stamps", "vehicle"):
+        raise PlaybackError(f"clock must be 'stamps' or 'vehicle', got {clock!r}")
+    col = 0 if clock == "stamps" else 3
     try:
         url = parse_url(connect_url)
     except UrlError as exc:
@@ -200,10 +215,11 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
     sent = heartbeats = received = 0
     stopped = False
     t_wall0 = time.monotonic()
-    stamp0 = packets[0][0]
+    stamp0 = packets[0][col]
     due_prev = 0.0
     try:
-        for stamp, raw, msgid in packets:
+        for item in packets:
+            stamp, raw, msgid = item[col], item[1], item[2]
             due = max(due_prev, (stamp - stamp0) * 1e-6 / speed)  # stamps that go back: send at once
             due_prev = due
             while True:
@@ -233,7 +249,7 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
     finally:
         sock.close()
     return PlaybackStats(sent=sent, heartbeats=heartbeats, skipped=skipped, received=received,
-                         wall_s=time.monotonic() - t_wall0, log_span_s=(packets[-1][0] - stamp0) * 1e-6,
+                         wall_s=time.monotonic() - t_wall0, log_span_s=(packets[-1][col] - stamp0) * 1e-6,
                          peer="" if peer is None else f"{peer[0]}:{peer[1]}", stopped=stopped)
 
 
@@ -298,10 +314,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--connect", default="udpout:127.0.0.1:14540",
                         help="where to speak first (default udpout:127.0.0.1:14540), or udpin:HOST:PORT to wait")
     parser.add_argument("--bind", default="0.0.0.0:14580", help="local HOST:PORT (default 0.0.0.0:14580)")
+    parser.add_argument("--clock", choices=("stamps", "vehicle"), default="stamps",
+                        help="pace by the recording stamps (default) or by the vehicle clock (lockstep recordings)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        stats = run_playback(args.log, speed=args.speed, connect_url=args.connect, bind=args.bind)
+        stats = run_playback(args.log, speed=args.speed, connect_url=args.connect, bind=args.bind, clock=args.clock)
     except PlaybackError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -27,6 +27,7 @@ class Hover:
     with_companion: bool = True
     with_landed_state: bool = True
     autopilot: int = PX4
+    stamp_scale: float = 1.0  # recording stamps per second of vehicle time (< 1: lockstep, faster than real time)
 
 
 def write_hover_tlog(path: Path, spec: Hover = Hover()) -> Path:
@@ -39,7 +40,7 @@ def write_hover_tlog(path: Path, spec: Hover = Hover()) -> Path:
         for k in range(steps):
             t = k / spec.rate_hz
             ms = int(round(t * 1000))
-            stamp = T0_US + int(round(t * 1e6))
+            stamp = T0_US + int(round(t * 1e6 * spec.stamp_scale))
             armed = spec.arm_s <= t < spec.land_s + 0.5
             air = spec.takeoff_s <= t < spec.land_s
             z = -1.0 if air else 0.0

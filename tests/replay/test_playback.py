@@ -19,10 +19,10 @@ from sitl_stub.launch import StubProcess, free_udp_port
 from sitl_stub.playback import PlaybackError, load_vehicle_packets, run_playback
 
 
-def _start_playback(log_path, peer: int, speed: float) -> subprocess.Popen:
+def _start_playback(log_path, peer: int, speed: float, clock: str = "stamps") -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "sitl_stub.playback", str(log_path), "--speed", str(speed),
-                             "--connect", f"udpout:127.0.0.1:{peer}", "--bind", f"127.0.0.1:{free_udp_port()}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--connect", f"udpout:127.0.0.1:{peer}", "--bind", f"127.0.0.1:{free_udp_port()}",
+                             "--clock", clock], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def test_pymavlink_client_receives_the_recorded_vehicle(tmp_path):
@@ -75,10 +75,11 @@ async def test_mavsdk_connects_to_a_played_back_flight(tmp_path):
     flown = fly_recorded(tmp_path, seed=4, duration_s=4.0, grasp_s=10.0)
     peer = free_udp_port()
     config = mavsdk_asyncio.Configuration.create_with_component_type(mavsdk_asyncio.ComponentType.GROUND_STATION)
-    # WHEN it is played in real time and MAVSDK listens where the vehicle speaks first
+    # WHEN it is played on its vehicle clock (it was flown in lockstep) and MAVSDK listens where
+    # the vehicle speaks first
     async with mavsdk_asyncio.Mavsdk(config) as mavsdk:
         await mavsdk.add_any_connection(f"udpin://0.0.0.0:{peer}")
-        proc = _start_playback(flown.tlog, peer, 1.0)
+        proc = _start_playback(flown.tlog, peer, 1.0, clock="vehicle")
         try:
             system = await mavsdk.first_autopilot(timeout_s=15.0)
             assert system is not None
@@ -122,6 +123,7 @@ def test_playback_refuses_unplayable_files(tmp_path, content, text):
     ({"connect_url": "serial:/dev/ttyUSB0"}, "UDP only"),
     ({"connect_url": "bogus"}, "scheme"),
     ({"bind": "nowhere"}, "HOST:PORT"),
+    ({"clock": "gps"}, "clock"),
 ])
 def test_playback_refuses_bad_settings(tmp_path, kwargs, text):
     # GIVEN a playable tlog and a bad setting WHEN played THEN PlaybackError says which
@@ -207,3 +209,15 @@ def test_commands_to_a_recording_are_denied_at_once(tmp_path):
     assert (ack.command, ack.result) == (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_RESULT_DENIED)
     assert (ack.target_system, ack.target_component) == (255, 190)
     assert (ack.get_srcSystem(), ack.get_srcComponent()) == (1, 1)
+
+
+@pytest.mark.parametrize("clock, span_s", [("stamps", 2.995), ("vehicle", 5.99)])
+def test_playback_paces_by_the_chosen_clock(tmp_path, clock, span_s):
+    # GIVEN a recording made twice as fast as the flight (lockstep): 6 s of vehicle time in 3 s of stamps
+    log_path = write_hover_tlog(tmp_path / "rec.tlog", Hover(duration_s=6.0, land_s=5.0, stamp_scale=0.5))
+    # WHEN it is played (fast, to a port nobody listens on) on either clock
+    stats = run_playback(log_path, speed=1000.0, connect_url=f"udpout:127.0.0.1:{free_udp_port()}",
+                         bind="127.0.0.1:0", clock=clock)
+    # THEN the span it paced by is that clock's, and every vehicle packet was sent
+    assert stats.log_span_s == pytest.approx(span_s, abs=0.006)
+    assert stats.sent == len(load_vehicle_packets(log_path)[0]) and not stats.stopped
