@@ -46,6 +46,7 @@ class DemoRun:
     result: FlightResult | None = None
     plan_summary: dict | None = None
     truth: tuple[np.ndarray, np.ndarray] | None = None
+    feedforward: Any = None
 
 
 def true_class(box_mass_kg: float) -> int:
@@ -58,18 +59,20 @@ def _plan_cache(photo: Path, settings: DemoSettings, pipeline: PipelineConfig, c
     from companion.idob import load_predictor, plan_from_image
 
     predictor = load_predictor(settings.weights, carry_s)
-    cache: dict[int | None, Any] = {}
+    cache: dict[tuple[int | None, str], Any] = {}
     lock = asyncio.Lock()
 
-    def hook_for(force_class: int | None, run: DemoRun):
+    def hook_for(force_class: int | None, filter_kind: str, run: DemoRun):
         async def capture():
+            key = (force_class, filter_kind)
             async with lock:
-                if force_class not in cache:
-                    cache[force_class] = await asyncio.to_thread(
+                if key not in cache:
+                    cache[key] = await asyncio.to_thread(
                         plan_from_image, [photo], predictor=predictor, pipeline_config=pipeline, carry_s=carry_s,
-                        force_class=force_class, filter_kind=settings.filter_kind)
-            plan = cache[force_class]
+                        force_class=force_class, filter_kind=filter_kind)
+            plan = cache[key]
             run.plan_summary = plan.summary
+            run.feedforward = plan.feedforward
             return plan.feedforward
         return capture
 
@@ -94,7 +97,7 @@ def _read_truth(path: Path, rec: FlightRecord) -> tuple[np.ndarray, np.ndarray] 
 async def _fly_all(settings: DemoSettings, runs: list[DemoRun], photo: Path | None) -> None:
     out = settings.out_dir
     pipeline_by_mode = {m: PipelineConfig(observer="cdob" if m.startswith("idob") else m)
-                        for m in ("none", "cdob", "hte", "idob", "idob-misclassified")}
+                        for m in ("none", "cdob", "hte", "idob", "idob-causal", "idob-misclassified")}
     base = FlightOptions()
     carry_s = base.mission.release_time_s - base.mission.grasp_time_s
     hook_for = None
@@ -116,7 +119,8 @@ async def _fly_all(settings: DemoSettings, runs: list[DemoRun], photo: Path | No
                                        link_loss_timeout_s=10.0)
             stub = StubSettings(seed=run.seed, payload_mass_kg=settings.box_mass_kg if run.box else 0.0,
                                 sensor_noise=settings.sensor_noise, params_toml=params_toml, lockstep_idle_s=15.0)
-            capture = hook_for(run.force_class, run) if (hook_for and mode == "idob") else None
+            kind = "causal" if run.mode == "idob-causal" else settings.filter_kind
+            capture = hook_for(run.force_class, kind, run) if (hook_for and mode == "idob") else None
             truth_csv = run_dir / "truth.csv"
             result, _log = await fly_against_stub(opts, stub, capture=capture, truth_csv=truth_csv)
             run.result = result
@@ -177,6 +181,10 @@ def run_demo(settings: DemoSettings) -> dict:
                "feedforward_used": r.result.feedforward_used}
         if ps.get("fallback"):
             row["fallback"] = ps["fallback"]
+        if r.feedforward is not None and ref and ref.result and r.result.grasp_sent_s is not None:
+            row["measured_ratio"] = measured_ratio(r.result.record, ref.result.record, r.result.grasp_sent_s,
+                                                   np.asarray(r.feedforward.plan.e_p_m))
+            row["predicted_ratio"] = (ps.get("certificate") or {}).get("predicted_ratio")
         rows.append(row)
     # ratios against the conventional DOB of the same seed
     cdob = {row["seed"]: row for row in rows if row["mode"] == "cdob"}
@@ -187,13 +195,18 @@ def run_demo(settings: DemoSettings) -> dict:
             for w in ("grasp", "release"):
                 key = f"box_induced_peak_{w}_m"
                 row[f"ratio_to_{ref_name}_{w}"] = (row[key] / c[key]) if c and c[key] and math.isfinite(c[key]) else math.nan
-    certificate = next((r.plan_summary.get("certificate") for r in runs
-                        if r.mode == "idob" and r.plan_summary and r.plan_summary.get("certificate")), None)
+    def _cert(mode: str) -> dict | None:
+        return next((r.plan_summary.get("certificate") for r in runs
+                     if r.mode == mode and r.plan_summary and r.plan_summary.get("certificate")), None)
+
+    certificate = _cert("idob")
+    certificates = {"idob (" + settings.filter_kind + ")": certificate, "idob-causal": _cert("idob-causal")}
     table = _table(rows)
     elapsed = time.perf_counter() - t0
     metrics = {
         "runs": rows,
         "certificate": certificate,
+        "certificates": certificates,
         "settings": {"seeds": list(settings.seeds), "box_mass_kg": settings.box_mass_kg, "true_class": k_true,
                      "misclassified_as": k_wrong, "sensor_noise": settings.sensor_noise,
                      "vehicle_mass_scale": settings.vehicle_mass_scale, "filter": settings.filter_kind,
@@ -203,9 +216,26 @@ def run_demo(settings: DemoSettings) -> dict:
     }
     (out / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=2))
     figures = _figures(runs, out) if settings.figures else []
-    (out / "report.md").write_text(_report_md(settings, table, certificate, figures, rows, elapsed, photo))
+    (out / "report.md").write_text(_report_md(settings, table, certificates, figures, rows, elapsed, photo))
     ok = all(r.result is not None for r in runs)
     return {"table": table, "metrics": metrics, "ok": ok, "t0": t0}
+
+
+def measured_ratio(rec: FlightRecord, nobox: FlightRecord, grasp_sent_s: float, e_p_m: np.ndarray) -> float:
+    """``||e|| / ||e_p||`` in flight: the box-induced z error from the grasp command over ``e_p``'s span.
+
+    ``e`` is this run's z error minus the no-box run's, sample by sample (vehicle time);
+    ``e_p`` is the nominal tracking system's predicted error the learning filter was designed on.
+    """
+    t = rec["time_s"]
+    k0 = int(np.searchsorted(t, grasp_sent_s - 1e-9))
+    n = min(len(e_p_m), len(t) - k0)
+    if n <= 10:
+        return math.nan
+    tn = nobox["t_mission_s"]
+    e_nobox = np.interp(rec["t_mission_s"][k0:k0 + n], tn, nobox["e_z_m"])
+    e = rec["e_z_m"][k0:k0 + n] - e_nobox
+    return float(np.linalg.norm(e) / np.linalg.norm(e_p_m[:n]))
 
 
 def _table(rows: list[dict]) -> str:
@@ -249,7 +279,7 @@ def _figures(runs: list[DemoRun], out: Path) -> list[Path]:
     return figs
 
 
-def _report_md(settings: DemoSettings, table: str, cert: dict | None, figures: list[Path], rows: list[dict],
+def _report_md(settings: DemoSettings, table: str, certs: dict, figures: list[Path], rows: list[dict],
                elapsed: float, photo: Path | None) -> str:
     lines = ["# Image-based DOB demo", "",
              f"Stub: lockstep, seeds {', '.join(map(str, settings.seeds))}, sensor noise `{settings.sensor_noise}`, "
@@ -259,15 +289,22 @@ def _report_md(settings: DemoSettings, table: str, cert: dict | None, figures: l
              table, ""]
     if photo is not None:
         lines += [f"![the box]({photo.name})", ""]
-    if cert:
-        lines += ["## Learning-filter certificate (causal filter unless stated)", "",
-                  "| item | value |", "|---|---|"]
+    shown = {k: v for k, v in certs.items() if v}
+    if shown:
+        names = list(shown)
+        lines += ["## Learning-filter certificates", "", "| item | " + " | ".join(names) + " |",
+                  "|---|" + "---|" * len(names)]
         for k in ("filter_kind", "taps", "lookahead_steps", "stable", "max_abs_eig", "gamma", "gamma_slycot", "gamma_grid",
                   "band_low_hz", "band_high_hz", "in_band_max_abs_e", "predicted_ratio", "e_at_minus_one", "passed",
                   "synthesis_time_s"):
-            if k in cert:
-                lines.append(f"| {k} | {_fmt(cert[k], 5)} |")
-        lines += ["", cert.get("note", ""), ""]
+            lines.append(f"| {k} | " + " | ".join(_fmt(shown[n].get(k), 5) for n in names) + " |")
+        lines += ["", next(iter(shown.values())).get("note", ""), ""]
+        measured = [(r["run"], r.get("measured_ratio"), r.get("predicted_ratio")) for r in rows if r.get("measured_ratio")]
+        if measured:
+            lines += ["Measured in flight, ||e|| / ||e_p|| (box-induced error over the plan against the nominal "
+                      "system's predicted error) vs the certificate's prediction:", ""]
+            lines += [f"- {n}: measured {_fmt(mr)} , predicted {_fmt(pr)}" for n, mr, pr in measured]
+            lines.append("")
     fallbacks = [r for r in rows if r.get("fallback")]
     for r in fallbacks:
         lines.append(f"- {r['run']}: {r['fallback']}")

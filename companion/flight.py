@@ -45,7 +45,12 @@ class Feedforward(Protocol):
     """A precomputed feed-forward force ``d_f`` (N, paper sign, z up)."""
 
     def value(self, steps_since_grasp: int | None, steps_since_release: int | None) -> float:
-        """``d_f`` at this control step; ``None`` means that event has not been sent yet."""
+        """``d_f`` at this control step.
+
+        ``steps_since_grasp`` is negative before the grasp (steps to the planned grasp time) and
+        ``None`` before the capture finished; ``steps_since_release`` is ``None`` until the release
+        command is sent.
+        """
 
 
 #: ``capture()`` runs in the image-capture slot; it returns a Feedforward, or None to fly the
@@ -154,6 +159,7 @@ class _Flight:
         self.invalid_logged = 0
         self.paused = False
         self.capture_started_monotonic = 0.0
+        self.capture_collected = False
 
     # ------------------------------------------------------------------ telemetry
     def on_sample(self, s: TelemetrySample) -> None:
@@ -204,11 +210,16 @@ class _Flight:
 
     def _control(self, s: TelemetrySample, t: float, q, pos_enu, actions: list[Action]) -> None:
         m = self.mission
+        self._collect_capture()
         if m.flying:
             ref = m.reference(t)
             d_f = 0.0
             if self.feedforward is not None:
-                g = None if self.grasp_step is None else self.step_index - self.grasp_step
+                if self.grasp_step is None:  # before the grasp: steps to the planned grasp (look-ahead plans)
+                    to_grasp = round((m.mission_time_s(t) - m.config.grasp_time_s) / self.opt.pipeline.sample_time_s)
+                    g = min(to_grasp, -1)
+                else:
+                    g = self.step_index - self.grasp_step
                 r = None if self.release_step is None else self.step_index - self.release_step
                 d_f = self.feedforward.value(g, r)
             out = self.pipeline.step(t, VehicleSample(tuple(s.pos_ned_m), tuple(s.vel_ned_m_s), tuple(q)), ref, d_f)
@@ -249,6 +260,20 @@ class _Flight:
             self.release_sent_s = t
         self._spawn(self._run_action(action))
 
+    def _collect_capture(self) -> None:
+        """Take the capture's feed-forward once the hook has finished (None: conventional DOB)."""
+        task = self.capture_task
+        if task is None or self.capture_collected or not task.done():
+            return
+        self.capture_collected = True
+        if task.cancelled():
+            return
+        try:
+            self.feedforward = task.result()
+        except Exception as exc:  # the hook failed: fall back, say so
+            _LOG.warning("capture failed (%s): falling back to the conventional DOB", exc)
+            self.feedforward = None
+
     def _start_capture(self) -> None:
         self.capture_started_monotonic = time.monotonic()
         self.capture_task = asyncio.get_running_loop().create_task(self.capture_hook())
@@ -264,12 +289,7 @@ class _Flight:
             _LOG.warning("capture/prediction not ready %.1f s after the grasp time: grasping with the "
                          "conventional DOB only", self.opt.capture_wait_s)
             task.cancel()
-        elif task is not None:
-            try:
-                self.feedforward = task.result()
-            except Exception as exc:  # the hook failed: fall back, say so
-                _LOG.warning("capture failed (%s): falling back to the conventional DOB", exc)
-                self.feedforward = None
+        self._collect_capture()
         self.grab_waiting_since = None
         self.grasp_step = self.step_index
         self.grasp_sent_s = t

@@ -36,7 +36,8 @@ class PlanFeedforward:
     """A :class:`~companion.control.certificate.FeedforwardPlan` as the flight loop's feed-forward.
 
     The plan is one sequence from the grasp through the release, indexed from the control step
-    at which the grasp command is sent. After the release command is sent, the release part is
+    at which the grasp command is sent (negative steps: before the planned grasp, where a
+    look-ahead plan already acts). After the release command is sent, the release part is
     re-indexed from that step (``carry_steps`` after the planned grasp), so a late release does
     not misalign it either.
     """
@@ -48,6 +49,8 @@ class PlanFeedforward:
     def value(self, steps_since_grasp: int | None, steps_since_release: int | None) -> float:
         if steps_since_grasp is None:
             return 0.0
+        if steps_since_grasp < 0:  # a look-ahead plan starts before the grasp (first_step < 0)
+            return self.plan.feedforward_at(steps_since_grasp)
         if steps_since_release is None:
             return self.plan.feedforward_at(steps_since_grasp)
         return self.plan.feedforward_at(self.carry_steps + steps_since_release)
@@ -96,7 +99,7 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
         ``time.perf_counter()`` at the capture (default: now).
     """
     from companion.control.certificate import design_feedforward
-    from companion.control.learning import SynthesisParams, flight_tracking_loop
+    from companion.control.learning import flight_tracking_loop
 
     t0 = time.perf_counter() if t0 is None else t0
     pred = predictor.predict_frames(frames, source=source, _t0=t0)
@@ -127,11 +130,11 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
                   "flying the conventional DOB")
         _LOG.warning(reason)
         return ImagePlan(None, {**summary, "fallback": reason}, reason)
-    loop = flight_tracking_loop(pipeline_config)
+    loop = flight_tracking_loop(pipeline_config,
+                                actuator_time_constant_s=pipeline_config.vehicle.motor_time_constant_s)
     ts = loop.ts_s
     try:
-        plan = design_feedforward(d_p, loop,
-                                  params=SynthesisParams(kind=filter_kind))
+        plan = design_feedforward(d_p, loop, params=synthesis_params(filter_kind, pipeline_config))
     except ValueError as exc:
         reason = f"learning-filter synthesis failed ({exc}): flying the conventional DOB"
         _LOG.warning(reason)
@@ -148,6 +151,21 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
               plan.certificate.gamma, plan.certificate.in_band_max_abs_e, plan.certificate.predicted_ratio,
               summary["capture_to_plan_s"])
     return ImagePlan(PlanFeedforward(plan, round(carry_s / ts)), summary)
+
+
+def synthesis_params(filter_kind: str, pipeline_config: Any) -> Any:
+    """Learning-filter settings for the flight.
+
+    The look-ahead filter (default in ``companion demo``) uses the synthesis defaults. With the
+    motor lag in G_n a causal FIR needs more taps and a tighter out-of-band cap to pass its
+    certificate (60 taps, gamma cap 1.24, no band slack: in-band |E| about 0.047 against the
+    0.05 threshold); without the lag the defaults pass.
+    """
+    from companion.control.learning import SynthesisParams
+
+    if filter_kind == "causal" and pipeline_config.vehicle.motor_time_constant_s > 0.0:
+        return SynthesisParams(kind="causal", taps=60, gamma_cap=1.24, band_slack=1.0)
+    return SynthesisParams(kind=filter_kind)
 
 
 def load_predictor(weights: Path | None, carry_s: float) -> Any:

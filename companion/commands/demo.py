@@ -5,7 +5,9 @@ process per flight and flies the delivery mission over UDP:
 
 * ``none``, ``cdob``, ``hte``: no compensation, the conventional DOB, PX4's hover-thrust estimator;
 * ``idob``: the image-based DOB, from a photo of the stub's true box rendered for the demo;
-* ``idob-misclassified``: the same, with the class forced one class off;
+* ``idob-causal``: the same with the causal learning filter (``idob`` flies the look-ahead one, which
+  is legitimate because ``e_p`` is known before the flight);
+* ``idob-misclassified``: ``idob`` with the class forced one class off;
 * a no-box run for ``none``, ``cdob`` and ``hte`` (``idob`` without a box is ``cdob``'s), so that the
   box-induced error ``|e_z(t) - e_z_nobox(t)|`` separates the box from the take-off transient.
 
@@ -40,8 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sensor-noise", choices=("default", "none"), default="default", help="stub estimate noise")
     p.add_argument("--vehicle-mass-scale", type=float, default=1.0,
                    help="true vehicle mass / the companion's nominal 1.2 kg (e.g. 1.2 for 20%% heavier)")
-    p.add_argument("--filter", choices=("causal", "lookahead"), default="causal", help="learning filter")
-    p.add_argument("--modes", default="none,cdob,hte,idob,idob-misclassified",
+    p.add_argument("--filter", choices=("causal", "lookahead"), default="lookahead",
+                   help="learning filter of the idob runs (idob-causal always flies the causal one)")
+    p.add_argument("--modes", default="none,cdob,hte,idob,idob-causal,idob-misclassified",
                    help="runs per seed (default all)")
     p.add_argument("--jobs", type=int, default=2, help="flights flown at once (default 2)")
     p.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
@@ -58,14 +61,14 @@ class DemoSettings:
     box_mass_kg: float = 0.5
     sensor_noise: str = "default"
     vehicle_mass_scale: float = 1.0
-    filter_kind: str = "causal"
-    modes: tuple[str, ...] = ("none", "cdob", "hte", "idob", "idob-misclassified")
+    filter_kind: str = "lookahead"
+    modes: tuple[str, ...] = ("none", "cdob", "hte", "idob", "idob-causal", "idob-misclassified")
     jobs: int = 2
     weights: Path | None = None
     figures: bool = True
 
     def __post_init__(self) -> None:
-        allowed = {"none", "cdob", "hte", "idob", "idob-misclassified"}
+        allowed = {"none", "cdob", "hte", "idob", "idob-causal", "idob-misclassified"}
         bad = [m for m in self.modes if m not in allowed]
         if bad:
             raise ValueError(f"unknown mode(s) {', '.join(bad)}; choose from {', '.join(sorted(allowed))}")

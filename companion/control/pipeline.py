@@ -71,11 +71,17 @@ class VehicleModel:
         Hover-thrust parameter of the thrust model (PX4's MPC_THR_HOVER). Default 0.5, range (0, 1).
     gravity_m_s2 : float
         Gravity. Default 9.81, range (0, 30], m/s^2.
+    motor_time_constant_s : float
+        First-order time constant of the motors (thrust command -> thrust), used by the
+        image-based DOB's nominal model G_n (0: the paper's bare double integrator). The largest
+        gap between the double integrator and a real vehicle; modelled, the feed-forward leads
+        the motors. Default 0.03 (the stub's airframe), range [0, 0.5], s.
     """
 
     mass_kg: float = 1.2
     hover_thrust_norm: float = 0.5
     gravity_m_s2: float = 9.81
+    motor_time_constant_s: float = 0.03
 
     def __post_init__(self) -> None:
         if not (0.0 < self.mass_kg <= 100.0):
@@ -84,6 +90,8 @@ class VehicleModel:
             raise ValueError(f"hover_thrust_norm must be in (0, 1), got {self.hover_thrust_norm}")
         if not (0.0 < self.gravity_m_s2 <= 30.0):
             raise ValueError(f"gravity_m_s2 must be in (0, 30], got {self.gravity_m_s2}")
+        if not (0.0 <= self.motor_time_constant_s <= 0.5):
+            raise ValueError(f"motor_time_constant_s must be in [0, 0.5], got {self.motor_time_constant_s}")
 
 
 @dataclass(frozen=True)
