@@ -3,7 +3,8 @@
 A ``.tlog`` is a sequence of records, each an 8-byte big-endian microsecond stamp followed by one
 raw MAVLink packet (see :mod:`companion.mavlink.tlog`). This reader frames the records itself and
 hands only the packets it needs to pymavlink's decoder (which checks the CRC): HEARTBEAT,
-ATTITUDE, LOCAL_POSITION_NED, EXTENDED_SYS_STATE, ATTITUDE_TARGET from the vehicle, and
+ATTITUDE, LOCAL_POSITION_NED, EXTENDED_SYS_STATE, ATTITUDE_TARGET and PARAM_VALUE (the hover-thrust
+parameter, PX4 ``MPC_THR_HOVER`` or ArduPilot ``MOT_THST_HOVER``) from the vehicle, and
 SET_ATTITUDE_TARGET and COMMAND_LONG sent to it. Every other message is counted and skipped
 without decoding, which is why replay reads a log faster than a plain ``recv_match`` loop.
 
@@ -40,7 +41,11 @@ _ID_SAT = mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
 _ID_AT = mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET
 _ID_CMD = mavlink.MAVLINK_MSG_ID_COMMAND_LONG
 _ID_ESS = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
-_WANTED = frozenset((_ID_HEARTBEAT, _ID_ATTITUDE, _ID_LPN, _ID_SAT, _ID_AT, _ID_CMD, _ID_ESS))
+_ID_PARAM = mavlink.MAVLINK_MSG_ID_PARAM_VALUE
+_WANTED = frozenset((_ID_HEARTBEAT, _ID_ATTITUDE, _ID_LPN, _ID_SAT, _ID_AT, _ID_CMD, _ID_ESS, _ID_PARAM))
+
+#: Hover-thrust parameters by autopilot (a ground station's parameter download puts them in the log).
+_HOVER_PARAMS = ("MPC_THR_HOVER", "MOT_THST_HOVER")
 
 _MAV_AUTOPILOT_INVALID = 8
 _MAV_TYPE_GCS = 6
@@ -219,6 +224,7 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
     recent: list[tuple[int, float, float, float]] = []  # the last few (time_boot_ms, z, vz, |v_xy|) of LPN
     bad_records = 0
     clock_jumps = 0
+    hover_param: float | None = None
     last_armed = -1.0
     last_air = -1.0
 
@@ -298,6 +304,10 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
                     continue  # a setpoint the vehicle would reject, or telemetry without a height
                 steps.append(ControlStep(ms / 1000.0, z_ned, msg.thrust, 1.0 - 2.0 * (qx * qx + qy * qy),
                                          vz_ned, v_xy))
+        elif msgid == _ID_PARAM:
+            name = msg.param_id.decode(errors="replace") if isinstance(msg.param_id, bytes) else str(msg.param_id)
+            if from_vehicle and name.rstrip("\x00") in _HOVER_PARAMS and 0.0 < msg.param_value < 1.0:
+                hover_param = float(msg.param_value)
         elif msgid == _ID_CMD:
             if from_vehicle or msg.command != _CMD_DO_GRIPPER or not math.isfinite(msg.param2):
                 continue
@@ -332,6 +342,7 @@ def read_tlog(path: str | Path, *, data: bytes | None = None) -> LogData:
     out.in_air = make_series(t_air, air) if t_air else None
     out.events = events
     out.steps = steps
+    out.hover_thrust_param_norm = hover_param
     names = {}
     for msgid, count in counts.items():
         cls = mavlink.mavlink_map.get(msgid)

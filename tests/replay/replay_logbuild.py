@@ -27,6 +27,7 @@ class Hover:
     with_companion: bool = True
     with_landed_state: bool = True
     autopilot: int = PX4
+    hover_param: tuple[str, float] | None = None  # a PARAM_VALUE the vehicle sends at the start
     stamp_scale: float = 1.0  # recording stamps per second of vehicle time (< 1: lockstep, faster than real time)
 
 
@@ -44,6 +45,10 @@ def write_hover_tlog(path: Path, spec: Hover = Hover()) -> Path:
             armed = spec.arm_s <= t < spec.land_s + 0.5
             air = spec.takeoff_s <= t < spec.land_s
             z = -1.0 if air else 0.0
+            if k == 0 and spec.hover_param is not None:
+                name, value = spec.hover_param
+                w.write(veh.param_value_encode(name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32, 900, 1).pack(veh),
+                        stamp)
             if k % int(spec.rate_hz) == 0:
                 base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
                 w.write(veh.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, spec.autopilot, base, 6 << 16,

@@ -64,7 +64,8 @@ def test_ardupilot_tlog_is_read_and_reports_what_it_could_estimate(tmp_path, cap
     # GIVEN an ArduPilot tlog: ArduPilot heartbeats, its own messages (AHRS, VFR_HUD), no land
     # detector and no companion setpoints, only the autopilot's ATTITUDE_TARGET
     log_path = write_hover_tlog(tmp_path / "arducopter.tlog",
-                                Hover(autopilot=ARDUPILOT, with_companion=False, with_landed_state=False))
+                                Hover(autopilot=ARDUPILOT, with_companion=False, with_landed_state=False,
+                                      hover_param=("MOT_THST_HOVER", 0.42)))
     # WHEN it is replayed
     rc, out, err = _run_cli(capsys, str(log_path), "--out", str(tmp_path / "out"))
     # THEN the autopilot is named, unneeded messages are only counted, and the estimate comes from
@@ -77,7 +78,10 @@ def test_ardupilot_tlog_is_read_and_reports_what_it_could_estimate(tmp_path, cap
     assert report["log"]["thrust_source"].startswith("ATTITUDE_TARGET")
     assert len(report["segments"]) == 1
     assert report["hover_thrust_estimate"]["estimator"] == "cdob"
+    # AND the autopilot's own hover-thrust parameter (from the parameter download) seeds the model
+    assert report["model"]["hover_thrust_param_norm"] == pytest.approx(0.42, abs=1e-6)
     assert np.median(report["estimators"]["hte"]["hover_thrust_norm"]) == pytest.approx(0.5, abs=0.01)
+    assert np.median(report["hover_thrust_estimate"]["value"]) == pytest.approx(0.5, abs=0.01)
 
 
 def test_px4_tlog_with_companion_setpoints_has_control_steps_and_gripper_events(tmp_path):
