@@ -6,8 +6,23 @@ Image sets
     function the predictor uses. :func:`image_set` renders in memory (optionally in worker
     processes); :func:`load_image_dir` reads a ``companion boxes`` directory from disk.
 
-Disturbance-sequence sets
-    See :mod:`models.sequences` for the LSTM's data (flights of the conventional DOB).
+Disturbance-sequence sets (the LSTM's data, paper Section 3.2)
+    Each sequence is one offline flight (:func:`companion.offline.simulate_payload_hover`: the
+    companion's control pipeline with its default conventional DOB, on the stub's dynamics with
+    its payload transient and sensor noise) hovering at (1, 1, 1) m, grasping a box of a random
+    continuous mass at 5 s and releasing it 10 s later. Over the window from the grasp command
+    to the release plus one transient (1100 samples at 100 Hz):
+
+    * ``d_out`` = :func:`models.lstm.output_disturbance_profile` of the box mass
+      (``-m_box g`` times the stub's load fraction; z up, N), identical to the box force the stub
+      applied (checked);
+    * ``d_in`` = the input disturbance recovered by the NOMINAL DOB (the paper's ``Q = z^-1``,
+      ``D = m (1 - z^-1)^2 / Ts^2``, nominal mass 1.2 kg) run on the flight's noise-free true
+      height and the thrust force actually applied, minus its value just before the grasp (its
+      mean over the 0.5 s before the grasp command: the box-induced part; zero before the grasp). The flight itself was flown on noisy sensors, so
+      ``d_in`` carries the noise of the thrust the controller applied.
+    * for test sets also ``d_in_clean``: the same recovery on the same flight with the stub's
+      sensor noise switched off, i.e. the part of ``d_in`` that the mass determines.
 """
 
 from __future__ import annotations
@@ -24,7 +39,7 @@ import numpy as np
 from models.boxes import CLASSES, dataset_classes, image_seed, nuisance_strength, render_box
 from models.cnn import INPUT_SIZE_PX, decode_image, preprocess
 
-__all__ = ["ImageSet", "image_set", "load_image_dir"]
+__all__ = ["ImageSet", "SequenceSet", "disturbance_sequence", "image_set", "load_image_dir", "sequence_set"]
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +67,15 @@ class ImageSet:
 
     def __len__(self) -> int:
         return int(self.y.shape[0])
+
+
+def _worker_init() -> None:
+    """Worker processes: one OpenCV and one torch thread each (the machine's cores are shared)."""
+    import cv2
+    import torch
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
 
 
 def _render_one(job: tuple[int, int, float]) -> np.ndarray:
@@ -94,7 +118,7 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
     jobs = [(int(labels[i]), image_seed(seed, i), float(strengths[i])) for i in range(n)]
     x = np.empty((n, 3, INPUT_SIZE_PX, INPUT_SIZE_PX), np.float32)
     if workers > 1:
-        with mp.get_context("fork").Pool(workers) as pool:
+        with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
             it: Iterable = pool.imap(_render_one, jobs, chunksize=32)
             for i, arr in enumerate(progress(it) if progress else it):
                 x[i] = arr
@@ -138,3 +162,138 @@ def load_image_dir(directory: str | Path) -> ImageSet:
     if not xs:
         raise ValueError(f"{csv_path}: no images listed")
     return ImageSet(x=np.stack(xs), y=np.asarray(ys, np.int64), seed=-1, nuisance=f"files in {directory}")
+
+
+# ----------------------------------------------------------------------------- sequences
+#: Window of the sequences, as the paper's Fig. 7 (5..16 s): grasp command to release + transient.
+GRASP_TIME_S = 5.0
+CARRY_TIME_S = 10.0
+TRANSIENT_S = 1.0
+SAMPLE_TIME_S = 0.01
+#: Samples before the grasp averaged for the "value just before the grasp" (0.5 s; one noisy sample
+#: would offset the whole sequence by its noise, ~0.1 N).
+BASELINE_SAMPLES = 50
+#: Box masses drawn for the LSTM data (kg): classes 1..5 (0.1..0.5) and a bit beyond.
+MASS_RANGE_KG = (0.05, 0.6)
+
+
+@dataclass(frozen=True)
+class SequenceSet:
+    """Disturbance sequences (see the module docstring).
+
+    Attributes
+    ----------
+    d_out : numpy.ndarray
+        ``float32`` ``(n, steps)`` output disturbance (N, z up), sample 0 = grasp command.
+    d_in : numpy.ndarray
+        ``float32`` ``(n, steps)`` recovered input disturbance (N, z up).
+    d_in_clean : numpy.ndarray or None
+        Same flights without sensor noise (test sets only).
+    mass_kg : numpy.ndarray
+        ``(n,)`` box masses.
+    seed : int
+        Set seed (flight ``i`` uses ``image_seed(seed, i)`` for the stub's noise and the mass).
+    """
+
+    d_out: np.ndarray
+    d_in: np.ndarray
+    d_in_clean: np.ndarray | None
+    mass_kg: np.ndarray
+    seed: int
+
+    def __len__(self) -> int:
+        return int(self.d_out.shape[0])
+
+
+def _recover_input_disturbance(z_true_m: np.ndarray, u_applied_n: np.ndarray, k_grasp: int) -> np.ndarray:
+    """Nominal (delay-Q) DOB on the true height and the applied force, relative to just before the grasp."""
+    from companion.control.dob import ConventionalDob, DobParams
+
+    dob = ConventionalDob(DobParams(q_kind="delay", d_hat_min_n=-1e6, d_hat_max_n=1e6),
+                          sample_time_s=SAMPLE_TIME_S)
+    dob.reset(float(z_true_m[0]), 0.0)
+    d = np.empty(z_true_m.shape[0])
+    u_prev = dob.steady_input_n(0.0)
+    for k in range(z_true_m.shape[0]):
+        d[k] = dob.update(float(z_true_m[k]), u_prev)  # u applied over the previous period
+        u_prev = float(u_applied_n[k])
+    baseline = d[max(1, k_grasp - BASELINE_SAMPLES):k_grasp].mean()
+    return d - baseline
+
+
+def disturbance_sequence(mass_kg: float, seed: int, *, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Fly one offline grasp/release and return ``(d_out, d_in)`` over the window (N, z up).
+
+    Raises
+    ------
+    RuntimeError
+        The flight crashed, a setpoint was not produced, or the stub's box force differs from
+        the profile (the two would then disagree about the payload transient).
+    """
+    from companion.offline import simulate_payload_hover
+    from models.lstm import output_disturbance_profile
+    from sitl_stub.params import SensorNoise, StubParams
+
+    params = StubParams() if noise else StubParams(sensors=SensorNoise.none())
+    n = int(round((CARRY_TIME_S + TRANSIENT_S) / SAMPLE_TIME_S))
+    res = simulate_payload_hover(stub_params=params, seed=seed, payload_mass_kg=float(mass_kg),
+                                 duration_s=GRASP_TIME_S + CARRY_TIME_S + TRANSIENT_S + 0.1,
+                                 t_grasp_s=GRASP_TIME_S, t_release_s=GRASP_TIME_S + CARRY_TIME_S)
+    if res.crashed or not res.valid.all():
+        raise RuntimeError(f"offline flight (mass {mass_kg:.3f} kg, seed {seed}) crashed or lost setpoints")
+    k0 = res.k_grasp
+    d_in = _recover_input_disturbance(res.pos_m[:, 2], res.u_applied_n, k0)[k0:k0 + n]
+    d_out = output_disturbance_profile(mass_kg, t_carry_s=CARRY_TIME_S, transient_s=TRANSIENT_S,
+                                       sample_time_s=SAMPLE_TIME_S, n_samples=n)
+    stub_force = res.box_force_n[k0:k0 + n]
+    if np.max(np.abs(stub_force - d_out)) > 1e-6 * max(1.0, mass_kg * 10):
+        raise RuntimeError("the stub's box force differs from models.lstm.output_disturbance_profile")
+    return d_out, d_in
+
+
+def _sequence_job(job: tuple[float, int, bool]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    mass, seed, clean = job
+    d_out, d_in = disturbance_sequence(mass, seed)
+    d_clean = disturbance_sequence(mass, seed, noise=False)[1] if clean else None
+    return d_out, d_in, d_clean
+
+
+def sequence_set(n: int, seed: int, *, clean: bool = False, workers: int = 1,
+                 mass_range_kg: tuple[float, float] = MASS_RANGE_KG,
+                 progress: Callable[[Iterable], Iterable] | None = None) -> SequenceSet:
+    """Simulate ``n`` flights with masses uniform in ``mass_range_kg`` (deterministic from ``seed``).
+
+    Parameters
+    ----------
+    n : int
+        Number of sequences (>= 1).
+    seed : int
+        Set seed.
+    clean : bool
+        Also fly each one without sensor noise (``d_in_clean``).
+    workers : int
+        Simulation processes.
+    mass_range_kg : (float, float)
+        Box mass range (kg, 0 <= lo < hi).
+    progress : callable, optional
+        Wraps the iterable of finished flights.
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    lo, hi = mass_range_kg
+    if not 0 <= lo < hi:
+        raise ValueError(f"mass_range_kg must satisfy 0 <= lo < hi, got {mass_range_kg}")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x3A55]))
+    masses = rng.uniform(lo, hi, n)
+    jobs = [(float(masses[i]), image_seed(seed, i), clean) for i in range(n)]
+    if workers > 1:
+        with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
+            results = list(progress(pool.imap(_sequence_job, jobs, chunksize=8)) if progress
+                           else pool.imap(_sequence_job, jobs, chunksize=8))
+    else:
+        it = map(_sequence_job, jobs)
+        results = list(progress(it) if progress else it)
+    d_out = np.stack([r[0] for r in results]).astype(np.float32)
+    d_in = np.stack([r[1] for r in results]).astype(np.float32)
+    d_clean = np.stack([r[2] for r in results]).astype(np.float32) if clean else None
+    return SequenceSet(d_out=d_out, d_in=d_in, d_in_clean=d_clean, mass_kg=masses, seed=int(seed))

@@ -33,9 +33,12 @@ from tqdm import tqdm
 from models.boxes import CLASSES, class_mass_kg
 from models.checkpoint import WEIGHTS_DIR, save_checkpoint
 from models.cnn import CHANNEL_MEAN, CHANNEL_STD, INPUT_SIZE_PX, BoxCnn, CnnConfig
-from models.datasets import ImageSet, image_set
+from models.datasets import (CARRY_TIME_S, GRASP_TIME_S, MASS_RANGE_KG, SAMPLE_TIME_S, TRANSIENT_S, ImageSet,
+                             SequenceSet, image_set, sequence_set)
+from models.lstm import DisturbanceLstm, LstmConfig
 
-__all__ = ["CnnTrainConfig", "confusion_matrix", "evaluate_cnn", "main", "train_cnn"]
+__all__ = ["CnnTrainConfig", "LstmTrainConfig", "confusion_matrix", "evaluate_cnn", "evaluate_lstm", "main",
+           "train_cnn", "train_lstm"]
 
 log = logging.getLogger(__name__)
 
@@ -219,6 +222,198 @@ def train_cnn(cfg: CnnTrainConfig, out_dir: Path | None = None) -> tuple[BoxCnn,
     return model, card
 
 
+@dataclass(frozen=True)
+class LstmTrainConfig:
+    """LSTM training settings.
+
+    Attributes
+    ----------
+    seed : int, default 0
+        Data and initialisation seed. The 1000-sequence set uses seed ``1000 seed + 11`` (split
+        80/10/10 into train/validation/test by index); the fresh test set ``1000 seed + 12``.
+    epochs : int, default 40
+        Passes over the training split (>= 1).
+    n_sequences : int, default 1000
+        Flights in the train/validation/test set (the paper's 1000; >= 10).
+    n_fresh : int, default 100
+        Fresh test flights (each flown twice: with and without sensor noise; >= 1).
+    optimizer : {"adam", "sgd"}, default "adam"
+        Adam instead of the paper's plain mini-batch gradient descent: within the training-time
+        budget (a few hundred steps) plain gradient descent does not get near the noise floor.
+    batch_size : int, default 64
+        Smaller than the paper's 256: per step a batch of 64 costs a quarter of the time of 256
+        on one CPU thread, so four times as many updates fit the budget. Measured on this data:
+        batch 256, 80 epochs, 148 s -> test RMSE 2.1 % of the mean peak; batch 64, 40 epochs,
+        89 s -> 0.8 %.
+    lr : float, default 0.005
+        Peak learning rate (cosine decay to 5 % of it).
+    momentum : float, default 0.9
+        For SGD.
+    hidden : int, default 32
+        LSTM hidden units.
+    workers : int, default 2
+        Simulation processes.
+    threads : int, default 1
+        ``torch.set_num_threads`` (on 2 shared cores one thread is several times faster).
+    """
+
+    seed: int = 0
+    epochs: int = 40
+    n_sequences: int = 1000
+    n_fresh: int = 100
+    optimizer: Literal["sgd", "adam"] = "adam"
+    batch_size: int = 64
+    lr: float = 0.005
+    momentum: float = 0.9
+    hidden: int = 32
+    workers: int = 2
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.n_sequences < 10 or self.n_fresh < 1 or self.batch_size < 1:
+            raise ValueError("need epochs >= 1, n_sequences >= 10, n_fresh >= 1, batch_size >= 1")
+        if not self.lr > 0 or self.optimizer not in ("sgd", "adam"):
+            raise ValueError("lr must be > 0 and optimizer 'sgd' or 'adam'")
+
+
+def evaluate_lstm(model: DisturbanceLstm, data: SequenceSet, d_out: np.ndarray | None = None,
+                  d_in: np.ndarray | None = None) -> dict[str, Any]:
+    """RMSE figures of the model on ``data`` (against the noisy ``d_in`` and, if present, ``d_in_clean``).
+
+    ``rmse_over_peak`` is the mean over sequences of RMSE / peak |d_in| (clean target when present):
+    the acceptance figure. ``noise_floor_over_peak`` is the same ratio for the noisy target itself
+    against the clean one (what no predictor of the mean can go below on the noisy target).
+    """
+    model.eval()
+    x = torch.from_numpy(data.d_out if d_out is None else d_out)
+    target_noisy = data.d_in if d_in is None else d_in
+    with torch.inference_mode():
+        pred = model(x).numpy()
+    target = data.d_in_clean if data.d_in_clean is not None else target_noisy
+    peak = np.abs(target).max(axis=1)
+    rmse_i = np.sqrt(np.mean((pred - target) ** 2, axis=1))
+    out: dict[str, Any] = {
+        "n": int(pred.shape[0]), "seed": data.seed,
+        "target": "d_in_clean" if data.d_in_clean is not None else "d_in",
+        "rmse_n": float(np.sqrt(np.mean((pred - target) ** 2))),
+        "rmse_over_peak": float(np.mean(rmse_i / peak)),
+        "rmse_over_peak_max": float(np.max(rmse_i / peak)),
+        "rmse_over_mean_peak": float(np.sqrt(np.mean((pred - target) ** 2)) / peak.mean()),
+        "peak_n_mean": float(peak.mean()),
+        "rmse_vs_noisy_n": float(np.sqrt(np.mean((pred - target_noisy) ** 2))),
+    }
+    if data.d_in_clean is not None:
+        floor_i = np.sqrt(np.mean((target_noisy - target) ** 2, axis=1))
+        out["noise_floor_n"] = float(np.sqrt(np.mean((target_noisy - target) ** 2)))
+        out["noise_floor_over_peak"] = float(np.mean(floor_i / peak))
+        out["rmse_vs_noisy_over_peak"] = float(np.mean(np.sqrt(np.mean((pred - target_noisy) ** 2, axis=1)) / peak))
+    return out
+
+
+def train_lstm(cfg: LstmTrainConfig, out_dir: Path | None = None) -> tuple[DisturbanceLstm, dict[str, Any]]:
+    """Simulate the flights, train the LSTM, select by validation RMSE, test, save; returns (model, card)."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    t_start = time.perf_counter()
+    base = 1000 * cfg.seed
+    full = sequence_set(cfg.n_sequences, base + 11, workers=cfg.workers,
+                        progress=functools.partial(tqdm, total=cfg.n_sequences, desc="simulate flights",
+                                                   unit="flight", leave=False, file=sys.stderr))
+    t_sim = time.perf_counter() - t_start
+    n_tr, n_va = int(0.8 * len(full)), int(0.1 * len(full))
+    split = {"train": slice(0, n_tr), "val": slice(n_tr, n_tr + n_va), "test": slice(n_tr + n_va, len(full))}
+    x_tr, y_tr = torch.from_numpy(full.d_out[split["train"]]), torch.from_numpy(full.d_in[split["train"]])
+    x_va, y_va = torch.from_numpy(full.d_out[split["val"]]), torch.from_numpy(full.d_in[split["val"]])
+
+    model = DisturbanceLstm(LstmConfig(hidden=cfg.hidden))
+    if cfg.optimizer == "adam":
+        opt: torch.optim.Optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    else:
+        opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum)
+    steps_per_epoch = math.ceil(n_tr / cfg.batch_size)
+    total = cfg.epochs * steps_per_epoch
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda step: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(step, total) / total)))
+    gen = torch.Generator().manual_seed(cfg.seed)
+    best_rmse, best_state, best_epoch, history = math.inf, None, 0, []
+    t_train0 = time.perf_counter()
+    bar = tqdm(range(1, cfg.epochs + 1), desc="lstm epochs", unit="epoch", leave=False, file=sys.stderr)
+    for epoch in bar:
+        model.train()
+        order = torch.randperm(n_tr, generator=gen)
+        running = 0.0
+        for step in range(steps_per_epoch):
+            idx = order[step * cfg.batch_size:(step + 1) * cfg.batch_size]
+            opt.zero_grad(set_to_none=True)
+            loss = torch.mean((model(x_tr[idx]) - y_tr[idx]) ** 2)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            sched.step()
+            running += loss.item() * len(idx)
+        model.eval()
+        with torch.inference_mode():
+            val_rmse = float(torch.sqrt(torch.mean((model(x_va) - y_va) ** 2)))
+        history.append({"epoch": epoch, "train_rmse_n": math.sqrt(running / n_tr), "val_rmse_n": val_rmse})
+        bar.set_postfix(train=f"{math.sqrt(running / n_tr):.4f}", val=f"{val_rmse:.4f}")
+        if val_rmse < best_rmse:
+            best_rmse, best_state, best_epoch = val_rmse, copy.deepcopy(model.state_dict()), epoch
+    t_train = time.perf_counter() - t_train0
+    assert best_state is not None
+    model.load_state_dict(best_state)
+    model.eval()
+
+    t_test0 = time.perf_counter()
+    fresh = sequence_set(cfg.n_fresh, base + 12, clean=True, workers=cfg.workers,
+                         progress=functools.partial(tqdm, total=cfg.n_fresh, desc="simulate fresh flights",
+                                                    unit="flight", leave=False, file=sys.stderr))
+    test = SequenceSet(d_out=full.d_out[split["test"]], d_in=full.d_in[split["test"]], d_in_clean=None,
+                       mass_kg=full.mass_kg[split["test"]], seed=full.seed)
+    metrics = {"val_rmse_n_best": best_rmse, "test_split": evaluate_lstm(model, test),
+               "test": evaluate_lstm(model, fresh)}
+    t_test = time.perf_counter() - t_test0
+    n_steps = int(full.d_out.shape[1])
+    card = {
+        "model": "lstm",
+        "description": "Output-disturbance sequence -> input-disturbance sequence (paper Sec. 3.2): LSTM layer -> "
+                       "fully connected -> regression, sequence to sequence.",
+        "architecture": "DisturbanceLstm",
+        "config": asdict(model.config),
+        "parameters": int(sum(p.numel() for p in model.parameters())),
+        "input": {"signal": "d_out: box force on the drone, N, z up (models.lstm.output_disturbance_profile)",
+                  "sample_time_s": SAMPLE_TIME_S, "n_steps": n_steps, "sample_0": "grasp command",
+                  "t_carry_s": CARRY_TIME_S, "transient_s": TRANSIENT_S},
+        "output": {"signal": "d_in: input disturbance the DOB must cancel, N, z up, same samples"},
+        "data": {
+            "source": "companion.offline.simulate_payload_hover: default ControlPipeline (conventional low-pass DOB) "
+                      "on sitl_stub.sim.Simulator with default StubParams (sensor noise on), hover at (1, 1, 1) m, "
+                      f"grasp at {GRASP_TIME_S} s, release {CARRY_TIME_S} s later",
+            "d_in_definition": "nominal DOB (Q = z^-1, D = m (1 - z^-1)^2 / Ts^2, m = 1.2 kg) on the flight's "
+                               "noise-free true height and applied thrust force, minus its value just before the "
+                               "grasp (box-induced part); the flight itself flown on noisy sensors",
+            "mass_range_kg": list(MASS_RANGE_KG), "mass_distribution": "uniform",
+            "seed": cfg.seed, "set_seed": base + 11, "n_sequences": cfg.n_sequences,
+            "split": {k: [v.start, v.stop] for k, v in split.items()},
+            "fresh_test_seed": base + 12, "n_fresh": cfg.n_fresh,
+            "fresh_test_target": "d_in_clean: the same flights without sensor noise",
+        },
+        "training": {**asdict(cfg), "loss": "MSE in N^2", "grad_clip_norm": 1.0,
+                     "lr_schedule": "cosine from lr to 0.05 lr, per step",
+                     "selection": "epoch with the lowest validation RMSE", "best_epoch": best_epoch,
+                     "history": history[:: max(1, len(history) // 20)] + history[-1:]},
+        "metrics": metrics,
+        "timing_s": {"simulate": round(t_sim, 2), "train": round(t_train, 2),
+                     "simulate_and_evaluate_test": round(t_test, 2),
+                     "total_from_scratch": round(time.perf_counter() - t_start, 2)},
+        "machine": {"python": platform.python_version(), "torch": torch.__version__,
+                    "processor": platform.processor() or platform.machine(), "threads": cfg.threads,
+                    "simulation_workers": cfg.workers},
+    }
+    if out_dir is not None:
+        save_checkpoint(model, out_dir, "lstm", card)
+    return model, card
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line: ``python -m models.train cnn|lstm [--seed S] [--epochs N] [--out DIR]``."""
     parser = argparse.ArgumentParser(prog="python -m models.train", description=__doc__,
@@ -229,11 +424,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=WEIGHTS_DIR, help=f"output directory (default {WEIGHTS_DIR})")
     parser.add_argument("--optimizer", choices=("sgd", "adam"), default=None, help="override the optimiser")
     parser.add_argument("--lr", type=float, default=None, help="override the learning rate")
-    parser.add_argument("--n-train", type=int, default=None, help="override the training set size")
+    parser.add_argument("--n-train", type=int, default=None,
+                        help="override the training set size (CNN images; LSTM: flights in the split set)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    size_key = "n_train" if args.model == "cnn" else "n_sequences"
     overrides = {k: v for k, v in (("seed", args.seed), ("epochs", args.epochs), ("optimizer", args.optimizer),
-                                   ("lr", args.lr), ("n_train", args.n_train)) if v is not None}
+                                   ("lr", args.lr), (size_key, args.n_train)) if v is not None}
     try:
         if args.model == "cnn":
             _, card = train_cnn(CnnTrainConfig(**overrides), args.out)
@@ -242,8 +439,6 @@ def main(argv: list[str] | None = None) -> int:
                   f"{m['test_strongest']['accuracy']:.4f} (strongest); trained in "
                   f"{card['timing_s']['total_from_scratch']:.0f} s; wrote {args.out / 'cnn.pt'}")
         else:
-            from models.train_lstm import LstmTrainConfig, train_lstm
-
             _, card = train_lstm(LstmTrainConfig(**overrides), args.out)
             m = card["metrics"]["test"]
             print(f"lstm: test RMSE {m['rmse_n']:.4g} N = {100 * m['rmse_over_peak']:.2f} % of peak; trained in "

@@ -1,0 +1,131 @@
+"""``companion predict``: predict a box's weight class and disturbance from photos or a camera.
+
+Each ``--image PATH`` may be a file or a directory (its image files, sorted). With ``--json``
+every image gives one JSON object per line (``file``, ``class``, ``mass_kg``, ``probabilities``,
+``confidence``, ``fallback``, ``latency_ms`` ...; ``--sequences`` adds ``d_out_n`` and ``d_p_n``);
+otherwise a table. ``--camera SOURCE`` instead takes ``--frames`` frames from a camera, video or
+stream, drops blurred ones and votes.
+
+Exit status: 0 when every image was predicted, 1 when any image or the camera failed (each
+failure is one ``error: ...`` line on stderr; the other images are still predicted), 2 on a
+usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+__all__ = ["register", "run"]
+
+_LOG = logging.getLogger(__name__)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``predict`` subcommand."""
+    p = subparsers.add_parser(
+        "predict", help="predict a box's weight class, mass and disturbance from photos",
+        description=__doc__.split("\n\n")[0] + " The CNN gives the class probabilities, the class the mass "
+                    "(0.1 k kg), the mass the output-disturbance profile, and the LSTM the predicted input "
+                    "disturbance d_p (N, z up, 100 Hz, sample 0 = grasp command).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--image", type=Path, nargs="+", metavar="PATH",
+                     help="image files and/or directories of images")
+    src.add_argument("--camera", metavar="SOURCE",
+                     help="camera source: device index or /dev/videoN, video file, rtsp:// URL, GStreamer "
+                          "pipeline, directory or glob")
+    p.add_argument("--frames", type=int, default=5, help="with --camera: frames to capture and vote over")
+    p.add_argument("--timeout-s", type=float, default=3.0, help="with --camera: capture time budget (s)")
+    p.add_argument("--blur-threshold", type=float, default=None,
+                   help="with --camera: minimum variance of the Laplacian of a sharp frame (default 20)")
+    p.add_argument("--weights", type=Path, default=None, metavar="DIR",
+                   help="directory with cnn.pt/cnn.json and lstm.pt/lstm.json (default: shipped)")
+    p.add_argument("--confidence-threshold", type=float, default=0.6,
+                   help="below this confidence the result is flagged fallback (use the conventional DOB)")
+    p.add_argument("--t-carry-s", type=float, default=10.0, help="grasp to release time of the profile (s)")
+    p.add_argument("--json", action="store_true", help="one JSON object per image per line")
+    p.add_argument("--sequences", action="store_true", help="with --json: include d_out_n and d_p_n")
+    p.set_defaults(func=run)
+
+
+def _expand(paths: list[Path]) -> list[Path]:
+    from companion.perception.camera import IMAGE_EXTENSIONS
+
+    out: list[Path] = []
+    for path in paths:
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+            if not found:
+                out.append(path)  # reported as an error by the predictor
+            out.extend(found)
+        else:
+            out.append(path)
+    return out
+
+
+def _table(rows: list) -> str:
+    head = ("file", "class", "mass_kg", "conf", "fallback", "p(k=1..5)", "min d_p (N)", "ms")
+    body = [(r.source, str(r.class_k), f"{r.mass_kg:.1f}", f"{r.confidence:.3f}", "yes" if r.fallback else "no",
+             " ".join(f"{p:.2f}" for p in r.probabilities), f"{float(r.d_p_n.min()):.3f}", f"{r.latency_ms:.1f}")
+            for r in rows]
+    widths = [max(len(x) for x in col) for col in zip(head, *body)]
+    lines = ["  ".join(x.ljust(w) for x, w in zip(line, widths)) for line in (head, *body)]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``companion predict``; returns the exit code."""
+    from companion.config import ConfigError
+    from companion.perception.predictor import Predictor, PredictorConfig
+    from models.checkpoint import CheckpointError
+    from models.cnn import ImageError
+
+    if args.frames < 1 or not args.timeout_s > 0:
+        print("error: --frames must be >= 1 and --timeout-s > 0", file=sys.stderr)
+        return 2
+    try:
+        config = PredictorConfig(confidence_threshold=args.confidence_threshold, t_carry_s=args.t_carry_s)
+    except (ValueError, ConfigError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        predictor = Predictor.load(args.weights, config)
+    except CheckpointError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+    results, failed = [], 0
+    if args.camera is not None:
+        from companion.perception.camera import CameraError, CaptureConfig, capture
+
+        try:
+            cap_cfg = CaptureConfig() if args.blur_threshold is None else CaptureConfig(blur_threshold=args.blur_threshold)
+            shot = capture(args.camera, args.frames, args.timeout_s, cap_cfg)
+            if not shot.frames:
+                raise CameraError(f"{args.camera}: all {len(shot.sharpness)} frames were blurred "
+                                  f"(sharpness {max(shot.sharpness):.1f} < {cap_cfg.blur_threshold:g})")
+            results.append(predictor.predict_frames(shot.frames, source=str(args.camera)))
+        except (CameraError, ImageError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+    else:
+        for path in _expand(list(args.image)):
+            try:
+                res = predictor.predict_file(path)
+            except ImageError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                failed += 1
+                continue
+            results.append(res)
+            if args.json:
+                print(json.dumps(res.to_json(sequences=args.sequences)), flush=True)
+    if args.camera is not None and args.json:
+        print(json.dumps(results[0].to_json(sequences=args.sequences)))
+    if not args.json and results:
+        print(_table(results))
+    return 1 if failed else 0

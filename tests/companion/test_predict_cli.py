@@ -1,0 +1,135 @@
+"""``companion predict`` and ``companion boxes`` as real processes: output, exit codes, one-line errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from models.boxes import render_box
+from models.checkpoint import WEIGHTS_DIR
+
+
+def _cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "companion.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _assert_one_line_error(proc: subprocess.CompletedProcess, match: str) -> None:
+    assert proc.returncode != 0
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert "Traceback" not in proc.stderr
+    assert any(line.startswith("error: ") and match in line for line in lines), proc.stderr
+
+
+@pytest.fixture(scope="module")
+def photo_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("photos")
+    for k in (1, 3, 5):
+        assert cv2.imwrite(str(d / f"class{k}.jpg"), render_box(k, 80_000 + k))
+    return d
+
+
+def test_json_lines_for_a_directory(photo_dir) -> None:
+    # GIVEN a directory of three photos WHEN predicted with --json
+    proc = _cli("predict", "--image", str(photo_dir), "--json")
+    # THEN exit 0 and one JSON object per image with the documented fields and right classes
+    assert proc.returncode == 0, proc.stderr
+    rows = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [r["file"].rsplit("/", 1)[-1] for r in rows] == ["class1.jpg", "class3.jpg", "class5.jpg"]
+    assert [r["class"] for r in rows] == [1, 3, 5]
+    for r in rows:
+        assert r["mass_kg"] == pytest.approx(0.1 * r["class"])
+        assert len(r["probabilities"]) == 5 and r["latency_ms"] > 0
+
+
+def test_table_output_for_several_files(photo_dir) -> None:
+    proc = _cli("predict", "--image", str(photo_dir / "class1.jpg"), str(photo_dir / "class5.jpg"))
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0].split()[:3] == ["file", "class", "mass_kg"]
+    assert len(lines) == 4 and "class5.jpg" in lines[3] and lines[3].split()[1] == "5"
+
+
+@pytest.mark.parametrize("kind", ["missing", "empty", "not_image", "tiny"])
+def test_bad_images_give_one_error_line_and_nonzero_exit(tmp_path, photo_dir, kind: str) -> None:
+    # GIVEN one bad file next to a good one
+    bad = tmp_path / "bad.png"
+    if kind == "empty":
+        bad.write_bytes(b"")
+    elif kind == "not_image":
+        bad.write_text("hello, I am a text file with an image extension\n" * 20)
+    elif kind == "tiny":
+        cv2.imwrite(str(bad), np.zeros((4, 4, 3), np.uint8))
+    proc = _cli("predict", "--image", str(bad), str(photo_dir / "class3.jpg"), "--json")
+    # THEN an error line for the bad one, the good one still predicted, exit 1
+    match = {"missing": "no such file", "empty": "empty file", "not_image": "not a decodable image",
+             "tiny": "too small"}[kind]
+    _assert_one_line_error(proc, match)
+    assert proc.returncode == 1
+    assert [json.loads(line)["class"] for line in proc.stdout.splitlines()] == [3]
+
+
+def test_huge_image_is_predicted(tmp_path) -> None:
+    path = tmp_path / "huge.jpg"
+    img = cv2.resize(render_box(4, 81_000, nuisance="none"), (8000, 8000), interpolation=cv2.INTER_LINEAR)
+    assert cv2.imwrite(str(path), img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    proc = _cli("predict", "--image", str(path), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["class"] == 4
+
+
+def test_camera_that_does_not_exist() -> None:
+    proc = _cli("predict", "--camera", "63")
+    _assert_one_line_error(proc, "camera device 63 does not exist")
+
+
+def test_camera_from_a_directory_votes(photo_dir, tmp_path) -> None:
+    d = tmp_path / "burst"
+    d.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(d / f"{i}.png"), render_box(2, 82_000 + i))
+    proc = _cli("predict", "--camera", str(d), "--frames", "3", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["class"] == 2 and out["frames"] == 3
+
+
+@pytest.mark.parametrize("damage", ["missing", "corrupt"])
+def test_bad_checkpoint_is_a_clear_error(tmp_path, photo_dir, damage: str) -> None:
+    # GIVEN a copy of the shipped weights with the CNN missing or one byte flipped
+    w = tmp_path / "weights"
+    shutil.copytree(WEIGHTS_DIR, w)
+    if damage == "missing":
+        (w / "cnn.pt").unlink()
+    else:
+        data = bytearray((w / "cnn.pt").read_bytes())
+        data[100] ^= 0x01
+        (w / "cnn.pt").write_bytes(bytes(data))
+    proc = _cli("predict", "--weights", str(w), "--image", str(photo_dir / "class1.jpg"))
+    _assert_one_line_error(proc, "missing" if damage == "missing" else "corrupt")
+
+
+def test_boxes_writes_images_and_labels(tmp_path) -> None:
+    # GIVEN `companion boxes` with a seed WHEN run THEN N decodable images and labels.csv
+    out = tmp_path / "set"
+    proc = _cli("boxes", "--out", str(out), "--n", "7", "--seed", "4", "--strength", "strongest", "--format", "png")
+    assert proc.returncode == 0, proc.stderr
+    rows = list(csv.DictReader((out / "labels.csv").open()))
+    assert len(rows) == 7 and set(rows[0]) == {"file", "class", "mass_kg"}
+    assert all(cv2.imread(str(out / r["file"])) is not None for r in rows)
+    assert "render boxes" in proc.stderr  # the progress bar
+
+
+@pytest.mark.parametrize("args, match", [(["--strength", "loud"], "nuisance must be"),
+                                         (["--n", "0"], "--n must be"), (["--size", "12"], "--size")])
+def test_boxes_usage_errors(tmp_path, args, match) -> None:
+    proc = _cli("boxes", "--out", str(tmp_path / "x"), *args)
+    _assert_one_line_error(proc, match)
+    assert proc.returncode == 2

@@ -1,0 +1,91 @@
+"""The box photo renderer: determinism, class looks, nuisance levels, files written to disk."""
+
+from __future__ import annotations
+
+import csv
+from collections import Counter
+
+import cv2
+import numpy as np
+import pytest
+
+from models.boxes import (CLASSES, class_mass_kg, dataset_classes, image_seed, nuisance_strength, render_box,
+                          write_dataset)
+
+
+@pytest.mark.parametrize("class_k", CLASSES)
+def test_render_is_deterministic_per_seed(class_k: int) -> None:
+    # GIVEN a class and a seed
+    # WHEN the same photo is rendered twice, and once with another seed
+    a = render_box(class_k, 123)
+    b = render_box(class_k, 123)
+    c = render_box(class_k, 124)
+    # THEN the same seed gives the same pixels, another seed a different scene
+    assert a.shape == (240, 320, 3) and a.dtype == np.uint8
+    assert np.array_equal(a, b)
+    assert np.mean(np.abs(a.astype(int) - c.astype(int))) > 5.0
+
+
+def test_render_size_and_nuisance_levels() -> None:
+    # GIVEN one scene rendered at every nuisance level and another size
+    imgs = {s: render_box(3, 9, nuisance=s) for s in ("none", "default", "strongest")}
+    big = render_box(3, 9, size_px=(640, 480))
+    # THEN the size is honoured and stronger nuisance changes the picture more
+    assert big.shape == (480, 640, 3)
+    d_def = np.mean(np.abs(imgs["none"].astype(int) - imgs["default"].astype(int)))
+    assert d_def > 1.0
+    assert not np.array_equal(imgs["default"], imgs["strongest"])
+
+
+def test_lightest_class_is_brighter_than_heaviest() -> None:
+    # GIVEN 12 nuisance-free photos each of class 1 (white mailer) and class 5 (dark heavy-duty kraft)
+    def centre_luminance(k: int) -> float:
+        # the camera aims at the box's top centre when there is no nuisance
+        return float(np.mean([render_box(k, 500 + s, nuisance="none")[108:132, 148:172].mean() for s in range(12)]))
+
+    # THEN the cardboard grade shows: class 1 is clearly brighter at the centre
+    assert centre_luminance(1) > centre_luminance(5) + 30
+
+
+@pytest.mark.parametrize("bad", [0, 6, -1])
+def test_render_rejects_unknown_class(bad: int) -> None:
+    # GIVEN a class outside 1..5 THEN a clear error
+    with pytest.raises(ValueError, match="class_k must be one of"):
+        render_box(bad, 0)
+
+
+@pytest.mark.parametrize("value, expected", [("none", 0.0), ("default", 0.5), ("strongest", 1.0), ("0.3", 0.3),
+                                             (0.7, 0.7)])
+def test_nuisance_names(value, expected) -> None:
+    assert nuisance_strength(value) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("bad", ["loud", 1.5, -0.1, "nan"])
+def test_nuisance_rejects_bad_values(bad) -> None:
+    with pytest.raises(ValueError, match="nuisance must be"):
+        nuisance_strength(bad)
+
+
+def test_classes_balanced_and_seeds_distinct() -> None:
+    # GIVEN a 1000-image set THEN every class appears 200 times and image seeds do not repeat
+    labels = dataset_classes(1000, 5)
+    assert Counter(labels.tolist()) == {k: 200 for k in CLASSES}
+    assert len({image_seed(5, i) for i in range(1000)}) == 1000
+    assert not np.array_equal(dataset_classes(50, 5), dataset_classes(50, 6))
+
+
+@pytest.mark.parametrize("fmt", ["jpg", "png"])
+def test_write_dataset_files_decode(tmp_path, fmt: str) -> None:
+    # GIVEN a small set written to disk
+    csv_path = write_dataset(tmp_path / "set", 10, seed=3, fmt=fmt)
+    # THEN labels.csv lists every file with its class and mass, and OpenCV decodes each file
+    with csv_path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r.keys() for r in rows][0] == {"file", "class", "mass_kg"}
+    assert len(rows) == 10
+    for r in rows:
+        k = int(r["class"])
+        assert float(r["mass_kg"]) == pytest.approx(class_mass_kg(k))
+        img = cv2.imread(str(tmp_path / "set" / r["file"]), cv2.IMREAD_COLOR)
+        assert img is not None and img.shape == (240, 320, 3)
+        assert r["file"].endswith(fmt)
