@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Awaitable, Callable, Protocol
 
 from companion import frames
+from companion.config import to_mapping
 from companion.control.pipeline import ControlPipeline, PipelineConfig, VehicleSample
 from companion.mavlink.messages import (
     PX4_OFFBOARD, Failsafe, LandedState, LinkLost, LinkRestored, SessionEvent, TelemetrySample,
@@ -132,6 +133,7 @@ class FlightResult:
     grasp_sent_s: float | None
     release_sent_s: float | None
     stats: dict
+    pipeline: PipelineConfig | None = None
 
 
 class _Flight:
@@ -233,7 +235,7 @@ class _Flight:
             roll, pitch, yaw = frames.quat_to_euler_float(*frames.q_ned_frd_to_enu_flu(q))
             self.recorder.append((
                 t, m.mission_time_s(t), m.phase.value, *ref.pos_m, *pos_enu, *v,
-                float(roll), float(pitch), float(yaw), out.u_bar_n, out.d_hat_n, out.d_f_n, out.u1_n, out.thrust_norm, out.e_z_m,
+                float(roll), float(pitch), float(yaw), out.u_bar_n, out.d_hat_n, out.d_f_n, out.u1_n, out.thrust_norm, out.hover_thrust_norm, out.e_z_m,
                 1.0 if out.valid else 0.0))
         elif m.idle_stream:
             # proof of life for the offboard handshake: level attitude at the current heading, no thrust
@@ -406,7 +408,8 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None) -> 
         release_sent_s=flight.release_sent_s,
         stats={"setpoints_sent": st.setpoints_sent, "setpoints_dropped": st.setpoints_dropped,
                "telemetry_samples": st.telemetry_samples, "link_losses": st.link_losses,
-               "failsafes": st.failsafes})
+               "failsafes": st.failsafes},
+        pipeline=options.pipeline)
 
 
 def write_flight_outputs(result: FlightResult, out_dir: Path, *, figures: bool = True, title: str = "") -> None:
@@ -415,6 +418,8 @@ def write_flight_outputs(result: FlightResult, out_dir: Path, *, figures: bool =
 
     out_dir.mkdir(parents=True, exist_ok=True)
     result.recorder.write_csv(out_dir / "signals.csv")
+    if result.pipeline is not None:  # the control law flown, so that replay rebuilds it exactly
+        (out_dir / "pipeline.json").write_text(json.dumps(to_mapping(result.pipeline), indent=2))
     (out_dir / "metrics.json").write_text(json.dumps(jsonable(result.metrics), indent=2))
     (out_dir / "events.json").write_text(json.dumps({
         "phase": result.phase, "reason": result.reason, "events": result.events,

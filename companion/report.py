@@ -30,7 +30,7 @@ COLUMNS: tuple[str, ...] = (
     "ref_x_m", "ref_y_m", "ref_z_m",
     "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s",
     "roll_rad", "pitch_rad", "yaw_rad",
-    "u_bar_n", "d_hat_n", "d_f_n", "u1_n", "thrust_norm", "e_z_m", "valid",
+    "u_bar_n", "d_hat_n", "d_f_n", "u1_n", "thrust_norm", "hover_thrust_norm", "e_z_m", "valid",
 )
 _NUMERIC = tuple(c for c in COLUMNS if c != "phase")
 _INDEX = {name: i for i, name in enumerate(COLUMNS)}

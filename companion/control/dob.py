@@ -339,3 +339,24 @@ class ConventionalDob:
         self.last_d_hat_n = d_hat
         self.saturated = d_hat != raw
         return d_hat
+
+
+def cdob_step(dob: ConventionalDob, z_up_m: float, u_applied_prev_n: float, active: bool,
+              was_active: bool) -> tuple[float, float]:
+    """One DOB period as the control loop runs it (live flight and log replay call this).
+
+    The filters always run; when the compensator is switched into the loop the estimate is
+    aligned to zero (bumpless), and while it is out of the loop the estimate used is zero.
+
+    Returns
+    -------
+    raw_n : float
+        The DOB's own estimate, N.
+    d_hat_n : float
+        The estimate the loop uses (``raw_n`` while active, else 0), N.
+    """
+    raw = dob.update(z_up_m, u_applied_prev_n)
+    if active and not was_active:
+        dob.align_estimate(0.0)
+        raw = dob.last_d_hat_n
+    return raw, (raw if active else 0.0)

@@ -46,7 +46,7 @@ from typing import Literal
 
 from companion import frames
 from companion.control.baseline import BacksteppingPositionController, BaselineParams, PaperState, Reference
-from companion.control.dob import ConventionalDob, DobParams
+from companion.control.dob import ConventionalDob, DobParams, cdob_step
 from companion.control.hte import HoverThrustEstimator, HteParams
 from companion.control.thrust import ThrustLimits, ThrustModel
 
@@ -431,11 +431,7 @@ class ControlPipeline:
         d_hat = 0.0
         hover = self.thrust_model.hover_thrust_norm
         if cfg.observer == "cdob":
-            raw = self.dob.update(z_up, self._prev_u_applied_n)
-            if active and not self._observer_active:
-                self.dob.align_estimate(0.0)
-                raw = self.dob.last_d_hat_n
-            d_hat = raw if active else 0.0
+            _raw, d_hat = cdob_step(self.dob, z_up, self._prev_u_applied_n, active, self._observer_active)
         elif cfg.observer == "hte":
             a_raw = (vz_up - self._prev_vz_up) / dt if not first else 0.0
             alpha = 1.0 - math.exp(-2.0 * math.pi * cfg.hte_accel_lpf_hz * dt)

@@ -582,9 +582,11 @@ class Px4Session:
         if t_ms < 0:
             return self._reject(f"time_boot_ms {t_ms} is negative")
         cfg = self.config
+        # a quaternion that is unit to float precision goes out unchanged (bit-exact log replay)
+        q_send = (w, x, y, z) if abs(norm - 1.0) <= 1e-6 else (w / norm, x / norm, y / norm, z / norm)
         msg = self._transport.mav.set_attitude_target_encode(
             t_ms & 0xFFFFFFFF, cfg.autopilot_system_id, cfg.autopilot_component_id, _IGNORE_BODY_RATES,
-            (w / norm, x / norm, y / norm, z / norm), 0.0, 0.0, 0.0, thrust)
+            q_send, 0.0, 0.0, 0.0, thrust)
         if not self._transport.send(msg):
             self.stats.setpoints_dropped += 1
             return False

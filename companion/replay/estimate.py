@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.control.dob import ConventionalDob
+from companion.control.dob import ConventionalDob, cdob_step
 from companion.control.hte import HoverThrustEstimator, HteParams
 from companion.control.thrust import ThrustModel
 from companion.replay.logdata import ControlStep, Series
@@ -100,27 +100,6 @@ def smooth_zero_phase(trace: EstimateTrace, cutoff_hz: float) -> EstimateTrace:
         if sos is not None and t.shape[0] > 3 * (2 * sos.shape[0] + 1):
             smoothed = scipy.signal.sosfiltfilt(sos, h)
     return EstimateTrace(t, h, d_hat_n=trace.d_hat_n, valid=trace.valid, smoothed_norm=smoothed)
-
-
-def cdob_step(dob: ConventionalDob, z_up_m: float, u_applied_prev_n: float, active: bool,
-              was_active: bool) -> tuple[float, float]:
-    """One DOB period exactly as :meth:`companion.control.pipeline.ControlPipeline.step` runs it.
-
-    The filters always run; when the compensator is switched into the loop the estimate is
-    aligned to zero (bumpless), and while it is out of the loop the estimate used is zero.
-
-    Returns
-    -------
-    raw_n : float
-        The DOB's own estimate.
-    d_hat_n : float
-        The estimate the loop used (``raw_n`` while active, else 0).
-    """
-    raw = dob.update(z_up_m, u_applied_prev_n)
-    if active and not was_active:
-        dob.align_estimate(0.0)
-        raw = dob.last_d_hat_n
-    return raw, (raw if active else 0.0)
 
 
 def run_dob_steps(steps: list[ControlStep], dob: ConventionalDob, model: ThrustModel, *,
