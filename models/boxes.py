@@ -33,6 +33,7 @@ The pure function is :func:`render_box`; :func:`write_dataset` writes real image
 from __future__ import annotations
 
 import csv
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -344,14 +345,21 @@ def _faces(w: float, d: float, h: float) -> list[tuple[str, np.ndarray, np.ndarr
 
 
 def _paste(canvas: np.ndarray, tex: np.ndarray, quad: np.ndarray) -> None:
+    """Warp ``tex`` onto the quadrilateral ``quad`` of ``canvas`` (in place, anti-aliased edges)."""
+    h, w = canvas.shape[:2]
+    x0, y0 = (max(0, int(np.floor(v)) - 1) for v in quad.min(axis=0))
+    x1, y1 = min(w, int(np.ceil(quad[:, 0].max())) + 2), min(h, int(np.ceil(quad[:, 1].max())) + 2)
+    if x1 <= x0 or y1 <= y0:
+        return
+    local = (quad - np.array([x0, y0], np.float32)).astype(np.float32)
     th, tw = tex.shape[:2]
     src = np.array([[0, 0], [tw - 1, 0], [tw - 1, th - 1], [0, th - 1]], np.float32)
-    m = cv2.getPerspectiveTransform(src, quad)
-    h, w = canvas.shape[:2]
-    warped = cv2.warpPerspective(tex, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    mask = np.zeros((h, w), np.float32)
-    cv2.fillConvexPoly(mask, np.round(quad * 16).astype(np.int32), 1.0, cv2.LINE_AA, shift=4)
-    canvas[:] = canvas * (1 - mask[..., None]) + warped * mask[..., None]
+    m = cv2.getPerspectiveTransform(src, local)
+    warped = cv2.warpPerspective(tex, m, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    mask = np.zeros((y1 - y0, x1 - x0), np.float32)
+    cv2.fillConvexPoly(mask, np.round(local * 16).astype(np.int32), 1.0, cv2.LINE_AA, shift=4)
+    roi = canvas[y0:y1, x0:x1]
+    roi[:] = roi * (1 - mask[..., None]) + warped * mask[..., None]
 
 
 def _gripper(rng: np.random.Generator, canvas: np.ndarray, centre: np.ndarray, size_px: float, amount: float) -> None:
@@ -380,6 +388,14 @@ def _gripper(rng: np.random.Generator, canvas: np.ndarray, centre: np.ndarray, s
 
 
 # ----------------------------------------------------------------------------- renderer
+@functools.lru_cache(maxsize=8)
+def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    yy.flags.writeable = False
+    xx.flags.writeable = False
+    return yy, xx
+
+
 def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
                size_px: tuple[int, int] = IMAGE_SIZE_PX) -> np.ndarray:
     """Render one photograph of a box of weight class ``class_k``.
@@ -462,7 +478,7 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
     # lighting: gain, colour cast, gradient, vignette
     gain = 1 + rng.uniform(-0.45, 0.35) * s
     cast = 1 + rng.uniform(-0.2, 0.2, 3).astype(np.float32) * s
-    yy, xx = np.mgrid[0:h_px, 0:w_px].astype(np.float32)
+    yy, xx = _pixel_grid(h_px, w_px)
     g_ang = rng.uniform(0, 2 * math.pi)
     grad = 1 + rng.uniform(0, 0.5) * s * ((xx / w_px - 0.5) * math.cos(g_ang) + (yy / h_px - 0.5) * math.sin(g_ang))
     vig = 1 - rng.uniform(0, 0.45) * s * (((xx - cx) / w_px) ** 2 + ((yy - cy) / h_px) ** 2) * 2
@@ -481,7 +497,7 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
             kern = cv2.warpAffine(kern, cv2.getRotationMatrix2D(centre, rng.uniform(0, 180), 1.0), (length, length))
             kern /= max(kern.sum(), 1e-6)
             canvas = cv2.filter2D(canvas, -1, kern)
-    canvas += rng.normal(0, 1.0 + 12 * s, canvas.shape).astype(np.float32)
+    canvas += rng.standard_normal(canvas.shape, dtype=np.float32) * np.float32(1.0 + 12 * s)
     img = np.clip(canvas, 0, 255).astype(np.uint8)
     quality = int(rng.uniform(95 - 70 * s, 98))
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])

@@ -210,6 +210,19 @@ def train_cnn(cfg: CnnTrainConfig, out_dir: Path | None = None) -> tuple[BoxCnn,
                      "selection": "epoch with the best validation accuracy", "best_epoch": best_epoch,
                      "history": history},
         "metrics": metrics,
+        "notes": [
+            "Architecture as the paper: one convolution block (16 filters 5x5, ReLU, 8x8 max-pool) and one fully "
+            "connected layer to 5 classes; softmax at inference. An 8x8 pool was chosen over 4x4 on the same data "
+            "(strongest-nuisance validation accuracy 0.92-0.95 against 0.91, four times fewer FC weights); no "
+            "deeper variant was needed.",
+            "Optimiser as the paper: SGD with batch size 1, here with momentum 0.9, weight decay 1e-4 and a cosine "
+            "learning-rate decay from 1e-3 (3e-3 diverged at batch 1).",
+            "Training images are rendered (models.boxes), not photographed: each weight class is dressed the way "
+            "parcels of that weight are (size, cardboard grade, tape, HEAVY stickers, straps) under nuisance "
+            "variation. The accuracy measures recognition of those cues under that nuisance, not transfer to "
+            "real photographs.",
+            "timing_s was measured on a 2-core machine shared with other work; render_* ran in 2 processes.",
+        ],
         "timing_s": {"render_train_val": round(t_render, 2), "train": round(t_train, 2),
                      "render_and_evaluate_test": round(t_test, 2),
                      "total_from_scratch": round(time.perf_counter() - t_start, 2)},
@@ -402,6 +415,19 @@ def train_lstm(cfg: LstmTrainConfig, out_dir: Path | None = None) -> tuple[Distu
                      "selection": "epoch with the lowest validation RMSE", "best_epoch": best_epoch,
                      "history": history[:: max(1, len(history) // 20)] + history[-1:]},
         "metrics": metrics,
+        "notes": [
+            "Architecture as the paper: one LSTM layer (32 units), a fully connected layer, regression (MSE).",
+            "Optimiser: Adam with mini-batches of 64 instead of the paper's plain mini-batch gradient descent "
+            "with 256. Measured on this data: batch 256 with Adam, 80 epochs, 148 s of training reached a fresh-"
+            "test RMSE of 2.1 % of the mean peak; batch 64, 40 epochs, 89 s reached 0.8 %. Plain gradient "
+            "descent does not get near either within the time budget.",
+            "The recovered d_in carries the thrust noise of a flight on noisy sensors (about 0.115 N RMS, "
+            "5.3 % of the mean peak on the fresh set): that part is not predictable from d_out, so the "
+            "acceptance figure (metrics.test.rmse_over_peak) is measured against d_in_clean, the same flight "
+            "without sensor noise; metrics.test.rmse_vs_noisy_n next to noise_floor_n shows the model sits "
+            "at the noise floor on the noisy target.",
+            "timing_s was measured on a 2-core machine shared with other work; the flights ran in 2 processes.",
+        ],
         "timing_s": {"simulate": round(t_sim, 2), "train": round(t_train, 2),
                      "simulate_and_evaluate_test": round(t_test, 2),
                      "total_from_scratch": round(time.perf_counter() - t_start, 2)},

@@ -17,7 +17,7 @@ __all__ = ["register", "run"]
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``boxes`` subcommand."""
     p = subparsers.add_parser("boxes", help="render labelled box photos (images + labels.csv)",
-                              description=__doc__.split("\n\n")[0] + " " + __doc__.split("\n\n")[1],
+                              description=__doc__.split("\n\n")[0].split(": ", 1)[1] + " " + __doc__.split("\n\n")[1],
                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
     p.add_argument("--n", type=int, default=100, help="number of images")

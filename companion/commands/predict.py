@@ -28,7 +28,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``predict`` subcommand."""
     p = subparsers.add_parser(
         "predict", help="predict a box's weight class, mass and disturbance from photos",
-        description=__doc__.split("\n\n")[0] + " The CNN gives the class probabilities, the class the mass "
+        description=__doc__.split("\n\n")[0].split(": ", 1)[1] + " The CNN gives the class probabilities, the class the mass "
                     "(0.1 k kg), the mass the output-disturbance profile, and the LSTM the predicted input "
                     "disturbance d_p (N, z up, 100 Hz, sample 0 = grasp command).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -41,9 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=5, help="with --camera: frames to capture and vote over")
     p.add_argument("--timeout-s", type=float, default=3.0, help="with --camera: capture time budget (s)")
     p.add_argument("--blur-threshold", type=float, default=None,
-                   help="with --camera: minimum variance of the Laplacian of a sharp frame (default 20)")
+                   help="with --camera: minimum variance of the Laplacian of a sharp frame (None: 20)")
     p.add_argument("--weights", type=Path, default=None, metavar="DIR",
-                   help="directory with cnn.pt/cnn.json and lstm.pt/lstm.json (default: shipped)")
+                   help="directory with cnn.pt/cnn.json and lstm.pt/lstm.json (None: the shipped models/weights)")
     p.add_argument("--confidence-threshold", type=float, default=0.6,
                    help="below this confidence the result is flagged fallback (use the conventional DOB)")
     p.add_argument("--t-carry-s", type=float, default=10.0, help="grasp to release time of the profile (s)")

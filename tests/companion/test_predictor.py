@@ -92,14 +92,20 @@ def test_frames_vote_and_confidence_is_the_weaker_of_share_and_probability(predi
     assert res.confidence == pytest.approx(min(max(res.probabilities), 0.8))
 
 
-def test_low_confidence_sets_fallback(predictor) -> None:
-    # GIVEN a threshold above any achievable confidence
-    strict = Predictor(predictor.cnn, predictor.lstm, predictor.cnn_card, predictor.lstm_card,
-                       PredictorConfig(confidence_threshold=1.0))
-    img = render_box(3, 93_000)
-    # THEN the same image is flagged fallback there, and not with the default threshold
-    assert strict.predict_image(img).fallback
-    assert not predictor.predict_image(img).fallback
+def test_fallback_follows_the_confidence_threshold(predictor) -> None:
+    # GIVEN an ambiguous picture: a class-2 and a class-4 photo blended half and half
+    img = cv2.addWeighted(render_box(2, 93_001), 0.5, render_box(4, 93_101), 0.5, 0)
+    res = predictor.predict_image(img)
+    assert res.confidence < 0.999
+
+    def with_threshold(t: float) -> Predictor:
+        return Predictor(predictor.cnn, predictor.lstm, predictor.cnn_card, predictor.lstm_card,
+                         PredictorConfig(confidence_threshold=t))
+
+    # THEN it falls back just above its confidence and not just below; the default (0.6) decides as documented
+    assert with_threshold(min(1.0, res.confidence + 1e-4)).predict_image(img).fallback
+    assert not with_threshold(res.confidence - 1e-4).predict_image(img).fallback
+    assert res.fallback == (res.confidence < 0.6)
 
 
 def test_no_frames_is_an_error(predictor) -> None:

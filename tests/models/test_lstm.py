@@ -1,0 +1,111 @@
+"""The disturbance LSTM, its training data (offline DOB flights) and the shipped checkpoint's accuracy."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from models.checkpoint import WEIGHTS_DIR, load_checkpoint, load_into
+from models.datasets import disturbance_sequence, sequence_set
+from models.lstm import DisturbanceLstm, LstmConfig, output_disturbance_profile, predict_sequence
+from models.train import LstmTrainConfig, evaluate_lstm
+
+G = 9.81
+FRESH_SEED = 737_373  # never used in training (the card's sets use 11 and 12)
+
+
+@pytest.fixture(scope="module")
+def shipped_lstm() -> DisturbanceLstm:
+    state, card = load_checkpoint(None, "lstm")
+    model = DisturbanceLstm(LstmConfig(**card["config"]))
+    load_into(model, state, "lstm")
+    return model
+
+
+@pytest.mark.parametrize("mass_kg", [0.0, 0.1, 0.5])
+def test_output_profile_shape_and_values(mass_kg: float) -> None:
+    # GIVEN the default mission (carry 10 s, 1 s transient, 100 Hz)
+    d = output_disturbance_profile(mass_kg)
+    # THEN 1100 samples: 0 at the grasp command, the full weight while carried, ~0 after the release transient
+    assert d.shape == (1100,)
+    assert d[0] == 0.0
+    assert d[100] == pytest.approx(-mass_kg * G)
+    assert d[999] == pytest.approx(-mass_kg * G)
+    assert abs(d[-1]) <= 1e-3 * max(mass_kg, 1e-9) * G + 1e-12
+    assert np.all(d <= 0.0)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"mass_kg": -0.1}, "mass_kg"), ({"mass_kg": 0.1, "t_carry_s": 0},
+                                                                             "t_carry_s")])
+def test_output_profile_rejects_bad_input(kwargs, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        output_disturbance_profile(**kwargs)
+
+
+def test_sequence_matches_the_stub_and_is_zero_before_the_grasp() -> None:
+    # GIVEN one flight with a 0.4 kg box, with and without sensor noise
+    d_out, d_in = disturbance_sequence(0.4, seed=3)
+    _, d_clean = disturbance_sequence(0.4, seed=3, noise=False)
+    # THEN (the stub's box force equals the profile, checked inside) d_in starts near zero, settles at about
+    # the box weight while carried, and the noisy d_in stays within sensor-noise distance of the clean one
+    assert d_out.shape == d_in.shape == (1100,)
+    assert abs(d_clean[0]) < 0.05
+    assert np.median(d_clean[300:900]) == pytest.approx(-0.4 * G, rel=0.05)
+    assert np.sqrt(np.mean((d_in - d_clean) ** 2)) < 0.3
+
+
+def test_sequence_sets_are_deterministic() -> None:
+    a = sequence_set(2, seed=5)
+    b = sequence_set(2, seed=5)
+    assert np.array_equal(a.d_in, b.d_in) and np.array_equal(a.mass_kg, b.mass_kg)
+    assert 0.05 <= a.mass_kg.min() and a.mass_kg.max() <= 0.6
+
+
+def test_shipped_lstm_rmse_on_fresh_flights(shipped_lstm) -> None:
+    # GIVEN 12 fresh flights (a seed never used in training), each also flown without sensor noise
+    fresh = sequence_set(12, FRESH_SEED, clean=True, workers=1)
+    # WHEN the shipped LSTM predicts d_in from d_out
+    m = evaluate_lstm(shipped_lstm, fresh)
+    # THEN the error against the mass-determined (noise-free) d_in is <= 2 % of the peak, and against the
+    # noisy d_in it is no worse than the sensor-noise floor plus a little
+    assert m["rmse_over_peak"] <= 0.02, m
+    assert m["rmse_vs_noisy_n"] <= 1.1 * m["noise_floor_n"] + 0.01, m
+
+
+def test_predict_sequence_single_and_batch(shipped_lstm) -> None:
+    d = np.stack([output_disturbance_profile(0.2), output_disturbance_profile(0.4)])
+    batch = predict_sequence(shipped_lstm, d)
+    single = predict_sequence(shipped_lstm, d[1])
+    assert batch.shape == (2, 1100) and single.shape == (1100,)
+    assert np.allclose(batch[1], single, atol=1e-5)
+    # heavier box, larger predicted input disturbance
+    assert batch[1, 500] < batch[0, 500] < 0
+
+
+def test_untrained_forward_shape() -> None:
+    torch.manual_seed(0)
+    y = DisturbanceLstm(LstmConfig(hidden=4))(torch.zeros(3, 50))
+    assert y.shape == (3, 50)
+
+
+@pytest.mark.parametrize("kwargs", [{"hidden": 0}, {"scale_n": 0.0}])
+def test_lstm_config_validation(kwargs) -> None:
+    with pytest.raises(ValueError):
+        LstmConfig(**kwargs)
+
+
+def test_train_config_validation() -> None:
+    with pytest.raises(ValueError, match="n_sequences"):
+        LstmTrainConfig(n_sequences=3)
+
+
+def test_shipped_card_documents_data_and_metrics() -> None:
+    card = json.loads((WEIGHTS_DIR / "lstm.json").read_text())
+    assert "nominal DOB" in card["data"]["d_in_definition"]
+    assert card["data"]["n_sequences"] == 1000
+    assert card["metrics"]["test"]["rmse_over_peak"] <= 0.02
+    assert card["input"]["n_steps"] == 1100 and card["input"]["sample_time_s"] == 0.01
+    assert card["timing_s"]["total_from_scratch"] > 0
