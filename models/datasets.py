@@ -78,9 +78,12 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
-def _render_one(job: tuple[int, int, float]) -> np.ndarray:
-    class_k, seed, strength = job
-    return preprocess(render_box(class_k, seed, nuisance=strength))
+def _render_one(job: tuple[int, int, float, bool]) -> np.ndarray:
+    import cv2
+
+    class_k, seed, strength, gray = job
+    img = render_box(class_k, seed, nuisance=strength)
+    return preprocess(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if gray else img)
 
 
 def _nuisance_values(n: int, seed: int, nuisance: str | float | tuple[float, float]) -> tuple[np.ndarray, str]:
@@ -92,7 +95,8 @@ def _nuisance_values(n: int, seed: int, nuisance: str | float | tuple[float, flo
     return np.full(n, s), str(nuisance)
 
 
-def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] = "default", workers: int = 1,
+def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] = "default",
+              gray_fraction: float = 0.0, workers: int = 1,
               progress: Callable[[Iterable], Iterable] | None = None) -> ImageSet:
     """Render a balanced set of ``n`` preprocessed box photos.
 
@@ -106,6 +110,9 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
         pictures.
     nuisance : str, float or (float, float)
         A level for every image, or a range from which each image draws its own strength.
+    gray_fraction : float
+        Fraction of the images (chosen by the seed) delivered as single-channel gray, as a
+        monochrome camera would (range [0, 1]).
     workers : int
         Rendering processes (1 = in this process).
     progress : callable, optional
@@ -115,7 +122,10 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
         raise ValueError(f"n must be >= 1, got {n}")
     labels = dataset_classes(n, seed)
     strengths, desc = _nuisance_values(n, seed, nuisance)
-    jobs = [(int(labels[i]), image_seed(seed, i), float(strengths[i])) for i in range(n)]
+    if not 0.0 <= gray_fraction <= 1.0:
+        raise ValueError(f"gray_fraction must be in [0, 1], got {gray_fraction}")
+    gray = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x6A4])).random(n) < gray_fraction
+    jobs = [(int(labels[i]), image_seed(seed, i), float(strengths[i]), bool(gray[i])) for i in range(n)]
     x = np.empty((n, 3, INPUT_SIZE_PX, INPUT_SIZE_PX), np.float32)
     if workers > 1:
         with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
@@ -126,6 +136,8 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
         it = map(_render_one, jobs)
         for i, arr in enumerate(progress(it) if progress else it):
             x[i] = arr
+    if gray_fraction > 0:
+        desc += f", {gray_fraction:g} gray"
     return ImageSet(x=x, y=(labels - 1).astype(np.int64), seed=int(seed), nuisance=desc)
 
 

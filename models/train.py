@@ -51,7 +51,8 @@ class CnnTrainConfig:
     ----------
     seed : int, default 0
         Data and initialisation seed. Image set seeds are ``1000 seed + 1`` (train), ``+ 2``
-        (validation), ``+ 3`` (test, default nuisance), ``+ 4`` (test, strongest nuisance).
+        (validation), ``+ 3`` (test, default nuisance), ``+ 4`` (test, strongest nuisance),
+        ``+ 5`` (test, default nuisance, every image gray).
     epochs : int, default 5
         Passes over the training set (>= 1).
     n_train, n_val, n_test : int, default 8000, 1000, 1000
@@ -68,6 +69,8 @@ class CnnTrainConfig:
         L2 penalty.
     train_nuisance : (float, float), default (0.0, 1.0)
         Each training image draws its nuisance strength uniformly from this range.
+    gray_fraction : float, default 0.1
+        Fraction of training and validation images delivered as gray (monochrome cameras).
     workers : int, default 2
         Rendering processes.
     threads : int, default 1
@@ -85,10 +88,13 @@ class CnnTrainConfig:
     momentum: float = 0.9
     weight_decay: float = 1e-4
     train_nuisance: tuple[float, float] = (0.0, 1.0)
+    gray_fraction: float = 0.1
     workers: int = 2
     threads: int = 1
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.gray_fraction <= 1.0:
+            raise ValueError(f"gray_fraction must be in [0, 1], got {self.gray_fraction}")
         if self.epochs < 1:
             raise ValueError(f"epochs must be >= 1, got {self.epochs}")
         if min(self.n_train, self.n_val, self.n_test) < 5:
@@ -129,10 +135,10 @@ def train_cnn(cfg: CnnTrainConfig, out_dir: Path | None = None) -> tuple[BoxCnn,
     torch.manual_seed(cfg.seed)
     t_start = time.perf_counter()
     base = 1000 * cfg.seed
-    train = image_set(cfg.n_train, base + 1, nuisance=cfg.train_nuisance, workers=cfg.workers,
-                      progress=_progress("render train", cfg.n_train))
-    val = image_set(cfg.n_val, base + 2, nuisance=cfg.train_nuisance, workers=cfg.workers,
-                    progress=_progress("render val", cfg.n_val))
+    train = image_set(cfg.n_train, base + 1, nuisance=cfg.train_nuisance, gray_fraction=cfg.gray_fraction,
+                      workers=cfg.workers, progress=_progress("render train", cfg.n_train))
+    val = image_set(cfg.n_val, base + 2, nuisance=cfg.train_nuisance, gray_fraction=cfg.gray_fraction,
+                    workers=cfg.workers, progress=_progress("render val", cfg.n_val))
     t_render = time.perf_counter() - t_start
 
     model = BoxCnn(CnnConfig(n_classes=len(CLASSES)))
@@ -184,8 +190,10 @@ def train_cnn(cfg: CnnTrainConfig, out_dir: Path | None = None) -> tuple[BoxCnn,
                              progress=_progress("render test", cfg.n_test))
     test_strong = image_set(cfg.n_test, base + 4, nuisance="strongest", workers=cfg.workers,
                             progress=_progress("render test (strongest)", cfg.n_test))
+    test_gray = image_set(cfg.n_test, base + 5, nuisance="default", gray_fraction=1.0, workers=cfg.workers,
+                          progress=_progress("render test (gray)", cfg.n_test))
     metrics = {"val_accuracy_best": best_acc, "test_default": evaluate_cnn(model, test_default),
-               "test_strongest": evaluate_cnn(model, test_strong)}
+               "test_strongest": evaluate_cnn(model, test_strong), "test_gray": evaluate_cnn(model, test_gray)}
     t_test = time.perf_counter() - t_test0
     card = {
         "model": "cnn",
@@ -203,8 +211,9 @@ def train_cnn(cfg: CnnTrainConfig, out_dir: Path | None = None) -> tuple[BoxCnn,
                   "resize": "to size_px x size_px ignoring aspect ratio (area interpolation when shrinking)"},
         "data": {"renderer": "models.boxes.render_box (rendered photos, JPEG round trip)",
                  "seed": cfg.seed, "train_seed": base + 1, "val_seed": base + 2, "test_seed": base + 3,
-                 "test_strongest_seed": base + 4, "n_train": cfg.n_train, "n_val": cfg.n_val,
-                 "n_test": cfg.n_test, "train_nuisance": list(cfg.train_nuisance)},
+                 "test_strongest_seed": base + 4, "test_gray_seed": base + 5, "n_train": cfg.n_train, "n_val": cfg.n_val,
+                 "n_test": cfg.n_test, "train_nuisance": list(cfg.train_nuisance),
+                 "gray_fraction": cfg.gray_fraction},
         "training": {**{k: v for k, v in asdict(cfg).items() if k not in ("train_nuisance",)},
                      "loss": "cross-entropy", "lr_schedule": "cosine from lr to 0.05 lr, per step",
                      "selection": "epoch with the best validation accuracy", "best_epoch": best_epoch,
@@ -221,6 +230,8 @@ def train_cnn(cfg: CnnTrainConfig, out_dir: Path | None = None) -> tuple[BoxCnn,
             "parcels of that weight are (size, cardboard grade, tape, HEAVY stickers, straps) under nuisance "
             "variation. The accuracy measures recognition of those cues under that nuisance, not transfer to "
             "real photographs.",
+            "A tenth of the training and validation images are gray (as from a monochrome camera): without them "
+            "a gray photo lost the colour cues and was misread; metrics.test_gray measures gray photos.",
             "timing_s was measured on a 2-core machine shared with other work; render_* ran in 2 processes.",
         ],
         "timing_s": {"render_train_val": round(t_render, 2), "train": round(t_train, 2),

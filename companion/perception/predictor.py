@@ -204,7 +204,10 @@ class Predictor:
         t0 = time.perf_counter() if _t0 is None else _t0
         if len(images) == 0:
             raise ImageError(f"{source or 'camera'}: no frames to predict from")
-        probs = self.class_probabilities(images)
+        try:
+            probs = self.class_probabilities(images)
+        except ImageError as exc:
+            raise ImageError(f"{source}: {exc}" if source else str(exc)) from None
         mean = probs.mean(axis=0)
         best = int(np.argmax(mean))
         if len(images) == 1:

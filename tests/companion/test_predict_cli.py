@@ -32,7 +32,7 @@ def _assert_one_line_error(proc: subprocess.CompletedProcess, match: str) -> Non
 def photo_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("photos")
     for k in (1, 3, 5):
-        assert cv2.imwrite(str(d / f"class{k}.jpg"), render_box(k, 80_000 + k))
+        assert cv2.imwrite(str(d / f"class{k}.jpg"), render_box(k, 80_000 + k, nuisance="none"))
     return d
 
 

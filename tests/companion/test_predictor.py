@@ -58,10 +58,8 @@ def test_gray_and_alpha_images_are_predicted(tmp_path, predictor, layout: str) -
         img = cv2.cvtColor(img, cv2.COLOR_BGR2BGRA)
         img[..., 3] = 255
     res = predictor.predict_file(_write(tmp_path / f"{layout}.png", img))
-    # THEN it is a valid prediction (alpha: identical to the colour image; gray: some class)
-    assert res.class_k in (1, 2, 3, 4, 5) and np.isfinite(res.d_p_n).all()
-    if layout == "alpha":
-        assert res.class_k == 5
+    # THEN the heavy box is recognised either way
+    assert res.class_k == 5 and np.isfinite(res.d_p_n).all()
 
 
 @pytest.mark.parametrize("content, match", [(None, "no such file"), (b"", "empty file"),
@@ -78,7 +76,7 @@ def test_bad_files_raise_clear_image_errors(tmp_path, predictor, content, match)
 
 def test_tiny_image_is_refused(tmp_path, predictor) -> None:
     path = _write(tmp_path / "tiny.png", np.full((4, 4, 3), 128, np.uint8))
-    with pytest.raises(ImageError, match="too small"):
+    with pytest.raises(ImageError, match="tiny.png: image too small"):
         predictor.predict_file(path)
 
 

@@ -121,12 +121,27 @@ def test_shipped_cnn_accuracy_on_fresh_photos_from_disk(tmp_path, shipped_cnn, s
     assert (np.diag(cm) / cm.sum(axis=1)).min() >= 0.75
 
 
+def test_shipped_cnn_reads_gray_photos_from_disk(tmp_path, shipped_cnn) -> None:
+    # GIVEN fresh photos saved as single-channel gray PNGs (a monochrome camera)
+    write_dataset(tmp_path / "colour", 200, 616_161, nuisance="default", fmt="png")
+    (tmp_path / "gray").mkdir()
+    for f in (tmp_path / "colour").iterdir():
+        if f.suffix == ".png":
+            gray = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            assert cv2.imwrite(str(tmp_path / "gray" / f.name), gray)
+    (tmp_path / "gray" / "labels.csv").write_bytes((tmp_path / "colour" / "labels.csv").read_bytes())
+    # WHEN decoded (one channel) and classified THEN most are still right without the colour cues
+    data = load_image_dir(tmp_path / "gray")
+    assert evaluate_cnn(shipped_cnn, data)["accuracy"] >= 0.8
+
+
 def test_shipped_card_records_acceptance_figures() -> None:
     # GIVEN the shipped card THEN it states the test accuracies, the confusion matrix and the training time
     card = json.loads((WEIGHTS_DIR / "cnn.json").read_text())
     m = card["metrics"]
     assert m["test_default"]["n"] == 1000 and m["test_default"]["accuracy"] >= 0.95
     assert m["test_strongest"]["accuracy"] >= 0.90
+    assert m["test_gray"]["n"] == 1000
     assert np.array(m["test_default"]["confusion_true_by_pred"]).sum() == 1000
     assert card["timing_s"]["total_from_scratch"] > 0
     assert card["classes"] == [1, 2, 3, 4, 5] and card["mass_kg"] == pytest.approx([0.1, 0.2, 0.3, 0.4, 0.5])
