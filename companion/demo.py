@@ -96,7 +96,10 @@ def _read_truth(path: Path, rec: FlightRecord) -> tuple[np.ndarray, np.ndarray] 
 
 async def _fly_all(settings: DemoSettings, runs: list[DemoRun], photo: Path | None) -> None:
     out = settings.out_dir
-    pipeline_by_mode = {m: PipelineConfig(observer="cdob" if m.startswith("idob") else m)
+    # A vehicle heavier than the model: the companion keeps its 1.2 kg model and hover-thrust
+    # parameter (so its newtons are the motors' newtons); the DOB absorbs the extra weight.
+    vehicle = VehicleModel()
+    pipeline_by_mode = {m: PipelineConfig(observer="cdob" if m.startswith("idob") else m, vehicle=vehicle)
                         for m in ("none", "cdob", "hte", "idob", "idob-causal", "idob-misclassified")}
     base = FlightOptions()
     carry_s = base.mission.release_time_s - base.mission.grasp_time_s

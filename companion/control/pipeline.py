@@ -57,6 +57,8 @@ log = logging.getLogger(__name__)
 _F32x10 = struct.Struct("<10f")
 _F32x5 = struct.Struct("<5f")
 _NAN = float("nan")
+#: After lift-off the spool-up bias fades with this time constant (s) while the observer takes over.
+_LIFTOFF_BIAS_FADE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -139,6 +141,15 @@ class PipelineConfig:
     observer_min_height_m : float
         The compensator is held out of the loop below this paper-frame height (on the ground).
         Default 0.05, range [-1000, 1000], m.
+    liftoff_ramp_n_s : float
+        ``cdob``/``hte``: while the vehicle is still below ``observer_min_height_m`` (the observer is
+        held off there: ground contact is not a disturbance to cancel) and the reference is more than
+        ``liftoff_margin_m`` above it, the thrust grows at this rate, N/s, up to half the nominal
+        weight, while it does not move up (0.05 m/s); once the observer is in the loop the value
+        reached fades with a 1 s time constant while the observer takes it over. This is the
+        spool-up that lets a vehicle heavier than its model lift off with the paper's soft gains. Default 4.0, range [0, 50]; 0 disables.
+    liftoff_margin_m : float
+        See ``liftoff_ramp_n_s``. Default 0.15, range [0, 10], m.
     hte_px4_z_loop : bool
         ``hte`` mode only: fly the z axis as PX4 does (default True): PX4's default vertical gains
         (MPC_Z_P 1.0 1/s, MPC_Z_VEL_P_ACC 4.0 1/s, MPC_Z_VEL_I_ACC 2.0 1/s^2, i.e. kp_z = 4,
@@ -162,6 +173,8 @@ class PipelineConfig:
     sample_time_s: float = 0.01
     observer_min_height_m: float = 0.05
     hte_accel_lpf_hz: float = 5.0
+    liftoff_ramp_n_s: float = 4.0
+    liftoff_margin_m: float = 0.15
     hte_px4_z_loop: bool = True
     px4_mpc_z_p_1_s: float = 1.0
     px4_mpc_z_vel_p_acc_1_s: float = 4.0
@@ -186,6 +199,10 @@ class PipelineConfig:
                 raise ValueError(f"{name} must be in ({lo}, {hi}], got {getattr(self, name)}")
         if not (0.0 <= self.px4_mpc_z_vel_i_acc_1_s2 <= 20.0):
             raise ValueError(f"px4_mpc_z_vel_i_acc_1_s2 must be in [0, 20], got {self.px4_mpc_z_vel_i_acc_1_s2}")
+        if not (0.0 <= self.liftoff_ramp_n_s <= 50.0):
+            raise ValueError(f"liftoff_ramp_n_s must be in [0, 50], got {self.liftoff_ramp_n_s}")
+        if not (0.0 <= self.liftoff_margin_m <= 10.0):
+            raise ValueError(f"liftoff_margin_m must be in [0, 10], got {self.liftoff_margin_m}")
         if not (0.0 <= self.px4_vel_i_limit_n <= 100.0):
             raise ValueError(f"px4_vel_i_limit_n must be in [0, 100], got {self.px4_vel_i_limit_n}")
         if not (0.0 < self.hte_accel_lpf_hz <= 50.0):
@@ -319,6 +336,7 @@ class ControlPipeline:
         self._prev_vz_up = 0.0
         self._accel_up_lpf = 0.0
         self._vel_integral_n = 0.0
+        self._liftoff_bias_n = 0.0
         self._observer_active = False
         self._hover_thrust_norm = self.thrust_model.hover_thrust_norm
         self._checked_ref: Reference | None = None
@@ -451,7 +469,17 @@ class ControlPipeline:
             d_hat -= self._vel_integral_n  # the integrator's share, in the DOB's sign
         self._observer_active = active
 
-        u1 = cmd.u_bar_n - (d_hat if cfg.observer == "cdob" else 0.0) + self._vel_integral_n - d_f
+        if cfg.observer != "none":
+            if not active:
+                if observer_enabled and reference.pos_m[2] - z_up > cfg.liftoff_margin_m and vz_up <= 0.05:
+                    # held on the ground below its reference: spool up
+                    self._liftoff_bias_n = min(self._liftoff_bias_n + cfg.liftoff_ramp_n_s * dt, 0.5 * self._weight_n)
+            elif self._liftoff_bias_n:  # airborne: hand the bias over to the observer gradually
+                self._liftoff_bias_n *= math.exp(-dt / _LIFTOFF_BIAS_FADE_S)
+                if self._liftoff_bias_n < 1e-6:
+                    self._liftoff_bias_n = 0.0
+        u1 = (cmd.u_bar_n - (d_hat if cfg.observer == "cdob" else 0.0) + self._vel_integral_n
+              + self._liftoff_bias_n - d_f)
         phi, theta = cmd.roll_sp_rad, cmd.pitch_sp_rad
         cos_tilt = math.cos(phi) * math.cos(theta)
         thrust_n_cmd = u1 / cos_tilt if cfg.baseline.tilt_compensation else u1
