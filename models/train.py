@@ -255,7 +255,7 @@ class LstmTrainConfig:
     seed : int, default 0
         Data and initialisation seed. The 1000-sequence set uses seed ``1000 seed + 11`` (split
         80/10/10 into train/validation/test by index); the fresh test set ``1000 seed + 12``.
-    epochs : int, default 40
+    epochs : int, default 60
         Passes over the training split (>= 1).
     n_sequences : int, default 1000
         Flights in the train/validation/test set (the paper's 1000; >= 10).
@@ -275,6 +275,12 @@ class LstmTrainConfig:
         For SGD.
     hidden : int, default 32
         LSTM hidden units.
+    transient_weight : float, default 5.0
+        Loss weight of the samples in the grasp transient (the first ``transient_s + 0.5`` s) and
+        the release transient (from 0.05 s before the release command on) relative to the carry
+        (>= 1; the weights are normalised to mean 1). The feed-forward matters in the transients;
+        on this data a weight of 5 cut the largest grasp-window error from 5.1 % to 3.1 % of the
+        peak and the mean RMSE from 0.83 % to 0.72 %.
     workers : int, default 2
         Simulation processes.
     threads : int, default 1
@@ -282,7 +288,7 @@ class LstmTrainConfig:
     """
 
     seed: int = 0
-    epochs: int = 40
+    epochs: int = 60
     n_sequences: int = 1000
     n_fresh: int = 100
     optimizer: Literal["sgd", "adam"] = "adam"
@@ -290,10 +296,13 @@ class LstmTrainConfig:
     lr: float = 0.005
     momentum: float = 0.9
     hidden: int = 32
+    transient_weight: float = 5.0
     workers: int = 2
     threads: int = 1
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.transient_weight) and self.transient_weight >= 1.0):
+            raise ValueError(f"transient_weight must be >= 1, got {self.transient_weight}")
         if self.epochs < 1 or self.n_sequences < 10 or self.n_fresh < 1 or self.batch_size < 1:
             raise ValueError("need epochs >= 1, n_sequences >= 10, n_fresh >= 1, batch_size >= 1")
         if not self.lr > 0 or self.optimizer not in ("sgd", "adam"):
@@ -305,7 +314,8 @@ def evaluate_lstm(model: DisturbanceLstm, data: SequenceSet, d_out: np.ndarray |
     """RMSE figures of the model on ``data`` (against the noisy ``d_in`` and, if present, ``d_in_clean``).
 
     ``rmse_over_peak`` is the mean over sequences of RMSE / peak |d_in| (clean target when present):
-    the acceptance figure. ``noise_floor_over_peak`` is the same ratio for the noisy target itself
+    the acceptance figure. ``grasp_window_*`` are the same kind of figures over the first
+    ``transient_s + 0.5`` s only (mean over sequences of RMSE and of the largest error, over the peak). ``noise_floor_over_peak`` is the same ratio for the noisy target itself
     against the clean one (what no predictor of the mean can go below on the noisy target).
     """
     model.eval()
@@ -315,6 +325,7 @@ def evaluate_lstm(model: DisturbanceLstm, data: SequenceSet, d_out: np.ndarray |
         pred = model(x).numpy()
     target = data.d_in_clean if data.d_in_clean is not None else target_noisy
     peak = np.abs(target).max(axis=1)
+    n_grasp = int(round((TRANSIENT_S + 0.5) / SAMPLE_TIME_S))
     rmse_i = np.sqrt(np.mean((pred - target) ** 2, axis=1))
     out: dict[str, Any] = {
         "n": int(pred.shape[0]), "seed": data.seed,
@@ -323,6 +334,10 @@ def evaluate_lstm(model: DisturbanceLstm, data: SequenceSet, d_out: np.ndarray |
         "rmse_over_peak": float(np.mean(rmse_i / peak)),
         "rmse_over_peak_max": float(np.max(rmse_i / peak)),
         "rmse_over_mean_peak": float(np.sqrt(np.mean((pred - target) ** 2)) / peak.mean()),
+        "grasp_window_s": TRANSIENT_S + 0.5,
+        "grasp_window_rmse_over_peak": float(np.mean(np.sqrt(np.mean((pred - target)[:, :n_grasp] ** 2, axis=1))
+                                                     / peak)),
+        "grasp_window_max_error_over_peak": float(np.mean(np.abs(pred - target)[:, :n_grasp].max(axis=1) / peak)),
         "peak_n_mean": float(peak.mean()),
         "rmse_vs_noisy_n": float(np.sqrt(np.mean((pred - target_noisy) ** 2))),
     }
@@ -358,6 +373,11 @@ def train_lstm(cfg: LstmTrainConfig, out_dir: Path | None = None) -> tuple[Distu
     total = cfg.epochs * steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda step: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(step, total) / total)))
+    n_steps = int(full.d_out.shape[1])
+    weight = torch.ones(n_steps)
+    weight[:int(round((TRANSIENT_S + 0.5) / SAMPLE_TIME_S))] = cfg.transient_weight
+    weight[int(round((CARRY_TIME_S - 0.05) / SAMPLE_TIME_S)):] = cfg.transient_weight
+    weight /= weight.mean()
     gen = torch.Generator().manual_seed(cfg.seed)
     best_rmse, best_state, best_epoch, history = math.inf, None, 0, []
     t_train0 = time.perf_counter()
@@ -369,12 +389,13 @@ def train_lstm(cfg: LstmTrainConfig, out_dir: Path | None = None) -> tuple[Distu
         for step in range(steps_per_epoch):
             idx = order[step * cfg.batch_size:(step + 1) * cfg.batch_size]
             opt.zero_grad(set_to_none=True)
-            loss = torch.mean((model(x_tr[idx]) - y_tr[idx]) ** 2)
+            err2 = (model(x_tr[idx]) - y_tr[idx]) ** 2
+            loss = torch.mean(weight * err2)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
             sched.step()
-            running += loss.item() * len(idx)
+            running += err2.mean().item() * len(idx)
         model.eval()
         with torch.inference_mode():
             val_rmse = float(torch.sqrt(torch.mean((model(x_va) - y_va) ** 2)))
@@ -396,7 +417,6 @@ def train_lstm(cfg: LstmTrainConfig, out_dir: Path | None = None) -> tuple[Distu
     metrics = {"val_rmse_n_best": best_rmse, "test_split": evaluate_lstm(model, test),
                "test": evaluate_lstm(model, fresh)}
     t_test = time.perf_counter() - t_test0
-    n_steps = int(full.d_out.shape[1])
     card = {
         "model": "lstm",
         "description": "Output-disturbance sequence -> input-disturbance sequence (paper Sec. 3.2): LSTM layer -> "
@@ -421,7 +441,8 @@ def train_lstm(cfg: LstmTrainConfig, out_dir: Path | None = None) -> tuple[Distu
             "fresh_test_seed": base + 12, "n_fresh": cfg.n_fresh,
             "fresh_test_target": "d_in_clean: the same flights without sensor noise",
         },
-        "training": {**asdict(cfg), "loss": "MSE in N^2", "grad_clip_norm": 1.0,
+        "training": {**asdict(cfg), "loss": "MSE in N^2, transient samples weighted by transient_weight "
+                                            "(weights normalised to mean 1)", "grad_clip_norm": 1.0,
                      "lr_schedule": "cosine from lr to 0.05 lr, per step",
                      "selection": "epoch with the lowest validation RMSE", "best_epoch": best_epoch,
                      "history": history[:: max(1, len(history) // 20)] + history[-1:]},
@@ -432,6 +453,9 @@ def train_lstm(cfg: LstmTrainConfig, out_dir: Path | None = None) -> tuple[Distu
             "with 256. Measured on this data: batch 256 with Adam, 80 epochs, 148 s of training reached a fresh-"
             "test RMSE of 2.1 % of the mean peak; batch 64, 40 epochs, 89 s reached 0.8 %. Plain gradient "
             "descent does not get near either within the time budget.",
+            "Loss: the grasp and release transients weigh 5 times the carry (training.transient_weight), "
+            "because the feed-forward acts there; on this data it cut the largest grasp-window error from "
+            "5.1 % to 3.1 % of the peak (40 epochs). 60 epochs instead of 40 gained a little more.",
             "The recovered d_in carries the thrust noise of a flight on noisy sensors (about 0.115 N RMS, "
             "5.3 % of the mean peak on the fresh set): that part is not predictable from d_out, so the "
             "acceptance figure (metrics.test.rmse_over_peak) is measured against d_in_clean, the same flight "

@@ -72,6 +72,7 @@ def test_shipped_lstm_rmse_on_fresh_flights(shipped_lstm) -> None:
     # THEN the error against the mass-determined (noise-free) d_in is <= 2 % of the peak, and against the
     # noisy d_in it is no worse than the sensor-noise floor plus a little
     assert m["rmse_over_peak"] <= 0.02, m
+    assert m["grasp_window_rmse_over_peak"] <= 0.03, m
     assert m["rmse_vs_noisy_n"] <= 1.1 * m["noise_floor_n"] + 0.01, m
 
 
@@ -97,9 +98,11 @@ def test_lstm_config_validation(kwargs) -> None:
         LstmConfig(**kwargs)
 
 
-def test_train_config_validation() -> None:
-    with pytest.raises(ValueError, match="n_sequences"):
-        LstmTrainConfig(n_sequences=3)
+@pytest.mark.parametrize("kwargs, match", [({"n_sequences": 3}, "n_sequences"),
+                                           ({"transient_weight": 0.5}, "transient_weight")])
+def test_train_config_validation(kwargs, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        LstmTrainConfig(**kwargs)
 
 
 def test_shipped_card_documents_data_and_metrics() -> None:
@@ -107,5 +110,7 @@ def test_shipped_card_documents_data_and_metrics() -> None:
     assert "nominal DOB" in card["data"]["d_in_definition"]
     assert card["data"]["n_sequences"] == 1000
     assert card["metrics"]["test"]["rmse_over_peak"] <= 0.02
+    # the grasp transient, where the feed-forward acts, is fitted too (largest error, mean over flights)
+    assert card["metrics"]["test"]["grasp_window_max_error_over_peak"] <= 0.05
     assert card["input"]["n_steps"] == 1100 and card["input"]["sample_time_s"] == 0.01
     assert card["timing_s"]["total_from_scratch"] > 0
