@@ -461,6 +461,12 @@ def train_lstm(cfg: LstmTrainConfig, out_dir: Path | None = None) -> tuple[Distu
             "acceptance figure (metrics.test.rmse_over_peak) is measured against d_in_clean, the same flight "
             "without sensor noise; metrics.test.rmse_vs_noisy_n next to noise_floor_n shows the model sits "
             "at the noise floor on the noisy target.",
+            "What d_in holds besides the box force: the nominal DOB models no motor lag, so it books the lag "
+            "between the thrust commanded and the thrust delivered (motor time constant 0.03 s) as disturbance, "
+            "most of it in the transients. A nominal tracking system that models the motor lag itself should "
+            "be driven by the box force (the predictor's d_out_n) instead: in the noise-free demo flight (seed "
+            "1, class 5, companion.demo at this commit) the box-induced grasp peak was 1.5 mm with d_out as "
+            "d_p against 6.2 mm with this LSTM's d_p (conventional DOB: 66 mm).",
             "timing_s was measured on a 2-core machine shared with other work; the flights ran in 2 processes.",
         ],
         "timing_s": {"simulate": round(t_sim, 2), "train": round(t_train, 2),
