@@ -34,6 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
+import math
+
 import numpy as np
 
 from models.boxes import CLASSES, dataset_classes, image_seed, nuisance_strength, render_box
@@ -217,18 +219,45 @@ class SequenceSet:
         return int(self.d_out.shape[0])
 
 
-def _recover_input_disturbance(z_true_m: np.ndarray, u_applied_n: np.ndarray, k_grasp: int) -> np.ndarray:
-    """Nominal (delay-Q) DOB on the true height and the applied force, relative to just before the grasp."""
-    from companion.control.dob import ConventionalDob, DobParams
+def delivered_thrust(u_commanded_n: np.ndarray, motor_time_constant_s: float) -> np.ndarray:
+    """Mean force the motors deliver over each control period for the commanded sequence (N).
 
-    dob = ConventionalDob(DobParams(q_kind="delay", d_hat_min_n=-1e6, d_hat_max_n=1e6),
-                          sample_time_s=SAMPLE_TIME_S)
-    dob.reset(float(z_true_m[0]), 0.0)
-    d = np.empty(z_true_m.shape[0])
-    u_prev = dob.steady_input_n(0.0)
-    for k in range(z_true_m.shape[0]):
-        d[k] = dob.update(float(z_true_m[k]), u_prev)  # u applied over the previous period
-        u_prev = float(u_applied_n[k])
+    First-order motors (time constant ``motor_time_constant_s``; 0: no lag) under a command held
+    for each period: ``T(t) = u_k + (T_k - u_k) exp(-t/tau)``, averaged over the period.
+    """
+    u = np.asarray(u_commanded_n, dtype=float)
+    if motor_time_constant_s <= 0.0:
+        return u.copy()
+    a = math.exp(-SAMPLE_TIME_S / motor_time_constant_s)
+    mean_gain = motor_time_constant_s / SAMPLE_TIME_S * (1.0 - a)
+    out = np.empty_like(u)
+    thrust = float(u[0])  # steady at the start (hover)
+    for k, uk in enumerate(u):
+        out[k] = uk + (thrust - uk) * mean_gain
+        thrust = a * thrust + (1.0 - a) * uk
+    return out
+
+
+def _recover_input_disturbance(z_true_m: np.ndarray, u_applied_n: np.ndarray, k_grasp: int,
+                               motor_time_constant_s: float = 0.0, mass_kg: float = 1.2,
+                               gravity_m_s2: float = 9.81) -> np.ndarray:
+    """The input disturbance the nominal model needs, recovered from the flight (N, z up).
+
+    The nominal DOB's plant inverse (D = m (1 - z^-1)^2 / Ts^2 against the force of the previous
+    period), in the centred form that offline data allows: for the ZOH double integrator,
+    ``z[k+1] - 2 z[k] + z[k-1] = Ts^2 (a[k-1] + a[k]) / 2`` exactly, so
+    ``d[k] = m (z[k+1] - 2 z[k] + z[k-1]) / Ts^2 - (u[k-1] + u[k]) / 2 + m g`` is the disturbance at
+    ``t_k`` with no delay (the causal DOB is 1.5 samples late). ``u`` is the force the motors
+    deliver over each period with the nominal model's motor lag (``motor_time_constant_s``; the
+    image-based DOB's G_n models it), so ``d`` holds what that model does not: the box, not the
+    lag. Relative to its mean over the 0.5 s before the grasp.
+    """
+    z = np.asarray(z_true_m, dtype=float)
+    u = delivered_thrust(u_applied_n, motor_time_constant_s)
+    d = np.zeros(z.shape[0])
+    ts2 = SAMPLE_TIME_S * SAMPLE_TIME_S
+    d[1:-1] = mass_kg * (z[2:] - 2.0 * z[1:-1] + z[:-2]) / ts2 - 0.5 * (u[:-2] + u[1:-1]) + mass_kg * gravity_m_s2
+    d[0], d[-1] = d[1], d[-2]
     baseline = d[max(1, k_grasp - BASELINE_SAMPLES):k_grasp].mean()
     return d - baseline
 
@@ -242,6 +271,7 @@ def disturbance_sequence(mass_kg: float, seed: int, *, noise: bool = True) -> tu
         The flight crashed, a setpoint was not produced, or the stub's box force differs from
         the profile (the two would then disagree about the payload transient).
     """
+    from companion.control.pipeline import VehicleModel
     from companion.offline import simulate_payload_hover
     from models.lstm import output_disturbance_profile
     from sitl_stub.params import SensorNoise, StubParams
@@ -254,7 +284,9 @@ def disturbance_sequence(mass_kg: float, seed: int, *, noise: bool = True) -> tu
     if res.crashed or not res.valid.all():
         raise RuntimeError(f"offline flight (mass {mass_kg:.3f} kg, seed {seed}) crashed or lost setpoints")
     k0 = res.k_grasp
-    d_in = _recover_input_disturbance(res.pos_m[:, 2], res.u_applied_n, k0)[k0:k0 + n]
+    vehicle = VehicleModel()  # the nominal model (mass, motor lag) of the learning filter's G_n
+    d_in = _recover_input_disturbance(res.pos_m[:, 2], res.u_applied_n, k0, vehicle.motor_time_constant_s,
+                                      vehicle.mass_kg, vehicle.gravity_m_s2)[k0:k0 + n]
     d_out = output_disturbance_profile(mass_kg, t_carry_s=CARRY_TIME_S, transient_s=TRANSIENT_S,
                                        sample_time_s=SAMPLE_TIME_S, n_samples=n)
     stub_force = res.box_force_n[k0:k0 + n]
