@@ -42,12 +42,17 @@ def run(quick: bool) -> list[Row]:
     from companion.control.certificate import design_feedforward
     from companion.control.learning import SynthesisParams, box_disturbance, flight_tracking_loop
 
+    from companion.control.pipeline import PipelineConfig
+    from companion.idob import synthesis_params
+
     repeats = 3 if quick else 7
-    loop = flight_tracking_loop()
+    cfg = PipelineConfig()
+    # what a flight synthesises: the flight's own loop with the motor lag, the flight's filter settings
+    loop = flight_tracking_loop(cfg, actuator_time_constant_s=cfg.vehicle.motor_time_constant_s)
     d_p = box_disturbance(0.5)
     rows: list[Row] = []
     for kind in ("causal", "lookahead"):
-        params = SynthesisParams(kind=kind)
+        params = synthesis_params(kind, cfg)
         wall, cpu, plan = _measure(lambda: design_feedforward(d_p, loop, params=params), repeats)
         c = plan.certificate
         thr = c.thresholds
