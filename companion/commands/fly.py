@@ -55,8 +55,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       help="below this prediction confidence fly the conventional DOB")
     idob.add_argument("--force-class", type=int, default=None, metavar="K",
                       help="override the predicted weight class (misclassification studies)")
-    idob.add_argument("--filter", choices=("causal", "lookahead"), default="causal",
-                      help="learning filter used for the feed-forward")
+    idob.add_argument("--filter", choices=("causal", "lookahead"), default="lookahead",
+                      help="learning filter used for the feed-forward (look-ahead is legitimate: the "
+                           "predicted error is known before the flight)")
+    idob.add_argument("--lockstep-capture", action="store_true",
+                      help="hold the setpoint stream while the capture, prediction and synthesis run, so that "
+                           "a lockstep simulator's time stands still (never with a real vehicle)")
     p.set_defaults(func=run)
 
 
@@ -100,9 +104,11 @@ def build_flight_options(args: argparse.Namespace, out_dir: Path):
     pipeline = from_mapping(PipelineConfig, pipeline_table)
     mission = from_mapping(MissionConfig, mission_table)
     reconnect = ReconnectPolicy(action=args.reconnect, operator_allows_resume=args.allow_resume)
+    lockstep_capture = bool(getattr(args, "lockstep_capture", False))
     return FlightOptions(connect_url=args.connect, mode=args.dob, pipeline=pipeline, mission=mission,
                          control_rate_hz=args.rate_hz, reconnect=reconnect,
-                         tlog_path=str(out_dir / "flight.tlog"), wall_timeout_s=args.timeout_s)
+                         tlog_path=str(out_dir / "flight.tlog"), wall_timeout_s=args.timeout_s,
+                         pause_for_capture=lockstep_capture, link_loss_timeout_s=10.0 if lockstep_capture else 0.5)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -141,8 +147,10 @@ def run(args: argparse.Namespace) -> int:
     except ConnectTimeout as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    if certificate is not None:
-        result.metrics["certificate"] = certificate()
+    if certificate is not None:  # the capture's prediction and the learning filter's certificate
+        summary = certificate() or {}
+        result.metrics["image_dob"] = {k: v for k, v in summary.items() if k != "certificate"}
+        result.metrics["certificate"] = summary.get("certificate")
     write_flight_outputs(result, out_dir, figures=not args.no_figures, title=f"companion fly --dob {args.dob}")
     m = result.metrics
     print(f"{args.dob}: final phase {result.phase}{' (' + result.reason + ')' if result.reason else ''}; "
