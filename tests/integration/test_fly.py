@@ -173,3 +173,31 @@ def test_fly_cli_bad_input_is_one_clear_line(argv, match):
     assert proc.returncode != 0
     assert match in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("extra, expect_ff", [([], True), (["--min-confidence", "1.01"], False)])
+def test_fly_cli_image_dob_uses_the_photo_or_falls_back(tmp_path, extra, expect_ff):
+    # GIVEN a lockstep stub with the 0.5 kg box and a rendered photo of a class-5 box on disk
+    from models.boxes import render_box
+
+    photo = tmp_path / "box.png"
+    assert cv2.imwrite(str(photo), render_box(5, seed=77))
+    port_stub, port_companion = free_udp_port(), free_udp_port()
+    out = tmp_path / "run"
+    with StubProcess(["--lockstep", "--seed", "2", "--bind", f"127.0.0.1:{port_stub}",
+                      "--connect", f"udpout:127.0.0.1:{port_companion}", "--lockstep-idle-s", "15"]):
+        # WHEN companion fly --dob idob captures it in the hover (optionally demanding the impossible confidence)
+        proc = subprocess.run([sys.executable, "-m", "companion.cli", "fly", "--connect",
+                               f"udpin://127.0.0.1:{port_companion}", "--dob", "idob", "--image", str(photo),
+                               "--lockstep-capture", "--out", str(out), "--no-figures", *extra],
+                              capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    # THEN the feed-forward flew with a passed certificate, or the fallback is the conventional DOB and says why
+    assert metrics["feedforward_used"] is expect_ff
+    assert metrics["image_dob"]["predicted_class"] == 5
+    if expect_ff:
+        assert metrics["certificate"]["passed"] and metrics["peak_err_grasp_m"] < 0.04
+    else:
+        assert "below the threshold" in proc.stderr and metrics["certificate"] is None
+        assert metrics["peak_err_grasp_m"] > 0.04
