@@ -107,7 +107,7 @@ def test_train_config_validation(kwargs, match) -> None:
 
 def test_shipped_card_documents_data_and_metrics() -> None:
     card = json.loads((WEIGHTS_DIR / "lstm.json").read_text())
-    assert "nominal DOB" in card["data"]["d_in_definition"]
+    assert "nominal motor lag" in card["data"]["d_in_definition"]
     assert card["data"]["n_sequences"] == 1000
     assert card["metrics"]["test"]["rmse_over_peak"] <= 0.02
     # the grasp transient, where the feed-forward acts, is fitted too (largest error, mean over flights)
