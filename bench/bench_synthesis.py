@@ -40,7 +40,7 @@ def _measure(fn, repeats: int) -> tuple[float, float, object]:
 
 def run(quick: bool) -> list[Row]:
     from companion.control.certificate import design_feedforward
-    from companion.control.learning import SynthesisParams, box_disturbance, flight_tracking_loop
+    from companion.control.learning import box_disturbance, flight_tracking_loop
 
     from companion.control.pipeline import PipelineConfig
     from companion.idob import synthesis_params

@@ -34,7 +34,7 @@ from typing import Any, Mapping, TypeVar
 
 T = TypeVar("T")
 
-__all__ = ["ConfigError", "from_mapping", "load_toml", "replace_checked", "to_mapping"]
+__all__ = ["ConfigError", "from_mapping", "load_toml", "read_toml", "replace_checked", "to_mapping"]
 
 
 class ConfigError(ValueError):
@@ -129,13 +129,13 @@ def from_mapping(cls: type[T], mapping: Mapping[str, Any], *, _prefix: str = "")
         raise ConfigError(f"{_prefix or cls.__name__}: {exc}") from None
 
 
-def load_toml(cls: type[T], path: str | Path, *, table: str | None = None) -> T:
-    """Load ``cls`` from a TOML file (optionally from one of its tables).
+def read_toml(path: str | Path, *, tables: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Read a TOML file; with ``tables``, only those top-level tables are accepted.
 
     Raises
     ------
     ConfigError
-        If the file is missing, is not valid TOML, or holds invalid values.
+        If the file is missing, is not valid TOML, or has a table not in ``tables``.
     """
     path = Path(path)
     try:
@@ -145,6 +145,25 @@ def load_toml(cls: type[T], path: str | Path, *, table: str | None = None) -> T:
         raise ConfigError(f"config file not found: {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    if tables is not None:
+        unknown = sorted(set(data) - set(tables))
+        if unknown:
+            raise ConfigError(f"{path}: unknown table(s) {', '.join(unknown)}; accepted: {', '.join(tables)}")
+        for name in tables:
+            if not isinstance(data.get(name, {}), Mapping):
+                raise ConfigError(f"{path}: [{name}] is not a table")
+    return data
+
+
+def load_toml(cls: type[T], path: str | Path, *, table: str | None = None) -> T:
+    """Load ``cls`` from a TOML file (optionally from one of its tables).
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, is not valid TOML, or holds invalid values.
+    """
+    data = read_toml(path)
     if table is not None:
         data = data.get(table, {})
         if not isinstance(data, Mapping):

@@ -18,11 +18,8 @@ folder; prints the table.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import dataclasses
-import json
 import logging
-import math
 import sys
 import time
 from pathlib import Path

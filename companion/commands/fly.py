@@ -66,10 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def build_flight_options(args: argparse.Namespace, out_dir: Path):
     """FlightOptions from the parsed arguments (shared with ``companion demo``)."""
-    import dataclasses
-    import tomllib
-
-    from companion.config import ConfigError, from_mapping
+    from companion.config import from_mapping, read_toml
     from companion.control.pipeline import PipelineConfig
     from companion.flight import FlightOptions
     from companion.mavlink.session import ReconnectPolicy
@@ -77,16 +74,7 @@ def build_flight_options(args: argparse.Namespace, out_dir: Path):
 
     pipeline_table, mission_table = {}, {}
     if args.config is not None:
-        try:
-            with Path(args.config).open("rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ConfigError(f"config file not found: {args.config}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{args.config}: not valid TOML ({exc})") from None
-        unknown = sorted(set(data) - {"pipeline", "mission"})
-        if unknown:
-            raise ConfigError(f"{args.config}: unknown table(s) {', '.join(unknown)}; accepted: pipeline, mission")
+        data = read_toml(args.config, tables=("pipeline", "mission"))
         pipeline_table, mission_table = data.get("pipeline", {}), data.get("mission", {})
     observer = "cdob" if args.dob == "idob" else args.dob
     pipeline_table = {**pipeline_table, "observer": observer}

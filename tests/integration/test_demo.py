@@ -7,7 +7,6 @@ processes and real UDP, lockstep, fixed seeds.
 from __future__ import annotations
 
 import json
-import math
 import subprocess
 import sys
 

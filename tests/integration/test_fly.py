@@ -7,7 +7,6 @@ and the two-terminal use the README shows (``sitl-stub`` and ``companion fly`` a
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import json
 import os
 import subprocess
