@@ -1,0 +1,350 @@
+"""PX4 ULog -> the inputs of PX4's hover-thrust estimator module, and a replay of it.
+
+:func:`read_hte_feed` pulls from a ``.ulg`` exactly what PX4's ``mc_hover_thrust_estimator``
+reads (``vehicle_local_position``: ``az``, ``vx/vy/vz``, ``dist_bottom``; ``vehicle_status``
+armed; ``vehicle_land_detected`` landed and in-ground-effect; the thrust; the parameters
+MPC_THR_HOVER and HTE_*), plus PX4's own ``hover_thrust_estimate`` for comparison only.
+:func:`run_hte_feed` runs :class:`companion.control.hte.MulticopterHoverThrustEstimator` on
+one sample per logged ``vehicle_local_position`` (PX4 runs on that topic's callback), and
+:func:`compare_with_px4` measures the difference to PX4's estimate where PX4 says ``valid``.
+
+The thrust follows the firmware version (``ver_sw_release``): v1.13 and older use
+``-vehicle_local_position_setpoint.thrust[2]`` (world frame); v1.14 and newer rotate
+``vehicle_thrust_setpoint.xyz - control_allocator_status.unallocated_thrust`` by the
+``vehicle_attitude`` quaternion (:func:`companion.control.hte.thrust_up_from_body`). At each
+local-position sample the latest logged thrust / attitude / allocator sample is taken, where
+"latest" includes samples stamped up to :data:`SAME_CYCLE_S` after it (the controllers publish
+a few hundred microseconds after the estimator in the same cycle). PX4's 20 ms freshness check
+on the thrust and attitude is not applied: the logger keeps only a subsample of those topics.
+
+Limits, said plainly: a log holds what the logger kept. Where ``vehicle_local_position`` was
+logged at a lower rate than PX4 ran the estimator (real flight controllers log it at ~10 Hz and
+run the estimator at ~100 Hz), the replay fuses ten times fewer samples than PX4 did, and its
+estimate follows PX4's only approximately; the comparison reports the rates.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from companion.control.hte import HteParams, MulticopterHoverThrustEstimator, thrust_up_from_body
+from companion.replay.logdata import ReplayError
+
+__all__ = ["HteFeed", "HteReplay", "SAME_CYCLE_S", "compare_with_px4", "px4_version", "read_hte_feed",
+           "replay_hte_ulog", "run_hte_feed"]
+
+_LOG = logging.getLogger(__name__)
+
+#: A controller output stamped up to this long after a local-position sample belongs to its cycle, s.
+SAME_CYCLE_S = 0.002
+#: |estimate - range limit| below which PX4's estimate counts as pinned at its range limit.
+PINNED_TOL_NORM = 1e-4
+_ARMING_STATE_ARMED = 2
+_PX4_MPC_THR_HOVER_DEFAULT = 0.5
+
+
+@dataclass(frozen=True)
+class HteFeed:
+    """The module's inputs from one log, one row per ``vehicle_local_position`` sample.
+
+    Attributes
+    ----------
+    path : Path
+    version : str
+        Firmware release from ``ver_sw_release`` (``"v1.15.1"``), ``""`` when not logged.
+    version_tuple : tuple of int
+        (major, minor, patch), (0, 0, 0) when unknown.
+    thrust_source : str
+        Topic(s) the thrust came from.
+    t_s, accel_z_ned_m_s2, vx_m_s, vy_m_s, vz_ned_m_s, dist_bottom_m : ndarray
+        Local position timestamp (s) and the fields the module reads (NED, SI units).
+    thrust_up_norm : ndarray
+        Vertical thrust (up positive) in force at each sample; NaN when none was logged yet.
+    armed_t_s, armed : ndarray
+        Times (s) and values of ``vehicle_status`` armed state.
+    landed_t_s, landed, in_ground_effect : ndarray
+        Times (s) and values of ``vehicle_land_detected``.
+    mpc_thr_hover_norm : float
+        MPC_THR_HOVER from the log (PX4's default 0.5 when absent).
+    params : HteParams
+        HTE_* from the log, PX4 defaults for the missing ones.
+    params_from_log : tuple of str
+        The parameter names that were in the log.
+    px4_t_s, px4_hover_thrust_norm, px4_valid : ndarray
+        PX4's own ``hover_thrust_estimate`` (publication time, value, valid flag); for comparison only.
+    """
+
+    path: Path
+    version: str
+    version_tuple: tuple[int, int, int]
+    thrust_source: str
+    t_s: np.ndarray
+    accel_z_ned_m_s2: np.ndarray
+    vx_m_s: np.ndarray
+    vy_m_s: np.ndarray
+    vz_ned_m_s: np.ndarray
+    dist_bottom_m: np.ndarray
+    thrust_up_norm: np.ndarray
+    armed_t_s: np.ndarray
+    armed: np.ndarray
+    landed_t_s: np.ndarray
+    landed: np.ndarray
+    in_ground_effect: np.ndarray
+    mpc_thr_hover_norm: float
+    params: HteParams
+    params_from_log: tuple[str, ...] = ()
+    px4_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    px4_hover_thrust_norm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    px4_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+
+    @property
+    def local_position_rate_hz(self) -> float:
+        """Median rate of the logged local position, Hz."""
+        dt = np.diff(self.t_s)
+        dt = dt[dt > 0]
+        return float(1.0 / np.median(dt)) if dt.size else 0.0
+
+
+@dataclass(frozen=True)
+class HteReplay:
+    """The module's output at each local-position sample.
+
+    Attributes
+    ----------
+    t_s : ndarray
+        Local-position timestamps, s.
+    hover_thrust_norm : ndarray
+        Estimate after the sample.
+    valid : ndarray of bool
+        PX4's validity flag after the sample.
+    fused : ndarray of bool
+        Whether the sample was fused (passed the gate).
+    range_norm : tuple of float
+        The estimate's range (MPC_THR_HOVER -+ HTE_THR_RANGE, as clamped by PX4).
+    """
+
+    t_s: np.ndarray
+    hover_thrust_norm: np.ndarray
+    valid: np.ndarray
+    fused: np.ndarray
+    range_norm: tuple[float, float]
+
+
+def px4_version(release: int | None) -> tuple[str, tuple[int, int, int]]:
+    """Decode ``ver_sw_release`` (0xMMmmppTT) into ``("v1.15.1", (1, 15, 1))``."""
+    if not release:
+        return "", (0, 0, 0)
+    v = (int(release) >> 24 & 0xFF, int(release) >> 16 & 0xFF, int(release) >> 8 & 0xFF)
+    return f"v{v[0]}.{v[1]}.{v[2]}", v
+
+
+def _topic(ulog: object, name: str) -> dict[str, np.ndarray] | None:
+    found = [d for d in ulog.data_list if d.name == name]  # type: ignore[attr-defined]
+    if not found:
+        return None
+    data = min(found, key=lambda d: d.multi_id).data
+    return data if len(data.get("timestamp", ())) else None
+
+
+def _latest_index(t_src_s: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """Index of the latest source sample stamped at or before ``t + SAME_CYCLE_S`` (-1 if none)."""
+    return np.searchsorted(t_src_s, t_s + SAME_CYCLE_S, side="right") - 1
+
+
+def _held(t_src_s: np.ndarray, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    idx = _latest_index(t_src_s, t_s)
+    out = values[np.clip(idx, 0, None)].astype(np.float64)
+    out[idx < 0] = np.nan
+    return out
+
+
+def _thrust(ulog: object, t_s: np.ndarray, version: tuple[int, int, int]) -> tuple[np.ndarray, str]:
+    tsp = _topic(ulog, "vehicle_thrust_setpoint")
+    lsp = _topic(ulog, "vehicle_local_position_setpoint")
+    if version >= (1, 14, 0) or version == (0, 0, 0):
+        att = _topic(ulog, "vehicle_attitude")
+        if tsp is not None and att is not None and "xyz[2]" in tsp:
+            tt = tsp["timestamp"] * 1e-6
+            body = [_held(tt, tsp[f"xyz[{i}]"], t_s) for i in range(3)]
+            cas = _topic(ulog, "control_allocator_status")
+            if cas is not None and "unallocated_thrust[2]" in cas:
+                tc = cas["timestamp"] * 1e-6
+                un = [np.nan_to_num(_held(tc, cas[f"unallocated_thrust[{i}]"], t_s)) for i in range(3)]
+            else:
+                un = [np.zeros_like(t_s)] * 3
+            ta = att["timestamp"] * 1e-6
+            q = [_held(ta, att[f"q[{i}]"], t_s) for i in range(4)]
+            out = np.array([thrust_up_from_body((q[0][k], q[1][k], q[2][k], q[3][k]),
+                                                (body[0][k], body[1][k], body[2][k]), (un[0][k], un[1][k], un[2][k]))
+                            for k in range(t_s.shape[0])])
+            return out, "vehicle_thrust_setpoint.xyz - control_allocator_status.unallocated_thrust, rotated by vehicle_attitude"
+    if lsp is not None and "thrust[2]" in lsp:
+        return -_held(lsp["timestamp"] * 1e-6, lsp["thrust[2]"], t_s), "-vehicle_local_position_setpoint.thrust[2]"
+    return np.full(t_s.shape, np.nan), ""
+
+
+def read_hte_feed(path: str | Path) -> HteFeed:
+    """Read the hover-thrust estimator's inputs from a PX4 ULog.
+
+    Raises
+    ------
+    ReplayError
+        If the file cannot be read or has no ``vehicle_local_position`` with ``az``.
+    """
+    path = Path(path)
+    try:
+        from pyulog import ULog
+    except ImportError as exc:  # pragma: no cover - a declared dependency
+        raise ReplayError(f"pyulog is needed to read {path}: {exc}") from None
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            ulog = ULog(str(path))
+    except FileNotFoundError:
+        raise ReplayError(f"cannot read {path}: no such file") from None
+    except Exception as exc:  # pyulog raises its own and struct errors on damaged files
+        raise ReplayError(f"{path}: not a readable ULog file ({exc})") from None
+    version, vt = px4_version(ulog.msg_info_dict.get("ver_sw_release"))
+    lp = _topic(ulog, "vehicle_local_position")
+    if lp is None or "az" not in lp:
+        raise ReplayError(f"{path}: no vehicle_local_position with az: nothing to feed the hover-thrust estimator")
+    t = lp["timestamp"] * 1e-6
+    thrust, source = _thrust(ulog, t, vt)
+    st = _topic(ulog, "vehicle_status")
+    ld = _topic(ulog, "vehicle_land_detected")
+    hte = _topic(ulog, "hover_thrust_estimate")
+    init = ulog.initial_parameters
+    hte_names = ("HTE_HT_NOISE", "HTE_ACC_GATE", "HTE_HT_ERR_INIT", "HTE_THR_RANGE", "HTE_VXY_THR", "HTE_VZ_THR")
+    from_log = tuple(n for n in ("MPC_THR_HOVER", *hte_names) if n in init)
+    if ulog.changed_parameters:
+        changed = sorted({name for _, name, _ in ulog.changed_parameters if name in ("MPC_THR_HOVER", *hte_names)})
+        if changed:
+            _LOG.warning("%s: %s changed in flight; the replay uses the initial values", path, ", ".join(changed))
+    empty_f, empty_b = np.zeros(0), np.zeros(0, dtype=bool)
+    return HteFeed(
+        path=path, version=version, version_tuple=vt, thrust_source=source, t_s=t,
+        accel_z_ned_m_s2=lp["az"].astype(np.float64), vx_m_s=lp["vx"].astype(np.float64),
+        vy_m_s=lp["vy"].astype(np.float64), vz_ned_m_s=lp["vz"].astype(np.float64),
+        dist_bottom_m=lp["dist_bottom"].astype(np.float64) if "dist_bottom" in lp else np.full(t.shape, np.nan),
+        thrust_up_norm=thrust,
+        armed_t_s=st["timestamp"] * 1e-6 if st is not None else empty_f,
+        armed=(st["arming_state"] == _ARMING_STATE_ARMED) if st is not None else empty_b,
+        landed_t_s=ld["timestamp"] * 1e-6 if ld is not None else empty_f,
+        landed=ld["landed"].astype(bool) if ld is not None else empty_b,
+        in_ground_effect=(ld["in_ground_effect"].astype(bool) if ld is not None and "in_ground_effect" in ld
+                          else np.zeros(0 if ld is None else len(ld["timestamp"]), dtype=bool)),
+        mpc_thr_hover_norm=float(init.get("MPC_THR_HOVER", _PX4_MPC_THR_HOVER_DEFAULT)),
+        params=HteParams.from_px4({k: init[k] for k in hte_names if k in init}),
+        params_from_log=from_log,
+        px4_t_s=hte["timestamp"] * 1e-6 if hte is not None else empty_f,
+        px4_hover_thrust_norm=hte["hover_thrust"].astype(np.float64) if hte is not None else empty_f,
+        px4_valid=hte["valid"].astype(bool) if hte is not None else empty_b,
+    )
+
+
+def run_hte_feed(feed: HteFeed, *, params: HteParams | None = None, mpc_thr_hover_norm: float | None = None,
+                 substep_rate_hz: float | None = None) -> HteReplay:
+    """Run PX4's module logic over the feed, one step per local-position sample.
+
+    Parameters
+    ----------
+    feed : HteFeed
+    params : HteParams, optional
+        Override of the log's HTE_* parameters.
+    mpc_thr_hover_norm : float, optional
+        Override of the log's MPC_THR_HOVER.
+    substep_rate_hz : float, optional
+        Diagnostic, not PX4's behaviour on the log: emulate PX4's internal estimator rate on a
+        log that kept fewer local-position samples. Each logged interval longer than 1.5
+        periods is split into ``round(dt * rate)`` equal steps, all fed the interval's mean
+        acceleration ``(vz[k] - vz[k-1]) / dt`` (what the unlogged ``az`` samples averaged to)
+        and the thrust held at the interval's end. Default None: one step per logged sample.
+    """
+    hte = MulticopterHoverThrustEstimator(params or feed.params,
+                                          mpc_thr_hover_norm=mpc_thr_hover_norm or feed.mpc_thr_hover_norm)
+    n = feed.t_s.shape[0]
+    out, valid, fused = np.empty(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    # land detector and arming state: the latest message before each run, as the module's
+    # subscriptions see them (events at the same time as a sample are taken before it)
+    ia = il = 0
+    for k in range(n):
+        t = float(feed.t_s[k])
+        while ia < feed.armed_t_s.shape[0] and feed.armed_t_s[ia] <= t:
+            hte.set_armed(bool(feed.armed[ia]))
+            ia += 1
+        while il < feed.landed_t_s.shape[0] and feed.landed_t_s[il] <= t:
+            hte.set_landed(bool(feed.landed[il]))
+            il += 1
+        thr = float(feed.thrust_up_norm[k])
+        dt = t - float(feed.t_s[k - 1]) if k else 0.0
+        steps = int(round(dt * substep_rate_hz)) if substep_rate_hz and 1.5 < dt * substep_rate_hz < substep_rate_hz else 1
+        acc = float(feed.vz_ned_m_s[k] - feed.vz_ned_m_s[k - 1]) / dt if steps > 1 else float(feed.accel_z_ned_m_s2[k])
+        for j in range(steps, 0, -1):
+            status = hte.update_local_position(t - dt * (j - 1) / steps, acc,
+                                               thrust_up_norm=thr if math.isfinite(thr) else None,
+                                               vz_ned_m_s=float(feed.vz_ned_m_s[k]), vx_m_s=float(feed.vx_m_s[k]),
+                                               vy_m_s=float(feed.vy_m_s[k]), dist_bottom_m=float(feed.dist_bottom_m[k]))
+        out[k], valid[k], fused[k] = hte.hover_thrust_norm, hte.valid, bool(status is not None and status.fused)
+    return HteReplay(feed.t_s, out, valid, fused, (hte.range_min_norm, hte.range_max_norm))
+
+
+def compare_with_px4(feed: HteFeed, replay: HteReplay) -> dict:
+    """|ours - PX4's| at PX4's published samples where PX4 says ``valid``.
+
+    Ours is the state after the latest local-position sample at or before each PX4 publication.
+
+    Returns
+    -------
+    dict
+        ``samples``, ``median_abs_diff``, ``p95_abs_diff``, ``max_abs_diff`` (None without
+        samples), ``valid_agreement`` (share of those samples where ours is valid too),
+        ``px4_pinned_at_limit`` (PX4's valid estimate sat at MPC_THR_HOVER +- HTE_THR_RANGE),
+        ``px4_pinned_fraction``, ``local_position_rate_hz``, ``version``.
+    """
+    ok = feed.px4_valid & np.isfinite(feed.px4_hover_thrust_norm)
+    t_px4 = feed.px4_t_s[ok]
+    idx = np.searchsorted(replay.t_s, t_px4, side="right") - 1
+    inside = idx >= 0
+    px4 = feed.px4_hover_thrust_norm[ok][inside]
+    ours = replay.hover_thrust_norm[idx[inside]]
+    d = np.abs(ours - px4)
+    lo, hi = replay.range_norm
+    pinned = (np.abs(px4 - lo) < PINNED_TOL_NORM) | (np.abs(px4 - hi) < PINNED_TOL_NORM)
+    stats = {"samples": int(d.size), "version": feed.version,
+             "local_position_rate_hz": round(feed.local_position_rate_hz, 2),
+             "median_abs_diff": float(np.median(d)) if d.size else None,
+             "p95_abs_diff": float(np.percentile(d, 95)) if d.size else None,
+             "max_abs_diff": float(np.max(d)) if d.size else None,
+             "valid_agreement": float(np.mean(replay.valid[idx[inside]])) if d.size else None,
+             "px4_pinned_at_limit": bool(pinned.any()),
+             "px4_pinned_fraction": float(np.mean(pinned)) if d.size else 0.0,
+             "range_norm": [float(lo), float(hi)]}
+    return stats
+
+
+def replay_hte_ulog(path: str | Path) -> dict:
+    """Read, run and compare one ULog; the ``estimators.hte`` entry of ``replay.json``.
+
+    Returns
+    -------
+    dict
+        ``t_s``, ``hover_thrust_norm``, ``valid`` (per local-position sample), ``method``,
+        ``version``, ``thrust_source``, ``mpc_thr_hover_norm``, ``params_from_log`` and
+        ``px4_comparison`` (see :func:`compare_with_px4`; None without PX4's estimate).
+    """
+    feed = read_hte_feed(path)
+    replay = run_hte_feed(feed)
+    return {
+        "method": "PX4 mc_hover_thrust_estimator module logic (companion.control.hte) on the logged inputs",
+        "version": feed.version, "thrust_source": feed.thrust_source,
+        "mpc_thr_hover_norm": feed.mpc_thr_hover_norm, "params_from_log": list(feed.params_from_log),
+        "t_s": [float(x) for x in replay.t_s], "hover_thrust_norm": [float(x) for x in replay.hover_thrust_norm],
+        "valid": [bool(v) for v in replay.valid],
+        "px4_comparison": compare_with_px4(feed, replay) if feed.px4_t_s.size else None,
+    }
