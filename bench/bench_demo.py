@@ -17,8 +17,8 @@ __all__ = ["run"]
 
 
 def run(quick: bool) -> list[Row]:
-    from companion.commands.demo import DemoSettings
-    from companion.demo import run_demo
+    from lab.demo import DemoSettings
+    from lab.demo import run_demo
 
     repeats = 1 if quick else 3
     walls = []

@@ -21,10 +21,10 @@ NAME = "perception"
 def run(quick: bool) -> list[Row]:
     """Measure and return the rows (``quick`` uses fewer repeats)."""
     from companion.perception.predictor import Predictor
-    from models.boxes import render_box
+    from models.training.boxes import render_box
     from models.checkpoint import WEIGHTS_DIR
     from models.cnn import preprocess
-    from models.lstm import output_disturbance_profile
+    from companion.control.profile import DisturbanceProfile
 
     torch.set_num_threads(1)
     repeats = 7 if quick else 31
@@ -34,7 +34,7 @@ def run(quick: bool) -> list[Row]:
     assert ok
     data = jpeg.tobytes()
     x = torch.from_numpy(preprocess(photo)[None])
-    d_out = torch.from_numpy(output_disturbance_profile(0.3).astype(np.float32)[None])
+    d_out = torch.from_numpy(DisturbanceProfile().box_force_n(0.3).astype(np.float32)[None])
 
     def cnn() -> None:
         with torch.inference_mode():

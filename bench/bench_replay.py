@@ -27,7 +27,7 @@ def write_flight_tlog(path: Path, duration_s: float) -> int:
     """Write the benchmark flight; returns the number of messages."""
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
-    from companion.mavlink.tlog import TlogWriter
+    from mavkit.tlog import TlogWriter
 
     veh = mav.MAVLink(None, srcSystem=1, srcComponent=1)
     comp = mav.MAVLink(None, srcSystem=1, srcComponent=195)

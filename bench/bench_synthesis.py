@@ -6,7 +6,7 @@ default settings. The time goal is on the median wall time of ``design_feedforwa
 system, LP synthesis, E by interconnection, slycot and grid H-infinity norms, simulation);
 CPU time is reported beside it because the machines are shared.
 
-It then flies each plan offline on the stub's nonlinear dynamics (``companion.offline``,
+It then flies each plan offline on the stub's nonlinear dynamics (``lab.inprocess``,
 sensor noise off so that the figure is the box-induced error) and compares the measured
 ``||e|| / ||e_p||`` (flights with and without ``d_f``, same seed) with the certificate's
 prediction, for the default nominal model (the paper's double integrator) and for ``G_n``
@@ -40,7 +40,8 @@ def _measure(fn, repeats: int) -> tuple[float, float, object]:
 
 def run(quick: bool) -> list[Row]:
     from companion.control.certificate import design_feedforward
-    from companion.control.learning import box_disturbance, flight_tracking_loop
+    from companion.control.learning import flight_tracking_loop
+    from companion.control.profile import DisturbanceProfile
 
     from companion.control.pipeline import PipelineConfig
     from companion.idob import synthesis_params
@@ -49,7 +50,7 @@ def run(quick: bool) -> list[Row]:
     cfg = PipelineConfig()
     # what a flight synthesises: the flight's own loop with the motor lag, the flight's filter settings
     loop = flight_tracking_loop(cfg, actuator_time_constant_s=cfg.vehicle.motor_time_constant_s)
-    d_p = box_disturbance(0.5)
+    d_p = DisturbanceProfile().box_force_n(0.5, n_samples=1100)
     rows: list[Row] = []
     for kind in ("causal", "lookahead"):
         params = synthesis_params(kind, cfg)
@@ -78,7 +79,7 @@ def _offline_rows(d_p) -> list[Row]:
 
     from companion.control.certificate import design_feedforward
     from companion.control.learning import SynthesisParams, flight_tracking_loop
-    from companion.offline import simulate_payload_hover
+    from lab.inprocess import simulate_payload_hover
     from sitl_stub.params import SensorNoise, StubParams
 
     stub = dataclasses.replace(StubParams(), sensors=SensorNoise.none())

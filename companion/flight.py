@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Awaitable, Callable, Protocol
 
 from companion import frames
-from companion.config import to_mapping
+from mavkit.config import to_mapping
 from companion.control.pipeline import ControlPipeline, PipelineConfig, VehicleSample
 from companion.mavlink.messages import (
     PX4_OFFBOARD, Failsafe, LandedState, LinkLost, LinkRestored, SessionEvent, TelemetrySample,

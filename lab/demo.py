@@ -19,19 +19,50 @@ from typing import Any
 
 import numpy as np
 
-from companion.commands.demo import DemoSettings
 from companion.control.pipeline import PipelineConfig, VehicleModel
 from companion.flight import FlightOptions, FlightResult, write_flight_outputs
 from companion.report import FlightRecord, box_induced_peaks, jsonable, plot_comparison
-from companion.simflight import StubSettings, fly_against_stub
+from lab.udpflight import StubSettings, fly_against_stub
 
-__all__ = ["run_demo", "DemoRun"]
+__all__ = ["DEMO_MODES", "DemoRun", "DemoSettings", "run_demo"]
 
 _LOG = logging.getLogger(__name__)
 
 NOMINAL_MASS_KG = VehicleModel().mass_kg
 CLASS_MASS_STEP_KG = 0.1
 N_CLASSES = 5
+
+#: The modes the demo can fly, in the order it flies them.
+DEMO_MODES = ("none", "cdob", "hte", "idob", "idob-causal", "idob-misclassified")
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """What the demo flies (see ``companion demo --help``)."""
+
+    out_dir: Path
+    seeds: tuple[int, ...] = (1,)
+    box_mass_kg: float = 0.5
+    sensor_noise: str = "default"
+    vehicle_mass_scale: float = 1.0
+    filter_kind: str = "lookahead"
+    modes: tuple[str, ...] = DEMO_MODES
+    jobs: int = 2
+    weights: Path | None = None
+    figures: bool = True
+
+    def __post_init__(self) -> None:
+        bad = [m for m in self.modes if m not in DEMO_MODES]
+        if bad:
+            raise ValueError(f"unknown mode(s) {', '.join(bad)}; choose from {', '.join(DEMO_MODES)}")
+        if not self.seeds:
+            raise ValueError("at least one seed is needed")
+        if not 0.0 <= self.box_mass_kg <= 2.0:
+            raise ValueError("box_mass_kg must be in [0, 2]")
+        if not 0.5 <= self.vehicle_mass_scale <= 2.0:
+            raise ValueError("vehicle_mass_scale must be in [0.5, 2]")
+        if not 1 <= self.jobs <= 8:
+            raise ValueError("jobs must be in 1..8")
 
 
 @dataclass
@@ -155,7 +186,7 @@ def run_demo(settings: DemoSettings) -> dict:
     if any(m.startswith("idob") for m in settings.modes):
         import cv2
 
-        from models.boxes import render_box
+        from models.training.boxes import render_box
 
         photo = out / "box.png"
         if not cv2.imwrite(str(photo), render_box(k_true, seed=int(settings.seeds[0]) + 1000)):

@@ -34,7 +34,8 @@ from typing import Any, Mapping, TypeVar
 
 T = TypeVar("T")
 
-__all__ = ["ConfigError", "from_mapping", "load_toml", "read_toml", "replace_checked", "to_mapping"]
+__all__ = ["ConfigError", "check_ranges", "describe_fields", "from_mapping", "load_toml", "param", "read_toml",
+           "replace_checked", "to_mapping"]
 
 
 class ConfigError(ValueError):
@@ -145,6 +146,10 @@ def read_toml(path: str | Path, *, tables: tuple[str, ...] | None = None) -> dic
         raise ConfigError(f"config file not found: {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except (IsADirectoryError, PermissionError) as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
     if tables is not None:
         unknown = sorted(set(data) - set(tables))
         if unknown:
@@ -191,3 +196,75 @@ def to_mapping(instance: Any, *, shallow: bool = False) -> dict[str, Any]:
         return v
 
     return fix(out)
+
+
+def param(default: Any, unit: str = "", lo: float | None = None, hi: float | None = None, *,
+          lo_open: bool = False, hi_open: bool = False) -> Any:
+    """A dataclass field whose range and unit are declared once, in its metadata.
+
+    :func:`check_ranges` validates against it, :func:`describe_fields` writes help text from it.
+
+    Parameters
+    ----------
+    default : object
+        The default value (immutable).
+    unit : str, optional
+        SI unit (``"m"``, ``"s"``, ``"N"``, ``"1"`` for dimensionless); empty if not a quantity.
+    lo, hi : float, optional
+        Bounds; ``None`` means unbounded on that side.
+    lo_open, hi_open : bool, default False
+        Whether the bound itself is excluded.
+    """
+    return dataclasses.field(default=default, metadata={"unit": unit, "range": (lo, hi),
+                                                        "open": (lo_open, hi_open)})
+
+
+def _range_text(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
+    if lo is not None and hi is not None:
+        return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+    if lo is not None:
+        return f"{'>' if lo_open else '>='} {lo:g}"
+    if hi is not None:
+        return f"{'<' if hi_open else '<='} {hi:g}"
+    return ""
+
+
+def check_ranges(instance: Any, *, prefix: str = "") -> None:
+    """Check every field declared with :func:`param` against its range.
+
+    Raises
+    ------
+    ConfigError
+        Naming the first field out of range (or not finite), its value, range and unit.
+    """
+    for f in dataclasses.fields(instance):
+        lo, hi = f.metadata.get("range", (None, None))
+        if lo is None and hi is None:
+            continue
+        lo_open, hi_open = f.metadata.get("open", (False, False))
+        value = getattr(instance, f.name)
+        if value is None:
+            continue
+        bad = isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+        if not bad:
+            bad = ((lo is not None and (value <= lo if lo_open else value < lo))
+                   or (hi is not None and (value >= hi if hi_open else value > hi)))
+        if bad:
+            unit = f.metadata.get("unit", "")
+            raise ConfigError(f"{prefix}{f.name} = {value!r} is out of range "
+                              f"{_range_text(lo, hi, lo_open, hi_open)}{' ' + unit if unit else ''}")
+
+
+def describe_fields(cls: type) -> list[str]:
+    """One line per field: ``name = default  [range] unit`` (for ``--help`` and docs)."""
+    lines = []
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else "(table)"
+        lo, hi = f.metadata.get("range", (None, None))
+        rng = _range_text(lo, hi, *f.metadata.get("open", (False, False)))
+        unit = f.metadata.get("unit", "")
+        extra = "  ".join(x for x in (rng, unit) if x)
+        lines.append(f"{f.name} = {default!r}{'  ' + extra if extra else ''}")
+    return lines

@@ -3,7 +3,7 @@
 Each record is an 8-byte big-endian unsigned integer (microseconds since the Unix epoch)
 followed by one raw MAVLink packet. The writer is used by the companion and by the stub for
 every packet they send and receive; readers are pymavlink's ``mavutil`` and
-:mod:`companion.replay`.
+:mod:`companion.replay` and the stub's playback.
 """
 
 from __future__ import annotations
@@ -12,9 +12,11 @@ import logging
 import struct
 import time
 from pathlib import Path
-from typing import BinaryIO, Callable
+from typing import BinaryIO, Callable, Iterator
 
-__all__ = ["TlogWriter"]
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+__all__ = ["TlogWriter", "frame_records", "looks_like_tlog"]
 
 _LOG = logging.getLogger(__name__)
 _STAMP = struct.Struct(">Q")
@@ -66,3 +68,120 @@ class TlogWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+#: Largest stamp step (s) a resynchronisation candidate may have from the last good record.
+_RESYNC_WINDOW_S = 3600.0
+
+
+def looks_like_tlog(head: bytes) -> bool:
+    """Whether the first bytes of a file hold a ``.tlog`` record with a valid (CRC-checked) packet,
+    at the start or after some damaged bytes."""
+    if len(head) < 16:
+        return False
+    mav = mavlink.MAVLink(None)
+    end = _record_end(head, 0)
+    if head[8] in (0xFD, 0xFE) and 0 <= end <= len(head) and _decodes(mav, head, 0, end):
+        return True
+    return _resync(mav, head, 0, None) >= 0
+
+
+def _record_end(data: bytes, pos: int) -> int:
+    """End offset of the record at ``pos``, or -1 if its header is not a MAVLink header."""
+    n = len(data)
+    if pos + 16 > n:
+        return -1
+    magic = data[pos + 8]
+    if magic == 0xFD:
+        return pos + 8 + data[pos + 9] + (25 if data[pos + 10] & 1 else 12)
+    if magic == 0xFE:
+        return pos + 16 + data[pos + 9]
+    return -1
+
+
+def _decodes(mav: "mavlink.MAVLink", data: bytes, pos: int, end: int) -> bool:
+    try:
+        msg = mav.decode(bytearray(data[pos + 8:end]))
+    except Exception:  # pymavlink raises MAVError and struct errors on damaged packets
+        return False
+    return not isinstance(msg, mavlink.MAVLink_unknown)
+
+
+def _resync(mav: "mavlink.MAVLink", data: bytes, start: int, last_stamp_us: int | None) -> int:
+    """Offset of the next record at or after ``start`` that decodes, or -1."""
+    n = len(data)
+    pos = start
+    while pos + 16 <= n:
+        a = data.find(b"\xfd", pos + 8)
+        b = data.find(b"\xfe", pos + 8)
+        cands = [c for c in (a, b) if c >= 0]
+        if not cands:
+            return -1
+        cand = min(cands) - 8
+        end = _record_end(data, cand)
+        if 0 <= end <= n:
+            stamp = _STAMP.unpack_from(data, cand)[0]
+            plausible = last_stamp_us is None or abs(stamp - last_stamp_us) <= _RESYNC_WINDOW_S * 1e6
+            if plausible and _decodes(mav, data, cand, end):
+                return cand
+        pos = cand + 1
+    return -1
+
+
+def frame_records(data: bytes, warnings: list[str], mav: "mavlink.MAVLink | None" = None
+                  ) -> Iterator[tuple[int, int, int, int, int]]:
+    """Split a ``.tlog`` into its records, stepping over damage.
+
+    Parameters
+    ----------
+    data : bytes
+        The whole file.
+    warnings : list of str
+        Receives one line per kind of damage found (appended when the generator finishes).
+    mav : pymavlink MAVLink, optional
+        Decoder used to confirm resynchronisation candidates.
+
+    Yields
+    ------
+    (pos, end, msgid, src_system, src_component)
+        ``data[pos:pos + 8]`` is the stamp, ``data[pos + 8:end]`` the raw packet. Packets are not
+        CRC-checked here (decode them for that); a record whose length does not lead to another
+        record is treated as damaged.
+    """
+    mav = mav or mavlink.MAVLink(None)
+    n = len(data)
+    bad = 0
+    pos = 0
+    end0 = _record_end(data, 0)
+    if end0 < 0 or end0 > n or not _decodes(mav, data, 0, end0):
+        first = _resync(mav, data, 0, None)
+        if first < 0:
+            warnings.append("no MAVLink record found")
+            return
+        warnings.append(f"skipped {first} bytes of damaged data at the start of the file")
+        pos = first
+    prev = pos
+    try:
+        while pos < n:
+            end = _record_end(data, pos)
+            if end > n or (end < 0 and n - pos < 16):
+                warnings.append(f"truncated record at byte {pos} of {n} (file cut short); ignored")
+                return
+            if end < 0 or (end + 8 < n and data[end + 8] not in (0xFD, 0xFE)):
+                bad += 1
+                nxt = _resync(mav, data, pos + 1, _STAMP.unpack_from(data, prev)[0])
+                if nxt < 0:
+                    warnings.append(f"damaged data from byte {pos} to the end; ignored")
+                    return
+                pos = nxt
+                continue
+            if data[pos + 8] == 0xFD:
+                yield (pos, end, data[pos + 15] | (data[pos + 16] << 8) | (data[pos + 17] << 16),
+                       data[pos + 13], data[pos + 14])
+            else:
+                yield pos, end, data[pos + 13], data[pos + 11], data[pos + 12]
+            prev = pos
+            pos = end
+    finally:
+        if bad:
+            warnings.append(f"{bad} damaged record(s) skipped (bad framing)")

@@ -6,7 +6,7 @@ softmax is applied by :func:`predict_proba` (training uses the logits with cross
 is the same loss as softmax + classification output).
 
 Preprocessing (:func:`preprocess`) is the single function that turns any decoded OpenCV image
-into the network input, used by ``models.datasets`` for training and by the predictor for
+into the network input, used by ``models.training.datasets`` for training and by the predictor for
 inference:
 
 1. colour handling: grayscale (2-D or one channel) -> 3 equal channels; BGRA -> alpha composited

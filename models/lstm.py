@@ -7,10 +7,9 @@ output, sequence to sequence. The input at step ``k`` is the output disturbance 
 ``scale_n`` inside the module so that the LSTM sees numbers of order one; callers work in
 newtons.
 
-:func:`output_disturbance_profile` is the paper's "output disturbance profile" built from a
-mass: the box's weight builds up over the payload transient after the grasp (sample 0 = the
-grasp command), is carried for ``t_carry_s``, and falls off over the transient after the
-release, using the stub's own :func:`sitl_stub.payload.load_fraction`.
+The output-disturbance profile fed to it is built by the companion from the predicted mass and
+its own prior about the load (``companion.control.profile.DisturbanceProfile``); this module holds
+only the network.
 """
 
 from __future__ import annotations
@@ -22,12 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from sitl_stub.payload import load_fraction
-
-__all__ = ["DisturbanceLstm", "LstmConfig", "output_disturbance_profile", "predict_sequence"]
-
-#: Gravity used for the box weight (m/s^2), the project's default.
-GRAVITY_M_S2 = 9.81
+__all__ = ["DisturbanceLstm", "LstmConfig", "predict_sequence"]
 
 
 @dataclass(frozen=True)
@@ -76,42 +70,3 @@ def predict_sequence(model: DisturbanceLstm, d_out_n: np.ndarray) -> np.ndarray:
     with torch.inference_mode():
         y = model(x).numpy().astype(np.float64)
     return y[0] if single else y
-
-
-def output_disturbance_profile(mass_kg: float, *, t_carry_s: float = 10.0, transient_s: float = 1.0,
-                               sample_time_s: float = 0.01, n_samples: int | None = None,
-                               gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
-    """The box's force on the drone from the grasp command on: ``d_out = -m g (f(t) - f(t - t_carry))``.
-
-    Parameters
-    ----------
-    mass_kg : float
-        Box mass (kg, >= 0).
-    t_carry_s : float, default 10.0
-        Time from the grasp command to the release command (s, > 0).
-    transient_s : float, default 1.0
-        Length of the load build-up / fall-off (s, > 0), as the stub's payload transient.
-    sample_time_s : float, default 0.01
-        Sample period (s, > 0); sample ``i`` is at ``i * sample_time_s`` after the grasp command.
-    n_samples : int, optional
-        Length; default covers grasp to release plus one transient
-        (``round((t_carry_s + transient_s) / sample_time_s)``, 1100 for the defaults).
-    gravity_m_s2 : float, default 9.81
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(n_samples,)`` newtons, z up (a hanging box is negative).
-    """
-    for name, v in (("t_carry_s", t_carry_s), ("transient_s", transient_s), ("sample_time_s", sample_time_s)):
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"{name} must be a positive number, got {v}")
-    if not (math.isfinite(mass_kg) and mass_kg >= 0):
-        raise ValueError(f"mass_kg must be a finite number >= 0, got {mass_kg}")
-    if n_samples is None:
-        n_samples = int(round((t_carry_s + transient_s) / sample_time_s))
-    if n_samples < 1:
-        raise ValueError(f"n_samples must be >= 1, got {n_samples}")
-    t = np.arange(n_samples) * sample_time_s
-    carried = np.asarray(load_fraction(t, transient_s)) - np.asarray(load_fraction(t - t_carry_s, transient_s))
-    return -mass_kg * gravity_m_s2 * carried

@@ -2,7 +2,7 @@
 
 No sockets, no clocks: every method takes the simulated time ``now_s`` and returns the MAVLink
 messages to send (pymavlink message objects, encoded by :mod:`sitl_stub.server`). The behaviour
-copies PX4 as described in ``PX4_INTERFACE.md``:
+copies PX4 as described in ``docs/px4.md``:
 
 * custom_mode ``main << 16 | sub << 24``; base_mode flags as PX4's ``get_mavlink_mode_state``;
 * boot disarmed in POSCTL; arming refused after a crash; disarm refused in the air unless

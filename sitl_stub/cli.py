@@ -21,8 +21,8 @@ import logging
 import sys
 from pathlib import Path
 
-from companion.config import ConfigError, replace_checked
-from companion.mavlink.url import UrlError, parse_url
+from mavkit.config import ConfigError, replace_checked
+from mavkit.url import UrlError, parse_url
 
 __all__ = ["main", "build_parser"]
 

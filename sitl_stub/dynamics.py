@@ -30,7 +30,7 @@ Relation to the paper: its mixing matrix with ``F_i = k_F omega_i^2`` gives the 
 its z-up frame; FRD's y and z axes point opposite to FLU's, which flips the signs of the pitch
 and yaw rows. The paper's translational equations are the third column of the Z-Y-X rotation
 times thrust; with thrust along -z_FRD and gravity along +z_NED they become the lines above
-(DESIGN.md's typo corrections: ``cos phi cos theta`` multiplies ``u1/m`` only, and the y line
+(corrections of the paper's typos, see docs/architecture.md: ``cos phi cos theta`` multiplies ``u1/m`` only, and the y line
 ends in ``sin phi cos psi``). The paper's ``c6 = d/Jz`` would multiply a yaw *torque* by a
 length; the stub uses ``c6 = 1/Jz`` so that ``u4`` is the torque ``k_M sum(+-omega^2)``.
 ``m_t = m`` unless the payload's mass is added to the vehicle's inertia; ``f_ext`` is the box

@@ -3,7 +3,7 @@
 Every parameter set is a frozen dataclass whose field names carry their unit. Each field's
 docstring line gives its default, accepted range and unit; ``__post_init__`` enforces the range
 (so a TOML file with a bad value fails with a message naming the field). Load a TOML file with
-:func:`load_stub_params`; unknown keys are rejected by :mod:`companion.config`.
+:func:`load_stub_params`; unknown keys are rejected by :mod:`mavkit.config`.
 
 TOML layout (every key optional; absent keys keep their defaults)::
 
@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.config import ConfigError, from_mapping, load_toml
+from mavkit.config import ConfigError, from_mapping, load_toml
 
 __all__ = [
     "AirframeParams",
@@ -356,7 +356,7 @@ def load_stub_params(path: str | Path | None = None) -> StubParams:
 
     Raises
     ------
-    companion.config.ConfigError
+    mavkit.config.ConfigError
         Missing file, invalid TOML, an unknown key (named, with the accepted ones) or a value
         out of range.
     """

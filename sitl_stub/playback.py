@@ -26,7 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from companion.mavlink.url import UrlError, parse_url
+from mavkit.url import UrlError, parse_url
 
 __all__ = ["PlaybackError", "PlaybackStats", "load_vehicle_packets", "main", "run_playback"]
 
@@ -94,7 +94,7 @@ def load_vehicle_packets(log_path: str | Path) -> tuple[list[tuple[int, bytes, i
     """
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    from companion.replay.tlog import frame_records
+    from mavkit.tlog import frame_records
 
     path = Path(log_path)
     try:

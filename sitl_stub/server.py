@@ -30,7 +30,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mav
 
-from companion.mavlink.tlog import TlogWriter
+from mavkit.tlog import TlogWriter
 from sitl_stub.autopilot import Autopilot, AutopilotOptions
 from sitl_stub.faults import DOWNLINK, UPLINK, FaultConfig, FaultInjector
 from sitl_stub.params import StubParams

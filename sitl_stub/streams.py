@@ -5,7 +5,7 @@ estimate; :class:`StreamScheduler` decides, tick by tick, which streams are due.
 kept in integer microseconds of simulated time, so the schedule is exact and repeatable; a
 stream is sent at most once per tick (the tick is the control period, 0.01 s).
 
-Defaults are PX4's onboard-link rates (``PX4_INTERFACE.md``); ``MAV_CMD_SET_MESSAGE_INTERVAL``
+Defaults are PX4's onboard-link rates (``docs/px4.md``); ``MAV_CMD_SET_MESSAGE_INTERVAL``
 changes any of them (interval ``-1`` off, ``0`` back to the default).
 """
 

@@ -2,7 +2,7 @@
 
 Writes ``N`` images (balanced over the weight classes k = 1..5) and ``DIR/labels.csv`` with the
 columns ``file,class,mass_kg``. The same ``--seed`` always writes the same pictures; they are the
-images the CNN is trained and tested on (``models.boxes.render_box``).
+images the CNN is trained and tested on (``models.training.boxes.render_box``).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from models.boxes import nuisance_strength, write_dataset
+    from models.training.boxes import nuisance_strength, write_dataset
 
     try:
         strength = nuisance_strength(args.strength)

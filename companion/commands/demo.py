@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["register", "run", "run_demo", "DemoSettings"]
+__all__ = ["register", "run"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -49,36 +49,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-@dataclasses.dataclass(frozen=True)
-class DemoSettings:
-    """What the demo flies (see ``companion demo --help``)."""
-
-    out_dir: Path
-    seeds: tuple[int, ...] = (1,)
-    box_mass_kg: float = 0.5
-    sensor_noise: str = "default"
-    vehicle_mass_scale: float = 1.0
-    filter_kind: str = "lookahead"
-    modes: tuple[str, ...] = ("none", "cdob", "hte", "idob", "idob-causal", "idob-misclassified")
-    jobs: int = 2
-    weights: Path | None = None
-    figures: bool = True
-
-    def __post_init__(self) -> None:
-        allowed = {"none", "cdob", "hte", "idob", "idob-causal", "idob-misclassified"}
-        bad = [m for m in self.modes if m not in allowed]
-        if bad:
-            raise ValueError(f"unknown mode(s) {', '.join(bad)}; choose from {', '.join(sorted(allowed))}")
-        if not self.seeds:
-            raise ValueError("at least one seed is needed")
-        if not 0.0 <= self.box_mass_kg <= 2.0:
-            raise ValueError("box_mass_kg must be in [0, 2]")
-        if not 0.5 <= self.vehicle_mass_scale <= 2.0:
-            raise ValueError("vehicle_mass_scale must be in [0.5, 2]")
-        if not 1 <= self.jobs <= 8:
-            raise ValueError("jobs must be in 1..8")
-
-
 def _parse_seeds(text: str) -> tuple[int, ...]:
     try:
         seeds = tuple(int(s) for s in text.split(",") if s.strip())
@@ -91,6 +61,8 @@ def _parse_seeds(text: str) -> tuple[int, ...]:
 
 def run(args: argparse.Namespace) -> int:
     try:
+        from lab.demo import DemoSettings, run_demo
+
         settings = DemoSettings(
             out_dir=args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S"),
             seeds=_parse_seeds(args.seeds), box_mass_kg=args.box_mass_kg, sensor_noise=args.sensor_noise,
@@ -100,17 +72,9 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from companion.demo import run_demo
 
     summary = run_demo(settings)
     print(summary["table"])
     print(f"\nwrote {settings.out_dir / 'report.md'}, {settings.out_dir / 'metrics.json'} and figures "
           f"in {time.perf_counter() - summary['t0']:.1f} s")
     return 0 if summary["ok"] else 1
-
-
-def run_demo(settings: DemoSettings) -> dict:
-    """Programmatic entry (tests); see :func:`companion.demo.run_demo`."""
-    from companion.demo import run_demo as _run
-
-    return _run(settings)

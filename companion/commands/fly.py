@@ -66,7 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def build_flight_options(args: argparse.Namespace, out_dir: Path):
     """FlightOptions from the parsed arguments (shared with ``companion demo``)."""
-    from companion.config import from_mapping, read_toml
+    from mavkit.config import from_mapping, read_toml
     from companion.control.pipeline import PipelineConfig
     from companion.flight import FlightOptions
     from companion.mavlink.session import ReconnectPolicy
@@ -100,10 +100,10 @@ def build_flight_options(args: argparse.Namespace, out_dir: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.config import ConfigError
+    from mavkit.config import ConfigError
     from companion.flight import fly, write_flight_outputs
     from companion.mavlink.session import ConnectTimeout
-    from companion.mavlink.url import UrlError, parse_url
+    from mavkit.url import UrlError, parse_url
 
     try:
         parse_url(args.connect)

@@ -80,7 +80,7 @@ def _table(rows: list) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``companion predict``; returns the exit code."""
-    from companion.config import ConfigError
+    from mavkit.config import ConfigError
     from companion.perception.predictor import Predictor, PredictorConfig
     from models.checkpoint import CheckpointError
     from models.cnn import ImageError

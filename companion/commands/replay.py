@@ -66,12 +66,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the replay; 0 on success (also when the log holds no airborne data), 1 on a bad log."""
-    from companion.config import ConfigError
+    from mavkit.config import ConfigError
     from companion.replay.logdata import ReplayError
     from companion.replay.run import ReplayOptions, replay_log, summary_text, write_report
     from companion.replay.segments import SegmentParams
 
-    from companion.config import from_mapping
+    from mavkit.config import from_mapping
     from companion.control.pipeline import PipelineConfig
 
     try:

@@ -140,9 +140,10 @@ def format_certificate(cert, header: list[str]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.config import ConfigError, from_mapping, load_toml, replace_checked
+    from mavkit.config import ConfigError, from_mapping, load_toml, replace_checked
     from companion.control.certificate import design_feedforward
-    from companion.control.learning import SynthesisParams, box_disturbance, flight_tracking_loop
+    from companion.control.learning import SynthesisParams, flight_tracking_loop
+    from companion.control.profile import DisturbanceProfile
     from companion.control.pipeline import PipelineConfig
 
     try:
@@ -166,8 +167,12 @@ def run(args: argparse.Namespace) -> int:
                 raise ConfigError(f"--duration-s must be in (0, 600] s, got {args.duration_s}")
             k = args.box_class if args.box_class is not None else DEFAULT_BOX_CLASS
             box_kg = 0.1 * k
-            d_p = box_disturbance(box_kg, ts_s=ts, release_s=args.release_after_s, duration_s=args.duration_s,
-                                  transient_s=args.transient_s, gravity_m_s2=cfg.vehicle.gravity_m_s2)
+            if not (math.isfinite(args.release_after_s) and args.release_after_s > 0):
+                raise ConfigError(f"--release-after-s must be a positive number of seconds, got {args.release_after_s}")
+            profile = DisturbanceProfile(transient_s=args.transient_s)
+            d_p = profile.box_force_n(box_kg, ts_s=ts, t_carry_s=args.release_after_s,
+                                      n_samples=int(round(args.duration_s / ts)),
+                                      gravity_m_s2=cfg.vehicle.gravity_m_s2)
             source = (f"box class {k} ({box_kg:.1f} kg): grasp at step 0, release after {args.release_after_s:g} s, "
                       f"ramps {args.transient_s:g} s, {d_p.size} samples")
         if not (math.isfinite(args.actuator_tau_s) and 0.0 <= args.actuator_tau_s <= 1.0):

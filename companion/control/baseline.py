@@ -12,7 +12,7 @@ To track a reference ``r(t)`` the same laws are written in the errors ``e = r - 
     phi*      = ( a_x sin psi - a_y cos psi) / (u_bar / m)
     psi*      = yaw reference
 
-which is the small-angle inversion of the corrected translational dynamics (DESIGN.md)::
+which is the small-angle inversion of the corrected translational dynamics (docs/architecture.md)::
 
     x'' = (u1/m)(cos phi sin theta cos psi + sin phi sin psi)
     y'' = (u1/m)(cos phi sin theta sin psi - sin phi cos psi)

@@ -51,7 +51,7 @@ try:
 except ImportError:  # optional: only a speed-up
     threadpool_limits = None
 
-from companion.config import ConfigError
+from mavkit.config import ConfigError
 from companion.control.learning import (
     LearningFilter,
     SynthesisParams,

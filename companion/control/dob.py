@@ -13,7 +13,7 @@ pole at ``z = -1`` and is improper, so ``D`` is built as ``Q G_zoh^{-1}`` for a 
 the zero at ``-1``:
 
 * ``q_kind = "delay"`` (the paper): ``Q = z^-1`` (``[A, B, C, D] = [0, 1, 1, 0]``) and
-  ``D = (m/Ts^2)(1 - z^-1)^2`` (DESIGN.md). This pair is matched only approximately
+  ``D = (m/Ts^2)(1 - z^-1)^2`` (the paper's plant inverse). This pair is matched only approximately
   (``D G_zoh = (z^-1 + z^-2)/2``, half a sample off ``Q``), and it is noisy: ``D`` is a raw
   double difference (gain ``4 m/Ts^2 = 48000 N/m`` at Nyquist).
 * ``q_kind = "binomial"`` / ``"butterworth"`` (low pass). With ``w = z^-1``::
@@ -30,7 +30,7 @@ the zero at ``-1``:
   continuous relative degree of Q at >= 2 (``m s^2 Q`` proper).
 
 Tuning of the default (binomial, order 4, type 3, 0.9 Hz, one Nyquist zero), measured with
-:func:`companion.offline.simulate_payload_hover` on the stub's default sensor noise (position
+:func:`lab.inprocess.simulate_payload_hover` on the stub's default sensor noise (position
 3 mm / 1 s Gauss-Markov, velocity 15 mm/s / 0.2 s): hover thrust noise std(u1) = 1.7-1.8 % of
 hover thrust (limit 2 %), lowest height 0.936 m with the 0.5 kg box at 1 m. The noise grows
 roughly as bandwidth^1.5: 1.0 Hz reaches 0.95 m but costs 2.1 %. Type 3 is what makes a

@@ -50,7 +50,7 @@ import numpy as np
 import scipy.linalg
 from scipy.optimize import linprog
 
-from companion.config import ConfigError
+from mavkit.config import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +63,6 @@ __all__ = [
     "energy_band",
     "error_system",
     "error_system_paper",
-    "box_disturbance",
     "flight_tracking_loop",
     "feedback_response",
     "freq_response",
@@ -259,25 +258,6 @@ def flight_tracking_loop(config: Any = None, *, actuator_time_constant_s: float 
         plant=nominal_plant(pipe.dob.mass_kg, ts, actuator_time_constant_s),
         controller=pipe.baseline.z_channel().controller_matrices(),
         q_filter=pipe.dob.q_filter(), plant_inverse=pipe.dob.plant_inverse(), ts_s=ts)
-
-
-def box_disturbance(box_mass_kg: float, *, ts_s: float = 0.01, grasp_s: float = 0.0, release_s: float = 10.0,
-                    duration_s: float = 11.0, transient_s: float = 1.0, gravity_m_s2: float = 9.81) -> np.ndarray:
-    """Input-disturbance profile of a box (N, z up, negative), sample 0 at time 0.
-
-    ``d(t) = -m_box g f(t)`` with ``f`` rising by :func:`sitl_stub.payload.load_fraction`
-    after ``grasp_s`` and falling back the same way after ``release_s`` (from the
-    fraction reached at the release).  Used when no learned prediction is given.
-    """
-    from sitl_stub.payload import load_fraction
-
-    if not (box_mass_kg >= 0 and ts_s > 0 and duration_s > 0 and release_s >= grasp_s):
-        raise ValueError("need box_mass_kg >= 0, ts_s > 0, duration_s > 0 and release_s >= grasp_s")
-    t = np.arange(int(round(duration_s / ts_s))) * ts_s
-    held = load_fraction(release_s - grasp_s, transient_s)
-    frac = np.where(t < release_s, load_fraction(t - grasp_s, transient_s),
-                    held * (1.0 - load_fraction(t - release_s, transient_s)))
-    return -box_mass_kg * gravity_m_s2 * frac
 
 
 def simulate(sys: control.StateSpace, u: np.ndarray) -> np.ndarray:

@@ -146,7 +146,7 @@ class Px4Session:
 
         Raises
         ------
-        companion.mavlink.transport.TransportError, companion.mavlink.url.UrlError
+        companion.mavlink.transport.TransportError, mavkit.url.UrlError
             If the link cannot be opened.
         """
         if self._transport is not None:

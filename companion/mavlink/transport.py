@@ -6,7 +6,7 @@ One :class:`MavlinkTransport` owns one link. It encodes outgoing messages with
 event loop's read handler*, so a caller that answers telemetry with a setpoint does so without
 an extra scheduling hop.
 
-Link kinds (see :mod:`companion.mavlink.url` for the URL spellings)
+Link kinds (see :mod:`mavkit.url` for the URL spellings)
 --------------------------------------------------------------------
 ``udpin``
     Bind ``HOST:PORT``; reply to the address of the last datagram received. Until someone
@@ -24,7 +24,7 @@ parser is reset after each datagram), so a garbage datagram cannot swallow the n
 A send on a closed link, or one the OS refuses, is counted in ``tx_errors`` and does not raise.
 
 Every packet sent and every packet received can be recorded to a ``.tlog``
-(:class:`companion.mavlink.tlog.TlogWriter`) stamped with the wall clock, as .tlog readers expect.
+(:class:`mavkit.tlog.TlogWriter`) stamped with the wall clock, as .tlog readers expect.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from companion.mavlink.tlog import TlogWriter
-from companion.mavlink.url import ConnectionUrl, parse_url
+from mavkit.tlog import TlogWriter
+from mavkit.url import ConnectionUrl, parse_url
 
 __all__ = ["LinkStats", "MavlinkTransport", "TransportError", "open_transport", "set_realtime_priority"]
 
@@ -374,7 +374,7 @@ async def open_transport(url: str | ConnectionUrl, on_message: MessageCallback, 
     ----------
     url : str or ConnectionUrl
         ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``serial:DEVICE[:BAUD]`` (see
-        :func:`companion.mavlink.url.parse_url`).
+        :func:`mavkit.url.parse_url`).
     on_message : callable
         Receives each decoded message (inside the loop's read handler).
     source_system, source_component : int
@@ -388,7 +388,7 @@ async def open_transport(url: str | ConnectionUrl, on_message: MessageCallback, 
 
     Raises
     ------
-    companion.mavlink.url.UrlError
+    mavkit.url.UrlError
         For a URL that cannot be parsed.
     TransportError
         If the socket cannot be bound, the host not resolved, or the serial port not opened.

@@ -27,6 +27,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from companion.control.profile import DisturbanceProfile
+
 __all__ = ["Prediction", "Predictor", "PredictorConfig"]
 
 log = logging.getLogger(__name__)
@@ -42,8 +44,8 @@ class PredictorConfig:
         Below this confidence the prediction is flagged ``fallback`` (range [0, 1]).
     t_carry_s : float, default 10.0
         Grasp command to release command (s, > 0); the mission grasps at 5 s and releases at 15 s.
-    transient_s : float, default 1.0
-        Payload build-up / fall-off time (s, > 0), the stub's ``payload.transient_s``.
+    profile : DisturbanceProfile, default DisturbanceProfile()
+        The companion's prior about the load's shape and timing (smoothstep over 1 s).
     sample_time_s : float, default 0.01
         Sample period of the profiles (s), the control period; the LSTM was trained at 0.01 s.
     gravity_m_s2 : float, default 9.81
@@ -54,7 +56,7 @@ class PredictorConfig:
 
     confidence_threshold: float = 0.6
     t_carry_s: float = 10.0
-    transient_s: float = 1.0
+    profile: DisturbanceProfile = DisturbanceProfile()
     sample_time_s: float = 0.01
     gravity_m_s2: float = 9.81
     torch_threads: int = 1
@@ -62,7 +64,7 @@ class PredictorConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.confidence_threshold <= 1.0:
             raise ValueError(f"confidence_threshold must be in [0, 1], got {self.confidence_threshold}")
-        for name in ("t_carry_s", "transient_s", "sample_time_s", "gravity_m_s2"):
+        for name in ("t_carry_s", "sample_time_s", "gravity_m_s2"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v}")
@@ -72,7 +74,8 @@ class PredictorConfig:
     @property
     def n_samples(self) -> int:
         """Profile length: grasp to release plus one transient (1100 for the defaults)."""
-        return int(round((self.t_carry_s + self.transient_s) / self.sample_time_s))
+        p = self.profile
+        return int(round((self.t_carry_s + p.release_delay_s + p.transient_s) / self.sample_time_s))
 
 
 @dataclass(frozen=True)
@@ -119,14 +122,11 @@ class Predictor:
 
     def __init__(self, cnn: Any, lstm: Any, cnn_card: dict[str, Any], lstm_card: dict[str, Any],
                  config: PredictorConfig) -> None:
-        from models.lstm import output_disturbance_profile
-
         self.cnn, self.lstm = cnn, lstm
         self.cnn_card, self.lstm_card = cnn_card, lstm_card
         self.config = config
         self.classes: tuple[int, ...] = tuple(int(k) for k in cnn_card["classes"])
         self.class_mass_kg: tuple[float, ...] = tuple(float(m) for m in cnn_card["mass_kg"])
-        self._profile = output_disturbance_profile
         trained_ts = float(lstm_card.get("input", {}).get("sample_time_s", config.sample_time_s))
         if abs(trained_ts - config.sample_time_s) > 1e-12:
             log.warning("LSTM was trained at %.4g s, profiles are sampled at %.4g s", trained_ts,
@@ -185,8 +185,8 @@ class Predictor:
         from models.lstm import predict_sequence
 
         c = self.config
-        d_out = self._profile(mass_kg, t_carry_s=c.t_carry_s, transient_s=c.transient_s,
-                              sample_time_s=c.sample_time_s, gravity_m_s2=c.gravity_m_s2)
+        d_out = c.profile.box_force_n(mass_kg, ts_s=c.sample_time_s, t_carry_s=c.t_carry_s,
+                                      n_samples=c.n_samples, gravity_m_s2=c.gravity_m_s2)
         return d_out, predict_sequence(self.lstm, d_out)
 
     # ------------------------------------------------------------------ whole chain

@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
-
-if TYPE_CHECKING:  # pragma: no cover
-    from companion.replay.run import ReplayResult
 
 __all__ = ["plot_replay"]
 
@@ -22,7 +19,7 @@ def _pyplot():
     return plt
 
 
-def _shade(ax, result: "ReplayResult") -> None:
+def _shade(ax, result: Any) -> None:
     for s in result.segments:
         ax.axvspan(s.t_start_s, s.t_end_s, color="tab:green", alpha=0.07, lw=0)
     for t, kind in result.log.events:
@@ -37,7 +34,7 @@ def _legend(ax) -> None:
         ax.text(0.5, 0.5, "no data in the log", transform=ax.transAxes, ha="center", va="center")
 
 
-def plot_replay(result: "ReplayResult", out_dir: Path) -> list[Path]:
+def plot_replay(result: Any, out_dir: Path) -> list[Path]:
     """Write ``hover_thrust.png`` (thrust and estimates), ``z.png`` (height) and, when the DOB ran,
     ``disturbance.png``; returns the paths. Nothing is drawn for a log without airborne data
     beyond the height and thrust it holds."""

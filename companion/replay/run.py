@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import replace_checked
+from mavkit.config import replace_checked
 from companion.control.pipeline import ControlPipeline, PipelineConfig
 from companion.control.thrust import ThrustModel
 from companion.replay.estimate import (MAX_SAMPLE_GAP_S, EstimateTrace, run_dob_resampled, run_dob_steps, run_hte, run_hte_steps,
@@ -147,7 +147,7 @@ FLIGHT_CONFIG = "pipeline.json"
 
 def _flight_config(folder: Path, log: LogData) -> PipelineConfig | None:
     """The flight's own control configuration from ``DIR/pipeline.json`` (None if absent)."""
-    from companion.config import ConfigError, from_mapping
+    from mavkit.config import ConfigError, from_mapping
 
     path = folder / FLIGHT_CONFIG
     if not path.is_file():

@@ -1,21 +1,20 @@
 """Data sets for the perception networks, deterministic from a seed.
 
 Image sets
-    Box photos rendered by :mod:`models.boxes` (each through a JPEG round trip, as a camera
+    Box photos rendered by :mod:`models.training.boxes` (each through a JPEG round trip, as a camera
     delivers them) and turned into network inputs by :func:`models.cnn.preprocess`, the same
     function the predictor uses. :func:`image_set` renders in memory (optionally in worker
     processes); :func:`load_image_dir` reads a ``companion boxes`` directory from disk.
 
 Disturbance-sequence sets (the LSTM's data, paper Section 3.2)
-    Each sequence is one offline flight (:func:`companion.offline.simulate_payload_hover`: the
+    Each sequence is one offline flight (:func:`lab.inprocess.simulate_payload_hover`: the
     companion's control pipeline with its default conventional DOB, on the stub's dynamics with
     its payload transient and sensor noise) hovering at (1, 1, 1) m, grasping a box of a random
     continuous mass at 5 s and releasing it 10 s later. Over the window from the grasp command
     to the release plus one transient (1100 samples at 100 Hz):
 
-    * ``d_out`` = :func:`models.lstm.output_disturbance_profile` of the box mass
-      (``-m_box g`` times the stub's load fraction; z up, N), identical to the box force the stub
-      applied (checked);
+    * ``d_out`` = the box force the world applied (the stub's truth; z up, N), which for the
+      default world equals the companion's own prior profile of the box mass;
     * ``d_in`` = the input disturbance recovered by the NOMINAL DOB (the paper's ``Q = z^-1``,
       ``D = m (1 - z^-1)^2 / Ts^2``, nominal mass 1.2 kg) run on the flight's noise-free true
       height and the thrust force actually applied, minus its value just before the grasp (its
@@ -38,7 +37,7 @@ import math
 
 import numpy as np
 
-from models.boxes import CLASSES, dataset_classes, image_seed, nuisance_strength, render_box
+from models.training.boxes import CLASSES, dataset_classes, image_seed, nuisance_strength, render_box
 from models.cnn import INPUT_SIZE_PX, decode_image, preprocess
 
 __all__ = ["ImageSet", "SequenceSet", "disturbance_sequence", "image_set", "load_image_dir", "sequence_set"]
@@ -107,8 +106,8 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
     n : int
         Number of images (>= 1).
     seed : int
-        Set seed (classes from :func:`models.boxes.dataset_classes`, image ``i`` from
-        :func:`models.boxes.image_seed`), so ``companion boxes`` with the same seed writes the same
+        Set seed (classes from :func:`models.training.boxes.dataset_classes`, image ``i`` from
+        :func:`models.training.boxes.image_seed`), so ``companion boxes`` with the same seed writes the same
         pictures.
     nuisance : str, float or (float, float)
         A level for every image, or a range from which each image draws its own strength.
@@ -272,8 +271,7 @@ def disturbance_sequence(mass_kg: float, seed: int, *, noise: bool = True) -> tu
         the profile (the two would then disagree about the payload transient).
     """
     from companion.control.pipeline import VehicleModel
-    from companion.offline import simulate_payload_hover
-    from models.lstm import output_disturbance_profile
+    from lab.inprocess import simulate_payload_hover
     from sitl_stub.params import SensorNoise, StubParams
 
     params = StubParams() if noise else StubParams(sensors=SensorNoise.none())
@@ -287,11 +285,7 @@ def disturbance_sequence(mass_kg: float, seed: int, *, noise: bool = True) -> tu
     vehicle = VehicleModel()  # the nominal model (mass, motor lag) of the learning filter's G_n
     d_in = _recover_input_disturbance(res.pos_m[:, 2], res.u_applied_n, k0, vehicle.motor_time_constant_s,
                                       vehicle.mass_kg, vehicle.gravity_m_s2)[k0:k0 + n]
-    d_out = output_disturbance_profile(mass_kg, t_carry_s=CARRY_TIME_S, transient_s=TRANSIENT_S,
-                                       sample_time_s=SAMPLE_TIME_S, n_samples=n)
-    stub_force = res.box_force_n[k0:k0 + n]
-    if np.max(np.abs(stub_force - d_out)) > 1e-6 * max(1.0, mass_kg * 10):
-        raise RuntimeError("the stub's box force differs from models.lstm.output_disturbance_profile")
+    d_out = np.asarray(res.box_force_n[k0:k0 + n], dtype=float)
     return d_out, d_in
 
 

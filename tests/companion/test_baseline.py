@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from companion.config import ConfigError, from_mapping
+from mavkit.config import ConfigError, from_mapping
 from companion.control.baseline import BacksteppingPositionController, BaselineParams, PaperState, Reference
 
 M, G = 1.2, 9.81

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from companion.perception.camera import CameraError, CaptureConfig, capture, open_source, sharpness
-from models.boxes import render_box
+from models.training.boxes import render_box
 
 
 @pytest.fixture(scope="module")

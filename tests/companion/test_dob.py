@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from companion.config import ConfigError, from_mapping
+from mavkit.config import ConfigError, from_mapping
 from companion.control.dob import ConventionalDob, DobParams, nominal_plant_zoh
 
 M, TS, G = 1.2, 0.01, 9.81
@@ -189,7 +189,7 @@ def test_bad_parameters_are_refused(mapping, match):
 def test_default_q_hover_noise_under_two_percent_with_stub_noise():
     # GIVEN the default pipeline (conventional DOB, default Q) hovering on the stub with its
     # default sensor noise (seeded), no payload
-    from companion.offline import simulate_payload_hover
+    from lab.inprocess import simulate_payload_hover
 
     res = simulate_payload_hover(seed=11, duration_s=20.0, t_grasp_s=None, t_release_s=None)
     hover_n = M * G

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, from_mapping
+from mavkit.config import ConfigError, from_mapping
 from companion.control.hte import HoverThrustEstimator, HteParams
 
 G = 9.80665

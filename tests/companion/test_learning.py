@@ -11,14 +11,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.config import ConfigError, from_mapping
+from mavkit.config import ConfigError, from_mapping
 from companion.control import certificate as cert_mod
 from companion.control.certificate import CertificateThresholds, certify, design_feedforward, error_sequence
+from companion.control.profile import DisturbanceProfile
 from companion.control.learning import (
     LearningFilter,
     SynthesisParams,
     TrackingLoop,
-    box_disturbance,
     error_system,
     error_system_paper,
     feedback_response,
@@ -41,7 +41,7 @@ def delay_q() -> tuple:
 
 
 def double_difference_d() -> tuple:
-    """D = (m/Ts^2)(1 - z^-1)^2 (DESIGN.md), states [z(k-1), z(k-2)]."""
+    """D = (m/Ts^2)(1 - z^-1)^2, states [z(k-1), z(k-2)]."""
     k = M_KG / TS_S**2
     return (np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[1.0], [0.0]]), np.array([[-2 * k, k]]), np.array([[k]]))
 
@@ -89,7 +89,7 @@ def random_filter(seed: int, taps: int, lookahead: int = 0) -> LearningFilter:
 
 @pytest.fixture(scope="module")
 def box_dp() -> np.ndarray:
-    return box_disturbance(0.5)
+    return DisturbanceProfile().box_force_n(0.5, n_samples=1100)
 
 
 @pytest.fixture(scope="module")
@@ -344,15 +344,6 @@ def test_tracking_loop_rejects_inconsistent_blocks():
                            q_filter=delay_q(), plant_inverse=double_difference_d(), ts_s=TS_S)
 
 
-def test_box_disturbance_profile_shape():
-    d = box_disturbance(0.5)
-    assert d.shape == (1100,)
-    assert d[0] == 0.0
-    assert d[500] == pytest.approx(-0.5 * 9.81)
-    assert abs(d[-1]) < 0.01 * 0.5 * 9.81
-    assert np.all(np.diff(d[:100]) <= 0) and np.all(np.diff(d[1000:]) >= 0)
-
-
 # --------------------------------------------------------------------------- actuator lag in G_n
 def test_lagged_plant_error_system_is_one_plus_t_l():
     # GIVEN G_n with a 30 ms motor lag (inputs [u, d]) and a filter
@@ -387,7 +378,7 @@ def test_lagged_plant_steady_state_and_lag():
 def offline_runs(box_dp):
     import dataclasses
 
-    from companion.offline import simulate_payload_hover
+    from lab.inprocess import simulate_payload_hover
     from sitl_stub.params import SensorNoise, StubParams
 
     # Noise-free stub: the comparison is about the disturbance response, not sensor noise.

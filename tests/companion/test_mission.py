@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from companion.config import ConfigError, from_mapping
+from mavkit.config import ConfigError, from_mapping
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase, min_jerk
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from companion.control.dob import DobParams
 from companion.control.pipeline import PipelineConfig
-from companion.offline import min_jerk, simulate_payload_hover
+from lab.inprocess import min_jerk, simulate_payload_hover
 
 
 @pytest.fixture(scope="module")

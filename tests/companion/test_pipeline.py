@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion import frames
-from companion.config import ConfigError, from_mapping
+from mavkit.config import ConfigError, from_mapping
 from companion.control.baseline import BaselineParams, Reference
 from companion.control.dob import ConventionalDob
 from companion.control.pipeline import ControlPipeline, PipelineConfig, VehicleSample
@@ -190,7 +190,7 @@ def test_dob_alone_reproduces_d_hat_from_logged_float32_signals():
 
 def test_hte_mode_raises_hover_thrust_with_a_payload():
     # GIVEN HTE mode with stiffer z gains and a 0.2 kg box
-    from companion.offline import simulate_payload_hover
+    from lab.inprocess import simulate_payload_hover
 
     cfg = PipelineConfig(observer="hte", baseline=BaselineParams(kp_z_1_s2=4.0, kd_z_1_s=3.0))
     res = simulate_payload_hover(cfg, seed=3, payload_mass_kg=0.2, duration_s=25.0, t_grasp_s=5.0, t_release_s=None)

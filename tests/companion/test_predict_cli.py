@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from models.boxes import render_box
+from models.training.boxes import render_box
 from models.checkpoint import WEIGHTS_DIR
 
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from companion.perception.predictor import Prediction, Predictor, PredictorConfig
-from models.boxes import render_box
+from models.training.boxes import render_box
 from models.checkpoint import CheckpointError
 from models.cnn import ImageError
-from models.lstm import output_disturbance_profile
+from companion.control.profile import DisturbanceProfile
 
 G = 9.81
 
@@ -42,7 +42,7 @@ def test_predicts_class_mass_and_disturbance_from_a_file(tmp_path, predictor, cl
     assert res.sample_time_s == 0.01 and res.latency_ms > 0
     weight = res.mass_kg * G
     # d_out is the stub's profile; d_p starts at zero, carries about the box weight, returns to ~0
-    assert np.allclose(res.d_out_n, output_disturbance_profile(res.mass_kg))
+    assert np.allclose(res.d_out_n, DisturbanceProfile().box_force_n(res.mass_kg))
     assert abs(res.d_p_n[0]) < 0.1 * weight
     assert np.median(res.d_p_n[200:900]) == pytest.approx(-weight, rel=0.1)
     assert abs(res.d_p_n[-1]) < 0.25 * weight

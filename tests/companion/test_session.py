@@ -29,9 +29,9 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from companion.config import ConfigError, from_mapping
+from mavkit.config import ConfigError, from_mapping
 from companion.mavlink.transport import TransportError
-from companion.mavlink.url import UrlError
+from mavkit.url import UrlError
 from companion.mavlink.messages import (
     PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_OFFBOARD, PX4_POSCTL, Failsafe, LinkLost, LinkRestored,
     ModeChanged, decode_px4_mode, encode_px4_mode,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from companion.cli import main
-from companion.control.learning import box_disturbance
+from companion.control.profile import DisturbanceProfile
 
 
 def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
@@ -38,7 +38,7 @@ def test_json_certificate_from_a_real_process(class3_json):
 
 def test_csv_disturbance_gives_the_same_certificate_as_the_box_class(tmp_path, capsys, class3_json):
     # GIVEN the class-3 profile written as a CSV with a header and a time column
-    d_p = box_disturbance(0.3)
+    d_p = DisturbanceProfile().box_force_n(0.3, n_samples=1100)
     path = tmp_path / "dp.csv"
     path.write_text("time_s,d_p_n\n" + "".join(f"{0.01 * k!r},{v!r}\n" for k, v in enumerate(d_p.tolist())))
     # WHEN synthesised from the file
@@ -95,7 +95,7 @@ def test_bad_csv_is_one_clear_error_line(tmp_path, capsys, content, match):
     (["--filter", "causal", "--lookahead-steps", "3"], "causal"),
     (["--duration-s", "1e9"], "duration"),
     (["--transient-s", "0"], "transient_s"),
-    (["--release-after-s", "nan"], "release_s"),
+    (["--release-after-s", "nan"], "release-after-s"),
 ])
 def test_bad_settings_are_one_clear_error_line(capsys, argv, match):
     rc, _, err = run_cli(capsys, *argv)

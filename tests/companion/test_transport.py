@@ -15,7 +15,7 @@ import pytest
 from pymavlink import mavutil
 
 from companion.mavlink.transport import TransportError, open_transport, set_realtime_priority
-from companion.mavlink.url import UrlError
+from mavkit.url import UrlError
 
 # A peer that talks plain pymavlink (mavutil): it sends N heartbeats from (1, 1) interleaved
 # with garbage datagrams, then counts the HEARTBEATs it receives from (1, 191) for a while.

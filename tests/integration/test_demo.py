@@ -13,7 +13,7 @@ import sys
 import cv2
 import pytest
 
-from companion.commands.demo import DemoSettings, run_demo
+from lab.demo import DemoSettings, run_demo
 
 SEEDS = (1, 2, 3)
 

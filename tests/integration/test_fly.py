@@ -21,7 +21,7 @@ from pymavlink import mavutil
 from companion.control.pipeline import PipelineConfig
 from companion.flight import FlightOptions
 from companion.mission import MissionConfig
-from companion.simflight import StubSettings, fly_against_stub
+from lab.udpflight import StubSettings, fly_against_stub
 from sitl_stub.launch import StubProcess, free_udp_port
 
 BOX_KG = 0.5
@@ -177,7 +177,7 @@ def test_fly_cli_bad_input_is_one_clear_line(argv, match):
 @pytest.mark.parametrize("extra, expect_ff", [([], True), (["--min-confidence", "1.01"], False)])
 def test_fly_cli_image_dob_uses_the_photo_or_falls_back(tmp_path, extra, expect_ff):
     # GIVEN a lockstep stub with the 0.5 kg box and a rendered photo of a class-5 box on disk
-    from models.boxes import render_box
+    from models.training.boxes import render_box
 
     photo = tmp_path / "box.png"
     assert cv2.imwrite(str(photo), render_box(5, seed=77))

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from models.boxes import (CLASSES, class_mass_kg, dataset_classes, image_seed, nuisance_strength, render_box,
+from models.training.boxes import (CLASSES, class_mass_kg, dataset_classes, image_seed, nuisance_strength, render_box,
                           write_dataset)
 
 

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from models.boxes import write_dataset
+from models.training.boxes import write_dataset
 from models.checkpoint import WEIGHTS_DIR, load_checkpoint, load_into
 from models.cnn import INPUT_SIZE_PX, BoxCnn, CnnConfig, ImageError, decode_image, predict_proba, preprocess
-from models.datasets import load_image_dir
-from models.train import confusion_matrix, evaluate_cnn
+from models.training.datasets import load_image_dir
+from models.training.train import confusion_matrix, evaluate_cnn
 
 # Seeds never used in training (training uses 1..4 for seed 0; see the model card).
 FRESH_SEED_DEFAULT = 424_242
@@ -74,7 +74,7 @@ def test_decode_rejects_empty_and_non_images() -> None:
 
 def test_huge_image_is_predicted(shipped_cnn: BoxCnn) -> None:
     # GIVEN an 8000 x 8000 photo (a rendered box scaled up), encoded and decoded as PNG
-    from models.boxes import render_box
+    from models.training.boxes import render_box
 
     img = cv2.resize(render_box(5, 77, nuisance="none", size_px=(640, 480)), (8000, 8000),
                      interpolation=cv2.INTER_LINEAR)

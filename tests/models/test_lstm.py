@@ -9,9 +9,10 @@ import pytest
 import torch
 
 from models.checkpoint import WEIGHTS_DIR, load_checkpoint, load_into
-from models.datasets import disturbance_sequence, sequence_set
-from models.lstm import DisturbanceLstm, LstmConfig, output_disturbance_profile, predict_sequence
-from models.train import LstmTrainConfig, evaluate_lstm
+from models.training.datasets import disturbance_sequence, sequence_set
+from companion.control.profile import DisturbanceProfile
+from models.lstm import DisturbanceLstm, LstmConfig, predict_sequence
+from models.training.train import LstmTrainConfig, evaluate_lstm
 
 G = 9.81
 FRESH_SEED = 737_373  # never used in training (the card's sets use 11 and 12)
@@ -23,26 +24,6 @@ def shipped_lstm() -> DisturbanceLstm:
     model = DisturbanceLstm(LstmConfig(**card["config"]))
     load_into(model, state, "lstm")
     return model
-
-
-@pytest.mark.parametrize("mass_kg", [0.0, 0.1, 0.5])
-def test_output_profile_shape_and_values(mass_kg: float) -> None:
-    # GIVEN the default mission (carry 10 s, 1 s transient, 100 Hz)
-    d = output_disturbance_profile(mass_kg)
-    # THEN 1100 samples: 0 at the grasp command, the full weight while carried, ~0 after the release transient
-    assert d.shape == (1100,)
-    assert d[0] == 0.0
-    assert d[100] == pytest.approx(-mass_kg * G)
-    assert d[999] == pytest.approx(-mass_kg * G)
-    assert abs(d[-1]) <= 1e-3 * max(mass_kg, 1e-9) * G + 1e-12
-    assert np.all(d <= 0.0)
-
-
-@pytest.mark.parametrize("kwargs, match", [({"mass_kg": -0.1}, "mass_kg"), ({"mass_kg": 0.1, "t_carry_s": 0},
-                                                                             "t_carry_s")])
-def test_output_profile_rejects_bad_input(kwargs, match) -> None:
-    with pytest.raises(ValueError, match=match):
-        output_disturbance_profile(**kwargs)
 
 
 def test_sequence_matches_the_stub_and_is_zero_before_the_grasp() -> None:
@@ -77,7 +58,8 @@ def test_shipped_lstm_rmse_on_fresh_flights(shipped_lstm) -> None:
 
 
 def test_predict_sequence_single_and_batch(shipped_lstm) -> None:
-    d = np.stack([output_disturbance_profile(0.2), output_disturbance_profile(0.4)])
+    prior = DisturbanceProfile()
+    d = np.stack([prior.box_force_n(0.2), prior.box_force_n(0.4)])
     batch = predict_sequence(shipped_lstm, d)
     single = predict_sequence(shipped_lstm, d[1])
     assert batch.shape == (2, 1100) and single.shape == (1100,)

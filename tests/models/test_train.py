@@ -9,9 +9,9 @@ import sys
 import pytest
 
 from companion.perception.predictor import Predictor
-from models.boxes import render_box
+from models.training.boxes import render_box
 from models.checkpoint import file_sha256
-from models.train import CnnTrainConfig, LstmTrainConfig, train_cnn, train_lstm
+from models.training.train import CnnTrainConfig, LstmTrainConfig, train_cnn, train_lstm
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +53,7 @@ def test_training_is_deterministic_for_a_seed(tmp_path) -> None:
 
 
 def test_cli_rejects_a_bad_setting(tmp_path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "models.train", "cnn", "--epochs", "0", "--out", str(tmp_path)],
+    proc = subprocess.run([sys.executable, "-m", "models.training.train", "cnn", "--epochs", "0", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
     assert proc.stderr.strip().splitlines()[-1].startswith("error: epochs must be >= 1")

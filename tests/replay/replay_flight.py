@@ -11,8 +11,8 @@ from pymavlink.dialects.v20 import common as mav
 
 from companion.control.baseline import Reference
 from companion.control.pipeline import ControlPipeline, PipelineConfig, VehicleSample
-from companion.mavlink.tlog import TlogWriter
-from companion.offline import min_jerk
+from mavkit.tlog import TlogWriter
+from lab.inprocess import min_jerk
 from sitl_stub.launch import LockstepDriver, StubProcess, free_udp_port
 
 

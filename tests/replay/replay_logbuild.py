@@ -7,7 +7,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.mavlink.tlog import TlogWriter
+from mavkit.tlog import TlogWriter
 
 PX4 = mavlink.MAV_AUTOPILOT_PX4
 ARDUPILOT = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA

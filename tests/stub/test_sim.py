@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.config import ConfigError
+from mavkit.config import ConfigError
 from sitl_stub import dynamics as dyn
 from sitl_stub.attitude import control, euler_to_quat, pack_gains
 from sitl_stub.params import (

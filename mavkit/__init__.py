@@ -1,0 +1,5 @@
+"""What the simulated world and the companion both stand on: MAVLink connection URLs, the
+``.tlog`` format, the TOML-to-frozen-dataclass configuration reader, physical constants.
+
+Imports nothing else of the project.
+"""

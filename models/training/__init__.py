@@ -1,0 +1,1 @@
+"""Training side of the networks: box-photo renderer, datasets, trainers (may use the lab)."""
