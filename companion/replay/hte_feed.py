@@ -77,6 +77,10 @@ class HteFeed:
         HTE_* from the log, PX4 defaults for the missing ones.
     params_from_log : tuple of str
         The parameter names that were in the log.
+    missing : tuple of str
+        Inputs PX4's module reads that the log lacks (``vehicle_local_position.dist_bottom``...);
+        empty for a complete feed. Missing velocities are taken as 0, a missing ``dist_bottom``
+        as NaN (the module then never counts as in the air).
     px4_t_s, px4_hover_thrust_norm, px4_valid : ndarray
         PX4's own ``hover_thrust_estimate`` (publication time, value, valid flag); for comparison only.
     """
@@ -100,6 +104,7 @@ class HteFeed:
     mpc_thr_hover_norm: float
     params: HteParams
     params_from_log: tuple[str, ...] = ()
+    missing: tuple[str, ...] = ()
     px4_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     px4_hover_thrust_norm: np.ndarray = field(default_factory=lambda: np.zeros(0))
     px4_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
@@ -227,10 +232,15 @@ def read_hte_feed(path: str | Path) -> HteFeed:
         if changed:
             _LOG.warning("%s: %s changed in flight; the replay uses the initial values", path, ", ".join(changed))
     empty_f, empty_b = np.zeros(0), np.zeros(0, dtype=bool)
+    missing = [f"vehicle_local_position.{k}" for k in ("vx", "vy", "vz", "dist_bottom") if k not in lp]
+    missing += [name for name, topic in (("vehicle_status", st), ("vehicle_land_detected", ld)) if topic is None]
+    if not source:
+        missing.append("thrust (vehicle_thrust_setpoint + vehicle_attitude, or vehicle_local_position_setpoint.thrust)")
+    zeros = np.zeros(t.shape)
     return HteFeed(
         path=path, version=version, version_tuple=vt, thrust_source=source, t_s=t,
-        accel_z_ned_m_s2=lp["az"].astype(np.float64), vx_m_s=lp["vx"].astype(np.float64),
-        vy_m_s=lp["vy"].astype(np.float64), vz_ned_m_s=lp["vz"].astype(np.float64),
+        accel_z_ned_m_s2=lp["az"].astype(np.float64), vx_m_s=lp.get("vx", zeros).astype(np.float64),
+        vy_m_s=lp.get("vy", zeros).astype(np.float64), vz_ned_m_s=lp.get("vz", zeros).astype(np.float64),
         dist_bottom_m=lp["dist_bottom"].astype(np.float64) if "dist_bottom" in lp else np.full(t.shape, np.nan),
         thrust_up_norm=thrust,
         armed_t_s=st["timestamp"] * 1e-6 if st is not None else empty_f,
@@ -241,7 +251,7 @@ def read_hte_feed(path: str | Path) -> HteFeed:
                           else np.zeros(0 if ld is None else len(ld["timestamp"]), dtype=bool)),
         mpc_thr_hover_norm=float(init.get("MPC_THR_HOVER", _PX4_MPC_THR_HOVER_DEFAULT)),
         params=HteParams.from_px4({k: init[k] for k in hte_names if k in init}),
-        params_from_log=from_log,
+        params_from_log=from_log, missing=tuple(missing),
         px4_t_s=hte["timestamp"] * 1e-6 if hte is not None else empty_f,
         px4_hover_thrust_norm=hte["hover_thrust"].astype(np.float64) if hte is not None else empty_f,
         px4_valid=hte["valid"].astype(bool) if hte is not None else empty_b,
@@ -344,6 +354,7 @@ def replay_hte_ulog(path: str | Path) -> dict:
         "method": "PX4 mc_hover_thrust_estimator module logic (companion.control.hte) on the logged inputs",
         "version": feed.version, "thrust_source": feed.thrust_source,
         "mpc_thr_hover_norm": feed.mpc_thr_hover_norm, "params_from_log": list(feed.params_from_log),
+        "missing_inputs": list(feed.missing), "local_position_rate_hz": round(feed.local_position_rate_hz, 2),
         "t_s": [float(x) for x in replay.t_s], "hover_thrust_norm": [float(x) for x in replay.hover_thrust_norm],
         "valid": [bool(v) for v in replay.valid],
         "px4_comparison": compare_with_px4(feed, replay) if feed.px4_t_s.size else None,

@@ -19,6 +19,8 @@ from companion.control.pipeline import ControlPipeline, PipelineConfig
 from companion.control.thrust import ThrustModel
 from companion.replay.estimate import (MAX_SAMPLE_GAP_S, EstimateTrace, run_dob_resampled, run_dob_steps, run_hte, run_hte_steps,
                                       smooth_zero_phase)
+from companion.replay.hte_feed import compare_with_px4 as compare_hte_with_px4
+from companion.replay.hte_feed import read_hte_feed, run_hte_feed
 from companion.replay.logdata import LogData, ReplayError
 from companion.replay.segments import Segment, SegmentParams, airborne_segments
 from companion.replay.sources import FlightSignals, open_log
@@ -96,6 +98,7 @@ class ReplayResult:
     live_comparison: dict | None = None
     px4_comparison: dict[str, dict] = field(default_factory=dict)
     cannot: list[str] = field(default_factory=list)
+    px4_hte: dict | None = None
 
     @property
     def best(self) -> str | None:
@@ -311,6 +314,8 @@ def _run_cdob(result: ReplayResult, config: PipelineConfig, model: ThrustModel, 
 def _run_hte(result: ReplayResult, config: PipelineConfig, steps: list | None, signals: FlightSignals | None) -> None:
     """The HTE, step for step as the live hte mode feeds it, else at the local-position rate."""
     log, hover = result.log, result.hover_thrust_norm_param
+    if steps is None and log.format == "ulog" and _run_px4_hte(result):
+        return
     if steps is None:
         result.traces["hte"] = [run_hte(log.z_ned_m, log.vz_ned_m_s, log.az_ned_m_s2, log.thrust_norm, log.tilt_cos,
                                         s, config.hte, hover_thrust_norm=hover, accel_lpf_hz=config.hte_accel_lpf_hz)
@@ -326,6 +331,30 @@ def _run_hte(result: ReplayResult, config: PipelineConfig, steps: list | None, s
         result.live_comparison = {**_compare_live(EstimateTrace(full.t_s, used), signals, replayed=used,
                                                   live=signals.hover_thrust_norm), "estimator": "hte"}
     result.traces["hte"] = _split(full, result.segments)
+
+
+def _run_px4_hte(result: ReplayResult) -> bool:
+    """PX4's hover-thrust estimator module on a ULog's own inputs (:mod:`companion.replay.hte_feed`).
+
+    Returns False (with a warning) when the log lacks an input the module reads.
+    """
+    try:
+        feed = read_hte_feed(result.log.path)
+    except ReplayError as exc:
+        result.log.warnings.append(f"PX4 hover-thrust estimator module not replayed: {exc}")
+        return False
+    if feed.missing:
+        result.log.warnings.append("PX4 hover-thrust estimator module not replayed (HTE run without its gating): "
+                                   "the log lacks " + ", ".join(feed.missing))
+        return False
+    rep = run_hte_feed(feed, mpc_thr_hover_norm=result.options.hover_thrust_norm)
+    result.traces["hte"] = _split(EstimateTrace(rep.t_s, rep.hover_thrust_norm, valid=rep.valid), result.segments)
+    result.px4_hte = {"method": "PX4 mc_hover_thrust_estimator module logic on the logged inputs",
+                      "version": feed.version, "thrust_source": feed.thrust_source,
+                      "local_position_rate_hz": round(feed.local_position_rate_hz, 2),
+                      "params_from_log": list(feed.params_from_log),
+                      "px4_comparison": compare_hte_with_px4(feed, rep) if feed.px4_t_s.size else None}
+    return True
 
 
 def _compare_px4(result: ReplayResult) -> None:
@@ -369,6 +398,8 @@ def to_json(result: ReplayResult) -> dict:
         if tr.smoothed_norm is not None:
             entry["hover_thrust_norm_smoothed"] = _floats(tr.smoothed_norm)
         estimators[name] = entry
+    if result.px4_hte is not None and "hte" in estimators:
+        estimators["hte"].update(result.px4_hte)
     best_trace = result.joined(best) if best else None
     method = {"cdob": "conventional DOB (the flight code) expressed as hover thrust",
               "hte": "PX4-style hover-thrust estimator (the flight code)"}.get(best or "", "")
