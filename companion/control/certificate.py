@@ -59,6 +59,7 @@ from companion.control.learning import (
     dense_grid,
     energy_band,
     error_system,
+    _tail_padding,
     freq_response,
     predicted_error,
     simulate,
@@ -248,19 +249,25 @@ def hinf_norm(sys: control.StateSpace) -> tuple[float, float | None, float, str,
     return gamma, g_sly, gamma_grid, "max of slycot and grid (they disagree by more than 1e-3)", w_grid
 
 
-def error_sequence(e_sys: control.StateSpace, filt: LearningFilter, e_p_m: np.ndarray) -> np.ndarray:
-    """Predicted ``e`` from step ``-p`` to the end of ``e_p``: ``E_p`` run on ``e_p`` (zero-padded by ``p``)."""
+def error_sequence(e_sys: control.StateSpace, filt: LearningFilter, e_p_m: np.ndarray, *,
+                   tail: str = "zero") -> np.ndarray:
+    """Predicted ``e`` from step ``-p`` to the end of ``e_p``: ``E_p`` run on ``e_p`` padded by ``p``.
+
+    ``tail`` is how ``e_p`` continues past its end, as in :meth:`LearningFilter.apply`
+    (``"zero"`` or ``"hold"``: use the same as the plan).
+    """
     e_p = np.asarray(e_p_m, dtype=float)
-    return simulate(e_sys, np.concatenate([e_p, np.zeros(filt.lookahead_steps)]))
+    return simulate(e_sys, np.concatenate([e_p, _tail_padding(e_p, filt.lookahead_steps, tail)]))
 
 
 def certify(loop: TrackingLoop, filt: LearningFilter, e_p_m: np.ndarray, *,
             energy_fraction: float = 0.999,
             thresholds: CertificateThresholds | None = None,
-            e_sys: control.StateSpace | None = None) -> Certificate:
+            e_sys: control.StateSpace | None = None, tail: str = "zero") -> Certificate:
     """Build ``E`` for ``filt`` (unless given as ``e_sys``) and check it against ``e_p``.
 
-    See the module docstring for what is checked.
+    See the module docstring for what is checked. ``tail`` is how ``e_p`` continues past its
+    end (see :func:`error_sequence`).
     """
     thr = thresholds if thresholds is not None else CertificateThresholds()
     ts = loop.ts_s
@@ -273,7 +280,7 @@ def certify(loop: TrackingLoop, filt: LearningFilter, e_p_m: np.ndarray, *,
     f_lo, f_hi = energy_band(e_p, energy_fraction, ts)
     band = np.linspace(2 * math.pi * f_lo * ts, 2 * math.pi * f_hi * ts, 2000)
     in_band = float(np.max(np.abs(freq_response(e_sys, band))))
-    e = error_sequence(e_sys, filt, e_p)
+    e = error_sequence(e_sys, filt, e_p, tail=tail)
     n_ep, n_e = float(np.linalg.norm(e_p)), float(np.linalg.norm(e))
     ratio = n_e / n_ep
     p = filt.lookahead_steps
@@ -415,9 +422,12 @@ def _design_feedforward(d_p_n: np.ndarray, loop: TrackingLoop, params: Synthesis
     e_p = predicted_error(loop, d_p)
     filt = synthesize_filter(loop, e_p, prm)
     e_sys = error_system(loop, filt)
-    cert = certify(loop, filt, e_p, energy_fraction=prm.energy_fraction, thresholds=thresholds, e_sys=e_sys)
-    first, d_f = filt.apply(e_p)
-    e = error_sequence(e_sys, filt, e_p)
+    cert = certify(loop, filt, e_p, energy_fraction=prm.energy_fraction, thresholds=thresholds, e_sys=e_sys,
+                   tail="hold")
+    # e_p continues past its end at its final value (it has settled to tens of micrometres): a
+    # zero-padded end would make the look-ahead taps kick the vehicle at the plan's end.
+    first, d_f = filt.apply(e_p, tail="hold")
+    e = error_sequence(e_sys, filt, e_p, tail="hold")
     cert = dataclasses.replace(cert, synthesis_time_s=time.perf_counter() - t0)
     log.info("feed-forward plan: %s filter, gamma %.4f, in-band %.4f, ratio %.4f, %s", filt.kind, cert.gamma,
              cert.in_band_max_abs_e, cert.predicted_ratio, "pass" if cert.passed else "FAIL")

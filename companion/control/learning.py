@@ -361,10 +361,14 @@ class LearningFilter:
             c[1, p - 1] = 1.0
         return control.ss(a, b, c, d, self.ts_s, inputs=["ep"], outputs=["df", "ep_delayed"], name="L")
 
-    def apply(self, e_p_m: np.ndarray, *, extra_samples: int = 0) -> tuple[int, np.ndarray]:
+    def apply(self, e_p_m: np.ndarray, *, extra_samples: int = 0, tail: str = "zero") -> tuple[int, np.ndarray]:
         """The feed-forward ``d_f(k) = sum_j taps[j] e_p(k + p - j)`` (N).
 
-        ``e_p`` is taken as zero before its sample 0 and after its end.
+        ``e_p`` is taken as zero before its sample 0. After its end it is zero (``tail="zero"``)
+        or holds its final value (``tail="hold"``). The look-ahead taps are large (|L(-1)| ~ 1e5
+        N/m): a zero-padded end turns the ``e_p`` still left at the end (tens of micrometres)
+        into a kick of several newtons in the plan's last ``p`` samples; holding the final
+        value leaves no artificial edge for the filter to see.
 
         Returns
         -------
@@ -375,7 +379,7 @@ class LearningFilter:
         """
         e = np.asarray(e_p_m, dtype=float)
         p = self.lookahead_steps
-        padded = np.concatenate([e, np.zeros(extra_samples + p)])
+        padded = np.concatenate([e, _tail_padding(e, extra_samples + p, tail)])
         # out[i] is d_f at step i - p = sum_j taps_j e_p(i - j).
         return -p, np.convolve(padded, np.asarray(self.taps, dtype=float))[: padded.size]
 
@@ -383,6 +387,15 @@ class LearningFilter:
         """JSON-ready mapping."""
         return {"kind": self.kind, "taps": list(self.taps), "lookahead_steps": self.lookahead_steps,
                 "ts_s": self.ts_s}
+
+
+def _tail_padding(e_p_m: np.ndarray, n: int, tail: str) -> np.ndarray:
+    """``n`` samples continuing ``e_p`` past its end: zeros, or its final value held."""
+    if tail == "zero" or e_p_m.size == 0:
+        return np.zeros(n)
+    if tail == "hold":
+        return np.full(n, e_p_m[-1])
+    raise ValueError(f"tail must be 'zero' or 'hold', got {tail!r}")
 
 
 def error_system(loop: TrackingLoop, filt: LearningFilter) -> control.StateSpace:

@@ -455,3 +455,46 @@ def test_property_e_at_minus_one_and_filter_application(taps, lookahead):
         want = sum(l * (e_p[k + lookahead - j] if 0 <= k + lookahead - j < e_p.size else 0.0)
                    for j, l in enumerate(taps))
         assert d_f[i] == pytest.approx(want, abs=1e-9 * (1 + sum(map(abs, taps))))
+
+
+# --------------------------------------------------------------------------- the plan's end
+@pytest.mark.parametrize("tail", ["hold", "zero"])
+def test_lookahead_plan_apply_tail(tail):
+    # GIVEN a look-ahead filter and an e_p that has not quite settled at its end
+    filt = random_filter(3, 10, lookahead=5)
+    e_p = np.full(30, 1e-3)
+    # WHEN it is applied with the end zero-padded or held
+    _first, d_f = filt.apply(e_p, tail=tail)
+    # THEN holding keeps d_f at its steady value to the end; zero padding shows the edge
+    steady = sum(filt.taps) * 1e-3
+    edge = abs(d_f[-1] - steady)
+    assert (edge < 1e-12) if tail == "hold" else (edge > 1e-6)
+
+
+def test_apply_rejects_an_unknown_tail():
+    with pytest.raises(ValueError, match="tail must be 'zero' or 'hold'"):
+        random_filter(3, 10, lookahead=5).apply(np.ones(20), tail="mirror")
+
+
+def test_flight_plan_hovering_long_after_the_grasp_never_kicks():
+    # GIVEN the flight's look-ahead plan (motor lag in G_n, as companion fly builds it) for a
+    # 0.5 kg box carried 10 s
+    from companion.control.pipeline import PipelineConfig
+    from companion.idob import PlanFeedforward
+
+    cfg = PipelineConfig()
+    loop = flight_tracking_loop(cfg, actuator_time_constant_s=cfg.vehicle.motor_time_constant_s)
+    d_p = DisturbanceProfile().box_force_n(0.5, ts_s=loop.ts_s, t_carry_s=10.0)
+    plan = design_feedforward(d_p, loop, params=SynthesisParams(kind="lookahead"))
+    ff = PlanFeedforward(plan, carry_steps=round(10.0 / loop.ts_s))
+    steady_n = float(np.max(np.abs(d_p)))
+    # WHEN the vehicle hovers 40 s after the grasp command (the release sent at 10 s)
+    carry = round(10.0 / loop.ts_s)
+    k = np.arange(-50, round(40.0 / loop.ts_s))
+    d_f = np.array([ff.value(int(i), None if i < carry else int(i - carry)) for i in k])
+    # THEN |d_f| never exceeds the box's steady weight (plus 5 %), and 5 s after the release it
+    # stays below 1 % of it up to 40 s (no kick where the plan ends, ~26 s after the grasp)
+    assert np.max(np.abs(d_f)) <= 1.05 * steady_n
+    late = d_f[k * loop.ts_s >= 15.0]
+    assert np.max(np.abs(late)) < 0.01 * steady_n
+    assert plan.last_step * loop.ts_s < 40.0  # the plan really ends inside the window checked
