@@ -29,7 +29,9 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mavkit.config import ConfigError, from_mapping, load_toml
+from typing import Literal
+
+from mavkit.config import ConfigError, check_ranges, from_mapping, load_toml, param
 
 __all__ = [
     "AirframeParams",
@@ -37,6 +39,7 @@ __all__ = [
     "PayloadParams",
     "SensorNoise",
     "SimParams",
+    "WindParams",
     "StubParams",
     "ObLossAction",
     "load_stub_params",
@@ -168,6 +171,8 @@ class AttitudeGains:
 class PayloadParams:
     """The box the gripper grasps (treated as an external force, as the paper does).
 
+    See :mod:`sitl_stub.payload` for what each shape and delay does.
+
     Attributes
     ----------
     mass_kg : float
@@ -178,16 +183,70 @@ class PayloadParams:
     mass_adds_inertia : bool
         If true, the attached fraction of the box's mass also adds to the vehicle's
         translational inertia (the force stays m_box g along NED +z). Default false (the
-        paper's pure external-force model).
+        paper's pure external-force model). Not used by the ``strap`` shape (its box has its own state).
+    shape : {"smoothstep", "linear", "exponential", "strap"}
+        Shape of the load transient. Default "smoothstep".
+    onset_delay_s : float
+        Grasp command -> the load starts building. Default 0.0, range [0, 10], s.
+    release_delay_s : float
+        Release command -> the load starts falling off. Default 0.0, range [0, 10], s.
+    missed_grasp : bool
+        The gripper reports grabbing but no box attaches. Default false.
+    strap_stiffness_n_m : float
+        ``strap``: spring constant of the strap. Default 150.0, range (0, 1e5], N/m.
+    strap_damping_n_s_m : float
+        ``strap``: damping of the strap. Default 2.0, range [0, 1e3], N s/m.
+    strap_length_m : float
+        ``strap``: rest length (box position only). Default 0.3, range [0, 10], m.
     """
 
-    mass_kg: float = 0.5
-    transient_s: float = 1.0
+    mass_kg: float = param(0.5, "kg", 0.0, 50.0)
+    transient_s: float = param(1.0, "s", 0.0, 60.0, lo_open=True)
     mass_adds_inertia: bool = False
+    shape: Literal["smoothstep", "linear", "exponential", "strap"] = "smoothstep"
+    onset_delay_s: float = param(0.0, "s", 0.0, 10.0)
+    release_delay_s: float = param(0.0, "s", 0.0, 10.0)
+    missed_grasp: bool = False
+    strap_stiffness_n_m: float = param(150.0, "N/m", 0.0, 1e5, lo_open=True)
+    strap_damping_n_s_m: float = param(2.0, "N s/m", 0.0, 1e3)
+    strap_length_m: float = param(0.3, "m", 0.0, 10.0)
 
     def __post_init__(self) -> None:
-        _check("mass_kg", self.mass_kg, 0.0, 50.0)
-        _check("transient_s", self.transient_s, 0.0, 60.0, lo_open=True)
+        check_ranges(self)
+        if self.shape not in ("smoothstep", "linear", "exponential", "strap"):
+            raise ConfigError(f"shape = {self.shape!r} is not one of smoothstep, linear, exponential, strap")
+
+
+@dataclass(frozen=True)
+class WindParams:
+    """One vertical gust: a ``1 - cos`` air-velocity pulse.
+
+    ``w(t) = gust_peak_m_s / 2 * (1 - cos(2 pi (t - gust_start_s) / gust_duration_s))`` for
+    ``t`` in ``[gust_start_s, gust_start_s + gust_duration_s]``, else 0; positive is a
+    downdraft (air moving along NED +z). It acts through drag on the air-relative velocity:
+    the force along NED +z is ``c w(t)`` with ``c`` the airframe's ``linear_drag_n_s_per_m``
+    when that is positive, else ``gust_drag_n_s_per_m`` (the vehicle then has no drag model
+    of its own and the gust is applied directly as that force).
+
+    Attributes
+    ----------
+    gust_peak_m_s : float
+        Peak vertical air speed. Default 0.0 (no gust), range [-20, 20], m/s.
+    gust_duration_s : float
+        Pulse length. Default 1.0, range (0, 60], s.
+    gust_start_s : float
+        Simulated time the pulse starts (since boot). Default 10.0, range [0, 1e6], s.
+    gust_drag_n_s_per_m : float
+        Vertical drag coefficient used when the airframe has none. Default 0.5, range [0, 100], N s/m.
+    """
+
+    gust_peak_m_s: float = param(0.0, "m/s", -20.0, 20.0)
+    gust_duration_s: float = param(1.0, "s", 0.0, 60.0, lo_open=True)
+    gust_start_s: float = param(10.0, "s", 0.0, 1e6)
+    gust_drag_n_s_per_m: float = param(0.5, "N s/m", 0.0, 100.0)
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
 
 
 @dataclass(frozen=True)
@@ -224,6 +283,8 @@ class SensorNoise:
         NED acceleration error per axis. Default 0.05, range [0, 100], m/s^2.
     accel_tau_s : float
         Its correlation time. Default 0.02, range (0, 1000], s.
+    noise_scale : float
+        Multiplies every sigma (a world factor of the campaigns). Default 1.0, range [0, 100].
     """
 
     enabled: bool = True
@@ -237,8 +298,10 @@ class SensorNoise:
     rate_tau_s: float = 0.02
     accel_sigma_m_s2: float = 0.05
     accel_tau_s: float = 0.02
+    noise_scale: float = param(1.0, "1", 0.0, 100.0)
 
     def __post_init__(self) -> None:
+        check_ranges(self)
         limits = {"pos_sigma_m": 10.0, "vel_sigma_m_s": 10.0, "att_sigma_rad": 1.0,
                   "rate_sigma_rad_s": 10.0, "accel_sigma_m_s2": 100.0}
         for name, hi in limits.items():
@@ -293,7 +356,7 @@ class StubParams:
 
     Attributes
     ----------
-    airframe, attitude_gains, payload, sensors, sim
+    airframe, attitude_gains, payload, sensors, wind, sim
         See the respective classes.
     com_of_loss_t_s : float
         PX4 ``COM_OF_LOSS_T``: offboard setpoint timeout. Default 1.0, range (0, 60], s.
@@ -318,6 +381,7 @@ class StubParams:
     attitude_gains: AttitudeGains = field(default_factory=AttitudeGains)
     payload: PayloadParams = field(default_factory=PayloadParams)
     sensors: SensorNoise = field(default_factory=SensorNoise)
+    wind: WindParams = field(default_factory=WindParams)
     sim: SimParams = field(default_factory=SimParams)
     com_of_loss_t_s: float = 1.0
     com_obl_rc_act: int = ObLossAction.POSITION

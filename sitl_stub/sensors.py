@@ -127,6 +127,7 @@ class EstimatorNoise:
         self._rng = np.random.default_rng(seed)
         self._sigma = np.repeat([noise.pos_sigma_m, noise.vel_sigma_m_s, noise.att_sigma_rad,
                                  noise.rate_sigma_rad_s, noise.accel_sigma_m_s2], 3).astype(np.float64)
+        self._sigma *= noise.noise_scale
         self._tau = np.repeat([noise.pos_tau_s, noise.vel_tau_s, noise.att_tau_s,
                                noise.rate_tau_s, noise.accel_tau_s], 3).astype(np.float64)
         self._state = np.zeros(15)

@@ -41,13 +41,13 @@ from sitl_stub.attitude import (
     quat_to_euler,
 )
 from sitl_stub.params import StubParams
-from sitl_stub.payload import Gripper, fraction_kernel
+from sitl_stub import payload as pl
+from sitl_stub.payload import Gripper
 from sitl_stub.sensors import K_EULER, K_OMEGA, K_Q, N_KIN, EstimateSample, EstimatorNoise
 
 __all__ = ["Simulator", "TruthState", "EstimateSample", "run_bare_benchmark"]
 
-# Payload array layout for the kernel.
-PL_F0, PL_F1, PL_T_EVENT, PL_TRANSIENT, PL_M0, PL_M1 = range(6)
+from sitl_stub.wind import gust_force_kernel, pack_wind
 
 
 @dataclass(frozen=True)
@@ -94,8 +94,13 @@ class TruthState:
 
 
 @njit(cache=True)
-def _run(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, flags, acc, f_cmd, work):
-    """``n_steps`` physics steps in place; ``flags`` = [on_ground, crashed], ``acc`` = last accel."""
+def _run(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work):
+    """``n_steps`` physics steps in place; ``flags`` = [on_ground, crashed], ``acc`` = last accel.
+
+    The box force comes from the ramp shapes (``pay``) or the strap (``box`` state, advanced here);
+    the gust force (``wind``) adds to it.
+    """
+    strap = pay[pl.PL_SHAPE] == float(pl.SHAPE_STRAP)
     on_ground = flags[0] != 0
     k1 = work[0]
     k2 = work[1]
@@ -104,9 +109,12 @@ def _run(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, flags, acc, f_cmd, wo
     tmp = work[4]
     for i in range(n_steps):
         t_mid = (tick0 + i + 0.5) * dt
-        frac = fraction_kernel(t_mid - pay[PL_T_EVENT], pay[PL_TRANSIENT])
-        f_ext = pay[PL_F0] + (pay[PL_F1] - pay[PL_F0]) * frac
-        extra_mass = pay[PL_M0] + (pay[PL_M1] - pay[PL_M0]) * frac
+        if strap:
+            f_ext = pl.strap_step(t_mid, dt, x[dyn.POS_D], x[dyn.VEL_D], pp[dyn.P_G], pay, box)
+            extra_mass = 0.0
+        else:
+            f_ext, extra_mass = pl.ramp_load(t_mid, pay)
+        f_ext += gust_force_kernel(t_mid, wind)
         control(x, sp, gains, pp, armed, f_cmd)
         if on_ground and dyn.lifts_off(x, f_ext, pp):
             on_ground = False
@@ -192,11 +200,15 @@ class Simulator:
         self._acc = np.zeros(3)
         self._f_cmd = np.zeros(4)
         self._work = np.zeros((5, dyn.N_STATE))
-        self._pay = np.zeros(6)
+        self._pay = np.zeros(pl.N_PAY)
+        self._box = np.zeros(pl.N_BOX)
+        self._wind = pack_wind(params.wind, params.airframe)
         self._ticks = 0
         self._remainder_steps = 0.0
-        pl = params.payload
-        self._gripper = Gripper(pl.mass_kg, pl.transient_s, params.airframe.gravity_m_s2)
+        pay = params.payload
+        self._gripper = Gripper(pay.mass_kg, pay.transient_s, params.airframe.gravity_m_s2, shape=pay.shape,
+                                onset_delay_s=pay.onset_delay_s, release_delay_s=pay.release_delay_s,
+                                missed_grasp=pay.missed_grasp)
         self._noise = EstimatorNoise(params.sensors, self._seed)
         self._sync_payload()
 
@@ -282,13 +294,26 @@ class Simulator:
 
     def _sync_payload(self) -> None:
         g = self._gripper
-        self._pay[PL_F0] = g.force_start_n
-        self._pay[PL_F1] = g.force_target_n
-        self._pay[PL_T_EVENT] = g.event_time_s
-        self._pay[PL_TRANSIENT] = g.transient_s
-        adds = self.params.payload.mass_adds_inertia
-        self._pay[PL_M0] = g.mass_start_kg if adds else 0.0
-        self._pay[PL_M1] = g.mass_target_kg if adds else 0.0
+        p = self._pay
+        pp = self.params.payload
+        p[pl.PL_F0] = g.force_start_n
+        p[pl.PL_F1] = g.force_target_n
+        p[pl.PL_T_EVENT] = g.event_time_s
+        p[pl.PL_TRANSIENT] = g.transient_s
+        adds = pp.mass_adds_inertia
+        p[pl.PL_M0] = g.mass_start_kg if adds else 0.0
+        p[pl.PL_M1] = g.mass_target_kg if adds else 0.0
+        p[pl.PL_SHAPE] = g.shape_code
+        p[pl.PL_T_ATTACH] = g.attach_time_s
+        p[pl.PL_T_DETACH] = g.detach_time_s
+        p[pl.PL_BOX_MASS] = g.box_mass_kg
+        p[pl.PL_K] = pp.strap_stiffness_n_m
+        p[pl.PL_C] = pp.strap_damping_n_s_m
+        p[pl.PL_L0] = pp.strap_length_m
+        f0, f1, t_ev, m0, m1 = g.previous
+        p[pl.PL_PF0], p[pl.PL_PF1], p[pl.PL_PT_EVENT] = f0, f1, t_ev
+        p[pl.PL_PM0] = m0 if adds else 0.0
+        p[pl.PL_PM1] = m1 if adds else 0.0
 
     def place(self, pos_ned_m=(0.0, 0.0, 0.0), vel_ned_m_s=(0.0, 0.0, 0.0), euler_rad=(0.0, 0.0, 0.0)) -> None:
         """Put the vehicle at a state (for tests and scenarios); rotors at the current command.
@@ -338,7 +363,7 @@ class Simulator:
         if n <= 0:
             return
         _run(self._x, n, self._ticks, self._dt, self._pp, self._gains, self._sp, self._armed,
-             self._pay, self._flags, self._acc, self._f_cmd, self._work)
+             self._pay, self._box, self._wind, self._flags, self._acc, self._f_cmd, self._work)
         self._ticks += n
 
     # ------------------------------------------------------------------ outputs
@@ -359,8 +384,23 @@ class Simulator:
 
     @property
     def payload_force_n(self) -> float:
-        """Current box force along NED +z (down), N."""
+        """Current box force along NED +z (down), N (the strap's tension over the last physics step)."""
+        if self._gripper.is_strap:
+            return float(self._box[pl.BX_T])
         return self._gripper.force_n(self.time_s)
+
+    @property
+    def gust_force_n(self) -> float:
+        """Current gust force along NED +z (down), N."""
+        return float(gust_force_kernel(self.time_s, self._wind))
+
+    @property
+    def box_state(self) -> tuple[bool, float, float]:
+        """The strap's box: (hanging, NED z in m, NED vz in m/s); (False, nan, nan) otherwise."""
+        b = self._box
+        if b[pl.BX_ON] == 0.0:
+            return False, math.nan, math.nan
+        return True, float(b[pl.BX_Z]), float(b[pl.BX_VZ])
 
     def state_vector(self) -> np.ndarray:
         """A copy of the raw 16-element state (layout in :mod:`sitl_stub.dynamics`)."""
