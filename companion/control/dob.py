@@ -73,6 +73,11 @@ class DobParams:
     q_kind : {"binomial", "butterworth", "delay"}
         Shape of Q's poles: an n-fold real pole ("binomial", no overshoot for ``q_type = 1``),
         Butterworth poles, or the paper's one-step delay. Default "binomial".
+    plant_input : {"height", "velocity", "acceleration"}
+        Which measurement the plant inverse ``D`` acts on (see the module docstring): the height
+        (the paper's ``(m/Ts^2)(1 - z^-1)^2``), the vertical velocity (``(m/Ts)(1 - z^-1)``, one
+        difference less, so far less noise amplification) or the measured vertical acceleration
+        (``m``, no difference at all). Default "height".
     q_order : int
         Number of poles n (ignored for "delay"). Default 4, range [2, 8].
     q_bandwidth_hz : float
@@ -95,6 +100,7 @@ class DobParams:
     """
 
     q_kind: Literal["binomial", "butterworth", "delay"] = "binomial"
+    plant_input: Literal["height", "velocity", "acceleration"] = "height"
     q_order: int = 4
     q_bandwidth_hz: float = 0.9
     q_type: int = 3
@@ -105,6 +111,10 @@ class DobParams:
     def __post_init__(self) -> None:
         if self.q_kind not in ("binomial", "butterworth", "delay"):
             raise ValueError(f"q_kind must be 'binomial', 'butterworth' or 'delay', got {self.q_kind!r}")
+        if self.plant_input not in ("height", "velocity", "acceleration"):
+            raise ValueError(f"plant_input must be 'height', 'velocity' or 'acceleration', got {self.plant_input!r}")
+        if self.q_kind == "delay" and self.plant_input != "height":
+            raise ValueError("q_kind 'delay' (the paper's Q = z^-1) needs plant_input 'height'")
         if not (2 <= self.q_order <= 8):
             raise ValueError(f"q_order must be in [2, 8], got {self.q_order}")
         if not (0.0 < self.q_bandwidth_hz <= 20.0):
@@ -159,16 +169,25 @@ def q_denominator(kind: str, order: int, bandwidth_hz: float, ts_s: float) -> ND
     return coeffs.real.copy()
 
 
-def q_numerator(den_w: NDArray[np.float64], q_type: int, nyquist_zeros: int = 0) -> NDArray[np.float64]:
-    """``B(w)`` (ascending powers) such that ``Q = w (1 + w)/2 B / A`` has ``1 - Q`` with a
+#: The factor of Q that makes ``Q G^-1`` proper and causal, per plant input (ascending powers of w):
+#: ``w (1 + w)/2`` for the height (the ZOH double integrator's numerator), ``w`` for the velocity and
+#: the acceleration (the force over the previous period shows at the next sample).
+Q_PREFIX: dict[str, tuple[float, ...]] = {"height": (0.0, 0.5, 0.5), "velocity": (0.0, 1.0), "acceleration": (0.0, 1.0)}
+
+
+def q_numerator(den_w: NDArray[np.float64], q_type: int, nyquist_zeros: int = 0,
+                prefix_w: tuple[float, ...] = Q_PREFIX["height"]) -> NDArray[np.float64]:
+    """``B(w)`` (ascending powers) such that ``Q = prefix(w) B / A`` has ``1 - Q`` with a
     ``q_type``-fold zero at ``w = 1`` (z = 1); ``B = ((1 + w)/2)^r B'(w)`` with ``r = nyquist_zeros``
-    extra zeros at z = -1 and ``B'`` of degree ``q_type - 1``."""
+    extra zeros at z = -1 and ``B'`` of degree ``q_type - 1``. ``prefix`` is :data:`Q_PREFIX` of the
+    plant input (default: the height's ``w (1 + w)/2``)."""
     k = q_type
+    prefix = np.asarray(prefix_w, dtype=float)
     extra = np.array([1.0])
     for _ in range(nyquist_zeros):
         extra = P.polymul(extra, [0.5, 0.5])
     # P(w) = A(w) - sum_i b_i w^(i+1) (1 + w)/2 extra(w); its derivatives 0..k-1 vanish at w = 1.
-    basis = [P.polymul(P.polymul(np.eye(1, i + 2, i + 1)[0], [0.5, 0.5]), extra) for i in range(k)]
+    basis = [P.polymul(P.polymul(np.eye(1, i + 1, i)[0], prefix), extra) for i in range(k)]
     m = np.empty((k, k))
     rhs = np.empty(k)
     for j in range(k):
@@ -240,43 +259,47 @@ class ConventionalDob:
     # ------------------------------------------------------------------ design
     def _design(self) -> tuple[StateSpace, StateSpace]:
         p, ts, m = self.params, self.sample_time_s, self.mass_kg
-        c2 = m / (ts * ts)
-        # Double difference (m/Ts^2)(1 - z^-1)^2 with states [z_{k-1}, z_{k-2}].
-        ddiff: StateSpace = (
-            np.array([[0.0, 0.0], [1.0, 0.0]]),
-            np.array([[1.0], [0.0]]),
-            np.array([[-2.0 * c2, c2]]),
-            np.array([[c2]]),
-        )
+        if p.plant_input == "height":
+            c2 = m / (ts * ts)
+            # Double difference (m/Ts^2)(1 - z^-1)^2 with states [z_{k-1}, z_{k-2}].
+            inv: StateSpace = (np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[1.0], [0.0]]),
+                               np.array([[-2.0 * c2, c2]]), np.array([[c2]]))
+            # w (1 + w)/2 with states [u_{k-1}, u_{k-2}].
+            prefix: StateSpace = (np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[1.0], [0.0]]),
+                                  np.array([[0.5, 0.5]]), np.zeros((1, 1)))
+        else:
+            c1 = m / ts if p.plant_input == "velocity" else m
+            # (m/Ts)(1 - z^-1) on the velocity (state v_{k-1}); the bare gain m on the acceleration.
+            inv = (np.zeros((1, 1)), np.ones((1, 1)), np.array([[-c1 if p.plant_input == "velocity" else 0.0]]),
+                   np.array([[c1]]))
+            prefix = (np.zeros((1, 1)), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))  # w
         if p.q_kind == "delay":
             q: StateSpace = (np.zeros((1, 1)), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))
-            return q, ddiff
+            return q, inv
         den = q_denominator(p.q_kind, p.q_order, p.q_bandwidth_hz, ts)
-        num = q_numerator(den, p.q_type, p.q_nyquist_zeros)
+        num = q_numerator(den, p.q_type, p.q_nyquist_zeros, Q_PREFIX[p.plant_input])
         ai, bi, ci, di = _iir(num, den)
         # B(1)/A(1) = 1 analytically; remove the realisation's rounding so Q(1) = 1 to the last bits.
         dc = float((ci @ np.linalg.solve(np.eye(ai.shape[0]) - ai, bi) + di)[0, 0])
         iir: StateSpace = (ai, bi, ci / dc, di / dc)
-        # w (1 + w)/2 with states [u_{k-1}, u_{k-2}].
-        delay_avg: StateSpace = (
-            np.array([[0.0, 0.0], [1.0, 0.0]]),
-            np.array([[1.0], [0.0]]),
-            np.array([[0.5, 0.5]]),
-            np.zeros((1, 1)),
-        )
-        return _series(delay_avg, iir), _series(ddiff, iir)
+        return _series(prefix, iir), _series(inv, iir)
 
     def q_filter(self) -> StateSpace:
         """``(A, B, C, D)`` of Q (input ``u_applied - m g`` in N, output beta in N); ``D = 0``."""
         return tuple(x.copy() for x in self._q)  # type: ignore[return-value]
 
     def plant_inverse(self) -> StateSpace:
-        """``(A, B, C, D)`` of D (input height z in m, output alpha in N)."""
+        """``(A, B, C, D)`` of D (input: the ``plant_input`` measurement, m, m/s or m/s^2; output alpha in N)."""
         return tuple(x.copy() for x in self._d)  # type: ignore[return-value]
 
     def nominal_plant(self) -> StateSpace:
-        """``(A, B, C, D)`` of ``G_zoh`` that D inverts (see :func:`nominal_plant_zoh`)."""
-        return nominal_plant_zoh(self.mass_kg, self.sample_time_s)
+        """``(A, B, C, D)`` of ``G_zoh`` (see :func:`nominal_plant_zoh`) with the output D inverts:
+        the height (``C = [1, 0]``) or the velocity (``C = [0, 1]``); for the acceleration input
+        the plant is the static ``1/m`` one period late, and this returns the height model."""
+        a, b, c, d = nominal_plant_zoh(self.mass_kg, self.sample_time_s)
+        if self.params.plant_input == "velocity":
+            c = np.array([[0.0, 1.0]])
+        return a, b, c, d
 
     # ------------------------------------------------------------------ run
     def steady_input_n(self, d_hat_n: float = 0.0) -> float:
@@ -284,7 +307,8 @@ class ConventionalDob:
         return self.weight_n - d_hat_n
 
     def reset(self, z_m: float = 0.0, d_hat_n: float = 0.0) -> None:
-        """Bumpless reset to steady hover at height ``z_m`` with estimate ``d_hat_n``.
+        """Bumpless reset to steady hover with measurement ``z_m`` (the height; for the velocity
+        and acceleration inputs the steady value is 0) and estimate ``d_hat_n``.
 
         After the reset, ``update(z_m, steady_input_n(d_hat_n))`` returns ``d_hat_n`` (to rounding)
         and keeps returning it while the inputs stay constant.
@@ -317,8 +341,9 @@ class ConventionalDob:
         self.saturated = self.last_d_hat_n != d_hat_n
 
     def update(self, z_m: float, u_applied_n: float) -> float:
-        """One period: newest height ``z_m`` (m, z up) and the vertical force applied over the
-        previous period ``u_applied_n`` (N, z up). Returns ``d_hat`` (N, clamped).
+        """One period: newest measurement ``z_m`` (the ``plant_input``: height m, velocity m/s or
+        acceleration m/s^2, z up) and the vertical force applied over the previous period
+        ``u_applied_n`` (N, z up). Returns ``d_hat`` (N, clamped).
 
         Raises
         ------

@@ -10,24 +10,25 @@ Per call of :meth:`ControlPipeline.step` (once per telemetry sample, on vehicle 
 1. Validate the sample (finite, plausible, quaternion near unit norm) and the reference; on any
    failure return ``valid=False`` with a reason and leave every internal state untouched (PX4
    keeps flying the previous setpoint, which is what the observers then assume was applied).
+   Samples that are stale, duplicate or reordered (time not increasing), that jump in time by
+   more than ``max_sample_gap_s`` or whose state changed more than physically possible since the
+   last accepted sample are *dropped*: ``valid=False, dropped=True``, counted per kind in
+   :attr:`ControlPipeline.sample_stats`. They do not count as invalid controller outputs unless
+   ``max_consecutive_dropped`` follow one another. A stream that moved on (``resync_samples``
+   mutually consistent dropped samples in a row) is accepted again from there.
 2. Round the sample to float32 (what MAVLink carries), convert NED/FRD -> paper frame.
 3. Position loop: ``u_bar, phi*, theta*, psi*``.
-4. Compensator, fed with what was *actually sent* over the previous period:
+4. Compensator: one :class:`~companion.control.compensators.Compensator` strategy built from
+   ``observer`` (``none`` | ``cdob`` | ``hte`` | ``indi``; see :mod:`companion.control.compensators`
+   and :mod:`companion.control.indi`), fed a :class:`~companion.control.compensators.StepInput`
+   with the measured sample interval and what was *actually sent* over the previous period:
    ``u_applied = ThrustModel.norm_to_newtons(float32(thrust_norm_prev)) * R33(float32(q_prev))``,
    the vertical component (z up) of the commanded thrust after saturation and the float32 round
-   trip. Log replay therefore reproduces ``d_hat`` exactly from the logged setpoints.
-
-   * ``cdob``: ``d_hat = ConventionalDob.update(z, u_applied)``; ``u1 = u_bar - d_hat - d_f``.
-   * ``hte``: :class:`HoverThrustEstimator` fed with the previous vertical normalised thrust and
-     the vertical acceleration from velocity differences through a first-order low pass
-     (``hte_accel_lpf_hz``); the thrust model uses the estimate (when PX4 would call it valid)
-     instead of the hover-thrust parameter. For plots, the equivalent estimate in the paper's
-     sign is ``d_hat = m g (1 - hte / hover_nominal)`` (a box gives a negative value).
-   * ``none``: ``d_hat = 0``.
-
-   The compensator acts only while ``observer_enabled`` and the height is at least
-   ``observer_min_height_m`` (on the ground the contact force is not a disturbance to cancel);
-   its filters keep running, and switching it in is bumpless (:meth:`ConventionalDob.align_estimate`).
+   trip (log replay therefore reproduces ``d_hat`` exactly from the logged setpoints).
+   ``u1 = u_bar - correction - d_f + liftoff_assist``; the compensator's hover thrust feeds the
+   thrust model. The compensator acts only while ``observer_enabled`` and the height is at least
+   ``observer_min_height_m`` (its filters keep running; switching in is bumpless). Below that
+   height the :class:`~companion.control.compensators.LiftoffAssist` spools up (not for ``none``).
 5. ``thrust_n = u1 / (cos phi* cos theta*)`` (tilt compensation, optional), normalised and
    clipped; the quaternion NED->FRD of ``(phi*, theta*, psi*)``.
 
@@ -37,7 +38,6 @@ within the baseline's ``max_tilt_rad``.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import struct
@@ -46,19 +46,24 @@ from typing import Literal
 
 from companion import frames
 from companion.control.baseline import BacksteppingPositionController, BaselineParams, PaperState, Reference
-from companion.control.dob import ConventionalDob, DobParams, cdob_step
-from companion.control.hte import HoverThrustEstimator, HteParams
+from companion.control.compensators import (Compensator, DobCompensator, LiftoffAssist, LiftoffAssistParams,
+                                            NoCompensator, Px4HoverThrustCompensator, Px4ZLoopParams, StepInput)
+from companion.control.dob import ConventionalDob, DobParams
+from companion.control.hte import HteParams
+from companion.control.indi import IndiCompensator, IndiParams
 from companion.control.thrust import ThrustLimits, ThrustModel
 
-__all__ = ["VehicleModel", "SafetyLimits", "PipelineConfig", "VehicleSample", "ControlOutput", "ControlPipeline"]
+__all__ = ["VehicleModel", "SafetyLimits", "PipelineConfig", "VehicleSample", "ControlOutput", "ControlPipeline",
+           "SampleStats", "OBSERVERS"]
+
+#: The compensators :class:`PipelineConfig` can name.
+OBSERVERS = ("none", "cdob", "hte", "indi")
 
 log = logging.getLogger(__name__)
 
 _F32x10 = struct.Struct("<10f")
 _F32x5 = struct.Struct("<5f")
 _NAN = float("nan")
-#: After lift-off the spool-up bias fades with this time constant (s) while the observer takes over.
-_LIFTOFF_BIAS_FADE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -110,12 +115,29 @@ class SafetyLimits:
         Accepted deviation of the telemetry quaternion's norm from 1. Default 0.01, range (0, 0.5].
     max_reference_offset_m : float
         Largest accepted |reference - position| per axis. Default 1000.0, range (0, 1e6], m.
+    max_sample_gap_s : float
+        A sample later than this after the last accepted one is a time jump (dropped).
+        Default 0.5, range (0, 60], s.
+    max_accel_m_s2 : float
+        Largest plausible |change of velocity| per second between accepted samples (plus
+        0.5 m/s); a larger one is an implausible state change (dropped). Position may change by
+        at most ``max_speed_m_s * dt + 0.2`` m. Default 60.0, range (0, 1000], m/s^2.
+    resync_samples : int
+        Mutually consistent dropped samples in a row after which the stream is accepted again
+        (a real time jump or an estimator reset). Default 3, range [1, 100].
+    max_consecutive_dropped : int
+        Dropped samples in a row after which they count as invalid outputs (the mission's
+        ``max_invalid_steps`` then ends it). Default 50, range [1, 100000].
     """
 
     max_abs_position_m: float = 10000.0
     max_speed_m_s: float = 100.0
     quat_norm_tolerance: float = 0.01
     max_reference_offset_m: float = 1000.0
+    max_sample_gap_s: float = 0.5
+    max_accel_m_s2: float = 60.0
+    resync_samples: int = 3
+    max_consecutive_dropped: int = 50
 
     def __post_init__(self) -> None:
         if not (0.0 < self.max_abs_position_m <= 1e6):
@@ -126,6 +148,14 @@ class SafetyLimits:
             raise ValueError(f"quat_norm_tolerance must be in (0, 0.5], got {self.quat_norm_tolerance}")
         if not (0.0 < self.max_reference_offset_m <= 1e6):
             raise ValueError(f"max_reference_offset_m must be in (0, 1e6], got {self.max_reference_offset_m}")
+        if not (0.0 < self.max_sample_gap_s <= 60.0):
+            raise ValueError(f"max_sample_gap_s must be in (0, 60], got {self.max_sample_gap_s}")
+        if not (0.0 < self.max_accel_m_s2 <= 1000.0):
+            raise ValueError(f"max_accel_m_s2 must be in (0, 1000], got {self.max_accel_m_s2}")
+        if not (1 <= self.resync_samples <= 100):
+            raise ValueError(f"resync_samples must be in [1, 100], got {self.resync_samples}")
+        if not (1 <= self.max_consecutive_dropped <= 100000):
+            raise ValueError(f"max_consecutive_dropped must be in [1, 100000], got {self.max_consecutive_dropped}")
 
 
 @dataclass(frozen=True)
@@ -134,42 +164,29 @@ class PipelineConfig:
 
     Attributes
     ----------
-    observer : {"cdob", "hte", "none"}
-        Disturbance compensation. Default "cdob".
+    observer : {"none", "cdob", "hte", "indi"}
+        Disturbance compensation (the strategy classes of :mod:`companion.control.compensators`).
+        Default "cdob" (its plant input and Q are ``dob``).
     sample_time_s : float
-        Control period the DOB is discretised at. Default 0.01, range [0.001, 0.1], s.
+        Nominal control period: the period of the DOB's fixed-rate core (samples are placed on
+        it by their measured vehicle time). Default 0.01, range [0.001, 0.1], s.
     observer_min_height_m : float
         The compensator is held out of the loop below this paper-frame height (on the ground).
         Default 0.05, range [-1000, 1000], m.
-    liftoff_ramp_n_s : float
-        ``cdob``/``hte``: while the vehicle is still below ``observer_min_height_m`` (the observer is
-        held off there: ground contact is not a disturbance to cancel) and the reference is more than
-        ``liftoff_margin_m`` above it, the thrust grows at this rate, N/s, up to half the nominal
-        weight, while it does not move up (0.05 m/s); once the observer is in the loop the value
-        reached fades with a 1 s time constant while the observer takes it over. This is the
-        spool-up that lets a vehicle heavier than its model lift off with the paper's soft gains. Default 4.0, range [0, 50]; 0 disables.
-    liftoff_margin_m : float
-        See ``liftoff_ramp_n_s``. Default 0.15, range [0, 10], m.
-    hte_px4_z_loop : bool
-        ``hte`` mode only: fly the z axis as PX4 does (default True): PX4's default vertical gains
-        (MPC_Z_P 1.0 1/s, MPC_Z_VEL_P_ACC 4.0 1/s, MPC_Z_VEL_I_ACC 2.0 1/s^2, i.e. kp_z = 4,
-        kd_z = 4 and an integrator on the velocity-setpoint error ``MPC_Z_P e_z + e_vz``) with the
-        hover thrust from the estimator. PX4 never flies on the estimator alone: its integrator
-        takes a payload step within seconds while the estimator (10-20 s) slowly takes it over.
-        This is the stack PX4 users fly today. False: the paper's baseline gains and the estimator
-        alone (with kp = kd = 1 a 0.5 kg box then reaches the floor, like no DOB).
-    px4_mpc_z_p_1_s, px4_mpc_z_vel_p_acc_1_s, px4_mpc_z_vel_i_acc_1_s2 : float
-        Those PX4 gains (defaults 1.0, 4.0, 2.0; ranges (0, 10], (0, 20], [0, 20]).
-    px4_vel_i_limit_n : float
-        Clamp of the integrator's force, N. Default 6.0 (about half the hover thrust), range [0, 100].
-    hte_accel_lpf_hz : float
-        Cut-off of the first-order low pass on the velocity-difference vertical acceleration fed
-        to the HTE. Default 5.0, range (0, 50], Hz.
+    liftoff_ramp_n_s, liftoff_margin_m : float
+        :class:`~companion.control.compensators.LiftoffAssistParams` ``ramp_n_s`` (default 4.0, range
+        [0, 50], N/s; 0 disables) and ``margin_m`` (default 0.15, range [0, 10], m).
+    hte_px4_z_loop, px4_mpc_z_p_1_s, px4_mpc_z_vel_p_acc_1_s, px4_mpc_z_vel_i_acc_1_s2, px4_vel_i_limit_n, hte_accel_lpf_hz
+        ``hte`` only: :class:`~companion.control.compensators.Px4ZLoopParams` ``px4_z_loop`` (True),
+        ``mpc_z_p_1_s`` (1.0), ``mpc_z_vel_p_acc_1_s`` (4.0), ``mpc_z_vel_i_acc_1_s2`` (2.0),
+        ``vel_i_limit_n`` (6.0 N), ``accel_lpf_hz`` (5.0 Hz).
+    indi : IndiParams
+        ``indi`` only.
     vehicle, baseline, dob, hte, thrust_limits, safety
         The component parameters.
     """
 
-    observer: Literal["cdob", "hte", "none"] = "cdob"
+    observer: Literal["none", "cdob", "hte", "indi"] = "cdob"
     sample_time_s: float = 0.01
     observer_min_height_m: float = 0.05
     hte_accel_lpf_hz: float = 5.0
@@ -184,12 +201,13 @@ class PipelineConfig:
     baseline: BaselineParams = field(default_factory=BaselineParams)
     dob: DobParams = field(default_factory=DobParams)
     hte: HteParams = field(default_factory=HteParams)
+    indi: IndiParams = field(default_factory=IndiParams)
     thrust_limits: ThrustLimits = field(default_factory=ThrustLimits)
     safety: SafetyLimits = field(default_factory=SafetyLimits)
 
     def __post_init__(self) -> None:
-        if self.observer not in ("cdob", "hte", "none"):
-            raise ValueError(f"observer must be 'cdob', 'hte' or 'none', got {self.observer!r}")
+        if self.observer not in OBSERVERS:
+            raise ValueError(f"observer must be one of {', '.join(OBSERVERS)}, got {self.observer!r}")
         if not (0.001 <= self.sample_time_s <= 0.1):
             raise ValueError(f"sample_time_s must be in [0.001, 0.1], got {self.sample_time_s}")
         if not (-1000.0 <= self.observer_min_height_m <= 1000.0):
@@ -221,18 +239,24 @@ class VehicleSample:
         LOCAL_POSITION_NED vx, vy, vz (m/s).
     q_ned_frd : tuple of 4 float
         Attitude quaternion (w, x, y, z), NED -> FRD (ATTITUDE_QUATERNION, or built from ATTITUDE).
+    accel_ned_m_s2 : tuple of 3 float or None
+        Kinematic acceleration (gravity removed), NED, m/s^2, when the telemetry carries one
+        (HIGHRES_IMU / SCALED_IMU rotated with the attitude, or the stub's estimate); None: none.
     """
 
     pos_ned_m: tuple[float, float, float]
     vel_ned_m_s: tuple[float, float, float]
     q_ned_frd: tuple[float, float, float, float]
+    accel_ned_m_s2: tuple[float, float, float] | None = None
 
     @classmethod
     def from_estimate(cls, est: object) -> "VehicleSample":
         """From any object with ``pos_ned_m``, ``vel_ned_m_s``, ``q_ned_frd`` (e.g. the stub's EstimateSample)."""
         p, v, q = est.pos_ned_m, est.vel_ned_m_s, est.q_ned_frd  # type: ignore[attr-defined]
+        a = getattr(est, "accel_ned_m_s2", None)
         return cls((float(p[0]), float(p[1]), float(p[2])), (float(v[0]), float(v[1]), float(v[2])),
-                   (float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+                   (float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+                   None if a is None else (float(a[0]), float(a[1]), float(a[2])))
 
 
 @dataclass(frozen=True)
@@ -270,6 +294,13 @@ class ControlOutput:
     z_m, vz_m_s : float
         Height and vertical velocity used (paper frame, after the float32 round trip): the
         DOB's input ``z`` this step.
+    az_m_s2 : float
+        Measured vertical acceleration used (z up; NaN if the telemetry has none).
+    dt_s : float
+        Measured interval since the previous accepted sample, s.
+    dropped : bool
+        The sample was dropped (stale, duplicate, reordered, time jump, implausible): not a
+        controller failure; ``reason`` says which.
     """
 
     valid: bool
@@ -295,11 +326,38 @@ class ControlOutput:
     saturated: bool
     z_m: float = _NAN
     vz_m_s: float = _NAN
+    az_m_s2: float = _NAN
+    dt_s: float = _NAN
+    dropped: bool = False
 
 
-def _invalid(time_s: float, reason: str) -> ControlOutput:
+@dataclass
+class SampleStats:
+    """Telemetry samples dropped by :class:`ControlPipeline`, per kind (see the module docstring).
+
+    Attributes
+    ----------
+    accepted, duplicate, reordered, time_jump, implausible, resyncs : int
+        Counts since the last reset; ``resyncs`` counts streams accepted again after a jump.
+    """
+
+    accepted: int = 0
+    duplicate: int = 0
+    reordered: int = 0
+    time_jump: int = 0
+    implausible: int = 0
+    resyncs: int = 0
+
+    @property
+    def dropped(self) -> int:
+        """All dropped samples."""
+        return self.duplicate + self.reordered + self.time_jump + self.implausible
+
+
+def _invalid(time_s: float, reason: str, dropped: bool = False) -> ControlOutput:
     n = _NAN
-    return ControlOutput(False, reason, time_s, (n, n, n, n), n, n, n, n, n, n, n, n, n, n, n, n, n, n, n, False, False)
+    return ControlOutput(False, reason, time_s, (n, n, n, n), n, n, n, n, n, n, n, n, n, n, n, n, n, n, n, False, False,
+                         dropped=dropped)
 
 
 class ControlPipeline:
@@ -314,33 +372,59 @@ class ControlPipeline:
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = cfg = config if config is not None else PipelineConfig()
         v = cfg.vehicle
-        baseline = cfg.baseline
-        self._px4_z = cfg.observer == "hte" and cfg.hte_px4_z_loop
-        if self._px4_z:  # PX4's cascaded z loop: acc = VEL_P (Z_P e_z + e_vz) + VEL_I integral
-            baseline = dataclasses.replace(baseline, kp_z_1_s2=cfg.px4_mpc_z_p_1_s * cfg.px4_mpc_z_vel_p_acc_1_s,
-                                           kd_z_1_s=cfg.px4_mpc_z_vel_p_acc_1_s)
-        self.baseline = BacksteppingPositionController(baseline, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2)
         self.thrust_model = ThrustModel(v.mass_kg, v.hover_thrust_norm, v.gravity_m_s2, limits=cfg.thrust_limits)
-        self.dob = ConventionalDob(cfg.dob, mass_kg=v.mass_kg, sample_time_s=cfg.sample_time_s, gravity_m_s2=v.gravity_m_s2)
-        self.hte = HoverThrustEstimator(cfg.hte, hover_thrust_norm=v.hover_thrust_norm)
+        self.compensator: Compensator = self._build_compensator(cfg)
+        baseline = self.compensator.baseline_params(cfg.baseline)
+        self.baseline = BacksteppingPositionController(baseline, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2)
+        # The DOB the learning-filter synthesis models (the compensator's own in ``cdob``).
+        comp = self.compensator
+        self.dob = comp.dob if isinstance(comp, DobCompensator) else ConventionalDob(
+            cfg.dob, mass_kg=v.mass_kg, sample_time_s=cfg.sample_time_s, gravity_m_s2=v.gravity_m_s2)
         self._weight_n = v.mass_kg * v.gravity_m_s2
+        self.liftoff = LiftoffAssist(LiftoffAssistParams(ramp_n_s=cfg.liftoff_ramp_n_s, margin_m=cfg.liftoff_margin_m),
+                                     weight_n=self._weight_n)
+        self._use_liftoff = cfg.observer != "none"
         self.reset()
 
+    @staticmethod
+    def _build_compensator(cfg: PipelineConfig) -> Compensator:
+        v = cfg.vehicle
+        if cfg.observer == "cdob":
+            return DobCompensator(cfg.dob, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2, sample_time_s=cfg.sample_time_s,
+                                  hover_thrust_norm=v.hover_thrust_norm, max_bridge_s=cfg.safety.max_sample_gap_s)
+        if cfg.observer == "hte":
+            z_loop = Px4ZLoopParams(px4_z_loop=cfg.hte_px4_z_loop, mpc_z_p_1_s=cfg.px4_mpc_z_p_1_s,
+                                    mpc_z_vel_p_acc_1_s=cfg.px4_mpc_z_vel_p_acc_1_s,
+                                    mpc_z_vel_i_acc_1_s2=cfg.px4_mpc_z_vel_i_acc_1_s2,
+                                    vel_i_limit_n=cfg.px4_vel_i_limit_n, accel_lpf_hz=cfg.hte_accel_lpf_hz)
+            return Px4HoverThrustCompensator(cfg.hte, z_loop, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2,
+                                             hover_thrust_norm=v.hover_thrust_norm)
+        if cfg.observer == "indi":
+            return IndiCompensator(cfg.indi, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2,
+                                   motor_time_constant_s=v.motor_time_constant_s, hover_thrust_norm=v.hover_thrust_norm)
+        return NoCompensator(v.hover_thrust_norm)
+
+    @property
+    def hte(self):
+        """The hover-thrust estimator of the ``hte`` compensator (None otherwise)."""
+        comp = self.compensator
+        return comp.hte if isinstance(comp, Px4HoverThrustCompensator) else None
+
     def reset(self) -> None:
-        """Forget all history (the next valid sample re-initialises the observers in hover)."""
+        """Forget all history (the next valid sample re-initialises the compensator in hover)."""
         self._started = False
         self._last_time_s = _NAN
+        self._last_z = self._last_vz = 0.0
         self._prev_thrust_norm = self.thrust_model.hover_thrust_norm
         self._prev_tilt_factor = 1.0
         self._prev_u_applied_n = self._weight_n
-        self._prev_vz_up = 0.0
-        self._accel_up_lpf = 0.0
-        self._vel_integral_n = 0.0
-        self._liftoff_bias_n = 0.0
-        self._observer_active = False
-        self._hover_thrust_norm = self.thrust_model.hover_thrust_norm
         self._checked_ref: Reference | None = None
-        self.hte.reset()
+        self._dropped_run = 0
+        self._candidate: tuple[float, float, float] | None = None
+        self._consistent = 0
+        self.sample_stats = SampleStats()
+        self.compensator.reset()
+        self.liftoff.reset()
 
     # ------------------------------------------------------------------ checks
     def _check(self, time_s: float, sample: VehicleSample, ref: Reference) -> str:
@@ -368,8 +452,6 @@ class ControlPipeline:
             return "velocity out of range"
         if abs(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) - 1.0) > lim.quat_norm_tolerance:
             return "quaternion not unit norm"
-        if self._started and not t > self._last_time_s:
-            return "time not increasing"
         if not isinstance(ref, Reference):
             return "reference not a Reference"
         if ref is not self._checked_ref:
@@ -382,6 +464,45 @@ class ControlPipeline:
         if abs(rp[0] - e) > rmax or abs(rp[1] - n) > rmax or abs(rp[2] - u) > rmax:
             return "reference too far from position"
         return ""
+
+    def _screen(self, t: float, z: float, vz: float) -> str:
+        """Empty if the sample continues the accepted stream, else why it is dropped (counted)."""
+        if not self._started:
+            return ""
+        lim = self.config.safety
+        st = self.sample_stats
+        dt = t - self._last_time_s
+        if dt == 0.0:
+            st.duplicate += 1
+            return "duplicate sample (time not increasing)"
+        if dt < 0.0:
+            st.reordered += 1
+            return "stale or reordered sample (time not increasing)"
+        kind = ""
+        if dt > lim.max_sample_gap_s:
+            kind = "time_jump"
+        elif not self._plausible(dt, z - self._last_z, vz - self._last_vz):
+            kind = "implausible"
+        if not kind:
+            self._candidate, self._consistent = None, 0
+            return ""
+        # A stream that moved on: accept it after resync_samples consistent samples in a row.
+        c = self._candidate
+        if c is not None and 0.0 < t - c[0] <= lim.max_sample_gap_s and self._plausible(t - c[0], z - c[1], vz - c[2]):
+            self._consistent += 1
+        else:
+            self._consistent = 1
+        self._candidate = (t, z, vz)
+        if self._consistent >= lim.resync_samples:
+            st.resyncs += 1
+            self._candidate, self._consistent = None, 0
+            return ""
+        setattr(st, kind, getattr(st, kind) + 1)
+        return "time jump" if kind == "time_jump" else "implausible state change"
+
+    def _plausible(self, dt: float, dz: float, dvz: float) -> bool:
+        lim = self.config.safety
+        return abs(dz) <= lim.max_speed_m_s * dt + 0.2 and abs(dvz) <= lim.max_accel_m_s2 * dt + 0.5
 
     # ------------------------------------------------------------------ step
     def step(
@@ -421,6 +542,14 @@ class ControlPipeline:
         pn, pe, pd, vn, ve, vd, qw, qx, qy, qz = _F32x10.unpack(
             _F32x10.pack(p[0], p[1], p[2], v[0], v[1], v[2], q[0], q[1], q[2], q[3])
         )
+        z_up, vz_up = -pd, -vd
+        reason = self._screen(time_s, z_up, vz_up)
+        if reason:
+            self._dropped_run += 1
+            log.debug("sample at t=%s dropped: %s", time_s, reason)
+            return _invalid(time_s, reason, dropped=self._dropped_run <= cfg.safety.max_consecutive_dropped)
+        self._dropped_run = 0
+        self.sample_stats.accepted += 1
         qnorm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         qw, qx, qy, qz = qw / qnorm, qx / qnorm, qy / qnorm, qz / qnorm
         # Paper frame (frames.py is the only place that knows the maps).
@@ -429,14 +558,13 @@ class ControlPipeline:
         pos = frames.ned_to_enu_float(pn, pe, pd)
         vel = frames.ned_to_enu_float(vn, ve, vd)
         z_up, vz_up = pos[2], vel[2]
+        acc = sample.accel_ned_m_s2
+        az_up = -float(acc[2]) if acc is not None and math.isfinite(acc[2]) else _NAN
         state = PaperState(pos, vel, roll, pitch, yaw)
         cmd = self.baseline.step(state, reference)
 
-        dt = time_s - self._last_time_s if self._started else cfg.sample_time_s
         first = not self._started
-        if first:
-            self.dob.reset(z_up, 0.0)
-            self._prev_vz_up = vz_up
+        dt = cfg.sample_time_s if first else time_s - self._last_time_s
         active = observer_enabled and z_up >= cfg.observer_min_height_m
         try:
             d_f = float(feedforward_n)
@@ -445,41 +573,15 @@ class ControlPipeline:
         if not math.isfinite(d_f):
             d_f = 0.0
 
-        # Observers, fed with what was sent over the previous period.
-        d_hat = 0.0
-        hover = self.thrust_model.hover_thrust_norm
-        if cfg.observer == "cdob":
-            _raw, d_hat = cdob_step(self.dob, z_up, self._prev_u_applied_n, active, self._observer_active)
-        elif cfg.observer == "hte":
-            a_raw = (vz_up - self._prev_vz_up) / dt if not first else 0.0
-            alpha = 1.0 - math.exp(-2.0 * math.pi * cfg.hte_accel_lpf_hz * dt)
-            self._accel_up_lpf += alpha * (a_raw - self._accel_up_lpf)
-            if active:
-                self.hte.update(dt, self._prev_thrust_norm * self._prev_tilt_factor, self._accel_up_lpf,
-                                vel_up_m_s=vz_up, speed_xy_m_s=math.hypot(vn, ve))
-                if self.hte.valid:
-                    self._hover_thrust_norm = self.hte.hover_thrust_norm
-            hover = self._hover_thrust_norm
-            d_hat = self._weight_n * (1.0 - hover / self.thrust_model.hover_thrust_norm)
-            if active and self._px4_z and cfg.px4_mpc_z_vel_i_acc_1_s2 > 0.0:
-                e_v_sp = cfg.px4_mpc_z_p_1_s * cmd.e_pos_m[2] + cmd.e_vel_m_s[2]
-                lim = cfg.px4_vel_i_limit_n
-                self._vel_integral_n = min(max(self._vel_integral_n + self.thrust_model.mass_kg
-                                               * cfg.px4_mpc_z_vel_i_acc_1_s2 * e_v_sp * dt, -lim), lim)
-            d_hat -= self._vel_integral_n  # the integrator's share, in the DOB's sign
-        self._observer_active = active
-
-        if cfg.observer != "none":
-            if not active:
-                if observer_enabled and reference.pos_m[2] - z_up > cfg.liftoff_margin_m and vz_up <= 0.05:
-                    # held on the ground below its reference: spool up
-                    self._liftoff_bias_n = min(self._liftoff_bias_n + cfg.liftoff_ramp_n_s * dt, 0.5 * self._weight_n)
-            elif self._liftoff_bias_n:  # airborne: hand the bias over to the observer gradually
-                self._liftoff_bias_n *= math.exp(-dt / _LIFTOFF_BIAS_FADE_S)
-                if self._liftoff_bias_n < 1e-6:
-                    self._liftoff_bias_n = 0.0
-        u1 = (cmd.u_bar_n - (d_hat if cfg.observer == "cdob" else 0.0) + self._vel_integral_n
-              + self._liftoff_bias_n - d_f)
+        comp = self.compensator.update(StepInput(
+            time_s, dt, z_up, vz_up, az_up, math.hypot(vn, ve), self._prev_u_applied_n,
+            self._prev_thrust_norm * self._prev_tilt_factor, cmd.e_pos_m[2], cmd.e_vel_m_s[2], active, first))
+        hover = comp.hover_thrust_norm
+        assist = 0.0
+        if self._use_liftoff:
+            assist = self.liftoff.update(dt, on_ground=not active, enabled=observer_enabled,
+                                         height_below_ref_m=reference.pos_m[2] - z_up, vz_m_s=vz_up)
+        u1 = cmd.u_bar_n - comp.correction_n + assist - d_f
         phi, theta = cmd.roll_sp_rad, cmd.pitch_sp_rad
         cos_tilt = math.cos(phi) * math.cos(theta)
         thrust_n_cmd = u1 / cos_tilt if cfg.baseline.tilt_compensation else u1
@@ -499,8 +601,8 @@ class ControlPipeline:
         self._prev_thrust_norm = thrust32
         self._prev_tilt_factor = tilt_factor
         self._prev_u_applied_n = u_applied
-        self._prev_vz_up = vz_up
         self._last_time_s = time_s
+        self._last_z, self._last_vz = z_up, vz_up
         self._started = True
         return ControlOutput(
             valid=True,
@@ -512,7 +614,7 @@ class ControlPipeline:
             pitch_sp_rad=theta,
             yaw_sp_rad=cmd.yaw_sp_rad,
             u_bar_n=cmd.u_bar_n,
-            d_hat_n=d_hat,
+            d_hat_n=comp.d_hat_n,
             d_f_n=d_f,
             u1_n=u1,
             thrust_n=thrust_n,
@@ -526,4 +628,6 @@ class ControlPipeline:
             saturated=tc.saturated or cmd.tilt_limited or cmd.accel_limited,
             z_m=z_up,
             vz_m_s=vz_up,
+            az_m_s2=az_up,
+            dt_s=dt,
         )
