@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
 __all__ = [
-    "AttitudeSample", "CommandAck", "CommandRejected", "CommandTimeout", "ConnectTimeout", "Failsafe",
+    "AttitudeSample", "AutopilotLost", "CommandAck", "CommandRejected", "CommandTimeout", "ConnectTimeout", "Failsafe",
     "FlightMode", "LandedState", "LinkLost", "LinkRestored", "ModeChanged", "OffboardError",
     "PX4_AUTO_LAND", "PX4_AUTO_LOITER", "PX4_OFFBOARD", "PX4_POSCTL", "ReconnectPolicy",
     "SessionClosed", "SessionConfig", "SessionError", "SessionEvent", "SessionStats", "StatusText",
@@ -243,7 +243,14 @@ class Failsafe:
     reason: str
 
 
-SessionEvent = LinkLost | LinkRestored | ModeChanged | Failsafe
+@dataclass(frozen=True, slots=True)
+class AutopilotLost:
+    """No packet from the autopilot for ``silence_s`` (>= ``autopilot_lost_s``): the session gives up on it."""
+
+    silence_s: float
+
+
+SessionEvent = LinkLost | LinkRestored | ModeChanged | Failsafe | AutopilotLost
 
 
 # ---------------------------------------------------------------------- settings and errors
@@ -326,7 +333,8 @@ class SessionConfig:
     command_timeout_s : float
         Wait for a COMMAND_ACK per attempt. Default 0.5.
     command_attempts : int
-        Sends of one COMMAND_LONG before giving up (confirmation 0, 1, 2...). Default 3, 1..20.
+        Sends of one COMMAND_LONG before giving up (confirmation 0, 1, 2...), within
+        ``command_total_s``. Default 8, 1..20.
     in_progress_timeout_s : float
         After an IN_PROGRESS ack, how long to wait for the final ack. Default 10.0.
     mode_confirm_timeout_s : float
@@ -336,6 +344,19 @@ class SessionConfig:
         a lockstep simulator, which is silent while it waits for setpoints (the SITL stub: until
         the first setpoint, and for ``--lockstep-idle-s`` after the last one), use more than
         that silence, e.g. 2.0.
+    autopilot_lost_s : float
+        Total silence after which the autopilot counts as gone (:class:`AutopilotLost`;
+        commanding stays stopped). Default 3.0, range [link_loss_timeout_s, 3600].
+    max_time_jump_s : float
+        A LOCAL_POSITION_NED whose ``time_boot_ms`` jumps further forward than this from the
+        previous one is hostile: dropped and counted (``stats.rx_time_jumps``). Default 10.0.
+    command_total_s : float
+        Bound on the retries of one COMMAND_LONG (backoff from ``command_timeout_s``, x1.5 per
+        attempt, up to ``command_attempts`` sends). Default 5.0.
+    signing_key : bytes
+        MAVLink 2 signing secret (32 bytes; ``b""``: no signing). Never logged. Default ``b""``.
+    signing_link_id : int
+        Our signing link id, 0..255. Default 0.
     reconnect_heartbeat_wait_s : float
         After a link loss, the reconnect policy waits for a fresh HEARTBEAT (the vehicle's mode);
         if none comes within this time it acts on the last known mode. Default 2.0.
@@ -364,11 +385,16 @@ class SessionConfig:
     heartbeat_rate_hz: float = 1.0
     connect_timeout_s: float = 10.0
     command_timeout_s: float = 0.5
-    command_attempts: int = 3
+    command_attempts: int = 8
     in_progress_timeout_s: float = 10.0
     mode_confirm_timeout_s: float = 3.0
     link_loss_timeout_s: float = 0.5
     reconnect_heartbeat_wait_s: float = 2.0
+    autopilot_lost_s: float = 3.0
+    max_time_jump_s: float = 10.0
+    command_total_s: float = 5.0
+    signing_key: bytes = field(default=b"", repr=False)
+    signing_link_id: int = 0
     offboard_min_setpoints: int = 10
     offboard_stream_max_gap_s: float = 0.3
     telemetry_queue_len: int = 256
@@ -391,6 +417,15 @@ class SessionConfig:
                 raise ValueError(f"{name} must be in (0, 3600] s, got {v}")
         if not 0.0 < self.link_loss_timeout_s <= 60.0:
             raise ValueError(f"link_loss_timeout_s must be in (0, 60] s, got {self.link_loss_timeout_s}")
+        if not self.link_loss_timeout_s <= self.autopilot_lost_s <= 3600.0:
+            raise ValueError(f"autopilot_lost_s must be in [link_loss_timeout_s, 3600] s, got {self.autopilot_lost_s}")
+        for name in ("max_time_jump_s", "command_total_s"):
+            if not 0.0 < getattr(self, name) <= 3600.0:
+                raise ValueError(f"{name} must be in (0, 3600] s, got {getattr(self, name)}")
+        if self.signing_key and len(self.signing_key) != 32:
+            raise ValueError(f"signing_key must be 32 bytes, got {len(self.signing_key)}")
+        if not 0 <= self.signing_link_id <= 255:
+            raise ValueError(f"signing_link_id must be in 0..255, got {self.signing_link_id}")
         if not 1 <= self.command_attempts <= 20:
             raise ValueError(f"command_attempts must be in 1..20, got {self.command_attempts}")
         if not 1 <= self.offboard_min_setpoints <= 10000:
@@ -412,3 +447,8 @@ class SessionStats:
     commands_sent: int = 0
     link_losses: int = 0
     failsafes: int = 0
+    commands_confirmed_by_state: int = 0
+    message_interval_failures: int = 0
+    rx_foreign_dropped: int = 0
+    rx_time_jumps: int = 0
+    rx_unsigned_dropped: int = 0

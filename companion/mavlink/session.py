@@ -10,28 +10,25 @@ that a control law can answer with a setpoint at once, and to an async iterator.
 
 Safety behaviour
 ----------------
-* **Failsafe.** If the vehicle leaves OFFBOARD without this session asking (PX4's offboard-loss
-  or any other failsafe), the session stops commanding (setpoints are dropped) and reports
-  :class:`~companion.mavlink.messages.Failsafe`.
-* **Link loss.** If no packet arrives from the autopilot for ``link_loss_timeout_s`` (monotonic
-  clock), the session stops commanding and reports
-  :class:`~companion.mavlink.messages.LinkLost`. PX4 then runs its own offboard-loss failsafe.
-* **Reconnection.** When packets return, the session waits for the next HEARTBEAT (the
-  vehicle's fresh mode) and applies :class:`ReconnectPolicy` if offboard was active at the
-  loss; it never resumes offboard blindly:
+Failsafe detection (the vehicle left OFFBOARD without being asked), link loss (no packet from the
+autopilot for ``link_loss_timeout_s``), a lost autopilot (``autopilot_lost_s`` of silence) and
+the reconnect policy (``hold`` default, ``land``, ``resume`` with the operator's permission;
+offboard is never resumed blindly) are decided by the sans-I/O
+:class:`~companion.mavlink.supervisor.OffboardSupervisor`; this class carries out its actions.
 
-  ``hold`` (default)
-      Do not re-enter OFFBOARD. Leave the vehicle in the mode its failsafe chose; if it is still
-      in OFFBOARD (a short outage), command AUTO.LOITER. Commanding stays stopped until the
-      operator calls :meth:`Px4Session.allow_commanding`.
-  ``land``
-      Command AUTO.LAND. Commanding stays stopped.
-  ``resume``
-      Only if ``operator_allows_resume``: accept setpoints again and, after
-      ``resume_after_setpoints`` of them have been sent, re-enter OFFBOARD with the normal
-      handshake. Without the operator's permission it behaves as ``hold``.
+Peer discipline
+---------------
+The first PX4 HEARTBEAT from ``(autopilot_system_id, autopilot_component_id)`` identifies the
+autopilot and locks the link onto its address: datagrams from anyone else are dropped (counted
+in ``stats.rx_foreign_dropped``, as are packets from other ids). A LOCAL_POSITION_NED whose
+vehicle time jumps more than ``max_time_jump_s`` beyond what the wall clock explains is dropped
+(``stats.rx_time_jumps``). With ``signing_key`` every packet is signed and unsigned, wrongly
+signed or replayed packets are dropped (``stats.rx_unsigned_dropped``).
 
-  The action taken is reported in :class:`~companion.mavlink.messages.LinkRestored`.
+Commands
+--------
+COMMAND_LONG is resent with backoff within ``command_total_s``; for arm, disarm and mode
+changes a HEARTBEAT showing the requested state counts as success when the ACK was lost.
 """
 
 from __future__ import annotations
@@ -46,9 +43,14 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.mavlink.messages import (
     PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_OFFBOARD, AttitudeSample, CommandAck, CommandRejected,
-    CommandTimeout, ConnectTimeout, Failsafe, FlightMode, LandedState, LinkLost, LinkRestored,
-    ModeChanged, OffboardError, ReconnectPolicy, SessionClosed, SessionConfig, SessionError,
-    SessionEvent, SessionStats, StatusText, SysStatus, TelemetrySample, VehicleState, decode_px4_mode,
+    CommandTimeout, ConnectTimeout, Failsafe, FlightMode, LandedState, LinkLost, OffboardError,
+    ReconnectPolicy, SessionClosed, SessionConfig, SessionError, SessionEvent, SessionStats, StatusText,
+    SysStatus, TelemetrySample, VehicleState, decode_px4_mode,
+)
+from companion.mavlink.commands import CommandChannel, wait_future
+from companion.mavlink.supervisor import (
+    Closed, Emit, Heartbeat, ModeRequested, ModeRequestEnded, OffboardConfirmed, OffboardSupervisor,
+    OperatorAllows, Received, RequestMode, RequestOffboard, SetpointSent, Tick,
 )
 from companion.mavlink.transport import MavlinkTransport, open_transport
 
@@ -68,20 +70,10 @@ _MSG_COMMAND_ACK = _ML.MAVLINK_MSG_ID_COMMAND_ACK
 _MSG_EXTENDED_SYS_STATE = _ML.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 _MSG_SYS_STATUS = _ML.MAVLINK_MSG_ID_SYS_STATUS
 _MSG_STATUSTEXT = _ML.MAVLINK_MSG_ID_STATUSTEXT
-_RESULT_IN_PROGRESS = _ML.MAV_RESULT_IN_PROGRESS
 _ARM_FORCE_MAGIC = 21196.0
 _IGNORE_BODY_RATES = 1 | 2 | 4
 _STATUSTEXT_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITICAL, 3: logging.ERROR,
                      4: logging.WARNING, 5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
-
-
-class _Pending:
-    __slots__ = ("future", "in_progress", "progress")
-
-    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
-        self.future: asyncio.Future = loop.create_future()
-        self.in_progress = False
-        self.progress = 0
 
 
 TelemetryCallback = Callable[[TelemetrySample], None]
@@ -111,34 +103,22 @@ class Px4Session:
     def __init__(self, config: SessionConfig | None = None) -> None:
         self.config = config or SessionConfig()
         self.state = VehicleState()
-        self.stats = SessionStats()
+        self._stats = SessionStats()
         self.statustexts: collections.deque[StatusText] = collections.deque(maxlen=self.config.statustext_keep)
         self._transport: MavlinkTransport | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: list[asyncio.Task] = []
         self._ready: asyncio.Future | None = None
-        self._pending: dict[int, _Pending] = {}
-        self._command_locks: dict[int, asyncio.Lock] = {}
+        self._commands: CommandChannel | None = None
         self._mode_waiters: list[tuple[FlightMode, asyncio.Future]] = []
         self._telemetry_callbacks: list[TelemetryCallback] = []
         self._event_callbacks: list[EventCallback] = []
         self._telemetry_queue: asyncio.Queue | None = None
         self._event_queue: asyncio.Queue | None = None
         self._closed = False
-        # link watch
-        self._last_rx_s = 0.0
-        self._link_lost = False
-        self._link_lost_at_s = 0.0
-        self._link_timer: asyncio.TimerHandle | None = None
-        self._restore_pending: tuple[float, bool] | None = None
-        self._restore_timer: asyncio.TimerHandle | None = None
-        # commanding
-        self._suspended = ""  # why commanding is stopped ("" = allowed)
-        self._offboard_active = False
-        self._requested_mode: FlightMode | None = None
-        self._last_setpoint_s = -math.inf
-        self._stream_count = 0
-        self._resume_countdown = 0
+        self._sup = OffboardSupervisor(self.config)
+        self._timer: asyncio.TimerHandle | None = None
+        self._foreign_ids = 0
 
     # ================================================================== lifecycle
     async def start(self) -> None:
@@ -157,7 +137,8 @@ class Px4Session:
         self._event_queue = asyncio.Queue(cfg.event_queue_len)
         self._transport = await open_transport(
             cfg.url, self._on_message, source_system=cfg.system_id, source_component=cfg.component_id,
-            tlog_path=cfg.tlog_path or None)
+            tlog_path=cfg.tlog_path or None, signing_key=cfg.signing_key, signing_link_id=cfg.signing_link_id)
+        self._commands = CommandChannel(cfg, self._transport, self._stats)
         self._tasks.append(self._loop.create_task(self._heartbeat_loop(), name="px4-session-heartbeat"))
 
     async def wait_ready(self, timeout_s: float | None = None) -> VehicleState:
@@ -204,7 +185,7 @@ class Px4Session:
         if self._closed:
             return
         self._closed = True
-        self._suspended = "closed"
+        self._sup.step(self._loop.time() if self._loop else 0.0, Closed())
         tasks = list(self._tasks)  # done-callbacks remove finished tasks from the list
         for task in tasks:
             task.cancel()
@@ -214,13 +195,11 @@ class Px4Session:
             except (asyncio.CancelledError, Exception):
                 pass
         self._tasks.clear()
-        for timer in (self._link_timer, self._restore_timer):
-            if timer is not None:
-                timer.cancel()
+        if self._timer is not None:
+            self._timer.cancel()
         err = SessionClosed("session closed")
-        for pending in self._pending.values():
-            if not pending.future.done():
-                pending.future.set_exception(err)
+        if self._commands is not None:
+            self._commands.close()
         for _, fut in self._mode_waiters:
             if not fut.done():
                 fut.set_exception(err)
@@ -247,23 +226,37 @@ class Px4Session:
         return self._transport
 
     @property
+    def stats(self) -> SessionStats:
+        """The session's counters, with the link's drops (foreign peers, bad signatures) folded in."""
+        if self._transport is not None:
+            ls = self._transport.stats
+            self._stats.rx_foreign_dropped = self._foreign_ids + ls.rx_foreign_peer
+            self._stats.rx_unsigned_dropped = ls.rx_signature_rejected
+        return self._stats
+
+    @property
     def commanding(self) -> bool:
         """True while setpoints are sent (False after a failsafe, a link loss, or close)."""
-        return not self._suspended
+        return self._sup.commanding
 
     @property
     def suspended_reason(self) -> str:
         """Why commanding is stopped (``""`` if it is not)."""
-        return self._suspended
+        return self._sup.suspended
 
     @property
     def link_lost(self) -> bool:
-        return self._link_lost
+        return self._sup.link_lost
+
+    @property
+    def autopilot_lost(self) -> bool:
+        """True once the autopilot was silent for ``config.autopilot_lost_s`` (final)."""
+        return self._sup.autopilot_lost
 
     @property
     def offboard_active(self) -> bool:
         """True between a confirmed :meth:`start_offboard` and leaving OFFBOARD."""
-        return self._offboard_active
+        return self._sup.offboard_active
 
     def allow_commanding(self) -> None:
         """The operator's decision to send setpoints again after a failsafe or link loss.
@@ -272,9 +265,10 @@ class Px4Session:
         """
         if self._closed:
             return
-        if self._link_lost:
-            raise SessionError("cannot allow commanding while the link is lost")
-        self._suspended = ""
+        try:
+            self._drive(self._loop.time(), OperatorAllows())
+        except ValueError as exc:
+            raise SessionError(str(exc)) from None
 
     # ================================================================== subscriptions
     def add_telemetry_callback(self, callback: TelemetryCallback) -> None:
@@ -351,25 +345,33 @@ class Px4Session:
     # ================================================================== receiving
     def _on_message(self, msg: mavlink2.MAVLink_message) -> None:
         cfg = self.config
-        if msg._header.srcSystem != cfg.autopilot_system_id or msg._header.srcComponent != cfg.autopilot_component_id:
+        hdr = msg._header
+        if hdr.srcSystem != cfg.autopilot_system_id or hdr.srcComponent != cfg.autopilot_component_id:
+            self._foreign_ids += 1
             return
-        mid = msg._header.msgId
+        mid = hdr.msgId
         now = self._loop.time()  # monotonic
-        self._last_rx_s = now
-        if self._link_lost:
-            self._on_link_back(now)
+        if mid == _MSG_HEARTBEAT:
+            self._on_heartbeat(msg, now)
+            return
+        if not self.state.heartbeats:  # nothing but the autopilot's HEARTBEAT identifies it
+            self._foreign_ids += 1
+            return
         if mid == _MSG_LOCAL_POSITION_NED:
+            if not self._plausible_time(msg.time_boot_ms, now):
+                return
+            self._drive(now, Received())
             self._on_position(msg, now)
-        elif mid == _MSG_ATTITUDE:
+            return
+        self._drive(now, Received())
+        if mid == _MSG_ATTITUDE:
             self.state.attitude = AttitudeSample(msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw,
                                                  msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         elif mid == _MSG_ATTITUDE_QUATERNION:
             self.state.q_ned_frd = (msg.q1, msg.q2, msg.q3, msg.q4)
             self.state.q_time_boot_ms = msg.time_boot_ms
-        elif mid == _MSG_HEARTBEAT:
-            self._on_heartbeat(msg)
         elif mid == _MSG_COMMAND_ACK:
-            self._on_ack(msg)
+            self._commands.on_ack(msg)
         elif mid == _MSG_EXTENDED_SYS_STATE:
             try:
                 self.state.landed_state = LandedState(msg.landed_state)
@@ -385,12 +387,26 @@ class Px4Session:
             self.statustexts.append(StatusText(msg.severity, text, now))
             _LOG.log(_STATUSTEXT_LEVEL.get(msg.severity, logging.INFO), "autopilot: %s", text)
 
+    def _plausible_time(self, time_boot_ms: int, now: float) -> bool:
+        """Drop a position whose vehicle time jumps further ahead than the wall time explains (hostile)."""
+        last = self.state.last_position
+        if last is None:
+            return True
+        jump_s = (int(time_boot_ms) - last.time_boot_ms) / 1000.0
+        if jump_s <= self.config.max_time_jump_s + (now - last.received_monotonic_s):
+            return True
+        self._stats.rx_time_jumps += 1
+        if self._stats.rx_time_jumps == 1 or self._stats.rx_time_jumps % 100 == 0:
+            _LOG.warning("LOCAL_POSITION_NED dropped: time_boot_ms jumps %.3g s ahead (%d so far)",
+                         jump_s, self._stats.rx_time_jumps)
+        return False
+
     def _on_position(self, msg: mavlink2.MAVLink_message, now: float) -> None:
         st = self.state
         sample = TelemetrySample(msg.time_boot_ms, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
                                  st.attitude, st.q_ned_frd, st.q_time_boot_ms, now)
         st.last_position = sample
-        self.stats.telemetry_samples += 1
+        self._stats.telemetry_samples += 1
         for cb in self._telemetry_callbacks:
             try:
                 cb(sample)
@@ -398,130 +414,59 @@ class Px4Session:
                 _LOG.exception("telemetry callback failed")
         queue = self._telemetry_queue
         if queue is not None and not _put_dropping_oldest(queue, sample):
-            self.stats.telemetry_queue_overflows += 1
+            self._stats.telemetry_queue_overflows += 1
 
-    def _on_heartbeat(self, msg: mavlink2.MAVLink_message) -> None:
+    def _on_heartbeat(self, msg: mavlink2.MAVLink_message, now: float) -> None:
         cfg = self.config
         if cfg.require_px4 and msg.autopilot != _ML.MAV_AUTOPILOT_PX4:
             if self.state.heartbeats == 0:
                 _LOG.warning("component %d.%d is not a PX4 autopilot (autopilot=%d); ignored",
                              cfg.autopilot_system_id, cfg.autopilot_component_id, msg.autopilot)
+            self._foreign_ids += 1
             return
         st = self.state
+        if st.heartbeats == 0:  # identified: from now on only this peer is heard (and answered)
+            self._transport.lock_peer()
         st.heartbeats += 1
-        st.connected = True
         st.armed = bool(msg.base_mode & _ML.MAV_MODE_FLAG_SAFETY_ARMED)
         st.system_status = msg.system_status
-        new = decode_px4_mode(msg.custom_mode)
-        old = st.mode
-        st.mode = new
-        if st.heartbeats == 1:
-            self._arm_link_timer()
-            if self._ready is not None and not self._ready.done():
-                self._ready.set_result(True)
-        if new != old:
-            requested = self._requested_mode == new
-            if requested:
-                self._requested_mode = None
-            if old is not None:
-                self._emit(ModeChanged(old, new, requested))
-            if old == PX4_OFFBOARD and self._offboard_active and not requested:
-                self._offboard_active = False
-                self._resume_countdown = 0
-                self._suspended = self._suspended or "failsafe"
-                self.stats.failsafes += 1
-                reason = "critical system status" if msg.system_status == _ML.MAV_STATE_CRITICAL else "mode changed by the autopilot"
-                self._emit(Failsafe(old, new, msg.system_status, f"left OFFBOARD to {new.name}: {reason}"))
+        st.mode = decode_px4_mode(msg.custom_mode)
+        self._drive(now, Heartbeat(st.mode, msg.system_status))
+        if self._ready is not None and not self._ready.done():
+            self._ready.set_result(True)
         for wanted, fut in self._mode_waiters:
-            if wanted == new and not fut.done():
+            if wanted == st.mode and not fut.done():
                 fut.set_result(True)
-        self._restore_after_heartbeat()
+        self._commands.on_state(st)
 
-    def _restore_after_heartbeat(self) -> None:
-        """Apply the reconnect policy once, on the first HEARTBEAT after a loss (or its timeout)."""
-        if self._restore_pending is not None and not self._link_lost and not self._closed:
-            outage_s, was_offboard = self._restore_pending
-            self._restore_pending = None
-            if self._restore_timer is not None:
-                self._restore_timer.cancel()
-                self._restore_timer = None
-            self._apply_reconnect_policy(outage_s, was_offboard)
-
-    def _on_ack(self, msg: mavlink2.MAVLink_message) -> None:
-        cfg = self.config
-        if msg.target_system not in (0, cfg.system_id) or msg.target_component not in (0, cfg.component_id):
+    # ================================================================== supervision
+    def _drive(self, now: float, event: object) -> None:
+        """Step the supervisor and carry out its actions; keep its timer armed."""
+        for action in self._sup.step(now, event):
+            if isinstance(action, Emit):
+                ev = action.event
+                if isinstance(ev, LinkLost):
+                    self._stats.link_losses += 1
+                elif isinstance(ev, Failsafe):
+                    self._stats.failsafes += 1
+                self._emit(ev)
+            elif isinstance(action, RequestMode):
+                self._spawn(self.set_mode(action.mode), action.why)
+            elif isinstance(action, RequestOffboard):
+                self._spawn(self.start_offboard(), "reconnect-resume")
+        self.state.connected = self.state.heartbeats > 0 and not self._sup.link_lost
+        deadline = self._sup.next_deadline_s
+        if self._closed or deadline == math.inf:
             return
-        pending = self._pending.get(msg.command)
-        if pending is None or pending.future.done():
-            return
-        if msg.result == _RESULT_IN_PROGRESS:
-            pending.in_progress = True
-            pending.progress = msg.progress
-            return
-        pending.future.set_result(CommandAck(msg.command, msg.result, msg.progress, msg.result_param2))
+        timer = self._timer
+        if timer is None or timer.cancelled() or deadline < timer.when():
+            if timer is not None:
+                timer.cancel()
+            self._timer = self._loop.call_at(deadline, self._on_timer)
 
-    # ================================================================== link watch
-    def _arm_link_timer(self) -> None:
-        if self._closed:
-            return
-        self._link_timer = self._loop.call_at(self._last_rx_s + self.config.link_loss_timeout_s, self._check_link)
-
-    def _check_link(self) -> None:
-        now = self._loop.time()
-        silence = now - self._last_rx_s
-        if silence >= self.config.link_loss_timeout_s:
-            if not self._link_lost:
-                self._link_lost = True
-                self._link_lost_at_s = self._last_rx_s
-                self.state.connected = False
-                self._restore_pending = None
-                self._suspended = "link lost"
-                self._resume_countdown = 0
-                self.stats.link_losses += 1
-                self._emit(LinkLost(silence, self._offboard_active))
-            self._link_timer = self._loop.call_at(now + self.config.link_loss_timeout_s, self._check_link)
-        else:
-            self._arm_link_timer()
-
-    def _on_link_back(self, now: float) -> None:
-        self._link_lost = False
-        self.state.connected = True
-        outage = now - self._link_lost_at_s
-        self._restore_pending = (outage, self._offboard_active)
-        if self._restore_timer is not None:
-            self._restore_timer.cancel()
-        self._restore_timer = self._loop.call_later(self.config.reconnect_heartbeat_wait_s,
-                                                    self._restore_after_heartbeat)
-        if self._link_timer is not None:
-            self._link_timer.cancel()
-        self._arm_link_timer()
-
-    def _apply_reconnect_policy(self, outage_s: float, was_offboard: bool) -> None:
-        policy = self.config.reconnect
-        mode = self.state.mode
-        if not was_offboard:
-            if self._suspended == "link lost":
-                self._suspended = ""
-            action = "none (offboard was not active)"
-        elif policy.action == "land":
-            self._offboard_active = False
-            self._spawn(self.set_mode(PX4_AUTO_LAND), "reconnect-land")
-            action = "land"
-        elif policy.action == "resume" and policy.operator_allows_resume:
-            if self._suspended == "link lost":
-                self._suspended = ""
-            self._offboard_active = False
-            self._resume_countdown = policy.resume_after_setpoints
-            action = f"resume after {policy.resume_after_setpoints} setpoints"
-        else:
-            action = "hold"
-            if policy.action == "resume":
-                action = "hold (resume not allowed by the operator)"
-            if mode == PX4_OFFBOARD:
-                self._offboard_active = False
-                self._spawn(self.set_mode(PX4_AUTO_LOITER), "reconnect-hold")
-                action += ": commanded AUTO.LOITER"
-        self._emit(LinkRestored(outage_s, action, mode))
+    def _on_timer(self) -> None:
+        self._timer = None
+        self._drive(self._loop.time(), Tick())
 
     def _spawn(self, coro, name: str) -> None:
         task = self._loop.create_task(coro, name=f"px4-session-{name}")
@@ -565,8 +510,8 @@ class Px4Session:
             ``stats.setpoints_dropped``) or the setpoint is invalid (NaN, non-unit quaternion,
             thrust outside [0, 1]: logged and counted in ``stats.setpoints_rejected``).
         """
-        if self._suspended or self._transport is None:
-            self.stats.setpoints_dropped += 1
+        if not self._sup.commanding or self._transport is None:
+            self._stats.setpoints_dropped += 1
             return False
         try:
             w, x, y, z = (float(v) for v in q_ned_frd)
@@ -588,40 +533,26 @@ class Px4Session:
             t_ms & 0xFFFFFFFF, cfg.autopilot_system_id, cfg.autopilot_component_id, _IGNORE_BODY_RATES,
             q_send, 0.0, 0.0, 0.0, thrust)
         if not self._transport.send(msg):
-            self.stats.setpoints_dropped += 1
+            self._stats.setpoints_dropped += 1
             return False
-        self.stats.setpoints_sent += 1
-        now = self._loop.time()
-        if now - self._last_setpoint_s > cfg.offboard_stream_max_gap_s:
-            self._stream_count = 0
-        self._stream_count += 1
-        self._last_setpoint_s = now
-        if self._resume_countdown:
-            self._resume_countdown -= 1
-            if self._resume_countdown == 0:
-                self._spawn(self.start_offboard(), "reconnect-resume")
+        self._stats.setpoints_sent += 1
+        self._drive(self._loop.time(), SetpointSent())
         return True
 
     def _reject(self, why: str) -> bool:
-        self.stats.setpoints_rejected += 1
-        n = self.stats.setpoints_rejected
+        self._stats.setpoints_rejected += 1
+        n = self._stats.setpoints_rejected
         if n == 1 or n % 100 == 0:
             _LOG.warning("setpoint rejected (%d so far): %s", n, why)
         return False
 
-    async def command_long(self, command: int, p1: float = 0.0, p2: float = 0.0, p3: float = 0.0,
-                           p4: float = 0.0, p5: float = 0.0, p6: float = 0.0, p7: float = 0.0, *,
-                           timeout_s: float | None = None, attempts: int | None = None) -> CommandAck:
-        """Send a COMMAND_LONG to the autopilot and wait for its ACK.
+    async def command_long(self, command: int, *params: float, timeout_s: float | None = None,
+                           attempts: int | None = None,
+                           confirmed: Callable[[VehicleState], bool] | None = None) -> CommandAck:
+        """Send a COMMAND_LONG (up to 7 params) and wait for its final ACK, whatever its result.
 
-        Resends (``confirmation`` 1, 2, ...) every ``timeout_s`` up to ``attempts`` times. After an
-        IN_PROGRESS ack it stops resending and waits up to ``config.in_progress_timeout_s`` for
-        the final ack. One command id is in flight at a time (calls queue up).
-
-        Returns
-        -------
-        CommandAck
-            The final ack, whatever its result (see :meth:`command_checked`).
+        Retries with backoff within ``config.command_total_s``; with ``confirmed``, a HEARTBEAT
+        showing the requested state counts as ACCEPTED (see :mod:`companion.mavlink.commands`).
 
         Raises
         ------
@@ -630,70 +561,55 @@ class Px4Session:
         SessionClosed
             The session closed while waiting.
         """
-        if self._transport is None:
+        if self._commands is None:
             raise SessionError("session not started")
-        cfg = self.config
-        timeout_s = cfg.command_timeout_s if timeout_s is None else timeout_s
-        attempts = cfg.command_attempts if attempts is None else attempts
-        lock = self._command_locks.setdefault(command, asyncio.Lock())
-        async with lock:
-            if self._closed:
-                raise SessionClosed("session closed")
-            if self._transport.closed:
-                raise SessionError(f"command {_command_name(command)}: link {self._transport.url} is closed "
-                                   f"({self._transport.close_reason or 'closed'})")
-            pending = _Pending(self._loop)
-            self._pending[command] = pending
-            try:
-                sent = 0
-                while sent < attempts and not pending.in_progress:
-                    msg = self._transport.mav.command_long_encode(
-                        cfg.autopilot_system_id, cfg.autopilot_component_id, command, sent,
-                        p1, p2, p3, p4, p5, p6, p7)
-                    self._transport.send(msg)
-                    self.stats.commands_sent += 1
-                    sent += 1
-                    if await _wait_future(pending.future, timeout_s):
-                        return _with_attempts(pending.future.result(), sent)
-                if pending.in_progress and await _wait_future(pending.future, cfg.in_progress_timeout_s):
-                    return _with_attempts(pending.future.result(), sent)
-                state = f"IN_PROGRESS ({pending.progress} %) but no final ack" if pending.in_progress else "no ack"
-                raise CommandTimeout(f"command {_command_name(command)}: {state} after {sent} attempt(s)")
-            finally:
-                if self._pending.get(command) is pending:
-                    del self._pending[command]
+        return await self._commands.send(command, params, timeout_s=timeout_s, attempts=attempts,
+                                         confirmed=confirmed)
 
-    async def command_checked(self, command: int, *params: float, what: str = "") -> CommandAck:
+    async def command_checked(self, command: int, *params: float, what: str = "",
+                              confirmed: Callable[[VehicleState], bool] | None = None) -> CommandAck:
         """:meth:`command_long`, raising :class:`CommandRejected` unless the result is ACCEPTED."""
-        ack = await self.command_long(command, *params)
-        if not ack.accepted:
-            raise CommandRejected(f"{what or _command_name(command)} rejected: {_result_name(ack.result)}", ack)
-        return ack
+        if self._commands is None:
+            raise SessionError("session not started")
+        return await self._commands.checked(command, params, what=what, confirmed=confirmed)
 
-    async def set_message_interval(self, msg_id: int, rate_hz: float) -> CommandAck:
+    async def set_message_interval(self, msg_id: int, rate_hz: float, *, required: bool = False) -> CommandAck | None:
         """Ask for message ``msg_id`` at ``rate_hz`` (> 0), or stop it (``rate_hz == 0``).
+
+        Unless ``required``, a rejection or a missing ACK is a warning (the default stream
+        still flows): logged, counted in ``stats.message_interval_failures``, and None returned.
 
         Raises
         ------
         ValueError
             For a negative or non-finite rate.
         CommandRejected, CommandTimeout
+            Only with ``required``.
         """
         if not math.isfinite(rate_hz) or rate_hz < 0.0:
             raise ValueError(f"rate_hz must be finite and >= 0, got {rate_hz!r}")
         interval_us = -1.0 if rate_hz == 0.0 else 1e6 / rate_hz
-        return await self.command_checked(_ML.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us,
-                                          what=f"SET_MESSAGE_INTERVAL({msg_id}, {rate_hz:g} Hz)")
+        try:
+            return await self.command_checked(_ML.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us,
+                                              what=f"SET_MESSAGE_INTERVAL({msg_id}, {rate_hz:g} Hz)")
+        except (CommandRejected, CommandTimeout) as exc:
+            if required:
+                raise
+            self._stats.message_interval_failures += 1
+            _LOG.warning("%s; continuing with the autopilot's default stream", exc)
+            return None
 
     async def arm(self, *, force: bool = False) -> CommandAck:
         """Arm (``force`` bypasses PX4's pre-arm checks). Raises CommandRejected / CommandTimeout."""
         return await self.command_checked(_ML.MAV_CMD_COMPONENT_ARM_DISARM, 1.0,
-                                          _ARM_FORCE_MAGIC if force else 0.0, what="arm")
+                                          _ARM_FORCE_MAGIC if force else 0.0, what="arm",
+                                          confirmed=lambda st: st.armed)
 
     async def disarm(self, *, force: bool = False) -> CommandAck:
         """Disarm (``force`` also in the air: the vehicle falls). Raises CommandRejected / CommandTimeout."""
         return await self.command_checked(_ML.MAV_CMD_COMPONENT_ARM_DISARM, 0.0,
-                                          _ARM_FORCE_MAGIC if force else 0.0, what="disarm")
+                                          _ARM_FORCE_MAGIC if force else 0.0, what="disarm",
+                                          confirmed=lambda st: not st.armed)
 
     async def set_mode(self, mode: FlightMode, *, confirm: bool = True) -> CommandAck:
         """Send DO_SET_MODE for a PX4 mode; with ``confirm``, wait until HEARTBEAT shows it.
@@ -704,26 +620,25 @@ class Px4Session:
         OffboardError
             If the mode does not appear in HEARTBEAT within ``config.mode_confirm_timeout_s``.
         """
-        if mode != PX4_OFFBOARD:
-            self._offboard_active = False
-        self._requested_mode = mode
+        self._drive(self._loop.time(), ModeRequested(mode))
         waiter = self._loop.create_future()
         entry = (mode, waiter)
         self._mode_waiters.append(entry)
+        ok = False
         try:
             ack = await self.command_checked(_ML.MAV_CMD_DO_SET_MODE, float(_ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
-                                             float(mode.main), float(mode.sub), what=f"set mode {mode.name}")
+                                             float(mode.main), float(mode.sub), what=f"set mode {mode.name}",
+                                             confirmed=lambda st: st.mode == mode)
             if confirm and self.state.mode != mode:
-                if not await _wait_future(waiter, self.config.mode_confirm_timeout_s):
+                if not await wait_future(waiter, self.config.mode_confirm_timeout_s):
                     raise OffboardError(f"mode {mode.name} acknowledged but HEARTBEAT still shows "
                                         f"{self.state.mode} after {self.config.mode_confirm_timeout_s:g} s")
+            ok = True
             return ack
-        except BaseException:
-            if self._requested_mode == mode:
-                self._requested_mode = None
-            raise
         finally:
             self._mode_waiters.remove(entry)
+            if not ok and not self._closed:
+                self._sup.step(self._loop.time(), ModeRequestEnded(mode, False))
 
     async def start_offboard(self) -> CommandAck:
         """Enter OFFBOARD: the caller must already be streaming setpoints (PX4 requires it).
@@ -739,20 +654,15 @@ class Px4Session:
             Not streaming, or the mode was not confirmed.
         CommandRejected, CommandTimeout
         """
-        if self._suspended:
-            raise OffboardError(f"commanding is stopped ({self._suspended}); call allow_commanding() first")
-        age = self._loop.time() - self._last_setpoint_s
-        if self._stream_count < self.config.offboard_min_setpoints or age > self.config.offboard_stream_max_gap_s:
-            raise OffboardError(
-                f"stream setpoints before starting offboard: {self._stream_count} sent in the current stream "
-                f"(need {self.config.offboard_min_setpoints}), last {age:.3g} s ago")
+        why_not = self._sup.offboard_ready(self._loop.time())
+        if why_not:
+            raise OffboardError(why_not)
         ack = await self.set_mode(PX4_OFFBOARD)
-        self._offboard_active = True
+        self._drive(self._loop.time(), OffboardConfirmed())
         return ack
 
     async def stop_offboard(self, mode: FlightMode = PX4_AUTO_LOITER) -> CommandAck:
         """Leave OFFBOARD on purpose (default to AUTO.LOITER, i.e. Hold)."""
-        self._offboard_active = False
         return await self.set_mode(mode)
 
     async def land(self) -> CommandAck:
@@ -780,27 +690,3 @@ def _put_dropping_oldest(queue: asyncio.Queue, item: object) -> bool:
             pass
         queue.put_nowait(item)
         return False
-
-
-async def _wait_future(fut: asyncio.Future, timeout_s: float) -> bool:
-    """True if ``fut`` completes within ``timeout_s`` (its exception, if any, propagates)."""
-    done, _ = await asyncio.wait({fut}, timeout=timeout_s)
-    if fut in done:
-        fut.result()
-        return True
-    return False
-
-
-def _with_attempts(ack: CommandAck, attempts: int) -> CommandAck:
-    return CommandAck(ack.command, ack.result, ack.progress, ack.result_param2, attempts)
-
-
-def _command_name(command: int) -> str:
-    entry = _ML.enums["MAV_CMD"].get(command)
-    return entry.name if entry is not None else str(command)
-
-
-def _result_name(result: int) -> str:
-    entry = _ML.enums["MAV_RESULT"].get(result)
-    return entry.name if entry is not None else str(result)
-

@@ -13,6 +13,18 @@ Link kinds (see :mod:`mavkit.url` for the URL spellings)
     speaks, sends are dropped (and counted as ``tx_no_peer``).
 ``udpout``
     Bind an ephemeral port and send to ``HOST:PORT`` first; replies are accepted from anyone.
+
+On either UDP kind, :meth:`MavlinkTransport.lock_peer` (called once the autopilot is
+identified) pins the peer to the address of the last datagram: from then on datagrams from any
+other address are dropped (``rx_foreign_peer``) and replies go only to the peer.
+
+Signing
+-------
+With a ``signing_key`` (32 bytes) every packet sent is MAVLink 2 signed (timestamp: 10 us units
+since 2015-01-01, never behind the wall clock, strictly increasing) and every packet received
+must carry a valid, fresh signature (pymavlink checks it and rejects replays per stream);
+unsigned, wrongly signed and replayed packets are dropped and counted in
+``rx_signature_rejected``. The key is never logged.
 ``serial``
     A pyserial port in non-blocking mode, read with ``loop.add_reader`` on its descriptor.
 
@@ -41,6 +53,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavkit.signing import SIGNATURE_REJECTED, advance_timestamp, setup_signing
 from mavkit.tlog import TlogWriter
 from mavkit.url import ConnectionUrl, parse_url
 
@@ -79,6 +92,10 @@ class LinkStats:
         Sends refused by the OS or attempted on a closed link.
     tx_no_peer : int
         Sends dropped on a ``udpin`` link before any peer spoke.
+    rx_foreign_peer : int
+        Datagrams dropped because they came from another address than the locked peer.
+    rx_signature_rejected : int
+        Packets dropped by signing (unsigned, bad signature, replayed).
     """
 
     rx_packets: int = 0
@@ -89,6 +106,8 @@ class LinkStats:
     tx_packets: int = 0
     tx_errors: int = 0
     tx_no_peer: int = 0
+    rx_foreign_peer: int = 0
+    rx_signature_rejected: int = 0
 
 
 class MavlinkTransport:
@@ -110,7 +129,8 @@ class MavlinkTransport:
     """
 
     def __init__(self, url: ConnectionUrl, source_system: int, source_component: int,
-                 on_message: MessageCallback, tlog: TlogWriter | None) -> None:
+                 on_message: MessageCallback, tlog: TlogWriter | None, signing_key: bytes = b"",
+                 signing_link_id: int = 0) -> None:
         for name, value in (("source_system", source_system), ("source_component", source_component)):
             if not isinstance(value, int) or not 1 <= value <= 255:
                 raise ValueError(f"{name} must be an integer in 1..255, got {value!r}")
@@ -118,6 +138,9 @@ class MavlinkTransport:
         self.stats = LinkStats()
         self._mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self._mav.robust_parsing = True
+        self.signed = bool(signing_key)
+        if signing_key:
+            setup_signing(self._mav, signing_key, signing_link_id)
         self._on_message = on_message
         self._tlog = tlog
         self._closed = False
@@ -127,6 +150,8 @@ class MavlinkTransport:
         # UDP state
         self._dgram: asyncio.DatagramTransport | None = None
         self._peer: tuple | None = None
+        self._peer_locked = False
+        self._last_addr: tuple | None = None
         # serial state
         self._serial = None
         self._fd = -1
@@ -157,6 +182,14 @@ class MavlinkTransport:
         """The UDP address packets are sent to (None before a ``udpin`` peer speaks)."""
         return self._peer
 
+    def lock_peer(self) -> None:
+        """Pin the UDP peer to the sender of the last datagram (no-op on serial or when locked)."""
+        if self._dgram is None or self._peer_locked or self._last_addr is None:
+            return
+        self._peer = self._last_addr
+        self._peer_locked = True
+        _LOG.info("%s: locked onto peer %s:%s", self.url, *self._peer[:2])
+
     async def wait_closed(self) -> None:
         """Return when the link has been closed (by :meth:`close` or by the OS)."""
         await self._closed_event.wait()
@@ -174,6 +207,8 @@ class MavlinkTransport:
         if self._closed:
             self.stats.tx_errors += 1
             return False
+        if self.signed:
+            advance_timestamp(self._mav)
         buf = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) & 0xFF
         if not self.send_bytes(buf):
@@ -230,6 +265,9 @@ class MavlinkTransport:
         for msg in msgs:
             mid = msg.get_msgId()
             if mid < 0:  # MAVLink_bad_data
+                if getattr(msg, "reason", "") == SIGNATURE_REJECTED:
+                    stats.rx_signature_rejected += 1
+                    continue
                 stats.rx_bad_packets += 1
                 stats.rx_bad_bytes += len(getattr(msg, "data", b""))
                 continue
@@ -247,8 +285,14 @@ class MavlinkTransport:
     # ------------------------------------------------------------------ UDP plumbing
     def _datagram_received(self, data: bytes, addr: tuple) -> None:
         self._last_rx_ns = time.perf_counter_ns()
-        if self.url.kind == "udpin":
-            self._peer = addr
+        if self._peer_locked:
+            if addr != self._peer:
+                self.stats.rx_foreign_peer += 1
+                return
+        else:
+            self._last_addr = addr
+            if self.url.kind == "udpin":
+                self._peer = addr
         self._feed(data, datagram=True)
 
     def _connection_lost(self, exc: Exception | None) -> None:
@@ -367,7 +411,8 @@ class _Datagrams(asyncio.DatagramProtocol):
 
 async def open_transport(url: str | ConnectionUrl, on_message: MessageCallback, *,
                          source_system: int = 1, source_component: int = 191,
-                         tlog_path: str | Path | None = None) -> MavlinkTransport:
+                         tlog_path: str | Path | None = None, signing_key: bytes = b"",
+                         signing_link_id: int = 0) -> MavlinkTransport:
     """Open a link and start receiving.
 
     Parameters
@@ -381,6 +426,10 @@ async def open_transport(url: str | ConnectionUrl, on_message: MessageCallback, 
         This side's MAVLink ids, 1..255 (default 1 and 191, an onboard computer on vehicle 1).
     tlog_path : str or Path, optional
         Record every packet sent and received to this ``.tlog`` (wall-clock stamps).
+    signing_key : bytes, optional
+        MAVLink 2 signing secret (32 bytes); ``b""`` (default) for no signing.
+    signing_link_id : int, optional
+        Our signing link id (0..255).
 
     Returns
     -------
@@ -395,7 +444,13 @@ async def open_transport(url: str | ConnectionUrl, on_message: MessageCallback, 
     """
     parsed = parse_url(url) if isinstance(url, str) else url
     tlog = TlogWriter(tlog_path) if tlog_path else None
-    transport = MavlinkTransport(parsed, source_system, source_component, on_message, tlog)
+    try:
+        transport = MavlinkTransport(parsed, source_system, source_component, on_message, tlog,
+                                     signing_key, signing_link_id)
+    except ValueError:
+        if tlog is not None:
+            tlog.close()
+        raise
     loop = asyncio.get_running_loop()
     try:
         if parsed.kind in ("udpin", "udpout"):

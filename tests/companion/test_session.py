@@ -371,7 +371,7 @@ async def test_command_retries_until_acked(peer_factory, drop, attempts_expected
 async def test_command_timeout_after_all_attempts(peer_factory):
     # GIVEN an autopilot that never answers the first 5 copies WHEN commanding with 3 attempts
     peer = peer_factory("--drop-acks", "5")
-    async with Px4Session(_config(peer.port, command_timeout_s=0.1)) as s:
+    async with Px4Session(_config(peer.port, command_timeout_s=0.1, command_attempts=3)) as s:
         await s.wait_ready(10.0)
         # THEN CommandTimeout names the command and the attempts
         with pytest.raises(CommandTimeout, match="COMPONENT_ARM_DISARM: no ack after 3"):
