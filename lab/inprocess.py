@@ -118,6 +118,8 @@ def simulate_payload_hover(
     feedforward_grasp_n: ArrayLike | None = None,
     feedforward_release_n: ArrayLike | None = None,
     feedforward_lead_steps: int = 0,
+    feedforward: object | None = None,
+    load_delay_s: float = 0.0,
 ) -> OfflineResult:
     """Fly a hover with a box grab and release, offline.
 
@@ -146,6 +148,13 @@ def simulate_payload_hover(
         Feed-forward ``d_f`` sequences (N) indexed from the grab / release step.
     feedforward_lead_steps : int
         How many steps before each event the sequences start (>= 0).
+    feedforward : object, optional
+        A flight feed-forward (``value(steps_since_grasp, steps_since_release)``, as
+        :class:`companion.flight.Feedforward`), added to the sequences; if it has
+        ``observe(time_s, output)``, that is called with every step's ControlOutput.
+    load_delay_s : float
+        The simulator's grab and release happen this long after the companion's (s, >= 0):
+        a late onset the companion does not know about.
 
     Returns
     -------
@@ -178,6 +187,10 @@ def simulate_payload_hover(
     n = int(round(duration_s / ts))
     k_grasp = -1 if t_grasp_s is None else int(math.ceil(t_grasp_s / ts - 1e-9))
     k_release = -1 if t_release_s is None else int(math.ceil(t_release_s / ts - 1e-9))
+    if not (math.isfinite(load_delay_s) and load_delay_s >= 0.0):
+        raise ValueError(f"load_delay_s must be >= 0, got {load_delay_s}")
+    k_delay = int(round(load_delay_s / ts))
+    observe = getattr(feedforward, "observe", None)
 
     sim = Simulator(params, seed)
     pipeline = ControlPipeline(cfg)
@@ -195,8 +208,8 @@ def simulate_payload_hover(
     out = {name: np.empty(n) for name in ("t", "zm", "ub", "dh", "df", "u1", "ua", "th", "box")}
     ref_pos = np.empty((n, 3))
     ref_vel = np.empty((n, 3))
-    pos = np.empty((n, 3))
-    vel = np.empty((n, 3))
+    xs = np.empty((n, dyn.N_STATE))  # raw stub state per step, converted to the paper frame after the loop
+    x_live = sim.state_view
     valid = np.zeros(n, dtype=bool)
     still = Reference(ref_p, yaw_rad=yaw_rad)
     delta = tuple(r - s for r, s in zip(ref_p, start))
@@ -209,9 +222,9 @@ def simulate_payload_hover(
                             tuple(dds * b for b in delta), yaw_rad)
         else:
             ref = still
-        if k == k_grasp:
+        if k_grasp >= 0 and k == k_grasp + k_delay:
             sim.grab(payload_mass_kg)
-        if k == k_release:
+        if k_release >= 0 and k == k_release + k_delay:
             sim.release()
         d_f = 0.0
         if k_grasp >= 0 and ff_g.size:
@@ -222,11 +235,16 @@ def simulate_payload_hover(
             i = k - k_release + feedforward_lead_steps
             if 0 <= i < ff_r.size:
                 d_f += ff_r[i]
+        if feedforward is not None:
+            g = k - k_grasp if k_grasp >= 0 else None  # negative before the grasp, as in flight
+            d_f += feedforward.value(g, k - k_release if 0 <= k_release <= k else None)
         est = sim.measure()
-        x = sim.state_vector()
+        xs[k] = x_live
         res = pipeline.step(sim.time_s, VehicleSample.from_estimate(est), ref, d_f)
         if res.valid:
             sim.set_attitude_target(res.q_ned_frd, res.thrust_norm)
+        if observe is not None:
+            observe(sim.time_s, res)
         valid[k] = res.valid
         out["t"][k] = t
         out["zm"][k] = -est.pos_ned_m[2]
@@ -239,9 +257,10 @@ def simulate_payload_hover(
         out["box"][k] = -sim.payload_force_n
         ref_pos[k] = ref.pos_m
         ref_vel[k] = ref.vel_m_s
-        pos[k] = frames.ned_to_enu_float(x[dyn.POS_N], x[dyn.POS_E], x[dyn.POS_D])
-        vel[k] = frames.ned_to_enu_float(x[dyn.VEL_N], x[dyn.VEL_E], x[dyn.VEL_D])
         sim.step(ts)
+
+    pos = np.column_stack([xs[:, dyn.POS_E], xs[:, dyn.POS_N], -xs[:, dyn.POS_D]])  # NED -> ENU (frames.ned_to_enu)
+    vel = np.column_stack([xs[:, dyn.VEL_E], xs[:, dyn.VEL_N], -xs[:, dyn.VEL_D]])
 
     return OfflineResult(
         t_s=out["t"],

@@ -1,0 +1,275 @@
+"""Event synchronisation: when did the box's load actually start (and stop) acting?
+
+Pure math, no I/O. The feed-forward plan is indexed from the grasp command, but the load comes
+on when the gripper has closed and the box has left the shelf: tens to hundreds of milliseconds
+later, and sometimes never (a missed grasp). This module finds the actual onset from what the
+control loop already has, the measured vertical velocity and the thrust it sent:
+
+* :class:`ForceResidual` turns them into the external vertical force the vehicle feels,
+  ``r(k) = m (vz(k) - vz(k-1)) / dt - (T(k-1) - m g)``, where ``T`` is the sent thrust passed
+  through the motors' first-order lag. Its mean absorbs the thrust-model mismatch (estimated
+  in the hover before the grasp); a box adds its (negative) weight.
+* :class:`OnsetDetector` is a generalised likelihood-ratio test for a *known shape with unknown
+  onset, amplitude and time scale*: the predicted load profile ``g`` (newtons, from the plan),
+  shifted to every candidate onset in its window and stretched by a few factors. For each
+  template the least-squares amplitude is ``s = <r~, g> / <g, g>`` and the statistic is
+  ``<r~, g>^2 / (sigma^2 <g, g>)``; the detector fires when the largest statistic of the right
+  sign passes ``threshold``. ``sigma`` is the residual's standard deviation, estimated online in
+  the hover before the detector is armed. The best template is the onset estimate, its amplitude
+  the load's scale relative to the prediction (the same fit keeps refining after detection).
+
+Why a matched template and not a step CUSUM: a box lifted off a shelf comes on smoothly (zero
+slope at the onset), so the force in the first 40 ms is a fraction of a percent of the weight;
+what can be estimated well is *when the ramp started*, looking back once the ramp is visible.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mavkit.config import check_ranges, param
+from mavkit.constants import GRAVITY_M_S2
+
+__all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams"]
+
+
+@dataclass(frozen=True)
+class SyncParams:
+    """Settings of the onset detector.
+
+    Attributes
+    ----------
+    threshold : float
+        GLR statistic (a chi-square with one degree of freedom per template under no load) that
+        declares an onset. Default 30, range [4, 1000]; the bench (``bench/bench_onset.py``)
+        measures the false-alarm rate it gives.
+    min_scale : float
+        Smallest amplitude, as a fraction of the predicted load, that counts as the load. Default
+        0.3, range [0, 1].
+    lookback_s : float
+        Candidate onsets range from ``lookback_s`` before arming. Default 0.05 s, range [0, 1].
+    window_s : float
+        Candidate onsets range up to this long after arming (the armed window). Default 0.8 s,
+        range (0, 5].
+    fit_s : float
+        Residual history kept for the fit after the earliest candidate onset, s. Default 2.0,
+        range (0, 10].
+    calibration_tau_s : float
+        Time constant of the running mean and variance of the residual before arming, s.
+        Default 2.0, range (0, 60].
+    min_sigma_n : float
+        Floor of the residual's standard deviation, N. Default 0.05, range (0, 10].
+    stretches : tuple of float
+        Time-scale factors tried (1 = the predicted transient). Default (1.0,): early in a smooth
+        ramp, amplitude and time scale are not separately identifiable (``s / lambda^2``).
+    """
+
+    threshold: float = param(30.0, "1", 4.0, 1000.0)
+    min_scale: float = param(0.3, "1", 0.0, 1.0)
+    lookback_s: float = param(0.05, "s", 0.0, 1.0)
+    window_s: float = param(0.8, "s", 0.0, 5.0, lo_open=True)
+    fit_s: float = param(2.0, "s", 0.0, 10.0, lo_open=True)
+    calibration_tau_s: float = param(2.0, "s", 0.0, 60.0, lo_open=True)
+    min_sigma_n: float = param(0.05, "N", 0.0, 10.0, lo_open=True)
+    stretches: tuple[float, ...] = (1.0,)
+
+    def __post_init__(self) -> None:
+        check_ranges(self, prefix="sync.")
+        if not self.stretches or not all(0.2 <= s <= 5.0 for s in self.stretches):
+            raise ValueError("sync.stretches must be a non-empty tuple of factors in [0.2, 5]")
+
+
+class ForceResidual:
+    """The external vertical force the vehicle feels, from velocity and the thrust sent.
+
+    Parameters
+    ----------
+    mass_kg : float
+        The companion's vehicle mass, kg (> 0).
+    motor_time_constant_s : float
+        First-order motor lag, s (>= 0).
+    gravity_m_s2 : float
+        g, m/s^2.
+    """
+
+    def __init__(self, mass_kg: float, motor_time_constant_s: float, gravity_m_s2: float = GRAVITY_M_S2) -> None:
+        if not (math.isfinite(mass_kg) and mass_kg > 0 and motor_time_constant_s >= 0):
+            raise ValueError(f"need mass_kg > 0 and motor_time_constant_s >= 0, got {mass_kg}, {motor_time_constant_s}")
+        self.mass_kg = float(mass_kg)
+        self.tau_s = float(motor_time_constant_s)
+        self.weight_n = self.mass_kg * gravity_m_s2
+        self._t: float | None = None
+        self._vz = 0.0
+        self._thrust_n = self.weight_n      # lagged thrust, N
+        self._sent_n = self.weight_n        # last thrust sent (held over the period)
+
+    def update(self, time_s: float, vz_m_s: float, thrust_sent_n: float) -> float | None:
+        """Feed one control step (``thrust_sent_n``: vertical thrust sent *at* this step).
+
+        Returns the residual force (N, z up) over the period that just ended, or None on the
+        first call or a bad sample (non-finite, non-increasing time).
+        """
+        if not (math.isfinite(time_s) and math.isfinite(vz_m_s) and math.isfinite(thrust_sent_n)):
+            return None
+        out = None
+        if self._t is not None and time_s > self._t:
+            dt = time_s - self._t
+            a = math.exp(-dt / self.tau_s) if self.tau_s > 0 else 0.0
+            # mean lagged thrust over the period (exact for a first-order lag and a held input)
+            frac = (1.0 - a) * self.tau_s / dt if self.tau_s > 0 else 1.0
+            mean_thrust = self._sent_n + (self._thrust_n - self._sent_n) * frac
+            self._thrust_n = self._sent_n + (self._thrust_n - self._sent_n) * a
+            out = self.mass_kg * (vz_m_s - self._vz) / dt - (mean_thrust - self.weight_n)
+        elif self._t is not None:
+            return None
+        self._t, self._vz, self._sent_n = float(time_s), float(vz_m_s), float(thrust_sent_n)
+        return out
+
+
+@dataclass(frozen=True)
+class Detection:
+    """An onset found by :class:`OnsetDetector`.
+
+    Attributes
+    ----------
+    onset_step : int
+        Estimated onset, control steps after arming (may be negative, down to the lookback).
+    detected_step : int
+        Step (after arming) at which the statistic passed the threshold.
+    scale : float
+        Least-squares amplitude relative to the predicted load.
+    stretch : float
+        Time-scale factor of the best template.
+    statistic : float
+        GLR statistic of the best template.
+    """
+
+    onset_step: int
+    detected_step: int
+    scale: float
+    stretch: float
+    statistic: float
+
+
+class OnsetDetector:
+    """GLR detector of a known load shape (see the module docstring).
+
+    Parameters
+    ----------
+    profile_n : array_like
+        The predicted change of the external force from its onset (N, z up; a grasp is negative,
+        a release positive), sampled at ``ts_s`` and long enough to reach its final value.
+    ts_s : float
+        Control period, s.
+    params : SyncParams, optional
+    """
+
+    def __init__(self, profile_n: np.ndarray, ts_s: float, params: SyncParams | None = None) -> None:
+        prof = np.asarray(profile_n, dtype=float).reshape(-1)
+        if prof.size < 2 or not np.all(np.isfinite(prof)) or not np.any(prof):
+            raise ValueError("profile_n must hold at least 2 finite samples, not all zero")
+        if not (math.isfinite(ts_s) and ts_s > 0):
+            raise ValueError(f"ts_s must be > 0, got {ts_s}")
+        self.params = params if params is not None else SyncParams()
+        self.ts_s = float(ts_s)
+        self.profile_n = prof
+        self.sign = 1.0 if prof[np.argmax(np.abs(prof))] > 0 else -1.0
+        p = self.params
+        self._lookback = int(round(p.lookback_s / ts_s))
+        self._window = int(round(p.window_s / ts_s))
+        self._fit = int(round(p.fit_s / ts_s))
+        # templates[s][j] = the stretched profile j samples after the onset
+        idx = np.arange(self._fit + self._lookback + self._window + 1)
+        self._templates = [np.interp(idx / lam, np.arange(prof.size), prof, right=prof[-1]) for lam in p.stretches]
+        self._mean = 0.0
+        self._var = 0.0
+        self._n_cal = 0
+        self._history: list[float] = []
+        self.armed = False
+        self.detection: Detection | None = None
+        self.best: Detection | None = None
+
+    # ------------------------------------------------------------------ calibration
+    @property
+    def sigma_n(self) -> float:
+        """Standard deviation of the residual estimated so far (floored), N."""
+        return max(math.sqrt(self._var), self.params.min_sigma_n)
+
+    @property
+    def mean_n(self) -> float:
+        """Mean of the residual before arming (the thrust-model bias plus any carried load), N."""
+        return self._mean
+
+    def calibrate(self, residual_n: float) -> None:
+        """Feed one residual sample while not armed (running mean and variance)."""
+        if not math.isfinite(residual_n):
+            return
+        self._n_cal += 1
+        w = max(1.0 / self._n_cal, self.ts_s / self.params.calibration_tau_s)
+        d = residual_n - self._mean
+        self._mean += w * d
+        self._var = (1.0 - w) * (self._var + w * d * d)
+        self._history.append(residual_n)
+        del self._history[: max(0, len(self._history) - self._lookback)]
+
+    # ------------------------------------------------------------------ detection
+    def arm(self) -> None:
+        """Start looking for the onset (the history of the last ``lookback_s`` is kept)."""
+        self.armed = True
+        self.detection = None
+        self.best = None
+        self._history = self._history[-self._lookback:] if self._lookback else []
+        self._pre = len(self._history)
+
+    def disarm(self) -> None:
+        """Stop looking (keeps the last detection); calibration resumes."""
+        self.armed = False
+        self._history = []
+
+    @property
+    def steps_armed(self) -> int:
+        """Control steps since :meth:`arm`."""
+        return len(self._history) - self._pre if self.armed else 0
+
+    def update(self, residual_n: float) -> Detection | None:
+        """Feed one residual sample; returns the detection at the step it is made (else None).
+
+        After the detection, :attr:`best` keeps being refitted with the data that follows.
+        """
+        if not self.armed:
+            self.calibrate(residual_n)
+            return None
+        if not math.isfinite(residual_n):
+            residual_n = self._mean
+        self._history.append(residual_n)
+        n = len(self._history)
+        first = self._pre - self._lookback               # candidate onsets, as history indices
+        last = self._pre + min(self.steps_armed - 1, self._window)
+        if n - first > self._fit + self._lookback + self._window:
+            return None                                   # beyond the fit span: freeze
+        r = np.asarray(self._history) - self._mean
+        sig2 = self.sigma_n ** 2
+        best = None
+        for lam, tpl in zip(self.params.stretches, self._templates):
+            onsets = np.arange(max(first, 0), last + 1)
+            lengths = n - onsets
+            # c[i] = sum_j r[onset_i + j] g[j]; e[i] = sum_j g[j]^2 over the samples seen so far
+            cg = np.array([r[o:] @ tpl[: n - o] for o in onsets])
+            eg = np.cumsum(tpl * tpl)[lengths - 1]
+            ok = eg > 0
+            stat = np.where(ok & (cg * 1.0 > 0), cg * cg / (sig2 * np.where(ok, eg, 1.0)), 0.0)
+            i = int(np.argmax(stat))
+            scale = cg[i] / eg[i] if eg[i] > 0 else 0.0
+            if best is None or stat[i] > best[0]:
+                best = (float(stat[i]), int(onsets[i]), float(scale), float(lam))
+        stat, onset, scale, lam = best
+        cand = Detection(onset_step=onset - self._pre, detected_step=self.steps_armed - 1, scale=scale,
+                         stretch=lam, statistic=stat)
+        self.best = cand
+        if self.detection is None and stat > self.params.threshold and scale >= self.params.min_scale:
+            self.detection = cand
+            return cand
+        return None

@@ -1,0 +1,81 @@
+"""Onset detection (companion.control.sync) on the stub's simulator, in process."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.control.pipeline import PipelineConfig
+from companion.control.profile import DisturbanceProfile
+from companion.control.sync import ForceResidual, OnsetDetector, SyncParams
+from lab.inprocess import simulate_payload_hover
+
+CFG = PipelineConfig()
+TS = CFG.sample_time_s
+
+
+class Recorder:
+    """A zero feed-forward that records the force residual of every step."""
+
+    def __init__(self) -> None:
+        self.fr = ForceResidual(CFG.vehicle.mass_kg, CFG.vehicle.motor_time_constant_s)
+        self.r: list[float] = []
+
+    def value(self, g, r):
+        return 0.0
+
+    def observe(self, t, out):
+        v = self.fr.update(t, out.vz_m_s, out.u_applied_n)
+        self.r.append(np.nan if v is None else v)
+
+
+def residual(mass_kg: float, delay_s: float, seed: int = 1) -> np.ndarray:
+    rec = Recorder()
+    simulate_payload_hover(CFG, seed=seed, payload_mass_kg=mass_kg, feedforward=rec, load_delay_s=delay_s,
+                           t_release_s=None, duration_s=7.0)
+    return np.asarray(rec.r)
+
+
+def run_detector(r: np.ndarray, mass_kg: float, k_cmd: int = 500):
+    det = OnsetDetector(DisturbanceProfile().box_force_n(mass_kg, ts_s=TS, t_carry_s=10.0)[:1000], TS)
+    for v in r[1:k_cmd]:
+        det.update(v)
+    det.arm()
+    for k, v in enumerate(r[k_cmd:k_cmd + 80]):
+        if det.update(v) is not None:
+            return det.detection
+    return None
+
+
+def test_residual_measures_the_box_weight():
+    # GIVEN a hover that grasps a 0.5 kg box at 5 s
+    r = residual(0.5, 0.0)
+    # THEN the force residual is ~0 before and ~-4.9 N a second after, with about 0.5 N of noise
+    assert abs(np.nanmean(r[200:500])) < 0.1 and np.nanstd(r[200:500]) < 1.0
+    assert np.nanmean(r[620:690]) == pytest.approx(-0.5 * 9.81, rel=0.05)
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.2, 0.4])
+def test_detector_finds_the_onset_of_a_half_kilo_box(delay_s):
+    # GIVEN a 0.5 kg box whose load starts delay_s after the grasp command
+    det = run_detector(residual(0.5, delay_s), 0.5)
+    # THEN it is found within 0.4 s of the onset, the onset estimated within 0.15 s at detection
+    # (the fit refines it afterwards)
+    assert det is not None
+    onset = delay_s / TS
+    assert det.detected_step - onset <= 40
+    assert abs(det.onset_step - onset) <= 15
+
+
+def test_detector_stays_quiet_in_a_hover_without_a_box():
+    # GIVEN hovers without a box (missed grasps), three seeds
+    # THEN no onset is declared in the armed window
+    for seed in (1, 2, 3):
+        assert run_detector(residual(0.0, 0.0, seed), 0.5) is None
+
+
+def test_detector_rejects_a_bad_profile():
+    with pytest.raises(ValueError, match="profile_n must hold"):
+        OnsetDetector(np.zeros(10), TS)
+    with pytest.raises(ValueError, match="stretches"):
+        SyncParams(stretches=())
