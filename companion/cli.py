@@ -10,16 +10,92 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
+import re
 import sys
+import tempfile
 
 from companion import __version__
 
-__all__ = ["main", "build_parser"]
+__all__ = ["HelpFormatter", "main", "build_parser", "ensure_writable_caches"]
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMANDS = ("demo", "fly", "predict", "boxes", "synthesize", "replay")
+COMMANDS = ("demo", "fly", "predict", "boxes", "synthesize", "replay", "campaign")
 
 _LOG = logging.getLogger("companion")
+
+
+def ensure_writable_caches() -> None:
+    """Point numba's and matplotlib's caches at a temporary folder when the defaults are not writable.
+
+    Both default to folders under ``$HOME``; on a board whose home is read-only the first
+    prediction would fail. Also caps OpenCV's decoder at 50 megapixels for formats whose size
+    :func:`companion.perception.camera.read_image_file` cannot read from the header.
+    """
+    os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(50_000_000))
+    home = os.path.expanduser("~")
+    cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(home, ".cache")
+    probe = cache if os.path.isdir(cache) else home
+
+    def writable(path: str) -> bool:
+        if not os.access(path, os.W_OK):
+            return False
+        try:
+            with tempfile.TemporaryFile(dir=path):
+                return True
+        except OSError:
+            return False
+
+    if writable(probe):
+        return
+    tmp = os.path.join(tempfile.gettempdir(), f"image-dob-cache-{os.getuid() if hasattr(os, 'getuid') else 0}")
+    os.makedirs(tmp, exist_ok=True)
+    os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(tmp, "numba"))
+    os.environ.setdefault("MPLCONFIGDIR", os.path.join(tmp, "matplotlib"))
+
+
+_RST_LITERAL = re.compile(r"``([^`]+)``")
+_RST_UNDERLINE = re.compile(r"^\s*[-=~]{3,}\s*$", re.MULTILINE)
+
+
+def _plain(text: str) -> str:
+    """Docstring markup (````x````, ``::``, section underlines) as plain text for ``--help``."""
+    text = _RST_LITERAL.sub(r"\1", text)
+    text = _RST_UNDERLINE.sub("", text)
+    text = re.sub(r"::\s*$", ":", text, flags=re.MULTILINE)
+    return re.sub(r"\n{3,}", "\n\n", text)
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The one ``--help`` formatter of every subcommand.
+
+    Keeps the description's paragraphs, strips docstring markup, and shows each option's default
+    once (``(default: X)``), unless the help text already states it or there is none to show.
+    """
+
+    def _fill_text(self, text, width, indent):
+        import textwrap
+
+        out = []
+        for para in _plain(text).strip("\n").split("\n\n"):
+            lines = para.splitlines()
+            if any(line[:1].isspace() or line.lstrip()[:1] in "*|=-" for line in lines):
+                out.append("\n".join(indent + line for line in lines))  # lists, tables, code: as written
+            else:
+                out.append(textwrap.fill(" ".join(line.strip() for line in lines), width,
+                                         initial_indent=indent, subsequent_indent=indent))
+        return "\n\n".join(out)
+
+    def _get_help_string(self, action):
+        text = _plain(action.help or "")
+        if "default" in text or "%(default)" in text:
+            return text
+        if action.default in (None, False, argparse.SUPPRESS) or action.option_strings == [] \
+                or isinstance(action, (argparse._HelpAction, argparse._VersionAction)):
+            return text
+        if action.default == [] or action.default == ():
+            return text
+        return f"{text} (default: %(default)s)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,11 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
             "(or the bundled SITL stub) over MAVLink, predicts the box's disturbance from a photo, "
             "and rejects it with a conventional DOB plus a certified feed-forward correction."
         ),
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more log output (-v info, -vv debug)")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_SubParser)
     for name in COMMANDS:
         try:
             module = importlib.import_module(f"companion.commands.{name}")
@@ -47,10 +124,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _SubParser(argparse.ArgumentParser):
+    """Subcommand parsers share :class:`HelpFormatter` whatever the subcommand asked for."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs["formatter_class"] = HelpFormatter
+        super().__init__(*args, **kwargs)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
+    ensure_writable_caches()
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # report an unknown option with the subcommand's own usage, not the top level's
+        sub = _subparser(parser, getattr(args, "command", None))
+        (sub or parser).error(f"unrecognized arguments: {' '.join(extra)}")
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not getattr(args, "func", None):
@@ -65,6 +154,13 @@ def main(argv: list[str] | None = None) -> int:
         _LOG.debug("unhandled error", exc_info=True)
         print(f"error: {exc}", file=sys.stderr)
         return 1
+
+
+def _subparser(parser: argparse.ArgumentParser, name: str | None) -> argparse.ArgumentParser | None:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction) and name in action.choices:
+            return action.choices[name]
+    return None
 
 
 if __name__ == "__main__":

@@ -8,6 +8,15 @@ the setpoint stream goes on, so the offboard handshake sees a live stream.
 Feed-forward (the image-based DOB's ``d_f``) is supplied by a :class:`Feedforward`: its value
 at each control step is indexed by the number of control steps since the grab command was
 actually sent (and since the release command was sent), so a late grasp does not misalign it.
+
+The plan is made in the mission's PLAN_READY phase, hovering before the grasp approach: the
+capture hook runs as an asyncio task (its heavy work in another process) while the setpoint
+stream goes on, bounded by ``plan_timeout_s`` of wall time. The stream never pauses, so a
+lockstep simulator, a real-time one and a real vehicle fly the same code.
+
+Ending: a signal (SIGINT, SIGTERM) requests the safe action and ends the flight; a lost
+autopilot ends it after ``link_lost_grace_s``; after a hand-back the vehicle is watched until it
+is landed and disarmed (bounded), so a crash after the hand-back is still reported.
 """
 
 from __future__ import annotations
@@ -15,22 +24,23 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Awaitable, Callable, Protocol
 
 from companion import frames
-from mavkit.config import to_mapping
-from companion.control.pipeline import ControlPipeline, PipelineConfig, VehicleSample
+from mavkit.config import check_ranges, param, to_mapping
+from companion.control.pipeline import MODES, ControlPipeline, PipelineConfig, VehicleSample
 from companion.mavlink.messages import (
-    PX4_OFFBOARD, Failsafe, LandedState, LinkLost, LinkRestored, SessionEvent, TelemetrySample,
+    PX4_OFFBOARD, AutopilotLost, Failsafe, LandedState, LinkLost, LinkRestored, SessionEvent, TelemetrySample,
 )
 from companion.mavlink.session import Px4Session, ReconnectPolicy, SessionConfig, SessionError
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase
-from companion.report import FlightRecord, FlightRecorder, flight_metrics, jsonable
+from companion.report import FlightRecord, FlightRecorder, StepRecord, flight_metrics, jsonable
 
-__all__ = ["Feedforward", "FlightOptions", "FlightResult", "fly", "write_flight_outputs"]
+__all__ = ["CaptureHook", "Feedforward", "FlightOptions", "FlightResult", "SIGNAL_EXIT", "fly", "write_flight_outputs"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -42,20 +52,29 @@ _MSG_EXTENDED_SYS_STATE = 245
 
 
 class Feedforward(Protocol):
-    """A precomputed feed-forward force ``d_f`` (N, paper sign, z up)."""
+    """A precomputed feed-forward force ``d_f`` (N, paper sign, z up).
+
+    The flight loop calls :meth:`value` once per control step. An object that also has a method
+    ``observe(output)`` receives each step's :class:`~companion.control.pipeline.ControlOutput`
+    right after the step (an adaptive feed-forward may use it); it must not block.
+    """
 
     def value(self, steps_since_grasp: int | None, steps_since_release: int | None) -> float:
         """``d_f`` at this control step.
 
-        ``steps_since_grasp`` is negative before the grasp (steps to the planned grasp time) and
-        ``None`` before the capture finished; ``steps_since_release`` is ``None`` until the release
+        ``steps_since_grasp`` is negative before the grasp (steps to the scheduled grasp time) and
+        ``None`` before the plan was ready; ``steps_since_release`` is ``None`` until the release
         command is sent.
         """
 
 
-#: ``capture()`` runs in the image-capture slot; it returns a Feedforward, or None to fly the
-#: conventional DOB (the hook logs why).
+#: ``capture()`` is started when the mission enters PLAN_READY (hovering, before the grasp
+#: approach); it returns a Feedforward, or None to fly the conventional DOB (the hook logs why).
+#: It must not block the event loop: heavy work belongs in another process.
 CaptureHook = Callable[[], Awaitable["Feedforward | None"]]
+
+#: Exit status of a flight ended by a signal (the shell's convention, 128 + signal number).
+SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
 
 @dataclass(frozen=True)
@@ -78,42 +97,56 @@ class FlightOptions:
     tlog_path : str
         Record every packet here (``""``: none).
     connect_timeout_s : float
-        Wall-clock wait for the autopilot's heartbeat. Default 15.
+        Wall-clock wait for the autopilot's heartbeat, s. Default 15, range (0, 3600].
     wall_timeout_s : float
-        Give up (and hand back to the autopilot) after this much wall time. Default 300.
-    capture_wait_s : float
-        How long the grasp may wait for the capture hook (wall time) before flying without
-        feed-forward. Default 3.
-    pause_for_capture : bool
-        Lockstep simulators only: hold the setpoint stream (so simulated time stands still) while
-        the capture, prediction and synthesis run, making the flight repeatable whatever the
-        machine's speed. Never use it with a real vehicle. Default False.
+        Give up (and hand back to the autopilot) after this much wall time, s. Default 300,
+        range (0, 86400].
+    plan_timeout_s : float
+        Wall-clock bound of the PLAN_READY hover (photograph, predict, synthesise), s; without a
+        certified plan by then the conventional DOB flies. Wall time, not vehicle time: a
+        lockstep simulator's vehicle time runs as fast as setpoints flow and says nothing about
+        how long the planner took; on a real vehicle the two agree. Default 10, range (0, 60]
+        (the look-ahead plan takes about 1.7 s on an idle 2-core machine, 3-5 s against a
+        lockstep simulator, whose free-running loop competes with the planner for the CPU).
     link_loss_timeout_s : float
-        Silence of the autopilot that counts as link loss, s. Default 0.5. With
-        ``pause_for_capture`` it must exceed the capture's wall time.
+        Silence of the autopilot that counts as link loss, s. Default 0.5, range (0, 60].
+    link_lost_grace_s : float
+        After a link loss, wall time to wait for the link to come back before the flight ends
+        (the autopilot's own failsafe flies the vehicle), s. Default 2.5 (3 s in all with the
+        0.5 s detection), range [0, 60].
+    handback_watch_s : float
+        After handing the vehicle back (failsafe, geofence...), keep watching its telemetry until
+        it is landed and disarmed, at most this wall time, s, so that a later crash is reported.
+        Default 30, range [0, 600].
+    safe_action : {"hold", "land"}
+        What an interrupted flight (SIGINT, SIGTERM) requests from the autopilot. Default ``hold``
+        (AUTO.LOITER).
     """
 
     connect_url: str = "udpin:0.0.0.0:14540"
     mode: str = "cdob"
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     mission: MissionConfig = field(default_factory=MissionConfig)
-    control_rate_hz: float = 100.0
+    control_rate_hz: float = param(100.0, "Hz", 1.0, 1000.0)
     reconnect: ReconnectPolicy = field(default_factory=ReconnectPolicy)
     tlog_path: str = ""
-    connect_timeout_s: float = 15.0
-    wall_timeout_s: float = 300.0
-    capture_wait_s: float = 3.0
-    pause_for_capture: bool = False
-    link_loss_timeout_s: float = 0.5
+    connect_timeout_s: float = param(15.0, "s", 0.0, 3600.0, lo_open=True)
+    wall_timeout_s: float = param(300.0, "s", 0.0, 86400.0, lo_open=True)
+    plan_timeout_s: float = param(10.0, "s", 0.0, 60.0, lo_open=True)
+    link_loss_timeout_s: float = param(0.5, "s", 0.0, 60.0, lo_open=True)
+    link_lost_grace_s: float = param(2.5, "s", 0.0, 60.0)
+    handback_watch_s: float = param(30.0, "s", 0.0, 600.0)
+    safe_action: str = "hold"
 
     def __post_init__(self) -> None:
-        if self.mode not in ("none", "cdob", "hte", "idob"):
-            raise ValueError(f"mode must be none, cdob, hte or idob, got {self.mode!r}")
-        expected = "cdob" if self.mode == "idob" else self.mode
+        check_ranges(self)
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        expected = "cdob" if self.mode.startswith(("cdob", "idob")) else self.mode
         if self.pipeline.observer != expected:
             raise ValueError(f"mode {self.mode!r} needs pipeline.observer={expected!r}, got {self.pipeline.observer!r}")
-        if not 1.0 <= self.control_rate_hz <= 1000.0:
-            raise ValueError("control_rate_hz must be in [1, 1000]")
+        if self.safe_action not in ("hold", "land"):
+            raise ValueError(f"safe_action must be hold or land, got {self.safe_action!r}")
 
 
 @dataclass
@@ -133,6 +166,14 @@ class FlightResult:
     release_sent_s: float | None
     stats: dict
     pipeline: PipelineConfig | None = None
+    signal: int | None = None
+
+    @property
+    def exit_code(self) -> int:
+        """0 for a delivered mission; 128 + signal when interrupted; 1 otherwise (crash included)."""
+        if self.signal is not None:
+            return SIGNAL_EXIT.get(self.signal, 128 + int(self.signal))
+        return 0 if self.metrics.get("delivered") else 1
 
 
 class _Flight:
@@ -146,21 +187,25 @@ class _Flight:
         self.recorder = FlightRecorder()
         self.capture_hook = capture
         self.capture_task: asyncio.Task | None = None
+        self.capture_started_monotonic: float | None = None
+        self.plan_outcome = "not started"
+        self.plan_wait_wall_s: float | None = None
         self.feedforward: Feedforward | None = None
+        self.observe = None
         self.step_index = 0
         self.grasp_step: int | None = None
         self.release_step: int | None = None
         self.grasp_sent_s: float | None = None
         self.release_sent_s: float | None = None
-        self.grab_waiting_since: float | None = None
+        self.grab_ok: bool | None = None
+        self.release_ok: bool | None = None
         self.tasks: set[asyncio.Task] = set()
         self.done = asyncio.Event()
-        self.crash_reported = False
         self.last_t_s = 0.0
         self.invalid_logged = 0
-        self.paused = False
-        self.capture_started_monotonic = 0.0
-        self.capture_collected = False
+        self.link_lost_monotonic: float | None = None
+        self.signal: int | None = None
+        self.hard_touchdown = ""
 
     # ------------------------------------------------------------------ telemetry
     def on_sample(self, s: TelemetrySample) -> None:
@@ -183,48 +228,30 @@ class _Flight:
         t = s.time_boot_ms / 1000.0
         self.last_t_s = t
         q = self._attitude(s)
-        if q is None:
-            return  # no attitude yet
+        if q is None or self.done.is_set():
+            return  # no attitude yet / the flight is over: stop commanding
         st = self.session.state
         pos_enu = frames.ned_to_enu_float(*s.pos_ned_m)
         m = self.mission
-        if self.paused:
-            return  # lockstep capture pause: time stands still until the capture is done
         actions = m.step(t, pos_enu, armed=st.armed, offboard=st.mode == PX4_OFFBOARD,
                          on_ground=st.landed_state == LandedState.ON_GROUND)
-        if Action.CAPTURE in actions and self.opt.pause_for_capture and self.capture_hook is not None:
-            actions.remove(Action.CAPTURE)
-            self._start_capture()
-            self.paused = True
-            self.capture_task.add_done_callback(lambda _t: self._resume(s, q, pos_enu, actions))
-            return
-        self._control(s, t, q, pos_enu, actions)
-
-    def _resume(self, s: TelemetrySample, q, pos_enu, actions: list[Action]) -> None:
-        self.paused = False
-        try:
-            self._control(s, s.time_boot_ms / 1000.0, q, pos_enu, actions)
-        except Exception:
-            _LOG.exception("control step failed; handing back to the autopilot")
-            self.mission._go(Phase.FAILED, self.last_t_s, "internal error in the control step")
-            self.done.set()
-
-    def _control(self, s: TelemetrySample, t: float, q, pos_enu, actions: list[Action]) -> None:
-        m = self.mission
-        self._collect_capture()
+        self._check_plan(t)
         if m.flying:
             ref = m.reference(t)
             d_f = 0.0
             if self.feedforward is not None:
-                if self.grasp_step is None:  # before the grasp: steps to the planned grasp (look-ahead plans)
-                    to_grasp = round((m.mission_time_s(t) - m.config.grasp_time_s) / self.opt.pipeline.sample_time_s)
+                if self.grasp_step is None:  # before the grasp: steps to the scheduled grasp (look-ahead plans)
+                    to_grasp = round((m.mission_time_s(t) - m.grasp_at_s) / self.opt.pipeline.sample_time_s)
                     g = min(to_grasp, -1)
                 else:
                     g = self.step_index - self.grasp_step
                 r = None if self.release_step is None else self.step_index - self.release_step
                 d_f = self.feedforward.value(g, r)
             out = self.pipeline.step(t, VehicleSample(tuple(s.pos_ned_m), tuple(s.vel_ned_m_s), tuple(q)), ref, d_f)
-            actions += m.control_valid(out.valid, t, out.reason)
+            if self.observe is not None:
+                self.observe(out)
+            if not out.dropped:  # dropped samples (stale, reordered, time jumps) are not controller failures
+                actions += m.control_valid(out.valid, t, out.reason)
             if out.valid:
                 self.session.send_attitude_target(s.time_boot_ms, out.q_ned_frd, out.thrust_norm)
             elif self.invalid_logged < 5:
@@ -232,10 +259,10 @@ class _Flight:
                 _LOG.warning("t=%.2f s: no setpoint sent (%s)", t, out.reason)
             v = frames.ned_to_enu_float(*s.vel_ned_m_s)
             roll, pitch, yaw = frames.quat_to_euler_float(*frames.q_ned_frd_to_enu_flu(q))
-            self.recorder.append((
+            self.recorder.append(StepRecord(
                 t, m.mission_time_s(t), m.phase.value, *ref.pos_m, *pos_enu, *v,
-                float(roll), float(pitch), float(yaw), out.u_bar_n, out.d_hat_n, out.d_f_n, out.u1_n, out.thrust_norm, out.hover_thrust_norm, out.e_z_m,
-                1.0 if out.valid else 0.0))
+                float(roll), float(pitch), float(yaw), out.u_bar_n, out.d_hat_n, out.d_f_n, out.u1_n, out.thrust_norm,
+                out.hover_thrust_norm, out.e_z_m, 1.0 if out.valid else 0.0, out.az_m_s2, 1.0 if out.dropped else 0.0))
         elif m.idle_stream:
             # proof of life for the offboard handshake: level attitude at the current heading, no thrust
             yaw_ned = s.attitude.yaw_rad if s.attitude is not None else 0.0
@@ -243,58 +270,54 @@ class _Flight:
         self.step_index += 1
         for a in actions:
             self._start(a, t)
-        self._maybe_send_grab(t)
         if m.finished:
             self.done.set()
 
+    # ------------------------------------------------------------------ the plan
+    def _check_plan(self, t: float) -> None:
+        """Leave PLAN_READY once the planner answered, or after ``plan_timeout_s`` of wall time."""
+        m = self.mission
+        if m.phase is not Phase.PLAN_READY or self.capture_task is None:
+            return
+        task = self.capture_task
+        waited = time.monotonic() - (self.capture_started_monotonic or time.monotonic())
+        if task.done():
+            self.plan_wait_wall_s = waited
+            try:
+                self.feedforward = task.result()
+                self.plan_outcome = "certified plan" if self.feedforward is not None else "no plan (see image_dob)"
+            except Exception as exc:  # the hook failed: fall back, say so
+                self.plan_outcome = f"planner failed: {exc}"
+                _LOG.warning("plan failed (%s): flying the conventional DOB", exc)
+            self.observe = getattr(self.feedforward, "observe", None)
+        elif waited >= self.opt.plan_timeout_s:
+            self.plan_wait_wall_s = waited
+            task.cancel()
+            self.plan_outcome = f"no plan within {self.opt.plan_timeout_s:g} s (wall clock): conventional DOB"
+            _LOG.warning("plan not ready %.1f s after the capture: flying the conventional DOB", waited)
+        else:
+            return
+        _LOG.info("plan ready after %.2f s (wall): %s", self.plan_wait_wall_s, self.plan_outcome)
+        m.plan_done(t, self.plan_outcome)
+
     # ------------------------------------------------------------------ actions
     def _start(self, action: Action, t: float) -> None:
-        if action is Action.GRAB:
-            self.grab_waiting_since = time.monotonic()
-            return
         if action is Action.CAPTURE:
-            if self.capture_hook is not None:
-                self._start_capture()
+            if self.capture_hook is None:
+                self.plan_outcome = "none needed"
+                self.plan_wait_wall_s = 0.0
+                self.mission.plan_done(t)
+            else:
+                self.capture_started_monotonic = time.monotonic()
+                self.capture_task = asyncio.get_running_loop().create_task(self.capture_hook())
             return
+        if action is Action.GRAB:
+            self.grasp_step = self.step_index
+            self.grasp_sent_s = t
         if action is Action.RELEASE:
             self.release_step = self.step_index
             self.release_sent_s = t
         self._spawn(self._run_action(action))
-
-    def _collect_capture(self) -> None:
-        """Take the capture's feed-forward once the hook has finished (None: conventional DOB)."""
-        task = self.capture_task
-        if task is None or self.capture_collected or not task.done():
-            return
-        self.capture_collected = True
-        if task.cancelled():
-            return
-        try:
-            self.feedforward = task.result()
-        except Exception as exc:  # the hook failed: fall back, say so
-            _LOG.warning("capture failed (%s): falling back to the conventional DOB", exc)
-            self.feedforward = None
-
-    def _start_capture(self) -> None:
-        self.capture_started_monotonic = time.monotonic()
-        self.capture_task = asyncio.get_running_loop().create_task(self.capture_hook())
-
-    def _maybe_send_grab(self, t: float) -> None:
-        """Send the grab once the capture (if any) is done, or after ``capture_wait_s``."""
-        if self.grab_waiting_since is None:
-            return
-        task = self.capture_task
-        if task is not None and not task.done():
-            if time.monotonic() - self.grab_waiting_since < self.opt.capture_wait_s:
-                return
-            _LOG.warning("capture/prediction not ready %.1f s after the grasp time: grasping with the "
-                         "conventional DOB only", self.opt.capture_wait_s)
-            task.cancel()
-        self._collect_capture()
-        self.grab_waiting_since = None
-        self.grasp_step = self.step_index
-        self.grasp_sent_s = t
-        self._spawn(self._run_action(Action.GRAB))
 
     def _spawn(self, coro) -> None:
         task = asyncio.get_running_loop().create_task(coro)
@@ -329,6 +352,10 @@ class _Flight:
             ok, detail = False, f"{type(exc).__name__}: {exc}"
         if not ok:
             _LOG.warning("%s failed: %s", action.value, detail)
+        if action is Action.GRAB:
+            self.grab_ok = ok
+        elif action is Action.RELEASE:
+            self.release_ok = ok
         for follow in self.mission.action_done(action, ok, self.last_t_s, detail):
             self._start(follow, self.last_t_s)
         if self.mission.finished:
@@ -338,18 +365,99 @@ class _Flight:
     def on_event(self, event: SessionEvent) -> None:
         if isinstance(event, LinkLost):
             _LOG.error("link lost (%.2f s of silence); commanding stopped", event.silence_s)
+            self.link_lost_monotonic = time.monotonic()
             self.mission.link_lost(self.last_t_s)
         elif isinstance(event, LinkRestored):
             _LOG.warning("link restored after %.2f s; policy action: %s", event.outage_s, event.action)
+            self.link_lost_monotonic = None
             self.mission.link_restored(self.last_t_s, resumed=event.action == "resume")
         elif isinstance(event, Failsafe):
             _LOG.error("autopilot failsafe: %s -> %s (%s)", event.old, event.new, event.reason)
+        elif isinstance(event, AutopilotLost):
+            self._autopilot_lost(event.silence_s)
         if self.mission.finished:
             self.done.set()
 
+    def _autopilot_lost(self, silence_s: float) -> None:
+        if not self.mission.finished:
+            _LOG.error("autopilot lost: no packet for %.1f s; the flight ends (its failsafe flies)", silence_s)
+            self.mission._go(Phase.FAILED, self.last_t_s, f"autopilot lost ({silence_s:.1f} s of silence)")
+        self.done.set()
 
-async def fly(options: FlightOptions, *, capture: CaptureHook | None = None) -> FlightResult:
+    def on_signal(self, signum: int) -> None:
+        if self.signal is not None:
+            return
+        self.signal = signum
+        name = signal.Signals(signum).name
+        _LOG.warning("%s: stopping the flight (%s requested)", name, self.opt.safe_action)
+        if not self.mission.finished:
+            self.mission._go(Phase.FAILED, self.last_t_s, f"interrupted by {name}")
+        self.done.set()
+
+    async def supervise(self) -> None:
+        """Wall-clock watchdogs: the plan's timeout when telemetry is sparse, the lost-link grace."""
+        while not self.done.is_set():
+            await asyncio.sleep(0.05)
+            if self.mission.phase is Phase.PLAN_READY:
+                self._check_plan(self.last_t_s)
+            lost = self.link_lost_monotonic
+            if lost is not None and time.monotonic() - lost >= self.opt.link_lost_grace_s:
+                self._autopilot_lost(self.opt.link_loss_timeout_s + time.monotonic() - lost)
+
+
+async def _until(coro, stop: asyncio.Event):
+    """Run ``coro`` unless ``stop`` is set first (then cancel it and return None)."""
+    task = asyncio.ensure_future(coro)
+    stopper = asyncio.ensure_future(stop.wait())
+    try:
+        await asyncio.wait({task, stopper}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        stopper.cancel()
+    if task.done():
+        return task.result()
+    task.cancel()
+    return None
+
+
+async def _watch_after_handback(flight: _Flight, session: Px4Session, limit_s: float) -> None:
+    """Watch the handed-back vehicle until it is landed and disarmed (bounded), for a later crash."""
+    if limit_s <= 0.0 or session.link_lost or not session.state.armed:
+        return
+    _LOG.info("watching the vehicle after hand-back until landed and disarmed (at most %.0f s)", limit_s)
+    descent = [0.0]
+
+    def watch(s: TelemetrySample) -> None:
+        z_up_m, vz_up = -s.pos_ned_m[2], -s.vel_ned_m_s[2]
+        if z_up_m > 0.2:
+            descent[0] = max(0.0, -vz_up)
+        elif descent[0] > 2.0 and not flight.hard_touchdown:  # hit the ground faster than 2 m/s
+            flight.hard_touchdown = f"hit the ground at {descent[0]:.1f} m/s after hand-back"
+
+    session.add_telemetry_callback(watch)
+    try:
+        def landed(st) -> bool:
+            return not st.armed and st.landed_state == LandedState.ON_GROUND
+
+        deadline = time.monotonic() + limit_s
+        while not landed(session.state) and not session.link_lost and time.monotonic() < deadline \
+                and flight.signal is None:
+            await asyncio.sleep(0.05)
+    finally:
+        session.remove_telemetry_callback(watch)
+
+
+async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
+              handle_signals: bool = False) -> FlightResult:
     """Fly the delivery mission once; returns the record and metrics (never raises on flight faults).
+
+    Parameters
+    ----------
+    options : FlightOptions
+    capture : CaptureHook, optional
+        Started in the PLAN_READY hover; None: no plan (the conventional DOB).
+    handle_signals : bool
+        Take SIGINT and SIGTERM (main thread only): the flight stops, requests
+        ``options.safe_action``, and :attr:`FlightResult.signal` says which signal ended it.
 
     Raises
     ------
@@ -360,55 +468,98 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None) -> 
                         link_loss_timeout_s=options.link_loss_timeout_s)
     session = Px4Session(cfg)
     flight = _Flight(session, options, capture)
+    loop = asyncio.get_running_loop()
+    signals = (signal.SIGINT, signal.SIGTERM) if handle_signals else ()
+    for sig in signals:
+        loop.add_signal_handler(sig, flight.on_signal, sig)
+    supervisor: asyncio.Task | None = None
     try:
         await session.start()
-        await session.wait_ready(options.connect_timeout_s)
-        for msg_id in (_MSG_LOCAL_POSITION_NED, _MSG_ATTITUDE, _MSG_ATTITUDE_QUATERNION):
-            await session.set_message_interval(msg_id, options.control_rate_hz)
-        await session.set_message_interval(_MSG_EXTENDED_SYS_STATE, 10.0)
-        session.add_event_callback(flight.on_event)
-        session.add_telemetry_callback(flight.on_sample)
-        # Start the setpoint stream at once (level, zero thrust: harmless on the ground). A
-        # lockstep simulator starts its clock on the first setpoint, and the stream is then
-        # sustained by telemetry, one setpoint per sample.
-        last = session.state.last_position
-        session.send_attitude_target(last.time_boot_ms if last else 0, (1.0, 0.0, 0.0, 0.0), 0.0)
-        try:
-            await asyncio.wait_for(flight.done.wait(), options.wall_timeout_s)
-        except TimeoutError:
-            _LOG.error("flight did not finish within %.0f s of wall time; handing back", options.wall_timeout_s)
-            flight.mission._go(Phase.FAILED, flight.last_t_s, "wall-clock timeout")
-        session.remove_telemetry_callback(flight.on_sample)
-        if flight.mission.phase in (Phase.FAILED, Phase.ABORT_LAND) and session.state.armed \
-                and not session.link_lost:
-            try:  # hand the vehicle back to the autopilot's landing
-                await session.land()
-            except SessionError as exc:
-                _LOG.error("could not request AUTO.LAND: %s", exc)
-        for task in list(flight.tasks):
+        ready = await _until(session.wait_ready(options.connect_timeout_s), flight.done)
+        if ready is not None:
+            for msg_id in (_MSG_LOCAL_POSITION_NED, _MSG_ATTITUDE, _MSG_ATTITUDE_QUATERNION):
+                await session.set_message_interval(msg_id, options.control_rate_hz)
+            await session.set_message_interval(_MSG_EXTENDED_SYS_STATE, 10.0)
+            session.add_event_callback(flight.on_event)
+            session.add_telemetry_callback(flight.on_sample)
+            supervisor = loop.create_task(flight.supervise())
+            # Start the setpoint stream at once (level, zero thrust: harmless on the ground). A
+            # lockstep simulator starts its clock on the first setpoint, and the stream is then
+            # sustained by telemetry, one setpoint per sample: it never pauses.
+            last = session.state.last_position
+            session.send_attitude_target(last.time_boot_ms if last else 0, (1.0, 0.0, 0.0, 0.0), 0.0)
+            try:
+                await asyncio.wait_for(flight.done.wait(), options.wall_timeout_s)
+            except TimeoutError:
+                _LOG.error("flight did not finish within %.0f s of wall time; handing back", options.wall_timeout_s)
+                flight.mission._go(Phase.FAILED, flight.last_t_s, "wall-clock timeout")
+                flight.done.set()
+            session.remove_telemetry_callback(flight.on_sample)
+            await _hand_back(flight, session, options)
+        for task in list(flight.tasks) + ([flight.capture_task] if flight.capture_task else []):
             task.cancel()
     finally:
+        if supervisor is not None:
+            supervisor.cancel()
+        for sig in signals:
+            loop.remove_signal_handler(sig)
         await session.close()
+    return _result(flight, session, options)
+
+
+async def _hand_back(flight: _Flight, session: Px4Session, options: FlightOptions) -> None:
+    """Leave the vehicle to the autopilot the right way for how the flight ended."""
+    m = flight.mission
+    if flight.signal is not None:
+        if session.state.armed and not session.link_lost:
+            try:  # stop offboard into the configured safe mode
+                if options.safe_action == "land":
+                    await asyncio.wait_for(session.land(), 5.0)
+                else:
+                    await asyncio.wait_for(session.stop_offboard(), 5.0)
+            except (SessionError, TimeoutError) as exc:
+                _LOG.error("could not request %s: %s", options.safe_action, exc)
+        return
+    if m.phase in (Phase.FAILED, Phase.ABORT_LAND) and session.state.armed and not session.link_lost:
+        try:  # hand the vehicle back to the autopilot's landing
+            await session.land()
+        except SessionError as exc:
+            _LOG.error("could not request AUTO.LAND: %s", exc)
+    if m.phase in (Phase.FAILED, Phase.ABORT_LAND, Phase.HANDED_BACK):
+        await _watch_after_handback(flight, session, options.handback_watch_s)
+
+
+def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> FlightResult:
     texts = [t.text for t in session.statustexts]
-    crashed = flight.mission.phase is Phase.CRASHED or any("crash" in t.lower() for t in texts)
+    m = flight.mission
+    crashed = m.phase is Phase.CRASHED or any("crash" in t.lower() for t in texts) or bool(flight.hard_touchdown)
+    if flight.hard_touchdown:
+        m.events.append((flight.last_t_s, flight.hard_touchdown))
     rec = flight.recorder.record()
     mc = options.mission
-    metrics = flight_metrics(rec, mode=options.mode, crashed=crashed, grasp_time_s=mc.grasp_time_s,
-                             release_time_s=mc.release_time_s, takeoff_duration_s=mc.takeoff_duration_s,
-                             land_time_s=mc.land_time_s)
-    metrics["final_phase"] = flight.mission.phase.value
-    metrics["reason"] = flight.mission.reason
+    metrics = flight_metrics(rec, mode=options.mode, crashed=crashed, grasp_time_s=m.grasp_at_s,
+                             release_time_s=m.release_at_s, takeoff_duration_s=mc.takeoff_duration_s,
+                             land_time_s=m.land_at_s)
+    grasped = bool(flight.grab_ok)
+    metrics["final_phase"] = m.phase.value
+    metrics["reason"] = m.reason
+    metrics["grasped"] = grasped
+    metrics["delivered"] = grasped and bool(flight.release_ok) and m.phase is Phase.DONE and not crashed
     metrics["feedforward_used"] = flight.feedforward is not None
+    metrics["plan"] = {"outcome": flight.plan_outcome, "wait_wall_s": flight.plan_wait_wall_s,
+                       "ready_mission_s": m.plan_ready_s, "schedule_shift_s": m.schedule_shift_s}
+    metrics["grasp_mission_s"] = m.grasp_at_s
+    metrics["release_mission_s"] = m.release_at_s
+    if flight.signal is not None:
+        metrics["interrupted_by"] = signal.Signals(flight.signal).name
     st = session.stats
     return FlightResult(
-        record=rec, recorder=flight.recorder, metrics=metrics, phase=flight.mission.phase.value, reason=flight.mission.reason,
-        crashed=crashed, events=list(flight.mission.events), statustexts=texts,
+        record=rec, recorder=flight.recorder, metrics=metrics, phase=m.phase.value, reason=m.reason,
+        crashed=crashed, events=list(m.events), statustexts=texts,
         feedforward_used=flight.feedforward is not None, grasp_sent_s=flight.grasp_sent_s,
         release_sent_s=flight.release_sent_s,
-        stats={"setpoints_sent": st.setpoints_sent, "setpoints_dropped": st.setpoints_dropped,
-               "telemetry_samples": st.telemetry_samples, "link_losses": st.link_losses,
-               "failsafes": st.failsafes},
-        pipeline=options.pipeline)
+        stats=dict(vars(st)),  # every session counter (drops of foreign/unsigned packets included)
+        pipeline=options.pipeline, signal=flight.signal)
 
 
 def write_flight_outputs(result: FlightResult, out_dir: Path, *, figures: bool = True, title: str = "") -> None:
@@ -423,7 +574,9 @@ def write_flight_outputs(result: FlightResult, out_dir: Path, *, figures: bool =
     (out_dir / "events.json").write_text(json.dumps({
         "phase": result.phase, "reason": result.reason, "events": result.events,
         "statustexts": result.statustexts, "grasp_sent_s": result.grasp_sent_s,
-        "release_sent_s": result.release_sent_s, "stats": result.stats}, indent=2))
+        "release_sent_s": result.release_sent_s, "grasped": result.metrics.get("grasped"),
+        "delivered": result.metrics.get("delivered"), "plan": result.metrics.get("plan"),
+        "interrupted_by": result.metrics.get("interrupted_by"), "stats": result.stats}, indent=2))
     if figures and len(result.record):
         plot_flight(result.record, out_dir, title=title or result.metrics.get("mode", ""))
 

@@ -8,7 +8,8 @@ with the reason) when the prediction's confidence is below the threshold or the 
 fails: the caller then flies the conventional DOB, and says so.
 
 :func:`prepare_image_dob` builds the capture hook ``companion fly --dob idob`` runs in the
-mission's image-capture slot.
+mission's PLAN_READY hover; the work runs in a :class:`PlanWorker` process, never in a thread
+beside the control loop.
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "load_predictor", "plan_from_frames",
-           "plan_from_image", "prepare_image_dob"]
+__all__ = ["ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "PlanWorker", "load_predictor",
+           "plan_from_frames", "plan_from_image", "prepare_image_dob", "synthesis_params"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -66,11 +67,11 @@ class ImagePlan:
 
 
 def plan_from_image(image_paths: list[Path], **kwargs: Any) -> ImagePlan:
-    """Decode the photo file(s) with OpenCV, then :func:`plan_from_frames`."""
-    from models.cnn import decode_image
+    """Read and decode the photo file(s) (bounded), then :func:`plan_from_frames`."""
+    from companion.perception.camera import read_image_file
 
     t0 = time.perf_counter()
-    frames = [decode_image(Path(p).read_bytes(), name=str(p)) for p in image_paths]
+    frames = [read_image_file(Path(p)) for p in image_paths]
     return plan_from_frames(frames, source=", ".join(str(p) for p in image_paths), t0=t0, **kwargs)
 
 
@@ -120,7 +121,7 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
         mass = predictor.class_mass_kg[predictor.classes.index(force_class)]
         d_p = np.asarray(predictor.disturbance(mass)[1], dtype=float)
         summary["flown_class"], summary["flown_mass_kg"] = force_class, float(mass)
-        _LOG.warning("class forced to %d (%.2f kg) instead of the predicted %d", force_class, mass, pred.class_k)
+        _LOG.info("class forced to %d (%.2f kg) instead of the predicted %d", force_class, mass, pred.class_k)
     else:
         summary["flown_class"], summary["flown_mass_kg"] = int(pred.class_k), float(pred.mass_kg)
     threshold = predictor.config.confidence_threshold if min_confidence is None else min_confidence
@@ -194,8 +195,113 @@ def _image_files(paths: list[str]) -> list[Path]:
     return out
 
 
-def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], dict | None]]:
-    """The capture hook for ``companion fly --dob idob`` and a getter of the capture summary.
+# ---------------------------------------------------------------------- the planner process
+#: The worker process's predictor (loaded once by :func:`_worker_init`), or the load error.
+_WORKER: dict = {}
+
+
+def _worker_init(weights: Path | None, carry_s: float) -> None:
+    """Initializer of the planner process: import torch and load the checkpoints once."""
+    try:
+        _WORKER["predictor"] = load_predictor(weights, carry_s)
+        from companion.control import certificate, learning  # noqa: F401  (warm the synthesis imports)
+    except Exception as exc:  # reported by the first job (the warm-up)
+        _WORKER["error"] = str(exc)
+
+
+def _worker_ping() -> int:
+    if "error" in _WORKER:
+        raise ImageFeedforwardError(_WORKER["error"])
+    import os
+
+    return os.getpid()
+
+
+def _plan_job(image: list[str], camera: str | None, keep_dir: str, kwargs: dict) -> ImagePlan:
+    """One capture -> prediction -> synthesis, in the planner process."""
+    if "error" in _WORKER:
+        raise ImageFeedforwardError(_WORKER["error"])
+    t0 = time.perf_counter()
+    if image:
+        from companion.perception.camera import read_image_file
+
+        files = _image_files(image)
+        if not files:
+            raise ImageFeedforwardError(f"no image files in {', '.join(image)}")
+        frames, source = [read_image_file(f) for f in files], ", ".join(map(str, files))
+    else:
+        import cv2
+
+        from companion.perception.camera import capture as camera_capture
+
+        got = camera_capture(camera)
+        keep = Path(keep_dir)  # nothing lost: keep what the decision used
+        keep.mkdir(parents=True, exist_ok=True)
+        for i, frame in enumerate(got.frames):
+            cv2.imwrite(str(keep / f"frame{i:02d}.png"), frame)
+        frames, source = got.frames, f"camera {camera} ({len(got.frames)} sharp frames, {got.rejected} rejected)"
+    return plan_from_frames(frames, source=source, predictor=_WORKER["predictor"], t0=t0, **kwargs)
+
+
+class PlanWorker:
+    """One planner process (spawned, not forked) that predicts and synthesises off the control loop.
+
+    Inference and synthesis in a thread would share the interpreter lock with the 100 Hz loop;
+    a process does not. The process imports torch and loads the checkpoints when it starts
+    (:meth:`warm`, before take-off), so the PLAN_READY hover only pays for the work itself.
+
+    Parameters
+    ----------
+    weights : Path or None
+        Checkpoint folder (None: the shipped weights).
+    carry_s : float
+        Planned time from the grasp to the release, s.
+    """
+
+    def __init__(self, weights: Path | None, carry_s: float) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_worker_init, initargs=(weights, float(carry_s)))
+
+    def warm(self, timeout_s: float = 120.0) -> None:
+        """Start the process and wait until the checkpoints are loaded.
+
+        Raises
+        ------
+        ImageFeedforwardError
+            If they cannot be loaded, or the process does not start within ``timeout_s``.
+        """
+        from concurrent.futures import TimeoutError as FutureTimeout
+
+        try:
+            self._pool.submit(_worker_ping).result(timeout_s)
+        except FutureTimeout:
+            raise ImageFeedforwardError(f"the planner process did not start within {timeout_s:g} s") from None
+
+    async def plan(self, image: list[str], camera: str | None, keep_dir: str, **kwargs: Any) -> ImagePlan:
+        """Run one capture -> plan in the worker (``kwargs`` as :func:`plan_from_frames`)."""
+        fut = self._pool.submit(_plan_job, list(image), camera, keep_dir, kwargs)
+        return await asyncio.wrap_future(fut)
+
+    def close(self) -> None:
+        """Stop the process now (a plan still running is abandoned)."""
+        procs = list(getattr(self._pool, "_processes", {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in procs:
+            proc.join(2.0)
+
+
+def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], dict | None], PlanWorker]:
+    """The capture hook for ``companion fly --dob idob``, a getter of its summary, and its worker.
+
+    The worker process is started and warmed here (torch imported, checkpoints loaded), before
+    take-off; the hook sends the capture -> prediction -> synthesis to it. Close the worker
+    after the flight.
 
     Raises
     ------
@@ -203,42 +309,32 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
         If the checkpoints cannot be loaded or no image source is usable.
     """
     carry_s = options.mission.release_time_s - options.mission.grasp_time_s
-    predictor = load_predictor(args.weights, carry_s)
+    if args.image and not _image_files(args.image):
+        raise ImageFeedforwardError(f"no image files in {', '.join(args.image)}")
+    worker = PlanWorker(args.weights, carry_s)
+    try:
+        worker.warm()
+    except BaseException:
+        worker.close()
+        raise
     state: dict = {}
-
-    def frames_and_source() -> tuple[list[np.ndarray], str]:
-        if args.image:
-            files = _image_files(args.image)
-            if not files:
-                raise ImageFeedforwardError(f"no image files in {', '.join(args.image)}")
-            from models.cnn import decode_image
-
-            return [decode_image(f.read_bytes(), name=str(f)) for f in files], ", ".join(map(str, files))
-        from companion.perception.camera import capture as camera_capture
-
-        got = camera_capture(args.camera)
-        keep = Path(options.tlog_path).parent / "capture"  # nothing lost: keep what the decision used
-        keep.mkdir(parents=True, exist_ok=True)
-        import cv2
-
-        for i, frame in enumerate(got.frames):
-            cv2.imwrite(str(keep / f"frame{i:02d}.png"), frame)
-        return got.frames, f"camera {args.camera} ({len(got.frames)} sharp frames, {got.rejected} rejected)"
+    keep = str(Path(options.tlog_path).parent / "capture")
+    kwargs = dict(pipeline_config=options.pipeline, carry_s=carry_s, force_class=args.force_class,
+                  min_confidence=args.min_confidence, filter_kind=args.filter)
 
     async def capture():
-        def work():
-            frames, source = frames_and_source()
-            return plan_from_frames(frames, source=source, predictor=predictor, pipeline_config=options.pipeline,
-                                    carry_s=carry_s, force_class=args.force_class,
-                                    min_confidence=args.min_confidence, filter_kind=args.filter)
         try:
-            result = await asyncio.to_thread(work)
+            result = await worker.plan(args.image, args.camera, keep, **kwargs)
+        except asyncio.CancelledError:
+            state["summary"] = {"fallback": "no plan within the plan timeout"}
+            raise
         except Exception as exc:  # a bad frame, a dead camera: fly the conventional DOB, say why
             _LOG.warning("capture failed (%s): flying the conventional DOB", exc)
             state["summary"] = {"fallback": f"capture failed: {exc}"}
             return None
         state["summary"] = result.summary
+        if result.reason:
+            _LOG.warning(result.reason)
         return result.feedforward
 
-    return capture, lambda: state.get("summary")
-
+    return capture, lambda: state.get("summary"), worker

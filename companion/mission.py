@@ -8,9 +8,18 @@ outcome with :meth:`DeliveryMission.action_done`.
 
 Phases, in order::
 
-    WAIT_READY -> ARM -> START_OFFBOARD -> TAKEOFF -> HOVER (image capture slot) -> CARRY
+    WAIT_READY -> ARM -> START_OFFBOARD -> TAKEOFF -> HOVER -> PLAN_READY (photograph, predict,
+    synthesise while hovering, from ``capture_time_s``) -> HOVER (the grasp approach) -> CARRY
     (grasp sent at ``grasp_time_s``) -> HOVER_AFTER (release sent at ``release_time_s``)
     -> LAND -> DISARM -> DONE
+
+PLAN_READY is left when the flight loop reports :meth:`DeliveryMission.plan_done` (a certified
+plan, or none: the conventional DOB flies). The flight loop bounds the wait by the wall clock
+(on a lockstep simulator vehicle time runs as fast as setpoints flow, so only the wall clock
+measures how long the planner really took; on a real vehicle the two agree). The grasp keeps
+``plan_lead_s`` of hover after the plan is ready (a look-ahead plan acts before the grasp): if the
+plan came later than ``grasp_time_s - plan_lead_s``, the grasp, release and landing times all move
+by the same :attr:`DeliveryMission.schedule_shift_s`.
 
 Abort paths (any phase after ARM):
 
@@ -29,6 +38,8 @@ import enum
 import math
 from dataclasses import dataclass
 
+from mavkit.config import check_ranges, param
+
 from companion.control.baseline import Reference
 
 __all__ = ["Action", "DeliveryMission", "MissionConfig", "Phase", "Reference", "min_jerk"]
@@ -40,6 +51,7 @@ class Phase(enum.Enum):
     START_OFFBOARD = "start_offboard"
     TAKEOFF = "takeoff"
     HOVER = "hover"
+    PLAN_READY = "plan_ready"
     CARRY = "carry"
     HOVER_AFTER = "hover_after"
     LAND = "land"
@@ -53,7 +65,7 @@ class Phase(enum.Enum):
 
 
 #: Phases in which the companion streams control setpoints computed by the position loop.
-FLYING = frozenset({Phase.TAKEOFF, Phase.HOVER, Phase.CARRY, Phase.HOVER_AFTER, Phase.LAND})
+FLYING = frozenset({Phase.TAKEOFF, Phase.HOVER, Phase.PLAN_READY, Phase.CARRY, Phase.HOVER_AFTER, Phase.LAND})
 #: Phases in which the companion streams idle setpoints (level, zero thrust) as proof of life.
 IDLE_STREAM = frozenset({Phase.WAIT_READY, Phase.ARM, Phase.START_OFFBOARD, Phase.DISARM})
 #: Terminal phases.
@@ -81,7 +93,10 @@ class MissionConfig:
     takeoff_duration_s : float
         Duration of the minimum-jerk take-off trajectory, s. Default 3.0, range (0, 20].
     capture_time_s : float
-        Mission time of the image-capture slot, s. Default 3.5 (after take-off, before the grasp).
+        Mission time at which PLAN_READY starts (photograph, predict, synthesise), s. Default 3.5
+        (after take-off, before the grasp).
+    plan_lead_s : float
+        Hover between the plan being ready and the grasp, s. Default 1.0, range [0, 10].
     grasp_time_s : float
         Mission time at which the grab command is sent, s. Default 5.0.
     release_time_s : float
@@ -94,49 +109,50 @@ class MissionConfig:
         While landing, an altitude below this for 1 s counts as touchdown when the autopilot's
         land detector has not said so (it normally does first), m. Default 0.05.
     geofence_radius_m : float
-        Horizontal distance from the hover point that aborts the mission, m. Default 5.
+        Horizontal distance from the hover point that aborts the mission, m. Default 5, range (0, 1000].
     geofence_max_alt_m : float
-        Altitude that aborts the mission, m. Default 4.
+        Altitude that aborts the mission, m. Default 4, range (0, 1000]; above the target.
     crash_alt_m : float
         Altitude under which a flying phase other than LAND counts as unplanned ground contact
-        (the paper's "crash"), m. Default 0.05. Only checked after take-off.
+        (the paper's "crash"), m. Default 0.05, range [0, 1]. Only checked after take-off.
     max_invalid_steps : int
-        Consecutive invalid control outputs (non-finite state...) that abort the mission. Default 5.
+        Consecutive invalid control outputs (non-finite state...) that abort the mission. Default 5,
+        range [1, 1000].
     ready_timeout_s : float
-        Vehicle-time allowance for arming and the offboard handshake, s. Default 15.
+        Vehicle-time allowance for arming and the offboard handshake, s. Default 15, range (0, 600].
     offboard_prestream_s : float
         Vehicle time of setpoint streaming after arming before OFFBOARD is requested, s
         (PX4 wants a live stream first). Default 0.3, range [0, 5].
     """
 
     target_enu_m: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    takeoff_duration_s: float = 3.0
-    capture_time_s: float = 3.5
-    grasp_time_s: float = 5.0
-    release_time_s: float = 15.0
-    land_time_s: float = 18.0
-    landing_speed_m_s: float = 0.3
-    touchdown_alt_m: float = 0.05
-    geofence_radius_m: float = 5.0
-    geofence_max_alt_m: float = 4.0
-    crash_alt_m: float = 0.05
-    max_invalid_steps: int = 5
-    ready_timeout_s: float = 15.0
-    offboard_prestream_s: float = 0.3
+    takeoff_duration_s: float = param(3.0, "s", 0.0, 20.0, lo_open=True)
+    capture_time_s: float = param(3.5, "s", 0.0, 3600.0)
+    plan_lead_s: float = param(1.0, "s", 0.0, 10.0)
+    grasp_time_s: float = param(5.0, "s", 0.0, 3600.0)
+    release_time_s: float = param(15.0, "s", 0.0, 3600.0)
+    land_time_s: float = param(18.0, "s", 0.0, 3600.0)
+    landing_speed_m_s: float = param(0.3, "m/s", 0.0, 1.5, lo_open=True)
+    touchdown_alt_m: float = param(0.05, "m", 0.0, 1.0, lo_open=True)
+    geofence_radius_m: float = param(5.0, "m", 0.0, 1000.0, lo_open=True)
+    geofence_max_alt_m: float = param(4.0, "m", 0.0, 1000.0, lo_open=True)
+    crash_alt_m: float = param(0.05, "m", 0.0, 1.0)
+    max_invalid_steps: int = param(5, "", 1, 1000)
+    ready_timeout_s: float = param(15.0, "s", 0.0, 600.0, lo_open=True)
+    offboard_prestream_s: float = param(0.3, "s", 0.0, 5.0)
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.takeoff_duration_s <= 20.0:
-            raise ValueError("takeoff_duration_s must be in (0, 20]")
+        check_ranges(self, prefix="mission.")
+        if len(self.target_enu_m) != 3 or not all(math.isfinite(v) for v in self.target_enu_m):
+            raise ValueError("target_enu_m must be three finite numbers (ENU, m)")
         if not (self.takeoff_duration_s <= self.capture_time_s <= self.grasp_time_s
                 < self.release_time_s <= self.land_time_s):
             raise ValueError("need takeoff_duration_s <= capture_time_s <= grasp_time_s < "
                              "release_time_s <= land_time_s")
-        if not 0.0 < self.landing_speed_m_s <= 1.5:
-            raise ValueError("landing_speed_m_s must be in (0, 1.5]")
-        if not 0.0 <= self.offboard_prestream_s <= 5.0:
-            raise ValueError("offboard_prestream_s must be in [0, 5]")
         if self.target_enu_m[2] <= self.touchdown_alt_m:
             raise ValueError("target altitude must be above touchdown_alt_m")
+        if self.target_enu_m[2] >= self.geofence_max_alt_m:
+            raise ValueError("geofence_max_alt_m must be above the target altitude")
 
 
 def min_jerk(s: float) -> tuple[float, float, float]:
@@ -171,6 +187,8 @@ class DeliveryMission:
         self._armed_at_s = math.inf
         self._low_since_s: float | None = None
         self._disarm_tries_s = 0.0
+        self.schedule_shift_s = 0.0
+        self.plan_ready_s: float | None = None
         self.events: list[tuple[float, str]] = []
 
     # ------------------------------------------------------------------ queries
@@ -263,15 +281,16 @@ class DeliveryMission:
                 return actions + self._issue(Action.DISARM)
             if ph is Phase.TAKEOFF and t >= cfg.takeoff_duration_s:
                 self._go(Phase.HOVER, t_vehicle_s)
-            if self.phase is Phase.HOVER and t >= cfg.capture_time_s:
+            if self.phase is Phase.HOVER and self.plan_ready_s is None and t >= cfg.capture_time_s:
+                self._go(Phase.PLAN_READY, t_vehicle_s, "")
                 actions += self._issue(Action.CAPTURE)
-            if self.phase is Phase.HOVER and t >= cfg.grasp_time_s:
+            if self.phase is Phase.HOVER and self.plan_ready_s is not None and t >= self.grasp_at_s:
                 self._go(Phase.CARRY, t_vehicle_s)
                 actions += self._issue(Action.GRAB)
-            if self.phase is Phase.CARRY and t >= cfg.release_time_s:
+            if self.phase is Phase.CARRY and t >= self.release_at_s:
                 self._go(Phase.HOVER_AFTER, t_vehicle_s)
                 actions += self._issue(Action.RELEASE)
-            if self.phase is Phase.HOVER_AFTER and t >= cfg.land_time_s:
+            if self.phase is Phase.HOVER_AFTER and t >= self.land_at_s:
                 self._land_start = self.reference(t_vehicle_s).pos_m
                 self._land_t_s = t
                 self._go(Phase.LAND, t_vehicle_s)
@@ -298,6 +317,38 @@ class DeliveryMission:
         elif ph is Phase.CRASHED:
             pass
         return actions
+
+    @property
+    def grasp_at_s(self) -> float:
+        """Mission time of the grasp (``grasp_time_s`` plus the schedule shift), s."""
+        return self.config.grasp_time_s + self.schedule_shift_s
+
+    @property
+    def release_at_s(self) -> float:
+        """Mission time of the release, s."""
+        return self.config.release_time_s + self.schedule_shift_s
+
+    @property
+    def land_at_s(self) -> float:
+        """Mission time of the start of the descent, s."""
+        return self.config.land_time_s + self.schedule_shift_s
+
+    def plan_done(self, t_vehicle_s: float, detail: str = "") -> None:
+        """The planner finished (a plan, or none: the conventional DOB flies); leave PLAN_READY.
+
+        The grasp keeps ``plan_lead_s`` of hover after this; a later plan shifts the schedule.
+        """
+        if self.plan_ready_s is not None:
+            return
+        t = self.mission_time_s(t_vehicle_s)
+        self.plan_ready_s = t
+        self.schedule_shift_s = max(0.0, t + self.config.plan_lead_s - self.config.grasp_time_s)
+        if detail:
+            self.events.append((t_vehicle_s, f"plan: {detail}"))
+        if self.phase is Phase.PLAN_READY:
+            self._go(Phase.HOVER, t_vehicle_s, "")
+        if self.schedule_shift_s > 0.0:
+            self.events.append((t_vehicle_s, f"schedule shifted by {self.schedule_shift_s:.2f} s (plan late)"))
 
     def control_valid(self, valid: bool, t_vehicle_s: float, reason: str = "") -> list[Action]:
         """Report whether the control step produced a setpoint; abort after repeated failures."""
@@ -346,7 +397,10 @@ class DeliveryMission:
         """Link back; ``resumed`` says whether the policy re-entered offboard."""
         if self.phase is Phase.LINK_LOST:
             if resumed:
-                self._go(Phase.HOVER_AFTER if self._issued >= {Action.GRAB} else Phase.HOVER, t_vehicle_s)
+                phase = Phase.HOVER_AFTER if self._issued >= {Action.GRAB} else Phase.HOVER
+                if phase is Phase.HOVER and self.plan_ready_s is None and Action.CAPTURE in self._issued:
+                    phase = Phase.PLAN_READY
+                self._go(phase, t_vehicle_s)
             else:
                 self._go(Phase.HANDED_BACK, t_vehicle_s, "link restored; offboard not resumed (policy)")
 

@@ -15,11 +15,11 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
-from companion.control.pipeline import PipelineConfig, VehicleModel
+from companion.control.pipeline import config_for_mode, PipelineConfig, VehicleModel
 from companion.flight import FlightOptions, FlightResult, write_flight_outputs
 from companion.report import FlightRecord, box_induced_peaks, jsonable, plot_comparison
 from lab.udpflight import StubSettings, fly_against_stub
@@ -33,7 +33,7 @@ CLASS_MASS_STEP_KG = 0.1
 N_CLASSES = 5
 
 #: The modes the demo can fly, in the order it flies them.
-DEMO_MODES = ("none", "cdob", "hte", "idob", "idob-causal", "idob-misclassified")
+DEMO_MODES = ("none", "cdob", "cdob-paper", "hte", "indi", "idob", "idob-causal", "idob-misclassified")
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,7 @@ class DemoSettings:
     jobs: int = 2
     weights: Path | None = None
     figures: bool = True
+    progress: Callable[[str], None] | None = None
 
     def __post_init__(self) -> None:
         bad = [m for m in self.modes if m not in DEMO_MODES]
@@ -85,23 +86,23 @@ def true_class(box_mass_kg: float) -> int:
     return int(min(max(round(box_mass_kg / CLASS_MASS_STEP_KG), 1), N_CLASSES))
 
 
-def _plan_cache(photo: Path, settings: DemoSettings, pipeline: PipelineConfig, carry_s: float):
-    """Capture hooks sharing one prediction + synthesis per forced class (same photo every seed)."""
+def _plan_cache(photo: Path, settings: DemoSettings, pipeline: PipelineConfig, carry_s: float,
+                keys: set[tuple[int | None, str]]):
+    """Capture hooks sharing one prediction + synthesis per (forced class, filter) (same photo every seed).
+
+    The plans are made before any flight (no planner competes with a running control loop), so
+    each flight's PLAN_READY hover ends on the next control step and every lockstep flight is
+    repeatable; the flight code is the one ``companion fly`` runs.
+    """
     from companion.idob import load_predictor, plan_from_image
 
     predictor = load_predictor(settings.weights, carry_s)
-    cache: dict[tuple[int | None, str], Any] = {}
-    lock = asyncio.Lock()
+    cache = {key: plan_from_image([photo], predictor=predictor, pipeline_config=pipeline, carry_s=carry_s,
+                                  force_class=key[0], filter_kind=key[1]) for key in sorted(keys, key=str)}
 
     def hook_for(force_class: int | None, filter_kind: str, run: DemoRun):
         async def capture():
-            key = (force_class, filter_kind)
-            async with lock:
-                if key not in cache:
-                    cache[key] = await asyncio.to_thread(
-                        plan_from_image, [photo], predictor=predictor, pipeline_config=pipeline, carry_s=carry_s,
-                        force_class=force_class, filter_kind=filter_kind)
-            plan = cache[key]
+            plan = cache[(force_class, filter_kind)]
             run.plan_summary = plan.summary
             run.feedforward = plan.feedforward
             return plan.feedforward
@@ -125,34 +126,45 @@ def _read_truth(path: Path, rec: FlightRecord) -> tuple[np.ndarray, np.ndarray] 
     return t - offset, f
 
 
+def _progress(settings: DemoSettings, text: str) -> None:
+    _LOG.info("%s", text)
+    if settings.progress is not None:
+        settings.progress(text)
+
+
 async def _fly_all(settings: DemoSettings, runs: list[DemoRun], photo: Path | None) -> None:
     out = settings.out_dir
     # A vehicle heavier than the model: the companion keeps its 1.2 kg model and hover-thrust
     # parameter (so its newtons are the motors' newtons); the DOB absorbs the extra weight.
     vehicle = VehicleModel()
-    pipeline_by_mode = {m: PipelineConfig(observer="cdob" if m.startswith("idob") else m, vehicle=vehicle)
-                        for m in ("none", "cdob", "hte", "idob", "idob-causal", "idob-misclassified")}
+    pipeline_by_mode = {m: config_for_mode("idob" if m.startswith("idob") else m, PipelineConfig(vehicle=vehicle))
+                        for m in DEMO_MODES}
     base = FlightOptions()
     carry_s = base.mission.release_time_s - base.mission.grasp_time_s
     hook_for = None
-    if photo is not None and any(r.mode.startswith("idob") for r in runs):
-        hook_for = _plan_cache(photo, settings, pipeline_by_mode["idob"], carry_s)
+    keys = {(r.force_class, "causal" if r.mode == "idob-causal" else settings.filter_kind)
+            for r in runs if r.mode.startswith("idob")}
+    if photo is not None and keys:
+        _progress(settings, f"predicting the box and synthesising {len(keys)} learning filter(s)")
+        hook_for = _plan_cache(photo, settings, pipeline_by_mode["idob"], carry_s, keys)
     params_toml = ""
     if settings.vehicle_mass_scale != 1.0:
         params_toml = str(out / "stub_params.toml")
         Path(params_toml).write_text(f"[airframe]\nmass_kg = {NOMINAL_MASS_KG * settings.vehicle_mass_scale!r}\n")
     sem = asyncio.Semaphore(settings.jobs)
+    started = [0]
 
     async def one(run: DemoRun) -> None:
         async with sem:
+            started[0] += 1
+            _progress(settings, f"flight {started[0]} of {len(runs)}: {run.name}")
             run_dir = out / "flights" / run.name
             run_dir.mkdir(parents=True, exist_ok=True)
             mode = "idob" if run.mode.startswith("idob") else run.mode
             opts = dataclasses.replace(base, mode=mode, pipeline=pipeline_by_mode[run.mode],
-                                       tlog_path=str(run_dir / "flight.tlog"), pause_for_capture=True,
-                                       link_loss_timeout_s=10.0)
+                                       tlog_path=str(run_dir / "flight.tlog"))
             stub = StubSettings(seed=run.seed, payload_mass_kg=settings.box_mass_kg if run.box else 0.0,
-                                sensor_noise=settings.sensor_noise, params_toml=params_toml, lockstep_idle_s=15.0)
+                                sensor_noise=settings.sensor_noise, params_toml=params_toml)
             kind = "causal" if run.mode == "idob-causal" else settings.filter_kind
             capture = hook_for(run.force_class, kind, run) if (hook_for and mode == "idob") else None
             truth_csv = run_dir / "truth.csv"

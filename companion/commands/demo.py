@@ -68,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
             seeds=_parse_seeds(args.seeds), box_mass_kg=args.box_mass_kg, sensor_noise=args.sensor_noise,
             vehicle_mass_scale=args.vehicle_mass_scale, filter_kind=args.filter,
             modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()), jobs=args.jobs,
-            weights=args.weights, figures=not args.no_figures)
+            weights=args.weights, figures=not args.no_figures,
+            progress=lambda text: print(f"demo: {text}", file=sys.stderr, flush=True))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -13,7 +13,7 @@ __all__ = ["register", "run", "build_flight_options"]
 
 _LOG = logging.getLogger(__name__)
 
-MODES = ("none", "cdob", "hte", "idob")
+MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "idob")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -28,8 +28,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="MAVLink link: udpin://HOST:PORT (listen; PX4 SITL and sitl-stub speak first), "
                         "udpout:HOST:PORT, serial:/dev/ttyAMA0:921600")
     p.add_argument("--dob", choices=MODES, default="cdob",
-                   help="disturbance compensation: none, conventional DOB, PX4-style hover-thrust "
-                        "estimator, or image-based DOB (needs --image or --camera)")
+                   help="disturbance compensation: none, conventional DOB (cdob: the best variant; "
+                        "cdob-paper: plant inverse from height as in the paper; cdob-vel, cdob-acc), "
+                        "PX4's hover-thrust stack (hte), vertical INDI (indi), or image-based DOB "
+                        "(idob, needs --image or --camera)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="output folder (default ./runs/fly-<mode>-<timestamp>)")
     p.add_argument("--config", type=Path, default=None, metavar="TOML",
@@ -43,7 +45,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="after a link loss: leave the autopilot's failsafe in charge (hold), command "
                         "AUTO.LAND (land), or re-enter offboard (resume, only with --allow-resume)")
     p.add_argument("--allow-resume", action="store_true", help="operator permission for --reconnect resume")
-    p.add_argument("--timeout-s", type=float, default=300.0, help="wall-clock limit of the flight")
+    p.add_argument("--timeout-s", type=float, default=300.0,
+                   help="wall-clock limit of the flight; the wait for the heartbeat is at most min(15 s, this)")
+    p.add_argument("--safe-action", choices=("hold", "land"), default="hold",
+                   help="what SIGINT / SIGTERM request from the autopilot before the companion stops")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     idob = p.add_argument_group("image-based DOB (--dob idob)")
     idob.add_argument("--image", action="append", default=[], metavar="PATH",
@@ -58,9 +63,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     idob.add_argument("--filter", choices=("causal", "lookahead"), default="lookahead",
                       help="learning filter used for the feed-forward (look-ahead is legitimate: the "
                            "predicted error is known before the flight)")
-    idob.add_argument("--lockstep-capture", action="store_true",
-                      help="hold the setpoint stream while the capture, prediction and synthesis run, so that "
-                           "a lockstep simulator's time stands still (never with a real vehicle)")
+    idob.add_argument("--plan-timeout-s", type=float, default=10.0, metavar="S",
+                      help="wall-clock bound of the hover in which the photo is taken, the class predicted and the "
+                           "filter synthesised; without a certified plan by then the conventional DOB flies")
     p.set_defaults(func=run)
 
 
@@ -76,8 +81,13 @@ def build_flight_options(args: argparse.Namespace, out_dir: Path):
     if args.config is not None:
         data = read_toml(args.config, tables=("pipeline", "mission"))
         pipeline_table, mission_table = data.get("pipeline", {}), data.get("mission", {})
-    observer = "cdob" if args.dob == "idob" else args.dob
+    from companion.control.pipeline import MODE_DOB
+    from mavkit.config import to_mapping
+
+    observer = "cdob" if args.dob in MODE_DOB else args.dob
     pipeline_table = {**pipeline_table, "observer": observer}
+    if args.dob in MODE_DOB:  # the mode's DOB (plant input, Q), under the TOML's own [pipeline.dob] keys
+        pipeline_table["dob"] = {**to_mapping(MODE_DOB[args.dob]), **pipeline_table.get("dob", {})}
     vehicle = dict(pipeline_table.get("vehicle", {}))
     if args.mass_kg is not None:
         vehicle["mass_kg"] = args.mass_kg
@@ -92,11 +102,16 @@ def build_flight_options(args: argparse.Namespace, out_dir: Path):
     pipeline = from_mapping(PipelineConfig, pipeline_table)
     mission = from_mapping(MissionConfig, mission_table)
     reconnect = ReconnectPolicy(action=args.reconnect, operator_allows_resume=args.allow_resume)
-    lockstep_capture = bool(getattr(args, "lockstep_capture", False))
+    extra = {}
+    if getattr(args, "plan_timeout_s", None) is not None:
+        extra["plan_timeout_s"] = args.plan_timeout_s
+    if getattr(args, "safe_action", None) is not None:
+        extra["safe_action"] = args.safe_action
+    timeout_s = args.timeout_s
     return FlightOptions(connect_url=args.connect, mode=args.dob, pipeline=pipeline, mission=mission,
                          control_rate_hz=args.rate_hz, reconnect=reconnect,
-                         tlog_path=str(out_dir / "flight.tlog"), wall_timeout_s=args.timeout_s,
-                         pause_for_capture=lockstep_capture, link_loss_timeout_s=10.0 if lockstep_capture else 0.5)
+                         tlog_path=str(out_dir / "flight.tlog"), wall_timeout_s=timeout_s,
+                         connect_timeout_s=min(15.0, timeout_s) if timeout_s > 0 else 15.0, **extra)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -113,6 +128,9 @@ def run(args: argparse.Namespace) -> int:
     if args.dob == "idob" and not args.image and args.camera is None:
         print("error: --dob idob needs --image PATH or --camera SPEC (the photo of the box)", file=sys.stderr)
         return 2
+    if not args.timeout_s > 0:
+        print(f"error: --timeout-s must be > 0 s, got {args.timeout_s:g}", file=sys.stderr)
+        return 2
     out_dir = args.out or Path("runs") / f"fly-{args.dob}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         options = build_flight_options(args, out_dir)
@@ -121,27 +139,36 @@ def run(args: argparse.Namespace) -> int:
         return 2
     capture = None
     certificate = None
+    worker = None
     if args.dob == "idob":
         from companion.idob import ImageFeedforwardError, prepare_image_dob
 
+        print("starting the planner process (torch, checkpoints)...", file=sys.stderr, flush=True)
         try:
-            capture, certificate = prepare_image_dob(args, options)
+            capture, certificate, worker = prepare_image_dob(args, options)
         except ImageFeedforwardError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1
     out_dir.mkdir(parents=True, exist_ok=True)
+    print(f"waiting for PX4 heartbeat on {args.connect} (up to {options.connect_timeout_s:g} s)...",
+          file=sys.stderr, flush=True)
     try:
-        result = asyncio.run(fly(options, capture=capture))
+        result = asyncio.run(fly(options, capture=capture, handle_signals=True))
     except ConnectTimeout as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if worker is not None:
+            worker.close()
     if certificate is not None:  # the capture's prediction and the learning filter's certificate
         summary = certificate() or {}
         result.metrics["image_dob"] = {k: v for k, v in summary.items() if k != "certificate"}
         result.metrics["certificate"] = summary.get("certificate")
-    write_flight_outputs(result, out_dir, figures=not args.no_figures, title=f"companion fly --dob {args.dob}")
+    write_flight_outputs(result, out_dir, figures=not args.no_figures and result.signal is None,
+                         title=f"companion fly --dob {args.dob}")
     m = result.metrics
     print(f"{args.dob}: final phase {result.phase}{' (' + result.reason + ')' if result.reason else ''}; "
-          f"crashed={m['crashed']} min_z={m['min_z_m']:.3f} m peak_err_grasp={m['peak_err_grasp_m']:.4f} m "
-          f"peak_err_release={m['peak_err_release_m']:.4f} m rms_err={m['rms_err_m']:.4f} m -> {out_dir}")
-    return 0 if result.phase == "done" or result.crashed else 1
+          f"crashed={m['crashed']} grasped={m['grasped']} delivered={m['delivered']} min_z={m['min_z_m']:.3f} m "
+          f"peak_err_grasp={m['peak_err_grasp_m']:.4f} m peak_err_release={m['peak_err_release_m']:.4f} m "
+          f"rms_err={m['rms_err_m']:.4f} m plan: {m['plan']['outcome']} -> {out_dir}")
+    return result.exit_code

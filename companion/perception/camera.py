@@ -36,13 +36,121 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-__all__ = ["Capture", "CaptureConfig", "CameraError", "FrameSource", "capture", "open_source", "sharpness"]
+__all__ = ["Capture", "CaptureConfig", "CameraError", "FrameSource", "MAX_IMAGE_BYTES", "MAX_IMAGE_PIXELS",
+           "capture", "image_size_from_header", "open_source", "read_image_file", "sharpness"]
 
 log = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mkv", ".mov", ".mjpg", ".mjpeg", ".webm", ".m4v", ".mpg", ".mpeg")
+#: Image files larger than this are refused before they are read, bytes.
+MAX_IMAGE_BYTES = 64 * 1024 * 1024
+#: Images with more pixels than this (read from the file's header) are refused before decoding.
+MAX_IMAGE_PIXELS = 50_000_000
 _STREAM = re.compile(r"^(rtsp|rtsps|rtmp|http|https|udp|tcp)://", re.IGNORECASE)
+
+
+def image_size_from_header(head: bytes) -> tuple[int, int] | None:
+    """(width, height) from the first bytes of a PNG, JPEG, BMP, GIF, WebP or PNM file; None if unknown.
+
+    Only the header is parsed (no decoding), so an image too large to decode safely can be
+    refused first. ``head`` should hold the file's first 64 KiB (a JPEG's frame header may
+    follow large metadata; if it is not within ``head`` the answer is None).
+    """
+    import struct
+
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24 and head[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", head[16:24])
+        return w, h
+    if head[:2] == b"\xff\xd8":
+        i = 2
+        while i + 9 <= len(head):
+            if head[i] != 0xFF:
+                return None
+            marker = head[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            seg_len = struct.unpack(">H", head[i + 2:i + 4])[0]
+            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+                h, w = struct.unpack(">HH", head[i + 5:i + 9])
+                return w, h
+            i += 2 + seg_len
+        return None
+    if head[:2] == b"BM" and len(head) >= 26:
+        w, h = struct.unpack("<ii", head[18:26])
+        return abs(w), abs(h)
+    if head[:6] in (b"GIF87a", b"GIF89a") and len(head) >= 10:
+        return struct.unpack("<HH", head[6:10])
+    if head[:4] == b"RIFF" and head[8:12] == b"WEBP" and len(head) >= 30:
+        kind = head[12:16]
+        if kind == b"VP8 ":
+            w, h = struct.unpack("<HH", head[26:30])
+            return w & 0x3FFF, h & 0x3FFF
+        if kind == b"VP8L":
+            b = head[21:25]
+            w = 1 + (((b[1] & 0x3F) << 8) | b[0])
+            h = 1 + (((b[3] & 0xF) << 10) | (b[2] << 2) | ((b[1] & 0xC0) >> 6))
+            return w, h
+        if kind == b"VP8X":
+            w = 1 + int.from_bytes(head[24:27], "little")
+            h = 1 + int.from_bytes(head[27:30], "little")
+            return w, h
+    if head[:1] == b"P" and head[1:2] in b"123456":
+        fields = re.findall(rb"\d+", re.sub(rb"#[^\n]*", b"", head[2:64]))
+        if len(fields) >= 2:
+            return int(fields[0]), int(fields[1])
+    return None
+
+
+def read_image_file(path: str | Path, *, max_bytes: int = MAX_IMAGE_BYTES,
+                    max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """Read and decode one image file, bounded: never reads or decodes an unbounded amount.
+
+    Refuses, before reading, anything that is not a regular file (``/dev/zero``, a FIFO, a
+    directory) and files over ``max_bytes``; refuses, before decoding, images whose header says
+    they have more than ``max_pixels`` pixels or whose size the header does not say (TIFF and
+    other formats are then bounded by OpenCV's own ``OPENCV_IO_MAX_IMAGE_PIXELS``).
+
+    Raises
+    ------
+    models.cnn.ImageError
+        Naming the file and the reason.
+    """
+    import stat
+
+    from models.cnn import ImageError, decode_image
+
+    path = Path(path)
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise ImageError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ImageError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ImageError(f"{path}: is a directory, not an image")
+    if not stat.S_ISREG(st.st_mode):
+        raise ImageError(f"{path}: not a regular file (device, FIFO or socket): refused")
+    if st.st_size > max_bytes:
+        raise ImageError(f"{path}: {st.st_size / 2**20:.1f} MB is over the {max_bytes / 2**20:.0f} MB limit for an image")
+    try:
+        with path.open("rb") as fh:
+            data = fh.read(max_bytes + 1)
+    except OSError as exc:
+        raise ImageError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if len(data) > max_bytes:
+        raise ImageError(f"{path}: over the {max_bytes / 2**20:.0f} MB limit for an image")
+    size = image_size_from_header(data[:65536])
+    if size is not None and size[0] * size[1] > max_pixels:
+        raise ImageError(f"{path}: {size[0]}x{size[1]} = {size[0] * size[1] / 1e6:.0f} megapixels is over the "
+                         f"{max_pixels / 1e6:.0f} megapixel limit: refused before decoding")
+    if size is not None and (size[0] <= 0 or size[1] <= 0):
+        raise ImageError(f"{path}: header says {size[0]}x{size[1]} pixels: not a usable image")
+    return decode_image(data, name=str(path))
 
 
 class CameraError(RuntimeError):
@@ -140,13 +248,13 @@ class _FileSource(FrameSource):
         self.description = description
 
     def read(self, timeout_s: float) -> np.ndarray | None:
-        from models.cnn import ImageError, decode_image
+        from models.cnn import ImageError
 
         while self._next < len(self._paths):
             path = self._paths[self._next]
             self._next += 1
             try:
-                img = decode_image(path.read_bytes(), name=str(path))
+                img = read_image_file(path)
             except (OSError, ImageError) as exc:
                 if len(self._paths) == 1:
                     raise CameraError(str(exc)) from None

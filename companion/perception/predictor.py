@@ -240,20 +240,11 @@ class Predictor:
         Raises
         ------
         models.cnn.ImageError
-            Missing, unreadable, empty, undecodable, too small or too large image.
+            Missing, unreadable, not a regular file, over 64 MB or 50 megapixels (refused before
+            reading / decoding), empty, undecodable, too small or too large image.
         """
-        from models.cnn import ImageError
+        from companion.perception.camera import read_image_file
 
         path = Path(path)
         t0 = time.perf_counter()
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            raise ImageError(f"{path}: no such file") from None
-        except IsADirectoryError:
-            raise ImageError(f"{path}: is a directory, not an image") from None
-        except OSError as exc:
-            raise ImageError(f"{path}: cannot read ({exc.strerror or exc})") from None
-        from models.cnn import decode_image
-
-        return self.predict_frames([decode_image(data, name=str(path))], source=str(path), _t0=t0)
+        return self.predict_frames([read_image_file(path)], source=str(path), _t0=t0)

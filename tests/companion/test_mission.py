@@ -35,6 +35,8 @@ def test_nominal_mission_issues_actions_in_order_on_vehicle_time():
             seen.append((a, round(m.mission_time_s(t), 2)))
             if a is Action.DISARM:
                 m.action_done(a, True, t)
+        if m.phase is Phase.PLAN_READY and m.mission_time_s(t) >= 3.8:
+            m.plan_done(t, "certified plan")  # the planner answers 0.3 s into the hover
         if m.phase is Phase.DISARM:
             m.step(t + 0.01, ref, armed=False, offboard=True, on_ground=True)
         t += 0.01
@@ -43,7 +45,36 @@ def test_nominal_mission_issues_actions_in_order_on_vehicle_time():
     times = dict(seen)
     assert times[Action.GRAB] == pytest.approx(5.0, abs=0.011)
     assert times[Action.RELEASE] == pytest.approx(15.0, abs=0.011)
-    assert m.phase is Phase.DONE
+    assert times[Action.CAPTURE] == pytest.approx(3.5, abs=0.011)
+    assert m.phase is Phase.DONE and m.schedule_shift_s == 0.0
+
+
+def _hover_until(m: DeliveryMission, t: float, t_end: float) -> tuple[float, list]:
+    acts = []
+    while m.mission_time_s(t) < t_end:
+        acts += m.step(t, m.reference(t).pos_m, armed=True, offboard=True, on_ground=False)
+        t += 0.01
+    return t, acts
+
+
+def test_mission_hovers_in_plan_ready_until_the_plan_comes_then_shifts_the_schedule():
+    # GIVEN a mission in the air
+    m = DeliveryMission()
+    t = _fly_to_offboard(m)
+    # WHEN the planner has not answered by the grasp time (it answers at 9.0 s of mission time)
+    t, acts = _hover_until(m, t, 9.0)
+    # THEN it never grasped: it hovers in PLAN_READY at the target
+    assert acts == [Action.CAPTURE] and m.phase is Phase.PLAN_READY
+    assert m.reference(t).pos_m == m.config.target_enu_m
+    m.plan_done(t, "no plan: conventional DOB")
+    # THEN the grasp comes plan_lead_s (1 s) after the plan, and release and landing move with it
+    assert m.schedule_shift_s == pytest.approx(9.0 + 1.0 - 5.0, abs=0.02)
+    t, acts = _hover_until(m, t, 9.9)
+    assert acts == [] and m.phase is Phase.HOVER
+    t, acts = _hover_until(m, t, 10.1)
+    assert acts == [Action.GRAB] and m.phase is Phase.CARRY
+    assert m.release_at_s == pytest.approx(20.0, abs=0.02)
+    assert any("plan: no plan" in e for _, e in m.events)
 
 
 def test_takeoff_reference_is_smooth_and_reaches_target():
@@ -134,6 +165,12 @@ def test_arming_refused_fails_mission():
     ({"grasp_time_s": 20.0}, "grasp_time_s"),
     ({"landing_speed_m_s": 0.0}, "landing_speed"),
     ({"nonsense": 1}, "unknown key"),
+    ({"geofence_radius_m": -1.0}, "geofence_radius_m"),
+    ({"geofence_radius_m": 0.0}, "geofence_radius_m"),
+    ({"ready_timeout_s": -5.0}, "ready_timeout_s"),
+    ({"geofence_max_alt_m": 0.5}, "geofence_max_alt_m"),
+    ({"plan_lead_s": -1.0}, "plan_lead_s"),
+    ({"max_invalid_steps": 0}, "max_invalid_steps"),
 ])
 def test_mission_config_rejects_bad_values(bad, match):
     with pytest.raises(ConfigError, match=match):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 import shutil
 import subprocess
 import sys
@@ -76,9 +77,45 @@ def test_bad_images_give_one_error_line_and_nonzero_exit(tmp_path, photo_dir, ki
     assert [json.loads(line)["class"] for line in proc.stdout.splitlines()] == [3]
 
 
-def test_huge_image_is_predicted(tmp_path) -> None:
+def _png_header_only(path, width: int, height: int) -> None:
+    """A PNG whose IHDR claims width x height (no pixel data worth decoding)."""
+    import struct
+    import zlib
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    chunk = struct.pack(">I", len(ihdr)) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk)
+
+
+@pytest.mark.parametrize("kind, match", [
+    ("dev_zero", "not a regular file"),
+    ("fifo", "not a regular file"),
+    ("oversize", "over the 64 MB limit"),
+    ("gigapixel", "20000x20000 = 400 megapixels is over the 50 megapixel limit"),
+])
+def test_unbounded_inputs_are_refused_before_reading_or_decoding(tmp_path, kind, match) -> None:
+    # GIVEN a device, a FIFO, a sparse 65 MB file, or a PNG whose header claims 20000 x 20000 pixels
+    import os
+
+    path = {"dev_zero": Path("/dev/zero")}.get(kind, tmp_path / "x.png")
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "oversize":
+        with path.open("wb") as fh:
+            fh.truncate(65 * 2**20)
+    elif kind == "gigapixel":
+        _png_header_only(path, 20000, 20000)
+    # WHEN predict is asked to read it
+    proc = _cli("predict", "--image", str(path), "--json")
+    # THEN one error line naming the file, exit 1, nothing read without bound (a FIFO would block)
+    _assert_one_line_error(proc, match)
+    assert str(path) in proc.stderr
+    assert proc.returncode == 1
+
+
+def test_big_image_under_the_pixel_limit_is_predicted(tmp_path) -> None:
     path = tmp_path / "huge.jpg"
-    img = cv2.resize(render_box(4, 81_000, nuisance="none"), (8000, 8000), interpolation=cv2.INTER_LINEAR)
+    img = cv2.resize(render_box(4, 81_000, nuisance="none"), (7000, 7000), interpolation=cv2.INTER_LINEAR)
     assert cv2.imwrite(str(path), img, [cv2.IMWRITE_JPEG_QUALITY, 90])
     proc = _cli("predict", "--image", str(path), "--json")
     assert proc.returncode == 0, proc.stderr

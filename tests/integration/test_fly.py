@@ -28,8 +28,7 @@ BOX_KG = 0.5
 
 
 def _fly(mode: str, stub: StubSettings, **opts):
-    options = FlightOptions(mode=mode, pipeline=PipelineConfig(observer="cdob" if mode == "idob" else mode),
-                            link_loss_timeout_s=2.0 if stub.lockstep else 0.5, **opts)
+    options = FlightOptions(mode=mode, pipeline=PipelineConfig(observer="cdob" if mode == "idob" else mode), **opts)
     return asyncio.run(fly_against_stub(options, stub))[0]
 
 
@@ -188,7 +187,7 @@ def test_fly_cli_image_dob_uses_the_photo_or_falls_back(tmp_path, extra, expect_
         # WHEN companion fly --dob idob captures it in the hover (optionally demanding the impossible confidence)
         proc = subprocess.run([sys.executable, "-m", "companion.cli", "fly", "--connect",
                                f"udpin://127.0.0.1:{port_companion}", "--dob", "idob", "--image", str(photo),
-                               "--lockstep-capture", "--out", str(out), "--no-figures", *extra],
+                               "--out", str(out), "--no-figures", *extra],
                               capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-2000:]
     metrics = json.loads((out / "metrics.json").read_text())
