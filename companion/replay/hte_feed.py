@@ -17,10 +17,21 @@ local-position sample the latest logged thrust / attitude / allocator sample is 
 a few hundred microseconds after the estimator in the same cycle). PX4's 20 ms freshness check
 on the thrust and attitude is not applied: the logger keeps only a subsample of those topics.
 
-Limits, said plainly: a log holds what the logger kept. Where ``vehicle_local_position`` was
-logged at a lower rate than PX4 ran the estimator (real flight controllers log it at ~10 Hz and
-run the estimator at ~100 Hz), the replay fuses ten times fewer samples than PX4 did, and its
-estimate follows PX4's only approximately; the comparison reports the rates.
+Where the acceleration comes from (``az_source``, :data:`AZ_SOURCES`): PX4 runs the module on
+every local-position publication (EKF2's filter rate, ~100 Hz), but flight controllers usually
+log ``vehicle_local_position`` at 10 Hz. ``"logged"`` runs one step per logged sample (the
+logged ``az``); ``"imu"`` runs one step per EKF step with ``az`` rebuilt from
+``sensor_combined`` at the full IMU rate (:mod:`companion.replay.hte_imu`, which locates the EKF
+steps on the IMU stream from the logged samples' ``timestamp_sample`` and refuses a
+reconstruction that does not reproduce the logged ``az``), with the velocities and
+``dist_bottom`` interpolated between the logged samples. ``"auto"`` (the default) takes
+``"imu"`` when the local position was logged at less than half the EKF rate and the
+reconstruction passes its check, else ``"logged"``; :attr:`HteFeed.az_source` and
+:attr:`HteFeed.az_source_note` say which one a log got and why.
+
+Limits, said plainly: a log holds what the logger kept. The thrust is held from its logged
+samples (~50 Hz on recent firmware); a 10 Hz log without a full-rate IMU stream can only be
+replayed at its logged rate, and its estimate then follows PX4's only approximately.
 """
 
 from __future__ import annotations
@@ -35,9 +46,10 @@ from pathlib import Path
 import numpy as np
 
 from companion.control.hte import HteParams, MulticopterHoverThrustEstimator, thrust_up_from_body
+from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps
 from companion.replay.logdata import ReplayError
 
-__all__ = ["HteFeed", "HteReplay", "SAME_CYCLE_S", "compare_with_px4", "px4_version", "read_hte_feed",
+__all__ = ["AZ_SOURCES", "HteFeed", "HteReplay", "SAME_CYCLE_S", "compare_with_px4", "px4_version", "read_hte_feed",
            "replay_hte_ulog", "run_hte_feed"]
 
 _LOG = logging.getLogger(__name__)
@@ -46,13 +58,19 @@ _LOG = logging.getLogger(__name__)
 SAME_CYCLE_S = 0.002
 #: |estimate - range limit| below which PX4's estimate counts as pinned at its range limit.
 PINNED_TOL_NORM = 1e-4
+#: Where ``az`` comes from: choose automatically, the logged local position, or rebuilt from the IMU.
+AZ_SOURCES = ("auto", "logged", "imu")
+#: ``"auto"`` rebuilds from the IMU when the local position was logged below this share of the EKF rate.
+AUTO_IMU_RATE_SHARE = 0.5
 _ARMING_STATE_ARMED = 2
 _PX4_MPC_THR_HOVER_DEFAULT = 0.5
+_PX4_EKF2_PREDICT_US_DEFAULT = 10000
 
 
 @dataclass(frozen=True)
 class HteFeed:
-    """The module's inputs from one log, one row per ``vehicle_local_position`` sample.
+    """The module's inputs from one log, one row per module run (a logged ``vehicle_local_position``
+    sample, or an EKF step rebuilt from the IMU: see ``az_source``).
 
     Attributes
     ----------
@@ -64,7 +82,8 @@ class HteFeed:
     thrust_source : str
         Topic(s) the thrust came from.
     t_s, accel_z_ned_m_s2, vx_m_s, vy_m_s, vz_ned_m_s, dist_bottom_m : ndarray
-        Local position timestamp (s) and the fields the module reads (NED, SI units).
+        Local position timestamp (s; ``timestamp_sample`` for rebuilt steps) and the fields the
+        module reads (NED, SI units).
     thrust_up_norm : ndarray
         Vertical thrust (up positive) in force at each sample; NaN when none was logged yet.
     armed_t_s, armed : ndarray
@@ -83,6 +102,13 @@ class HteFeed:
         as NaN (the module then never counts as in the air).
     px4_t_s, px4_hover_thrust_norm, px4_valid : ndarray
         PX4's own ``hover_thrust_estimate`` (publication time, value, valid flag); for comparison only.
+    az_source : str
+        ``"logged"`` (one row per logged local position) or ``"imu"`` (one row per EKF step, ``az``
+        rebuilt from ``sensor_combined``).
+    az_source_note : str
+        How ``az`` was obtained, or why the IMU reconstruction was not used.
+    logged_local_position_rate_hz : float
+        Median rate at which ``vehicle_local_position`` was logged, Hz.
     """
 
     path: Path
@@ -108,13 +134,14 @@ class HteFeed:
     px4_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     px4_hover_thrust_norm: np.ndarray = field(default_factory=lambda: np.zeros(0))
     px4_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    az_source: str = "logged"
+    az_source_note: str = ""
+    logged_local_position_rate_hz: float = 0.0
 
     @property
     def local_position_rate_hz(self) -> float:
-        """Median rate of the logged local position, Hz."""
-        dt = np.diff(self.t_s)
-        dt = dt[dt > 0]
-        return float(1.0 / np.median(dt)) if dt.size else 0.0
+        """Median rate of the module's runs (the logged local position, or the rebuilt EKF steps), Hz."""
+        return _rate_hz(self.t_s)
 
 
 @dataclass(frozen=True)
@@ -195,14 +222,85 @@ def _thrust(ulog: object, t_s: np.ndarray, version: tuple[int, int, int]) -> tup
     return np.full(t_s.shape, np.nan), ""
 
 
-def read_hte_feed(path: str | Path) -> HteFeed:
+def _rate_hz(t_s: np.ndarray) -> float:
+    dt = np.diff(t_s)
+    dt = dt[dt > 0]
+    return float(1.0 / np.median(dt)) if dt.size else 0.0
+
+
+def _selected_bias(ulog: object) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``estimator_sensor_bias`` accelerometer bias of the EKF instance the selector chose most."""
+    sel = _topic(ulog, "estimator_selector_status")
+    inst = int(np.bincount(sel["primary_instance"].astype(np.int64)).argmax()) if sel is not None else 0
+    found = [d for d in ulog.data_list if d.name == "estimator_sensor_bias"]  # type: ignore[attr-defined]
+    found = [d for d in found if d.multi_id == inst] or found
+    if not found or "accel_bias[2]" not in found[0].data:
+        return None, None
+    b = found[0].data
+    t_key = "timestamp_sample" if "timestamp_sample" in b else "timestamp"
+    return b[t_key] * 1e-6, np.stack([b[f"accel_bias[{i}]"] for i in range(3)], axis=1).astype(np.float64)
+
+
+def _imu_steps(ulog: object, lp: dict[str, np.ndarray]):
+    """The EKF steps with ``az`` rebuilt from ``sensor_combined`` (raises ImuReconstructionError)."""
+    sc = _topic(ulog, "sensor_combined")
+    att = _topic(ulog, "vehicle_attitude")
+    if sc is None or "accelerometer_m_s2[2]" not in sc:
+        raise ImuReconstructionError("no sensor_combined.accelerometer_m_s2 in the log")
+    if att is None or "q[0]" not in att:
+        raise ImuReconstructionError("no vehicle_attitude in the log")
+    if "timestamp_sample" not in lp:
+        raise ImuReconstructionError("vehicle_local_position has no timestamp_sample")
+    att_key = "timestamp_sample" if "timestamp_sample" in att else "timestamp"
+    bias_t, bias = _selected_bias(ulog)
+    predict_us = float(ulog.initial_parameters.get("EKF2_PREDICT_US", _PX4_EKF2_PREDICT_US_DEFAULT))  # type: ignore[attr-defined]
+    return imu_accel_steps(
+        imu_t_s=sc["timestamp"] * 1e-6, accel_body_m_s2=np.stack([sc[f"accelerometer_m_s2[{i}]"] for i in range(3)], axis=1),
+        att_t_s=att[att_key] * 1e-6, att_q_wxyz=np.stack([att[f"q[{i}]"] for i in range(4)], axis=1),
+        bias_t_s=bias_t, accel_bias_m_s2=bias, lpos_sample_t_s=lp["timestamp_sample"] * 1e-6,
+        lpos_az_m_s2=lp["az"], ekf2_predict_us=predict_us)
+
+
+def _choose_az(ulog: object, lp: dict[str, np.ndarray], az_source: str):
+    """(steps or None, note): the IMU reconstruction when requested / worth it, else None and why."""
+    if az_source == "logged":
+        return None, "logged vehicle_local_position.az (requested)"
+    try:
+        steps = _imu_steps(ulog, lp)
+    except ImuReconstructionError as exc:
+        if az_source == "imu":
+            raise
+        return None, f"logged vehicle_local_position.az (IMU reconstruction not possible: {exc})"
+    logged_hz = _rate_hz(lp["timestamp"] * 1e-6)
+    ekf_hz = steps.imu_rate_hz / steps.imu_steps_per_ekf_step
+    if az_source == "auto" and logged_hz >= AUTO_IMU_RATE_SHARE * ekf_hz:
+        return None, f"logged vehicle_local_position.az (logged at {logged_hz:.0f} Hz, EKF rate {ekf_hz:.0f} Hz)"
+    note = (f"az rebuilt from sensor_combined at {steps.imu_rate_hz:.0f} Hz, every {steps.imu_steps_per_ekf_step} IMU "
+            f"sample(s) = EKF rate {steps.rate_hz:.0f} Hz (local position logged at {logged_hz:.0f} Hz); "
+            f"{steps.anchors} logged samples anchor the steps, median |rebuilt - logged az| there "
+            f"{steps.anchor_median_abs_diff_m_s2:.1e} m/s^2; {steps.dropped_imu_samples} IMU samples missing from the log")
+    return steps, note
+
+
+def read_hte_feed(path: str | Path, *, az_source: str = "auto") -> HteFeed:
     """Read the hover-thrust estimator's inputs from a PX4 ULog.
+
+    Parameters
+    ----------
+    path : str or Path
+    az_source : {"auto", "logged", "imu"}
+        Where ``az`` comes from (see the module docstring). Default ``"auto"``.
 
     Raises
     ------
     ReplayError
-        If the file cannot be read or has no ``vehicle_local_position`` with ``az``.
+        If the file cannot be read, has no ``vehicle_local_position`` with ``az``, or
+        ``az_source="imu"`` and the log does not allow the reconstruction.
+    ValueError
+        If ``az_source`` is not one of :data:`AZ_SOURCES`.
     """
+    if az_source not in AZ_SOURCES:
+        raise ValueError(f"az_source must be one of {AZ_SOURCES}, got {az_source!r}")
     path = Path(path)
     try:
         from pyulog import ULog
@@ -219,7 +317,25 @@ def read_hte_feed(path: str | Path) -> HteFeed:
     lp = _topic(ulog, "vehicle_local_position")
     if lp is None or "az" not in lp:
         raise ReplayError(f"{path}: no vehicle_local_position with az: nothing to feed the hover-thrust estimator")
-    t = lp["timestamp"] * 1e-6
+    t_logged = lp["timestamp"] * 1e-6
+    try:
+        steps, az_note = _choose_az(ulog, lp, az_source)
+    except ImuReconstructionError as exc:
+        raise ReplayError(f"{path}: cannot rebuild az from the IMU: {exc}") from None
+    _LOG.info("%s: %s", path.name, az_note)
+    if steps is None:
+        t = t_logged
+        az = lp["az"].astype(np.float64)
+
+        def lp_field(key: str, absent: float) -> np.ndarray:
+            return lp[key].astype(np.float64) if key in lp else np.full(t.shape, absent)
+    else:
+        t = steps.t_s
+        az = steps.accel_z_ned_m_s2
+        t_lp = lp["timestamp_sample"] * 1e-6
+
+        def lp_field(key: str, absent: float) -> np.ndarray:
+            return np.interp(t, t_lp, lp[key].astype(np.float64)) if key in lp else np.full(t.shape, absent)
     thrust, source = _thrust(ulog, t, vt)
     st = _topic(ulog, "vehicle_status")
     ld = _topic(ulog, "vehicle_land_detected")
@@ -236,13 +352,10 @@ def read_hte_feed(path: str | Path) -> HteFeed:
     missing += [name for name, topic in (("vehicle_status", st), ("vehicle_land_detected", ld)) if topic is None]
     if not source:
         missing.append("thrust (vehicle_thrust_setpoint + vehicle_attitude, or vehicle_local_position_setpoint.thrust)")
-    zeros = np.zeros(t.shape)
     return HteFeed(
         path=path, version=version, version_tuple=vt, thrust_source=source, t_s=t,
-        accel_z_ned_m_s2=lp["az"].astype(np.float64), vx_m_s=lp.get("vx", zeros).astype(np.float64),
-        vy_m_s=lp.get("vy", zeros).astype(np.float64), vz_ned_m_s=lp.get("vz", zeros).astype(np.float64),
-        dist_bottom_m=lp["dist_bottom"].astype(np.float64) if "dist_bottom" in lp else np.full(t.shape, np.nan),
-        thrust_up_norm=thrust,
+        accel_z_ned_m_s2=az, vx_m_s=lp_field("vx", 0.0), vy_m_s=lp_field("vy", 0.0), vz_ned_m_s=lp_field("vz", 0.0),
+        dist_bottom_m=lp_field("dist_bottom", np.nan), thrust_up_norm=thrust,
         armed_t_s=st["timestamp"] * 1e-6 if st is not None else empty_f,
         armed=(st["arming_state"] == _ARMING_STATE_ARMED) if st is not None else empty_b,
         landed_t_s=ld["timestamp"] * 1e-6 if ld is not None else empty_f,
@@ -255,6 +368,8 @@ def read_hte_feed(path: str | Path) -> HteFeed:
         px4_t_s=hte["timestamp"] * 1e-6 if hte is not None else empty_f,
         px4_hover_thrust_norm=hte["hover_thrust"].astype(np.float64) if hte is not None else empty_f,
         px4_valid=hte["valid"].astype(bool) if hte is not None else empty_b,
+        az_source="logged" if steps is None else "imu", az_source_note=az_note,
+        logged_local_position_rate_hz=_rate_hz(t_logged),
     )
 
 
@@ -315,7 +430,8 @@ def compare_with_px4(feed: HteFeed, replay: HteReplay) -> dict:
         ``samples``, ``median_abs_diff``, ``p95_abs_diff``, ``max_abs_diff`` (None without
         samples), ``valid_agreement`` (share of those samples where ours is valid too),
         ``px4_pinned_at_limit`` (PX4's valid estimate sat at MPC_THR_HOVER +- HTE_THR_RANGE),
-        ``px4_pinned_fraction``, ``local_position_rate_hz``, ``version``.
+        ``px4_pinned_fraction``, ``local_position_rate_hz`` (the module's runs),
+        ``logged_local_position_rate_hz``, ``az_source``, ``version``.
     """
     ok = feed.px4_valid & np.isfinite(feed.px4_hover_thrust_norm)
     t_px4 = feed.px4_t_s[ok]
@@ -326,8 +442,9 @@ def compare_with_px4(feed: HteFeed, replay: HteReplay) -> dict:
     d = np.abs(ours - px4)
     lo, hi = replay.range_norm
     pinned = (np.abs(px4 - lo) < PINNED_TOL_NORM) | (np.abs(px4 - hi) < PINNED_TOL_NORM)
-    stats = {"samples": int(d.size), "version": feed.version,
+    stats = {"samples": int(d.size), "version": feed.version, "az_source": feed.az_source,
              "local_position_rate_hz": round(feed.local_position_rate_hz, 2),
+             "logged_local_position_rate_hz": round(feed.logged_local_position_rate_hz, 2),
              "median_abs_diff": float(np.median(d)) if d.size else None,
              "p95_abs_diff": float(np.percentile(d, 95)) if d.size else None,
              "max_abs_diff": float(np.max(d)) if d.size else None,
@@ -344,7 +461,8 @@ def replay_hte_ulog(path: str | Path) -> dict:
     Returns
     -------
     dict
-        ``t_s``, ``hover_thrust_norm``, ``valid`` (per local-position sample), ``method``,
+        ``t_s``, ``hover_thrust_norm``, ``valid`` (per module run), ``method``, ``az_source``,
+        ``az_source_note``,
         ``version``, ``thrust_source``, ``mpc_thr_hover_norm``, ``params_from_log`` and
         ``px4_comparison`` (see :func:`compare_with_px4`; None without PX4's estimate).
     """
@@ -355,6 +473,8 @@ def replay_hte_ulog(path: str | Path) -> dict:
         "version": feed.version, "thrust_source": feed.thrust_source,
         "mpc_thr_hover_norm": feed.mpc_thr_hover_norm, "params_from_log": list(feed.params_from_log),
         "missing_inputs": list(feed.missing), "local_position_rate_hz": round(feed.local_position_rate_hz, 2),
+        "az_source": feed.az_source, "az_source_note": feed.az_source_note,
+        "logged_local_position_rate_hz": round(feed.logged_local_position_rate_hz, 2),
         "t_s": [float(x) for x in replay.t_s], "hover_thrust_norm": [float(x) for x in replay.hover_thrust_norm],
         "valid": [bool(v) for v in replay.valid],
         "px4_comparison": compare_with_px4(feed, replay) if feed.px4_t_s.size else None,

@@ -1,15 +1,16 @@
 """Replay of PX4's hover-thrust estimator on real PX4 logs against PX4's own estimate.
 
 For every log in ``shared/logs/flights/`` the module runs on the logged inputs only (never the
-log's own ``hover_thrust_estimate``), one step per logged ``vehicle_local_position`` sample,
-with the log's MPC_THR_HOVER / HTE_* parameters. Acceptance where PX4 says ``valid``: median
-|diff| <= 0.002 and 95th percentile <= 0.01.
+log's own ``hover_thrust_estimate``) with the log's MPC_THR_HOVER / HTE_* parameters, one step
+per EKF step as PX4 ran it: where ``vehicle_local_position`` was logged at 10 Hz (the real
+flight controllers) ``az`` is rebuilt from the full-rate ``sensor_combined`` stream
+(:mod:`companion.replay.hte_imu`), else the logged samples are used. Acceptance where PX4 says
+``valid``: median |diff| <= 0.002 and 95th percentile <= 0.01, on every log.
 
-Known exception, kept visible as a strict xfail: the v1.15.1 FMU-V6C log keeps
-``vehicle_local_position`` at 10 Hz while PX4 ran the estimator at ~100 Hz on a vehicle with
-strong vibration (logged ``az`` swings by +-7 m/s^2 between samples), so the replay fuses a
-tenth of PX4's samples, each an aliased snapshot. Decimating the 125 Hz SITL log to 10 Hz
-shows the same effect (see ``bench/bench_hte_logs.py``).
+Why the reconstruction: on the v1.15.1 FMU-V6C log (strong vibration, logged ``az`` swinging by
++-7 m/s^2 between samples) one step per 10 Hz logged sample misses the acceptance by far
+(median 0.0074, p95 0.036); :func:`test_logged_rate_alone_misses_on_the_vibrating_log` keeps
+that visible.
 """
 
 from __future__ import annotations
@@ -20,38 +21,41 @@ import numpy as np
 import pytest
 
 from companion.replay.hte_feed import compare_with_px4, read_hte_feed, replay_hte_ulog, run_hte_feed
+from companion.replay.logdata import ReplayError
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 FLIGHTS = SHARED / "logs" / "flights"
 MEDIAN_MAX = 0.002
 P95_MAX = 0.01
-
-#: Logs that do not reach the acceptance at their logged rate, and why.
-BELOW_RATE = {
-    "px4-v1.15.1-fmuv6c-quadx-hover.ulg": "local position logged at 10 Hz vs PX4's ~100 Hz estimator rate, strong vibration",
-}
+V1_15 = FLIGHTS / "px4-v1.15.1-fmuv6c-quadx-hover.ulg"
+SITL = FLIGHTS / "px4-v1.17-sitl-quadx-takeoff.ulg"
+GROUND_NO_SAMPLE_TIME = SHARED / "logs" / "px4-cubeorange-vtol-ground.ulg"
 
 
-def _flight_logs(*, mark_below_rate: bool = False) -> list:
+def _flight_logs() -> list:
     if not FLIGHTS.is_dir():
         return [pytest.param(None, marks=pytest.mark.skip(reason=f"{FLIGHTS} absent"))]
     logs = sorted(FLIGHTS.glob("*.ulg"))
     if not logs:
         return [pytest.param(None, marks=pytest.mark.skip(reason=f"no .ulg in {FLIGHTS}"))]
-    return [pytest.param(p, id=p.name, marks=[pytest.mark.xfail(strict=True, reason=BELOW_RATE[p.name])]
-                         if mark_below_rate and p.name in BELOW_RATE else []) for p in logs]
+    return [pytest.param(p, id=p.name) for p in logs]
 
 
-@pytest.mark.parametrize("path", _flight_logs(mark_below_rate=True))
+def _need(path: Path) -> None:
+    if not path.is_file():
+        pytest.skip(f"{path} absent")
+
+
+@pytest.mark.parametrize("path", _flight_logs())
 def test_matches_px4_hover_thrust_estimate(path):
     # GIVEN: a real PX4 flight log with PX4's own hover_thrust_estimate
     feed = read_hte_feed(path)
     assert feed.px4_valid.any(), "the log has no valid PX4 estimate to compare with"
-    # WHEN: our module runs on the logged inputs at the logged rate
+    # WHEN: our module runs on the log's inputs at PX4's EKF rate (az source chosen automatically)
     replay = run_hte_feed(feed)
     cmp = compare_with_px4(feed, replay)
     # THEN: it follows PX4's estimate where PX4 says valid
-    assert cmp["samples"] >= 20
+    assert cmp["samples"] >= 20, cmp
     assert cmp["median_abs_diff"] <= MEDIAN_MAX, cmp
     assert cmp["p95_abs_diff"] <= P95_MAX, cmp
 
@@ -79,3 +83,41 @@ def test_ground_logs_never_fuse():
         replay = run_hte_feed(feed)
         assert not replay.valid.any() and not replay.fused.any(), path.name
         assert np.all(replay.hover_thrust_norm == pytest.approx(min(max(feed.mpc_thr_hover_norm, 0.1), 0.9))), path.name
+
+
+def test_auto_rebuilds_az_where_local_position_was_logged_slowly():
+    _need(V1_15)
+    _need(SITL)
+    # GIVEN: a real flight controller's log (local position at 10 Hz, sensor_combined at ~220 Hz)
+    # and a SITL log (local position at the EKF rate)
+    slow, fast = read_hte_feed(V1_15), read_hte_feed(SITL)
+    # THEN: the first is replayed at the EKF rate on az rebuilt from the IMU, the second as logged
+    assert slow.az_source == "imu" and "sensor_combined" in slow.az_source_note, slow.az_source_note
+    assert slow.logged_local_position_rate_hz < 15.0 and slow.local_position_rate_hz > 90.0
+    assert fast.az_source == "logged" and fast.local_position_rate_hz == pytest.approx(fast.logged_local_position_rate_hz)
+
+
+def test_logged_rate_alone_misses_on_the_vibrating_log():
+    _need(V1_15)
+    # GIVEN: the v1.15.1 log WHEN replayed one step per logged 10 Hz local position only
+    feed = read_hte_feed(V1_15, az_source="logged")
+    cmp = compare_with_px4(feed, run_hte_feed(feed))
+    # THEN: the acceptance is missed (why the IMU reconstruction exists)
+    assert feed.az_source == "logged"
+    assert cmp["median_abs_diff"] > MEDIAN_MAX or cmp["p95_abs_diff"] > P95_MAX, cmp
+
+
+def test_imu_source_on_a_log_without_sample_times_is_refused():
+    _need(GROUND_NO_SAMPLE_TIME)
+    # GIVEN: a log whose vehicle_local_position has no timestamp_sample
+    # WHEN: the IMU reconstruction is demanded THEN a clear error; "auto" falls back to the logged az
+    with pytest.raises(ReplayError, match="cannot rebuild az from the IMU: .*timestamp_sample"):
+        read_hte_feed(GROUND_NO_SAMPLE_TIME, az_source="imu")
+    feed = read_hte_feed(GROUND_NO_SAMPLE_TIME)
+    assert feed.az_source == "logged" and "not possible" in feed.az_source_note
+
+
+def test_unknown_az_source_is_rejected():
+    # GIVEN/WHEN: an unknown az source THEN a one-line ValueError before any file is read
+    with pytest.raises(ValueError, match="az_source must be one of"):
+        read_hte_feed("does-not-matter.ulg", az_source="vehicle_acceleration")
