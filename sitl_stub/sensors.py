@@ -132,6 +132,8 @@ class EstimatorNoise:
                                noise.rate_tau_s, noise.accel_tau_s], 3).astype(np.float64)
         self._state = np.zeros(15)
         self._last_time_s: float | None = None
+        self._coef_dt = -1.0
+        self._coef_a = self._coef_b = self._sigma
 
     @property
     def errors(self) -> np.ndarray:
@@ -147,8 +149,10 @@ class EstimatorNoise:
         else:
             dt = time_s - self._last_time_s
             if dt > 0.0:
-                a = np.exp(-dt / self._tau)
-                self._state = a * self._state + self._sigma * np.sqrt(1.0 - a * a) * self._rng.standard_normal(15)
+                if dt != self._coef_dt:  # the coefficients of the last sample period are reused
+                    a = np.exp(-dt / self._tau)
+                    self._coef_dt, self._coef_a, self._coef_b = dt, a, self._sigma * np.sqrt(1.0 - a * a)
+                self._state = self._coef_a * self._state + self._coef_b * self._rng.standard_normal(15)
         self._last_time_s = time_s
         return self._state
 

@@ -38,7 +38,7 @@ from sitl_stub.attitude import (
     euler_to_quat,
     euler_to_quat_kernel,
     pack_gains,
-    quat_to_euler,
+    _quat_to_euler_math,
 )
 from sitl_stub.params import StubParams
 from sitl_stub import payload as pl
@@ -250,19 +250,21 @@ class Simulator:
             is kept.
         """
         try:
-            q = tuple(float(v) for v in q_ned_frd)
+            w, qx, qy, qz = q_ned_frd
+            w, qx, qy, qz = float(w), float(qx), float(qy), float(qz)
             thrust = float(thrust_norm)
         except (TypeError, ValueError):
-            raise ValueError(f"bad attitude setpoint q={q_ned_frd!r} thrust={thrust_norm!r}") from None
-        if len(q) != 4 or not all(math.isfinite(v) for v in q):
+            raise ValueError(f"bad attitude setpoint q={q_ned_frd!r} thrust={thrust_norm!r}; "
+                             "the quaternion must be 4 finite numbers") from None
+        if not math.isfinite(w + qx + qy + qz):
             raise ValueError(f"quaternion must be 4 finite numbers, got {q_ned_frd!r}")
-        norm = math.sqrt(sum(v * v for v in q))
+        norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
         if abs(norm - 1.0) > 0.01:
             raise ValueError(f"quaternion norm {norm:.4f} is not 1")
         if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
             raise ValueError(f"thrust_norm must be in [0, 1], got {thrust_norm!r}")
-        q = tuple(v / norm for v in q)
-        roll, pitch, yaw = quat_to_euler(q)
+        q = (w / norm, qx / norm, qy / norm, qz / norm)
+        roll, pitch, yaw = _quat_to_euler_math(*q)
         self._q_sp = q
         self._thrust_norm_sp = thrust
         self._sp[SP_ROLL] = roll
@@ -401,6 +403,13 @@ class Simulator:
         if b[pl.BX_ON] == 0.0:
             return False, math.nan, math.nan
         return True, float(b[pl.BX_Z]), float(b[pl.BX_VZ])
+
+    @property
+    def state_view(self) -> np.ndarray:
+        """The live raw state (read-only view; changes as the simulator steps)."""
+        v = self._x.view()
+        v.flags.writeable = False
+        return v
 
     def state_vector(self) -> np.ndarray:
         """A copy of the raw 16-element state (layout in :mod:`sitl_stub.dynamics`)."""

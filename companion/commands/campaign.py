@@ -1,0 +1,78 @@
+"""``companion campaign``: Monte Carlo over seeded worlds, every mode flown in-process.
+
+For each sample a world is drawn from the distribution file (``--world``, default the shipped
+``warehouse``: box class and true mass, gripper delays, load transient and shape incl. an
+elastic strap, missed grasps, airframe mismatch, sensor-noise scale, a vertical gust), the box's
+photo is rendered from the true class and classified by the shipped CNN, and each mode is flown
+in that world with its no-box run. Writes ``DIR/campaign.json`` and ``DIR/report.md`` with
+figures. ``--replay-sample DIR I`` flies sample I of a finished campaign again and writes its
+signals. Engines: ``local`` (a process pool, one worker per core) or ``ray`` (``--ray-address``
+joins a cluster started with ``ray start --head``). Ctrl-C keeps the finished flights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["register", "run"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("campaign", help="Monte Carlo campaign over seeded worlds (in-process flights)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (required unless replaying)")
+    p.add_argument("--n", type=int, default=40, help="samples (worlds) (default 40)")
+    p.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
+    p.add_argument("--modes", default="cdob,idob", help="comma-separated modes (default cdob,idob)")
+    p.add_argument("--world", type=Path, default=None, metavar="FILE", help="world distribution TOML (default warehouse)")
+    p.add_argument("--workers", type=int, default=None, help="parallel workers (default: one per core)")
+    p.add_argument("--engine", choices=("local", "ray"), default="local", help="local process pool or Ray")
+    p.add_argument("--ray-address", default=None, metavar="ADDR", help="join this Ray cluster (default: local Ray)")
+    p.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-figures", action="store_true", help="no PNG figures")
+    p.add_argument("--replay-sample", nargs=2, metavar=("DIR", "I"), default=None,
+                   help="fly sample I of the campaign in DIR again and write its signals")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from lab.engines import EngineError
+    from lab.world import WorldError
+
+    try:
+        if args.replay_sample:
+            from lab.campaign import replay_sample
+
+            run_dir, text = args.replay_sample
+            try:
+                index = int(text)
+            except ValueError:
+                raise ValueError(f"--replay-sample: I must be an integer, got {text!r}") from None
+            folder = replay_sample(Path(run_dir), index, weights=args.weights)
+            print(f"wrote {folder}")
+            return 0
+        if args.out is None:
+            raise ValueError("--out DIR is required")
+        from lab.campaign import CampaignSettings, run_campaign
+
+        settings = CampaignSettings(out_dir=args.out, n=args.n, seed=args.seed,
+                                    modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
+                                    world_path=args.world, workers=args.workers, engine=args.engine,
+                                    ray_address=args.ray_address, weights=args.weights,
+                                    progress=not args.no_progress, figures=not args.no_figures)
+        doc = run_campaign(settings)
+    except (ValueError, WorldError, EngineError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for mode, s in doc["summary"].items():
+        b = s["box_induced_peak_m"]
+        p = doc["paired"].get(mode, {})
+        print(f"{mode:12s} n={s['n']:4d} crash={s['crash_rate']:.3f} box-induced median={1000 * (b['median'] or 0):.2f} mm "
+              f"p90={1000 * (b['p90'] or 0):.2f} mm  ratio median={p.get('ratio_median', float('nan')):.3f} "
+              f"worse={p.get('worse_fraction', float('nan')):.3f}")
+    print(f"{len(doc['flights'])} flights in {doc['elapsed_s']:.1f} s ({doc['flights_per_s']:.1f} flights/s); "
+          f"wrote {args.out / 'campaign.json'} and {args.out / 'report.md'}")
+    return 0 if not doc["settings"]["interrupted"] else 130

@@ -1,0 +1,394 @@
+"""Monte Carlo campaigns: every mode flown in many seeded worlds, in-process (``companion campaign``).
+
+For each sample ``i`` of a campaign seeded ``S``, one world is drawn (:mod:`lab.world`, seeded
+from ``SeedSequence([S, i])``), a photo of the box is rendered from the TRUE class with nuisance
+(:func:`models.training.boxes.render_box`, as the demo does) and classified by the shipped CNN
+(:mod:`companion.perception.predictor`; misclassifications and low-confidence fallbacks
+included). Every mode is then flown in that world in-process (:func:`lab.inprocess.simulate_payload_hover`:
+the companion's ControlPipeline on the stub's Simulator), and so is each feedback loop without a
+box, same world and seed. The no-box convention is the demo's: an image-based mode (``idob``,
+``idob-causal``) is compared against its feedback loop (``cdob``) flown without a box and without
+feed-forward; every other mode against itself without a box. The box-induced peak is
+``max |e_z(t) - e_z_nobox(t)|`` over the carry and release window ``[t_grasp, t_release + 2 s]``.
+
+Flights start in hover at the reference (no take-off) with the grasp at 3.5 s and the release at
+13.5 s (the shipped plans' 10 s carry), 16 s in all: 1.5 s of settling and 2 s of pre-grasp
+hover (the thrust-noise window) before the grasp.
+
+The learning-filter plans (~1 s of synthesis each) are computed once per (predicted class,
+filter kind) in the parent process and shipped to the workers with the tasks; the workers import
+no torch. Flights are deterministic functions of ``(seed, sample)``, whatever the engine.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from lab.world import WorldSample, load_world, sample_world, stub_params_for
+
+__all__ = ["IMAGE_MODES", "CampaignSettings", "thrust_noise_pct", "fly_sample", "run_campaign", "replay_sample",
+           "summarise"]
+
+_LOG = logging.getLogger(__name__)
+
+#: Image-based modes and the learning-filter kind each flies.
+IMAGE_MODES = {"idob": "lookahead", "idob-causal": "causal"}
+#: Window after the grasp and release commands that the release side of the peak spans, s.
+RELEASE_WINDOW_S = 2.0
+#: Floor of a baseline's box-induced peak in the paired ratios (a missed grasp gives exactly 0), m.
+RATIO_FLOOR_M = 1e-4
+
+
+def feedback_mode(mode: str) -> str:
+    """The feedback loop a mode flies (the image-based modes fly the conventional DOB)."""
+    return "cdob" if mode in IMAGE_MODES else mode
+
+
+@dataclass(frozen=True)
+class CampaignSettings:
+    """What a campaign flies (see ``companion campaign --help``)."""
+
+    out_dir: Path
+    n: int = 40
+    seed: int = 0
+    modes: tuple[str, ...] = ("cdob", "idob")
+    world_path: Path | None = None
+    workers: int | None = None
+    engine: str = "local"
+    ray_address: str | None = None
+    weights: Path | None = None
+    t_grasp_s: float = 3.5
+    t_release_s: float = 13.5
+    duration_s: float = 16.0
+    progress: bool = True
+    figures: bool = True
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n <= 1_000_000:
+            raise ValueError(f"--n must be in 1..1000000, got {self.n}")
+        if not self.modes:
+            raise ValueError("--modes is empty")
+        if len(set(self.modes)) != len(self.modes):
+            raise ValueError(f"--modes lists a mode twice: {','.join(self.modes)}")
+        from companion.control.pipeline import PipelineConfig
+
+        for m in self.modes:
+            if m in IMAGE_MODES:
+                continue
+            try:
+                PipelineConfig(observer=m)
+            except ValueError:
+                raise ValueError(f"unknown mode {m!r}; choose from the pipeline's observers or "
+                                 f"{', '.join(IMAGE_MODES)}") from None
+
+
+def flight_seed(seed: int, sample: int) -> int:
+    """The stub's noise seed of sample ``sample`` (shared by all of its flights)."""
+    return int(np.random.SeedSequence([int(seed), int(sample), 1]).generate_state(1)[0])
+
+
+def photo_seed(seed: int, sample: int) -> int:
+    """The renderer's scene seed of sample ``sample``."""
+    return int(np.random.SeedSequence([int(seed), int(sample), 2]).generate_state(1)[0])
+
+
+def thrust_noise_pct(t_s: np.ndarray, thrust_norm: np.ndarray, t_grasp_s: float, window_s: float = 2.0) -> float:
+    """Thrust noise: std of the normalised thrust over the ``window_s`` before the grasp, % of its mean."""
+    t = np.asarray(t_s, dtype=float)
+    th = np.asarray(thrust_norm, dtype=float)
+    sel = (t >= t_grasp_s - window_s) & (t < t_grasp_s) & np.isfinite(th)
+    if np.count_nonzero(sel) < 2:
+        return math.nan
+    mean = float(np.mean(th[sel]))
+    return float(100.0 * np.std(th[sel]) / mean) if mean > 0.0 else math.nan
+
+
+def _fly(mode: str, world: WorldSample, seed: int, box: bool, plan: Any, timing: tuple[float, float, float]):
+    from companion.control.pipeline import PipelineConfig
+    from lab.inprocess import simulate_payload_hover
+
+    t_grasp, t_release, duration = timing
+    cfg = PipelineConfig(observer=feedback_mode(mode))
+    params = stub_params_for(world)
+    return simulate_payload_hover(cfg, params, seed, duration_s=duration, t_grasp_s=t_grasp, t_release_s=t_release,
+                                  payload_mass_kg=world.box_mass_kg if box else 0.0,
+                                  feedforward=plan if box else None)
+
+
+def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plans: dict, perception: dict,
+               timing: tuple[float, float, float], keep_signals: bool = False) -> dict:
+    """Fly every mode of one sample and each feedback loop's no-box run (a pure task function).
+
+    Returns ``{"sample", "flights": [...], "signals": {run: OfflineResult} (if asked)}``.
+    """
+    w = WorldSample(**world)
+    t_grasp, t_release, _ = timing
+    lo, hi = t_grasp, t_release + RELEASE_WINDOW_S
+    nobox = {fb: _fly(fb, w, seed, False, None, timing) for fb in sorted({feedback_mode(m) for m in modes})}
+    flights, signals = [], {}
+    for fb, r in nobox.items():
+        signals[f"{fb}-nobox"] = r
+    for mode in modes:
+        r = _fly(mode, w, seed, True, plans.get(mode), timing)
+        ref = nobox[feedback_mode(mode)]
+        sel = (r.t_s >= lo) & (r.t_s <= hi)
+        diff = np.abs(r.e_z_m - ref.e_z_m)[sel]
+        err = np.abs(r.e_z_m)[sel]
+        z = r.pos_m[:, 2]
+        flights.append({
+            "mode": mode, "sample": sample, "seed": seed,
+            "world": {**{k: world[k] for k in ("box_class",)}, "predicted_class": perception.get("predicted_class"),
+                      **{k: world[k] for k in ("box_mass_kg", "onset_delay_s", "release_delay_s", "transient_s",
+                                              "shape", "missed_grasp", "mass_scale", "thrust_scale",
+                                              "motor_time_constant_s", "noise_scale", "gust_peak_m_s",
+                                              "gust_duration_s", "gust_start_s")}},
+            "feedforward": mode in IMAGE_MODES and plans.get(mode) is not None,
+            "crashed": bool(r.crashed), "min_z_m": float(np.min(z)),
+            "box_induced_peak_m": float(np.nanmax(diff)) if diff.size else math.nan,
+            "peak_err_m": float(np.nanmax(err)) if err.size else math.nan,
+            "thrust_noise_pct": thrust_noise_pct(r.t_s, r.thrust_norm, t_grasp),
+        })
+        signals[mode] = r
+    out = {"sample": sample, "flights": flights}
+    if keep_signals:
+        out["signals"] = signals
+    return out
+
+
+# ----------------------------------------------------------------------------- perception and plans
+class _Perception:
+    """Renders, classifies and plans in the parent process (plans cached per class and filter kind)."""
+
+    def __init__(self, settings: CampaignSettings) -> None:
+        from companion.control.pipeline import PipelineConfig
+        from companion.idob import load_predictor
+
+        self.carry_s = settings.t_release_s - settings.t_grasp_s
+        self.predictor = load_predictor(settings.weights, self.carry_s)
+        self.pipeline = PipelineConfig(observer="cdob")
+        self.cache: dict[tuple[int, str], Any] = {}
+        self.kinds = sorted({IMAGE_MODES[m] for m in settings.modes if m in IMAGE_MODES})
+
+    def perceive(self, seed: int, sample: int, world: WorldSample) -> tuple[dict, dict]:
+        """(perception record, {mode: feed-forward or None}) of one sample."""
+        from companion.idob import plan_from_frames
+        from models.training.boxes import render_box
+
+        frame = render_box(world.box_class, seed=photo_seed(seed, sample))
+        pred = self.predictor.predict_frames([frame], source=f"sample {sample}")
+        rec = {"predicted_class": int(pred.class_k), "confidence": float(pred.confidence),
+               "fallback": bool(pred.fallback)}
+        plans: dict[str, Any] = {}
+        for mode, kind in IMAGE_MODES.items():
+            if kind not in self.kinds:
+                continue
+            key = (int(pred.class_k), kind)
+            if key not in self.cache:
+                plan = plan_from_frames([frame], source=f"class {pred.class_k}", predictor=self.predictor,
+                                        pipeline_config=self.pipeline, carry_s=self.carry_s, filter_kind=kind,
+                                        min_confidence=0.0)
+                self.cache[key] = plan.feedforward
+            plans[mode] = None if pred.fallback else self.cache[key]
+        return rec, plans
+
+
+# ----------------------------------------------------------------------------- summaries
+def _stats(v: list[float]) -> dict:
+    a = np.asarray([x for x in v if x is not None and math.isfinite(x)], dtype=float)
+    if a.size == 0:
+        return {"median": None, "p90": None, "p99": None, "max": None}
+    return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
+            "p99": float(np.percentile(a, 99)), "max": float(np.max(a))}
+
+
+def paired_ratios(flights: list[dict]) -> dict[str, list[tuple[int, float]]]:
+    """Per mode: (sample, peak / best feedback baseline's peak in the same sample)."""
+    by_sample: dict[int, dict[str, dict]] = {}
+    for f in flights:
+        by_sample.setdefault(f["sample"], {})[f["mode"]] = f
+    out: dict[str, list[tuple[int, float]]] = {}
+    for s, runs in sorted(by_sample.items()):
+        base = [f["box_induced_peak_m"] for m, f in runs.items() if m not in IMAGE_MODES
+                and math.isfinite(f["box_induced_peak_m"])]
+        if not base:
+            continue
+        best = max(min(base), RATIO_FLOOR_M)
+        for m, f in runs.items():
+            out.setdefault(m, []).append((s, f["box_induced_peak_m"] / best))
+    return out
+
+
+def summarise(flights: list[dict]) -> tuple[dict, dict]:
+    """``(summary, paired)`` per mode (see the module docstring of ``companion.commands.campaign``)."""
+    summary = {}
+    for mode in dict.fromkeys(f["mode"] for f in flights):
+        fl = [f for f in flights if f["mode"] == mode]
+        summary[mode] = {"n": len(fl), "crash_rate": float(np.mean([f["crashed"] for f in fl])),
+                         "box_induced_peak_m": _stats([f["box_induced_peak_m"] for f in fl]),
+                         "thrust_noise_pct_median": _stats([f["thrust_noise_pct"] for f in fl])["median"]}
+    paired = {}
+    for mode, pairs in paired_ratios(flights).items():
+        r = np.array([p[1] for p in pairs])
+        paired[mode] = {"n": int(r.size), "ratio_median": float(np.median(r)), "ratio_p90": float(np.percentile(r, 90)),
+                        "worse_fraction": float(np.mean(r > 1.0 + 1e-12))}
+    return summary, paired
+
+
+# ----------------------------------------------------------------------------- the campaign
+def _tasks(settings: CampaignSettings, dist: dict, perception: _Perception | None, progress: Callable | None):
+    timing = (settings.t_grasp_s, settings.t_release_s, settings.duration_s)
+    for i in range(settings.n):
+        w = sample_world(dist, settings.seed, i, t_grasp_s=settings.t_grasp_s, t_release_s=settings.t_release_s)
+        rec, plans = perception.perceive(settings.seed, i, w) if perception else ({}, {})
+        yield i, rec, (i, w.to_dict(), flight_seed(settings.seed, i), settings.modes, plans, rec, timing)
+
+
+def run_campaign(settings: CampaignSettings) -> dict:
+    """Fly the campaign, write ``campaign.json`` and ``report.md``; returns the JSON document.
+
+    Ctrl-C stops it: the finished flights are kept and a partial report is written.
+    """
+    from lab.engines import make_engine
+
+    t0 = time.perf_counter()
+    out = settings.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    dist = load_world(settings.world_path)
+    needs_images = any(m in IMAGE_MODES for m in settings.modes)
+    perception = _Perception(settings) if needs_images else None
+    t_perc = time.perf_counter()
+    task_list, perc = [], {}
+    for i, rec, args in _tasks(settings, dist, perception, None):
+        task_list.append(args)
+        perc[i] = rec
+    t_perc = time.perf_counter() - t_perc
+    engine = make_engine(settings.engine, settings.workers, settings.ray_address)
+    results: dict[int, dict] = {}
+    interrupted = False
+    bar = _bar(settings.n, settings.progress)
+    t_fly = time.perf_counter()
+    try:
+        for i, res in engine.run_tasks(fly_sample, task_list):
+            results[i] = res
+            bar.update(1)
+    except KeyboardInterrupt:
+        interrupted = True
+        _LOG.warning("interrupted: keeping %d finished samples of %d", len(results), settings.n)
+    finally:
+        bar.close()
+        engine.shutdown()
+    t_fly = time.perf_counter() - t_fly
+    flights = [f for i in sorted(results) for f in results[i]["flights"]]
+    for f in flights:
+        f["perception"] = perc.get(f["sample"], {})
+    summary, paired = summarise(flights) if flights else ({}, {})
+    elapsed = time.perf_counter() - t0
+    n_nobox = len(results) * len({feedback_mode(m) for m in settings.modes})
+    doc = {
+        "settings": {"n": settings.n, "seed": settings.seed, "modes": list(settings.modes),
+                     "world_file": str(settings.world_path or "warehouse (default)"), "engine": settings.engine,
+                     "workers": engine.workers, "ray_address": settings.ray_address, "t_grasp_s": settings.t_grasp_s,
+                     "t_release_s": settings.t_release_s, "duration_s": settings.duration_s,
+                     "interrupted": interrupted, "samples_done": len(results)},
+        "world": dist,
+        "flights": flights,
+        "summary": summary,
+        "paired": paired,
+        "elapsed_s": elapsed,
+        "flights_per_s": len(flights) / elapsed if elapsed > 0 else None,
+        "timing": {"perception_and_plans_s": t_perc, "flying_s": t_fly, "nobox_runs": n_nobox,
+                   "simulated_runs_per_s_while_flying": (len(flights) + n_nobox) / t_fly if t_fly > 0 else None,
+                   "plans_synthesised": len(perception.cache) if perception else 0},
+    }
+    (out / "campaign.json").write_text(json.dumps(_clean(doc), indent=1))
+    from lab.campaign_report import write_report
+
+    write_report(doc, out, figures=settings.figures)
+    return doc
+
+
+def replay_sample(run_dir: Path, sample: int, *, weights: Path | None = None) -> Path:
+    """Fly sample ``sample`` of the campaign in ``run_dir`` again alone; writes its signals.
+
+    Returns the folder written (``run_dir/sample_<I>``: one ``<run>.csv`` per flight and ``flights.json``).
+
+    Raises
+    ------
+    ValueError
+        No readable ``campaign.json`` in ``run_dir`` or a sample outside the campaign.
+    """
+    try:
+        doc = json.loads((Path(run_dir) / "campaign.json").read_text())
+        st = doc["settings"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise ValueError(f"{run_dir}: not a campaign folder ({exc})") from None
+    if not 0 <= sample < int(st["n"]):
+        raise ValueError(f"sample {sample} is outside 0..{int(st['n']) - 1}")
+    world_file = st["world_file"]
+    settings = CampaignSettings(out_dir=Path(run_dir), n=int(st["n"]), seed=int(st["seed"]), modes=tuple(st["modes"]),
+                                world_path=None if world_file.startswith("warehouse (default)") else Path(world_file),
+                                weights=weights, t_grasp_s=st["t_grasp_s"], t_release_s=st["t_release_s"],
+                                duration_s=st["duration_s"])
+    dist = doc["world"]
+    w = sample_world(dist, settings.seed, sample, t_grasp_s=settings.t_grasp_s, t_release_s=settings.t_release_s)
+    needs_images = any(m in IMAGE_MODES for m in settings.modes)
+    rec, plans = _Perception(settings).perceive(settings.seed, sample, w) if needs_images else ({}, {})
+    res = fly_sample(sample, w.to_dict(), flight_seed(settings.seed, sample), settings.modes, plans, rec,
+                     (settings.t_grasp_s, settings.t_release_s, settings.duration_s), keep_signals=True)
+    folder = Path(run_dir) / f"sample_{sample}"
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, r in res["signals"].items():
+        _write_signals(r, folder / f"{name}.csv")
+    (folder / "flights.json").write_text(json.dumps(_clean({"perception": rec, "flights": res["flights"]}), indent=1))
+    return folder
+
+
+def _write_signals(r: Any, path: Path) -> None:
+    cols = {"t_s": r.t_s, "z_ref_m": r.ref_pos_m[:, 2], "z_m": r.pos_m[:, 2], "vz_m_s": r.vel_m_s[:, 2],
+            "z_meas_m": r.z_meas_m, "e_z_m": r.e_z_m, "u_bar_n": r.u_bar_n, "d_hat_n": r.d_hat_n, "d_f_n": r.d_f_n,
+            "u1_n": r.u1_n, "thrust_norm": r.thrust_norm, "box_force_n": r.box_force_n}
+    data = np.column_stack(list(cols.values()))
+    np.savetxt(path, data, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
+
+
+def _clean(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _bar(total: int, enabled: bool):
+    if not enabled:
+        return _NoBar()
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return _NoBar()
+    return tqdm(total=total, unit="sample", desc="campaign")
+
+

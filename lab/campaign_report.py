@@ -1,0 +1,118 @@
+"""``report.md`` and figures of a campaign (matplotlib Agg): CDFs, ratio vs world factors, worst samples."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["write_report"]
+
+FACTORS = ("box_mass_kg", "onset_delay_s", "release_delay_s", "transient_s", "mass_scale", "thrust_scale",
+           "motor_time_constant_s", "noise_scale", "gust_peak_m_s", "gust_duration_s")
+
+
+def _fmt(v, digits: int = 4) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def _figures(doc: dict, out: Path) -> list[str]:
+    from companion.report import _pyplot
+    from lab.campaign import IMAGE_MODES, paired_ratios
+
+    plt = _pyplot()
+    flights = doc["flights"]
+    names = []
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for mode in dict.fromkeys(f["mode"] for f in flights):
+        v = np.sort([f["box_induced_peak_m"] for f in flights if f["mode"] == mode
+                     and f["box_induced_peak_m"] is not None and math.isfinite(f["box_induced_peak_m"])])
+        if v.size:
+            ax.step(v * 1000.0, np.arange(1, v.size + 1) / v.size, where="post", label=mode)
+    ax.set_xscale("log")
+    ax.set_xlabel("box-induced peak [mm]")
+    ax.set_ylabel("fraction of samples")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    ax.set_title("CDF of the box-induced peak per mode")
+    fig.tight_layout()
+    fig.savefig(out / "fig_cdf.png", dpi=110)
+    plt.close(fig)
+    names.append("fig_cdf.png")
+    ratios = paired_ratios(flights)
+    world = {f["sample"]: f["world"] for f in flights}
+    for mode in (m for m in ratios if m in IMAGE_MODES):
+        pairs = ratios[mode]
+        fig, axes = plt.subplots(2, 5, figsize=(16, 6), sharey=True)
+        r = np.array([p[1] for p in pairs])
+        for ax, fac in zip(axes.flat, FACTORS):
+            x = np.array([float(world[s][fac]) for s, _ in pairs])
+            missed = np.array([bool(world[s]["missed_grasp"]) for s, _ in pairs])
+            ax.scatter(x[~missed], r[~missed], s=8)
+            ax.scatter(x[missed], r[missed], s=14, marker="x", label="missed grasp")
+            ax.set_yscale("log")
+            ax.axhline(1.0, color="k", lw=0.8)
+            ax.set_xlabel(fac)
+        axes[0, 0].set_ylabel(f"{mode} / best feedback baseline")
+        axes[1, 0].set_ylabel(f"{mode} / best feedback baseline")
+        fig.suptitle(f"{mode}: paired ratio of box-induced peaks vs each world factor")
+        fig.tight_layout()
+        name = f"fig_ratio_{mode}.png"
+        fig.savefig(out / name, dpi=90)
+        plt.close(fig)
+        names.append(name)
+    return names
+
+
+def write_report(doc: dict, out: Path, *, figures: bool = True) -> Path:
+    """Write ``out/report.md`` (and its figures) from a campaign document."""
+    from lab.campaign import IMAGE_MODES, paired_ratios
+
+    st = doc["settings"]
+    lines = ["# Campaign", "",
+             f"{st['samples_done']} of {st['n']} samples{' (INTERRUPTED: partial)' if st['interrupted'] else ''}, "
+             f"seed {st['seed']}, modes {', '.join(st['modes'])}, world `{st['world_file']}`, engine {st['engine']} "
+             f"x {st['workers']}. {len(doc['flights'])} flights in {doc['elapsed_s']:.1f} s "
+             f"({_fmt(doc['flights_per_s'], 3)} flights/s, no-box runs and perception included).", "",
+             "Box-induced peak: max |e_z - e_z_nobox| over [grasp, release + 2 s], against the same feedback loop "
+             "flown without a box in the same world and seed.", "",
+             "| mode | n | crash rate | median [mm] | p90 [mm] | p99 [mm] | max [mm] | thrust noise [%] |",
+             "|---|---|---|---|---|---|---|---|"]
+    for mode, s in doc["summary"].items():
+        b = s["box_induced_peak_m"]
+        mm = [None if b[k] is None else 1000.0 * b[k] for k in ("median", "p90", "p99", "max")]
+        lines.append(f"| {mode} | {s['n']} | {_fmt(s['crash_rate'], 3)} | " + " | ".join(_fmt(v, 3) for v in mm)
+                     + f" | {_fmt(s['thrust_noise_pct_median'], 3)} |")
+    lines += ["", "Paired against the best feedback (non-image) mode flown in the same sample:", "",
+              "| mode | n | ratio median | ratio p90 | worse fraction |", "|---|---|---|---|---|"]
+    for mode, p in doc["paired"].items():
+        lines.append(f"| {mode} | {p['n']} | {_fmt(p['ratio_median'], 3)} | {_fmt(p['ratio_p90'], 3)} | "
+                     f"{_fmt(p['worse_fraction'], 3)} |")
+    ratios = paired_ratios(doc["flights"])
+    world = {f["sample"]: f["world"] for f in doc["flights"]}
+    for mode in (m for m in ratios if m in IMAGE_MODES):
+        worst = sorted(ratios[mode], key=lambda p: -p[1])[:5]
+        lines += ["", f"Five worst samples of {mode} (ratio to the best feedback mode):", "",
+                  "| sample | ratio | class | predicted | mass [kg] | onset [s] | transient [s] | shape | missed | "
+                  "mass x | thrust x | tau [s] | noise x | gust [m/s] |", "|" + "---|" * 14]
+        for s, r in worst:
+            w = world[s]
+            lines.append(f"| {s} | {_fmt(r, 3)} | {w['box_class']} | {_fmt(w['predicted_class'])} | "
+                         f"{_fmt(w['box_mass_kg'], 3)} | {_fmt(w['onset_delay_s'], 3)} | {_fmt(w['transient_s'], 3)} | "
+                         f"{w['shape']} | {_fmt(w['missed_grasp'])} | {_fmt(w['mass_scale'], 3)} | "
+                         f"{_fmt(w['thrust_scale'], 3)} | {_fmt(w['motor_time_constant_s'], 3)} | "
+                         f"{_fmt(w['noise_scale'], 3)} | {_fmt(w['gust_peak_m_s'], 3)} |")
+    lines += ["", f"Replay one: `companion campaign --replay-sample {out} I`.", ""]
+    if figures and doc["flights"]:
+        for name in _figures(doc, out):
+            lines += [f"![{name}]({name})", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,122 @@
+"""Campaign engines: where a campaign's sample tasks run (a local process pool, or Ray).
+
+Both engines run the same pure task function on the same arguments, so a seed gives identical
+flights whatever the engine and the worker count. :func:`run_tasks` yields ``(index, result)``
+as tasks finish; on ``KeyboardInterrupt`` the caller keeps what has finished and calls
+:meth:`Engine.shutdown`, which cancels the rest.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from typing import Any, Callable, Iterator, Sequence
+
+__all__ = ["ENGINES", "EngineError", "Engine", "make_engine"]
+
+_LOG = logging.getLogger(__name__)
+
+ENGINES = ("local", "ray")
+
+
+class EngineError(RuntimeError):
+    """An engine cannot be started (e.g. Ray missing or the cluster unreachable)."""
+
+
+class Engine:
+    """Runs ``fn(*args)`` tasks; subclasses implement :meth:`run_tasks` and :meth:`shutdown`."""
+
+    name = "engine"
+    workers = 1
+
+    def run_tasks(self, fn: Callable, arg_list: Sequence[tuple]) -> Iterator[tuple[int, Any]]:  # pragma: no cover
+        raise NotImplementedError
+
+    def shutdown(self) -> None:  # pragma: no cover
+        raise NotImplementedError
+
+
+class LocalEngine(Engine):
+    """A process pool (spawned workers: no state inherited from the parent)."""
+
+    name = "local"
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def run_tasks(self, fn, arg_list):
+        futures = {self._pool.submit(fn, *args): i for i, args in enumerate(arg_list)}
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in done:
+                yield futures[f], f.result()
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayEngine(Engine):
+    """Ray tasks: a local Ray when ``address`` is empty, else the cluster at ``address``."""
+
+    name = "ray"
+
+    def __init__(self, workers: int, address: str | None) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise EngineError("--engine ray needs Ray: pip install 'image-dob[campaign]' (ray>=2.6)") from None
+        self._ray = ray
+        self.workers = workers
+        self._owns = not ray.is_initialized()
+        if self._owns:
+            try:
+                if address:
+                    ray.init(address=address, log_to_driver=False, include_dashboard=False)
+                else:
+                    ray.init(num_cpus=workers, log_to_driver=False, include_dashboard=False)
+            except Exception as exc:  # ray raises ConnectionError and others
+                raise EngineError(f"cannot start or join Ray{' at ' + address if address else ''}: {exc}") from None
+        self._refs: list = []
+
+    def run_tasks(self, fn, arg_list):
+        ray = self._ray
+        remote = ray.remote(num_cpus=1)(fn)
+        refs = [remote.remote(*args) for args in arg_list]
+        self._refs = refs
+        index = {r: i for i, r in enumerate(refs)}
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for r in done:
+                yield index[r], ray.get(r)
+
+    def shutdown(self) -> None:
+        for r in self._refs:
+            try:
+                self._ray.cancel(r, force=True)
+            except Exception:  # finished tasks cannot be cancelled
+                pass
+        if self._owns:
+            self._ray.shutdown()
+
+
+def make_engine(name: str, workers: int | None = None, address: str | None = None) -> Engine:
+    """``local`` (default: one worker per core) or ``ray``.
+
+    Raises
+    ------
+    EngineError
+        Unknown engine name, bad worker count, or Ray unavailable.
+    """
+    if name not in ENGINES:
+        raise EngineError(f"unknown engine {name!r}; choose from {', '.join(ENGINES)}")
+    workers = workers or os.cpu_count() or 1
+    if not 1 <= workers <= 256:
+        raise EngineError(f"--workers must be in 1..256, got {workers}")
+    if name == "ray":
+        return RayEngine(workers, address)
+    return LocalEngine(workers)
