@@ -41,8 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="true vehicle mass / the companion's nominal 1.2 kg (e.g. 1.2 for 20%% heavier)")
     p.add_argument("--filter", choices=("causal", "lookahead"), default="lookahead",
                    help="learning filter of the idob runs (idob-causal always flies the causal one)")
-    p.add_argument("--modes", default="none,cdob,hte,idob,idob-causal,idob-misclassified",
-                   help="runs per seed (default all)")
+    p.add_argument("--modes", default="none,cdob,hte,idob,idob-causal,idob-misclassified", metavar="LIST",
+                   help="comma-separated runs per seed, from: none, cdob, hte, idob, idob-causal, "
+                        "idob-misclassified (default all)")
     p.add_argument("--jobs", type=int, default=2, help="flights flown at once (default 2)")
     p.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")

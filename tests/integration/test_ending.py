@@ -109,13 +109,16 @@ def test_killed_autopilot_ends_the_flight_non_zero_with_every_output(tmp_path):
     port = free_udp_port()
     truth = tmp_path / "truth.csv"
     out = tmp_path / "run"
-    stub = StubProcess(_stub_args(port, truth))
-    with stub:
+    stub = StubProcess(_stub_args(port, truth)).start()
+    try:
         proc = _companion(port, out, "--dob", "cdob")
         _wait_carrying(truth)
         # WHEN the flight controller dies (SIGKILL)
         os.kill(stub.pid, signal.SIGKILL)
         _stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        stub.stop()
+        stub.cleanup()
     # THEN the companion ends by itself (long before --timeout-s), non-zero, every output written
     assert proc.returncode == 1, stderr[-3000:]
     for name in OUTPUTS:
