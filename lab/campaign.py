@@ -164,6 +164,13 @@ def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plan
     return out
 
 
+def warm_worker() -> None:
+    """Import and run the flight code once (numba kernels loaded) so the first task is not slower."""
+    from lab.inprocess import simulate_payload_hover
+
+    simulate_payload_hover(duration_s=0.05)
+
+
 # ----------------------------------------------------------------------------- perception and plans
 class _Perception:
     """Renders, classifies and plans in the parent process (plans cached per class and filter kind)."""
@@ -263,6 +270,8 @@ def run_campaign(settings: CampaignSettings) -> dict:
     out = settings.out_dir
     out.mkdir(parents=True, exist_ok=True)
     dist = load_world(settings.world_path)
+    engine = make_engine(settings.engine, settings.workers, settings.ray_address)
+    engine.warm(warm_worker)  # workers start up while the parent does perception and plans
     needs_images = any(m in IMAGE_MODES for m in settings.modes)
     perception = _Perception(settings) if needs_images else None
     t_perc = time.perf_counter()
@@ -271,7 +280,6 @@ def run_campaign(settings: CampaignSettings) -> dict:
         task_list.append(args)
         perc[i] = rec
     t_perc = time.perf_counter() - t_perc
-    engine = make_engine(settings.engine, settings.workers, settings.ray_address)
     results: dict[int, dict] = {}
     interrupted = False
     bar = _bar(settings.n, settings.progress)

@@ -37,6 +37,9 @@ class Engine:
     def shutdown(self) -> None:  # pragma: no cover
         raise NotImplementedError
 
+    def warm(self, fn: Callable) -> None:
+        """Start the workers now, each running ``fn()`` once (imports, compiled kernels); no-op by default."""
+
 
 class LocalEngine(Engine):
     """A process pool (spawned workers: no state inherited from the parent)."""
@@ -46,6 +49,10 @@ class LocalEngine(Engine):
     def __init__(self, workers: int) -> None:
         self.workers = workers
         self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def warm(self, fn: Callable) -> None:
+        for _ in range(self.workers):
+            self._pool.submit(fn)
 
     def run_tasks(self, fn, arg_list):
         futures = {self._pool.submit(fn, *args): i for i, args in enumerate(arg_list)}
