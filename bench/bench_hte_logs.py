@@ -1,15 +1,15 @@
 """PX4's hover-thrust estimator replayed on real PX4 logs against PX4's own estimate.
 
 For every ``shared/logs/flights/*.ulg`` (the repository's sibling ``shared`` folder): the module
-of :mod:`companion.control.hte` runs on the logged inputs (:mod:`companion.replay.hte_feed`),
-one step per logged ``vehicle_local_position`` sample, and is compared with the log's
-``hover_thrust_estimate.hover_thrust`` where PX4 says ``valid``. Goals per log (the project's
-acceptance): median |diff| <= 0.002, 95th percentile <= 0.01.
+of :mod:`companion.control.hte` runs on the log's inputs (:mod:`companion.replay.hte_feed`,
+``az_source="auto"``: one step per EKF step, with ``az`` rebuilt from ``sensor_combined`` where
+the local position was logged at 10 Hz, else one step per logged sample) and is compared with
+the log's ``hover_thrust_estimate.hover_thrust`` where PX4 says ``valid``. Goals per log (the
+project's acceptance): median |diff| <= 0.002, 95th percentile <= 0.01.
 
-Two diagnostic rows per log are information only (no goal): the same replay with
-``substep_rate_hz=100`` (PX4's internal rate emulated on a 10 Hz log), and, for a log kept at a
-high rate, the replay on the log decimated to ~10 Hz: together they show how much of a gap is
-the logged rate.
+One diagnostic row per log is information only (no goal): for a log whose ``az`` was rebuilt,
+the replay on the logged 10 Hz ``az`` alone (``az_source="logged"``); for a log kept at the EKF
+rate, the replay on the log decimated to ~10 Hz. Both show how much the logged rate alone costs.
 
 Run: ``python -m bench.bench_hte_logs`` (table, JSON in ``bench/results/hte_logs.json``) or
 ``python -m bench.run hte_logs``.
@@ -64,14 +64,18 @@ def measure(quick: bool = False) -> tuple[list[Row], list[dict]]:
         feed = read_hte_feed(path)
         cmp = compare_with_px4(feed, run_hte_feed(feed))
         short = path.stem
-        rows += _rows(f"{short} ({feed.version}, lpos {feed.local_position_rate_hz:.0f} Hz)", cmp, goals=True)
+        rows += _rows(f"{short} ({feed.version}, az {feed.az_source}, {feed.local_position_rate_hz:.0f} Hz)", cmp,
+                      goals=True)
         entry = {"log": path.name, "version": feed.version, "local_position_rate_hz": feed.local_position_rate_hz,
-                 "thrust_source": feed.thrust_source, "logged_rate": cmp}
+                 "logged_local_position_rate_hz": feed.logged_local_position_rate_hz, "az_source": feed.az_source,
+                 "az_source_note": feed.az_source_note, "thrust_source": feed.thrust_source, "replay": cmp}
         if not quick:
-            if feed.local_position_rate_hz < 50.0:
-                sub = compare_with_px4(feed, run_hte_feed(feed, substep_rate_hz=100.0))
-                rows += _rows(f"{short} substeps at 100 Hz (diagnostic)", sub, goals=False)
-                entry["substeps_100hz"] = sub
+            if feed.az_source == "imu":
+                logged = read_hte_feed(path, az_source="logged")
+                lc = compare_with_px4(logged, run_hte_feed(logged))
+                rows += _rows(f"{short} logged az only, {logged.local_position_rate_hz:.0f} Hz (diagnostic)", lc,
+                              goals=False)
+                entry["logged_az_only"] = lc
             else:
                 step = max(1, int(round(feed.local_position_rate_hz / 10.0)))
                 dec = _decimated(feed, step)
@@ -88,13 +92,16 @@ def run(quick: bool) -> list[Row]:
 
 
 def _table(per_log: list[dict]) -> str:
-    header = ("log", "version", "n valid", "median |diff|", "p95 |diff|", "max |diff|", "pass")
+    header = ("log", "version", "az source", "lpos logged / run Hz", "n valid", "median |diff|", "p95 |diff|",
+              "max |diff|", "pass")
     body = []
     for e in per_log:
-        c = e["logged_rate"]
+        c = e["replay"]
         ok = c["median_abs_diff"] <= MEDIAN_MAX and c["p95_abs_diff"] <= P95_MAX
-        body.append((e["log"], e["version"], str(c["samples"]), f"{c['median_abs_diff']:.4f}",
-                     f"{c['p95_abs_diff']:.4f}", f"{c['max_abs_diff']:.4f}", "yes" if ok else "NO"))
+        body.append((e["log"], e["version"], e["az_source"],
+                     f"{e['logged_local_position_rate_hz']:.0f} / {e['local_position_rate_hz']:.0f}", str(c["samples"]),
+                     f"{c['median_abs_diff']:.4f}", f"{c['p95_abs_diff']:.4f}", f"{c['max_abs_diff']:.4f}",
+                     "yes" if ok else "NO"))
     widths = [max(len(x) for x in col) for col in zip(header, *body)]
     lines = ["  ".join(x.ljust(w) for x, w in zip(line, widths)) for line in [header, *body]]
     lines.insert(1, "  ".join("-" * w for w in widths))
@@ -105,6 +112,8 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     rows, per_log = measure(quick="--quick" in sys.argv[1:])
     print(_table(per_log))
+    for e in per_log:
+        print(f"  {e['log']}: {e['az_source_note']}")
     print()
     print_table(rows)
     out = Path(__file__).resolve().parent / "results" / f"{NAME}.json"

@@ -4,8 +4,9 @@
 reads (``vehicle_local_position``: ``az``, ``vx/vy/vz``, ``dist_bottom``; ``vehicle_status``
 armed; ``vehicle_land_detected`` landed and in-ground-effect; the thrust; the parameters
 MPC_THR_HOVER and HTE_*), plus PX4's own ``hover_thrust_estimate`` for comparison only.
-:func:`run_hte_feed` runs :class:`companion.control.hte.MulticopterHoverThrustEstimator` on
-one sample per logged ``vehicle_local_position`` (PX4 runs on that topic's callback), and
+:func:`run_hte_feed` runs :class:`companion.control.hte.MulticopterHoverThrustEstimator` once
+per local-position update (PX4 runs on that topic's callback; see "where the acceleration comes
+from" below), and
 :func:`compare_with_px4` measures the difference to PX4's estimate where PX4 says ``valid``.
 
 The thrust follows the firmware version (``ver_sw_release``): v1.13 and older use
@@ -373,9 +374,8 @@ def read_hte_feed(path: str | Path, *, az_source: str = "auto") -> HteFeed:
     )
 
 
-def run_hte_feed(feed: HteFeed, *, params: HteParams | None = None, mpc_thr_hover_norm: float | None = None,
-                 substep_rate_hz: float | None = None) -> HteReplay:
-    """Run PX4's module logic over the feed, one step per local-position sample.
+def run_hte_feed(feed: HteFeed, *, params: HteParams | None = None, mpc_thr_hover_norm: float | None = None) -> HteReplay:
+    """Run PX4's module logic over the feed, one step per row (local-position sample or EKF step).
 
     Parameters
     ----------
@@ -384,12 +384,6 @@ def run_hte_feed(feed: HteFeed, *, params: HteParams | None = None, mpc_thr_hove
         Override of the log's HTE_* parameters.
     mpc_thr_hover_norm : float, optional
         Override of the log's MPC_THR_HOVER.
-    substep_rate_hz : float, optional
-        Diagnostic, not PX4's behaviour on the log: emulate PX4's internal estimator rate on a
-        log that kept fewer local-position samples. Each logged interval longer than 1.5
-        periods is split into ``round(dt * rate)`` equal steps, all fed the interval's mean
-        acceleration ``(vz[k] - vz[k-1]) / dt`` (what the unlogged ``az`` samples averaged to)
-        and the thrust held at the interval's end. Default None: one step per logged sample.
     """
     hte = MulticopterHoverThrustEstimator(params or feed.params,
                                           mpc_thr_hover_norm=mpc_thr_hover_norm or feed.mpc_thr_hover_norm)
@@ -407,14 +401,10 @@ def run_hte_feed(feed: HteFeed, *, params: HteParams | None = None, mpc_thr_hove
             hte.set_landed(bool(feed.landed[il]))
             il += 1
         thr = float(feed.thrust_up_norm[k])
-        dt = t - float(feed.t_s[k - 1]) if k else 0.0
-        steps = int(round(dt * substep_rate_hz)) if substep_rate_hz and 1.5 < dt * substep_rate_hz < substep_rate_hz else 1
-        acc = float(feed.vz_ned_m_s[k] - feed.vz_ned_m_s[k - 1]) / dt if steps > 1 else float(feed.accel_z_ned_m_s2[k])
-        for j in range(steps, 0, -1):
-            status = hte.update_local_position(t - dt * (j - 1) / steps, acc,
-                                               thrust_up_norm=thr if math.isfinite(thr) else None,
-                                               vz_ned_m_s=float(feed.vz_ned_m_s[k]), vx_m_s=float(feed.vx_m_s[k]),
-                                               vy_m_s=float(feed.vy_m_s[k]), dist_bottom_m=float(feed.dist_bottom_m[k]))
+        status = hte.update_local_position(t, float(feed.accel_z_ned_m_s2[k]),
+                                           thrust_up_norm=thr if math.isfinite(thr) else None,
+                                           vz_ned_m_s=float(feed.vz_ned_m_s[k]), vx_m_s=float(feed.vx_m_s[k]),
+                                           vy_m_s=float(feed.vy_m_s[k]), dist_bottom_m=float(feed.dist_bottom_m[k]))
         out[k], valid[k], fused[k] = hte.hover_thrust_norm, hte.valid, bool(status is not None and status.fused)
     return HteReplay(feed.t_s, out, valid, fused, (hte.range_min_norm, hte.range_max_norm))
 

@@ -1,0 +1,93 @@
+"""The IMU reconstruction of PX4's ``vehicle_local_position.az`` at EKF rate (synthetic streams).
+
+A vibrating vehicle whose accelerometer alternates sign from one IMU sample to the next is the
+case that matters: the EKF steps must land on exactly the IMU samples PX4's EKF used (the
+logged local positions' ``timestamp_sample`` fixes that phase), else the rebuilt ``az`` is biased.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.frames import euler_to_quat, quat_to_rotation_matrix
+from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps
+
+G = 9.80665
+IMU_DT_S = 0.005  # 200 Hz IMU, EKF2_PREDICT_US 10 ms -> one EKF step every 2 IMU samples
+LOG_EVERY = 20  # local position logged every 20 IMU samples (10 Hz)
+
+
+def _stream(n: int = 2000, seed: int = 7):
+    rng = np.random.default_rng(seed)
+    t = 100.0 + IMU_DT_S * np.arange(n)
+    vib = 6.0 * np.where(np.arange(n) % 2 == 0, 1.0, -1.0)  # +-6 m/s^2, alternating each sample
+    az_true = vib + 0.3 * np.sin(2 * np.pi * 0.5 * (t - t[0])) + rng.normal(0.0, 0.2, n)
+    roll, pitch, yaw = 0.15 * np.sin(t), 0.1 * np.cos(0.7 * t), 0.3 + 0.0 * t
+    q = euler_to_quat(roll, pitch, yaw)
+    r = quat_to_rotation_matrix(q)
+    bias = np.array([0.05, -0.03, 0.2])
+    a_ned = np.stack([0.1 * np.ones(n), -0.2 * np.ones(n), az_true], axis=1)
+    f_ned = a_ned - np.array([0.0, 0.0, G])
+    f_body = np.einsum("kji,kj->ki", r, f_ned) + bias  # R^T (a - g) + bias
+    anchors = np.arange(0, n, LOG_EVERY)
+    return t, f_body, q, bias, az_true, anchors
+
+
+def _run(t, f_body, q, bias, lp_t, lp_az):
+    return imu_accel_steps(imu_t_s=t, accel_body_m_s2=f_body, att_t_s=t, att_q_wxyz=q, bias_t_s=t[[0, -1]],
+                           accel_bias_m_s2=np.stack([bias, bias]), lpos_sample_t_s=lp_t, lpos_az_m_s2=lp_az,
+                           ekf2_predict_us=10000)
+
+
+def test_steps_land_on_the_ekf_imu_samples():
+    # GIVEN: a 200 Hz vibrating IMU stream, the local position logged at 10 Hz on even samples
+    t, f, q, bias, az_true, anchors = _stream()
+    # WHEN: az is rebuilt at EKF rate
+    steps = _run(t, f, q, bias, t[anchors], az_true[anchors])
+    # THEN: one step every 2 IMU samples, on the anchors' phase, with the true NED az
+    assert steps.imu_steps_per_ekf_step == 2
+    assert steps.rate_hz == pytest.approx(100.0, rel=1e-6)
+    idx = np.rint((steps.t_s - t[0]) / IMU_DT_S).astype(int)
+    np.testing.assert_array_equal(idx, np.arange(0, anchors[-1] + 1, 2))
+    np.testing.assert_allclose(steps.accel_z_ned_m_s2, az_true[idx], atol=1e-9)
+    assert steps.anchor_median_abs_diff_m_s2 < 1e-9 and steps.dropped_imu_samples == 0
+
+
+def test_dropped_imu_samples_keep_the_phase():
+    # GIVEN: the logger dropped some IMU samples (one of them an anchor's)
+    t, f, q, bias, az_true, anchors = _stream()
+    dropped = np.array([41, 86, 87, 300, 555])  # 300 is an anchor
+    keep = np.setdiff1d(np.arange(t.size), dropped)
+    # WHEN: az is rebuilt from what was logged
+    steps = _run(t[keep], f[keep], q[keep], bias, t[anchors], az_true[anchors])
+    # THEN: the steps stay on even samples, the dropped anchor keeps its logged az, other dropped steps are skipped
+    idx = np.rint((steps.t_s - t[0]) / IMU_DT_S).astype(int)
+    expected = np.setdiff1d(np.arange(0, anchors[-1] + 1, 2), [86])
+    np.testing.assert_array_equal(idx, expected)
+    np.testing.assert_allclose(steps.accel_z_ned_m_s2, az_true[idx], atol=1e-9)
+    assert steps.dropped_imu_samples == dropped.size and steps.anchors_on_logged_imu == anchors.size - 1
+
+
+def test_the_wrong_phase_would_bias_the_acceleration():
+    # GIVEN: the same stream WHEN the odd samples are taken instead (what a guessed grid may do)
+    t, f, q, bias, az_true, anchors = _stream()
+    steps = _run(t, f, q, bias, t[anchors], az_true[anchors])
+    # THEN: the difference is the vibration amplitude: why the anchors' phase is used
+    assert abs(np.mean(az_true[1::2]) - np.mean(steps.accel_z_ned_m_s2)) > 10.0
+
+
+def test_a_logged_az_from_another_formula_is_refused():
+    # GIVEN: logged az that the IMU stream does not reproduce (another IMU or another formula)
+    t, f, q, bias, az_true, anchors = _stream()
+    # WHEN/THEN: the reconstruction is refused with the measured mismatch
+    with pytest.raises(ImuReconstructionError, match="differs from the logged az by 1.000"):
+        _run(t, f, q, bias, t[anchors], az_true[anchors] + 1.0)
+
+
+def test_sample_times_off_the_imu_stream_are_refused():
+    # GIVEN: local-position sample times that are not IMU sample times
+    t, f, q, bias, az_true, anchors = _stream()
+    # WHEN/THEN: the EKF steps cannot be located
+    with pytest.raises(ImuReconstructionError, match="cannot be located"):
+        _run(t, f, q, bias, t[anchors] + 0.0021, az_true[anchors])
