@@ -118,6 +118,8 @@ class FlightOptions:
         After handing the vehicle back (failsafe, geofence...), keep watching its telemetry until
         it is landed and disarmed, at most this wall time, s, so that a later crash is reported.
         Default 30, range [0, 600].
+    signing_key : bytes
+        MAVLink 2 signing secret (32 bytes, ``b""``: unsigned link); never logged.
     safe_action : {"hold", "land"}
         What an interrupted flight (SIGINT, SIGTERM) requests from the autopilot. Default ``hold``
         (AUTO.LOITER).
@@ -133,6 +135,7 @@ class FlightOptions:
     connect_timeout_s: float = param(15.0, "s", 0.0, 3600.0, lo_open=True)
     wall_timeout_s: float = param(300.0, "s", 0.0, 86400.0, lo_open=True)
     plan_timeout_s: float = param(10.0, "s", 0.0, 60.0, lo_open=True)
+    signing_key: bytes = field(default=b"", repr=False)
     link_loss_timeout_s: float = param(0.5, "s", 0.0, 60.0, lo_open=True)
     link_lost_grace_s: float = param(2.5, "s", 0.0, 60.0)
     handback_watch_s: float = param(30.0, "s", 0.0, 600.0)
@@ -465,7 +468,7 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
         If no autopilot answers within ``options.connect_timeout_s``.
     """
     cfg = SessionConfig(url=options.connect_url, tlog_path=options.tlog_path, reconnect=options.reconnect,
-                        link_loss_timeout_s=options.link_loss_timeout_s)
+                        link_loss_timeout_s=options.link_loss_timeout_s, signing_key=options.signing_key)
     session = Px4Session(cfg)
     flight = _Flight(session, options, capture)
     loop = asyncio.get_running_loop()

@@ -13,29 +13,55 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 
 __all__ = [
-    "COLUMNS", "FlightRecord", "FlightRecorder", "box_induced_peaks", "flight_metrics",
+    "COLUMNS", "StepRecord", "FlightRecord", "FlightRecorder", "box_induced_peak", "box_induced_peaks", "flight_metrics",
+    "thrust_noise_pct",
     "jsonable", "plot_flight", "plot_comparison", "read_signals_csv",
 ]
 
 _LOG = logging.getLogger(__name__)
 
-#: Columns of ``signals.csv``, in order. Positions and velocities are paper frame (ENU, z up).
-COLUMNS: tuple[str, ...] = (
-    "time_s", "t_mission_s", "phase",
-    "ref_x_m", "ref_y_m", "ref_z_m",
-    "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s",
-    "roll_rad", "pitch_rad", "yaw_rad",
-    "u_bar_n", "d_hat_n", "d_f_n", "u1_n", "thrust_norm", "hover_thrust_norm", "e_z_m", "valid",
-)
+class StepRecord(NamedTuple):
+    """One control step as recorded in ``signals.csv`` (paper frame: ENU, z up; SI units).
+
+    The CSV's columns are these fields, in this order (:data:`COLUMNS`).
+    """
+
+    time_s: float
+    t_mission_s: float
+    phase: str
+    ref_x_m: float
+    ref_y_m: float
+    ref_z_m: float
+    x_m: float
+    y_m: float
+    z_m: float
+    vx_m_s: float
+    vy_m_s: float
+    vz_m_s: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    u_bar_n: float
+    d_hat_n: float
+    d_f_n: float
+    u1_n: float
+    thrust_norm: float
+    hover_thrust_norm: float
+    e_z_m: float
+    valid: float
+    az_m_s2: float = math.nan
+    dropped: float = 0.0
+
+
+#: Columns of ``signals.csv``, in order: the fields of :class:`StepRecord`.
+COLUMNS: tuple[str, ...] = StepRecord._fields
 _NUMERIC = tuple(c for c in COLUMNS if c != "phase")
 _INDEX = {name: i for i, name in enumerate(COLUMNS)}
-
-
 @dataclass
 class FlightRecord:
     """Arrays of one flight, one entry per control step (see :data:`COLUMNS`)."""
@@ -56,9 +82,17 @@ class FlightRecorder:
     def __init__(self) -> None:
         self._rows: list[tuple] = []
 
-    def append(self, row: Sequence) -> None:
-        """Append one row, ordered as :data:`COLUMNS`."""
-        self._rows.append(tuple(row))
+    def append(self, row: StepRecord) -> None:
+        """Append one :class:`StepRecord`.
+
+        Raises
+        ------
+        TypeError
+            If ``row`` is not a StepRecord (positional tuples are no longer accepted).
+        """
+        if not isinstance(row, StepRecord):
+            raise TypeError(f"FlightRecorder.append needs a StepRecord, got {type(row).__name__}")
+        self._rows.append(row)
 
     def __len__(self) -> int:
         return len(self._rows)
@@ -106,13 +140,16 @@ def _window_peak(t: np.ndarray, e: np.ndarray, lo: float, hi: float) -> float:
 
 def flight_metrics(rec: FlightRecord, *, mode: str, crashed: bool, grasp_time_s: float = 5.0,
                    release_time_s: float = 15.0, window_s: float = 2.0, takeoff_duration_s: float = 3.0,
-                   land_time_s: float = 18.0) -> dict:
+                   land_time_s: float = 18.0, nobox: FlightRecord | None = None) -> dict:
     """The ``companion fly`` metrics.
 
     Keys: ``mode``, ``crashed``, ``min_z_m`` (lowest altitude between the end of take-off and the
     start of the descent), ``peak_err_grasp_m`` / ``peak_err_release_m`` (max |e_z| over
     [t_grasp, t_grasp + window] and [t_release, t_release + window]), ``rms_err_m`` (RMS of e_z over
-    the same span as ``min_z_m``), ``samples``, ``duration_s``.
+    the same span as ``min_z_m``), ``samples``, ``duration_s``, ``thrust_noise_pct`` (std of the
+    normalised thrust over the 2 s before the grasp, % of its mean) and, when ``nobox`` is given,
+    ``box_peak_m`` (peak |e_z - e_z_nobox| over the carry and release window
+    [t_grasp, t_release + 3 s], :func:`box_induced_peak`).
     """
     t = rec["t_mission_s"] if len(rec) else np.zeros(0)
     e = rec["e_z_m"] if len(rec) else np.zeros(0)
@@ -129,7 +166,36 @@ def flight_metrics(rec: FlightRecord, *, mode: str, crashed: bool, grasp_time_s:
         "rms_err_m": rms,
         "samples": int(len(rec)),
         "duration_s": float(t[np.isfinite(t)].max()) if np.any(np.isfinite(t)) else 0.0,
+        "thrust_noise_pct": thrust_noise_pct(t, rec["thrust_norm"], grasp_time_s) if len(rec) else math.nan,
+        **({} if nobox is None or not len(rec) else {"box_peak_m": box_induced_peak(
+            t, e, nobox["t_mission_s"], nobox["e_z_m"], grasp_time_s=grasp_time_s, release_time_s=release_time_s)}),
     }
+
+
+def thrust_noise_pct(t_s: np.ndarray, thrust_norm: np.ndarray, grasp_time_s: float, *, window_s: float = 2.0) -> float:
+    """Std of the normalised thrust over the ``window_s`` before the grasp, as % of its mean.
+
+    The steady no-box hover's thrust noise (what the sensor noise costs through the compensator).
+    NaN if the window holds fewer than 10 finite samples.
+    """
+    t, th = np.asarray(t_s, float), np.asarray(thrust_norm, float)
+    sel = (t >= grasp_time_s - window_s) & (t < grasp_time_s) & np.isfinite(th)
+    if np.count_nonzero(sel) < 10:
+        return math.nan
+    mean = float(np.mean(th[sel]))
+    return 100.0 * float(np.std(th[sel])) / mean if mean > 0 else math.nan
+
+
+def box_induced_peak(t_s: np.ndarray, e_z_m: np.ndarray, t_nobox_s: np.ndarray, e_z_nobox_m: np.ndarray, *,
+                     grasp_time_s: float = 5.0, release_time_s: float = 15.0, settle_s: float = 3.0) -> float:
+    """Peak of |e_z - e_z_nobox| over the whole carry and release window
+    ``[t_grasp, t_release + settle_s]`` (the no-box run interpolated onto this run's time)."""
+    t, tn = np.asarray(t_s, float), np.asarray(t_nobox_s, float)
+    ok = np.isfinite(tn) & np.isfinite(np.asarray(e_z_nobox_m, float))
+    if not np.any(ok) or t.size == 0:
+        return math.nan
+    e_nobox = np.interp(t, tn[ok], np.asarray(e_z_nobox_m, float)[ok], left=np.nan, right=np.nan)
+    return _window_peak(t, np.asarray(e_z_m, float) - e_nobox, grasp_time_s, release_time_s + settle_s)
 
 
 def box_induced_peaks(rec: FlightRecord, nobox: FlightRecord, *, grasp_time_s: float = 5.0,

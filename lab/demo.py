@@ -23,6 +23,7 @@ from companion.control.pipeline import config_for_mode, PipelineConfig, VehicleM
 from companion.flight import FlightOptions, FlightResult, write_flight_outputs
 from companion.report import FlightRecord, box_induced_peaks, jsonable, plot_comparison
 from lab.udpflight import StubSettings, fly_against_stub
+from mavkit.signing import read_key_file
 
 __all__ = ["DEMO_MODES", "DemoRun", "DemoSettings", "run_demo"]
 
@@ -51,6 +52,7 @@ class DemoSettings:
     weights: Path | None = None
     figures: bool = True
     progress: Callable[[str], None] | None = None
+    signing_key_file: Path | None = None
 
     def __post_init__(self) -> None:
         bad = [m for m in self.modes if m not in DEMO_MODES]
@@ -140,6 +142,10 @@ async def _fly_all(settings: DemoSettings, runs: list[DemoRun], photo: Path | No
     pipeline_by_mode = {m: config_for_mode("idob" if m.startswith("idob") else m, PipelineConfig(vehicle=vehicle))
                         for m in DEMO_MODES}
     base = FlightOptions()
+    signing_args: tuple[str, ...] = ()
+    if settings.signing_key_file is not None:  # both ends sign with the same key
+        base = dataclasses.replace(base, signing_key=read_key_file(settings.signing_key_file))
+        signing_args = ("--signing-key", str(settings.signing_key_file))
     carry_s = base.mission.release_time_s - base.mission.grasp_time_s
     hook_for = None
     keys = {(r.force_class, "causal" if r.mode == "idob-causal" else settings.filter_kind)
@@ -164,7 +170,8 @@ async def _fly_all(settings: DemoSettings, runs: list[DemoRun], photo: Path | No
             opts = dataclasses.replace(base, mode=mode, pipeline=pipeline_by_mode[run.mode],
                                        tlog_path=str(run_dir / "flight.tlog"))
             stub = StubSettings(seed=run.seed, payload_mass_kg=settings.box_mass_kg if run.box else 0.0,
-                                sensor_noise=settings.sensor_noise, params_toml=params_toml)
+                                sensor_noise=settings.sensor_noise, params_toml=params_toml,
+                                extra_args=signing_args)
             kind = "causal" if run.mode == "idob-causal" else settings.filter_kind
             capture = hook_for(run.force_class, kind, run) if (hook_for and mode == "idob") else None
             truth_csv = run_dir / "truth.csv"

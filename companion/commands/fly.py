@@ -50,6 +50,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--safe-action", choices=("hold", "land"), default="hold",
                    help="what SIGINT / SIGTERM request from the autopilot before the companion stops")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (64 hex characters, see 'companion keygen')")
     idob = p.add_argument_group("image-based DOB (--dob idob)")
     idob.add_argument("--image", action="append", default=[], metavar="PATH",
                       help="photo(s) of the box, or a folder of them (repeatable)")
@@ -107,6 +109,10 @@ def build_flight_options(args: argparse.Namespace, out_dir: Path):
         extra["plan_timeout_s"] = args.plan_timeout_s
     if getattr(args, "safe_action", None) is not None:
         extra["safe_action"] = args.safe_action
+    if getattr(args, "signing_key", None) is not None:
+        from mavkit.signing import read_key_file
+
+        extra["signing_key"] = read_key_file(args.signing_key)
     timeout_s = args.timeout_s
     return FlightOptions(connect_url=args.connect, mode=args.dob, pipeline=pipeline, mission=mission,
                          control_rate_hz=args.rate_hz, reconnect=reconnect,

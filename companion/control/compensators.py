@@ -174,11 +174,12 @@ class FixedRateClock:
         self.t_core_s = float(t_s)
 
     def advance(self, t_s: float) -> int:
-        """Ticks from the core time to ``t_s`` (rounded); moves the core time by that many."""
+        """Ticks from the core time to ``t_s`` (rounded); moves the core time by that many.
+        Returns -1 (and re-anchors at ``t_s``) for a gap beyond ``max_bridge_s``."""
         n = int(math.floor((t_s - self.t_core_s) / self.ts_s + 0.5))
         if n > self.max_ticks:
             self.t_core_s = float(t_s)
-            return 0
+            return -1
         if n > 0:
             self.t_core_s += n * self.ts_s
         return max(n, 0)
@@ -211,6 +212,14 @@ class DobCompensator:
         self.dob = dob if dob is not None else ConventionalDob(params, mass_kg=mass_kg, sample_time_s=sample_time_s,
                                                                gravity_m_s2=gravity_m_s2)
         self._input = self.dob.params.plant_input
+        # Without an acceleration in the telemetry the acceleration DOB would differentiate the
+        # velocity at its own (wider) bandwidth: fly the paper's height DOB (DobParams defaults) then.
+        self._fallback: ConventionalDob | None = None
+        if self._input == "acceleration":
+            d = self.dob
+            self._fallback = ConventionalDob(DobParams(), mass_kg=d.mass_kg, sample_time_s=d.sample_time_s,
+                                             gravity_m_s2=d.gravity_m_s2)
+        self._primary = self.dob
         self._hover = float(hover_thrust_norm)
         self.clock = FixedRateClock(self.dob.sample_time_s, max(max_bridge_s, self.dob.sample_time_s))
         self.reset()
@@ -238,6 +247,10 @@ class DobCompensator:
 
     def update(self, inp: StepInput) -> CompensatorOutput:
         """Advance the core to the sample's time, bridging missing ticks (see *Timing*)."""
+        if not self._started and self._fallback is not None:
+            no_accel = not math.isfinite(inp.az_m_s2)
+            self.dob = self._fallback if no_accel else self._primary
+            self._input = "height" if no_accel else "acceleration"
         meas = self.measurement(inp)
         dob = self.dob
         if not self._started:
@@ -247,7 +260,7 @@ class DobCompensator:
             n = 1
         else:
             n = self.clock.advance(inp.time_s)
-        if n == 0:
+        if n <= 0:
             self.held_steps += 1
         else:
             prev = self._prev_meas
@@ -261,6 +274,8 @@ class DobCompensator:
         self._was_active = inp.active
         self._prev_meas = meas
         self._prev_vz = inp.vz_m_s
+        if n < 0:  # re-anchored after a long gap: restart the filters at this sample, keep the estimate
+            dob.reset(meas if self._input == "height" else 0.0, self._raw_n)
         d_hat = self._raw_n if inp.active else 0.0
         return CompensatorOutput(d_hat, d_hat, self._hover)
 

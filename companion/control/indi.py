@@ -45,12 +45,12 @@ class IndiParams:
     Attributes
     ----------
     filter_cutoff_hz : float
-        Corner of each of the two first-order sections of ``H``. Default 4.0, range (0, 50], Hz.
+        Corner of each of the two first-order sections of ``H``. Default 20.0, range (0, 50], Hz.
     d_hat_limit_n : float
         Clamp of ``|d_hat|``. Default 12.0, range (0, 100], N.
     """
 
-    filter_cutoff_hz: float = param(4.0, unit="Hz", lo=0.0, hi=50.0, lo_open=True)
+    filter_cutoff_hz: float = param(20.0, unit="Hz", lo=0.0, hi=50.0, lo_open=True)
     d_hat_limit_n: float = param(12.0, unit="N", lo=0.0, hi=100.0, lo_open=True)
 
     def __post_init__(self) -> None:

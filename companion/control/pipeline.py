@@ -38,6 +38,7 @@ within the baseline's ``max_tilt_rad``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import struct
@@ -49,12 +50,12 @@ from companion.control.baseline import BacksteppingPositionController, BaselineP
 from companion.control.compensators import (Compensator, DobCompensator, LiftoffAssist, LiftoffAssistParams,
                                             NoCompensator, Px4HoverThrustCompensator, Px4ZLoopParams, StepInput)
 from companion.control.dob import ConventionalDob, DobParams
-from companion.control.hte import HteParams
+from companion.control.hte import HoverThrustEstimator, HteParams
 from companion.control.indi import IndiCompensator, IndiParams
 from companion.control.thrust import ThrustLimits, ThrustModel
 
 __all__ = ["VehicleModel", "SafetyLimits", "PipelineConfig", "VehicleSample", "ControlOutput", "ControlPipeline",
-           "SampleStats", "OBSERVERS"]
+           "SampleStats", "OBSERVERS", "MODES", "MODE_DOB", "config_for_mode"]
 
 #: The compensators :class:`PipelineConfig` can name.
 OBSERVERS = ("none", "cdob", "hte", "indi")
@@ -406,9 +407,11 @@ class ControlPipeline:
 
     @property
     def hte(self):
-        """The hover-thrust estimator of the ``hte`` compensator (None otherwise)."""
+        """The hover-thrust estimator of the ``hte`` compensator (a fresh one otherwise, for replay)."""
         comp = self.compensator
-        return comp.hte if isinstance(comp, Px4HoverThrustCompensator) else None
+        if isinstance(comp, Px4HoverThrustCompensator):
+            return comp.hte
+        return HoverThrustEstimator(self.config.hte, hover_thrust_norm=self.config.vehicle.hover_thrust_norm)
 
     def reset(self) -> None:
         """Forget all history (the next valid sample re-initialises the compensator in hover)."""
@@ -631,3 +634,46 @@ class ControlPipeline:
             az_m_s2=az_up,
             dt_s=dt,
         )
+
+
+#: Compensator modes a flight can name (``companion fly --dob``, the demo, the baselines bench).
+MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "idob")
+
+#: The DOB of each ``cdob*`` mode. ``cdob-paper`` (and ``idob``, whose learning filter is
+#: synthesised against it) inverts the plant from the height, as the paper does; ``cdob-vel`` and
+#: ``cdob-acc`` from the vertical velocity and the measured acceleration, Q's bandwidth from the
+#: one rule "the widest Q (binomial, order 4, type 3, one Nyquist zero) whose measured steady
+#: hover thrust noise on the stub's sensor noise stays <= 2 % of hover, in 0.1 Hz steps"
+#: (bench_baselines); ``cdob`` flies the best of them: the acceleration DOB (lowest box-induced
+#: peak within the budget), which on telemetry without acceleration (live MAVLink flights: the
+#: session does not parse HIGHRES_IMU yet) falls back to the paper's height DOB.
+MODE_DOB: dict[str, DobParams] = {
+    "cdob-paper": DobParams(),
+    "idob": DobParams(),
+    "cdob-vel": DobParams(plant_input="velocity", q_bandwidth_hz=1.1),
+    "cdob-acc": DobParams(plant_input="acceleration", q_bandwidth_hz=3.0),
+}
+MODE_DOB["cdob"] = MODE_DOB["cdob-acc"]
+
+
+def config_for_mode(mode: str, base: PipelineConfig | None = None, **overrides: object) -> PipelineConfig:
+    """The pipeline configuration a mode flies: ``base`` (defaults if None) with its observer and,
+    for ``cdob*``/``idob``, its DOB (see :data:`MODE_DOB`); ``overrides`` are further fields.
+
+    Raises
+    ------
+    ValueError
+        On an unknown mode or field.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    observer = "cdob" if mode in MODE_DOB else mode
+    changes: dict[str, object] = {"observer": observer}
+    if mode in MODE_DOB:
+        changes["dob"] = MODE_DOB[mode]
+    changes.update(overrides)
+    names = {f.name for f in dataclasses.fields(PipelineConfig)}
+    unknown = sorted(set(changes) - names)
+    if unknown:
+        raise ValueError(f"unknown PipelineConfig fields: {', '.join(unknown)}")
+    return dataclasses.replace(base if base is not None else PipelineConfig(), **changes)

@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.control.dob import ConventionalDob, cdob_step
+from companion.control.compensators import DobCompensator, StepInput
+from companion.control.dob import ConventionalDob, DobParams, cdob_step
 from companion.control.hte import HoverThrustEstimator, HteParams
 from companion.control.thrust import ThrustModel
 from companion.replay.logdata import ControlStep, Series
@@ -106,8 +107,9 @@ def run_dob_steps(steps: list[ControlStep], dob: ConventionalDob, model: ThrustM
                   min_height_m: float) -> EstimateTrace:
     """Feed recorded control steps to the DOB one for one, as the live loop did.
 
-    Step ``k`` pairs the height the loop read with the setpoint it sent in answer; the DOB gets
-    ``update(z_k, u_{k-1})`` with ``u = norm_to_newtons(thrust) * R33(q)`` of the setpoint as
+    Step ``k`` pairs the height the loop read with the setpoint it sent in answer; the live
+    loop's :class:`~companion.control.compensators.DobCompensator` (same fixed-rate core on the
+    steps' vehicle time) gets ``(z_k, u_{k-1})`` with ``u = norm_to_newtons(thrust) * R33(q)`` of the setpoint as
     transmitted (float32), the first step resets the DOB in hover at the first height, and the
     compensator counts as in the loop at or above ``min_height_m`` (paper frame).
 
@@ -121,16 +123,16 @@ def run_dob_steps(steps: list[ControlStep], dob: ConventionalDob, model: ThrustM
     t = np.empty(n)
     used = np.empty(n)
     raw = np.empty(n)
+    comp = DobCompensator(dob=dob, max_bridge_s=MAX_SAMPLE_GAP_S)  # the live loop's feed and clock
     u_prev = dob.weight_n
-    was_active = False
+    prev_t = math.nan
     for k, step in enumerate(steps):
         z_up = -step.z_ned_m
-        if k == 0:
-            dob.reset(z_up, 0.0)
-        active = z_up >= min_height_m
-        raw[k], used[k] = cdob_step(dob, z_up, u_prev, active, was_active)
-        was_active = active
-        t[k] = step.t_s
+        dt = step.t_s - prev_t if k else dob.sample_time_s
+        out = comp.update(StepInput(step.t_s, dt, z_up, -step.vz_ned_m_s, math.nan, step.speed_xy_m_s, u_prev,
+                                    math.nan, 0.0, 0.0, z_up >= min_height_m, k == 0))
+        raw[k], used[k] = comp.raw_estimate_n, out.d_hat_n
+        t[k] = prev_t = step.t_s
         u_prev = model.norm_to_newtons(step.thrust_norm) * step.tilt_factor
     return EstimateTrace(t, hover_from_d_hat(raw, model), d_hat_n=used)
 
@@ -144,9 +146,14 @@ def run_dob_resampled(z_ned_m: Series, thrust_norm: Series, tilt_cos: Series, se
                       dob: ConventionalDob, model: ThrustModel) -> list[EstimateTrace]:
     """Run the DOB on a uniform grid at its control period over one segment.
 
-    Returns one trace per stretch of the segment without a gap longer than
+    The feed is the height: a DOB on another plant input is replaced by the paper's height DOB
+    (:class:`~companion.control.dob.DobParams` defaults). Returns one trace per stretch of the
+    segment without a gap longer than
     :data:`MAX_SAMPLE_GAP_S` in the height samples (usually one).
     """
+    if dob.params.plant_input != "height":  # this feed has the height only: the paper's height DOB
+        dob = ConventionalDob(DobParams(), mass_kg=dob.mass_kg, sample_time_s=dob.sample_time_s,
+                              gravity_m_s2=dob.gravity_m_s2)
     ts = dob.sample_time_s
     z = z_ned_m.window(segment.t_start_s, segment.t_end_s)
     if len(z) < 2 or len(thrust_norm) == 0:
