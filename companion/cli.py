@@ -20,7 +20,7 @@ from companion import __version__
 __all__ = ["HelpFormatter", "main", "build_parser", "ensure_writable_caches"]
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMANDS = ("demo", "fly", "predict", "boxes", "synthesize", "replay", "campaign")
+COMMANDS = ("demo", "fly", "predict", "boxes", "synthesize", "replay", "campaign", "keygen")
 
 _LOG = logging.getLogger("companion")
 

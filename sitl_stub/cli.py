@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from mavkit.config import ConfigError, replace_checked
+from mavkit.signing import read_key_file
 from mavkit.url import UrlError, parse_url
 
 __all__ = ["main", "build_parser"]
@@ -106,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="record every MAVLink packet sent and received (.tlog; sim-time stamps in lockstep)")
     link.add_argument("--truth-csv", type=Path, default=None, metavar="PATH",
                       help="write the simulated truth (t, pos, vel, euler, payload force, crashed) every 0.01 s")
+    link.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                      help="MAVLink 2 signing: sign everything, drop unsigned packets (FILE: 64 hex characters, "
+                           "see 'companion keygen')")
     faults = p.add_argument_group("faults (seeded, both directions)")
     faults.add_argument("--loss", type=_probability, default=0.0, metavar="P", help="packet loss probability")
     faults.add_argument("--latency-ms", type=_non_negative, default=0.0, metavar="MS", help="one-way delay")
@@ -212,12 +216,14 @@ def main(argv: list[str] | None = None) -> int:
         from sitl_stub.server import ServerConfig, serve
 
         params = _stub_params(args)
+        signing_key = read_key_file(args.signing_key) if args.signing_key is not None else b""
         config = ServerConfig(
             bind_host=bind[0], bind_port=bind[1], remote_host=remote[0], remote_port=remote[1],
             lockstep=args.lockstep, lockstep_idle_s=args.lockstep_idle_s, seed=args.seed,
             faults=FaultConfig(loss_prob=args.loss, latency_ms=args.latency_ms, jitter_ms=args.jitter_ms,
                                duplicate_prob=args.duplicate, cut_at_s=args.cut_at_s, cut_for_s=args.cut_for_s),
-            tlog_path=args.tlog, truth_csv_path=args.truth_csv, duration_s=args.duration_s)
+            tlog_path=args.tlog, truth_csv_path=args.truth_csv, duration_s=args.duration_s,
+            signing_key=signing_key)
         options = AutopilotOptions(gripper_ack=args.gripper_ack)
     except (UrlError, ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -14,7 +14,15 @@ first setpoint or arming (before that the vehicle sits at t = 0 and a heartbeat 
 wall second). When no setpoint has arrived for ``lockstep_idle_s`` of wall time after the clock
 started, the stub idles: it advances in real time, so heartbeats, auto-disarm and the
 offboard-loss failsafe work without a stepping client. Driven the same way, a lockstep run is
-bit-for-bit repeatable for a seed.
+bit-for-bit repeatable for a seed (without signing: signatures carry wall-clock timestamps).
+
+Peer and signing
+----------------
+Like PX4, the stub sends to ``remote_host:remote_port`` until a peer speaks and then locks onto
+that first partner: datagrams from any other address are dropped (``foreign_dropped``) and
+replies go only to it. With ``signing_key`` every packet is MAVLink 2 signed and unsigned,
+wrongly signed or replayed packets are dropped (``signature_rejected``), except the few that
+PX4 accepts unsigned (:data:`mavkit.signing.UNSIGNED_ALLOWED`). The counters are logged at exit.
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mav
 
+from mavkit.signing import SIGNATURE_REJECTED, advance_timestamp, setup_signing
 from mavkit.tlog import TlogWriter
 from sitl_stub.autopilot import Autopilot, AutopilotOptions
 from sitl_stub.faults import DOWNLINK, UPLINK, FaultConfig, FaultInjector
@@ -71,6 +80,8 @@ class ServerConfig:
         Record every packet sent and received / the simulated truth each period. Default None.
     duration_s : float or None
         Stop after this much simulated time. Default None (run until interrupted).
+    signing_key : bytes
+        MAVLink 2 signing secret (32 bytes; ``b""``: no signing). Never logged. Default ``b""``.
     """
 
     bind_host: str = "0.0.0.0"
@@ -84,8 +95,11 @@ class ServerConfig:
     tlog_path: Path | None = None
     truth_csv_path: Path | None = None
     duration_s: float | None = None
+    signing_key: bytes = field(default=b"", repr=False)
 
     def __post_init__(self) -> None:
+        if self.signing_key and len(self.signing_key) != 32:
+            raise ValueError("signing_key must be 32 bytes")
         for name in ("bind_port", "remote_port"):
             port = getattr(self, name)
             if not (isinstance(port, int) and 0 <= port < 65536):
@@ -129,6 +143,10 @@ class StubEndpoint:
         # wall-clock heartbeats before the lockstep clock starts use their own sequence numbers and
         # are not logged, so that what happens on simulated time is repeatable byte for byte
         self._snapshot_codec = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.signed = bool(config.signing_key)
+        if self.signed:
+            setup_signing(self._codec, config.signing_key, 0)
+            self._snapshot_codec.signing = self._codec.signing  # one stream: timestamps stay monotonic
         self._tlog: TlogWriter | None = None
         if config.tlog_path is not None:
             clock = (lambda: LOCKSTEP_EPOCH_US + int(round(self.sim.time_s * 1e6))) if config.lockstep else None
@@ -142,7 +160,8 @@ class StubEndpoint:
         self.started = False            # lockstep clock running (first setpoint or arming)
         self.finished = False           # duration_s reached
         self.last_setpoint_wall_s = -math.inf
-        self.stats = {"received": 0, "sent": 0, "bad": 0, "unknown": 0, "handler_errors": 0, "datagrams": 0}
+        self.stats = {"received": 0, "sent": 0, "bad": 0, "unknown": 0, "handler_errors": 0, "datagrams": 0,
+                      "foreign_dropped": 0, "signature_rejected": 0}
         self._logged_kinds: set[str] = set()
 
     # ------------------------------------------------------------------ properties
@@ -159,6 +178,8 @@ class StubEndpoint:
     def send(self, msg, *, snapshot: bool = False) -> None:
         """Encode and transmit one message (through the fault injector)."""
         codec = self._snapshot_codec if snapshot else self._codec
+        if self.signed:
+            advance_timestamp(codec)
         try:
             packet = msg.pack(codec)
         except Exception as exc:  # a builder bug must not stop the loop
@@ -205,6 +226,10 @@ class StubEndpoint:
         for msg in msgs:
             kind = msg.get_type()
             if kind == "BAD_DATA":
+                if getattr(msg, "reason", "") == SIGNATURE_REJECTED:
+                    self.stats["signature_rejected"] += 1
+                    self._log_once("signature", "packet without a valid signature dropped")
+                    continue
                 self.stats["bad"] += 1
                 self._log_once("bad", "malformed MAVLink data: %s", getattr(msg, "reason", ""))
                 continue
@@ -293,6 +318,7 @@ class _Server:
                  config: ServerConfig) -> None:
         self.config = config
         self.remote = (config.remote_host, config.remote_port)
+        self.peer: tuple | None = None   # the first partner, locked once it sent a valid packet
         self.transport: asyncio.DatagramTransport | None = None
         self.loop = asyncio.get_running_loop()
         self.endpoint = endpoint_factory(self._transmit)
@@ -319,8 +345,14 @@ class _Server:
                 self._deliver(data, addr)
 
     def _deliver(self, data: bytes, addr) -> None:
-        if self.endpoint.receive(data) > 0:
-            self.remote = addr
+        if self.peer is not None and addr != self.peer:
+            self.endpoint.stats["foreign_dropped"] += 1
+            self.endpoint._log_once("foreign", "datagram from %s:%s dropped (locked onto %s:%s)", *addr[:2],
+                                    *self.peer[:2])
+            return
+        if self.endpoint.receive(data) > 0 and self.peer is None:
+            self.peer = self.remote = addr
+            _LOG.info("locked onto the first partner %s:%s", *addr[:2])
         if self.endpoint.finished:
             self.stop.set()
 

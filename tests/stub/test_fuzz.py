@@ -126,9 +126,12 @@ def running_stub():
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(datagrams=st.lists(_datagrams(), min_size=5, max_size=40))
 def test_running_stub_survives_fuzzed_udp(running_stub, datagrams):
-    proc, bind, _peer = running_stub
-    # GIVEN a running stub process WHEN a burst of fuzzed datagrams hits its socket
+    proc, bind, peer = running_stub
+    # GIVEN a running stub process WHEN a burst of fuzzed datagrams hits its socket (from its
+    # partner's address: the stub locks onto the first partner that sends a valid packet)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", peer))
         for data in datagrams:
             s.sendto(data, ("127.0.0.1", bind))
     # THEN it is still alive
@@ -136,10 +139,11 @@ def test_running_stub_survives_fuzzed_udp(running_stub, datagrams):
 
 
 def test_running_stub_answers_after_fuzz(running_stub):
-    proc, bind, _peer = running_stub
-    # GIVEN the stub after the fuzz bursts (the previous test) WHEN a client pings it
-    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{bind}", source_system=200)
+    proc, bind, peer = running_stub
+    # GIVEN the stub after the fuzz bursts (the previous test) WHEN its partner pings it
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{peer}", source_system=200)
     try:
+        conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
         conn.mav.ping_send(99, 1, 0, 0)
         deadline = time.monotonic() + 10
         ping = hb = None
