@@ -1,4 +1,4 @@
-"""The robust image-based feed-forward: the plan aligned, scaled and watched in flight.
+"""The robust image-based feed-forward: the scheduled plan, corrected only when evidence demands.
 
 Pure logic, no I/O. :class:`RobustFeedforward` wraps a
 :class:`~companion.control.certificate.FeedforwardPlan` (one sequence from the grasp through
@@ -6,27 +6,34 @@ the release, step 0 at the grasp command) and implements the flight loop's ``Fee
 protocol (``value(steps_since_grasp, steps_since_release)``) plus ``observe(time_s, output)``,
 which the loop calls with every step's :class:`~companion.control.pipeline.ControlOutput`.
 
-What it does with the plan
---------------------------
-* **Anticipation** (steps before the grasp command) is flown as planned.
-* **Alignment.** After the grasp command the plan runs on schedule while the load seen (the
-  summed external-force residual) keeps up with the plan's; when it falls behind, the plan is
-  withdrawn (blended to zero) until the load's actual onset is found by
-  :class:`~companion.control.sync.OnsetDetector` on the same residual. Once found,
-  the plan is indexed from the estimated onset (a late onset no longer pushes the vehicle up
-  before the box pulls it down), blended in over ``blend_s``.
-* **Adaptation.** The detector's fit keeps refining the onset, the amplitude (the box's mass
-  relative to the class's, clipped to ``scale_lo..scale_hi``) and the time scale of the
-  transient until ``adapt_fraction`` of the transient has passed; the plan is scaled and
-  time-stretched with them.
-* **Monitor.** While aligned, the low-passed residual is compared with the adapted predicted
-  force; when they differ by more than the noise explains (``monitor_sigma`` standard
-  deviations and ``monitor_fraction`` of the predicted load) for ``monitor_hold_s``, the
-  feed-forward fades out linearly over ``fade_s`` and the feedback (the DOB) is left alone.
-* **Missed grasp.** No onset within ``missed_s`` of the grasp command: the plan is faded out and
-  dropped (the release part too).
-* **Release.** The same alignment from the release command, with the release's own detector
-  (its baseline is the carried load, learnt during the carry).
+Principle
+---------
+The plan is flown on schedule by default (in the matched world it is the best there is). The
+world is described by a *hypothesis* ``(present, onset D, scale s)``: the load is the predicted
+one shifted by ``D`` steps and scaled by ``s`` (or absent). Under a hypothesis the ideal
+feed-forward is ``s d_f(k - D)`` (the plan is linear in the load). The hypothesis changes only
+on evidence, each change is a *re-plan*:
+
+* **late** (``D := now``): the load seen since the grasp command falls behind the plan's by more
+  than the noise explains (summed residual, ``late_margin_n_steps`` and ``late_fraction`` of the
+  plan's) - "the load has not started yet";
+* **onset** (``D := D_hat``): the GLR detector (:class:`~companion.control.sync.OnsetDetector`)
+  fires with an onset further than ``onset_tolerance_s`` from the current hypothesis;
+* **scale** (``s := s_hat``, ``D`` refined): ``adapt_fraction`` of the transient after the onset,
+  the detector's refitted amplitude differs from ``s`` by more than ``scale_tolerance``;
+* **missed** (absent): no onset within ``missed_s`` of the grasp command.
+
+A re-plan does not only re-index the future: what was already flown under the old hypothesis
+is wrong under the new one, and the tracking loop does not absorb a feed-forward error (the DOB
+treats ``d_f`` as its own command). With ``T`` the linear map from ``d_f`` to the height error
+(:func:`~companion.control.learning.feedback_response`), the error still to come from the past
+mismatch ``Delta(k) = flown(k) - ideal(k)`` is ``y = T Delta`` (free response after now). A
+correction ``c`` on the next ``correction_s`` is the regularised least-squares solution of
+``min ||y + T c||^2 + w^2 ||c||^2`` over ``error_horizon_s``; the flown feed-forward is
+``ideal + c``. For a missed grasp this cancels the part of the plan already flown.
+
+The release runs on the planned timing from the release command (the release delay is usually
+small), scaled by ``s`` (nothing after a missed grasp).
 """
 
 from __future__ import annotations
@@ -39,9 +46,10 @@ from typing import Any
 import numpy as np
 
 from mavkit.config import check_ranges, param
+from companion.control.learning import TrackingLoop, feedback_response, simulate
 from companion.control.sync import ForceResidual, OnsetDetector, SyncParams
 
-__all__ = ["RobustFeedforward", "RobustParams"]
+__all__ = ["RobustFeedforward", "RobustParams", "correction_least_squares"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -54,74 +62,94 @@ class RobustParams:
     ----------
     sync : SyncParams
         The onset detector (its ``window_s`` is the armed window).
-    hold_s : float
-        How far into the *release* transient the plan is played before the release's onset is
-        detected. Default 0.05.
     missed_s : float
-        No onset this long after the grasp command: a missed grasp. Default 0.8.
-    fade_s : float
-        Length of the linear fade-out. Default 0.3.
-    blend_s : float
-        Blend from the held value to the aligned plan. Default 0.1.
+        No onset this long after the grasp command: a missed grasp. Default 0.8, range (0, 5].
+    onset_tolerance_s : float
+        A detected onset this close to the current hypothesis changes nothing. Default 0.04.
+    scale_tolerance : float
+        A refitted amplitude this close to the current one changes nothing. Default 0.08.
     scale_lo, scale_hi : float
-        Bounds of the amplitude adaptation. Defaults 0.5, 1.5.
+        Bounds of the amplitude. Defaults 0.5, 1.5.
     adapt_fraction : float
-        Onset, amplitude and time scale are refitted until this fraction of the (stretched)
-        transient has passed. Default 0.6.
-    monitor_lpf_hz : float
-        Low pass of the monitor's residual and prediction. Default 2.
-    monitor_sigma : float
-        Monitor threshold in standard deviations of the low-passed residual. Default 6.
-    monitor_fraction : float
-        Monitor threshold as a fraction of the predicted steady load (the larger of the two
-        thresholds applies). Default 0.35.
-    monitor_hold_s : float
-        The discrepancy must last this long. Default 0.25.
+        The amplitude is refitted once this fraction of the transient has passed since the onset.
+        Default 0.6.
     late_margin_n_steps : float
-        Before the onset is detected the plan runs on schedule; it is withdrawn (blended to zero)
-        when the load seen, summed over the steps since the command, falls behind the plan's by
-        more than this (N times steps; the summed residual is velocity-noise limited, about 2
-        N*steps std with the stub's noise) and by half the plan's. Default 4.
+        "Late" needs the summed residual since the command to fall behind the plan's by more than
+        this (N times steps; its noise is about 2 N*steps with the stub's) ... Default 6.
+    late_fraction : float
+        ... and by more than this fraction of the plan's. Default 0.5.
+    correction_s : float
+        Length of the correction after a re-plan. Default 1.5, range (0, 10].
+    error_horizon_s : float
+        Horizon of the error it minimises. Default 3.0, range (0, 20].
+    correction_weight_m_n : float
+        Regularisation ``w`` (m per N: 1 N of correction costs as much as ``w`` metres of
+        error). Default 0.01, range [0, 1].
     """
 
     sync: SyncParams = field(default_factory=SyncParams)
-    hold_s: float = param(0.05, "s", 0.0, 1.0)
     missed_s: float = param(0.8, "s", 0.0, 5.0, lo_open=True)
-    fade_s: float = param(0.3, "s", 0.0, 5.0, lo_open=True)
-    blend_s: float = param(0.1, "s", 0.0, 2.0)
+    onset_tolerance_s: float = param(0.04, "s", 0.0, 1.0)
+    scale_tolerance: float = param(0.08, "1", 0.0, 1.0)
     scale_lo: float = param(0.5, "1", 0.0, 1.0)
     scale_hi: float = param(1.5, "1", 1.0, 5.0)
     adapt_fraction: float = param(0.6, "1", 0.0, 1.0)
-    monitor_lpf_hz: float = param(2.0, "Hz", 0.0, 50.0, lo_open=True)
-    monitor_sigma: float = param(6.0, "1", 1.0, 100.0)
-    monitor_fraction: float = param(0.35, "1", 0.0, 1.0)
-    monitor_hold_s: float = param(0.25, "s", 0.0, 5.0)
-    late_margin_n_steps: float = param(4.0, "N", 0.0, 1000.0)
+    late_margin_n_steps: float = param(6.0, "N", 0.0, 1000.0)
+    late_fraction: float = param(0.5, "1", 0.0, 1.0)
+    correction_s: float = param(1.5, "s", 0.0, 10.0, lo_open=True)
+    error_horizon_s: float = param(3.0, "s", 0.0, 20.0, lo_open=True)
+    correction_weight_m_n: float = param(0.01, "m/N", 0.0, 1.0)
 
     def __post_init__(self) -> None:
         check_ranges(self, prefix="robust.")
+        if self.error_horizon_s < self.correction_s:
+            raise ValueError("robust.error_horizon_s must be >= robust.correction_s")
 
 
-class _Event:
-    """Alignment state of one event (grasp or release)."""
+def correction_least_squares(h: np.ndarray, mismatch: np.ndarray, n_corr: int, n_err: int,
+                             weight: float) -> np.ndarray:
+    """The correction that undoes a past feed-forward mismatch through the linear loop ``T``.
 
-    def __init__(self, detector: OnsetDetector) -> None:
-        self.detector = detector
-        self.onset = 0.0          # steps after the command (smoothed)
-        self.stretch = 1.0
-        self.scale = 1.0
-        self.aligned_at: int | None = None  # step (after the command) of the detection
-        self.frozen = False
+    Parameters
+    ----------
+    h : (N,) array
+        Impulse response of ``T`` (``d_f`` -> height error, m/N), ``N >= n_err``.
+    mismatch : (M,) array
+        ``flown - ideal`` over the past, N, its last sample one step before the correction starts.
+    n_corr, n_err : int
+        Correction length and error horizon, steps (``n_corr <= n_err``).
+    weight : float
+        Regularisation ``w`` in ``||y + T c||^2 + w^2 ||c||^2``.
+
+    Returns
+    -------
+    (n_corr,) array
+        The correction ``c``, N, from the step after the mismatch's last sample.
+    """
+    m = np.asarray(mismatch, dtype=float)
+    if m.size == 0 or not np.any(m):
+        return np.zeros(n_corr)
+    m = m[-h.size:]
+    # y[j] = sum_i h[M + j - i] m[i] for j = 0..n_err-1 (the free response after the past)
+    full = np.convolve(m, h[: m.size + n_err])
+    y = full[m.size: m.size + n_err]
+    idx = np.arange(n_err)[:, None] - np.arange(n_corr)[None, :]
+    a = np.where(idx >= 0, h[np.clip(idx, 0, h.size - 1)], 0.0)
+    lhs = np.vstack([a, weight * np.eye(n_corr)])
+    rhs = np.concatenate([-y, np.zeros(n_corr)])
+    return np.linalg.lstsq(lhs, rhs, rcond=None)[0]
 
 
 class RobustFeedforward:
-    """The plan flown with event synchronisation, adaptation and a monitor (module docstring).
+    """The plan flown on schedule, re-planned with a correction on evidence (module docstring).
 
     Parameters
     ----------
     plan : FeedforwardPlan
     carry_steps : int
         Planned steps from the grasp command to the release command.
+    loop : TrackingLoop
+        The nominal tracking system the plan was designed on (for ``T``).
     mass_kg : float
         The companion's vehicle mass, kg.
     motor_time_constant_s : float
@@ -129,8 +157,8 @@ class RobustFeedforward:
     params : RobustParams, optional
     """
 
-    def __init__(self, plan: Any, carry_steps: int, *, mass_kg: float, motor_time_constant_s: float,
-                 params: RobustParams | None = None) -> None:
+    def __init__(self, plan: Any, carry_steps: int, *, loop: TrackingLoop, mass_kg: float,
+                 motor_time_constant_s: float, params: RobustParams | None = None) -> None:
         self.plan = plan
         self.p = params if params is not None else RobustParams()
         self.ts_s = float(plan.ts_s)
@@ -138,101 +166,87 @@ class RobustFeedforward:
         d_p = np.asarray(plan.d_p_n, dtype=float)
         if not 0 < self.carry_steps < d_p.size:
             raise ValueError(f"carry_steps {carry_steps} outside the plan's d_p ({d_p.size} samples)")
+        if abs(loop.ts_s - self.ts_s) > 1e-12:
+            raise ValueError(f"loop period {loop.ts_s} s differs from the plan's {self.ts_s} s")
         self._d_p = d_p
         self._d_f = np.asarray(plan.d_f_n, dtype=float)
+        self._first = int(plan.first_step)
         self.steady_n = float(d_p[self.carry_steps - 1])
         big = np.abs(d_p[: self.carry_steps]) >= 0.999 * abs(self.steady_n)
         self.transient_steps = int(np.argmax(big)) if big.any() else self.carry_steps
-        rel = d_p[self.carry_steps:] - self.steady_n
         step = lambda s: int(round(s / self.ts_s))  # noqa: E731
-        self._hold, self._missed, self._fade = step(self.p.hold_s), step(self.p.missed_s), max(step(self.p.fade_s), 1)
-        self._blend = max(step(self.p.blend_s), 1)
-        self._mon_hold = step(self.p.monitor_hold_s)
-        self._lookahead = -int(plan.first_step)
+        self._missed = step(self.p.missed_s)
+        self._tol_onset = step(self.p.onset_tolerance_s)
+        self._refit_span = step(0.25)
+        self._n_corr, self._n_err = max(step(self.p.correction_s), 1), max(step(self.p.error_horizon_s), 1)
+        # the ideal grasp part is shifted by D until this step; afterwards the release part is on schedule
+        self._switch = self.carry_steps + self._first - step(1.0)
+        impulse = np.zeros(self._n_err + step(20.0))
+        impulse[0] = 1.0
+        self._h = simulate(feedback_response(loop), impulse)
         self.residual = ForceResidual(mass_kg, motor_time_constant_s)
-        self.grasp = _Event(OnsetDetector(d_p[: self.carry_steps], self.ts_s, self.p.sync))
-        self.release = _Event(OnsetDetector(rel, self.ts_s, self.p.sync))
-        self._alpha = 1.0 - math.exp(-2.0 * math.pi * self.p.monitor_lpf_hz * self.ts_s)
-        self._res_lpf = 0.0
-        self._pred_lpf = 0.0
-        self._mon_count = 0
-        self._fade_from: int | None = None  # the absolute step the fade started
-        self._step = 0                        # absolute step counter (value calls)
+        self.detector = OnsetDetector(d_p[: self.carry_steps], self.ts_s, self.p.sync)
+        # hypothesis
+        self.present, self.onset, self.scale = True, 0, 1.0
+        self._detected_at: int | None = None
+        self._scaled = False
+        self.late = False
+        self.missed = False
+        # bookkeeping, indexed by step - first_step
+        n = self._d_f.size + self.carry_steps
+        self._flown = np.zeros(n)
+        self._corr = np.zeros(n + self._n_corr)
         self._g: int | None = None
         self._r: int | None = None
-        self._last_value = 0.0
-        self._held_value = 0.0
-        self.dropped = False
-        self.events: list[tuple[float, str]] = []
-        self._t = math.nan
-        self._bias_n, self._sigma_n = 0.0, 0.0
-        self._late = False
+        self._bias_n = 0.0
         self._c_obs = 0.0
         self._c_plan = 0.0
+        self._res: list[float] = []         # residual minus the hover bias, from step 0
+        self.events: list[tuple[float, str]] = []
+        self._t = math.nan
 
-    # ------------------------------------------------------------------ indexing
-    def _interp(self, arr: np.ndarray, offset: int, i: float) -> float:
-        """``arr`` at fractional plan step ``i`` (``offset``: plan step of ``arr[0]``), zero outside."""
-        x = i - offset
-        if x < 0 or x > arr.size - 1:
+    # ------------------------------------------------------------------ the ideal under the hypothesis
+    def _plan_at(self, i: int) -> float:
+        j = i - self._first
+        return float(self._d_f[j]) if 0 <= j < self._d_f.size else 0.0
+
+    def _ideal(self, g: int, r: int | None = None) -> float:
+        """Ideal ``d_f`` (N) at step ``g`` after the grasp command (``r``: after the release command)."""
+        if not self.present:
             return 0.0
-        k = int(math.floor(x))
-        f = x - k
-        return float(arr[k] if f == 0 or k + 1 >= arr.size else arr[k] * (1 - f) + arr[k + 1] * f)
-
-    def _plan_step(self) -> tuple[float, float]:
-        """(plan step to fly, amplitude) for the current step; plan step 0 = grasp command."""
-        g, r = self._g, self._r
-        ev_g = self.grasp
-        if r is None:
-            if g < 0:
-                return float(g), 1.0
-            if ev_g.aligned_at is None:
-                return (float(g) if not self._late else 0.0), 1.0
-            if g >= self.carry_steps - self._lookahead:   # the release's anticipation, as planned
-                return float(g), ev_g.scale
-            i = (g - ev_g.onset) / ev_g.stretch
-            return float(min(max(i, 0.0), self.carry_steps - self._lookahead)), ev_g.scale
-        ev_r = self.release
-        if ev_r.aligned_at is None:
-            return float(self.carry_steps + min(r, self._hold)), ev_g.scale
-        return float(self.carry_steps + max((r - ev_r.onset) / ev_r.stretch, 0.0)), ev_g.scale
+        if r is not None:
+            return self.scale * self._plan_at(self.carry_steps + r)
+        if g < self._switch:
+            return self.scale * self._plan_at(g - self.onset)
+        return self.scale * self._plan_at(g)
 
     # ------------------------------------------------------------------ Feedforward protocol
     def value(self, steps_since_grasp: int | None, steps_since_release: int | None) -> float:
         """``d_f`` (N) at this step (see :class:`companion.flight.Feedforward`)."""
-        self._step += 1
         self._g, self._r = steps_since_grasp, steps_since_release
-        if steps_since_grasp is None or self.dropped:
-            self._last_value = 0.0
+        g = steps_since_grasp
+        if g is None or g < self._first:
             return 0.0
-        i, scale = self._plan_step()
-        target = scale * self._interp(self._d_f, self.plan.first_step, i)
-        ev = self.grasp if steps_since_release is None else self.release
-        since = steps_since_grasp if steps_since_release is None else steps_since_release
-        if ev is self.grasp and self._late and ev.aligned_at is None:
-            target = self._held_value * max(0.0, 1.0 - 1.0 / self._blend)
-            self._held_value = target
-        elif ev.aligned_at is not None and since - ev.aligned_at < self._blend:
-            w = (since - ev.aligned_at + 1) / self._blend
-            target = (1.0 - w) * self._held_value + w * target
-        elif ev.aligned_at is None:
-            self._held_value = target
-        if self._fade_from is not None:
-            k = (self._step - self._fade_from) / self._fade
-            if k >= 1.0:
-                self.dropped = True
-                target = 0.0
-            else:
-                target *= 1.0 - k
-        self._last_value = target
-        return target
+        out = self._ideal(g, steps_since_release)
+        j = g - self._first
+        if j < self._corr.size:
+            out += self._corr[j]
+        if j < self._flown.size:
+            self._flown[j] = out
+        return float(out)
 
-    def _start_fade(self, why: str) -> None:
-        if self._fade_from is None:
-            self._fade_from = self._step
-            self.events.append((self._t, why))
-            _LOG.warning("feed-forward fading out: %s", why)
+    def _replan(self, why: str) -> None:
+        """Correct for what was flown under the old hypothesis (module docstring)."""
+        g = self._g
+        j_now = g - self._first + 1                      # first index not yet flown
+        past_ideal = np.array([self._ideal(k) for k in range(self._first, g + 1)])
+        mismatch = self._flown[:j_now] - past_ideal
+        c = correction_least_squares(self._h, mismatch, self._n_corr, self._n_err, self.p.correction_weight_m_n)
+        self._corr[j_now:] = 0.0
+        end = min(j_now + c.size, self._corr.size)
+        self._corr[j_now:end] = c[: end - j_now]
+        self.events.append((self._t, f"{why}; correction peak {float(np.max(np.abs(c))) if c.size else 0.0:.2f} N"))
+        _LOG.info("robust feed-forward re-plan at step %d: %s", g, why)
 
     # ------------------------------------------------------------------ measurements
     def observe(self, time_s: float, output: Any) -> None:
@@ -243,93 +257,80 @@ class RobustFeedforward:
         res = self.residual.update(time_s, output.vz_m_s, output.u_applied_n)
         if res is None or not getattr(output, "observer_active", True):
             return
-        g, r = self._g, self._r
-        if self.dropped or g is None:
-            self.grasp.detector.calibrate(res)
+        g, det = self._g, self.detector
+        if g is None or g < 0 or self._r is not None or not self.present:
+            if det.armed and (self._r is not None or not self.present):
+                det.disarm()
+            elif not det.armed and self._detected_at is None:
+                det.calibrate(res)
             return
-        if r is None:
-            self._observe_event(self.grasp, g, res, "grasp")
-            if self.grasp.aligned_at is not None and g > self.grasp.onset + 1.5 * self.transient_steps * self.grasp.stretch:
-                self.release.detector.calibrate(res)      # learn the carried load's level
-        else:
-            if self.grasp.detector.armed:
-                self.grasp.detector.disarm()
-            self._observe_event(self.release, r, res, "release")
-        if self._fade_from is None and (self.grasp.aligned_at is not None):
-            self._monitor(res)
-
-    def _observe_event(self, ev: _Event, since: int, res: float, name: str) -> None:
-        det = ev.detector
-        if since < 0:
-            det.calibrate(res)
-            return
-        if not det.armed and ev.aligned_at is None:
+        if not det.armed and self._detected_at is None and not self._scaled:
             det.arm()
-            if name == "grasp":  # the monitor's baseline: the residual in the hover before the grasp
-                self._bias_n, self._sigma_n = det.mean_n, det.sigma_n
-        if name == "grasp" and ev.aligned_at is None and not self._late:
-            # optimistic: the plan runs on schedule while the load seen keeps up with it
+            self._bias_n = det.mean_n
+            self._res = []
+        self._res.append(res - self._bias_n)
+        if self._detected_at is None and not self.late:
             self._c_obs += res - self._bias_n
-            self._c_plan += self._interp(self._d_p, 0, float(since))
-            lag = (self._c_obs - self._c_plan) * (-1.0 if self.steady_n < 0 else 1.0)
-            if lag > max(self.p.late_margin_n_steps, 0.5 * abs(self._c_plan)):
-                self._late = True
-                self.events.append((self._t, f"load late: {abs(self._c_obs):.1f} of the planned "
-                                    f"{abs(self._c_plan):.1f} N*steps seen; plan withdrawn until the onset"))
-        if det.armed:
-            found = det.update(res)
-            if found is not None:
-                ev.aligned_at = since
-                ev.onset, ev.stretch = float(found.onset_step), found.stretch
-                ev.scale = self._clip(found.scale) if name == "grasp" else ev.scale
-                self.events.append((self._t, f"{name} onset detected {since - found.onset_step} steps after it "
-                                    f"began ({found.onset_step} after the command), scale {found.scale:.2f}, "
-                                    f"stretch {found.stretch:.2f}"))
-            elif ev.aligned_at is not None and not ev.frozen and det.best is not None:
-                b = det.best
-                if since - ev.onset > self.p.adapt_fraction * self.transient_steps * ev.stretch:
-                    ev.frozen = True
-                    det.disarm()
-                else:
-                    ev.onset += 0.3 * (b.onset_step - ev.onset)
-                    ev.stretch += 0.3 * (b.stretch - ev.stretch)
-                    if name == "grasp":
-                        ev.scale += 0.3 * (self._clip(b.scale) - ev.scale)
-        if ev.aligned_at is None and since >= self._missed:
-            det.disarm()
-            if name == "grasp":
-                self._start_fade(f"no load onset within {self.p.missed_s:.2f} s of the grasp command: missed grasp")
+            self._c_plan += self._d_p[g] if g < self._d_p.size else self.steady_n
+            lag = (self._c_obs - self._c_plan) * (1.0 if self.steady_n < 0 else -1.0)  # shortfall
+            if lag > max(self.p.late_margin_n_steps, self.p.late_fraction * abs(self._c_plan)):
+                self.late = True
+                self.onset = g + 1
+                self._replan(f"load late: {abs(self._c_obs):.1f} of the planned {abs(self._c_plan):.1f} N*steps "
+                             "seen; plan re-indexed from now")
+        if not det.armed:
+            return
+        found = det.update(res)
+        if found is not None:
+            self._detected_at = g
+            msg = (f"onset detected at step {g}, {found.onset_step} steps after the command, "
+                   f"scale {found.scale:.2f}")
+            if abs(found.onset_step - self.onset) > self._tol_onset or self.late:
+                self.onset = max(found.onset_step, 0) if not self.late else max(found.onset_step, 0)
+                self._replan(msg)
             else:
-                self._start_fade(f"no release within {self.p.missed_s:.2f} s of the release command")
+                self.events.append((self._t, msg + " (on schedule)"))
+        elif self._detected_at is not None and not self._scaled and det.best is not None:
+            if g - self.onset > self.p.adapt_fraction * self.transient_steps:
+                self._scaled = True
+                det.disarm()
+                d_hat, s_hat = self._refit(self._refit_span)
+                s = min(max(s_hat, self.p.scale_lo), self.p.scale_hi)
+                moved = abs(d_hat - self.onset) > self._tol_onset
+                if abs(s - self.scale) > self.p.scale_tolerance or moved:
+                    self.scale = s
+                    self.onset = d_hat if moved else self.onset
+                    self._replan(f"refit: scale {s_hat:.2f}, onset {d_hat} steps")
+                else:
+                    self.events.append((self._t, f"refit: scale {s_hat:.2f}, onset {d_hat} steps (kept)"))
+        if self._detected_at is None and g >= self._missed:
+            det.disarm()
+            self.present = False
+            self.missed = True
+            self._replan(f"no load onset within {self.p.missed_s:.2f} s of the grasp command: missed grasp")
+            _LOG.warning("robust feed-forward: missed grasp, plan cancelled")
 
-    def _clip(self, scale: float) -> float:
-        return min(max(scale, self.p.scale_lo), self.p.scale_hi)
+    def _refit(self, span: int) -> tuple[int, float]:
+        """Least-squares (onset, amplitude) of the residual since the command on the plan's load.
 
-    def _predicted_force(self) -> float:
-        i, scale = self._plan_step()
-        return scale * self._interp(self._d_p, 0, i)
-
-    def _monitor(self, res: float) -> None:
-        if self._r is not None and self.release.aligned_at is None:
-            return  # between the release command and its onset: the alignment logic decides
-        a = self._alpha
-        self._res_lpf += a * ((res - self._bias_n) - self._res_lpf)
-        self._pred_lpf += a * (self._predicted_force() - self._pred_lpf)
-        sigma_lpf = self._sigma_n * math.sqrt(a / (2.0 - a))
-        limit = max(self.p.monitor_sigma * sigma_lpf, self.p.monitor_fraction * abs(self.steady_n))
-        if abs(self._res_lpf - self._pred_lpf) > limit:
-            self._mon_count += 1
-            if self._mon_count > self._mon_hold:
-                self._start_fade(f"measured disturbance {self._res_lpf:.2f} N left the prediction "
-                                 f"{self._pred_lpf:.2f} N by more than {limit:.2f} N")
-        else:
-            self._mon_count = 0
+        Onsets within ``span`` steps of the current one are tried; the amplitude is exact for each.
+        """
+        r = np.asarray(self._res)
+        best = (math.inf, self.onset, self.scale)
+        for d in range(max(self.onset - span, 0), self.onset + span + 1):
+            k = np.arange(r.size) - d
+            tpl = np.where(k >= 0, self._d_p[np.clip(k, 0, self.carry_steps - 1)], 0.0)
+            den = float(tpl @ tpl)
+            if den <= 0:
+                continue
+            a = float(tpl @ r) / den
+            sse = float(np.sum((r - a * tpl) ** 2))
+            if sse < best[0]:
+                best = (sse, d, a)
+        return best[1], best[2]
 
     def summary(self) -> dict:
-        """JSON-ready state: alignment, scale, stretch, fade and the events."""
-        return {"grasp_onset_steps": self.grasp.onset if self.grasp.aligned_at is not None else None,
-                "grasp_detected_at_steps": self.grasp.aligned_at, "scale": self.grasp.scale,
-                "stretch": self.grasp.stretch,
-                "release_onset_steps": self.release.onset if self.release.aligned_at is not None else None,
-                "release_detected_at_steps": self.release.aligned_at, "dropped": self.dropped,
-                "faded": self._fade_from is not None, "events": list(self.events)}
+        """JSON-ready state: the hypothesis and the events."""
+        return {"present": self.present, "grasp_onset_steps": self.onset, "scale": self.scale,
+                "detected_at_steps": self._detected_at, "late": self.late, "missed": self.missed,
+                "events": list(self.events)}
