@@ -1,0 +1,46 @@
+"""Campaign throughput: ``companion campaign`` on the default world with 1 and 2 workers.
+
+Figures per worker count: flights per second over the whole run (box flights of every mode per
+wall second; the no-box runs, perception, plan synthesis and worker start-up included, goal
+>= 20 on this 2-core machine), and the simulated runs per second while flying (box and no-box
+flights per second of the flying phase alone: the scaling figure). Also the single in-process
+flight's wall time (16 s of flight, conventional DOB, one process).
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from bench.common import Row
+
+BENCH = "campaign"
+
+
+def run(quick: bool) -> list[Row]:
+    """Measure the figures listed in the module docstring."""
+    from lab.campaign import CampaignSettings, run_campaign
+    from lab.inprocess import simulate_payload_hover
+
+    rows: list[Row] = []
+    simulate_payload_hover(duration_s=0.1)
+    walls = []
+    for _ in range(3 if quick else 7):
+        t0 = time.perf_counter()
+        simulate_payload_hover(duration_s=16.0, t_grasp_s=3.5, t_release_s=13.5)
+        walls.append(time.perf_counter() - t0)
+    rows.append(Row(BENCH, "one in-process flight, 16 s, cdob (median)", 1000.0 * statistics.median(walls), "ms"))
+    n = 10 if quick else 40
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as tmp:
+            doc = run_campaign(CampaignSettings(out_dir=Path(tmp), n=n, seed=1, modes=("cdob", "idob"),
+                                                workers=workers, progress=False, figures=False))
+        fps = doc["flights_per_s"]
+        rows.append(Row(BENCH, f"campaign n={n} cdob,idob, {workers} worker(s): flights/s overall", fps, "1/s",
+                        ">= 20", fps >= 20.0))
+        rows.append(Row(BENCH, f"  {workers} worker(s): simulated runs/s while flying",
+                        doc["timing"]["simulated_runs_per_s_while_flying"], "1/s"))
+        rows.append(Row(BENCH, f"  {workers} worker(s): perception + plans", doc["timing"]["perception_and_plans_s"], "s"))
+    return rows
