@@ -320,7 +320,7 @@ def run_campaign(settings: CampaignSettings) -> dict:
     (out / "campaign.json").write_text(json.dumps(_clean(doc), indent=1))
     from lab.campaign_report import write_report
 
-    write_report(doc, out, figures=settings.figures)
+    write_report(doc, out, ratios=paired_ratios(flights), image_modes=tuple(IMAGE_MODES), figures=settings.figures)
     return doc
 
 

@@ -23,9 +23,8 @@ def _fmt(v, digits: int = 4) -> str:
     return str(v)
 
 
-def _figures(doc: dict, out: Path) -> list[str]:
+def _figures(doc: dict, out: Path, ratios: dict, image_modes: tuple[str, ...]) -> list[str]:
     from companion.report import _pyplot
-    from lab.campaign import IMAGE_MODES, paired_ratios
 
     plt = _pyplot()
     flights = doc["flights"]
@@ -46,9 +45,8 @@ def _figures(doc: dict, out: Path) -> list[str]:
     fig.savefig(out / "fig_cdf.png", dpi=110)
     plt.close(fig)
     names.append("fig_cdf.png")
-    ratios = paired_ratios(flights)
     world = {f["sample"]: f["world"] for f in flights}
-    for mode in (m for m in ratios if m in IMAGE_MODES):
+    for mode in (m for m in ratios if m in image_modes):
         pairs = ratios[mode]
         fig, axes = plt.subplots(2, 5, figsize=(16, 6), sharey=True)
         r = np.array([p[1] for p in pairs])
@@ -71,10 +69,11 @@ def _figures(doc: dict, out: Path) -> list[str]:
     return names
 
 
-def write_report(doc: dict, out: Path, *, figures: bool = True) -> Path:
-    """Write ``out/report.md`` (and its figures) from a campaign document."""
-    from lab.campaign import IMAGE_MODES, paired_ratios
+def write_report(doc: dict, out: Path, *, ratios: dict, image_modes: tuple[str, ...], figures: bool = True) -> Path:
+    """Write ``out/report.md`` (and its figures) from a campaign document.
 
+    ``ratios``: per mode, (sample, paired ratio) pairs; ``image_modes``: the modes to plot against the world.
+    """
     st = doc["settings"]
     lines = ["# Campaign", "",
              f"{st['samples_done']} of {st['n']} samples{' (INTERRUPTED: partial)' if st['interrupted'] else ''}, "
@@ -95,9 +94,8 @@ def write_report(doc: dict, out: Path, *, figures: bool = True) -> Path:
     for mode, p in doc["paired"].items():
         lines.append(f"| {mode} | {p['n']} | {_fmt(p['ratio_median'], 3)} | {_fmt(p['ratio_p90'], 3)} | "
                      f"{_fmt(p['worse_fraction'], 3)} |")
-    ratios = paired_ratios(doc["flights"])
     world = {f["sample"]: f["world"] for f in doc["flights"]}
-    for mode in (m for m in ratios if m in IMAGE_MODES):
+    for mode in (m for m in ratios if m in image_modes):
         worst = sorted(ratios[mode], key=lambda p: -p[1])[:5]
         lines += ["", f"Five worst samples of {mode} (ratio to the best feedback mode):", "",
                   "| sample | ratio | class | predicted | mass [kg] | onset [s] | transient [s] | shape | missed | "
@@ -111,7 +109,7 @@ def write_report(doc: dict, out: Path, *, figures: bool = True) -> Path:
                          f"{_fmt(w['noise_scale'], 3)} | {_fmt(w['gust_peak_m_s'], 3)} |")
     lines += ["", f"Replay one: `companion campaign --replay-sample {out} I`.", ""]
     if figures and doc["flights"]:
-        for name in _figures(doc, out):
+        for name in _figures(doc, out, ratios, image_modes):
             lines += [f"![{name}]({name})", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
