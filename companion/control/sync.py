@@ -33,7 +33,7 @@ import numpy as np
 from mavkit.config import check_ranges, param
 from mavkit.constants import GRAVITY_M_S2
 
-__all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams"]
+__all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams", "threshold_for_false_alarm_rate"]
 
 
 @dataclass(frozen=True)
@@ -80,6 +80,29 @@ class SyncParams:
         check_ranges(self, prefix="sync.")
         if not self.stretches or not all(0.2 <= s <= 5.0 for s in self.stretches):
             raise ValueError("sync.stretches must be a non-empty tuple of factors in [0.2, 5]")
+
+
+def threshold_for_false_alarm_rate(false_alarms_per_10_min: float, params: SyncParams | None = None,
+                                   ts_s: float = 0.01) -> float:
+    """GLR threshold for a target false-alarm rate in hover without a load (the documented rule).
+
+    Each armed window lasts ``lookback_s + window_s`` and tests ``N = (lookback + window steps + 1)
+    * len(stretches)`` templates, each statistic chi-square with one degree of freedom under no
+    load (white Gaussian residual). A rate of ``R`` false alarms per 10 minutes of armed hover is
+    ``alpha = R (lookback_s + window_s) / 600`` per window; a Bonferroni split gives each template
+    ``alpha / N``, so the threshold is the chi-square(1) upper quantile at ``alpha / N``. It is an
+    upper bound on the rate when the residual is white (the templates overlap, so the true rate is
+    lower); ``bench/bench_onset.py`` measures the real one, coloured noise and gusts included.
+    """
+    from scipy.stats import chi2
+
+    p = params if params is not None else SyncParams()
+    if not (math.isfinite(false_alarms_per_10_min) and false_alarms_per_10_min > 0 and ts_s > 0):
+        raise ValueError(f"need a false-alarm rate > 0 and ts_s > 0, got {false_alarms_per_10_min}, {ts_s}")
+    span_s = p.lookback_s + p.window_s
+    n_templates = (int(round(span_s / ts_s)) + 1) * len(p.stretches)
+    alpha = min(false_alarms_per_10_min * span_s / 600.0, 0.5)
+    return float(chi2.isf(alpha / n_templates, 1))
 
 
 class ForceResidual:
