@@ -28,9 +28,11 @@ exact only at that rate, so it keeps running at ``Ts`` on its own clock of vehic
 accepted sample advances that clock by ``n = round((t - t_core) / Ts)`` ticks (drift-free: the
 clock moves in whole ticks, the residual carries over):
 
-* ``n = 1``: the usual step;
+* ``n = 1``: the usual step, the measurement moved from the sample's time to the tick's with
+  its rate (height by the velocity, velocity by the acceleration when measured), so timestamp
+  jitter does not enter the plant inverse's differences;
 * ``n > 1`` (lost samples): the ``n - 1`` missing ticks are bridged with the measurement
-  interpolated between the last sample and this one and the applied force held (the vehicle did
+  interpolated between the last sample and this one (the height cubically, with the velocities) and the applied force held (the vehicle did
   hold the last setpoint over the gap), then the tick of this sample;
 * ``n = 0`` (a sample early by jitter): the filters are not stepped, the last estimate is held.
 
@@ -260,12 +262,28 @@ class DobCompensator:
             n = 1
         else:
             n = self.clock.advance(inp.time_s)
+        # Place the measurement on the core's tick (jitter): first-order correction with its rate.
+        rate = inp.vz_m_s if self._input == "height" else inp.az_m_s2 if self._input == "velocity" else 0.0
+        if n > 0 and math.isfinite(rate):
+            meas += rate * (self.clock.t_core_s - inp.time_s)
         if n <= 0:
             self.held_steps += 1
         else:
             prev = self._prev_meas
-            for i in range(1, n):  # bridge lost samples: interpolated measurement, force held
-                dob.update(prev + (meas - prev) * (i / n), inp.u_applied_n)
+            # Bridge lost samples, force held: the height by cubic Hermite interpolation with the
+            # velocities at both ends (a linear one would put a*dt^2/8 into the double difference),
+            # other inputs linearly.
+            span = n * self.clock.ts_s
+            v0, v1 = (self._prev_vz, inp.vz_m_s) if self._input == "height" else (math.nan, math.nan)
+            for i in range(1, n):
+                s_ = i / n
+                if math.isfinite(v0):
+                    h00, h10 = 2 * s_**3 - 3 * s_**2 + 1, s_**3 - 2 * s_**2 + s_
+                    h01, h11 = -2 * s_**3 + 3 * s_**2, s_**3 - s_**2
+                    m_ = h00 * prev + h10 * span * v0 + h01 * meas + h11 * span * v1
+                else:
+                    m_ = prev + (meas - prev) * s_
+                dob.update(m_, inp.u_applied_n)
             self.bridged_ticks += n - 1
             self._raw_n = dob.update(meas, inp.u_applied_n)
         if inp.active and not self._was_active:  # switched into the loop: bumpless, from zero
