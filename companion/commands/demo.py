@@ -47,6 +47,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--jobs", type=int, default=2, help="flights flown at once (default 2)")
     p.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="sign every flight's link with this MAVLink 2 key file (see 'companion keygen')")
     p.set_defaults(func=run)
 
 
@@ -63,13 +65,17 @@ def _parse_seeds(text: str) -> tuple[int, ...]:
 def run(args: argparse.Namespace) -> int:
     try:
         from lab.demo import DemoSettings, run_demo
+        from mavkit.signing import read_key_file
+
+        if args.signing_key is not None:
+            read_key_file(args.signing_key)  # a bad key file: one-line error before any flight
 
         settings = DemoSettings(
             out_dir=args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S"),
             seeds=_parse_seeds(args.seeds), box_mass_kg=args.box_mass_kg, sensor_noise=args.sensor_noise,
             vehicle_mass_scale=args.vehicle_mass_scale, filter_kind=args.filter,
             modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()), jobs=args.jobs,
-            weights=args.weights, figures=not args.no_figures,
+            weights=args.weights, figures=not args.no_figures, signing_key_file=args.signing_key,
             progress=lambda text: print(f"demo: {text}", file=sys.stderr, flush=True))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -38,9 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--mass-kg", type=float, default=None,
                    help="nominal vehicle mass of G_n, C and the DOB, kg (None: the pipeline's, 1.2)")
-    p.add_argument("--actuator-tau-s", type=float, default=0.0,
-                   help="motor time constant modelled in G_n (0: the paper's double integrator; the default "
-                        "airframe's motors have 0.03)")
+    p.add_argument("--actuator-tau-s", type=float, default=None,
+                   help="motor time constant modelled in G_n (default: the flight's, [pipeline.vehicle] "
+                        "motor_time_constant_s = 0.03; 0: the paper's double integrator)")
     p.add_argument("--config", type=Path, default=None, metavar="TOML",
                    help="the flight's configuration file; its [pipeline] table sets C, Q and D")
     src = p.add_mutually_exclusive_group()
@@ -52,8 +52,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--release-after-s", type=float, default=10.0, help="box profile: release time after the grasp")
     p.add_argument("--duration-s", type=float, default=11.0, help="box profile: length of d_p, at most 600 s")
     p.add_argument("--transient-s", type=float, default=1.0, help="box profile: grasp/release ramp length")
-    p.add_argument("--filter", choices=("causal", "lookahead"), default="causal", help="learning-filter kind")
-    p.add_argument("--taps", type=int, default=None, help="FIR taps (None: the synthesis default, 40)")
+    p.add_argument("--filter", choices=("causal", "lookahead"), default="lookahead",
+                   help="learning-filter kind (default lookahead, as companion fly and the demo fly it)")
+    p.add_argument("--taps", type=int, default=None,
+                   help="FIR taps (default: the flight's, companion.idob.synthesis_params: 60 for the causal "
+                        "filter with the motor lag, else 40)")
     p.add_argument("--lookahead-steps", type=int, default=None,
                    help="look-ahead in samples for --filter lookahead (None: taps // 2)")
     p.add_argument("--json", action="store_true", help="print the certificate as JSON")
@@ -140,7 +143,8 @@ def format_certificate(cert, header: list[str]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mavkit.config import ConfigError, from_mapping, load_toml, replace_checked
+    from mavkit.config import ConfigError, from_mapping, load_toml, replace_checked, to_mapping
+    from companion.idob import synthesis_params
     from companion.control.certificate import design_feedforward
     from companion.control.learning import SynthesisParams, flight_tracking_loop
     from companion.control.profile import DisturbanceProfile
@@ -152,7 +156,12 @@ def run(args: argparse.Namespace) -> int:
             if not (math.isfinite(args.mass_kg) and args.mass_kg > 0):
                 raise ConfigError(f"--mass-kg must be a positive number, got {args.mass_kg}")
             cfg = replace_checked(cfg, vehicle=replace_checked(cfg.vehicle, mass_kg=args.mass_kg))
-        params_map = {"kind": args.filter}
+        if args.actuator_tau_s is not None:
+            if not (math.isfinite(args.actuator_tau_s) and 0.0 <= args.actuator_tau_s <= 1.0):
+                raise ConfigError(f"--actuator-tau-s must be in [0, 1] s, got {args.actuator_tau_s}")
+            cfg = replace_checked(cfg, vehicle=replace_checked(cfg.vehicle, motor_time_constant_s=args.actuator_tau_s))
+        tau_s = cfg.vehicle.motor_time_constant_s
+        params_map = to_mapping(synthesis_params(args.filter, cfg))  # the flight's configuration
         if args.taps is not None:
             params_map["taps"] = args.taps
         if args.lookahead_steps is not None:
@@ -175,9 +184,7 @@ def run(args: argparse.Namespace) -> int:
                                       gravity_m_s2=cfg.vehicle.gravity_m_s2)
             source = (f"box class {k} ({box_kg:.1f} kg): grasp at step 0, release after {args.release_after_s:g} s, "
                       f"ramps {args.transient_s:g} s, {d_p.size} samples")
-        if not (math.isfinite(args.actuator_tau_s) and 0.0 <= args.actuator_tau_s <= 1.0):
-            raise ConfigError(f"--actuator-tau-s must be in [0, 1] s, got {args.actuator_tau_s}")
-        loop = flight_tracking_loop(cfg, actuator_time_constant_s=args.actuator_tau_s)
+        loop = flight_tracking_loop(cfg, actuator_time_constant_s=tau_s)
         plan = design_feedforward(d_p, loop, params=params)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -197,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
         header = [
             f"learning-filter certificate: {cert.filter_kind} FIR, {cert.taps} taps, look-ahead "
             f"{cert.lookahead_steps} samples, Ts = {cert.ts_s} s, E of order {cert.e_states}",
-            f"vehicle {cfg.vehicle.mass_kg} kg, G_n motor lag {args.actuator_tau_s:g} s; "
+            f"vehicle {cfg.vehicle.mass_kg} kg, G_n motor lag {tau_s:g} s; "
             f"C = m [{cfg.baseline.kp_z_1_s2}, {cfg.baseline.kd_z_1_s}] on [e_z, e_vz]; "
             f"DOB {dob.q_kind} Q ({dob.q_bandwidth_hz} Hz); {source}",
         ]

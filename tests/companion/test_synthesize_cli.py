@@ -14,15 +14,16 @@ from companion.control.profile import DisturbanceProfile
 
 
 def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
-    rc = main(["synthesize", *argv])
+    rc = main(["synthesize", "--filter", "causal", "--actuator-tau-s", "0", *argv])  # the paper's configuration
     out, err = capsys.readouterr()
     return rc, out, err
 
 
 @pytest.fixture(scope="module")
 def class3_json() -> dict:
-    # GIVEN the default configuration with a class-3 box, as a real process
-    proc = subprocess.run([sys.executable, "-m", "companion.cli", "synthesize", "--box-class", "3", "--json"],
+    # GIVEN the paper's configuration (causal filter, bare double integrator) with a class-3 box, as a real process
+    proc = subprocess.run([sys.executable, "-m", "companion.cli", "synthesize", "--box-class", "3", "--json",
+                           "--filter", "causal", "--actuator-tau-s", "0"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout)

@@ -1,0 +1,94 @@
+"""The README's offline shell commands run as written (no stub, no network, no training).
+
+Each command is extracted from the README's ``sh`` blocks; the ones that need a vehicle, a
+camera, a stub, a prior run's output or minutes of training are the documented skips.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+README = (REPO / "README.md").read_text()
+
+#: Offline commands: the README must show them and they must exit 0.
+OFFLINE = (
+    "companion --help",
+    "companion fly --help",
+    "companion demo --help",
+    "sitl-stub --help",
+    "companion predict --image docs/demo/box.png",
+    "companion synthesize --box-class 5",
+    "companion boxes --out data/boxes --n 200 --seed 7",
+    "companion predict --image data/boxes --json",
+)
+
+
+def _readme_commands() -> list[str]:
+    cmds = []
+    for block in re.findall(r"```sh\n(.*?)```", README, flags=re.S):
+        for line in block.splitlines():
+            line = line.split("  #", 1)[0].strip()
+            if line:
+                cmds.append(line)
+    return cmds
+
+
+def test_the_offline_commands_are_in_the_readme():
+    # GIVEN the README's sh blocks  THEN every offline command listed here is shown there
+    shown = _readme_commands()
+    missing = [c for c in OFFLINE if c not in shown]
+    assert not missing, missing
+
+
+@pytest.mark.parametrize("command", OFFLINE)
+def test_readme_offline_command_runs(command, tmp_path):
+    # GIVEN a scratch copy of what the commands read (the demo photo), run in a scratch folder
+    (tmp_path / "docs" / "demo").mkdir(parents=True)
+    (tmp_path / "docs" / "demo" / "box.png").write_bytes((REPO / "docs" / "demo" / "box.png").read_bytes())
+    if command.endswith("data/boxes --json"):  # needs the boxes rendered by the command before it
+        subprocess.run([sys.executable, "-m", "companion.cli", "boxes", "--out", "data/boxes", "--n", "20",
+                        "--seed", "7"], cwd=tmp_path, check=True, capture_output=True, timeout=300)
+    argv = shlex.split(command)
+    module = {"companion": "companion.cli", "sitl-stub": "sitl_stub"}[argv[0]]
+    # WHEN it runs as written
+    proc = subprocess.run([sys.executable, "-m", module, *argv[1:]], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=300, env={**os.environ, "PYTHONPATH": str(REPO)})
+    # THEN it exits 0 without a traceback, and prints something
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    assert proc.stdout.strip()
+    if command == "companion synthesize --box-class 5":  # the flight's configuration, certified
+        assert "result: PASS" in proc.stdout and "motor lag 0.03 s" in proc.stdout and "lookahead" in proc.stdout
+    if command.startswith("companion predict --image docs"):
+        assert re.search(r"box\.png\s+5\s", proc.stdout)
+
+
+def test_help_shows_each_default_once_and_no_docstring_markup():
+    # WHEN the fly and demo help are printed
+    for sub in ("fly", "demo", "synthesize", "predict"):
+        text = subprocess.run([sys.executable, "-m", "companion.cli", sub, "--help"], capture_output=True,
+                              text=True, timeout=60).stdout
+        # THEN no option states its default twice, and no reST markup leaks
+        options = re.split(r"\n  (?=-)", text.split("options:", 1)[1])
+        twice = [o.split()[0] for o in options if len(re.findall(r"(?<![{,])\bdefault\b(?![,}])", o.lower().replace("default: default", "default: x"))) > 1]
+        assert not twice, (sub, twice)
+        assert "(default: None)" not in text, sub
+        assert "``" not in text and "::\n" not in text, sub
+    demo = subprocess.run([sys.executable, "-m", "companion.cli", "demo", "--help"], capture_output=True,
+                          text=True, timeout=60).stdout
+    assert "idob-misclassified" in demo.split("--modes", 1)[1]
+
+
+def test_subcommand_error_prints_the_subcommands_usage():
+    proc = subprocess.run([sys.executable, "-m", "companion.cli", "demo", "--bogus"], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("usage: companion demo") and "--bogus" in proc.stderr
