@@ -59,6 +59,7 @@ from companion.control.learning import (
     dense_grid,
     energy_band,
     error_system,
+    feedback_response,
     _tail_padding,
     freq_response,
     predicted_error,
@@ -77,6 +78,7 @@ __all__ = [
     "error_sequence",
     "hinf_norm",
     "paper_condition_note",
+    "wrong_prediction_bound",
 ]
 
 CERTIFIED = ("Certified instead: E stable, |E| <= in-band bound over the band holding e_p's energy, "
@@ -434,3 +436,53 @@ def _design_feedforward(d_p_n: np.ndarray, loop: TrackingLoop, params: Synthesis
     return FeedforwardPlan(ts_s=loop.ts_s, first_step=first, d_f_n=tuple(map(float, d_f)),
                            d_p_n=tuple(map(float, d_p)), e_p_m=tuple(map(float, e_p)), e_m=tuple(map(float, e)),
                            filter=filt, certificate=cert)
+
+
+def wrong_prediction_bound(plan: FeedforwardPlan, loop: TrackingLoop, profile: Any, mass_kg: float, *,
+                           carry_s: float, mass_fraction: float = 0.1, onset_shift_s: float = 0.4,
+                           transient_fraction: float = 0.5, points: int = 5) -> dict[str, Any]:
+    """Worst error the plan can cause when the prediction is wrong within a bounded family.
+
+    The true load is ``profile`` with the mass scaled by ``1 + f`` (``|f| <= mass_fraction``), the
+    onset (and the release) shifted by ``0..onset_shift_s`` and the transient scaled by ``1 + t``
+    (``|t| <= transient_fraction``), on a grid of ``points`` values per axis. For each member the
+    linear tracking system gives the height error without the plan (``P d_true``) and with it
+    (``P d_true + T d_f``, i.e. ``E`` acting on ``d_true - d_plan`` plus the plan's own residual).
+
+    Returns
+    -------
+    dict
+        ``worst_peak_with_m`` / ``worst_peak_without_m`` (largest peak ``|e|`` over the family),
+        ``worst_added_m`` (largest ``peak with - peak without``: what the plan can make worse;
+        negative when it helps for every member), the member that attains it, and the bounds.
+    """
+    import dataclasses as dc
+
+    if not (0 <= mass_fraction < 1 and onset_shift_s >= 0 and 0 <= transient_fraction < 1 and points >= 2):
+        raise ValueError("need 0 <= mass_fraction < 1, onset_shift_s >= 0, 0 <= transient_fraction < 1, points >= 2")
+    ts = loop.ts_s
+    d_f = np.asarray(plan.d_f_n, dtype=float)
+    lead = -int(plan.first_step)
+    n = d_f.size
+    t_resp = feedback_response(loop)
+    e_ff = simulate(t_resp, d_f)                      # T d_f from step first_step
+    worst = {"worst_peak_with_m": 0.0, "worst_peak_without_m": 0.0, "worst_added_m": -math.inf, "member": None}
+    for f in np.linspace(-mass_fraction, mass_fraction, points):
+        for shift in np.linspace(0.0, onset_shift_s, points):
+            for tf in np.linspace(-transient_fraction, transient_fraction, points):
+                prof = dc.replace(profile, onset_delay_s=profile.onset_delay_s + shift,
+                                  release_delay_s=profile.release_delay_s + shift,
+                                  transient_s=profile.transient_s * (1 + tf))
+                d_true = prof.box_force_n(mass_kg * (1 + f), ts_s=ts, t_carry_s=carry_s, n_samples=n - lead)
+                e_wo = predicted_error(loop, np.concatenate([np.zeros(lead), d_true]))
+                e_w = e_wo + e_ff
+                pw, pwo = float(np.max(np.abs(e_w))), float(np.max(np.abs(e_wo)))
+                worst["worst_peak_with_m"] = max(worst["worst_peak_with_m"], pw)
+                worst["worst_peak_without_m"] = max(worst["worst_peak_without_m"], pwo)
+                if pw - pwo > worst["worst_added_m"]:
+                    worst["worst_added_m"] = pw - pwo
+                    worst["member"] = {"mass_fraction": float(f), "onset_shift_s": float(shift),
+                                       "transient_fraction": float(tf), "peak_with_m": pw, "peak_without_m": pwo}
+    worst["bounds"] = {"mass_fraction": mass_fraction, "onset_shift_s": onset_shift_s,
+                       "transient_fraction": transient_fraction, "points": points}
+    return worst
