@@ -19,6 +19,7 @@ The parameter protocol (bytewise int32 encoding, as PX4) lives in :class:`ParamT
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import struct
@@ -267,6 +268,7 @@ class Autopilot:
         self.mode_changed = False   # set on every mode/arming change; the server clears it
         self.hold = HoldController()
         self.hold.gravity_m_s2 = params.airframe.gravity_m_s2
+        self.hover = HoverThrustWindow(params.airframe.gravity_m_s2)
         self._pending: list = []
 
     # ------------------------------------------------------------------ state words
@@ -317,9 +319,11 @@ class Autopilot:
         self.mode = mode
         self.mode_changed = True
         if mode in Mode.HOLDING or mode == Mode.AUTO_LAND:
+            # bumpless: start from the thrust that carries the vehicle's weight now (estimated over
+            # the last second of flight), not from the last instantaneous setpoint
             self.hold.engage(self._estimate(), landing=(mode == Mode.AUTO_LAND),
                              on_ground=self.landed_state == LandedState.ON_GROUND,
-                             thrust_norm=self.applied_thrust if self.armed else None,
+                             thrust_norm=self.hover.estimate(self.params.mpc_thr_hover) if self.armed else None,
                              hover_thrust_norm=self.params.mpc_thr_hover)
         self._text(mav.MAV_SEVERITY_INFO, f"{reason}Switched to {self.mode_name}")
 
@@ -351,11 +355,17 @@ class Autopilot:
                 mav.MAV_CMD_DO_GRIPPER, mav.MAV_RESULT_ACCEPTED, 100, 0, sysid, compid))
         if not self.armed:
             self.applied_thrust = 0.0
+            self.hover.reset()
             return
+        est = self._estimate()
+        if self.landed_state == LandedState.ON_GROUND:
+            self.hover.reset()
+        else:
+            self.hover.add(now_s, float(est.vel_ned_m_s[2]), self.applied_thrust, est.q_ned_frd)
         if self.mode == Mode.OFFBOARD and not self.offboard_position:
             q, thrust = self.setpoint_q, self.setpoint_thrust
         else:
-            q, thrust = self.hold.update(self._estimate(), self.params, self.stub_params.lockstep_period_s,
+            q, thrust = self.hold.update(est, self.params, self.stub_params.lockstep_period_s,
                                          on_ground=self.landed_state == LandedState.ON_GROUND)
         self.applied_q, self.applied_thrust = q, thrust
         self.sim.set_attitude_target(q, thrust)
@@ -661,6 +671,58 @@ def _quat_from_axes(zb: tuple[float, float, float], yaw_rad: float) -> tuple[flo
     if q[0] < 0.0:
         q = (-q[0], -q[1], -q[2], -q[3])
     return q
+
+
+class HoverThrustWindow:
+    """The thrust that balances the vehicle's weight, from the last ``window_s`` of flight.
+
+    Over a window the vertical velocity changes by ``dv = g W - g/h * sum(T cos(tilt) dt)`` (NED,
+    thrust ``T`` normalised so that ``h`` hovers), hence ``h = g sum(T cos dt) / (g W - dv)``:
+    an average over the window, insensitive to one odd setpoint and to a payload (its weight is
+    in ``dv``). When the window is short or the vehicle was nearly in free fall (ill-conditioned)
+    the last well-conditioned estimate is used, else the configured hover thrust.
+    """
+
+    def __init__(self, gravity_m_s2: float, window_s: float = 1.0) -> None:
+        self.g = gravity_m_s2
+        self.window_s = window_s
+        self._samples: collections.deque = collections.deque()   # (t_s, vz_m_s, lift over the period before)
+        self._lift = 0.0
+        self._good: float | None = None
+
+    def reset(self) -> None:
+        self._samples.clear()
+        self._lift = 0.0
+        self._good = None
+
+    def add(self, t_s: float, vz_m_s: float, thrust_norm: float, q_ned_frd) -> None:
+        """One control period: time, vertical velocity (NED) now, thrust applied over the period before."""
+        _w, x, y, _z = (float(v) for v in q_ned_frd)
+        lift = 0.0
+        if self._samples:
+            lift = max(0.0, thrust_norm) * (1.0 - 2.0 * (x * x + y * y)) * (t_s - self._samples[-1][0])
+        self._samples.append((t_s, vz_m_s, lift))
+        self._lift += lift
+        while t_s - self._samples[0][0] > self.window_s:
+            self._lift -= self._samples.popleft()[2]
+        h = self._window()
+        if h is not None:
+            self._good = h
+
+    def _window(self) -> float | None:
+        s = self._samples
+        span = s[-1][0] - s[0][0]
+        if len(s) < 3 or span < 0.3 * self.window_s:
+            return None
+        lift = self._lift - s[0][2]
+        denom = self.g * span - (s[-1][1] - s[0][1])
+        if denom < 0.3 * self.g * span or lift <= 0.0:
+            return None
+        return min(0.9, max(0.1, self.g * lift / denom))
+
+    def estimate(self, fallback: float) -> float:
+        """Hover thrust now (``fallback`` before any well-conditioned window)."""
+        return self._good if self._good is not None else fallback
 
 
 class HoldController:

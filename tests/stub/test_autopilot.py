@@ -386,3 +386,67 @@ def test_offboard_loss_while_disarmed_leaves_offboard_without_critical_state(h):
     assert h.ack(176, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
     h.tick(110)
     assert h.ap.mode == Mode.POSCTL and h.ap.system_status == mav.MAV_STATE_STANDBY
+
+
+def _hover_with_box(h: Harness, alt_m: float = 1.5) -> None:
+    """Offboard hover at ``alt_m`` carrying a 0.5 kg box, on a PI thrust loop."""
+    h.offboard_airborne(alt_m)
+    assert h.ack(211, 1, 1) == mav.MAV_RESULT_ACCEPTED
+    integral = 0.0
+    for _ in range(800):
+        t = h.sim.truth()
+        err = -alt_m - t.pos_ned_m[2]
+        integral += 0.01 * err
+        h.setpoint(min(1.0, max(0.0, 0.5 - 0.25 * err + 0.2 * t.vel_ned_m_s[2] - 0.3 * integral)))
+        h.tick()
+
+
+def _touchdown_speed(h: Harness, max_ticks: int) -> float | None:
+    """Tick until disarmed; the downward speed at the first ground contact (None if none)."""
+    speed = None
+    for _ in range(max_ticks):
+        before = h.sim.truth()
+        h.tick()
+        if speed is None and h.sim.truth().on_ground and not before.on_ground:
+            speed = before.vel_ned_m_s[2]
+        if not h.ap.armed:
+            break
+    return speed
+
+
+@pytest.mark.parametrize("handover", ["land", "hold"])
+@pytest.mark.parametrize("last_s", [0.01, 0.2])
+@pytest.mark.parametrize("last_thrust", [0.0, 0.24, 0.5, 0.75, 1.0])
+def test_handover_from_any_last_setpoint_touches_down_below_crash_speed(wire, last_thrust, last_s, handover):
+    # GIVEN offboard hover with a 0.5 kg box (hover thrust ~0.7), then a last setpoint held for
+    # last_s (which leaves the vehicle climbing or sinking at up to ~2 m/s)
+    h = Harness(wire)
+    _hover_with_box(h)
+    for _ in range(round(last_s / PERIOD_S)):
+        h.setpoint(last_thrust)
+        h.tick()
+    vz0 = h.sim.truth().vel_ned_m_s[2]
+    # WHEN the stub's own controller takes over: Land directly, or Hold for 3 s and then Land
+    if handover == "hold":
+        assert h.ack(176, 1, 4, 3) == mav.MAV_RESULT_ACCEPTED
+        lowest = math.inf
+        for _ in range(300):
+            h.tick()
+            lowest = min(lowest, -h.sim.truth().pos_ned_m[2])
+        assert lowest > 0.3, f"hold sank to {lowest:.2f} m (vz at hand-over {vz0:.2f} m/s)"
+    assert h.ack(176, 1, 4, 6) == mav.MAV_RESULT_ACCEPTED
+    speed = _touchdown_speed(h, 2000)
+    # THEN it touches down below the crash speed, without a crash, and disarms
+    crash_speed = h.params.airframe.crash_speed_m_s
+    assert speed is not None and speed < crash_speed, f"touchdown {speed} m/s (vz at hand-over {vz0:.2f} m/s)"
+    assert not h.sim.crashed and not h.ap.armed
+
+
+def test_hover_estimate_ignores_the_last_instantaneous_setpoint(wire):
+    # GIVEN a hover with a 0.5 kg box WHEN one last setpoint of 0.24 is applied
+    h = Harness(wire)
+    _hover_with_box(h)
+    h.setpoint(0.24)
+    h.tick()
+    # THEN the hover estimate is still the box-carrying thrust (0.5 * 1.7 / 1.2), within 5 %
+    assert h.ap.hover.estimate(0.5) == pytest.approx(0.5 * 1.7 / 1.2, rel=0.05)
