@@ -114,12 +114,14 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
         "probabilities": [float(p) for p in pred.probabilities],
         "prediction_ms": float(pred.latency_ms),
     }
-    d_p = np.asarray(pred.d_p_n, dtype=float)
+    prior = getattr(pipeline_config, "profile", None)
+    d_p = np.asarray(pred.d_p_n if prior is None else predictor.disturbance(pred.mass_kg, profile=prior)[1],
+                     dtype=float)
     if force_class is not None:
         if force_class not in predictor.classes:
             raise ImageFeedforwardError(f"--force-class {force_class}: classes are {list(predictor.classes)}")
         mass = predictor.class_mass_kg[predictor.classes.index(force_class)]
-        d_p = np.asarray(predictor.disturbance(mass)[1], dtype=float)
+        d_p = np.asarray(predictor.disturbance(mass, profile=prior)[1], dtype=float)
         summary["flown_class"], summary["flown_mass_kg"] = force_class, float(mass)
         _LOG.info("class forced to %d (%.2f kg) instead of the predicted %d", force_class, mass, pred.class_k)
     else:

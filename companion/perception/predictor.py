@@ -180,12 +180,16 @@ class Predictor:
         batch = np.stack([preprocess(img) for img in images])
         return predict_proba(self.cnn, batch)
 
-    def disturbance(self, mass_kg: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(d_out_n, d_p_n)`` for a box of ``mass_kg`` (N, z up, sample 0 = grasp command)."""
+    def disturbance(self, mass_kg: float, *, profile: DisturbanceProfile | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(d_out_n, d_p_n)`` for a box of ``mass_kg`` (N, z up, sample 0 = grasp command).
+
+        ``profile`` replaces the configured prior about the load's shape and timing.
+        """
         from models.lstm import predict_sequence
 
         c = self.config
-        d_out = c.profile.box_force_n(mass_kg, ts_s=c.sample_time_s, t_carry_s=c.t_carry_s,
+        d_out = (profile or c.profile).box_force_n(mass_kg, ts_s=c.sample_time_s, t_carry_s=c.t_carry_s,
                                       n_samples=c.n_samples, gravity_m_s2=c.gravity_m_s2)
         return d_out, predict_sequence(self.lstm, d_out)
 

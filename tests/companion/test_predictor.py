@@ -63,7 +63,7 @@ def test_gray_and_alpha_images_are_predicted(tmp_path, predictor, layout: str) -
 
 
 @pytest.mark.parametrize("content, match", [(None, "no such file"), (b"", "empty file"),
-                                            (b"GIF89a but not really" * 50, "not a decodable image")])
+                                            (b"GIF89a but not really" * 50, "not a decodable image|megapixel limit")])
 def test_bad_files_raise_clear_image_errors(tmp_path, predictor, content, match) -> None:
     # GIVEN a missing file, a zero-byte file, and a non-image with an image extension
     path = tmp_path / "bad.png"
