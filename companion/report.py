@@ -156,7 +156,8 @@ def flight_metrics(rec: FlightRecord, *, mode: str, crashed: bool, grasp_time_s:
     z = rec["z_m"] if len(rec) else np.zeros(0)
     span = (t >= takeoff_duration_s) & (t <= land_time_s) & np.isfinite(z)
     min_z = float(np.min(z[span])) if np.any(span) else math.nan
-    rms = float(np.sqrt(np.mean(e[span] ** 2))) if np.any(span) else math.nan
+    err_span = span & np.isfinite(e)  # invalid rows (no setpoint) carry NaN errors: skip them
+    rms = float(np.sqrt(np.mean(e[err_span] ** 2))) if np.any(err_span) else math.nan
     return {
         "mode": mode,
         "crashed": bool(crashed),
