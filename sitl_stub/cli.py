@@ -91,8 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="mass of the box DO_GRIPPER grabs (default 0.5, or the --params value)")
     sim.add_argument("--payload-transient-s", type=_positive, default=None, metavar="S",
                      help="time for the box's weight to build up after a grab (default 1.0)")
-    sim.add_argument("--sensor-noise", choices=("default", "none"), default="default",
-                     help="estimate noise: the default model, or none (estimates equal the truth)")
+    sim.add_argument("--sensor-noise", choices=("default", "none", "legacy"), default="default",
+                     help="estimate noise: the default model (calibrated on a real hover), none (estimates "
+                          "equal the truth) or legacy (the earlier model, accel 0.05 m/s^2)")
     sim.add_argument("--gripper-ack", choices=("immediate", "px4"), default="immediate",
                      help="DO_GRIPPER acks: ACCEPTED at once (default; MAVSDK-safe) or IN_PROGRESS then "
                           "ACCEPTED as real PX4")
@@ -162,6 +163,9 @@ def _stub_params(args):
         params = replace_checked(params, payload=replace_checked(params.payload, **payload))
     if args.sensor_noise == "none":
         params = replace_checked(params, sensors=SensorNoise.none())
+    elif args.sensor_noise == "legacy":
+        params = replace_checked(params, sensors=replace_checked(SensorNoise.legacy(),
+                                                                 noise_scale=params.sensors.noise_scale))
     return params
 
 

@@ -259,16 +259,22 @@ class SensorNoise:
     are low-pass, so their errors are coloured, not white. Attitude error is a small rotation
     (body axes) with the same sigma on each axis.
 
+    The defaults of z, vz and az are calibrated on a real PX4 quad X hover (FMU-V6C, PX4 v1.15.1):
+    a no-box stub hover shows the same spread about a 1 s moving average as that log (z 3.7 mm,
+    vz 18 mm/s at 10 Hz; az 4.9 m/s^2 at EKF2's 111 Hz, a vibrating airframe), see
+    ``docs/noise_calibration.md`` and ``bench/bench_noise_calibration.py``. Attitude and rate
+    errors are not calibrated. :meth:`legacy` is the earlier, uncalibrated model (accel 0.05 m/s^2).
+
     Attributes
     ----------
     enabled : bool
         False is the ``none`` preset: estimates equal the truth exactly. Default true.
     pos_sigma_m : float
-        Position error per NED axis. Default 0.003, range [0, 10], m.
+        Position error per NED axis. Default 0.004, range [0, 10], m.
     pos_tau_s : float
         Its correlation time. Default 1.0, range (0, 1000], s.
     vel_sigma_m_s : float
-        Velocity error per NED axis. Default 0.015, range [0, 10], m/s.
+        Velocity error per NED axis. Default 0.010, range [0, 10], m/s.
     vel_tau_s : float
         Its correlation time. Default 0.2, range (0, 1000], s.
     att_sigma_rad : float
@@ -280,24 +286,25 @@ class SensorNoise:
     rate_tau_s : float
         Its correlation time. Default 0.02, range (0, 1000], s.
     accel_sigma_m_s2 : float
-        NED acceleration error per axis. Default 0.05, range [0, 100], m/s^2.
+        NED acceleration error per axis (mostly airframe vibration seen by the IMU). Default 5.2,
+        range [0, 100], m/s^2.
     accel_tau_s : float
-        Its correlation time. Default 0.02, range (0, 1000], s.
+        Its correlation time. Default 0.023, range (0, 1000], s.
     noise_scale : float
         Multiplies every sigma (a world factor of the campaigns). Default 1.0, range [0, 100].
     """
 
     enabled: bool = True
-    pos_sigma_m: float = 0.003
+    pos_sigma_m: float = 0.004
     pos_tau_s: float = 1.0
-    vel_sigma_m_s: float = 0.015
+    vel_sigma_m_s: float = 0.010
     vel_tau_s: float = 0.2
     att_sigma_rad: float = 0.0035
     att_tau_s: float = 0.5
     rate_sigma_rad_s: float = 0.005
     rate_tau_s: float = 0.02
-    accel_sigma_m_s2: float = 0.05
-    accel_tau_s: float = 0.02
+    accel_sigma_m_s2: float = 5.2
+    accel_tau_s: float = 0.023
     noise_scale: float = param(1.0, "1", 0.0, 100.0)
 
     def __post_init__(self) -> None:
@@ -313,6 +320,13 @@ class SensorNoise:
     def none(cls) -> "SensorNoise":
         """The ``none`` preset: no noise, estimates are the truth."""
         return cls(enabled=False)
+
+    @classmethod
+    def legacy(cls) -> "SensorNoise":
+        """The ``legacy`` preset: the earlier, uncalibrated defaults (position 3 mm / 1 s, velocity
+        1.5 cm/s / 0.2 s, acceleration 0.05 m/s^2 / 0.02 s; attitude and rates as the defaults)."""
+        return cls(pos_sigma_m=0.003, pos_tau_s=1.0, vel_sigma_m_s=0.015, vel_tau_s=0.2,
+                   accel_sigma_m_s2=0.05, accel_tau_s=0.02)
 
 
 @dataclass(frozen=True)
