@@ -16,6 +16,7 @@ from companion.control.hte import HteParams
 from companion.control.indi import IndiParams
 from companion.control.profile import DisturbanceProfile
 from companion.control.thrust import ThrustLimits
+from mavkit.config import check_ranges, param
 
 __all__ = ["OBSERVERS", "PipelineConfig", "SafetyLimits", "VehicleModel"]
 
@@ -42,20 +43,13 @@ class VehicleModel:
         the motors. Default 0.03 (the stub's airframe), range [0, 0.5], s.
     """
 
-    mass_kg: float = 1.2
-    hover_thrust_norm: float = 0.5
-    gravity_m_s2: float = 9.81
-    motor_time_constant_s: float = 0.03
+    mass_kg: float = param(1.2, "kg", 0.0, 100.0, lo_open=True)
+    hover_thrust_norm: float = param(0.5, "1", 0.0, 1.0, lo_open=True, hi_open=True)
+    gravity_m_s2: float = param(9.81, "m/s^2", 0.0, 30.0, lo_open=True)
+    motor_time_constant_s: float = param(0.03, "s", 0.0, 0.5)
 
     def __post_init__(self) -> None:
-        if not (0.0 < self.mass_kg <= 100.0):
-            raise ValueError(f"mass_kg must be in (0, 100], got {self.mass_kg}")
-        if not (0.0 < self.hover_thrust_norm < 1.0):
-            raise ValueError(f"hover_thrust_norm must be in (0, 1), got {self.hover_thrust_norm}")
-        if not (0.0 < self.gravity_m_s2 <= 30.0):
-            raise ValueError(f"gravity_m_s2 must be in (0, 30], got {self.gravity_m_s2}")
-        if not (0.0 <= self.motor_time_constant_s <= 0.5):
-            raise ValueError(f"motor_time_constant_s must be in [0, 0.5], got {self.motor_time_constant_s}")
+        check_ranges(self)
 
 
 @dataclass(frozen=True)
@@ -87,32 +81,17 @@ class SafetyLimits:
         ``max_invalid_steps`` then ends it). Default 50, range [1, 100000].
     """
 
-    max_abs_position_m: float = 10000.0
-    max_speed_m_s: float = 100.0
-    quat_norm_tolerance: float = 0.01
-    max_reference_offset_m: float = 1000.0
-    max_sample_gap_s: float = 0.5
-    max_accel_m_s2: float = 60.0
-    resync_samples: int = 3
-    max_consecutive_dropped: int = 50
+    max_abs_position_m: float = param(10000.0, "m", 0.0, 1e6, lo_open=True)
+    max_speed_m_s: float = param(100.0, "m/s", 0.0, 1000.0, lo_open=True)
+    quat_norm_tolerance: float = param(0.01, "1", 0.0, 0.5, lo_open=True)
+    max_reference_offset_m: float = param(1000.0, "m", 0.0, 1e6, lo_open=True)
+    max_sample_gap_s: float = param(0.5, "s", 0.0, 60.0, lo_open=True)
+    max_accel_m_s2: float = param(60.0, "m/s^2", 0.0, 1000.0, lo_open=True)
+    resync_samples: int = param(3, "", 1, 100)
+    max_consecutive_dropped: int = param(50, "", 1, 100000)
 
     def __post_init__(self) -> None:
-        if not (0.0 < self.max_abs_position_m <= 1e6):
-            raise ValueError(f"max_abs_position_m must be in (0, 1e6], got {self.max_abs_position_m}")
-        if not (0.0 < self.max_speed_m_s <= 1000.0):
-            raise ValueError(f"max_speed_m_s must be in (0, 1000], got {self.max_speed_m_s}")
-        if not (0.0 < self.quat_norm_tolerance <= 0.5):
-            raise ValueError(f"quat_norm_tolerance must be in (0, 0.5], got {self.quat_norm_tolerance}")
-        if not (0.0 < self.max_reference_offset_m <= 1e6):
-            raise ValueError(f"max_reference_offset_m must be in (0, 1e6], got {self.max_reference_offset_m}")
-        if not (0.0 < self.max_sample_gap_s <= 60.0):
-            raise ValueError(f"max_sample_gap_s must be in (0, 60], got {self.max_sample_gap_s}")
-        if not (0.0 < self.max_accel_m_s2 <= 1000.0):
-            raise ValueError(f"max_accel_m_s2 must be in (0, 1000], got {self.max_accel_m_s2}")
-        if not (1 <= self.resync_samples <= 100):
-            raise ValueError(f"resync_samples must be in [1, 100], got {self.resync_samples}")
-        if not (1 <= self.max_consecutive_dropped <= 100000):
-            raise ValueError(f"max_consecutive_dropped must be in [1, 100000], got {self.max_consecutive_dropped}")
+        check_ranges(self)
 
 
 @dataclass(frozen=True)
@@ -147,16 +126,16 @@ class PipelineConfig:
     """
 
     observer: Literal["none", "cdob", "hte", "indi"] = "cdob"
-    sample_time_s: float = 0.01
-    observer_min_height_m: float = 0.05
-    hte_accel_lpf_hz: float = 5.0
-    liftoff_ramp_n_s: float = 4.0
-    liftoff_margin_m: float = 0.15
+    sample_time_s: float = param(0.01, "s", 0.001, 0.1)
+    observer_min_height_m: float = param(0.05, "m", -1000.0, 1000.0)
+    hte_accel_lpf_hz: float = param(5.0, "Hz", 0.0, 50.0, lo_open=True)
+    liftoff_ramp_n_s: float = param(4.0, "N/s", 0.0, 50.0)
+    liftoff_margin_m: float = param(0.15, "m", 0.0, 10.0)
     hte_px4_z_loop: bool = True
-    px4_mpc_z_p_1_s: float = 1.0
-    px4_mpc_z_vel_p_acc_1_s: float = 4.0
-    px4_mpc_z_vel_i_acc_1_s2: float = 2.0
-    px4_vel_i_limit_n: float = 6.0
+    px4_mpc_z_p_1_s: float = param(1.0, "1/s", 0.0, 10.0, lo_open=True)
+    px4_mpc_z_vel_p_acc_1_s: float = param(4.0, "1/s", 0.0, 20.0, lo_open=True)
+    px4_mpc_z_vel_i_acc_1_s2: float = param(2.0, "1/s^2", 0.0, 20.0)
+    px4_vel_i_limit_n: float = param(6.0, "N", 0.0, 100.0)
     vehicle: VehicleModel = field(default_factory=VehicleModel)
     baseline: BaselineParams = field(default_factory=BaselineParams)
     dob: DobParams = field(default_factory=DobParams)
@@ -169,20 +148,4 @@ class PipelineConfig:
     def __post_init__(self) -> None:
         if self.observer not in OBSERVERS:
             raise ValueError(f"observer must be one of {', '.join(OBSERVERS)}, got {self.observer!r}")
-        if not (0.001 <= self.sample_time_s <= 0.1):
-            raise ValueError(f"sample_time_s must be in [0.001, 0.1], got {self.sample_time_s}")
-        if not (-1000.0 <= self.observer_min_height_m <= 1000.0):
-            raise ValueError(f"observer_min_height_m must be in [-1000, 1000], got {self.observer_min_height_m}")
-        for name, lo, hi in (("px4_mpc_z_p_1_s", 0.0, 10.0), ("px4_mpc_z_vel_p_acc_1_s", 0.0, 20.0)):
-            if not (lo < getattr(self, name) <= hi):
-                raise ValueError(f"{name} must be in ({lo}, {hi}], got {getattr(self, name)}")
-        if not (0.0 <= self.px4_mpc_z_vel_i_acc_1_s2 <= 20.0):
-            raise ValueError(f"px4_mpc_z_vel_i_acc_1_s2 must be in [0, 20], got {self.px4_mpc_z_vel_i_acc_1_s2}")
-        if not (0.0 <= self.liftoff_ramp_n_s <= 50.0):
-            raise ValueError(f"liftoff_ramp_n_s must be in [0, 50], got {self.liftoff_ramp_n_s}")
-        if not (0.0 <= self.liftoff_margin_m <= 10.0):
-            raise ValueError(f"liftoff_margin_m must be in [0, 10], got {self.liftoff_margin_m}")
-        if not (0.0 <= self.px4_vel_i_limit_n <= 100.0):
-            raise ValueError(f"px4_vel_i_limit_n must be in [0, 100], got {self.px4_vel_i_limit_n}")
-        if not (0.0 < self.hte_accel_lpf_hz <= 50.0):
-            raise ValueError(f"hte_accel_lpf_hz must be in (0, 50], got {self.hte_accel_lpf_hz}")
+        check_ranges(self)
