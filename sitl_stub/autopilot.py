@@ -201,6 +201,23 @@ class ParamTable:
         return None
 
 
+#: MAVLink FTP opcodes and errors (PX4 ``MavlinkFTP``): the stub has no file system and answers
+#: every request with a NAK carrying ``kErrUnknownCommand``, as PX4 does for unsupported opcodes.
+FTP_OPCODE_NAK = 129
+FTP_ERR_UNKNOWN_COMMAND = 7
+
+
+def ftp_nak(msg, requester_system: int, requester_component: int) -> mav.MAVLink_file_transfer_protocol_message:
+    """The NAK answer to a FILE_TRANSFER_PROTOCOL request (same session, next sequence number)."""
+    req = bytes(msg.payload)
+    seq = int.from_bytes(req[0:2], "little") if len(req) >= 2 else 0
+    session = req[2] if len(req) > 2 else 0
+    opcode = req[3] if len(req) > 3 else 0
+    header = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_OPCODE_NAK, 1, opcode, 0, 0, 0)
+    payload = header + bytes([FTP_ERR_UNKNOWN_COMMAND]) + bytes(251 - len(header) - 1)
+    return mav.MAVLink_file_transfer_protocol_message(0, requester_system, requester_component, list(payload))
+
+
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
@@ -455,6 +472,13 @@ class Autopilot:
         elif kind == mav.MAVLINK_MSG_ID_PARAM_SET:
             if self._for_me(msg.target_system, msg.target_component):
                 self._on_param_set(msg)
+        elif kind == mav.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL:
+            if msg.target_network == 0 and self._for_me(msg.target_system, msg.target_component):
+                self._pending.append(ftp_nak(msg, msg.get_srcSystem(), msg.get_srcComponent()))
+        elif kind == mav.MAVLINK_MSG_ID_MISSION_REQUEST_LIST:
+            if self._for_me(msg.target_system, msg.target_component):   # no mission stored: an empty list
+                self._pending.append(mav.MAVLink_mission_count_message(
+                    msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))
         return self._take()
 
     def _for_me(self, target_system: int, target_component: int) -> bool:

@@ -52,6 +52,10 @@ CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILI
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+# MISSION_INT as PX4 (the stub stores no mission: MISSION_REQUEST_LIST gets an empty count). FTP is
+# not claimed (FILE_TRANSFER_PROTOCOL requests get a NAK, as PX4 gives for unsupported opcodes). Subsystems not present are not reported unhealthy
+# (a ground station reads a clear GEOFENCE health bit as a fence breach).
+_HEALTH_OF_ABSENT = mav.MAV_SYS_STATUS_GEOFENCE
 _FLIGHT_SW_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255   # "1.14.0 official"
 
 
@@ -182,7 +186,7 @@ class Telemetry:
         return max(5, 100 - ms // 36_000)          # 1 % per 36 s of flight-sim time
 
     def _sys_status(self, ms: int):
-        return mav.MAVLink_sys_status_message(_SENSORS, _SENSORS, _SENSORS, 250, 16_200, -1,
+        return mav.MAVLink_sys_status_message(_SENSORS, _SENSORS, _SENSORS | _HEALTH_OF_ABSENT, 250, 16_200, -1,
                                               self._battery_remaining(ms), 0, 0, 0, 0, 0, 0)
 
     def _home(self, ms: int):

@@ -355,7 +355,6 @@ class Px4Session:
             self._on_heartbeat(msg, now)
             return
         if not self.state.heartbeats:  # nothing but the autopilot's HEARTBEAT identifies it
-            self._foreign_ids += 1
             return
         if mid == _MSG_LOCAL_POSITION_NED:
             if not self._plausible_time(msg.time_boot_ms, now):
