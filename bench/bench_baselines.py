@@ -11,6 +11,9 @@ released at 15 s, one without the box. Figures:
 * ``box_peak_noise_free_m``: the same on noise-free sensors (the deterministic part);
 * ``min_z_m``: lowest true height from the grasp to the end, reference 1 m.
 
+``--select`` first applies the rule of :data:`companion.control.pipeline.MODE_DOB` to each
+``cdob`` variant: the widest Q bandwidth (0.1 Hz steps) whose no-box thrust noise stays <= 2 %.
+
 Run ``python -m bench.bench_baselines`` (prints the table, writes ``bench/results/baselines.json``).
 """
 
@@ -49,6 +52,42 @@ def measure(mode: str, seed: int = 1, *, noise: bool = True) -> dict:
     }
 
 
+def nobox_thrust_noise_pct(mode: str, q_bandwidth_hz: float, seed: int = 1) -> float:
+    """Steady no-box hover thrust noise (% of hover) of ``mode`` with its DOB's Q at ``q_bandwidth_hz``."""
+    from companion.control.pipeline import MODE_DOB, config_for_mode
+    from companion.report import thrust_noise_pct
+    from lab.inprocess import simulate_payload_hover
+    from sitl_stub.params import StubParams
+
+    cfg = config_for_mode(mode, dob=dataclasses.replace(MODE_DOB[mode], q_bandwidth_hz=q_bandwidth_hz))
+    r = simulate_payload_hover(cfg, StubParams(), seed, duration_s=GRASP_S + 2.0, t_grasp_s=None, t_release_s=None)
+    return thrust_noise_pct(r.t_s, r.thrust_norm, GRASP_S)
+
+
+def widest_q_bandwidth_hz(mode: str, budget_pct: float = 2.0, *, seed: int = 1, lo_hz: float = 0.1,
+                          hi_hz: float = 8.0, step_hz: float = 0.1) -> tuple[float, float]:
+    """The rule of :data:`companion.control.pipeline.MODE_DOB`: the widest Q bandwidth (``step_hz``
+    grid) whose no-box thrust noise stays <= ``budget_pct``; bisection (the noise grows with the
+    bandwidth). Returns (bandwidth Hz, its noise %); (lo_hz, noise) when even lo_hz exceeds it."""
+    grid = np.round(np.arange(lo_hz, hi_hz + 1e-9, step_hz), 3)
+    a, b = 0, grid.size - 1
+    noise = {}
+    def ok(i: int) -> bool:
+        noise[i] = nobox_thrust_noise_pct(mode, float(grid[i]), seed)
+        return noise[i] <= budget_pct
+    if not ok(a):
+        return float(grid[a]), noise[a]
+    if ok(b):
+        return float(grid[b]), noise[b]
+    while b - a > 1:
+        m = (a + b) // 2
+        if ok(m):
+            a = m
+        else:
+            b = m
+    return float(grid[a]), noise[a]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the table and write the JSON."""
     from companion.control.pipeline import MODES
@@ -57,7 +96,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", nargs="*", default=[m for m in MODES if m != "idob"])
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default="bench/results/baselines.json")
+    ap.add_argument("--select", action="store_true",
+                    help="first apply the Q-bandwidth rule (widest Q with no-box thrust noise <= 2 %%) to each cdob variant")
     args = ap.parse_args(argv)
+    if args.select:
+        for mode in ("cdob-paper", "cdob-vel", "cdob-acc"):
+            bw, pct = widest_q_bandwidth_hz(mode, seed=args.seed)
+            print(f"{mode:12s} widest Q meeting 2 %: {bw:.1f} Hz (thrust noise {pct:.2f} %)", flush=True)
     rows = []
     for mode in args.modes:
         r = measure(mode, args.seed)
