@@ -10,10 +10,11 @@ import math
 import pytest
 
 from companion.control.settings import PipelineConfig, SafetyLimits, VehicleModel
+from companion.control.thrust import ThrustLimits
 from mavkit.config import ConfigError
 
 #: The parameter dataclasses whose ranges are declared in field metadata.
-CONVERTED: list[type] = [VehicleModel, SafetyLimits, PipelineConfig]
+CONVERTED: list[type] = [VehicleModel, SafetyLimits, PipelineConfig, ThrustLimits]
 
 
 def _ranged_fields() -> list[tuple[type, dataclasses.Field]]:

@@ -13,6 +13,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from mavkit.config import check_ranges, param
+
 __all__ = ["ThrustLimits", "ThrustModel", "ThrustCommand"]
 
 
@@ -23,18 +25,19 @@ class ThrustLimits:
     Attributes
     ----------
     min_thrust_norm : float
-        Lowest thrust sent (keeps attitude authority). Default 0.05, range [0, max), unitless.
+        Lowest thrust sent (keeps attitude authority). Default 0.05, range [0, 1), below max, unitless.
     max_thrust_norm : float
-        Highest thrust sent. Default 1.0, range (min, 1], unitless.
+        Highest thrust sent. Default 1.0, range (0, 1], above min, unitless.
     """
 
-    min_thrust_norm: float = 0.05
-    max_thrust_norm: float = 1.0
+    min_thrust_norm: float = param(0.05, "1", 0.0, 1.0, hi_open=True)
+    max_thrust_norm: float = param(1.0, "1", 0.0, 1.0, lo_open=True)
 
     def __post_init__(self) -> None:
-        if not (0.0 <= self.min_thrust_norm < self.max_thrust_norm <= 1.0):
+        check_ranges(self)
+        if not self.min_thrust_norm < self.max_thrust_norm:
             raise ValueError(
-                f"need 0 <= min_thrust_norm < max_thrust_norm <= 1, got {self.min_thrust_norm}, {self.max_thrust_norm}"
+                f"need min_thrust_norm < max_thrust_norm, got {self.min_thrust_norm}, {self.max_thrust_norm}"
             )
 
 
