@@ -36,6 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from mavkit.config import check_ranges, param
+
 __all__ = [
     "BaselineParams",
     "PaperState",
@@ -74,25 +76,20 @@ class BaselineParams:
         ``u1`` when tilted. Default True.
     """
 
-    kp_z_1_s2: float = 1.0
-    kd_z_1_s: float = 1.0
-    kp_xy_1_s2: float = 1.0
-    kd_xy_1_s: float = 1.0
-    max_tilt_rad: float = 0.6
-    min_accel_up_m_s2: float = 2.0
-    max_accel_up_m_s2: float = 20.0
+    kp_z_1_s2: float = param(1.0, "1/s^2", 0.0, 100.0, lo_open=True)
+    kd_z_1_s: float = param(1.0, "1/s", 0.0, 50.0, lo_open=True)
+    kp_xy_1_s2: float = param(1.0, "1/s^2", 0.0, 100.0, lo_open=True)
+    kd_xy_1_s: float = param(1.0, "1/s", 0.0, 50.0, lo_open=True)
+    max_tilt_rad: float = param(0.6, "rad", 0.0, 1.2, lo_open=True)
+    min_accel_up_m_s2: float = param(2.0, "m/s^2", 0.0, 100.0, lo_open=True, hi_open=True)
+    max_accel_up_m_s2: float = param(20.0, "m/s^2", 0.0, 100.0, lo_open=True)
     tilt_compensation: bool = True
 
     def __post_init__(self) -> None:
-        for name, hi in (("kp_z_1_s2", 100.0), ("kd_z_1_s", 50.0), ("kp_xy_1_s2", 100.0), ("kd_xy_1_s", 50.0)):
-            v = getattr(self, name)
-            if not (0.0 < v <= hi):
-                raise ValueError(f"{name} must be in (0, {hi}], got {v}")
-        if not (0.0 < self.max_tilt_rad <= 1.2):
-            raise ValueError(f"max_tilt_rad must be in (0, 1.2], got {self.max_tilt_rad}")
-        if not (0.0 < self.min_accel_up_m_s2 < self.max_accel_up_m_s2 <= 100.0):
+        check_ranges(self)
+        if not self.min_accel_up_m_s2 < self.max_accel_up_m_s2:
             raise ValueError(
-                "need 0 < min_accel_up_m_s2 < max_accel_up_m_s2 <= 100, "
+                "need min_accel_up_m_s2 < max_accel_up_m_s2, "
                 f"got {self.min_accel_up_m_s2}, {self.max_accel_up_m_s2}"
             )
 
