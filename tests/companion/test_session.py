@@ -53,6 +53,7 @@ def _peer_main(argv: list[str]) -> int:
     ap.add_argument("--port", type=int, required=True, help="companion's udpin port (we send first)")
     ap.add_argument("--summary", type=Path, required=True)
     ap.add_argument("--drop-acks", type=int, default=0, help="ignore the first N copies of each command")
+    ap.add_argument("--lose-acks", action="store_true", help="act on commands but never send the ACK")
     ap.add_argument("--gripper-in-progress", action="store_true")
     ap.add_argument("--garbage", action="store_true", help="send a garbage datagram before each packet burst")
     ap.add_argument("--silence-at-s", type=float, default=-1.0, help="go silent this long after offboard")
@@ -157,7 +158,8 @@ def _peer_main(argv: list[str]) -> int:
                                 continue
                         else:
                             res = ml.MAV_RESULT_UNSUPPORTED
-                        ack(m.command, res, 0, *src)
+                        if not args.lose_acks:
+                            ack(m.command, res, 0, *src)
         except BlockingIOError:
             pass
         sp_count_window = [s for s in sp_count_window if now - s < 1.0]
@@ -685,3 +687,58 @@ async def test_stub_gripper_acks(tmp_path, gripper_ack):
 
 if __name__ == "__main__":
     raise SystemExit(_peer_main(sys.argv[1:]))
+
+
+# ====================================================================== lossy links and strangers
+async def test_lost_acks_are_confirmed_by_heartbeat_state(peer_factory):
+    # GIVEN an autopilot that acts on every command but whose ACKs are all lost
+    peer = peer_factory("--lose-acks")
+    async with Px4Session(_config(peer.port, command_timeout_s=0.2)) as s:
+        await s.wait_ready(10.0)
+        # WHEN arming and switching to AUTO.LOITER
+        arm = await s.arm()
+        mode = await s.set_mode(PX4_AUTO_LOITER)
+        # THEN both succeed because HEARTBEAT shows the requested state, and that is counted
+        assert arm.accepted and mode.accepted and s.state.armed and s.state.mode == PX4_AUTO_LOITER
+        assert s.stats.commands_confirmed_by_state == 2
+        # AND SET_MESSAGE_INTERVAL without an ACK is a warning, not an error (the default stream flows)
+        assert await s.set_message_interval(32, 50.0) is None
+        assert s.stats.message_interval_failures == 1
+        with pytest.raises(CommandTimeout, match="SET_MESSAGE_INTERVAL"):
+            await s.set_message_interval(32, 50.0, required=True)
+
+
+async def test_retries_back_off_within_the_total_bound(peer_factory):
+    # GIVEN an autopilot that never answers WHEN a command is sent with the defaults
+    peer = peer_factory("--drop-acks", "100")
+    async with Px4Session(_config(peer.port, command_timeout_s=0.5, command_total_s=5.0)) as s:
+        await s.wait_ready(10.0)
+        with pytest.raises(CommandTimeout) as info:
+            await s.command_checked(31010, 1.0)
+    # THEN it was resent with growing waits (0.5, 0.75, 1.125, 1.69 s, then what is left of the 5 s):
+    # 5 sends on an idle machine, never more than 5 (8 would fit with fixed 0.5 s waits), never fewer than 3
+    sends = [c for c in peer.summary()["commands"] if c[0] == 31010]
+    assert 3 <= len(sends) <= 5
+    assert f"after {len(sends)} attempt(s)" in str(info.value)
+    assert [c[1] for c in sends] == list(range(len(sends)))
+
+
+async def test_a_strangers_heartbeat_does_not_steal_the_link(peer_factory):
+    # GIVEN a session locked onto its autopilot
+    peer = peer_factory()
+    async with Px4Session(_config(peer.port)) as s:
+        await s.wait_ready(10.0)
+        locked = s.transport.peer
+        mode = s.state.mode
+        # WHEN a stranger sends PX4 HEARTBEATs as system 1 claiming AUTO.LAND and armed
+        codec = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+            for _ in range(20):
+                hb = codec.heartbeat_encode(2, mavlink2.MAV_AUTOPILOT_PX4, 129, 4 << 16 | 6 << 24, 4)
+                stranger.sendto(hb.pack(codec), ("127.0.0.1", peer.port))
+                await asyncio.sleep(0.01)
+        await asyncio.sleep(0.3)
+        # THEN the state still comes from the autopilot, replies still go to it, the drops are counted
+        assert s.state.mode == mode and not s.state.armed
+        assert s.transport.peer == locked
+        assert s.stats.rx_foreign_dropped >= 20
