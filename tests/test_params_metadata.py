@@ -10,12 +10,13 @@ import math
 import pytest
 
 from companion.control.baseline import BaselineParams
+from companion.control.dob import DobParams
 from companion.control.settings import PipelineConfig, SafetyLimits, VehicleModel
 from companion.control.thrust import ThrustLimits
 from mavkit.config import ConfigError
 
 #: The parameter dataclasses whose ranges are declared in field metadata.
-CONVERTED: list[type] = [VehicleModel, SafetyLimits, PipelineConfig, ThrustLimits, BaselineParams]
+CONVERTED: list[type] = [VehicleModel, SafetyLimits, PipelineConfig, ThrustLimits, BaselineParams, DobParams]
 
 
 def _ranged_fields() -> list[tuple[type, dataclasses.Field]]:

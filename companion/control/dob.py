@@ -59,6 +59,8 @@ import scipy.signal
 from numpy.polynomial import polynomial as P
 from numpy.typing import NDArray
 
+from mavkit.config import check_ranges, param
+
 __all__ = ["DobParams", "StateSpace", "ConventionalDob", "nominal_plant_zoh", "q_denominator", "q_numerator"]
 
 StateSpace = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
@@ -101,12 +103,12 @@ class DobParams:
 
     q_kind: Literal["binomial", "butterworth", "delay"] = "binomial"
     plant_input: Literal["height", "velocity", "acceleration"] = "height"
-    q_order: int = 4
-    q_bandwidth_hz: float = 0.9
-    q_type: int = 3
-    q_nyquist_zeros: int = 1
-    d_hat_min_n: float = -12.0
-    d_hat_max_n: float = 12.0
+    q_order: int = param(4, "", 2, 8)
+    q_bandwidth_hz: float = param(0.9, "Hz", 0.0, 20.0, lo_open=True)
+    q_type: int = param(3, "", 1, 3)
+    q_nyquist_zeros: int = param(1, "", 0, 4)
+    d_hat_min_n: float = param(-12.0, "N")
+    d_hat_max_n: float = param(12.0, "N")
 
     def __post_init__(self) -> None:
         if self.q_kind not in ("binomial", "butterworth", "delay"):
@@ -115,14 +117,9 @@ class DobParams:
             raise ValueError(f"plant_input must be 'height', 'velocity' or 'acceleration', got {self.plant_input!r}")
         if self.q_kind == "delay" and self.plant_input != "height":
             raise ValueError("q_kind 'delay' (the paper's Q = z^-1) needs plant_input 'height'")
-        if not (2 <= self.q_order <= 8):
-            raise ValueError(f"q_order must be in [2, 8], got {self.q_order}")
-        if not (0.0 < self.q_bandwidth_hz <= 20.0):
-            raise ValueError(f"q_bandwidth_hz must be in (0, 20], got {self.q_bandwidth_hz}")
-        if not (1 <= self.q_type <= min(3, self.q_order - 1)):
-            raise ValueError(f"q_type must be in [1, min(3, q_order - 1)] = [1, {min(3, self.q_order - 1)}], got {self.q_type}")
-        if not (0 <= self.q_nyquist_zeros <= 4):
-            raise ValueError(f"q_nyquist_zeros must be in [0, 4], got {self.q_nyquist_zeros}")
+        check_ranges(self)
+        if not self.q_type <= self.q_order - 1:
+            raise ValueError(f"q_type must be <= q_order - 1 = {self.q_order - 1}, got {self.q_type}")
         if not (self.d_hat_min_n < self.d_hat_max_n):
             raise ValueError(f"need d_hat_min_n < d_hat_max_n, got {self.d_hat_min_n}, {self.d_hat_max_n}")
 
