@@ -10,13 +10,17 @@ import math
 import pytest
 
 from companion.control.baseline import BaselineParams
+from companion.control.compensators import LiftoffAssistParams, Px4ZLoopParams
 from companion.control.dob import DobParams
+from companion.control.indi import IndiParams
 from companion.control.settings import PipelineConfig, SafetyLimits, VehicleModel
 from companion.control.thrust import ThrustLimits
+from companion.mission import MissionConfig
 from mavkit.config import ConfigError
 
 #: The parameter dataclasses whose ranges are declared in field metadata.
-CONVERTED: list[type] = [VehicleModel, SafetyLimits, PipelineConfig, ThrustLimits, BaselineParams, DobParams]
+CONVERTED: list[type] = [VehicleModel, SafetyLimits, PipelineConfig, ThrustLimits, BaselineParams, DobParams,
+                         IndiParams, Px4ZLoopParams, LiftoffAssistParams, MissionConfig]
 
 
 def _ranged_fields() -> list[tuple[type, dataclasses.Field]]:
