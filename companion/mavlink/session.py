@@ -48,6 +48,7 @@ from companion.mavlink.messages import (
     SysStatus, TelemetrySample, VehicleState, decode_px4_mode,
 )
 from companion.mavlink.commands import CommandChannel, wait_future
+from companion.mavlink.fanout import Fanout
 from companion.mavlink.supervisor import (
     Closed, Emit, Heartbeat, ModeRequested, ModeRequestEnded, OffboardConfirmed, OffboardSupervisor,
     OperatorAllows, Received, RequestMode, RequestOffboard, SetpointSent, Tick,
@@ -111,10 +112,9 @@ class Px4Session:
         self._ready: asyncio.Future | None = None
         self._commands: CommandChannel | None = None
         self._mode_waiters: list[tuple[FlightMode, asyncio.Future]] = []
-        self._telemetry_callbacks: list[TelemetryCallback] = []
-        self._event_callbacks: list[EventCallback] = []
-        self._telemetry_queue: asyncio.Queue | None = None
-        self._event_queue: asyncio.Queue | None = None
+        self._telemetry: Fanout[TelemetrySample] = Fanout("telemetry", self.config.telemetry_queue_len,
+                                                          always_queue=False)
+        self._events: Fanout[SessionEvent] = Fanout("event", self.config.event_queue_len, always_queue=True)
         self._closed = False
         self._sup = OffboardSupervisor(self.config)
         self._timer: asyncio.TimerHandle | None = None
@@ -134,7 +134,6 @@ class Px4Session:
         self._loop = asyncio.get_running_loop()
         cfg = self.config
         self._ready = self._loop.create_future()
-        self._event_queue = asyncio.Queue(cfg.event_queue_len)
         self._transport = await open_transport(
             cfg.url, self._on_message, source_system=cfg.system_id, source_component=cfg.component_id,
             tlog_path=cfg.tlog_path or None, signing_key=cfg.signing_key, signing_link_id=cfg.signing_link_id)
@@ -206,9 +205,8 @@ class Px4Session:
         if self._ready is not None and not self._ready.done():
             self._ready.set_exception(err)
             self._ready.exception()  # mark retrieved
-        for queue in (self._telemetry_queue, self._event_queue):
-            if queue is not None:
-                _put_dropping_oldest(queue, None)
+        self._telemetry.close()
+        self._events.close()
         if self._transport is not None:
             await self._transport.close()
 
@@ -276,71 +274,41 @@ class Px4Session:
 
         Keep it short (it delays reading); exceptions are logged and swallowed.
         """
-        self._telemetry_callbacks.append(callback)
+        self._telemetry.callbacks.append(callback)
 
     def remove_telemetry_callback(self, callback: TelemetryCallback) -> None:
-        self._telemetry_callbacks.remove(callback)
+        self._telemetry.callbacks.remove(callback)
 
     def add_event_callback(self, callback: EventCallback) -> None:
         """Call ``callback(event)`` for every session event (synchronously)."""
-        self._event_callbacks.append(callback)
+        self._events.callbacks.append(callback)
 
-    async def telemetry(self) -> AsyncIterator[TelemetrySample]:
+    def telemetry(self) -> AsyncIterator[TelemetrySample]:
         """Telemetry samples as an async iterator (ends when the session closes).
 
-        One consumer at a time: a new call ends the previous iterator.
-
-        Samples are queued from the moment iteration starts (capacity
-        ``config.telemetry_queue_len``; when the consumer falls behind, the oldest sample is
-        dropped and ``stats.telemetry_queue_overflows`` counts it).
+        One consumer at a time: a new call ends the previous iterator. Samples are queued from
+        the moment iteration starts (capacity ``config.telemetry_queue_len``; when the consumer
+        falls behind, the oldest sample is dropped and ``stats.telemetry_queue_overflows`` counts it).
         """
-        if self._transport is None:
-            raise SessionError("session not started")
-        if self._telemetry_queue is not None:  # a new consumer replaces (and ends) the previous one
-            _put_dropping_oldest(self._telemetry_queue, None)
-        if self._closed:
-            return
-        queue: asyncio.Queue = asyncio.Queue(self.config.telemetry_queue_len)
-        self._telemetry_queue = queue  # samples are queued only while someone iterates
-        try:
-            while True:
-                item = await queue.get()
-                if item is None:
-                    return
-                yield item
-        finally:
-            if self._telemetry_queue is queue:
-                self._telemetry_queue = None
+        self._events_started()
+        return self._telemetry.iterate()
 
-    async def events(self) -> AsyncIterator[SessionEvent]:
+    def events(self) -> AsyncIterator[SessionEvent]:
         """Session events as an async iterator (one consumer; ends when the session closes)."""
-        queue = self._event_queue
-        if queue is None:
-            raise SessionError("session not started")
-        while True:
-            item = await queue.get()
-            if item is None:
-                return
-            yield item
+        return self._events_started().iterate()
 
     async def next_event(self, timeout_s: float) -> SessionEvent | None:
         """The next event from the queue, or None after ``timeout_s`` (or when closed)."""
-        if self._event_queue is None:
+        return await self._events_started().next(timeout_s)
+
+    def _events_started(self) -> Fanout[SessionEvent]:
+        if self._transport is None:
             raise SessionError("session not started")
-        try:
-            return await asyncio.wait_for(self._event_queue.get(), timeout_s)
-        except TimeoutError:
-            return None
+        return self._events
 
     def _emit(self, event: SessionEvent) -> None:
         _LOG.info("event: %s", event)
-        if self._event_queue is not None:
-            _put_dropping_oldest(self._event_queue, event)
-        for cb in self._event_callbacks:
-            try:
-                cb(event)
-            except Exception:
-                _LOG.exception("event callback failed on %s", event)
+        self._events.publish(event)
 
     # ================================================================== receiving
     def _on_message(self, msg: mavlink2.MAVLink_message) -> None:
@@ -406,14 +374,8 @@ class Px4Session:
                                  st.attitude, st.q_ned_frd, st.q_time_boot_ms, now)
         st.last_position = sample
         self._stats.telemetry_samples += 1
-        for cb in self._telemetry_callbacks:
-            try:
-                cb(sample)
-            except Exception:
-                _LOG.exception("telemetry callback failed")
-        queue = self._telemetry_queue
-        if queue is not None and not _put_dropping_oldest(queue, sample):
-            self._stats.telemetry_queue_overflows += 1
+        self._telemetry.publish(sample)
+        self._stats.telemetry_queue_overflows = self._telemetry.overflows
 
     def _on_heartbeat(self, msg: mavlink2.MAVLink_message, now: float) -> None:
         cfg = self.config
@@ -675,17 +637,3 @@ class Px4Session:
         """
         return await self.command_checked(_ML.MAV_CMD_DO_GRIPPER, float(instance), 1.0 if grab else 0.0,
                                           what="grab" if grab else "release")
-
-
-def _put_dropping_oldest(queue: asyncio.Queue, item: object) -> bool:
-    """Put without blocking; when full drop the oldest item. False if something was dropped."""
-    try:
-        queue.put_nowait(item)
-        return True
-    except asyncio.QueueFull:
-        try:
-            queue.get_nowait()
-        except asyncio.QueueEmpty:
-            pass
-        queue.put_nowait(item)
-        return False
