@@ -78,7 +78,8 @@ def _offline_rows(d_p) -> list[Row]:
     import numpy as np
 
     from companion.control.certificate import design_feedforward
-    from companion.control.learning import SynthesisParams, flight_tracking_loop
+    from companion.control.learning import flight_tracking_loop
+    from companion.control.synthesis import SynthesisParams
     from lab.inprocess import simulate_payload_hover
     from sitl_stub.params import SensorNoise, StubParams
 

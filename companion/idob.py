@@ -23,8 +23,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "PlanWorker", "load_predictor",
-           "plan_from_frames", "plan_from_image", "prepare_image_dob", "synthesis_params"]
+__all__ = ["IDOB_MODES", "ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "PlanWorker", "load_predictor",
+           "plan_from_frames", "plan_from_image", "prepare_image_dob", "robust_feedforward", "synthesis_params"]
+
+#: The image-based modes: ``idob`` flies the robust feed-forward (:mod:`companion.control.robust`:
+#: the plan on schedule, re-planned on evidence), ``idob-scheduled`` the plan on schedule only.
+IDOB_MODES = ("idob", "idob-scheduled")
 
 _LOG = logging.getLogger(__name__)
 
@@ -55,6 +59,21 @@ class PlanFeedforward:
         if steps_since_release is None:
             return self.plan.feedforward_at(steps_since_grasp)
         return self.plan.feedforward_at(self.carry_steps + steps_since_release)
+
+
+def robust_feedforward(feedforward: PlanFeedforward, pipeline_config: Any, params: Any = None) -> Any:
+    """A fresh :class:`~companion.control.robust.RobustFeedforward` flying ``feedforward``'s plan.
+
+    One per flight (it keeps the flight's evidence). ``pipeline_config`` is the flight's (the
+    plan's nominal loop, the vehicle's mass and motor lag); ``params`` a ``RobustParams``.
+    """
+    from companion.control.learning import flight_tracking_loop
+    from companion.control.robust import RobustFeedforward
+
+    veh = pipeline_config.vehicle
+    loop = flight_tracking_loop(pipeline_config, actuator_time_constant_s=veh.motor_time_constant_s)
+    return RobustFeedforward(feedforward.plan, feedforward.carry_steps, loop=loop, mass_kg=veh.mass_kg,
+                             motor_time_constant_s=veh.motor_time_constant_s, params=params)
 
 
 @dataclass(frozen=True)
@@ -164,7 +183,7 @@ def synthesis_params(filter_kind: str, pipeline_config: Any) -> Any:
     certificate (60 taps, gamma cap 1.24, no band slack: in-band |E| about 0.047 against the
     0.05 threshold); without the lag the defaults pass.
     """
-    from companion.control.learning import SynthesisParams
+    from companion.control.synthesis import SynthesisParams
 
     if filter_kind == "causal" and pipeline_config.vehicle.motor_time_constant_s > 0.0:
         return SynthesisParams(kind="causal", taps=60, gamma_cap=1.24, band_slack=1.0)
@@ -299,7 +318,10 @@ class PlanWorker:
 
 
 def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], dict | None], PlanWorker]:
-    """The capture hook for ``companion fly --dob idob``, a getter of its summary, and its worker.
+    """The capture hook for ``companion fly --dob idob|idob-scheduled``, a getter of its summary, and its worker.
+
+    ``--dob idob`` flies the robust feed-forward (:func:`robust_feedforward`), ``idob-scheduled``
+    the plan on schedule; the summary of ``idob`` holds the robust feed-forward's events.
 
     The worker process is started and warmed here (torch imported, checkpoints loaded), before
     take-off; the hook sends the capture -> prediction -> synthesis to it. Close the worker
@@ -320,6 +342,7 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
         worker.close()
         raise
     state: dict = {}
+    scheduled = getattr(args, "dob", "idob") == "idob-scheduled"
     keep = str(Path(options.tlog_path).parent / "capture")
     kwargs = dict(pipeline_config=options.pipeline, carry_s=carry_s, force_class=args.force_class,
                   min_confidence=args.min_confidence, filter_kind=args.filter)
@@ -337,6 +360,16 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
         state["summary"] = result.summary
         if result.reason:
             _LOG.warning(result.reason)
-        return result.feedforward
+        if result.feedforward is None or scheduled:
+            return result.feedforward
+        robust = robust_feedforward(result.feedforward, options.pipeline)
+        state["robust"] = robust
+        return robust
 
-    return capture, lambda: state.get("summary"), worker
+    def summary() -> dict | None:
+        out = state.get("summary")
+        if out is not None and "robust" in state:
+            out = {**out, "robust": state["robust"].summary()}
+        return out
+
+    return capture, summary, worker

@@ -146,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
     from mavkit.config import ConfigError, from_mapping, load_toml, replace_checked, to_mapping
     from companion.idob import synthesis_params
     from companion.control.certificate import design_feedforward
-    from companion.control.learning import SynthesisParams, flight_tracking_loop
+    from companion.control.learning import flight_tracking_loop
+    from companion.control.synthesis import SynthesisParams
     from companion.control.profile import DisturbanceProfile
     from companion.control.pipeline import PipelineConfig
 

@@ -54,7 +54,6 @@ except ImportError:  # optional: only a speed-up
 from mavkit.config import ConfigError
 from companion.control.learning import (
     LearningFilter,
-    SynthesisParams,
     TrackingLoop,
     dense_grid,
     energy_band,
@@ -64,8 +63,8 @@ from companion.control.learning import (
     freq_response,
     predicted_error,
     simulate,
-    synthesize_filter,
 )
+from companion.control.synthesis import SynthesisParams, synthesize_filter
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,6 @@ from companion.control.certificate import CertificateThresholds, certify, design
 from companion.control.profile import DisturbanceProfile
 from companion.control.learning import (
     LearningFilter,
-    SynthesisParams,
     TrackingLoop,
     error_system,
     error_system_paper,
@@ -29,6 +28,7 @@ from companion.control.learning import (
     predicted_error,
     simulate,
 )
+from companion.control.synthesis import SynthesisParams
 
 M_KG = 1.2
 TS_S = 0.01

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from companion.control.certificate import design_feedforward
-from companion.control.learning import SynthesisParams, flight_tracking_loop
+from companion.control.learning import flight_tracking_loop
+from companion.control.synthesis import SynthesisParams
 from companion.control.pipeline import PipelineConfig
 from companion.control.profile import DisturbanceProfile
 from companion.control.robust import RobustFeedforward, RobustParams
