@@ -221,8 +221,21 @@ def _image_files(paths: list[str]) -> list[Path]:
 _WORKER: dict = {}
 
 
+#: Niceness of the planner process: the 100 Hz control loop keeps the CPU whenever it is ready
+#: (CFS gives a nice-0 task about 60x the weight of a nice-19 one on a shared core).
+PLANNER_NICENESS = 19
+
+
 def _worker_init(weights: Path | None, carry_s: float) -> None:
-    """Initializer of the planner process: import torch and load the checkpoints once."""
+    """Initializer of the planner process: lowest CPU priority, one torch thread, then import
+    torch and load the checkpoints once."""
+    import os
+
+    try:
+        os.nice(PLANNER_NICENESS)
+    except OSError:  # not permitted here: the planner runs at normal priority
+        pass
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         _WORKER["predictor"] = load_predictor(weights, carry_s)
         from companion.control import certificate, learning  # noqa: F401  (warm the synthesis imports)
