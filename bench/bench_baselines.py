@@ -12,7 +12,10 @@ released at 15 s, one without the box. Figures:
 * ``min_z_m``: lowest true height from the grasp to the end, reference 1 m.
 
 ``--select`` first applies the rule of :data:`companion.control.pipeline.MODE_DOB` to each
-``cdob`` variant: the widest Q bandwidth (0.1 Hz steps) whose no-box thrust noise stays <= 2 %.
+``cdob`` variant (:func:`select_q`): for each Q shape of :data:`RULE_SHAPES` the widest bandwidth
+(0.1 Hz steps) whose no-box thrust noise stays <= 2 % on every seed of :data:`RULE_SEEDS`, then
+the shape with the smallest box-induced peak; and the same seed-robust rule to the cut-off of
+``indi``'s filter (0.5 Hz steps).
 
 Run ``python -m bench.bench_baselines`` (prints the table, writes ``bench/results/baselines.json``).
 """
@@ -22,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -30,14 +34,14 @@ NAME = "baselines"
 GRASP_S, RELEASE_S, DURATION_S = 5.0, 15.0, 20.0
 
 
-def measure(mode: str, seed: int = 1, *, noise: bool = True) -> dict:
-    """The figures of one mode (see the module docstring)."""
+def measure(mode: str, seed: int = 1, *, noise: bool = True, cfg: object = None) -> dict:
+    """The figures of one mode (see the module docstring); ``cfg``: fly this configuration instead."""
     from companion.control.pipeline import config_for_mode
     from companion.report import box_induced_peak, thrust_noise_pct
     from lab.inprocess import simulate_payload_hover
     from sitl_stub.params import SensorNoise, StubParams
 
-    cfg = config_for_mode(mode)
+    cfg = config_for_mode(mode) if cfg is None else cfg
     params = StubParams() if noise else dataclasses.replace(StubParams(), sensors=SensorNoise.none())
     box = simulate_payload_hover(cfg, params, seed, duration_s=DURATION_S, t_grasp_s=GRASP_S, t_release_s=RELEASE_S)
     nobox = simulate_payload_hover(cfg, params, seed, duration_s=DURATION_S, t_grasp_s=None, t_release_s=None)
@@ -52,29 +56,56 @@ def measure(mode: str, seed: int = 1, *, noise: bool = True) -> dict:
     }
 
 
-def nobox_thrust_noise_pct(mode: str, q_bandwidth_hz: float, seed: int = 1) -> float:
-    """Steady no-box hover thrust noise (% of hover) of ``mode`` with its DOB's Q at ``q_bandwidth_hz``."""
+#: Seeds the Q rule must hold on (every one of them, not their mean).
+RULE_SEEDS = (1, 2, 3, 4, 5)
+#: Q shapes the rule compares (order n, type min(3, n - 1), Nyquist zeros), binomial poles.
+RULE_SHAPES = tuple((n, min(3, n - 1), r) for n in (3, 4, 5, 6) for r in (0, 1))
+
+
+def nobox_thrust_noise_pct(mode: str, q_bandwidth_hz: float, seed: int = 1, **dob: object) -> float:
+    """Steady no-box hover thrust noise (% of hover) of ``mode`` with its DOB's Q at ``q_bandwidth_hz``
+    (``dob``: further :class:`~companion.control.dob.DobParams` fields; for ``indi`` the bandwidth
+    is the cut-off of its filter)."""
+    from companion.control.indi import IndiParams
     from companion.control.pipeline import MODE_DOB, config_for_mode
     from companion.report import thrust_noise_pct
     from lab.inprocess import simulate_payload_hover
     from sitl_stub.params import StubParams
 
-    cfg = config_for_mode(mode, dob=dataclasses.replace(MODE_DOB[mode], q_bandwidth_hz=q_bandwidth_hz))
+    if mode == "indi":
+        cfg = config_for_mode(mode, indi=IndiParams(filter_cutoff_hz=q_bandwidth_hz))
+    else:
+        cfg = config_for_mode(mode, dob=dataclasses.replace(MODE_DOB[mode], q_bandwidth_hz=q_bandwidth_hz, **dob))
     r = simulate_payload_hover(cfg, StubParams(), seed, duration_s=GRASP_S + 2.0, t_grasp_s=None, t_release_s=None)
     return thrust_noise_pct(r.t_s, r.thrust_norm, GRASP_S)
 
 
-def widest_q_bandwidth_hz(mode: str, budget_pct: float = 2.0, *, seed: int = 1, lo_hz: float = 0.1,
-                          hi_hz: float = 8.0, step_hz: float = 0.1) -> tuple[float, float]:
+def worst_seed_noise_pct(mode: str, q_bandwidth_hz: float, seeds: tuple[int, ...] = RULE_SEEDS,
+                         **dob: object) -> float:
+    """The largest no-box thrust noise over ``seeds`` (stops early once one exceeds 2 %)."""
+    worst = -math.inf
+    for seed in seeds:
+        worst = max(worst, nobox_thrust_noise_pct(mode, q_bandwidth_hz, seed, **dob))
+        if worst > 2.0:
+            break
+    return worst
+
+
+def widest_q_bandwidth_hz(mode: str, budget_pct: float = 2.0, *, seeds: tuple[int, ...] = RULE_SEEDS,
+                          lo_hz: float = 0.1, hi_hz: float = 8.0, step_hz: float = 0.1,
+                          **dob: object) -> tuple[float, float]:
     """The rule of :data:`companion.control.pipeline.MODE_DOB`: the widest Q bandwidth (``step_hz``
-    grid) whose no-box thrust noise stays <= ``budget_pct``; bisection (the noise grows with the
-    bandwidth). Returns (bandwidth Hz, its noise %); (lo_hz, noise) when even lo_hz exceeds it."""
+    grid) whose no-box thrust noise stays <= ``budget_pct`` on EVERY seed of ``seeds``; bisection
+    (the noise grows with the bandwidth). Returns (bandwidth Hz, its worst-seed noise %);
+    (lo_hz, noise) when even lo_hz exceeds the budget (then no bandwidth meets the rule)."""
     grid = np.round(np.arange(lo_hz, hi_hz + 1e-9, step_hz), 3)
     a, b = 0, grid.size - 1
     noise = {}
+
     def ok(i: int) -> bool:
-        noise[i] = nobox_thrust_noise_pct(mode, float(grid[i]), seed)
+        noise[i] = worst_seed_noise_pct(mode, float(grid[i]), seeds, **dob)
         return noise[i] <= budget_pct
+
     if not ok(a):
         return float(grid[a]), noise[a]
     if ok(b):
@@ -86,6 +117,24 @@ def widest_q_bandwidth_hz(mode: str, budget_pct: float = 2.0, *, seed: int = 1, 
         else:
             b = m
     return float(grid[a]), noise[a]
+
+
+def select_q(mode: str, seed: int = 1) -> list[dict]:
+    """The whole rule for one ``cdob`` variant: for each shape of :data:`RULE_SHAPES` its widest
+    bandwidth meeting 2 % on every seed, then that Q's box-induced peak (``seed``); the rule keeps
+    the meeting shape with the smallest peak (first row of the returned list, sorted by peak)."""
+    from companion.control.pipeline import MODE_DOB, config_for_mode
+
+    rows = []
+    for order, q_type, nyq in RULE_SHAPES:
+        shape = {"q_kind": "binomial", "q_order": order, "q_type": q_type, "q_nyquist_zeros": nyq}
+        bw, pct = widest_q_bandwidth_hz(mode, **shape)
+        dob = dataclasses.replace(MODE_DOB[mode], q_bandwidth_hz=bw, **shape)
+        fig = measure(mode, seed, cfg=config_for_mode(mode, dob=dob))
+        rows.append({**shape, "q_bandwidth_hz": bw, "worst_noise_pct": pct, "meets": pct <= 2.0,
+                     "box_peak_m": fig["box_peak_m"], "crashed": fig["crashed"]})
+    rows.sort(key=lambda r: (not r["meets"] or r["crashed"], r["box_peak_m"]))
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,8 +150,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.select:
         for mode in ("cdob-paper", "cdob-vel", "cdob-acc"):
-            bw, pct = widest_q_bandwidth_hz(mode, seed=args.seed)
-            print(f"{mode:12s} widest Q meeting 2 %: {bw:.1f} Hz (thrust noise {pct:.2f} %)", flush=True)
+            for r in select_q(mode, args.seed):
+                print(f"{mode:12s} order {r['q_order']} type {r['q_type']} nyq {r['q_nyquist_zeros']}: widest Q "
+                      f"{r['q_bandwidth_hz']:.1f} Hz, worst seed {r['worst_noise_pct']:.2f} %"
+                      f"{'' if r['meets'] else ' (NO bandwidth meets 2 %)'}, box peak {1000 * r['box_peak_m']:.1f} mm"
+                      f"{' CRASHED' if r['crashed'] else ''}", flush=True)
+        bw, pct = widest_q_bandwidth_hz("indi", lo_hz=0.5, hi_hz=30.0, step_hz=0.5)
+        print(f"indi         widest filter cut-off meeting 2 %: {bw:.1f} Hz (worst seed {pct:.2f} %)", flush=True)
     rows = []
     for mode in args.modes:
         r = measure(mode, args.seed)
