@@ -9,7 +9,8 @@ Clock
 -----
 Real time (default): one control period (``StubParams.lockstep_period_s``, 0.01 s) of physics
 per period of wall time. Lockstep: each valid SET_ATTITUDE_TARGET advances the simulation by
-exactly one period and then the streams due in it are sent. The lockstep clock starts with the
+exactly one period and then the streams due in it are sent (a duplicated datagram, same sender and
+sequence number as one of the last 8 setpoints, does not: ``duplicate_setpoints``). The lockstep clock starts with the
 first setpoint or arming (before that the vehicle sits at t = 0 and a heartbeat goes out each
 wall second). When no setpoint has arrived for ``lockstep_idle_s`` of wall time after the clock
 started, the stub idles: it advances in real time, so heartbeats, auto-disarm and the
@@ -28,6 +29,7 @@ PX4 accepts unsigned (:data:`mavkit.signing.UNSIGNED_ALLOWED`). The counters are
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
 import math
 import signal
@@ -161,7 +163,8 @@ class StubEndpoint:
         self.finished = False           # duration_s reached
         self.last_setpoint_wall_s = -math.inf
         self.stats = {"received": 0, "sent": 0, "bad": 0, "unknown": 0, "handler_errors": 0, "datagrams": 0,
-                      "foreign_dropped": 0, "signature_rejected": 0}
+                      "foreign_dropped": 0, "signature_rejected": 0, "duplicate_setpoints": 0}
+        self._recent_setpoints: collections.deque = collections.deque(maxlen=8)
         self._logged_kinds: set[str] = set()
 
     # ------------------------------------------------------------------ properties
@@ -264,7 +267,13 @@ class StubEndpoint:
         if self.autopilot.valid_setpoints != setpoints_before:
             self.last_setpoint_wall_s = time.monotonic()
             self.started = True
-            if self.config.lockstep and not self.finished:
+            # a duplicated datagram (same sender and sequence number as a recent setpoint) is
+            # proof of life but not a new lockstep period
+            key = (msg.get_srcSystem(), msg.get_srcComponent(), msg.get_seq())
+            if key in self._recent_setpoints:
+                self.stats["duplicate_setpoints"] += 1
+            elif self.config.lockstep and not self.finished:
+                self._recent_setpoints.append(key)
                 self.tick()
         elif self.autopilot.armed and not was_armed:
             self.started = True

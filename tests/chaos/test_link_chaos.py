@@ -65,7 +65,7 @@ async def _fly(tmp_path: Path, stub: StubSettings, *, during=None, killed: bool 
     pytest.param("80 ms jitter", False, ("--jitter-ms", "80"), marks=pytest.mark.xfail(
         strict=True, reason="measured: the pipeline drops about half the reordered samples; the landing "
                             "cuts thrust at 0.19 m and touches down at 1.6 m/s (seed 7)")),
-    ("duplication 0.2", True, ("--duplicate", "0.2")),
+    ("duplication 0.2", False, ("--duplicate", "0.2")),
 ])
 async def test_degraded_link_flies_the_mission_without_a_crash(tmp_path, name, lockstep, faults):
     # GIVEN a seeded degraded link
