@@ -476,32 +476,35 @@ class ControlPipeline:
 #: Compensator modes a flight can name (``companion fly --dob``, the demo, the baselines bench).
 MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "idob")
 
-#: The DOB of each ``cdob*`` mode. ``cdob-paper`` (and ``idob``, whose learning filter is
-#: synthesised against it) inverts the plant from the height, as the paper does (Q at 0.9 Hz); ``cdob-vel`` and
-#: ``cdob-acc`` from the vertical velocity and the measured acceleration. Selection rule
-#: (``python -m bench.bench_baselines --select``, seed 1, the stub's default sensor noise, which is
-#: calibrated on a real hover: docs/noise_calibration.md): each variant's Q bandwidth is the widest
-#: Q (binomial, order 4, type 3, one Nyquist zero; 0.1 Hz steps) whose steady no-box hover thrust
-#: noise stays <= 2 % of hover; ``cdob`` flies the variant with the smallest box-induced peak among
-#: those that meet the 2 % budget. Measured: cdob-vel 1.7 Hz (1.98 %, 13 mm), cdob-paper 0.9 Hz
-#: (1.68 %, 66 mm); cdob-acc meets it at no bandwidth >= 0.1 Hz (3.9 % at 0.1 Hz: the IMU's
-#: vibration, 5 m/s^2) and keeps 3.0 Hz, the rule's choice on the legacy low-vibration noise
-#: (``--sensor-noise legacy``). So ``cdob`` is the velocity DOB (vz is in LOCAL_POSITION_NED, so
-#: live MAVLink flights need no fallback).
+#: The DOB of each ``cdob*`` mode. ``cdob-paper`` inverts the plant from the height, as the paper
+#: does; ``cdob-vel`` and ``cdob-acc`` from the vertical velocity and the measured acceleration.
+#: Selection rule (one rule for every variant,
+#: ``python -m bench.bench_baselines --select``, the stub's default sensor noise, calibrated on a
+#: real hover: docs/noise_calibration.md): for each Q shape (binomial; order 3-6, type
+#: min(3, order - 1); 0 or 1 extra Nyquist zero) the widest bandwidth (0.1 Hz steps) whose
+#: steady no-box hover thrust noise stays <= 2 % of hover on EVERY one of seeds 1-5; of those
+#: the shape with the smallest box-induced peak (0.5 kg box, seed 1); ``cdob`` flies the variant
+#: with the smallest peak among those meeting the budget. Measured: cdob-vel order 4 type 3
+#: 1.4 Hz (worst seed 1.88 %, 20 mm), cdob-paper order 4 type 3 0.7 Hz (1.78 %, 111 mm);
+#: cdob-acc meets it at no bandwidth >= 0.1 Hz (2.1-3.9 % at 0.1 Hz with every shape, the
+#: IMU's vibration) and keeps 3.0 Hz, the rule's choice on the legacy low-vibration noise
+#: (``--sensor-noise legacy``), selectable but not ``cdob``. So ``cdob`` is the velocity DOB
+#: (vz is in LOCAL_POSITION_NED, so live MAVLink flights need no fallback).
 MODE_DOB: dict[str, DobParams] = {
     "cdob-paper": DobParams(),
     "idob": DobParams(),
-    "cdob-vel": DobParams(plant_input="velocity", q_bandwidth_hz=1.7),
-    "cdob-acc": DobParams(plant_input="acceleration", q_bandwidth_hz=3.0),
+    "cdob-vel": DobParams(plant_input="velocity", q_bandwidth_hz=1.4),
+    "cdob-acc": DobParams(plant_input="acceleration", q_bandwidth_hz=3.0, q_nyquist_zeros=1),
 }
 MODE_DOB["cdob"] = MODE_DOB["cdob-vel"]
 
 
 def config_for_mode(mode: str, base: PipelineConfig | None = None, **overrides: object) -> PipelineConfig:
     """The pipeline configuration a mode flies: ``base`` (defaults if None) with its observer and,
-    for ``cdob*``/``idob``, its DOB (see :data:`MODE_DOB`: ``cdob`` is the variant with the smallest
-    box-induced peak whose no-box hover thrust noise stays <= 2 % of hover, each variant's Q the
-    widest meeting 2 %; currently the velocity DOB); ``overrides`` are further fields.
+    for ``cdob*``/``idob``, its DOB (see :data:`MODE_DOB`: each variant's Q the widest whose no-box
+    hover thrust noise stays <= 2 % of hover on every one of seeds 1-5, of the shapes compared the
+    one with the smallest box-induced peak; ``cdob`` the variant with the smallest box-induced
+    peak meeting that budget, currently the velocity DOB at 1.4 Hz); ``overrides`` are further fields.
 
     Raises
     ------
