@@ -29,13 +29,14 @@ the zero at ``-1``:
   constant disturbance, type 2 a ramp, type 3 a parabola. ``q_type <= q_order - 1`` keeps the
   continuous relative degree of Q at >= 2 (``m s^2 Q`` proper).
 
-Tuning of the default (binomial, order 4, type 3, 0.9 Hz, one Nyquist zero), measured with
-:func:`lab.inprocess.simulate_payload_hover` on the stub's default sensor noise (position
-3 mm / 1 s Gauss-Markov, velocity 15 mm/s / 0.2 s): hover thrust noise std(u1) = 1.7-1.8 % of
-hover thrust (limit 2 %), lowest height 0.936 m with the 0.5 kg box at 1 m. The noise grows
-roughly as bandwidth^1.5: 1.0 Hz reaches 0.95 m but costs 2.1 %. Type 3 is what makes a
-low-noise Q fast enough for a 1 s grasp transient (type 1 at 2 % noise only holds ~0.80 m).
-Its price is a peak |Q| = 1.66 near 5 rad/s, i.e. robust to a multiplicative plant error below
+Tuning of the default (binomial, order 4, type 3, no extra Nyquist zero, 0.7 Hz): the rule of
+:data:`companion.control.pipeline.MODE_DOB` (``python -m bench.bench_baselines --select``) on the
+stub's calibrated sensor noise (position 4 mm / 1 s Gauss-Markov, velocity 10 mm/s / 0.2 s):
+the widest Q whose steady no-box hover thrust noise stays <= 2 % of hover on every one of seeds
+1-5 (worst seed 1.78 %; 0.8 Hz exceeds 2 % on one seed, and the former 0.9 Hz reached 2.03 % on
+seed 2), among the shapes compared the one with the smallest box-induced peak (111 mm with the
+0.5 kg box). Type 3 is what makes a low-noise Q fast enough for a 1 s grasp transient. Its price
+is a peak |Q| of about 1.66 near its bandwidth, i.e. robust to a multiplicative plant error below
 0.6 (a 0.5 kg box's inertia on 1.2 kg is 0.29).
 
 The realisations returned by :meth:`ConventionalDob.q_filter` and
@@ -84,7 +85,7 @@ class DobParams:
         Number of poles n (ignored for "delay"). Default 4, range [2, 8].
     q_bandwidth_hz : float
         Pole frequency: the n-fold pole of "binomial" sits at ``-2 pi f`` (z = exp(-2 pi f Ts));
-        the cut-off of the "butterworth" prototype. Ignored for "delay". Default 0.9 (tuned: see
+        the cut-off of the "butterworth" prototype. Ignored for "delay". Default 0.7 (tuned: see
         the module docstring), range (0, 20], Hz.
     q_type : int
         Number of zeros of ``1 - Q`` at DC (at z = 1): 1 is the classic low pass (a constant
@@ -93,8 +94,8 @@ class DobParams:
         (continuous relative degree >= 2). Ignored for "delay". Default 3, range [1, 3].
     q_nyquist_zeros : int
         Extra zeros of Q (and D) at z = -1, each a ``(1 + z^-1)/2`` factor: they remove the
-        Nyquist-band noise a proper D would otherwise pass (half a sample of delay each).
-        Default 1, range [0, 4].
+        Nyquist-band noise a proper D would otherwise pass (half a sample of delay each; on the
+        calibrated, correlated sensor noise they do not lower the thrust noise). Default 0, range [0, 4].
     d_hat_min_n : float
         Lower clamp of the estimate (N, z up; a hanging box is negative). Default -12.0.
     d_hat_max_n : float
@@ -104,9 +105,9 @@ class DobParams:
     q_kind: Literal["binomial", "butterworth", "delay"] = "binomial"
     plant_input: Literal["height", "velocity", "acceleration"] = "height"
     q_order: int = param(4, "", 2, 8)
-    q_bandwidth_hz: float = param(0.9, "Hz", 0.0, 20.0, lo_open=True)
+    q_bandwidth_hz: float = param(0.7, "Hz", 0.0, 20.0, lo_open=True)
     q_type: int = param(3, "", 1, 3)
-    q_nyquist_zeros: int = param(1, "", 0, 4)
+    q_nyquist_zeros: int = param(0, "", 0, 4)
     d_hat_min_n: float = param(-12.0, "N")
     d_hat_max_n: float = param(12.0, "N")
 

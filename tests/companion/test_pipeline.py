@@ -194,8 +194,15 @@ def test_hte_mode_raises_hover_thrust_with_a_payload():
 
     cfg = PipelineConfig(observer="hte", baseline=BaselineParams(kp_z_1_s2=4.0, kd_z_1_s=3.0))
     res = simulate_payload_hover(cfg, seed=3, payload_mass_kg=0.2, duration_s=25.0, t_grasp_s=5.0, t_release_s=None)
-    # THEN its equivalent estimate moves towards the box force (negative), slowly, and it stays airborne
-    assert res.d_hat_n[400] == pytest.approx(0.0, abs=0.3)
+    # THEN its equivalent estimate moves towards the box force (negative), slowly, and it stays airborne.
+    # Before the grab the estimate must read "no box", i.e. stay well apart from the box force
+    # (-1.96 N) and from the final bound below (-0.98 N). Tolerance from the noise: PX4's HTE
+    # wanders on the calibrated sensor noise (position 4 mm, velocity 10 mm/s, vibration 5.2 m/s^2):
+    # over 2-5 s its std is up to 0.16 N on this seed (0.28 N on seed 5 of seeds 1-8; 0.01 N on the
+    # legacy noise) and it reads -0.38 N at 4 s here; 0.5 N (about 3 std of this seed, a quarter of
+    # the box force) still tells "before" from the box, which the 0.3 N of the legacy noise did not
+    # leave room for.
+    assert res.d_hat_n[400] == pytest.approx(0.0, abs=0.5)
     assert res.d_hat_n[-1] < 0.5 * res.box_force_n[-1]
     assert not res.crashed and res.pos_m[:, 2].min() > 0.5
 
