@@ -2,24 +2,31 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from companion.control.dob import DobParams
-from companion.control.pipeline import PipelineConfig
+from companion.control.pipeline import PipelineConfig, config_for_mode
 from lab.inprocess import min_jerk, simulate_payload_hover
 
 
 @pytest.fixture(scope="module")
 def cdob_flight():
-    return simulate_payload_hover(PipelineConfig(observer="cdob"), seed=1)
+    return simulate_payload_hover(config_for_mode("cdob"), seed=1)
+
+
+@pytest.fixture(scope="module")
+def paper_flight():
+    return simulate_payload_hover(PipelineConfig(observer="cdob"), seed=1)  # the paper's height-inverse DOB
 
 
 def test_conventional_dob_holds_height_with_half_kilo_box(cdob_flight):
-    # GIVEN the default conventional DOB hovering at 1 m; a 0.5 kg box grabbed at 5 s, dropped at 15 s
+    # GIVEN the conventional DOB `--dob cdob` flies (the variant the 2 % thrust-noise rule picks) at 1 m;
+    # a 0.5 kg box grabbed at 5 s, dropped at 15 s
     r = cdob_flight
-    # THEN the vehicle neither crashes nor dips below 0.93 m (measured 0.936 m; see the note in
-    # companion/control/dob.py: 0.95 m needs a faster Q and 2.1 % hover thrust noise)
+    # THEN the vehicle neither crashes nor dips below 0.93 m
     assert not r.crashed
     assert r.pos_m[:, 2].min() >= 0.93
     assert r.pos_m[r.k_release:, 2].max() <= 1.08
@@ -30,11 +37,14 @@ def test_conventional_dob_holds_height_with_half_kilo_box(cdob_flight):
     assert r.box_force_n[r.k_grasp + 200] == pytest.approx(-0.5 * 9.81, abs=1e-9)
 
 
-def test_faster_q_trades_noise_for_a_smaller_dip(cdob_flight):
-    # GIVEN a 1.0 Hz Q instead of the default 0.9 Hz WHEN the same flight is flown
-    fast = simulate_payload_hover(PipelineConfig(dob=DobParams(q_bandwidth_hz=1.0)), seed=1)
+def test_faster_q_trades_noise_for_a_smaller_dip(paper_flight):
+    # GIVEN the paper's height-inverse DOB with a Q 0.3 Hz wider than its default WHEN the same flight is flown
+    cdob_flight = paper_flight
+    base = PipelineConfig(observer="cdob")
+    fast = simulate_payload_hover(dataclasses.replace(
+        base, dob=dataclasses.replace(base.dob, q_bandwidth_hz=base.dob.q_bandwidth_hz + 0.3)), seed=1)
     hover = slice(100, fast.k_grasp)
-    # THEN it dips less (about 0.95 m) but its hover thrust is noisier: the trade-off the default sits on
+    # THEN it dips less but its hover thrust is noisier: the trade-off the rule sits on
     assert fast.pos_m[:, 2].min() > cdob_flight.pos_m[:, 2].min() + 0.005
     assert np.std(fast.u1_n[hover]) > 1.1 * np.std(cdob_flight.u1_n[hover])
 
@@ -46,10 +56,10 @@ def test_without_dob_the_vehicle_descends_far():
     assert r.pos_m[:, 2].min() < 0.3
 
 
-def test_feedforward_of_half_the_dob_lag_cuts_the_dip(cdob_flight):
+def test_feedforward_of_half_the_dob_lag_cuts_the_dip(paper_flight):
     # GIVEN a feed-forward of half the conventional DOB's estimation error (d - d_hat) of the same
     # flight, indexed from grasp and release (a crude stand-in for the learning filter)
-    base = cdob_flight
+    base = paper_flight
     n = 300
     lag = base.box_force_n - base.d_hat_n
     ff_g = 0.5 * lag[base.k_grasp:base.k_grasp + n]
