@@ -274,18 +274,30 @@ def run_campaign(settings: CampaignSettings) -> dict:
     engine.warm(warm_worker)  # workers start up while the parent does perception and plans
     needs_images = any(m in IMAGE_MODES for m in settings.modes)
     perception = _Perception(settings) if needs_images else None
-    t_perc = time.perf_counter()
-    task_list, perc = [], {}
-    for i, rec, args in _tasks(settings, dist, perception, None):
-        task_list.append(args)
-        perc[i] = rec
-    t_perc = time.perf_counter() - t_perc
+    perc: dict[int, dict] = {}
+    t_perc = 0.0
+
+    def stream():
+        # Tasks are handed to the engine as they are perceived: the workers fly the first
+        # samples while the parent still renders, classifies and synthesises plans.
+        nonlocal t_perc
+        tasks = _tasks(settings, dist, perception, None)
+        while True:
+            t = time.perf_counter()
+            item = next(tasks, None)
+            t_perc += time.perf_counter() - t
+            if item is None:
+                return
+            i, rec, args = item
+            perc[i] = rec
+            yield args
+
     results: dict[int, dict] = {}
     interrupted = False
     bar = _bar(settings.n, settings.progress)
     t_fly = time.perf_counter()
     try:
-        for i, res in engine.run_tasks(fly_sample, task_list):
+        for i, res in engine.run_tasks(fly_sample, stream()):
             results[i] = res
             bar.update(1)
     except KeyboardInterrupt:

@@ -1,8 +1,9 @@
 """Campaign engines: where a campaign's sample tasks run (a local process pool, or Ray).
 
 Both engines run the same pure task function on the same arguments, so a seed gives identical
-flights whatever the engine and the worker count. :func:`run_tasks` yields ``(index, result)``
-as tasks finish; on ``KeyboardInterrupt`` the caller keeps what has finished and calls
+flights whatever the engine and the worker count. :func:`run_tasks` submits the tasks as its
+argument iterable produces them (a generator may still be computing the later ones while the
+workers fly the first) and yields ``(index, result)`` as tasks finish; on ``KeyboardInterrupt`` the caller keeps what has finished and calls
 :meth:`Engine.shutdown`, which cancels the rest.
 """
 
@@ -12,7 +13,7 @@ import logging
 import multiprocessing
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator
 
 __all__ = ["ENGINES", "EngineError", "Engine", "make_engine"]
 
@@ -31,7 +32,7 @@ class Engine:
     name = "engine"
     workers = 1
 
-    def run_tasks(self, fn: Callable, arg_list: Sequence[tuple]) -> Iterator[tuple[int, Any]]:  # pragma: no cover
+    def run_tasks(self, fn: Callable, arg_list: Iterable[tuple]) -> Iterator[tuple[int, Any]]:  # pragma: no cover
         raise NotImplementedError
 
     def shutdown(self) -> None:  # pragma: no cover

@@ -167,7 +167,11 @@ def simulate_payload_hover(
     """
     from sitl_stub import dynamics as dyn
     from sitl_stub.params import StubParams
+    from sitl_stub.sensors import E_ACC, E_POS, E_Q, E_VEL
     from sitl_stub.sim import Simulator
+
+    if (E_POS, E_VEL, E_ACC, E_Q) != (0, 3, 6, 9):  # the unpacking of measure_array() below
+        raise RuntimeError("sitl_stub.sensors estimate layout changed; update lab.inprocess")
 
     if not (math.isfinite(duration_s) and duration_s > 0.0):
         raise ValueError(f"duration_s must be a positive number, got {duration_s}")
@@ -205,14 +209,21 @@ def simulate_payload_hover(
         sim.set_attitude_target(q_hold, 0.0)
         start = (0.0, 0.0, 0.0)
 
-    out = {name: np.empty(n) for name in ("t", "zm", "ub", "dh", "df", "u1", "ua", "th", "box")}
+    # Per step: one row of recorded signals (converted to arrays after the loop) and the raw stub state.
+    rows: list[tuple] = []
     ref_pos = np.empty((n, 3))
     ref_vel = np.empty((n, 3))
     xs = np.empty((n, dyn.N_STATE))  # raw stub state per step, converted to the paper frame after the loop
     x_live = sim.state_view
-    valid = np.zeros(n, dtype=bool)
     still = Reference(ref_p, yaw_rad=yaw_rad)
+    ref_pos[:] = still.pos_m
+    ref_vel[:] = still.vel_m_s
     delta = tuple(r - s for r, s in zip(ref_p, start))
+    step_floats = pipeline.step_floats
+    measure = sim.measure_array
+    set_target = sim.set_attitude_target
+    append = rows.append
+    n_ff_g, n_ff_r = ff_g.size, ff_r.size
 
     for k in range(n):
         t = k * ts
@@ -220,6 +231,8 @@ def simulate_payload_hover(
             s, ds, dds = min_jerk(t, takeoff_s)
             ref = Reference(tuple(a + s * b for a, b in zip(start, delta)), tuple(ds * b for b in delta),
                             tuple(dds * b for b in delta), yaw_rad)
+            ref_pos[k] = ref.pos_m
+            ref_vel[k] = ref.vel_m_s
         else:
             ref = still
         if k_grasp >= 0 and k == k_grasp + k_delay:
@@ -227,37 +240,33 @@ def simulate_payload_hover(
         if k_release >= 0 and k == k_release + k_delay:
             sim.release()
         d_f = 0.0
-        if k_grasp >= 0 and ff_g.size:
+        if k_grasp >= 0 and n_ff_g:
             i = k - k_grasp + feedforward_lead_steps
-            if 0 <= i < ff_g.size:
+            if 0 <= i < n_ff_g:
                 d_f += ff_g[i]
-        if k_release >= 0 and ff_r.size:
+        if k_release >= 0 and n_ff_r:
             i = k - k_release + feedforward_lead_steps
-            if 0 <= i < ff_r.size:
+            if 0 <= i < n_ff_r:
                 d_f += ff_r[i]
         if feedforward is not None:
             g = k - k_grasp if k_grasp >= 0 else None  # negative before the grasp, as in flight
             d_f += feedforward.value(g, k - k_release if 0 <= k_release <= k else None)
-        est = sim.measure()
+        # The estimate as floats (layout sitl_stub.sensors.E_*), what VehicleSample.from_estimate carries.
+        pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz = measure().tolist()[:13]
         xs[k] = x_live
-        res = pipeline.step(sim.time_s, VehicleSample.from_estimate(est), ref, d_f)
+        t_sim = sim.time_s
+        res = step_floats(t_sim, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, (an, ae, ad), ref, d_f)
         if res.valid:
-            sim.set_attitude_target(res.q_ned_frd, res.thrust_norm)
+            set_target(res.q_ned_frd, res.thrust_norm)
         if observe is not None:
-            observe(sim.time_s, res)
-        valid[k] = res.valid
-        out["t"][k] = t
-        out["zm"][k] = -est.pos_ned_m[2]
-        out["ub"][k] = res.u_bar_n
-        out["dh"][k] = res.d_hat_n
-        out["df"][k] = res.d_f_n
-        out["u1"][k] = res.u1_n
-        out["ua"][k] = res.u_applied_n
-        out["th"][k] = res.thrust_norm
-        out["box"][k] = -sim.payload_force_n
-        ref_pos[k] = ref.pos_m
-        ref_vel[k] = ref.vel_m_s
+            observe(t_sim, res)
+        append((t, -pd, res.u_bar_n, res.d_hat_n, res.d_f_n, res.u1_n, res.u_applied_n, res.thrust_norm,
+                -sim.payload_force_n, res.valid))
         sim.step(ts)
+
+    rec = np.array(rows, dtype=np.float64).reshape(n, 10)
+    out = {name: rec[:, j].copy() for j, name in enumerate(("t", "zm", "ub", "dh", "df", "u1", "ua", "th", "box"))}
+    valid = rec[:, 9] != 0.0
 
     pos = np.column_stack([xs[:, dyn.POS_E], xs[:, dyn.POS_N], -xs[:, dyn.POS_D]])  # NED -> ENU (frames.ned_to_enu)
     vel = np.column_stack([xs[:, dyn.VEL_E], xs[:, dyn.VEL_N], -xs[:, dyn.VEL_D]])

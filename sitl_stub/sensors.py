@@ -29,7 +29,7 @@ from numba import njit
 from sitl_stub.attitude import quat_to_euler_kernel
 from sitl_stub.params import SensorNoise
 
-__all__ = ["EstimateSample", "EstimatorNoise", "quat_multiply"]
+__all__ = ["EstimateSample", "EstimatorNoise", "quat_multiply", "N_EST"]
 
 
 @dataclass(frozen=True)
@@ -111,6 +111,15 @@ def apply_errors(kin, pos, vel, acc, n, out):
     out[E_EULER + 2] = yw
 
 
+@njit(cache=True)
+def advance_apply(state, a, b, w, kin, pos, vel, acc, out):
+    """``state = a * state + b * w`` in place (element by element, as numpy does it), then
+    :func:`apply_errors` of the new state into ``out``."""
+    for i in range(state.shape[0]):
+        state[i] = a[i] * state[i] + b[i] * w[i]
+    apply_errors(kin, pos, vel, acc, state, out)
+
+
 class EstimatorNoise:
     """Seeded Gauss-Markov errors for the 15 estimate channels (see the module docstring).
 
@@ -131,6 +140,7 @@ class EstimatorNoise:
         self._tau = np.repeat([noise.pos_tau_s, noise.vel_tau_s, noise.att_tau_s,
                                noise.rate_tau_s, noise.accel_tau_s], 3).astype(np.float64)
         self._state = np.zeros(15)
+        self._zeros = np.zeros(15)
         self._last_time_s: float | None = None
         self._coef_dt = -1.0
         self._coef_a = self._coef_b = self._sigma
@@ -156,15 +166,42 @@ class EstimatorNoise:
         self._last_time_s = time_s
         return self._state
 
+    def sample_into(self, time_s: float, kin: np.ndarray, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray,
+                    accel_ned_m_s2: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """The estimate at ``time_s`` written into ``out`` (layout ``E_*``, length ``N_EST``); returns ``out``.
+
+        The same draws and arithmetic as :meth:`advance_to` followed by :func:`apply_errors`, in
+        one compiled call (the per-sample path of the in-process flights).
+        """
+        if not self._enabled:
+            out[E_POS:E_POS + 3] = pos_ned_m
+            out[E_VEL:E_VEL + 3] = vel_ned_m_s
+            out[E_ACC:E_ACC + 3] = accel_ned_m_s2
+            out[E_Q:E_Q + 4] = kin[K_Q:K_Q + 4]
+            out[E_EULER:E_EULER + 3] = kin[K_EULER:K_EULER + 3]
+            out[E_OMEGA:E_OMEGA + 3] = kin[K_OMEGA:K_OMEGA + 3]
+            return out
+        if self._last_time_s is None:
+            # sigma * w exactly (0 * state adds +0.0): the stationary start of advance_to
+            self._last_time_s = time_s
+            advance_apply(self._state, self._zeros, self._sigma, self._rng.standard_normal(15), kin, pos_ned_m,
+                          vel_ned_m_s, accel_ned_m_s2, out)
+            return out
+        dt = time_s - self._last_time_s
+        self._last_time_s = time_s
+        if dt > 0.0:
+            if dt != self._coef_dt:
+                a = np.exp(-dt / self._tau)
+                self._coef_dt, self._coef_a, self._coef_b = dt, a, self._sigma * np.sqrt(1.0 - a * a)
+            advance_apply(self._state, self._coef_a, self._coef_b, self._rng.standard_normal(15), kin, pos_ned_m,
+                          vel_ned_m_s, accel_ned_m_s2, out)
+        else:
+            apply_errors(kin, pos_ned_m, vel_ned_m_s, accel_ned_m_s2, self._state, out)
+        return out
+
     def sample(self, time_s: float, kin: np.ndarray, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray,
                accel_ned_m_s2: np.ndarray) -> EstimateSample:
         """The estimate at ``time_s`` of the truth (``kin`` has the layout ``K_*``)."""
-        n = self.advance_to(time_s)
-        if not self._enabled:
-            return EstimateSample(time_s, pos_ned_m.copy(), vel_ned_m_s.copy(), accel_ned_m_s2.copy(),
-                                  kin[K_Q:K_Q + 4].copy(), kin[K_EULER:K_EULER + 3].copy(),
-                                  kin[K_OMEGA:K_OMEGA + 3].copy())
-        out = np.empty(N_EST)
-        apply_errors(kin, pos_ned_m, vel_ned_m_s, accel_ned_m_s2, n, out)
+        out = self.sample_into(time_s, kin, pos_ned_m, vel_ned_m_s, accel_ned_m_s2, np.empty(N_EST))
         return EstimateSample(time_s, out[E_POS:E_POS + 3], out[E_VEL:E_VEL + 3], out[E_ACC:E_ACC + 3],
                               out[E_Q:E_Q + 4], out[E_EULER:E_EULER + 3], out[E_OMEGA:E_OMEGA + 3])

@@ -43,7 +43,8 @@ from sitl_stub.attitude import (
 from sitl_stub.params import StubParams
 from sitl_stub import payload as pl
 from sitl_stub.payload import Gripper
-from sitl_stub.sensors import K_EULER, K_OMEGA, K_Q, N_KIN, EstimateSample, EstimatorNoise
+from sitl_stub.sensors import (E_ACC, E_EULER, E_OMEGA, E_POS, E_Q, E_VEL, K_EULER, K_OMEGA, K_Q, N_EST, N_KIN,
+                               EstimateSample, EstimatorNoise)
 
 __all__ = ["Simulator", "TruthState", "EstimateSample", "run_bare_benchmark"]
 
@@ -210,6 +211,10 @@ class Simulator:
                                 onset_delay_s=pay.onset_delay_s, release_delay_s=pay.release_delay_s,
                                 missed_grasp=pay.missed_grasp)
         self._noise = EstimatorNoise(params.sensors, self._seed)
+        self._kin = np.empty(N_KIN)
+        self._est = np.empty(N_EST)
+        self._pos_view = self._x[dyn.POS_N:dyn.POS_D + 1:2]
+        self._vel_view = self._x[dyn.VEL_N:dyn.VEL_D + 1:2]
         self._sync_payload()
 
     # ----------------------------------------------------------------- inputs
@@ -439,11 +444,20 @@ class Simulator:
 
     def measure(self) -> EstimateSample:
         """The estimate PX4's EKF would publish now (truth plus the seeded noise model)."""
-        x = self._x
-        kin = np.empty(N_KIN)
-        _kinematics(x, kin)
-        return self._noise.sample(self.time_s, kin, x[dyn.POS_N:dyn.POS_D + 1:2], x[dyn.VEL_N:dyn.VEL_D + 1:2],
-                                  self._acc)
+        out = self.measure_array().copy()
+        return EstimateSample(self.time_s, out[E_POS:E_POS + 3], out[E_VEL:E_VEL + 3], out[E_ACC:E_ACC + 3],
+                              out[E_Q:E_Q + 4], out[E_EULER:E_EULER + 3], out[E_OMEGA:E_OMEGA + 3])
+
+    def measure_array(self) -> np.ndarray:
+        """:meth:`measure` as one array (layout ``sitl_stub.sensors.E_*``, length ``N_EST``).
+
+        The simulator's own buffer: valid until the next call (copy it to keep it). The same
+        estimate as :meth:`measure`, without building the sample object (the per-step path of
+        the in-process flights).
+        """
+        _kinematics(self._x, self._kin)
+        return self._noise.sample_into(self._ticks * self._dt, self._kin, self._pos_view, self._vel_view, self._acc,
+                                       self._est)
 
 
 def run_bare_benchmark(duration_s: float = 20.0, params: StubParams | None = None, seed: int = 0) -> dict:

@@ -267,19 +267,10 @@ class ControlPipeline:
         self.liftoff.reset()
 
     # ------------------------------------------------------------------ checks
-    def _check(self, time_s: float, sample: VehicleSample, ref: Reference) -> str:
-        """Empty string if the inputs are usable, else the reason (fast path first)."""
+    def _check(self, t: float, pn: float, pe: float, pd: float, vn: float, ve: float, vd: float,
+               qw: float, qx: float, qy: float, qz: float, ref: Reference) -> str:
+        """Empty string if the inputs (floats) are usable, else the reason (fast path first)."""
         lim = self.config.safety
-        try:
-            p, v, q = sample.pos_ned_m, sample.vel_ned_m_s, sample.q_ned_frd
-            if len(p) != 3 or len(v) != 3 or len(q) != 4:
-                return "malformed sample"
-            t = float(time_s)
-            pn, pe, pd = float(p[0]), float(p[1]), float(p[2])
-            vn, ve, vd = float(v[0]), float(v[1]), float(v[2])
-            qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-        except (TypeError, ValueError, AttributeError):
-            return "malformed sample"
         # One sum detects any NaN or infinity (huge finite values are refused below anyway).
         if not math.isfinite(t + pn + pe + pd + vn + ve + vd + qw + qx + qy + qz):
             vals = (t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz)
@@ -373,15 +364,56 @@ class ControlPipeline:
         -------
         ControlOutput
         """
-        reason = self._check(time_s, sample, reference)
+        try:
+            p, v, q = sample.pos_ned_m, sample.vel_ned_m_s, sample.q_ned_frd
+            if len(p) != 3 or len(v) != 3 or len(q) != 4:
+                raise ValueError("malformed sample")
+            pn, pe, pd = float(p[0]), float(p[1]), float(p[2])
+            vn, ve, vd = float(v[0]), float(v[1]), float(v[2])
+            qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+        except (TypeError, ValueError, AttributeError):
+            return self._refuse(time_s, "malformed sample")
+        return self.step_floats(time_s, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, sample.accel_ned_m_s2, reference,
+                                feedforward_n, observer_enabled=observer_enabled)
+
+    @staticmethod
+    def _refuse(time_s: object, reason: str) -> ControlOutput:
+        log.debug("no setpoint at t=%s: %s", time_s, reason)
+        return _invalid(float(time_s) if isinstance(time_s, (int, float)) else _NAN, reason)
+
+    def step_floats(
+        self,
+        time_s: float,
+        pn: float, pe: float, pd: float,
+        vn: float, ve: float, vd: float,
+        qw: float, qx: float, qy: float, qz: float,
+        accel_ned_m_s2: tuple[float, float, float] | None,
+        reference: Reference,
+        feedforward_n: float = 0.0,
+        *,
+        observer_enabled: bool = True,
+    ) -> ControlOutput:
+        """:meth:`step` on a sample given as floats (the core :meth:`step` calls; the in-process
+        simulation calls it directly and skips building a :class:`VehicleSample`).
+
+        Parameters
+        ----------
+        pn, pe, pd, vn, ve, vd, qw, qx, qy, qz : float
+            ``VehicleSample.pos_ned_m``, ``vel_ned_m_s`` and ``q_ned_frd`` as floats.
+        accel_ned_m_s2 : tuple of 3 float or None
+            ``VehicleSample.accel_ned_m_s2``.
+        time_s, reference, feedforward_n, observer_enabled
+            As for :meth:`step`.
+        """
+        try:
+            t = float(time_s)
+        except (TypeError, ValueError):
+            return self._refuse(time_s, "malformed sample")
+        reason = self._check(t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, reference)
         if reason:
-            log.debug("no setpoint at t=%s: %s", time_s, reason)
-            return _invalid(float(time_s) if isinstance(time_s, (int, float)) else _NAN, reason)
+            return self._refuse(time_s, reason)
         cfg = self.config
-        p, v, q = sample.pos_ned_m, sample.vel_ned_m_s, sample.q_ned_frd
-        pn, pe, pd, vn, ve, vd, qw, qx, qy, qz = _F32x10.unpack(
-            _F32x10.pack(p[0], p[1], p[2], v[0], v[1], v[2], q[0], q[1], q[2], q[3])
-        )
+        pn, pe, pd, vn, ve, vd, qw, qx, qy, qz = _F32x10.unpack(_F32x10.pack(pn, pe, pd, vn, ve, vd, qw, qx, qy, qz))
         z_up, vz_up = -pd, -vd
         reason = self._screen(time_s, z_up, vz_up)
         if reason:
@@ -398,7 +430,7 @@ class ControlPipeline:
         pos = frames.ned_to_enu_float(pn, pe, pd)
         vel = frames.ned_to_enu_float(vn, ve, vd)
         z_up, vz_up = pos[2], vel[2]
-        acc = sample.accel_ned_m_s2
+        acc = accel_ned_m_s2
         az_up = -float(acc[2]) if acc is not None and math.isfinite(acc[2]) else _NAN
         state = PaperState(pos, vel, roll, pitch, yaw)
         cmd = self.baseline.step(state, reference)
@@ -474,7 +506,7 @@ class ControlPipeline:
 
 
 #: Compensator modes a flight can name (``companion fly --dob``, the demo, the baselines bench).
-MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "idob")
+MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "idob", "idob-scheduled")
 
 #: The DOB of each ``cdob*`` mode. ``cdob-paper`` inverts the plant from the height, as the paper
 #: does; ``cdob-vel`` and ``cdob-acc`` from the vertical velocity and the measured acceleration.
@@ -497,6 +529,9 @@ MODE_DOB: dict[str, DobParams] = {
     "cdob-acc": DobParams(plant_input="acceleration", q_bandwidth_hz=3.0, q_nyquist_zeros=1),
 }
 MODE_DOB["cdob"] = MODE_DOB["cdob-vel"]
+#: The image-based DOB flies cdob's DOB (its plans are synthesised on that loop:
+#: ``flight_tracking_loop`` models the velocity DOB's ``D`` reading vz).
+MODE_DOB["idob"] = MODE_DOB["idob-scheduled"] = MODE_DOB["cdob"]
 
 
 def config_for_mode(mode: str, base: PipelineConfig | None = None, **overrides: object) -> PipelineConfig:
