@@ -3,8 +3,10 @@
 Figures per worker count: flights per second over the whole run (box flights of every mode per
 wall second; the no-box runs, perception, plan synthesis and worker start-up included, goal
 >= 20 on this 2-core machine), and the simulated runs per second while flying (box and no-box
-flights per second of the flying phase alone: the scaling figure). Also the single in-process
-flight's wall time (16 s of flight, conventional DOB, one process).
+flights per second of the task phase, which overlaps perception and plans since the tasks are
+streamed), and the scaling figure proper: the same prepared tasks (perception done beforehand)
+flown on warm workers, runs per second. Also the single in-process flight's wall time (16 s of
+flight, conventional DOB, one process).
 """
 
 from __future__ import annotations
@@ -43,4 +45,37 @@ def run(quick: bool) -> list[Row]:
         rows.append(Row(BENCH, f"  {workers} worker(s): simulated runs/s while flying",
                         doc["timing"]["simulated_runs_per_s_while_flying"], "1/s"))
         rows.append(Row(BENCH, f"  {workers} worker(s): perception + plans", doc["timing"]["perception_and_plans_s"], "s"))
+    rows += _scaling(n)
     return rows
+
+
+def _scaling(n: int) -> list[Row]:
+    """Runs per second flying the same prepared tasks on 1 and 2 warm workers (no perception)."""
+    from lab.campaign import CampaignSettings, _Perception, _tasks, feedback_mode, fly_sample, warm_worker
+    from lab.engines import make_engine
+    from lab.world import load_world
+
+    settings = CampaignSettings(out_dir=Path(tempfile.gettempdir()), n=n, seed=1, modes=("cdob", "idob"),
+                                progress=False, figures=False)
+    tasks = [args for _, _, args in _tasks(settings, load_world(None), _Perception(settings), None)]
+    runs = n * (len(settings.modes) + len({feedback_mode(m) for m in settings.modes}))
+    rows, rate1 = [], None
+    for workers in (1, 2):
+        engine = make_engine("local", workers)
+        try:
+            engine.warm(warm_worker)
+            list(engine.run_tasks(warm_worker_task, [() for _ in range(2 * workers)]))
+            t0 = time.perf_counter()
+            list(engine.run_tasks(fly_sample, tasks))
+            rate = runs / (time.perf_counter() - t0)
+        finally:
+            engine.shutdown()
+        rate1 = rate1 or rate
+        rows.append(Row(BENCH, f"prepared tasks, {workers} warm worker(s): runs/s", rate, "1/s"))
+    rows.append(Row(BENCH, "scaling 1 -> 2 workers", rate / rate1, "x", "near 2"))
+    return rows
+
+
+def warm_worker_task() -> None:
+    """A no-op task (waits until every worker is up)."""
+    time.sleep(0.2)
