@@ -55,8 +55,9 @@ class Feedforward(Protocol):
     """A precomputed feed-forward force ``d_f`` (N, paper sign, z up).
 
     The flight loop calls :meth:`value` once per control step. An object that also has a method
-    ``observe(output)`` receives each step's :class:`~companion.control.pipeline.ControlOutput`
-    right after the step (an adaptive feed-forward may use it); it must not block.
+    ``observe(time_s, output)`` receives each step's time (the sample's, s) and
+    :class:`~companion.control.pipeline.ControlOutput` right after the step (an adaptive
+    feed-forward may use it); it must not block.
     """
 
     def value(self, steps_since_grasp: int | None, steps_since_release: int | None) -> float:
@@ -252,7 +253,7 @@ class _Flight:
                 d_f = self.feedforward.value(g, r)
             out = self.pipeline.step(t, VehicleSample(tuple(s.pos_ned_m), tuple(s.vel_ned_m_s), tuple(q)), ref, d_f)
             if self.observe is not None:
-                self.observe(out)
+                self.observe(t, out)
             if not out.dropped:  # dropped samples (stale, reordered, time jumps) are not controller failures
                 actions += m.control_valid(out.valid, t, out.reason)
             if out.valid:

@@ -6,10 +6,15 @@ from ``SeedSequence([S, i])``), a photo of the box is rendered from the TRUE cla
 (:mod:`companion.perception.predictor`; misclassifications and low-confidence fallbacks
 included). Every mode is then flown in that world in-process (:func:`lab.inprocess.simulate_payload_hover`:
 the companion's ControlPipeline on the stub's Simulator), and so is each feedback loop without a
-box, same world and seed. The no-box convention is the demo's: an image-based mode (``idob``,
-``idob-causal``) is compared against its feedback loop (``cdob``) flown without a box and without
-feed-forward; every other mode against itself without a box. The box-induced peak is
+box, same world and seed. Each mode flies :func:`companion.control.pipeline.config_for_mode` (so
+``cdob`` is the velocity DOB, as ``companion fly --dob cdob``). An image-based mode (``idob``: the
+robust feed-forward of :mod:`companion.control.robust`; ``idob-scheduled``: the plan on schedule;
+``idob-causal``: the causal plan on schedule) flies the DOB its plans are synthesised against
+(``cdob``'s) and is compared against that loop flown without a box and without feed-forward;
+every other mode against itself without a box. The box-induced peak is
 ``max |e_z(t) - e_z_nobox(t)|`` over the carry and release window ``[t_grasp, t_release + 2 s]``.
+On a missed grasp (nothing picked up) the paired ratio compares the height-error peaks
+``peak_err_m`` (the baseline's box-induced peak is 0 there by construction).
 
 Flights start in hover at the reference (no take-off) with the grasp at 3.5 s and the release at
 13.5 s (the shipped plans' 10 s carry), 16 s in all: 1.5 s of settling and 2 s of pre-grasp
@@ -40,7 +45,12 @@ __all__ = ["IMAGE_MODES", "CampaignSettings", "thrust_noise_pct", "fly_sample", 
 _LOG = logging.getLogger(__name__)
 
 #: Image-based modes and the learning-filter kind each flies.
-IMAGE_MODES = {"idob": "lookahead", "idob-causal": "causal"}
+IMAGE_MODES = {"idob": "lookahead", "idob-scheduled": "lookahead", "idob-causal": "causal"}
+#: Image-based modes that fly the robust feed-forward (the others fly their plan on schedule).
+ROBUST_MODES = ("idob",)
+#: The feedback loop the image-based modes fly (the DOB their plans are synthesised against: the
+#: velocity DOB ``cdob`` flies, see :data:`companion.control.pipeline.MODE_DOB`).
+IMAGE_LOOP = "cdob"
 #: Window after the grasp and release commands that the release side of the peak spans, s.
 RELEASE_WINDOW_S = 2.0
 #: Floor of a baseline's box-induced peak in the paired ratios (a missed grasp gives exactly 0), m.
@@ -48,8 +58,8 @@ RATIO_FLOOR_M = 1e-4
 
 
 def feedback_mode(mode: str) -> str:
-    """The feedback loop a mode flies (the image-based modes fly the conventional DOB)."""
-    return "cdob" if mode in IMAGE_MODES else mode
+    """The feedback loop a mode flies (the image-based modes: :data:`IMAGE_LOOP`)."""
+    return IMAGE_LOOP if mode in IMAGE_MODES else mode
 
 
 @dataclass(frozen=True)
@@ -79,13 +89,13 @@ class CampaignSettings:
             raise ValueError("--modes is empty")
         if len(set(self.modes)) != len(self.modes):
             raise ValueError(f"--modes lists a mode twice: {','.join(self.modes)}")
-        from companion.control.pipeline import PipelineConfig
+        from companion.control.pipeline import config_for_mode
 
         for m in self.modes:
             if m in IMAGE_MODES:
                 continue
             try:
-                PipelineConfig(observer=m)
+                config_for_mode(m)
             except ValueError:
                 raise ValueError(f"unknown mode {m!r}; choose from the pipeline's observers or "
                                  f"{', '.join(IMAGE_MODES)}") from None
@@ -113,15 +123,21 @@ def thrust_noise_pct(t_s: np.ndarray, thrust_norm: np.ndarray, t_grasp_s: float,
 
 
 def _fly(mode: str, world: WorldSample, seed: int, box: bool, plan: Any, timing: tuple[float, float, float]):
-    from companion.control.pipeline import PipelineConfig
+    from companion.control.pipeline import config_for_mode
     from lab.inprocess import simulate_payload_hover
 
     t_grasp, t_release, duration = timing
-    cfg = PipelineConfig(observer=feedback_mode(mode))
+    cfg = config_for_mode(feedback_mode(mode))
+    if box and plan is not None and mode in ROBUST_MODES:
+        from companion.idob import robust_feedforward
+
+        plan = robust_feedforward(plan, cfg)  # fresh per flight: it keeps the flight's evidence
     params = stub_params_for(world)
-    return simulate_payload_hover(cfg, params, seed, duration_s=duration, t_grasp_s=t_grasp, t_release_s=t_release,
-                                  payload_mass_kg=world.box_mass_kg if box else 0.0,
-                                  feedforward=plan if box else None)
+    res = simulate_payload_hover(cfg, params, seed, duration_s=duration, t_grasp_s=t_grasp, t_release_s=t_release,
+                                 payload_mass_kg=world.box_mass_kg if box else 0.0,
+                                 feedforward=plan if box else None)
+    summary = getattr(plan, "summary", None) if box else None
+    return res, (summary() if callable(summary) else None)
 
 
 def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plans: dict, perception: dict,
@@ -133,12 +149,12 @@ def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plan
     w = WorldSample(**world)
     t_grasp, t_release, _ = timing
     lo, hi = t_grasp, t_release + RELEASE_WINDOW_S
-    nobox = {fb: _fly(fb, w, seed, False, None, timing) for fb in sorted({feedback_mode(m) for m in modes})}
+    nobox = {fb: _fly(fb, w, seed, False, None, timing)[0] for fb in sorted({feedback_mode(m) for m in modes})}
     flights, signals = [], {}
     for fb, r in nobox.items():
         signals[f"{fb}-nobox"] = r
     for mode in modes:
-        r = _fly(mode, w, seed, True, plans.get(mode), timing)
+        r, robust = _fly(mode, w, seed, True, plans.get(mode), timing)
         ref = nobox[feedback_mode(mode)]
         sel = (r.t_s >= lo) & (r.t_s <= hi)
         diff = np.abs(r.e_z_m - ref.e_z_m)[sel]
@@ -156,6 +172,7 @@ def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plan
             "box_induced_peak_m": float(np.nanmax(diff)) if diff.size else math.nan,
             "peak_err_m": float(np.nanmax(err)) if err.size else math.nan,
             "thrust_noise_pct": thrust_noise_pct(r.t_s, r.thrust_norm, t_grasp),
+            **({"robust": robust} if robust is not None else {}),
         })
         signals[mode] = r
     out = {"sample": sample, "flights": flights}
@@ -176,12 +193,12 @@ class _Perception:
     """Renders, classifies and plans in the parent process (plans cached per class and filter kind)."""
 
     def __init__(self, settings: CampaignSettings) -> None:
-        from companion.control.pipeline import PipelineConfig
+        from companion.control.pipeline import config_for_mode
         from companion.idob import load_predictor
 
         self.carry_s = settings.t_release_s - settings.t_grasp_s
         self.predictor = load_predictor(settings.weights, self.carry_s)
-        self.pipeline = PipelineConfig(observer="cdob")
+        self.pipeline = config_for_mode(IMAGE_LOOP)
         self.cache: dict[tuple[int, str], Any] = {}
         self.kinds = sorted({IMAGE_MODES[m] for m in settings.modes if m in IMAGE_MODES})
 
@@ -217,20 +234,31 @@ def _stats(v: list[float]) -> dict:
             "p99": float(np.percentile(a, 99)), "max": float(np.max(a))}
 
 
+def _missed(f: dict) -> bool:
+    return bool(f.get("world", {}).get("missed_grasp", False))
+
+
+def paired_metric(f: dict) -> str:
+    """The flight's key the paired ratios compare: ``peak_err_m`` on a missed grasp (where a
+    feedback baseline's box-induced peak is 0 by construction), else ``box_induced_peak_m``."""
+    return "peak_err_m" if _missed(f) else "box_induced_peak_m"
+
+
 def paired_ratios(flights: list[dict]) -> dict[str, list[tuple[int, float]]]:
-    """Per mode: (sample, peak / best feedback baseline's peak in the same sample)."""
+    """Per mode: (sample, peak / best feedback baseline's peak in the same sample), the peak being
+    :func:`paired_metric`'s."""
     by_sample: dict[int, dict[str, dict]] = {}
     for f in flights:
         by_sample.setdefault(f["sample"], {})[f["mode"]] = f
     out: dict[str, list[tuple[int, float]]] = {}
     for s, runs in sorted(by_sample.items()):
-        base = [f["box_induced_peak_m"] for m, f in runs.items() if m not in IMAGE_MODES
-                and math.isfinite(f["box_induced_peak_m"])]
+        base = [f[paired_metric(f)] for m, f in runs.items() if m not in IMAGE_MODES
+                and f.get(paired_metric(f)) is not None and math.isfinite(f[paired_metric(f)])]
         if not base:
             continue
         best = max(min(base), RATIO_FLOOR_M)
         for m, f in runs.items():
-            out.setdefault(m, []).append((s, f["box_induced_peak_m"] / best))
+            out.setdefault(m, []).append((s, f[paired_metric(f)] / best))
     return out
 
 
@@ -241,12 +269,18 @@ def summarise(flights: list[dict]) -> tuple[dict, dict]:
         fl = [f for f in flights if f["mode"] == mode]
         summary[mode] = {"n": len(fl), "crash_rate": float(np.mean([f["crashed"] for f in fl])),
                          "box_induced_peak_m": _stats([f["box_induced_peak_m"] for f in fl]),
+                         "peak_err_m": _stats([f.get("peak_err_m") for f in fl]),
+                         "missed_grasp_peak_err_m": _stats([f.get("peak_err_m") for f in fl if _missed(f)]),
                          "thrust_noise_pct_median": _stats([f["thrust_noise_pct"] for f in fl])["median"]}
     paired = {}
+    missed = {f["sample"] for f in flights if _missed(f)}
     for mode, pairs in paired_ratios(flights).items():
         r = np.array([p[1] for p in pairs])
+        rm = np.array([p[1] for p in pairs if p[0] in missed])
         paired[mode] = {"n": int(r.size), "ratio_median": float(np.median(r)), "ratio_p90": float(np.percentile(r, 90)),
-                        "worse_fraction": float(np.mean(r > 1.0 + 1e-12))}
+                        "worse_fraction": float(np.mean(r > 1.0 + 1e-12)),
+                        "worse_by_10pct_fraction": float(np.mean(r > 1.1)), "ratio_max": float(np.max(r)),
+                        "n_missed": int(rm.size), "missed_ratio_max": float(np.max(rm)) if rm.size else None}
     return summary, paired
 
 

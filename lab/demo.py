@@ -34,7 +34,10 @@ CLASS_MASS_STEP_KG = 0.1
 N_CLASSES = 5
 
 #: The modes the demo can fly, in the order it flies them.
-DEMO_MODES = ("none", "cdob", "cdob-paper", "hte", "indi", "idob", "idob-causal", "idob-misclassified")
+DEMO_MODES = ("none", "cdob", "cdob-paper", "hte", "indi", "idob", "idob-scheduled", "idob-causal",
+              "idob-misclassified")
+#: Image-based demo modes flying the robust feed-forward (the others fly their plan on schedule).
+ROBUST_DEMO_MODES = ("idob", "idob-misclassified")
 
 
 @dataclass(frozen=True)
@@ -96,7 +99,7 @@ def _plan_cache(photo: Path, settings: DemoSettings, pipeline: PipelineConfig, c
     each flight's PLAN_READY hover ends on the next control step and every lockstep flight is
     repeatable; the flight code is the one ``companion fly`` runs.
     """
-    from companion.idob import load_predictor, plan_from_image
+    from companion.idob import load_predictor, plan_from_image, robust_feedforward
 
     predictor = load_predictor(settings.weights, carry_s)
     cache = {key: plan_from_image([photo], predictor=predictor, pipeline_config=pipeline, carry_s=carry_s,
@@ -106,8 +109,11 @@ def _plan_cache(photo: Path, settings: DemoSettings, pipeline: PipelineConfig, c
         async def capture():
             plan = cache[(force_class, filter_kind)]
             run.plan_summary = plan.summary
-            run.feedforward = plan.feedforward
-            return plan.feedforward
+            ff = plan.feedforward
+            if ff is not None and run.mode in ROBUST_DEMO_MODES:  # fresh per flight: it keeps the evidence
+                ff = robust_feedforward(ff, pipeline)
+            run.feedforward = ff
+            return ff
         return capture
 
     return hook_for
@@ -234,6 +240,8 @@ def run_demo(settings: DemoSettings) -> dict:
                "feedforward_used": r.result.feedforward_used}
         if ps.get("fallback"):
             row["fallback"] = ps["fallback"]
+        if callable(getattr(r.feedforward, "summary", None)):  # the robust feed-forward's hypothesis and events
+            row["robust"] = r.feedforward.summary()
         if r.feedforward is not None and ref and ref.result and r.result.grasp_sent_s is not None:
             row["measured_ratio"] = measured_ratio(r.result.record, ref.result.record, r.result.grasp_sent_s,
                                                    np.asarray(r.feedforward.plan.e_p_m))

@@ -9,11 +9,13 @@ import sys
 import time
 from pathlib import Path
 
+from companion.idob import IDOB_MODES
+
 __all__ = ["register", "run", "build_flight_options"]
 
 _LOG = logging.getLogger(__name__)
 
-MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "idob")
+MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", *IDOB_MODES)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,7 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="disturbance compensation: none, conventional DOB (cdob: the best variant; "
                         "cdob-paper: plant inverse from height as in the paper; cdob-vel, cdob-acc), "
                         "PX4's hover-thrust stack (hte), vertical INDI (indi), or image-based DOB "
-                        "(idob, needs --image or --camera)")
+                        "(idob: the robust feed-forward, re-planned on the measured load's onset, time "
+                        "scale, amplitude, release and a missed grasp; idob-scheduled: the plan on "
+                        "schedule; both need --image or --camera)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="output folder (default ./runs/fly-<mode>-<timestamp>)")
     p.add_argument("--config", type=Path, default=None, metavar="TOML",
@@ -131,8 +135,8 @@ def run(args: argparse.Namespace) -> int:
     except UrlError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.dob == "idob" and not args.image and args.camera is None:
-        print("error: --dob idob needs --image PATH or --camera SPEC (the photo of the box)", file=sys.stderr)
+    if args.dob in IDOB_MODES and not args.image and args.camera is None:
+        print(f"error: --dob {args.dob} needs --image PATH or --camera SPEC (the photo of the box)", file=sys.stderr)
         return 2
     if not args.timeout_s > 0:
         print(f"error: --timeout-s must be > 0 s, got {args.timeout_s:g}", file=sys.stderr)
@@ -146,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
     capture = None
     certificate = None
     worker = None
-    if args.dob == "idob":
+    if args.dob in IDOB_MODES:
         from companion.idob import ImageFeedforwardError, prepare_image_dob
 
         print("starting the planner process (torch, checkpoints)...", file=sys.stderr, flush=True)

@@ -161,9 +161,11 @@ class TrackingLoop:
     q_filter : control.StateSpace
         DOB ``Q``: applied thrust deviation (N) -> ``beta`` (N).
     plant_inverse : control.StateSpace
-        DOB ``D``: position z (m) -> ``alpha`` (N).
+        DOB ``D``: position z (m) -> ``alpha`` (N), or vz (m/s) when ``dob_input`` is ``"vz"``.
     ts_s : float
         Sample time, s.
+    dob_input : str
+        The plant output ``D`` reads: ``"z"`` (default) or ``"vz"`` (velocity DOB; needs ``G_n``'s vz).
     """
 
     plant: control.StateSpace
@@ -171,9 +173,11 @@ class TrackingLoop:
     q_filter: control.StateSpace
     plant_inverse: control.StateSpace
     ts_s: float
+    dob_input: str = "z"
 
     @classmethod
-    def build(cls, *, plant: Any, controller: Any, q_filter: Any, plant_inverse: Any, ts_s: float) -> "TrackingLoop":
+    def build(cls, *, plant: Any, controller: Any, q_filter: Any, plant_inverse: Any, ts_s: float,
+              dob_input: str = "z") -> "TrackingLoop":
         """Validate and convert the four blocks (tuples or python-control systems)."""
         g = as_discrete_ss(plant, ts_s, name="G_n")
         c = as_discrete_ss(controller, ts_s, name="C")
@@ -187,7 +191,9 @@ class TrackingLoop:
             raise ValueError(f"C has {c.ninputs} inputs; G_n provides {g.noutputs} outputs (z[, vz])")
         if np.any(g.D != 0):
             raise ValueError("G_n must be strictly proper (zero feedthrough)")
-        return cls(g, c, q, d, float(ts_s))
+        if dob_input not in ("z", "vz") or (dob_input == "vz" and g.noutputs < 2):
+            raise ValueError(f"dob_input {dob_input!r}: 'z', or 'vz' with G_n providing vz")
+        return cls(g, c, q, d, float(ts_s), dob_input)
 
     def interconnect(self, extra: list[control.StateSpace], inplist: list[str], outlist: list[str]) -> control.StateSpace:
         """The DOB loop with named signals, plus ``extra`` blocks feeding ``df``/reading ``e``.
@@ -206,7 +212,7 @@ class TrackingLoop:
         q = control.ss(self.q_filter.A, self.q_filter.B, self.q_filter.C, self.q_filter.D, ts,
                        inputs=["u"], outputs=["beta"], name="Q")
         d = control.ss(self.plant_inverse.A, self.plant_inverse.B, self.plant_inverse.C, self.plant_inverse.D,
-                       ts, inputs=["z"], outputs=["alpha"], name="D")
+                       ts, inputs=[self.dob_input], outputs=["alpha"], name="D")
         sums = [
             control.summing_junction(["ubar", "-alpha", "beta", "-df"], "u", dt=ts, name="sum_u"),
             control.summing_junction(["-z"], "e", dt=ts, name="neg_z"),
@@ -253,7 +259,8 @@ def flight_tracking_loop(config: Any = None, *, actuator_time_constant_s: float 
     return TrackingLoop.build(
         plant=nominal_plant(pipe.dob.mass_kg, ts, actuator_time_constant_s),
         controller=pipe.baseline.z_channel().controller_matrices(),
-        q_filter=pipe.dob.q_filter(), plant_inverse=pipe.dob.plant_inverse(), ts_s=ts)
+        q_filter=pipe.dob.q_filter(), plant_inverse=pipe.dob.plant_inverse(), ts_s=ts,
+        dob_input="vz" if pipe.dob.params.plant_input == "velocity" else "z")
 
 
 def simulate(sys: control.StateSpace, u: np.ndarray) -> np.ndarray:
@@ -423,6 +430,8 @@ def error_system_paper(loop: TrackingLoop, l_filter: "LearningFilter | control.S
     if filt_ss.ninputs != 1 or filt_ss.noutputs != 1:
         raise ValueError("L must be SISO (e_p -> d_f)")
     g, c, q, d = loop.plant, loop.controller, loop.q_filter, loop.plant_inverse
+    if loop.dob_input != "z":
+        raise ValueError("the paper's closed form has D read the height")
     if g.ninputs != 1:
         raise ValueError("the paper's closed form has u and d share G_n's input (no actuator model)")
     if np.any(q.D != 0):

@@ -38,6 +38,7 @@ small), scaled by ``s`` (nothing after a missed grasp).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -46,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from mavkit.config import check_ranges, param
-from companion.control.learning import TrackingLoop, feedback_response, simulate
+from companion.control.learning import TrackingLoop, feedback_response, predicted_error, simulate
 from companion.control.sync import ForceResidual, OnsetDetector, SyncParams
 
 __all__ = ["RobustFeedforward", "RobustParams", "correction_least_squares"]
@@ -65,14 +66,17 @@ class RobustParams:
     missed_s : float
         No onset this long after the grasp command: a missed grasp. Default 0.8, range (0, 5].
     onset_tolerance_s : float
-        A detected onset this close to the current hypothesis changes nothing. Default 0.04.
+        A detected onset this close to the current hypothesis changes nothing. Default 0.08 (the
+        onset estimate's spread on the calibrated sensor noise is several steps).
     scale_tolerance : float
         A refitted amplitude this close to the current one changes nothing. Default 0.08.
     scale_lo, scale_hi : float
         Bounds of the amplitude. Defaults 0.5, 1.5.
     adapt_fraction : float
-        The amplitude is refitted once this fraction of the transient has passed since the onset.
-        Default 0.6.
+        The onset and time scale are refitted every ``refit_every_s`` after the detection until
+        this fraction of the (predicted) transient has passed since the onset. Default 1.2.
+    refit_every_s : float
+        Period of the refits, s. Default 0.1.
     late_margin_n_steps : float
         "Late" needs the summed residual since the command to fall behind the plan's by more than
         this (N times steps; its noise is about 2 N*steps with the stub's) ... Default 6.
@@ -85,25 +89,53 @@ class RobustParams:
     correction_weight_m_n : float
         Regularisation ``w`` (m per N: 1 N of correction costs as much as ``w`` metres of
         error). Default 0.01, range [0, 1].
+    scale_evidence : float
+        The refitted amplitude is flown only if it differs from 1 by more than this (early in the
+        transient amplitude and time scale are confounded; the carried load is measured later).
+        Default 0.3.
+    refit_stretches : tuple of float
+        Time-scale factors of the transient tried by the refit. Default (0.5 .. 1.5).
+    stretch_evidence : float
+        A stretch other than 1 is flown only if it lowers the fit's squared error by more than this
+        times the residual's variance. Default 20.
+    settle_s : float
+        After the (refitted) transient plus this, the carry is settled. Default 0.5 s.
+    carry_average_s : float
+        The carried load (the release's amplitude) is the residual's mean over this. Default 1.0 s.
+    release_window_s : float
+        The release detectors (the plan's ramp, a step: a strap cut) stay armed this long after
+        the release command. Default 0.8 s.
+    kernel_s : float
+        Length of the plan's load -> ``d_f`` impulse response used to re-plan. Default 8 s.
     """
 
     sync: SyncParams = field(default_factory=SyncParams)
     missed_s: float = param(0.8, "s", 0.0, 5.0, lo_open=True)
-    onset_tolerance_s: float = param(0.04, "s", 0.0, 1.0)
+    onset_tolerance_s: float = param(0.08, "s", 0.0, 1.0)
     scale_tolerance: float = param(0.08, "1", 0.0, 1.0)
     scale_lo: float = param(0.5, "1", 0.0, 1.0)
     scale_hi: float = param(1.5, "1", 1.0, 5.0)
-    adapt_fraction: float = param(0.6, "1", 0.0, 1.0)
+    adapt_fraction: float = param(1.2, "1", 0.0, 5.0)
+    refit_every_s: float = param(0.1, "s", 0.0, 5.0, lo_open=True)
     late_margin_n_steps: float = param(6.0, "N", 0.0, 1000.0)
     late_fraction: float = param(0.5, "1", 0.0, 1.0)
     correction_s: float = param(1.5, "s", 0.0, 10.0, lo_open=True)
     error_horizon_s: float = param(3.0, "s", 0.0, 20.0, lo_open=True)
     correction_weight_m_n: float = param(0.01, "m/N", 0.0, 1.0)
+    scale_evidence: float = param(0.3, "1", 0.0, 5.0)
+    refit_stretches: tuple[float, ...] = (0.5, 0.7, 0.85, 1.0, 1.2, 1.5)
+    stretch_evidence: float = param(20.0, "1", 0.0, 1e6)
+    settle_s: float = param(0.5, "s", 0.0, 10.0)
+    carry_average_s: float = param(1.0, "s", 0.0, 10.0, lo_open=True)
+    release_window_s: float = param(0.8, "s", 0.0, 5.0, lo_open=True)
+    kernel_s: float = param(8.0, "s", 0.0, 60.0, lo_open=True)
 
     def __post_init__(self) -> None:
         check_ranges(self, prefix="robust.")
         if self.error_horizon_s < self.correction_s:
             raise ValueError("robust.error_horizon_s must be >= robust.correction_s")
+        if not self.refit_stretches or not all(0.2 <= s <= 5.0 for s in self.refit_stretches):
+            raise ValueError("robust.refit_stretches must be a non-empty tuple of factors in [0.2, 5]")
 
 
 def correction_least_squares(h: np.ndarray, mismatch: np.ndarray, n_corr: int, n_err: int,
@@ -149,7 +181,7 @@ class RobustFeedforward:
     carry_steps : int
         Planned steps from the grasp command to the release command.
     loop : TrackingLoop
-        The nominal tracking system the plan was designed on (for ``T``).
+        The nominal tracking system the plan was designed on (for ``T`` and the load -> ``d_f`` map).
     mass_kg : float
         The companion's vehicle mass, kg.
     motor_time_constant_s : float
@@ -173,29 +205,47 @@ class RobustFeedforward:
         self._first = int(plan.first_step)
         self.steady_n = float(d_p[self.carry_steps - 1])
         big = np.abs(d_p[: self.carry_steps]) >= 0.999 * abs(self.steady_n)
-        self.transient_steps = int(np.argmax(big)) if big.any() else self.carry_steps
+        self.transient_steps = max(int(np.argmax(big)) if big.any() else self.carry_steps, 1)
+        # normalised shapes: the grasp ramp (0 -> 1) and the release ramp (1 -> 0), from the plan's load
+        self._grasp_shape = d_p[: self.carry_steps] / self.steady_n
+        rel = d_p[self.carry_steps:] / self.steady_n
+        self._release_shape = rel if rel.size else np.zeros(1)
         step = lambda s: int(round(s / self.ts_s))  # noqa: E731
+        self._step = step
         self._missed = step(self.p.missed_s)
         self._tol_onset = step(self.p.onset_tolerance_s)
         self._refit_span = step(0.25)
         self._n_corr, self._n_err = max(step(self.p.correction_s), 1), max(step(self.p.error_horizon_s), 1)
-        # the ideal grasp part is shifted by D until this step; afterwards the release part is on schedule
-        self._switch = self.carry_steps + self._first - step(1.0)
         impulse = np.zeros(self._n_err + step(20.0))
         impulse[0] = 1.0
         self._h = simulate(feedback_response(loop), impulse)
+        # the plan's map load -> d_f (linear, time-invariant): d_f(k) = (K * load)(k + p)
+        unit = np.zeros(step(self.p.kernel_s))
+        unit[0] = 1.0
+        self._p = -self._first
+        self._kernel = plan.filter.apply(predicted_error(loop, unit))[1][: unit.size]
+        self._n = self._d_f.size + self.carry_steps      # bookkeeping length, indexed by step - first
         self.residual = ForceResidual(mass_kg, motor_time_constant_s)
         self.detector = OnsetDetector(d_p[: self.carry_steps], self.ts_s, self.p.sync)
-        # hypothesis
-        self.present, self.onset, self.scale = True, 0, 1.0
+        rel_sync = dataclasses.replace(self.p.sync, window_s=self.p.release_window_s, lookback_s=0.0)
+        self._rel_detectors = {
+            "ramp": OnsetDetector(-self.steady_n * (1.0 - self._release_shape[: self.carry_steps]), self.ts_s, rel_sync),
+            "step": OnsetDetector(np.full(self.transient_steps, -self.steady_n), self.ts_s, rel_sync)}
+        # hypothesis: grasp (present, onset, stretch, scale), carried scale, release (onset, kind)
+        self.present, self.onset, self.stretch, self.scale = True, 0, 1.0, 1.0
+        self.carry_scale: float | None = None
+        self.release_onset, self.release_kind = 0, "plan"
+        self._g_rel: int | None = None
         self._detected_at: int | None = None
         self._scaled = False
+        self._next_refit = 0
+        self._settle_sum, self._settle_n = 0.0, 0
         self.late = False
         self.missed = False
-        # bookkeeping, indexed by step - first_step
-        n = self._d_f.size + self.carry_steps
-        self._flown = np.zeros(n)
-        self._corr = np.zeros(n + self._n_corr)
+        self.release_detected = False
+        self._flown = np.zeros(self._n)
+        self._corr = np.zeros(self._n + self._n_corr)
+        self._ideal_arr = self._d_f.copy()              # the plan itself until the first re-plan
         self._g: int | None = None
         self._r: int | None = None
         self._bias_n = 0.0
@@ -206,19 +256,31 @@ class RobustFeedforward:
         self._t = math.nan
 
     # ------------------------------------------------------------------ the ideal under the hypothesis
-    def _plan_at(self, i: int) -> float:
-        j = i - self._first
-        return float(self._d_f[j]) if 0 <= j < self._d_f.size else 0.0
+    def _shape(self, arr: np.ndarray, x: np.ndarray, before: float) -> np.ndarray:
+        return np.interp(x, np.arange(arr.size), arr, left=before, right=arr[-1])
 
-    def _ideal(self, g: int, r: int | None = None) -> float:
-        """Ideal ``d_f`` (N) at step ``g`` after the grasp command (``r``: after the release command)."""
+    def load_hypothesis(self) -> np.ndarray:
+        """The load (N, from step 0 after the grasp command) under the current hypothesis."""
+        k = np.arange(self._n, dtype=float)
         if not self.present:
-            return 0.0
-        if r is not None:
-            return self.scale * self._plan_at(self.carry_steps + r)
-        if g < self._switch:
-            return self.scale * self._plan_at(g - self.onset)
-        return self.scale * self._plan_at(g)
+            return np.zeros(k.size)
+        load = self.scale * self.steady_n * self._shape(self._grasp_shape, (k - self.onset) / self.stretch, 0.0)
+        k_rel = (self._g_rel if self._g_rel is not None else self.carry_steps) + self.release_onset
+        after = k >= k_rel
+        carried = (self.carry_scale if self.carry_scale is not None else self.scale) * self.steady_n
+        if self.release_kind == "step":
+            load[after] = 0.0
+        else:
+            load[after] = carried * self._shape(self._release_shape, (k[after] - k_rel) / self.stretch, 1.0)
+        return load
+
+    def _recompute_ideal(self) -> None:
+        d_f = np.convolve(self.load_hypothesis(), self._kernel)[: self._n + self._p]
+        self._ideal_arr = d_f[: self._n]
+
+    def _ideal(self, g: int) -> float:
+        j = g - self._first
+        return float(self._ideal_arr[j]) if 0 <= j < self._ideal_arr.size else 0.0
 
     # ------------------------------------------------------------------ Feedforward protocol
     def value(self, steps_since_grasp: int | None, steps_since_release: int | None) -> float:
@@ -227,7 +289,11 @@ class RobustFeedforward:
         g = steps_since_grasp
         if g is None or g < self._first:
             return 0.0
-        out = self._ideal(g, steps_since_release)
+        if steps_since_release is not None and self._g_rel is None:
+            self._g_rel = g - steps_since_release
+            if self._g_rel != self.carry_steps:
+                self._recompute_ideal()
+        out = self._ideal(g)
         j = g - self._first
         if j < self._corr.size:
             out += self._corr[j]
@@ -236,11 +302,11 @@ class RobustFeedforward:
         return float(out)
 
     def _replan(self, why: str) -> None:
-        """Correct for what was flown under the old hypothesis (module docstring)."""
+        """Recompute the ideal and correct for what was flown under the old hypothesis (module docstring)."""
+        self._recompute_ideal()
         g = self._g
-        j_now = g - self._first + 1                      # first index not yet flown
-        past_ideal = np.array([self._ideal(k) for k in range(self._first, g + 1)])
-        mismatch = self._flown[:j_now] - past_ideal
+        j_now = min(g - self._first + 1, self._flown.size)  # first index not yet flown
+        mismatch = self._flown[:j_now] - self._ideal_arr[:j_now]
         c = correction_least_squares(self._h, mismatch, self._n_corr, self._n_err, self.p.correction_weight_m_n)
         self._corr[j_now:] = 0.0
         end = min(j_now + c.size, self._corr.size)
@@ -250,21 +316,29 @@ class RobustFeedforward:
 
     # ------------------------------------------------------------------ measurements
     def observe(self, time_s: float, output: Any) -> None:
-        """Feed one step's ControlOutput (``vz_m_s``, ``u_applied_n``, ``valid``, ``observer_active``)."""
+        """Feed one step's time (s) and ControlOutput (``vz_m_s``, ``u_applied_n``, ``valid``, ``observer_active``)."""
         self._t = float(time_s)
         if not getattr(output, "valid", False):
             return
         res = self.residual.update(time_s, output.vz_m_s, output.u_applied_n)
         if res is None or not getattr(output, "observer_active", True):
             return
-        g, det = self._g, self.detector
-        if g is None or g < 0 or self._r is not None or not self.present:
-            if det.armed and (self._r is not None or not self.present):
-                det.disarm()
-            elif not det.armed and self._detected_at is None:
-                det.calibrate(res)
+        g = self._g
+        if g is None or not self.present:
             return
-        if not det.armed and self._detected_at is None and not self._scaled:
+        if g < 0:
+            self.detector.calibrate(res)
+            return
+        if self._r is None and not self._scaled:
+            self._grasp(g, res)
+        elif self._r is None:
+            self._carry(g, res)
+        elif not self.release_detected:
+            self._release(g, res)
+
+    def _grasp(self, g: int, res: float) -> None:
+        det = self.detector
+        if not det.armed and self._detected_at is None:
             det.arm()
             self._bias_n = det.mean_n
             self._res = []
@@ -278,31 +352,29 @@ class RobustFeedforward:
                 self.onset = g + 1
                 self._replan(f"load late: {abs(self._c_obs):.1f} of the planned {abs(self._c_plan):.1f} N*steps "
                              "seen; plan re-indexed from now")
-        if not det.armed:
-            return
-        found = det.update(res)
+        found = det.update(res) if det.armed else None
         if found is not None:
             self._detected_at = g
             msg = (f"onset detected at step {g}, {found.onset_step} steps after the command, "
                    f"scale {found.scale:.2f}")
+            self._next_refit = g + self._step(self.p.refit_every_s)
             if abs(found.onset_step - self.onset) > self._tol_onset or self.late:
-                self.onset = max(found.onset_step, 0) if not self.late else max(found.onset_step, 0)
+                self.onset = max(found.onset_step, 0)
                 self._replan(msg)
             else:
                 self.events.append((self._t, msg + " (on schedule)"))
-        elif self._detected_at is not None and not self._scaled and det.best is not None:
-            if g - self.onset > self.p.adapt_fraction * self.transient_steps:
+        elif self._detected_at is not None and g >= self._next_refit:
+            self._next_refit = g + self._step(self.p.refit_every_s)
+            last = g - self.onset > self.p.adapt_fraction * self.transient_steps
+            d_hat, lam = self._refit(self._refit_span)
+            moved = abs(d_hat - self.onset) > self._tol_onset
+            if moved or abs(lam - self.stretch) > 1e-9:
+                self.stretch = lam
+                self.onset = d_hat if moved else self.onset
+                self._replan(f"refit: stretch {lam:.2f}, onset {d_hat} steps")
+            if last:
                 self._scaled = True
                 det.disarm()
-                d_hat, s_hat = self._refit(self._refit_span)
-                s = min(max(s_hat, self.p.scale_lo), self.p.scale_hi)
-                moved = abs(d_hat - self.onset) > self._tol_onset
-                if abs(s - self.scale) > self.p.scale_tolerance or moved:
-                    self.scale = s
-                    self.onset = d_hat if moved else self.onset
-                    self._replan(f"refit: scale {s_hat:.2f}, onset {d_hat} steps")
-                else:
-                    self.events.append((self._t, f"refit: scale {s_hat:.2f}, onset {d_hat} steps (kept)"))
         if self._detected_at is None and g >= self._missed:
             det.disarm()
             self.present = False
@@ -310,27 +382,87 @@ class RobustFeedforward:
             self._replan(f"no load onset within {self.p.missed_s:.2f} s of the grasp command: missed grasp")
             _LOG.warning("robust feed-forward: missed grasp, plan cancelled")
 
-    def _refit(self, span: int) -> tuple[int, float]:
-        """Least-squares (onset, amplitude) of the residual since the command on the plan's load.
+    def _carry(self, g: int, res: float) -> None:
+        """Settled carry: measure the carried load (the release's amplitude), calibrate the release detectors."""
+        settled = self.onset + self.stretch * self.transient_steps + self._step(self.p.settle_s)
+        if g < settled:
+            return
+        for det in self._rel_detectors.values():
+            det.calibrate(res)
+        if self._settle_n < self._step(self.p.carry_average_s):
+            self._settle_sum += res - self._bias_n
+            self._settle_n += 1
+            if self._settle_n == self._step(self.p.carry_average_s):
+                s_c = self._settle_sum / self._settle_n / self.steady_n
+                self.carry_scale = min(max(s_c, self.p.scale_lo), self.p.scale_hi)
+                self._recompute_ideal_future(g)
+                self.events.append((self._t, f"carried load {s_c:.2f} of the predicted"))
 
-        Onsets within ``span`` steps of the current one are tried; the amplitude is exact for each.
+    def _recompute_ideal_future(self, g: int) -> None:
+        """New ideal for the steps not yet flown (the past keeps the old one: nothing to correct)."""
+        old = self._ideal_arr.copy()
+        self._recompute_ideal()
+        j = min(g - self._first + 1, old.size)
+        self._ideal_arr[:j] = old[:j]
+
+    def _release(self, g: int, res: float) -> None:
+        r = self._r
+        dets = self._rel_detectors
+        if r == 0 or not any(d.armed for d in dets.values()):
+            if r > self._step(self.p.release_window_s):
+                return
+            for d in dets.values():
+                d.arm()
+        hits = []
+        for kind, d in dets.items():
+            found = d.update(res)
+            if found is not None:
+                hits.append((found.statistic, kind, found))
+        if r >= self._step(self.p.release_window_s):
+            for d in dets.values():
+                d.disarm()
+            self.release_detected = True
+            self.events.append((self._t, "no release onset detected: release kept on schedule"))
+            return
+        if not hits:
+            return
+        _, kind, found = max(hits)
+        self.release_detected = True
+        for d in dets.values():
+            d.disarm()
+        self.release_onset = max(found.onset_step, 0)
+        self.release_kind = "step" if kind == "step" else "plan"
+        self._replan(f"release onset detected at step {r} after the command: {kind}, onset {found.onset_step} steps")
+
+    def _refit(self, span: int) -> tuple[int, float]:
+        """Least-squares (onset, stretch) of the residual since the command on the plan's load shape.
+
+        Onsets within ``span`` steps of the current one and the stretches ``refit_stretches`` are
+        tried at the predicted amplitude (early in the transient amplitude and time scale are
+        confounded; the amplitude is measured once the carry has settled).
         """
         r = np.asarray(self._res)
-        best = (math.inf, self.onset, self.scale)
-        for d in range(max(self.onset - span, 0), self.onset + span + 1):
-            k = np.arange(r.size) - d
-            tpl = np.where(k >= 0, self._d_p[np.clip(k, 0, self.carry_steps - 1)], 0.0)
-            den = float(tpl @ tpl)
-            if den <= 0:
-                continue
-            a = float(tpl @ r) / den
-            sse = float(np.sum((r - a * tpl) ** 2))
-            if sse < best[0]:
-                best = (sse, d, a)
+        fits: dict[float, tuple[float, int, float, float]] = {}
+        for lam in sorted(set(self.p.refit_stretches) | {1.0}):
+            best = (math.inf, self.onset, lam, self.scale)
+            for d in range(max(self.onset - span, 0), self.onset + span + 1):
+                tpl = self.steady_n * self._shape(self._grasp_shape, (np.arange(r.size) - d) / lam, 0.0)
+                den = float(tpl @ tpl)
+                if den <= 0:
+                    continue
+                a = 1.0
+                sse = float(np.sum((r - a * tpl) ** 2))
+                if sse < best[0]:
+                    best = (sse, d, lam, a)
+            fits[lam] = best
+        best = min(fits.values())
+        if fits[1.0][0] - best[0] <= self.p.stretch_evidence * self.detector.sigma_n ** 2:
+            best = fits[1.0]
         return best[1], best[2]
 
     def summary(self) -> dict:
         """JSON-ready state: the hypothesis and the events."""
         return {"present": self.present, "grasp_onset_steps": self.onset, "scale": self.scale,
-                "detected_at_steps": self._detected_at, "late": self.late, "missed": self.missed,
-                "events": list(self.events)}
+                "stretch": self.stretch, "carry_scale": self.carry_scale, "release_onset_steps": self.release_onset,
+                "release_kind": self.release_kind, "detected_at_steps": self._detected_at, "late": self.late,
+                "missed": self.missed, "events": list(self.events)}

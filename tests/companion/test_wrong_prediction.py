@@ -8,12 +8,12 @@ import pytest
 from companion.control.certificate import design_feedforward, wrong_prediction_bound
 from companion.control.learning import flight_tracking_loop
 from companion.control.synthesis import SynthesisParams
-from companion.control.pipeline import PipelineConfig
+from companion.control.pipeline import config_for_mode
 from companion.control.profile import DisturbanceProfile
 from companion.idob import PlanFeedforward
 from lab.inprocess import simulate_payload_hover
 
-CFG = PipelineConfig()
+CFG = config_for_mode("idob")  # the loop the image-based DOB flies (its plans are synthesised on it)
 LOOP = flight_tracking_loop(CFG, actuator_time_constant_s=CFG.vehicle.motor_time_constant_s)
 PROF = DisturbanceProfile()
 

@@ -47,13 +47,17 @@ def test_a_missed_grasp_leaves_the_feedback_loop_without_box_induced_error(tmp_p
     # GIVEN a world where the gripper always misses
     world = tmp_path / "missed.toml"
     world.write_text("[payload]\nmissed_grasp_probability = 1.0\n")
-    doc = run_campaign(CampaignSettings(out_dir=tmp_path / "m", n=1, seed=2, modes=("cdob", "idob"), world_path=world,
-                                        workers=1, progress=False, figures=False))
+    doc = run_campaign(CampaignSettings(out_dir=tmp_path / "m", n=1, seed=2, modes=("cdob", "idob-scheduled", "idob"),
+                                        world_path=world, workers=1, progress=False, figures=False))
     by = {f["mode"]: f for f in doc["flights"]}
-    # THEN the conventional DOB flies exactly its no-box flight, and the image-based DOB's
-    # feed-forward (flown for a box that is not there) pulls the vehicle up by centimetres
+    # THEN the conventional DOB flies exactly its no-box flight, the scheduled plan (flown for a
+    # box that is not there) pulls the vehicle up by centimetres, the robust one cancels part of it
     assert by["cdob"]["box_induced_peak_m"] == 0.0
-    assert by["idob"]["box_induced_peak_m"] > 0.02
+    assert by["idob-scheduled"]["box_induced_peak_m"] > 0.02
+    assert by["idob"]["box_induced_peak_m"] < by["idob-scheduled"]["box_induced_peak_m"]
+    # AND the paired ratio of a missed grasp compares the height-error peaks
+    assert doc["paired"]["idob"]["n_missed"] == 1
+    assert doc["paired"]["idob"]["ratio_median"] == pytest.approx(by["idob"]["peak_err_m"] / by["cdob"]["peak_err_m"])
     # AND the replay of that sample flies the same figures and writes the signals
     folder = replay_sample(tmp_path / "m", 0)
     again = {f["mode"]: f for f in json.loads((folder / "flights.json").read_text())["flights"]}
