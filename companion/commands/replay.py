@@ -57,8 +57,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="TOML",
                    help="the flight's configuration (the [pipeline] table, as for `companion fly --config`); "
                         "default: DIR/pipeline.json of a flight folder, else the flight defaults")
-    p.add_argument("--smooth-hz", type=float, default=0.5,
-                   help="zero-phase low pass applied offline to the DOB's hover-thrust estimate, Hz (0: off; default 0.5)")
+    p.add_argument("--smooth-hz", type=float, default=None,
+                   help="zero-phase low pass applied offline to the DOB's hover-thrust estimate, Hz "
+                        "(0: off; default companion.replay.run.SMOOTH_HZ, 0.75)")
     p.add_argument("--min-airborne-s", type=float, default=2.0,
                    help="shortest armed-and-in-air span accepted as a flight (default 2 s)")
     p.set_defaults(func=run)
@@ -87,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
                 raise ConfigError(f"{args.config}: not valid TOML ({exc})") from None
             config = from_mapping(PipelineConfig, data.get("pipeline", {}))
         options = ReplayOptions(mass_kg=args.mass_kg, hover_thrust_norm=args.hover_thrust,
-                                estimators=tuple(args.estimators), smooth_hz=args.smooth_hz,
+                                estimators=tuple(args.estimators),
+                                smooth_hz=ReplayOptions.smooth_hz if args.smooth_hz is None else args.smooth_hz,
                                 segments=SegmentParams(min_duration_s=args.min_airborne_s), config=config)
     except (ValueError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)

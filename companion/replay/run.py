@@ -25,7 +25,7 @@ from companion.replay.logdata import LogData, ReplayError
 from companion.replay.segments import Segment, SegmentParams, airborne_segments
 from companion.replay.sources import FlightSignals, open_log
 
-__all__ = ["ESTIMATORS", "ReplayOptions", "ReplayResult", "replay_log", "summary_text", "write_report"]
+__all__ = ["ESTIMATORS", "SMOOTH_HZ", "ReplayOptions", "ReplayResult", "replay_log", "summary_text", "write_report"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -34,6 +34,15 @@ ESTIMATORS = ("cdob", "hte")
 #: Largest relative deviation of a recording's step interval from the control period for its
 #: steps to be fed one for one (otherwise the log is resampled onto the control period).
 _STEP_PERIOD_TOLERANCE = 0.05
+#: Default cut-off of the offline zero-phase smoothing of the DOB's hover-thrust estimate, Hz.
+#: A forward-backward Butterworth's kernel has negative side lobes: it starts reacting to a grasp
+#: before it, and rings after the box's ramp. On the true hover thrust alone (the stub's 1 s
+#: smoothstep box ramp, 0.5 -> 0.708) that method error is 0.75 % of the hover thrust 1-2 s before
+#: the grasp at 0.5 Hz, 0.04 % at 0.75 Hz; higher cut-offs pass the flown DOB's noise on the
+#: calibrated sensor noise. Measured on `companion fly --dob cdob` seeds 1-5 (replay of each),
+#: worst |smoothed - true| / true over [grab-2, grab-1] s and [grab+transient+0.5 s, release-1 s]:
+#: 0.5 Hz 1.07 %, 0.75 Hz 0.44 %, 1.0 Hz 0.85 %, 1.5 Hz 1.46 %.
+SMOOTH_HZ = 0.75
 
 
 @dataclass(frozen=True)
@@ -53,7 +62,7 @@ class ReplayOptions:
         Any of :data:`ESTIMATORS`. Default both.
     smooth_hz : float
         Cut-off of the zero-phase low pass applied offline to the DOB's hover-thrust estimate
-        (0: off). Default 0.5, range [0, 10], Hz.
+        (0: off). Default :data:`SMOOTH_HZ`, range [0, 10], Hz.
     segments : SegmentParams
         How airborne spans are found.
     config : PipelineConfig
@@ -65,7 +74,7 @@ class ReplayOptions:
     mass_kg: float | None = None
     hover_thrust_norm: float | None = None
     estimators: tuple[str, ...] = ESTIMATORS
-    smooth_hz: float = 0.5
+    smooth_hz: float = SMOOTH_HZ
     segments: SegmentParams = field(default_factory=SegmentParams)
     config: PipelineConfig = field(default_factory=PipelineConfig)
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from companion.control.pipeline import PipelineConfig
+from companion.control.pipeline import config_for_mode
 from companion.flight import FlightOptions
 from companion.mission import MissionConfig
 from lab.udpflight import StubSettings, fly_against_stub
@@ -28,7 +28,9 @@ BOX_KG = 0.5
 
 
 def _fly(mode: str, stub: StubSettings, **opts):
-    options = FlightOptions(mode=mode, pipeline=PipelineConfig(observer="cdob" if mode == "idob" else mode), **opts)
+    # the pipeline `companion fly --dob MODE` flies (cdob: the velocity DOB of MODE_DOB, not the
+    # paper's height DOB of the DobParams defaults)
+    options = FlightOptions(mode=mode, pipeline=config_for_mode(mode), **opts)
     return asyncio.run(fly_against_stub(options, stub))[0]
 
 
@@ -50,7 +52,7 @@ def test_conventional_dob_holds_altitude_through_grasp_and_release(seed):
     m = r.metrics
     # THEN the mission completes, the dip stays small, and the peaks are recorded
     assert r.phase == "done" and not r.crashed
-    # issue target 0.95 m; measured 0.92-0.94 m: the 2 % thrust-noise limit caps the DOB's speed
+    # issue target 0.95 m; measured 0.965 m (seed 3), 0.974 m (seed 11) with the velocity DOB `--dob cdob` flies
     assert m["min_z_m"] >= 0.90
     assert 0.01 < m["peak_err_grasp_m"] < 0.08
     assert 0.01 < m["peak_err_release_m"] < 0.08

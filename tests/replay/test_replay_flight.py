@@ -79,9 +79,11 @@ def test_replayed_hover_thrust_follows_the_box(flown):
     est = report["hover_thrust_estimate"]
     t, value = np.array(est["t_s"]), np.array(est["value"])
     # WHEN the replayed estimate (DOB as hover thrust, zero-phase smoothed) is read after the transient
-    settled = (t >= t_grab + stub.payload.transient_s + 1.0) & (t <= t_release - 1.0)
+    # (the requirement: from ~0.5 s after the box's ramp; before the grab, 1-2 s ahead of it, where
+    # a zero-phase smoother's own pre-response to the grasp must not eat the 1 % either)
+    settled = (t >= t_grab + stub.payload.transient_s + 0.5) & (t <= t_release - 1.0)
     before = (t >= t_grab - 2.0) & (t <= t_grab - 1.0)
-    # THEN within 1 s of the end of the grasp transient it is within 1 % of the true hover thrust
+    # THEN from 0.5 s after the end of the grasp transient it is within 1 % of the true hover thrust
     assert est["estimator"] == "cdob" and "zero-phase" in est["method"]
     assert settled.sum() > 300
     assert np.max(np.abs(value[settled] - true_box)) <= 0.01 * true_box
