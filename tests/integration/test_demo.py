@@ -36,8 +36,10 @@ def default_demo(tmp_path_factory):
 def test_demo_writes_report_metrics_and_figures(default_demo):
     out, metrics = default_demo
     # THEN every run is there, with the documented keys
-    assert {r["mode"] for r in metrics["runs"]} == {"none", "cdob", "hte", "idob", "idob-causal", "idob-misclassified"}
-    assert len(metrics["runs"]) == 6 * len(SEEDS)
+    from lab.demo import DEMO_MODES
+
+    assert {r["mode"] for r in metrics["runs"]} == set(DEMO_MODES)
+    assert len(metrics["runs"]) == len(DEMO_MODES) * len(SEEDS)
     for r in metrics["runs"]:
         for key in ("mode", "true_class", "predicted_class", "seed", "crashed", "min_z_m", "peak_err_grasp_m",
                     "peak_err_release_m", "rms_err_m", "box_induced_peak_grasp_m", "box_induced_peak_release_m"):
