@@ -13,7 +13,7 @@ import sys
 import cv2
 import pytest
 
-from lab.demo import DemoSettings, run_demo
+from lab.demo import DEMO_MODES, DemoSettings, run_demo
 
 SEEDS = (1, 2, 3)
 
@@ -36,8 +36,6 @@ def default_demo(tmp_path_factory):
 def test_demo_writes_report_metrics_and_figures(default_demo):
     out, metrics = default_demo
     # THEN every run is there, with the documented keys
-    from lab.demo import DEMO_MODES
-
     assert {r["mode"] for r in metrics["runs"]} == set(DEMO_MODES)
     assert len(metrics["runs"]) == len(DEMO_MODES) * len(SEEDS)
     for r in metrics["runs"]:
