@@ -14,6 +14,16 @@ capture hook runs as an asyncio task (its heavy work in another process) while t
 stream goes on, bounded by ``plan_timeout_s`` of wall time. The stream never pauses, so a
 lockstep simulator, a real-time one and a real vehicle fly the same code.
 
+Setpoint stream: exactly one setpoint per telemetry sample not answered before, at the
+telemetry's rate, whatever the control step made of it. A sample the pipeline drops (stale,
+reordered, time jump) or cannot use still gets a setpoint: the last valid output, held (PX4 would
+fly it anyway, and the observers assume it was applied), so the stream keeps its configured rate
+and the autopilot's offboard-loss timer never sees a gap. A datagram repeating a sample already
+answered (same ``time_boot_ms``, a duplicate) gets none: a lockstep simulator counts each
+setpoint as one period, and answering duplicates would put extra setpoints in flight, each one
+period of delay for every later setpoint (measured: 20 % duplication in lockstep had the stub
+100 ms ahead of the setpoints answering it, and the DOB went unstable in the carry).
+
 Ending: a signal (SIGINT, SIGTERM) requests the safe action and ends the flight; a lost
 autopilot ends it after ``link_lost_grace_s``; after a hand-back the vehicle is watched until it
 is landed and disarmed (bounded), so a crash after the hand-back is still reported.
@@ -22,6 +32,7 @@ is landed and disarmed (bounded), so a crash after the hand-back is still report
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import logging
 import signal
@@ -73,6 +84,9 @@ class Feedforward(Protocol):
 #: approach); it returns a Feedforward, or None to fly the conventional DOB (the hook logs why).
 #: It must not block the event loop: heavy work belongs in another process.
 CaptureHook = Callable[[], Awaitable["Feedforward | None"]]
+
+#: How many recently answered sample times are remembered to recognise a duplicated sample.
+_ANSWERED_MEMORY = 32
 
 #: Exit status of a flight ended by a signal (the shell's convention, 128 + signal number).
 SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -210,6 +224,12 @@ class _Flight:
         self.link_lost_monotonic: float | None = None
         self.signal: int | None = None
         self.hard_touchdown = ""
+        self.held: tuple[tuple[float, float, float, float], float] | None = None  # last valid (q, thrust)
+        self.held_sent = 0            # setpoints that repeated the held output (sample dropped/unusable)
+        self.duplicates_unanswered = 0
+        self.stream_samples = 0       # samples not seen before while the stream ran (flying or idle)
+        self.stream_setpoints = 0     # setpoints sent answering them
+        self._answered: collections.deque[int] = collections.deque(maxlen=_ANSWERED_MEMORY)
 
     # ------------------------------------------------------------------ telemetry
     def on_sample(self, s: TelemetrySample) -> None:
@@ -237,9 +257,14 @@ class _Flight:
         st = self.session.state
         pos_enu = frames.ned_to_enu_float(*s.pos_ned_m)
         m = self.mission
+        fresh = s.time_boot_ms not in self._answered  # a repeated datagram gets no second setpoint
+        if not fresh:
+            self.duplicates_unanswered += 1
         actions = m.step(t, pos_enu, armed=st.armed, offboard=st.mode == PX4_OFFBOARD,
                          on_ground=st.landed_state == LandedState.ON_GROUND)
         self._check_plan(t)
+        if fresh and (m.flying or m.idle_stream):
+            self.stream_samples += 1
         if m.flying:
             ref = m.reference(t)
             d_f = 0.0
@@ -257,25 +282,36 @@ class _Flight:
             if not out.dropped:  # dropped samples (stale, reordered, time jumps) are not controller failures
                 actions += m.control_valid(out.valid, t, out.reason)
             if out.valid:
-                self.session.send_attitude_target(s.time_boot_ms, out.q_ned_frd, out.thrust_norm)
-            elif self.invalid_logged < 5:
+                self.held = (out.q_ned_frd, out.thrust_norm)
+                self._answer(s.time_boot_ms, out.q_ned_frd, out.thrust_norm)
+            elif fresh and self.held is not None:  # keep the stream going: hold the last valid output
+                self.held_sent += 1
+                self._answer(s.time_boot_ms, *self.held)
+            if not out.valid and not out.dropped and self.invalid_logged < 5:
                 self.invalid_logged += 1
-                _LOG.warning("t=%.2f s: no setpoint sent (%s)", t, out.reason)
+                _LOG.warning("t=%.2f s: control output invalid (%s); %s", t, out.reason,
+                             "last valid setpoint held" if self.held is not None else "no setpoint sent")
             v = frames.ned_to_enu_float(*s.vel_ned_m_s)
             roll, pitch, yaw = frames.quat_to_euler_float(*frames.q_ned_frd_to_enu_flu(q))
             self.recorder.append(StepRecord(
                 t, m.mission_time_s(t), m.phase.value, *ref.pos_m, *pos_enu, *v,
                 float(roll), float(pitch), float(yaw), out.u_bar_n, out.d_hat_n, out.d_f_n, out.u1_n, out.thrust_norm,
                 out.hover_thrust_norm, out.e_z_m, 1.0 if out.valid else 0.0, out.az_m_s2, 1.0 if out.dropped else 0.0))
-        elif m.idle_stream:
+        elif m.idle_stream and fresh:
             # proof of life for the offboard handshake: level attitude at the current heading, no thrust
             yaw_ned = s.attitude.yaw_rad if s.attitude is not None else 0.0
-            self.session.send_attitude_target(s.time_boot_ms, frames.euler_to_quat_float(0.0, 0.0, yaw_ned), 0.0)
+            self._answer(s.time_boot_ms, frames.euler_to_quat_float(0.0, 0.0, yaw_ned), 0.0)
         self.step_index += 1
         for a in actions:
             self._start(a, t)
         if m.finished:
             self.done.set()
+
+    def _answer(self, time_boot_ms: int, q_ned_frd: tuple[float, float, float, float], thrust_norm: float) -> None:
+        """Send the setpoint answering the sample of ``time_boot_ms`` (once per sample)."""
+        self._answered.append(time_boot_ms)
+        if self.session.send_attitude_target(time_boot_ms, q_ned_frd, thrust_norm):
+            self.stream_setpoints += 1
 
     # ------------------------------------------------------------------ the plan
     def _check_plan(self, t: float) -> None:
@@ -491,7 +527,7 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
             # lockstep simulator starts its clock on the first setpoint, and the stream is then
             # sustained by telemetry, one setpoint per sample: it never pauses.
             last = session.state.last_position
-            session.send_attitude_target(last.time_boot_ms if last else 0, (1.0, 0.0, 0.0, 0.0), 0.0)
+            flight._answer(last.time_boot_ms if last else 0, (1.0, 0.0, 0.0, 0.0), 0.0)
             try:
                 await asyncio.wait_for(flight.done.wait(), options.wall_timeout_s)
             except TimeoutError:
@@ -562,7 +598,9 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
         crashed=crashed, events=list(m.events), statustexts=texts,
         feedforward_used=flight.feedforward is not None, grasp_sent_s=flight.grasp_sent_s,
         release_sent_s=flight.release_sent_s,
-        stats=dict(vars(st)),  # every session counter (drops of foreign/unsigned packets included)
+        # every session counter (drops of foreign/unsigned packets included) and the stream's own
+        stats=dict(vars(st), setpoints_held=flight.held_sent, duplicate_samples_unanswered=flight.duplicates_unanswered,
+                   stream_samples=flight.stream_samples, stream_setpoints=flight.stream_setpoints),
         pipeline=options.pipeline, signal=flight.signal)
 
 

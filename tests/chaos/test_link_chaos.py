@@ -25,13 +25,23 @@ from lab.udpflight import StubSettings
 from sitl_stub.launch import StubProcess, free_udp_port
 
 BOX_KG = 0.5
+#: Touchdown faster than this (truth, m/s) is a hard landing: the measured failure of the 80 ms
+#: jitter case was 1.6 m/s; the mission's descent reference is 0.3 m/s, PX4's MPC_LAND_SPEED 0.7.
+MAX_TOUCHDOWN_M_S = 1.0
 
 
 def _truth(path: Path) -> dict:
     rows = [r for r in csv.DictReader(path.open()) if None not in r.values() and r["crashed"] in ("0", "1")]
     alt = [-float(r["pos_d_m"]) for r in rows]
+    # touchdown speed: the fastest descent in the last 5 cm before the first ground contact after flight
+    airborne = next((i for i, a in enumerate(alt) if a > 0.5), None)
+    touchdown = 0.0
+    if airborne is not None:
+        ground = next((i for i in range(airborne, len(alt)) if alt[i] < 0.005), len(alt))
+        touchdown = max((float(rows[i]["vel_d_m_s"]) for i in range(airborne, ground) if alt[i] < 0.05), default=0.0)
     return {"crashed": any(r["crashed"] == "1" for r in rows), "max_alt_m": max(alt, default=0.0),
-            "final_alt_m": alt[-1] if alt else 0.0, "t_end_s": float(rows[-1]["t_s"]) if rows else 0.0}
+            "final_alt_m": alt[-1] if alt else 0.0, "t_end_s": float(rows[-1]["t_s"]) if rows else 0.0,
+            "touchdown_m_s": touchdown}
 
 
 async def _fly(tmp_path: Path, stub: StubSettings, *, during=None, killed: bool = False,
@@ -62,21 +72,25 @@ async def _fly(tmp_path: Path, stub: StubSettings, *, during=None, killed: bool 
 @pytest.mark.slow
 @pytest.mark.parametrize("name, lockstep, faults", [
     ("loss 0.3 + 20 ms latency + 5 ms jitter", False, ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5")),
-    pytest.param("80 ms jitter", False, ("--jitter-ms", "80"), marks=pytest.mark.xfail(
-        strict=True, reason="measured: the pipeline drops about half the reordered samples; the landing "
-                            "cuts thrust at 0.19 m and touches down at 1.6 m/s (seed 7)")),
+    ("80 ms jitter", False, ("--jitter-ms", "80")),
     ("duplication 0.2", False, ("--duplicate", "0.2")),
+    ("duplication 0.2, lockstep", True, ("--duplicate", "0.2")),
 ])
 async def test_degraded_link_flies_the_mission_without_a_crash(tmp_path, name, lockstep, faults):
     # GIVEN a seeded degraded link
     stub = StubSettings(lockstep=lockstep, seed=7, payload_mass_kg=BOX_KG, extra_args=faults)
     # WHEN the mission is flown
     result, truth, _log = await _fly(tmp_path, stub)
-    # THEN the vehicle never crashed (truth) and the mission either completed or was handed back safely
+    # THEN the vehicle never crashed (truth), the mission completed and landed softly
     assert not truth["crashed"], name
-    assert result.phase in ("done", "handed_back"), (name, result.phase, result.reason)
-    if result.phase == "done":
-        assert truth["max_alt_m"] > 0.8 and truth["final_alt_m"] < 0.05
+    assert result.phase == "done" and result.exit_code == 0, (name, result.phase, result.reason)
+    assert truth["max_alt_m"] > 0.8 and truth["final_alt_m"] < 0.05
+    assert truth["touchdown_m_s"] < MAX_TOUCHDOWN_M_S, (name, truth)
+    # AND setpoints kept streaming at the telemetry's rate: every sample not seen before was
+    # answered (dropped ones with the held output); repeated datagrams were not answered twice
+    st = result.stats
+    assert st["stream_setpoints"] >= 0.99 * st["stream_samples"], (name, st)
+    assert st["setpoints_sent"] <= st["telemetry_samples"] - st["duplicate_samples_unanswered"] + 1, (name, st)
 
 
 @pytest.mark.slow
