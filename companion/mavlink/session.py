@@ -28,7 +28,8 @@ signed or replayed packets are dropped (``stats.rx_unsigned_dropped``).
 Commands
 --------
 COMMAND_LONG is resent with backoff within ``command_total_s``; for arm, disarm and mode
-changes a HEARTBEAT showing the requested state counts as success when the ACK was lost.
+changes a HEARTBEAT showing the requested state counts as success when the ACK was lost (the
+command methods are in :class:`~companion.mavlink.vehicle_commands.VehicleCommands`).
 """
 
 from __future__ import annotations
@@ -42,18 +43,18 @@ from typing import AsyncIterator, Callable
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companion.mavlink.messages import (
-    PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_OFFBOARD, AttitudeSample, CommandAck, CommandRejected,
-    CommandTimeout, ConnectTimeout, Failsafe, FlightMode, LandedState, LinkLost, OffboardError,
-    ReconnectPolicy, SessionClosed, SessionConfig, SessionError, SessionEvent, SessionStats, StatusText,
+    AttitudeSample, CommandRejected, CommandTimeout, ConnectTimeout, Failsafe, FlightMode, LandedState,
+    LinkLost, OffboardError, ReconnectPolicy, SessionClosed, SessionConfig, SessionError, SessionEvent, SessionStats, StatusText,
     SysStatus, TelemetrySample, VehicleState, decode_px4_mode,
 )
-from companion.mavlink.commands import CommandChannel, wait_future
+from companion.mavlink.commands import CommandChannel
 from companion.mavlink.fanout import Fanout
 from companion.mavlink.supervisor import (
-    Closed, Emit, Heartbeat, ModeRequested, ModeRequestEnded, OffboardConfirmed, OffboardSupervisor,
+    Closed, Emit, Heartbeat, OffboardSupervisor,
     OperatorAllows, Received, RequestMode, RequestOffboard, SetpointSent, Tick,
 )
 from companion.mavlink.transport import MavlinkTransport, open_transport
+from companion.mavlink.vehicle_commands import VehicleCommands
 
 __all__ = [
     "CommandRejected", "CommandTimeout", "ConnectTimeout", "OffboardError", "Px4Session",
@@ -71,7 +72,6 @@ _MSG_COMMAND_ACK = _ML.MAVLINK_MSG_ID_COMMAND_ACK
 _MSG_EXTENDED_SYS_STATE = _ML.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 _MSG_SYS_STATUS = _ML.MAVLINK_MSG_ID_SYS_STATUS
 _MSG_STATUSTEXT = _ML.MAVLINK_MSG_ID_STATUSTEXT
-_ARM_FORCE_MAGIC = 21196.0
 _IGNORE_BODY_RATES = 1 | 2 | 4
 _STATUSTEXT_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITICAL, 3: logging.ERROR,
                      4: logging.WARNING, 5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
@@ -81,7 +81,7 @@ TelemetryCallback = Callable[[TelemetrySample], None]
 EventCallback = Callable[[SessionEvent], None]
 
 
-class Px4Session:
+class Px4Session(VehicleCommands):
     """A companion computer's session with one PX4 autopilot.
 
     Parameters
@@ -506,134 +506,3 @@ class Px4Session:
         if n == 1 or n % 100 == 0:
             _LOG.warning("setpoint rejected (%d so far): %s", n, why)
         return False
-
-    async def command_long(self, command: int, *params: float, timeout_s: float | None = None,
-                           attempts: int | None = None,
-                           confirmed: Callable[[VehicleState], bool] | None = None) -> CommandAck:
-        """Send a COMMAND_LONG (up to 7 params) and wait for its final ACK, whatever its result.
-
-        Retries with backoff within ``config.command_total_s``; with ``confirmed``, a HEARTBEAT
-        showing the requested state counts as ACCEPTED (see :mod:`companion.mavlink.commands`).
-
-        Raises
-        ------
-        CommandTimeout
-            No final ack.
-        SessionClosed
-            The session closed while waiting.
-        """
-        if self._commands is None:
-            raise SessionError("session not started")
-        return await self._commands.send(command, params, timeout_s=timeout_s, attempts=attempts,
-                                         confirmed=confirmed)
-
-    async def command_checked(self, command: int, *params: float, what: str = "",
-                              confirmed: Callable[[VehicleState], bool] | None = None) -> CommandAck:
-        """:meth:`command_long`, raising :class:`CommandRejected` unless the result is ACCEPTED."""
-        if self._commands is None:
-            raise SessionError("session not started")
-        return await self._commands.checked(command, params, what=what, confirmed=confirmed)
-
-    async def set_message_interval(self, msg_id: int, rate_hz: float, *, required: bool = False) -> CommandAck | None:
-        """Ask for message ``msg_id`` at ``rate_hz`` (> 0), or stop it (``rate_hz == 0``).
-
-        Unless ``required``, a rejection or a missing ACK is a warning (the default stream
-        still flows): logged, counted in ``stats.message_interval_failures``, and None returned.
-
-        Raises
-        ------
-        ValueError
-            For a negative or non-finite rate.
-        CommandRejected, CommandTimeout
-            Only with ``required``.
-        """
-        if not math.isfinite(rate_hz) or rate_hz < 0.0:
-            raise ValueError(f"rate_hz must be finite and >= 0, got {rate_hz!r}")
-        interval_us = -1.0 if rate_hz == 0.0 else 1e6 / rate_hz
-        try:
-            return await self.command_checked(_ML.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us,
-                                              what=f"SET_MESSAGE_INTERVAL({msg_id}, {rate_hz:g} Hz)")
-        except (CommandRejected, CommandTimeout) as exc:
-            if required:
-                raise
-            self._stats.message_interval_failures += 1
-            _LOG.warning("%s; continuing with the autopilot's default stream", exc)
-            return None
-
-    async def arm(self, *, force: bool = False) -> CommandAck:
-        """Arm (``force`` bypasses PX4's pre-arm checks). Raises CommandRejected / CommandTimeout."""
-        return await self.command_checked(_ML.MAV_CMD_COMPONENT_ARM_DISARM, 1.0,
-                                          _ARM_FORCE_MAGIC if force else 0.0, what="arm",
-                                          confirmed=lambda st: st.armed)
-
-    async def disarm(self, *, force: bool = False) -> CommandAck:
-        """Disarm (``force`` also in the air: the vehicle falls). Raises CommandRejected / CommandTimeout."""
-        return await self.command_checked(_ML.MAV_CMD_COMPONENT_ARM_DISARM, 0.0,
-                                          _ARM_FORCE_MAGIC if force else 0.0, what="disarm",
-                                          confirmed=lambda st: not st.armed)
-
-    async def set_mode(self, mode: FlightMode, *, confirm: bool = True) -> CommandAck:
-        """Send DO_SET_MODE for a PX4 mode; with ``confirm``, wait until HEARTBEAT shows it.
-
-        Raises
-        ------
-        CommandRejected, CommandTimeout
-        OffboardError
-            If the mode does not appear in HEARTBEAT within ``config.mode_confirm_timeout_s``.
-        """
-        self._drive(self._loop.time(), ModeRequested(mode))
-        waiter = self._loop.create_future()
-        entry = (mode, waiter)
-        self._mode_waiters.append(entry)
-        ok = False
-        try:
-            ack = await self.command_checked(_ML.MAV_CMD_DO_SET_MODE, float(_ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
-                                             float(mode.main), float(mode.sub), what=f"set mode {mode.name}",
-                                             confirmed=lambda st: st.mode == mode)
-            if confirm and self.state.mode != mode:
-                if not await wait_future(waiter, self.config.mode_confirm_timeout_s):
-                    raise OffboardError(f"mode {mode.name} acknowledged but HEARTBEAT still shows "
-                                        f"{self.state.mode} after {self.config.mode_confirm_timeout_s:g} s")
-            ok = True
-            return ack
-        finally:
-            self._mode_waiters.remove(entry)
-            if not ok and not self._closed:
-                self._sup.step(self._loop.time(), ModeRequestEnded(mode, False))
-
-    async def start_offboard(self) -> CommandAck:
-        """Enter OFFBOARD: the caller must already be streaming setpoints (PX4 requires it).
-
-        Checks that at least ``config.offboard_min_setpoints`` setpoints were sent without a gap
-        longer than ``config.offboard_stream_max_gap_s``, sends DO_SET_MODE (custom main 6) and
-        confirms OFFBOARD from HEARTBEAT. From then on, leaving OFFBOARD without
-        :meth:`set_mode` is reported as a :class:`Failsafe`.
-
-        Raises
-        ------
-        OffboardError
-            Not streaming, or the mode was not confirmed.
-        CommandRejected, CommandTimeout
-        """
-        why_not = self._sup.offboard_ready(self._loop.time())
-        if why_not:
-            raise OffboardError(why_not)
-        ack = await self.set_mode(PX4_OFFBOARD)
-        self._drive(self._loop.time(), OffboardConfirmed())
-        return ack
-
-    async def stop_offboard(self, mode: FlightMode = PX4_AUTO_LOITER) -> CommandAck:
-        """Leave OFFBOARD on purpose (default to AUTO.LOITER, i.e. Hold)."""
-        return await self.set_mode(mode)
-
-    async def land(self) -> CommandAck:
-        """Switch to AUTO.LAND (confirmed from HEARTBEAT)."""
-        return await self.set_mode(PX4_AUTO_LAND)
-
-    async def send_gripper(self, grab: bool, *, instance: int = 1) -> CommandAck:
-        """DO_GRIPPER (211) as a plain COMMAND_LONG: p1 instance, p2 1 grab / 0 release.
-
-        IN_PROGRESS acks (real PX4 while the gripper moves) are waited through.
-        """
-        return await self.command_checked(_ML.MAV_CMD_DO_GRIPPER, float(instance), 1.0 if grab else 0.0,
-                                          what="grab" if grab else "release")

@@ -16,7 +16,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ml
 
-from sitl_stub.autopilot import FTP_ERR_UNKNOWN_COMMAND, FTP_OPCODE_NAK
+from sitl_stub.param_protocol import FTP_ERR_UNKNOWN_COMMAND, FTP_OPCODE_NAK
 from sitl_stub.launch import StubProcess, free_udp_port
 
 _FTP_OPEN_FILE_RO = 4
