@@ -8,20 +8,37 @@ which the loop calls with every step's :class:`~companion.control.pipeline.Contr
 
 Principle
 ---------
-The plan is flown on schedule by default (in the matched world it is the best there is). The
-world is described by a *hypothesis* ``(present, onset D, scale s)``: the load is the predicted
-one shifted by ``D`` steps and scaled by ``s`` (or absent). Under a hypothesis the ideal
-feed-forward is ``s d_f(k - D)`` (the plan is linear in the load). The hypothesis changes only
-on evidence, each change is a *re-plan*:
+The world is described by a *hypothesis* about the load: grasp onset ``D`` (steps after the
+command), time scale ``lambda`` and ramp shape (the prior's, linear or exponential) at the
+predicted amplitude; the carried amplitude ``s`` (measured once the carry has settled); the
+release onset ``D_r`` after the release command and its kind (the shape's ramp, or a step: a
+strap cut), or no load at all (missed grasp). The plan is linear and time-invariant in the load
+(``d_f = taps * e_p``, ``e_p`` the nominal loop's response to the load), so the ideal feed-forward
+under a hypothesis is the plan's load -> ``d_f`` impulse response convolved with the
+hypothesised load: exact for every onset, stretch, shape and amplitude, no re-synthesis.
 
-* **late** (``D := now``): the load seen since the grasp command falls behind the plan's by more
-  than the noise explains (summed residual, ``late_margin_n_steps`` and ``late_fraction`` of the
-  plan's) - "the load has not started yet";
-* **onset** (``D := D_hat``): the GLR detector (:class:`~companion.control.sync.OnsetDetector`)
-  fires with an onset further than ``onset_tolerance_s`` from the current hypothesis;
-* **scale** (``s := s_hat``, ``D`` refined): ``adapt_fraction`` of the transient after the onset,
-  the detector's refitted amplitude differs from ``s`` by more than ``scale_tolerance``;
-* **missed** (absent): no onset within ``missed_s`` of the grasp command.
+By default (``wait_for_evidence``) nothing of the grasp (release) part is flown before its onset
+is detected: the onset is unannounced (0-0.4 s after the command in the warehouse world), and a
+plan flown on schedule for a load that comes late or never costs more than the correction after
+the detection. The hypothesis changes only on evidence, each change a *re-plan*:
+
+* **onset** (``D := D_hat``): the GLR detector (:class:`~companion.control.sync.OnsetDetector`,
+  threshold 12) fires;
+* **refit** (``D``, ``lambda``, shape): every ``refit_every_s`` after the detection until
+  ``adapt_fraction`` of the transient, least squares on the residual at the predicted amplitude
+  (amplitude and time scale are confounded early); another stretch or shape only if it lowers
+  the squared error by ``stretch_evidence`` residual variances (hysteresis);
+* **carried load** (``s``): the residual's mean over ``carry_average_s`` once settled (only the
+  release uses it: the flown past is not re-judged);
+* **release** (``D_r``, kind): two detectors armed at the release command (the shape's release
+  ramp, and a step); a step is taken only if it jumped by most of the carried load within
+  ``step_max_lag_s`` with the residual still at the carry level before it;
+* **missed** (absent): no onset within ``missed_s`` of the grasp command: nothing more is flown.
+* **late** (only with ``wait_for_evidence=False``, the plan flown on schedule): the load seen
+  since the command falls behind the plan's (``late_margin_n_steps``, ``late_fraction``).
+
+A gust in the carry triggers nothing: the grasp detector is disarmed after the refits, the
+release detectors are armed only at the release command.
 
 A re-plan does not only re-index the future: what was already flown under the old hypothesis
 is wrong under the new one, and the tracking loop does not absorb a feed-forward error (the DOB
@@ -30,10 +47,7 @@ treats ``d_f`` as its own command). With ``T`` the linear map from ``d_f`` to th
 mismatch ``Delta(k) = flown(k) - ideal(k)`` is ``y = T Delta`` (free response after now). A
 correction ``c`` on the next ``correction_s`` is the regularised least-squares solution of
 ``min ||y + T c||^2 + w^2 ||c||^2`` over ``error_horizon_s``; the flown feed-forward is
-``ideal + c``. For a missed grasp this cancels the part of the plan already flown.
-
-The release runs on the planned timing from the release command (the release delay is usually
-small), scaled by ``s`` (nothing after a missed grasp).
+``ideal + c``.
 """
 
 from __future__ import annotations
@@ -62,16 +76,16 @@ class RobustParams:
     Attributes
     ----------
     sync : SyncParams
-        The onset detector (its ``window_s`` is the armed window).
+        The onset detector (its ``window_s`` is the armed window). Default threshold 12 (not
+        the detector's 30): the feed-forward waits for the detection, a false alarm costs only
+        on a missed grasp, a late detection on every grasp.
     missed_s : float
         No onset this long after the grasp command: a missed grasp. Default 0.8, range (0, 5].
     onset_tolerance_s : float
         A detected onset this close to the current hypothesis changes nothing. Default 0.08 (the
         onset estimate's spread on the calibrated sensor noise is several steps).
-    scale_tolerance : float
-        A refitted amplitude this close to the current one changes nothing. Default 0.08.
     scale_lo, scale_hi : float
-        Bounds of the amplitude. Defaults 0.5, 1.5.
+        Bounds of the carried amplitude. Defaults 0.5, 1.5.
     adapt_fraction : float
         The onset and time scale are refitted every ``refit_every_s`` after the detection until
         this fraction of the (predicted) transient has passed since the onset. Default 1.2.
@@ -89,10 +103,6 @@ class RobustParams:
     correction_weight_m_n : float
         Regularisation ``w`` (m per N: 1 N of correction costs as much as ``w`` metres of
         error). Default 0.01, range [0, 1].
-    scale_evidence : float
-        The refitted amplitude is flown only if it differs from 1 by more than this (early in the
-        transient amplitude and time scale are confounded; the carried load is measured later).
-        Default 0.3.
     refit_stretches : tuple of float
         Time-scale factors of the transient tried by the refit. Default (0.5 .. 1.5).
     stretch_evidence : float
@@ -104,15 +114,22 @@ class RobustParams:
         The carried load (the release's amplitude) is the residual's mean over this. Default 1.0 s.
     release_window_s : float
         The release detectors (the plan's ramp, a step: a strap cut) stay armed this long after
-        the release command. Default 0.8 s.
+        the release command. Default 1.5 s.
+    step_max_lag_s : float
+        A release is a step (the strap cut) only if the step template's detection comes at most
+        this long after its onset estimate. Default 0.06 s.
     kernel_s : float
         Length of the plan's load -> ``d_f`` impulse response used to re-plan. Default 8 s.
+    wait_for_evidence : bool
+        Fly nothing of the grasp (release) part before its onset is detected (default True): the
+        onset is unannounced (0-0.4 s after the command in the warehouse), a plan flown on
+        schedule for a load that comes late or never costs more than the correction after the
+        detection; False flies the plan on schedule and re-plans on evidence.
     """
 
-    sync: SyncParams = field(default_factory=SyncParams)
+    sync: SyncParams = field(default_factory=lambda: SyncParams(threshold=12.0))
     missed_s: float = param(0.8, "s", 0.0, 5.0, lo_open=True)
     onset_tolerance_s: float = param(0.08, "s", 0.0, 1.0)
-    scale_tolerance: float = param(0.08, "1", 0.0, 1.0)
     scale_lo: float = param(0.5, "1", 0.0, 1.0)
     scale_hi: float = param(1.5, "1", 1.0, 5.0)
     adapt_fraction: float = param(1.2, "1", 0.0, 5.0)
@@ -122,13 +139,14 @@ class RobustParams:
     correction_s: float = param(1.5, "s", 0.0, 10.0, lo_open=True)
     error_horizon_s: float = param(3.0, "s", 0.0, 20.0, lo_open=True)
     correction_weight_m_n: float = param(0.01, "m/N", 0.0, 1.0)
-    scale_evidence: float = param(0.3, "1", 0.0, 5.0)
     refit_stretches: tuple[float, ...] = (0.5, 0.7, 0.85, 1.0, 1.2, 1.5)
     stretch_evidence: float = param(20.0, "1", 0.0, 1e6)
     settle_s: float = param(0.5, "s", 0.0, 10.0)
     carry_average_s: float = param(1.0, "s", 0.0, 10.0, lo_open=True)
-    release_window_s: float = param(0.8, "s", 0.0, 5.0, lo_open=True)
+    release_window_s: float = param(1.5, "s", 0.0, 5.0, lo_open=True)
+    step_max_lag_s: float = param(0.06, "s", 0.0, 1.0)
     kernel_s: float = param(8.0, "s", 0.0, 60.0, lo_open=True)
+    wait_for_evidence: bool = True
 
     def __post_init__(self) -> None:
         check_ranges(self, prefix="robust.")
@@ -208,12 +226,19 @@ class RobustFeedforward:
         self.transient_steps = max(int(np.argmax(big)) if big.any() else self.carry_steps, 1)
         # normalised shapes: the grasp ramp (0 -> 1) and the release ramp (1 -> 0), from the plan's load
         self._grasp_shape = d_p[: self.carry_steps] / self.steady_n
+        j = np.arange(self.carry_steps, dtype=float) / self.transient_steps
+        #: Ramp shapes (0 -> 1 over the predicted transient) the refit tries: the prior's, and the
+        #: two other shapes of a gripper's load (constant rate; first-order, 95 % at the transient).
+        self._shapes = {"prior": self._grasp_shape, "linear": np.clip(j, 0.0, 1.0),
+                        "exponential": 1.0 - np.exp(-3.0 * j)}
+        self.shape = "prior"
         rel = d_p[self.carry_steps:] / self.steady_n
         self._release_shape = rel if rel.size else np.zeros(1)
         step = lambda s: int(round(s / self.ts_s))  # noqa: E731
         self._step = step
         self._missed = step(self.p.missed_s)
         self._tol_onset = step(self.p.onset_tolerance_s)
+        self._step_lag = step(self.p.step_max_lag_s)
         self._refit_span = step(0.25)
         self._n_corr, self._n_err = max(step(self.p.correction_s), 1), max(step(self.p.error_horizon_s), 1)
         impulse = np.zeros(self._n_err + step(20.0))
@@ -243,9 +268,15 @@ class RobustFeedforward:
         self.late = False
         self.missed = False
         self.release_detected = False
+        self._rel_armed = False
+        self._ramp_hit: Any = None
+        self._rel_res: list[float] = []     # residual minus the carry's mean, from the release command
         self._flown = np.zeros(self._n)
         self._corr = np.zeros(self._n + self._n_corr)
+        self.grasp_pending = self.release_pending = bool(self.p.wait_for_evidence)
         self._ideal_arr = self._d_f.copy()              # the plan itself until the first re-plan
+        if self.grasp_pending:
+            self._ideal_arr[:] = 0.0
         self._g: int | None = None
         self._r: int | None = None
         self._bias_n = 0.0
@@ -262,16 +293,18 @@ class RobustFeedforward:
     def load_hypothesis(self) -> np.ndarray:
         """The load (N, from step 0 after the grasp command) under the current hypothesis."""
         k = np.arange(self._n, dtype=float)
-        if not self.present:
+        if not self.present or self.grasp_pending:
             return np.zeros(k.size)
-        load = self.scale * self.steady_n * self._shape(self._grasp_shape, (k - self.onset) / self.stretch, 0.0)
+        ramp = self._shapes[self.shape]
+        load = self.scale * self.steady_n * self._shape(ramp, (k - self.onset) / self.stretch, 0.0)
         k_rel = (self._g_rel if self._g_rel is not None else self.carry_steps) + self.release_onset
-        after = k >= k_rel
+        after = k >= k_rel if not self.release_pending else np.zeros(k.size, dtype=bool)
         carried = (self.carry_scale if self.carry_scale is not None else self.scale) * self.steady_n
         if self.release_kind == "step":
             load[after] = 0.0
         else:
-            load[after] = carried * self._shape(self._release_shape, (k[after] - k_rel) / self.stretch, 1.0)
+            release = self._release_shape if self.shape == "prior" else 1.0 - ramp
+            load[after] = carried * self._shape(release, (k[after] - k_rel) / self.stretch, 1.0)
         return load
 
     def _recompute_ideal(self) -> None:
@@ -343,7 +376,7 @@ class RobustFeedforward:
             self._bias_n = det.mean_n
             self._res = []
         self._res.append(res - self._bias_n)
-        if self._detected_at is None and not self.late:
+        if self._detected_at is None and not self.late and not self.grasp_pending:
             self._c_obs += res - self._bias_n
             self._c_plan += self._d_p[g] if g < self._d_p.size else self.steady_n
             lag = (self._c_obs - self._c_plan) * (1.0 if self.steady_n < 0 else -1.0)  # shortfall
@@ -358,7 +391,8 @@ class RobustFeedforward:
             msg = (f"onset detected at step {g}, {found.onset_step} steps after the command, "
                    f"scale {found.scale:.2f}")
             self._next_refit = g + self._step(self.p.refit_every_s)
-            if abs(found.onset_step - self.onset) > self._tol_onset or self.late:
+            if abs(found.onset_step - self.onset) > self._tol_onset or self.late or self.grasp_pending:
+                self.grasp_pending = False
                 self.onset = max(found.onset_step, 0)
                 self._replan(msg)
             else:
@@ -366,12 +400,12 @@ class RobustFeedforward:
         elif self._detected_at is not None and g >= self._next_refit:
             self._next_refit = g + self._step(self.p.refit_every_s)
             last = g - self.onset > self.p.adapt_fraction * self.transient_steps
-            d_hat, lam = self._refit(self._refit_span)
+            d_hat, lam, shape = self._refit(self._refit_span)
             moved = abs(d_hat - self.onset) > self._tol_onset
-            if moved or abs(lam - self.stretch) > 1e-9:
-                self.stretch = lam
+            if moved or abs(lam - self.stretch) > 1e-9 or shape != self.shape:
+                self.stretch, self.shape = lam, shape
                 self.onset = d_hat if moved else self.onset
-                self._replan(f"refit: stretch {lam:.2f}, onset {d_hat} steps")
+                self._replan(f"refit: {shape} ramp, stretch {lam:.2f}, onset {d_hat} steps")
             if last:
                 self._scaled = True
                 det.disarm()
@@ -379,6 +413,7 @@ class RobustFeedforward:
             det.disarm()
             self.present = False
             self.missed = True
+            self.grasp_pending = False
             self._replan(f"no load onset within {self.p.missed_s:.2f} s of the grasp command: missed grasp")
             _LOG.warning("robust feed-forward: missed grasp, plan cancelled")
 
@@ -405,19 +440,43 @@ class RobustFeedforward:
         j = min(g - self._first + 1, old.size)
         self._ideal_arr[:j] = old[:j]
 
+    def _is_cut(self, found: Any, jump: float = 0.6) -> bool:
+        """A step detection is a cut (not a ramp under way) if it came at most ``step_max_lag_s``
+        after its onset, the residual since that onset has jumped by most of the carried load and
+        the residual before it was still at the carry level."""
+        o = max(found.onset_step, 0)
+        pre = np.asarray(self._rel_res[max(o - self._step(0.2), 0): o])
+        post = np.asarray(self._rel_res[o:])
+        size = abs(self.steady_n * (self.carry_scale if self.carry_scale is not None else self.scale))
+        jumped = post.size > 0 and float(np.mean(post)) * np.sign(-self.steady_n) > jump * size
+        return jumped and (pre.size == 0 or abs(float(np.mean(pre))) < 0.3 * size)
+
     def _release(self, g: int, res: float) -> None:
         r = self._r
         dets = self._rel_detectors
-        if r == 0 or not any(d.armed for d in dets.values()):
-            if r > self._step(self.p.release_window_s):
-                return
+        self._rel_res.append(res - dets["step"].mean_n)
+        if not self._rel_armed:
+            self._rel_armed = True
             for d in dets.values():
                 d.arm()
         hits = []
-        for kind, d in dets.items():
-            found = d.update(res)
-            if found is not None:
-                hits.append((found.statistic, kind, found))
+        if dets["ramp"].armed and dets["ramp"].update(res) is not None:
+            self._ramp_hit = dets["ramp"].detection
+        cut = dets["step"]
+        pending = False
+        if cut.armed:
+            cut.update(res)
+            first = cut.detection
+            if first is not None and len(self._rel_res) - max(cut.best.onset_step, 0) >= 3:
+                # decided 3 samples after the onset (one sample is noise); a ramp in progress also
+                # fits a step with a recent onset, but late and without the jump: not a cut
+                if first.detected_step - first.onset_step <= self._step_lag and self._is_cut(cut.best):
+                    hits.append((cut.best.statistic, "step", cut.best))
+                else:
+                    cut.disarm()
+            pending = first is not None and cut.armed and not hits
+        if not hits and not pending and self._ramp_hit is not None:
+            hits.append((self._ramp_hit.statistic, "ramp", self._ramp_hit))
         if r >= self._step(self.p.release_window_s):
             for d in dets.values():
                 d.disarm()
@@ -426,43 +485,46 @@ class RobustFeedforward:
             return
         if not hits:
             return
-        _, kind, found = max(hits)
+        _, kind, found = max(hits, key=lambda h: (h[1] == "step", h[0]))
+        if kind != "step" and len(self._rel_res) - found.onset_step >= 5 and self._is_cut(found, 0.85):
+            # the ramp template fired first on a cut (a stricter test: this path sees every ramp)
+            kind = "step"
         self.release_detected = True
+        self.release_pending = False
         for d in dets.values():
             d.disarm()
         self.release_onset = max(found.onset_step, 0)
         self.release_kind = "step" if kind == "step" else "plan"
         self._replan(f"release onset detected at step {r} after the command: {kind}, onset {found.onset_step} steps")
 
-    def _refit(self, span: int) -> tuple[int, float]:
-        """Least-squares (onset, stretch) of the residual since the command on the plan's load shape.
+    def _refit(self, span: int) -> tuple[int, float, str]:
+        """Least-squares (onset, stretch, shape) of the residual since the command.
 
-        Onsets within ``span`` steps of the current one and the stretches ``refit_stretches`` are
-        tried at the predicted amplitude (early in the transient amplitude and time scale are
-        confounded; the amplitude is measured once the carry has settled).
+        Onsets within ``span`` steps of the current one, the stretches ``refit_stretches`` and the
+        ramp shapes are tried at the predicted amplitude (early in the transient amplitude and
+        time scale are confounded; the amplitude is measured once the carry has settled). Another
+        stretch or shape than the current one is taken only if it lowers the squared error by
+        more than ``stretch_evidence`` residual variances (no chattering between look-alikes).
         """
         r = np.asarray(self._res)
-        fits: dict[float, tuple[float, int, float, float]] = {}
-        for lam in sorted(set(self.p.refit_stretches) | {1.0}):
-            best = (math.inf, self.onset, lam, self.scale)
-            for d in range(max(self.onset - span, 0), self.onset + span + 1):
-                tpl = self.steady_n * self._shape(self._grasp_shape, (np.arange(r.size) - d) / lam, 0.0)
-                den = float(tpl @ tpl)
-                if den <= 0:
-                    continue
-                a = 1.0
-                sse = float(np.sum((r - a * tpl) ** 2))
-                if sse < best[0]:
-                    best = (sse, d, lam, a)
-            fits[lam] = best
-        best = min(fits.values())
-        if fits[1.0][0] - best[0] <= self.p.stretch_evidence * self.detector.sigma_n ** 2:
-            best = fits[1.0]
-        return best[1], best[2]
+        n = r.size
+        fits = []
+        for name, ramp in self._shapes.items():
+            for lam in sorted(set(self.p.refit_stretches) | {1.0, self.stretch}):
+                base = self.steady_n * self._shape(ramp, np.arange(n) / lam, 0.0)
+                for d in range(max(self.onset - span, 0), min(self.onset + span, n - 1) + 1):
+                    tpl = np.concatenate([np.zeros(d), base[: n - d]])
+                    fits.append((float(np.sum((r - tpl) ** 2)), d, lam, name))
+        best = min(fits)
+        # hysteresis: keep the current (stretch, shape) unless another one is clearly better
+        current = min(f for f in fits if f[2] == self.stretch and f[3] == self.shape)
+        if current[0] - best[0] <= self.p.stretch_evidence * self.detector.sigma_n ** 2:
+            best = current
+        return best[1], best[2], best[3]
 
     def summary(self) -> dict:
         """JSON-ready state: the hypothesis and the events."""
         return {"present": self.present, "grasp_onset_steps": self.onset, "scale": self.scale,
-                "stretch": self.stretch, "carry_scale": self.carry_scale, "release_onset_steps": self.release_onset,
+                "stretch": self.stretch, "shape": self.shape, "carry_scale": self.carry_scale, "release_onset_steps": self.release_onset,
                 "release_kind": self.release_kind, "detected_at_steps": self._detected_at, "late": self.late,
                 "missed": self.missed, "events": list(self.events)}

@@ -1,7 +1,12 @@
-"""The robust feed-forward (companion.control.robust) flown in process on the stub's simulator."""
+"""The robust feed-forward (companion.control.robust) flown in process on the stub's simulator.
+
+The loop is the one ``idob`` flies (cdob's velocity DOB); the plan is its look-ahead plan for the
+0.5 kg class; the stub's calibrated sensor noise, seed 1.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
@@ -9,76 +14,95 @@ import pytest
 
 from companion.control.certificate import design_feedforward
 from companion.control.learning import flight_tracking_loop
-from companion.control.synthesis import SynthesisParams
-from companion.control.pipeline import PipelineConfig
+from companion.control.pipeline import config_for_mode
 from companion.control.profile import DisturbanceProfile
 from companion.control.robust import RobustFeedforward, RobustParams
-from companion.idob import PlanFeedforward
+from companion.idob import PlanFeedforward, robust_feedforward, synthesis_params
 from lab.inprocess import simulate_payload_hover
+from sitl_stub.params import StubParams
 
-CFG = PipelineConfig()
-
-
+CFG = config_for_mode("idob")
 LOOP = flight_tracking_loop(CFG, actuator_time_constant_s=CFG.vehicle.motor_time_constant_s)
 
 
 @pytest.fixture(scope="module")
 def plan():
-    loop = LOOP
-    d_p = DisturbanceProfile().box_force_n(0.5, ts_s=loop.ts_s, t_carry_s=10.0)
-    return design_feedforward(d_p, loop, params=SynthesisParams(kind="lookahead"))
+    d_p = DisturbanceProfile().box_force_n(0.5, ts_s=LOOP.ts_s, t_carry_s=10.0)
+    return PlanFeedforward(design_feedforward(d_p, LOOP, params=synthesis_params("lookahead", CFG)), 1000)
 
 
-def robust(plan):
-    return RobustFeedforward(plan, 1000, loop=LOOP, mass_kg=CFG.vehicle.mass_kg,
-                             motor_time_constant_s=CFG.vehicle.motor_time_constant_s)
+@pytest.fixture(scope="module")
+def nobox():
+    return simulate_payload_hover(CFG, seed=1, payload_mass_kg=0.0)
 
 
-def grasp_peak(res, nobox):
-    t = res.t_s
-    return float(np.max(np.abs(res.e_z_m - nobox.e_z_m)[(t >= 5) & (t < 15)]))
+def world(**payload):
+    base = StubParams()
+    return dataclasses.replace(base, payload=dataclasses.replace(base.payload, **payload))
 
 
-def test_missed_grasp_cancels_the_plan(plan, caplog):
+def peaks(res, nobox):
+    """(grasp, release) box-induced peaks, m (grasp at 5 s, release at 15 s)."""
+    t, d = res.t_s, np.abs(res.e_z_m - nobox.e_z_m)
+    return float(d[(t >= 5) & (t < 15)].max()), float(d[t >= 15].max())
+
+
+def fly(plan_ff, params=None, box_kg=0.5, **payload):
+    return simulate_payload_hover(CFG, world(**payload), seed=1, payload_mass_kg=box_kg, feedforward=plan_ff)
+
+
+def test_missed_grasp_flies_nothing(plan, nobox, caplog):
     # GIVEN the plan for a 0.5 kg box, and a grasp that picks up nothing
-    nobox = simulate_payload_hover(CFG, seed=1, payload_mass_kg=0.0)
-    ff = robust(plan)
+    ff = robust_feedforward(plan, CFG)
     with caplog.at_level(logging.WARNING):
-        res = simulate_payload_hover(CFG, seed=1, payload_mass_kg=0.0, feedforward=ff)
-    sched = simulate_payload_hover(CFG, seed=1, payload_mass_kg=0.0, feedforward=PlanFeedforward(plan, 1000))
-    # THEN the miss is declared, nothing is flown once the correction (1.5 s after missed_s) is over,
-    # and the plan-induced peak is below the scheduled plan's (which flies the whole plan for nothing)
+        res = fly(ff, box_kg=0.0)
+    sched = fly(plan, box_kg=0.0)
+    # THEN the miss is declared and nothing was flown (the plan waits for the load's onset):
+    # the flight is the feedback loop's, while the scheduled plan flies its plan for nothing
     assert ff.missed and "missed grasp" in caplog.text
-    t = res.t_s
-    assert np.all(res.d_f_n[t >= 5.0 + 0.8 + 1.5 + 0.02] == 0.0)
-    assert grasp_peak(res, nobox) < 0.7 * grasp_peak(sched, nobox)
+    assert np.all(res.d_f_n == 0.0)
+    assert max(peaks(res, nobox)) < 1e-9 < 0.005 < max(peaks(sched, nobox))
 
 
-def test_matched_world_flies_the_scheduled_plan(plan):
-    # GIVEN the matched world (0.5 kg, no onset delay)
-    nobox = simulate_payload_hover(CFG, seed=1, payload_mass_kg=0.0)
-    ff = robust(plan)
-    rob = simulate_payload_hover(CFG, seed=1, payload_mass_kg=0.5, feedforward=ff)
-    sched = simulate_payload_hover(CFG, seed=1, payload_mass_kg=0.5, feedforward=PlanFeedforward(plan, 1000))
-    # THEN the robust feed-forward is within 1.5x of the scheduled plan's peak (goal of the issue)
-    assert grasp_peak(rob, nobox) <= 1.5 * grasp_peak(sched, nobox)
+def test_matched_world(plan, nobox):
+    # GIVEN the matched world (0.5 kg, no onset delay, the prior's 1 s smoothstep)
+    cdob = max(peaks(fly(None), nobox))
+    sched = max(peaks(fly(plan), nobox))
+    waiting = max(peaks(fly(robust_feedforward(plan, CFG)), nobox))
+    # THEN waiting for the evidence (the default) costs against the plan flown on schedule (the
+    # best there is here) but still takes at least half of the feedback loop's peak away
+    assert sched < waiting < 0.5 * cdob
 
 
-def test_late_onset_is_aligned_and_beats_the_scheduled_plan(plan):
+def test_late_onset_is_aligned_and_beats_the_scheduled_plan(plan, nobox):
     # GIVEN a load that starts 0.4 s after the grasp command
-    nobox = simulate_payload_hover(CFG, seed=1, payload_mass_kg=0.0)
-    late = dict(seed=1, payload_mass_kg=0.5, load_delay_s=0.4)
-    ff = robust(plan)
-    rob = simulate_payload_hover(CFG, feedforward=ff, **late)
-    sched = simulate_payload_hover(CFG, feedforward=PlanFeedforward(plan, 1000), **late)
-    # THEN the onset is found near 40 steps and the robust plan's box-induced peak is at most half
-    # the scheduled one's
+    ff = robust_feedforward(plan, CFG)
+    rob = peaks(fly(ff, onset_delay_s=0.4), nobox)[0]
+    sched = peaks(fly(plan, onset_delay_s=0.4), nobox)[0]
+    # THEN the onset is found near 40 steps and the box-induced peak is at most half the scheduled one's
     assert ff.summary()["grasp_onset_steps"] == pytest.approx(40, abs=8)
-    assert grasp_peak(rob, nobox) < 0.5 * grasp_peak(sched, nobox)
+    assert rob < 0.5 * sched
+
+
+def test_strap_cut_is_a_step_and_a_delayed_release_is_aligned(plan, nobox):
+    # GIVEN a strap (the release cuts it: a step) and a smooth release 0.2 s late
+    cut = robust_feedforward(plan, CFG)
+    rob_cut, cdob_cut = peaks(fly(cut, shape="strap"), nobox)[1], peaks(fly(None, shape="strap"), nobox)[1]
+    late = robust_feedforward(plan, CFG)
+    rob_late = peaks(fly(late, release_delay_s=0.2), nobox)[1]
+    sched_late, cdob_late = peaks(fly(plan, release_delay_s=0.2), nobox)[1], peaks(fly(None, release_delay_s=0.2), nobox)[1]
+    # THEN the cut is recognised as a step, the late release is found (the smooth ramp's onset
+    # estimate at the detection runs up to ~0.15 s late) and each release peak is below the feedback loop's
+    assert cut.summary()["release_kind"] == "step"
+    assert 20 - 5 <= late.summary()["release_onset_steps"] <= 20 + 15
+    assert rob_cut < 0.8 * cdob_cut
+    assert rob_late < min(sched_late, 0.6 * cdob_late)
 
 
 def test_rejects_a_carry_outside_the_plan(plan):
     with pytest.raises(ValueError, match="carry_steps"):
-        RobustFeedforward(plan, 10**6, loop=LOOP, mass_kg=1.2, motor_time_constant_s=0.03)
+        RobustFeedforward(plan.plan, 10**6, loop=LOOP, mass_kg=1.2, motor_time_constant_s=0.03)
     with pytest.raises(Exception, match="robust.missed_s"):
         RobustParams(missed_s=-1.0)
+    with pytest.raises(ValueError, match="refit_stretches"):
+        RobustParams(refit_stretches=())
