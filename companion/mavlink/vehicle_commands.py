@@ -5,11 +5,12 @@ COMMAND_LONG with retries and state confirmation (carried out by
 :class:`~companion.mavlink.commands.CommandChannel`), message intervals, arm/disarm, PX4 mode
 changes confirmed from HEARTBEAT, offboard entry and exit, land and the gripper. It uses the
 session's ``_commands``, ``_stats``, ``_sup``, ``_drive``, ``_loop``, ``_mode_waiters``,
-``_closed``, ``state`` and ``config``.
+``_closed``, ``_transport``, ``state`` and ``config``.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 from typing import Callable
@@ -29,6 +30,10 @@ __all__ = ["VehicleCommands"]
 _LOG = logging.getLogger("companion.mavlink.session")
 _ML = mavlink2
 _ARM_FORCE_MAGIC = 21196.0
+#: While a mode change waits for its HEARTBEAT, one is requested (MAV_CMD_REQUEST_MESSAGE) this
+#: often, s: at 1 Hz a lossy link can drop every HEARTBEAT of the confirmation window (measured:
+#: 30 % loss, seed 2, four in a row lost and OFFBOARD refused although PX4 had entered it).
+_HEARTBEAT_REQUEST_PERIOD_S = 0.5
 
 
 class VehicleCommands:
@@ -118,7 +123,7 @@ class VehicleCommands:
                                              float(mode.main), float(mode.sub), what=f"set mode {mode.name}",
                                              confirmed=lambda st: st.mode == mode)
             if confirm and self.state.mode != mode:
-                if not await wait_future(waiter, self.config.mode_confirm_timeout_s):
+                if not await self._confirm_mode(waiter):
                     raise OffboardError(f"mode {mode.name} acknowledged but HEARTBEAT still shows "
                                         f"{self.state.mode} after {self.config.mode_confirm_timeout_s:g} s")
             ok = True
@@ -127,6 +132,25 @@ class VehicleCommands:
             self._mode_waiters.remove(entry)
             if not ok and not self._closed:
                 self._sup.step(self._loop.time(), ModeRequestEnded(mode, False))
+
+    async def _confirm_mode(self, waiter: asyncio.Future) -> bool:
+        """Wait up to ``config.mode_confirm_timeout_s`` for the HEARTBEAT showing the mode,
+        requesting one every ``_HEARTBEAT_REQUEST_PERIOD_S`` (fire and forget: its ACK is not waited for)."""
+        deadline = self._loop.time() + self.config.mode_confirm_timeout_s
+        while True:
+            left = deadline - self._loop.time()
+            if left <= 0.0:
+                return waiter.done()
+            if await wait_future(waiter, min(_HEARTBEAT_REQUEST_PERIOD_S, left)):
+                return True
+            tr = self._transport
+            if tr is None or tr.closed or self._closed:
+                return waiter.done()
+            cfg = self.config
+            tr.send(tr.mav.command_long_encode(cfg.autopilot_system_id, cfg.autopilot_component_id,
+                                               _ML.MAV_CMD_REQUEST_MESSAGE, 0, float(_ML.MAVLINK_MSG_ID_HEARTBEAT),
+                                               0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            self._stats.commands_sent += 1
 
     async def start_offboard(self) -> CommandAck:
         """Enter OFFBOARD: the caller must already be streaming setpoints (PX4 requires it).

@@ -61,6 +61,9 @@ def _peer_main(argv: list[str]) -> int:
     ap.add_argument("--no-heartbeat-after-silence-s", type=float, default=0.0,
                     help="after the silence, send telemetry but no HEARTBEAT for this long")
     ap.add_argument("--offboard-loss-s", type=float, default=1.0)
+    ap.add_argument("--hide-mode-s", type=float, default=0.0,
+                    help="after a mode change no periodic HEARTBEAT for this long (lost on the link); "
+                         "one requested with MAV_CMD_REQUEST_MESSAGE is sent")
     ap.add_argument("--autopilot", type=int, default=ml.MAV_AUTOPILOT_PX4)
     args = ap.parse_args(argv)
 
@@ -71,7 +74,7 @@ def _peer_main(argv: list[str]) -> int:
     sock.setblocking(False)
     dest = ("127.0.0.1", args.port)
     summary = {"companion_heartbeats": [], "commands": [], "setpoints": 0, "intervals": {},
-               "offboard_requests": 0, "bad": 0}
+               "offboard_requests": 0, "bad": 0, "heartbeat_requests": 0}
     stop = False
 
     def on_term(*_a: object) -> None:
@@ -146,11 +149,15 @@ def _peer_main(argv: list[str]) -> int:
                                 mode = want
                                 status = 4 if armed else 3
                                 offboard_at = now if want == (6, 0) and offboard_at is None else offboard_at
-                                next_hb = now  # publish the new mode at once
+                                next_hb = now + args.hide_mode_s  # publish the new mode at once
                         elif m.command == ml.MAV_CMD_SET_MESSAGE_INTERVAL:
                             summary["intervals"][str(int(m.param1))] = m.param2
                             if int(m.param1) == ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED and m.param2 > 0:
                                 pos_period = m.param2 * 1e-6
+                        elif m.command == ml.MAV_CMD_REQUEST_MESSAGE and int(m.param1) == 0:
+                            summary["heartbeat_requests"] += 1
+                            send(mav.heartbeat_encode(2, args.autopilot, 1 | (128 if armed else 0),
+                                                      mode[0] << 16 | mode[1] << 24, status))
                         elif m.command == ml.MAV_CMD_DO_GRIPPER:
                             if args.gripper_in_progress:
                                 ack(m.command, ml.MAV_RESULT_IN_PROGRESS, 10, *src)
@@ -425,6 +432,18 @@ async def test_offboard_needs_a_stream_first(peer_factory):
         with pytest.raises(OffboardError, match="stream setpoints"):
             await s.start_offboard()
     assert peer.summary()["offboard_requests"] == 0
+
+
+async def test_mode_change_requests_a_heartbeat_when_they_are_lost(peer_factory):
+    # GIVEN an autopilot whose HEARTBEATs after a mode change are lost for 10 s (a lossy link)
+    peer = peer_factory("--hide-mode-s", "10")
+    async with Px4Session(_config(peer.port)) as s:
+        await s.wait_ready(10.0)
+        # WHEN a mode change is acknowledged THEN the session asks for a HEARTBEAT and confirms the
+        # mode within mode_confirm_timeout_s (3 s) instead of refusing it
+        await s.set_mode(PX4_AUTO_LOITER)
+        assert s.state.mode == PX4_AUTO_LOITER
+    assert peer.summary()["heartbeat_requests"] >= 1
 
 
 async def test_offboard_handshake_and_failsafe(peer_factory):
