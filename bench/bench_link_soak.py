@@ -74,6 +74,8 @@ class FlightOutcome:
     stream_samples: int
     stream_setpoints: int
     wall_s: float
+    delivered: bool = False
+    problems: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -120,7 +122,9 @@ async def _fly_one(case: str, lockstep: bool, faults: tuple[str, ...], seed: int
     st = result.stats
     return FlightOutcome(case, seed, result.phase, result.reason, result.exit_code, crashed or result.crashed,
                          min_h, touchdown, int(st.get("setpoints_sent", 0)), int(st.get("setpoints_held", 0)),
-                         int(st.get("stream_samples", 0)), int(st.get("stream_setpoints", 0)), wall)
+                         int(st.get("stream_samples", 0)), int(st.get("stream_setpoints", 0)), wall,
+                         bool(result.metrics.get("delivered")),
+                         tuple(e for _t, e in result.events if "failed" in e or "refused" in e))
 
 
 def soak(quick: bool = False, cases: tuple = CASES) -> list[FlightOutcome]:
@@ -136,7 +140,8 @@ def soak(quick: bool = False, cases: tuple = CASES) -> list[FlightOutcome]:
                 out.append(f)
                 print(f"{name:32s} {seed:4d}  {f.phase:9s} {f.min_height_m:7.3f} {f.touchdown_m_s:9.2f} "
                       f"{f.exit_code:4d}  {'yes' if f.ok else 'NO'}"
-                      + ("" if f.phase == "done" else f"  ({f.reason})"), flush=True)
+                      + ("" if f.phase == "done" else f"  ({f.reason})")
+                      + ("" if not f.problems else f"  [{'; '.join(f.problems)}]"), flush=True)
     return out
 
 

@@ -142,9 +142,10 @@ class CommandChannel:
                     del self._pending[command]
 
     async def checked(self, command: int, params: tuple[float, ...], *, what: str = "",
-                      confirmed: StatePredicate | None = None) -> CommandAck:
+                      confirmed: StatePredicate | None = None, timeout_s: float | None = None,
+                      attempts: int | None = None) -> CommandAck:
         """:meth:`send`, raising :class:`CommandRejected` unless the result is ACCEPTED."""
-        ack = await self.send(command, params, confirmed=confirmed)
+        ack = await self.send(command, params, confirmed=confirmed, timeout_s=timeout_s, attempts=attempts)
         if not ack.accepted:
             raise CommandRejected(f"{what or command_name(command)} rejected: {result_name(ack.result)}", ack)
         return ack

@@ -34,6 +34,13 @@ _ARM_FORCE_MAGIC = 21196.0
 #: often, s: at 1 Hz a lossy link can drop every HEARTBEAT of the confirmation window (measured:
 #: 30 % loss, seed 2, four in a row lost and OFFBOARD refused although PX4 had entered it).
 _HEARTBEAT_REQUEST_PERIOD_S = 0.5
+#: DO_GRIPPER has no state to confirm it from when its ACK is lost, so it is resent sooner and
+#: more often than other commands (first wait 0.15 s, backoff x1.5, within ``command_total_s``:
+#: 8 sends in 5 s). Harmless, as PX4's gripper (and the stub's) acts once for repeated requests.
+#: With 30 % loss both ways a round trip fails with p = 0.51: the default schedule (0.5 s first
+#: wait, 5 sends in 5 s) leaves 3.5 % of gripper commands unconfirmed, this one 0.5 %.
+_GRIPPER_FIRST_WAIT_S = 0.15
+_GRIPPER_ATTEMPTS = 20
 
 
 class VehicleCommands:
@@ -60,11 +67,13 @@ class VehicleCommands:
                                          confirmed=confirmed)
 
     async def command_checked(self, command: int, *params: float, what: str = "",
-                              confirmed: Callable[[VehicleState], bool] | None = None) -> CommandAck:
+                              confirmed: Callable[[VehicleState], bool] | None = None,
+                              timeout_s: float | None = None, attempts: int | None = None) -> CommandAck:
         """:meth:`command_long`, raising :class:`CommandRejected` unless the result is ACCEPTED."""
         if self._commands is None:
             raise SessionError("session not started")
-        return await self._commands.checked(command, params, what=what, confirmed=confirmed)
+        return await self._commands.checked(command, params, what=what, confirmed=confirmed, timeout_s=timeout_s,
+                                            attempts=attempts)
 
     async def set_message_interval(self, msg_id: int, rate_hz: float, *, required: bool = False) -> CommandAck | None:
         """Ask for message ``msg_id`` at ``rate_hz`` (> 0), or stop it (``rate_hz == 0``).
@@ -187,4 +196,5 @@ class VehicleCommands:
         IN_PROGRESS acks (real PX4 while the gripper moves) are waited through.
         """
         return await self.command_checked(_ML.MAV_CMD_DO_GRIPPER, float(instance), 1.0 if grab else 0.0,
-                                          what="grab" if grab else "release")
+                                          what="grab" if grab else "release", timeout_s=_GRIPPER_FIRST_WAIT_S,
+                                          attempts=_GRIPPER_ATTEMPTS)
