@@ -14,15 +14,9 @@ capture hook runs as an asyncio task (its heavy work in another process) while t
 stream goes on, bounded by ``plan_timeout_s`` of wall time. The stream never pauses, so a
 lockstep simulator, a real-time one and a real vehicle fly the same code.
 
-Setpoint stream: exactly one setpoint per telemetry sample not answered before, at the
-telemetry's rate, whatever the control step made of it. A sample the pipeline drops (stale,
-reordered, time jump) or cannot use still gets a setpoint: the last valid output, held (PX4 would
-fly it anyway, and the observers assume it was applied), so the stream keeps its configured rate
-and the autopilot's offboard-loss timer never sees a gap. A datagram repeating a sample already
-answered (same ``time_boot_ms``, a duplicate) gets none: a lockstep simulator counts each
-setpoint as one period, and answering duplicates would put extra setpoints in flight, each one
-period of delay for every later setpoint (measured: 20 % duplication in lockstep had the stub
-100 ms ahead of the setpoints answering it, and the DOB went unstable in the carry).
+Setpoint stream (:class:`~companion.setpoint_stream.SetpointStream`): one setpoint per telemetry
+sample not answered before; a dropped or unusable sample gets the last valid output, held; a
+duplicated datagram gets none.
 
 Ending: a signal (SIGINT, SIGTERM) requests the safe action and ends the flight; a lost
 autopilot ends it after ``link_lost_grace_s``; after a hand-back the vehicle is watched until it
@@ -32,7 +26,6 @@ is landed and disarmed (bounded), so a crash after the hand-back is still report
 from __future__ import annotations
 
 import asyncio
-import collections
 import json
 import logging
 import signal
@@ -50,6 +43,7 @@ from companion.mavlink.messages import (
 from companion.mavlink.session import Px4Session, ReconnectPolicy, SessionConfig, SessionError
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase
 from companion.report import FlightRecord, FlightRecorder, StepRecord, flight_metrics, jsonable
+from companion.setpoint_stream import SetpointStream
 
 __all__ = ["CaptureHook", "Feedforward", "FlightOptions", "FlightResult", "SIGNAL_EXIT", "fly", "write_flight_outputs"]
 
@@ -84,9 +78,6 @@ class Feedforward(Protocol):
 #: approach); it returns a Feedforward, or None to fly the conventional DOB (the hook logs why).
 #: It must not block the event loop: heavy work belongs in another process.
 CaptureHook = Callable[[], Awaitable["Feedforward | None"]]
-
-#: How many recently answered sample times are remembered to recognise a duplicated sample.
-_ANSWERED_MEMORY = 32
 
 #: Exit status of a flight ended by a signal (the shell's convention, 128 + signal number).
 SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -224,12 +215,7 @@ class _Flight:
         self.link_lost_monotonic: float | None = None
         self.signal: int | None = None
         self.hard_touchdown = ""
-        self.held: tuple[tuple[float, float, float, float], float] | None = None  # last valid (q, thrust)
-        self.held_sent = 0            # setpoints that repeated the held output (sample dropped/unusable)
-        self.duplicates_unanswered = 0
-        self.stream_samples = 0       # samples not seen before while the stream ran (flying or idle)
-        self.stream_setpoints = 0     # setpoints sent answering them
-        self._answered: collections.deque[int] = collections.deque(maxlen=_ANSWERED_MEMORY)
+        self.stream = SetpointStream(session.send_attitude_target)
 
     # ------------------------------------------------------------------ telemetry
     def on_sample(self, s: TelemetrySample) -> None:
@@ -257,14 +243,10 @@ class _Flight:
         st = self.session.state
         pos_enu = frames.ned_to_enu_float(*s.pos_ned_m)
         m = self.mission
-        fresh = s.time_boot_ms not in self._answered  # a repeated datagram gets no second setpoint
-        if not fresh:
-            self.duplicates_unanswered += 1
         actions = m.step(t, pos_enu, armed=st.armed, offboard=st.mode == PX4_OFFBOARD,
                          on_ground=st.landed_state == LandedState.ON_GROUND)
         self._check_plan(t)
-        if fresh and (m.flying or m.idle_stream):
-            self.stream_samples += 1
+        fresh = self.stream.fresh(s.time_boot_ms, streaming=m.flying or m.idle_stream)
         if m.flying:
             ref = m.reference(t)
             d_f = 0.0
@@ -282,15 +264,13 @@ class _Flight:
             if not out.dropped:  # dropped samples (stale, reordered, time jumps) are not controller failures
                 actions += m.control_valid(out.valid, t, out.reason)
             if out.valid:
-                self.held = (out.q_ned_frd, out.thrust_norm)
-                self._answer(s.time_boot_ms, out.q_ned_frd, out.thrust_norm)
-            elif fresh and self.held is not None:  # keep the stream going: hold the last valid output
-                self.held_sent += 1
-                self._answer(s.time_boot_ms, *self.held)
+                self.stream.control(s.time_boot_ms, out.q_ned_frd, out.thrust_norm)
+            elif fresh:  # keep the stream going: hold the last valid output
+                self.stream.hold(s.time_boot_ms)
             if not out.valid and not out.dropped and self.invalid_logged < 5:
                 self.invalid_logged += 1
                 _LOG.warning("t=%.2f s: control output invalid (%s); %s", t, out.reason,
-                             "last valid setpoint held" if self.held is not None else "no setpoint sent")
+                             "last valid setpoint held" if self.stream.held is not None else "no setpoint sent")
             v = frames.ned_to_enu_float(*s.vel_ned_m_s)
             roll, pitch, yaw = frames.quat_to_euler_float(*frames.q_ned_frd_to_enu_flu(q))
             self.recorder.append(StepRecord(
@@ -300,18 +280,12 @@ class _Flight:
         elif m.idle_stream and fresh:
             # proof of life for the offboard handshake: level attitude at the current heading, no thrust
             yaw_ned = s.attitude.yaw_rad if s.attitude is not None else 0.0
-            self._answer(s.time_boot_ms, frames.euler_to_quat_float(0.0, 0.0, yaw_ned), 0.0)
+            self.stream.answer(s.time_boot_ms, frames.euler_to_quat_float(0.0, 0.0, yaw_ned), 0.0)
         self.step_index += 1
         for a in actions:
             self._start(a, t)
         if m.finished:
             self.done.set()
-
-    def _answer(self, time_boot_ms: int, q_ned_frd: tuple[float, float, float, float], thrust_norm: float) -> None:
-        """Send the setpoint answering the sample of ``time_boot_ms`` (once per sample)."""
-        self._answered.append(time_boot_ms)
-        if self.session.send_attitude_target(time_boot_ms, q_ned_frd, thrust_norm):
-            self.stream_setpoints += 1
 
     # ------------------------------------------------------------------ the plan
     def _check_plan(self, t: float) -> None:
@@ -527,7 +501,7 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
             # lockstep simulator starts its clock on the first setpoint, and the stream is then
             # sustained by telemetry, one setpoint per sample: it never pauses.
             last = session.state.last_position
-            flight._answer(last.time_boot_ms if last else 0, (1.0, 0.0, 0.0, 0.0), 0.0)
+            flight.stream.answer(last.time_boot_ms if last else 0, (1.0, 0.0, 0.0, 0.0), 0.0)
             try:
                 await asyncio.wait_for(flight.done.wait(), options.wall_timeout_s)
             except TimeoutError:
@@ -599,8 +573,7 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
         feedforward_used=flight.feedforward is not None, grasp_sent_s=flight.grasp_sent_s,
         release_sent_s=flight.release_sent_s,
         # every session counter (drops of foreign/unsigned packets included) and the stream's own
-        stats=dict(vars(st), setpoints_held=flight.held_sent, duplicate_samples_unanswered=flight.duplicates_unanswered,
-                   stream_samples=flight.stream_samples, stream_setpoints=flight.stream_setpoints),
+        stats=dict(vars(st), **flight.stream.stats()),
         pipeline=options.pipeline, signal=flight.signal)
 
 
