@@ -88,7 +88,7 @@ class RobustParams:
         Bounds of the carried amplitude. Defaults 0.5, 1.5.
     adapt_fraction : float
         The onset and time scale are refitted every ``refit_every_s`` after the detection until
-        this fraction of the (predicted) transient has passed since the onset. Default 1.2.
+        this fraction of the (predicted) transient has passed since the detection. Default 1.2.
     refit_every_s : float
         Period of the refits, s. Default 0.1.
     late_margin_n_steps : float
@@ -120,6 +120,12 @@ class RobustParams:
         this long after its onset estimate. Default 0.06 s.
     kernel_s : float
         Length of the plan's load -> ``d_f`` impulse response used to re-plan. Default 8 s.
+    min_snr : float
+        A predicted load below this many standard deviations of the residual (estimated in the
+        hover before the grasp) is too small to time: fly the feedback loop only. Default 1.
+    absent_scale : float
+        A carried load (measured in the settled carry) below this fraction of the predicted one:
+        the detection was a false alarm on a missed grasp, cancel. Default 0.4.
     wait_for_evidence : bool
         Fly nothing of the grasp (release) part before its onset is detected (default True): the
         onset is unannounced (0-0.4 s after the command in the warehouse), a plan flown on
@@ -147,6 +153,8 @@ class RobustParams:
     step_max_lag_s: float = param(0.06, "s", 0.0, 1.0)
     kernel_s: float = param(8.0, "s", 0.0, 60.0, lo_open=True)
     wait_for_evidence: bool = True
+    min_snr: float = param(1.0, "1", 0.0, 100.0)
+    absent_scale: float = param(0.4, "1", 0.0, 1.0)
 
     def __post_init__(self) -> None:
         check_ranges(self, prefix="robust.")
@@ -375,6 +383,13 @@ class RobustFeedforward:
             det.arm()
             self._bias_n = det.mean_n
             self._res = []
+            if abs(self.steady_n) < self.p.min_snr * det.sigma_n:
+                det.disarm()
+                self.present = False
+                self.grasp_pending = False
+                self._replan(f"predicted load {abs(self.steady_n):.2f} N below {self.p.min_snr:g} x the residual's "
+                             f"noise {det.sigma_n:.2f} N: too small to time, feedback only")
+                return
         self._res.append(res - self._bias_n)
         if self._detected_at is None and not self.late and not self.grasp_pending:
             self._c_obs += res - self._bias_n
@@ -399,7 +414,9 @@ class RobustFeedforward:
                 self.events.append((self._t, msg + " (on schedule)"))
         elif self._detected_at is not None and g >= self._next_refit:
             self._next_refit = g + self._step(self.p.refit_every_s)
-            last = g - self.onset > self.p.adapt_fraction * self.transient_steps
+            # bounded by the detection time (an onset that runs away with the data, a false alarm, must not
+            # keep the refits going): the last one comes adapt_fraction of the transient after the detection
+            last = g - self._detected_at > self.p.adapt_fraction * self.transient_steps
             d_hat, lam, shape = self._refit(self._refit_span)
             moved = abs(d_hat - self.onset) > self._tol_onset
             if moved or abs(lam - self.stretch) > 1e-9 or shape != self.shape:
@@ -409,6 +426,7 @@ class RobustFeedforward:
             if last:
                 self._scaled = True
                 det.disarm()
+
         if self._detected_at is None and g >= self._missed:
             det.disarm()
             self.present = False
@@ -429,6 +447,11 @@ class RobustFeedforward:
             self._settle_n += 1
             if self._settle_n == self._step(self.p.carry_average_s):
                 s_c = self._settle_sum / self._settle_n / self.steady_n
+                if s_c < self.p.absent_scale:  # the detection was a false alarm on a missed grasp
+                    self.present = False
+                    self.missed = True
+                    self._replan(f"carried load {s_c:.2f} of the predicted: no box, plan cancelled")
+                    return
                 self.carry_scale = min(max(s_c, self.p.scale_lo), self.p.scale_hi)
                 self._recompute_ideal_future(g)
                 self.events.append((self._t, f"carried load {s_c:.2f} of the predicted"))
@@ -512,7 +535,8 @@ class RobustFeedforward:
         for name, ramp in self._shapes.items():
             for lam in sorted(set(self.p.refit_stretches) | {1.0, self.stretch}):
                 base = self.steady_n * self._shape(ramp, np.arange(n) / lam, 0.0)
-                for d in range(max(self.onset - span, 0), min(self.onset + span, n - 1) + 1):
+                hi = min(self.onset + span, n - 1, self._detected_at if self._detected_at is not None else n - 1)
+                for d in range(max(self.onset - span, 0), hi + 1):  # the onset came before its detection
                     tpl = np.concatenate([np.zeros(d), base[: n - d]])
                     fits.append((float(np.sum((r - tpl) ** 2)), d, lam, name))
         best = min(fits)
