@@ -122,7 +122,7 @@ class RobustParams:
         Length of the plan's load -> ``d_f`` impulse response used to re-plan. Default 8 s.
     min_snr : float
         A predicted load below this many standard deviations of the residual (estimated in the
-        hover before the grasp) is too small to time: fly the feedback loop only. Default 1.
+        hover before the grasp) is too small to time: fly the feedback loop only. Default 3.
     absent_scale : float
         A carried load (measured in the settled carry) below this fraction of the predicted one:
         the detection was a false alarm on a missed grasp, cancel. Default 0.4.
@@ -153,7 +153,7 @@ class RobustParams:
     step_max_lag_s: float = param(0.06, "s", 0.0, 1.0)
     kernel_s: float = param(8.0, "s", 0.0, 60.0, lo_open=True)
     wait_for_evidence: bool = True
-    min_snr: float = param(1.0, "1", 0.0, 100.0)
+    min_snr: float = param(3.0, "1", 0.0, 100.0)
     absent_scale: float = param(0.4, "1", 0.0, 1.0)
 
     def __post_init__(self) -> None:
