@@ -70,15 +70,18 @@ async def _fly(tmp_path: Path, stub: StubSettings, *, during=None, killed: bool 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, lockstep, faults", [
-    ("loss 0.3 + 20 ms latency + 5 ms jitter", False, ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5")),
-    ("80 ms jitter", False, ("--jitter-ms", "80")),
-    ("duplication 0.2", False, ("--duplicate", "0.2")),
-    ("duplication 0.2, lockstep", True, ("--duplicate", "0.2")),
+@pytest.mark.parametrize("name, lockstep, seed, faults", [
+    # the acceptance (all 10 seeds: bench/bench_link_soak.py); seed 2 lost every HEARTBEAT
+    # confirming OFFBOARD before the session requested them
+    ("loss 0.3 + 20 ms latency + 5 ms jitter", False, 7, ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5")),
+    ("loss 0.3 + 20 ms latency + 5 ms jitter", False, 2, ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5")),
+    ("80 ms jitter", False, 7, ("--jitter-ms", "80")),
+    ("duplication 0.2", False, 7, ("--duplicate", "0.2")),
+    ("duplication 0.2, lockstep", True, 2, ("--duplicate", "0.2")),
 ])
-async def test_degraded_link_flies_the_mission_without_a_crash(tmp_path, name, lockstep, faults):
+async def test_degraded_link_flies_the_mission_without_a_crash(tmp_path, name, lockstep, seed, faults):
     # GIVEN a seeded degraded link
-    stub = StubSettings(lockstep=lockstep, seed=7, payload_mass_kg=BOX_KG, extra_args=faults)
+    stub = StubSettings(lockstep=lockstep, seed=seed, payload_mass_kg=BOX_KG, extra_args=faults)
     # WHEN the mission is flown
     result, truth, _log = await _fly(tmp_path, stub)
     # THEN the vehicle never crashed (truth), the mission completed and landed softly
