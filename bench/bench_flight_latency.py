@@ -36,29 +36,11 @@ _LOG = logging.getLogger(__name__)
 
 def _latencies(tlog: Path) -> list[tuple[int, float]]:
     """``(time_boot_ms of the answered telemetry, latency_ms)`` per setpoint."""
-    from pymavlink.dialects.v20 import common as ml
+    from companion.replay.latency import setpoint_timing
 
-    from mavkit.tlog import frame_records
-
-    data = tlog.read_bytes()
-    mav = ml.MAVLink(None)
-    warnings: list[str] = []
-    last_lpn: tuple[int, int] | None = None  # (stamp_us, time_boot_ms)
-    out: list[tuple[int, float]] = []
-    for pos, end, msgid, sysid, compid in frame_records(data, warnings):
-        stamp_us = int.from_bytes(data[pos:pos + 8], "big")
-        if msgid == ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED and sysid == 1 and compid == 1:
-            try:
-                msg = mav.decode(bytearray(data[pos + 8:end]))
-            except Exception:  # damaged record: skip
-                continue
-            last_lpn = (stamp_us, int(msg.time_boot_ms))
-        elif msgid == ml.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET and last_lpn is not None:
-            lat_ms = (stamp_us - last_lpn[0]) / 1000.0
-            if 0.0 <= lat_ms <= _MAX_PAIR_MS:
-                out.append((last_lpn[1], lat_ms))
-            last_lpn = None
-    return out
+    timing = setpoint_timing(tlog)
+    keep = timing.response_ms <= _MAX_PAIR_MS
+    return list(zip(timing.time_boot_ms[keep].tolist(), timing.response_ms[keep].tolist()))
 
 
 def _phase_window_ms(signals: Path, phase: str) -> tuple[float, float] | None:
