@@ -1,8 +1,6 @@
 """``sitl-stub``: a PX4-compatible MAVLink flight controller over simulated quadrotor physics.
 
-Examples
---------
-::
+Examples::
 
     sitl-stub                                   # PX4 SITL instance 0: bind 14580, talk to 14540
     sitl-stub --instance 3 --lockstep --seed 7  # bind 14583, talk to 14543, lockstep clock
@@ -21,6 +19,7 @@ import logging
 import sys
 from pathlib import Path
 
+from mavkit.cli_help import HelpFormatter
 from mavkit.config import ConfigError, replace_checked
 from mavkit.signing import read_key_file
 from mavkit.url import UrlError, parse_url
@@ -75,7 +74,7 @@ def _positive(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``sitl-stub`` argument parser (every flag documented)."""
-    p = _Parser(prog="sitl-stub", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = _Parser(prog="sitl-stub", description=__doc__, formatter_class=HelpFormatter)
     clock = p.add_argument_group("clock")
     clock.add_argument("--lockstep", action="store_true",
                        help="advance the simulation 0.01 s per valid SET_ATTITUDE_TARGET instead of real time")
@@ -126,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="instead of simulating, play a recorded flight (.tlog/.ulg) out over MAVLink")
     rep.add_argument("--speed", type=_positive, default=1.0, metavar="X", help="replay speed factor (default 1)")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v: statustexts and debug)")
-    sub = p.add_subparsers(dest="command", metavar="{bench}")
+    sub = p.add_subparsers(dest="command", metavar="[bench]", title="optional command")
     bench = sub.add_parser("bench", help="real-time factor of the bare physics (no MAVLink)")
     bench.error = p.error  # type: ignore[method-assign]
     bench.add_argument("--json", type=Path, default=None, metavar="PATH", help="also write the figures as JSON")
