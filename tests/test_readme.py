@@ -92,3 +92,14 @@ def test_subcommand_error_prints_the_subcommands_usage():
                           text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.startswith("usage: companion demo") and "--bogus" in proc.stderr
+
+
+def test_stub_help_has_no_markup_and_its_command_is_optional():
+    # WHEN the stub's help is printed
+    text = subprocess.run([sys.executable, "-m", "sitl_stub", "--help"], capture_output=True, text=True,
+                          timeout=60).stdout
+    # THEN no reST markup leaks, no default is shown as None, and `bench` reads as optional
+    assert "``" not in text and "--------" not in text and "\n:\n" not in text
+    assert "(default: None)" not in text
+    usage = text.split("\n\n", 1)[0]
+    assert "[bench]" in usage and "{bench}" not in usage
