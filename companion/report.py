@@ -234,8 +234,11 @@ def plot_flight(rec: FlightRecord, out_dir: Path, *, title: str = "") -> list[Pa
     fig, ax = plt.subplots(figsize=(8, 3.5))
     ax.plot(t, rec["ref_z_m"], "k--", lw=1, label="reference")
     ax.plot(t, rec["z_m"], lw=1.2, label="z (telemetry)")
+    for name, t_ev in event_times(rec).items():
+        ax.axvline(t_ev, color="0.4", lw=0.8, ls=":")
+        ax.text(t_ev, 1.0, f" {name}", transform=ax.get_xaxis_transform(), fontsize=7, va="top")
     ax.set_xlabel("mission time [s]")
-    ax.set_ylabel("z, up [m]")
+    ax.set_ylabel(SIGNAL_LABELS["z_m"])
     ax.set_title(title or "altitude")
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
@@ -250,7 +253,7 @@ def plot_flight(rec: FlightRecord, out_dir: Path, *, title: str = "") -> list[Pa
         ax.plot(t, rec["d_f_n"], lw=1.0, label="feed-forward d_f")
         ax.plot(t, rec["d_hat_n"] + rec["d_f_n"], lw=1.0, label="d_hat + d_f")
     ax.set_xlabel("mission time [s]")
-    ax.set_ylabel("disturbance, z up [N]")
+    ax.set_ylabel(SIGNAL_LABELS["d_hat_n"])
     ax.set_title((title + ": " if title else "") + "disturbance estimate")
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
@@ -261,22 +264,66 @@ def plot_flight(rec: FlightRecord, out_dir: Path, *, title: str = "") -> list[Pa
     return paths
 
 
+#: Axis labels of the recorded signals (the paper's frame: x east, y north, z up).
+SIGNAL_LABELS = {
+    "x_m": "x (east) [m]", "y_m": "y (north) [m]", "z_m": "height z [m]",
+    "vx_m_s": "vx (east) [m/s]", "vy_m_s": "vy (north) [m/s]", "vz_m_s": "vz (up) [m/s]",
+    "d_hat_n": "disturbance, z up [N]", "d_f_n": "feed-forward, z up [N]", "e_z_m": "height error [m]",
+    "thrust_norm": "thrust [0..1]",
+}
+_REFERENCE = {"x_m": "ref_x_m", "y_m": "ref_y_m", "z_m": "ref_z_m"}
+
+
+def event_times(rec: FlightRecord) -> dict[str, float]:
+    """Mission times of the grasp (the carry starts) and the release (the carry ends), s."""
+    t = rec["t_mission_s"]
+    out = {}
+    for name, phase in (("grasp", "carry"), ("release", "hover_after")):
+        idx = next((i for i, p in enumerate(rec.phase) if p == phase), None)
+        if idx is not None:
+            out[name] = float(t[idx])
+    return out
+
+
 def plot_comparison(records: dict[str, FlightRecord], out_path: Path, *, signals: Iterable[str],
-                    ylabel: str, title: str, truth: tuple[np.ndarray, np.ndarray] | None = None,
-                    xlim: tuple[float, float] | None = None) -> Path:
-    """One figure, one subplot per signal, one line per labelled record."""
+                    title: str, ylabel: str = "", truth: tuple[np.ndarray, np.ndarray] | None = None,
+                    xlim: tuple[float, float] | None = None, zoom: bool = False) -> Path:
+    """One figure, one subplot per signal, one line per labelled record.
+
+    Positions get the first record's reference as a dashed line; the grasp and release of the
+    first record are marked; with ``zoom`` each axis is scaled to the data inside ``xlim`` (so a
+    few-centimetre dip of a 1 m hover shows). Labels are in the paper's frame (z up).
+    """
     plt = _pyplot()
     signals = list(signals)
+    first = next(iter(records.values()), None)
+    events = event_times(first) if first is not None and len(first) else {}
     fig, axes = plt.subplots(len(signals), 1, figsize=(8, 2.6 * len(signals)), sharex=True, squeeze=False)
     for ax, sig in zip(axes[:, 0], signals):
+        shown = []
         if truth is not None and sig.startswith("d_"):
             ax.plot(truth[0], truth[1], "k--", lw=1, label="actual disturbance")
+            shown.append((truth[0], truth[1]))
+        if first is not None and sig in _REFERENCE and len(first):
+            ax.plot(first["t_mission_s"], first[_REFERENCE[sig]], "k--", lw=0.9, label="reference")
+            shown.append((first["t_mission_s"], first[_REFERENCE[sig]]))
         for label, rec in records.items():
             ax.plot(rec["t_mission_s"], rec[sig], lw=1.1, label=label)
-        ax.set_ylabel(f"{sig}\n{ylabel}")
+            shown.append((rec["t_mission_s"], rec[sig]))
+        for name, t_ev in events.items():
+            ax.axvline(t_ev, color="0.4", lw=0.8, ls=":")
+            ax.text(t_ev, 1.0, f" {name}", transform=ax.get_xaxis_transform(), fontsize=7, va="top")
+        ax.set_ylabel(SIGNAL_LABELS.get(sig, f"{sig} {ylabel}".strip()))
         ax.grid(alpha=0.3)
         if xlim:
             ax.set_xlim(*xlim)
+            if zoom:
+                inside = [y[(x >= xlim[0]) & (x <= xlim[1]) & np.isfinite(y)] for x, y in shown]
+                inside = [v for v in inside if v.size]
+                if inside:
+                    lo, hi = min(float(v.min()) for v in inside), max(float(v.max()) for v in inside)
+                    pad = 0.1 * max(hi - lo, 1e-3)
+                    ax.set_ylim(lo - pad, hi + pad)
     axes[0, 0].set_title(title)
     axes[0, 0].legend(loc="best", fontsize=8)
     axes[-1, 0].set_xlabel("mission time [s]")

@@ -318,25 +318,26 @@ def _figures(runs: list[DemoRun], out: Path) -> list[Path]:
     cd, idb = by.get(f"cdob-seed{seed0}"), by.get(f"idob-seed{seed0}")
     if cd:
         figs.append(plot_comparison({"CDOB d_hat": cd.result.record}, out / "fig_disturbance_cdob.png",
-                                    signals=["d_hat_n"], ylabel="[N]", truth=cd.truth,
+                                    signals=["d_hat_n"], truth=cd.truth,
                                     title="Disturbance estimation with the conventional DOB", xlim=(3, 19)))
     if idb:
         rec = idb.result.record
         total = FlightRecord({**rec.data, "d_hat_n": rec["d_hat_n"] + rec["d_f_n"]}, rec.phase)
         figs.append(plot_comparison({"IDOB d_hat + d_f": total, "IDOB d_hat": rec}, out / "fig_disturbance_idob.png",
-                                    signals=["d_hat_n"], ylabel="[N]", truth=idb.truth,
+                                    signals=["d_hat_n"], truth=idb.truth,
                                     title="Disturbance estimation with the image-based DOB", xlim=(3, 19)))
     compare = {lab: by[n].result.record for lab, n in (("no DOB", f"none-seed{seed0}"), ("PX4 HTE", f"hte-seed{seed0}"),
                                                          ("CDOB", f"cdob-seed{seed0}"), ("IDOB", f"idob-seed{seed0}"))
                if n in by}
     if compare:
-        figs.append(plot_comparison(compare, out / "fig_position.png", signals=["x_m", "y_m", "z_m"], ylabel="[m]",
-                                    title="Position response", xlim=(0, 20)))
+        figs.append(plot_comparison(compare, out / "fig_position.png", signals=["x_m", "y_m", "z_m"],
+                                    title="Position response (z up)", xlim=(0, 20)))
         figs.append(plot_comparison(compare, out / "fig_velocity.png", signals=["vx_m_s", "vy_m_s", "vz_m_s"],
-                                    ylabel="[m/s]", title="Linear velocity response", xlim=(0, 20)))
+                                    title="Linear velocity response (z up)", xlim=(0, 20)))
         close = {k: v for k, v in compare.items() if k in ("CDOB", "IDOB")}
-        figs.append(plot_comparison(close, out / "fig_z_cdob_idob.png", signals=["z_m"], ylabel="[m]",
-                                    title="Altitude through grasp (5 s) and release (15 s): CDOB vs IDOB", xlim=(3, 19)))
+        figs.append(plot_comparison(close, out / "fig_z_cdob_idob.png", signals=["z_m"],
+                                    title="Height through grasp and release: CDOB vs IDOB (zoomed)", xlim=(3, 19),
+                                    zoom=True))
     return figs
 
 
