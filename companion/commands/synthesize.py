@@ -42,7 +42,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="motor time constant modelled in G_n (default: the flight's, [pipeline.vehicle] "
                         "motor_time_constant_s = 0.03; 0: the paper's double integrator)")
     p.add_argument("--config", type=Path, default=None, metavar="TOML",
-                   help="the flight's configuration file; its [pipeline] table sets C, Q and D")
+                   help="the flight's configuration file; its [pipeline] table sets C, Q and D (default: "
+                        "the image-based DOB's loop, cdob's velocity DOB; [pipeline.dob] keys override it)")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--box-class", type=int, choices=BOX_CLASSES, default=None, metavar="K",
                      help=f"box weight class 1..5, mass 0.1 K kg (None: class {DEFAULT_BOX_CLASS} unless --dp-csv)")
@@ -143,16 +144,24 @@ def format_certificate(cert, header: list[str]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mavkit.config import ConfigError, from_mapping, load_toml, replace_checked, to_mapping
+    from mavkit.config import ConfigError, from_mapping, read_toml, replace_checked, to_mapping
     from companion.idob import synthesis_params
     from companion.control.certificate import design_feedforward
     from companion.control.learning import flight_tracking_loop
     from companion.control.synthesis import SynthesisParams
     from companion.control.profile import DisturbanceProfile
-    from companion.control.pipeline import PipelineConfig
+    from companion.control.pipeline import MODE_DOB, PipelineConfig
 
     try:
-        cfg = load_toml(PipelineConfig, args.config, table="pipeline") if args.config else PipelineConfig()
+        # the flight's loop: the image-based DOB flies cdob's DOB (MODE_DOB), under the TOML's own [pipeline.dob] keys
+        table = read_toml(args.config).get("pipeline", {}) if args.config else {}
+        if not isinstance(table, dict):
+            raise ConfigError(f"{args.config}: [pipeline] is not a table")
+        table = dict(table)
+        if not isinstance(table.get("dob", {}), dict):
+            raise ConfigError(f"{args.config}: [pipeline.dob] is not a table")
+        table["dob"] = {**to_mapping(MODE_DOB["idob"]), **table.get("dob", {})}
+        cfg = from_mapping(PipelineConfig, table)
         if args.mass_kg is not None:
             if not (math.isfinite(args.mass_kg) and args.mass_kg > 0):
                 raise ConfigError(f"--mass-kg must be a positive number, got {args.mass_kg}")
@@ -207,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
             f"{cert.lookahead_steps} samples, Ts = {cert.ts_s} s, E of order {cert.e_states}",
             f"vehicle {cfg.vehicle.mass_kg} kg, G_n motor lag {tau_s:g} s; "
             f"C = m [{cfg.baseline.kp_z_1_s2}, {cfg.baseline.kd_z_1_s}] on [e_z, e_vz]; "
-            f"DOB {dob.q_kind} Q ({dob.q_bandwidth_hz} Hz); {source}",
+            f"DOB {dob.q_kind} Q ({dob.q_bandwidth_hz} Hz), D from {dob.plant_input}; {source}",
         ]
         if args.out is not None:
             header.append(f"plan written to {args.out}")
