@@ -96,9 +96,6 @@ def test_misclassified_box_still_beats_the_conventional_dob(default_demo, window
         assert wrong[seed][key] <= 0.70 * cdob[seed][key]
 
 
-@pytest.mark.xfail(strict=True, reason="measured: on cdob's velocity loop (idob's since the robust idob) the causal "
-                   "filter's certificate fails (in-band max |E| 0.063 > 0.05, predicted ratio 0.058 > 0.05); "
-                   "its synthesis settings were chosen on the height DOB")
 def test_causal_certificate_and_its_prediction(default_demo):
     _, metrics = default_demo
     cert = metrics["certificates"]["idob-causal"]
