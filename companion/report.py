@@ -334,6 +334,18 @@ def plot_comparison(records: dict[str, FlightRecord], out_path: Path, *, signals
     return out_path
 
 
+def format_cell(v: object, digits: int = 4, *, fixed: bool = False) -> str:
+    """A table cell: ``-`` for a missing or non-finite value, yes/no for booleans, floats with
+    ``digits`` decimals (``fixed``) or significant digits."""
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}" if fixed else f"{v:.{digits}g}"
+    return str(v)
+
+
 def jsonable(obj):
     """``obj`` with non-finite floats as None and numpy scalars as Python numbers (for JSON)."""
     if isinstance(obj, (np.floating, np.integer)):

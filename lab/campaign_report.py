@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.report import format_cell
+
 __all__ = ["write_report"]
 
 FACTORS = ("box_mass_kg", "onset_delay_s", "release_delay_s", "transient_s", "mass_scale", "thrust_scale",
@@ -14,13 +16,7 @@ FACTORS = ("box_mass_kg", "onset_delay_s", "release_delay_s", "transient_s", "ma
 
 
 def _fmt(v, digits: int = 4) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.{digits}g}"
-    return str(v)
+    return format_cell(v, digits)
 
 
 def _figures(doc: dict, out: Path, ratios: dict, image_modes: tuple[str, ...]) -> list[str]:

@@ -21,7 +21,7 @@ import numpy as np
 
 from companion.control.pipeline import config_for_mode, PipelineConfig, VehicleModel
 from companion.flight import FlightOptions, FlightResult, write_flight_outputs
-from companion.report import FlightRecord, box_induced_peaks, jsonable, plot_comparison
+from companion.report import FlightRecord, box_induced_peaks, format_cell, jsonable, plot_comparison
 from lab.udpflight import StubSettings, fly_against_stub
 from mavkit.signing import read_key_file
 
@@ -191,13 +191,7 @@ async def _fly_all(settings: DemoSettings, runs: list[DemoRun], photo: Path | No
 
 
 def _fmt(v: Any, digits: int = 4) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.{digits}f}"
-    return str(v)
+    return format_cell(v, digits, fixed=True)
 
 
 def run_demo(settings: DemoSettings) -> dict:
