@@ -170,3 +170,53 @@ def test_boxes_usage_errors(tmp_path, args, match) -> None:
     proc = _cli("boxes", "--out", str(tmp_path / "x"), *args)
     _assert_one_line_error(proc, match)
     assert proc.returncode == 2
+
+
+_RSS_LIMIT_MB = 300.0
+#: Runs argv[1:] as a child and prints the child's peak RSS (KB on Linux) as the last stderr line.
+_RSS_WRAPPER = ("import resource, subprocess, sys\n"
+                "rc = subprocess.run(sys.argv[1:]).returncode\n"
+                "print(f'maxrss_kb={resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}', file=sys.stderr)\n"
+                "sys.exit(rc)\n")
+
+
+def _png_1bit_zeros(path: Path, width: int, height: int) -> None:
+    """A complete, valid 1-bit grayscale PNG of width x height black pixels (IHDR, IDAT, IEND).
+
+    The IDAT is compressed row by row, so neither the raw image nor the file is ever held whole.
+    """
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    row = b"\x00" * (1 + (width + 7) // 8)  # filter byte 0 + packed bits
+    comp = zlib.compressobj(9)
+    idat = b"".join(comp.compress(row) for _ in range(height)) + comp.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("kind, match", [
+    ("dev_zero", "not a regular file"),
+    ("png_20000", "20000x20000 = 400 megapixels is over the 50 megapixel limit"),
+])
+def test_unbounded_inputs_fail_clearly_with_peak_rss_under_300_mb(tmp_path, kind, match) -> None:
+    # GIVEN /dev/zero, or a real (small-file) PNG of 20000 x 20000 pixels
+    path = Path("/dev/zero") if kind == "dev_zero" else tmp_path / "huge.png"
+    if kind == "png_20000":
+        _png_1bit_zeros(path, 20000, 20000)
+        assert path.stat().st_size < 2**20
+    # WHEN `companion predict --image` runs in a fresh child of a wrapper that reports its peak RSS
+    proc = subprocess.run([sys.executable, "-c", _RSS_WRAPPER, sys.executable, "-m", "companion.cli",
+                           "predict", "--image", str(path)], capture_output=True, text=True, timeout=120.0)
+    # THEN exit 1, one `error:` line naming the file, and the command's peak RSS under 300 MB
+    assert proc.returncode == 1, proc.stderr
+    *lines, rss_line = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert rss_line.startswith("maxrss_kb=")
+    errors = [line for line in lines if line.startswith("error: ")]
+    assert len(errors) == 1 and str(path) in errors[0] and match in errors[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    peak_mb = int(rss_line.split("=", 1)[1]) / 1024
+    assert peak_mb < _RSS_LIMIT_MB, f"peak RSS {peak_mb:.0f} MB"
