@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from bench.common import Row, print_table, write_json
-from companion.control.pipeline import PipelineConfig
+from companion.control.pipeline import config_for_mode
 from companion.flight import FlightOptions
 from lab.udpflight import StubSettings, fly_against_stub
 
@@ -113,7 +113,7 @@ def _judge_truth(path: Path, after_s: float | None, until_s: float | None) -> tu
 async def _fly_one(case: str, lockstep: bool, faults: tuple[str, ...], seed: int, work: Path) -> FlightOutcome:
     truth = work / f"truth_{len(list(work.iterdir()))}_{seed}.csv"
     stub = StubSettings(lockstep=lockstep, seed=seed, payload_mass_kg=BOX_KG, extra_args=faults)
-    options = FlightOptions(mode="cdob", pipeline=PipelineConfig(observer="cdob"), wall_timeout_s=120.0)
+    options = FlightOptions(mode="cdob", pipeline=config_for_mode("cdob"), wall_timeout_s=120.0)
     t0 = time.monotonic()
     result, _log = await fly_against_stub(options, stub, truth_csv=truth)
     wall = time.monotonic() - t0
