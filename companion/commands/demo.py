@@ -30,6 +30,8 @@ _LOG = logging.getLogger(__name__)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from lab.demo import DEMO_MODES
+
     p = subparsers.add_parser(
         "demo", help="the paper's three cases (and PX4's estimator) on the bundled stub",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -41,9 +43,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="true vehicle mass / the companion's nominal 1.2 kg (e.g. 1.2 for 20%% heavier)")
     p.add_argument("--filter", choices=("causal", "lookahead"), default="lookahead",
                    help="learning filter of the idob runs (idob-causal always flies the causal one)")
-    p.add_argument("--modes", default="none,cdob,hte,idob,idob-causal,idob-misclassified", metavar="LIST",
-                   help="comma-separated runs per seed, from: none, cdob, hte, idob, idob-causal, "
-                        "idob-misclassified (default all)")
+    p.add_argument("--modes", default=",".join(DEMO_MODES), metavar="LIST",
+                   help=f"comma-separated runs per seed, from: {', '.join(DEMO_MODES)} (default all)")
     p.add_argument("--jobs", type=int, default=2, help="flights flown at once (default 2)")
     p.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")

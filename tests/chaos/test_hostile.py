@@ -16,7 +16,7 @@ import pytest
 from pymavlink.dialects.v20 import common as ml
 
 from companion.flight import FlightOptions
-from companion.control.pipeline import PipelineConfig
+from companion.control.pipeline import config_for_mode
 from companion.mavlink.messages import SessionConfig
 from companion.mavlink.session import Px4Session
 from lab.udpflight import StubSettings, fly_against_stub
@@ -236,7 +236,7 @@ def test_signed_mission_completes_with_both_ends_signing(key_file):
     # GIVEN a signed stub and a signed companion flying the cdob mission with a 0.5 kg box
     key = read_key_file(key_file)
     stub = StubSettings(seed=3, payload_mass_kg=0.5, extra_args=("--signing-key", str(key_file)))
-    options = FlightOptions(mode="cdob", pipeline=PipelineConfig(observer="cdob"), signing_key=key)
+    options = FlightOptions(mode="cdob", pipeline=config_for_mode("cdob"), signing_key=key)
     # WHEN it flies
     result, log = asyncio.run(fly_against_stub(options, stub))
     # THEN the mission completes over the signed link and the key is in no log

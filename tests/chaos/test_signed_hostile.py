@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.control.pipeline import PipelineConfig
+from companion.control.pipeline import config_for_mode
 from companion.flight import FlightOptions, fly, write_flight_outputs
 from lab.udpflight import StubSettings
 from mavkit.signing import read_key_file, write_key_file
@@ -116,7 +116,7 @@ async def test_signed_mission_survives_unsigned_hostile_traffic(tmp_path):
     stub_port, companion_port = free_udp_port(), free_udp_port()
     truth = tmp_path / "truth.csv"
     stub = StubSettings(lockstep=False, seed=3, payload_mass_kg=BOX_KG, extra_args=("--signing-key", str(key_file)))
-    options = FlightOptions(mode="cdob", pipeline=PipelineConfig(observer="cdob"), signing_key=key,
+    options = FlightOptions(mode="cdob", pipeline=config_for_mode("cdob"), signing_key=key,
                             connect_url=f"udpin:127.0.0.1:{companion_port}", wall_timeout_s=120.0)
     proc = StubProcess(stub.args(stub_port, companion_port) + ["--truth-csv", str(truth)]).start()
     # AND an attacker process that, from 4 s to 22 s after the start (hover, grasp, carry,
