@@ -22,6 +22,7 @@ import numpy as np
 from companion.control.pipeline import config_for_mode, PipelineConfig, VehicleModel
 from companion.flight import FlightOptions, FlightResult, write_flight_outputs
 from companion.report import FlightRecord, box_induced_peaks, format_cell, jsonable, plot_comparison
+from lab.modes import DEMO_MODES, ROBUST_DEMO_MODES
 from lab.udpflight import StubSettings, fly_against_stub
 from mavkit.signing import read_key_file
 
@@ -33,11 +34,6 @@ NOMINAL_MASS_KG = VehicleModel().mass_kg
 CLASS_MASS_STEP_KG = 0.1
 N_CLASSES = 5
 
-#: The modes the demo can fly, in the order it flies them.
-DEMO_MODES = ("none", "cdob", "cdob-paper", "hte", "indi", "idob", "idob-scheduled", "idob-causal",
-              "idob-misclassified")
-#: Image-based demo modes flying the robust feed-forward (the others fly their plan on schedule).
-ROBUST_DEMO_MODES = ("idob", "idob-misclassified")
 
 
 @dataclass(frozen=True)

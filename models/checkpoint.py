@@ -12,9 +12,10 @@ import hashlib
 import json
 import logging
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
-import torch
+if TYPE_CHECKING:  # torch is imported where a checkpoint is read or written, not to name the error
+    import torch
 
 __all__ = ["CheckpointError", "WEIGHTS_DIR", "file_sha256", "load_checkpoint", "load_into", "save_checkpoint"]
 
@@ -44,6 +45,8 @@ def save_checkpoint(module: torch.nn.Module, out_dir: str | Path, name: str, car
 
     The card gets ``format_version``, ``tensor_shapes``, ``file`` and ``sha256`` added.
     """
+    import torch
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
@@ -96,6 +99,8 @@ def load_checkpoint(weights_dir: str | Path | None, name: str) -> tuple[dict[str
             f"{name} checkpoint: {pt_path} is corrupt or was replaced (sha256 {actual_hash[:12]}..., "
             f"card says {expected_hash[:12]}...)"
         )
+    import torch
+
     try:
         state = torch.load(pt_path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for bad files; all mean "unreadable"

@@ -30,7 +30,7 @@ _LOG = logging.getLogger(__name__)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from lab.demo import DEMO_MODES
+    from lab.modes import DEMO_MODES
 
     p = subparsers.add_parser(
         "demo", help="the paper's three cases (and PX4's estimator) on the bundled stub",

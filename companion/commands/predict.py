@@ -17,6 +17,7 @@ import argparse
 import json
 import logging
 import sys
+import time
 from pathlib import Path
 
 __all__ = ["register", "run"]
@@ -83,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     from mavkit.config import ConfigError
     from companion.perception.predictor import Predictor, PredictorConfig
     from models.checkpoint import CheckpointError
-    from models.cnn import ImageError
+    from models.image import ImageError
 
     if args.frames < 1 or not args.timeout_s > 0:
         print("error: --frames must be >= 1 and --timeout-s > 0", file=sys.stderr)
@@ -93,11 +94,14 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    try:
-        predictor = Predictor.load(args.weights, config)
-    except CheckpointError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    predictor: Predictor | None = None
+
+    def load() -> Predictor:
+        # Loaded on the first usable frame: refusing bad input never pays for PyTorch (~300 MB).
+        nonlocal predictor
+        if predictor is None:
+            predictor = Predictor.load(args.weights, config)
+        return predictor
 
     results, failed = [], 0
     if args.camera is not None:
@@ -109,14 +113,28 @@ def run(args: argparse.Namespace) -> int:
             if not shot.frames:
                 raise CameraError(f"{args.camera}: all {len(shot.sharpness)} frames were blurred "
                                   f"(sharpness {max(shot.sharpness):.1f} < {cap_cfg.blur_threshold:g})")
-            results.append(predictor.predict_frames(shot.frames, source=str(args.camera)))
-        except (CameraError, ImageError, ValueError) as exc:
+            results.append(load().predict_frames(shot.frames, source=str(args.camera)))
+        except (CameraError, ImageError, ValueError, CheckpointError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1
     else:
+        from companion.perception.camera import read_image_file
+
         for path in _expand(list(args.image)):
+            t0 = time.perf_counter()
             try:
-                res = predictor.predict_file(path)
+                frame = read_image_file(path)
+            except ImageError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                failed += 1
+                continue
+            try:
+                model = load()
+            except CheckpointError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 1
+            try:
+                res = model.predict_frames([frame], source=str(path), _t0=t0)
             except ImageError as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 failed += 1

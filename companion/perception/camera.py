@@ -122,7 +122,7 @@ def read_image_file(path: str | Path, *, max_bytes: int = MAX_IMAGE_BYTES,
     """
     import stat
 
-    from models.cnn import ImageError, decode_image
+    from models.image import ImageError, decode_image
 
     path = Path(path)
     try:
@@ -248,7 +248,7 @@ class _FileSource(FrameSource):
         self.description = description
 
     def read(self, timeout_s: float) -> np.ndarray | None:
-        from models.cnn import ImageError
+        from models.image import ImageError
 
         while self._next < len(self._paths):
             path = self._paths[self._next]
