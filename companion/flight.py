@@ -28,6 +28,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 import signal
 import time
 from dataclasses import dataclass, field
@@ -212,6 +213,7 @@ class _Flight:
         self.done = asyncio.Event()
         self.last_t_s = 0.0
         self.invalid_logged = 0
+        self.round_trip_s = math.nan  # the link round trip last given to the pipeline (s, vehicle time)
         self.link_lost_monotonic: float | None = None
         self.signal: int | None = None
         self.hard_touchdown = ""
@@ -258,6 +260,10 @@ class _Flight:
                     g = self.step_index - self.grasp_step
                 r = None if self.release_step is None else self.step_index - self.release_step
                 d_f = self.feedforward.value(g, r)
+            rtt = self.session.round_trip_s
+            if rtt != self.round_trip_s and math.isfinite(rtt):  # the observers pair samples with what was flown
+                self.round_trip_s = rtt
+                self.pipeline.set_link_delay(rtt)
             out = self.pipeline.step(t, VehicleSample(tuple(s.pos_ned_m), tuple(s.vel_ned_m_s), tuple(q)), ref, d_f)
             if self.observe is not None:
                 self.observe(t, out)
@@ -562,6 +568,8 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
     metrics["feedforward_used"] = flight.feedforward is not None
     metrics["plan"] = {"outcome": flight.plan_outcome, "wait_wall_s": flight.plan_wait_wall_s,
                        "ready_mission_s": m.plan_ready_s, "schedule_shift_s": m.schedule_shift_s}
+    metrics["link_round_trip_s"] = flight.session.round_trip_s  # vehicle time, TIMESYNC median at the end
+    metrics["observer_link_delay_s"] = flight.pipeline.link_delay_s
     metrics["grasp_mission_s"] = m.grasp_at_s
     metrics["release_mission_s"] = m.release_at_s
     if flight.signal is not None:

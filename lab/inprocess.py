@@ -16,6 +16,7 @@ Feed-forward sequences (the learning filter's ``d_f``) are indexed from those ev
 
 from __future__ import annotations
 
+import heapq
 import math
 from dataclasses import dataclass
 
@@ -103,6 +104,46 @@ def _sequence(values: ArrayLike | None, name: str) -> Array:
     return a
 
 
+_NAN = float("nan")
+
+
+class _DelayLine:
+    """One direction of a link, in whole control periods: fixed delay plus uniform integer jitter.
+
+    Items sent in the same step with the same delay keep their order; with jitter they may be
+    overtaken, as datagrams over UDP are.
+    """
+
+    def __init__(self, delay_steps: int, jitter_steps: int, rng: np.random.Generator) -> None:
+        self._delay, self._jitter, self._rng = delay_steps, jitter_steps, rng
+        self._pending: list[tuple[int, int, object]] = []  # heap of (arrival step, sequence, item)
+        self._seq = 0
+
+    def send(self, k: int, item: object) -> None:
+        extra = int(self._rng.integers(0, self._jitter + 1)) if self._jitter else 0
+        heapq.heappush(self._pending, (k + self._delay + extra, self._seq, item))
+        self._seq += 1
+
+    def receive(self, k: int) -> list:
+        out = []
+        while self._pending and self._pending[0][0] <= k:
+            out.append(heapq.heappop(self._pending)[2])
+        return out
+
+
+def _links(delay_steps: tuple[int, int], jitter_steps: tuple[int, int], seed: int
+           ) -> tuple[_DelayLine, _DelayLine] | None:
+    """(telemetry, setpoint) delay lines, or None for the ideal link."""
+    values = tuple(delay_steps) + tuple(jitter_steps)
+    if len(values) != 4 or not all(isinstance(v, (int, np.integer)) and v >= 0 for v in values):
+        raise ValueError(f"link_delay_steps and link_jitter_steps must be pairs of integers >= 0, "
+                         f"got {delay_steps}, {jitter_steps}")
+    if not any(values):
+        return None
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x11AC]))
+    return (_DelayLine(int(values[0]), int(values[2]), rng), _DelayLine(int(values[1]), int(values[3]), rng))
+
+
 def simulate_payload_hover(
     pipeline_config: PipelineConfig | None = None,
     stub_params: object | None = None,
@@ -120,6 +161,8 @@ def simulate_payload_hover(
     feedforward_lead_steps: int = 0,
     feedforward: object | None = None,
     load_delay_s: float = 0.0,
+    link_delay_steps: tuple[int, int] = (0, 0),
+    link_jitter_steps: tuple[int, int] = (0, 0),
 ) -> OfflineResult:
     """Fly a hover with a box grab and release, offline.
 
@@ -155,6 +198,14 @@ def simulate_payload_hover(
     load_delay_s : float
         The simulator's grab and release happen this long after the companion's (s, >= 0):
         a late onset the companion does not know about.
+    link_delay_steps : tuple of 2 int
+        Fixed link delay, in control periods, of (telemetry to the companion, setpoints to the
+        vehicle); default (0, 0). Each >= 0. The companion steps on each sample's own time.
+    link_jitter_steps : tuple of 2 int
+        Extra delay per packet, uniform in ``0..jitter`` control periods, each direction (drawn from
+        the seed); default (0, 0). Packets then arrive out of order, as over UDP: the companion
+        answers every sample it receives (its pipeline drops the stale ones), and the vehicle flies
+        whichever setpoint arrived last.
 
     Returns
     -------
@@ -194,6 +245,7 @@ def simulate_payload_hover(
     if not (math.isfinite(load_delay_s) and load_delay_s >= 0.0):
         raise ValueError(f"load_delay_s must be >= 0, got {load_delay_s}")
     k_delay = int(round(load_delay_s / ts))
+    links = _links(link_delay_steps, link_jitter_steps, seed)
     observe = getattr(feedforward, "observe", None)
 
     sim = Simulator(params, seed)
@@ -225,6 +277,7 @@ def simulate_payload_hover(
     append = rows.append
     n_ff_g, n_ff_r = ff_g.size, ff_r.size
 
+    res = None
     for k in range(n):
         t = k * ts
         if takeoff_s is not None and t < takeoff_s:
@@ -252,16 +305,32 @@ def simulate_payload_hover(
             g = k - k_grasp if k_grasp >= 0 else None  # negative before the grasp, as in flight
             d_f += feedforward.value(g, k - k_release if 0 <= k_release <= k else None)
         # The estimate as floats (layout sitl_stub.sensors.E_*), what VehicleSample.from_estimate carries.
-        pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz = measure().tolist()[:13]
         xs[k] = x_live
-        t_sim = sim.time_s
-        res = step_floats(t_sim, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, (an, ae, ad), ref, d_f)
-        if res.valid:
-            set_target(res.q_ned_frd, res.thrust_norm)
-        if observe is not None:
-            observe(t_sim, res)
-        append((t, -pd, res.u_bar_n, res.d_hat_n, res.d_f_n, res.u1_n, res.u_applied_n, res.thrust_norm,
-                -sim.payload_force_n, res.valid))
+        if links is None:
+            pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz = measure().tolist()[:13]
+            t_sim = sim.time_s
+            res = step_floats(t_sim, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, (an, ae, ad), ref, d_f)
+            if res.valid:
+                set_target(res.q_ned_frd, res.thrust_norm)
+            if observe is not None:
+                observe(t_sim, res)
+        else:
+            down, up = links
+            down.send(k, (sim.time_s, *measure().tolist()[:13]))
+            for t_sim, pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz in down.receive(k):
+                res = step_floats(t_sim, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, (an, ae, ad), ref, d_f)
+                if res.valid:
+                    up.send(k, res)
+                if observe is not None:
+                    observe(t_sim, res)
+            for applied in up.receive(k):
+                set_target(applied.q_ned_frd, applied.thrust_norm)
+            pd = -x_live[dyn.POS_D]  # no sample this step: the row records the truth's height
+        if res is None:
+            append((t, -pd, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, -sim.payload_force_n, False))
+        else:
+            append((t, -pd, res.u_bar_n, res.d_hat_n, res.d_f_n, res.u1_n, res.u_applied_n, res.thrust_norm,
+                    -sim.payload_force_n, res.valid))
         sim.step(ts)
 
     rec = np.array(rows, dtype=np.float64).reshape(n, 10)

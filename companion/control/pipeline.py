@@ -42,6 +42,7 @@ import dataclasses
 import logging
 import math
 import struct
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -62,6 +63,9 @@ log = logging.getLogger(__name__)
 
 _F32x10 = struct.Struct("<10f")
 _F32x5 = struct.Struct("<5f")
+#: Longest link round trip the observers can be aligned to (s): PipelineConfig.link_delay_s's bound.
+_MAX_LINK_DELAY_S = 0.5
+
 _NAN = float("nan")
 
 
@@ -222,6 +226,10 @@ class ControlPipeline:
         self.liftoff = LiftoffAssist(LiftoffAssistParams(ramp_n_s=cfg.liftoff_ramp_n_s, margin_m=cfg.liftoff_margin_m),
                                      weight_n=self._weight_n)
         self._use_liftoff = cfg.observer != "none"
+        self._link_delay_s = self.config.link_delay_s
+        self._align_s = max(0.0, self._link_delay_s - self.config.link_delay_free_s)
+        # commands remembered for the link alignment: _MAX_LINK_DELAY_S of them plus a margin
+        self._u_history_len = int(math.ceil(_MAX_LINK_DELAY_S / self.config.sample_time_s)) + 4
         self.reset()
 
     @staticmethod
@@ -250,6 +258,32 @@ class ControlPipeline:
             return comp.hte
         return HoverThrustEstimator(self.config.hte, hover_thrust_norm=self.config.vehicle.hover_thrust_norm)
 
+    @property
+    def link_delay_s(self) -> float:
+        """The round trip (s) the observers currently assume (see :meth:`set_link_delay`)."""
+        return self._link_delay_s
+
+    def set_link_delay(self, round_trip_s: float) -> None:
+        """Assume this link round trip (s) from the next sample on (a live flight's measured one).
+
+        Non-finite or negative values are ignored; values are capped at what the history holds.
+        """
+        if math.isfinite(round_trip_s) and round_trip_s >= 0.0:
+            self._link_delay_s = min(float(round_trip_s), _MAX_LINK_DELAY_S)
+            self._align_s = max(0.0, self._link_delay_s - self.config.link_delay_free_s)
+
+    def _applied_before(self, t_s: float) -> tuple[float, float]:
+        """(vertical force N, vertical normalised thrust) of the newest command for a sample at or
+        before ``t_s`` (the oldest one held if none is that old)."""
+        hist = self._u_history
+        for i in range(len(hist) - 1, -1, -1):
+            entry = hist[i]
+            if entry[0] <= t_s:
+                return entry[1], entry[2]
+        if hist:
+            return hist[0][1], hist[0][2]
+        return self._prev_u_applied_n, self._prev_thrust_norm * self._prev_tilt_factor
+
     def reset(self) -> None:
         """Forget all history (the next valid sample re-initialises the compensator in hover)."""
         self._started = False
@@ -258,6 +292,9 @@ class ControlPipeline:
         self._prev_thrust_norm = self.thrust_model.hover_thrust_norm
         self._prev_tilt_factor = 1.0
         self._prev_u_applied_n = self._weight_n
+        # (sample time s, applied vertical force N, vertical normalised thrust) of recent commands,
+        # for pairing samples with what the vehicle flew when the link has a round trip.
+        self._u_history: deque[tuple[float, float, float]] = deque(maxlen=self._u_history_len)
         self._checked_ref: Reference | None = None
         self._dropped_run = 0
         self._candidate: tuple[float, float, float] | None = None
@@ -445,9 +482,13 @@ class ControlPipeline:
         if not math.isfinite(d_f):
             d_f = 0.0
 
+        if self._align_s > 0.0 and not first:
+            u_prev_n, thrust_prev = self._applied_before(self._last_time_s - self._align_s)
+        else:
+            u_prev_n, thrust_prev = self._prev_u_applied_n, self._prev_thrust_norm * self._prev_tilt_factor
         comp = self.compensator.update(StepInput(
-            time_s, dt, z_up, vz_up, az_up, math.hypot(vn, ve), self._prev_u_applied_n,
-            self._prev_thrust_norm * self._prev_tilt_factor, cmd.e_pos_m[2], cmd.e_vel_m_s[2], active, first))
+            time_s, dt, z_up, vz_up, az_up, math.hypot(vn, ve), u_prev_n,
+            thrust_prev, cmd.e_pos_m[2], cmd.e_vel_m_s[2], active, first))
         hover = comp.hover_thrust_norm
         assist = 0.0
         if self._use_liftoff:
@@ -473,6 +514,7 @@ class ControlPipeline:
         self._prev_thrust_norm = thrust32
         self._prev_tilt_factor = tilt_factor
         self._prev_u_applied_n = u_applied
+        self._u_history.append((time_s, u_applied, thrust32 * tilt_factor))
         self._last_time_s = time_s
         self._last_z, self._last_vz = z_up, vz_up
         self._started = True

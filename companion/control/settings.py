@@ -118,6 +118,18 @@ class PipelineConfig:
         ``vel_i_limit_n`` (6.0 N), ``accel_lpf_hz`` (5.0 Hz).
     indi : IndiParams
         ``indi`` only.
+    link_delay_s : float
+        Assumed round trip of the link in vehicle time: what answers a sample reaches the vehicle
+        this long after the sample was measured. A live flight replaces it with the measured one
+        (:meth:`ControlPipeline.set_link_delay`, from TIMESYNC). Default 0.0, range [0, 0.5], s.
+    link_delay_free_s : float
+        The observers pair each sample with the force commanded ``max(0, link_delay_s -
+        link_delay_free_s)`` before the previous sample instead of the previous command. Pairing
+        with the full round trip (what the vehicle flew) makes the DOB immune to the delay but
+        slower to reject the box; no pairing goes unstable from ~80 ms of round trip (cdob, 0.5 kg
+        box). Leaving 40 ms unpaired was best or within 10 % of best on every case of an
+        in-process grid: fixed round trips of 20-160 ms, 0-120 ms of jitter each way, and both
+        (``python -m bench.run link_delay``). Default 0.04, range [0, 0.5], s.
     vehicle, baseline, dob, hte, thrust_limits, safety
     profile : DisturbanceProfile
         The companion's prior about the box's load (shape, transient, expected delays):
@@ -136,6 +148,8 @@ class PipelineConfig:
     px4_mpc_z_vel_p_acc_1_s: float = param(4.0, "1/s", 0.0, 20.0, lo_open=True)
     px4_mpc_z_vel_i_acc_1_s2: float = param(2.0, "1/s^2", 0.0, 20.0)
     px4_vel_i_limit_n: float = param(6.0, "N", 0.0, 100.0)
+    link_delay_s: float = param(0.0, "s", 0.0, 0.5)
+    link_delay_free_s: float = param(0.04, "s", 0.0, 0.5)
     vehicle: VehicleModel = field(default_factory=VehicleModel)
     baseline: BaselineParams = field(default_factory=BaselineParams)
     dob: DobParams = field(default_factory=DobParams)

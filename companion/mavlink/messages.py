@@ -11,6 +11,8 @@ import enum
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
+from companion.mavlink.timesync import TimesyncParams
+
 __all__ = [
     "AttitudeSample", "AutopilotLost", "CommandAck", "CommandRejected", "CommandTimeout", "ConnectTimeout", "Failsafe",
     "FlightMode", "LandedState", "LinkLost", "LinkRestored", "ModeChanged", "OffboardError",
@@ -374,6 +376,9 @@ class SessionConfig:
         Record every packet sent and received here (``""``: no recording). Default ``""``.
     reconnect : ReconnectPolicy
         Behaviour after a link loss during OFFBOARD. Default ``hold``.
+    timesync : TimesyncParams
+        TIMESYNC requests measuring the link's round trip (:attr:`Px4Session.round_trip_s`).
+        Default 5 Hz, median of 15.
     """
 
     url: str = "udpin:0.0.0.0:14540"
@@ -402,6 +407,7 @@ class SessionConfig:
     statustext_keep: int = 200
     tlog_path: str = ""
     reconnect: ReconnectPolicy = field(default_factory=ReconnectPolicy)
+    timesync: TimesyncParams = field(default_factory=TimesyncParams)
 
     def __post_init__(self) -> None:
         for name in ("system_id", "component_id", "autopilot_system_id", "autopilot_component_id"):
@@ -452,3 +458,5 @@ class SessionStats:
     rx_foreign_dropped: int = 0
     rx_time_jumps: int = 0
     rx_unsigned_dropped: int = 0
+    timesync_answered: int = 0
+    timesync_rejected: int = 0

@@ -49,6 +49,7 @@ from companion.mavlink.messages import (
 )
 from companion.mavlink.commands import CommandChannel
 from companion.mavlink.fanout import Fanout
+from companion.mavlink.timesync import RoundTripEstimator
 from companion.mavlink.supervisor import (
     Closed, Emit, Heartbeat, OffboardSupervisor,
     OperatorAllows, Received, RequestMode, RequestOffboard, SetpointSent, Tick,
@@ -72,6 +73,7 @@ _MSG_COMMAND_ACK = _ML.MAVLINK_MSG_ID_COMMAND_ACK
 _MSG_EXTENDED_SYS_STATE = _ML.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 _MSG_SYS_STATUS = _ML.MAVLINK_MSG_ID_SYS_STATUS
 _MSG_STATUSTEXT = _ML.MAVLINK_MSG_ID_STATUSTEXT
+_MSG_TIMESYNC = _ML.MAVLINK_MSG_ID_TIMESYNC
 _IGNORE_BODY_RATES = 1 | 2 | 4
 _STATUSTEXT_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITICAL, 3: logging.ERROR,
                      4: logging.WARNING, 5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
@@ -119,6 +121,7 @@ class Px4Session(VehicleCommands):
         self._sup = OffboardSupervisor(self.config)
         self._timer: asyncio.TimerHandle | None = None
         self._foreign_ids = 0
+        self._timesync = RoundTripEstimator(self.config.timesync)
 
     # ================================================================== lifecycle
     async def start(self) -> None:
@@ -139,6 +142,8 @@ class Px4Session(VehicleCommands):
             tlog_path=cfg.tlog_path or None, signing_key=cfg.signing_key, signing_link_id=cfg.signing_link_id)
         self._commands = CommandChannel(cfg, self._transport, self._stats)
         self._tasks.append(self._loop.create_task(self._heartbeat_loop(), name="px4-session-heartbeat"))
+        if cfg.timesync.rate_hz > 0:
+            self._tasks.append(self._loop.create_task(self._timesync_loop(), name="px4-session-timesync"))
 
     async def wait_ready(self, timeout_s: float | None = None) -> VehicleState:
         """Wait for the autopilot's first HEARTBEAT.
@@ -230,7 +235,15 @@ class Px4Session(VehicleCommands):
             ls = self._transport.stats
             self._stats.rx_foreign_dropped = self._foreign_ids + ls.rx_foreign_peer
             self._stats.rx_unsigned_dropped = ls.rx_signature_rejected
+        self._stats.timesync_answered = self._timesync.answered
+        self._stats.timesync_rejected = self._timesync.rejected
         return self._stats
+
+    @property
+    def round_trip_s(self) -> float:
+        """The link's round trip in vehicle time (s): a sample's age when what answers it arrives
+        (median of recent TIMESYNC exchanges; :mod:`companion.mavlink.timesync`); NaN until measured."""
+        return self._timesync.round_trip_s
 
     @property
     def commanding(self) -> bool:
@@ -339,6 +352,8 @@ class Px4Session(VehicleCommands):
             self.state.q_time_boot_ms = msg.time_boot_ms
         elif mid == _MSG_COMMAND_ACK:
             self._commands.on_ack(msg)
+        elif mid == _MSG_TIMESYNC:
+            self._on_timesync(msg, now)
         elif mid == _MSG_EXTENDED_SYS_STATE:
             try:
                 self.state.landed_state = LandedState(msg.landed_state)
@@ -353,6 +368,12 @@ class Px4Session(VehicleCommands):
             text = text.rstrip("\x00")
             self.statustexts.append(StatusText(msg.severity, text, now))
             _LOG.log(_STATUSTEXT_LEVEL.get(msg.severity, logging.INFO), "autopilot: %s", text)
+
+    def _on_timesync(self, msg: mavlink2.MAVLink_message, now: float) -> None:
+        if msg.tc1 == 0:  # the autopilot's own request: answer it, as PX4's peers do
+            self._transport.send(self._transport.mav.timesync_encode(int(now * 1e9), msg.ts1))
+            return
+        self._timesync.on_answer(msg.tc1, msg.ts1, now)
 
     def _plausible_time(self, time_boot_ms: int, now: float) -> bool:
         """Drop a position whose vehicle time jumps further ahead than the wall time explains (hostile)."""
@@ -448,6 +469,16 @@ class Px4Session(VehicleCommands):
         while True:
             self._transport.send(mav.heartbeat_encode(_ML.MAV_TYPE_ONBOARD_CONTROLLER, _ML.MAV_AUTOPILOT_INVALID,
                                                       0, 0, _ML.MAV_STATE_ACTIVE))
+            await asyncio.sleep(period)
+
+    async def _timesync_loop(self) -> None:
+        period = 1.0 / self.config.timesync.rate_hz
+        mav = self._transport.mav
+        while True:
+            last = self.state.last_position
+            ts1 = None if last is None else self._timesync.request(self._loop.time(), last.time_boot_ms / 1000.0)
+            if ts1 is not None:  # once the autopilot's position stream is known
+                self._transport.send(mav.timesync_encode(0, ts1))
             await asyncio.sleep(period)
 
     def send_attitude_target(self, time_boot_ms: int, q_ned_frd: tuple[float, float, float, float],

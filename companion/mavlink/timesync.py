@@ -1,0 +1,121 @@
+"""The link's round trip in vehicle time, measured with MAVLink TIMESYNC; pure (no I/O).
+
+The companion sends ``TIMESYNC(tc1=0, ts1=t)`` with ``t`` its own monotonic time in ns; PX4 (and
+the stub) answer ``TIMESYNC(tc1=their boot time in ns, ts1=t)`` at once. What the controller needs
+is how much *vehicle* time passes between a sample's measurement and the arrival of what the
+companion sends in answer to it: the newest sample's downlink delay plus the uplink delay. One
+exchange measures exactly that: ``tc1`` (vehicle time when the request arrived) minus the vehicle
+time of the newest sample the companion held when it sent the request. In vehicle time, a
+lockstep simulator (which waits for the companion) shows no round trip however slow the wall
+clock is, and a real-time one shows the link's.
+
+Only answers to a request still outstanding count (each ``ts1`` once), so a replayed, duplicated
+or forged answer cannot shorten or stretch the estimate; answers later than ``max_round_trip_s``
+(wall or vehicle time) are dropped. The estimate is the median of the last ``window`` round trips:
+with jitter one exchange says little, and the median ignores the few late ones.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections import OrderedDict, deque
+from dataclasses import dataclass
+
+from mavkit.config import check_ranges, param
+
+__all__ = ["RoundTripEstimator", "TimesyncParams"]
+
+#: A round trip down to this much below zero (s) is clock granularity (ms-resolution sample
+#: times against ns answers) and counts as 0; further below, the answer is rejected.
+_CLOCK_SLACK_S = 0.002
+
+
+@dataclass(frozen=True)
+class TimesyncParams:
+    """Settings of :class:`RoundTripEstimator`.
+
+    Attributes
+    ----------
+    rate_hz : float
+        TIMESYNC requests per second (0 disables). Default 5.0, range [0, 50], Hz.
+    window : int
+        Round trips the median is taken over. Default 15, range [1, 1000].
+    min_samples : int
+        Round trips needed before an estimate is given. Default 3, range [1, 1000].
+    max_round_trip_s : float
+        Answers slower than this are dropped (and requests older than it forgotten).
+        Default 2.0, range (0, 60], s.
+    """
+
+    rate_hz: float = param(5.0, "Hz", 0.0, 50.0)
+    window: int = param(15, "", 1, 1000)
+    min_samples: int = param(3, "", 1, 1000)
+    max_round_trip_s: float = param(2.0, "s", 0.0, 60.0, lo_open=True)
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+
+
+class RoundTripEstimator:
+    """Median vehicle-time round trip of recent TIMESYNC exchanges.
+
+    Parameters
+    ----------
+    params : TimesyncParams, optional
+    """
+
+    def __init__(self, params: TimesyncParams | None = None) -> None:
+        self.params = params if params is not None else TimesyncParams()
+        # ts1 (ns) -> (sent at, monotonic s; vehicle time of the newest sample then, s)
+        self._outstanding: OrderedDict[int, tuple[float, float]] = OrderedDict()
+        self._round_trips: deque[float] = deque(maxlen=self.params.window)
+        self.answered = 0
+        self.rejected = 0
+
+    def request(self, now_s: float, sample_time_s: float) -> int | None:
+        """Register a request sent at ``now_s`` (monotonic s) while the newest sample held is from
+        vehicle time ``sample_time_s`` (s); returns its ``ts1`` (ns, unique), or None (nothing to
+        send) if no sample has been received yet (``sample_time_s`` not finite)."""
+        if not math.isfinite(sample_time_s):
+            return None
+        ts1 = int(now_s * 1e9)
+        while ts1 in self._outstanding:
+            ts1 += 1
+        self._forget_before(now_s - self.params.max_round_trip_s)
+        self._outstanding[ts1] = (now_s, sample_time_s)
+        return ts1
+
+    def on_answer(self, tc1_ns: int, ts1_ns: int, now_s: float) -> float | None:
+        """Feed one received TIMESYNC; returns its round trip (vehicle s) if it answers an
+        outstanding request in time.
+
+        ``tc1 == 0`` is the other side's own request (not an answer): ignored, not counted.
+        """
+        if tc1_ns == 0:
+            return None
+        entry = self._outstanding.pop(ts1_ns, None)
+        limit = self.params.max_round_trip_s
+        if entry is None or not 0.0 <= now_s - entry[0] <= limit:
+            self.rejected += 1
+            return None
+        rtt = tc1_ns * 1e-9 - entry[1]
+        if not -_CLOCK_SLACK_S <= rtt <= limit:  # a vehicle clock that jumped (reboot) or a lie
+            self.rejected += 1
+            return None
+        rtt = max(rtt, 0.0)
+        self._round_trips.append(rtt)
+        self.answered += 1
+        return rtt
+
+    @property
+    def round_trip_s(self) -> float:
+        """Median of the recent round trips (s); NaN until ``min_samples`` have been measured."""
+        if len(self._round_trips) < self.params.min_samples:
+            return math.nan
+        return statistics.median(self._round_trips)
+
+    def _forget_before(self, t_s: float) -> None:
+        out = self._outstanding
+        while out and next(iter(out.values()))[0] < t_s:
+            out.popitem(last=False)

@@ -1,0 +1,109 @@
+"""RoundTripEstimator (pure) and the session's TIMESYNC round trip against the real stub over UDP."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import pytest
+
+from mavkit.config import ConfigError
+from companion.mavlink.timesync import RoundTripEstimator, TimesyncParams
+
+
+def _exchange(est: RoundTripEstimator, sent_s: float, sample_s: float, arrive_vehicle_s: float,
+              answered_s: float) -> float | None:
+    ts1 = est.request(sent_s, sample_s)
+    return est.on_answer(int(arrive_vehicle_s * 1e9), ts1, answered_s)
+
+
+def test_round_trip_is_vehicle_time_from_the_newest_sample_to_the_request_arrival():
+    # GIVEN an estimator needing 3 exchanges
+    est = RoundTripEstimator(TimesyncParams(min_samples=3, window=5))
+    # WHEN two exchanges have answered THEN no estimate yet
+    assert _exchange(est, 10.0, 100.00, 100.05, 10.09) == pytest.approx(0.05)
+    assert _exchange(est, 10.2, 100.20, 100.27, 10.31) == pytest.approx(0.07)
+    assert math.isnan(est.round_trip_s)
+    # WHEN a third answers (the wall clock's own round trip is irrelevant) THEN the median
+    assert _exchange(est, 10.4, 100.40, 100.46, 11.0) == pytest.approx(0.06)
+    assert est.round_trip_s == pytest.approx(0.06)
+    # AND one late exchange does not move the median far
+    _exchange(est, 10.6, 100.60, 100.90, 10.95)
+    assert est.round_trip_s == pytest.approx(0.065)
+    assert est.answered == 4 and est.rejected == 0
+
+
+def test_lockstep_vehicle_that_waits_shows_no_round_trip():
+    # GIVEN a vehicle whose clock stood still while the companion answered (lockstep)
+    est = RoundTripEstimator(TimesyncParams(min_samples=1))
+    # WHEN the answer's vehicle time equals the sample's (wall clock moved 30 ms)
+    assert _exchange(est, 5.0, 50.0, 50.0, 5.03) == 0.0
+    # THEN the round trip in vehicle time is zero
+    assert est.round_trip_s == 0.0
+
+
+@pytest.mark.parametrize("attack", ["unknown ts1", "replayed answer", "too late", "vehicle clock behind",
+                                    "vehicle clock far ahead"])
+def test_forged_replayed_and_late_answers_are_rejected(attack):
+    # GIVEN one honest exchange measured
+    est = RoundTripEstimator(TimesyncParams(min_samples=1, max_round_trip_s=2.0))
+    ts1 = est.request(1.0, 10.0)
+    assert est.on_answer(int(10.05e9), ts1, 1.06) == pytest.approx(0.05)
+    # WHEN a bad answer arrives
+    if attack == "unknown ts1":
+        got = est.on_answer(int(10.5e9), 123456789, 1.5)
+    elif attack == "replayed answer":
+        got = est.on_answer(int(10.05e9), ts1, 1.2)
+    else:
+        ts1b = est.request(2.0, 11.0)
+        tc1, answered = {"too late": (11.1, 4.5), "vehicle clock behind": (10.5, 2.1),
+                         "vehicle clock far ahead": (20.0, 2.1)}[attack]
+        got = est.on_answer(int(tc1 * 1e9), ts1b, answered)
+    # THEN it is not a round trip, it is counted, and the estimate is unchanged
+    assert got is None and est.rejected == 1
+    assert est.round_trip_s == pytest.approx(0.05)
+
+
+def test_the_autopilots_own_requests_are_not_answers_and_nothing_is_sent_before_a_sample():
+    est = RoundTripEstimator()
+    assert est.on_answer(0, 42, 1.0) is None and est.rejected == 0
+    assert est.request(1.0, math.nan) is None
+
+
+def test_old_requests_are_forgotten():
+    # GIVEN many unanswered requests over 10 s
+    est = RoundTripEstimator(TimesyncParams(max_round_trip_s=1.0))
+    for i in range(100):
+        est.request(0.1 * i, 0.1 * i)
+    # THEN only those within max_round_trip_s are held
+    assert len(est._outstanding) <= 11
+
+
+@pytest.mark.parametrize("kwargs, match", [({"rate_hz": -1.0}, "rate_hz"), ({"window": 0}, "window"),
+                                           ({"max_round_trip_s": 0.0}, "max_round_trip_s")])
+def test_bad_parameters_are_refused(kwargs, match):
+    with pytest.raises((ValueError, ConfigError), match=match):
+        TimesyncParams(**kwargs)
+
+
+@pytest.mark.parametrize("latency_ms", [0, 30])
+async def test_session_measures_the_stubs_link_round_trip(tmp_path, latency_ms):
+    # GIVEN the real-time stub with a fixed one-way latency, over real UDP
+    from companion.mavlink.session import Px4Session, SessionConfig
+    from sitl_stub.launch import StubProcess, free_udp_port
+
+    bind, peer = free_udp_port(), free_udp_port()
+    args = ["--bind", f"127.0.0.1:{bind}", "--connect", f"udpout:127.0.0.1:{peer}", "--seed", "3",
+            "--latency-ms", str(latency_ms)]
+    async with StubProcess(args) as _stub:
+        async with Px4Session(SessionConfig(url=f"udpin:127.0.0.1:{peer}")) as s:
+            await s.wait_ready(30.0)
+            # WHEN the session has run its TIMESYNC exchanges for a while
+            deadline = asyncio.get_running_loop().time() + 15.0
+            while s.stats.timesync_answered < 8 and asyncio.get_running_loop().time() < deadline:
+                await asyncio.sleep(0.1)
+            rtt = s.round_trip_s
+    # THEN the round trip is at least the two latencies (no estimate can beat the link) and the
+    # position stream's period plus scheduling is all it adds (generous: the machine is shared)
+    assert s.stats.timesync_answered >= 8
+    assert 2 * latency_ms / 1000 - 0.002 <= rtt <= 2 * latency_ms / 1000 + 0.15, rtt
