@@ -320,11 +320,13 @@ class Px4ZLoopParams:
         Fly PX4's gains and integrator (default True). False: the paper's gains and the estimator
         alone (a 0.5 kg box then reaches the floor, like no compensation).
     mpc_z_p_1_s, mpc_z_vel_p_acc_1_s, mpc_z_vel_i_acc_1_s2 : float
-        MPC_Z_P (1.0 1/s), MPC_Z_VEL_P_ACC (4.0 1/s), MPC_Z_VEL_I_ACC (2.0 1/s^2).
+        MPC_Z_P (default 1.0, range [0, 10], 1/s), MPC_Z_VEL_P_ACC (4.0, [0, 20], 1/s),
+        MPC_Z_VEL_I_ACC (2.0, [0, 20], 1/s^2).
     vel_i_limit_n : float
-        Clamp of the integrator's force. Default 6.0 (about half the hover thrust), N.
+        Clamp of the integrator's force. Default 6.0 (about half the hover thrust), range [0, 100], N.
     accel_lpf_hz : float
-        Low pass on the velocity-difference acceleration fed to the HTE. Default 5.0, Hz.
+        Low pass on the velocity-difference acceleration fed to the HTE (live and replay).
+        Default 5.0, range [0.01, 50], Hz.
     """
 
     px4_z_loop: bool = param(True, unit="")

@@ -48,8 +48,8 @@ from typing import Literal
 
 from companion import frames
 from companion.control.baseline import BacksteppingPositionController, BaselineParams, PaperState, Reference
-from companion.control.compensators import (Compensator, DobCompensator, LiftoffAssist, LiftoffAssistParams,
-                                            NoCompensator, Px4HoverThrustCompensator, Px4ZLoopParams, StepInput)
+from companion.control.compensators import (Compensator, DobCompensator, LiftoffAssist,
+                                            NoCompensator, Px4HoverThrustCompensator, StepInput)
 from companion.control.dob import ConventionalDob, DobParams
 from companion.control.hte import HoverThrustEstimator, HteParams
 from companion.control.indi import IndiCompensator, IndiParams
@@ -223,8 +223,7 @@ class ControlPipeline:
         self.dob = comp.dob if isinstance(comp, DobCompensator) else ConventionalDob(
             cfg.dob, mass_kg=v.mass_kg, sample_time_s=cfg.sample_time_s, gravity_m_s2=v.gravity_m_s2)
         self._weight_n = v.mass_kg * v.gravity_m_s2
-        self.liftoff = LiftoffAssist(LiftoffAssistParams(ramp_n_s=cfg.liftoff_ramp_n_s, margin_m=cfg.liftoff_margin_m),
-                                     weight_n=self._weight_n)
+        self.liftoff = LiftoffAssist(cfg.liftoff, weight_n=self._weight_n)
         self._use_liftoff = cfg.observer != "none"
         self._link_delay_s = self.config.link_delay_s
         self._align_s = max(0.0, self._link_delay_s - self.config.link_delay_free_s)
@@ -239,11 +238,7 @@ class ControlPipeline:
             return DobCompensator(cfg.dob, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2, sample_time_s=cfg.sample_time_s,
                                   hover_thrust_norm=v.hover_thrust_norm, max_bridge_s=cfg.safety.max_sample_gap_s)
         if cfg.observer == "hte":
-            z_loop = Px4ZLoopParams(px4_z_loop=cfg.hte_px4_z_loop, mpc_z_p_1_s=cfg.px4_mpc_z_p_1_s,
-                                    mpc_z_vel_p_acc_1_s=cfg.px4_mpc_z_vel_p_acc_1_s,
-                                    mpc_z_vel_i_acc_1_s2=cfg.px4_mpc_z_vel_i_acc_1_s2,
-                                    vel_i_limit_n=cfg.px4_vel_i_limit_n, accel_lpf_hz=cfg.hte_accel_lpf_hz)
-            return Px4HoverThrustCompensator(cfg.hte, z_loop, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2,
+            return Px4HoverThrustCompensator(cfg.hte, cfg.px4_z, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2,
                                              hover_thrust_norm=v.hover_thrust_norm)
         if cfg.observer == "indi":
             return IndiCompensator(cfg.indi, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2,

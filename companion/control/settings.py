@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from companion.control.baseline import BaselineParams
+from companion.control.compensators import LiftoffAssistParams, Px4ZLoopParams
 from companion.control.dob import DobParams
 from companion.control.hte import HteParams
 from companion.control.indi import IndiParams
@@ -109,13 +110,13 @@ class PipelineConfig:
     observer_min_height_m : float
         The compensator is held out of the loop below this paper-frame height (on the ground).
         Default 0.05, range [-1000, 1000], m.
-    liftoff_ramp_n_s, liftoff_margin_m : float
-        :class:`~companion.control.compensators.LiftoffAssistParams` ``ramp_n_s`` (default 4.0, range
-        [0, 50], N/s; 0 disables) and ``margin_m`` (default 0.15, range [0, 10], m).
-    hte_px4_z_loop, px4_mpc_z_p_1_s, px4_mpc_z_vel_p_acc_1_s, px4_mpc_z_vel_i_acc_1_s2, px4_vel_i_limit_n, hte_accel_lpf_hz
-        ``hte`` only: :class:`~companion.control.compensators.Px4ZLoopParams` ``px4_z_loop`` (True),
-        ``mpc_z_p_1_s`` (1.0), ``mpc_z_vel_p_acc_1_s`` (4.0), ``mpc_z_vel_i_acc_1_s2`` (2.0),
-        ``vel_i_limit_n`` (6.0 N), ``accel_lpf_hz`` (5.0 Hz).
+    liftoff : LiftoffAssistParams
+        The lift-off assist of every mode with a compensator (``[pipeline.liftoff]``; ``ramp_n_s =
+        0`` disables it).
+    px4_z : Px4ZLoopParams
+        ``hte`` only: PX4's vertical loop around the hover-thrust estimate, and the low-pass of the
+        acceleration fed to the estimator (``[pipeline.px4_z]``; ``px4_z_loop = false`` flies the
+        paper's baseline with the estimate instead).
     indi : IndiParams
         ``indi`` only.
     link_delay_s : float
@@ -140,14 +141,8 @@ class PipelineConfig:
     observer: Literal["none", "cdob", "hte", "indi"] = "cdob"
     sample_time_s: float = param(0.01, "s", 0.001, 0.1)
     observer_min_height_m: float = param(0.05, "m", -1000.0, 1000.0)
-    hte_accel_lpf_hz: float = param(5.0, "Hz", 0.0, 50.0, lo_open=True)
-    liftoff_ramp_n_s: float = param(4.0, "N/s", 0.0, 50.0)
-    liftoff_margin_m: float = param(0.15, "m", 0.0, 10.0)
-    hte_px4_z_loop: bool = True
-    px4_mpc_z_p_1_s: float = param(1.0, "1/s", 0.0, 10.0, lo_open=True)
-    px4_mpc_z_vel_p_acc_1_s: float = param(4.0, "1/s", 0.0, 20.0, lo_open=True)
-    px4_mpc_z_vel_i_acc_1_s2: float = param(2.0, "1/s^2", 0.0, 20.0)
-    px4_vel_i_limit_n: float = param(6.0, "N", 0.0, 100.0)
+    liftoff: LiftoffAssistParams = field(default_factory=LiftoffAssistParams)
+    px4_z: Px4ZLoopParams = field(default_factory=Px4ZLoopParams)
     link_delay_s: float = param(0.0, "s", 0.0, 0.5)
     link_delay_free_s: float = param(0.04, "s", 0.0, 0.5)
     vehicle: VehicleModel = field(default_factory=VehicleModel)

@@ -327,11 +327,11 @@ def _run_hte(result: ReplayResult, config: PipelineConfig, steps: list | None, s
         return
     if steps is None:
         result.traces["hte"] = [run_hte(log.z_ned_m, log.vz_ned_m_s, log.az_ned_m_s2, log.thrust_norm, log.tilt_cos,
-                                        s, config.hte, hover_thrust_norm=hover, accel_lpf_hz=config.hte_accel_lpf_hz)
+                                        s, config.hte, hover_thrust_norm=hover, accel_lpf_hz=config.px4_z.accel_lpf_hz)
                                 for s in result.segments]
         return
     full = run_hte_steps(steps, ControlPipeline(config).hte, sample_time_s=config.sample_time_s,
-                         accel_lpf_hz=config.hte_accel_lpf_hz, min_height_m=config.observer_min_height_m)
+                         accel_lpf_hz=config.px4_z.accel_lpf_hz, min_height_m=config.observer_min_height_m)
     if signals is not None and np.isfinite(signals.hover_thrust_norm).any():
         # the hover thrust the live loop used in hte mode: the estimate, taken into the thrust
         # model only while PX4 would call it valid

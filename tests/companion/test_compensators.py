@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from companion.control.baseline import Reference
-from companion.control.compensators import DobCompensator, FixedRateClock, StepInput
+from companion.control.compensators import DobCompensator, FixedRateClock, LiftoffAssistParams, StepInput
 from companion.control.dob import DobParams
 from companion.control.pipeline import ControlPipeline, PipelineConfig, VehicleSample, config_for_mode
 
@@ -143,7 +143,7 @@ def test_without_the_assist_the_heavier_vehicle_stays_on_the_floor():
     # GIVEN the same heavier airframe and the lift-off assist disabled
     stub = StubParams()
     heavy = dataclasses.replace(stub, airframe=dataclasses.replace(stub.airframe, mass_kg=1.2 * stub.airframe.mass_kg))
-    r = simulate_payload_hover(config_for_mode("cdob", liftoff_ramp_n_s=0.0), heavy, 1, duration_s=8.0,
+    r = simulate_payload_hover(config_for_mode("cdob", liftoff=LiftoffAssistParams(ramp_n_s=0.0)), heavy, 1, duration_s=8.0,
                                t_grasp_s=None, t_release_s=None, takeoff_s=3.0)
     # THEN it never climbs above the compensator's hand-over height (the assist is what lifts it)
     assert np.max(r.pos_m[:, 2]) < 0.2
