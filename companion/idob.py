@@ -23,12 +23,16 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["IDOB_MODES", "ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "PlanWorker", "load_predictor",
-           "plan_from_frames", "plan_from_image", "prepare_image_dob", "robust_feedforward", "synthesis_params"]
+__all__ = ["DISTURBANCE_SOURCES", "IDOB_MODES", "ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "PlanWorker",
+           "load_predictor", "plan_from_frames", "plan_from_image", "prepare_image_dob", "robust_feedforward",
+           "synthesis_params"]
 
 #: The image-based modes: ``idob`` flies the robust feed-forward (:mod:`companion.control.robust`:
 #: the plan on schedule, re-planned on evidence), ``idob-scheduled`` the plan on schedule only.
 IDOB_MODES = ("idob", "idob-scheduled")
+#: What a plan is synthesised against: ``"lstm"`` the LSTM's predicted input disturbance ``d_p``
+#: (the paper's chain), ``"dout"`` the output-disturbance profile ``d_out`` itself (no LSTM).
+DISTURBANCE_SOURCES = ("lstm", "dout")
 
 _LOG = logging.getLogger(__name__)
 
@@ -96,7 +100,7 @@ def plan_from_image(image_paths: list[Path], **kwargs: Any) -> ImagePlan:
 
 def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, pipeline_config: Any, carry_s: float,
                      force_class: int | None = None, min_confidence: float | None = None,
-                     filter_kind: str = "causal", t0: float | None = None) -> ImagePlan:
+                     filter_kind: str = "causal", disturbance: str = "lstm", t0: float | None = None) -> ImagePlan:
     """Predict from decoded frame(s) and synthesise the certified feed-forward (blocking; ~1-2 s).
 
     Parameters
@@ -115,12 +119,18 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
     min_confidence : float, optional
         Override the predictor's fallback threshold.
     filter_kind : {"causal", "lookahead"}
+    disturbance : {"lstm", "dout"}, default "lstm"
+        The disturbance the plan is synthesised against: the LSTM's predicted input disturbance
+        ``d_p`` (the paper's chain), or the class's output-disturbance profile ``d_out`` flown
+        directly (the LSTM skipped; see :data:`DISTURBANCE_SOURCES`).
     t0 : float, optional
         ``time.perf_counter()`` at the capture (default: now).
     """
     from companion.control.certificate import design_feedforward
     from companion.control.learning import flight_tracking_loop
 
+    if disturbance not in DISTURBANCE_SOURCES:
+        raise ValueError(f"disturbance must be one of {', '.join(DISTURBANCE_SOURCES)}, got {disturbance!r}")
     t0 = time.perf_counter() if t0 is None else t0
     pred = predictor.predict_frames(frames, source=source, _t0=t0)
     summary: dict = {
@@ -132,15 +142,17 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
         "confidence": float(pred.confidence),
         "probabilities": [float(p) for p in pred.probabilities],
         "prediction_ms": float(pred.latency_ms),
+        "disturbance": disturbance,
     }
     prior = getattr(pipeline_config, "profile", None)
-    d_p = np.asarray(pred.d_p_n if prior is None else predictor.disturbance(pred.mass_kg, profile=prior)[1],
-                     dtype=float)
+    pick = 1 if disturbance == "lstm" else 0  # Predictor.disturbance returns (d_out, d_p)
+    d_p = np.asarray((pred.d_out_n, pred.d_p_n)[pick] if prior is None
+                     else predictor.disturbance(pred.mass_kg, profile=prior)[pick], dtype=float)
     if force_class is not None:
         if force_class not in predictor.classes:
             raise ImageFeedforwardError(f"--force-class {force_class}: classes are {list(predictor.classes)}")
         mass = predictor.class_mass_kg[predictor.classes.index(force_class)]
-        d_p = np.asarray(predictor.disturbance(mass, profile=prior)[1], dtype=float)
+        d_p = np.asarray(predictor.disturbance(mass, profile=prior)[pick], dtype=float)
         summary["flown_class"], summary["flown_mass_kg"] = force_class, float(mass)
         _LOG.info("class forced to %d (%.2f kg) instead of the predicted %d", force_class, mass, pred.class_k)
     else:

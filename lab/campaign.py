@@ -9,7 +9,9 @@ the companion's ControlPipeline on the stub's Simulator), and so is each feedbac
 box, same world and seed. Each mode flies :func:`companion.control.pipeline.config_for_mode` (so
 ``cdob`` is the velocity DOB, as ``companion fly --dob cdob``). An image-based mode (``idob``: the
 robust feed-forward of :mod:`companion.control.robust`; ``idob-scheduled``: the plan on schedule;
-``idob-causal``: the causal plan on schedule) flies the DOB its plans are synthesised against
+``idob-causal``: the causal plan on schedule; ``idob-dout``: ``idob`` with its plan synthesised
+against the output-disturbance profile ``d_out`` instead of the LSTM's ``d_p``, to measure what the
+LSTM adds) flies the DOB its plans are synthesised against
 (``cdob``'s) and is compared against that loop flown without a box and without feed-forward;
 every other mode against itself without a box. The box-induced peak is
 ``max |e_z(t) - e_z_nobox(t)|`` over the carry and release window ``[t_grasp, t_release + 2 s]``.
@@ -21,7 +23,7 @@ Flights start in hover at the reference (no take-off) with the grasp at 3.5 s an
 hover (the thrust-noise window) before the grasp.
 
 The learning-filter plans (~1 s of synthesis each) are computed once per (predicted class,
-filter kind) in the parent process and shipped to the workers with the tasks; the workers import
+filter kind, disturbance source) in the parent process and shipped to the workers with the tasks; the workers import
 no torch. Flights are deterministic functions of ``(seed, sample)``, whatever the engine.
 """
 
@@ -39,15 +41,20 @@ import numpy as np
 
 from lab.world import WorldSample, load_world, sample_world, stub_params_for
 
-__all__ = ["IMAGE_MODES", "CampaignSettings", "thrust_noise_pct", "fly_sample", "run_campaign", "replay_sample",
-           "summarise"]
+__all__ = ["IMAGE_MODES", "CampaignSettings", "thrust_noise_pct", "fly_sample", "head_to_head", "run_campaign",
+           "replay_sample", "summarise"]
 
 _LOG = logging.getLogger(__name__)
 
 #: Image-based modes and the learning-filter kind each flies.
-IMAGE_MODES = {"idob": "lookahead", "idob-scheduled": "lookahead", "idob-causal": "causal"}
+IMAGE_MODES = {"idob": "lookahead", "idob-scheduled": "lookahead", "idob-causal": "causal", "idob-dout": "lookahead"}
+#: Image-based modes whose plan is synthesised against the output-disturbance profile ``d_out``
+#: (``companion.idob.plan_from_frames(disturbance="dout")``); the others against the LSTM's ``d_p``.
+DOUT_MODES = ("idob-dout",)
+#: The pair whose head-to-head measures what the LSTM adds (same robust flight, plan from d_p vs d_out).
+LSTM_PAIR = ("idob", "idob-dout")
 #: Image-based modes that fly the robust feed-forward (the others fly their plan on schedule).
-ROBUST_MODES = ("idob",)
+ROBUST_MODES = ("idob", "idob-dout")
 #: The feedback loop the image-based modes fly (the DOB their plans are synthesised against: the
 #: velocity DOB ``cdob`` flies, see :data:`companion.control.pipeline.MODE_DOB`).
 IMAGE_LOOP = "cdob"
@@ -189,6 +196,11 @@ def warm_worker() -> None:
 
 
 # ----------------------------------------------------------------------------- perception and plans
+def _plan_key(mode: str) -> tuple[str, str]:
+    """(learning-filter kind, disturbance source) of an image-based mode's plan."""
+    return IMAGE_MODES[mode], "dout" if mode in DOUT_MODES else "lstm"
+
+
 class _Perception:
     """Renders, classifies and plans in the parent process (plans cached per class and filter kind)."""
 
@@ -199,8 +211,8 @@ class _Perception:
         self.carry_s = settings.t_release_s - settings.t_grasp_s
         self.predictor = load_predictor(settings.weights, self.carry_s)
         self.pipeline = config_for_mode(IMAGE_LOOP)
-        self.cache: dict[tuple[int, str], Any] = {}
-        self.kinds = sorted({IMAGE_MODES[m] for m in settings.modes if m in IMAGE_MODES})
+        self.cache: dict[tuple[int, str, str], Any] = {}
+        self.plan_keys = {_plan_key(m) for m in settings.modes if m in IMAGE_MODES}
 
     def perceive(self, seed: int, sample: int, world: WorldSample) -> tuple[dict, dict]:
         """(perception record, {mode: feed-forward or None}) of one sample."""
@@ -212,14 +224,15 @@ class _Perception:
         rec = {"predicted_class": int(pred.class_k), "confidence": float(pred.confidence),
                "fallback": bool(pred.fallback)}
         plans: dict[str, Any] = {}
-        for mode, kind in IMAGE_MODES.items():
-            if kind not in self.kinds:
+        for mode in IMAGE_MODES:
+            if _plan_key(mode) not in self.plan_keys:
                 continue
-            key = (int(pred.class_k), kind)
+            kind, disturbance = _plan_key(mode)
+            key = (int(pred.class_k), kind, disturbance)
             if key not in self.cache:
                 plan = plan_from_frames([frame], source=f"class {pred.class_k}", predictor=self.predictor,
                                         pipeline_config=self.pipeline, carry_s=self.carry_s, filter_kind=kind,
-                                        min_confidence=0.0)
+                                        disturbance=disturbance, min_confidence=0.0)
                 self.cache[key] = plan.feedforward
             plans[mode] = None if pred.fallback else self.cache[key]
         return rec, plans
@@ -260,6 +273,40 @@ def paired_ratios(flights: list[dict]) -> dict[str, list[tuple[int, float]]]:
         for m, f in runs.items():
             out.setdefault(m, []).append((s, f[paired_metric(f)] / best))
     return out
+
+
+def head_to_head(flights: list[dict], mode: str, other: str) -> dict | None:
+    """``mode`` against ``other`` sample by sample (the peak being :func:`paired_metric`'s).
+
+    Returns None when no sample flew both; else ``n``, ``ratio_median`` / ``ratio_p10`` /
+    ``ratio_p90`` (``mode``'s peak over ``other``'s, the latter floored at :data:`RATIO_FLOOR_M`),
+    ``diff_median_m`` and ``diff_mean_m`` (``mode - other``, m), ``lower_fraction`` /
+    ``higher_fraction`` (``mode`` lower / higher by more than 1 %), ``max_abs_diff_m`` and the
+    two-sided Wilcoxon signed-rank ``p_value`` of the differences (None when all are zero).
+    """
+    from scipy.stats import wilcoxon
+
+    by_sample: dict[int, dict[str, dict]] = {}
+    for f in flights:
+        by_sample.setdefault(f["sample"], {})[f["mode"]] = f
+    a, b = [], []
+    for runs in by_sample.values():
+        if mode in runs and other in runs:
+            fa, fb = runs[mode], runs[other]
+            va, vb = fa.get(paired_metric(fa)), fb.get(paired_metric(fb))
+            if va is not None and vb is not None and math.isfinite(va) and math.isfinite(vb):
+                a.append(va)
+                b.append(vb)
+    if not a:
+        return None
+    va, vb = np.asarray(a), np.asarray(b)
+    r, d = va / np.maximum(vb, RATIO_FLOOR_M), va - vb
+    p = float(wilcoxon(d).pvalue) if np.any(d != 0.0) else None
+    return {"mode": mode, "other": other, "n": int(va.size), "ratio_median": float(np.median(r)),
+            "ratio_p10": float(np.percentile(r, 10)), "ratio_p90": float(np.percentile(r, 90)),
+            "diff_median_m": float(np.median(d)), "diff_mean_m": float(np.mean(d)),
+            "lower_fraction": float(np.mean(r < 0.99)), "higher_fraction": float(np.mean(r > 1.01)),
+            "max_abs_diff_m": float(np.max(np.abs(d))), "p_value": p}
 
 
 def summarise(flights: list[dict]) -> tuple[dict, dict]:
@@ -357,6 +404,7 @@ def run_campaign(settings: CampaignSettings) -> dict:
         "flights": flights,
         "summary": summary,
         "paired": paired,
+        "lstm_contribution": head_to_head(flights, *LSTM_PAIR) if set(LSTM_PAIR) <= set(settings.modes) else None,
         "elapsed_s": elapsed,
         "flights_per_s": len(flights) / elapsed if elapsed > 0 else None,
         "timing": {"perception_and_plans_s": t_perc, "flying_s": t_fly, "nobox_runs": n_nobox,

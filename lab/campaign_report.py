@@ -90,6 +90,17 @@ def write_report(doc: dict, out: Path, *, ratios: dict, image_modes: tuple[str, 
     for mode, p in doc["paired"].items():
         lines.append(f"| {mode} | {p['n']} | {_fmt(p['ratio_median'], 3)} | {_fmt(p['ratio_p90'], 3)} | "
                      f"{_fmt(p['worse_fraction'], 3)} |")
+    h2h = doc.get("lstm_contribution")
+    if h2h:
+        lines += ["", f"What the LSTM adds: {h2h['mode']} (plan from the LSTM's d_p) against {h2h['other']} (plan "
+                  "from d_out directly), sample by sample (ratio < 1: the LSTM helps):", "",
+                  "| n | ratio median | p10 | p90 | median diff [mm] | mean diff [mm] | max abs diff [mm] | "
+                  "lower (> 1 %) | higher (> 1 %) | Wilcoxon p |", "|" + "---|" * 10,
+                  f"| {h2h['n']} | {_fmt(h2h['ratio_median'], 4)} | {_fmt(h2h['ratio_p10'], 4)} | "
+                  f"{_fmt(h2h['ratio_p90'], 4)} | {_fmt(1000.0 * h2h['diff_median_m'], 3)} | "
+                  f"{_fmt(1000.0 * h2h['diff_mean_m'], 3)} | {_fmt(1000.0 * h2h['max_abs_diff_m'], 3)} | "
+                  f"{_fmt(h2h['lower_fraction'], 3)} | {_fmt(h2h['higher_fraction'], 3)} | "
+                  f"{_fmt(h2h['p_value'], 3)} |"]
     world = {f["sample"]: f["world"] for f in doc["flights"]}
     for mode in (m for m in ratios if m in image_modes):
         worst = sorted(ratios[mode], key=lambda p: -p[1])[:5]

@@ -4,10 +4,15 @@ For each sample a world is drawn from the distribution file (``--world``, defaul
 ``warehouse``: box class and true mass, gripper delays, load transient and shape incl. an
 elastic strap, missed grasps, airframe mismatch, sensor-noise scale, a vertical gust), the box's
 photo is rendered from the true class and classified by the shipped CNN, and each mode is flown
-in that world with its no-box run. Writes ``DIR/campaign.json`` and ``DIR/report.md`` with
-figures. ``--replay-sample DIR I`` flies sample I of a finished campaign again and writes its
-signals. Engines: ``local`` (a process pool, one worker per core) or ``ray`` (``--ray-address``
-joins a cluster started with ``ray start --head``). Ctrl-C keeps the finished flights.
+in that world with its no-box run. Modes: the pipeline's feedback loops (``cdob``, ``cdob-paper``,
+``hte``, ``indi``...) and the image-based ones, flown on cdob's loop: ``idob`` (the robust
+feed-forward), ``idob-scheduled`` (the plan on schedule), ``idob-causal`` (the causal plan on
+schedule) and ``idob-dout`` (``idob`` with the plan synthesised against the output-disturbance
+profile d_out, the LSTM skipped: what the LSTM adds is ``idob`` against ``idob-dout``). Writes
+``DIR/campaign.json`` and ``DIR/report.md`` with figures. ``--replay-sample DIR I`` flies sample I
+of a finished campaign again and writes its signals. Engines: ``local`` (a process pool, one
+worker per core) or ``ray`` (``--ray-address`` joins a cluster started with ``ray start --head``).
+Ctrl-C keeps the finished flights.
 """
 
 from __future__ import annotations
@@ -25,7 +30,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder (required unless replaying)")
     p.add_argument("--n", type=int, default=40, help="samples (worlds) (default 40)")
     p.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
-    p.add_argument("--modes", default="cdob,idob", help="comma-separated modes (default cdob,idob)")
+    p.add_argument("--modes", default="cdob,idob", help="comma-separated modes, e.g. "
+                   "cdob,idob,idob-scheduled,idob-causal,idob-dout (default cdob,idob)")
     p.add_argument("--world", type=Path, default=None, metavar="FILE", help="world distribution TOML (default warehouse)")
     p.add_argument("--workers", type=int, default=None, help="parallel workers (default: one per core)")
     p.add_argument("--engine", choices=("local", "ray"), default="local", help="local process pool or Ray")
@@ -73,6 +79,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"{mode:12s} n={s['n']:4d} crash={s['crash_rate']:.3f} box-induced median={1000 * (b['median'] or 0):.2f} mm "
               f"p90={1000 * (b['p90'] or 0):.2f} mm  ratio median={p.get('ratio_median', float('nan')):.3f} "
               f"worse={p.get('worse_fraction', float('nan')):.3f}")
+    h2h = doc.get("lstm_contribution")
+    if h2h:
+        print(f"{h2h['mode']} / {h2h['other']} (what the LSTM adds) n={h2h['n']}: "
+              f"ratio median={h2h['ratio_median']:.4f} p10={h2h['ratio_p10']:.4f} p90={h2h['ratio_p90']:.4f} "
+              f"median diff={1000 * h2h['diff_median_m']:.3f} mm")
     print(f"{len(doc['flights'])} flights in {doc['elapsed_s']:.1f} s ({doc['flights_per_s']:.1f} flights/s); "
           f"wrote {args.out / 'campaign.json'} and {args.out / 'report.md'}")
     return 0 if not doc["settings"]["interrupted"] else 130

@@ -81,3 +81,65 @@ def test_summaries_and_thrust_noise():
     th = 0.5 + 0.01 * np.sign(np.sin(2 * np.pi * 10 * t + 0.1))
     assert thrust_noise_pct(t, th, 4.0) == pytest.approx(2.0, rel=0.02)
     assert math.isnan(thrust_noise_pct(t, th, 0.0))
+
+
+def test_idob_dout_flies_the_robust_plan_synthesised_against_d_out(tmp_path):
+    # GIVEN a campaign flying idob (plan from the LSTM's d_p) and idob-dout (plan from d_out)
+    doc = run_campaign(CampaignSettings(out_dir=tmp_path / "d", n=2, seed=5, modes=("cdob", "idob", "idob-dout"),
+                                        workers=1, progress=False, figures=False))
+    by = {(f["mode"], f["sample"]): f for f in doc["flights"]}
+    # THEN idob-dout flies a feed-forward through the robust layer (it reports its events)
+    for s in (0, 1):
+        f = by[("idob-dout", s)]
+        assert f["feedforward"] == by[("idob", s)]["feedforward"]
+        assert ("robust" in f) == f["feedforward"]
+    # AND it is paired against cdob like idob, and measured against idob sample by sample
+    assert doc["paired"]["idob-dout"]["n"] == 2
+    h2h = doc["lstm_contribution"]
+    assert (h2h["mode"], h2h["other"], h2h["n"]) == ("idob", "idob-dout", 2)
+    assert "What the LSTM adds" in (tmp_path / "d" / "report.md").read_text()
+
+
+def test_plan_from_d_out_is_synthesised_against_d_out_not_the_lstms_d_p():
+    # GIVEN the shipped predictor and one rendered photo of a class-3 box
+    import numpy as np
+
+    from companion.control.pipeline import config_for_mode
+    from companion.idob import load_predictor, plan_from_frames
+    from models.training.boxes import render_box
+
+    predictor = load_predictor(None, 10.0)
+    frame = render_box(3, seed=4)
+    kw = dict(source="t", predictor=predictor, pipeline_config=config_for_mode("cdob"), carry_s=10.0,
+              filter_kind="lookahead", min_confidence=0.0, force_class=3)
+    # WHEN plans are built from d_p (default) and from d_out
+    lstm = plan_from_frames([frame], **kw)
+    dout = plan_from_frames([frame], disturbance="dout", **kw)
+    d_out, d_p = predictor.disturbance(predictor.class_mass_kg[predictor.classes.index(3)])
+    # THEN each plan was designed for its own disturbance, and the summaries say which
+    for got, want, name in ((lstm, d_p, "lstm"), (dout, d_out, "dout")):
+        designed = np.asarray(got.feedforward.plan.d_p_n)[:len(want)]
+        assert np.allclose(designed, want, atol=1e-9), name
+        assert got.summary["disturbance"] == name
+    # AND an unknown source is refused
+    with pytest.raises(ValueError, match="disturbance"):
+        plan_from_frames([frame], disturbance="cnn", **kw)
+
+
+def test_head_to_head_pairs_two_modes_sample_by_sample():
+    # GIVEN three samples of idob and idob-dout (sample 2 a missed grasp: peak_err_m is compared)
+    from lab.campaign import head_to_head
+
+    fl = [{"mode": m, "sample": s, "box_induced_peak_m": p, "peak_err_m": e, "world": {"missed_grasp": s == 2}}
+          for m, s, p, e in (("idob", 0, 0.010, 0.02), ("idob-dout", 0, 0.020, 0.03), ("idob", 1, 0.030, 0.04),
+                             ("idob-dout", 1, 0.030, 0.04), ("idob", 2, 0.0, 0.05), ("idob-dout", 2, 0.0, 0.04))]
+    # WHEN idob is measured against idob-dout
+    h = head_to_head(fl, "idob", "idob-dout")
+    # THEN the ratios are per sample (0.5, 1, 1.25), the differences in metres, the counts by > 1 %
+    assert h["n"] == 3
+    assert h["ratio_median"] == pytest.approx(1.0)
+    assert h["diff_median_m"] == pytest.approx(0.0)
+    assert h["max_abs_diff_m"] == pytest.approx(0.01)
+    assert h["lower_fraction"] == pytest.approx(1 / 3) and h["higher_fraction"] == pytest.approx(1 / 3)
+    # AND a mode never flown gives nothing
+    assert head_to_head(fl, "idob", "cdob") is None
