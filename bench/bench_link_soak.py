@@ -51,7 +51,7 @@ MAX_TOUCHDOWN_M_S = 1.0
 CASES: tuple[tuple[str, bool, tuple[str, ...], tuple[int, ...], tuple[int, ...]], ...] = (
     ("loss 30% + 20 ms + 5 ms jitter", False, ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5"),
      tuple(range(1, 11)), (1, 2)),
-    ("jitter 80 ms", False, ("--jitter-ms", "80"), (1, 2, 7), (7,)),
+    ("jitter 80 ms", False, ("--jitter-ms", "80"), (1, 2, 3, 7, 8), (7,)),
     ("duplication 20%", False, ("--duplicate", "0.2"), (1, 2, 7), (7,)),
     ("duplication 20%, lockstep", True, ("--duplicate", "0.2"), (1, 2, 3, 4, 5, 6, 7, 8), (2, 5)),
 )

@@ -568,7 +568,7 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
     metrics["feedforward_used"] = flight.feedforward is not None
     metrics["plan"] = {"outcome": flight.plan_outcome, "wait_wall_s": flight.plan_wait_wall_s,
                        "ready_mission_s": m.plan_ready_s, "schedule_shift_s": m.schedule_shift_s}
-    metrics["link_round_trip_s"] = flight.session.round_trip_s  # vehicle time, TIMESYNC median at the end
+    metrics["link_round_trip_s"] = flight.session.round_trip_s  # vehicle time, TIMESYNC estimate at the end
     metrics["observer_link_delay_s"] = flight.pipeline.link_delay_s
     metrics["grasp_mission_s"] = m.grasp_at_s
     metrics["release_mission_s"] = m.release_at_s

@@ -477,8 +477,8 @@ class ControlPipeline:
         if not math.isfinite(d_f):
             d_f = 0.0
 
-        if self._align_s > 0.0 and not first:
-            u_prev_n, thrust_prev = self._applied_before(self._last_time_s - self._align_s)
+        if self._align_s >= 0.5 * cfg.sample_time_s and not first:  # rounded to whole periods
+            u_prev_n, thrust_prev = self._applied_before(self._last_time_s - self._align_s + 0.5 * cfg.sample_time_s)
         else:
             u_prev_n, thrust_prev = self._prev_u_applied_n, self._prev_thrust_norm * self._prev_tilt_factor
         comp = self.compensator.update(StepInput(

@@ -11,14 +11,17 @@ clock is, and a real-time one shows the link's.
 
 Only answers to a request still outstanding count (each ``ts1`` once), so a replayed, duplicated
 or forged answer cannot shorten or stretch the estimate; answers later than ``max_round_trip_s``
-(wall or vehicle time) are dropped. The estimate is the median of the last ``window`` round trips:
-with jitter one exchange says little, and the median ignores the few late ones.
+(wall or vehicle time) are dropped. The estimate is a low quantile (default the 25th percentile)
+of the last ``window`` round trips: with jitter one exchange says little; and with reordering the
+vehicle flies whichever setpoint arrived last and the companion answers only samples newer than
+any before, so the delay the control loop actually lives with sits low in the distribution (the
+25th percentile beat the median on every jitter case of ``python -m bench.run link_delay``, and
+equals it on a fixed delay).
 """
 
 from __future__ import annotations
 
 import math
-import statistics
 from collections import OrderedDict, deque
 from dataclasses import dataclass
 
@@ -40,7 +43,9 @@ class TimesyncParams:
     rate_hz : float
         TIMESYNC requests per second (0 disables). Default 5.0, range [0, 50], Hz.
     window : int
-        Round trips the median is taken over. Default 15, range [1, 1000].
+        Round trips the estimate is taken over. Default 15, range [1, 1000].
+    quantile : float
+        Which quantile of them is the estimate. Default 0.25, range [0, 1] (0.5: the median).
     min_samples : int
         Round trips needed before an estimate is given. Default 3, range [1, 1000].
     max_round_trip_s : float
@@ -50,6 +55,7 @@ class TimesyncParams:
 
     rate_hz: float = param(5.0, "Hz", 0.0, 50.0)
     window: int = param(15, "", 1, 1000)
+    quantile: float = param(0.25, "1", 0.0, 1.0)
     min_samples: int = param(3, "", 1, 1000)
     max_round_trip_s: float = param(2.0, "s", 0.0, 60.0, lo_open=True)
 
@@ -58,7 +64,7 @@ class TimesyncParams:
 
 
 class RoundTripEstimator:
-    """Median vehicle-time round trip of recent TIMESYNC exchanges.
+    """Vehicle-time round trip of recent TIMESYNC exchanges (a low quantile of them).
 
     Parameters
     ----------
@@ -110,10 +116,15 @@ class RoundTripEstimator:
 
     @property
     def round_trip_s(self) -> float:
-        """Median of the recent round trips (s); NaN until ``min_samples`` have been measured."""
+        """``quantile`` of the recent round trips (s, linear interpolation); NaN until
+        ``min_samples`` have been measured."""
         if len(self._round_trips) < self.params.min_samples:
             return math.nan
-        return statistics.median(self._round_trips)
+        data = sorted(self._round_trips)
+        pos = (len(data) - 1) * self.params.quantile
+        lo = int(pos)
+        hi = min(lo + 1, len(data) - 1)
+        return data[lo] + (data[hi] - data[lo]) * (pos - lo)
 
     def _forget_before(self, t_s: float) -> None:
         out = self._outstanding

@@ -75,13 +75,10 @@ async def _fly(tmp_path: Path, stub: StubSettings, *, during=None, killed: bool 
     # confirming OFFBOARD before the session requested them
     ("loss 0.3 + 20 ms latency + 5 ms jitter", False, 7, ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5")),
     ("loss 0.3 + 20 ms latency + 5 ms jitter", False, 2, ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5")),
-    # 80 ms of jitter is, in effect, up to 80 ms of latency: the paper's height DOB (0.7 Hz) flies it;
-    # the velocity DOB `cdob` flies (1.0 Hz) does not yet (measured on seeds 1, 2, 7: min height
-    # 0.57-0.73 m, one crash at landing): a known failure, kept visible
-    pytest.param("80 ms jitter, cdob", False, 7, ("--jitter-ms", "80"),
-                 marks=pytest.mark.xfail(strict=False, reason="velocity DOB under 80 ms jitter: min height "
-                                                            "0.57-0.73 m measured, one crash")),
-    ("80 ms jitter, cdob-paper", False, 7, ("--jitter-ms", "80")),
+    # 80 ms of jitter each way is, in effect, a 0-160 ms round trip with reordering: the velocity
+    # DOB flies it because the session measures the round trip (TIMESYNC, vehicle time) and the
+    # DOB pairs samples with the force flown then (before that: min height 0.57-0.73 m, one crash)
+    ("80 ms jitter", False, 7, ("--jitter-ms", "80")),
     ("duplication 0.2", False, 7, ("--duplicate", "0.2")),
     ("duplication 0.2, lockstep", True, 2, ("--duplicate", "0.2")),
 ])
@@ -89,12 +86,18 @@ async def test_degraded_link_flies_the_mission_without_a_crash(tmp_path, name, l
     # GIVEN a seeded degraded link
     stub = StubSettings(lockstep=lockstep, seed=seed, payload_mass_kg=BOX_KG, extra_args=faults)
     # WHEN the mission is flown
-    result, truth, _log = await _fly(tmp_path, stub, mode="cdob-paper" if name.endswith("cdob-paper") else "cdob")
+    result, truth, _log = await _fly(tmp_path, stub)
     # THEN the vehicle never crashed (truth), the mission completed and landed softly
     assert not truth["crashed"], name
     assert result.phase == "done" and result.exit_code == 0, (name, result.phase, result.reason)
     assert truth["max_alt_m"] > 0.8 and truth["final_alt_m"] < 0.05
     assert truth["touchdown_m_s"] < MAX_TOUCHDOWN_M_S, (name, truth)
+    # AND the round trip the DOB was told is the link's (TIMESYNC median, vehicle time): no less than
+    # the fixed latency both ways, and, with 80 ms of jitter, well past the 40 ms the DOB flies unpaired
+    rtt = result.metrics["link_round_trip_s"]
+    assert rtt >= 2 * float(dict(zip(faults, faults[1:])).get("--latency-ms", 0.0)) / 1000 - 0.002, rtt
+    if "--jitter-ms" in faults and float(dict(zip(faults, faults[1:]))["--jitter-ms"]) >= 80:
+        assert result.metrics["observer_link_delay_s"] > 0.04, result.metrics
     # AND setpoints kept streaming at the telemetry's rate: every sample not seen before was
     # answered (dropped ones with the held output); repeated datagrams were not answered twice
     st = result.stats

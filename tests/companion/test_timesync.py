@@ -18,8 +18,8 @@ def _exchange(est: RoundTripEstimator, sent_s: float, sample_s: float, arrive_ve
 
 
 def test_round_trip_is_vehicle_time_from_the_newest_sample_to_the_request_arrival():
-    # GIVEN an estimator needing 3 exchanges
-    est = RoundTripEstimator(TimesyncParams(min_samples=3, window=5))
+    # GIVEN an estimator needing 3 exchanges, taking the median
+    est = RoundTripEstimator(TimesyncParams(min_samples=3, window=5, quantile=0.5))
     # WHEN two exchanges have answered THEN no estimate yet
     assert _exchange(est, 10.0, 100.00, 100.05, 10.09) == pytest.approx(0.05)
     assert _exchange(est, 10.2, 100.20, 100.27, 10.31) == pytest.approx(0.07)
@@ -31,6 +31,20 @@ def test_round_trip_is_vehicle_time_from_the_newest_sample_to_the_request_arriva
     _exchange(est, 10.6, 100.60, 100.90, 10.95)
     assert est.round_trip_s == pytest.approx(0.065)
     assert est.answered == 4 and est.rejected == 0
+
+
+def test_default_estimate_sits_low_in_a_jittered_distribution():
+    # GIVEN round trips 0..150 ms in 10 ms steps (a jittered link) through the default estimator
+    est = RoundTripEstimator(TimesyncParams(window=16))
+    for i, rtt in enumerate([0.01 * k for k in (9, 2, 14, 5, 0, 11, 7, 3, 15, 1, 12, 6, 8, 4, 13, 10)]):
+        _exchange(est, float(i), 100.0 + i, 100.0 + i + rtt, i + 0.2)
+    # THEN the estimate is their 25th percentile, below the median
+    assert est.round_trip_s == pytest.approx(0.0375)
+    # AND a fixed delay is estimated as itself
+    fixed = RoundTripEstimator()
+    for i in range(5):
+        _exchange(fixed, float(i), 10.0 + i, 10.0 + i + 0.08, i + 0.1)
+    assert fixed.round_trip_s == pytest.approx(0.08)
 
 
 def test_lockstep_vehicle_that_waits_shows_no_round_trip():
