@@ -9,9 +9,10 @@ which the loop calls with every step's :class:`~companion.control.pipeline.Contr
 Principle
 ---------
 The world is described by a *hypothesis* about the load: grasp onset ``D`` (steps after the
-command), time scale ``lambda`` and ramp shape (the prior's, linear or exponential) at the
-predicted amplitude; the carried amplitude ``s`` (measured once the carry has settled); the
-release onset ``D_r`` after the release command and its kind (the shape's ramp, or a step: a
+command), time scale ``lambda``, ramp shape (the prior's, linear or exponential) and amplitude
+``a`` (refitted in the transient); the carried amplitude ``s`` (measured once the carry has
+settled; the difference ``a - s`` the DOB absorbed in the carry is kept through the release and
+faded out slowly after it); the release onset ``D_r`` after the release command and its kind (the shape's ramp, or a step: a
 strap cut), or no load at all (missed grasp). The plan is linear and time-invariant in the load
 (``d_f = taps * e_p``, ``e_p`` the nominal loop's response to the load), so the ideal feed-forward
 under a hypothesis is the plan's load -> ``d_f`` impulse response convolved with the
@@ -24,10 +25,11 @@ the detection. The hypothesis changes only on evidence, each change a *re-plan*:
 
 * **onset** (``D := D_hat``): the GLR detector (:class:`~companion.control.sync.OnsetDetector`,
   threshold 12) fires;
-* **refit** (``D``, ``lambda``, shape): every ``refit_every_s`` after the detection until
-  ``adapt_fraction`` of the transient, least squares on the residual at the predicted amplitude
-  (amplitude and time scale are confounded early); another stretch or shape only if it lowers
-  the squared error by ``stretch_evidence`` residual variances (hysteresis);
+* **refit** (``D``, ``lambda``, shape, amplitude): every ``refit_every_s`` after the detection
+  until ``adapt_fraction`` of the transient, least squares on the residual with the amplitude's
+  posterior mode under a prior about the prediction (amplitude and time scale are confounded
+  early: the prior holds it there); another stretch or shape only if it lowers the cost by
+  ``stretch_evidence`` (hysteresis); an amplitude under ``absent_scale`` cancels the plan;
 * **carried load** (``s``): the residual's mean over ``carry_average_s`` once settled (only the
   release uses it: the flown past is not re-judged);
 * **release** (``D_r``, kind): two detectors armed at the release command (the shape's release
@@ -78,14 +80,30 @@ class RobustParams:
     sync : SyncParams
         The onset detector (its ``window_s`` is the armed window). Default threshold 12 (not
         the detector's 30): the feed-forward waits for the detection, a false alarm costs only
-        on a missed grasp, a late detection on every grasp.
+        on a missed grasp, a late detection on every grasp. The amplitude is bounded to
+        ``[0.3, 1.5]`` of the prediction (``max_scale``): without the bound a late onset with a
+        huge amplitude explains a noise spike on the ramp's flat start, and the onset estimate at
+        the detection runs late.
     missed_s : float
         No onset this long after the grasp command: a missed grasp. Default 0.8, range (0, 5].
     onset_tolerance_s : float
         A detected onset this close to the current hypothesis changes nothing. Default 0.08 (the
         onset estimate's spread on the calibrated sensor noise is several steps).
     scale_lo, scale_hi : float
-        Bounds of the carried amplitude. Defaults 0.5, 1.5.
+        Bounds of the flown amplitude (grasp and carry). Defaults 0.5, 1.5.
+    amplitude_sigma_n, amplitude_sigma_fraction : float
+        The prior on the load's amplitude about the prediction: standard deviation
+        ``hypot(amplitude_sigma_n, amplitude_sigma_fraction * |predicted load|)`` (N). The refits
+        take the amplitude's posterior mode under this prior: early in the ramp the prediction,
+        the measured one as the transient unfolds. Defaults 0.4 N (a box's mass within about
+        0.04 kg of its class) and 0.08 (the thrust and mass model); ranges [0, 100] N, [0, 1].
+    scale_tolerance : float
+        A refitted amplitude this close to the flown one changes nothing (no re-plan). Default
+        0.05, range [0, 1].
+    offset_fade_s : float
+        The flown grasp level minus the carried load (absorbed by the DOB in the carry) is kept
+        through the release and faded out linearly over this long, starting a transient plus
+        ``settle_s`` after the release onset. Default 3 s, range (0, 60].
     adapt_fraction : float
         The onset and time scale are refitted every ``refit_every_s`` after the detection until
         this fraction of the (predicted) transient has passed since the detection. Default 1.2.
@@ -133,11 +151,15 @@ class RobustParams:
         detection; False flies the plan on schedule and re-plans on evidence.
     """
 
-    sync: SyncParams = field(default_factory=lambda: SyncParams(threshold=12.0))
+    sync: SyncParams = field(default_factory=lambda: SyncParams(threshold=12.0, max_scale=1.5))
     missed_s: float = param(0.8, "s", 0.0, 5.0, lo_open=True)
     onset_tolerance_s: float = param(0.08, "s", 0.0, 1.0)
     scale_lo: float = param(0.5, "1", 0.0, 1.0)
     scale_hi: float = param(1.5, "1", 1.0, 5.0)
+    amplitude_sigma_n: float = param(0.4, "N", 0.0, 100.0)
+    amplitude_sigma_fraction: float = param(0.08, "1", 0.0, 1.0)
+    scale_tolerance: float = param(0.05, "1", 0.0, 1.0)
+    offset_fade_s: float = param(3.0, "s", 0.0, 60.0, lo_open=True)
     adapt_fraction: float = param(1.2, "1", 0.0, 5.0)
     refit_every_s: float = param(0.1, "s", 0.0, 5.0, lo_open=True)
     late_margin_n_steps: float = param(6.0, "N", 0.0, 1000.0)
@@ -258,6 +280,11 @@ class RobustFeedforward:
         self._p = -self._first
         self._kernel = plan.filter.apply(predicted_error(loop, unit))[1][: unit.size]
         self._n = self._d_f.size + self.carry_steps      # bookkeeping length, indexed by step - first
+        # the amplitude prior's variance, relative to the prediction (floored: a zero prior would freeze it)
+        self._fade_start = self.transient_steps + step(self.p.settle_s)
+        self._fade_len = max(step(self.p.offset_fade_s), 1)
+        self._amp_var = max(math.hypot(self.p.amplitude_sigma_n / abs(self.steady_n),
+                                       self.p.amplitude_sigma_fraction), 1e-3) ** 2
         self.residual = ForceResidual(mass_kg, motor_time_constant_s)
         self.detector = OnsetDetector(d_p[: self.carry_steps], self.ts_s, self.p.sync)
         rel_sync = dataclasses.replace(self.p.sync, window_s=self.p.release_window_s, lookback_s=0.0)
@@ -308,11 +335,16 @@ class RobustFeedforward:
         k_rel = (self._g_rel if self._g_rel is not None else self.carry_steps) + self.release_onset
         after = k >= k_rel if not self.release_pending else np.zeros(k.size, dtype=bool)
         carried = (self.carry_scale if self.carry_scale is not None else self.scale) * self.steady_n
+        # the flown grasp level (scale) minus the carried load: the DOB has absorbed that difference
+        # in the carry, so it stays in the hypothesis through the release (no step for the DOB to
+        # absorb again) and fades out slowly once the release is over
+        offset = (self.scale * self.steady_n - carried) * self._shape(
+            np.array([1.0, 0.0]), (k[after] - k_rel - self._fade_start) / self._fade_len, 1.0)
         if self.release_kind == "step":
-            load[after] = 0.0
+            load[after] = offset
         else:
             release = self._release_shape if self.shape == "prior" else 1.0 - ramp
-            load[after] = carried * self._shape(release, (k[after] - k_rel) / self.stretch, 1.0)
+            load[after] = offset + carried * self._shape(release, (k[after] - k_rel) / self.stretch, 1.0)
         return load
 
     def _recompute_ideal(self) -> None:
@@ -417,12 +449,23 @@ class RobustFeedforward:
             # bounded by the detection time (an onset that runs away with the data, a false alarm, must not
             # keep the refits going): the last one comes adapt_fraction of the transient after the detection
             last = g - self._detected_at > self.p.adapt_fraction * self.transient_steps
-            d_hat, lam, shape = self._refit(self._refit_span)
+            d_hat, lam, shape, amp = self._refit(self._refit_span)
+            if amp < self.p.absent_scale:  # far less load than predicted: a false alarm, or no box to speak of
+                det.disarm()
+                self.present = False
+                self.missed = True
+                self._scaled = True
+                self._replan(f"refit: load {amp:.2f} of the predicted, below {self.p.absent_scale:g}: "
+                             "plan cancelled")
+                return
+            scale = min(max(amp, self.p.scale_lo), self.p.scale_hi)
             moved = abs(d_hat - self.onset) > self._tol_onset
-            if moved or abs(lam - self.stretch) > 1e-9 or shape != self.shape:
+            rescaled = abs(scale - self.scale) > self.p.scale_tolerance
+            if moved or rescaled or abs(lam - self.stretch) > 1e-9 or shape != self.shape:
                 self.stretch, self.shape = lam, shape
                 self.onset = d_hat if moved else self.onset
-                self._replan(f"refit: {shape} ramp, stretch {lam:.2f}, onset {d_hat} steps")
+                self.scale = scale if rescaled else self.scale
+                self._replan(f"refit: {shape} ramp, stretch {lam:.2f}, onset {d_hat} steps, scale {self.scale:.2f}")
             if last:
                 self._scaled = True
                 det.disarm()
@@ -520,31 +563,47 @@ class RobustFeedforward:
         self.release_kind = "step" if kind == "step" else "plan"
         self._replan(f"release onset detected at step {r} after the command: {kind}, onset {found.onset_step} steps")
 
-    def _refit(self, span: int) -> tuple[int, float, str]:
-        """Least-squares (onset, stretch, shape) of the residual since the command.
+    def _refit(self, span: int) -> tuple[int, float, str, float]:
+        """Least-squares (onset, stretch, shape) and posterior-mode amplitude of the residual since the command.
 
-        Onsets within ``span`` steps of the current one, the stretches ``refit_stretches`` and the
-        ramp shapes are tried at the predicted amplitude (early in the transient amplitude and
-        time scale are confounded; the amplitude is measured once the carry has settled). Another
-        stretch or shape than the current one is taken only if it lowers the squared error by
-        more than ``stretch_evidence`` residual variances (no chattering between look-alikes).
+        Onsets within ``span`` steps of the current one (and not after the detection), the
+        stretches ``refit_stretches`` and the ramp shapes are tried. Each template's amplitude
+        ``a`` (relative to the prediction) is the mode of its posterior under the Gaussian prior
+        ``N(1, v)`` (``amplitude_sigma_*``): ``a = (c / sigma^2 + 1 / v) / (e / sigma^2 + 1 / v)``
+        with ``c = <r, g>``, ``e = <g, g>`` (``g`` the template at the predicted amplitude), kept
+        in ``[0, scale_hi]``; its cost is ``(a^2 e - 2 a c) / sigma^2 + (a - 1)^2 / v``. Early in
+        the transient the prior holds the amplitude at the prediction (amplitude and time scale
+        are confounded there), later the data decide. Another stretch or shape than the current
+        one is taken only if it lowers the cost by more than ``stretch_evidence`` (no chattering
+        between look-alikes).
+
+        Returns
+        -------
+        (onset steps, stretch, shape name, amplitude relative to the prediction)
         """
         r = np.asarray(self._res)
         n = r.size
+        sig2 = self.detector.sigma_n ** 2
+        v = self._amp_var
+        hi = min(self.onset + span, n - 1, self._detected_at if self._detected_at is not None else n - 1)
+        ds = np.arange(max(self.onset - span, 0), hi + 1)  # the onset came before its detection
+        k = np.arange(n)
         fits = []
         for name, ramp in self._shapes.items():
             for lam in sorted(set(self.p.refit_stretches) | {1.0, self.stretch}):
-                base = self.steady_n * self._shape(ramp, np.arange(n) / lam, 0.0)
-                hi = min(self.onset + span, n - 1, self._detected_at if self._detected_at is not None else n - 1)
-                for d in range(max(self.onset - span, 0), hi + 1):  # the onset came before its detection
-                    tpl = np.concatenate([np.zeros(d), base[: n - d]])
-                    fits.append((float(np.sum((r - tpl) ** 2)), d, lam, name))
+                base = self.steady_n * self._shape(ramp, k / lam, 0.0)
+                c = np.correlate(r, base, "full")[n - 1 + ds]        # <r, base shifted by d>
+                e = np.cumsum(base * base)[n - 1 - ds]
+                a = np.clip((c / sig2 + 1.0 / v) / (e / sig2 + 1.0 / v), 0.0, self.p.scale_hi)
+                cost = (a * a * e - 2.0 * a * c) / sig2 + (a - 1.0) ** 2 / v
+                i = int(np.argmin(cost))
+                fits.append((float(cost[i]), int(ds[i]), lam, name, float(a[i])))
         best = min(fits)
         # hysteresis: keep the current (stretch, shape) unless another one is clearly better
         current = min(f for f in fits if f[2] == self.stretch and f[3] == self.shape)
-        if current[0] - best[0] <= self.p.stretch_evidence * self.detector.sigma_n ** 2:
+        if current[0] - best[0] <= self.p.stretch_evidence:
             best = current
-        return best[1], best[2], best[3]
+        return best[1], best[2], best[3], best[4]
 
     def summary(self) -> dict:
         """JSON-ready state: the hypothesis and the events."""

@@ -49,6 +49,13 @@ class SyncParams:
     min_scale : float
         Smallest amplitude, as a fraction of the predicted load, that counts as the load. Default
         0.3, range [0, 1].
+    max_scale : float or None
+        Largest amplitude, as a fraction of the predicted load (None: unbounded, the classic GLR).
+        With a bound the amplitude of every template is the least-squares one clipped to
+        ``[min_scale, max_scale]`` and the statistic is the likelihood ratio at that amplitude,
+        ``(2 s <r~, g> - s^2 <g, g>) / sigma^2``. Early in a smooth ramp a late onset with a huge
+        amplitude fits as well as the true onset with the true one; bounding the amplitude to
+        what the prediction allows pins the onset estimate down. Default None, range [1, 1000].
     lookback_s : float
         Candidate onsets range from ``lookback_s`` before arming. Default 0.05 s, range [0, 1].
     window_s : float
@@ -69,6 +76,7 @@ class SyncParams:
 
     threshold: float = param(30.0, "1", 4.0, 1000.0)
     min_scale: float = param(0.3, "1", 0.0, 1.0)
+    max_scale: float | None = param(None, "1", 1.0, 1000.0)
     lookback_s: float = param(0.05, "s", 0.0, 1.0)
     window_s: float = param(0.8, "s", 0.0, 5.0, lo_open=True)
     fit_s: float = param(2.0, "s", 0.0, 10.0, lo_open=True)
@@ -207,6 +215,7 @@ class OnsetDetector:
         # templates[s][j] = the stretched profile j samples after the onset
         idx = np.arange(self._fit + self._lookback + self._window + 1)
         self._templates = [np.interp(idx / lam, np.arange(prof.size), prof, right=prof[-1]) for lam in p.stretches]
+        self._energies = [np.cumsum(t * t) for t in self._templates]
         self._mean = 0.0
         self._var = 0.0
         self._n_cal = 0
@@ -276,16 +285,23 @@ class OnsetDetector:
         r = np.asarray(self._history) - self._mean
         sig2 = self.sigma_n ** 2
         best = None
-        for lam, tpl in zip(self.params.stretches, self._templates):
+        for lam, tpl, energy in zip(self.params.stretches, self._templates, self._energies):
             onsets = np.arange(max(first, 0), last + 1)
             lengths = n - onsets
             # c[i] = sum_j r[onset_i + j] g[j]; e[i] = sum_j g[j]^2 over the samples seen so far
-            cg = np.array([r[o:] @ tpl[: n - o] for o in onsets])
-            eg = np.cumsum(tpl * tpl)[lengths - 1]
+            cg = np.correlate(r, tpl[:n], "full")[n - 1 + onsets]
+            eg = energy[lengths - 1]
             ok = eg > 0
-            stat = np.where(ok & (cg * 1.0 > 0), cg * cg / (sig2 * np.where(ok, eg, 1.0)), 0.0)
-            i = int(np.argmax(stat))
-            scale = cg[i] / eg[i] if eg[i] > 0 else 0.0
+            safe_eg = np.where(ok, eg, 1.0)
+            if self.params.max_scale is None:
+                stat = np.where(ok & (cg > 0), cg * cg / (sig2 * safe_eg), 0.0)
+                i = int(np.argmax(stat))
+                scale = cg[i] / eg[i] if eg[i] > 0 else 0.0
+            else:  # the likelihood ratio at the amplitude clipped to the allowed range
+                a = np.clip(cg / safe_eg, self.params.min_scale, self.params.max_scale)
+                stat = np.where(ok, (2.0 * a * cg - a * a * eg) / sig2, 0.0)
+                i = int(np.argmax(stat))
+                scale = float(a[i])
             if best is None or stat[i] > best[0]:
                 best = (float(stat[i]), int(onsets[i]), float(scale), float(lam))
         stat, onset, scale, lam = best
