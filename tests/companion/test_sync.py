@@ -36,8 +36,8 @@ def residual(mass_kg: float, delay_s: float, seed: int = 1) -> np.ndarray:
     return np.asarray(rec.r)
 
 
-def run_detector(r: np.ndarray, mass_kg: float, k_cmd: int = 500):
-    det = OnsetDetector(DisturbanceProfile().box_force_n(mass_kg, ts_s=TS, t_carry_s=10.0)[:1000], TS)
+def run_detector(r: np.ndarray, mass_kg: float, k_cmd: int = 500, params: SyncParams | None = None):
+    det = OnsetDetector(DisturbanceProfile().box_force_n(mass_kg, ts_s=TS, t_carry_s=10.0)[:1000], TS, params)
     for v in r[1:k_cmd]:
         det.update(v)
     det.arm()
@@ -67,6 +67,22 @@ def test_detector_finds_the_onset_of_a_half_kilo_box(delay_s):
     assert abs(det.onset_step - onset) <= 15
 
 
+@pytest.mark.parametrize("delay_s", [0.0, 0.2, 0.4])
+def test_a_bounded_amplitude_pins_the_onset_down(delay_s):
+    # GIVEN a 0.2 kg box, 0.2 kg template, the robust feed-forward's threshold 12, amplitude unbounded or
+    # bounded to 1.5 of the prediction
+    r = residual(0.2, delay_s)
+    free = run_detector(r, 0.2, params=SyncParams(threshold=12.0))
+    bounded = run_detector(r, 0.2, params=SyncParams(threshold=12.0, max_scale=1.5))
+    # THEN the bounded detector fires with its amplitude in [min_scale, 1.5], no later than 0.4 s
+    # after the onset (the onset estimate at the detection is coarse at this SNR: the refits refine it)
+    onset = delay_s / TS
+    assert bounded is not None and 0.3 <= bounded.scale <= 1.5
+    assert bounded.detected_step - onset <= 40
+    # AND its onset error is no larger than the unbounded detector's
+    assert free is None or abs(bounded.onset_step - onset) <= abs(free.onset_step - onset)
+
+
 def test_detector_stays_quiet_in_a_hover_without_a_box():
     # GIVEN hovers without a box (missed grasps), three seeds
     # THEN no onset is declared in the armed window
@@ -79,3 +95,5 @@ def test_detector_rejects_a_bad_profile():
         OnsetDetector(np.zeros(10), TS)
     with pytest.raises(ValueError, match="stretches"):
         SyncParams(stretches=())
+    with pytest.raises(Exception, match="sync.max_scale"):
+        SyncParams(max_scale=0.5)
