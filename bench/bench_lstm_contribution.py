@@ -1,16 +1,17 @@
-"""What the LSTM adds: ``idob`` (plan from the LSTM's ``d_p``) against ``idob-dout`` (plan from ``d_out``).
+"""What the LSTM adds: ``idob-lstm`` (plan from the LSTM's ``d_p``) against ``idob`` (plan from ``d_out``).
 
 The paper's chain is CNN -> mass -> output-disturbance profile ``d_out`` -> LSTM -> input
-disturbance ``d_p`` -> learning-filter synthesis -> feed-forward. ``idob-dout`` is the same robust
-flight with the plan synthesised against ``d_out`` directly (the LSTM skipped,
-``companion.idob.plan_from_frames(disturbance="dout")``). Two measurements:
+disturbance ``d_p`` -> learning-filter synthesis -> feed-forward. ``idob`` synthesises its plan
+against ``d_out`` directly (the default since this measurement found no difference); ``idob-lstm``
+is the same robust flight with the plan from the LSTM's ``d_p``
+(``companion.idob.plan_from_frames(disturbance="lstm")``). Two measurements:
 
 * per weight class (the shipped checkpoints, 10 s carry, cdob's loop, look-ahead filter): how far
   the LSTM's ``d_p`` is from ``d_out`` (RMS and max, N), the certificates' predicted ratio
   ``||e|| / ||e_p||`` of both plans and the largest difference of their feed-forward ``d_f`` (N);
-* a paired campaign (``lab.campaign``, default warehouse world, ``cdob,idob,idob-dout``): the paired
-  figures of both against cdob and ``idob`` against ``idob-dout`` sample by sample (ratio, difference,
-  Wilcoxon signed-rank p-value).
+* a paired campaign (``lab.campaign``, default warehouse world, ``cdob,idob-lstm,idob``): the paired
+  figures of both against cdob and ``idob-lstm`` against ``idob`` sample by sample (ratio,
+  difference, Wilcoxon signed-rank p-value).
 
 No goal is checked: the figures decide whether the LSTM stays in the default chain.
 
@@ -52,7 +53,7 @@ def per_class() -> list[dict]:
     predictor = load_predictor(None, carry_s)
     cfg = config_for_mode(IMAGE_LOOP)
     loop = flight_tracking_loop(cfg, actuator_time_constant_s=cfg.vehicle.motor_time_constant_s)
-    params = synthesis_params(IMAGE_MODES["idob-dout"], cfg)
+    params = synthesis_params(IMAGE_MODES["idob"], cfg)
     out = []
     for k, mass in zip(predictor.classes, predictor.class_mass_kg):
         d_out, d_p = (np.asarray(v, dtype=float) for v in predictor.disturbance(mass))
@@ -111,12 +112,12 @@ def run(quick: bool = False) -> list[Row]:
           f"{1000 * h2h['diff_median_m']:.3f} mm, mean {1000 * h2h['diff_mean_m']:.3f} mm, max |diff| "
           f"{1000 * h2h['max_abs_diff_m']:.3f} mm; lower in {h2h['lower_fraction']:.3f}, higher in "
           f"{h2h['higher_fraction']:.3f} of the samples (by > 1 %); Wilcoxon p = {h2h['p_value']}")
-    rows += [Row(NAME, "idob / idob-dout ratio median", h2h["ratio_median"], "x"),
-             Row(NAME, "idob / idob-dout ratio p10", h2h["ratio_p10"], "x"),
-             Row(NAME, "idob / idob-dout ratio p90", h2h["ratio_p90"], "x"),
-             Row(NAME, "idob - idob-dout median difference", 1000 * h2h["diff_median_m"], "mm"),
-             Row(NAME, "idob - idob-dout max |difference|", 1000 * h2h["max_abs_diff_m"], "mm"),
-             Row(NAME, "idob - idob-dout Wilcoxon p", h2h["p_value"] if h2h["p_value"] is not None else 1.0, "")]
+    rows += [Row(NAME, "idob-lstm / idob ratio median", h2h["ratio_median"], "x"),
+             Row(NAME, "idob-lstm / idob ratio p10", h2h["ratio_p10"], "x"),
+             Row(NAME, "idob-lstm / idob ratio p90", h2h["ratio_p90"], "x"),
+             Row(NAME, "idob-lstm - idob median difference", 1000 * h2h["diff_median_m"], "mm"),
+             Row(NAME, "idob-lstm - idob max |difference|", 1000 * h2h["max_abs_diff_m"], "mm"),
+             Row(NAME, "idob-lstm - idob Wilcoxon p", h2h["p_value"] if h2h["p_value"] is not None else 1.0, "")]
     detail = {"quick": quick, "n": n, "seed": CAMPAIGN_SEED, "per_class": classes, "summary": doc["summary"],
               "paired": doc["paired"], "lstm_contribution": h2h}
     path = HERE / "results" / f"{NAME}_detail.json"

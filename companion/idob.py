@@ -30,9 +30,12 @@ __all__ = ["DISTURBANCE_SOURCES", "IDOB_MODES", "ImageFeedforwardError", "ImageP
 #: The image-based modes: ``idob`` flies the robust feed-forward (:mod:`companion.control.robust`:
 #: the plan on schedule, re-planned on evidence), ``idob-scheduled`` the plan on schedule only.
 IDOB_MODES = ("idob", "idob-scheduled")
-#: What a plan is synthesised against: ``"lstm"`` the LSTM's predicted input disturbance ``d_p``
-#: (the paper's chain), ``"dout"`` the output-disturbance profile ``d_out`` itself (no LSTM).
-DISTURBANCE_SOURCES = ("lstm", "dout")
+#: What a plan is synthesised against: ``"dout"`` (the default) the class's output-disturbance
+#: profile ``d_out`` itself, ``"lstm"`` the LSTM's predicted input disturbance ``d_p`` (the paper's
+#: chain). Measured (``python -m bench.run lstm_contribution``, 200 paired warehouse worlds): the
+#: LSTM's ``d_p`` differs from ``d_out`` by 0.002-0.005 N RMS of a 1-4.9 N load and the two plans fly
+#: the same (head-to-head ratio median 1.000, Wilcoxon p = 0.35), so the simpler path is the default.
+DISTURBANCE_SOURCES = ("dout", "lstm")
 
 _LOG = logging.getLogger(__name__)
 
@@ -100,7 +103,7 @@ def plan_from_image(image_paths: list[Path], **kwargs: Any) -> ImagePlan:
 
 def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, pipeline_config: Any, carry_s: float,
                      force_class: int | None = None, min_confidence: float | None = None,
-                     filter_kind: str = "causal", disturbance: str = "lstm", t0: float | None = None) -> ImagePlan:
+                     filter_kind: str = "causal", disturbance: str = "dout", t0: float | None = None) -> ImagePlan:
     """Predict from decoded frame(s) and synthesise the certified feed-forward (blocking; ~1-2 s).
 
     Parameters
@@ -119,10 +122,10 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
     min_confidence : float, optional
         Override the predictor's fallback threshold.
     filter_kind : {"causal", "lookahead"}
-    disturbance : {"lstm", "dout"}, default "lstm"
-        The disturbance the plan is synthesised against: the LSTM's predicted input disturbance
-        ``d_p`` (the paper's chain), or the class's output-disturbance profile ``d_out`` flown
-        directly (the LSTM skipped; see :data:`DISTURBANCE_SOURCES`).
+    disturbance : {"dout", "lstm"}, default "dout"
+        The disturbance the plan is synthesised against: the class's output-disturbance profile
+        ``d_out`` flown directly, or the LSTM's predicted input disturbance ``d_p`` (the paper's
+        chain; it measured the same, see :data:`DISTURBANCE_SOURCES`).
     t0 : float, optional
         ``time.perf_counter()`` at the capture (default: now).
     """
@@ -373,7 +376,8 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
     scheduled = getattr(args, "dob", "idob") == "idob-scheduled"
     keep = str(Path(options.tlog_path).parent / "capture")
     kwargs = dict(pipeline_config=options.pipeline, carry_s=carry_s, force_class=args.force_class,
-                  min_confidence=args.min_confidence, filter_kind=args.filter)
+                  min_confidence=args.min_confidence, filter_kind=args.filter,
+                  disturbance=getattr(args, "disturbance", "dout"))
 
     async def capture():
         try:

@@ -9,9 +9,9 @@ the companion's ControlPipeline on the stub's Simulator), and so is each feedbac
 box, same world and seed. Each mode flies :func:`companion.control.pipeline.config_for_mode` (so
 ``cdob`` is the velocity DOB, as ``companion fly --dob cdob``). An image-based mode (``idob``: the
 robust feed-forward of :mod:`companion.control.robust`; ``idob-scheduled``: the plan on schedule;
-``idob-causal``: the causal plan on schedule; ``idob-dout``: ``idob`` with its plan synthesised
-against the output-disturbance profile ``d_out`` instead of the LSTM's ``d_p``, to measure what the
-LSTM adds) flies the DOB its plans are synthesised against
+``idob-causal``: the causal plan on schedule; ``idob-lstm``: ``idob`` with its plan synthesised
+against the LSTM's ``d_p`` instead of the output-disturbance profile ``d_out`` the others use, to
+measure what the LSTM adds) flies the DOB its plans are synthesised against
 (``cdob``'s) and is compared against that loop flown without a box and without feed-forward;
 every other mode against itself without a box. The box-induced peak is
 ``max |e_z(t) - e_z_nobox(t)|`` over the carry and release window ``[t_grasp, t_release + 2 s]``.
@@ -47,14 +47,14 @@ __all__ = ["IMAGE_MODES", "CampaignSettings", "thrust_noise_pct", "fly_sample", 
 _LOG = logging.getLogger(__name__)
 
 #: Image-based modes and the learning-filter kind each flies.
-IMAGE_MODES = {"idob": "lookahead", "idob-scheduled": "lookahead", "idob-causal": "causal", "idob-dout": "lookahead"}
-#: Image-based modes whose plan is synthesised against the output-disturbance profile ``d_out``
-#: (``companion.idob.plan_from_frames(disturbance="dout")``); the others against the LSTM's ``d_p``.
-DOUT_MODES = ("idob-dout",)
+IMAGE_MODES = {"idob": "lookahead", "idob-scheduled": "lookahead", "idob-causal": "causal", "idob-lstm": "lookahead"}
+#: Image-based modes whose plan is synthesised against the LSTM's ``d_p``
+#: (``companion.idob.plan_from_frames(disturbance="lstm")``); the others against ``d_out`` (the default).
+LSTM_MODES = ("idob-lstm",)
 #: The pair whose head-to-head measures what the LSTM adds (same robust flight, plan from d_p vs d_out).
-LSTM_PAIR = ("idob", "idob-dout")
+LSTM_PAIR = ("idob-lstm", "idob")
 #: Image-based modes that fly the robust feed-forward (the others fly their plan on schedule).
-ROBUST_MODES = ("idob", "idob-dout")
+ROBUST_MODES = ("idob", "idob-lstm")
 #: The feedback loop the image-based modes fly (the DOB their plans are synthesised against: the
 #: velocity DOB ``cdob`` flies, see :data:`companion.control.pipeline.MODE_DOB`).
 IMAGE_LOOP = "cdob"
@@ -198,7 +198,7 @@ def warm_worker() -> None:
 # ----------------------------------------------------------------------------- perception and plans
 def _plan_key(mode: str) -> tuple[str, str]:
     """(learning-filter kind, disturbance source) of an image-based mode's plan."""
-    return IMAGE_MODES[mode], "dout" if mode in DOUT_MODES else "lstm"
+    return IMAGE_MODES[mode], "lstm" if mode in LSTM_MODES else "dout"
 
 
 class _Perception:

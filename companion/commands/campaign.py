@@ -7,8 +7,9 @@ photo is rendered from the true class and classified by the shipped CNN, and eac
 in that world with its no-box run. Modes: the pipeline's feedback loops (``cdob``, ``cdob-paper``,
 ``hte``, ``indi``...) and the image-based ones, flown on cdob's loop: ``idob`` (the robust
 feed-forward), ``idob-scheduled`` (the plan on schedule), ``idob-causal`` (the causal plan on
-schedule) and ``idob-dout`` (``idob`` with the plan synthesised against the output-disturbance
-profile d_out, the LSTM skipped: what the LSTM adds is ``idob`` against ``idob-dout``). Writes
+schedule) and ``idob-lstm`` (``idob`` with the plan synthesised against the LSTM's predicted input
+disturbance d_p instead of the output-disturbance profile d_out: what the LSTM adds is
+``idob-lstm`` against ``idob``). Writes
 ``DIR/campaign.json`` and ``DIR/report.md`` with figures. ``--replay-sample DIR I`` flies sample I
 of a finished campaign again and writes its signals. Engines: ``local`` (a process pool, one
 worker per core) or ``ray`` (``--ray-address`` joins a cluster started with ``ray start --head``).
@@ -31,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--n", type=int, default=40, help="samples (worlds) (default 40)")
     p.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
     p.add_argument("--modes", default="cdob,idob", help="comma-separated modes, e.g. "
-                   "cdob,idob,idob-scheduled,idob-causal,idob-dout (default cdob,idob)")
+                   "cdob,idob,idob-scheduled,idob-causal,idob-lstm (default cdob,idob)")
     p.add_argument("--world", type=Path, default=None, metavar="FILE", help="world distribution TOML (default warehouse)")
     p.add_argument("--workers", type=int, default=None, help="parallel workers (default: one per core)")
     p.add_argument("--engine", choices=("local", "ray"), default="local", help="local process pool or Ray")

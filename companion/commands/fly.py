@@ -69,6 +69,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     idob.add_argument("--filter", choices=("causal", "lookahead"), default="lookahead",
                       help="learning filter used for the feed-forward (look-ahead is legitimate: the "
                            "predicted error is known before the flight)")
+    idob.add_argument("--disturbance", choices=("dout", "lstm"), default="dout",
+                      help="what the plan is synthesised against: the class's output-disturbance profile d_out, or "
+                           "the LSTM's predicted input disturbance d_p (the paper's chain; it measured the same)")
     idob.add_argument("--plan-timeout-s", type=float, default=10.0, metavar="S",
                       help="wall-clock bound of the hover in which the photo is taken, the class predicted and the "
                            "filter synthesised; without a certified plan by then the conventional DOB flies")

@@ -555,11 +555,14 @@ MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "i
 #: the shape with the smallest box-induced peak (0.5 kg box, seed 1); ``cdob`` flies the variant
 #: with the smallest peak among those meeting the budget. A second condition bounds the bandwidth
 #: from the link: the 0.5 kg box must fly with 20 ms of latency each way (real-time UDP flight
-#: against the stub, ``--latency-ms 20``, seed 2) without the height going below 0.9 m. The
-#: velocity DOB at 1.4 Hz meets the noise budget (worst seed 1.88 %, 20 mm) but with 20 ms each
-#: way it sinks to 0.08 m (1.2 Hz: 0.65 m with 10 % loss and 5 ms jitter added); at 1.0 Hz it holds
-#: 0.958 m (0.960 m with loss and jitter), 47.5 mm box-induced peak, <= 1.25 % noise on seeds 1-3.
-#: Measured: cdob-vel order 4 type 3 1.0 Hz, cdob-paper order 4 type 3 0.7 Hz (1.78 %, 111 mm);
+#: against the stub, ``--latency-ms 20``, seeds 1-3) without the height going below 0.9 m. The
+#: velocity DOB at 1.4 Hz meets the noise budget (worst seed 1.88 %, 20 mm); paired with the
+#: previous command it sank to 0.08 m with 20 ms each way, so the pairing of samples with the force
+#: flown over the link's measured round trip (``link_delay_s``, ``link_delay_free_s`` = 20 ms:
+#: ``python -m bench.run link_delay``) is part of this DOB: with it 1.4 Hz holds 0.943-0.965 m with
+#: 20 ms each way and 0.913-0.946 m with 30 % loss and 5 ms jitter added (10 seeds), 0.82-0.92 m
+#: under 80 ms of jitter each way (5 seeds; ``python -m bench.run link_soak``).
+#: Measured: cdob-vel order 4 type 3 1.4 Hz, cdob-paper order 4 type 3 0.7 Hz (1.78 %, 111 mm);
 #: cdob-acc meets it at no bandwidth >= 0.1 Hz (2.1-3.9 % at 0.1 Hz with every shape, the
 #: IMU's vibration) and keeps 3.0 Hz, the rule's choice on the legacy low-vibration noise
 #: (``--sensor-noise legacy``), selectable but not ``cdob``. So ``cdob`` is the velocity DOB
@@ -567,7 +570,7 @@ MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "i
 MODE_DOB: dict[str, DobParams] = {
     "cdob-paper": DobParams(),
     "idob": DobParams(),
-    "cdob-vel": DobParams(plant_input="velocity", q_bandwidth_hz=1.0),
+    "cdob-vel": DobParams(plant_input="velocity", q_bandwidth_hz=1.4),
     "cdob-acc": DobParams(plant_input="acceleration", q_bandwidth_hz=3.0, q_nyquist_zeros=1),
 }
 MODE_DOB["cdob"] = MODE_DOB["cdob-vel"]

@@ -125,12 +125,13 @@ class PipelineConfig:
         (:meth:`ControlPipeline.set_link_delay`, from TIMESYNC). Default 0.0, range [0, 0.5], s.
     link_delay_free_s : float
         The observers pair each sample with the force commanded ``max(0, link_delay_s -
-        link_delay_free_s)`` before the previous sample instead of the previous command. Pairing
-        with the full round trip (what the vehicle flew) makes the DOB immune to the delay but
-        slower to reject the box; no pairing goes unstable from ~80 ms of round trip (cdob, 0.5 kg
-        box). Leaving 40 ms unpaired was best or within 10 % of best on every case of an
-        in-process grid: fixed round trips of 20-160 ms, 0-120 ms of jitter each way, and both
-        (``python -m bench.run link_delay``). Default 0.04, range [0, 0.5], s.
+        link_delay_free_s)`` before the previous sample (rounded to whole periods) instead of the
+        previous command. Pairing with the full round trip (what the vehicle flew) makes the DOB
+        immune to the delay but slower to reject the box; no pairing makes cdob's 1.4 Hz velocity
+        DOB sink from 40 ms of round trip and crash from 80 ms (0.5 kg box). Leaving 20 ms unpaired
+        was within 25 % of the best pairing on every case of an in-process grid of fixed round trips
+        of 20-160 ms, 0-120 ms of jitter each way, and both (``python -m bench.run link_delay``).
+        Default 0.02, range [0, 0.5], s.
     vehicle, baseline, dob, hte, thrust_limits, safety
     profile : DisturbanceProfile
         The companion's prior about the box's load (shape, transient, expected delays):
@@ -144,7 +145,7 @@ class PipelineConfig:
     liftoff: LiftoffAssistParams = field(default_factory=LiftoffAssistParams)
     px4_z: Px4ZLoopParams = field(default_factory=Px4ZLoopParams)
     link_delay_s: float = param(0.0, "s", 0.0, 0.5)
-    link_delay_free_s: float = param(0.04, "s", 0.0, 0.5)
+    link_delay_free_s: float = param(0.02, "s", 0.0, 0.5)
     vehicle: VehicleModel = field(default_factory=VehicleModel)
     baseline: BaselineParams = field(default_factory=BaselineParams)
     dob: DobParams = field(default_factory=DobParams)

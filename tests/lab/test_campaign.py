@@ -84,19 +84,19 @@ def test_summaries_and_thrust_noise():
 
 
 def test_idob_dout_flies_the_robust_plan_synthesised_against_d_out(tmp_path):
-    # GIVEN a campaign flying idob (plan from the LSTM's d_p) and idob-dout (plan from d_out)
-    doc = run_campaign(CampaignSettings(out_dir=tmp_path / "d", n=2, seed=5, modes=("cdob", "idob", "idob-dout"),
+    # GIVEN a campaign flying idob (plan from d_out) and idob-lstm (plan from the LSTM's d_p)
+    doc = run_campaign(CampaignSettings(out_dir=tmp_path / "d", n=2, seed=5, modes=("cdob", "idob", "idob-lstm"),
                                         workers=1, progress=False, figures=False))
     by = {(f["mode"], f["sample"]): f for f in doc["flights"]}
-    # THEN idob-dout flies a feed-forward through the robust layer (it reports its events)
+    # THEN idob-lstm flies a feed-forward through the robust layer (it reports its events)
     for s in (0, 1):
-        f = by[("idob-dout", s)]
+        f = by[("idob-lstm", s)]
         assert f["feedforward"] == by[("idob", s)]["feedforward"]
         assert ("robust" in f) == f["feedforward"]
     # AND it is paired against cdob like idob, and measured against idob sample by sample
-    assert doc["paired"]["idob-dout"]["n"] == 2
+    assert doc["paired"]["idob-lstm"]["n"] == 2
     h2h = doc["lstm_contribution"]
-    assert (h2h["mode"], h2h["other"], h2h["n"]) == ("idob", "idob-dout", 2)
+    assert (h2h["mode"], h2h["other"], h2h["n"]) == ("idob-lstm", "idob", 2)
     assert "What the LSTM adds" in (tmp_path / "d" / "report.md").read_text()
 
 
@@ -112,9 +112,9 @@ def test_plan_from_d_out_is_synthesised_against_d_out_not_the_lstms_d_p():
     frame = render_box(3, seed=4)
     kw = dict(source="t", predictor=predictor, pipeline_config=config_for_mode("cdob"), carry_s=10.0,
               filter_kind="lookahead", min_confidence=0.0, force_class=3)
-    # WHEN plans are built from d_p (default) and from d_out
-    lstm = plan_from_frames([frame], **kw)
-    dout = plan_from_frames([frame], disturbance="dout", **kw)
+    # WHEN plans are built from d_out (the default) and from the LSTM's d_p
+    dout = plan_from_frames([frame], **kw)
+    lstm = plan_from_frames([frame], disturbance="lstm", **kw)
     d_out, d_p = predictor.disturbance(predictor.class_mass_kg[predictor.classes.index(3)])
     # THEN each plan was designed for its own disturbance, and the summaries say which
     for got, want, name in ((lstm, d_p, "lstm"), (dout, d_out, "dout")):

@@ -43,9 +43,11 @@ def test_80_ms_jitter_each_way_with_reordering_holds(seed):
 
 
 def test_round_trips_inside_the_free_band_fly_exactly_as_before():
-    # GIVEN a link round trip within link_delay_free_s (40 ms)
-    _, _, before = _fly(4, delay=(1, 2))
-    _, _, told = _fly(4, delay=(1, 2), link_delay_s=0.03)
+    # GIVEN a link round trip within link_delay_free_s (pairing rounds to whole periods)
+    cfg = config_for_mode("cdob")
+    inside = cfg.link_delay_free_s + 0.4 * cfg.sample_time_s
+    _, _, before = _fly(4, delay=(1, 1))
+    _, _, told = _fly(4, delay=(1, 1), link_delay_s=inside)
     # THEN pairing is unchanged: the flights are identical to the last bit
     assert np.array_equal(before.d_hat_n, told.d_hat_n, equal_nan=True)
     assert np.array_equal(before.pos_m, told.pos_m)
