@@ -38,6 +38,22 @@ the detection. The hypothesis changes only on evidence, each change a *re-plan*:
 * **missed** (absent): no onset within ``missed_s`` of the grasp command: nothing more is flown.
 * **late** (only with ``wait_for_evidence=False``, the plan flown on schedule): the load seen
   since the command falls behind the plan's (``late_margin_n_steps``, ``late_fraction``).
+* **broken** (the monitor, :func:`~companion.control.sync.feedforward_harm`): while a
+  hypothesis is committed and adapted (from the grasp's first refit until the carry has settled;
+  after a release taken for a cut, until it has settled), the measured change of the force since
+  the hypothesised start of the transient is compared with the hypothesised change: when the
+  feed-forward's squared innovation exceeds the feedback baseline's (no feed-forward) by more
+  than ``monitor_threshold`` standard deviations of that difference's noise, the feed-forward
+  is adding error. A cut so rejected is re-hypothesised as the shape's release ramp (onset by
+  least squares over the residual since the release command) if the monitor accepts that;
+  otherwise the hypothesis is dropped and what was flown is undone like any re-plan's past (the
+  correction below brings the feed-forward's own future error to its least-squares minimum:
+  back to the feedback baseline, smoothly, the correction being regularised) and nothing more
+  is re-planned. Setting ``d_f`` to zero instead is not the baseline: the DOB takes ``d_f`` as
+  its own command, the response to what was flown goes on. Not monitored, as measured in the
+  warehouse campaign: the detection's own hypothesis before the first refit (a strap's onset
+  estimated early looks harmful for a few steps), and a release taken for the ramp (its onset
+  estimate is a few steps early on fast ramps; dropping it cost more than it saved).
 
 A gust in the carry triggers nothing: the grasp detector is disarmed after the refits, the
 release detectors are armed only at the release command.
@@ -64,7 +80,7 @@ import numpy as np
 
 from mavkit.config import check_ranges, param
 from companion.control.learning import TrackingLoop, feedback_response, predicted_error, simulate
-from companion.control.sync import ForceResidual, OnsetDetector, SyncParams
+from companion.control.sync import ForceResidual, OnsetDetector, SyncParams, feedforward_harm
 
 __all__ = ["RobustFeedforward", "RobustParams", "correction_least_squares"]
 
@@ -144,6 +160,17 @@ class RobustParams:
     absent_scale : float
         A carried load (measured in the settled carry) below this fraction of the predicted one:
         the detection was a false alarm on a missed grasp, cancel. Default 0.4.
+    monitor : bool
+        Run the monitor (module docstring, "broken"). Default True.
+    monitor_tolerance : float
+        The hypothesis is too far when its squared innovation exceeds this fraction of the
+        feedback baseline's (:func:`~companion.control.sync.feedforward_harm`). Default 1 (the
+        feed-forward adds error): below 1 it also drops a hypothesis that under-predicts a fast
+        ramp early on and still helps (measured, 0.5: five class-5 exponential grasps flown at
+        the baseline's peak instead of 0.4-0.56 of it), range [0, 1].
+    monitor_threshold : float
+        The statistic :func:`~companion.control.sync.feedforward_harm` (standard deviations) above
+        which the hypothesis is dropped. Default 3, range [0.5, 100].
     wait_for_evidence : bool
         Fly nothing of the grasp (release) part before its onset is detected (default True): the
         onset is unannounced (0-0.4 s after the command in the warehouse), a plan flown on
@@ -174,6 +201,9 @@ class RobustParams:
     release_window_s: float = param(1.5, "s", 0.0, 5.0, lo_open=True)
     step_max_lag_s: float = param(0.06, "s", 0.0, 1.0)
     kernel_s: float = param(8.0, "s", 0.0, 60.0, lo_open=True)
+    monitor: bool = True
+    monitor_tolerance: float = param(1.0, "1", 0.0, 1.0)
+    monitor_threshold: float = param(3.0, "1", 0.5, 100.0)
     wait_for_evidence: bool = True
     min_snr: float = param(3.0, "1", 0.0, 100.0)
     absent_scale: float = param(0.4, "1", 0.0, 1.0)
@@ -286,6 +316,10 @@ class RobustFeedforward:
         self._amp_var = max(math.hypot(self.p.amplitude_sigma_n / abs(self.steady_n),
                                        self.p.amplitude_sigma_fraction), 1e-3) ** 2
         self.residual = ForceResidual(mass_kg, motor_time_constant_s)
+        #: The monitor's last statistic (``feedforward_harm``, standard deviations).
+        self.harm = 0.0
+        #: First step after the monitor dropped the hypothesis, None while the hypotheses hold.
+        self.faded_at: int | None = None
         self.detector = OnsetDetector(d_p[: self.carry_steps], self.ts_s, self.p.sync)
         rel_sync = dataclasses.replace(self.p.sync, window_s=self.p.release_window_s, lookback_s=0.0)
         self._rel_detectors = {
@@ -310,6 +344,7 @@ class RobustFeedforward:
         self._corr = np.zeros(self._n + self._n_corr)
         self.grasp_pending = self.release_pending = bool(self.p.wait_for_evidence)
         self._ideal_arr = self._d_f.copy()              # the plan itself until the first re-plan
+        self._load_arr = np.zeros(self._n) if self.grasp_pending else self.load_hypothesis()
         if self.grasp_pending:
             self._ideal_arr[:] = 0.0
         self._g: int | None = None
@@ -348,7 +383,8 @@ class RobustFeedforward:
         return load
 
     def _recompute_ideal(self) -> None:
-        d_f = np.convolve(self.load_hypothesis(), self._kernel)[: self._n + self._p]
+        self._load_arr = self.load_hypothesis()
+        d_f = np.convolve(self._load_arr, self._kernel)[: self._n + self._p]
         self._ideal_arr = d_f[: self._n]
 
     def _ideal(self, g: int) -> float:
@@ -397,7 +433,7 @@ class RobustFeedforward:
         if res is None or not getattr(output, "observer_active", True):
             return
         g = self._g
-        if g is None or not self.present:
+        if g is None or not self.present or self.faded_at is not None:
             return
         if g < 0:
             self.detector.calibrate(res)
@@ -408,6 +444,76 @@ class RobustFeedforward:
             self._carry(g, res)
         elif not self.release_detected:
             self._release(g, res)
+        if self.p.monitor and self.present:
+            self._monitor(g, res)
+
+    def _monitor(self, g: int, res: float) -> None:
+        """The monitor's step (module docstring, "broken"): drop the hypothesis when it adds error."""
+        if self._detected_at is None and not self.late or self.grasp_pending:
+            return
+        span = self.stretch * self.transient_steps + self._step(self.p.settle_s)
+        if self._r is None:          # the grasp: the change from no load, since the hypothesised onset
+            k0 = max(self.onset, 0)
+            if g > self.onset + span or (self._detected_at is not None
+                                         and g < self._detected_at + self._step(self.p.refit_every_s)):
+                return               # settled, or not adapted yet (the first refit judges the detection's onset)
+            if len(self._res) <= g:  # the refits are over: keep the record going
+                self._res.append(res - self._bias_n)
+            change = np.asarray(self._res[k0: g + 1])
+            predicted = self._load_arr[k0: k0 + change.size]
+            sigma = self.detector.sigma_n
+        else:                        # the release taken for a cut: the change from the carried load, since its onset
+            if not self.release_detected or self.release_pending or self.release_kind != "step":
+                return
+            if len(self._rel_res) <= self._r:
+                self._rel_res.append(res - self._rel_detectors["step"].mean_n)
+            j0 = max(self.release_onset, 0)
+            if self._r > self.release_onset + span:
+                return
+            k_rel = (self._g_rel if self._g_rel is not None else self.carry_steps) + j0
+            change = np.asarray(self._rel_res[j0:])
+            predicted = self._load_arr[k_rel: k_rel + change.size] - self._load_arr[max(k_rel - 1, 0)]
+            sigma = self._rel_detectors["step"].sigma_n
+        n = min(change.size, predicted.size)
+        self.harm = feedforward_harm(change[:n], predicted[:n], sigma, self.p.monitor_tolerance)
+        if self.harm > self.p.monitor_threshold and self._r is not None and self._release_as_ramp():
+            return
+        if self.harm > self.p.monitor_threshold:
+            self.faded_at = g + 1
+            self.detector.disarm()
+            for d in self._rel_detectors.values():
+                d.disarm()
+            self.present = False
+            self._replan(f"monitor: the hypothesis adds error ({self.harm:.1f} > {self.p.monitor_threshold:g} "
+                         f"standard deviations over {n} steps): hypothesis dropped, what was flown undone")
+
+    def _release_as_ramp(self) -> bool:
+        """A cut the monitor rejects: try the other release hypothesis, the shape's ramp.
+
+        The ramp's onset is the least-squares one over the residual since the release command;
+        taken (re-planned) if the monitor does not reject it too. Returns whether it was taken.
+        """
+        c = np.asarray(self._rel_res)
+        g_rel = self._g_rel if self._g_rel is not None else self.carry_steps
+        old = self.release_onset, self.release_kind
+        self.release_kind = "plan"
+        best = None
+        for j in range(c.size):
+            self.release_onset = j
+            load = self.load_hypothesis()
+            pred = load[g_rel: g_rel + c.size] - load[max(g_rel - 1, 0)]
+            cost = float(np.sum((c - pred) ** 2))
+            if best is None or cost < best[0]:
+                best = (cost, j, pred)
+        _, j, pred = best
+        harm = feedforward_harm(c[j:], pred[j:], self._rel_detectors["step"].sigma_n, self.p.monitor_tolerance)
+        if harm > self.p.monitor_threshold:
+            self.release_onset, self.release_kind = old
+            return False
+        self.release_onset = j
+        self._replan(f"monitor: the cut adds error ({self.harm:.1f} > {self.p.monitor_threshold:g} standard "
+                     f"deviations): release re-hypothesised as the ramp, onset {j} steps ({harm:.1f})")
+        return True
 
     def _grasp(self, g: int, res: float) -> None:
         det = self.detector
@@ -610,4 +716,4 @@ class RobustFeedforward:
         return {"present": self.present, "grasp_onset_steps": self.onset, "scale": self.scale,
                 "stretch": self.stretch, "shape": self.shape, "carry_scale": self.carry_scale, "release_onset_steps": self.release_onset,
                 "release_kind": self.release_kind, "detected_at_steps": self._detected_at, "late": self.late,
-                "missed": self.missed, "events": list(self.events)}
+                "missed": self.missed, "faded_at_steps": self.faded_at, "events": list(self.events)}

@@ -33,7 +33,8 @@ import numpy as np
 from mavkit.config import check_ranges, param
 from mavkit.constants import GRAVITY_M_S2
 
-__all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams", "threshold_for_false_alarm_rate"]
+__all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams",
+           "feedforward_harm", "threshold_for_false_alarm_rate"]
 
 
 @dataclass(frozen=True)
@@ -312,3 +313,44 @@ class OnsetDetector:
             self.detection = cand
             return cand
         return None
+
+
+def feedforward_harm(change_n: np.ndarray, predicted_n: np.ndarray, sigma_n: float, tolerance: float = 1.0) -> float:
+    """Standardised evidence that a feed-forward's hypothesis leaves too much error (the monitor's statistic).
+
+    Over a transient, ``c(k)`` is the measured change of the external force since it began (the
+    force residual minus its level then) and ``p(k)`` the change the feed-forward's hypothesis
+    predicts. The feed-forward leaves the innovation ``c - p`` to the feedback loop, the feedback
+    baseline (no feed-forward) all of ``c``; the plan inverts the nominal loop, so their squared
+    innovations compare as the errors they fly. The hypothesis is *too far* when its squared
+    innovation exceeds ``tolerance`` times the baseline's (``tolerance`` 1: the feed-forward adds
+    error; 0.5: it removes less than about 30 % of the baseline's error, about what the
+    re-plans' corrections and the loop's lag eat). With white residual noise of standard
+    deviation ``sigma`` over ``N`` samples, the bias-corrected difference
+
+        ``D = sum (c - p)^2 - tolerance * sum c^2 - (1 - tolerance) N sigma^2``
+
+    has mean ``sum (c* - p)^2 - tolerance * sum c*^2`` (``c*`` the noise-free change) and standard
+    deviation ``sqrt(4 sigma^2 sum ((1 - tolerance) c - p)^2 + 2 N (1 - tolerance)^2 sigma^4)``;
+    returned is ``D`` over that standard deviation (0 when nothing is predicted): a few units
+    (3: one-sided Gaussian tail 1.3e-3 at one look) is evidence. The sums run from the
+    hypothesised start of the transient, so an onset estimated a few steps off is weighed against
+    the whole ramp seen so far, not against its latest samples.
+
+    Parameters
+    ----------
+    change_n, predicted_n : (K,) array
+        Measured and predicted changes, N.
+    sigma_n : float
+        Standard deviation of the residual's noise, N (> 0).
+    tolerance : float
+        Fraction of the baseline's squared innovation the hypothesis may leave, [0, 1]. Default 1.
+    """
+    c = np.asarray(change_n, dtype=float)
+    p = np.asarray(predicted_n, dtype=float)
+    if not (np.any(p) and sigma_n > 0 and 0.0 <= tolerance <= 1.0):
+        return 0.0
+    s2, q = sigma_n * sigma_n, 1.0 - tolerance
+    d = float(np.sum((c - p) ** 2) - tolerance * np.sum(c * c)) - q * c.size * s2
+    var = 4.0 * s2 * float(np.sum((q * c - p) ** 2)) + 2.0 * c.size * q * q * s2 * s2
+    return d / math.sqrt(var) if var > 0 else 0.0
