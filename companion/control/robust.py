@@ -35,6 +35,10 @@ the detection. The hypothesis changes only on evidence, each change a *re-plan*:
 * **release** (``D_r``, kind): two detectors armed at the release command (the shape's release
   ramp, and a step); a step is taken only if it jumped by most of the carried load within
   ``step_max_lag_s`` with the residual still at the carry level before it;
+* **release refit** (``D_r``, a ramp only): every ``refit_every_s`` after the release onset's
+  detection until ``adapt_fraction`` of the (stretched) transient, the least-squares onset of
+  the ramp within 0.25 s of the current one over the residual since the release command (the
+  ramp detector's onset estimate runs up to 0.2 s early on a slow linear release);
 * **missed** (absent): no onset within ``missed_s`` of the grasp command: nothing more is flown.
 * **late** (only with ``wait_for_evidence=False``, the plan flown on schedule): the load seen
   since the command falls behind the plan's (``late_margin_n_steps``, ``late_fraction``).
@@ -340,6 +344,7 @@ class RobustFeedforward:
         self._rel_armed = False
         self._ramp_hit: Any = None
         self._rel_res: list[float] = []     # residual minus the carry's mean, from the release command
+        self._rel_refit_until = self._next_rel_refit = 0
         self._flown = np.zeros(self._n)
         self._corr = np.zeros(self._n + self._n_corr)
         self.grasp_pending = self.release_pending = bool(self.p.wait_for_evidence)
@@ -444,6 +449,8 @@ class RobustFeedforward:
             self._carry(g, res)
         elif not self.release_detected:
             self._release(g, res)
+        else:
+            self._after_release(res)
         if self.p.monitor and self.present:
             self._monitor(g, res)
 
@@ -487,33 +494,62 @@ class RobustFeedforward:
             self._replan(f"monitor: the hypothesis adds error ({self.harm:.1f} > {self.p.monitor_threshold:g} "
                          f"standard deviations over {n} steps): hypothesis dropped, what was flown undone")
 
-    def _release_as_ramp(self) -> bool:
-        """A cut the monitor rejects: try the other release hypothesis, the shape's ramp.
+    def _release_onset_fit(self, candidates: range) -> tuple[int, np.ndarray]:
+        """Least-squares onset of the current release kind over the residual since the release command.
 
-        The ramp's onset is the least-squares one over the residual since the release command;
-        taken (re-planned) if the monitor does not reject it too. Returns whether it was taken.
+        Returns the onset (steps after the command) and the change it predicts from the command on.
         """
         c = np.asarray(self._rel_res)
         g_rel = self._g_rel if self._g_rel is not None else self.carry_steps
-        old = self.release_onset, self.release_kind
-        self.release_kind = "plan"
+        keep = self.release_onset
         best = None
-        for j in range(c.size):
+        for j in candidates:
             self.release_onset = j
             load = self.load_hypothesis()
             pred = load[g_rel: g_rel + c.size] - load[max(g_rel - 1, 0)]
             cost = float(np.sum((c - pred) ** 2))
             if best is None or cost < best[0]:
                 best = (cost, j, pred)
-        _, j, pred = best
-        harm = feedforward_harm(c[j:], pred[j:], self._rel_detectors["step"].sigma_n, self.p.monitor_tolerance)
+        self.release_onset = keep
+        return best[1], best[2]
+
+    def _release_as_ramp(self) -> bool:
+        """A cut the monitor rejects: try the other release hypothesis, the shape's ramp.
+
+        The ramp's onset is the least-squares one over the residual since the release command;
+        taken (re-planned) if the monitor does not reject it too. Returns whether it was taken.
+        """
+        old = self.release_kind
+        self.release_kind = "plan"
+        j, pred = self._release_onset_fit(range(len(self._rel_res)))
+        harm = feedforward_harm(np.asarray(self._rel_res)[j:], pred[j:], self._rel_detectors["step"].sigma_n,
+                                self.p.monitor_tolerance)
         if harm > self.p.monitor_threshold:
-            self.release_onset, self.release_kind = old
+            self.release_kind = old
             return False
         self.release_onset = j
+        self._rel_refit_until = self._r + int(self.p.adapt_fraction * self.stretch * self.transient_steps)
+        self._next_rel_refit = self._r + self._step(self.p.refit_every_s)
         self._replan(f"monitor: the cut adds error ({self.harm:.1f} > {self.p.monitor_threshold:g} standard "
                      f"deviations): release re-hypothesised as the ramp, onset {j} steps ({harm:.1f})")
         return True
+
+    def _after_release(self, res: float) -> None:
+        """After the release onset's detection: keep the record; refit a ramp's onset (like the grasp's)."""
+        if self.release_pending:
+            return
+        r = self._r
+        if len(self._rel_res) <= r:
+            self._rel_res.append(res - self._rel_detectors["step"].mean_n)
+        if self.release_kind != "plan" or r > self._rel_refit_until or r < self._next_rel_refit:
+            return
+        self._next_rel_refit = r + self._step(self.p.refit_every_s)
+        span = self._refit_span
+        j, _ = self._release_onset_fit(range(max(self.release_onset - span, 0),
+                                             min(self.release_onset + span, len(self._rel_res) - 1) + 1))
+        if abs(j - self.release_onset) > self._tol_onset:
+            self.release_onset = j
+            self._replan(f"release refit: ramp onset {j} steps after the command")
 
     def _grasp(self, g: int, res: float) -> None:
         det = self.detector
@@ -666,6 +702,8 @@ class RobustFeedforward:
         for d in dets.values():
             d.disarm()
         self.release_onset = max(found.onset_step, 0)
+        self._rel_refit_until = r + int(self.p.adapt_fraction * self.stretch * self.transient_steps)
+        self._next_rel_refit = r + self._step(self.p.refit_every_s)
         self.release_kind = "step" if kind == "step" else "plan"
         self._replan(f"release onset detected at step {r} after the command: {kind}, onset {found.onset_step} steps")
 

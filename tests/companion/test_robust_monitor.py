@@ -60,23 +60,33 @@ def test_an_under_prediction_still_helps_and_is_kept():
     assert feedforward_harm(c, np.zeros_like(c), SIGMA) == 0.0
 
 
-def test_a_ramp_taken_for_a_cut_is_caught():
-    # GIVEN the warehouse world of campaign seed 7 sample 60 (a class-2 box, a linear release over
-    # 0.74 s that the release detector takes for a strap cut) and the class's plan (0.2 kg)
-    w = sample_world(load_world(None), 7, 60, t_grasp_s=3.5, t_release_s=13.5)
-    assert w.shape == "linear" and w.box_class == 2
-    params = stub_params_for(w)
+@pytest.fixture(scope="module")
+def class2_plan():
     d_p = DisturbanceProfile().box_force_n(0.2, ts_s=LOOP.ts_s, t_carry_s=10.0)
-    plan = PlanFeedforward(design_feedforward(d_p, LOOP, params=synthesis_params("lookahead", CFG)), 1000)
+    return PlanFeedforward(design_feedforward(d_p, LOOP, params=synthesis_params("lookahead", CFG)), 1000)
+
+
+def campaign_world(seed: int, sample: int):
+    """(world, peak(feed-forward)) of a warehouse campaign sample (its box-induced peak, m, as the campaign's)."""
+    w = sample_world(load_world(None), seed, sample, t_grasp_s=3.5, t_release_s=13.5)
+    params, noise = stub_params_for(w), flight_seed(seed, sample)
     kw = dict(duration_s=16.0, t_grasp_s=3.5, t_release_s=13.5)
-    seed = flight_seed(7, 60)  # the sample's sensor noise
-    nobox = simulate_payload_hover(CFG, params, seed, payload_mass_kg=0.0, **kw)
+    nobox = simulate_payload_hover(CFG, params, noise, payload_mass_kg=0.0, **kw)
 
     def peak(ff):
-        r = simulate_payload_hover(CFG, params, seed, payload_mass_kg=w.box_mass_kg, feedforward=ff, **kw)
+        r = simulate_payload_hover(CFG, params, noise, payload_mass_kg=w.box_mass_kg, feedforward=ff, **kw)
         sel = (r.t_s >= 3.5) & (r.t_s <= 15.5)
         return float(np.max(np.abs(r.e_z_m - nobox.e_z_m)[sel]))
 
+    return w, peak
+
+
+def test_a_ramp_taken_for_a_cut_is_caught(class2_plan):
+    # GIVEN the warehouse world of campaign seed 7 sample 60 (a class-2 box, a linear release over
+    # 0.74 s that the release detector takes for a strap cut) and the class's plan (0.2 kg)
+    w, peak = campaign_world(7, 60)
+    assert w.shape == "linear" and w.box_class == 2
+    plan = class2_plan
     cdob = peak(None)
     blind = robust_feedforward(plan, CFG, RobustParams(monitor=False))
     watched = robust_feedforward(plan, CFG)
@@ -96,3 +106,17 @@ def test_monitor_params_are_checked():
         RobustParams(monitor_threshold=0.0)
     with pytest.raises(Exception, match="robust.monitor_tolerance"):
         RobustParams(monitor_tolerance=1.5)
+
+
+def test_an_early_release_onset_is_refitted(class2_plan):
+    # GIVEN the warehouse world of campaign seed 3 sample 84 (a class-2 box, a linear release starting
+    # 0.26 s after the command, whose onset the ramp detector estimates about 0.2 s early)
+    w, peak = campaign_world(3, 84)
+    assert w.shape == "linear" and w.box_class == 2
+    ff = robust_feedforward(class2_plan, CFG)
+    p, cdob = peak(ff), peak(None)
+    # WHEN flown THEN the release onset is refitted to within the onset tolerance (8 steps) of the
+    # true 26 steps and the peak is not worse than cdob's (it was 1.17x with the detection's onset)
+    assert any(e[1].startswith("release refit") for e in ff.events)
+    assert abs(ff.summary()["release_onset_steps"] - round(w.release_delay_s / 0.01)) <= 8
+    assert p <= cdob
