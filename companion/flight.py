@@ -265,14 +265,14 @@ class _Flight:
                 self.round_trip_s = rtt
                 self.pipeline.set_link_delay(rtt)
             out = self.pipeline.step(t, VehicleSample(tuple(s.pos_ned_m), tuple(s.vel_ned_m_s), tuple(q)), ref, d_f)
-            if self.observe is not None:
-                self.observe(t, out)
             if not out.dropped:  # dropped samples (stale, reordered, time jumps) are not controller failures
                 actions += m.control_valid(out.valid, t, out.reason)
             if out.valid:
                 self.stream.control(s.time_boot_ms, out.q_ned_frd, out.thrust_norm)
             elif fresh:  # keep the stream going: hold the last valid output
                 self.stream.hold(s.time_boot_ms)
+            if self.observe is not None:  # after the setpoint is out: a re-plan (up to ~9 ms) delays nothing
+                self.observe(t, out)
             if not out.valid and not out.dropped and self.invalid_logged < 5:
                 self.invalid_logged += 1
                 _LOG.warning("t=%.2f s: control output invalid (%s); %s", t, out.reason,
