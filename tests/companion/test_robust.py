@@ -106,3 +106,46 @@ def test_rejects_a_carry_outside_the_plan(plan):
         RobustParams(missed_s=-1.0)
     with pytest.raises(ValueError, match="refit_stretches"):
         RobustParams(refit_stretches=())
+
+
+# ------------------------------------------------------------------ amplitude adaptation
+# Thresholds from issue 13's acceptance: the box-induced peak at most 50 % of the feedback loop's
+# (its 90th percentile), never more than 10 % worse than it.
+def test_a_lighter_box_than_predicted_is_measured_in_the_transient(plan, nobox):
+    # GIVEN the 0.5 kg plan and a 0.4 kg box (0.8 of the prediction), 0.2 s late
+    adapted = robust_feedforward(plan, CFG)
+    rob = max(peaks(fly(adapted, box_kg=0.4, onset_delay_s=0.2), nobox))
+    # (the same with the amplitude held at the prediction by a near-zero prior)
+    held = robust_feedforward(plan, CFG, RobustParams(amplitude_sigma_n=0.0, amplitude_sigma_fraction=0.0))
+    rob_held = max(peaks(fly(held, box_kg=0.4, onset_delay_s=0.2), nobox))
+    cdob = max(peaks(fly(None, box_kg=0.4, onset_delay_s=0.2), nobox))
+    # THEN the grasp refit finds the amplitude within 0.1 of 0.8 before the carry is measured
+    refits = [e for t, e in adapted.events if e.startswith("refit") and t < 5.0 + 1.5]
+    assert refits and adapted.scale == pytest.approx(0.8, abs=0.1)
+    # AND the box-induced peak is at most half the feedback loop's and below the held amplitude's
+    assert rob <= 0.5 * cdob
+    assert rob < rob_held
+
+
+@pytest.mark.xfail(strict=True, reason="measured: cancelled 1.03 s after the grasp, peak 16.8 mm vs cdob's 9.5 mm "
+                   "(1.77x): the amplitude prior (sigma 0.12 of a 0.5 kg prediction) holds the scale near 1 too long, "
+                   "and the monitor cannot tell: the hypothesis matches the load seen so far, its error is "
+                   "in the future load the look-ahead plan flies")
+def test_a_far_lighter_box_cancels_the_plan_in_the_transient(plan, nobox):
+    # GIVEN the 0.5 kg plan and a 0.1 kg box (a misclassification: 0.2 of the prediction)
+    ff = robust_feedforward(plan, CFG)
+    rob = max(peaks(fly(ff, box_kg=0.1), nobox))
+    cdob = max(peaks(fly(None, box_kg=0.1), nobox))
+    # THEN the plan is cancelled by the grasp's refits (within 1.5 s of the grasp at 5 s, not at the
+    # carry's measurement 2.5 s after it) and the flight is at most 10 % worse than the feedback loop
+    assert not ff.present
+    cancelled = [t for t, e in ff.events if "plan cancelled" in e]
+    assert cancelled and cancelled[0] < 5.0 + 1.5 and "refit" in [e for t, e in ff.events if "plan cancelled" in e][0]
+    assert rob <= 1.1 * cdob
+
+
+def test_the_amplitude_prior_is_validated():
+    with pytest.raises(Exception, match="robust.amplitude_sigma_fraction"):
+        RobustParams(amplitude_sigma_fraction=-0.1)
+    with pytest.raises(Exception, match="robust.offset_fade_s"):
+        RobustParams(offset_fade_s=0.0)
