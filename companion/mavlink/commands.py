@@ -95,8 +95,12 @@ class CommandChannel:
                 pending.future.set_exception(err)
 
     async def send(self, command: int, params: tuple[float, ...], *, timeout_s: float | None = None,
-                   attempts: int | None = None, confirmed: StatePredicate | None = None) -> CommandAck:
+                   attempts: int | None = None, confirmed: StatePredicate | None = None,
+                   backoff: float | None = None) -> CommandAck:
         """Send ``command`` with up to 7 ``params`` and wait for its final ack (see the module docstring).
+
+        ``backoff`` (>= 1; None: 1.5) multiplies the wait after each send; an ack to any earlier
+        send still counts.
 
         Raises
         ------
@@ -108,6 +112,9 @@ class CommandChannel:
         cfg = self.config
         timeout_s = cfg.command_timeout_s if timeout_s is None else timeout_s
         attempts = cfg.command_attempts if attempts is None else attempts
+        backoff = _BACKOFF if backoff is None else backoff
+        if not backoff >= 1.0:
+            raise ValueError(f"backoff must be >= 1, got {backoff!r}")
         p = tuple(float(v) for v in params) + (0.0,) * (7 - len(params))
         async with self._locks.setdefault(command, asyncio.Lock()):
             if self._closed:
@@ -132,7 +139,7 @@ class CommandChannel:
                     sent += 1
                     if await wait_future(pending.future, min(wait_s, left)):
                         return self._final(pending, sent)
-                    wait_s *= _BACKOFF
+                    wait_s *= backoff
                 if pending.in_progress and await wait_future(pending.future, cfg.in_progress_timeout_s):
                     return self._final(pending, sent)
                 state = f"IN_PROGRESS ({pending.progress} %) but no final ack" if pending.in_progress else "no ack"
@@ -143,9 +150,10 @@ class CommandChannel:
 
     async def checked(self, command: int, params: tuple[float, ...], *, what: str = "",
                       confirmed: StatePredicate | None = None, timeout_s: float | None = None,
-                      attempts: int | None = None) -> CommandAck:
+                      attempts: int | None = None, backoff: float | None = None) -> CommandAck:
         """:meth:`send`, raising :class:`CommandRejected` unless the result is ACCEPTED."""
-        ack = await self.send(command, params, confirmed=confirmed, timeout_s=timeout_s, attempts=attempts)
+        ack = await self.send(command, params, confirmed=confirmed, timeout_s=timeout_s, attempts=attempts,
+                              backoff=backoff)
         if not ack.accepted:
             raise CommandRejected(f"{what or command_name(command)} rejected: {result_name(ack.result)}", ack)
         return ack

@@ -34,12 +34,13 @@ _ARM_FORCE_MAGIC = 21196.0
 #: often, s: at 1 Hz a lossy link can drop every HEARTBEAT of the confirmation window (measured:
 #: 30 % loss, seed 2, four in a row lost and OFFBOARD refused although PX4 had entered it).
 _HEARTBEAT_REQUEST_PERIOD_S = 0.5
-#: DO_GRIPPER has no state to confirm it from when its ACK is lost, so it is resent sooner and
-#: more often than other commands (first wait 0.15 s, backoff x1.5, within ``command_total_s``:
-#: 8 sends in 5 s). Harmless, as PX4's gripper (and the stub's) acts once for repeated requests.
-#: With 30 % loss both ways a round trip fails with p = 0.51: the default schedule (0.5 s first
-#: wait, 5 sends in 5 s) leaves 3.5 % of gripper commands unconfirmed, this one 0.5 %.
-_GRIPPER_FIRST_WAIT_S = 0.15
+#: DO_GRIPPER has no state to confirm it from when its ACK is lost, so it is resent at a steady
+#: 0.25 s (no backoff) within ``command_total_s``: 20 sends in 5 s, an ack to any of them counts.
+#: Harmless, as PX4's gripper (and the stub's) acts once for repeated requests. With 30 % loss both
+#: ways a round trip fails with p = 0.51: the default schedule (0.5 s first wait, x1.5, 5 sends in
+#: 5 s) leaves 3.5 % of gripper commands unconfirmed, 8 sends with backoff 0.5 % (seen: one release
+#: unconfirmed in a 10-seed soak), this one 1e-6.
+_GRIPPER_WAIT_S = 0.25
 _GRIPPER_ATTEMPTS = 20
 
 
@@ -68,12 +69,14 @@ class VehicleCommands:
 
     async def command_checked(self, command: int, *params: float, what: str = "",
                               confirmed: Callable[[VehicleState], bool] | None = None,
-                              timeout_s: float | None = None, attempts: int | None = None) -> CommandAck:
-        """:meth:`command_long`, raising :class:`CommandRejected` unless the result is ACCEPTED."""
+                              timeout_s: float | None = None, attempts: int | None = None,
+                              backoff: float | None = None) -> CommandAck:
+        """:meth:`command_long`, raising :class:`CommandRejected` unless the result is ACCEPTED
+        (``backoff``: the wait's growth per resend, see :meth:`CommandChannel.send`)."""
         if self._commands is None:
             raise SessionError("session not started")
         return await self._commands.checked(command, params, what=what, confirmed=confirmed, timeout_s=timeout_s,
-                                            attempts=attempts)
+                                            attempts=attempts, backoff=backoff)
 
     async def set_message_interval(self, msg_id: int, rate_hz: float, *, required: bool = False) -> CommandAck | None:
         """Ask for message ``msg_id`` at ``rate_hz`` (> 0), or stop it (``rate_hz == 0``).
@@ -196,5 +199,5 @@ class VehicleCommands:
         IN_PROGRESS acks (real PX4 while the gripper moves) are waited through.
         """
         return await self.command_checked(_ML.MAV_CMD_DO_GRIPPER, float(instance), 1.0 if grab else 0.0,
-                                          what="grab" if grab else "release", timeout_s=_GRIPPER_FIRST_WAIT_S,
-                                          attempts=_GRIPPER_ATTEMPTS)
+                                          what="grab" if grab else "release", timeout_s=_GRIPPER_WAIT_S,
+                                          attempts=_GRIPPER_ATTEMPTS, backoff=1.0)

@@ -411,6 +411,21 @@ async def test_gripper_in_progress_then_accepted(peer_factory):
     assert len(grips) == 1 and grips[0][3] == 1.0
 
 
+async def test_gripper_is_resent_steadily_while_its_acks_are_lost(peer_factory):
+    # GIVEN an autopilot that ignores the first 12 copies of each command (its ACKs lost on a lossy
+    # link; DO_GRIPPER has no HEARTBEAT state to confirm it from)
+    peer = peer_factory("--drop-acks", "12")
+    async with Px4Session(_config(peer.port)) as s:
+        await s.wait_ready(10.0)
+        # WHEN we grab
+        ack = await s.send_gripper(True)
+    # THEN the 13th copy is answered within the 5 s command bound: the gripper is resent at a steady
+    # cadence (a backoff of x1.5 reaches only 8 sends in 5 s)
+    assert ack.accepted and ack.attempts == 13
+    grips = [c for c in peer.summary()["commands"] if c[0] == 211]
+    assert len(grips) == 13
+
+
 @pytest.mark.parametrize("q,thrust", [((math.nan, 0, 0, 0), 0.5), ((1.0, 0.5, 0, 0), 0.5),
                                       (LEVEL_Q, 1.5), (LEVEL_Q, -0.1), (LEVEL_Q, math.inf), ((1, 0, 0), 0.5)])
 async def test_invalid_setpoints_are_rejected_not_sent(peer_factory, q, thrust):
