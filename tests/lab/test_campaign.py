@@ -22,12 +22,27 @@ def _figures(doc):
     return [(f["mode"], f["sample"], *(json.dumps(f[k], sort_keys=True) for k in FIGURES)) for f in doc["flights"]]
 
 
+def _run_cli_ray(tmp_path, name):
+    """The same campaign through ``companion campaign --engine ray`` in its own process (Ray starts
+    and stops a local instance, with its own signal handlers and child processes: kept out of the
+    test process)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / name
+    proc = subprocess.run([sys.executable, "-m", "companion.cli", "campaign", "--out", str(out), "--n", "3",
+                           "--seed", "11", "--modes", "cdob,idob", "--workers", "2", "--engine", "ray",
+                           "--no-progress", "--no-figures"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads((out / "campaign.json").read_text())
+
+
 def test_same_seed_gives_identical_flights_on_one_worker_two_workers_and_ray(tmp_path):
     # GIVEN the same campaign seed
     pytest.importorskip("ray")
     one = _run(tmp_path, "one", workers=1)
     two = _run(tmp_path, "two", workers=2)
-    ray_two = _run(tmp_path, "ray", workers=2, engine="ray")
+    ray_two = _run_cli_ray(tmp_path, "ray")
     # THEN every flight figure is identical whatever the engine and worker count
     assert len(one["flights"]) == 6
     assert _figures(one) == _figures(two) == _figures(ray_two)
