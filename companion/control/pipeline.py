@@ -560,7 +560,7 @@ MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "i
 #: previous command it sank to 0.08 m with 20 ms each way, so the pairing of samples with the force
 #: flown over the link's measured round trip (``link_delay_s``, ``link_delay_free_s`` = 20 ms:
 #: ``python -m bench.run link_delay``) is part of this DOB: with it 1.4 Hz holds 0.943-0.965 m with
-#: 20 ms each way and 0.913-0.946 m with 30 % loss and 5 ms jitter added (10 seeds), 0.82-0.92 m
+#: 20 ms each way and 0.912-0.947 m with 30 % loss and 5 ms jitter added (10 seeds), 0.80-0.92 m
 #: under 80 ms of jitter each way (5 seeds; ``python -m bench.run link_soak``).
 #: Measured: cdob-vel order 4 type 3 1.4 Hz, cdob-paper order 4 type 3 0.7 Hz (1.78 %, 111 mm);
 #: cdob-acc meets it at no bandwidth >= 0.1 Hz (2.1-3.9 % at 0.1 Hz with every shape, the
