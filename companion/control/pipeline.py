@@ -225,8 +225,8 @@ class ControlPipeline:
         self._weight_n = v.mass_kg * v.gravity_m_s2
         self.liftoff = LiftoffAssist(cfg.liftoff, weight_n=self._weight_n)
         self._use_liftoff = cfg.observer != "none"
-        self._link_delay_s = self.config.link_delay_s
-        self._align_s = max(0.0, self._link_delay_s - self.config.link_delay_free_s)
+        self._link_delay_s = self._align_s = 0.0
+        self.set_link_delay(self.config.link_delay_s)
         # commands remembered for the link alignment: _MAX_LINK_DELAY_S of them plus a margin
         self._u_history_len = int(math.ceil(_MAX_LINK_DELAY_S / self.config.sample_time_s)) + 4
         self.reset()
