@@ -34,14 +34,16 @@ _ARM_FORCE_MAGIC = 21196.0
 #: often, s: at 1 Hz a lossy link can drop every HEARTBEAT of the confirmation window (measured:
 #: 30 % loss, seed 2, four in a row lost and OFFBOARD refused although PX4 had entered it).
 _HEARTBEAT_REQUEST_PERIOD_S = 0.5
-#: DO_GRIPPER has no state to confirm it from when its ACK is lost, so it is resent at a steady
-#: 0.25 s (no backoff) within ``command_total_s``: 20 sends in 5 s, an ack to any of them counts.
-#: Harmless, as PX4's gripper (and the stub's) acts once for repeated requests. With 30 % loss both
+#: The commands a mission cannot go on without (arm, disarm, mode changes, the gripper) are resent
+#: at a steady 0.25 s (no backoff) within ``command_total_s``: 20 sends in 5 s, an ack to any of
+#: them counts. Harmless, as each is idempotent: PX4 (and the stub) acks a repeated arm, disarm or
+#: mode request and acts once, and its gripper acts once for repeated requests. With 30 % loss both
 #: ways a round trip fails with p = 0.51: the default schedule (0.5 s first wait, x1.5, 5 sends in
-#: 5 s) leaves 3.5 % of gripper commands unconfirmed, 8 sends with backoff 0.5 % (seen: one release
-#: unconfirmed in a 10-seed soak), this one 1e-6.
-_GRIPPER_WAIT_S = 0.25
-_GRIPPER_ATTEMPTS = 20
+#: 5 s) leaves 3.5 % unconfirmed (seen: one release in a 10-seed soak, one arming in a CI run,
+#: the HEARTBEATs that could have confirmed it lost as well), this one 1e-6.
+_STEADY_WAIT_S = 0.25
+_STEADY_ATTEMPTS = 20
+_STEADY = {"timeout_s": _STEADY_WAIT_S, "attempts": _STEADY_ATTEMPTS, "backoff": 1.0}
 
 
 class VehicleCommands:
@@ -108,13 +110,13 @@ class VehicleCommands:
         """Arm (``force`` bypasses PX4's pre-arm checks). Raises CommandRejected / CommandTimeout."""
         return await self.command_checked(_ML.MAV_CMD_COMPONENT_ARM_DISARM, 1.0,
                                           _ARM_FORCE_MAGIC if force else 0.0, what="arm",
-                                          confirmed=lambda st: st.armed)
+                                          confirmed=lambda st: st.armed, **_STEADY)
 
     async def disarm(self, *, force: bool = False) -> CommandAck:
         """Disarm (``force`` also in the air: the vehicle falls). Raises CommandRejected / CommandTimeout."""
         return await self.command_checked(_ML.MAV_CMD_COMPONENT_ARM_DISARM, 0.0,
                                           _ARM_FORCE_MAGIC if force else 0.0, what="disarm",
-                                          confirmed=lambda st: not st.armed)
+                                          confirmed=lambda st: not st.armed, **_STEADY)
 
     async def set_mode(self, mode: FlightMode, *, confirm: bool = True) -> CommandAck:
         """Send DO_SET_MODE for a PX4 mode; with ``confirm``, wait until HEARTBEAT shows it.
@@ -133,7 +135,7 @@ class VehicleCommands:
         try:
             ack = await self.command_checked(_ML.MAV_CMD_DO_SET_MODE, float(_ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
                                              float(mode.main), float(mode.sub), what=f"set mode {mode.name}",
-                                             confirmed=lambda st: st.mode == mode)
+                                             confirmed=lambda st: st.mode == mode, **_STEADY)
             if confirm and self.state.mode != mode:
                 if not await self._confirm_mode(waiter):
                     raise OffboardError(f"mode {mode.name} acknowledged but HEARTBEAT still shows "
@@ -199,5 +201,4 @@ class VehicleCommands:
         IN_PROGRESS acks (real PX4 while the gripper moves) are waited through.
         """
         return await self.command_checked(_ML.MAV_CMD_DO_GRIPPER, float(instance), 1.0 if grab else 0.0,
-                                          what="grab" if grab else "release", timeout_s=_GRIPPER_WAIT_S,
-                                          attempts=_GRIPPER_ATTEMPTS, backoff=1.0)
+                                          what="grab" if grab else "release", **_STEADY)

@@ -383,8 +383,21 @@ async def test_command_timeout_after_all_attempts(peer_factory):
     async with Px4Session(_config(peer.port, command_timeout_s=0.1, command_attempts=3)) as s:
         await s.wait_ready(10.0)
         # THEN CommandTimeout names the command and the attempts
-        with pytest.raises(CommandTimeout, match="COMPONENT_ARM_DISARM: no ack after 3"):
-            await s.arm()
+        with pytest.raises(CommandTimeout, match="SET_MESSAGE_INTERVAL: no ack after 3"):
+            await s.set_message_interval(32, 100.0, required=True)
+
+
+async def test_arming_is_resent_steadily_past_the_generic_attempts(peer_factory):
+    # GIVEN an autopilot that ignores the first 5 copies of each command, and a session whose
+    # generic schedule would give up after 3 sends
+    peer = peer_factory("--drop-acks", "5")
+    async with Px4Session(_config(peer.port, command_timeout_s=0.1, command_attempts=3)) as s:
+        await s.wait_ready(10.0)
+        # WHEN arming (a command the mission cannot go on without)
+        ack = await s.arm()
+    # THEN it is resent on its own steady schedule until the 6th copy is acked
+    assert ack.accepted and ack.attempts == 6
+    assert [c[1] for c in peer.summary()["commands"] if c[0] == 400] == list(range(6))
 
 
 async def test_unsupported_command_is_rejected(peer_factory):
