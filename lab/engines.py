@@ -42,14 +42,30 @@ class Engine:
         """Start the workers now, each running ``fn()`` once (imports, compiled kernels); no-op by default."""
 
 
+#: A worker is one core's worth of work: the workers are the parallelism. Left to themselves,
+#: OpenBLAS and OpenMP start one thread per core in every worker, and on 2 cores with 2 workers
+#: (plus the parent's perception) the spinning threads more than halved the campaign's speed
+#: (measured: 2.7 against 5.8 flights/s on ``--n 40 --modes cdob,idob``).
+_ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def single_threaded_worker() -> None:
+    """Initializer of a campaign worker: one BLAS / OpenMP thread, for libraries loaded before and after."""
+    os.environ.update(_ONE_THREAD_ENV)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+
 class LocalEngine(Engine):
-    """A process pool (spawned workers: no state inherited from the parent)."""
+    """A process pool (spawned workers: no state inherited from the parent; one BLAS thread each)."""
 
     name = "local"
 
     def __init__(self, workers: int) -> None:
         self.workers = workers
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=single_threaded_worker)
 
     def warm(self, fn: Callable) -> None:
         for _ in range(self.workers):

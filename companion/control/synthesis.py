@@ -7,8 +7,10 @@ energy (see :mod:`companion.control.learning` for the tracking loop and the erro
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +23,13 @@ from companion.control.learning import (LearningFilter, TrackingLoop, dense_grid
 __all__ = ["SynthesisParams", "synthesize_filter"]
 
 log = logging.getLogger(__name__)
+
+#: Filters already synthesised in this process, by the programme's content (grid, loop response on
+#: it and on the check grid, settings): profiles of one shape but another scale (the box classes'
+#: d_out) have the same energy band and so the same programme; a campaign solved it once per
+#: class (0.85 s each). Bounded; the filters are frozen, so sharing one is safe.
+_SOLVED: OrderedDict[bytes, LearningFilter] = OrderedDict()
+_SOLVED_MAX = 32
 
 
 @dataclass(frozen=True)
@@ -167,7 +176,8 @@ def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisPa
     replaced by an outer polygon (the cap is tightened by ``cos(pi/M)`` so that it holds
     on the grid).  The result is then checked on a dense grid; frequencies where
     ``|E|`` still exceeds the cap between grid points are added and the programme is
-    solved again (at most ``repair_rounds`` times).
+    solved again (at most ``repair_rounds`` times). An identical programme is solved once per
+    process (the same filter object is returned).
 
     Raises
     ------
@@ -184,6 +194,10 @@ def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisPa
     check = dense_grid()
     check = check[(check < w_lo) | (check > w_hi)]
     t_check = freq_response(t_sys, check)
+    key = _programme_key(ts, params, omega, t_resp, t_check)
+    if key in _SOLVED:
+        _SOLVED.move_to_end(key)
+        return _SOLVED[key]
     for round_ in range(params.repair_rounds + 1):
         taps, t_band = _solve_on_grid(t_resp, omega, band.size, params)
         mag = np.abs(1.0 + t_check * (_fir_response(check, params.taps, params.lookahead) @ taps))
@@ -198,4 +212,16 @@ def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisPa
         t_resp = np.concatenate([t_resp, t_check[worst]])
     log.debug("synthesised %s filter: %d taps, p=%d, in-band bound %.4g", params.kind, params.taps,
               params.lookahead, t_band)
-    return LearningFilter(taps=tuple(float(v) for v in taps), lookahead_steps=params.lookahead, ts_s=ts)
+    filt = LearningFilter(taps=tuple(float(v) for v in taps), lookahead_steps=params.lookahead, ts_s=ts)
+    _SOLVED[key] = filt
+    if len(_SOLVED) > _SOLVED_MAX:
+        _SOLVED.popitem(last=False)
+    return filt
+
+
+def _programme_key(ts_s: float, params: SynthesisParams, *arrays: np.ndarray) -> bytes:
+    """Digest of everything :func:`synthesize_filter`'s programme depends on."""
+    h = hashlib.sha256(repr((ts_s, params)).encode())
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.digest()
