@@ -247,11 +247,30 @@ def correction_least_squares(h: np.ndarray, mismatch: np.ndarray, n_corr: int, n
     # y[j] = sum_i h[M + j - i] m[i] for j = 0..n_err-1 (the free response after the past)
     full = np.convolve(m, h[: m.size + n_err])
     y = full[m.size: m.size + n_err]
-    idx = np.arange(n_err)[:, None] - np.arange(n_corr)[None, :]
-    a = np.where(idx >= 0, h[np.clip(idx, 0, h.size - 1)], 0.0)
-    lhs = np.vstack([a, weight * np.eye(n_corr)])
-    rhs = np.concatenate([-y, np.zeros(n_corr)])
-    return np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+    return -(_correction_gain(h, n_corr, n_err, weight) @ y)
+
+
+#: Gains of :func:`correction_least_squares` by (h, n_corr, n_err, weight): the problem's matrix is
+#: fixed for a loop, so its least-squares solution is a fixed linear map of the free response
+#: (a refit is then a product, not a 450 x 150 solve: ~8 ms each, several per flight).
+_GAINS: dict[bytes, np.ndarray] = {}
+_GAINS_MAX = 16
+
+
+def _correction_gain(h: np.ndarray, n_corr: int, n_err: int, weight: float) -> np.ndarray:
+    """``K`` with ``c = -K y``: the pseudo-inverse of ``[T; w I]``, its first ``n_err`` columns."""
+    h = np.ascontiguousarray(h, dtype=float)
+    key = repr((n_corr, n_err, float(weight))).encode() + h.tobytes()
+    gain = _GAINS.get(key)
+    if gain is None:
+        idx = np.arange(n_err)[:, None] - np.arange(n_corr)[None, :]
+        a = np.where(idx >= 0, h[np.clip(idx, 0, h.size - 1)], 0.0)
+        gain = np.linalg.pinv(np.vstack([a, weight * np.eye(n_corr)]))[:, :n_err]
+        gain.setflags(write=False)
+        if len(_GAINS) >= _GAINS_MAX:
+            _GAINS.pop(next(iter(_GAINS)))
+        _GAINS[key] = gain
+    return gain
 
 
 class RobustFeedforward:

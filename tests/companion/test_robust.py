@@ -16,7 +16,7 @@ from companion.control.certificate import design_feedforward
 from companion.control.learning import flight_tracking_loop
 from companion.control.pipeline import config_for_mode
 from companion.control.profile import DisturbanceProfile
-from companion.control.robust import RobustFeedforward, RobustParams
+from companion.control.robust import RobustFeedforward, RobustParams, correction_least_squares
 from companion.idob import PlanFeedforward, robust_feedforward, synthesis_params
 from lab.inprocess import simulate_payload_hover
 from sitl_stub.params import StubParams
@@ -149,3 +149,23 @@ def test_the_amplitude_prior_is_validated():
         RobustParams(amplitude_sigma_fraction=-0.1)
     with pytest.raises(Exception, match="robust.offset_fade_s"):
         RobustParams(offset_fade_s=0.0)
+
+
+@pytest.mark.parametrize("n_corr, n_err, weight", [(150, 300, 0.01), (20, 20, 0.0), (5, 40, 0.5)])
+def test_correction_is_the_regularised_least_squares_solution(n_corr, n_err, weight):
+    # GIVEN a loop impulse response and a past mismatch (seeded)
+    rng = np.random.default_rng(3)
+    h = np.cumsum(rng.normal(size=400)) * 1e-3
+    mismatch = rng.normal(size=120)
+    # WHEN the correction is computed twice (the second time from the kept gain)
+    first = correction_least_squares(h, mismatch, n_corr, n_err, weight)
+    again = correction_least_squares(h, 2.0 * mismatch, n_corr, n_err, weight)
+    # THEN it is min ||y + T c||^2 + w^2 ||c||^2 solved directly, and linear in the mismatch
+    y = np.convolve(mismatch, h[: mismatch.size + n_err])[mismatch.size: mismatch.size + n_err]
+    idx = np.arange(n_err)[:, None] - np.arange(n_corr)[None, :]
+    t_mat = np.where(idx >= 0, h[np.clip(idx, 0, h.size - 1)], 0.0)
+    direct = np.linalg.lstsq(np.vstack([t_mat, weight * np.eye(n_corr)]), np.r_[-y, np.zeros(n_corr)],
+                             rcond=None)[0]
+    np.testing.assert_allclose(first, direct, rtol=1e-8, atol=1e-10 * np.max(np.abs(direct)))
+    np.testing.assert_allclose(again, 2.0 * direct, rtol=1e-8, atol=1e-10 * np.max(np.abs(direct)))
+    assert not np.any(correction_least_squares(h, np.zeros(10), n_corr, n_err, weight))
