@@ -49,12 +49,24 @@ class Engine:
 _ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
+_single_threaded = False
+
+
 def single_threaded_worker() -> None:
     """Initializer of a campaign worker: one BLAS / OpenMP thread, for libraries loaded before and after."""
+    global _single_threaded
     os.environ.update(_ONE_THREAD_ENV)
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1)
+    _single_threaded = True
+
+
+def _single_threaded_task(fn: Callable, *args: Any) -> Any:
+    """``fn(*args)`` in a worker made single-threaded first (Ray has no pool initializer)."""
+    if not _single_threaded:
+        single_threaded_worker()
+    return fn(*args)
 
 
 class LocalEngine(Engine):
@@ -104,26 +116,40 @@ class RayEngine(Engine):
                     ray.init(num_cpus=workers, log_to_driver=False, include_dashboard=False)
             except Exception as exc:  # ray raises ConnectionError and others
                 raise EngineError(f"cannot start or join Ray{' at ' + address if address else ''}: {exc}") from None
+        self._remote = ray.remote(num_cpus=1)(_single_threaded_task)
         self._refs: list = []
+        self._warming: list = []
+
+    def warm(self, fn: Callable) -> None:
+        # Ray starts its workers when tasks arrive; started now, they import and load the flight
+        # code while the parent does perception (measured: 3.5 s of a 40-sample campaign otherwise).
+        self._warming = [self._remote.remote(fn) for _ in range(self.workers)]
 
     def run_tasks(self, fn, arg_list):
         ray = self._ray
-        remote = ray.remote(num_cpus=1)(fn)
-        refs = [remote.remote(*args) for args in arg_list]
-        self._refs = refs
+        refs = []
+        self._refs = refs  # the tasks not yet collected, for shutdown
+        for args in arg_list:
+            refs.append(self._remote.remote(fn, *args))
         index = {r: i for i, r in enumerate(refs)}
-        pending = list(refs)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
+        while refs:
+            done, rest = ray.wait(refs, num_returns=1)
+            refs[:] = rest
             for r in done:
                 yield index[r], ray.get(r)
 
     def shutdown(self) -> None:
-        for r in self._refs:
-            try:
-                self._ray.cancel(r, force=True)
-            except Exception:  # finished tasks cannot be cancelled
-                pass
+        # Only tasks still running are cancelled: force-cancelling one that has just finished
+        # tripped Ray's own consistency check (2.6x: "Tried to complete task that was not
+        # pending", the driver aborted).
+        refs = self._refs + self._warming
+        if refs:
+            _, running = self._ray.wait(refs, num_returns=len(refs), timeout=0)
+            for r in running:
+                try:
+                    self._ray.cancel(r, force=True)
+                except Exception:  # it finished meanwhile
+                    pass
         if self._owns:
             self._ray.shutdown()
 
