@@ -12,7 +12,8 @@ feed-forward feeds it (calibration in the hover before the command, armed at the
   (zero initial slope: the load is 0.5 % of the weight 40 ms after the onset).
 * False alarms: a no-box hover cut into trials (2 s calibration, then armed for the detector's whole
   fit span), counted per 10 minutes of armed time; then the same with one vertical 1-cos gust
-  (2 m/s, 1 s) per flight starting in the armed window (a conditional rate: per gust-hit window).
+  (2 m/s, 1 s) per flight starting in the armed window (a conditional rate: per gust-hit window),
+  and with one gust drawn from the default world (peak 0-1 m/s, 0.5-2 s) in the window.
 
 Run: ``python -m bench.run onset`` (``--quick``: 2 minutes of hover instead of 10).
 """
@@ -118,8 +119,24 @@ def run(quick: bool) -> list[Row]:
         wind = WindParams(gust_peak_m_s=2.0, gust_duration_s=1.0, gust_start_s=5.2)
         gust_r.append(_residual(cfg, dataclasses.replace(stub, wind=wind), seed=11 + s, t_grasp_s=None,
                                 t_release_s=None, duration_s=9.0))
+    # the default world's gusts (peak 0-1 m/s, 0.5-2 s, seeded draws), each starting in the armed window
+    import random
+
+    rng = random.Random(5)
+    t_arm = k_cmd * ts
+    window_s = n_armed * ts
+    n_wh = 10 if quick else 40
+    wh_r = []
+    for s in range(n_wh):
+        wind = WindParams(gust_peak_m_s=rng.uniform(0.0, 1.0), gust_duration_s=rng.uniform(0.5, 2.0),
+                          gust_start_s=t_arm + rng.uniform(-0.5, window_s))
+        wh_r.append(_residual(cfg, dataclasses.replace(stub, wind=wind), seed=31 + s, t_grasp_s=None,
+                              t_release_s=None, duration_s=t_arm + window_s + 1.0))
     for tag, sp in settings.items():
         fa = sum(_trial(lambda: OnsetDetector(prof, ts, sp), g, 1, k_cmd, n_armed) is not None for g in gust_r)
         rows.append(Row(NAME, f"no box, 2 m/s 1 s gust in the window, threshold {tag}: windows with a false alarm",
                         fa / n_gust, "fraction"))
+        fa = sum(_trial(lambda: OnsetDetector(prof, ts, sp), g, 1, k_cmd, n_armed) is not None for g in wh_r)
+        rows.append(Row(NAME, f"no box, a default-world gust (0-1 m/s, 0.5-2 s) in the window, threshold {tag}: "
+                        "windows with a false alarm", fa / n_wh, "fraction"))
     return rows
