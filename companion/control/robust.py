@@ -144,8 +144,12 @@ class RobustParams:
     refit_stretches : tuple of float
         Time-scale factors of the transient tried by the refit. Default (0.5 .. 1.5).
     stretch_evidence : float
-        A stretch other than 1 is flown only if it lowers the fit's squared error by more than this
-        times the residual's variance. Default 20.
+        Another stretch or ramp shape than the one flown is taken only if it lowers the fit's cost
+        (squared error over the residual's variance, plus the amplitude prior) by more than this.
+        Default 4, range [0, 1e6]. Chosen on the default world (N = 200, seeds 7 and 3: the
+        median ratio against cdob 0.56 -> 0.52 and 0.55 -> 0.51 from 20, worse fractions equal or
+        lower; 1 lets the hypothesis chatter) and checked on seed 11 (0.57 -> 0.52, worse 1 %
+        both).
     settle_s : float
         After the (refitted) transient plus this, the carry is settled. Default 0.5 s.
     carry_average_s : float
@@ -199,7 +203,7 @@ class RobustParams:
     error_horizon_s: float = param(3.0, "s", 0.0, 20.0, lo_open=True)
     correction_weight_m_n: float = param(0.01, "m/N", 0.0, 1.0)
     refit_stretches: tuple[float, ...] = (0.5, 0.7, 0.85, 1.0, 1.2, 1.5)
-    stretch_evidence: float = param(20.0, "1", 0.0, 1e6)
+    stretch_evidence: float = param(4.0, "1", 0.0, 1e6)
     settle_s: float = param(0.5, "s", 0.0, 10.0)
     carry_average_s: float = param(1.0, "s", 0.0, 10.0, lo_open=True)
     release_window_s: float = param(1.5, "s", 0.0, 5.0, lo_open=True)
