@@ -8,8 +8,9 @@ feed-forward feeds it (calibration in the hover before the command, armed at the
 * Detection delay: classes 0.1..0.5 kg (smoothstep over 1 s, no onset delay, so the true onset is
   the grasp command), seeds 1..3, at the default threshold and at the threshold the rule
   :func:`~companion.control.sync.threshold_for_false_alarm_rate` gives for 1 false alarm per
-  10 minutes. The issue's 40 ms target is reported against it; it is not reachable on this shape
-  (zero initial slope: the load is 0.5 % of the weight 40 ms after the onset).
+  10 minutes, and at the threshold the robust feed-forward flies (``RobustParams.sync``). The
+  issue's 40 ms target is reported against them; it is not reachable on this shape (zero initial
+  slope: the load is 0.5 % of the weight 40 ms after the onset).
 * False alarms: a no-box hover cut into trials (2 s calibration, then armed for the detector's whole
   fit span), counted per 10 minutes of armed time; then the same with one vertical 1-cos gust
   (2 m/s, 1 s) per flight starting in the armed window (a conditional rate: per gust-hit window),
@@ -72,6 +73,7 @@ def run(quick: bool) -> list[Row]:
     import statistics
 
     from companion.control.pipeline import PipelineConfig
+    from companion.control.robust import RobustParams
     from companion.control.profile import DisturbanceProfile
     from companion.control.sync import OnsetDetector, SyncParams, threshold_for_false_alarm_rate
     from sitl_stub.params import StubParams, WindParams
@@ -80,7 +82,9 @@ def run(quick: bool) -> list[Row]:
     ts = cfg.sample_time_s
     base = SyncParams()
     thr_rule = threshold_for_false_alarm_rate(TARGET_FA_PER_10_MIN, base, ts)
-    settings = {"default": base, "rule": dataclasses.replace(base, threshold=thr_rule)}
+    flown = RobustParams().sync  # what the robust feed-forward arms
+    settings = {"default": base, "rule": dataclasses.replace(base, threshold=thr_rule),
+                f"flown by idob ({flown.threshold:g})": flown}
     n_armed = int(round((base.fit_s + base.lookback_s + base.window_s) / ts))
     rows = [Row(NAME, f"threshold from the rule ({TARGET_FA_PER_10_MIN:g} FA / 10 min)", thr_rule, "chi2"),
             Row(NAME, "threshold default", base.threshold, "chi2")]
