@@ -72,7 +72,8 @@ def robust_feedforward(feedforward: PlanFeedforward, pipeline_config: Any, param
     """A fresh :class:`~companion.control.robust.RobustFeedforward` flying ``feedforward``'s plan.
 
     One per flight (it keeps the flight's evidence). ``pipeline_config`` is the flight's (the
-    plan's nominal loop, the vehicle's mass and motor lag); ``params`` a ``RobustParams``.
+    plan's nominal loop, the vehicle's mass and motor lag); ``params`` a ``RobustParams`` (default:
+    the configuration's ``robust``).
     """
     from companion.control.learning import flight_tracking_loop
     from companion.control.robust import RobustFeedforward
@@ -80,7 +81,8 @@ def robust_feedforward(feedforward: PlanFeedforward, pipeline_config: Any, param
     veh = pipeline_config.vehicle
     loop = flight_tracking_loop(pipeline_config, actuator_time_constant_s=veh.motor_time_constant_s)
     return RobustFeedforward(feedforward.plan, feedforward.carry_steps, loop=loop, mass_kg=veh.mass_kg,
-                             motor_time_constant_s=veh.motor_time_constant_s, params=params)
+                             motor_time_constant_s=veh.motor_time_constant_s,
+                             params=pipeline_config.robust if params is None else params)
 
 
 @dataclass(frozen=True)

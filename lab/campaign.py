@@ -88,6 +88,9 @@ class CampaignSettings:
     progress: bool = True
     figures: bool = True
     extra: dict = field(default_factory=dict)
+    #: The base of every mode's configuration (``companion.control.settings.PipelineConfig``; None:
+    #: the defaults); each mode sets its observer and, for the DOB modes, its DOB on top.
+    pipeline: Any = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.n <= 1_000_000:
@@ -129,12 +132,13 @@ def thrust_noise_pct(t_s: np.ndarray, thrust_norm: np.ndarray, t_grasp_s: float,
     return float(100.0 * np.std(th[sel]) / mean) if mean > 0.0 else math.nan
 
 
-def _fly(mode: str, world: WorldSample, seed: int, box: bool, plan: Any, timing: tuple[float, float, float]):
+def _fly(mode: str, world: WorldSample, seed: int, box: bool, plan: Any, timing: tuple[float, float, float],
+         pipeline: Any = None):
     from companion.control.pipeline import config_for_mode
     from lab.inprocess import simulate_payload_hover
 
     t_grasp, t_release, duration = timing
-    cfg = config_for_mode(feedback_mode(mode))
+    cfg = config_for_mode(feedback_mode(mode), pipeline)
     if box and plan is not None and mode in ROBUST_MODES:
         from companion.idob import robust_feedforward
 
@@ -148,20 +152,23 @@ def _fly(mode: str, world: WorldSample, seed: int, box: bool, plan: Any, timing:
 
 
 def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plans: dict, perception: dict,
-               timing: tuple[float, float, float], keep_signals: bool = False) -> dict:
+               timing: tuple[float, float, float], keep_signals: bool = False, pipeline: Any = None) -> dict:
     """Fly every mode of one sample and each feedback loop's no-box run (a pure task function).
+
+    ``pipeline`` is the base configuration (:attr:`CampaignSettings.pipeline`).
 
     Returns ``{"sample", "flights": [...], "signals": {run: OfflineResult} (if asked)}``.
     """
     w = WorldSample(**world)
     t_grasp, t_release, _ = timing
     lo, hi = t_grasp, t_release + RELEASE_WINDOW_S
-    nobox = {fb: _fly(fb, w, seed, False, None, timing)[0] for fb in sorted({feedback_mode(m) for m in modes})}
+    nobox = {fb: _fly(fb, w, seed, False, None, timing, pipeline)[0]
+             for fb in sorted({feedback_mode(m) for m in modes})}
     flights, signals = [], {}
     for fb, r in nobox.items():
         signals[f"{fb}-nobox"] = r
     for mode in modes:
-        r, robust = _fly(mode, w, seed, True, plans.get(mode), timing)
+        r, robust = _fly(mode, w, seed, True, plans.get(mode), timing, pipeline)
         ref = nobox[feedback_mode(mode)]
         sel = (r.t_s >= lo) & (r.t_s <= hi)
         diff = np.abs(r.e_z_m - ref.e_z_m)[sel]
@@ -210,7 +217,7 @@ class _Perception:
 
         self.carry_s = settings.t_release_s - settings.t_grasp_s
         self.predictor = load_predictor(settings.weights, self.carry_s)
-        self.pipeline = config_for_mode(IMAGE_LOOP)
+        self.pipeline = config_for_mode(IMAGE_LOOP, settings.pipeline)
         self.cache: dict[tuple[int, str, str], Any] = {}
         self.plan_keys = {_plan_key(m) for m in settings.modes if m in IMAGE_MODES}
 
@@ -337,7 +344,8 @@ def _tasks(settings: CampaignSettings, dist: dict, perception: _Perception | Non
     for i in range(settings.n):
         w = sample_world(dist, settings.seed, i, t_grasp_s=settings.t_grasp_s, t_release_s=settings.t_release_s)
         rec, plans = perception.perceive(settings.seed, i, w) if perception else ({}, {})
-        yield i, rec, (i, w.to_dict(), flight_seed(settings.seed, i), settings.modes, plans, rec, timing)
+        yield i, rec, (i, w.to_dict(), flight_seed(settings.seed, i), settings.modes, plans, rec, timing, False,
+                       settings.pipeline)
 
 
 def run_campaign(settings: CampaignSettings) -> dict:
@@ -346,6 +354,7 @@ def run_campaign(settings: CampaignSettings) -> dict:
     Ctrl-C stops it: the finished flights are kept and a partial report is written.
     """
     from lab.engines import make_engine
+    from mavkit.config import to_mapping
 
     t0 = time.perf_counter()
     out = settings.out_dir
@@ -399,7 +408,8 @@ def run_campaign(settings: CampaignSettings) -> dict:
                      "world_file": str(settings.world_path or "warehouse (default)"), "engine": settings.engine,
                      "workers": engine.workers, "ray_address": settings.ray_address, "t_grasp_s": settings.t_grasp_s,
                      "t_release_s": settings.t_release_s, "duration_s": settings.duration_s,
-                     "interrupted": interrupted, "samples_done": len(results)},
+                     "interrupted": interrupted, "samples_done": len(results),
+                     "pipeline": None if settings.pipeline is None else to_mapping(settings.pipeline)},
         "world": dist,
         "flights": flights,
         "summary": summary,
@@ -436,7 +446,13 @@ def replay_sample(run_dir: Path, sample: int, *, weights: Path | None = None) ->
     if not 0 <= sample < int(st["n"]):
         raise ValueError(f"sample {sample} is outside 0..{int(st['n']) - 1}")
     world_file = st["world_file"]
-    settings = CampaignSettings(out_dir=Path(run_dir), n=int(st["n"]), seed=int(st["seed"]), modes=tuple(st["modes"]),
+    pipeline = None
+    if st.get("pipeline") is not None:
+        from companion.control.settings import PipelineConfig
+        from mavkit.config import from_mapping
+
+        pipeline = from_mapping(PipelineConfig, st["pipeline"])
+    settings = CampaignSettings(pipeline=pipeline, out_dir=Path(run_dir), n=int(st["n"]), seed=int(st["seed"]), modes=tuple(st["modes"]),
                                 world_path=None if world_file.startswith("warehouse (default)") else Path(world_file),
                                 weights=weights, t_grasp_s=st["t_grasp_s"], t_release_s=st["t_release_s"],
                                 duration_s=st["duration_s"])
@@ -445,7 +461,8 @@ def replay_sample(run_dir: Path, sample: int, *, weights: Path | None = None) ->
     needs_images = any(m in IMAGE_MODES for m in settings.modes)
     rec, plans = _Perception(settings).perceive(settings.seed, sample, w) if needs_images else ({}, {})
     res = fly_sample(sample, w.to_dict(), flight_seed(settings.seed, sample), settings.modes, plans, rec,
-                     (settings.t_grasp_s, settings.t_release_s, settings.duration_s), keep_signals=True)
+                     (settings.t_grasp_s, settings.t_release_s, settings.duration_s), keep_signals=True,
+                     pipeline=settings.pipeline)
     folder = Path(run_dir) / f"sample_{sample}"
     folder.mkdir(parents=True, exist_ok=True)
     for name, r in res["signals"].items():

@@ -42,14 +42,14 @@ class ConfigError(ValueError):
     """A configuration value or key is invalid (the message says which and why)."""
 
 
-def _coerce(name: str, annotation: Any, value: Any) -> Any:
+def _coerce(name: str, annotation: Any, value: Any, base: Any = None) -> Any:
     origin = typing.get_origin(annotation)
     if dataclasses.is_dataclass(annotation) and isinstance(annotation, type):
         if dataclasses.is_dataclass(value):
             return value
         if not isinstance(value, Mapping):
             raise ConfigError(f"{name}: expected a table, got {type(value).__name__}")
-        return from_mapping(annotation, value, _prefix=f"{name}.")
+        return from_mapping(annotation, value, _prefix=f"{name}.", _base=base)
     if origin is tuple:
         args = typing.get_args(annotation)
         if not isinstance(value, (list, tuple)):
@@ -91,13 +91,16 @@ def _coerce(name: str, annotation: Any, value: Any) -> Any:
     return value
 
 
-def from_mapping(cls: type[T], mapping: Mapping[str, Any], *, _prefix: str = "") -> T:
+def from_mapping(cls: type[T], mapping: Mapping[str, Any], *, _prefix: str = "", _base: Any = None) -> T:
     """Build the frozen dataclass ``cls`` from ``mapping``.
 
     Parameters
     ----------
     cls : dataclass type
-        The parameter class; fields absent from ``mapping`` keep their defaults.
+        The parameter class; fields absent from ``mapping`` keep their defaults. A nested table
+        starts from the enclosing field's own default, which may differ from its class's (a
+        ``sync: SyncParams = field(default_factory=lambda: SyncParams(threshold=12.0))`` given only
+        another key keeps threshold 12).
     mapping : mapping of str to value
         Typically a TOML table.
 
@@ -121,13 +124,22 @@ def from_mapping(cls: type[T], mapping: Mapping[str, Any], *, _prefix: str = "")
             f"accepted: {', '.join(sorted(fields))}"
         )
     hints = typing.get_type_hints(cls)
-    kwargs = {k: _coerce(_prefix + k, hints[k], v) for k, v in mapping.items()}
+    kwargs = {k: _coerce(_prefix + k, hints[k], v, _field_default(fields[k])) for k, v in mapping.items()}
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(_base, **kwargs) if isinstance(_base, cls) else cls(**kwargs)
     except ConfigError:
         raise
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{_prefix or cls.__name__}: {exc}") from None
+
+
+def _field_default(f: dataclasses.Field) -> Any:
+    """The field's default value (its factory called), or None without one."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
 
 
 def read_toml(path: str | Path, *, tables: tuple[str, ...] | None = None) -> dict[str, Any]:

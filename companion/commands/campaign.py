@@ -38,6 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--engine", choices=("local", "ray"), default="local", help="local process pool or Ray")
     p.add_argument("--ray-address", default=None, metavar="ADDR", help="join this Ray cluster (default: local Ray)")
     p.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
+    p.add_argument("--config", type=Path, default=None, metavar="TOML",
+                   help="table [pipeline]: the base of every mode's configuration, e.g. [pipeline.robust] "
+                        "min_snr = 5 (each mode still sets its observer and, for the DOB modes, its DOB)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="no PNG figures")
     p.add_argument("--replay-sample", nargs=2, metavar=("DIR", "I"), default=None,
@@ -65,7 +68,17 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--out DIR is required")
         from lab.campaign import CampaignSettings, run_campaign
 
-        settings = CampaignSettings(out_dir=args.out, n=args.n, seed=args.seed,
+        pipeline = None
+        if args.config is not None:
+            from companion.control.settings import PipelineConfig
+            from mavkit.config import from_mapping, read_toml
+
+            table = read_toml(args.config, tables=("pipeline",)).get("pipeline", {})
+            try:
+                pipeline = from_mapping(PipelineConfig, table)
+            except ValueError as exc:
+                raise ValueError(f"{args.config}: {exc}") from None
+        settings = CampaignSettings(pipeline=pipeline, out_dir=args.out, n=args.n, seed=args.seed,
                                     modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
                                     world_path=args.world, workers=args.workers, engine=args.engine,
                                     ray_address=args.ray_address, weights=args.weights,

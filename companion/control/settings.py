@@ -16,6 +16,7 @@ from companion.control.dob import DobParams
 from companion.control.hte import HteParams
 from companion.control.indi import IndiParams
 from companion.control.profile import DisturbanceProfile
+from companion.control.robust_settings import RobustParams
 from companion.control.thrust import ThrustLimits
 from mavkit.config import check_ranges, param
 
@@ -137,6 +138,9 @@ class PipelineConfig:
         The companion's prior about the box's load (shape, transient, expected delays):
         ``[pipeline.profile]``; the image-based DOB builds its output-disturbance profile from it.
         The component parameters.
+    robust : RobustParams
+        The robust image-based DOB (``idob``): onset detection, refits, the monitor and the gates
+        (``[pipeline.robust]``, ``[pipeline.robust.sync]``); unused by the other modes.
     """
 
     observer: Literal["none", "cdob", "hte", "indi"] = "cdob"
@@ -154,6 +158,7 @@ class PipelineConfig:
     thrust_limits: ThrustLimits = field(default_factory=ThrustLimits)
     safety: SafetyLimits = field(default_factory=SafetyLimits)
     profile: DisturbanceProfile = field(default_factory=DisturbanceProfile)
+    robust: RobustParams = field(default_factory=RobustParams)
 
     def __post_init__(self) -> None:
         if self.observer not in OBSERVERS:

@@ -209,10 +209,23 @@ def test_hte_mode_raises_hover_thrust_with_a_payload():
 
 @pytest.mark.parametrize(("mapping", "match"), [({"observer": "kalman"}, "observer"),
                                                 ({"dob": {"q_order": 0}}, "q_order"),
-                                                ({"gains": {}}, "unknown key")])
+                                                ({"gains": {}}, "unknown key"),
+                                                ({"robust": {"min_snrr": 5.0}}, "robust.min_snrr"),
+                                                ({"robust": {"sync": {"threshold": 1.0}}}, "threshold")])
 def test_bad_config_is_refused(mapping, match):
     with pytest.raises(ConfigError, match=match):
         from_mapping(PipelineConfig, mapping)
+
+
+def test_robust_settings_come_from_the_pipeline_table_keeping_their_own_defaults():
+    # GIVEN a [pipeline.robust] table that sets one gate and one detector key
+    cfg = from_mapping(PipelineConfig, {"robust": {"min_snr": 5.0, "sync": {"threshold": 15.0}}})
+    # THEN the robust feed-forward's settings carry them, and the detector's other keys keep the
+    # robust feed-forward's defaults (not SyncParams' own: its amplitude bound stays)
+    default = PipelineConfig().robust
+    assert cfg.robust.min_snr == 5.0 and cfg.robust.sync.threshold == 15.0
+    assert cfg.robust.sync.max_scale == default.sync.max_scale is not None
+    assert cfg.robust.stretch_evidence == default.stretch_evidence
 
 
 def test_thrust_model_maps_and_clips():

@@ -169,3 +169,16 @@ def test_correction_is_the_regularised_least_squares_solution(n_corr, n_err, wei
     np.testing.assert_allclose(first, direct, rtol=1e-8, atol=1e-10 * np.max(np.abs(direct)))
     np.testing.assert_allclose(again, 2.0 * direct, rtol=1e-8, atol=1e-10 * np.max(np.abs(direct)))
     assert not np.any(correction_least_squares(h, np.zeros(10), n_corr, n_err, weight))
+
+
+def test_the_flights_robust_settings_come_from_its_pipeline_config(plan):
+    # GIVEN a flight configuration whose [pipeline.robust] gate is raised past the plan's load
+    gated = dataclasses.replace(CFG, robust=RobustParams(min_snr=100.0))
+    # WHEN the robust feed-forward is built for it, and flown
+    ff = robust_feedforward(plan, gated)
+    fly(ff)
+    # THEN it carries that configuration's settings (an explicit params argument still wins), and
+    # the gate decided: the load is too small to time against 100 sigmas, feedback only
+    assert ff.p is gated.robust
+    assert robust_feedforward(plan, gated, RobustParams()).p.min_snr == RobustParams().min_snr
+    assert not ff.present and any("too small to time" in e[1] for e in ff.events)

@@ -158,3 +158,50 @@ def test_head_to_head_pairs_two_modes_sample_by_sample():
     assert h["lower_fraction"] == pytest.approx(1 / 3) and h["higher_fraction"] == pytest.approx(1 / 3)
     # AND a mode never flown gives nothing
     assert head_to_head(fl, "idob", "cdob") is None
+
+
+def _cli(*argv):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "companion.cli", "campaign", *map(str, argv)], capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_config_file_is_the_base_of_every_mode_and_replays_with_the_campaign(tmp_path):
+    # GIVEN a [pipeline] table that gates every box out of the robust feed-forward
+    cfg = tmp_path / "gated.toml"
+    cfg.write_text("[pipeline.robust]\nmin_snr = 100.0\n")
+    out = tmp_path / "gated"
+    # WHEN a campaign is flown with it
+    proc = _cli("--out", out, "--n", "2", "--seed", "11", "--modes", "cdob,idob", "--workers", "1", "--config", cfg,
+                "--no-progress", "--no-figures")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads((out / "campaign.json").read_text())
+    # THEN it is recorded, and every idob flight followed it (feedback only: the same as cdob)
+    assert doc["settings"]["pipeline"]["robust"]["min_snr"] == 100.0
+    flights = {(f["mode"], f["sample"]): f for f in doc["flights"]}
+    checked = 0
+    for i in range(2):
+        ff = flights[("idob", i)]
+        if ff["world"]["missed_grasp"] or not ff["feedforward"]:
+            continue
+        checked += 1
+        assert any("too small to time" in e[1] for e in ff["robust"]["events"])
+        assert ff["box_induced_peak_m"] == pytest.approx(flights[("cdob", i)]["box_induced_peak_m"], abs=1e-9)
+    assert checked >= 1
+    # AND a sample flown again alone uses the campaign's configuration
+    folder = replay_sample(out, 0)
+    again = {f["mode"]: f for f in json.loads((folder / "flights.json").read_text())["flights"]}
+    assert again["idob"]["box_induced_peak_m"] == pytest.approx(flights[("idob", 0)]["box_induced_peak_m"], rel=1e-12)
+
+
+@pytest.mark.parametrize("text, match", [("[pipeline.robust]\nmin_snrr = 5.0\n", "min_snrr"),
+                                         ("[pipeline.robust]\nmin_snr = -1.0\n", "min_snr"),
+                                         ("[mission]\ngrasp_time_s = 5.0\n", "mission")])
+def test_bad_config_file_is_refused_with_its_name(tmp_path, text, match):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    proc = _cli("--out", tmp_path / "x", "--n", "1", "--config", cfg, "--no-progress", "--no-figures")
+    assert proc.returncode == 2 and match in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "x" / "campaign.json").exists()
