@@ -27,6 +27,17 @@ def freq_points(n=60):
     return w, np.exp(1j * w * TS)
 
 
+def response(abcd, z):
+    """``C (z I - A)^-1 B + D`` of a SISO state space by a direct solve at each point of ``z``.
+
+    (python-control's ``__call__`` on these 6-state realisations loses about 1e-6 relative near
+    z = 1 with some slycot builds; a plain solve keeps 1e-10.)
+    """
+    a, b, c, d = (np.asarray(m, dtype=float) for m in abcd)
+    eye = np.eye(a.shape[0])
+    return np.array([complex((c @ np.linalg.solve(zi * eye - a, b))[0, 0] + d[0, 0]) for zi in np.atleast_1d(z)])
+
+
 def plant_step(x, f_net_n):
     """Exact ZOH step of 1/(m s^2) with the net force held over the period."""
     a, b, _, _ = nominal_plant_zoh(M, TS)
@@ -63,24 +74,22 @@ def test_delay_q_recovers_constant_input_disturbance_in_two_steps():
 def test_lowpass_matrices_match_their_transfer_functions(params):
     # GIVEN a low-pass DOB and, independently, G_zoh = c2d(1/(m s^2)) from python-control
     dob = ConventionalDob(params, mass_kg=M, sample_time_s=TS)
-    q = ct.ss(*dob.q_filter(), TS)
-    d = ct.ss(*dob.plant_inverse(), TS)
     g = ct.c2d(ct.tf([1.0], [M, 0.0, 0.0]), TS, method="zoh")
     w, z = freq_points()
-    qz = np.array([complex(q(zi)) for zi in z])
+    qz = response(dob.q_filter(), z)
     # THEN D G_zoh = Q at every frequency (D is Q times the exact plant inverse)
-    dg = np.array([complex(d(zi) * g(zi)) for zi in z])
+    dg = response(dob.plant_inverse(), z) * np.array([complex(g(zi)) for zi in z])
     assert np.allclose(dg, qz, rtol=1e-6, atol=1e-9)
     # AND Q has unit DC gain, no direct term, and 1 - Q vanishes like w^q_type at DC
     aq, bq, cq, _ = dob.q_filter()
     assert float((cq @ np.linalg.solve(np.eye(aq.shape[0]) - aq, bq))[0, 0]) == pytest.approx(1.0, abs=1e-12)
     assert dob.q_filter()[3][0, 0] == 0.0
     wl = np.logspace(-1.5, -0.5, 8)
-    lo = np.abs(1.0 - np.array([complex(q(np.exp(1j * wi * TS))) for wi in wl]))
+    lo = np.abs(1.0 - response(dob.q_filter(), np.exp(1j * wl * TS)))
     slope = np.polyfit(np.log(wl), np.log(lo), 1)[0]
     assert slope == pytest.approx(params.q_type, abs=0.1)
     # AND Q has zeros at z = -1 (1 + nyquist zeros), so D is stable and bounded at Nyquist
-    assert abs(complex(q(-1.0))) < 1e-9
+    assert abs(response(dob.q_filter(), -1.0)[0]) < 1e-9
     assert np.all(np.abs(np.linalg.eigvals(dob.plant_inverse()[0])) < 1.0)
     # AND Q's poles are the prototype's poles mapped by exp(s Ts)
     wc = 2 * math.pi * params.q_bandwidth_hz
