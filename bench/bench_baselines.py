@@ -58,8 +58,9 @@ def measure(mode: str, seed: int = 1, *, noise: bool = True, cfg: object = None)
 
 #: Seeds the Q rule must hold on (every one of them, not their mean).
 RULE_SEEDS = (1, 2, 3, 4, 5)
-#: Q shapes the rule compares (order n, type min(3, n - 1), Nyquist zeros), binomial poles.
-RULE_SHAPES = tuple((n, min(3, n - 1), r) for n in (3, 4, 5, 6) for r in (0, 1))
+#: Q shapes the rule compares (pole kind, order n, type 1..min(3, n - 1), Nyquist zeros).
+RULE_SHAPES = tuple((kind, n, k, r) for kind in ("binomial", "butterworth") for n in (2, 3, 4, 5, 6)
+                    for k in range(1, min(3, n - 1) + 1) for r in (0, 1))
 
 
 def nobox_thrust_noise_pct(mode: str, q_bandwidth_hz: float, seed: int = 1, **dob: object) -> float:
@@ -126,8 +127,8 @@ def select_q(mode: str, seed: int = 1) -> list[dict]:
     from companion.control.pipeline import MODE_DOB, config_for_mode
 
     rows = []
-    for order, q_type, nyq in RULE_SHAPES:
-        shape = {"q_kind": "binomial", "q_order": order, "q_type": q_type, "q_nyquist_zeros": nyq}
+    for kind, order, q_type, nyq in RULE_SHAPES:
+        shape = {"q_kind": kind, "q_order": order, "q_type": q_type, "q_nyquist_zeros": nyq}
         bw, pct = widest_q_bandwidth_hz(mode, **shape)
         dob = dataclasses.replace(MODE_DOB[mode], q_bandwidth_hz=bw, **shape)
         fig = measure(mode, seed, cfg=config_for_mode(mode, dob=dob))
@@ -151,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.select:
         for mode in ("cdob-paper", "cdob-vel", "cdob-acc"):
             for r in select_q(mode, args.seed):
-                print(f"{mode:12s} order {r['q_order']} type {r['q_type']} nyq {r['q_nyquist_zeros']}: widest Q "
+                print(f"{mode:12s} {r['q_kind']:11s} order {r['q_order']} type {r['q_type']} nyq {r['q_nyquist_zeros']}: widest Q "
                       f"{r['q_bandwidth_hz']:.1f} Hz, worst seed {r['worst_noise_pct']:.2f} %"
                       f"{'' if r['meets'] else ' (NO bandwidth meets 2 %)'}, box peak {1000 * r['box_peak_m']:.1f} mm"
                       f"{' CRASHED' if r['crashed'] else ''}", flush=True)

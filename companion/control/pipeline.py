@@ -549,8 +549,8 @@ MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "i
 #: does; ``cdob-vel`` and ``cdob-acc`` from the vertical velocity and the measured acceleration.
 #: Selection rule (one rule for every variant,
 #: ``python -m bench.bench_baselines --select``, the stub's default sensor noise, calibrated on a
-#: real hover: docs/noise_calibration.md): for each Q shape (binomial; order 3-6, type
-#: min(3, order - 1); 0 or 1 extra Nyquist zero) the widest bandwidth (0.1 Hz steps) whose
+#: real hover: docs/noise_calibration.md): for each Q shape (binomial or Butterworth poles; order
+#: 2-6; type 1 to min(3, order - 1); 0 or 1 extra Nyquist zero) the widest bandwidth (0.1 Hz steps) whose
 #: steady no-box hover thrust noise stays <= 2 % of hover on EVERY one of seeds 1-5; of those
 #: the shape with the smallest box-induced peak (0.5 kg box, seed 1); ``cdob`` flies the variant
 #: with the smallest peak among those meeting the budget. A second condition bounds the bandwidth
@@ -562,9 +562,11 @@ MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "i
 #: ``python -m bench.run link_delay``) is part of this DOB: with it 1.4 Hz holds 0.943-0.965 m with
 #: 20 ms each way and 0.912-0.947 m with 30 % loss and 5 ms jitter added (10 seeds), 0.80-0.92 m
 #: under 80 ms of jitter each way (5 seeds; ``python -m bench.run link_soak``).
-#: Measured: cdob-vel order 4 type 3 1.4 Hz, cdob-paper order 4 type 3 0.7 Hz (1.78 %, 111 mm);
-#: cdob-acc meets it at no bandwidth >= 0.1 Hz (2.1-3.9 % at 0.1 Hz with every shape, the
-#: IMU's vibration) and keeps 3.0 Hz, the rule's choice on the legacy low-vibration noise
+#: Measured: cdob-vel binomial order 4 type 3 1.4 Hz (next: binomial order 3 type 2 at 2.8 Hz,
+#: 24 mm; Butterworth poles and type 1 are worse: type 1 leaves 0.1-0.3 m even at 6 Hz), cdob-paper
+#: binomial order 4 type 3 0.7 Hz (1.78 %, 111 mm); cdob-acc meets it only with type-1 shapes at
+#: 0.1-0.2 Hz, which crash with the box (type 2-3: 2.1-3.9 % at 0.1 Hz, the IMU's vibration), and
+#: keeps 3.0 Hz, the rule's choice on the legacy low-vibration noise
 #: (``--sensor-noise legacy``), selectable but not ``cdob``. So ``cdob`` is the velocity DOB
 #: (vz is in LOCAL_POSITION_NED, so live MAVLink flights need no fallback).
 MODE_DOB: dict[str, DobParams] = {
