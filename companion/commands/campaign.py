@@ -40,7 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
     p.add_argument("--config", type=Path, default=None, metavar="TOML",
                    help="table [pipeline]: the base of every mode's configuration, e.g. [pipeline.robust] "
-                        "min_snr = 5 (each mode still sets its observer and, for the DOB modes, its DOB)")
+                        "min_snr = 3 (each mode still sets its observer and, for the DOB modes, its DOB)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="no PNG figures")
     p.add_argument("--replay-sample", nargs=2, metavar=("DIR", "I"), default=None,

@@ -87,7 +87,11 @@ class RobustParams:
         Length of the plan's load -> ``d_f`` impulse response used to re-plan. Default 8 s.
     min_snr : float
         A predicted load below this many standard deviations of the residual (estimated in the
-        hover before the grasp) is too small to time: fly the feedback loop only. Default 3.
+        hover before the grasp) is too small to time: fly the feedback loop only. Default 5
+        (measured on the default world, N = 200, seeds 7 / 3 / 11 / 19, the last not used to
+        choose: at 3 idob was worse than cdob in 1.5 / 0.5 / 1.0 / 1.0 % of samples, at 5 in
+        0.5 / 0 / 0 / 0 %, the one left a misclassified box; the median ratio 0.53 -> 0.58,
+        0.51 -> 0.59, 0.52 -> 0.56, 0.50 -> 0.53). Range [0, 100].
     absent_scale : float
         A carried load (measured in the settled carry) below this fraction of the predicted one:
         the detection was a false alarm on a missed grasp, cancel. Default 0.4.
@@ -136,7 +140,7 @@ class RobustParams:
     monitor_tolerance: float = param(1.0, "1", 0.0, 1.0)
     monitor_threshold: float = param(3.0, "1", 0.5, 100.0)
     wait_for_evidence: bool = True
-    min_snr: float = param(3.0, "1", 0.0, 100.0)
+    min_snr: float = param(5.0, "1", 0.0, 100.0)
     absent_scale: float = param(0.4, "1", 0.0, 1.0)
 
     def __post_init__(self) -> None:

@@ -219,11 +219,11 @@ def test_bad_config_is_refused(mapping, match):
 
 def test_robust_settings_come_from_the_pipeline_table_keeping_their_own_defaults():
     # GIVEN a [pipeline.robust] table that sets one gate and one detector key
-    cfg = from_mapping(PipelineConfig, {"robust": {"min_snr": 5.0, "sync": {"threshold": 15.0}}})
+    cfg = from_mapping(PipelineConfig, {"robust": {"min_snr": 6.0, "sync": {"threshold": 15.0}}})
     # THEN the robust feed-forward's settings carry them, and the detector's other keys keep the
     # robust feed-forward's defaults (not SyncParams' own: its amplitude bound stays)
     default = PipelineConfig().robust
-    assert cfg.robust.min_snr == 5.0 and cfg.robust.sync.threshold == 15.0
+    assert cfg.robust.min_snr == 6.0 != default.min_snr and cfg.robust.sync.threshold == 15.0
     assert cfg.robust.sync.max_scale == default.sync.max_scale is not None
     assert cfg.robust.stretch_evidence == default.stretch_evidence
 

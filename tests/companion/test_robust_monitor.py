@@ -27,6 +27,9 @@ LOOP = flight_tracking_loop(CFG, actuator_time_constant_s=CFG.vehicle.motor_time
 SIGMA = 0.2                    # N, about the stub's force residual noise
 #: The requirement: never worse than the feedback baseline by more than this.
 WORSE_BY = 1.10
+#: The class-2 worlds below carry a load under the default SNR gate (5 residual sigmas): flown at
+#: 3 sigmas, so the feed-forward is flown and its release handling is what is tested.
+FLOWN = 3.0
 
 
 def ramp(n: int = 80, size: float = -2.0) -> np.ndarray:
@@ -88,8 +91,8 @@ def test_a_ramp_taken_for_a_cut_is_caught(class2_plan):
     assert w.shape == "linear" and w.box_class == 2
     plan = class2_plan
     cdob = peak(None)
-    blind = robust_feedforward(plan, CFG, RobustParams(monitor=False))
-    watched = robust_feedforward(plan, CFG)
+    blind = robust_feedforward(plan, CFG, RobustParams(monitor=False, min_snr=FLOWN))
+    watched = robust_feedforward(plan, CFG, RobustParams(min_snr=FLOWN))
     p_blind, p_watched = peak(blind), peak(watched)
     # WHEN flown without the monitor THEN the cut is flown and the release is worse than cdob's by more than 10 %
     assert blind.release_kind == "step"
@@ -113,7 +116,7 @@ def test_an_early_release_onset_is_refitted(class2_plan):
     # 0.26 s after the command, whose onset the ramp detector estimates about 0.2 s early)
     w, peak = campaign_world(3, 84)
     assert w.shape == "linear" and w.box_class == 2
-    ff = robust_feedforward(class2_plan, CFG)
+    ff = robust_feedforward(class2_plan, CFG, RobustParams(min_snr=FLOWN))
     p, cdob = peak(ff), peak(None)
     # WHEN flown THEN the release onset is refitted to within the onset tolerance (8 steps) of the
     # true 26 steps and the peak is not worse than cdob's (it was 1.17x with the detection's onset)
