@@ -9,7 +9,7 @@ physics step carries the remainder to the next call.
 
 Determinism: the physics is plain float64 arithmetic and the estimator noise comes from a
 generator seeded with ``seed``; the same seed and the same call sequence give bit-identical
-results.
+results. The noise sequence restarts from the seed at each arming (:meth:`Simulator.set_armed`).
 
 Compiled kernels are cached on disk by numba (``cache=True``): a cold start compiles for about
 4 s, a warm one loads in well under a second. Numba does not notice edits to kernels in other
@@ -234,8 +234,17 @@ class Simulator:
         return self._armed
 
     def set_armed(self, armed: bool) -> None:
-        """Arm or disarm the motors (disarmed: the rotors spin down to zero with the motor lag)."""
-        self._armed = bool(armed)
+        """Arm or disarm the motors (disarmed: the rotors spin down to zero with the motor lag).
+
+        Arming restarts the estimator-noise sequence from the seed: two flights with the same seed
+        see the same noise from their arming on, however long the client took to connect and arm
+        (over real time that varies by whole heartbeat periods). Paired real-time runs (a box
+        flight against its no-box flight) then differ by what differs, not by the noise.
+        """
+        armed = bool(armed)
+        if armed and not self._armed:
+            self._noise = EstimatorNoise(self.params.sensors, self._seed)
+        self._armed = armed
 
     def set_attitude_target(self, q_ned_frd, thrust_norm: float) -> None:
         """Hold an attitude setpoint and normalised thrust until the next call.

@@ -65,6 +65,31 @@ def test_different_seed_changes_only_the_noise():
     assert not np.array_equal(ra[-1][n:], rb[-1][n:])
 
 
+def test_arming_restarts_the_noise_sequence_from_the_seed():
+    # GIVEN two simulators with the same seed, one left on the ground for 1.37 s (sampled every
+    # 10 ms, as a stub does while the client connects) before it is armed
+    early, late = Simulator(StubParams(), seed=4), Simulator(StubParams(), seed=4)
+    for _ in range(137):
+        late.step(0.01)
+        late.measure()
+    # WHEN both are armed and their noise errors are sampled over the same 2 s after arming
+    errors = []
+    for sim in (early, late):
+        sim.set_armed(True)
+        rows = []
+        for _ in range(200):
+            sim.step(0.01)
+            est, tru = sim.measure(), sim.truth()
+            rows.append(np.subtract(est.pos_ned_m, tru.pos_ned_m))
+        errors.append(np.array(rows))
+    # THEN the errors after arming are the same sequence (the time before arming does not shift it)
+    np.testing.assert_allclose(errors[0], errors[1], rtol=0, atol=1e-12)
+    # AND re-arming an armed vehicle does not restart it
+    early.set_armed(True)
+    early.step(0.01)
+    assert not np.allclose(np.subtract(early.measure().pos_ned_m, early.truth().pos_ned_m), errors[0][0])
+
+
 def test_none_preset_returns_the_truth_exactly():
     # GIVEN the noise-free preset
     sim = Simulator(StubParams(sensors=SensorNoise.none()), seed=5)
