@@ -12,7 +12,7 @@ released at 15 s, one without the box. Figures:
 * ``min_z_m``: lowest true height from the grasp to the end, reference 1 m.
 
 ``--select`` first applies the rule of :data:`companion.control.pipeline.MODE_DOB` to each
-``cdob`` variant (:func:`select_q`): for each Q shape of :data:`RULE_SHAPES` the widest bandwidth
+``cdob`` variant (:func:`select_q`): for each Q shape of :func:`rule_shapes` the widest bandwidth
 (0.1 Hz steps) whose no-box thrust noise stays <= 2 % on every seed of :data:`RULE_SEEDS`, then
 the shape with the smallest box-induced peak; and the same seed-robust rule to the cut-off of
 ``indi``'s filter (0.5 Hz steps).
@@ -58,9 +58,16 @@ def measure(mode: str, seed: int = 1, *, noise: bool = True, cfg: object = None)
 
 #: Seeds the Q rule must hold on (every one of them, not their mean).
 RULE_SEEDS = (1, 2, 3, 4, 5)
-#: Q shapes the rule compares (pole kind, order n, type 1..min(3, n - 1), Nyquist zeros).
-RULE_SHAPES = tuple((kind, n, k, r) for kind in ("binomial", "butterworth") for n in (2, 3, 4, 5, 6)
-                    for k in range(1, min(3, n - 1) + 1) for r in (0, 1))
+
+
+def rule_shapes(plant_input: str) -> tuple[tuple[str, int, int, int], ...]:
+    """Q shapes the rule compares on ``plant_input``: (pole kind, order n, type, Nyquist zeros) for
+    binomial and Butterworth poles, n = 2..6, type 1..:func:`~companion.control.dob.max_q_type`
+    (n - 1 on the height, n on the velocity and the acceleration, at most 3), 0 or 1 Nyquist zero."""
+    from companion.control.dob import max_q_type
+
+    return tuple((kind, n, k, r) for kind in ("binomial", "butterworth") for n in (2, 3, 4, 5, 6)
+                 for k in range(1, max_q_type(n, plant_input) + 1) for r in (0, 1))
 
 
 def nobox_thrust_noise_pct(mode: str, q_bandwidth_hz: float, seed: int = 1, **dob: object) -> float:
@@ -121,13 +128,13 @@ def widest_q_bandwidth_hz(mode: str, budget_pct: float = 2.0, *, seeds: tuple[in
 
 
 def select_q(mode: str, seed: int = 1) -> list[dict]:
-    """The whole rule for one ``cdob`` variant: for each shape of :data:`RULE_SHAPES` its widest
+    """The whole rule for one ``cdob`` variant: for each shape of :func:`rule_shapes` its widest
     bandwidth meeting 2 % on every seed, then that Q's box-induced peak (``seed``); the rule keeps
     the meeting shape with the smallest peak (first row of the returned list, sorted by peak)."""
     from companion.control.pipeline import MODE_DOB, config_for_mode
 
     rows = []
-    for kind, order, q_type, nyq in RULE_SHAPES:
+    for kind, order, q_type, nyq in rule_shapes(MODE_DOB[mode].plant_input):
         shape = {"q_kind": kind, "q_order": order, "q_type": q_type, "q_nyquist_zeros": nyq}
         bw, pct = widest_q_bandwidth_hz(mode, **shape)
         dob = dataclasses.replace(MODE_DOB[mode], q_bandwidth_hz=bw, **shape)

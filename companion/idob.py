@@ -195,19 +195,27 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
 def synthesis_params(filter_kind: str, pipeline_config: Any) -> Any:
     """Learning-filter settings for the flight.
 
-    The look-ahead filter (default in ``companion demo``) uses the synthesis defaults. With the
-    motor lag in G_n a causal FIR needs more taps and a tighter out-of-band cap to pass its
-    certificate: 60 taps, gamma cap 1.24, no band slack, and the band holding 99.8 % of e_p's
-    energy. On cdob's velocity loop (1.4 Hz Q) the 99.9 % band reaches 1.74 Hz, where a causal
-    FIR of 60-100 taps leaves an in-band |E| of 0.056-0.064 (120 taps pass, in about 10 s);
-    the 99.8 % band ends at 1.25 Hz: in-band |E| 0.036, predicted ||e||/||e_p|| 0.034 (over the
-    whole of e_p), gamma 1.237 for box classes 1-5. Without the lag the defaults pass.
+    The causal filter's band holds 99.5 % of e_p's energy (the certificate's predicted ratio is
+    still over the whole of e_p). Without the motor lag in G_n (the paper's double integrator) the
+    look-ahead defaults pass (predicted ratio 8e-6); the causal 40 taps leave in-band |E| 0.027
+    and a predicted 0.022 on that band (0.071, a fail, on the 99.9 % band). With the lag, on cdob's velocity loop (Butterworth order 3 type 3, 1.3 Hz Q) the 99.9 % band of
+    e_p reaches 1.95 Hz and both kinds need more taps (``companion synthesize``, class-5 box):
+
+    * look-ahead: 60 taps (30 samples ahead): in-band |E| 0.036, predicted ||e||/||e_p|| 0.032,
+      gamma 0.89, about 2 s; 40 taps leave 0.057 (fail); 100 taps 0.010 in about 4 s, which
+      changed the demo's scheduled ratio from 0.038 to 0.023 and nothing else;
+    * causal: 60 taps, out-of-band cap 1.24, no band slack, band holding 99.5 % of e_p's
+      energy: in-band |E| 0.042, predicted 0.040 (over the whole of e_p), gamma 1.239;
+      on the 99.8 % band 60-120 taps leave 0.064-0.088 (fail).
     """
     from companion.control.synthesis import SynthesisParams
 
-    if filter_kind == "causal" and pipeline_config.vehicle.motor_time_constant_s > 0.0:
-        return SynthesisParams(kind="causal", taps=60, gamma_cap=1.24, band_slack=1.0, energy_fraction=0.998)
-    return SynthesisParams(kind=filter_kind)
+    lag = pipeline_config.vehicle.motor_time_constant_s > 0.0
+    if filter_kind == "causal":
+        if lag:
+            return SynthesisParams(kind="causal", taps=60, gamma_cap=1.24, band_slack=1.0, energy_fraction=0.995)
+        return SynthesisParams(kind="causal", energy_fraction=0.995)
+    return SynthesisParams(kind=filter_kind, taps=60) if lag else SynthesisParams(kind=filter_kind)
 
 
 def load_predictor(weights: Path | None, carry_s: float) -> Any:

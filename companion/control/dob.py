@@ -26,8 +26,11 @@ the zero at ``-1``:
   ``-2 pi q_bandwidth_hz`` or Butterworth poles); ``B(w) = ((1 + w)/2)^r B'(w)`` carries
   ``r = q_nyquist_zeros`` extra zeros at z = -1 (less Nyquist-band noise) and ``B'`` of degree
   ``q_type - 1`` is solved so that ``1 - Q`` has a ``q_type``-fold zero at z = 1: type 1 rejects a
-  constant disturbance, type 2 a ramp, type 3 a parabola. ``q_type <= q_order - 1`` keeps the
-  continuous relative degree of Q at >= 2 (``m s^2 Q`` proper).
+  constant disturbance, type 2 a ramp, type 3 a parabola. A type-``k`` Q of order ``n`` has a
+  continuous relative degree of ``n - k + 1``; the plant inverse needs ``m s^2 Q`` (height),
+  ``m s Q`` (velocity) or ``m Q`` (acceleration) proper, i.e. a relative degree of at least
+  :data:`PLANT_RELATIVE_DEGREE` (2, 1, 0), so ``q_type <= q_order - 1`` on the height and
+  ``q_type <= q_order`` on the velocity and the acceleration (:func:`max_q_type`).
 
 Tuning of the default (binomial, order 4, type 3, no extra Nyquist zero, 0.7 Hz): the rule of
 :data:`companion.control.pipeline.MODE_DOB` (``python -m bench.bench_baselines --select``) on the
@@ -62,9 +65,20 @@ from numpy.typing import NDArray
 
 from mavkit.config import check_ranges, param
 
-__all__ = ["DobParams", "StateSpace", "ConventionalDob", "nominal_plant_zoh", "q_denominator", "q_numerator"]
+__all__ = ["PLANT_RELATIVE_DEGREE", "max_q_type", "DobParams", "StateSpace", "ConventionalDob", "nominal_plant_zoh", "q_denominator", "q_numerator"]
 
 StateSpace = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
+
+
+#: Relative degree of the nominal plant from force to each plant input (height 2, velocity 1,
+#: acceleration 0): Q needs at least that much for ``Q G^-1`` to be proper.
+PLANT_RELATIVE_DEGREE: dict[str, int] = {"height": 2, "velocity": 1, "acceleration": 0}
+
+
+def max_q_type(q_order: int, plant_input: str) -> int:
+    """Largest ``q_type`` (at most 3) an order-``q_order`` Q can have on ``plant_input``: its
+    continuous relative degree ``q_order - q_type + 1`` must reach the plant's."""
+    return min(3, q_order, q_order + 1 - PLANT_RELATIVE_DEGREE[plant_input])
 
 
 @dataclass(frozen=True)
@@ -90,8 +104,10 @@ class DobParams:
     q_type : int
         Number of zeros of ``1 - Q`` at DC (at z = 1): 1 is the classic low pass (a constant
         disturbance is rejected exactly); 2 also a ramp, 3 also a parabola, so a box's weight
-        building up over the grasp transient leaves little residual. Must be <= q_order - 1
-        (continuous relative degree >= 2). Ignored for "delay". Default 3, range [1, 3].
+        building up over the grasp transient leaves little residual. Must be <= q_order - 1 on
+        the height and <= q_order on the velocity and the acceleration (:func:`max_q_type`: the
+        plant inverse stays proper).
+        Ignored for "delay". Default 3, range [1, 3].
     q_nyquist_zeros : int
         Extra zeros of Q (and D) at z = -1, each a ``(1 + z^-1)/2`` factor: they remove the
         Nyquist-band noise a proper D would otherwise pass (half a sample of delay each; on the
@@ -119,8 +135,10 @@ class DobParams:
         if self.q_kind == "delay" and self.plant_input != "height":
             raise ValueError("q_kind 'delay' (the paper's Q = z^-1) needs plant_input 'height'")
         check_ranges(self)
-        if not self.q_type <= self.q_order - 1:
-            raise ValueError(f"q_type must be <= q_order - 1 = {self.q_order - 1}, got {self.q_type}")
+        top = max_q_type(self.q_order, self.plant_input)
+        if self.q_kind != "delay" and not self.q_type <= top:
+            raise ValueError(f"q_type must be <= {top} for q_order {self.q_order} with plant_input "
+                             f"{self.plant_input!r} (the plant inverse must stay proper), got {self.q_type}")
         if not (self.d_hat_min_n < self.d_hat_max_n):
             raise ValueError(f"need d_hat_min_n < d_hat_max_n, got {self.d_hat_min_n}, {self.d_hat_max_n}")
 

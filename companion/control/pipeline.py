@@ -550,29 +550,31 @@ MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "i
 #: Selection rule (one rule for every variant,
 #: ``python -m bench.bench_baselines --select``, the stub's default sensor noise, calibrated on a
 #: real hover: docs/noise_calibration.md): for each Q shape (binomial or Butterworth poles; order
-#: 2-6; type 1 to min(3, order - 1); 0 or 1 extra Nyquist zero) the widest bandwidth (0.1 Hz steps) whose
-#: steady no-box hover thrust noise stays <= 2 % of hover on EVERY one of seeds 1-5; of those
-#: the shape with the smallest box-induced peak (0.5 kg box, seed 1); ``cdob`` flies the variant
-#: with the smallest peak among those meeting the budget. A second condition bounds the bandwidth
-#: from the link: the 0.5 kg box must fly with 20 ms of latency each way (real-time UDP flight
-#: against the stub, ``--latency-ms 20``, seeds 1-3) without the height going below 0.9 m. The
-#: velocity DOB at 1.4 Hz meets the noise budget (worst seed 1.88 %, 20 mm); paired with the
-#: previous command it sank to 0.08 m with 20 ms each way, so the pairing of samples with the force
-#: flown over the link's measured round trip (``link_delay_s``, ``link_delay_free_s`` = 20 ms:
-#: ``python -m bench.run link_delay``) is part of this DOB: with it 1.4 Hz holds 0.943-0.965 m with
-#: 20 ms each way and 0.912-0.947 m with 30 % loss and 5 ms jitter added (10 seeds), 0.80-0.92 m
-#: under 80 ms of jitter each way (5 seeds; ``python -m bench.run link_soak``).
-#: Measured: cdob-vel binomial order 4 type 3 1.4 Hz (next: binomial order 3 type 2 at 2.8 Hz,
-#: 24 mm; Butterworth poles and type 1 are worse: type 1 leaves 0.1-0.3 m even at 6 Hz), cdob-paper
-#: binomial order 4 type 3 0.7 Hz (1.78 %, 111 mm); cdob-acc meets it only with type-1 shapes at
-#: 0.1-0.2 Hz, which crash with the box (type 2-3: 2.1-3.9 % at 0.1 Hz, the IMU's vibration), and
-#: keeps 3.0 Hz, the rule's choice on the legacy low-vibration noise
+#: 2-6; type 1 to the largest the plant input allows, ``dob.max_q_type``: order - 1 on the height,
+#: the order itself on the velocity and the acceleration, at most 3; 0 or 1 extra Nyquist zero) the
+#: widest bandwidth (0.1 Hz steps) whose steady no-box hover thrust noise stays <= 2 % of hover on
+#: EVERY one of seeds 1-5; of those the shape with the smallest box-induced peak (0.5 kg box, seed
+#: 1); ``cdob`` flies the variant with the smallest peak among those meeting the budget. A second
+#: condition bounds the bandwidth from the link: the 0.5 kg box must fly with 20 ms of latency each
+#: way (real-time UDP flight against the stub, ``--latency-ms 20``) without the height going below
+#: 0.9 m. Pairing samples with the force flown over the link's measured round trip
+#: (``link_delay_s``, ``link_delay_free_s`` = 20 ms: ``python -m bench.run link_delay``) is part of
+#: this DOB: paired with the previous command instead, 40 ms of round trip costs 0.7 m and 80 ms
+#: crash (``python -m bench.run link_delay``; link soak: ``python -m bench.run link_soak``).
+#: Measured: cdob-vel Butterworth order 3 type 3 at 1.3 Hz (worst seed 1.90 %, 8.9 mm; held-out
+#: seeds 6-20: at most 1.94 %; peak |Q| 1.64). Type 3 on an order-3 Q is allowed on the velocity
+#: (relative degree 1) and is what the earlier rule (type <= order - 1 for every input) missed: its
+#: best there, binomial order 4 type 3 at 1.4 Hz, left 20.3 mm; next now: binomial order 3 type 3 at
+#: 1.2 Hz (1.99 %, 9.0 mm), Butterworth order 2 type 2 at 2.1 Hz (15.8 mm); type 1 leaves 0.1-0.3 m
+#: even at 6 Hz. cdob-paper: binomial order 4 type 3 0.7 Hz (1.78 %, 111 mm); cdob-acc meets it
+#: only with type-1 shapes at 0.1-0.2 Hz, which crash with the box (types 2-3: 2.1-3.9 % at 0.1 Hz,
+#: the IMU's vibration), and keeps 3.0 Hz, the rule's choice on the legacy low-vibration noise
 #: (``--sensor-noise legacy``), selectable but not ``cdob``. So ``cdob`` is the velocity DOB
 #: (vz is in LOCAL_POSITION_NED, so live MAVLink flights need no fallback).
 MODE_DOB: dict[str, DobParams] = {
     "cdob-paper": DobParams(),
     "idob": DobParams(),
-    "cdob-vel": DobParams(plant_input="velocity", q_bandwidth_hz=1.4),
+    "cdob-vel": DobParams(plant_input="velocity", q_kind="butterworth", q_order=3, q_type=3, q_bandwidth_hz=1.3),
     "cdob-acc": DobParams(plant_input="acceleration", q_bandwidth_hz=3.0, q_nyquist_zeros=1),
 }
 MODE_DOB["cdob"] = MODE_DOB["cdob-vel"]
@@ -586,7 +588,8 @@ def config_for_mode(mode: str, base: PipelineConfig | None = None, **overrides: 
     for ``cdob*``/``idob``, its DOB (see :data:`MODE_DOB`: each variant's Q the widest whose no-box
     hover thrust noise stays <= 2 % of hover on every one of seeds 1-5, of the shapes compared the
     one with the smallest box-induced peak; ``cdob`` the variant with the smallest box-induced
-    peak meeting that budget, currently the velocity DOB at 1.4 Hz); ``overrides`` are further fields.
+    peak meeting that budget, currently the velocity DOB, Butterworth order 3 type 3 at 1.3 Hz);
+    ``overrides`` are further fields.
 
     Raises
     ------

@@ -128,8 +128,8 @@ class PipelineConfig:
         The observers pair each sample with the force commanded ``max(0, link_delay_s -
         link_delay_free_s)`` before the previous sample (rounded to whole periods) instead of the
         previous command. Pairing with the full round trip (what the vehicle flew) makes the DOB
-        immune to the delay but slower to reject the box; no pairing makes cdob's 1.4 Hz velocity
-        DOB sink from 40 ms of round trip and crash from 80 ms (0.5 kg box). Leaving 20 ms unpaired
+        immune to the delay but slower to reject the box; no pairing makes cdob's velocity DOB
+        sink by 0.7 m at 40 ms of round trip and crash from 80 ms (0.5 kg box). Leaving 20 ms unpaired
         was within 25 % of the best pairing on every case of an in-process grid of fixed round trips
         of 20-160 ms, 0-120 ms of jitter each way, and both (``python -m bench.run link_delay``).
         Default 0.02, range [0, 0.5], s.

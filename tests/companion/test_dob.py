@@ -102,6 +102,23 @@ def test_lowpass_matrices_match_their_transfer_functions(params):
     assert np.allclose(np.sort_complex(poles), np.sort_complex(np.exp(proto * TS)), atol=2e-3)
 
 
+@pytest.mark.parametrize(("order", "q_type"), [(2, 2), (3, 3), (4, 3)])
+def test_velocity_q_may_have_type_equal_to_its_order(order, q_type):
+    # GIVEN a velocity DOB whose Q has as many zeros of 1 - Q at DC as poles (allowed: the plant
+    # from force to velocity has relative degree 1, so m s Q stays proper)
+    params = DobParams(plant_input="velocity", q_order=order, q_type=q_type, q_bandwidth_hz=1.2)
+    dob = ConventionalDob(params, mass_kg=M, sample_time_s=TS)
+    _, z = freq_points()
+    # THEN D G_zoh,vel = Q at every frequency, with G_zoh,vel = (Ts/m)/(z - 1) the ZOH velocity plant
+    dg = response(dob.plant_inverse(), z) * (TS / M) / (z - 1.0)
+    assert np.allclose(dg, response(dob.q_filter(), z), rtol=1e-6, atol=1e-9)
+    # AND 1 - Q vanishes like w^q_type at DC, and D is stable
+    wl = np.logspace(-1.5, -0.5, 8)
+    slope = np.polyfit(np.log(wl), np.log(np.abs(1.0 - response(dob.q_filter(), np.exp(1j * wl * TS)))), 1)[0]
+    assert slope == pytest.approx(q_type, abs=0.1)
+    assert np.all(np.abs(np.linalg.eigvals(dob.plant_inverse()[0])) < 1.0)
+
+
 @pytest.mark.parametrize("params", [DobParams(q_kind="delay", d_hat_min_n=-50, d_hat_max_n=50), *LOWPASS[:3]])
 def test_steady_state_estimate_equals_disturbance_in_closed_loop(params):
     # GIVEN the nominal plant under a PD hover loop with DOB compensation and a constant d
@@ -185,6 +202,7 @@ def test_non_finite_input_is_refused_and_state_kept(bad):
     [
         ({"q_order": 1}, "q_order"),
         ({"q_order": 3, "q_type": 3}, "q_type"),
+        ({"plant_input": "velocity", "q_order": 2, "q_type": 3}, "q_type"),
         ({"q_kind": "chebyshev"}, "q_kind"),
         ({"d_hat_min_n": 5.0, "d_hat_max_n": 1.0}, "d_hat_min_n"),
         ({"bandwidth": 3.0}, "unknown key"),

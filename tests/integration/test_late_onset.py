@@ -18,11 +18,15 @@ control period of link latency each way and another noise realisation, so exact 
 expected. Judged from the simulated truth only: no wall-clock figure is asserted, so a loaded
 machine can only add latency, which the tolerance covers or the test reports.
 
-Measured (current robust layer, cdob 1.4 Hz, this shared 2-core machine): seed 3 idob / cdob 0.19
-and 0.62 over UDP in two runs (5.4 and 12.5 mm against cdob's 28 and 20 mm), 0.29 in-process;
-seed 11 passed alone twice and failed with a 2-worker campaign running beside it (109 mm against
-20 mm: in a diagnosed run thrust commands took ~0.2 s to act, the DOB saturated and the vehicle
-sank 13 cm), 0.20 in-process.
+Measured (``python -m bench.run late_onset``, cdob's order-3 type-3 Q at 1.3 Hz, this shared 2-core
+machine): seed 3 idob / cdob 0.39 over UDP (3.4 mm against 8.9 mm), 0.41 in-process; seed 11 0.39
+and 0.30. The stub restarts its noise sequence at arming (``Simulator.set_armed``): before that,
+a real-time flight's noise depended on which of the stub's 1 Hz heartbeats the companion caught
+first, so the box flight and its no-box reference could be a second apart in the noise: with
+cdob's own peak at 9 mm that noise dominated (seed 3: idob 14.2 mm over UDP, ratio 1.59, the box
+flight armed 0.98 s earlier than its reference).
+Seed 11 once failed with a 2-worker campaign running beside it (109 mm: thrust commands took
+~0.2 s to act, the DOB saturated and the vehicle sank 13 cm): CPU starvation of the stub.
 """
 
 from __future__ import annotations
@@ -38,11 +42,10 @@ from companion.mission import MissionConfig
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [
     3,
-    # seed 11 is load-dependent over real time: it passed alone (twice) and failed with a campaign
-    # running beside it (idob 109 mm against cdob's 20 mm: the vehicle rose 9 cm after the release
-    # and swung for 2 s; in-process 4 mm). Kept visible, not hidden: bench_late_onset reports it.
-    pytest.param(11, marks=pytest.mark.xfail(strict=False, reason="load-dependent release transient over "
-                                                                   "real-time UDP (see the comment)")),
+    # seed 11 passes alone; it failed once with a 2-worker campaign running beside it (idob 109 mm
+    # against cdob's 20 mm then: the stub process starved of CPU). Kept visible, not hidden.
+    pytest.param(11, marks=pytest.mark.xfail(strict=False, reason="fails when the real-time stub is starved of "
+                                                                   "CPU (see the comment)")),
 ])
 def test_late_onset_over_real_time_udp_shows_the_in_process_result(tmp_path, seed):
     # GIVEN the box's onset 0.3 s after the grasp command, in one world file for both transports,

@@ -66,9 +66,10 @@ def test_a_missed_grasp_leaves_the_feedback_loop_without_box_induced_error(tmp_p
                                         world_path=world, workers=1, progress=False, figures=False))
     by = {f["mode"]: f for f in doc["flights"]}
     # THEN the conventional DOB flies exactly its no-box flight, the scheduled plan (flown for a
-    # box that is not there) pulls the vehicle up by centimetres, the robust one cancels part of it
+    # box that is not there) pulls the vehicle up (9 mm here: the DOB rejects the feed-forward like
+    # any input disturbance), the robust one cancels part of it
     assert by["cdob"]["box_induced_peak_m"] == 0.0
-    assert by["idob-scheduled"]["box_induced_peak_m"] > 0.02
+    assert by["idob-scheduled"]["box_induced_peak_m"] > 0.005
     assert by["idob"]["box_induced_peak_m"] < by["idob-scheduled"]["box_induced_peak_m"]
     # AND the paired ratio of a missed grasp compares the height-error peaks
     assert doc["paired"]["idob"]["n_missed"] == 1
