@@ -91,7 +91,9 @@ class RobustParams:
         (measured on the default world, N = 200, seeds 7 / 3 / 11 / 19, the last not used to
         choose: at 3 idob was worse than cdob in 1.5 / 0.5 / 1.0 / 1.0 % of samples, at 5 in
         0.5 / 0 / 0 / 0 %, the one left a misclassified box; the median ratio 0.53 -> 0.58,
-        0.51 -> 0.59, 0.52 -> 0.56, 0.50 -> 0.53). Range [0, 100].
+        0.51 -> 0.59, 0.52 -> 0.56, 0.50 -> 0.53; all against the earlier order-4 cdob). With
+        cdob's order-3 type-3 Q, seed 7: at 3 / 4 / 5 worse in 2.0 / 1.0 / 0.5 %, median 0.68 /
+        0.69 / 0.72. Range [0, 100].
     absent_scale : float
         A carried load (measured in the settled carry) below this fraction of the predicted one:
         the detection was a false alarm on a missed grasp, cancel. Default 0.4.
