@@ -198,8 +198,9 @@ def synthesis_params(filter_kind: str, pipeline_config: Any) -> Any:
     The causal filter's band holds 99.5 % of e_p's energy (the certificate's predicted ratio is
     still over the whole of e_p). Without the motor lag in G_n (the paper's double integrator) the
     look-ahead defaults pass (predicted ratio 8e-6); the causal 40 taps leave in-band |E| 0.027
-    and a predicted 0.022 on that band (0.071, a fail, on the 99.9 % band). With the lag, on cdob's velocity loop (Butterworth order 3 type 3, 1.3 Hz Q) the 99.9 % band of
-    e_p reaches 1.95 Hz and both kinds need more taps (``companion synthesize``, class-5 box):
+    and a predicted 0.022 on that band (0.071, a fail, on the 99.9 % band). With the lag, on
+    cdob's velocity loop (Butterworth order 3 type 3, 1.3 Hz Q) the 99.9 % band of e_p reaches
+    1.95 Hz and both kinds need more taps (``companion synthesize``, class-5 box):
 
     * look-ahead: 60 taps (30 samples ahead): in-band |E| 0.036, predicted ||e||/||e_p|| 0.032,
       gamma 0.89, about 2 s; 40 taps leave 0.057 (fail); 100 taps 0.010 in about 4 s, which

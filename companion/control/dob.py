@@ -65,7 +65,8 @@ from numpy.typing import NDArray
 
 from mavkit.config import check_ranges, param
 
-__all__ = ["PLANT_RELATIVE_DEGREE", "max_q_type", "DobParams", "StateSpace", "ConventionalDob", "nominal_plant_zoh", "q_denominator", "q_numerator"]
+__all__ = ["PLANT_RELATIVE_DEGREE", "max_q_type", "DobParams", "StateSpace", "ConventionalDob", "nominal_plant_zoh",
+           "q_denominator", "q_numerator"]
 
 StateSpace = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
 
@@ -106,8 +107,7 @@ class DobParams:
         disturbance is rejected exactly); 2 also a ramp, 3 also a parabola, so a box's weight
         building up over the grasp transient leaves little residual. Must be <= q_order - 1 on
         the height and <= q_order on the velocity and the acceleration (:func:`max_q_type`: the
-        plant inverse stays proper).
-        Ignored for "delay". Default 3, range [1, 3].
+        plant inverse stays proper). Ignored for "delay". Default 3, range [1, 3].
     q_nyquist_zeros : int
         Extra zeros of Q (and D) at z = -1, each a ``(1 + z^-1)/2`` factor: they remove the
         Nyquist-band noise a proper D would otherwise pass (half a sample of delay each; on the
