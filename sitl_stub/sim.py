@@ -210,7 +210,7 @@ class Simulator:
         self._gripper = Gripper(pay.mass_kg, pay.transient_s, params.airframe.gravity_m_s2, shape=pay.shape,
                                 onset_delay_s=pay.onset_delay_s, release_delay_s=pay.release_delay_s,
                                 missed_grasp=pay.missed_grasp)
-        self._noise = EstimatorNoise(params.sensors, self._seed)
+        self._noise = self._fresh_noise()
         self._kin = np.empty(N_KIN)
         self._est = np.empty(N_EST)
         self._pos_view = self._x[dyn.POS_N:dyn.POS_D + 1:2]
@@ -233,6 +233,10 @@ class Simulator:
         """Whether the motors are armed."""
         return self._armed
 
+    def _fresh_noise(self) -> EstimatorNoise:
+        """The estimator-noise process at the start of its seeded sequence."""
+        return EstimatorNoise(self.params.sensors, self._seed)
+
     def set_armed(self, armed: bool) -> None:
         """Arm or disarm the motors (disarmed: the rotors spin down to zero with the motor lag).
 
@@ -243,7 +247,7 @@ class Simulator:
         """
         armed = bool(armed)
         if armed and not self._armed:
-            self._noise = EstimatorNoise(self.params.sensors, self._seed)
+            self._noise = self._fresh_noise()
         self._armed = armed
 
     def set_attitude_target(self, q_ned_frd, thrust_norm: float) -> None:

@@ -573,7 +573,6 @@ MODES = ("none", "cdob", "cdob-paper", "cdob-vel", "cdob-acc", "hte", "indi", "i
 #: (vz is in LOCAL_POSITION_NED, so live MAVLink flights need no fallback).
 MODE_DOB: dict[str, DobParams] = {
     "cdob-paper": DobParams(),
-    "idob": DobParams(),
     "cdob-vel": DobParams(plant_input="velocity", q_kind="butterworth", q_order=3, q_type=3, q_bandwidth_hz=1.3),
     "cdob-acc": DobParams(plant_input="acceleration", q_bandwidth_hz=3.0, q_nyquist_zeros=1),
 }
