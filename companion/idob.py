@@ -15,6 +15,7 @@ beside the control loop.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import time
 from dataclasses import dataclass
@@ -68,6 +69,15 @@ class PlanFeedforward:
         return self.plan.feedforward_at(self.carry_steps + steps_since_release)
 
 
+@functools.lru_cache(maxsize=8)
+def _robust_loop(pipeline_config: Any) -> Any:
+    """The nominal tracking loop (motor lag modelled) of a configuration, one object per configuration:
+    the robust layer's responses on it are then computed once for all of its flights."""
+    from companion.control.learning import flight_tracking_loop
+
+    return flight_tracking_loop(pipeline_config, actuator_time_constant_s=pipeline_config.vehicle.motor_time_constant_s)
+
+
 def robust_feedforward(feedforward: PlanFeedforward, pipeline_config: Any, params: Any = None) -> Any:
     """A fresh :class:`~companion.control.robust.RobustFeedforward` flying ``feedforward``'s plan.
 
@@ -75,11 +85,10 @@ def robust_feedforward(feedforward: PlanFeedforward, pipeline_config: Any, param
     plan's nominal loop, the vehicle's mass and motor lag); ``params`` a ``RobustParams`` (default:
     the configuration's ``robust``).
     """
-    from companion.control.learning import flight_tracking_loop
     from companion.control.robust import RobustFeedforward
 
     veh = pipeline_config.vehicle
-    loop = flight_tracking_loop(pipeline_config, actuator_time_constant_s=veh.motor_time_constant_s)
+    loop = _robust_loop(pipeline_config)
     return RobustFeedforward(feedforward.plan, feedforward.carry_steps, loop=loop, mass_kg=veh.mass_kg,
                              motor_time_constant_s=veh.motor_time_constant_s,
                              params=pipeline_config.robust if params is None else params)

@@ -75,6 +75,7 @@ correction ``c`` on the next ``correction_s`` is the regularised least-squares s
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from typing import Any
@@ -143,6 +144,27 @@ def _correction_gain(h: np.ndarray, n_corr: int, n_err: int, weight: float) -> n
     return gain
 
 
+@functools.lru_cache(maxsize=8)
+def _impulse_response(loop: TrackingLoop, n: int) -> np.ndarray:
+    """``T``'s impulse response (``d_f`` -> height error, m/N), ``n`` steps; shared by a loop's flights
+    (the loop is compared by identity: callers reuse one loop object per configuration)."""
+    impulse = np.zeros(n)
+    impulse[0] = 1.0
+    h = simulate(feedback_response(loop), impulse)
+    h.setflags(write=False)
+    return h
+
+
+@functools.lru_cache(maxsize=16)
+def _load_to_feedforward(plan: Any, loop: TrackingLoop, n: int) -> np.ndarray:
+    """The plan's filter applied to the loop's response to a unit load impulse: load -> ``d_f``, ``n`` steps."""
+    unit = np.zeros(n)
+    unit[0] = 1.0
+    kernel = plan.filter.apply(predicted_error(loop, unit))[1][:n]
+    kernel.setflags(write=False)
+    return kernel
+
+
 class RobustFeedforward:
     """The plan flown on schedule, re-planned with a correction on evidence (module docstring).
 
@@ -194,14 +216,10 @@ class RobustFeedforward:
         self._step_lag = step(self.p.step_max_lag_s)
         self._refit_span = step(0.25)
         self._n_corr, self._n_err = max(step(self.p.correction_s), 1), max(step(self.p.error_horizon_s), 1)
-        impulse = np.zeros(self._n_err + step(20.0))
-        impulse[0] = 1.0
-        self._h = simulate(feedback_response(loop), impulse)
+        self._h = _impulse_response(loop, self._n_err + step(20.0))
         # the plan's map load -> d_f (linear, time-invariant): d_f(k) = (K * load)(k + p)
-        unit = np.zeros(step(self.p.kernel_s))
-        unit[0] = 1.0
         self._p = -self._first
-        self._kernel = plan.filter.apply(predicted_error(loop, unit))[1][: unit.size]
+        self._kernel = _load_to_feedforward(plan, loop, step(self.p.kernel_s))
         self._n = self._d_f.size + self.carry_steps      # bookkeeping length, indexed by step - first
         # the amplitude prior's variance, relative to the prediction (floored: a zero prior would freeze it)
         self._fade_start = self.transient_steps + step(self.p.settle_s)
@@ -254,27 +272,39 @@ class RobustFeedforward:
     def _shape(self, arr: np.ndarray, x: np.ndarray, before: float) -> np.ndarray:
         return np.interp(x, np.arange(arr.size), arr, left=before, right=arr[-1])
 
-    def load_hypothesis(self) -> np.ndarray:
-        """The load (N, from step 0 after the grasp command) under the current hypothesis."""
-        k = np.arange(self._n, dtype=float)
+    def load_hypothesis(self, k: np.ndarray | None = None) -> np.ndarray:
+        """The load (N) under the current hypothesis at steps ``k`` after the grasp command
+        (float array; default every step from 0: the bookkeeping length)."""
+        k = np.arange(self._n, dtype=float) if k is None else np.asarray(k, dtype=float)
         if not self.present or self.grasp_pending:
             return np.zeros(k.size)
-        ramp = self._shapes[self.shape]
-        load = self.scale * self.steady_n * self._shape(ramp, (k - self.onset) / self.stretch, 0.0)
-        k_rel = (self._g_rel if self._g_rel is not None else self.carry_steps) + self.release_onset
-        after = k >= k_rel if not self.release_pending else np.zeros(k.size, dtype=bool)
+        load = self._grasp_load(k)
+        if not self.release_pending:
+            k_rel = self._release_step()
+            after = k >= k_rel
+            load[after] = self._release_load(k[after] - k_rel)
+        return load
+
+    def _release_step(self) -> int:
+        """The hypothesised release onset, steps after the grasp command."""
+        return (self._g_rel if self._g_rel is not None else self.carry_steps) + self.release_onset
+
+    def _grasp_load(self, k: np.ndarray) -> np.ndarray:
+        """The grasp ramp's load (N) at steps ``k`` after the grasp command (no release)."""
+        return self.scale * self.steady_n * self._shape(self._shapes[self.shape], (k - self.onset) / self.stretch, 0.0)
+
+    def _release_load(self, m: np.ndarray) -> np.ndarray:
+        """The load (N) ``m`` steps (float array, >= 0) after the hypothesised release onset."""
         carried = (self.carry_scale if self.carry_scale is not None else self.scale) * self.steady_n
         # the flown grasp level (scale) minus the carried load: the DOB has absorbed that difference
         # in the carry, so it stays in the hypothesis through the release (no step for the DOB to
         # absorb again) and fades out slowly once the release is over
         offset = (self.scale * self.steady_n - carried) * self._shape(
-            np.array([1.0, 0.0]), (k[after] - k_rel - self._fade_start) / self._fade_len, 1.0)
+            np.array([1.0, 0.0]), (m - self._fade_start) / self._fade_len, 1.0)
         if self.release_kind == "step":
-            load[after] = offset
-        else:
-            release = self._release_shape if self.shape == "prior" else 1.0 - ramp
-            load[after] = offset + carried * self._shape(release, (k[after] - k_rel) / self.stretch, 1.0)
-        return load
+            return offset
+        release = self._release_shape if self.shape == "prior" else 1.0 - self._shapes[self.shape]
+        return offset + carried * self._shape(release, m / self.stretch, 1.0)
 
     def _recompute_ideal(self) -> None:
         self._load_arr = self.load_hypothesis()
@@ -390,16 +420,24 @@ class RobustFeedforward:
         """
         c = np.asarray(self._rel_res)
         g_rel = self._g_rel if self._g_rel is not None else self.carry_steps
-        keep = self.release_onset
+        # load_hypothesis() at the steps the cost reads, per candidate: the grasp part up to the
+        # candidate's onset, then the release part from it; minus the load the step before the command
+        k0 = max(g_rel - 1, 0)
+        n = max(min(c.size, self._n - g_rel), 0)
+        if not self.present or self.grasp_pending:
+            before = np.zeros(g_rel + n - k0)
+        else:
+            before = self._grasp_load(np.arange(k0, g_rel + n, dtype=float))
+        no_release = not self.present or self.grasp_pending or self.release_pending
+        after = self._release_load(np.arange(n, dtype=float)) if not no_release else None
         best = None
         for j in candidates:
-            self.release_onset = j
-            load = self.load_hypothesis()
-            pred = load[g_rel: g_rel + c.size] - load[max(g_rel - 1, 0)]
+            jj = n if no_release else min(max(j, 0), n)
+            pred = np.concatenate([before[g_rel - k0: g_rel - k0 + jj], after[: n - jj] if after is not None
+                                   else before[:0]]) - before[0]
             cost = float(np.sum((c - pred) ** 2))
             if best is None or cost < best[0]:
                 best = (cost, j, pred)
-        self.release_onset = keep
         return best[1], best[2]
 
     def _release_as_ramp(self) -> bool:
