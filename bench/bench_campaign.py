@@ -2,15 +2,17 @@
 
 Figures per worker count: flights per second over the whole run (box flights of every mode per
 wall second; the no-box runs, perception, plan synthesis and worker start-up included, goal
->= 20 on this 2-core machine), and the simulated runs per second while flying (box and no-box
-flights per second of the task phase, which overlaps perception and plans since the tasks are
-streamed), and the scaling figure proper: the same prepared tasks (perception done beforehand)
-flown on warm workers, runs per second. Also the single in-process flight's wall time (16 s of
-flight, conventional DOB, one process).
+>= 20 on this 2-core machine), with an empty plan cache (every plan synthesised) and, on 2
+workers, with the previous run's plans in the cache (``lab.plan_cache``); the simulated runs
+per second while flying (box and no-box flights per second of the task phase, which overlaps
+perception and plans since the tasks are streamed); and the scaling figure proper: the same
+prepared tasks (perception done beforehand) flown on warm workers, runs per second. Also the
+single in-process flight's wall time (16 s of flight, conventional DOB, one process).
 """
 
 from __future__ import annotations
 
+import shutil
 import statistics
 import tempfile
 import time
@@ -35,16 +37,23 @@ def run(quick: bool) -> list[Row]:
         walls.append(time.perf_counter() - t0)
     rows.append(Row(BENCH, "one in-process flight, 16 s, cdob (median)", 1000.0 * statistics.median(walls), "ms"))
     n = 10 if quick else 40
-    for workers in (1, 2):
-        with tempfile.TemporaryDirectory() as tmp:
-            doc = run_campaign(CampaignSettings(out_dir=Path(tmp), n=n, seed=1, modes=("cdob", "idob"),
-                                                workers=workers, progress=False, figures=False))
-        fps = doc["flights_per_s"]
-        rows.append(Row(BENCH, f"campaign n={n} cdob,idob, {workers} worker(s): flights/s overall", fps, "1/s",
-                        ">= 20", fps >= 20.0))
-        rows.append(Row(BENCH, f"  {workers} worker(s): simulated runs/s while flying",
-                        doc["timing"]["simulated_runs_per_s_while_flying"], "1/s"))
-        rows.append(Row(BENCH, f"  {workers} worker(s): perception + plans", doc["timing"]["perception_and_plans_s"], "s"))
+    with tempfile.TemporaryDirectory() as cache:
+        # cold: every plan synthesised (an empty plan cache); warm: the plans read from that cache
+        for workers, state in ((1, "cold"), (2, "cold"), (2, "warm")):
+            if state == "cold":
+                shutil.rmtree(Path(cache) / "plans", ignore_errors=True)
+            with tempfile.TemporaryDirectory() as tmp:
+                doc = run_campaign(CampaignSettings(out_dir=Path(tmp), n=n, seed=1, modes=("cdob", "idob"),
+                                                    workers=workers, progress=False, figures=False,
+                                                    plan_cache_dir=Path(cache) / "plans"))
+            fps = doc["flights_per_s"]
+            label = f"{workers} worker(s), {state} plan cache"
+            rows.append(Row(BENCH, f"campaign n={n} cdob,idob, {label}: flights/s overall", fps, "1/s",
+                            ">= 20", fps >= 20.0))
+            rows.append(Row(BENCH, f"  {label}: simulated runs/s while flying",
+                            doc["timing"]["simulated_runs_per_s_while_flying"], "1/s"))
+            rows.append(Row(BENCH, f"  {label}: perception + plans ({doc['timing']['plans_synthesised']} synthesised)",
+                            doc["timing"]["perception_and_plans_s"], "s"))
     rows += _scaling(n)
     return rows
 

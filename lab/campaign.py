@@ -88,6 +88,10 @@ class CampaignSettings:
     progress: bool = True
     figures: bool = True
     extra: dict = field(default_factory=dict)
+    #: Keep and reuse plans on disk between campaigns (:mod:`lab.plan_cache`); ``plan_cache_dir``
+    #: None: :func:`lab.plan_cache.default_cache_dir`.
+    plan_cache: bool = True
+    plan_cache_dir: Path | None = None
     #: The base of every mode's configuration (``companion.control.settings.PipelineConfig``; None:
     #: the defaults); each mode sets its observer and, for the DOB modes, its DOB on top.
     pipeline: Any = None
@@ -220,6 +224,13 @@ class _Perception:
         self.pipeline = config_for_mode(IMAGE_LOOP, settings.pipeline)
         self.cache: dict[tuple[int, str, str], Any] = {}
         self.plan_keys = {_plan_key(m) for m in settings.modes if m in IMAGE_MODES}
+        self.synthesised = 0
+        self.disk = None
+        if settings.plan_cache:
+            from lab.plan_cache import PlanCache, default_cache_dir, plan_fingerprint
+
+            self.disk = PlanCache(settings.plan_cache_dir or default_cache_dir(),
+                                  plan_fingerprint(settings.weights, self.pipeline, self.carry_s))
 
     def perceive(self, seed: int, sample: int, world: WorldSample) -> tuple[dict, dict]:
         """(perception record, {mode: feed-forward or None}) of one sample."""
@@ -237,10 +248,16 @@ class _Perception:
             kind, disturbance = _plan_key(mode)
             key = (int(pred.class_k), kind, disturbance)
             if key not in self.cache:
-                plan = plan_from_frames([frame], source=f"class {pred.class_k}", predictor=self.predictor,
-                                        pipeline_config=self.pipeline, carry_s=self.carry_s, filter_kind=kind,
-                                        disturbance=disturbance, min_confidence=0.0)
-                self.cache[key] = plan.feedforward
+                ff = self.disk.get(key) if self.disk is not None else None
+                if ff is None:
+                    plan = plan_from_frames([frame], source=f"class {pred.class_k}", predictor=self.predictor,
+                                            pipeline_config=self.pipeline, carry_s=self.carry_s, filter_kind=kind,
+                                            disturbance=disturbance, min_confidence=0.0)
+                    ff = plan.feedforward
+                    self.synthesised += 1
+                    if self.disk is not None and ff is not None:
+                        self.disk.put(key, ff)
+                self.cache[key] = ff
             plans[mode] = None if pred.fallback else self.cache[key]
         return rec, plans
 
@@ -419,7 +436,9 @@ def run_campaign(settings: CampaignSettings) -> dict:
         "flights_per_s": len(flights) / elapsed if elapsed > 0 else None,
         "timing": {"perception_and_plans_s": t_perc, "flying_s": t_fly, "nobox_runs": n_nobox,
                    "simulated_runs_per_s_while_flying": (len(flights) + n_nobox) / t_fly if t_fly > 0 else None,
-                   "plans_synthesised": len(perception.cache) if perception else 0},
+                   "plans": len(perception.cache) if perception else 0,
+                   "plans_synthesised": perception.synthesised if perception else 0,
+                   "plans_from_disk_cache": perception.disk.hits if perception and perception.disk else 0},
     }
     (out / "campaign.json").write_text(json.dumps(_clean(doc), indent=1))
     from lab.campaign_report import write_report

@@ -41,6 +41,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="TOML",
                    help="table [pipeline]: the base of every mode's configuration, e.g. [pipeline.robust] "
                         "min_snr = 3 (each mode still sets its observer and, for the DOB modes, its DOB)")
+    p.add_argument("--plan-cache", type=Path, default=None, metavar="DIR",
+                   help="keep plans here between campaigns (default $COMPANION_CACHE_DIR/plans, else "
+                        "$XDG_CACHE_HOME/companion/plans, else ~/.cache/companion/plans); a plan is reused only "
+                        "for the same checkpoints, code, configuration and library versions")
+    p.add_argument("--no-plan-cache", action="store_true", help="synthesise every plan, read and write no cache")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="no PNG figures")
     p.add_argument("--replay-sample", nargs=2, metavar=("DIR", "I"), default=None,
@@ -82,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
                                     modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
                                     world_path=args.world, workers=args.workers, engine=args.engine,
                                     ray_address=args.ray_address, weights=args.weights,
-                                    progress=not args.no_progress, figures=not args.no_figures)
+                                    progress=not args.no_progress, figures=not args.no_figures,
+                                    plan_cache=not args.no_plan_cache, plan_cache_dir=args.plan_cache)
         doc = run_campaign(settings)
     except (ValueError, WorldError, EngineError) as exc:
         print(f"error: {exc}", file=sys.stderr)

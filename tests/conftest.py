@@ -1,0 +1,21 @@
+"""Test-session settings shared by every folder."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+
+_CACHE: list[str] = []
+
+
+def pytest_configure(config):
+    # Plans cached by campaigns go to a folder of this session, never to the user's cache.
+    if "COMPANION_CACHE_DIR" not in os.environ:
+        _CACHE.append(tempfile.mkdtemp(prefix="companion-test-cache-"))
+        os.environ["COMPANION_CACHE_DIR"] = _CACHE[0]
+
+
+def pytest_unconfigure(config):
+    for path in _CACHE:
+        shutil.rmtree(path, ignore_errors=True)
