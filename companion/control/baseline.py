@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -94,8 +95,7 @@ class BaselineParams:
             )
 
 
-@dataclass(frozen=True)
-class PaperState:
+class PaperState(NamedTuple):
     """Vehicle state in the paper frame (ENU world, FLU body, z up).
 
     Attributes
@@ -139,8 +139,7 @@ class Reference:
         return all(math.isfinite(v) for v in (*self.pos_m, *self.vel_m_s, *self.accel_m_s2, self.yaw_rad))
 
 
-@dataclass(frozen=True)
-class PositionCommand:
+class PositionCommand(NamedTuple):
     """Output of the position loop (paper frame).
 
     Attributes

@@ -60,6 +60,7 @@ from typing import Literal
 
 import numpy as np
 import scipy.signal
+from numba import njit
 from numpy.polynomial import polynomial as P
 from numpy.typing import NDArray
 
@@ -257,8 +258,8 @@ class ConventionalDob:
         self.gravity_m_s2 = float(gravity_m_s2)
         self.weight_n = self.mass_kg * self.gravity_m_s2
         self._q, self._d = self._design()
-        self._aq, self._bq, self._cq, _ = self._q
-        self._ad, self._bd, self._cd, self._dd = self._d
+        self._aq, self._bq, self._cq, _ = (np.ascontiguousarray(m, dtype=np.float64) for m in self._q)
+        self._ad, self._bd, self._cd, self._dd = (np.ascontiguousarray(m, dtype=np.float64) for m in self._d)
         self._bq_vec = self._bq[:, 0].copy()
         self._bd_vec = self._bd[:, 0].copy()
         self._cq_vec = self._cq[0].copy()
@@ -266,6 +267,7 @@ class ConventionalDob:
         self._dd_scalar = float(self._dd[0, 0])
         self._xq = np.zeros(self._aq.shape[0])
         self._xd = np.zeros(self._ad.shape[0])
+        self._work = np.zeros(max(self._aq.shape[0], self._ad.shape[0]))
         self.last_alpha_n = 0.0
         self.last_beta_n = 0.0
         self.last_raw_n = 0.0
@@ -368,11 +370,8 @@ class ConventionalDob:
         """
         if not (math.isfinite(z_m) and math.isfinite(u_applied_n)):
             raise ValueError(f"DOB update needs finite inputs, got z_m={z_m}, u_applied_n={u_applied_n}")
-        xq = self._aq @ self._xq + self._bq_vec * (u_applied_n - self.weight_n)
-        beta = float(self._cq_vec @ xq)
-        alpha = float(self._cd_vec @ self._xd) + self._dd_scalar * z_m
-        self._xd = self._ad @ self._xd + self._bd_vec * z_m
-        self._xq = xq
+        alpha, beta = _dob_step(self._aq, self._bq_vec, self._cq_vec, self._ad, self._bd_vec, self._cd_vec,
+                                self._dd_scalar, self._xq, self._xd, self._work, z_m, u_applied_n - self.weight_n)
         raw = alpha - beta
         lo, hi = self.params.d_hat_min_n, self.params.d_hat_max_n
         d_hat = lo if raw < lo else hi if raw > hi else raw
@@ -380,6 +379,35 @@ class ConventionalDob:
         self.last_d_hat_n = d_hat
         self.saturated = d_hat != raw
         return d_hat
+
+
+@njit(cache=True)
+def _dob_step(aq, bq, cq, ad, bd, cd, dd, xq, xd, work, z, u_dev):  # pragma: no cover - compiled
+    """One DOB period in place: ``xq <- A_Q xq + B_Q u_dev``, ``beta = C_Q xq`` (the new state: Q
+    has no feed-through), ``alpha = C_D xd + D_D z`` (the old state), ``xd <- A_D xd + B_D z``.
+    Returns ``(alpha, beta)`` (N). ``work`` is scratch of at least either state's size."""
+    n = xq.size
+    for i in range(n):
+        acc = bq[i] * u_dev
+        for j in range(n):
+            acc += aq[i, j] * xq[j]
+        work[i] = acc
+    beta = 0.0
+    for i in range(n):
+        xq[i] = work[i]
+        beta += cq[i] * work[i]
+    m = xd.size
+    alpha = dd * z
+    for i in range(m):
+        alpha += cd[i] * xd[i]
+    for i in range(m):
+        acc = bd[i] * z
+        for j in range(m):
+            acc += ad[i, j] * xd[j]
+        work[i] = acc
+    for i in range(m):
+        xd[i] = work[i]
+    return alpha, beta
 
 
 def cdob_step(dob: ConventionalDob, z_up_m: float, u_applied_prev_n: float, active: bool,

@@ -44,7 +44,7 @@ import math
 import struct
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from companion import frames
 from companion.control.baseline import BacksteppingPositionController, BaselineParams, PaperState, Reference
@@ -101,9 +101,11 @@ class VehicleSample:
                    None if a is None else (float(a[0]), float(a[1]), float(a[2])))
 
 
-@dataclass(frozen=True)
-class ControlOutput:
+class ControlOutput(NamedTuple):
     """One step's setpoint and the signals to record (paper frame, z up, N, unless named).
+
+    Immutable (a named tuple: built once per step on the control path, where a frozen
+    dataclass's field-by-field construction cost a fifth of the step); read it by name.
 
     Attributes
     ----------

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from mavkit.config import check_ranges, param
 
@@ -41,8 +42,7 @@ class ThrustLimits:
             )
 
 
-@dataclass(frozen=True)
-class ThrustCommand:
+class ThrustCommand(NamedTuple):
     """A thrust conversion result.
 
     Attributes
