@@ -268,6 +268,10 @@ class ConventionalDob:
         self._xq = np.zeros(self._aq.shape[0])
         self._xd = np.zeros(self._ad.shape[0])
         self._work = np.zeros(max(self._aq.shape[0], self._ad.shape[0]))
+        # Compile (or load from numba's cache) the kernel now, not on the flight's first step
+        # (a cold compile takes about a second).
+        _dob_step(self._aq, self._bq_vec, self._cq_vec, self._ad, self._bd_vec, self._cd_vec, self._dd_scalar,
+                  self._xq.copy(), self._xd.copy(), self._work, 0.0, 0.0)
         self.last_alpha_n = 0.0
         self.last_beta_n = 0.0
         self.last_raw_n = 0.0
