@@ -112,7 +112,11 @@ class RobustParams:
         Fly nothing of the grasp (release) part before its onset is detected (default True): the
         onset is unannounced (0-0.4 s after the command in the warehouse), a plan flown on
         schedule for a load that comes late or never costs more than the correction after the
-        detection; False flies the plan on schedule and re-plans on evidence.
+        detection; False flies the plan on schedule and re-plans on evidence. Measured against a
+        hedge (the plan for the load's prior mean, onset uniform over 0-0.4 s after the command,
+        flown until the detection, then re-planned): campaign seed 7, N = 200, median ratio 0.707
+        (0.717 waiting), worse than cdob in 3.5 % of samples (0.5 %), missed grasps 1.15x cdob's
+        peak (1.0): waiting stays.
     """
 
     sync: SyncParams = field(default_factory=lambda: SyncParams(threshold=12.0, max_scale=1.5))
