@@ -104,7 +104,7 @@ class PlanCache:
         try:
             with path.open("rb") as f:
                 doc = pickle.load(f)
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):  # not cached (or no folder: put() says why)
             return None
         except Exception as exc:  # torn, foreign or from another version: synthesise again
             _LOG.warning("plan cache: ignoring unreadable %s (%s)", path, exc)
