@@ -65,6 +65,14 @@ def _figures(doc: dict, out: Path, ratios: dict, image_modes: tuple[str, ...]) -
     return names
 
 
+def _plans_line(timing: dict) -> str:
+    """The report's sentence on the plans: how many were synthesised and how many read from the plan cache."""
+    if not timing.get("plans"):
+        return ""
+    return (f" Plans: {timing['plans']} ({timing.get('plans_synthesised', 0)} synthesised, "
+            f"{timing.get('plans_from_disk_cache', 0)} from the plan cache).")
+
+
 def write_report(doc: dict, out: Path, *, ratios: dict, image_modes: tuple[str, ...], figures: bool = True) -> Path:
     """Write ``out/report.md`` (and its figures) from a campaign document.
 
@@ -75,7 +83,8 @@ def write_report(doc: dict, out: Path, *, ratios: dict, image_modes: tuple[str, 
              f"{st['samples_done']} of {st['n']} samples{' (INTERRUPTED: partial)' if st['interrupted'] else ''}, "
              f"seed {st['seed']}, modes {', '.join(st['modes'])}, world `{st['world_file']}`, engine {st['engine']} "
              f"x {st['workers']}. {len(doc['flights'])} flights in {doc['elapsed_s']:.1f} s "
-             f"({_fmt(doc['flights_per_s'], 3)} flights/s, no-box runs and perception included).", "",
+             f"({_fmt(doc['flights_per_s'], 3)} flights/s, no-box runs and perception included)."
+             + _plans_line(doc.get("timing", {})), "",
              "Box-induced peak: max |e_z - e_z_nobox| over [grasp, release + 2 s], against the same feedback loop "
              "flown without a box in the same world and seed.", "",
              "| mode | n | crash rate | median [mm] | p90 [mm] | p99 [mm] | max [mm] | thrust noise [%] |",

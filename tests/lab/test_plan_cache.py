@@ -30,6 +30,10 @@ def test_a_second_campaign_reads_its_plans_from_disk_and_flies_the_same(tmp_path
     assert len(list((tmp_path / "cache").glob("plan-*.pkl"))) == cold["timing"]["plans"]
     assert warm["timing"]["plans_synthesised"] == 0
     assert warm["timing"]["plans_from_disk_cache"] == warm["timing"]["plans"] == cold["timing"]["plans"]
+    # AND the reports say where the plans came from
+    n = cold["timing"]["plans"]
+    assert f"Plans: {n} (0 synthesised, {n} from the plan cache)" in (tmp_path / "warm" / "report.md").read_text()
+    assert f"Plans: {n} ({n} synthesised, 0 from the plan cache)" in (tmp_path / "cold" / "report.md").read_text()
     # AND all three fly exactly the same flights
     assert _figures(cold) == _figures(warm) == _figures(off)
     assert off["timing"]["plans_from_disk_cache"] == 0
