@@ -5,7 +5,7 @@ classes' plans costs about 3 s (one linear programme shared by the classes, then
 class), which is most of a small campaign's wall time. The plans depend only on what made them,
 so they are kept in a cache folder keyed by a fingerprint of all of it:
 
-* the perception checkpoints (every file of the weights folder, by content),
+* the perception checkpoints (the CNN's and the LSTM's weights and cards, by content),
 * the source of the code that turns a class into a plan (every ``.py`` file of the ``companion``
   and ``models`` packages: any change of that code is a new fingerprint),
 * the pipeline configuration the plans are designed on and the carry time,
@@ -36,6 +36,8 @@ _LOG = logging.getLogger(__name__)
 
 #: Bumped when the file layout changes (older files are then ignored).
 FORMAT = 1
+#: The perception checkpoints a plan depends on (``companion.perception.predictor.Predictor.load``).
+CHECKPOINT_FILES = ("cnn.pt", "cnn.json", "lstm.pt", "lstm.json")
 _ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -71,7 +73,10 @@ def plan_fingerprint(weights_dir: Path | None, pipeline_config: Any, carry_s: fl
     libraries = "; ".join(f"{name} {installed(name)}" for name in ("numpy", "scipy", "control", "torch"))
     h = hashlib.sha256()
     h.update(f"format {FORMAT}; {libraries}; carry {float(carry_s)!r}; config {pipeline_config!r}".encode())
-    _update_with_tree(h, Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR, "*")
+    folder = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
+    for name in CHECKPOINT_FILES:  # what the predictor reads (a missing file: the load fails anyway)
+        path = folder / name
+        h.update(name.encode() + (path.read_bytes() if path.is_file() else b"absent"))
     for package in ("companion", "models"):
         _update_with_tree(h, _ROOT / package, "*.py")
     return h.hexdigest()

@@ -94,6 +94,8 @@ def test_the_fingerprint_follows_what_a_plan_depends_on(tmp_path, change):
         copy = tmp_path / "weights"
         shutil.copytree(WEIGHTS_DIR, copy)
         assert plan_fingerprint(copy, cfg, 10.0) == base  # the same content elsewhere
+        (copy / "notes.txt").write_text("not a checkpoint")
+        assert plan_fingerprint(copy, cfg, 10.0) == base  # files the predictor does not read
         card = next(p for p in sorted(copy.iterdir()) if p.suffix == ".json")
         card.write_text(card.read_text() + " ")
         other = plan_fingerprint(copy, cfg, 10.0)
