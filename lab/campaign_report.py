@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from companion.report import format_cell
 
-__all__ = ["write_report"]
+__all__ = ["BREAKDOWN", "breakdown", "write_report"]
 
 FACTORS = ("box_mass_kg", "onset_delay_s", "release_delay_s", "transient_s", "mass_scale", "thrust_scale",
            "motor_time_constant_s", "noise_scale", "gust_peak_m_s", "gust_duration_s")
@@ -73,6 +74,39 @@ def _plans_line(timing: dict) -> str:
             f"{timing.get('plans_from_disk_cache', 0)} from the plan cache).")
 
 
+#: World factors the paired ratios are broken down by: (record key, column title).
+BREAKDOWN = (("predicted_class", "predicted class"), ("shape", "load shape"))
+
+
+def breakdown(pairs: list[tuple[int, float]], world: dict[int, dict], key: str) -> list[tuple[Any, dict]]:
+    """Paired ratios grouped by one world factor: ``[(value, {n, median, p90, worse})]``, sorted by value.
+
+    ``pairs``: (sample, ratio); ``world``: each sample's world record; ``worse``: the fraction of
+    the group's samples with a ratio above 1.
+    """
+    groups: dict[Any, list[float]] = {}
+    for sample, r in pairs:
+        groups.setdefault(world[sample].get(key), []).append(r)
+    out = []
+    for value in sorted(groups, key=lambda v: (v is None, str(v))):
+        a = np.asarray(groups[value], dtype=float)
+        out.append((value, {"n": int(a.size), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
+                            "worse": float(np.mean(a > 1.0 + 1e-12))}))
+    return out
+
+
+def _breakdown(ratios: dict, world: dict[int, dict], image_modes: tuple[str, ...]) -> list[str]:
+    lines: list[str] = []
+    for mode in (m for m in ratios if m in image_modes and ratios[m]):
+        for key, title in BREAKDOWN:
+            lines += ["", f"{mode} against the best feedback mode, by {title}:", "",
+                      f"| {title} | n | ratio median | ratio p90 | worse fraction |", "|---|---|---|---|---|"]
+            for value, g in breakdown(ratios[mode], world, key):
+                lines.append(f"| {_fmt(value)} | {g['n']} | {_fmt(g['median'], 3)} | {_fmt(g['p90'], 3)} | "
+                             f"{_fmt(g['worse'], 3)} |")
+    return lines
+
+
 def write_report(doc: dict, out: Path, *, ratios: dict, image_modes: tuple[str, ...], figures: bool = True) -> Path:
     """Write ``out/report.md`` (and its figures) from a campaign document.
 
@@ -111,6 +145,7 @@ def write_report(doc: dict, out: Path, *, ratios: dict, image_modes: tuple[str, 
                   f"{_fmt(h2h['lower_fraction'], 3)} | {_fmt(h2h['higher_fraction'], 3)} | "
                   f"{_fmt(h2h['p_value'], 3)} |"]
     world = {f["sample"]: f["world"] for f in doc["flights"]}
+    lines += _breakdown(ratios, world, image_modes)
     for mode in (m for m in ratios if m in image_modes):
         worst = sorted(ratios[mode], key=lambda p: -p[1])[:5]
         lines += ["", f"Five worst samples of {mode} (ratio to the best feedback mode):", "",
