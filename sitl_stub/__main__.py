@@ -1,5 +1,5 @@
 """``python -m sitl_stub``: same as the ``sitl-stub`` console script."""
 
-from sitl_stub.cli import main
+from sitl_stub.cli import console
 
-raise SystemExit(main())
+raise SystemExit(console())

@@ -16,6 +16,7 @@ import argparse
 import asyncio
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -244,5 +245,18 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def console() -> int:
+    """The process's entry (``sitl-stub``, ``python -m sitl_stub``): :func:`main`, then SIGINT is
+    ignored while the process exits. A stop request (SIGINT) that races the stub's own end (its
+    ``--duration-s``) would otherwise arrive after the server has given its handler back and
+    turn a clean exit into death by SIGINT."""
+    code = main()
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the main thread: nothing to protect
+        pass
+    return code
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(console())
