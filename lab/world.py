@@ -159,10 +159,16 @@ def _draw(rng: np.random.Generator, spec: Any) -> Any:
 
 def sample_world(dist: dict[str, dict[str, Any]], seed: int, index: int, *, t_grasp_s: float = 5.0,
                  t_release_s: float = 15.0) -> WorldSample:
-    """Draw world ``index`` of a campaign seeded ``seed`` (every key drawn, in a fixed order)."""
+    """Draw world ``index`` of a campaign seeded ``seed`` (every key drawn, in a fixed order).
+
+    A range (``[lo, hi]``, or a list of strings) consumes one draw; a fixed number consumes none.
+    To change one factor and keep every other draw of every sample (a paired counterfactual),
+    write the new value as a degenerate range, ``onset_delay_s = [0.0, 0.0]``: a plain
+    ``onset_delay_s = 0.0`` shifts the draws of the keys after it.
+    """
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
     v: dict[str, Any] = {}
-    for table, keys in SCHEMA.items():  # fixed order: the same draws whatever the file holds
+    for table, keys in SCHEMA.items():  # fixed order: the same draws whatever the file's key order
         for key, default in keys.items():
             v[key] = _draw(rng, dist.get(table, {}).get(key, default))
     missed = bool(rng.uniform() < float(v["missed_grasp_probability"]))

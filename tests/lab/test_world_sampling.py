@@ -40,6 +40,20 @@ def test_sampling_is_deterministic_and_in_range():
     assert 3 <= sum(w.missed_grasp for w in a) <= 30
 
 
+def test_a_degenerate_range_changes_one_factor_and_keeps_every_other_draw():
+    # GIVEN the default world and the same world with the onset delay pinned by a degenerate range
+    dist = load_world()
+    pinned = {**dist, "payload": {**dist["payload"], "onset_delay_s": [0.0, 0.0]}}
+    fixed = {**dist, "payload": {**dist["payload"], "onset_delay_s": 0.0}}
+    for i in range(20):
+        a, b = sample_world(dist, 7, i).to_dict(), sample_world(pinned, 7, i).to_dict()
+        # THEN only the onset delay differs (a paired counterfactual) ...
+        assert b["onset_delay_s"] == 0.0
+        assert {k: v for k, v in a.items() if k != "onset_delay_s"} == {k: v for k, v in b.items() if k != "onset_delay_s"}
+    # ... while a plain fixed number consumes no draw and shifts the keys after it
+    assert any(sample_world(fixed, 7, i).transient_s != sample_world(dist, 7, i).transient_s for i in range(20))
+
+
 def test_a_world_becomes_the_stubs_truth():
     # GIVEN a drawn world WHEN turned into stub parameters THEN each factor lands where it acts
     w = sample_world(load_world(), 3, 5)
