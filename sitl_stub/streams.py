@@ -79,8 +79,10 @@ class StreamScheduler:
         self._active = [(k, v) for k, v in self.interval_us.items() if v > 0]
 
     def set_interval(self, msg_id: int, interval_us: float) -> bool:
-        """MAV_CMD_SET_MESSAGE_INTERVAL: ``-1`` off, ``0`` default, ``> 0`` that interval. False if unknown."""
-        if msg_id not in self.defaults_us or not math.isfinite(interval_us):
+        """MAV_CMD_SET_MESSAGE_INTERVAL: ``-1`` off, ``0`` default, ``> 0`` that interval. False if
+        unknown, and for HEARTBEAT, whose interval PX4 refuses to change (its mavlink receiver
+        answers FAILED): a client cannot silence the link's proof of life."""
+        if msg_id not in self.defaults_us or not math.isfinite(interval_us) or msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
             return False
         if interval_us == 0:
             value = self.defaults_us[msg_id]
