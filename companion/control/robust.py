@@ -272,10 +272,9 @@ class RobustFeedforward:
     def _shape(self, arr: np.ndarray, x: np.ndarray, before: float) -> np.ndarray:
         return np.interp(x, np.arange(arr.size), arr, left=before, right=arr[-1])
 
-    def load_hypothesis(self, k: np.ndarray | None = None) -> np.ndarray:
-        """The load (N) under the current hypothesis at steps ``k`` after the grasp command
-        (float array; default every step from 0: the bookkeeping length)."""
-        k = np.arange(self._n, dtype=float) if k is None else np.asarray(k, dtype=float)
+    def load_hypothesis(self) -> np.ndarray:
+        """The load (N, from step 0 after the grasp command) under the current hypothesis."""
+        k = np.arange(self._n, dtype=float)
         if not self.present or self.grasp_pending:
             return np.zeros(k.size)
         load = self._grasp_load(k)
