@@ -29,6 +29,7 @@ no torch. Flights are deterministic functions of ``(seed, sample)``, whatever th
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import math
@@ -136,23 +137,33 @@ def thrust_noise_pct(t_s: np.ndarray, thrust_norm: np.ndarray, t_grasp_s: float,
     return float(100.0 * np.std(th[sel]) / mean) if mean > 0.0 else math.nan
 
 
-def _fly(mode: str, world: WorldSample, seed: int, box: bool, plan: Any, timing: tuple[float, float, float],
-         pipeline: Any = None):
+def _fly_loop(feedback: str, runs: list[tuple[str, bool, Any]], world: WorldSample, seed: int,
+              timing: tuple[float, float, float], pipeline: Any = None) -> list[tuple[Any, dict | None]]:
+    """Fly the runs ``(mode, box, plan)`` of one feedback loop in one world; ``(OfflineResult, robust summary)`` each.
+
+    The runs share their start up to the grasp, which is flown once
+    (:func:`lab.inprocess.simulate_payload_hovers`: each run is value for value its own flight).
+    """
     from companion.control.pipeline import config_for_mode
-    from lab.inprocess import simulate_payload_hover
+    from lab.inprocess import simulate_payload_hovers
 
     t_grasp, t_release, duration = timing
-    cfg = config_for_mode(feedback_mode(mode), pipeline)
-    if box and plan is not None and mode in ROBUST_MODES:
-        from companion.idob import robust_feedforward
+    cfg = config_for_mode(feedback, pipeline)
+    branches, robust = [], []
+    for mode, box, plan in runs:
+        if box and plan is not None and mode in ROBUST_MODES:
+            from companion.idob import robust_feedforward
 
-        plan = robust_feedforward(plan, cfg)  # fresh per flight: it keeps the flight's evidence
-    params = stub_params_for(world)
-    res = simulate_payload_hover(cfg, params, seed, duration_s=duration, t_grasp_s=t_grasp, t_release_s=t_release,
-                                 payload_mass_kg=world.box_mass_kg if box else 0.0,
-                                 feedforward=plan if box else None)
-    summary = getattr(plan, "summary", None) if box else None
-    return res, (summary() if callable(summary) else None)
+            plan = robust_feedforward(plan, cfg)  # fresh per flight: it keeps the flight's evidence
+        elif any(plan is ff for _, ff in branches):
+            plan = copy.copy(plan)  # a scheduled plan (stateless) shared by two modes: one object per flight
+        ff = plan if box else None
+        branches.append((world.box_mass_kg if box else 0.0, ff))
+        summary = getattr(ff, "summary", None)
+        robust.append(summary if callable(summary) else None)
+    results = simulate_payload_hovers(branches, cfg, stub_params_for(world), seed, duration_s=duration,
+                                      t_grasp_s=t_grasp, t_release_s=t_release)
+    return [(r, summary() if summary is not None else None) for r, summary in zip(results, robust)]
 
 
 def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plans: dict, perception: dict,
@@ -166,13 +177,17 @@ def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plan
     w = WorldSample(**world)
     t_grasp, t_release, _ = timing
     lo, hi = t_grasp, t_release + RELEASE_WINDOW_S
-    nobox = {fb: _fly(fb, w, seed, False, None, timing, pipeline)[0]
-             for fb in sorted({feedback_mode(m) for m in modes})}
+    nobox, flown = {}, {}
+    for fb in sorted({feedback_mode(m) for m in modes}):
+        box_modes = [m for m in modes if feedback_mode(m) == fb]
+        runs = [(fb, False, None)] + [(m, True, plans.get(m)) for m in box_modes]
+        (nobox[fb], _), *box_runs = _fly_loop(fb, runs, w, seed, timing, pipeline)
+        flown.update(zip(box_modes, box_runs))
     flights, signals = [], {}
     for fb, r in nobox.items():
         signals[f"{fb}-nobox"] = r
     for mode in modes:
-        r, robust = _fly(mode, w, seed, True, plans.get(mode), timing, pipeline)
+        r, robust = flown[mode]
         ref = nobox[feedback_mode(mode)]
         sel = (r.t_s >= lo) & (r.t_s <= hi)
         diff = np.abs(r.e_z_m - ref.e_z_m)[sel]

@@ -16,8 +16,10 @@ Feed-forward sequences (the learning filter's ``d_f``) are indexed from those ev
 
 from __future__ import annotations
 
+import copy
 import heapq
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +29,7 @@ from companion import frames
 from companion.control.baseline import Reference
 from companion.control.pipeline import ControlPipeline, PipelineConfig, VehicleSample
 
-__all__ = ["OfflineResult", "simulate_payload_hover", "min_jerk"]
+__all__ = ["OfflineResult", "simulate_payload_hover", "simulate_payload_hovers", "min_jerk"]
 
 Array = NDArray[np.float64]
 
@@ -149,20 +151,9 @@ def simulate_payload_hover(
     stub_params: object | None = None,
     seed: int = 0,
     *,
-    duration_s: float = 20.0,
-    reference_m: tuple[float, float, float] = (1.0, 1.0, 1.0),
-    yaw_rad: float = 0.5 * math.pi,
-    t_grasp_s: float | None = 5.0,
-    t_release_s: float | None = 15.0,
     payload_mass_kg: float | None = None,
-    takeoff_s: float | None = None,
-    feedforward_grasp_n: ArrayLike | None = None,
-    feedforward_release_n: ArrayLike | None = None,
-    feedforward_lead_steps: int = 0,
     feedforward: object | None = None,
-    load_delay_s: float = 0.0,
-    link_delay_steps: tuple[int, int] = (0, 0),
-    link_jitter_steps: tuple[int, int] = (0, 0),
+    **settings: object,
 ) -> OfflineResult:
     """Fly a hover with a box grab and release, offline.
 
@@ -216,147 +207,287 @@ def simulate_payload_hover(
     ValueError
         On a non-positive duration, non-finite reference or feed-forward values, or a negative lead.
     """
-    from sitl_stub import dynamics as dyn
-    from sitl_stub.params import StubParams
-    from sitl_stub.sensors import E_ACC, E_POS, E_Q, E_VEL
-    from sitl_stub.sim import Simulator
+    return simulate_payload_hovers([(payload_mass_kg, feedforward)], pipeline_config, stub_params, seed,
+                                   **settings)[0]
 
-    if (E_POS, E_VEL, E_ACC, E_Q) != (0, 3, 6, 9):  # the unpacking of measure_array() below
-        raise RuntimeError("sitl_stub.sensors estimate layout changed; update lab.inprocess")
 
-    if not (math.isfinite(duration_s) and duration_s > 0.0):
-        raise ValueError(f"duration_s must be a positive number, got {duration_s}")
-    ref_p = tuple(float(v) for v in reference_m)
-    if len(ref_p) != 3 or not all(math.isfinite(v) for v in ref_p) or not math.isfinite(yaw_rad):
-        raise ValueError(f"reference_m must be three finite numbers and yaw_rad finite, got {reference_m}, {yaw_rad}")
-    if feedforward_lead_steps < 0:
-        raise ValueError(f"feedforward_lead_steps must be >= 0, got {feedforward_lead_steps}")
-    if takeoff_s is not None and not (math.isfinite(takeoff_s) and takeoff_s > 0.0):
-        raise ValueError(f"takeoff_s must be a positive number, got {takeoff_s}")
-    cfg = pipeline_config if pipeline_config is not None else PipelineConfig()
-    params = stub_params if stub_params is not None else StubParams()
-    ff_g = _sequence(feedforward_grasp_n, "feedforward_grasp_n")
-    ff_r = _sequence(feedforward_release_n, "feedforward_release_n")
+def simulate_payload_hovers(
+    branches: Sequence[tuple[float | None, object | None]],
+    pipeline_config: PipelineConfig | None = None,
+    stub_params: object | None = None,
+    seed: int = 0,
+    **settings: object,
+) -> list[OfflineResult]:
+    """Several flights that differ only in the box and the feed-forward, their common start flown once.
 
-    ts = cfg.sample_time_s
-    n = int(round(duration_s / ts))
-    k_grasp = -1 if t_grasp_s is None else int(math.ceil(t_grasp_s / ts - 1e-9))
-    k_release = -1 if t_release_s is None else int(math.ceil(t_release_s / ts - 1e-9))
-    if not (math.isfinite(load_delay_s) and load_delay_s >= 0.0):
-        raise ValueError(f"load_delay_s must be >= 0, got {load_delay_s}")
-    k_delay = int(round(load_delay_s / ts))
-    links = _links(link_delay_steps, link_jitter_steps, seed)
-    observe = getattr(feedforward, "observe", None)
+    Each flight is exactly the one :func:`simulate_payload_hover` flies with the same arguments
+    and that branch's ``payload_mass_kg`` and ``feedforward``, value for value. Until the box is
+    grabbed (or released, if earlier) every branch flies the same steps as long as every
+    feed-forward is still zero: those steps are flown once, each feed-forward being asked its value
+    and shown each output as in its own flight, and then the flight is copied (simulator, pipeline,
+    recorded rows) into one flight per branch. The campaign flies a sample's no-box run and its box
+    runs this way.
 
-    sim = Simulator(params, seed)
-    pipeline = ControlPipeline(cfg)
-    q_hold = tuple(float(v) for v in frames.q_enu_flu_to_ned_frd(frames.euler_to_quat(0.0, 0.0, yaw_rad)))
-    sim.set_armed(True)
-    if takeoff_s is None:
-        sim.set_attitude_target(q_hold, params.airframe.hover_thrust_norm)
-        sim.place(tuple(frames.enu_to_ned(ref_p)), (0.0, 0.0, 0.0),
-                  tuple(float(v) for v in frames.quat_to_euler(q_hold)))
-        start = ref_p
-    else:
-        sim.set_attitude_target(q_hold, 0.0)
-        start = (0.0, 0.0, 0.0)
+    Parameters
+    ----------
+    branches : sequence of (payload_mass_kg, feedforward)
+        One pair per flight (``payload_mass_kg`` None: the stub's default mass; ``feedforward``
+        None: none). Each feed-forward object belongs to one branch.
+    pipeline_config, stub_params, seed, **settings
+        As :func:`simulate_payload_hover` (every keyword argument but ``payload_mass_kg`` and
+        ``feedforward``).
 
-    # Per step: one row of recorded signals (converted to arrays after the loop) and the raw stub state.
-    rows: list[tuple] = []
-    ref_pos = np.empty((n, 3))
-    ref_vel = np.empty((n, 3))
-    xs = np.empty((n, dyn.N_STATE))  # raw stub state per step, converted to the paper frame after the loop
-    x_live = sim.state_view
-    still = Reference(ref_p, yaw_rad=yaw_rad)
-    ref_pos[:] = still.pos_m
-    ref_vel[:] = still.vel_m_s
-    delta = tuple(r - s for r, s in zip(ref_p, start))
-    step_floats = pipeline.step_floats
-    measure = sim.measure_array
-    set_target = sim.set_attitude_target
-    append = rows.append
-    n_ff_g, n_ff_r = ff_g.size, ff_r.size
+    Returns
+    -------
+    list of OfflineResult
+        One per branch, in order.
 
-    res = None
-    for k in range(n):
-        t = k * ts
-        if takeoff_s is not None and t < takeoff_s:
-            s, ds, dds = min_jerk(t, takeoff_s)
-            ref = Reference(tuple(a + s * b for a, b in zip(start, delta)), tuple(ds * b for b in delta),
-                            tuple(dds * b for b in delta), yaw_rad)
-            ref_pos[k] = ref.pos_m
-            ref_vel[k] = ref.vel_m_s
+    Raises
+    ------
+    ValueError
+        As :func:`simulate_payload_hover`; also on no branch, or one feed-forward object given to
+        two branches.
+    """
+    branches = list(branches)
+    if not branches:
+        raise ValueError("simulate_payload_hovers needs at least one (payload_mass_kg, feedforward) branch")
+    ffs = [ff for _, ff in branches if ff is not None]
+    if len({id(ff) for ff in ffs}) != len(ffs):
+        raise ValueError("each branch needs its own feed-forward object (it keeps that flight's state)")
+    flight = _Flight(pipeline_config, stub_params, seed, **settings)
+    pending = flight.advance(flight.common_steps, None, ffs, shared=True)
+    out = []
+    for i, (mass, ff) in enumerate(branches):
+        f = flight if i == len(branches) - 1 else flight.copy()
+        first = None
+        if ff is not None and pending is not None:
+            first = [pending[next(j for j, o in enumerate(ffs) if o is ff)]]
+        f.advance(f.n, mass, [ff] if ff is not None else [], shared=False, first_values=first)
+        out.append(f.result())
+    return out
+
+
+class _Flight:
+    """One in-process flight between two control steps (its set-up, loop and recorded rows).
+
+    The keyword arguments and their defaults are :func:`simulate_payload_hover`'s.
+    """
+
+    def __init__(
+        self,
+        pipeline_config: PipelineConfig | None,
+        stub_params: object | None,
+        seed: int,
+        *,
+        duration_s: float = 20.0,
+        reference_m: tuple[float, float, float] = (1.0, 1.0, 1.0),
+        yaw_rad: float = 0.5 * math.pi,
+        t_grasp_s: float | None = 5.0,
+        t_release_s: float | None = 15.0,
+        takeoff_s: float | None = None,
+        feedforward_grasp_n: ArrayLike | None = None,
+        feedforward_release_n: ArrayLike | None = None,
+        feedforward_lead_steps: int = 0,
+        load_delay_s: float = 0.0,
+        link_delay_steps: tuple[int, int] = (0, 0),
+        link_jitter_steps: tuple[int, int] = (0, 0),
+    ) -> None:
+        from sitl_stub import dynamics as dyn
+        from sitl_stub.params import StubParams
+        from sitl_stub.sensors import E_ACC, E_POS, E_Q, E_VEL
+        from sitl_stub.sim import Simulator
+
+        if (E_POS, E_VEL, E_ACC, E_Q) != (0, 3, 6, 9):  # the unpacking of measure_array() below
+            raise RuntimeError("sitl_stub.sensors estimate layout changed; update lab.inprocess")
+
+        if not (math.isfinite(duration_s) and duration_s > 0.0):
+            raise ValueError(f"duration_s must be a positive number, got {duration_s}")
+        ref_p = tuple(float(v) for v in reference_m)
+        if len(ref_p) != 3 or not all(math.isfinite(v) for v in ref_p) or not math.isfinite(yaw_rad):
+            raise ValueError(f"reference_m must be three finite numbers and yaw_rad finite, got {reference_m}, {yaw_rad}")
+        if feedforward_lead_steps < 0:
+            raise ValueError(f"feedforward_lead_steps must be >= 0, got {feedforward_lead_steps}")
+        if takeoff_s is not None and not (math.isfinite(takeoff_s) and takeoff_s > 0.0):
+            raise ValueError(f"takeoff_s must be a positive number, got {takeoff_s}")
+        cfg = pipeline_config if pipeline_config is not None else PipelineConfig()
+        params = stub_params if stub_params is not None else StubParams()
+        self.ff_g = _sequence(feedforward_grasp_n, "feedforward_grasp_n")
+        self.ff_r = _sequence(feedforward_release_n, "feedforward_release_n")
+        self.lead = int(feedforward_lead_steps)
+
+        self.ts = ts = cfg.sample_time_s
+        self.n = int(round(duration_s / ts))
+        self.k_grasp = -1 if t_grasp_s is None else int(math.ceil(t_grasp_s / ts - 1e-9))
+        self.k_release = -1 if t_release_s is None else int(math.ceil(t_release_s / ts - 1e-9))
+        if not (math.isfinite(load_delay_s) and load_delay_s >= 0.0):
+            raise ValueError(f"load_delay_s must be >= 0, got {load_delay_s}")
+        self.k_delay = int(round(load_delay_s / ts))
+        self.links = _links(link_delay_steps, link_jitter_steps, seed)
+        #: Steps every branch flies alike if the feed-forwards stay zero: up to the first box event.
+        events = [k + self.k_delay for k in (self.k_grasp, self.k_release) if k >= 0]
+        self.common_steps = min([self.n, *events])
+
+        self.sim = sim = Simulator(params, seed)
+        self.pipeline = ControlPipeline(cfg)
+        q_hold = tuple(float(v) for v in frames.q_enu_flu_to_ned_frd(frames.euler_to_quat(0.0, 0.0, yaw_rad)))
+        sim.set_armed(True)
+        if takeoff_s is None:
+            sim.set_attitude_target(q_hold, params.airframe.hover_thrust_norm)
+            sim.place(tuple(frames.enu_to_ned(ref_p)), (0.0, 0.0, 0.0),
+                      tuple(float(v) for v in frames.quat_to_euler(q_hold)))
+            start = ref_p
         else:
-            ref = still
-        if k_grasp >= 0 and k == k_grasp + k_delay:
-            sim.grab(payload_mass_kg)
-        if k_release >= 0 and k == k_release + k_delay:
-            sim.release()
-        d_f = 0.0
-        if k_grasp >= 0 and n_ff_g:
-            i = k - k_grasp + feedforward_lead_steps
-            if 0 <= i < n_ff_g:
-                d_f += ff_g[i]
-        if k_release >= 0 and n_ff_r:
-            i = k - k_release + feedforward_lead_steps
-            if 0 <= i < n_ff_r:
-                d_f += ff_r[i]
-        if feedforward is not None:
-            g = k - k_grasp if k_grasp >= 0 else None  # negative before the grasp, as in flight
-            d_f += feedforward.value(g, k - k_release if 0 <= k_release <= k else None)
-        # The estimate as floats (layout sitl_stub.sensors.E_*), what VehicleSample.from_estimate carries.
-        xs[k] = x_live
-        if links is None:
-            pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz = measure().tolist()[:13]
-            t_sim = sim.time_s
-            res = step_floats(t_sim, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, (an, ae, ad), ref, d_f)
-            if res.valid:
-                set_target(res.q_ned_frd, res.thrust_norm)
-            if observe is not None:
-                observe(t_sim, res)
-        else:
-            down, up = links
-            down.send(k, (sim.time_s, *measure().tolist()[:13]))
-            for t_sim, pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz in down.receive(k):
+            sim.set_attitude_target(q_hold, 0.0)
+            start = (0.0, 0.0, 0.0)
+        self.takeoff_s = takeoff_s
+        self.start = start
+        self.delta = tuple(r - s for r, s in zip(ref_p, start))
+        self.yaw_rad = yaw_rad
+
+        # Per step: one row of recorded signals (converted to arrays at the end) and the raw stub state.
+        self.rows: list[tuple] = []
+        self.ref_pos = np.empty((self.n, 3))
+        self.ref_vel = np.empty((self.n, 3))
+        self.xs = np.empty((self.n, dyn.N_STATE))  # raw stub state per step, converted to the paper frame at the end
+        self.still = Reference(ref_p, yaw_rad=yaw_rad)
+        self.ref_pos[:] = self.still.pos_m
+        self.ref_vel[:] = self.still.vel_m_s
+        self.res = None
+        self.k = 0
+
+    def copy(self) -> "_Flight":
+        """An independent flight in the same state (the simulator, the pipeline and the links deep-copied)."""
+        new = object.__new__(_Flight)
+        new.__dict__.update(self.__dict__)
+        new.sim = copy.deepcopy(self.sim)
+        new.pipeline = copy.deepcopy(self.pipeline)
+        new.links = copy.deepcopy(self.links)
+        new.rows = list(self.rows)
+        new.ref_pos = self.ref_pos.copy()
+        new.ref_vel = self.ref_vel.copy()
+        new.xs = self.xs.copy()
+        return new
+
+    def advance(self, k_end: int, payload_mass_kg: float | None, ffs: Sequence[object], *, shared: bool,
+                first_values: Sequence[float] | None = None) -> list[float] | None:
+        """Fly steps ``self.k .. k_end - 1``.
+
+        ``ffs`` are asked for their value and shown each output every step. Flying a branch
+        (``shared`` False) their values are added to ``d_f``; ``first_values`` are the values of the
+        first step, already asked. Flying the common start (``shared`` True) the loop stops before
+        a step at which any value is not zero and returns the values asked at that step (else None).
+        """
+        from sitl_stub import dynamics as dyn
+
+        sim, ts, n_ff_g, n_ff_r = self.sim, self.ts, self.ff_g.size, self.ff_r.size
+        ff_g, ff_r, lead = self.ff_g, self.ff_r, self.lead
+        k_grasp, k_release, k_delay, links = self.k_grasp, self.k_release, self.k_delay, self.links
+        takeoff_s, start, delta, yaw_rad, still = self.takeoff_s, self.start, self.delta, self.yaw_rad, self.still
+        ref_pos, ref_vel, xs = self.ref_pos, self.ref_vel, self.xs
+        observers = [o for o in (getattr(ff, "observe", None) for ff in ffs) if o is not None]
+        values = first_values
+        x_live = sim.state_view
+        step_floats = self.pipeline.step_floats
+        measure = sim.measure_array
+        set_target = sim.set_attitude_target
+        append = self.rows.append
+        res = self.res
+        for k in range(self.k, k_end):
+            t = k * ts
+            if takeoff_s is not None and t < takeoff_s:
+                s, ds, dds = min_jerk(t, takeoff_s)
+                ref = Reference(tuple(a + s * b for a, b in zip(start, delta)), tuple(ds * b for b in delta),
+                                tuple(dds * b for b in delta), yaw_rad)
+                ref_pos[k] = ref.pos_m
+                ref_vel[k] = ref.vel_m_s
+            else:
+                ref = still
+            if k_grasp >= 0 and k == k_grasp + k_delay:
+                sim.grab(payload_mass_kg)
+            if k_release >= 0 and k == k_release + k_delay:
+                sim.release()
+            d_f = 0.0
+            if k_grasp >= 0 and n_ff_g:
+                i = k - k_grasp + lead
+                if 0 <= i < n_ff_g:
+                    d_f += ff_g[i]
+            if k_release >= 0 and n_ff_r:
+                i = k - k_release + lead
+                if 0 <= i < n_ff_r:
+                    d_f += ff_r[i]
+            if ffs:
+                if values is None:
+                    g = k - k_grasp if k_grasp >= 0 else None  # negative before the grasp, as in flight
+                    r = k - k_release if 0 <= k_release <= k else None
+                    values = [ff.value(g, r) for ff in ffs]
+                if shared:
+                    if any(v != 0.0 for v in values):
+                        self.k, self.res = k, res
+                        return values
+                else:
+                    for v in values:
+                        d_f += v
+                values = None
+            # The estimate as floats (layout sitl_stub.sensors.E_*), what VehicleSample.from_estimate carries.
+            xs[k] = x_live
+            if links is None:
+                pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz = measure().tolist()[:13]
+                t_sim = sim.time_s
                 res = step_floats(t_sim, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, (an, ae, ad), ref, d_f)
                 if res.valid:
-                    up.send(k, res)
-                if observe is not None:
+                    set_target(res.q_ned_frd, res.thrust_norm)
+                for observe in observers:
                     observe(t_sim, res)
-            for applied in up.receive(k):
-                set_target(applied.q_ned_frd, applied.thrust_norm)
-            pd = -x_live[dyn.POS_D]  # no sample this step: the row records the truth's height
-        if res is None:
-            append((t, -pd, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, -sim.payload_force_n, False))
-        else:
-            append((t, -pd, res.u_bar_n, res.d_hat_n, res.d_f_n, res.u1_n, res.u_applied_n, res.thrust_norm,
-                    -sim.payload_force_n, res.valid))
-        sim.step(ts)
+            else:
+                down, up = links
+                down.send(k, (sim.time_s, *measure().tolist()[:13]))
+                for t_sim, pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz in down.receive(k):
+                    res = step_floats(t_sim, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, (an, ae, ad), ref, d_f)
+                    if res.valid:
+                        up.send(k, res)
+                    for observe in observers:
+                        observe(t_sim, res)
+                for applied in up.receive(k):
+                    set_target(applied.q_ned_frd, applied.thrust_norm)
+                pd = -x_live[dyn.POS_D]  # no sample this step: the row records the truth's height
+            if res is None:
+                append((t, -pd, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, -sim.payload_force_n, False))
+            else:
+                append((t, -pd, res.u_bar_n, res.d_hat_n, res.d_f_n, res.u1_n, res.u_applied_n, res.thrust_norm,
+                        -sim.payload_force_n, res.valid))
+            sim.step(ts)
+        self.k, self.res = max(self.k, k_end), res
+        return None
 
-    rec = np.array(rows, dtype=np.float64).reshape(n, 10)
-    out = {name: rec[:, j].copy() for j, name in enumerate(("t", "zm", "ub", "dh", "df", "u1", "ua", "th", "box"))}
-    valid = rec[:, 9] != 0.0
+    def result(self) -> OfflineResult:
+        """The recorded signals (call once the flight is flown to its end)."""
+        from sitl_stub import dynamics as dyn
 
-    pos = np.column_stack([xs[:, dyn.POS_E], xs[:, dyn.POS_N], -xs[:, dyn.POS_D]])  # NED -> ENU (frames.ned_to_enu)
-    vel = np.column_stack([xs[:, dyn.VEL_E], xs[:, dyn.VEL_N], -xs[:, dyn.VEL_D]])
+        n, xs, ref_pos = self.n, self.xs, self.ref_pos
+        rec = np.array(self.rows, dtype=np.float64).reshape(n, 10)
+        out = {name: rec[:, j].copy() for j, name in enumerate(("t", "zm", "ub", "dh", "df", "u1", "ua", "th", "box"))}
+        valid = rec[:, 9] != 0.0
 
-    return OfflineResult(
-        t_s=out["t"],
-        ref_pos_m=ref_pos,
-        ref_vel_m_s=ref_vel,
-        pos_m=pos,
-        vel_m_s=vel,
-        z_meas_m=out["zm"],
-        u_bar_n=out["ub"],
-        d_hat_n=out["dh"],
-        d_f_n=out["df"],
-        u1_n=out["u1"],
-        u_applied_n=out["ua"],
-        thrust_norm=out["th"],
-        box_force_n=out["box"],
-        e_z_m=ref_pos[:, 2] - pos[:, 2],
-        valid=valid,
-        k_grasp=k_grasp,
-        k_release=k_release,
-        crashed=sim.crashed,
-    )
+        pos = np.column_stack([xs[:, dyn.POS_E], xs[:, dyn.POS_N], -xs[:, dyn.POS_D]])  # NED -> ENU (frames.ned_to_enu)
+        vel = np.column_stack([xs[:, dyn.VEL_E], xs[:, dyn.VEL_N], -xs[:, dyn.VEL_D]])
+
+        return OfflineResult(
+            t_s=out["t"],
+            ref_pos_m=ref_pos,
+            ref_vel_m_s=self.ref_vel,
+            pos_m=pos,
+            vel_m_s=vel,
+            z_meas_m=out["zm"],
+            u_bar_n=out["ub"],
+            d_hat_n=out["dh"],
+            d_f_n=out["df"],
+            u1_n=out["u1"],
+            u_applied_n=out["ua"],
+            thrust_norm=out["th"],
+            box_force_n=out["box"],
+            e_z_m=ref_pos[:, 2] - pos[:, 2],
+            valid=valid,
+            k_grasp=self.k_grasp,
+            k_release=self.k_release,
+            crashed=self.sim.crashed,
+        )

@@ -20,6 +20,7 @@ modules that a cached kernel calls: after changing ``dynamics``, ``attitude``, `
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass
@@ -216,6 +217,21 @@ class Simulator:
         self._pos_view = self._x[dyn.POS_N:dyn.POS_D + 1:2]
         self._vel_view = self._x[dyn.VEL_N:dyn.VEL_D + 1:2]
         self._sync_payload()
+
+    def __deepcopy__(self, memo: dict) -> "Simulator":
+        """An independent simulator in the same state (the noise sequence included).
+
+        A plain deep copy would leave the position and velocity views pointing at the original's
+        state: they are re-made on the copy's.
+        """
+        new = object.__new__(type(self))
+        memo[id(self)] = new
+        for name, value in self.__dict__.items():
+            if name not in ("_pos_view", "_vel_view"):
+                setattr(new, name, copy.deepcopy(value, memo))
+        new._pos_view = new._x[dyn.POS_N:dyn.POS_D + 1:2]
+        new._vel_view = new._x[dyn.VEL_N:dyn.VEL_D + 1:2]
+        return new
 
     # ----------------------------------------------------------------- inputs
     @property

@@ -59,7 +59,6 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import scipy.signal
 from numba import njit
 from numpy.polynomial import polynomial as P
 from numpy.typing import NDArray
@@ -168,6 +167,16 @@ def _series(first: StateSpace, second: StateSpace) -> StateSpace:
     return a, b, c, d2 @ d1
 
 
+def butterworth_poles(order: int, cutoff_rad_s: float) -> NDArray[np.complex128]:
+    """The ``order`` poles of the analog Butterworth low-pass of cut-off ``cutoff_rad_s`` (rad/s).
+
+    ``-wc exp(j pi k / (2 n))`` for ``k = -n+1, -n+3, ..., n-1``: evenly spread on the left half
+    of the circle of radius ``wc`` (the same values, in the same order, as SciPy's analog
+    ``butter`` in zero-pole-gain form; importing ``scipy.signal`` costs a campaign worker 0.65 s).
+    """
+    return cutoff_rad_s * -np.exp(1j * np.pi * np.arange(-order + 1, order, 2) / (2 * order))
+
+
 def q_denominator(kind: str, order: int, bandwidth_hz: float, ts_s: float) -> NDArray[np.float64]:
     """Coefficients of ``A(w) = prod (1 - p_i w)`` in ascending powers of ``w = z^-1``.
 
@@ -178,7 +187,7 @@ def q_denominator(kind: str, order: int, bandwidth_hz: float, ts_s: float) -> ND
     if kind == "binomial":
         poles_s = np.full(order, -wc, dtype=complex)
     else:
-        _, poles_s, _ = scipy.signal.butter(order, wc, analog=True, output="zpk")
+        poles_s = butterworth_poles(order, wc)
     poles_z = np.exp(np.asarray(poles_s) * ts_s)
     coeffs = np.array([1.0 + 0j])
     for p in poles_z:
@@ -221,9 +230,17 @@ def _iir(num_w: NDArray[np.float64], den_w: NDArray[np.float64]) -> StateSpace:
     den = np.zeros(n + 1)
     num[: len(num_w)] = num_w
     den[: len(den_w)] = den_w
-    # In powers of z (descending) the coefficient lists are the same arrays.
-    a, b, c, d = scipy.signal.tf2ss(num, den)
-    return np.asarray(a, float), np.asarray(b, float), np.asarray(c, float), np.asarray(d, float)
+    # In powers of z (descending) the coefficient lists are the same arrays: the controllable
+    # canonical form of num(z)/den(z) with den monic.
+    num = num / den[0]
+    den = den / den[0]
+    a = np.zeros((n, n))
+    a[0, :] = -den[1:]
+    a[1:, :-1] = np.eye(max(n - 1, 0))
+    b = np.eye(n, 1)
+    c = (num[1:] - num[0] * den[1:]).reshape(1, n)
+    d = np.array([[num[0]]])
+    return a, b, c, d
 
 
 class ConventionalDob:

@@ -230,3 +230,39 @@ def test_default_q_hover_noise_under_two_percent_with_stub_noise():
     delay = simulate_payload_hover(PipelineConfig(dob=DobParams(q_kind="delay")), seed=11, duration_s=3.0,
                                    t_grasp_s=None, t_release_s=None)
     assert 100.0 * float(np.std(delay.u1_n[100:])) / hover_n > 10 * noise_pct
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4, 6])
+def test_butterworth_poles_are_scipys(order):
+    # GIVEN an order and a cut-off WHEN the poles are computed without scipy.signal
+    from companion.control.dob import butterworth_poles
+
+    wc = 2.0 * math.pi * 3.7
+    _, expected, _ = scipy.signal.butter(order, wc, analog=True, output="zpk")
+    # THEN they are SciPy's, value for value (the DOB designed before and after is the same)
+    np.testing.assert_array_equal(butterworth_poles(order, wc), expected)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_iir_realisation_is_scipys_controllable_form(n):
+    # GIVEN random coefficient lists in powers of w = 1/z, with A(0) = 1 (fixed seed)
+    from companion.control.dob import _iir
+
+    rng = np.random.default_rng(3)
+    den = np.r_[1.0, rng.normal(size=n)]
+    num = rng.normal(size=n + 1)
+    # WHEN realised THEN the matrices equal scipy.signal.tf2ss's exactly
+    for mine, ref in zip(_iir(num, den), scipy.signal.tf2ss(num, den)):
+        assert mine.shape == ref.shape
+        np.testing.assert_array_equal(mine, ref)
+
+
+def test_dob_module_does_not_import_scipy_signal():
+    # GIVEN a fresh interpreter WHEN the flight code is imported THEN scipy.signal is not loaded
+    import subprocess
+    import sys
+
+    code = ("import sys; from lab.inprocess import simulate_payload_hover; simulate_payload_hover(duration_s=0.05); "
+            "print('scipy.signal' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

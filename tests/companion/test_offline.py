@@ -119,3 +119,62 @@ def test_min_jerk_profile():
 def test_bad_arguments_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         simulate_payload_hover(**kwargs)
+
+
+class _RecordingFeedforward:
+    """A stateful feed-forward that records every call: zero until ``start`` steps from the grasp."""
+
+    def __init__(self, start: int, amplitude_n: float) -> None:
+        self.start, self.amplitude_n, self.calls = start, amplitude_n, []
+
+    def value(self, steps_since_grasp, steps_since_release):
+        self.calls.append(("value", steps_since_grasp, steps_since_release))
+        g = steps_since_grasp
+        return 0.0 if g is None or g < self.start else -self.amplitude_n * min(1.0, (g - self.start + 1) / 50.0)
+
+    def observe(self, time_s, output):
+        self.calls.append(("observe", time_s, output.d_hat_n, output.thrust_norm))
+
+
+@pytest.mark.parametrize("links", [{}, {"link_delay_steps": (1, 2), "link_jitter_steps": (1, 0)}])
+@pytest.mark.parametrize("starts", [(0, 5), (-10, 0)])
+def test_branches_sharing_their_start_fly_exactly_their_own_flights(links, starts):
+    # GIVEN a strap box, a gust and noise; a no-box run and two box runs with stateful
+    # feed-forwards, one of which may act 10 steps before the grasp (fixed seed)
+    from lab.inprocess import simulate_payload_hovers
+    from sitl_stub.params import StubParams
+
+    base = StubParams()
+    params = dataclasses.replace(
+        base, payload=dataclasses.replace(base.payload, shape="strap", onset_delay_s=0.1),
+        wind=dataclasses.replace(base.wind, gust_peak_m_s=0.6, gust_duration_s=1.0, gust_start_s=1.5))
+    kw = dict(duration_s=4.0, t_grasp_s=1.0, t_release_s=3.0, **links)
+    cfg = config_for_mode("cdob")
+
+    def branches():
+        return [(0.0, None), (0.3, _RecordingFeedforward(starts[0], 1.5)), (0.3, _RecordingFeedforward(starts[1], 3.0))]
+
+    # WHEN flown together (one common start) and each alone
+    together_b, alone_b = branches(), branches()
+    together = simulate_payload_hovers(together_b, cfg, params, 3, **kw)
+    alone = [simulate_payload_hover(cfg, params, 3, payload_mass_kg=m, feedforward=ff, **kw) for m, ff in alone_b]
+    # THEN every signal of every branch is its own flight's, value for value
+    for a, b in zip(together, alone):
+        for name in ("pos_m", "vel_m_s", "z_meas_m", "d_hat_n", "d_f_n", "u1_n", "thrust_norm", "box_force_n"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    # AND each feed-forward saw exactly the calls of its own flight
+    for (_, ff_t), (_, ff_a) in zip(together_b[1:], alone_b[1:]):
+        assert ff_t.calls == ff_a.calls
+    # AND the branches differ after the grasp (the box and the feed-forwards act)
+    assert not np.array_equal(together[0].pos_m, together[1].pos_m)
+    assert not np.array_equal(together[1].d_f_n, together[2].d_f_n)
+
+
+def test_branches_refuse_a_shared_feedforward_and_no_branch():
+    from lab.inprocess import simulate_payload_hovers
+
+    ff = _RecordingFeedforward(0, 1.0)
+    with pytest.raises(ValueError, match="its own feed-forward"):
+        simulate_payload_hovers([(0.3, ff), (0.3, ff)], duration_s=1.0)
+    with pytest.raises(ValueError, match="at least one"):
+        simulate_payload_hovers([], duration_s=1.0)

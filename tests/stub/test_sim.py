@@ -264,3 +264,34 @@ def test_bare_benchmark_flies_its_closed_hover():
     assert out["sim_s"] == pytest.approx(2.0) and out["physics_steps"] == 2000
     assert out["rtf"] > 0.0 and not out["crashed"]
     assert out["final_alt_m"] == pytest.approx(5.0, abs=0.5)
+
+
+def test_a_deep_copy_flies_on_like_the_original_and_independently():
+    # GIVEN a noisy simulator flown for 1 s with a box grabbed (fixed seed)
+    import copy
+
+    sim = Simulator(StubParams(), seed=9)
+    sim.set_armed(True)
+    sim.set_attitude_target((1.0, 0.0, 0.0, 0.0), 0.6)
+    for _ in range(100):
+        sim.step(0.01)
+        sim.measure_array()
+    sim.grab(0.3)
+    # WHEN it is deep-copied and both fly the same 0.5 s
+    twin = copy.deepcopy(sim)
+    rows = []
+    for s in (sim, twin):
+        est = []
+        for _ in range(50):
+            s.step(0.01)
+            est.append(s.measure_array().copy())
+        rows.append(np.array(est))
+    # THEN the copy's estimates and state are the original's, value for value
+    np.testing.assert_array_equal(rows[0], rows[1])
+    np.testing.assert_array_equal(sim.state_vector(), twin.state_vector())
+    # AND stepping the copy leaves the original (and its estimate) where it was
+    before, est_before = sim.state_vector(), sim.measure_array().copy()
+    twin.set_attitude_target((1.0, 0.0, 0.0, 0.0), 0.9)
+    twin.step(0.2)
+    np.testing.assert_array_equal(sim.state_vector(), before)
+    assert not np.array_equal(twin.measure_array()[:3], est_before[:3])
