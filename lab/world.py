@@ -32,7 +32,8 @@ import numpy as np
 
 from sitl_stub.params import SensorNoise, StubParams
 
-__all__ = ["WorldError", "WorldSample", "default_world_path", "load_world", "sample_world", "stub_params_for"]
+__all__ = ["SHIPPED_WORLDS", "WorldError", "WorldSample", "default_world_path", "load_world", "resolve_world",
+           "sample_world", "shipped_world_path", "stub_params_for"]
 
 CLASS_MASS_STEP_KG = 0.1
 SHAPES = ("smoothstep", "linear", "exponential", "strap")
@@ -81,7 +82,31 @@ class WorldSample:
 
 def default_world_path() -> Path:
     """The shipped default world (``warehouse``)."""
-    return Path(str(resources.files("lab") / "worlds" / "warehouse.toml"))
+    return shipped_world_path("warehouse")
+
+
+#: The worlds shipped in ``lab/worlds``: ``warehouse`` (the default: the uncertainty of a real
+#: warehouse) and ``matched`` (the world the companion's models assume; only the class is drawn).
+SHIPPED_WORLDS = ("warehouse", "matched")
+
+
+def shipped_world_path(name: str) -> Path:
+    """The file of a shipped world (:data:`SHIPPED_WORLDS`)."""
+    if name not in SHIPPED_WORLDS:
+        raise WorldError(f"no shipped world {name!r}; shipped: {', '.join(SHIPPED_WORLDS)}")
+    return Path(str(resources.files("lab") / "worlds" / f"{name}.toml"))
+
+
+def resolve_world(spec: str | Path | None) -> Path:
+    """A world file from a path or a shipped world's name (``None``: the default).
+
+    A name of :data:`SHIPPED_WORLDS` that is not also an existing file names the shipped world.
+    """
+    if spec is None:
+        return default_world_path()
+    if str(spec) in SHIPPED_WORLDS and not Path(spec).exists():
+        return shipped_world_path(str(spec))
+    return Path(spec)
 
 
 def _check_value(where: str, key: str, value: Any) -> Any:
@@ -118,7 +143,8 @@ def _check_value(where: str, key: str, value: Any) -> Any:
 
 
 def load_world(path: str | Path | None = None) -> dict[str, dict[str, Any]]:
-    """Read and check a world file (``None``: the shipped default); returns the distribution as read.
+    """Read and check a world file (``None``: the shipped default; a name of :data:`SHIPPED_WORLDS`:
+    that shipped world); returns the distribution as read.
 
     Raises
     ------
@@ -126,11 +152,12 @@ def load_world(path: str | Path | None = None) -> dict[str, dict[str, Any]]:
         Missing or unreadable file, invalid TOML, an unknown table or key (named with the file),
         or a bad value.
     """
-    path = Path(path) if path is not None else default_world_path()
+    path = resolve_world(path)
     try:
         raw = tomllib.loads(path.read_text())
     except OSError as exc:
-        raise WorldError(f"{path}: cannot read the world file ({exc.strerror or exc})") from None
+        raise WorldError(f"{path}: cannot read the world file ({exc.strerror or exc}); a shipped world is named "
+                         f"by one of: {', '.join(SHIPPED_WORLDS)}") from None
     except tomllib.TOMLDecodeError as exc:
         raise WorldError(f"{path}: invalid TOML ({exc})") from None
     out: dict[str, dict[str, Any]] = {}

@@ -33,7 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
     p.add_argument("--modes", default="cdob,idob", help="comma-separated modes, e.g. "
                    "cdob,idob,idob-scheduled,idob-causal,idob-lstm (default cdob,idob)")
-    p.add_argument("--world", type=Path, default=None, metavar="FILE", help="world distribution TOML (default warehouse)")
+    p.add_argument("--world", type=Path, default=None, metavar="FILE",
+                   help="world distribution TOML, or a shipped world: warehouse (the default) or matched "
+                        "(the world the companion's models assume)")
     p.add_argument("--workers", type=int, default=None, help="parallel workers (default: one per core)")
     p.add_argument("--engine", choices=("local", "ray"), default="local", help="local process pool or Ray")
     p.add_argument("--ray-address", default=None, metavar="ADDR", help="join this Ray cluster (default: local Ray)")

@@ -96,3 +96,32 @@ def test_bad_world_files_get_clear_errors(tmp_path, text, match):
 def test_a_missing_world_file_is_named(tmp_path):
     with pytest.raises(WorldError, match="nope.toml: cannot read"):
         load_world(tmp_path / "nope.toml")
+
+
+def test_the_matched_world_is_the_companions_model():
+    # GIVEN the shipped matched world, named WHEN sampled
+    from companion.control.settings import VehicleModel
+    from sitl_stub.params import StubParams
+
+    dist = load_world("matched")
+    worlds = [sample_world(dist, 3, i, t_grasp_s=3.5, t_release_s=13.5) for i in range(30)]
+    # THEN only the class varies; the load is the class's, on the command, over the assumed 1 s
+    # smoothstep; the airframe is the companion's model and nothing else disturbs
+    assert {w.box_class for w in worlds} == {1, 2, 3, 4, 5}
+    model, stub = VehicleModel(), StubParams()
+    for w in worlds:
+        assert (w.onset_delay_s, w.release_delay_s, w.transient_s, w.shape) == (0.0, 0.0, 1.0, "smoothstep")
+        assert not w.missed_grasp and w.gust_peak_m_s == 0.0 and w.noise_scale == 1.0
+        assert (w.mass_scale, w.thrust_scale) == (1.0, 1.0)
+        assert w.motor_time_constant_s == model.motor_time_constant_s == stub.airframe.motor_time_constant_s
+        assert w.box_mass_kg == pytest.approx(0.1 * w.box_class)
+
+
+def test_a_shipped_world_is_named_and_a_file_of_that_name_wins(tmp_path, monkeypatch):
+    # GIVEN a folder holding a file called "matched" WHEN "matched" is loaded from there THEN the file wins
+    (tmp_path / "matched").write_text("[payload]\nbox_class = 2\n")
+    monkeypatch.chdir(tmp_path)
+    assert load_world("matched")["payload"] == {"box_class": 2}
+    # AND elsewhere an unknown name fails naming the shipped worlds
+    with pytest.raises(WorldError, match="shipped world is named by one of: warehouse, matched"):
+        load_world("harbour")
