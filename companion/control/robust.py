@@ -339,7 +339,8 @@ class RobustFeedforward:
         g = self._g
         j_now = min(g - self._first + 1, self._flown.size)  # first index not yet flown
         mismatch = self._flown[:j_now] - self._ideal_arr[:j_now]
-        c = correction_least_squares(self._h, mismatch, self._n_corr, self._n_err, self.p.correction_weight_m_n)
+        weight = self.p.correction_weight_m_n if self._r is None else self.p.release_correction_weight_m_n
+        c = correction_least_squares(self._h, mismatch, self._n_corr, self._n_err, weight)
         self._corr[j_now:] = 0.0
         end = min(j_now + c.size, self._corr.size)
         self._corr[j_now:end] = c[: end - j_now]

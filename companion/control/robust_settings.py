@@ -62,8 +62,22 @@ class RobustParams:
     error_horizon_s : float
         Horizon of the error it minimises. Default 3.0, range (0, 20].
     correction_weight_m_n : float
-        Regularisation ``w`` (m per N: 1 N of correction costs as much as ``w`` metres of
-        error). Default 0.01, range [0, 1].
+        Regularisation ``w`` of a grasp's re-plans (m per N: 1 N of correction costs as much as
+        ``w`` metres of error), from the onset's detection through the carry. Default 0.003,
+        range [0, 1]. Re-chosen when cdob's order-3 type-3 Q had halved the box-induced errors the
+        correction works on (0.01 had been set against the earlier cdob). On the default world,
+        N = 200, median ratio against cdob on seeds 7 / 3 / 11 / 19 / 23: 0.72 / 0.73 / 0.71 /
+        0.70 / 0.69 at 0.01, 0.70 / 0.70 / 0.67 / 0.68 / 0.66 at 0.003, 0.70 / 0.70 / 0.66 / 0.68
+        / 0.66 at 0.002; worse than cdob in at most 0.5 % of samples on each. Held out, seeds 31
+        / 37: 0.71 / 0.66 at 0.01, 0.68 / 0.62 at 0.003 (worse in 0 / 0 % and 0.5 / 0 %). The one
+        sample worse by more than 10 % (seed 7's class-1 box classified as class 2) goes from
+        1.53x to 1.94x: a stronger correction of a wrong amplitude.
+    release_correction_weight_m_n : float
+        The same for the release's re-plans. Default 0.01, range [0, 1]. At 0.003 the campaign's
+        medians drop by another 0.01-0.04, but a ramp taken for a strap cut is then corrected
+        with 2.4 N instead of 1.1 N in the 0.16 s before the monitor rejects the cut, and the
+        rescued flight keeps the blind one's error (6.7 mm against 6.8 mm blind and 3.1 mm cdob,
+        ``tests/companion/test_robust_monitor.py``; 3.4 mm at 0.01).
     refit_stretches : tuple of float
         Time-scale factors of the transient tried by the refit. Default (0.5 .. 1.5).
     stretch_evidence : float
@@ -134,7 +148,8 @@ class RobustParams:
     late_fraction: float = param(0.5, "1", 0.0, 1.0)
     correction_s: float = param(1.5, "s", 0.0, 10.0, lo_open=True)
     error_horizon_s: float = param(3.0, "s", 0.0, 20.0, lo_open=True)
-    correction_weight_m_n: float = param(0.01, "m/N", 0.0, 1.0)
+    correction_weight_m_n: float = param(0.003, "m/N", 0.0, 1.0)
+    release_correction_weight_m_n: float = param(0.01, "m/N", 0.0, 1.0)
     refit_stretches: tuple[float, ...] = (0.5, 0.7, 0.85, 1.0, 1.2, 1.5)
     stretch_evidence: float = param(4.0, "1", 0.0, 1e6)
     settle_s: float = param(0.5, "s", 0.0, 10.0)
