@@ -78,20 +78,37 @@ def _robust_loop(pipeline_config: Any) -> Any:
     return flight_tracking_loop(pipeline_config, actuator_time_constant_s=pipeline_config.vehicle.motor_time_constant_s)
 
 
-def robust_feedforward(feedforward: PlanFeedforward, pipeline_config: Any, params: Any = None) -> Any:
+def robust_feedforward(feedforward: PlanFeedforward, pipeline_config: Any, params: Any = None, *,
+                       kernels: Any = None) -> Any:
     """A fresh :class:`~companion.control.robust.RobustFeedforward` flying ``feedforward``'s plan.
 
     One per flight (it keeps the flight's evidence). ``pipeline_config`` is the flight's (the
     plan's nominal loop, the vehicle's mass and motor lag); ``params`` a ``RobustParams`` (default:
-    the configuration's ``robust``).
+    the configuration's ``robust``). ``kernels`` (:func:`robust_kernels_for`, same configuration
+    and params) replace the loop: the plan may then be its sequences alone and python-control is
+    not needed here.
     """
     from companion.control.robust import RobustFeedforward
 
     veh = pipeline_config.vehicle
-    loop = _robust_loop(pipeline_config)
-    return RobustFeedforward(feedforward.plan, feedforward.carry_steps, loop=loop, mass_kg=veh.mass_kg,
-                             motor_time_constant_s=veh.motor_time_constant_s,
+    loop = _robust_loop(pipeline_config) if kernels is None else None
+    return RobustFeedforward(feedforward.plan, feedforward.carry_steps, loop=loop, kernels=kernels,
+                             mass_kg=veh.mass_kg, motor_time_constant_s=veh.motor_time_constant_s,
                              params=pipeline_config.robust if params is None else params)
+
+
+def robust_kernels_for(feedforward: PlanFeedforward, pipeline_config: Any, params: Any = None) -> Any:
+    """The :class:`~companion.control.robust.RobustKernels` of ``feedforward``'s plan on the
+    configuration's loop (what :func:`robust_feedforward` computes when given none)."""
+    from companion.control.robust import robust_kernels
+
+    return robust_kernels(feedforward.plan, _robust_loop(pipeline_config),
+                          pipeline_config.robust if params is None else params)
+
+
+def light_feedforward(feedforward: PlanFeedforward) -> PlanFeedforward:
+    """The same feed-forward over the plan's sequences alone (no synthesis objects: light to ship)."""
+    return PlanFeedforward(feedforward.plan.sequence(), feedforward.carry_steps)
 
 
 @dataclass(frozen=True)

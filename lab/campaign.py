@@ -141,6 +141,8 @@ def _fly_loop(feedback: str, runs: list[tuple[str, bool, Any]], world: WorldSamp
               timing: tuple[float, float, float], pipeline: Any = None) -> list[tuple[Any, dict | None]]:
     """Fly the runs ``(mode, box, plan)`` of one feedback loop in one world; ``(OfflineResult, robust summary)`` each.
 
+    ``plan`` is a :class:`FlightPlan` or None.
+
     The runs share their start up to the grasp, which is flown once
     (:func:`lab.inprocess.simulate_payload_hovers`: each run is value for value its own flight).
     """
@@ -150,14 +152,17 @@ def _fly_loop(feedback: str, runs: list[tuple[str, bool, Any]], world: WorldSamp
     t_grasp, t_release, duration = timing
     cfg = config_for_mode(feedback, pipeline)
     branches, robust = [], []
-    for mode, box, plan in runs:
-        if box and plan is not None and mode in ROBUST_MODES:
-            from companion.idob import robust_feedforward
+    for mode, box, shipped in runs:
+        ff = None
+        if box and shipped is not None:
+            ff = shipped.feedforward
+            if mode in ROBUST_MODES:
+                from companion.idob import robust_feedforward
 
-            plan = robust_feedforward(plan, cfg)  # fresh per flight: it keeps the flight's evidence
-        elif any(plan is ff for _, ff in branches):
-            plan = copy.copy(plan)  # a scheduled plan (stateless) shared by two modes: one object per flight
-        ff = plan if box else None
+                # fresh per flight (it keeps the flight's evidence), on the kernels the parent computed
+                ff = robust_feedforward(ff, cfg, kernels=shipped.kernels)
+            elif any(ff is other for _, other in branches):
+                ff = copy.copy(ff)  # a scheduled plan (stateless) shared by two modes: one object per flight
         branches.append((world.box_mass_kg if box else 0.0, ff))
         summary = getattr(ff, "summary", None)
         robust.append(summary if callable(summary) else None)
@@ -238,6 +243,8 @@ class _Perception:
         self.predictor = load_predictor(settings.weights, self.carry_s)
         self.pipeline = config_for_mode(IMAGE_LOOP, settings.pipeline)
         self.cache: dict[tuple[int, str, str], Any] = {}
+        self.shipped: dict[tuple[tuple[int, str, str], bool], FlightPlan] = {}
+        self.base_pipeline = settings.pipeline
         self.plan_keys = {_plan_key(m) for m in settings.modes if m in IMAGE_MODES}
         self.synthesised = 0
         self.disk = None
@@ -273,8 +280,31 @@ class _Perception:
                     if self.disk is not None and ff is not None:
                         self.disk.put(key, ff)
                 self.cache[key] = ff
-            plans[mode] = None if pred.fallback else self.cache[key]
+            ff = self.cache[key]
+            plans[mode] = None if pred.fallback or ff is None else self._flight_plan(key, mode, ff)
         return rec, plans
+
+    def _flight_plan(self, key: tuple[int, str, str], mode: str, ff: Any) -> "FlightPlan":
+        from companion.control.pipeline import config_for_mode
+        from companion.idob import light_feedforward, robust_kernels_for
+
+        robust = mode in ROBUST_MODES
+        if (key, robust) not in self.shipped:
+            cfg = config_for_mode(feedback_mode(mode), self.base_pipeline)  # the flight's (_fly_loop)
+            self.shipped[(key, robust)] = FlightPlan(light_feedforward(ff),
+                                                     robust_kernels_for(ff, cfg) if robust else None)
+        return self.shipped[(key, robust)]
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """An image mode's plan as a task carries it to a worker: the feed-forward over the plan's
+    sequences (``companion.idob.light_feedforward``) and, for the robust modes, the loop's
+    responses (``companion.control.robust.robust_kernels``). No synthesis objects: a worker
+    unpickles it without importing python-control (which cost each worker about 1 s)."""
+
+    feedforward: Any
+    kernels: Any = None
 
 
 # ----------------------------------------------------------------------------- summaries

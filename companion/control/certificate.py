@@ -64,6 +64,7 @@ from companion.control.learning import (
     predicted_error,
     simulate,
 )
+from companion.control.plan_sequence import PlanSequence
 from companion.control.synthesis import SynthesisParams, synthesize_filter
 
 log = logging.getLogger(__name__)
@@ -312,20 +313,16 @@ def certify(loop: TrackingLoop, filt: LearningFilter, e_p_m: np.ndarray, *,
 
 
 @dataclass(frozen=True)
-class FeedforwardPlan:
+class FeedforwardPlan(PlanSequence):
     """The feed-forward for one delivery (grasp through release) and its certificate.
+
+    A :class:`~companion.control.plan_sequence.PlanSequence` (``ts_s``, ``first_step``,
+    ``d_f_n``, ``d_p_n``: what flying it needs, :meth:`sequence`) plus its synthesis.
 
     Attributes
     ----------
-    ts_s : float
-        Control period, s.
-    first_step : int
-        Control step of ``d_f_n[0]``, counted from the step at which the grasp command is
-        sent (step 0); ``-p`` for a look-ahead filter, 0 for a causal one.
-    d_f_n : tuple of float
-        Feed-forward force, N, paper sign (``u1 = u_bar - d_hat - d_f``).
-    d_p_n : tuple of float
-        The predicted input disturbance it was designed for (N, from step 0, tail included).
+    ts_s, first_step, d_f_n, d_p_n
+        See :class:`~companion.control.plan_sequence.PlanSequence`.
     e_p_m : tuple of float
         The predicted error of the nominal tracking system (m, from step 0).
     e_m : tuple of float
@@ -334,39 +331,10 @@ class FeedforwardPlan:
     certificate : Certificate
     """
 
-    ts_s: float
-    first_step: int
-    d_f_n: tuple[float, ...]
-    d_p_n: tuple[float, ...]
     e_p_m: tuple[float, ...]
     e_m: tuple[float, ...]
     filter: LearningFilter
     certificate: Certificate
-    _array: np.ndarray = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "_array", np.asarray(self.d_f_n, dtype=float))
-
-    @property
-    def last_step(self) -> int:
-        """Control step of the plan's last sample."""
-        return self.first_step + len(self.d_f_n) - 1
-
-    def feedforward_at(self, step: int) -> float:
-        """``d_f`` (N) at control step ``step`` (grasp command = 0); zero outside the plan."""
-        i = step - self.first_step
-        if 0 <= i < self._array.size:
-            return float(self._array[i])
-        return 0.0
-
-    def feedforward_window(self, start_step: int, n_steps: int) -> np.ndarray:
-        """``d_f`` for steps ``start_step .. start_step + n_steps - 1`` (zeros outside the plan)."""
-        out = np.zeros(int(n_steps))
-        lo = max(start_step, self.first_step)
-        hi = min(start_step + n_steps, self.last_step + 1)
-        if hi > lo:
-            out[lo - start_step:hi - start_step] = self._array[lo - self.first_step:hi - self.first_step]
-        return out
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready mapping."""

@@ -78,15 +78,17 @@ import dataclasses
 import functools
 import logging
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from companion.control.learning import TrackingLoop, feedback_response, predicted_error, simulate
 from companion.control.robust_settings import RobustParams
 from companion.control.sync import ForceResidual, OnsetDetector, feedforward_harm
 
-__all__ = ["RobustFeedforward", "RobustParams", "correction_least_squares"]
+if TYPE_CHECKING:  # the loop's responses need python-control: imported only where they are computed
+    from companion.control.learning import TrackingLoop
+
+__all__ = ["RobustFeedforward", "RobustKernels", "RobustParams", "correction_least_squares", "robust_kernels"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -148,6 +150,8 @@ def _correction_gain(h: np.ndarray, n_corr: int, n_err: int, weight: float) -> n
 def _impulse_response(loop: TrackingLoop, n: int) -> np.ndarray:
     """``T``'s impulse response (``d_f`` -> height error, m/N), ``n`` steps; shared by a loop's flights
     (the loop is compared by identity: callers reuse one loop object per configuration)."""
+    from companion.control.learning import feedback_response, simulate
+
     impulse = np.zeros(n)
     impulse[0] = 1.0
     h = simulate(feedback_response(loop), impulse)
@@ -158,6 +162,8 @@ def _impulse_response(loop: TrackingLoop, n: int) -> np.ndarray:
 @functools.lru_cache(maxsize=16)
 def _load_to_feedforward(plan: Any, loop: TrackingLoop, n: int) -> np.ndarray:
     """The plan's filter applied to the loop's response to a unit load impulse: load -> ``d_f``, ``n`` steps."""
+    from companion.control.learning import predicted_error
+
     unit = np.zeros(n)
     unit[0] = 1.0
     kernel = plan.filter.apply(predicted_error(loop, unit))[1][:n]
@@ -165,16 +171,55 @@ def _load_to_feedforward(plan: Any, loop: TrackingLoop, n: int) -> np.ndarray:
     return kernel
 
 
+class RobustKernels(NamedTuple):
+    """The two responses a robust flight needs of its plan and loop (arrays: light to ship to a worker).
+
+    Attributes
+    ----------
+    impulse_response_m_n : (N,) array
+        ``T``'s impulse response, ``d_f`` -> height error (m/N), over the correction's error
+        horizon plus 20 s.
+    load_to_feedforward : (M,) array
+        The plan's map from a unit load impulse to ``d_f`` (N/N), over ``kernel_s``.
+    """
+
+    impulse_response_m_n: np.ndarray
+    load_to_feedforward: np.ndarray
+
+
+def _kernel_lengths(ts_s: float, params: RobustParams) -> tuple[int, int]:
+    """(impulse response, load -> ``d_f`` kernel) lengths in steps for a period and settings."""
+    n_err = max(int(round(params.error_horizon_s / ts_s)), 1)
+    return n_err + int(round(20.0 / ts_s)), int(round(params.kernel_s / ts_s))
+
+
+def robust_kernels(plan: Any, loop: "TrackingLoop", params: RobustParams | None = None) -> RobustKernels:
+    """The :class:`RobustKernels` of a plan (a ``FeedforwardPlan``: its filter is used) on its loop.
+
+    Computed once per loop and plan (memoised; the loop is compared by identity). A process that
+    is given them (:class:`RobustFeedforward`'s ``kernels``) needs neither the loop nor the plan's
+    synthesis objects, nor python-control.
+    """
+    p = params if params is not None else RobustParams()
+    n_h, n_k = _kernel_lengths(float(plan.ts_s), p)
+    return RobustKernels(_impulse_response(loop, n_h), _load_to_feedforward(plan, loop, n_k))
+
+
 class RobustFeedforward:
     """The plan flown on schedule, re-planned with a correction on evidence (module docstring).
 
     Parameters
     ----------
-    plan : FeedforwardPlan
+    plan : FeedforwardPlan or PlanSequence
+        Its sequences (``ts_s``, ``first_step``, ``d_f_n``, ``d_p_n``); a ``FeedforwardPlan`` when
+        ``loop`` is given (its filter makes the load -> ``d_f`` map).
     carry_steps : int
         Planned steps from the grasp command to the release command.
-    loop : TrackingLoop
+    loop : TrackingLoop, optional
         The nominal tracking system the plan was designed on (for ``T`` and the load -> ``d_f`` map).
+    kernels : RobustKernels, optional
+        Those two responses already computed (:func:`robust_kernels`, with the same ``params``):
+        exactly one of ``loop`` and ``kernels``.
     mass_kg : float
         The companion's vehicle mass, kg.
     motor_time_constant_s : float
@@ -182,8 +227,9 @@ class RobustFeedforward:
     params : RobustParams, optional
     """
 
-    def __init__(self, plan: Any, carry_steps: int, *, loop: TrackingLoop, mass_kg: float,
-                 motor_time_constant_s: float, params: RobustParams | None = None) -> None:
+    def __init__(self, plan: Any, carry_steps: int, *, loop: "TrackingLoop | None" = None,
+                 kernels: RobustKernels | None = None, mass_kg: float, motor_time_constant_s: float,
+                 params: RobustParams | None = None) -> None:
         self.plan = plan
         self.p = params if params is not None else RobustParams()
         self.ts_s = float(plan.ts_s)
@@ -191,7 +237,9 @@ class RobustFeedforward:
         d_p = np.asarray(plan.d_p_n, dtype=float)
         if not 0 < self.carry_steps < d_p.size:
             raise ValueError(f"carry_steps {carry_steps} outside the plan's d_p ({d_p.size} samples)")
-        if abs(loop.ts_s - self.ts_s) > 1e-12:
+        if (loop is None) == (kernels is None):
+            raise ValueError("give the plan's loop or its kernels (robust_kernels), not both or neither")
+        if loop is not None and abs(loop.ts_s - self.ts_s) > 1e-12:
             raise ValueError(f"loop period {loop.ts_s} s differs from the plan's {self.ts_s} s")
         self._d_p = d_p
         self._d_f = np.asarray(plan.d_f_n, dtype=float)
@@ -216,10 +264,16 @@ class RobustFeedforward:
         self._step_lag = step(self.p.step_max_lag_s)
         self._refit_span = step(0.25)
         self._n_corr, self._n_err = max(step(self.p.correction_s), 1), max(step(self.p.error_horizon_s), 1)
-        self._h = _impulse_response(loop, self._n_err + step(20.0))
+        if kernels is None:
+            kernels = robust_kernels(plan, loop, self.p)
+        n_h, n_k = _kernel_lengths(self.ts_s, self.p)
+        if kernels.impulse_response_m_n.shape != (n_h,) or kernels.load_to_feedforward.shape != (n_k,):
+            raise ValueError(f"kernels of {kernels.impulse_response_m_n.shape} and {kernels.load_to_feedforward.shape} "
+                             f"samples do not fit these settings ({n_h}, {n_k}): compute them with the same RobustParams")
+        self._h = kernels.impulse_response_m_n
         # the plan's map load -> d_f (linear, time-invariant): d_f(k) = (K * load)(k + p)
         self._p = -self._first
-        self._kernel = _load_to_feedforward(plan, loop, step(self.p.kernel_s))
+        self._kernel = kernels.load_to_feedforward
         self._n = self._d_f.size + self.carry_steps      # bookkeeping length, indexed by step - first
         # the amplitude prior's variance, relative to the prediction (floored: a zero prior would freeze it)
         self._fade_start = self.transient_steps + step(self.p.settle_s)

@@ -182,3 +182,30 @@ def test_the_flights_robust_settings_come_from_its_pipeline_config(plan):
     assert ff.p is gated.robust
     assert robust_feedforward(plan, gated, RobustParams()).p.min_snr == RobustParams().min_snr
     assert not ff.present and any("too small to time" in e[1] for e in ff.events)
+
+
+def test_kernels_shipped_without_the_loop_fly_the_same_flight(plan, nobox):
+    # GIVEN the plan, and its sequences alone with the loop's responses computed beforehand
+    from companion.idob import light_feedforward, robust_kernels_for
+
+    light, kernels = light_feedforward(plan), robust_kernels_for(plan, CFG)
+    assert not hasattr(light.plan, "filter")
+    # WHEN both fly the same late-onset strap world
+    a = fly(robust_feedforward(plan, CFG), shape="strap", onset_delay_s=0.2)
+    b = fly(robust_feedforward(light, CFG, kernels=kernels), shape="strap", onset_delay_s=0.2)
+    # THEN the flights are the same, value for value
+    np.testing.assert_array_equal(a.d_f_n, b.d_f_n)
+    np.testing.assert_array_equal(a.pos_m, b.pos_m)
+    assert np.any(a.d_f_n != 0.0)
+
+
+def test_the_loop_or_its_kernels_exactly_one_and_of_the_settings_lengths(plan):
+    from companion.control.robust import RobustFeedforward
+    from companion.idob import robust_kernels_for
+
+    kernels = robust_kernels_for(plan, CFG)
+    kw = dict(mass_kg=1.2, motor_time_constant_s=0.03)
+    with pytest.raises(ValueError, match="not both or neither"):
+        RobustFeedforward(plan.plan, plan.carry_steps, **kw)
+    with pytest.raises(ValueError, match="do not fit these settings"):
+        RobustFeedforward(plan.plan, plan.carry_steps, kernels=kernels, params=RobustParams(kernel_s=4.0), **kw)

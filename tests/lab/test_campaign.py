@@ -206,3 +206,27 @@ def test_bad_config_file_is_refused_with_its_name(tmp_path, text, match):
     proc = _cli("--out", tmp_path / "x", "--n", "1", "--config", cfg, "--no-progress", "--no-figures")
     assert proc.returncode == 2 and match in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "x" / "campaign.json").exists()
+
+
+def test_a_worker_flies_its_task_without_the_synthesis_stack(tmp_path):
+    # GIVEN a sample's task (perception and plans done in this process), pickled as an engine ships it
+    import pickle
+    import subprocess
+    import sys
+
+    from lab.campaign import _Perception, _tasks
+    from lab.world import load_world
+
+    settings = CampaignSettings(out_dir=tmp_path, n=2, seed=1, modes=("cdob", "idob", "idob-scheduled"),
+                                progress=False, figures=False)
+    tasks = [args for _, _, args in _tasks(settings, load_world(None), _Perception(settings), None)]
+    assert any(p is not None for args in tasks for p in args[4].values())
+    (tmp_path / "tasks.pkl").write_bytes(pickle.dumps(tasks))
+    # WHEN a fresh interpreter unpickles and flies them
+    code = ("import pickle, sys; from lab.campaign import fly_sample; "
+            f"out = [fly_sample(*a) for a in pickle.loads(open({str(tmp_path / 'tasks.pkl')!r}, 'rb').read())]; "
+            "print(sum(len(o['flights']) for o in out)); "
+            "print(','.join(m for m in ('control', 'scipy.signal', 'torch', 'matplotlib') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
+    # THEN every flight is flown and none of python-control, scipy.signal, PyTorch or matplotlib is loaded
+    assert out[0] == "6" and out[1] == ""
