@@ -243,9 +243,11 @@ class _Perception:
         self.predictor = load_predictor(settings.weights, self.carry_s)
         self.pipeline = config_for_mode(IMAGE_LOOP, settings.pipeline)
         self.cache: dict[tuple[int, str, str], Any] = {}
-        self.shipped: dict[tuple[tuple[int, str, str], bool], FlightPlan] = {}
+        self.shipped: dict[tuple, FlightPlan | None] = {}
+        self.plans_seen: set[tuple[int, str, str]] = set()
+        self.from_disk: set[tuple[int, str, str]] = set()
         self.base_pipeline = settings.pipeline
-        self.plan_keys = {_plan_key(m) for m in settings.modes if m in IMAGE_MODES}
+        self.image_modes = tuple(m for m in settings.modes if m in IMAGE_MODES)
         self.synthesised = 0
         self.disk = None
         if settings.plan_cache:
@@ -256,7 +258,6 @@ class _Perception:
 
     def perceive(self, seed: int, sample: int, world: WorldSample) -> tuple[dict, dict]:
         """(perception record, {mode: feed-forward or None}) of one sample."""
-        from companion.idob import plan_from_frames
         from models.training.boxes import render_box
 
         frame = render_box(world.box_class, seed=photo_seed(seed, sample))
@@ -264,36 +265,52 @@ class _Perception:
         rec = {"predicted_class": int(pred.class_k), "confidence": float(pred.confidence),
                "fallback": bool(pred.fallback)}
         plans: dict[str, Any] = {}
-        for mode in IMAGE_MODES:
-            if _plan_key(mode) not in self.plan_keys:
-                continue
-            kind, disturbance = _plan_key(mode)
-            key = (int(pred.class_k), kind, disturbance)
-            if key not in self.cache:
-                ff = self.disk.get(key) if self.disk is not None else None
-                if ff is None:
-                    plan = plan_from_frames([frame], source=f"class {pred.class_k}", predictor=self.predictor,
-                                            pipeline_config=self.pipeline, carry_s=self.carry_s, filter_kind=kind,
-                                            disturbance=disturbance, min_confidence=0.0)
-                    ff = plan.feedforward
-                    self.synthesised += 1
-                    if self.disk is not None and ff is not None:
-                        self.disk.put(key, ff)
-                self.cache[key] = ff
-            ff = self.cache[key]
-            plans[mode] = None if pred.fallback or ff is None else self._flight_plan(key, mode, ff)
+        for mode in self.image_modes:
+            key = (int(pred.class_k), *_plan_key(mode))
+            plans[mode] = None if pred.fallback else self._flight_plan(key, mode, frame)
         return rec, plans
 
-    def _flight_plan(self, key: tuple[int, str, str], mode: str, ff: Any) -> "FlightPlan":
+    def _flight_plan(self, key: tuple[int, str, str], mode: str, frame: Any) -> "FlightPlan | None":
+        """The :class:`FlightPlan` of a plan key and mode: from memory, else from the disk cache (which
+        keeps it beside the full plan: read back, it needs no python-control here either), else made
+        from the full plan (:meth:`_plan`)."""
         from companion.control.pipeline import config_for_mode
         from companion.idob import light_feedforward, robust_kernels_for
 
         robust = mode in ROBUST_MODES
-        if (key, robust) not in self.shipped:
-            cfg = config_for_mode(feedback_mode(mode), self.base_pipeline)  # the flight's (_fly_loop)
-            self.shipped[(key, robust)] = FlightPlan(light_feedforward(ff),
-                                                     robust_kernels_for(ff, cfg) if robust else None)
-        return self.shipped[(key, robust)]
+        fkey = ("flight", *key, robust)
+        if fkey not in self.shipped:
+            fp = self.disk.get(fkey) if self.disk is not None else None
+            if fp is not None:
+                self.from_disk.add(key)
+            else:
+                ff = self._plan(key, frame)
+                if ff is not None:
+                    cfg = config_for_mode(feedback_mode(mode), self.base_pipeline)  # the flight's (_fly_loop)
+                    fp = FlightPlan(light_feedforward(ff), robust_kernels_for(ff, cfg) if robust else None)
+                    if self.disk is not None:
+                        self.disk.put(fkey, fp)
+            self.shipped[fkey] = fp
+            self.plans_seen.add(key)
+        return self.shipped[fkey]
+
+    def _plan(self, key: tuple[int, str, str], frame: Any) -> Any:
+        """The full plan (``PlanFeedforward``, or None if it failed) of a key: memory, disk, or synthesised."""
+        from companion.idob import plan_from_frames
+
+        if key not in self.cache:
+            ff = self.disk.get(key) if self.disk is not None else None
+            if ff is None:
+                class_k, kind, disturbance = key
+                plan = plan_from_frames([frame], source=f"class {class_k}", predictor=self.predictor,
+                                        pipeline_config=self.pipeline, carry_s=self.carry_s, filter_kind=kind,
+                                        disturbance=disturbance, min_confidence=0.0)
+                ff = plan.feedforward
+                self.synthesised += 1
+                if self.disk is not None and ff is not None:
+                    self.disk.put(key, ff)
+            self.cache[key] = ff
+        return self.cache[key]
 
 
 @dataclass(frozen=True)
@@ -481,9 +498,9 @@ def run_campaign(settings: CampaignSettings) -> dict:
         "flights_per_s": len(flights) / elapsed if elapsed > 0 else None,
         "timing": {"perception_and_plans_s": t_perc, "flying_s": t_fly, "nobox_runs": n_nobox,
                    "simulated_runs_per_s_while_flying": (len(flights) + n_nobox) / t_fly if t_fly > 0 else None,
-                   "plans": len(perception.cache) if perception else 0,
+                   "plans": len(perception.plans_seen) if perception else 0,
                    "plans_synthesised": perception.synthesised if perception else 0,
-                   "plans_from_disk_cache": perception.disk.hits if perception and perception.disk else 0},
+                   "plans_from_disk_cache": len(perception.from_disk) if perception else 0},
     }
     (out / "campaign.json").write_text(json.dumps(_clean(doc), indent=1))
     from lab.campaign_report import write_report

@@ -27,7 +27,8 @@ def test_a_second_campaign_reads_its_plans_from_disk_and_flies_the_same(tmp_path
     # THEN the first synthesises and stores its plans, the second synthesises none
     assert cold["timing"]["plans_synthesised"] == cold["timing"]["plans"] >= 1
     assert cold["timing"]["plans_from_disk_cache"] == 0
-    assert len(list((tmp_path / "cache").glob("plan-*.pkl"))) == cold["timing"]["plans"]
+    # (each plan is stored whole and as the light form a task ships: sequences and robust kernels)
+    assert len(list((tmp_path / "cache").glob("plan-*.pkl"))) == 2 * cold["timing"]["plans"]
     assert warm["timing"]["plans_synthesised"] == 0
     assert warm["timing"]["plans_from_disk_cache"] == warm["timing"]["plans"] == cold["timing"]["plans"]
     # AND the reports say where the plans came from
@@ -108,3 +109,25 @@ def test_the_default_folder_follows_the_environment(monkeypatch, tmp_path):
     monkeypatch.delenv("COMPANION_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
     assert default_cache_dir() == tmp_path / "x" / "companion" / "plans"
+
+
+def test_a_campaign_on_cached_plans_never_imports_the_synthesis_stack(tmp_path):
+    # GIVEN a plan cache filled by a first campaign
+    import subprocess
+    import sys
+
+    code = ("import sys; from pathlib import Path; from lab.campaign import CampaignSettings, run_campaign; "
+            f"doc = run_campaign(CampaignSettings(out_dir=Path({str(tmp_path)!r}) / sys.argv[1], n=3, seed=5, "
+            "modes=('cdob', 'idob'), workers=1, progress=False, figures=False, "
+            f"plan_cache_dir=Path({str(tmp_path)!r}) / 'cache')); "
+            "print(doc['timing']['plans_synthesised'], doc['timing']['plans_from_disk_cache'], doc['timing']['plans'], "
+            "'control' in sys.modules)")
+
+    def run(name):
+        out = subprocess.run([sys.executable, "-c", code, name], capture_output=True, text=True, check=True)
+        return out.stdout.split()
+
+    cold, warm = run("cold"), run("warm")
+    # WHEN the second campaign runs THEN its plans all come from the cache and python-control is never loaded
+    assert cold[0] == cold[2] and cold[3] == "True"
+    assert warm[0] == "0" and warm[1] == warm[2] == cold[2] and warm[3] == "False"
