@@ -10,12 +10,14 @@ Used by tests, benchmarks and ``companion demo``::
 from __future__ import annotations
 
 import asyncio
+import collections
 import os
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -29,11 +31,30 @@ class StubProcessError(RuntimeError):
     """The stub process did not start, or died; the message carries its stderr."""
 
 
+#: Ports this process handed out last: the OS may pick a port it has just freed again, and two
+#: ports asked one after the other (a stub's and its peer's) must differ.
+_RECENT_PORTS: collections.deque[int] = collections.deque(maxlen=64)
+_PORTS_LOCK = threading.Lock()
+
+
 def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port that was free a moment ago on ``host`` (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
+    """A UDP port that was free a moment ago on ``host`` (the OS picks it), and not one of the
+    last 64 this function returned in this process.
+
+    Raises
+    ------
+    OSError
+        If the OS keeps offering recently returned ports (100 tries).
+    """
+    with _PORTS_LOCK:
+        for _ in range(100):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.bind((host, 0))
+                port = int(s.getsockname()[1])
+            if port not in _RECENT_PORTS:
+                _RECENT_PORTS.append(port)
+                return port
+    raise OSError(f"no fresh UDP port on {host}: the OS offered only recently used ones")
 
 
 class StubProcess:

@@ -33,3 +33,35 @@ def test_a_sigint_arriving_as_the_stub_ends_on_its_own_exits_cleanly():
             proc.wait(10.0)
     # THEN the exit is the clean one, not death by SIGINT
     assert code == 0
+
+
+def test_free_udp_port_never_hands_out_a_port_it_just_returned(monkeypatch):
+    # GIVEN an OS that offers the same ephemeral port twice in a row, then another
+    import socket as socket_module
+
+    from sitl_stub import launch
+
+    offered = iter([47001, 47001, 47002])
+
+    class FakeSocket:
+        def __init__(self, *args):
+            self._port = None
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def bind(self, address):
+            self._port = next(offered)
+
+        def getsockname(self):
+            return ("127.0.0.1", self._port)
+
+    monkeypatch.setattr(launch, "_RECENT_PORTS", launch.collections.deque(maxlen=64))
+    monkeypatch.setattr(socket_module, "socket", FakeSocket)
+    # WHEN a stub's port and its peer's are asked one after the other
+    first, second = launch.free_udp_port(), launch.free_udp_port()
+    # THEN they differ (the repeated offer is skipped)
+    assert (first, second) == (47001, 47002)
