@@ -17,10 +17,10 @@ Feed-forward sequences (the learning filter's ``d_f``) are indexed from those ev
 from __future__ import annotations
 
 import copy
+import dataclasses
 import heapq
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -34,7 +34,7 @@ __all__ = ["OfflineResult", "simulate_payload_hover", "simulate_payload_hovers",
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class OfflineResult:
     """Recorded signals of one offline flight (paper frame, z up, SI units), one row per control step.
 
@@ -225,8 +225,10 @@ def simulate_payload_hovers(
     grabbed (or released, if earlier) every branch flies the same steps as long as every
     feed-forward is still zero: those steps are flown once, each feed-forward being asked its value
     and shown each output as in its own flight, and then the flight is copied (simulator, pipeline,
-    recorded rows) into one flight per branch. The campaign flies a sample's no-box run and its box
-    runs this way.
+    recorded rows) for the branches that part there. After the box event, branches with the same box
+    go on together in the same way until a feed-forward's value is not zero: that branch then flies
+    on alone (a feed-forward that never acts shares its whole flight). The campaign flies a sample's
+    no-box run and its box runs this way.
 
     Parameters
     ----------
@@ -254,17 +256,53 @@ def simulate_payload_hovers(
     ffs = [ff for _, ff in branches if ff is not None]
     if len({id(ff) for ff in ffs}) != len(ffs):
         raise ValueError("each branch needs its own feed-forward object (it keeps that flight's state)")
-    flight = _Flight(pipeline_config, stub_params, seed, **settings)
-    pending = flight.advance(flight.common_steps, None, ffs, shared=True)
-    out = []
-    for i, (mass, ff) in enumerate(branches):
-        f = flight if i == len(branches) - 1 else flight.copy()
-        first = None
-        if ff is not None and pending is not None:
-            first = [pending[next(j for j, o in enumerate(ffs) if o is ff)]]
-        f.advance(f.n, mass, [ff] if ff is not None else [], shared=False, first_values=first)
-        out.append(f.result())
+    out: list[OfflineResult | None] = [None] * len(branches)
+    # Groups of branches that still fly the same steps: (flight, branch indices, values already asked
+    # at the group's next step, one per feed-forward of the group in index order, or None).
+    groups = [(_Flight(pipeline_config, stub_params, seed, **settings), list(range(len(branches))), None)]
+    while groups:
+        flight, members, first = groups.pop()
+        # before the first box event the box does not matter (no grab is flown); after it the group has one box
+        before_events = flight.k < flight.common_steps
+        mass = branches[members[0]][0]
+        group_ffs = [branches[i][1] for i in members if branches[i][1] is not None]
+        if len(members) == 1:
+            flight.advance(flight.n, mass, group_ffs, shared=False, first_values=first)
+            out[members[0]] = flight.result()
+            continue
+        pending = flight.advance(flight.common_steps if before_events else flight.n, mass, group_ffs,
+                                 shared=True, first_values=first)
+        if pending is None and flight.k >= flight.n:
+            # every feed-forward stayed zero to the end: one flight, each branch its own arrays of it
+            result = flight.result()
+            for i in members:
+                out[i] = result if i == members[-1] else _copy_result(result)
+            continue
+        if pending is None:
+            # the first box event: branches with the same box go on together
+            by_mass: dict = {}
+            for i in members:
+                by_mass.setdefault(branches[i][0], []).append(i)
+            parts = [(idx, None) for idx in by_mass.values()]
+        else:
+            # a feed-forward acts at this step: its branch flies alone, the still-zero ones go on together
+            value_of = dict(zip((id(ff) for ff in group_ffs), pending))
+            alone, still = [], []
+            for i in members:
+                ff = branches[i][1]
+                (alone if ff is not None and value_of[id(ff)] != 0.0 else still).append(i)
+            parts = [([i], [value_of[id(branches[i][1])]]) for i in alone]
+            if still:
+                parts.append((still, [value_of[id(branches[i][1])] for i in still if branches[i][1] is not None]))
+        for j, (idx, values) in enumerate(parts):
+            groups.append((flight if j == len(parts) - 1 else flight.copy(), idx, values))
     return out
+
+
+def _copy_result(result: OfflineResult) -> OfflineResult:
+    """``result`` with every array copied."""
+    return dataclasses.replace(result, **{f.name: getattr(result, f.name).copy() for f in dataclasses.fields(result)
+                                          if isinstance(getattr(result, f.name), np.ndarray)})
 
 
 class _Flight:

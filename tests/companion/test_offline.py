@@ -139,8 +139,9 @@ class _RecordingFeedforward:
 @pytest.mark.parametrize("links", [{}, {"link_delay_steps": (1, 2), "link_jitter_steps": (1, 0)}])
 @pytest.mark.parametrize("starts", [(0, 5), (-10, 0)])
 def test_branches_sharing_their_start_fly_exactly_their_own_flights(links, starts):
-    # GIVEN a strap box, a gust and noise; a no-box run and two box runs with stateful
-    # feed-forwards, one of which may act 10 steps before the grasp (fixed seed)
+    # GIVEN a strap box, a gust and noise; a no-box run, a box run without feed-forward and three
+    # with stateful feed-forwards: one may act 10 steps before the grasp, one acts after it, one
+    # never acts (fixed seed)
     from lab.inprocess import simulate_payload_hovers
     from sitl_stub.params import StubParams
 
@@ -152,7 +153,8 @@ def test_branches_sharing_their_start_fly_exactly_their_own_flights(links, start
     cfg = config_for_mode("cdob")
 
     def branches():
-        return [(0.0, None), (0.3, _RecordingFeedforward(starts[0], 1.5)), (0.3, _RecordingFeedforward(starts[1], 3.0))]
+        return [(0.0, None), (0.3, None), (0.3, _RecordingFeedforward(starts[0], 1.5)),
+                (0.3, _RecordingFeedforward(starts[1], 3.0)), (0.3, _RecordingFeedforward(10**9, 1.0))]
 
     # WHEN flown together (one common start) and each alone
     together_b, alone_b = branches(), branches()
@@ -163,11 +165,16 @@ def test_branches_sharing_their_start_fly_exactly_their_own_flights(links, start
         for name in ("pos_m", "vel_m_s", "z_meas_m", "d_hat_n", "d_f_n", "u1_n", "thrust_norm", "box_force_n"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     # AND each feed-forward saw exactly the calls of its own flight
-    for (_, ff_t), (_, ff_a) in zip(together_b[1:], alone_b[1:]):
+    for (_, ff_t), (_, ff_a) in zip(together_b[2:], alone_b[2:]):
         assert ff_t.calls == ff_a.calls
     # AND the branches differ after the grasp (the box and the feed-forwards act)
     assert not np.array_equal(together[0].pos_m, together[1].pos_m)
     assert not np.array_equal(together[1].d_f_n, together[2].d_f_n)
+    assert not np.array_equal(together[2].d_f_n, together[3].d_f_n)
+    # AND a feed-forward that never acts flies the box run without one, in arrays of its own
+    np.testing.assert_array_equal(together[4].pos_m, together[1].pos_m)
+    together[4].pos_m[:] = np.nan
+    assert np.all(np.isfinite(together[1].pos_m))
 
 
 def test_branches_refuse_a_shared_feedforward_and_no_branch():
