@@ -25,8 +25,8 @@ from typing import Any, Callable
 import numpy as np
 
 __all__ = ["DISTURBANCE_SOURCES", "IDOB_MODES", "ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "PlanWorker",
-           "load_predictor", "plan_from_frames", "plan_from_image", "prepare_image_dob", "robust_feedforward",
-           "synthesis_params"]
+           "load_predictor", "plan_from_frames", "plan_from_image", "prepare_image_dob", "presynthesise",
+           "robust_feedforward", "synthesis_params"]
 
 #: The image-based modes: ``idob`` flies the robust feed-forward (:mod:`companion.control.robust`:
 #: the plan on schedule, re-planned on evidence), ``idob-scheduled`` the plan on schedule only.
@@ -176,14 +176,13 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
         "disturbance": disturbance,
     }
     prior = getattr(pipeline_config, "profile", None)
-    pick = 1 if disturbance == "lstm" else 0  # Predictor.disturbance returns (d_out, d_p)
-    d_p = np.asarray((pred.d_out_n, pred.d_p_n)[pick] if prior is None
-                     else predictor.disturbance(pred.mass_kg, profile=prior)[pick], dtype=float)
+    d_p = (np.asarray((pred.d_out_n, pred.d_p_n)[disturbance == "lstm"], dtype=float) if prior is None
+           else _planned_disturbance(predictor, pred.mass_kg, pipeline_config, disturbance))
     if force_class is not None:
         if force_class not in predictor.classes:
             raise ImageFeedforwardError(f"--force-class {force_class}: classes are {list(predictor.classes)}")
         mass = predictor.class_mass_kg[predictor.classes.index(force_class)]
-        d_p = np.asarray(predictor.disturbance(mass, profile=prior)[pick], dtype=float)
+        d_p = _planned_disturbance(predictor, mass, pipeline_config, disturbance)
         summary["flown_class"], summary["flown_mass_kg"] = force_class, float(mass)
         _LOG.info("class forced to %d (%.2f kg) instead of the predicted %d", force_class, mass, pred.class_k)
     else:
@@ -216,6 +215,46 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
               plan.certificate.gamma, plan.certificate.in_band_max_abs_e, plan.certificate.predicted_ratio,
               summary["capture_to_plan_s"])
     return ImagePlan(PlanFeedforward(plan, round(carry_s / ts)), summary)
+
+
+def _planned_disturbance(predictor: Any, mass_kg: float, pipeline_config: Any, disturbance: str) -> np.ndarray:
+    """The disturbance a plan for a box of ``mass_kg`` is synthesised against (N, sample 0 at the
+    grasp command): the configured prior's ``d_out``, or the LSTM's ``d_p`` of it."""
+    pair = predictor.disturbance(mass_kg, profile=getattr(pipeline_config, "profile", None))  # (d_out, d_p)
+    return np.asarray(pair[disturbance == "lstm"], dtype=float)
+
+
+def presynthesise(predictor: Any, *, pipeline_config: Any, filter_kind: str = "causal", disturbance: str = "dout",
+                  carry_s: float | None = None, force_class: int | None = None,
+                  min_confidence: float | None = None) -> float:
+    """Solve the learning filter's programmes of every class's plan now, before take-off.
+
+    :func:`~companion.control.synthesis.synthesize_filter` solves an identical programme once per
+    process. The programme depends on the loop and on ``e_p``'s energy band, which the box's mass
+    only scales for ``d_out``: one solve (the heaviest class's) then serves every class; the
+    LSTM's ``d_p`` is solved for each class. The capture then pays for the prediction and the plan, not the linear programmes
+    (seconds on a small companion board: 6.6 s for the first plan against 0.55 s for the next,
+    measured on a 2-core 2 GHz machine).
+
+    The keyword arguments are :func:`plan_from_frames`'s; ``carry_s``, ``force_class`` and
+    ``min_confidence`` do not change the programmes and are accepted for that. A class whose synthesis fails is skipped: its flight's own synthesis
+    reports the failure. Returns the wall time spent, s.
+    """
+    from companion.control.certificate import design_feedforward
+    from companion.control.learning import flight_tracking_loop
+
+    t0 = time.perf_counter()
+    loop = flight_tracking_loop(pipeline_config,
+                                actuator_time_constant_s=pipeline_config.vehicle.motor_time_constant_s)
+    params = synthesis_params(filter_kind, pipeline_config)
+    masses = predictor.class_mass_kg if disturbance == "lstm" else (max(predictor.class_mass_kg),)
+    for mass in masses:
+        try:
+            design_feedforward(_planned_disturbance(predictor, mass, pipeline_config, disturbance), loop,
+                               params=params)
+        except ValueError as exc:
+            _LOG.debug("pre-synthesis for %.2f kg failed (%s); the capture will say so", mass, exc)
+    return time.perf_counter() - t0
 
 
 def synthesis_params(filter_kind: str, pipeline_config: Any) -> Any:
@@ -306,6 +345,12 @@ def _worker_ping() -> int:
     return os.getpid()
 
 
+def _presynthesise_job(kwargs: dict) -> float:
+    if "error" in _WORKER:
+        raise ImageFeedforwardError(_WORKER["error"])
+    return presynthesise(_WORKER["predictor"], **kwargs)
+
+
 def _plan_job(image: list[str], camera: str | None, keep_dir: str, kwargs: dict) -> ImagePlan:
     """One capture -> prediction -> synthesis, in the planner process."""
     if "error" in _WORKER:
@@ -354,20 +399,30 @@ class PlanWorker:
         self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
                                          initializer=_worker_init, initargs=(weights, float(carry_s)))
 
-    def warm(self, timeout_s: float = 120.0) -> None:
-        """Start the process and wait until the checkpoints are loaded.
+    def warm(self, timeout_s: float = 120.0, **plan_kwargs: Any) -> None:
+        """Start the process and wait until the checkpoints are loaded; given the plan's keyword
+        arguments (as :meth:`plan`), also wait until its programmes are solved (:func:`presynthesise`).
 
         Raises
         ------
         ImageFeedforwardError
-            If they cannot be loaded, or the process does not start within ``timeout_s``.
+            If they cannot be loaded, or the process does not start (and pre-synthesise) within
+            ``timeout_s``.
         """
         from concurrent.futures import TimeoutError as FutureTimeout
 
+        t0 = time.monotonic()
         try:
             self._pool.submit(_worker_ping).result(timeout_s)
         except FutureTimeout:
             raise ImageFeedforwardError(f"the planner process did not start within {timeout_s:g} s") from None
+        if not plan_kwargs:
+            return
+        try:
+            spent = self._pool.submit(_presynthesise_job, plan_kwargs).result(max(timeout_s - (time.monotonic() - t0), 0.0))
+        except FutureTimeout:
+            raise ImageFeedforwardError(f"the planner process did not solve its programmes within {timeout_s:g} s") from None
+        _LOG.info("planner ready: programmes solved in %.1f s", spent)
 
     async def plan(self, image: list[str], camera: str | None, keep_dir: str, **kwargs: Any) -> ImagePlan:
         """Run one capture -> plan in the worker (``kwargs`` as :func:`plan_from_frames`)."""
@@ -391,8 +446,9 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
     ``--dob idob`` flies the robust feed-forward (:func:`robust_feedforward`), ``idob-scheduled``
     the plan on schedule; the summary of ``idob`` holds the robust feed-forward's events.
 
-    The worker process is started and warmed here (torch imported, checkpoints loaded), before
-    take-off; the hook sends the capture -> prediction -> synthesis to it. Close the worker
+    The worker process is started and warmed here (torch imported, checkpoints loaded, the learning
+    filter's programmes solved: :func:`presynthesise`), before take-off; the hook sends the
+    capture -> prediction -> synthesis to it. Close the worker
     after the flight.
 
     Raises
@@ -403,18 +459,18 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
     carry_s = options.mission.release_time_s - options.mission.grasp_time_s
     if args.image and not _image_files(args.image):
         raise ImageFeedforwardError(f"no image files in {', '.join(args.image)}")
+    kwargs = dict(pipeline_config=options.pipeline, carry_s=carry_s, force_class=args.force_class,
+                  min_confidence=args.min_confidence, filter_kind=args.filter,
+                  disturbance=getattr(args, "disturbance", "dout"))
     worker = PlanWorker(args.weights, carry_s)
     try:
-        worker.warm()
+        worker.warm(**kwargs)
     except BaseException:
         worker.close()
         raise
     state: dict = {}
     scheduled = getattr(args, "dob", "idob") == "idob-scheduled"
     keep = str(Path(options.tlog_path).parent / "capture")
-    kwargs = dict(pipeline_config=options.pipeline, carry_s=carry_s, force_class=args.force_class,
-                  min_confidence=args.min_confidence, filter_kind=args.filter,
-                  disturbance=getattr(args, "disturbance", "dout"))
 
     async def capture():
         try:

@@ -1,0 +1,55 @@
+"""The planner solves the learning filter's programmes before take-off (``companion.idob.presynthesise``)."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import pytest
+
+from companion.control import synthesis
+from companion.control.pipeline import config_for_mode
+from companion.idob import load_predictor, plan_from_frames, presynthesise
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    return load_predictor(None, 10.0)
+
+
+@pytest.fixture
+def solves(monkeypatch):
+    """Count the linear programmes solved, on an empty per-process memo."""
+    calls = []
+    solve = synthesis._solve_on_grid
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(synthesis, "_SOLVED", OrderedDict())
+    monkeypatch.setattr(synthesis, "_solve_on_grid", counted)
+    return calls
+
+
+def test_after_presynthesis_no_class_solves_a_programme(predictor, solves):
+    # GIVEN the planner's predictor and a flight's settings (cdob's loop, look-ahead filter, d_out)
+    from models.training.boxes import render_box
+
+    kw = dict(pipeline_config=config_for_mode("cdob"), carry_s=10.0, force_class=None, min_confidence=0.0,
+              filter_kind="lookahead", disturbance="dout")
+    # WHEN it pre-synthesises before take-off
+    spent_s = presynthesise(predictor, **kw)
+    before = len(solves)
+    # THEN it solved the programme (at least once) and says how long it took
+    assert before >= 1 and spent_s > 0.0
+    # AND a capture of a box of any class then plans a certified feed-forward without solving one
+    for k in predictor.classes:
+        plan = plan_from_frames([render_box(k, seed=3)], source=f"class {k}", predictor=predictor,
+                                **{**kw, "force_class": k})
+        assert plan.feedforward is not None and plan.summary["certificate"]["passed"], plan.reason
+    assert len(solves) == before
+
+
+def test_presynthesis_rejects_unknown_settings(predictor):
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        presynthesise(predictor, pipeline_config=config_for_mode("cdob"), taps=12)
