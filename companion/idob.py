@@ -25,8 +25,8 @@ from typing import Any, Callable
 import numpy as np
 
 __all__ = ["DISTURBANCE_SOURCES", "IDOB_MODES", "ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "PlanWorker",
-           "load_predictor", "plan_from_frames", "plan_from_image", "prepare_image_dob", "presynthesise",
-           "robust_feedforward", "synthesis_params"]
+           "load_classifier", "load_predictor", "plan_from_frames", "plan_from_image", "prepare_image_dob",
+           "presynthesise", "robust_feedforward", "synthesis_params"]
 
 #: The image-based modes: ``idob`` flies the robust feed-forward (:mod:`companion.control.robust`:
 #: the plan on schedule, re-planned on evidence), ``idob-scheduled`` the plan on schedule only.
@@ -296,6 +296,22 @@ def load_predictor(weights: Path | None, carry_s: float) -> Any:
 
     try:
         return Predictor.load(weights, PredictorConfig(t_carry_s=carry_s))
+    except Exception as exc:
+        raise ImageFeedforwardError(f"cannot load the perception checkpoints: {exc}") from None
+
+
+def load_classifier(weights: Path | None) -> Any:
+    """The shipped (or given) CNN alone, without PyTorch (:class:`~companion.perception.predictor.Classifier`).
+
+    Raises
+    ------
+    ImageFeedforwardError
+        Missing, corrupt or mismatched checkpoint (the message says which and why).
+    """
+    from companion.perception.predictor import Classifier
+
+    try:
+        return Classifier.load(weights)
     except Exception as exc:
         raise ImageFeedforwardError(f"cannot load the perception checkpoints: {exc}") from None
 

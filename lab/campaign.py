@@ -3,8 +3,9 @@
 For each sample ``i`` of a campaign seeded ``S``, one world is drawn (:mod:`lab.world`, seeded
 from ``SeedSequence([S, i])``), a photo of the box is rendered from the TRUE class with nuisance
 (:func:`models.training.boxes.render_box`, as the demo does) and classified by the shipped CNN
-(:mod:`companion.perception.predictor`; misclassifications and low-confidence fallbacks
-included). Every mode is then flown in that world in-process (:func:`lab.inprocess.simulate_payload_hover`:
+(:class:`companion.perception.predictor.Classifier`: its checkpoint and forward pass in NumPy,
+so the parent imports PyTorch only to synthesise a plan the cache lacks; misclassifications and
+low-confidence fallbacks included). Every mode is then flown in that world in-process (:func:`lab.inprocess.simulate_payload_hover`:
 the companion's ControlPipeline on the stub's Simulator), and so is each feedback loop without a
 box, same world and seed. Each mode flies :func:`companion.control.pipeline.config_for_mode` (so
 ``cdob`` is the velocity DOB, as ``companion fly --dob cdob``). An image-based mode (``idob``: the
@@ -237,10 +238,12 @@ class _Perception:
 
     def __init__(self, settings: CampaignSettings) -> None:
         from companion.control.pipeline import config_for_mode
-        from companion.idob import load_predictor
+        from companion.idob import load_classifier
 
         self.carry_s = settings.t_release_s - settings.t_grasp_s
-        self.predictor = load_predictor(settings.weights, self.carry_s)
+        self.weights = settings.weights
+        self.classifier = load_classifier(settings.weights)
+        self._predictor = None
         self.pipeline = config_for_mode(IMAGE_LOOP, settings.pipeline)
         self.cache: dict[tuple[int, str, str], Any] = {}
         self.shipped: dict[tuple, FlightPlan | None] = {}
@@ -261,7 +264,7 @@ class _Perception:
         from models.training.boxes import render_box
 
         frame = render_box(world.box_class, seed=photo_seed(seed, sample))
-        pred = self.predictor.predict_frames([frame], source=f"sample {sample}")
+        pred = self.classifier.classify([frame])
         rec = {"predicted_class": int(pred.class_k), "confidence": float(pred.confidence),
                "fallback": bool(pred.fallback)}
         plans: dict[str, Any] = {}
@@ -294,6 +297,15 @@ class _Perception:
             self.plans_seen.add(key)
         return self.shipped[fkey]
 
+    @property
+    def predictor(self) -> Any:
+        """The whole perception chain (PyTorch), loaded when a plan is first synthesised."""
+        if self._predictor is None:
+            from companion.idob import load_predictor
+
+            self._predictor = load_predictor(self.weights, self.carry_s)
+        return self._predictor
+
     def _plan(self, key: tuple[int, str, str], frame: Any) -> Any:
         """The full plan (``PlanFeedforward``, or None if it failed) of a key: memory, disk, or synthesised."""
         from companion.idob import plan_from_frames
@@ -302,9 +314,10 @@ class _Perception:
             ff = self.disk.get(key) if self.disk is not None else None
             if ff is None:
                 class_k, kind, disturbance = key
+                # the class the key says (the classifier's; PyTorch's could differ in a near-tie)
                 plan = plan_from_frames([frame], source=f"class {class_k}", predictor=self.predictor,
                                         pipeline_config=self.pipeline, carry_s=self.carry_s, filter_kind=kind,
-                                        disturbance=disturbance, min_confidence=0.0)
+                                        disturbance=disturbance, min_confidence=0.0, force_class=class_k)
                 ff = plan.feedforward
                 self.synthesised += 1
                 if self.disk is not None and ff is not None:

@@ -17,7 +17,8 @@ from typing import TYPE_CHECKING, Any, Mapping
 if TYPE_CHECKING:  # torch is imported where a checkpoint is read or written, not to name the error
     import torch
 
-__all__ = ["CheckpointError", "WEIGHTS_DIR", "file_sha256", "load_checkpoint", "load_into", "save_checkpoint"]
+__all__ = ["CheckpointError", "WEIGHTS_DIR", "file_sha256", "load_checkpoint", "load_checkpoint_arrays", "load_into",
+           "save_checkpoint"]
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +79,41 @@ def load_checkpoint(weights_dir: str | Path | None, name: str) -> tuple[dict[str
         Missing card or weights, unreadable card, hash mismatch (corrupt or replaced file), a file
         that is not a plain tensor dict, or tensor names/shapes different from the card's.
     """
+    pt_path, card, shapes = _verified_file(weights_dir, name)
+    import torch
+
+    try:
+        state = torch.load(pt_path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for bad files; all mean "unreadable"
+        raise CheckpointError(f"{name} checkpoint: {pt_path} cannot be read as tensors ({type(exc).__name__})") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise CheckpointError(f"{name} checkpoint: {pt_path} is not a dict of tensors")
+    _check_shapes(name, {k: tuple(v.shape) for k, v in state.items()}, shapes)
+    return state, card
+
+
+def load_checkpoint_arrays(weights_dir: str | Path | None, name: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """:func:`load_checkpoint` without PyTorch: the same checks, the tensors as NumPy arrays
+    (:func:`models.cnn_runtime.read_tensor_file`).
+
+    Raises
+    ------
+    CheckpointError
+        As :func:`load_checkpoint`.
+    """
+    from models.cnn_runtime import read_tensor_file
+
+    pt_path, card, shapes = _verified_file(weights_dir, name)
+    try:
+        state = read_tensor_file(pt_path)
+    except ValueError as exc:
+        raise CheckpointError(f"{name} checkpoint: {exc}") from None
+    _check_shapes(name, {k: tuple(v.shape) for k, v in state.items()}, shapes)
+    return state, card
+
+
+def _verified_file(weights_dir: str | Path | None, name: str) -> tuple[Path, dict[str, Any], dict[str, tuple]]:
+    """``(weights path, card, tensor shapes of the card)`` once the card is read and the file's hash checked."""
     directory = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
     card_path, pt_path = directory / f"{name}.json", directory / f"{name}.pt"
     if not card_path.is_file():
@@ -99,15 +135,10 @@ def load_checkpoint(weights_dir: str | Path | None, name: str) -> tuple[dict[str
             f"{name} checkpoint: {pt_path} is corrupt or was replaced (sha256 {actual_hash[:12]}..., "
             f"card says {expected_hash[:12]}...)"
         )
-    import torch
+    return pt_path, card, shapes
 
-    try:
-        state = torch.load(pt_path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for bad files; all mean "unreadable"
-        raise CheckpointError(f"{name} checkpoint: {pt_path} cannot be read as tensors ({type(exc).__name__})") from None
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise CheckpointError(f"{name} checkpoint: {pt_path} is not a dict of tensors")
-    got = {k: tuple(v.shape) for k, v in state.items()}
+
+def _check_shapes(name: str, got: dict[str, tuple], shapes: dict[str, tuple]) -> None:
     if got != shapes:
         missing = sorted(set(shapes) - set(got))
         extra = sorted(set(got) - set(shapes))
@@ -116,7 +147,6 @@ def load_checkpoint(weights_dir: str | Path | None, name: str) -> tuple[dict[str
             f"{name} checkpoint: tensors do not match the card (missing {missing}, unexpected {extra}, "
             f"wrong shape {[(k, got[k], shapes[k]) for k in wrong]})"
         )
-    return state, card
 
 
 def load_into(module: torch.nn.Module, state: Mapping[str, torch.Tensor], name: str) -> None:

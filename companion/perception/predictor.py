@@ -29,7 +29,7 @@ import numpy as np
 
 from companion.control.profile import DisturbanceProfile
 
-__all__ = ["Prediction", "Predictor", "PredictorConfig"]
+__all__ = ["Classification", "Classifier", "Prediction", "Predictor", "PredictorConfig", "vote"]
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +115,86 @@ class Prediction:
             out["d_out_n"] = [round(float(v), 6) for v in self.d_out_n]
             out["d_p_n"] = [round(float(v), 6) for v in self.d_p_n]
         return out
+
+
+def vote(probs: np.ndarray) -> tuple[int, float]:
+    """``(index of the winning class, confidence)`` of per-frame probabilities ``(n_frames, n_classes)``.
+
+    The winner has the largest mean probability; the confidence is that mean for one frame and,
+    for several, the smaller of it and the winner's share of the frames' votes.
+    """
+    mean = probs.mean(axis=0)
+    best = int(np.argmax(mean))
+    if probs.shape[0] == 1:
+        return best, float(mean[best])
+    votes = np.bincount(probs.argmax(axis=1), minlength=probs.shape[1])
+    return best, float(min(mean[best], votes[best] / probs.shape[0]))
+
+
+@dataclass(frozen=True)
+class Classification:
+    """The CNN half of a :class:`Prediction`: class, mass, probabilities (mean over the frames),
+    confidence and fallback, as :meth:`Predictor.predict_frames` gives them."""
+
+    class_k: int
+    mass_kg: float
+    probabilities: tuple[float, ...]
+    confidence: float
+    fallback: bool
+
+
+class Classifier:
+    """The weight-class CNN alone, without PyTorch (:class:`models.cnn_runtime.CnnRuntime` on the
+    verified ``cnn`` checkpoint). Its classes and confidences are :class:`Predictor`'s to about 1e-6.
+
+    Build it with :meth:`load`.
+    """
+
+    def __init__(self, runtime: Any, cnn_card: dict[str, Any], confidence_threshold: float) -> None:
+        self.runtime, self.cnn_card = runtime, cnn_card
+        self.confidence_threshold = float(confidence_threshold)
+        self.classes: tuple[int, ...] = tuple(int(k) for k in cnn_card["classes"])
+        self.class_mass_kg: tuple[float, ...] = tuple(float(m) for m in cnn_card["mass_kg"])
+
+    @classmethod
+    def load(cls, weights_dir: str | Path | None = None, config: PredictorConfig | None = None) -> "Classifier":
+        """Load and verify ``cnn.pt``/``cnn.json`` (the checks of :meth:`Predictor.load`).
+
+        Raises
+        ------
+        models.checkpoint.CheckpointError
+            The checkpoint or card is missing, corrupt or does not fit the network.
+        """
+        from models.checkpoint import CheckpointError, load_checkpoint_arrays
+        from models.cnn_runtime import CnnRuntime
+
+        config = config if config is not None else PredictorConfig()
+        state, card = load_checkpoint_arrays(weights_dir, "cnn")
+        try:
+            runtime = CnnRuntime(state, dict(card["config"]))
+            if len(card["classes"]) != runtime.n_classes or len(card["mass_kg"]) != runtime.n_classes:
+                raise ValueError("classes/mass_kg do not match the network's outputs")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"cnn checkpoint: model card has an invalid architecture ({exc})") from None
+        return cls(runtime, card, config.confidence_threshold)
+
+    def classify(self, images: Sequence[np.ndarray]) -> Classification:
+        """Vote over one or more decoded frames of the same box (OpenCV BGR, gray or BGRA).
+
+        Raises
+        ------
+        models.image.ImageError
+            No frames, or a frame that cannot be preprocessed.
+        """
+        from models.image import ImageError, preprocess
+
+        if len(images) == 0:
+            raise ImageError("no frames to classify")
+        probs = self.runtime.probabilities(np.stack([preprocess(img) for img in images]))
+        best, confidence = vote(probs)
+        return Classification(class_k=self.classes[best], mass_kg=self.class_mass_kg[best],
+                              probabilities=tuple(float(p) for p in probs.mean(axis=0)), confidence=confidence,
+                              fallback=confidence < self.confidence_threshold)
 
 
 class Predictor:
@@ -213,12 +293,7 @@ class Predictor:
         except ImageError as exc:
             raise ImageError(f"{source}: {exc}" if source else str(exc)) from None
         mean = probs.mean(axis=0)
-        best = int(np.argmax(mean))
-        if len(images) == 1:
-            confidence = float(mean[best])
-        else:
-            votes = np.bincount(probs.argmax(axis=1), minlength=probs.shape[1])
-            confidence = float(min(mean[best], votes[best] / len(images)))
+        best, confidence = vote(probs)
         class_k, mass_kg = self.classes[best], self.class_mass_kg[best]
         d_out, d_p = self.disturbance(mass_kg)
         latency_ms = (time.perf_counter() - t0) * 1000.0

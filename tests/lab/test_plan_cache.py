@@ -111,7 +111,7 @@ def test_the_default_folder_follows_the_environment(monkeypatch, tmp_path):
     assert default_cache_dir() == tmp_path / "x" / "companion" / "plans"
 
 
-def test_a_campaign_on_cached_plans_never_imports_the_synthesis_stack(tmp_path):
+def test_a_campaign_on_cached_plans_never_imports_the_synthesis_stack_or_torch(tmp_path):
     # GIVEN a plan cache filled by a first campaign
     import subprocess
     import sys
@@ -121,13 +121,14 @@ def test_a_campaign_on_cached_plans_never_imports_the_synthesis_stack(tmp_path):
             "modes=('cdob', 'idob'), workers=1, progress=False, figures=False, "
             f"plan_cache_dir=Path({str(tmp_path)!r}) / 'cache')); "
             "print(doc['timing']['plans_synthesised'], doc['timing']['plans_from_disk_cache'], doc['timing']['plans'], "
-            "'control' in sys.modules)")
+            "'control' in sys.modules, 'torch' in sys.modules)")
 
     def run(name):
         out = subprocess.run([sys.executable, "-c", code, name], capture_output=True, text=True, check=True)
         return out.stdout.split()
 
     cold, warm = run("cold"), run("warm")
-    # WHEN the second campaign runs THEN its plans all come from the cache and python-control is never loaded
-    assert cold[0] == cold[2] and cold[3] == "True"
-    assert warm[0] == "0" and warm[1] == warm[2] == cold[2] and warm[3] == "False"
+    # WHEN the second campaign runs THEN its plans all come from the cache and neither python-control
+    # nor PyTorch (the photos are classified without it) is ever loaded
+    assert cold[0] == cold[2] and cold[3] == "True" and cold[4] == "True"
+    assert warm[0] == "0" and warm[1] == warm[2] == cold[2] and warm[3] == "False" and warm[4] == "False"

@@ -1,0 +1,158 @@
+"""The weight-class CNN without PyTorch: its verified checkpoint read by NumPy, its forward pass in NumPy.
+
+Importing PyTorch costs a process 2-3 s and about 300 MB of resident memory on a 2-core
+companion board; classifying one photo with this network (:class:`models.cnn.BoxCnn`: one 5x5
+convolution, ReLU, 8x8 max-pooling, one fully connected layer) costs a few milliseconds. A
+campaign classifies every sample's photo in its parent process, which then never imports
+PyTorch on cached plans.
+
+The checkpoint is the one :func:`models.checkpoint.load_checkpoint` reads (``cnn.pt`` with its
+card ``cnn.json``, the same sha256, format and tensor-shape checks), parsed as what ``torch.save``
+writes: a zip holding a pickled dict of tensors and one raw little-endian file per storage. Only
+those records are accepted (:class:`_TensorUnpickler`); anything else in the pickle is refused.
+
+The forward pass is the network's, in float32; its probabilities agree with PyTorch's to about
+1e-6 (summation order), tested on rendered and decoded photos.
+"""
+
+from __future__ import annotations
+
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+__all__ = ["CnnRuntime", "read_tensor_file"]
+
+#: ``torch.save`` storage types this reader accepts, and their NumPy dtypes.
+_STORAGE_DTYPES = {"FloatStorage": np.float32, "DoubleStorage": np.float64, "HalfStorage": np.float16,
+                   "LongStorage": np.int64, "IntStorage": np.int32}
+
+
+def _rebuild_tensor(storage: np.ndarray, offset: int, size: tuple, stride: tuple, *_: Any) -> np.ndarray:
+    """The tensor a pickle record describes (a copy of its view on the storage)."""
+    if not size:
+        return storage[offset:offset + 1].reshape(()).copy()
+    span = 1 + sum((n - 1) * s for n, s in zip(size, stride))
+    if offset < 0 or offset + span > storage.size:
+        raise ValueError("a tensor lies outside its storage")
+    view = np.lib.stride_tricks.as_strided(storage[offset:], shape=tuple(size),
+                                           strides=tuple(s * storage.itemsize for s in stride))
+    return np.ascontiguousarray(view)
+
+
+class _TensorUnpickler(pickle.Unpickler):
+    """Unpickles a ``torch.save`` dict of tensors and nothing else."""
+
+    def __init__(self, fh: Any, archive: zipfile.ZipFile, prefix: str) -> None:
+        super().__init__(fh)
+        self._archive, self._prefix = archive, prefix
+
+    def find_class(self, module: str, name: str) -> Any:
+        if module == "torch._utils" and name == "_rebuild_tensor_v2":
+            return _rebuild_tensor
+        if module == "torch" and name in _STORAGE_DTYPES:
+            return name
+        if module == "collections" and name == "OrderedDict":
+            return dict
+        raise pickle.UnpicklingError(f"{module}.{name} is not part of a tensor checkpoint")
+
+    def persistent_load(self, pid: Any) -> np.ndarray:
+        if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage" and pid[1] in _STORAGE_DTYPES):
+            raise pickle.UnpicklingError("unknown persistent record in the checkpoint")
+        _, kind, key, _location, numel = pid
+        raw = self._archive.read(f"{self._prefix}data/{key}")
+        data = np.frombuffer(raw, dtype=np.dtype(_STORAGE_DTYPES[kind]).newbyteorder("<"))
+        if data.size < int(numel):
+            raise pickle.UnpicklingError(f"storage {key} is truncated")
+        return data.astype(data.dtype.newbyteorder("="), copy=False)
+
+
+def read_tensor_file(path: str | Path) -> dict[str, np.ndarray]:
+    """The dict of tensors in a ``torch.save`` file, as NumPy arrays (no PyTorch needed).
+
+    Raises
+    ------
+    ValueError
+        If the file is not a zip written by ``torch.save`` holding a dict of tensors (legacy,
+        big-endian or other pickled objects included).
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            pkl = [n for n in archive.namelist() if n.endswith("/data.pkl") and n.count("/") == 1]
+            if len(pkl) != 1:
+                raise ValueError("no single data.pkl record")
+            prefix = pkl[0][: -len("data.pkl")]
+            order = f"{prefix}byteorder"
+            if order in archive.namelist() and archive.read(order).strip() != b"little":
+                raise ValueError("big-endian tensors")
+            with archive.open(pkl[0]) as fh:
+                state = _TensorUnpickler(fh, archive, prefix).load()
+    except (zipfile.BadZipFile, pickle.UnpicklingError, EOFError, KeyError, TypeError, OSError) as exc:
+        raise ValueError(f"{path} is not a tensor checkpoint ({exc})") from None
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, np.ndarray)
+                                              for k, v in state.items()):
+        raise ValueError(f"{path} is not a dict of tensors")
+    return state
+
+
+class CnnRuntime:
+    """:class:`models.cnn.BoxCnn`'s forward pass in NumPy, from its tensors and model card.
+
+    Parameters
+    ----------
+    state : mapping of str to numpy.ndarray
+        ``conv.weight`` ``(C, 3, k, k)``, ``conv.bias`` ``(C,)``, ``fc.weight`` ``(n, C * s * s)``,
+        ``fc.bias`` ``(n,)`` (the checkpoint's tensors).
+    config : mapping
+        The card's ``config`` (``kernel_px``, ``pool_px``, ``input_px``, as :class:`models.cnn.CnnConfig`).
+
+    Raises
+    ------
+    ValueError
+        If the tensors do not fit that architecture.
+    """
+
+    def __init__(self, state: dict[str, np.ndarray], config: dict[str, Any]) -> None:
+        try:
+            k, pool, side = int(config.get("kernel_px", 5)), int(config.get("pool_px", 8)), int(config.get("input_px", 64))
+            cw, cb = (np.asarray(state[n], np.float32) for n in ("conv.weight", "conv.bias"))
+            fw, fb = (np.asarray(state[n], np.float32) for n in ("fc.weight", "fc.bias"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"the CNN's tensors or card are incomplete ({exc})") from None
+        c = cw.shape[0]
+        if (cw.shape != (c, 3, k, k) or cb.shape != (c,) or pool < 1 or side % pool
+                or fw.shape[1:] != (c * (side // pool) ** 2,) or fb.shape != fw.shape[:1]):
+            raise ValueError("the CNN's tensors do not fit its card's architecture")
+        self.kernel_px, self.pool_px, self.input_px = k, pool, side
+        self._w = cw.reshape(c, -1).T.copy()      # (3 k k, C), rows ordered (channel, row, column)
+        self._b, self._fw, self._fb = cb, fw.T.copy(), fb
+
+    @property
+    def n_classes(self) -> int:
+        """Number of output classes."""
+        return int(self._fb.size)
+
+    def probabilities(self, batch: np.ndarray | Sequence[np.ndarray]) -> np.ndarray:
+        """Softmax probabilities ``(batch, n_classes)`` for preprocessed inputs ``(batch, 3, H, W)``
+        (or one ``(3, H, W)``), as :func:`models.cnn.predict_proba`."""
+        x = np.asarray(batch, dtype=np.float32)
+        if x.ndim == 3:
+            x = x[None]
+        side, k, pool = self.input_px, self.kernel_px, self.pool_px
+        if x.shape[1:] != (3, side, side):
+            raise ValueError(f"inputs must be (batch, 3, {side}, {side}), got {x.shape}")
+        n, p = x.shape[0], k // 2
+        padded = np.pad(x, ((0, 0), (0, 0), (p, p), (p, p)))
+        windows = np.lib.stride_tricks.sliding_window_view(padded, (k, k), axis=(2, 3))  # (n, 3, H, W, k, k)
+        cols = windows.transpose(0, 2, 3, 1, 4, 5).reshape(n * side * side, 3 * k * k)
+        conv = np.maximum(cols @ self._w + self._b, 0.0)                                   # ReLU, (n H W, C)
+        c = conv.shape[1]
+        s = side // pool
+        pooled = conv.reshape(n, s, pool, s, pool, c).max(axis=(2, 4))                    # (n, s, s, C)
+        logits = pooled.transpose(0, 3, 1, 2).reshape(n, c * s * s) @ self._fw + self._fb  # torch.flatten order
+        logits -= logits.max(axis=1, keepdims=True)
+        e = np.exp(logits)
+        return e / e.sum(axis=1, keepdims=True)

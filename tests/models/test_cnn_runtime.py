@@ -1,0 +1,116 @@
+"""The CNN without PyTorch (``models.cnn_runtime``, ``companion.perception.predictor.Classifier``)."""
+
+from __future__ import annotations
+
+import io
+import pickle
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models.checkpoint import CheckpointError, load_checkpoint, load_checkpoint_arrays
+from models.cnn_runtime import CnnRuntime, read_tensor_file
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    from companion.perception.predictor import Predictor
+
+    return Predictor.load()
+
+
+def test_the_checkpoint_reads_the_same_tensors_without_torch():
+    # GIVEN the shipped CNN checkpoint WHEN read by NumPy and by PyTorch
+    arrays, card = load_checkpoint_arrays(None, "cnn")
+    tensors, card_t = load_checkpoint(None, "cnn")
+    # THEN the same names, shapes, dtypes and values, bit for bit
+    assert card == card_t and set(arrays) == set(tensors)
+    for name, t in tensors.items():
+        np.testing.assert_array_equal(arrays[name], t.numpy(), err_msg=name)
+        assert arrays[name].dtype == t.numpy().dtype
+
+
+def test_probabilities_agree_with_torch_on_rendered_and_decoded_photos(predictor):
+    # GIVEN photos of every class (rendered with nuisance) and the demo's PNG decoded by OpenCV
+    import cv2
+
+    from companion.perception.predictor import Classifier
+    from models.training.boxes import render_box
+
+    frames = [render_box(k, seed=s) for k in range(1, 6) for s in range(6)]
+    frames.append(cv2.imread(str(REPO / "docs" / "demo" / "box.png"), cv2.IMREAD_UNCHANGED))
+    classifier = Classifier.load()
+    # WHEN each is classified with and without PyTorch
+    for i, frame in enumerate(frames):
+        ours = classifier.classify([frame])
+        theirs = predictor.predict_frames([frame])
+        # THEN the class and fallback are the same and the probabilities agree to 1e-5
+        assert (ours.class_k, ours.fallback, ours.mass_kg) == (theirs.class_k, theirs.fallback, theirs.mass_kg), i
+        np.testing.assert_allclose(ours.probabilities, theirs.probabilities, atol=1e-5, rtol=0)
+    # AND several frames are voted over as the predictor does
+    ours, theirs = classifier.classify(frames[:3]), predictor.predict_frames(frames[:3])
+    assert ours.class_k == theirs.class_k and ours.confidence == pytest.approx(theirs.confidence, abs=1e-5)
+
+
+def test_classifying_never_imports_torch():
+    code = ("import sys; from companion.perception.predictor import Classifier; "
+            "from models.training.boxes import render_box; "
+            "c = Classifier.load().classify([render_box(4, seed=2)]); "
+            "print(c.class_k, 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    k, loaded = out.stdout.split()
+    assert 1 <= int(k) <= 5 and loaded == "False"
+
+
+def _zip(records: dict[str, bytes]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        for name, data in records.items():
+            z.writestr(name, data)
+    return buf.getvalue()
+
+
+class _Evil:
+    def __reduce__(self):
+        return (print, ("ran code from a checkpoint",))
+
+
+@pytest.mark.parametrize(("content", "match"), [
+    (b"not a zip at all", "not a tensor checkpoint"),
+    (_zip({"cnn/version": b"3"}), "no single data.pkl"),
+    (_zip({"cnn/data.pkl": pickle.dumps(_Evil())}), "not part of a tensor checkpoint"),
+    (_zip({"cnn/data.pkl": pickle.dumps({"w": 1.0})}), "not a dict of tensors"),
+])
+def test_files_that_are_not_tensor_checkpoints_are_refused(tmp_path, capsys, content, match):
+    path = tmp_path / "bad.pt"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=match):
+        read_tensor_file(path)
+    assert "ran code" not in capsys.readouterr().out
+
+
+def test_a_replaced_checkpoint_is_refused_before_it_is_read(tmp_path):
+    # GIVEN a copy of the shipped weights whose cnn.pt was replaced
+    import shutil
+
+    shutil.copytree(REPO / "models" / "weights", tmp_path / "w")
+    (tmp_path / "w" / "cnn.pt").write_bytes(b"PK\x05\x06" + bytes(18))
+    # THEN the NumPy reader refuses it on the card's hash, as the PyTorch one does
+    with pytest.raises(CheckpointError, match="corrupt or was replaced"):
+        load_checkpoint_arrays(tmp_path / "w", "cnn")
+
+
+def test_tensors_that_do_not_fit_the_architecture_are_refused():
+    arrays, card = load_checkpoint_arrays(None, "cnn")
+    with pytest.raises(ValueError, match="do not fit"):
+        CnnRuntime({**arrays, "fc.weight": arrays["fc.weight"][:, :-1]}, card["config"])
+    with pytest.raises(ValueError, match="incomplete"):
+        CnnRuntime({k: v for k, v in arrays.items() if k != "conv.bias"}, card["config"])
+    with pytest.raises(ValueError, match="inputs must be"):
+        CnnRuntime(arrays, card["config"]).probabilities(np.zeros((1, 3, 32, 32)))
