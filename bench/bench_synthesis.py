@@ -3,8 +3,11 @@
 Configuration: the default pipeline (1.2 kg, default DOB, baseline z channel), the 0.5 kg box
 profile (grasp at step 0, release at 10 s, 1100 samples), causal and look-ahead filters with
 default settings. The time goal is on the median wall time of ``design_feedforward`` (nominal
-system, LP synthesis, E by interconnection, slycot and grid H-infinity norms, simulation);
-CPU time is reported beside it because the machines are shared.
+system, LP synthesis, E by interconnection, slycot and grid H-infinity norms, simulation) with
+the per-process memo of solved programmes emptied before each call (a fresh planner's first
+plan); CPU time is reported beside it because the machines are shared. Also the same call once
+the programme is solved (what a capture pays after ``companion.idob.presynthesise``, which the
+planner runs before take-off).
 
 It then flies each plan offline on the stub's nonlinear dynamics (``lab.inprocess``,
 sensor noise off so that the figure is the box-induced error) and compares the measured
@@ -52,14 +55,22 @@ def run(quick: bool) -> list[Row]:
     loop = flight_tracking_loop(cfg, actuator_time_constant_s=cfg.vehicle.motor_time_constant_s)
     d_p = DisturbanceProfile().box_force_n(0.5, n_samples=1100)
     rows: list[Row] = []
+    from companion.control import synthesis
+
+    def fresh(params):
+        synthesis._SOLVED.clear()  # as in a planner process that has solved nothing yet
+        return design_feedforward(d_p, loop, params=params)
+
     for kind in ("causal", "lookahead"):
         params = synthesis_params(kind, cfg)
-        wall, cpu, plan = _measure(lambda: design_feedforward(d_p, loop, params=params), repeats)
+        wall, cpu, plan = _measure(lambda: fresh(params), repeats)
+        solved_wall, _, _ = _measure(lambda: design_feedforward(d_p, loop, params=params), repeats)
         c = plan.certificate
         thr = c.thresholds
         rows += [
             Row(NAME, f"{kind}: synthesis + certificate, median wall", wall, "s", f"<= {TIME_GOAL_S}", wall <= TIME_GOAL_S),
             Row(NAME, f"{kind}: synthesis + certificate, median CPU", cpu, "s"),
+            Row(NAME, f"{kind}: the same, programme solved before take-off, median wall", solved_wall, "s"),
             Row(NAME, f"{kind}: gamma = ||E||_inf", c.gamma, "", f"<= {thr.gamma_max}", c.gamma <= thr.gamma_max),
             Row(NAME, f"{kind}: in-band max |E|", c.in_band_max_abs_e, "", f"<= {thr.in_band_max_abs_e}",
                 c.in_band_max_abs_e <= thr.in_band_max_abs_e),
