@@ -419,11 +419,13 @@ class PlanWorker:
         """Start the process and wait until the checkpoints are loaded; given the plan's keyword
         arguments (as :meth:`plan`), also wait until its programmes are solved (:func:`presynthesise`).
 
+        A pre-synthesis that fails or is not done within ``timeout_s`` is logged and left to the
+        capture (whose plan wait bounds it): the flight is not refused for it.
+
         Raises
         ------
         ImageFeedforwardError
-            If they cannot be loaded, or the process does not start (and pre-synthesise) within
-            ``timeout_s``.
+            If the checkpoints cannot be loaded, or the process does not start within ``timeout_s``.
         """
         from concurrent.futures import TimeoutError as FutureTimeout
 
@@ -434,10 +436,15 @@ class PlanWorker:
             raise ImageFeedforwardError(f"the planner process did not start within {timeout_s:g} s") from None
         if not plan_kwargs:
             return
+        job = self._pool.submit(_presynthesise_job, plan_kwargs)
         try:
-            spent = self._pool.submit(_presynthesise_job, plan_kwargs).result(max(timeout_s - (time.monotonic() - t0), 0.0))
+            spent = job.result(max(timeout_s - (time.monotonic() - t0), 0.0))
         except FutureTimeout:
-            raise ImageFeedforwardError(f"the planner process did not solve its programmes within {timeout_s:g} s") from None
+            _LOG.warning("planner: programmes not solved within %g s; the capture waits for them", timeout_s)
+            return
+        except Exception as exc:  # the capture synthesises again and says why if it fails
+            _LOG.warning("planner: pre-synthesis failed (%s); the capture will synthesise", exc)
+            return
         _LOG.info("planner ready: programmes solved in %.1f s", spent)
 
     async def plan(self, image: list[str], camera: str | None, keep_dir: str, **kwargs: Any) -> ImagePlan:

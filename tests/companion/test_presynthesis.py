@@ -53,3 +53,20 @@ def test_after_presynthesis_no_class_solves_a_programme(predictor, solves):
 def test_presynthesis_rejects_unknown_settings(predictor):
     with pytest.raises(TypeError, match="unexpected keyword"):
         presynthesise(predictor, pipeline_config=config_for_mode("cdob"), taps=12)
+
+
+def test_a_failed_presynthesis_does_not_refuse_the_flight(caplog):
+    # GIVEN a real planner process and settings its programmes cannot be solved for
+    import logging
+
+    from companion.idob import PlanWorker
+
+    worker = PlanWorker(None, 10.0)
+    try:
+        # WHEN it is warmed before take-off
+        with caplog.at_level(logging.WARNING, logger="companion.idob"):
+            worker.warm(pipeline_config=config_for_mode("cdob"), carry_s=10.0, filter_kind="bogus")
+    finally:
+        worker.close()
+    # THEN the warm-up returns (the capture will synthesise and fall back) and says why
+    assert any("pre-synthesis failed" in r.getMessage() and "bogus" in r.getMessage() for r in caplog.records)
