@@ -15,6 +15,7 @@ beside the control loop.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import functools
 import logging
 import time
@@ -367,8 +368,23 @@ def _presynthesise_job(kwargs: dict) -> float:
     return presynthesise(_WORKER["predictor"], **kwargs)
 
 
-def _plan_job(image: list[str], camera: str | None, keep_dir: str, kwargs: dict) -> ImagePlan:
-    """One capture -> prediction -> synthesis, in the planner process."""
+def _plan_job(image: list[str], camera: str | None, keep_dir: str, kwargs: dict,
+              robust: bool = False) -> tuple[ImagePlan, Any]:
+    """One capture -> prediction -> synthesis, in the planner process: ``(plan, robust kernels)``.
+
+    The plan's feed-forward is sent back in its light form (:func:`light_feedforward`) and, for the
+    robust feed-forward, with the loop's responses (:func:`robust_kernels_for`) computed here:
+    unpickling a full plan, or computing them, in the flight process would import python-control
+    there (2.6 s on a 2-core 2 GHz board) and stall its 100 Hz loop.
+    """
+    plan = _capture_and_plan(image, camera, keep_dir, kwargs)
+    if plan.feedforward is None:
+        return plan, None
+    kernels = robust_kernels_for(plan.feedforward, kwargs["pipeline_config"]) if robust else None
+    return dataclasses.replace(plan, feedforward=light_feedforward(plan.feedforward)), kernels
+
+
+def _capture_and_plan(image: list[str], camera: str | None, keep_dir: str, kwargs: dict) -> ImagePlan:
     if "error" in _WORKER:
         raise ImageFeedforwardError(_WORKER["error"])
     t0 = time.perf_counter()
@@ -447,9 +463,14 @@ class PlanWorker:
             return
         _LOG.info("planner ready: programmes solved in %.1f s", spent)
 
-    async def plan(self, image: list[str], camera: str | None, keep_dir: str, **kwargs: Any) -> ImagePlan:
-        """Run one capture -> plan in the worker (``kwargs`` as :func:`plan_from_frames`)."""
-        fut = self._pool.submit(_plan_job, list(image), camera, keep_dir, kwargs)
+    async def plan(self, image: list[str], camera: str | None, keep_dir: str, *, robust: bool = False,
+                   **kwargs: Any) -> tuple[ImagePlan, Any]:
+        """Run one capture -> plan in the worker (``kwargs`` as :func:`plan_from_frames`).
+
+        Returns ``(plan, kernels)``: the plan with its feed-forward in light form (sequences only),
+        and for ``robust`` the robust layer's kernels on the plan's loop (else None).
+        """
+        fut = self._pool.submit(_plan_job, list(image), camera, keep_dir, kwargs, robust)
         return await asyncio.wrap_future(fut)
 
     def close(self) -> None:
@@ -497,7 +518,7 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
 
     async def capture():
         try:
-            result = await worker.plan(args.image, args.camera, keep, **kwargs)
+            result, kernels = await worker.plan(args.image, args.camera, keep, robust=not scheduled, **kwargs)
         except asyncio.CancelledError:
             state["summary"] = {"fallback": "no plan within the plan timeout"}
             raise
@@ -510,7 +531,8 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
             _LOG.warning(result.reason)
         if result.feedforward is None or scheduled:
             return result.feedforward
-        robust = robust_feedforward(result.feedforward, options.pipeline)
+        # on the kernels the planner computed: nothing here imports python-control mid-flight
+        robust = robust_feedforward(result.feedforward, options.pipeline, kernels=kernels)
         state["robust"] = robust
         return robust
 

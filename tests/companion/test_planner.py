@@ -1,8 +1,10 @@
-"""The planner solves the learning filter's programmes before take-off (``companion.idob.presynthesise``)."""
+"""The planner process of ``companion fly --dob idob``: programmes solved before take-off
+(``companion.idob.presynthesise``), and plans sent to the flight process light."""
 
 from __future__ import annotations
 
 from collections import OrderedDict
+from pathlib import Path
 
 import pytest
 
@@ -70,3 +72,37 @@ def test_a_failed_presynthesis_does_not_refuse_the_flight(caplog):
         worker.close()
     # THEN the warm-up returns (the capture will synthesise and fall back) and says why
     assert any("pre-synthesis failed" in r.getMessage() and "bogus" in r.getMessage() for r in caplog.records)
+
+
+def test_the_flight_process_gets_a_light_plan_and_never_imports_the_synthesis_stack():
+    # GIVEN a fresh flight process with a real planner process, warmed as `companion fly` warms it
+    import subprocess
+    import sys
+
+    code = """
+import asyncio, sys
+from pathlib import Path
+from companion.control.pipeline import config_for_mode
+from companion.idob import PlanWorker, robust_feedforward
+cfg = config_for_mode("idob")
+kw = dict(pipeline_config=cfg, carry_s=10.0, force_class=None, min_confidence=None, filter_kind="lookahead",
+          disturbance="dout")
+worker = PlanWorker(None, 10.0)
+try:
+    worker.warm(**kw)
+    plan, kernels = asyncio.run(worker.plan([sys.argv[1]], None, sys.argv[2], robust=True, **kw))
+finally:
+    worker.close()
+ff = robust_feedforward(plan.feedforward, cfg, kernels=kernels)
+values = [ff.value(g, None) for g in range(-40, 5)]
+print(type(plan.feedforward.plan).__name__, plan.summary["predicted_class"], kernels is not None,
+      all(v == 0.0 for v in values), ",".join(m for m in ("control", "slycot", "scipy.signal", "torch") if m in sys.modules) or "-")
+"""
+    photo = str(Path(__file__).resolve().parents[2] / "docs" / "demo" / "box.png")
+    out = subprocess.run([sys.executable, "-c", code, photo, "/tmp"], capture_output=True, text=True, check=True)
+    kind, k, has_kernels, waits, loaded = out.stdout.split()
+    # WHEN the box is captured and the robust feed-forward built THEN the plan came as its sequences
+    # with the robust layer's kernels, the feed-forward waits for the onset (zeros before it), and
+    # the flight process loaded neither python-control, slycot, scipy.signal nor PyTorch
+    assert (kind, k, has_kernels, waits) == ("PlanSequence", "5", "True", "True")
+    assert loaded == "-", loaded
