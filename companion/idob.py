@@ -233,13 +233,14 @@ def presynthesise(predictor: Any, *, pipeline_config: Any, filter_kind: str = "c
     :func:`~companion.control.synthesis.synthesize_filter` solves an identical programme once per
     process. The programme depends on the loop and on ``e_p``'s energy band, which the box's mass
     only scales for ``d_out``: one solve (the heaviest class's) then serves every class; the
-    LSTM's ``d_p`` is solved for each class. The capture then pays for the prediction and the plan, not the linear programmes
-    (seconds on a small companion board: 6.6 s for the first plan against 0.55 s for the next,
-    measured on a 2-core 2 GHz machine).
+    LSTM's ``d_p`` is solved for each class. The capture then pays for the prediction and the
+    plan, not the linear programmes (seconds on a small companion board: 6.6 s for the first plan
+    against 0.55 s for the next, measured on a 2-core 2 GHz machine).
 
     The keyword arguments are :func:`plan_from_frames`'s; ``carry_s``, ``force_class`` and
-    ``min_confidence`` do not change the programmes and are accepted for that. A class whose synthesis fails is skipped: its flight's own synthesis
-    reports the failure. Returns the wall time spent, s.
+    ``min_confidence`` do not change the programmes and are accepted for that. A class whose
+    synthesis fails is skipped: its flight's own synthesis reports the failure. Returns the wall
+    time spent, s.
     """
     from companion.control.certificate import design_feedforward
     from companion.control.learning import flight_tracking_loop
@@ -492,8 +493,7 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
 
     The worker process is started and warmed here (torch imported, checkpoints loaded, the learning
     filter's programmes solved: :func:`presynthesise`), before take-off; the hook sends the
-    capture -> prediction -> synthesis to it. Close the worker
-    after the flight.
+    capture -> prediction -> synthesis to it. Close the worker after the flight.
 
     Raises
     ------
