@@ -255,6 +255,16 @@ async def test_bad_source_ids_are_refused(sysid, compid):
 
 
 
+def _count_system_time(messages):
+    return sum(1 for m in messages if m.get_type() == "SYSTEM_TIME")
+
+
+async def _until(predicate, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        await asyncio.sleep(0.005)
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3])
 async def test_random_datagrams_never_break_decoding(seed):
     # GIVEN 300 random datagrams (some starting with a MAVLink magic byte), each followed by a valid packet
@@ -270,11 +280,11 @@ async def test_random_datagrams_never_break_decoding(seed):
                 junk = bytes([rng.choice((0xFD, 0xFE))]) + junk
             b.send_bytes(junk)
             b.send(b.mav.system_time_encode(i, i))
-            if i % 50 == 0:
-                await asyncio.sleep(0.01)  # let the receiver keep up (no socket-buffer overflow)
-        deadline = time.monotonic() + 5
-        while len(got) < 300 and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)
+            if i % 10 == 9:
+                # flow control: a loaded machine can overflow the socket buffer, which is UDP's
+                # loss, not the decoder's; wait until the receiver has taken this batch
+                await _until(lambda: _count_system_time(got) > i, timeout_s=5.0)
+        await _until(lambda: _count_system_time(got) >= 300, timeout_s=5.0)
     finally:
         await a.close()
         await b.close()
