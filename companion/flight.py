@@ -44,6 +44,7 @@ from companion.mavlink.messages import (
 from companion.mavlink.session import Px4Session, ReconnectPolicy, SessionConfig, SessionError
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase
 from companion.report import FlightRecord, FlightRecorder, StepRecord, flight_metrics, jsonable
+from companion.sample_lateness import LatenessScreen
 from companion.setpoint_stream import SetpointStream
 
 __all__ = ["CaptureHook", "Feedforward", "FlightOptions", "FlightResult", "SIGNAL_EXIT", "fly", "write_flight_outputs"]
@@ -121,6 +122,11 @@ class FlightOptions:
         After a link loss, wall time to wait for the link to come back before the flight ends
         (the autopilot's own failsafe flies the vehicle), s. Default 2.5 (3 s in all with the
         0.5 s detection), range [0, 60].
+    max_sample_lateness_s : float
+        A telemetry sample decoded this much later than the link's fastest delivery (after a
+        stall of this process's event loop) is answered with the held setpoint, not controlled
+        with (:mod:`companion.sample_lateness`; only while the vehicle's clock runs in real time).
+        0 turns it off. Default 0.1, range [0, 10], s.
     handback_watch_s : float
         After handing the vehicle back (failsafe, geofence...), keep watching its telemetry until
         it is landed and disarmed, at most this wall time, s, so that a later crash is reported.
@@ -145,6 +151,7 @@ class FlightOptions:
     signing_key: bytes = field(default=b"", repr=False)
     link_loss_timeout_s: float = param(0.5, "s", 0.0, 60.0, lo_open=True)
     link_lost_grace_s: float = param(2.5, "s", 0.0, 60.0)
+    max_sample_lateness_s: float = param(0.1, "s", 0.0, 10.0)
     handback_watch_s: float = param(30.0, "s", 0.0, 600.0)
     safe_action: str = "hold"
 
@@ -218,6 +225,7 @@ class _Flight:
         self.signal: int | None = None
         self.hard_touchdown = ""
         self.stream = SetpointStream(session.send_attitude_target)
+        self.lateness = LatenessScreen(options.max_sample_lateness_s)
 
     # ------------------------------------------------------------------ telemetry
     def on_sample(self, s: TelemetrySample) -> None:
@@ -242,6 +250,7 @@ class _Flight:
         q = self._attitude(s)
         if q is None or self.done.is_set():
             return  # no attitude yet / the flight is over: stop commanding
+        late = self.lateness.is_late(t, s.received_monotonic_s)
         st = self.session.state
         pos_enu = frames.ned_to_enu_float(*s.pos_ned_m)
         m = self.mission
@@ -264,7 +273,10 @@ class _Flight:
             if rtt != self.round_trip_s and math.isfinite(rtt):  # the observers pair samples with what was flown
                 self.round_trip_s = rtt
                 self.pipeline.set_link_delay(rtt)
-            out = self.pipeline.step(t, VehicleSample(tuple(s.pos_ned_m), tuple(s.vel_ned_m_s), tuple(q)), ref, d_f)
+            if late:  # queued behind a stall of this loop: what the vehicle flies is the held setpoint
+                out = self.pipeline.skip(t, "late sample (decoded after a stall)")
+            else:
+                out = self.pipeline.step(t, VehicleSample(tuple(s.pos_ned_m), tuple(s.vel_ned_m_s), tuple(q)), ref, d_f)
             if not out.dropped:  # dropped samples (stale, reordered, time jumps) are not controller failures
                 actions += m.control_valid(out.valid, t, out.reason)
             if out.valid:
@@ -581,7 +593,8 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
         feedforward_used=flight.feedforward is not None, grasp_sent_s=flight.grasp_sent_s,
         release_sent_s=flight.release_sent_s,
         # every session counter (drops of foreign/unsigned packets included) and the stream's own
-        stats=dict(vars(st), **flight.stream.stats()),
+        stats=dict(vars(st), **flight.stream.stats(), late_samples_skipped=flight.lateness.late,
+                   lateness_rebaselines=flight.lateness.rebaselines),
         pipeline=options.pipeline, signal=flight.signal)
 
 

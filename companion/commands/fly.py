@@ -53,6 +53,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="wall-clock limit of the flight; the wait for the heartbeat is at most min(15 s, this)")
     p.add_argument("--safe-action", choices=("hold", "land"), default="hold",
                    help="what SIGINT / SIGTERM request from the autopilot before the companion stops")
+    p.add_argument("--max-sample-lateness-s", type=float, default=None, metavar="S",
+                   help="answer telemetry decoded this much later than the link's fastest delivery (queued "
+                        "behind a stall of this process) with the held setpoint instead of controlling with it "
+                        "(default 0.1; 0: off; acts only while the vehicle's clock runs in real time)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                    help="MAVLink 2 signing key file (64 hex characters, see 'companion keygen')")
@@ -114,6 +118,8 @@ def build_flight_options(args: argparse.Namespace, out_dir: Path):
     extra = {}
     if getattr(args, "plan_timeout_s", None) is not None:
         extra["plan_timeout_s"] = args.plan_timeout_s
+    if getattr(args, "max_sample_lateness_s", None) is not None:
+        extra["max_sample_lateness_s"] = args.max_sample_lateness_s
     if getattr(args, "safe_action", None) is not None:
         extra["safe_action"] = args.safe_action
     if getattr(args, "signing_key", None) is not None:

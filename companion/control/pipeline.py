@@ -410,6 +410,16 @@ class ControlPipeline:
         return self.step_floats(time_s, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, sample.accel_ned_m_s2, reference,
                                 feedforward_n, observer_enabled=observer_enabled)
 
+    def skip(self, time_s: float, reason: str) -> ControlOutput:
+        """Pass over a sample without stepping (no state changes): a dropped output.
+
+        For samples the flight loop judges unusable before the pipeline sees them (decoded too
+        late after a stall of the loop: :mod:`companion.sample_lateness`). The next sample stepped
+        finds the gap and bridges it as it bridges lost packets.
+        """
+        log.debug("sample at t=%s skipped: %s", time_s, reason)
+        return _invalid(float(time_s), reason, dropped=True)
+
     @staticmethod
     def _refuse(time_s: object, reason: str) -> ControlOutput:
         log.debug("no setpoint at t=%s: %s", time_s, reason)

@@ -166,6 +166,7 @@ def test_two_terminals_stub_then_companion_fly_cli(tmp_path):
     (["fly", "--connect", "bogus"], "expected a scheme"),
     (["fly", "--dob", "idob", "--connect", "udpin://127.0.0.1:9"], "needs --image"),
     (["fly", "--connect", "udpin://127.0.0.1:9", "--grasp-time-s", "99"], "grasp_time_s"),
+    (["fly", "--connect", "udpin://127.0.0.1:9", "--max-sample-lateness-s", "-1"], "max_sample_lateness_s"),
 ])
 def test_fly_cli_bad_input_is_one_clear_line(argv, match):
     proc = subprocess.run([sys.executable, "-m", "companion.cli", *argv], capture_output=True, text=True, timeout=60)
@@ -200,3 +201,33 @@ def test_fly_cli_image_dob_uses_the_photo_or_falls_back(tmp_path, extra, expect_
     else:
         assert "below the threshold" in proc.stderr and metrics["certificate"] is None
         assert metrics["peak_err_grasp_m"] < 0.04  # cdob's velocity DOB alone holds the 0.5 kg box (~15 mm, noise included)
+
+
+@pytest.mark.slow
+def test_a_stall_of_the_companions_loop_is_not_flown_as_a_burst(tmp_path):
+    # GIVEN a real-time cdob flight whose event loop blocks for 0.6 s in the hover (a slow import
+    # in the flight process once did this for 2.6 s), within PX4's 1 s offboard timeout
+    def stall():
+        time.sleep(0.6)  # blocking on purpose: nothing else on the loop runs meanwhile
+
+    async def capture():
+        stall()
+        return None  # no plan: the conventional DOB flies on
+
+    truth_csv = tmp_path / "truth.csv"
+    options = FlightOptions(mode="cdob", pipeline=config_for_mode("cdob"))
+    stub = StubSettings(lockstep=False, seed=6, payload_mass_kg=BOX_KG)
+    r = asyncio.run(fly_against_stub(options, stub, capture=capture, truth_csv=truth_csv))[0]
+    # THEN the telemetry queued meanwhile is answered with the held setpoint, not controlled with
+    assert r.phase == "done" and not r.crashed
+    assert r.stats["late_samples_skipped"] >= 30, r.stats
+    d = r.record.data
+    t, dropped = np.asarray(d["time_s"]), np.asarray(d["dropped"]) != 0
+    first = int(np.argmax(dropped[100:])) + 100
+    resume_s = t[first + int(np.argmin(dropped[first:]))]
+    # AND, from the stub's truth, the DOB damps the climb the held setpoint left (it excited an
+    # oscillation when the queue was flown: 0.16 -> 0.43 m/s within 0.3 s)
+    truth = np.genfromtxt(truth_csv, delimiter=",", names=True)
+    after = (truth["t_s"] >= resume_s) & (truth["t_s"] <= resume_s + 1.0)
+    vz = -truth["vel_d_m_s"][after]
+    assert np.max(np.abs(vz)) <= abs(vz[0]) + 0.1, (vz[0], np.max(np.abs(vz)))
