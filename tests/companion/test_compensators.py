@@ -80,6 +80,26 @@ def _sample(z_up: float, vz_up: float = 0.0) -> VehicleSample:
     return VehicleSample((1.0, 1.0, -z_up), (0.0, 0.0, -vz_up), HOVER_Q)
 
 
+def test_restart_after_a_long_gap_is_bumpless_while_the_vehicle_climbs():
+    # GIVEN a velocity-input DOB (cdob's) on a vehicle climbing steadily at 0.16 m/s with no
+    # disturbance (force m g). (The height input still kicks here: its restart assumes a
+    # constant height.)
+    comp = DobCompensator(DobParams(plant_input="velocity", q_bandwidth_hz=2.0), mass_kg=M_KG)
+    vz = 0.16
+
+    def step(t, first=False):
+        inp = StepInput(t, 0.01, 1.0 + vz * t, vz, 0.0, 0.0, M_KG * G, 0.5, 0.0, 0.0, True, first)
+        return comp.update(inp).d_hat_n
+
+    before = [step(0.01 * k, k == 0) for k in range(300)]
+    # WHEN the samples stop for 0.7 s (beyond the 0.5 s bridged: the filters restart) and resume
+    after = [step(3.7 + 0.01 * k) for k in range(100)]
+    # THEN the estimate stays where it was (the restart at the measured climb rate has no step;
+    # restarting the velocity input at 0 put a 3 N kick into a real-time flight)
+    assert abs(before[-1]) < 0.05
+    assert max(abs(d) for d in after) < 0.05, max(after, key=abs)
+
+
 def test_reordered_duplicate_jumped_and_implausible_samples_are_dropped_and_counted():
     # GIVEN a pipeline flying a steady hover at 100 Hz
     pipe = ControlPipeline(config_for_mode("cdob"))
