@@ -293,9 +293,12 @@ class DobCompensator:
         self._prev_meas = meas
         self._prev_vz = inp.vz_m_s
         if n < 0:  # re-anchored after a long gap: restart the filters at this sample, keep the estimate
-            # (steady at the measured height or climb rate: the inverse of a height or velocity
-            # plant has no DC gain, so the restart is bumpless while the vehicle moves)
-            dob.reset(meas if self._input in ("height", "velocity") else 0.0, self._raw_n)
+            # (the height ramping at the measured climb rate, or the climb rate steady: the restart
+            # is bumpless while the vehicle moves; restarting at rest kicked the estimate 3 N)
+            if self._input == "height":
+                dob.reset(meas, self._raw_n, rate_per_s=inp.vz_m_s if math.isfinite(inp.vz_m_s) else 0.0)
+            else:
+                dob.reset(meas if self._input == "velocity" else 0.0, self._raw_n)
         d_hat = self._raw_n if inp.active else 0.0
         return CompensatorOutput(d_hat, d_hat, self._hover)
 

@@ -345,17 +345,23 @@ class ConventionalDob:
         """Vertical force that holds the vehicle in hover against ``d_hat_n``: ``m g - d_hat_n``."""
         return self.weight_n - d_hat_n
 
-    def reset(self, z_m: float = 0.0, d_hat_n: float = 0.0) -> None:
+    def reset(self, z_m: float = 0.0, d_hat_n: float = 0.0, *, rate_per_s: float = 0.0) -> None:
         """Bumpless reset to steady hover with measurement ``z_m`` (the height; for the velocity
         and acceleration inputs the steady value is 0) and estimate ``d_hat_n``.
 
         After the reset, ``update(z_m, steady_input_n(d_hat_n))`` returns ``d_hat_n`` (to rounding)
-        and keeps returning it while the inputs stay constant.
+        and keeps returning it while the inputs stay constant. With ``rate_per_s`` (the
+        measurement's rate of change, e.g. the climb rate for the height input) the plant
+        inverse starts as if its input had been ramping at that rate up to ``z_m``: then
+        ``update(z_m + rate_per_s * ts, ...)`` continues the ramp without a step.
         """
-        if not (math.isfinite(z_m) and math.isfinite(d_hat_n)):
-            raise ValueError(f"reset needs finite z_m and d_hat_n, got {z_m}, {d_hat_n}")
+        if not (math.isfinite(z_m) and math.isfinite(d_hat_n) and math.isfinite(rate_per_s)):
+            raise ValueError(f"reset needs finite z_m, d_hat_n and rate_per_s, got {z_m}, {d_hat_n}, {rate_per_s}")
         nd, nq = self._ad.shape[0], self._aq.shape[0]
-        self._xd = np.linalg.solve(np.eye(nd) - self._ad, self._bd_vec * z_m)
+        lhs = np.eye(nd) - self._ad
+        # the ramp's particular solution x_k = P + k Q of x+ = A x + B z: (I - A) Q = B rate ts
+        q = np.linalg.solve(lhs, self._bd_vec * (rate_per_s * self.sample_time_s))
+        self._xd = np.linalg.solve(lhs, self._bd_vec * z_m - q) + q
         self._xq = np.linalg.solve(np.eye(nq) - self._aq, self._bq_vec * (-d_hat_n))
         self.last_d_hat_n = float(d_hat_n)
         self.last_raw_n = float(d_hat_n)

@@ -80,11 +80,10 @@ def _sample(z_up: float, vz_up: float = 0.0) -> VehicleSample:
     return VehicleSample((1.0, 1.0, -z_up), (0.0, 0.0, -vz_up), HOVER_Q)
 
 
-def test_restart_after_a_long_gap_is_bumpless_while_the_vehicle_climbs():
-    # GIVEN a velocity-input DOB (cdob's) on a vehicle climbing steadily at 0.16 m/s with no
-    # disturbance (force m g). (The height input still kicks here: its restart assumes a
-    # constant height.)
-    comp = DobCompensator(DobParams(plant_input="velocity", q_bandwidth_hz=2.0), mass_kg=M_KG)
+@pytest.mark.parametrize("plant_input", ["height", "velocity"])
+def test_restart_after_a_long_gap_is_bumpless_while_the_vehicle_climbs(plant_input):
+    # GIVEN a DOB on a vehicle climbing steadily at 0.16 m/s with no disturbance (force m g)
+    comp = DobCompensator(DobParams(plant_input=plant_input, q_bandwidth_hz=2.0), mass_kg=M_KG)
     vz = 0.16
 
     def step(t, first=False):

@@ -158,6 +158,18 @@ def test_bumpless_reset_to_given_estimate(params):
     assert np.allclose(est, -4.0, atol=1e-9)
 
 
+@pytest.mark.parametrize("params", [DobParams(), DobParams(q_kind="delay")])
+def test_bumpless_reset_on_a_climb(params):
+    # GIVEN a reset at 2 m with d_hat = -4 N while the height ramps at 0.3 m/s
+    dob = ConventionalDob(params)
+    dob.reset(2.0, -4.0, rate_per_s=0.3)
+    # WHEN the ramp goes on (an unforced climb) THEN the estimate starts and stays at -4 N
+    est = [dob.update(2.0 + 0.3 * dob.sample_time_s * (k + 1), dob.steady_input_n(-4.0)) for k in range(50)]
+    assert np.allclose(est, -4.0, atol=1e-6)
+    with pytest.raises(ValueError, match="rate_per_s"):
+        dob.reset(2.0, 0.0, rate_per_s=math.inf)
+
+
 def test_align_estimate_glides_instead_of_jumping():
     # GIVEN a DOB whose raw estimate is -4 N in steady state
     dob = ConventionalDob()
