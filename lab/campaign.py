@@ -180,6 +180,9 @@ def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plan
 
     Returns ``{"sample", "flights": [...], "signals": {run: OfflineResult} (if asked)}``.
     """
+    # Each flight's robust-layer decisions are kept in its record (``robust``: missed grasps,
+    # re-plans, events); printed from the workers, their warnings only broke the progress bar.
+    logging.getLogger("companion.control.robust").setLevel(logging.ERROR)
     w = WorldSample(**world)
     t_grasp, t_release, _ = timing
     lo, hi = t_grasp, t_release + RELEASE_WINDOW_S
