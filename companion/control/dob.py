@@ -347,7 +347,8 @@ class ConventionalDob:
 
     def reset(self, z_m: float = 0.0, d_hat_n: float = 0.0, *, rate_per_s: float = 0.0) -> None:
         """Bumpless reset to steady hover with measurement ``z_m`` (the height; for the velocity
-        and acceleration inputs the steady value is 0) and estimate ``d_hat_n``.
+        and acceleration inputs the steady value is 0, or the measured one to restart on the
+        move) and estimate ``d_hat_n``.
 
         After the reset, ``update(z_m, steady_input_n(d_hat_n))`` returns ``d_hat_n`` (to rounding)
         and keeps returning it while the inputs stay constant. With ``rate_per_s`` (the
