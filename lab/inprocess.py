@@ -428,8 +428,12 @@ class _Flight:
         step_floats = self.pipeline.step_floats
         measure = sim.measure_array
         set_target = sim.set_attitude_target
+        fly_period = sim.fly_period
         append = self.rows.append
         res = self.res
+        # The estimate at the next step: flying a period returns it; measuring again at the same
+        # time (a flight resumed, or copied, between two steps) draws nothing and gives the same.
+        est = measure().tolist() if links is None else None
         for k in range(self.k, k_end):
             t = k * ts
             if takeoff_s is not None and t < takeoff_s:
@@ -469,11 +473,9 @@ class _Flight:
             # The estimate as floats (layout sitl_stub.sensors.E_*), what VehicleSample.from_estimate carries.
             xs[k] = x_live
             if links is None:
-                pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz = measure().tolist()[:13]
+                pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz = est[:13]
                 t_sim = sim.time_s
                 res = step_floats(t_sim, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, (an, ae, ad), ref, d_f)
-                if res.valid:
-                    set_target(res.q_ned_frd, res.thrust_norm)
                 for observe in observers:
                     observe(t_sim, res)
             else:
@@ -493,7 +495,11 @@ class _Flight:
             else:
                 append((t, -pd, res.u_bar_n, res.d_hat_n, res.d_f_n, res.u1_n, res.u_applied_n, res.thrust_norm,
                         -sim.payload_force_n, res.valid))
-            sim.step(ts)
+            if links is None:  # this step's setpoint (if any), the period flown, the next estimate
+                est = (fly_period(res.q_ned_frd, res.thrust_norm, ts) if res.valid
+                       else fly_period(None, None, ts)).tolist()
+            else:
+                sim.step(ts)
         self.k, self.res = max(self.k, k_end), res
         return None
 

@@ -29,7 +29,8 @@ from numba import njit
 from sitl_stub.attitude import quat_to_euler_kernel
 from sitl_stub.params import SensorNoise
 
-__all__ = ["EstimateSample", "EstimatorNoise", "quat_multiply", "N_EST"]
+__all__ = ["EstimateSample", "EstimatorNoise", "quat_multiply", "N_EST", "estimate_kernel", "NOISE_OFF",
+           "NOISE_HOLD", "NOISE_ADVANCE"]
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,29 @@ def advance_apply(state, a, b, w, kin, pos, vel, acc, out):
     apply_errors(kin, pos, vel, acc, state, out)
 
 
+#: How :func:`estimate_kernel` forms an estimate (see :meth:`EstimatorNoise.plan`).
+NOISE_OFF, NOISE_HOLD, NOISE_ADVANCE = 0, 1, 2
+
+
+@njit(cache=True)
+def estimate_kernel(kind, state, a, b, w, kin, pos, vel, acc, out):
+    """The estimate into ``out``: the truth (``NOISE_OFF``), the truth with the current errors
+    (``NOISE_HOLD``) or with the errors advanced first (``NOISE_ADVANCE``, :func:`advance_apply`)."""
+    if kind == NOISE_ADVANCE:
+        advance_apply(state, a, b, w, kin, pos, vel, acc, out)
+    elif kind == NOISE_HOLD:
+        apply_errors(kin, pos, vel, acc, state, out)
+    else:
+        for i in range(3):
+            out[E_POS + i] = pos[i]
+            out[E_VEL + i] = vel[i]
+            out[E_ACC + i] = acc[i]
+            out[E_EULER + i] = kin[K_EULER + i]
+            out[E_OMEGA + i] = kin[K_OMEGA + i]
+        for i in range(4):
+            out[E_Q + i] = kin[K_Q + i]
+
+
 class EstimatorNoise:
     """Seeded Gauss-Markov errors for the 15 estimate channels (see the module docstring).
 
@@ -166,6 +190,35 @@ class EstimatorNoise:
         self._last_time_s = time_s
         return self._state
 
+    def plan(self, time_s: float) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """The step of the processes to ``time_s``, drawn but not applied: ``(kind, a, b, w)``.
+
+        ``kind`` is :data:`NOISE_OFF` (no errors: the truth), :data:`NOISE_HOLD` (no time has
+        passed: the current errors) or :data:`NOISE_ADVANCE` (``state = a * state + b * w``
+        first). The draws and coefficients are those of :meth:`advance_to`; the caller applies
+        the step with :func:`estimate_kernel` (the per-sample path of :meth:`sample_into` and of
+        ``Simulator.fly_period``).
+        """
+        if not self._enabled:
+            return NOISE_OFF, self._zeros, self._zeros, self._zeros
+        if self._last_time_s is None:
+            # sigma * w exactly (0 * state adds +0.0): the stationary start of advance_to
+            self._last_time_s = time_s
+            return NOISE_ADVANCE, self._zeros, self._sigma, self._rng.standard_normal(15)
+        dt = time_s - self._last_time_s
+        self._last_time_s = time_s
+        if dt <= 0.0:
+            return NOISE_HOLD, self._zeros, self._zeros, self._zeros
+        if dt != self._coef_dt:
+            a = np.exp(-dt / self._tau)
+            self._coef_dt, self._coef_a, self._coef_b = dt, a, self._sigma * np.sqrt(1.0 - a * a)
+        return NOISE_ADVANCE, self._coef_a, self._coef_b, self._rng.standard_normal(15)
+
+    @property
+    def state(self) -> np.ndarray:
+        """The live errors (the array :func:`estimate_kernel` advances; do not modify)."""
+        return self._state
+
     def sample_into(self, time_s: float, kin: np.ndarray, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray,
                     accel_ned_m_s2: np.ndarray, out: np.ndarray) -> np.ndarray:
         """The estimate at ``time_s`` written into ``out`` (layout ``E_*``, length ``N_EST``); returns ``out``.
@@ -173,30 +226,8 @@ class EstimatorNoise:
         The same draws and arithmetic as :meth:`advance_to` followed by :func:`apply_errors`, in
         one compiled call (the per-sample path of the in-process flights).
         """
-        if not self._enabled:
-            out[E_POS:E_POS + 3] = pos_ned_m
-            out[E_VEL:E_VEL + 3] = vel_ned_m_s
-            out[E_ACC:E_ACC + 3] = accel_ned_m_s2
-            out[E_Q:E_Q + 4] = kin[K_Q:K_Q + 4]
-            out[E_EULER:E_EULER + 3] = kin[K_EULER:K_EULER + 3]
-            out[E_OMEGA:E_OMEGA + 3] = kin[K_OMEGA:K_OMEGA + 3]
-            return out
-        if self._last_time_s is None:
-            # sigma * w exactly (0 * state adds +0.0): the stationary start of advance_to
-            self._last_time_s = time_s
-            advance_apply(self._state, self._zeros, self._sigma, self._rng.standard_normal(15), kin, pos_ned_m,
-                          vel_ned_m_s, accel_ned_m_s2, out)
-            return out
-        dt = time_s - self._last_time_s
-        self._last_time_s = time_s
-        if dt > 0.0:
-            if dt != self._coef_dt:
-                a = np.exp(-dt / self._tau)
-                self._coef_dt, self._coef_a, self._coef_b = dt, a, self._sigma * np.sqrt(1.0 - a * a)
-            advance_apply(self._state, self._coef_a, self._coef_b, self._rng.standard_normal(15), kin, pos_ned_m,
-                          vel_ned_m_s, accel_ned_m_s2, out)
-        else:
-            apply_errors(kin, pos_ned_m, vel_ned_m_s, accel_ned_m_s2, self._state, out)
+        kind, a, b, w = self.plan(time_s)
+        estimate_kernel(kind, self._state, a, b, w, kin, pos_ned_m, vel_ned_m_s, accel_ned_m_s2, out)
         return out
 
     def sample(self, time_s: float, kin: np.ndarray, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray,

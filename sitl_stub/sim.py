@@ -40,12 +40,13 @@ from sitl_stub.attitude import (
     euler_to_quat_kernel,
     pack_gains,
     _quat_to_euler_math,
+    quat_to_euler_kernel,
 )
 from sitl_stub.params import StubParams
 from sitl_stub import payload as pl
 from sitl_stub.payload import Gripper
 from sitl_stub.sensors import (E_ACC, E_EULER, E_OMEGA, E_POS, E_Q, E_VEL, K_EULER, K_OMEGA, K_Q, N_EST, N_KIN,
-                               EstimateSample, EstimatorNoise)
+                               EstimateSample, EstimatorNoise, estimate_kernel)
 
 __all__ = ["Simulator", "TruthState", "EstimateSample", "run_bare_benchmark"]
 
@@ -162,6 +163,24 @@ def _kinematics(x, out):
     out[K_OMEGA] = p
     out[K_OMEGA + 1] = q
     out[K_OMEGA + 2] = r
+
+
+@njit(cache=True)
+def _period(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work, new_target,
+            qw, qx, qy, qz, thrust_n, kin, pos, vel, kind, noise, a, b, w, est):
+    """One control period in one call: the new attitude setpoint (if ``new_target``), ``n_steps``
+    physics steps (:func:`_run`) and the estimate at the period's end (:func:`_kinematics`, then
+    ``sensors.estimate_kernel`` with the noise step ``kind, a, b, w`` already drawn)."""
+    if new_target:
+        roll, pitch, yaw = quat_to_euler_kernel(qw, qx, qy, qz)
+        sp[SP_ROLL] = roll
+        sp[SP_PITCH] = pitch
+        sp[SP_YAW] = yaw
+        sp[SP_THRUST] = thrust_n
+    if n_steps > 0:
+        _run(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work)
+    _kinematics(x, kin)
+    estimate_kernel(kind, noise, a, b, w, kin, pos, vel, acc, est)
 
 
 class Simulator:
@@ -283,6 +302,15 @@ class Simulator:
             On a NaN, a non-unit quaternion or a thrust outside [0, 1]; the previous setpoint
             is kept.
         """
+        q, thrust = self._checked_target(q_ned_frd, thrust_norm)
+        roll, pitch, yaw = _quat_to_euler_math(*q)
+        self._sp[SP_ROLL] = roll
+        self._sp[SP_PITCH] = pitch
+        self._sp[SP_YAW] = yaw
+        self._sp[SP_THRUST] = thrust * self._max_total_thrust_n
+
+    def _checked_target(self, q_ned_frd, thrust_norm: float) -> tuple[tuple[float, float, float, float], float]:
+        """The setpoint normalised and held as :meth:`set_attitude_target` describes (its checks)."""
         try:
             w, qx, qy, qz = q_ned_frd
             w, qx, qy, qz = float(w), float(qx), float(qy), float(qz)
@@ -298,13 +326,9 @@ class Simulator:
         if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
             raise ValueError(f"thrust_norm must be in [0, 1], got {thrust_norm!r}")
         q = (w / norm, qx / norm, qy / norm, qz / norm)
-        roll, pitch, yaw = _quat_to_euler_math(*q)
         self._q_sp = q
         self._thrust_norm_sp = thrust
-        self._sp[SP_ROLL] = roll
-        self._sp[SP_PITCH] = pitch
-        self._sp[SP_YAW] = yaw
-        self._sp[SP_THRUST] = thrust * self._max_total_thrust_n
+        return q, thrust
 
     @property
     def attitude_target(self) -> tuple[tuple[float, float, float, float], float]:
@@ -386,6 +410,15 @@ class Simulator:
         ValueError
             If ``duration_s`` is negative or not finite (nothing happens).
         """
+        n = self._physics_steps(duration_s)
+        if n <= 0:
+            return
+        _run(self._x, n, self._ticks, self._dt, self._pp, self._gains, self._sp, self._armed,
+             self._pay, self._box, self._wind, self._flags, self._acc, self._f_cmd, self._work)
+        self._ticks += n
+
+    def _physics_steps(self, duration_s: float) -> int:
+        """Whole physics steps of a ``step(duration_s)`` (the remainder carried to the next call)."""
         duration_s = float(duration_s)
         if not (math.isfinite(duration_s) and duration_s >= 0.0):
             raise ValueError(f"duration_s must be a finite number >= 0, got {duration_s!r}")
@@ -396,11 +429,40 @@ class Simulator:
         else:
             n = int(math.floor(steps))
             self._remainder_steps = steps - n
-        if n <= 0:
-            return
-        _run(self._x, n, self._ticks, self._dt, self._pp, self._gains, self._sp, self._armed,
-             self._pay, self._box, self._wind, self._flags, self._acc, self._f_cmd, self._work)
+        return n
+
+    def fly_period(self, q_ned_frd, thrust_norm: float | None, duration_s: float) -> np.ndarray:
+        """:meth:`set_attitude_target` (unless ``q_ned_frd`` is None: the setpoint held), :meth:`step`
+        and :meth:`measure_array`, in one compiled call (the per-step path of in-process flights).
+
+        The same arithmetic and draws as the three calls one after the other. Returns the
+        simulator's estimate buffer (valid until the next call; copy it to keep it).
+
+        Raises
+        ------
+        ValueError
+            As :meth:`set_attitude_target` and :meth:`step` (nothing happens).
+        """
+        new_target = q_ned_frd is not None
+        if new_target:
+            q_old, thrust_old = self._q_sp, self._thrust_norm_sp
+            (qw, qx, qy, qz), thrust = self._checked_target(q_ned_frd, thrust_norm)
+        else:
+            qw, qx, qy, qz, thrust = 1.0, 0.0, 0.0, 0.0, 0.0
+        try:
+            n = self._physics_steps(duration_s)
+        except ValueError:
+            if new_target:
+                self._q_sp, self._thrust_norm_sp = q_old, thrust_old
+            raise
+        n = max(n, 0)
+        kind, a, b, w = self._noise.plan((self._ticks + n) * self._dt)
+        _period(self._x, n, self._ticks, self._dt, self._pp, self._gains, self._sp, self._armed, self._pay,
+                self._box, self._wind, self._flags, self._acc, self._f_cmd, self._work, new_target,
+                qw, qx, qy, qz, thrust * self._max_total_thrust_n, self._kin, self._pos_view, self._vel_view,
+                kind, self._noise.state, a, b, w, self._est)
         self._ticks += n
+        return self._est
 
     # ------------------------------------------------------------------ outputs
     @property

@@ -121,6 +121,51 @@ def test_compiled_loop_equals_its_parts_run_one_by_one():
     np.testing.assert_allclose(sim.state_vector(), x, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("sensors", [SensorNoise(), SensorNoise.none()], ids=["noise", "no-noise"])
+@pytest.mark.parametrize("period_s", [0.01, 0.0125, 0.0004])
+def test_flying_a_period_in_one_call_equals_the_three_calls(sensors, period_s):
+    # GIVEN two simulators in the same state, one driven by set_attitude_target + step +
+    # measure_array, the other by fly_period (some periods holding the setpoint, one fractional)
+    a, b = Simulator(StubParams(sensors=sensors), seed=3), Simulator(StubParams(sensors=sensors), seed=3)
+    for sim in (a, b):
+        sim.set_armed(True)
+        sim.place((0.0, 0.0, -1.0))
+    for k in range(200):
+        t = k * period_s
+        q = None if k % 7 == 3 else euler_to_quat(math.radians(4.0) * math.sin(t), 0.02, 0.1 * t)
+        thrust = 0.5 + 0.05 * math.cos(3.0 * t)
+        if k == 60:
+            a.grab(0.4)
+            b.grab(0.4)
+        # WHEN each advances one period
+        if q is not None:
+            a.set_attitude_target(q, thrust)
+        a.step(period_s)
+        est_a = a.measure_array().copy()
+        est_b = b.fly_period(q, thrust if q is not None else None, period_s).copy()
+        # THEN the states and the estimates are bit-identical, and so is the time
+        np.testing.assert_array_equal(est_a, est_b)
+        np.testing.assert_array_equal(a.state_vector(), b.state_vector())
+        assert a.time_s == b.time_s and a.attitude_target == b.attitude_target
+
+
+@pytest.mark.parametrize("q, thrust, duration, match", [
+    ((2.0, 0.0, 0.0, 0.0), 0.5, 0.01, "norm"),
+    (LEVEL, 1.5, 0.01, r"\[0, 1\]"),
+    (LEVEL, 0.5, -0.01, "duration_s"),
+])
+def test_flying_a_period_with_bad_input_changes_nothing(q, thrust, duration, match):
+    # GIVEN a simulator holding a setpoint
+    sim = Simulator(StubParams(), seed=0)
+    sim.set_attitude_target(LEVEL, 0.4)
+    x = sim.state_vector()
+    # WHEN a period is flown with a bad setpoint or duration THEN it raises and nothing changed
+    with pytest.raises(ValueError, match=match):
+        sim.fly_period(q, thrust, duration)
+    assert sim.attitude_target == (LEVEL, 0.4) and sim.time_s == 0.0
+    np.testing.assert_array_equal(sim.state_vector(), x)
+
+
 # --------------------------------------------------------------------------- noise model
 @pytest.mark.parametrize("sigma, tau", [(0.003, 1.0), (0.015, 0.2)])
 def test_gauss_markov_errors_have_the_documented_sigma_and_correlation(sigma, tau):
