@@ -47,10 +47,13 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
+import numpy as np
+from numba import njit
+
 from mavkit.config import check_ranges, param
 
 from companion.control.baseline import BaselineParams
-from companion.control.dob import ConventionalDob, DobParams
+from companion.control.dob import ConventionalDob, DobParams, dob_update
 from companion.control.hte import HoverThrustEstimator, HteParams
 
 __all__ = ["StepInput", "CompensatorOutput", "Compensator", "NoCompensator", "DobCompensator",
@@ -153,6 +156,20 @@ class NoCompensator:
         return base
 
 
+def _clock_ticks_math(t_core_s, ts_s, max_ticks, t_s):
+    """``(ticks, new core time)`` of :meth:`FixedRateClock.advance`: ticks -1 re-anchors at ``t_s``."""
+    n = int(math.floor((t_s - t_core_s) / ts_s + 0.5))
+    if n > max_ticks:
+        return -1, t_s
+    if n > 0:
+        return n, t_core_s + n * ts_s
+    return 0, t_core_s
+
+
+#: The same clock compiled for :func:`_dob_compensator_step`.
+_clock_ticks_kernel = njit(cache=True)(_clock_ticks_math)
+
+
 class FixedRateClock:
     """Whole ticks of period ``ts_s`` of vehicle time (the DOB's core clock, see *Timing*).
 
@@ -178,13 +195,78 @@ class FixedRateClock:
     def advance(self, t_s: float) -> int:
         """Ticks from the core time to ``t_s`` (rounded); moves the core time by that many.
         Returns -1 (and re-anchors at ``t_s``) for a gap beyond ``max_bridge_s``."""
-        n = int(math.floor((t_s - self.t_core_s) / self.ts_s + 0.5))
-        if n > self.max_ticks:
-            self.t_core_s = float(t_s)
-            return -1
-        if n > 0:
-            self.t_core_s += n * self.ts_s
-        return max(n, 0)
+        n, self.t_core_s = _clock_ticks_math(self.t_core_s, self.ts_s, self.max_ticks, float(t_s))
+        return n
+
+
+# The compensator's state in the array its compiled step works on (DobCompensator._c).
+_C_T_CORE, _C_PREV_MEAS, _C_PREV_VZ, _C_RAW, _C_WAS_ACTIVE, _C_BRIDGED, _C_HELD, _N_C = range(8)
+# Plant inputs, as the compiled step knows them.
+_IN_HEIGHT, _IN_VELOCITY, _IN_ACCELERATION = 0, 1, 2
+_INPUT_CODE = {"height": _IN_HEIGHT, "velocity": _IN_VELOCITY, "acceleration": _IN_ACCELERATION}
+# What the compiled step leaves to Python (bit flags), or the bad input it refused.
+_ALIGN, _RESTART, _BAD_INPUT = 1, 2, 4
+
+
+@njit(cache=True)
+def _dob_compensator_step(c, aq, bq, cq, ad, bd, cd, dd, xq, xd, work, out, weight_n, lo, hi, input_code, ts_s,
+                          max_ticks, first, t_s, dt_s, z_m, vz_m_s, az_m_s2, u_applied_n,
+                          active):  # pragma: no cover - compiled
+    """One accepted sample of :class:`DobCompensator` (see *Timing*), the DOB's filters included.
+
+    Returns bit flags of what is left to do in Python: ``_ALIGN`` (switched into the loop: the
+    estimate is aligned to zero) and ``_RESTART`` (re-anchored after a long gap: the filters
+    restart at this sample); ``_BAD_INPUT`` when a filter input is not finite (nothing changed).
+    """
+    # The signal the plant inverse acts on (acceleration from velocity differences without a measured one).
+    if input_code == _IN_HEIGHT:
+        meas = z_m
+    elif input_code == _IN_VELOCITY:
+        meas = vz_m_s
+    elif math.isfinite(az_m_s2):
+        meas = az_m_s2
+    else:
+        meas = (vz_m_s - c[_C_PREV_VZ]) / dt_s if not first and dt_s > 0.0 else 0.0
+    if not (math.isfinite(meas) and math.isfinite(u_applied_n)):
+        return _BAD_INPUT
+    if first:
+        n = 1
+    else:
+        n, c[_C_T_CORE] = _clock_ticks_kernel(c[_C_T_CORE], ts_s, max_ticks, t_s)
+    # Place the measurement on the core's tick (jitter): first-order correction with its rate.
+    rate = vz_m_s if input_code == _IN_HEIGHT else az_m_s2 if input_code == _IN_VELOCITY else 0.0
+    if n > 0 and math.isfinite(rate):
+        meas += rate * (c[_C_T_CORE] - t_s)
+    u_dev = u_applied_n - weight_n
+    if n <= 0:
+        c[_C_HELD] += 1.0
+    else:
+        prev = c[_C_PREV_MEAS]
+        # Bridge lost samples, force held: the height by cubic Hermite interpolation with the
+        # velocities at both ends (a linear one would put a*dt^2/8 into the double difference),
+        # other inputs linearly.
+        span = n * ts_s
+        v0, v1 = (c[_C_PREV_VZ], vz_m_s) if input_code == _IN_HEIGHT else (math.nan, math.nan)
+        for i in range(1, n):
+            s_ = i / n
+            if math.isfinite(v0):
+                h00, h10 = 2 * s_**3 - 3 * s_**2 + 1, s_**3 - 2 * s_**2 + s_
+                h01, h11 = -2 * s_**3 + 3 * s_**2, s_**3 - s_**2
+                m_ = h00 * prev + h10 * span * v0 + h01 * meas + h11 * span * v1
+            else:
+                m_ = prev + (meas - prev) * s_
+            dob_update(aq, bq, cq, ad, bd, cd, dd, xq, xd, work, m_, u_dev, lo, hi, out)
+        c[_C_BRIDGED] += n - 1
+        c[_C_RAW] = dob_update(aq, bq, cq, ad, bd, cd, dd, xq, xd, work, meas, u_dev, lo, hi, out)
+    flags = 0
+    if active and c[_C_WAS_ACTIVE] == 0.0:  # switched into the loop: bumpless, from zero
+        flags |= _ALIGN
+    c[_C_WAS_ACTIVE] = 1.0 if active else 0.0
+    c[_C_PREV_MEAS] = meas
+    c[_C_PREV_VZ] = vz_m_s
+    if n < 0:
+        flags |= _RESTART
+    return flags
 
 
 class DobCompensator:
@@ -223,18 +305,31 @@ class DobCompensator:
                                              gravity_m_s2=d.gravity_m_s2)
         self._primary = self.dob
         self._hover = float(hover_thrust_norm)
-        self.clock = FixedRateClock(self.dob.sample_time_s, max(max_bridge_s, self.dob.sample_time_s))
+        self._ts_s = self.dob.sample_time_s
+        self._max_ticks = int(round(max(max_bridge_s, self._ts_s) / self._ts_s))
+        self._c = np.zeros(_N_C)
+        self._code = _INPUT_CODE[self._input]
+        # Compile (or load from numba's cache) the step now, not on the flight's first sample.
+        d = self.dob
+        _dob_compensator_step(np.zeros(_N_C), *(a.copy() if isinstance(a, np.ndarray) else a for a in d.kernel_args()),
+                              d.out.copy(), d.weight_n, -1.0, 1.0, self._code, self._ts_s, self._max_ticks, True,
+                              0.0, self._ts_s, 0.0, 0.0, 0.0, d.weight_n, False)
         self.reset()
 
     def reset(self) -> None:
         """Forget all history (the next sample re-initialises the DOB in hover)."""
         self._started = False
-        self._was_active = False
-        self._prev_meas = 0.0
-        self._prev_vz = 0.0
-        self._raw_n = 0.0
-        self.bridged_ticks = 0
-        self.held_steps = 0
+        self._c[:] = 0.0
+
+    @property
+    def bridged_ticks(self) -> int:
+        """Core ticks bridged over lost samples since the last reset."""
+        return int(self._c[_C_BRIDGED])
+
+    @property
+    def held_steps(self) -> int:
+        """Samples that fell on no new core tick (early by jitter) since the last reset."""
+        return int(self._c[_C_HELD])
 
     def measurement(self, inp: StepInput) -> float:
         """The signal the plant inverse acts on (acceleration from velocity differences when the
@@ -245,67 +340,65 @@ class DobCompensator:
             return inp.vz_m_s
         if math.isfinite(inp.az_m_s2):
             return inp.az_m_s2
-        return (inp.vz_m_s - self._prev_vz) / inp.dt_s if self._started and inp.dt_s > 0.0 else 0.0
+        return (inp.vz_m_s - self._c[_C_PREV_VZ]) / inp.dt_s if self._started and inp.dt_s > 0.0 else 0.0
 
     def update(self, inp: StepInput) -> CompensatorOutput:
         """Advance the core to the sample's time, bridging missing ticks (see *Timing*)."""
-        if not self._started and self._fallback is not None:
-            no_accel = not math.isfinite(inp.az_m_s2)
-            self.dob = self._fallback if no_accel else self._primary
-            self._input = "height" if no_accel else "acceleration"
-        meas = self.measurement(inp)
+        d_hat = self.step(inp.time_s, inp.dt_s, inp.z_m, inp.vz_m_s, inp.az_m_s2, inp.u_applied_n, inp.active)
+        return CompensatorOutput(d_hat, d_hat, self._hover)
+
+    def step(self, time_s: float, dt_s: float, z_m: float, vz_m_s: float, az_m_s2: float, u_applied_n: float,
+             active: bool) -> float:
+        """:meth:`update` on the fields it reads; returns the correction (the estimate while active, else 0).
+
+        Raises
+        ------
+        ValueError
+            On a non-finite filter input (the state is left untouched).
+        """
+        first = not self._started
+        if first:
+            if self._fallback is not None:
+                no_accel = not math.isfinite(az_m_s2)
+                self.dob = self._fallback if no_accel else self._primary
+                self._input = "height" if no_accel else "acceleration"
+            self._code = _INPUT_CODE[self._input]
         dob = self.dob
-        if not self._started:
-            dob.reset(meas if self._input == "height" else 0.0, 0.0)
-            self.clock.reset(inp.time_s)
-            self._started = True
-            n = 1
-        else:
-            n = self.clock.advance(inp.time_s)
-        # Place the measurement on the core's tick (jitter): first-order correction with its rate.
-        rate = inp.vz_m_s if self._input == "height" else inp.az_m_s2 if self._input == "velocity" else 0.0
-        if n > 0 and math.isfinite(rate):
-            meas += rate * (self.clock.t_core_s - inp.time_s)
-        if n <= 0:
-            self.held_steps += 1
-        else:
-            prev = self._prev_meas
-            # Bridge lost samples, force held: the height by cubic Hermite interpolation with the
-            # velocities at both ends (a linear one would put a*dt^2/8 into the double difference),
-            # other inputs linearly.
-            span = n * self.clock.ts_s
-            v0, v1 = (self._prev_vz, inp.vz_m_s) if self._input == "height" else (math.nan, math.nan)
-            for i in range(1, n):
-                s_ = i / n
-                if math.isfinite(v0):
-                    h00, h10 = 2 * s_**3 - 3 * s_**2 + 1, s_**3 - 2 * s_**2 + s_
-                    h01, h11 = -2 * s_**3 + 3 * s_**2, s_**3 - s_**2
-                    m_ = h00 * prev + h10 * span * v0 + h01 * meas + h11 * span * v1
-                else:
-                    m_ = prev + (meas - prev) * s_
-                dob.update(m_, inp.u_applied_n)
-            self.bridged_ticks += n - 1
-            self._raw_n = dob.update(meas, inp.u_applied_n)
-        if inp.active and not self._was_active:  # switched into the loop: bumpless, from zero
+        if first:
+            if not (math.isfinite(z_m) and math.isfinite(u_applied_n)):
+                raise ValueError(f"DOB update needs finite inputs, got z_m={z_m}, u_applied_n={u_applied_n}")
+            dob.reset(z_m if self._input == "height" else 0.0, 0.0)
+            self._c[_C_T_CORE] = float(time_s)
+        c = self._c
+        flags = _dob_compensator_step(c, *dob.kernel_args(), dob.out, dob.weight_n, dob.params.d_hat_min_n,
+                                      dob.params.d_hat_max_n, self._code, self._ts_s, self._max_ticks, first,
+                                      time_s, dt_s, z_m, vz_m_s, az_m_s2, u_applied_n, active)
+        if flags:
+            self._finish(flags, vz_m_s)
+        self._started = True
+        return float(c[_C_RAW]) if active else 0.0
+
+    def _finish(self, flags: int, vz_m_s: float) -> None:
+        """The rare parts of a step the compiled step leaves to Python (see its flags)."""
+        dob, c = self.dob, self._c
+        if flags & _BAD_INPUT:
+            raise ValueError(f"DOB update needs finite inputs, got measurement={c[_C_PREV_MEAS]}")
+        if flags & _ALIGN:
             dob.align_estimate(0.0)
-            self._raw_n = dob.last_d_hat_n
-        self._was_active = inp.active
-        self._prev_meas = meas
-        self._prev_vz = inp.vz_m_s
-        if n < 0:  # re-anchored after a long gap: restart the filters at this sample, keep the estimate
+            c[_C_RAW] = dob.last_d_hat_n
+        if flags & _RESTART:  # re-anchored after a long gap: restart the filters at this sample, keep the estimate
             # (the height ramping at the measured climb rate, or the climb rate steady: the restart
             # is bumpless while the vehicle moves; restarting at rest kicked the estimate 3 N)
+            meas, raw = float(c[_C_PREV_MEAS]), float(c[_C_RAW])
             if self._input == "height":
-                dob.reset(meas, self._raw_n, rate_per_s=inp.vz_m_s if math.isfinite(inp.vz_m_s) else 0.0)
+                dob.reset(meas, raw, rate_per_s=vz_m_s if math.isfinite(vz_m_s) else 0.0)
             else:
-                dob.reset(meas if self._input == "velocity" else 0.0, self._raw_n)
-        d_hat = self._raw_n if inp.active else 0.0
-        return CompensatorOutput(d_hat, d_hat, self._hover)
+                dob.reset(meas if self._input == "velocity" else 0.0, raw)
 
     @property
     def raw_estimate_n(self) -> float:
         """The DOB's own estimate (also while out of the loop), N."""
-        return self._raw_n
+        return float(self._c[_C_RAW])
 
     def baseline_params(self, base: BaselineParams) -> BaselineParams:
         """Unchanged (the paper's gains)."""

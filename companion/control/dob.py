@@ -287,13 +287,42 @@ class ConventionalDob:
         self._work = np.zeros(max(self._aq.shape[0], self._ad.shape[0]))
         # Compile (or load from numba's cache) the kernel now, not on the flight's first step
         # (a cold compile takes about a second).
-        _dob_step(self._aq, self._bq_vec, self._cq_vec, self._ad, self._bd_vec, self._cd_vec, self._dd_scalar,
-                  self._xq.copy(), self._xd.copy(), self._work, 0.0, 0.0)
-        self.last_alpha_n = 0.0
-        self.last_beta_n = 0.0
-        self.last_raw_n = 0.0
-        self.last_d_hat_n = 0.0
-        self.saturated = False
+        #: The latest step's alpha, beta, raw estimate, clamped estimate (N) and saturation flag,
+        #: in the array the compiled step writes (layout ``OUT_*``; read them by name below).
+        self.out = np.zeros(N_OUT)
+        dob_update(self._aq, self._bq_vec, self._cq_vec, self._ad, self._bd_vec, self._cd_vec, self._dd_scalar,
+                   self._xq.copy(), self._xd.copy(), self._work, 0.0, 0.0, -1.0, 1.0, np.zeros(N_OUT))
+
+    @property
+    def last_alpha_n(self) -> float:
+        """The plant inverse's output of the latest step, N."""
+        return float(self.out[OUT_ALPHA])
+
+    @property
+    def last_beta_n(self) -> float:
+        """Q's output of the latest step, N."""
+        return float(self.out[OUT_BETA])
+
+    @property
+    def last_raw_n(self) -> float:
+        """The latest estimate before the clamp, N."""
+        return float(self.out[OUT_RAW])
+
+    @property
+    def last_d_hat_n(self) -> float:
+        """The latest estimate (clamped), N."""
+        return float(self.out[OUT_D_HAT])
+
+    @property
+    def saturated(self) -> bool:
+        """The latest estimate was clamped."""
+        return bool(self.out[OUT_SATURATED])
+
+    def kernel_args(self) -> tuple:
+        """What :func:`dob_update` takes before its inputs (the live state arrays included; valid
+        until the next :meth:`reset` or :meth:`align_estimate`, which replace the state arrays)."""
+        return (self._aq, self._bq_vec, self._cq_vec, self._ad, self._bd_vec, self._cd_vec, self._dd_scalar,
+                self._xq, self._xd, self._work)
 
     # ------------------------------------------------------------------ design
     def _design(self) -> tuple[StateSpace, StateSpace]:
@@ -364,9 +393,9 @@ class ConventionalDob:
         q = np.linalg.solve(lhs, self._bd_vec * (rate_per_s * self.sample_time_s))
         self._xd = np.linalg.solve(lhs, self._bd_vec * z_m - q) + q
         self._xq = np.linalg.solve(np.eye(nq) - self._aq, self._bq_vec * (-d_hat_n))
-        self.last_d_hat_n = float(d_hat_n)
-        self.last_raw_n = float(d_hat_n)
-        self.saturated = False
+        self.out[OUT_D_HAT] = float(d_hat_n)
+        self.out[OUT_RAW] = float(d_hat_n)
+        self.out[OUT_SATURATED] = 0.0
 
     def align_estimate(self, d_hat_n: float = 0.0) -> None:
         """Bumpless transfer: shift Q's state so the latest estimate reads ``d_hat_n``.
@@ -377,14 +406,16 @@ class ConventionalDob:
         """
         if not math.isfinite(d_hat_n):
             raise ValueError(f"d_hat_n must be finite, got {d_hat_n}")
-        shift = self.last_raw_n - d_hat_n
+        out = self.out
+        shift = float(out[OUT_RAW]) - d_hat_n
         nq = self._aq.shape[0]
         self._xq = self._xq + np.linalg.solve(np.eye(nq) - self._aq, self._bq_vec * shift)
-        self.last_beta_n += shift
-        self.last_raw_n = d_hat_n
+        out[OUT_BETA] += shift
+        out[OUT_RAW] = d_hat_n
         lo, hi = self.params.d_hat_min_n, self.params.d_hat_max_n
-        self.last_d_hat_n = lo if d_hat_n < lo else hi if d_hat_n > hi else d_hat_n
-        self.saturated = self.last_d_hat_n != d_hat_n
+        clamped = lo if d_hat_n < lo else hi if d_hat_n > hi else d_hat_n
+        out[OUT_D_HAT] = clamped
+        out[OUT_SATURATED] = 1.0 if clamped != d_hat_n else 0.0
 
     def update(self, z_m: float, u_applied_n: float) -> float:
         """One period: newest measurement ``z_m`` (the ``plant_input``: height m, velocity m/s or
@@ -398,15 +429,9 @@ class ConventionalDob:
         """
         if not (math.isfinite(z_m) and math.isfinite(u_applied_n)):
             raise ValueError(f"DOB update needs finite inputs, got z_m={z_m}, u_applied_n={u_applied_n}")
-        alpha, beta = _dob_step(self._aq, self._bq_vec, self._cq_vec, self._ad, self._bd_vec, self._cd_vec,
-                                self._dd_scalar, self._xq, self._xd, self._work, z_m, u_applied_n - self.weight_n)
-        raw = alpha - beta
-        lo, hi = self.params.d_hat_min_n, self.params.d_hat_max_n
-        d_hat = lo if raw < lo else hi if raw > hi else raw
-        self.last_alpha_n, self.last_beta_n, self.last_raw_n = alpha, beta, raw
-        self.last_d_hat_n = d_hat
-        self.saturated = d_hat != raw
-        return d_hat
+        return dob_update(self._aq, self._bq_vec, self._cq_vec, self._ad, self._bd_vec, self._cd_vec, self._dd_scalar,
+                          self._xq, self._xd, self._work, z_m, u_applied_n - self.weight_n, self.params.d_hat_min_n,
+                          self.params.d_hat_max_n, self.out)
 
 
 @njit(cache=True)
@@ -436,6 +461,26 @@ def _dob_step(aq, bq, cq, ad, bd, cd, dd, xq, xd, work, z, u_dev):  # pragma: no
     for i in range(m):
         xd[i] = work[i]
     return alpha, beta
+
+
+#: Layout of :attr:`ConventionalDob.out`.
+OUT_ALPHA, OUT_BETA, OUT_RAW, OUT_D_HAT, OUT_SATURATED, N_OUT = 0, 1, 2, 3, 4, 5
+
+
+@njit(cache=True)
+def dob_update(aq, bq, cq, ad, bd, cd, dd, xq, xd, work, z, u_dev, lo, hi, out):  # pragma: no cover - compiled
+    """One DOB period (:func:`_dob_step`), the estimate ``alpha - beta`` clamped to ``[lo, hi]``;
+    writes ``out`` (layout ``OUT_*``) and returns the clamped estimate (N). Inputs finite (the
+    caller checks)."""
+    alpha, beta = _dob_step(aq, bq, cq, ad, bd, cd, dd, xq, xd, work, z, u_dev)
+    raw = alpha - beta
+    d_hat = lo if raw < lo else hi if raw > hi else raw
+    out[OUT_ALPHA] = alpha
+    out[OUT_BETA] = beta
+    out[OUT_RAW] = raw
+    out[OUT_D_HAT] = d_hat
+    out[OUT_SATURATED] = 1.0 if d_hat != raw else 0.0
+    return d_hat
 
 
 def cdob_step(dob: ConventionalDob, z_up_m: float, u_applied_prev_n: float, active: bool,
