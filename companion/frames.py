@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -50,6 +51,9 @@ __all__ = [
     "euler_to_quat_components",
     "quat_to_euler_float",
     "euler_to_quat_float",
+    "q_sandwich_kernel",
+    "quat_to_euler_kernel",
+    "euler_to_quat_kernel",
 ]
 
 _SQRT1_2 = math.sqrt(0.5)
@@ -221,13 +225,37 @@ def quat_to_euler_components(w, x, y, z, atan2=np.arctan2, asin=np.arcsin, clip_
 
 
 def quat_to_euler_float(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
-    """:func:`quat_to_euler_components` on Python floats with :mod:`math` (fast, unit input)."""
-    return quat_to_euler_components(w, x, y, z, math.atan2, math.asin, _clip_unit_float)
+    """:func:`quat_to_euler_components` on Python floats with :mod:`math` (fast, unit input).
+
+    Written out (not through the injectable form) so that numba compiles the same source for
+    the control step's kernels (:data:`quat_to_euler_kernel`); the tests hold both forms equal.
+    """
+    s = 2.0 * (w * y - z * x)
+    s = -1.0 if s < -1.0 else 1.0 if s > 1.0 else s
+    return (
+        math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
+        math.asin(s),
+        math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
+    )
 
 
 def euler_to_quat_float(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """:func:`euler_to_quat_components` on Python floats with :mod:`math` (fast)."""
-    return euler_to_quat_components(roll, pitch, yaw, math.cos, math.sin)
+    """:func:`euler_to_quat_components` on Python floats with :mod:`math` (fast; written out for
+    numba like :func:`quat_to_euler_float`)."""
+    hr, hp, hy = 0.5 * roll, 0.5 * pitch, 0.5 * yaw
+    cr, sr, cp, sp, cy, sy = math.cos(hr), math.sin(hr), math.cos(hp), math.sin(hp), math.cos(hy), math.sin(hy)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+#: The float maps compiled for the control step's kernels (the same source, the same arithmetic).
+q_sandwich_kernel = njit(cache=True)(q_sandwich_components)
+quat_to_euler_kernel = njit(cache=True)(quat_to_euler_float)
+euler_to_quat_kernel = njit(cache=True)(euler_to_quat_float)
 
 
 def euler_to_quat_components(roll, pitch, yaw, cos=np.cos, sin=np.sin):

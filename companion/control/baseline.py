@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from mavkit.config import check_ranges, param
@@ -46,6 +47,8 @@ __all__ = [
     "PositionCommand",
     "ZChannel",
     "BacksteppingPositionController",
+    "backstep_math",
+    "backstep_kernel",
 ]
 
 Vec3 = tuple[float, float, float]
@@ -242,34 +245,14 @@ class BacksteppingPositionController:
         -------
         PositionCommand
         """
-        p = self.params
-        ex = ref.pos_m[0] - state.pos_m[0]
-        ey = ref.pos_m[1] - state.pos_m[1]
-        ez = ref.pos_m[2] - state.pos_m[2]
-        evx = ref.vel_m_s[0] - state.vel_m_s[0]
-        evy = ref.vel_m_s[1] - state.vel_m_s[1]
-        evz = ref.vel_m_s[2] - state.vel_m_s[2]
-
-        accel_up = self.gravity_m_s2 + ref.accel_m_s2[2] + p.kp_z_1_s2 * ez + p.kd_z_1_s * evz
-        accel_limited = False
-        if accel_up < p.min_accel_up_m_s2:
-            accel_up, accel_limited = p.min_accel_up_m_s2, True
-        elif accel_up > p.max_accel_up_m_s2:
-            accel_up, accel_limited = p.max_accel_up_m_s2, True
-
-        ax = ref.accel_m_s2[0] + p.kp_xy_1_s2 * ex + p.kd_xy_1_s * evx
-        ay = ref.accel_m_s2[1] + p.kp_xy_1_s2 * ey + p.kd_xy_1_s * evy
-        cpsi, spsi = math.cos(state.yaw_rad), math.sin(state.yaw_rad)
-        theta = (ax * cpsi + ay * spsi) / accel_up
-        phi = (ax * spsi - ay * cpsi) / accel_up
-        tilt = math.hypot(phi, theta)
-        tilt_limited = tilt > p.max_tilt_rad
-        if tilt_limited:
-            scale = p.max_tilt_rad / tilt
-            phi *= scale
-            theta *= scale
+        p, (x, y, z), (vx, vy, vz), (rx, ry, rz), (rvx, rvy, rvz), (rax, ray, raz) = (
+            self.params, state.pos_m, state.vel_m_s, ref.pos_m, ref.vel_m_s, ref.accel_m_s2)
+        u_bar, phi, theta, ex, ey, ez, evx, evy, evz, tilt_limited, accel_limited = backstep_math(
+            p.kp_xy_1_s2, p.kd_xy_1_s, p.kp_z_1_s2, p.kd_z_1_s, p.min_accel_up_m_s2, p.max_accel_up_m_s2,
+            p.max_tilt_rad, self.mass_kg, self.gravity_m_s2, x, y, z, vx, vy, vz, state.yaw_rad,
+            rx, ry, rz, rvx, rvy, rvz, rax, ray, raz)
         return PositionCommand(
-            u_bar_n=self.mass_kg * accel_up,
+            u_bar_n=u_bar,
             roll_sp_rad=phi,
             pitch_sp_rad=theta,
             yaw_sp_rad=ref.yaw_rad,
@@ -278,3 +261,44 @@ class BacksteppingPositionController:
             tilt_limited=tilt_limited,
             accel_limited=accel_limited,
         )
+
+
+def backstep_math(kp_xy, kd_xy, kp_z, kd_z, min_accel_up, max_accel_up, max_tilt, mass, gravity,
+                  x, y, z, vx, vy, vz, yaw, rx, ry, rz, rvx, rvy, rvz, rax, ray, raz):
+    """:meth:`BacksteppingPositionController.step` on floats (gains as in :class:`BaselineParams`,
+    state and reference in the paper frame).
+
+    Returns ``(u_bar_n, phi, theta, ex, ey, ez, evx, evy, evz, tilt_limited, accel_limited)``.
+    Plain arithmetic, so numba compiles the same source for the control step
+    (:data:`backstep_kernel`).
+    """
+    ex = rx - x
+    ey = ry - y
+    ez = rz - z
+    evx = rvx - vx
+    evy = rvy - vy
+    evz = rvz - vz
+
+    accel_up = gravity + raz + kp_z * ez + kd_z * evz
+    accel_limited = False
+    if accel_up < min_accel_up:
+        accel_up, accel_limited = min_accel_up, True
+    elif accel_up > max_accel_up:
+        accel_up, accel_limited = max_accel_up, True
+
+    ax = rax + kp_xy * ex + kd_xy * evx
+    ay = ray + kp_xy * ey + kd_xy * evy
+    cpsi, spsi = math.cos(yaw), math.sin(yaw)
+    theta = (ax * cpsi + ay * spsi) / accel_up
+    phi = (ax * spsi - ay * cpsi) / accel_up
+    tilt = math.sqrt(phi * phi + theta * theta)
+    tilt_limited = tilt > max_tilt
+    if tilt_limited:
+        scale = max_tilt / tilt
+        phi *= scale
+        theta *= scale
+    return mass * accel_up, phi, theta, ex, ey, ez, evx, evy, evz, tilt_limited, accel_limited
+
+
+#: :func:`backstep_math` compiled for the control step's kernels.
+backstep_kernel = njit(cache=True)(backstep_math)

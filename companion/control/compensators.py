@@ -310,16 +310,19 @@ class DobCompensator:
         self._c = np.zeros(_N_C)
         self._code = _INPUT_CODE[self._input]
         # Compile (or load from numba's cache) the step now, not on the flight's first sample.
-        d = self.dob
-        _dob_compensator_step(np.zeros(_N_C), *(a.copy() if isinstance(a, np.ndarray) else a for a in d.kernel_args()),
-                              d.out.copy(), d.weight_n, -1.0, 1.0, self._code, self._ts_s, self._max_ticks, True,
-                              0.0, self._ts_s, 0.0, 0.0, 0.0, d.weight_n, False)
+        _dob_compensator_step(*(a.copy() if isinstance(a, np.ndarray) else a for a in self.kernel_args()), True,
+                              0.0, self._ts_s, 0.0, 0.0, 0.0, self.dob.weight_n, False)
         self.reset()
 
     def reset(self) -> None:
         """Forget all history (the next sample re-initialises the DOB in hover)."""
         self._started = False
         self._c[:] = 0.0
+
+    @property
+    def hover_thrust_norm(self) -> float:
+        """The hover thrust the thrust model uses with this compensator (the nominal one)."""
+        return self._hover
 
     @property
     def bridged_ticks(self) -> int:
@@ -356,33 +359,54 @@ class DobCompensator:
         ValueError
             On a non-finite filter input (the state is left untouched).
         """
-        first = not self._started
-        if first:
-            if self._fallback is not None:
-                no_accel = not math.isfinite(az_m_s2)
-                self.dob = self._fallback if no_accel else self._primary
-                self._input = "height" if no_accel else "acceleration"
-            self._code = _INPUT_CODE[self._input]
-        dob = self.dob
-        if first:
-            if not (math.isfinite(z_m) and math.isfinite(u_applied_n)):
-                raise ValueError(f"DOB update needs finite inputs, got z_m={z_m}, u_applied_n={u_applied_n}")
-            dob.reset(z_m if self._input == "height" else 0.0, 0.0)
-            self._c[_C_T_CORE] = float(time_s)
-        c = self._c
-        flags = _dob_compensator_step(c, *dob.kernel_args(), dob.out, dob.weight_n, dob.params.d_hat_min_n,
-                                      dob.params.d_hat_max_n, self._code, self._ts_s, self._max_ticks, first,
-                                      time_s, dt_s, z_m, vz_m_s, az_m_s2, u_applied_n, active)
+        first = self.begin(time_s, z_m, az_m_s2, u_applied_n)
+        flags = _dob_compensator_step(*self.kernel_args(), first, float(time_s), float(dt_s), float(z_m),
+                                      float(vz_m_s), float(az_m_s2), float(u_applied_n), bool(active))
+        self.end(flags, vz_m_s)
+        return float(self._c[_C_RAW]) if active else 0.0
+
+    def begin(self, time_s: float, z_m: float, az_m_s2: float, u_applied_n: float) -> bool:
+        """Before the compiled step of a sample: on the first one after a reset, pick the DOB
+        (the fallback without a measured acceleration) and start it in hover. Returns whether
+        this is that first sample (the compiled step's ``first``)."""
+        if self._started:
+            return False
+        if self._fallback is not None:
+            no_accel = not math.isfinite(az_m_s2)
+            self.dob = self._fallback if no_accel else self._primary
+            self._input = "height" if no_accel else "acceleration"
+        self._code = _INPUT_CODE[self._input]
+        if not (math.isfinite(z_m) and math.isfinite(u_applied_n)):
+            raise ValueError(f"DOB update needs finite inputs, got z_m={z_m}, u_applied_n={u_applied_n}")
+        self.dob.reset(z_m if self._input == "height" else 0.0, 0.0)
+        self._c[_C_T_CORE] = float(time_s)
+        return True
+
+    def kernel_args(self) -> tuple:
+        """The compensator's part of the compiled step's arguments, before ``first`` (the state
+        arrays of this sample; see :meth:`begin`)."""
+        d = self.dob
+        return (self._c, *d.kernel_args(), d.out, d.weight_n, d.params.d_hat_min_n, d.params.d_hat_max_n, self._code,
+                self._ts_s, self._max_ticks)
+
+    def end(self, flags: int, vz_m_s: float) -> None:
+        """After the compiled step: what it left to Python (its flags), and the sample counted as
+        started.
+
+        Raises
+        ------
+        ValueError
+            If the step refused a non-finite filter input.
+        """
         if flags:
             self._finish(flags, vz_m_s)
         self._started = True
-        return float(c[_C_RAW]) if active else 0.0
 
     def _finish(self, flags: int, vz_m_s: float) -> None:
         """The rare parts of a step the compiled step leaves to Python (see its flags)."""
         dob, c = self.dob, self._c
         if flags & _BAD_INPUT:
-            raise ValueError(f"DOB update needs finite inputs, got measurement={c[_C_PREV_MEAS]}")
+            raise ValueError("DOB update needs finite inputs (a non-finite measurement or applied force)")
         if flags & _ALIGN:
             dob.align_estimate(0.0)
             c[_C_RAW] = dob.last_d_hat_n
@@ -555,11 +579,26 @@ class LiftoffAssist:
     def update(self, dt_s: float, *, on_ground: bool, enabled: bool, height_below_ref_m: float, vz_m_s: float) -> float:
         """Advance by ``dt_s``; return the assist force (N, added to ``u1``)."""
         p = self.params
-        if on_ground:
-            if enabled and height_below_ref_m > p.margin_m and vz_m_s <= p.still_speed_m_s:
-                self.force_n = min(self.force_n + p.ramp_n_s * dt_s, p.max_fraction * self.weight_n)
-        elif self.force_n:
-            self.force_n *= math.exp(-dt_s / p.fade_s)
-            if self.force_n < 1e-6 * self.weight_n:
-                self.force_n = 0.0
+        self.force_n = liftoff_math(self.force_n, dt_s, on_ground, enabled, height_below_ref_m, vz_m_s, p.ramp_n_s,
+                                    p.margin_m, p.max_fraction, p.still_speed_m_s, p.fade_s, self.weight_n)
         return self.force_n
+
+
+def liftoff_math(force_n, dt_s, on_ground, enabled, height_below_ref_m, vz_m_s, ramp_n_s, margin_m, max_fraction,
+                 still_speed_m_s, fade_s, weight_n):
+    """The assist force after :meth:`LiftoffAssist.update` (its parameters as floats), N. Plain
+    arithmetic, compiled as :data:`liftoff_kernel`."""
+    if on_ground:
+        if enabled and height_below_ref_m > margin_m and vz_m_s <= still_speed_m_s:
+            cap = max_fraction * weight_n
+            grown = force_n + ramp_n_s * dt_s
+            force_n = grown if grown < cap else cap
+    elif force_n:
+        force_n *= math.exp(-dt_s / fade_s)
+        if force_n < 1e-6 * weight_n:
+            force_n = 0.0
+    return force_n
+
+
+#: :func:`liftoff_math` compiled for the control step's kernels.
+liftoff_kernel = njit(cache=True)(liftoff_math)

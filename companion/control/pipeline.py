@@ -46,8 +46,11 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
+import numpy as np
+
 from companion import frames
-from companion.control.baseline import BacksteppingPositionController, BaselineParams, PaperState, Reference
+from companion.control import step_kernel as sk
+from companion.control.baseline import BacksteppingPositionController, BaselineParams, Reference
 from companion.control.compensators import (Compensator, DobCompensator, LiftoffAssist,
                                             NoCompensator, Px4HoverThrustCompensator, StepInput)
 from companion.control.dob import ConventionalDob, DobParams
@@ -231,6 +234,14 @@ class ControlPipeline:
         self.set_link_delay(self.config.link_delay_s)
         # commands remembered for the link alignment: _MAX_LINK_DELAY_S of them plus a margin
         self._u_history_len = int(math.ceil(_MAX_LINK_DELAY_S / self.config.sample_time_s)) + 4
+        # The compiled step's parameters, reference, outputs (companion.control.step_kernel).
+        self._params = sk.pack_params(self.baseline, self.thrust_model, self.liftoff,
+                                      tilt_compensation=cfg.baseline.tilt_compensation, use_liftoff=self._use_liftoff)
+        self._ref = np.zeros(sk.N_REF)
+        self._ref_of: Reference | None = None
+        self._out = np.zeros(sk.N_OUT)
+        #: The conventional DOB runs inside the compiled step; other compensators between its halves.
+        self._fused = isinstance(comp, DobCompensator)
         self.reset()
 
     @staticmethod
@@ -466,22 +477,11 @@ class ControlPipeline:
             return _invalid(time_s, reason, dropped=self._dropped_run <= cfg.safety.max_consecutive_dropped)
         self._dropped_run = 0
         self.sample_stats.accepted += 1
-        qnorm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        qw, qx, qy, qz = qw / qnorm, qx / qnorm, qy / qnorm, qz / qnorm
-        # Paper frame (frames.py is the only place that knows the maps).
-        ew, ex_, ey_, ez_ = frames.q_sandwich_components(qw, qx, qy, qz)
-        roll, pitch, yaw = frames.quat_to_euler_float(ew, ex_, ey_, ez_)
-        pos = frames.ned_to_enu_float(pn, pe, pd)
-        vel = frames.ned_to_enu_float(vn, ve, vd)
-        z_up, vz_up = pos[2], vel[2]
         acc = accel_ned_m_s2
         az_up = -float(acc[2]) if acc is not None and math.isfinite(acc[2]) else _NAN
-        state = PaperState(pos, vel, roll, pitch, yaw)
-        cmd = self.baseline.step(state, reference)
-
         first = not self._started
-        dt = cfg.sample_time_s if first else time_s - self._last_time_s
-        active = observer_enabled and z_up >= cfg.observer_min_height_m
+        dt = cfg.sample_time_s if first else float(time_s - self._last_time_s)
+        active = bool(observer_enabled) and z_up >= cfg.observer_min_height_m
         try:
             d_f = float(feedforward_n)
         except (TypeError, ValueError):
@@ -493,33 +493,32 @@ class ControlPipeline:
             u_prev_n, thrust_prev = self._applied_before(self._last_time_s - self._align_s + 0.5 * cfg.sample_time_s)
         else:
             u_prev_n, thrust_prev = self._prev_u_applied_n, self._prev_thrust_norm * self._prev_tilt_factor
-        comp = self.compensator.update(StepInput(
-            time_s, dt, z_up, vz_up, az_up, math.hypot(vn, ve), u_prev_n,
-            thrust_prev, cmd.e_pos_m[2], cmd.e_vel_m_s[2], active, first))
-        hover = comp.hover_thrust_norm
-        assist = 0.0
-        if self._use_liftoff:
-            assist = self.liftoff.update(dt, on_ground=not active, enabled=observer_enabled,
-                                         height_below_ref_m=reference.pos_m[2] - z_up, vz_m_s=vz_up)
-        u1 = cmd.u_bar_n - comp.correction_n + assist - d_f
-        phi, theta = cmd.roll_sp_rad, cmd.pitch_sp_rad
-        cos_tilt = math.cos(phi) * math.cos(theta)
-        thrust_n_cmd = u1 / cos_tilt if cfg.baseline.tilt_compensation else u1
-        model = self.thrust_model if hover == self.thrust_model.hover_thrust_norm else self.thrust_model.with_hover_thrust(hover)
-        tc = model.command(thrust_n_cmd)
-        # Setpoint quaternion (paper Euler -> ENU/FLU -> NED/FRD), then the float32 round trip.
-        qe = frames.euler_to_quat_float(phi, theta, cmd.yaw_sp_rad)
-        sw, sx, sy, sz = frames.q_sandwich_components(*qe)
-        sn = math.sqrt(sw * sw + sx * sx + sy * sy + sz * sz)
-        if sw < 0.0:
-            sn = -sn
-        thrust32, sw, sx, sy, sz = _F32x5.unpack(_F32x5.pack(tc.thrust_norm, sw / sn, sx / sn, sy / sn, sz / sn))
-        tilt_factor = 1.0 - 2.0 * (sx * sx + sy * sy)  # R33 of the quaternion sent: cos(phi) cos(theta)
-        thrust_n = model.norm_to_newtons(thrust32)
-        u_applied = thrust_n * tilt_factor
+        if reference is not self._ref_of:
+            sk.pack_reference(reference, self._ref)
+            self._ref_of = reference
+        p, r, o, comp = self._params, self._ref, self._out, self.compensator
+        enabled = bool(observer_enabled)
+        if self._fused:
+            first_c = comp.begin(t, z_up, az_up, u_prev_n)
+            flags = sk.cdob_step_kernel(p, r, o, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, az_up, t, dt, first_c, active,
+                                        enabled, self.liftoff.force_n, d_f, float(u_prev_n), comp.hover_thrust_norm,
+                                        *comp.kernel_args())
+            comp.end(flags, vz_up)
+            hover = comp.hover_thrust_norm
+            d_hat = o[sk.O_CORRECTION]
+        else:
+            sk.front_kernel(p, r, o, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz)
+            cout = comp.update(StepInput(time_s, dt, z_up, vz_up, az_up, math.hypot(vn, ve), u_prev_n, thrust_prev,
+                                         o[sk.O_EZ], o[sk.O_EVZ], active, first))
+            hover, d_hat = cout.hover_thrust_norm, cout.d_hat_n
+            sk.back_kernel(p, r, o, float(cout.correction_n), float(hover), dt, active, enabled, self.liftoff.force_n,
+                           d_f)
+        (u_bar, phi, theta, ex, ey, ez, _, _, evz, tilt_limited, accel_limited, _, _, _, assist, u1, thrust32, sw, sx,
+         sy, sz, thrust_n, u_applied, thrust_saturated) = o.tolist()
+        self.liftoff.force_n = assist
 
         self._prev_thrust_norm = thrust32
-        self._prev_tilt_factor = tilt_factor
+        self._prev_tilt_factor = tilt_factor = 1.0 - 2.0 * (sx * sx + sy * sy)
         self._prev_u_applied_n = u_applied
         self._u_history.append((time_s, u_applied, thrust32 * tilt_factor))
         self._last_time_s = time_s
@@ -533,20 +532,20 @@ class ControlPipeline:
             thrust_norm=thrust32,
             roll_sp_rad=phi,
             pitch_sp_rad=theta,
-            yaw_sp_rad=cmd.yaw_sp_rad,
-            u_bar_n=cmd.u_bar_n,
-            d_hat_n=comp.d_hat_n,
+            yaw_sp_rad=reference.yaw_rad,
+            u_bar_n=u_bar,
+            d_hat_n=d_hat,
             d_f_n=d_f,
             u1_n=u1,
             thrust_n=thrust_n,
             u_applied_n=u_applied,
-            e_x_m=cmd.e_pos_m[0],
-            e_y_m=cmd.e_pos_m[1],
-            e_z_m=cmd.e_pos_m[2],
-            e_vz_m_s=cmd.e_vel_m_s[2],
+            e_x_m=ex,
+            e_y_m=ey,
+            e_z_m=ez,
+            e_vz_m_s=evz,
             hover_thrust_norm=hover,
             observer_active=active,
-            saturated=tc.saturated or cmd.tilt_limited or cmd.accel_limited,
+            saturated=bool(thrust_saturated or tilt_limited or accel_limited),
             z_m=z_up,
             vz_m_s=vz_up,
             az_m_s2=az_up,

@@ -14,9 +14,11 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from numba import njit
+
 from mavkit.config import check_ranges, param
 
-__all__ = ["ThrustLimits", "ThrustModel", "ThrustCommand"]
+__all__ = ["ThrustLimits", "ThrustModel", "ThrustCommand", "thrust_command_math", "thrust_command_kernel"]
 
 
 @dataclass(frozen=True)
@@ -121,9 +123,20 @@ class ThrustModel:
 
     def command(self, thrust_n: float) -> ThrustCommand:
         """Normalised thrust for ``thrust_n`` newtons, clipped to the limits (saturation reported)."""
-        raw = thrust_n / self._n_per_norm
-        lo, hi = self.limits.min_thrust_norm, self.limits.max_thrust_norm
-        clipped = lo if raw < lo else hi if raw > hi else raw
-        if not math.isfinite(raw):
-            clipped = lo
+        clipped, raw = thrust_command_math(thrust_n, self._n_per_norm, self.limits.min_thrust_norm,
+                                           self.limits.max_thrust_norm)
         return ThrustCommand(thrust_norm=clipped, unclipped_norm=raw, saturated=clipped != raw)
+
+
+def thrust_command_math(thrust_n: float, newtons_per_norm: float, lo: float, hi: float) -> tuple[float, float]:
+    """``(clipped, unclipped)`` normalised thrust of ``thrust_n`` newtons (:meth:`ThrustModel.command`;
+    a non-finite value clips to ``lo``). Plain arithmetic, compiled as :data:`thrust_command_kernel`."""
+    raw = thrust_n / newtons_per_norm
+    clipped = lo if raw < lo else hi if raw > hi else raw
+    if not math.isfinite(raw):
+        clipped = lo
+    return clipped, raw
+
+
+#: :func:`thrust_command_math` compiled for the control step's kernels.
+thrust_command_kernel = njit(cache=True)(thrust_command_math)

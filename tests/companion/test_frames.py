@@ -144,3 +144,20 @@ def test_wrap_pi_range(a):
     assert -math.pi < w <= math.pi
     k = (a - w) / (2 * math.pi)
     assert abs(k - round(k)) < 1e-9
+
+
+@settings(deadline=None)  # the first example loads the compiled maps
+@given(angle, pitch, angle)
+def test_float_array_and_compiled_maps_agree_to_the_last_bit(roll, p, yaw):
+    # GIVEN Z-Y-X Euler angles (any pitch up to gimbal lock)
+    # WHEN converted by the float maps, the array maps and the compiled maps the control step uses
+    q_float = frames.euler_to_quat_float(roll, p, yaw)
+    q_array = tuple(float(v) for v in frames.euler_to_quat_components(np.float64(roll), np.float64(p), np.float64(yaw)))
+    q_kernel = frames.euler_to_quat_kernel(roll, p, yaw)
+    s_float = frames.q_sandwich_components(*q_float)
+    e_float = frames.quat_to_euler_float(*s_float)
+    e_array = tuple(float(v) for v in frames.quat_to_euler_components(*(np.float64(v) for v in s_float)))
+    # THEN every form gives the same floats
+    assert q_float == q_array == q_kernel
+    assert s_float == frames.q_sandwich_kernel(*q_float)
+    assert e_float == e_array == frames.quat_to_euler_kernel(*s_float)

@@ -248,3 +248,33 @@ def test_thrust_model_maps_and_clips():
         ThrustModel(1.2, 1.5)
     with pytest.raises(ValueError, match="min_thrust_norm"):
         ThrustLimits(0.5, 0.4)
+
+
+@pytest.mark.parametrize("mode", ["cdob", "cdob-paper", "cdob-acc"])
+def test_the_one_call_dob_step_equals_the_dob_stepped_between_the_kernels(mode):
+    # GIVEN two pipelines of a DOB mode, one running the DOB inside the compiled step (as flown)
+    # and one stepping the same compensator between the two kernel halves (as other compensators)
+    from companion.control.pipeline import config_for_mode
+
+    fused, split = ControlPipeline(config_for_mode(mode)), ControlPipeline(config_for_mode(mode))
+    split._fused = False
+    rng = np.random.default_rng(5)
+    # WHEN both are fed the same stream: a climb through the observer's height (the switch into
+    # the loop aligns the estimate), jitter, lost samples (bridged), a long gap (restart), a box
+    t, z, vz = 0.0, 0.05, 0.0
+    outs = []
+    for k in range(600):
+        t += 0.01 + rng.uniform(-0.002, 0.002) + (0.05 if k % 97 == 50 else 0.0) + (0.8 if k == 400 else 0.0)
+        vz = 0.3 if k < 200 else 0.0
+        z = min(z + 0.003, 1.0) + rng.normal(0.0, 0.002)
+        accel = (0.0, 0.0, rng.normal(0.0, 0.3)) if mode == "cdob-acc" else None
+        d_f = 1.5 if 300 <= k < 320 else 0.0
+        for pipe in (fused, split):
+            outs.append(pipe.step_floats(t, 1.0, 1.0, -z, 0.01, -0.02, -vz, *HOVER_Q, accel, REF, d_f))
+    # THEN every output is the same, value for value, and so are the compensator's counters
+    for a, b in zip(outs[0::2], outs[1::2]):
+        assert a == b or (np.array_equal(np.array(a[2:21], dtype=float), np.array(b[2:21], dtype=float), equal_nan=True)
+                          and a[:2] == b[:2])
+    assert any(o.observer_active for o in outs) and not all(o.observer_active for o in outs)
+    assert fused.compensator.bridged_ticks == split.compensator.bridged_ticks > 0
+    assert fused.compensator.raw_estimate_n == split.compensator.raw_estimate_n
