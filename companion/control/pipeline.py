@@ -242,7 +242,20 @@ class ControlPipeline:
         self._out = np.zeros(sk.N_OUT)
         #: The conventional DOB runs inside the compiled step; other compensators between its halves.
         self._fused = isinstance(comp, DobCompensator)
+        self._warm_kernels()
         self.reset()
+
+    def _warm_kernels(self) -> None:
+        """Compile (or load from numba's cache) the step's kernels now, on scratch copies, not on a
+        flight's first sample (a cold compile takes tens of seconds on a slow board, once)."""
+        p, r, o = self._params.copy(), self._ref.copy(), self._out.copy()
+        sample = (0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+        sk.front_kernel(p, r, o, *sample)
+        sk.back_kernel(p, r, o, 0.0, 0.5, 0.01, True, True, 0.0, 0.0)
+        comp = self.compensator
+        if self._fused:
+            args = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in comp.kernel_args())
+            sk.cdob_step_kernel(p, r, o, *sample, _NAN, 0.0, 0.01, True, True, True, 0.0, 0.0, 11.0, 0.5, *args)
 
     @staticmethod
     def _build_compensator(cfg: PipelineConfig) -> Compensator:
