@@ -197,6 +197,9 @@ def simulate_payload_hover(
         the seed); default (0, 0). Packets then arrive out of order, as over UDP: the companion
         answers every sample it receives (its pipeline drops the stale ones), and the vehicle flies
         whichever setpoint arrived last.
+    compiled : bool
+        Fly the stretches that need no Python in :mod:`lab.compiled_loop` (default True; the
+        same flight value for value, several times faster). False: every step in Python.
 
     Returns
     -------
@@ -329,6 +332,7 @@ class _Flight:
         load_delay_s: float = 0.0,
         link_delay_steps: tuple[int, int] = (0, 0),
         link_jitter_steps: tuple[int, int] = (0, 0),
+        compiled: bool = True,
     ) -> None:
         from sitl_stub import dynamics as dyn
         from sitl_stub.params import StubParams
@@ -392,6 +396,12 @@ class _Flight:
         self.ref_vel[:] = self.still.vel_m_s
         self.res = None
         self.k = 0
+        #: Whether stretches without feed-forward objects may fly in lab.compiled_loop (see there).
+        self.compiled = compiled
+        if compiled:
+            from lab import compiled_loop
+
+            self.compiled = compiled_loop.eligible(self)
 
     def copy(self) -> "_Flight":
         """An independent flight in the same state (the simulator, the pipeline and the links deep-copied)."""
@@ -414,7 +424,28 @@ class _Flight:
         (``shared`` False) their values are added to ``d_f``; ``first_values`` are the values of the
         first step, already asked. Flying the common start (``shared`` True) the loop stops before
         a step at which any value is not zero and returns the values asked at that step (else None).
+
+        Stretches with no feed-forward object and no event are flown by :mod:`lab.compiled_loop`
+        when the flight allows it (the same steps, value for value); the rest step by step here.
         """
+        if not ffs and self.compiled:
+            from lab import compiled_loop
+
+            events = {k + self.k_delay for k in (self.k_grasp, self.k_release) if k >= 0}
+            k = self.k
+            while k < k_end:
+                if k in events or not self.pipeline.compensator.started:
+                    self._advance_python(k + 1, payload_mass_kg, ffs, shared=shared, first_values=first_values)
+                    k = self.k
+                else:
+                    k = compiled_loop.fly_stretch(self, k, min([e for e in events if e > k] + [k_end]))
+                    self.k = k
+            return None
+        return self._advance_python(k_end, payload_mass_kg, ffs, shared=shared, first_values=first_values)
+
+    def _advance_python(self, k_end: int, payload_mass_kg: float | None, ffs: Sequence[object], *, shared: bool,
+                        first_values: Sequence[float] | None = None) -> list[float] | None:
+        """:meth:`advance`, step by step in Python."""
         from sitl_stub import dynamics as dyn
 
         sim, ts, n_ff_g, n_ff_r = self.sim, self.ts, self.ff_g.size, self.ff_r.size

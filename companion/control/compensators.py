@@ -320,6 +320,11 @@ class DobCompensator:
         self._c[:] = 0.0
 
     @property
+    def started(self) -> bool:
+        """A sample has been stepped since the last reset (the compiled step may run it alone)."""
+        return self._started
+
+    @property
     def hover_thrust_norm(self) -> float:
         """The hover thrust the thrust model uses with this compensator (the nominal one)."""
         return self._hover

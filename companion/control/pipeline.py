@@ -41,14 +41,12 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import struct
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
 import numpy as np
 
-from companion import frames
 from companion.control import step_kernel as sk
 from companion.control.baseline import BacksteppingPositionController, BaselineParams, Reference
 from companion.control.compensators import (Compensator, DobCompensator, LiftoffAssist,
@@ -64,8 +62,6 @@ __all__ = ["VehicleModel", "SafetyLimits", "PipelineConfig", "VehicleSample", "C
 
 log = logging.getLogger(__name__)
 
-_F32x10 = struct.Struct("<10f")
-_F32x5 = struct.Struct("<5f")
 #: Longest link round trip the observers can be aligned to (s): PipelineConfig.link_delay_s's bound.
 _MAX_LINK_DELAY_S = 0.5
 
@@ -235,8 +231,11 @@ class ControlPipeline:
         # commands remembered for the link alignment: _MAX_LINK_DELAY_S of them plus a margin
         self._u_history_len = int(math.ceil(_MAX_LINK_DELAY_S / self.config.sample_time_s)) + 4
         # The compiled step's parameters, reference, outputs (companion.control.step_kernel).
-        self._params = sk.pack_params(self.baseline, self.thrust_model, self.liftoff,
+        self._params = sk.pack_params(self.baseline, self.thrust_model, self.liftoff, cfg.safety,
+                                      sample_time_s=cfg.sample_time_s, observer_min_height_m=cfg.observer_min_height_m,
                                       tilt_compensation=cfg.baseline.tilt_compensation, use_liftoff=self._use_liftoff)
+        #: The screen's state: the last accepted sample, a candidate stream (step_kernel.S_*).
+        self._screen_state = np.zeros(sk.N_SCREEN)
         self._ref = np.zeros(sk.N_REF)
         self._ref_of: Reference | None = None
         self._out = np.zeros(sk.N_OUT)
@@ -248,14 +247,15 @@ class ControlPipeline:
     def _warm_kernels(self) -> None:
         """Compile (or load from numba's cache) the step's kernels now, on scratch copies, not on a
         flight's first sample (a cold compile takes tens of seconds on a slow board, once)."""
-        p, r, o = self._params.copy(), self._ref.copy(), self._out.copy()
+        p, st, r, o = self._params.copy(), np.zeros(sk.N_SCREEN), self._ref.copy(), self._out.copy()
         sample = (0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+        sk.accept_kernel(p, st, r, o, 0.0, *sample, True, True)
         sk.front_kernel(p, r, o, *sample)
         sk.back_kernel(p, r, o, 0.0, 0.5, 0.01, True, True, 0.0, 0.0)
         comp = self.compensator
         if self._fused:
             args = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in comp.kernel_args())
-            sk.cdob_step_kernel(p, r, o, *sample, _NAN, 0.0, 0.01, True, True, True, 0.0, 0.0, 11.0, 0.5, *args)
+            sk.cdob_sample_kernel(p, st, r, o, 0.0, *sample, True, True, _NAN, 0.0, 0.0, 11.0, 0.5, *args)
 
     @staticmethod
     def _build_compensator(cfg: PipelineConfig) -> Compensator:
@@ -307,91 +307,19 @@ class ControlPipeline:
 
     def reset(self) -> None:
         """Forget all history (the next valid sample re-initialises the compensator in hover)."""
-        self._started = False
-        self._last_time_s = _NAN
-        self._last_z = self._last_vz = 0.0
+        st = self._screen_state
+        st[:] = 0.0
+        st[sk.S_LAST_T] = _NAN
         self._prev_thrust_norm = self.thrust_model.hover_thrust_norm
         self._prev_tilt_factor = 1.0
         self._prev_u_applied_n = self._weight_n
         # (sample time s, applied vertical force N, vertical normalised thrust) of recent commands,
         # for pairing samples with what the vehicle flew when the link has a round trip.
         self._u_history: deque[tuple[float, float, float]] = deque(maxlen=self._u_history_len)
-        self._checked_ref: Reference | None = None
         self._dropped_run = 0
-        self._candidate: tuple[float, float, float] | None = None
-        self._consistent = 0
         self.sample_stats = SampleStats()
         self.compensator.reset()
         self.liftoff.reset()
-
-    # ------------------------------------------------------------------ checks
-    def _check(self, t: float, pn: float, pe: float, pd: float, vn: float, ve: float, vd: float,
-               qw: float, qx: float, qy: float, qz: float, ref: Reference) -> str:
-        """Empty string if the inputs (floats) are usable, else the reason (fast path first)."""
-        lim = self.config.safety
-        # One sum detects any NaN or infinity (huge finite values are refused below anyway).
-        if not math.isfinite(t + pn + pe + pd + vn + ve + vd + qw + qx + qy + qz):
-            vals = (t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz)
-            if not all(math.isfinite(x) for x in vals):
-                return "non-finite state or time"
-        pmax, vmax = lim.max_abs_position_m, lim.max_speed_m_s
-        if abs(pn) > pmax or abs(pe) > pmax or abs(pd) > pmax:
-            return "position out of range"
-        if abs(vn) > vmax or abs(ve) > vmax or abs(vd) > vmax:
-            return "velocity out of range"
-        if abs(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) - 1.0) > lim.quat_norm_tolerance:
-            return "quaternion not unit norm"
-        if not isinstance(ref, Reference):
-            return "reference not a Reference"
-        if ref is not self._checked_ref:
-            if not ref.is_finite():
-                return "reference not finite"
-            self._checked_ref = ref  # frozen: finite once, finite for good
-        e, n, u = frames.ned_to_enu_float(pn, pe, pd)
-        rmax = lim.max_reference_offset_m
-        rp = ref.pos_m
-        if abs(rp[0] - e) > rmax or abs(rp[1] - n) > rmax or abs(rp[2] - u) > rmax:
-            return "reference too far from position"
-        return ""
-
-    def _screen(self, t: float, z: float, vz: float) -> str:
-        """Empty if the sample continues the accepted stream, else why it is dropped (counted)."""
-        if not self._started:
-            return ""
-        lim = self.config.safety
-        st = self.sample_stats
-        dt = t - self._last_time_s
-        if dt == 0.0:
-            st.duplicate += 1
-            return "duplicate sample (time not increasing)"
-        if dt < 0.0:
-            st.reordered += 1
-            return "stale or reordered sample (time not increasing)"
-        kind = ""
-        if dt > lim.max_sample_gap_s:
-            kind = "time_jump"
-        elif not self._plausible(dt, z - self._last_z, vz - self._last_vz):
-            kind = "implausible"
-        if not kind:
-            self._candidate, self._consistent = None, 0
-            return ""
-        # A stream that moved on: accept it after resync_samples consistent samples in a row.
-        c = self._candidate
-        if c is not None and 0.0 < t - c[0] <= lim.max_sample_gap_s and self._plausible(t - c[0], z - c[1], vz - c[2]):
-            self._consistent += 1
-        else:
-            self._consistent = 1
-        self._candidate = (t, z, vz)
-        if self._consistent >= lim.resync_samples:
-            st.resyncs += 1
-            self._candidate, self._consistent = None, 0
-            return ""
-        setattr(st, kind, getattr(st, kind) + 1)
-        return "time jump" if kind == "time_jump" else "implausible state change"
-
-    def _plausible(self, dt: float, dz: float, dvz: float) -> bool:
-        lim = self.config.safety
-        return abs(dz) <= lim.max_speed_m_s * dt + 0.2 and abs(dvz) <= lim.max_accel_m_s2 * dt + 0.5
 
     # ------------------------------------------------------------------ step
     def step(
@@ -475,95 +403,100 @@ class ControlPipeline:
         """
         try:
             t = float(time_s)
+            pn, pe, pd, vn, ve, vd = float(pn), float(pe), float(pd), float(vn), float(ve), float(vd)
+            qw, qx, qy, qz = float(qw), float(qx), float(qy), float(qz)
         except (TypeError, ValueError):
             return self._refuse(time_s, "malformed sample")
-        reason = self._check(t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, reference)
-        if reason:
-            return self._refuse(time_s, reason)
+        if reference is self._ref_of:
+            ref_reason = ""
+        elif not isinstance(reference, Reference):
+            ref_reason = "reference not a Reference"
+        elif not reference.is_finite():
+            ref_reason = "reference not finite"
+        else:  # frozen: finite once, finite for good
+            ref_reason = ""
+            sk.pack_reference(reference, self._ref)
+            self._ref_of = reference
         cfg = self.config
-        pn, pe, pd, vn, ve, vd, qw, qx, qy, qz = _F32x10.unpack(_F32x10.pack(pn, pe, pd, vn, ve, vd, qw, qx, qy, qz))
-        z_up, vz_up = -pd, -vd
-        reason = self._screen(time_s, z_up, vz_up)
-        if reason:
-            self._dropped_run += 1
-            log.debug("sample at t=%s dropped: %s", time_s, reason)
-            return _invalid(time_s, reason, dropped=self._dropped_run <= cfg.safety.max_consecutive_dropped)
-        self._dropped_run = 0
-        self.sample_stats.accepted += 1
         acc = accel_ned_m_s2
         az_up = -float(acc[2]) if acc is not None and math.isfinite(acc[2]) else _NAN
-        first = not self._started
-        dt = cfg.sample_time_s if first else float(time_s - self._last_time_s)
-        active = bool(observer_enabled) and z_up >= cfg.observer_min_height_m
         try:
             d_f = float(feedforward_n)
         except (TypeError, ValueError):
             d_f = 0.0
         if not math.isfinite(d_f):
             d_f = 0.0
-
+        st = self._screen_state
+        first = st[sk.S_STARTED] == 0.0
         if self._align_s >= 0.5 * cfg.sample_time_s and not first:  # rounded to whole periods
-            u_prev_n, thrust_prev = self._applied_before(self._last_time_s - self._align_s + 0.5 * cfg.sample_time_s)
+            u_prev_n, thrust_prev = self._applied_before(st[sk.S_LAST_T] - self._align_s + 0.5 * cfg.sample_time_s)
         else:
             u_prev_n, thrust_prev = self._prev_u_applied_n, self._prev_thrust_norm * self._prev_tilt_factor
-        if reference is not self._ref_of:
-            sk.pack_reference(reference, self._ref)
-            self._ref_of = reference
         p, r, o, comp = self._params, self._ref, self._out, self.compensator
-        enabled = bool(observer_enabled)
-        if self._fused:
-            first_c = comp.begin(t, z_up, az_up, u_prev_n)
-            flags = sk.cdob_step_kernel(p, r, o, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, az_up, t, dt, first_c, active,
-                                        enabled, self.liftoff.force_n, d_f, float(u_prev_n), comp.hover_thrust_norm,
-                                        *comp.kernel_args())
+        enabled, ref_ok = bool(observer_enabled), not ref_reason
+        if self._fused and comp.started:
+            code = sk.cdob_sample_kernel(p, st, r, o, t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, ref_ok, enabled, az_up,
+                                         self.liftoff.force_n, d_f, float(u_prev_n), comp.hover_thrust_norm,
+                                         *comp.kernel_args())
+            flags, code = code >> sk.FLAG_SHIFT, code & ((1 << sk.FLAG_SHIFT) - 1)
+        else:
+            code = sk.accept_kernel(p, st, r, o, t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, ref_ok, enabled)
+            flags = -1
+        if code >= sk.FIRST_REFUSED:
+            return self._not_stepped(time_s, code, ref_reason)
+        self._dropped_run = 0
+        stats = self.sample_stats
+        stats.accepted += 1
+        if code == sk.OK_RESYNC:
+            stats.resyncs += 1
+        sample = o[sk.O_SAMPLE:sk.O_SAMPLE + 10].tolist()
+        z_up, vz_up = -sample[2], -sample[5]
+        dt, active = float(o[sk.O_DT]), bool(o[sk.O_ACTIVE])
+        if flags >= 0:  # the DOB was stepped inside the kernel
             comp.end(flags, vz_up)
             hover = comp.hover_thrust_norm
-            d_hat = o[sk.O_CORRECTION]
+            d_hat = float(o[sk.O_CORRECTION])
         else:
-            sk.front_kernel(p, r, o, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz)
-            cout = comp.update(StepInput(time_s, dt, z_up, vz_up, az_up, math.hypot(vn, ve), u_prev_n, thrust_prev,
-                                         o[sk.O_EZ], o[sk.O_EVZ], active, first))
+            sk.front_kernel(p, r, o, *sample)
+            vn32, ve32 = sample[3], sample[4]
+            cout = comp.update(StepInput(time_s, dt, z_up, vz_up, az_up, math.hypot(vn32, ve32), u_prev_n, thrust_prev,
+                                         float(o[sk.O_EZ]), float(o[sk.O_EVZ]), active, first))
             hover, d_hat = cout.hover_thrust_norm, cout.d_hat_n
             sk.back_kernel(p, r, o, float(cout.correction_n), float(hover), dt, active, enabled, self.liftoff.force_n,
                            d_f)
         (u_bar, phi, theta, ex, ey, ez, _, _, evz, tilt_limited, accel_limited, _, _, _, assist, u1, thrust32, sw, sx,
-         sy, sz, thrust_n, u_applied, thrust_saturated) = o.tolist()
+         sy, sz, thrust_n, u_applied, thrust_saturated) = o[:sk.O_DT].tolist()
         self.liftoff.force_n = assist
 
         self._prev_thrust_norm = thrust32
         self._prev_tilt_factor = tilt_factor = 1.0 - 2.0 * (sx * sx + sy * sy)
         self._prev_u_applied_n = u_applied
         self._u_history.append((time_s, u_applied, thrust32 * tilt_factor))
-        self._last_time_s = time_s
-        self._last_z, self._last_vz = z_up, vz_up
-        self._started = True
-        return ControlOutput(
-            valid=True,
-            reason="",
-            time_s=time_s,
-            q_ned_frd=(sw, sx, sy, sz),
-            thrust_norm=thrust32,
-            roll_sp_rad=phi,
-            pitch_sp_rad=theta,
-            yaw_sp_rad=reference.yaw_rad,
-            u_bar_n=u_bar,
-            d_hat_n=d_hat,
-            d_f_n=d_f,
-            u1_n=u1,
-            thrust_n=thrust_n,
-            u_applied_n=u_applied,
-            e_x_m=ex,
-            e_y_m=ey,
-            e_z_m=ez,
-            e_vz_m_s=evz,
-            hover_thrust_norm=hover,
-            observer_active=active,
-            saturated=bool(thrust_saturated or tilt_limited or accel_limited),
-            z_m=z_up,
-            vz_m_s=vz_up,
-            az_m_s2=az_up,
-            dt_s=dt,
-        )
+        st[sk.S_LAST_T], st[sk.S_LAST_Z], st[sk.S_LAST_VZ], st[sk.S_STARTED] = t, z_up, vz_up, 1.0
+        return ControlOutput(True, "", time_s, (sw, sx, sy, sz), thrust32, phi, theta, reference.yaw_rad, u_bar, d_hat,
+                             d_f, u1, thrust_n, u_applied, ex, ey, ez, evz, hover, active,
+                             bool(thrust_saturated or tilt_limited or accel_limited), z_up, vz_up, az_up, dt)
+
+    def _not_stepped(self, time_s: object, code: int, ref_reason: str) -> ControlOutput:
+        """The output of a sample the checks refused or the screen dropped (counted), by its code."""
+        if code < sk.FIRST_DROPPED:
+            return self._refuse(time_s, ref_reason if code == sk.REFUSED_REFERENCE else _REFUSED[code])
+        reason, kind = _DROPPED[code]
+        st = self.sample_stats
+        setattr(st, kind, getattr(st, kind) + 1)
+        self._dropped_run += 1
+        log.debug("sample at t=%s dropped: %s", time_s, reason)
+        return _invalid(time_s, reason, dropped=self._dropped_run <= self.config.safety.max_consecutive_dropped)
+
+
+#: Reasons of the samples the checks refuse, and of those the screen drops (with their SampleStats field).
+_REFUSED = {sk.REFUSED_NON_FINITE: "non-finite state or time", sk.REFUSED_POSITION: "position out of range",
+            sk.REFUSED_VELOCITY: "velocity out of range", sk.REFUSED_QUATERNION: "quaternion not unit norm",
+            sk.REFUSED_REFERENCE_FAR: "reference too far from position"}
+_DROPPED = {sk.DROPPED_DUPLICATE: ("duplicate sample (time not increasing)", "duplicate"),
+            sk.DROPPED_REORDERED: ("stale or reordered sample (time not increasing)", "reordered"),
+            sk.DROPPED_TIME_JUMP: ("time jump", "time_jump"),
+            sk.DROPPED_IMPLAUSIBLE: ("implausible state change", "implausible")}
 
 
 #: Compensator modes a flight can name (``companion fly --dob``, the demo, the baselines bench).
