@@ -187,16 +187,12 @@ def fly_stretch(flight: object, k0: int, k1: int) -> int:
     if noise._enabled and not noise_on:
         raise RuntimeError("the estimate must be taken once before a compiled stretch")
     t_last = noise._last_time_s
-    dt_last, a_last, b_last = noise._coef_dt, noise._coef_a, noise._coef_b
-    dts = [dt_last] * m
+    dts = [0.0] * m
     if noise_on:
         for j in range(m):
             t_next = (sim._ticks + (j + 1) * n_phys) * sim.dt_s
-            dt = t_next - t_last
-            if dt != dt_last:
-                a_last = np.exp(-dt / noise._tau)
-                dt_last, b_last = dt, noise._sigma * np.sqrt(1.0 - a_last * a_last)
-            coef_a[k0 + j], coef_b[k0 + j], dts[j] = a_last, b_last, dt
+            dts[j] = dt = t_next - t_last
+            coef_a[k0 + j], coef_b[k0 + j] = noise.coefficients(dt)
             t_last = t_next
     pv = np.zeros(N_PV)
     pv[PV_THRUST], pv[PV_TILT], pv[PV_U_APPLIED] = pipe._prev_thrust_norm, pipe._prev_tilt_factor, pipe._prev_u_applied_n
@@ -219,7 +215,7 @@ def fly_stretch(flight: object, k0: int, k1: int) -> int:
     sim._thrust_norm_sp = float(pv[PV_THRUST_SP])
     if noise_on and done:  # the noise process as plan() leaves it after the last period flown
         noise._last_time_s = (ticks0 + done * n_phys) * sim.dt_s
-        noise._coef_dt, noise._coef_a, noise._coef_b = dts[done - 1], coef_a[k - 1].copy(), coef_b[k - 1].copy()
+        noise.coefficients(dts[done - 1])
     pipe._prev_thrust_norm, pipe._prev_tilt_factor = float(pv[PV_THRUST]), float(pv[PV_TILT])
     pipe._prev_u_applied_n = float(pv[PV_U_APPLIED])
     pipe.liftoff.force_n = float(pv[PV_LIFTOFF])

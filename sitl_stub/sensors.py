@@ -168,6 +168,7 @@ class EstimatorNoise:
         self._last_time_s: float | None = None
         self._coef_dt = -1.0
         self._coef_a = self._coef_b = self._sigma
+        self._coef_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def errors(self) -> np.ndarray:
@@ -183,10 +184,8 @@ class EstimatorNoise:
         else:
             dt = time_s - self._last_time_s
             if dt > 0.0:
-                if dt != self._coef_dt:  # the coefficients of the last sample period are reused
-                    a = np.exp(-dt / self._tau)
-                    self._coef_dt, self._coef_a, self._coef_b = dt, a, self._sigma * np.sqrt(1.0 - a * a)
-                self._state = self._coef_a * self._state + self._coef_b * self._rng.standard_normal(15)
+                a, b = self.coefficients(dt)
+                self._state = a * self._state + b * self._rng.standard_normal(15)
         self._last_time_s = time_s
         return self._state
 
@@ -209,10 +208,25 @@ class EstimatorNoise:
         self._last_time_s = time_s
         if dt <= 0.0:
             return NOISE_HOLD, self._zeros, self._zeros, self._zeros
-        if dt != self._coef_dt:
-            a = np.exp(-dt / self._tau)
-            self._coef_dt, self._coef_a, self._coef_b = dt, a, self._sigma * np.sqrt(1.0 - a * a)
-        return NOISE_ADVANCE, self._coef_a, self._coef_b, self._rng.standard_normal(15)
+        a, b = self.coefficients(dt)
+        return NOISE_ADVANCE, a, b, self._rng.standard_normal(15)
+
+    def coefficients(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(a, b)`` of a step of ``dt_s`` seconds: ``a = exp(-dt / tau)``, ``b = sigma sqrt(1 - a^2)``.
+
+        Kept per interval: sample times on the physics grid give a handful of distinct float
+        intervals (12 over a 16 s flight at 100 Hz), each computed once (the same values).
+        """
+        if dt_s != self._coef_dt:
+            coef = self._coef_cache.get(dt_s)
+            if coef is None:
+                a = np.exp(-dt_s / self._tau)
+                coef = (a, self._sigma * np.sqrt(1.0 - a * a))
+                if len(self._coef_cache) >= 64:
+                    self._coef_cache.clear()
+                self._coef_cache[dt_s] = coef
+            self._coef_dt, (self._coef_a, self._coef_b) = dt_s, coef
+        return self._coef_a, self._coef_b
 
     @property
     def state(self) -> np.ndarray:
