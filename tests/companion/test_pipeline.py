@@ -278,3 +278,43 @@ def test_the_one_call_dob_step_equals_the_dob_stepped_between_the_kernels(mode):
     assert any(o.observer_active for o in outs) and not all(o.observer_active for o in outs)
     assert fused.compensator.bridged_ticks == split.compensator.bridged_ticks > 0
     assert fused.compensator.raw_estimate_n == split.compensator.raw_estimate_n
+
+
+@settings(deadline=None, max_examples=60)
+@given(st.tuples(*[st.floats(-3.0, 3.0)] * 6), st.floats(-0.4, 0.4), st.floats(-0.4, 0.4), st.floats(-3.2, 3.2),
+       st.floats(-2.0, 2.0), st.floats(0.3, 0.7), st.booleans())
+def test_the_compiled_step_equals_its_parts_run_in_python(pv, roll, pitch, yaw, correction, hover, active):
+    # GIVEN a sample (NED position/velocity, attitude), a reference and a compensator's output
+    from companion.control import step_kernel as sk
+    from companion.control.baseline import PaperState
+    from companion.control.compensators import LiftoffAssist
+    from companion.control.pipeline import config_for_mode
+
+    pipe = ControlPipeline(config_for_mode("cdob"))
+    q = frames.euler_to_quat_float(roll, pitch, yaw)
+    sample = tuple(f32(v) for v in (*pv, *q))
+    ref = Reference((0.5, -0.2, 1.0), (0.1, 0.0, -0.1), (0.0, 0.2, 0.1), yaw_rad=1.0)
+    r, o = sk.pack_reference(ref, np.zeros(sk.N_REF)), np.zeros(sk.N_OUT)
+    # WHEN the compiled halves run
+    sk.front_kernel(pipe._params, r, o, *sample)
+    sk.back_kernel(pipe._params, r, o, correction, hover, 0.01, active, True, 0.7, 0.3)
+    # THEN they give what the component classes give in Python, to the last bit (this also
+    # catches a stale compiled cache of a component)
+    pn, pe, pd, vn, ve, vd, qw, qx, qy, qz = sample
+    norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    e = frames.quat_to_euler_float(*frames.q_sandwich_components(qw / norm, qx / norm, qy / norm, qz / norm))
+    cmd = pipe.baseline.step(PaperState(frames.ned_to_enu_float(pn, pe, pd), frames.ned_to_enu_float(vn, ve, vd), *e),
+                             ref)
+    assert (o[sk.O_U_BAR], o[sk.O_PHI], o[sk.O_THETA]) == (cmd.u_bar_n, cmd.roll_sp_rad, cmd.pitch_sp_rad)
+    assert tuple(o[sk.O_EX:sk.O_EVZ + 1]) == cmd.e_pos_m + cmd.e_vel_m_s
+    lift = LiftoffAssist(pipe.liftoff.params, weight_n=pipe.liftoff.weight_n, force_n=0.7)
+    assist = lift.update(0.01, on_ground=not active, enabled=True, height_below_ref_m=1.0 + pd, vz_m_s=-vd)
+    u1 = cmd.u_bar_n - correction + assist - 0.3
+    model = pipe.thrust_model.with_hover_thrust(hover)
+    tc = model.command(u1 / (math.cos(cmd.roll_sp_rad) * math.cos(cmd.pitch_sp_rad)))
+    s = frames.q_sandwich_components(*frames.euler_to_quat_float(cmd.roll_sp_rad, cmd.pitch_sp_rad, ref.yaw_rad))
+    sn = math.sqrt(s[0] * s[0] + s[1] * s[1] + s[2] * s[2] + s[3] * s[3])
+    sn = -sn if s[0] < 0.0 else sn
+    assert (o[sk.O_ASSIST], o[sk.O_U1], o[sk.O_THRUST32]) == (assist, u1, f32(tc.thrust_norm))
+    assert tuple(o[sk.O_SW:sk.O_SZ + 1]) == tuple(f32(c / sn) for c in s)
+    assert o[sk.O_THRUST_N] == model.norm_to_newtons(f32(tc.thrust_norm))
