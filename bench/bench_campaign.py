@@ -7,7 +7,8 @@ workers, with the previous run's plans in the cache (``lab.plan_cache``); the si
 per second while flying (box and no-box flights per second of the task phase, which overlaps
 perception and plans since the tasks are streamed); and the scaling figure proper: the same
 prepared tasks (perception done beforehand) flown on warm workers, runs per second. Also the
-single in-process flight's wall time (16 s of flight, conventional DOB, one process).
+single in-process flight's wall time (16 s of flight, conventional DOB, one process), with the
+compiled loop (``lab.compiled_loop``) and every step in Python, alternating, and their ratio.
 """
 
 from __future__ import annotations
@@ -30,12 +31,16 @@ def run(quick: bool) -> list[Row]:
 
     rows: list[Row] = []
     simulate_payload_hover(duration_s=0.1)
-    walls = []
-    for _ in range(3 if quick else 7):
-        t0 = time.perf_counter()
-        simulate_payload_hover(duration_s=16.0, t_grasp_s=3.5, t_release_s=13.5)
-        walls.append(time.perf_counter() - t0)
-    rows.append(Row(BENCH, "one in-process flight, 16 s, cdob (median)", 1000.0 * statistics.median(walls), "ms"))
+    walls: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(3 if quick else 7):  # alternating, so both see the same machine
+        for compiled in (True, False):
+            t0 = time.perf_counter()
+            simulate_payload_hover(duration_s=16.0, t_grasp_s=3.5, t_release_s=13.5, compiled=compiled)
+            walls[compiled].append(time.perf_counter() - t0)
+    fast, slow = statistics.median(walls[True]), statistics.median(walls[False])
+    rows.append(Row(BENCH, "one in-process flight, 16 s, cdob (median)", 1000.0 * fast, "ms"))
+    rows.append(Row(BENCH, "  the same flight, every step in Python (median)", 1000.0 * slow, "ms"))
+    rows.append(Row(BENCH, "  compiled loop speed-up (ratio of medians)", slow / fast, "x"))
     n = 10 if quick else 40
     with tempfile.TemporaryDirectory() as cache:
         # cold: every plan synthesised (an empty plan cache); warm: the plans read from that cache
