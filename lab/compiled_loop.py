@@ -32,7 +32,7 @@ from sitl_stub.attitude import SP_PITCH, SP_ROLL, SP_THRUST, SP_YAW, quat_to_eul
 from sitl_stub.sensors import E_ACC, E_POS, E_Q, E_VEL, NOISE_ADVANCE, NOISE_OFF, estimate_kernel
 from sitl_stub.sim import _kinematics, _run
 
-__all__ = ["eligible", "fly_stretch"]
+__all__ = ["eligible", "fly_stretch", "sequence_feedforward"]
 
 # The pipeline's bookkeeping in the loop (pv): what was sent, the lift-off assist, dropped samples.
 PV_THRUST, PV_TILT, PV_U_APPLIED, PV_LIFTOFF, PV_DROPPED_RUN, PV_QW, PV_QX, PV_QY, PV_QZ, PV_THRUST_SP, N_PV = range(11)
@@ -45,6 +45,25 @@ _CNT_NAMES = ("accepted", "duplicate", "reordered", "time_jump", "implausible", 
 DONE, FLAGS, BAD_SETPOINT, BAD_INPUT = 0, 1, 2, 3
 
 
+def sequence_feedforward(k, k_grasp, k_release, lead, ff_g, ff_r):
+    """``d_f`` (N) of the feed-forward sequences at control step ``k`` (``lab.inprocess``'s module
+    docstring: element ``i`` of each is added ``lead`` steps before its event, -1 for none)."""
+    d_f = 0.0
+    if k_grasp >= 0 and ff_g.shape[0]:
+        i = k - k_grasp + lead
+        if 0 <= i < ff_g.shape[0]:
+            d_f += ff_g[i]
+    if k_release >= 0 and ff_r.shape[0]:
+        i = k - k_release + lead
+        if 0 <= i < ff_r.shape[0]:
+            d_f += ff_r[i]
+    return d_f
+
+
+#: :func:`sequence_feedforward` compiled for the loop.
+_sequence_feedforward_kernel = njit(cache=True)(sequence_feedforward)
+
+
 @njit(cache=True)
 def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd, xq, xd, work, dob_out, weight_n,
           lo, hi, input_code, ts_core, max_ticks, ff_g, ff_r, k_grasp, k_release, lead, x, ticks, n_phys, dt_phys, pp,
@@ -53,18 +72,9 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
     """Steps ``k0 .. k1 - 1`` (see the module docstring). Returns ``(next step, ticks, why, DOB flags)``."""
     strap = pay[pl.PL_SHAPE] == float(pl.SHAPE_STRAP)
     nan = math.nan
-    n_g, n_r = ff_g.shape[0], ff_r.shape[0]
     for k in range(k0, k1):
         t = k * ts
-        d_f = 0.0
-        if k_grasp >= 0 and n_g:
-            i = k - k_grasp + lead
-            if 0 <= i < n_g:
-                d_f += ff_g[i]
-        if k_release >= 0 and n_r:
-            i = k - k_release + lead
-            if 0 <= i < n_r:
-                d_f += ff_r[i]
+        d_f = _sequence_feedforward_kernel(k, k_grasp, k_release, lead, ff_g, ff_r)
         for j in range(x.shape[0]):
             xs[k, j] = x[j]
         t_sim = ticks * dt_phys

@@ -448,7 +448,9 @@ class _Flight:
         """:meth:`advance`, step by step in Python."""
         from sitl_stub import dynamics as dyn
 
-        sim, ts, n_ff_g, n_ff_r = self.sim, self.ts, self.ff_g.size, self.ff_r.size
+        from lab.compiled_loop import sequence_feedforward
+
+        sim, ts, sequences = self.sim, self.ts, bool(self.ff_g.size or self.ff_r.size)
         ff_g, ff_r, lead = self.ff_g, self.ff_r, self.lead
         k_grasp, k_release, k_delay, links = self.k_grasp, self.k_release, self.k_delay, self.links
         takeoff_s, start, delta, yaw_rad, still = self.takeoff_s, self.start, self.delta, self.yaw_rad, self.still
@@ -479,15 +481,7 @@ class _Flight:
                 sim.grab(payload_mass_kg)
             if k_release >= 0 and k == k_release + k_delay:
                 sim.release()
-            d_f = 0.0
-            if k_grasp >= 0 and n_ff_g:
-                i = k - k_grasp + lead
-                if 0 <= i < n_ff_g:
-                    d_f += ff_g[i]
-            if k_release >= 0 and n_ff_r:
-                i = k - k_release + lead
-                if 0 <= i < n_ff_r:
-                    d_f += ff_r[i]
+            d_f = sequence_feedforward(k, k_grasp, k_release, lead, ff_g, ff_r) if sequences else 0.0
             if ffs:
                 if values is None:
                     g = k - k_grasp if k_grasp >= 0 else None  # negative before the grasp, as in flight
