@@ -107,8 +107,7 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
             if code == sk.OK_RESYNC:
                 cnt[CNT_RESYNCS] += 1
             thrust32 = o[sk.O_THRUST32]
-            sx, sy = o[sk.O_SX], o[sk.O_SY]
-            tilt = 1.0 - 2.0 * (sx * sx + sy * sy)
+            tilt = o[sk.O_TILT_FACTOR]
             u_applied = o[sk.O_U_APPLIED]
             pv[PV_THRUST] = thrust32
             pv[PV_TILT] = tilt
@@ -129,7 +128,7 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
             rec[k, 7] = thrust32
             rec[k, 9] = 1.0
             # The setpoint, as Simulator.set_attitude_target checks and holds it.
-            w, qx, qy, qz = o[sk.O_SW], sx, sy, o[sk.O_SZ]
+            w, qx, qy, qz = o[sk.O_SW], o[sk.O_SX], o[sk.O_SY], o[sk.O_SZ]
             norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
             if not (math.isfinite(w + qx + qy + qz) and abs(norm - 1.0) <= 0.01
                     and math.isfinite(thrust32) and 0.0 <= thrust32 <= 1.0):

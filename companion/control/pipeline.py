@@ -465,11 +465,11 @@ class ControlPipeline:
             sk.back_kernel(p, r, o, float(cout.correction_n), float(hover), dt, active, enabled, self.liftoff.force_n,
                            d_f)
         (u_bar, phi, theta, ex, ey, ez, _, _, evz, tilt_limited, accel_limited, _, _, _, assist, u1, thrust32, sw, sx,
-         sy, sz, thrust_n, u_applied, thrust_saturated) = o[:sk.O_DT].tolist()
+         sy, sz, thrust_n, u_applied, thrust_saturated, tilt_factor) = o[:sk.O_DT].tolist()
         self.liftoff.force_n = assist
 
         self._prev_thrust_norm = thrust32
-        self._prev_tilt_factor = tilt_factor = 1.0 - 2.0 * (sx * sx + sy * sy)
+        self._prev_tilt_factor = tilt_factor
         self._prev_u_applied_n = u_applied
         self._u_history.append((time_s, u_applied, thrust32 * tilt_factor))
         st[sk.S_LAST_T], st[sk.S_LAST_Z], st[sk.S_LAST_VZ], st[sk.S_STARTED] = t, z_up, vz_up, 1.0

@@ -56,7 +56,7 @@ R_POS, R_VEL, R_ACC, R_YAW, N_REF = 0, 3, 6, 9, 10
 # Outputs.
 (O_U_BAR, O_PHI, O_THETA, O_EX, O_EY, O_EZ, O_EVX, O_EVY, O_EVZ, O_TILT_LIMITED, O_ACCEL_LIMITED, O_Z, O_VZ,
  O_CORRECTION, O_ASSIST, O_U1, O_THRUST32, O_SW, O_SX, O_SY, O_SZ, O_THRUST_N, O_U_APPLIED, O_THRUST_SATURATED,
- O_DT, O_ACTIVE, O_SAMPLE, N_OUT) = range(28)
+ O_TILT_FACTOR, O_DT, O_ACTIVE, O_SAMPLE, N_OUT) = range(29)
 N_OUT += 9  # O_SAMPLE holds the ten float32-rounded sample values (pn, pe, pd, vn, ve, vd, qw, qx, qy, qz)
 
 
@@ -242,6 +242,7 @@ def _back(p, r, o, correction_n, hover_thrust_norm, dt_s, active, enabled, lifto
     o[O_SZ] = sz
     o[O_THRUST_N] = thrust_n
     o[O_U_APPLIED] = thrust_n * tilt_factor
+    o[O_TILT_FACTOR] = tilt_factor
     o[O_THRUST_SATURATED] = 1.0 if clipped != raw else 0.0
 
 
