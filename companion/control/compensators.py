@@ -339,17 +339,6 @@ class DobCompensator:
         """Samples that fell on no new core tick (early by jitter) since the last reset."""
         return int(self._c[_C_HELD])
 
-    def measurement(self, inp: StepInput) -> float:
-        """The signal the plant inverse acts on (acceleration from velocity differences when the
-        telemetry carries none)."""
-        if self._input == "height":
-            return inp.z_m
-        if self._input == "velocity":
-            return inp.vz_m_s
-        if math.isfinite(inp.az_m_s2):
-            return inp.az_m_s2
-        return (inp.vz_m_s - self._c[_C_PREV_VZ]) / inp.dt_s if self._started and inp.dt_s > 0.0 else 0.0
-
     def update(self, inp: StepInput) -> CompensatorOutput:
         """Advance the core to the sample's time, bridging missing ticks (see *Timing*)."""
         d_hat = self.step(inp.time_s, inp.dt_s, inp.z_m, inp.vz_m_s, inp.az_m_s2, inp.u_applied_n, inp.active)
