@@ -594,7 +594,8 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
         release_sent_s=flight.release_sent_s,
         # every session counter (drops of foreign/unsigned packets included) and the stream's own
         stats=dict(vars(st), **flight.stream.stats(), late_samples_skipped=flight.lateness.late,
-                   lateness_rebaselines=flight.lateness.rebaselines),
+                   lateness_rebaselines=flight.lateness.rebaselines,
+                   longest_sample_gap_wall_s=flight.lateness.longest_decode_gap_s),
         pipeline=options.pipeline, signal=flight.signal)
 
 

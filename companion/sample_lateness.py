@@ -77,6 +77,10 @@ class LatenessScreen:
         References taken again after a run of late samples (a changed latency).
     real_time : bool
         Whether the vehicle clock was last measured to run in real time (the screen is acting).
+    longest_decode_gap_s : float
+        The longest companion time between two consecutive samples' decoding, s (0 before the
+        second sample): how long the companion's loop (or the link) was silent at worst. Kept
+        with the screen off too.
     """
 
     def __init__(self, max_lateness_s: float = 0.1, *, resume_after_s: float = 0.1, rate_window_s: float = 1.0,
@@ -99,6 +103,7 @@ class LatenessScreen:
         self.late = 0
         self.rebaselines = 0
         self.real_time = False
+        self.longest_decode_gap_s = 0.0
         self._ref_offset_s = math.nan  # reference (vehicle time - decode time), s
         self._prev_vehicle_s = self._prev_decoded_s = math.nan  # the previous sample's times (late or not), s
         self._late_since: tuple[float, float] | None = None  # (vehicle s, decode s) of the first late sample of this run
@@ -107,11 +112,16 @@ class LatenessScreen:
     def is_late(self, vehicle_time_s: float, decoded_s: float) -> bool:
         """Whether the sample measured at ``vehicle_time_s`` and decoded at ``decoded_s``
         (``time.monotonic()``) is too late to control with. Non-finite times are never late."""
-        if self.max_lateness_s == 0.0 or not math.isfinite(vehicle_time_s + decoded_s):
+        if not math.isfinite(vehicle_time_s + decoded_s):
+            return False
+        dd = decoded_s - self._prev_decoded_s
+        if dd > self.longest_decode_gap_s:
+            self.longest_decode_gap_s = dd
+        if self.max_lateness_s == 0.0:
+            self._prev_decoded_s = decoded_s
             return False
         offset = vehicle_time_s - decoded_s
         dv = vehicle_time_s - self._prev_vehicle_s
-        dd = decoded_s - self._prev_decoded_s
         self._prev_vehicle_s, self._prev_decoded_s = vehicle_time_s, decoded_s
         if not 0.0 < dv <= self.max_vehicle_step_s:  # the first sample, not newer, or a jump: start again
             self._ref_offset_s, self._late_since = offset, None

@@ -67,14 +67,20 @@ async def fly_against_stub(options: FlightOptions, stub: StubSettings = StubSett
                            truth_csv: Path | None = None) -> tuple[FlightResult, str]:
     """Start a stub, fly ``options`` against it, stop it.
 
-    ``options.connect_url`` is replaced by the port the stub speaks to. Returns the flight result
-    and the stub's log text.
+    ``options.connect_url`` is replaced by the port the stub speaks to. Against a lockstep stub the
+    lateness screen is off (``max_sample_lateness_s = 0``): the stub's clock advances only with the
+    companion's setpoints (for ``lockstep_idle_s`` of silence), so no sample can queue behind a
+    stall, and a loaded machine that slows the lockstep clock to about real time must not let the
+    screen's rate guard take it for a real-time one (the flight would then not repeat bit for
+    bit). Returns the flight result and the stub's log text.
     """
     bind_port, companion_port = free_udp_port(), free_udp_port()
     args = stub.args(bind_port, companion_port)
     if truth_csv is not None:
         args += ["--truth-csv", str(truth_csv)]
     opts = dataclasses.replace(options, connect_url=f"udpin:127.0.0.1:{companion_port}")
+    if stub.lockstep:
+        opts = dataclasses.replace(opts, max_sample_lateness_s=0.0)
     proc = StubProcess(args)
     async with proc:
         result = await fly(opts, capture=capture)

@@ -106,6 +106,19 @@ def test_zero_turns_the_screen_off():
     assert not any(screen.is_late(v + (k + 1) * PERIOD_S, d + 1.0) for k in range(50))
 
 
+@pytest.mark.parametrize("max_lateness_s", [0.0, 0.1])
+def test_the_longest_silence_of_the_stream_is_kept_screen_on_or_off(max_lateness_s):
+    # GIVEN a real-time stream with at most 2 ms of jitter (seed 8)
+    screen, rng = LatenessScreen(max_lateness_s=max_lateness_s), random.Random(8)
+    _, (v, d) = _stream(screen, rng, 0.0, 300, jitter_s=0.002)
+    assert 0.0 < screen.longest_decode_gap_s < 0.013  # one period, give or take the jitter
+    # WHEN the companion is silent for 0.7 s, then decodes the queue
+    for k in range(70):
+        screen.is_late(v + (k + 1) * PERIOD_S, d + 0.7 + k * 1e-4)
+    # THEN the longest gap between two decoded samples is that silence
+    assert screen.longest_decode_gap_s == pytest.approx(0.7)
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"max_lateness_s": -0.1}, "max_lateness_s"),
     ({"max_lateness_s": float("nan")}, "max_lateness_s"),

@@ -53,7 +53,7 @@ def test_readme_two_terminal_idob_example_grasps_with_the_feedforward(tmp_path, 
         proc = _companion(port, out, "--dob", "idob", "--image", str(PHOTO))
         stdout, stderr = proc.communicate(timeout=240)
     # THEN it exits 0 having delivered the box with the certified feed-forward
-    assert proc.returncode == 0, stderr[-3000:]
+    assert proc.returncode == 0, stdout[-1500:] + stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["final_phase"] == "done" and m["grasped"] is True and m["delivered"] is True
     assert m["feedforward_used"] is True, m["plan"]

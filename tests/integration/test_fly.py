@@ -35,6 +35,14 @@ def _fly(mode: str, stub: StubSettings, **opts):
     return asyncio.run(fly_against_stub(options, stub))[0]
 
 
+def _why(r) -> dict:
+    """What a failed assertion on a flight prints: how it ended and how the machine treated it
+    (a starved companion shows as late samples and a long silence between decoded samples)."""
+    keys = ("late_samples_skipped", "lateness_rebaselines", "longest_sample_gap_wall_s", "setpoints_held",
+            "link_losses")
+    return {"phase": r.phase, "reason": r.reason, **{k: r.stats.get(k) for k in keys}}
+
+
 @pytest.mark.parametrize("seed", [3, 11])
 def test_no_dob_crashes_as_the_papers_case_1(seed):
     # GIVEN the paper's baseline controller with no disturbance compensation and a 0.5 kg box
@@ -43,7 +51,7 @@ def test_no_dob_crashes_as_the_papers_case_1(seed):
     # THEN the drone sinks to the floor after the grasp: a crash, the mission aborted
     assert r.crashed
     assert r.metrics["min_z_m"] < 0.1
-    assert r.phase == "crashed"
+    assert r.phase == "crashed", _why(r)
 
 
 @pytest.mark.parametrize("seed", [3, 11])
@@ -52,7 +60,7 @@ def test_conventional_dob_holds_altitude_through_grasp_and_release(seed):
     r = _fly("cdob", StubSettings(seed=seed, payload_mass_kg=BOX_KG))
     m = r.metrics
     # THEN the mission completes, the dip stays small, and the peaks are recorded
-    assert r.phase == "done" and not r.crashed
+    assert r.phase == "done" and not r.crashed, _why(r)
     # issue target 0.95 m; measured 0.965 m (seed 3), 0.974 m (seed 11) with the velocity DOB `--dob cdob` flies
     assert m["min_z_m"] >= 0.90
     assert 0.01 < m["peak_err_grasp_m"] < 0.08
@@ -60,6 +68,7 @@ def test_conventional_dob_holds_altitude_through_grasp_and_release(seed):
     # and the estimate converges to the box's weight while it is carried
     rec = r.record
     carry = (rec["t_mission_s"] > 11.0) & (rec["t_mission_s"] < 14.5)
+    assert np.isfinite(rec["d_hat_n"][carry]).all(), _why(r)  # lockstep: every sample stepped
     assert np.mean(rec["d_hat_n"][carry]) == pytest.approx(-BOX_KG * 9.81, rel=0.1)
 
 
@@ -67,7 +76,7 @@ def test_px4_style_hover_thrust_estimator_flies_the_mission():
     # GIVEN PX4's way: hover-thrust estimator plus the vertical-velocity integrator
     r = _fly("hte", StubSettings(seed=3, payload_mass_kg=BOX_KG))
     # THEN it completes the mission, with much larger peaks than the DOB
-    assert r.phase == "done" and not r.crashed
+    assert r.phase == "done" and not r.crashed, _why(r)
     assert r.metrics["peak_err_grasp_m"] > 0.2
     assert np.isfinite(r.metrics["peak_err_release_m"])
 
@@ -79,7 +88,7 @@ def test_lockstep_flights_repeat_bit_for_bit():
     # THEN the recorded state and estimates are identical
     assert len(a.record) == len(b.record)
     for name in ("z_m", "d_hat_n", "thrust_norm"):
-        assert np.array_equal(a.record[name], b.record[name]), name
+        assert np.array_equal(a.record[name], b.record[name]), (name, _why(a), _why(b))
 
 
 def test_conventional_dob_completes_with_loss_and_latency():
@@ -88,7 +97,7 @@ def test_conventional_dob_completes_with_loss_and_latency():
                         extra_args=("--loss", "0.1", "--latency-ms", "20", "--jitter-ms", "5"))
     r = _fly("cdob", stub)
     # THEN the mission still completes without a crash
-    assert r.phase == "done", r.reason
+    assert r.phase == "done", _why(r)
     assert not r.crashed
     assert r.metrics["min_z_m"] > 0.85
 
@@ -99,7 +108,7 @@ def test_link_cut_is_detected_and_offboard_not_resumed():
     t0 = time.monotonic()
     r = _fly("cdob", stub)
     # THEN the companion reported the loss, stopped commanding, and handed back (default policy hold)
-    assert r.phase == "handed_back", (r.phase, r.reason)
+    assert r.phase == "handed_back", _why(r)
     assert "offboard not resumed" in r.reason or "left OFFBOARD" in r.reason
     assert r.stats["link_losses"] >= 1
     # the last control step came at the cut; nothing was flown by the companion after it
@@ -117,7 +126,7 @@ def test_real_time_60_s_flight_streams_setpoints_without_gaps(tmp_path):
     mission = MissionConfig(grasp_time_s=5.0, release_time_s=15.0, land_time_s=55.0)
     stub = StubSettings(lockstep=False, seed=6, payload_mass_kg=BOX_KG)
     r = _fly("cdob", stub, mission=mission, tlog_path=str(tmp_path / "flight.tlog"))
-    assert r.phase == "done" and not r.crashed
+    assert r.phase == "done" and not r.crashed, _why(r)
     # THEN the companion answered every telemetry sample with a setpoint, each within 50 ms of reading
     # it (companion's own tlog). Wall-clock gaps between setpoints are not asserted: on a loaded
     # machine the simulator itself is descheduled and its telemetry pauses; that is not the
@@ -219,7 +228,7 @@ def test_a_stall_of_the_companions_loop_is_not_flown_as_a_burst(tmp_path):
     stub = StubSettings(lockstep=False, seed=6, payload_mass_kg=BOX_KG)
     r = asyncio.run(fly_against_stub(options, stub, capture=capture, truth_csv=truth_csv))[0]
     # THEN the telemetry queued meanwhile is answered with the held setpoint, not controlled with
-    assert r.phase == "done" and not r.crashed
+    assert r.phase == "done" and not r.crashed, _why(r)
     assert r.stats["late_samples_skipped"] >= 30, r.stats
     d = r.record.data
     t, dropped = np.asarray(d["time_s"]), np.asarray(d["dropped"]) != 0
