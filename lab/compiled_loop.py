@@ -26,6 +26,7 @@ import math
 import numpy as np
 from numba import njit
 
+from companion.control import robust_quiet as rq_
 from companion.control import step_kernel as sk
 from sitl_stub import payload as pl
 from sitl_stub.attitude import SP_PITCH, SP_ROLL, SP_THRUST, SP_YAW, quat_to_euler_kernel
@@ -41,8 +42,10 @@ CNT_ACCEPTED, CNT_DUPLICATE, CNT_REORDERED, CNT_TIME_JUMP, CNT_IMPLAUSIBLE, CNT_
 _COUNT_OF = {sk.DROPPED_DUPLICATE: CNT_DUPLICATE, sk.DROPPED_REORDERED: CNT_REORDERED,
              sk.DROPPED_TIME_JUMP: CNT_TIME_JUMP, sk.DROPPED_IMPLAUSIBLE: CNT_IMPLAUSIBLE}
 _CNT_NAMES = ("accepted", "duplicate", "reordered", "time_jump", "implausible", "resyncs")
-# Why the loop stopped.
-DONE, FLAGS, BAD_SETPOINT, BAD_INPUT = 0, 1, 2, 3
+# Why the loop stopped: the stretch flown; after a step with the DOB's flags; a bad setpoint or
+# DOB input; before a step outside the robust feed-forward's packed phase; before a step at which
+# its value is not zero (flying a common start); after a step its own observe must see.
+DONE, FLAGS, BAD_SETPOINT, BAD_INPUT, OUT_OF_PHASE, VALUE, OBSERVE = range(7)
 
 
 def sequence_feedforward(k, k_grasp, k_release, lead, ff_g, ff_r):
@@ -68,13 +71,28 @@ _sequence_feedforward_kernel = njit(cache=True)(sequence_feedforward)
 def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd, xq, xd, work, dob_out, weight_n,
           lo, hi, input_code, ts_core, max_ticks, ff_g, ff_r, k_grasp, k_release, lead, x, ticks, n_phys, dt_phys, pp,
           gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work5, kin, pos, vel, est, max_total_thrust_n,
-          noise_on, noise, rng, coef_a, coef_b, xs, rec, hist):  # pragma: no cover - compiled
+          noise_on, noise, rng, coef_a, coef_b, xs, rec, hist, rq, ideal, corr, flown, cal, rel,
+          shared):  # pragma: no cover - compiled
     """Steps ``k0 .. k1 - 1`` (see the module docstring). Returns ``(next step, ticks, why, DOB flags)``."""
     strap = pay[pl.PL_SHAPE] == float(pl.SHAPE_STRAP)
     nan = math.nan
+    robust = rq.shape[0] > 0
+    has_g = k_grasp >= 0
     for k in range(k0, k1):
         t = k * ts
         d_f = _sequence_feedforward_kernel(k, k_grasp, k_release, lead, ff_g, ff_r)
+        g_k = k - k_grasp  # the feed-forward's steps since the grasp and the release commands (-1: none)
+        r_k = k - k_release if 0 <= k_release <= k else -1
+        if robust:
+            if not rq_.in_phase(rq, has_g, g_k, r_k):
+                return k, ticks, OUT_OF_PHASE, 0
+            v = rq_.quiet_value(rq, ideal, corr, flown, has_g, g_k, r_k)
+            if shared:
+                if v != 0.0:
+                    rq[rq_.Q_PEND_VALUE] = v
+                    return k, ticks, VALUE, 0
+            else:
+                d_f += v
         for j in range(x.shape[0]):
             xs[k, j] = x[j]
         t_sim = ticks * dt_phys
@@ -144,18 +162,34 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
             pv[PV_QY] = qy
             pv[PV_QZ] = qz
             pv[PV_THRUST_SP] = thrust32
+        observed = False  # a step the robust feed-forward's own observe must see (after the period)
+        if robust:
+            rq[rq_.Q_LAST_T] = t_sim
+            if valid:
+                vz_up = -o[sk.O_SAMPLE + 5]
+                active = o[sk.O_ACTIVE] != 0.0
+                if not rq_.quiet_observe(rq, g_k, r_k, t_sim, vz_up, o[sk.O_U_APPLIED], active, cal, rel):
+                    observed = True
+                    rq[rq_.Q_PEND_T], rq[rq_.Q_PEND_VZ], rq[rq_.Q_PEND_UA] = t_sim, vz_up, o[sk.O_U_APPLIED]
+                    rq[rq_.Q_PEND_ACTIVE] = 1.0 if active else 0.0
         # The period: physics, then the estimate at its end.
         _run(x, n_phys, ticks, dt_phys, pp, gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work5)
         ticks += n_phys
         _kinematics(x, kin)
         if noise_on:
-            estimate_kernel(NOISE_ADVANCE, noise, coef_a[k], coef_b[k], rng.standard_normal(15), kin, pos, vel, acc,
-                            est)
+            estimate_kernel(NOISE_ADVANCE, noise, coef_a[k - k0], coef_b[k - k0], rng.standard_normal(15), kin, pos,
+                            vel, acc, est)
         else:
-            estimate_kernel(NOISE_OFF, noise, coef_a[k], coef_b[k], coef_a[k], kin, pos, vel, acc, est)
+            estimate_kernel(NOISE_OFF, noise, coef_a[k - k0], coef_b[k - k0], coef_a[k - k0], kin, pos, vel, acc, est)
+        if observed:
+            return k + 1, ticks, OBSERVE, dob_flags if valid else 0
         if valid and dob_flags:
             return k + 1, ticks, FLAGS, dob_flags
     return k1, ticks, DONE, 0
+
+
+#: The robust feed-forward's arrays of a stretch without one (empty: the loop skips that part).
+_NO_FF = (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((3, 0)), np.zeros(0))
 
 
 def eligible(flight: object) -> bool:
@@ -171,9 +205,16 @@ def eligible(flight: object) -> bool:
     return abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1 and sim._remainder_steps == 0.0
 
 
-def fly_stretch(flight: object, k0: int, k1: int) -> int:
-    """Fly steps ``k0 .. k1 - 1`` of ``flight`` in the compiled loop (see the module docstring);
-    returns the step it stopped before (``k1``, or earlier after finishing a DOB step's flags).
+def fly_stretch(flight: object, k0: int, k1: int, ff: object = None, packed: np.ndarray | None = None,
+                shared: bool = False) -> tuple[int, list[float] | None]:
+    """Fly steps ``k0 .. k1 - 1`` of ``flight`` in the compiled loop (see the module docstring).
+
+    ``ff`` is a robust feed-forward (``RobustFeedforward``) quiet at ``k0``, ``packed`` its state
+    there (:func:`companion.control.robust_quiet.pack`); flying a common start (``shared``), the
+    stretch stops before a step at which its value is not zero. Returns the step it stopped
+    before (``k1``, or earlier: after a DOB step's flags or a step the feed-forward had to
+    observe itself, before a step out of its quiet phase) and, if it stopped for the
+    feed-forward's value, that value (as ``[value]``, else None).
 
     Raises
     ------
@@ -188,21 +229,22 @@ def fly_stretch(flight: object, k0: int, k1: int) -> int:
     if f.still is not pipe._ref_of:  # type: ignore[attr-defined]
         sk.pack_reference(f.still, pipe._ref)  # type: ignore[attr-defined]
         pipe._ref_of = f.still  # type: ignore[attr-defined]
-    # The noise coefficients each period's sample will use (EstimatorNoise.plan's, period by period).
+    # The noise coefficients each period's sample will use (EstimatorNoise.plan's, period by period:
+    # the same float intervals, each interval's coefficients computed once).
     m = k1 - k0
-    coef_a = np.zeros((k1, 15))
-    coef_b = np.zeros((k1, 15))
     noise_on = noise._enabled and noise._last_time_s is not None
     if noise._enabled and not noise_on:
         raise RuntimeError("the estimate must be taken once before a compiled stretch")
-    t_last = noise._last_time_s
-    dts = [0.0] * m
     if noise_on:
-        for j in range(m):
-            t_next = (sim._ticks + (j + 1) * n_phys) * sim.dt_s
-            dts[j] = dt = t_next - t_last
-            coef_a[k0 + j], coef_b[k0 + j] = noise.coefficients(dt)
-            t_last = t_next
+        t_next = (sim._ticks + np.arange(1, m + 1) * n_phys) * sim.dt_s
+        dts = np.diff(t_next, prepend=noise._last_time_s)
+        uniq, which = np.unique(dts, return_inverse=True)
+        table = [noise.coefficients(float(dt)) for dt in uniq]
+        coef_a = np.array([a for a, _ in table])[which]
+        coef_b = np.array([b for _, b in table])[which]
+    else:
+        dts = np.zeros(m)
+        coef_a = coef_b = np.zeros((m, 15))
     pv = np.zeros(N_PV)
     pv[PV_THRUST], pv[PV_TILT], pv[PV_U_APPLIED] = pipe._prev_thrust_norm, pipe._prev_tilt_factor, pipe._prev_u_applied_n
     pv[PV_LIFTOFF], pv[PV_DROPPED_RUN] = pipe.liftoff.force_n, pipe._dropped_run
@@ -211,12 +253,17 @@ def fly_stretch(flight: object, k0: int, k1: int) -> int:
     rec = np.empty((k1, 10))
     hist = np.empty((k1, 3))
     ticks0 = sim._ticks
+    if ff is None:
+        rq, ideal, corr, flown, cal, rel = _NO_FF
+    else:
+        rq, ideal, corr, flown = packed, ff._ideal_arr, ff._corr, ff._flown  # type: ignore[attr-defined]
+        cal, rel = np.empty((3, m)), np.empty(m)
     k, ticks, why, dob_flags = _loop(
         k0, k1, f.ts, pipe._params, pipe._screen_state, pipe._ref, pipe._out, pv, cnt, comp.hover_thrust_norm,
         *comp.kernel_args(), f.ff_g, f.ff_r, f.k_grasp, f.k_release, f.lead, sim._x, ticks0, n_phys, sim.dt_s, sim._pp,
         sim._gains, sim._sp, sim._armed, sim._pay, sim._box, sim._wind, sim._flags, sim._acc, sim._f_cmd, sim._work,
         sim._kin, sim._pos_view, sim._vel_view, sim._est, sim._max_total_thrust_n, noise_on, noise.state, noise._rng,
-        coef_a, coef_b, f.xs, rec, hist)
+        coef_a, coef_b, f.xs, rec, hist, rq, ideal, corr, flown, cal, rel, shared)
     # The Python objects as the Python loop would have left them after step k - 1.
     done = k - k0
     sim._ticks = ticks
@@ -224,7 +271,7 @@ def fly_stretch(flight: object, k0: int, k1: int) -> int:
     sim._thrust_norm_sp = float(pv[PV_THRUST_SP])
     if noise_on and done:  # the noise process as plan() leaves it after the last period flown
         noise._last_time_s = (ticks0 + done * n_phys) * sim.dt_s
-        noise.coefficients(dts[done - 1])
+        noise.coefficients(float(dts[done - 1]))
     pipe._prev_thrust_norm, pipe._prev_tilt_factor = float(pv[PV_THRUST]), float(pv[PV_TILT])
     pipe._prev_u_applied_n = float(pv[PV_U_APPLIED])
     pipe.liftoff.force_n = float(pv[PV_LIFTOFF])
@@ -238,10 +285,16 @@ def fly_stretch(flight: object, k0: int, k1: int) -> int:
         rows_hist = hist[k0:k][valid_rows]
         pipe._u_history.extend(map(tuple, rows_hist[-pipe._u_history.maxlen:].tolist()))
     f.rows.extend(rec[k0:k].tolist())
-    if why == FLAGS:
+    if ff is not None:
+        rq_.absorb(ff, rq, cal, rel, stepped=k > k0 or why == VALUE)  # type: ignore[arg-type]
+    if why in (FLAGS, OBSERVE) and dob_flags:
         comp.end(int(dob_flags), float(pipe._screen_state[sk.S_LAST_VZ]))
     elif why == BAD_INPUT:
         comp.end(int(dob_flags), math.nan)  # raises, as the Python step does
     elif why == BAD_SETPOINT:
         raise ValueError(f"the pipeline produced a setpoint the simulator refuses at step {k}")
-    return k
+    if why == OBSERVE:  # the step the feed-forward decides on: its own observe, as the Python loop calls it
+        ff.observe(*rq_.pending(rq))  # type: ignore[union-attr]
+    if why == VALUE:
+        return k, [float(rq[rq_.Q_PEND_VALUE])]
+    return k, None

@@ -20,7 +20,7 @@ import copy
 import dataclasses
 import heapq
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Collection, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from companion import frames
 from companion.control.baseline import Reference
 from companion.control.pipeline import ControlPipeline, PipelineConfig, VehicleSample
+from companion.control.robust import RobustFeedforward
 
 __all__ = ["OfflineResult", "simulate_payload_hover", "simulate_payload_hovers", "min_jerk"]
 
@@ -425,27 +426,47 @@ class _Flight:
         first step, already asked. Flying the common start (``shared`` True) the loop stops before
         a step at which any value is not zero and returns the values asked at that step (else None).
 
-        Stretches with no feed-forward object and no event are flown by :mod:`lab.compiled_loop`
-        when the flight allows it (the same steps, value for value); the rest step by step here.
+        Stretches with no event are flown by :mod:`lab.compiled_loop` when the flight allows it (the
+        same steps, value for value): with no feed-forward object, or one robust feed-forward in a
+        quiet phase (:mod:`companion.control.robust_quiet`); the rest step by step here.
         """
-        if not ffs and self.compiled:
+        if self.compiled and (not ffs or len(ffs) == 1 and isinstance(ffs[0], RobustFeedforward)):
+            from companion.control import robust_quiet
             from lab import compiled_loop
 
+            ff = ffs[0] if ffs else None
             events = {k + self.k_delay for k in (self.k_grasp, self.k_release) if k >= 0}
+            if ff is not None:  # its phases change at the commands
+                events |= {k for k in (self.k_grasp, self.k_release) if k >= 0}
+            quiet = None if ff is None else (lambda k: robust_quiet.is_quiet(ff, k, self.k_grasp, self.k_release))
+            comp = self.pipeline.compensator
             k = self.k
             while k < k_end:
-                if k in events or not self.pipeline.compensator.started:
-                    self._advance_python(k + 1, payload_mass_kg, ffs, shared=shared, first_values=first_values)
+                packed = None
+                if ff is not None and first_values is None and k not in events and comp.started:
+                    packed = robust_quiet.pack(ff, k, self.k_grasp, self.k_release)
+                if k in events or not comp.started or first_values is not None or (ff is not None and packed is None):
+                    # Python steps: this one, and while the feed-forward decides (until it is quiet again)
+                    values = self._advance_python(k_end if ff is not None else k + 1, payload_mass_kg, ffs,
+                                                  shared=shared, first_values=first_values, until=quiet, events=events)
+                    first_values = None
+                    if values is not None:
+                        return values
                     k = self.k
                 else:
-                    k = compiled_loop.fly_stretch(self, k, min([e for e in events if e > k] + [k_end]))
+                    k, values = compiled_loop.fly_stretch(self, k, min([e for e in events if e > k] + [k_end]), ff,
+                                                          packed, shared)
                     self.k = k
+                    if values is not None:
+                        return values
             return None
         return self._advance_python(k_end, payload_mass_kg, ffs, shared=shared, first_values=first_values)
 
     def _advance_python(self, k_end: int, payload_mass_kg: float | None, ffs: Sequence[object], *, shared: bool,
-                        first_values: Sequence[float] | None = None) -> list[float] | None:
-        """:meth:`advance`, step by step in Python."""
+                        first_values: Sequence[float] | None = None, until: Callable[[int], bool] | None = None,
+                        events: Collection[int] = ()) -> list[float] | None:
+        """:meth:`advance`, step by step in Python; after the first step, stops before a step in
+        ``events`` or one at which ``until(k)`` holds (with the compensator started)."""
         from sitl_stub import dynamics as dyn
 
         from lab.compiled_loop import sequence_feedforward
@@ -467,7 +488,12 @@ class _Flight:
         # The estimate at the next step: flying a period returns it; measuring again at the same
         # time (a flight resumed, or copied, between two steps) draws nothing and gives the same.
         est = measure().tolist() if links is None else None
+        k_first = self.k
+        comp = self.pipeline.compensator
         for k in range(self.k, k_end):
+            if until is not None and k > k_first and (k in events or comp.started and until(k)):
+                k_end = k
+                break
             t = k * ts
             if takeoff_s is not None and t < takeoff_s:
                 s, ds, dds = min_jerk(t, takeoff_s)

@@ -33,7 +33,7 @@ import numpy as np
 from mavkit.config import check_ranges, param
 from mavkit.constants import GRAVITY_M_S2
 
-__all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams",
+__all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams", "calibration_math", "residual_math",
            "feedforward_harm", "threshold_for_false_alarm_rate"]
 
 
@@ -114,6 +114,32 @@ def threshold_for_false_alarm_rate(false_alarms_per_10_min: float, params: SyncP
     return float(chi2.isf(alpha / n_templates, 1))
 
 
+def residual_math(t_prev_s: float, vz_prev_m_s: float, lagged_n: float, sent_n: float, time_s: float,
+                  vz_m_s: float, mass_kg: float, tau_s: float, weight_n: float) -> tuple[float, float]:
+    """One period of :class:`ForceResidual` on floats (``time_s > t_prev_s``, every input finite).
+
+    ``lagged_n`` is the motors' lagged thrust and ``sent_n`` the thrust sent at the previous step
+    (N). Returns ``(residual N over the period, lagged thrust N at its end)``. The class and the
+    compiled quiet steps of :mod:`companion.control.robust_quiet` both run this source.
+    """
+    dt = time_s - t_prev_s
+    a = math.exp(-dt / tau_s) if tau_s > 0 else 0.0
+    # mean lagged thrust over the period (exact for a first-order lag and a held input)
+    frac = (1.0 - a) * tau_s / dt if tau_s > 0 else 1.0
+    mean_thrust = sent_n + (lagged_n - sent_n) * frac
+    lagged = sent_n + (lagged_n - sent_n) * a
+    return mass_kg * (vz_m_s - vz_prev_m_s) / dt - (mean_thrust - weight_n), lagged
+
+
+def calibration_math(n_cal: int, mean_n: float, var_n2: float, residual_n: float,
+                     weight_floor: float) -> tuple[float, float]:
+    """:meth:`OnsetDetector.calibrate`'s running mean (N) and variance (N^2) after its ``n_cal``-th
+    sample (``residual_n``, finite); the weight is ``max(1 / n_cal, weight_floor)``."""
+    w = max(1.0 / n_cal, weight_floor)
+    d = residual_n - mean_n
+    return mean_n + w * d, (1.0 - w) * (var_n2 + w * d * d)
+
+
 class ForceResidual:
     """The external vertical force the vehicle feels, from velocity and the thrust sent.
 
@@ -148,13 +174,8 @@ class ForceResidual:
             return None
         out = None
         if self._t is not None and time_s > self._t:
-            dt = time_s - self._t
-            a = math.exp(-dt / self.tau_s) if self.tau_s > 0 else 0.0
-            # mean lagged thrust over the period (exact for a first-order lag and a held input)
-            frac = (1.0 - a) * self.tau_s / dt if self.tau_s > 0 else 1.0
-            mean_thrust = self._sent_n + (self._thrust_n - self._sent_n) * frac
-            self._thrust_n = self._sent_n + (self._thrust_n - self._sent_n) * a
-            out = self.mass_kg * (vz_m_s - self._vz) / dt - (mean_thrust - self.weight_n)
+            out, self._thrust_n = residual_math(self._t, self._vz, self._thrust_n, self._sent_n, time_s, vz_m_s,
+                                                self.mass_kg, self.tau_s, self.weight_n)
         elif self._t is not None:
             return None
         self._t, self._vz, self._sent_n = float(time_s), float(vz_m_s), float(thrust_sent_n)
@@ -217,6 +238,8 @@ class OnsetDetector:
         idx = np.arange(self._fit + self._lookback + self._window + 1)
         self._templates = [np.interp(idx / lam, np.arange(prof.size), prof, right=prof[-1]) for lam in p.stretches]
         self._energies = [np.cumsum(t * t) for t in self._templates]
+        #: Smallest weight of a calibration sample (``ts_s / calibration_tau_s``).
+        self.weight_floor = self.ts_s / p.calibration_tau_s
         self._mean = 0.0
         self._var = 0.0
         self._n_cal = 0
@@ -241,10 +264,7 @@ class OnsetDetector:
         if not math.isfinite(residual_n):
             return
         self._n_cal += 1
-        w = max(1.0 / self._n_cal, self.ts_s / self.params.calibration_tau_s)
-        d = residual_n - self._mean
-        self._mean += w * d
-        self._var = (1.0 - w) * (self._var + w * d * d)
+        self._mean, self._var = calibration_math(self._n_cal, self._mean, self._var, residual_n, self.weight_floor)
         self._history.append(residual_n)
         del self._history[: max(0, len(self._history) - self._lookback)]
 

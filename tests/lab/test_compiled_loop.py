@@ -95,3 +95,85 @@ def test_the_pipelines_counters_and_memory_agree_after_a_compiled_stretch():
     assert a.sim.time_s == b.sim.time_s and a.sim.attitude_target == b.sim.attitude_target
     np.testing.assert_array_equal(a.sim.measure_array(), b.sim.measure_array())
     assert a.sim._noise._last_time_s == b.sim._noise._last_time_s
+
+
+# ----------------------------------------------------------------------------- robust feed-forward
+def _warehouse_samples() -> list[int]:
+    """Samples of the warehouse world (campaign seed 7) that take the robust layer down its paths:
+    a missed grasp, a strap, a late exponential load, a gusty carry, and the first sample."""
+    dist = load_world(None)
+    worlds = [sample_world(dist, 7, i, t_grasp_s=3.5, t_release_s=13.5) for i in range(80)]
+    picks = [0]
+    for want in (lambda w: w.missed_grasp, lambda w: w.shape == "strap" and not w.missed_grasp,
+                 lambda w: w.shape == "exponential" and w.onset_delay_s > 0.25, lambda w: w.gust_peak_m_s > 0.8):
+        picks.append(next(i for i, w in enumerate(worlds) if want(w) and i not in picks))
+    return picks
+
+
+@pytest.fixture(scope="module")
+def robust_tasks(tmp_path_factory):
+    """(world, plan) of the picked samples, perceived and planned as the campaign does."""
+    from lab.campaign import CampaignSettings, _Perception
+
+    settings = CampaignSettings(out_dir=tmp_path_factory.mktemp("robust"), n=1, seed=7, modes=("cdob", "idob"),
+                                progress=False, figures=False)
+    perception = _Perception(settings)
+    dist = load_world(None)
+    out = {}
+    for i in _warehouse_samples():
+        w = sample_world(dist, 7, i, t_grasp_s=3.5, t_release_s=13.5)
+        out[i] = (w, perception.perceive(7, i, w)[1]["idob"])
+    return out
+
+
+@pytest.mark.parametrize("pick", range(5))
+def test_robust_flights_fly_alike_compiled_or_not(robust_tasks, pick):
+    # GIVEN a warehouse sample's no-box run, cdob box run and robust image-based run (one group)
+    from companion.idob import robust_feedforward
+    from lab.campaign import flight_seed
+
+    i = sorted(robust_tasks)[pick]
+    w, plan = robust_tasks[i]
+    assert plan is not None
+    cfg = config_for_mode("cdob")
+    fly = dict(duration_s=16.0, t_grasp_s=3.5, t_release_s=13.5)
+    runs = {}
+    # WHEN the group is flown with and without the compiled loop
+    for compiled in (True, False):
+        ff = robust_feedforward(plan.feedforward, cfg, kernels=plan.kernels)
+        branches = [(0.0, None), (w.box_mass_kg, None), (w.box_mass_kg, ff)]
+        runs[compiled] = (simulate_payload_hovers(branches, cfg, stub_params_for(w), flight_seed(7, i),
+                                                  compiled=compiled, **fly), ff)
+    # THEN every run is the same flight and the feed-forward took the same decisions at the same times
+    (a, ff_a), (b, ff_b) = runs[True], runs[False]
+    for ra, rb in zip(a, b):
+        assert_same_flight(ra, rb)
+    assert ff_a.summary() == ff_b.summary()
+    assert ff_a.summary()["events"], "the robust layer saw nothing: the sample does not test it"
+    np.testing.assert_array_equal(ff_a._flown, ff_b._flown)
+    assert ff_a.residual.__dict__ == ff_b.residual.__dict__
+    for da, db in ((ff_a.detector, ff_b.detector), *zip(ff_a._rel_detectors.values(), ff_b._rel_detectors.values())):
+        assert (da._n_cal, da._mean, da._var, da._history) == (db._n_cal, db._mean, db._var, db._history)
+    assert ff_a._rel_res == ff_b._rel_res and (ff_a._settle_sum, ff_a._settle_n) == (ff_b._settle_sum, ff_b._settle_n)
+
+
+def test_a_robust_feedforward_is_quiet_only_where_it_decides_nothing(robust_tasks):
+    # GIVEN a fresh robust feed-forward of a sample's plan (grasp command at step 350, release at 1350)
+    from companion.control import robust_quiet
+    from companion.idob import robust_feedforward
+
+    w, plan = robust_tasks[sorted(robust_tasks)[0]]
+    ff = robust_feedforward(plan.feedforward, config_for_mode("cdob"), kernels=plan.kernels)
+    # WHEN its phases are asked THEN the hover before the grasp is quiet, the commands and the grasp
+    # (not yet scaled) are not, and a stretch's packed state is an array only where quiet
+    assert robust_quiet.is_quiet(ff, 100, 350, 1350)
+    assert not robust_quiet.is_quiet(ff, 350, 350, 1350) and not robust_quiet.is_quiet(ff, 1350, 350, 1350)
+    assert not robust_quiet.is_quiet(ff, 400, 350, 1350)
+    assert robust_quiet.pack(ff, 400, 350, 1350) is None
+    assert not robust_quiet.is_quiet(object(), 100, 350, 1350)
+    q = robust_quiet.pack(ff, 100, 350, 1350)
+    assert q.shape == (robust_quiet.N_Q,) and q[robust_quiet.Q_PHASE] == robust_quiet.PRE
+    # and a stretch that flew nothing leaves the object as it was
+    before = (ff._t, ff._g, dict(ff.residual.__dict__), ff.detector._n_cal)
+    robust_quiet.absorb(ff, q, np.empty((3, 0)), np.empty(0), stepped=False)
+    assert (ff._t, ff._g, ff.residual.__dict__, ff.detector._n_cal)[1:] == before[1:]

@@ -1,0 +1,258 @@
+"""The robust feed-forward's quiet steps, compiled (numba), for flights stepped in a compiled loop.
+
+Most steps of a flight with :class:`~companion.control.robust.RobustFeedforward` decide nothing:
+the hover before the grasp command (the grasp detector calibrates), the settled carry (the
+release detectors calibrate, the carried load is averaged), the steps after the release's
+refits, and every step once the hypothesis is dropped or the grasp was missed. There the
+feed-forward's value is a read of its arrays (the ideal under the hypothesis plus the
+correction) and its observation a few running sums. This module runs exactly those steps on a
+packed copy of the object's state, value for value (the residual and calibration arithmetic are
+:func:`companion.control.sync.residual_math` and :func:`~companion.control.sync.calibration_math`,
+the very functions the classes call), and gives every other step back to the object:
+
+* :func:`pack` copies the state into a float array when the object is in a quiet phase at a step
+  (else None); :func:`absorb` writes what the compiled steps changed back into the object;
+* :func:`quiet_value` is :meth:`RobustFeedforward.value` on the packed state;
+* :func:`quiet_observe` is :meth:`RobustFeedforward.observe` of a valid output when the step is
+  quiet, and otherwise changes nothing and returns False: the caller then hands that step's
+  output to the object's own ``observe``.
+
+A phase holds between the grasp and release commands: a caller starts a new stretch (a new
+:func:`pack`) at each of those steps, and :func:`in_phase` says when a step is outside the
+packed phase. The dispatch mirrors ``observe`` (``_carry``, ``_after_release``, ``_monitor``):
+a change there must be made here too; ``tests/lab/test_compiled_loop.py`` flies robust flights
+compiled and in Python and compares every bit.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+from numba import njit
+
+from companion.control.robust import RobustFeedforward
+from companion.control.sync import calibration_math, residual_math
+
+__all__ = ["Seen", "absorb", "in_phase", "is_quiet", "pack", "quiet_observe", "quiet_value"]
+
+_residual = njit(cache=True)(residual_math)
+_calibration = njit(cache=True)(calibration_math)
+
+# Phases (Q_PHASE).
+INERT, PRE, CARRY, POST = 0, 1, 2, 3
+# Packed state: the phase, the last step's time and (g, r) (NaN: None), the residual's state,
+# per detector (grasp, release ramp, release step) its calibration, the carry's average, the
+# monitor's and the release's bounds, the counts of values the stretch appended, the pending step.
+(Q_PHASE, Q_LAST_T, Q_LAST_G, Q_LAST_R, Q_RT, Q_RVZ, Q_RLAG, Q_RSENT, Q_MASS, Q_TAU, Q_WEIGHT,
+ Q_SETTLED, Q_SETTLE_SUM, Q_SETTLE_N, Q_SETTLE_TARGET, Q_BIAS, Q_MON_ON, Q_MON_SKIP, Q_ONSET_SPAN, Q_DET_REFIT,
+ Q_REL_PENDING, Q_KIND_PLAN, Q_REL_UNTIL, Q_NEXT_REL, Q_REL_ONSET_SPAN, Q_N_REL, Q_STEP_MEAN, Q_FIRST,
+ Q_N_REL_OUT, Q_PEND_T, Q_PEND_VZ, Q_PEND_UA, Q_PEND_ACTIVE, Q_PEND_VALUE, Q_DET) = range(35)
+D_N, D_MEAN, D_VAR, D_FLOOR, D_N_OUT, N_D = range(6)  # per detector, from Q_DET + N_D * index
+N_Q = Q_DET + 3 * N_D
+
+
+class Seen(NamedTuple):
+    """What ``RobustFeedforward.observe`` reads of a ``ControlOutput`` (a valid one)."""
+
+    valid: bool
+    vz_m_s: float
+    u_applied_n: float
+    observer_active: bool
+
+
+def _phase(ff: RobustFeedforward, g: int | None, r: int | None) -> int:
+    """The quiet phase of ``ff`` at a step with these (steps since grasp, since release), or -1."""
+    if g is None or not ff.present or ff.faded_at is not None:
+        return INERT
+    if g < 0:
+        return PRE
+    if r is None:
+        return CARRY if ff._scaled else -1
+    return POST if ff.release_detected else -1
+
+
+def _steps(k: int, k_grasp: int, k_release: int) -> tuple[int | None, int | None]:
+    """(g, r) at flight step ``k`` as the in-process loop asks them (None: no such command yet)."""
+    return (k - k_grasp if k_grasp >= 0 else None), (k - k_release if 0 <= k_release <= k else None)
+
+
+def is_quiet(ff: Any, k: int, k_grasp: int, k_release: int) -> bool:
+    """Whether ``ff`` (any feed-forward) is a robust one in a quiet phase at flight step ``k``, away
+    from the grasp and release commands (where a stretch must not start)."""
+    if not isinstance(ff, RobustFeedforward) or k == k_grasp or k == k_release:
+        return False
+    return _phase(ff, *_steps(k, k_grasp, k_release)) >= 0
+
+
+def pack(ff: Any, k: int, k_grasp: int, k_release: int) -> np.ndarray | None:
+    """The packed state of ``ff`` for a stretch starting at flight step ``k`` (None if not quiet there)."""
+    if not is_quiet(ff, k, k_grasp, k_release):
+        return None
+    g, r = _steps(k, k_grasp, k_release)
+    p = ff.p
+    q = np.zeros(N_Q)
+    q[Q_PHASE] = _phase(ff, g, r)
+    q[Q_LAST_T] = ff._t
+    q[Q_LAST_G] = math.nan if ff._g is None else ff._g
+    q[Q_LAST_R] = math.nan if ff._r is None else ff._r
+    res = ff.residual
+    q[Q_RT] = math.nan if res._t is None else res._t
+    q[Q_RVZ], q[Q_RLAG], q[Q_RSENT] = res._vz, res._thrust_n, res._sent_n
+    q[Q_MASS], q[Q_TAU], q[Q_WEIGHT] = res.mass_kg, res.tau_s, res.weight_n
+    for i, det in enumerate(_detectors(ff)):
+        b = Q_DET + N_D * i
+        q[b + D_N], q[b + D_MEAN], q[b + D_VAR], q[b + D_FLOOR] = det._n_cal, det._mean, det._var, det.weight_floor
+    span = ff.stretch * ff.transient_steps + ff._step(p.settle_s)
+    q[Q_SETTLED] = ff.onset + ff.stretch * ff.transient_steps + ff._step(p.settle_s)
+    q[Q_SETTLE_SUM], q[Q_SETTLE_N], q[Q_SETTLE_TARGET] = ff._settle_sum, ff._settle_n, ff._step(p.carry_average_s)
+    q[Q_BIAS] = ff._bias_n
+    q[Q_MON_ON] = 1.0 if p.monitor else 0.0
+    q[Q_MON_SKIP] = 1.0 if (ff._detected_at is None and not ff.late or ff.grasp_pending) else 0.0
+    q[Q_ONSET_SPAN] = ff.onset + span
+    q[Q_DET_REFIT] = -math.inf if ff._detected_at is None else ff._detected_at + ff._step(p.refit_every_s)
+    q[Q_REL_PENDING] = 1.0 if ff.release_pending else 0.0
+    q[Q_KIND_PLAN] = 1.0 if ff.release_kind == "plan" else 0.0
+    q[Q_REL_UNTIL], q[Q_NEXT_REL] = ff._rel_refit_until, ff._next_rel_refit
+    q[Q_REL_ONSET_SPAN] = ff.release_onset + span
+    q[Q_N_REL] = len(ff._rel_res)
+    q[Q_STEP_MEAN] = ff._rel_detectors["step"].mean_n
+    q[Q_FIRST] = ff._first
+    return q
+
+
+def _detectors(ff: RobustFeedforward) -> tuple:
+    return ff.detector, ff._rel_detectors["ramp"], ff._rel_detectors["step"]
+
+
+def absorb(ff: RobustFeedforward, q: np.ndarray, cal: np.ndarray, rel: np.ndarray, stepped: bool) -> None:
+    """Write what a compiled stretch changed in ``q`` (and the values it appended to ``cal`` and
+    ``rel``) back into ``ff``; ``stepped``: whether the stretch flew any step."""
+    if not stepped:
+        return
+    ff._t = float(q[Q_LAST_T])
+    ff._g = None if math.isnan(q[Q_LAST_G]) else int(q[Q_LAST_G])
+    ff._r = None if math.isnan(q[Q_LAST_R]) else int(q[Q_LAST_R])
+    res = ff.residual
+    res._t = None if math.isnan(q[Q_RT]) else float(q[Q_RT])
+    res._vz, res._thrust_n, res._sent_n = float(q[Q_RVZ]), float(q[Q_RLAG]), float(q[Q_RSENT])
+    for i, det in enumerate(_detectors(ff)):
+        b = Q_DET + N_D * i
+        det._n_cal, det._mean, det._var = int(q[b + D_N]), float(q[b + D_MEAN]), float(q[b + D_VAR])
+        n = int(q[b + D_N_OUT])
+        if n:
+            h = det._history
+            h.extend(cal[i, :n].tolist())
+            del h[: max(0, len(h) - det._lookback)]
+    ff._settle_sum, ff._settle_n = float(q[Q_SETTLE_SUM]), int(q[Q_SETTLE_N])
+    n = int(q[Q_N_REL_OUT])
+    if n:
+        ff._rel_res.extend(rel[:n].tolist())
+
+
+def pending(q: np.ndarray) -> tuple[float, Seen]:
+    """The time (s) and output of the step a compiled stretch left to ``observe``."""
+    return float(q[Q_PEND_T]), Seen(True, float(q[Q_PEND_VZ]), float(q[Q_PEND_UA]), bool(q[Q_PEND_ACTIVE]))
+
+
+@njit(cache=True)
+def in_phase(q, has_g, g, r):  # pragma: no cover - compiled
+    """Whether a step with these (g, r) (``r`` < 0: none) belongs to the packed phase."""
+    phase = q[Q_PHASE]
+    if phase == PRE:
+        return has_g and g < 0
+    if phase == CARRY:
+        return r < 0
+    if phase == POST:
+        return r > 0
+    return True
+
+
+@njit(cache=True)
+def quiet_value(q, ideal, corr, flown, has_g, g, r):  # pragma: no cover - compiled
+    """``RobustFeedforward.value(g, r)`` (N) on the packed state (``has_g`` False: g None; r < 0: None)."""
+    q[Q_LAST_G] = g if has_g else math.nan
+    q[Q_LAST_R] = r if r >= 0 else math.nan
+    if not has_g or g < q[Q_FIRST]:
+        return 0.0
+    j = g - int(q[Q_FIRST])
+    out = ideal[j] if 0 <= j < ideal.shape[0] else 0.0
+    if j < corr.shape[0]:
+        out += corr[j]
+    if j < flown.shape[0]:
+        flown[j] = out
+    return out
+
+
+@njit(cache=True)
+def _calibrate(q, cal, i, x):  # pragma: no cover - compiled
+    """``OnsetDetector.calibrate(x)`` of detector ``i``; the value kept for its history."""
+    if not math.isfinite(x):
+        return
+    b = Q_DET + N_D * i
+    n = q[b + D_N] + 1.0
+    q[b + D_N] = n
+    q[b + D_MEAN], q[b + D_VAR] = _calibration(n, q[b + D_MEAN], q[b + D_VAR], x, q[b + D_FLOOR])
+    m = int(q[b + D_N_OUT])
+    cal[i, m] = x
+    q[b + D_N_OUT] = m + 1
+
+
+@njit(cache=True)
+def quiet_observe(q, g, r, t, vz, ua, active, cal, rel):  # pragma: no cover - compiled
+    """``RobustFeedforward.observe(t, output)`` of a valid output, if the step is quiet (True);
+    else nothing changes and False is returned. ``g`` and ``r`` as :func:`quiet_value`'s (the
+    phase's: ``g`` is valid outside the inert phase)."""
+    # the residual (ForceResidual.update), committed only if the step is quiet
+    have = False
+    res = 0.0
+    lag = q[Q_RLAG]
+    update = math.isfinite(t) and math.isfinite(vz) and math.isfinite(ua)
+    if update:
+        t_prev = q[Q_RT]
+        if not math.isnan(t_prev):
+            if t > t_prev:
+                res, lag = _residual(t_prev, q[Q_RVZ], q[Q_RLAG], q[Q_RSENT], t, vz, q[Q_MASS], q[Q_TAU],
+                                     q[Q_WEIGHT])
+                have = True
+            else:
+                update = False
+    phase = q[Q_PHASE]
+    use = have and active and phase != INERT
+    settle_event = False
+    if use and phase == CARRY:
+        if g >= q[Q_SETTLED] and q[Q_SETTLE_N] < q[Q_SETTLE_TARGET] and q[Q_SETTLE_N] + 1.0 == q[Q_SETTLE_TARGET]:
+            settle_event = True  # the carried load's average is complete: RobustFeedforward._carry decides
+        if q[Q_MON_ON] != 0.0 and q[Q_MON_SKIP] == 0.0:
+            if not (g > q[Q_ONSET_SPAN] or g < q[Q_DET_REFIT]):
+                return False     # the monitor compares
+        if settle_event:
+            return False
+    elif use and phase == POST:
+        if q[Q_REL_PENDING] == 0.0:
+            if q[Q_KIND_PLAN] != 0.0 and not (r > q[Q_REL_UNTIL] or r < q[Q_NEXT_REL]):
+                return False     # a release refit
+            if q[Q_MON_ON] != 0.0 and q[Q_MON_SKIP] == 0.0 and q[Q_KIND_PLAN] == 0.0 and not r > q[Q_REL_ONSET_SPAN]:
+                return False     # the monitor judges the cut
+    # quiet: commit
+    if update:
+        q[Q_RT], q[Q_RVZ], q[Q_RSENT], q[Q_RLAG] = t, vz, ua, lag
+    if not use:
+        return True
+    if phase == PRE:
+        _calibrate(q, cal, 0, res)
+    elif phase == CARRY:
+        if g >= q[Q_SETTLED]:
+            _calibrate(q, cal, 1, res)
+            _calibrate(q, cal, 2, res)
+            if q[Q_SETTLE_N] < q[Q_SETTLE_TARGET]:
+                q[Q_SETTLE_SUM] += res - q[Q_BIAS]
+                q[Q_SETTLE_N] += 1.0
+    elif phase == POST:
+        if q[Q_REL_PENDING] == 0.0 and q[Q_N_REL] <= r:
+            m = int(q[Q_N_REL_OUT])
+            rel[m] = res - q[Q_STEP_MEAN]
+            q[Q_N_REL_OUT] = m + 1
+            q[Q_N_REL] += 1.0
+    return True
