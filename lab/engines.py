@@ -12,10 +12,11 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import threading
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Callable, Iterable, Iterator
 
-__all__ = ["ENGINES", "EngineError", "Engine", "make_engine"]
+__all__ = ["ENGINES", "EngineError", "Engine", "make_engine", "start_worker_server", "worker_context"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -69,23 +70,89 @@ def _single_threaded_task(fn: Callable, *args: Any) -> Any:
     return fn(*args)
 
 
+#: What the local engine's fork server imports before forking workers (see that module).
+WORKER_PRELOAD = "lab.worker_preload"
+
+
+def worker_context() -> multiprocessing.context.BaseContext:
+    """The local engine's process start method: a fork server that has loaded the flight code
+    (:data:`WORKER_PRELOAD`), where the platform has one; else fresh spawned interpreters.
+
+    Either way a worker inherits nothing of the parent (the fork server is a fresh interpreter
+    that never imports PyTorch or the parent's state); forked from the loaded server, a worker
+    starts in milliseconds instead of loading numba and the kernels itself.
+    """
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload([WORKER_PRELOAD])
+        return ctx
+    return multiprocessing.get_context("spawn")
+
+
+def start_worker_server() -> None:
+    """Start the local engine's fork server now, if :func:`worker_context` uses one (it loads the
+    flight code in the background; the first worker is forked when it is ready). Idempotent."""
+    if worker_context().get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()
+
+
 class LocalEngine(Engine):
-    """A process pool (spawned workers: no state inherited from the parent; one BLAS thread each)."""
+    """A process pool (workers forked from a clean, loaded fork server: :func:`worker_context`;
+    one BLAS thread each)."""
 
     name = "local"
 
     def __init__(self, workers: int) -> None:
         self.workers = workers
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+        start_worker_server()  # it loads the flight code while the parent sets up (no wait)
+        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(),
                                          initializer=single_threaded_worker)
+        #: Set once every worker process exists (:meth:`warm`): until then a submission can wait
+        #: for the fork server to finish loading.
+        self._started = threading.Event()
+        self._started.set()
 
     def warm(self, fn: Callable) -> None:
-        for _ in range(self.workers):
-            self._pool.submit(fn)
+        # Creating a worker waits until the fork server has loaded the flight code (about 1.5 s):
+        # done in a thread, so the parent renders and classifies meanwhile (run_tasks holds the
+        # tasks back until the workers exist).
+        self._started.clear()
+
+        def start() -> None:
+            try:
+                for _ in range(self.workers):
+                    self._pool.submit(fn)
+            except Exception:  # noqa: BLE001 - a broken pool is reported by run_tasks' own submissions
+                _LOG.debug("starting the workers failed", exc_info=True)
+            finally:
+                self._started.set()
+
+        threading.Thread(target=start, name="campaign-workers", daemon=True).start()
 
     def run_tasks(self, fn, arg_list):
-        futures = {self._pool.submit(fn, *args): i for i, args in enumerate(arg_list)}
-        pending = set(futures)
+        futures: dict = {}
+        held: list[tuple[int, tuple]] = []
+        pending: set = set()
+
+        def submit_held() -> None:
+            for j, a in held:
+                f = self._pool.submit(fn, *a)
+                futures[f] = j
+                pending.add(f)
+            held.clear()
+
+        for i, args in enumerate(arg_list):
+            held.append((i, args))
+            if self._started.is_set():
+                submit_held()
+            # what finished while the tasks are still being made (the progress bar moves meanwhile)
+            for f in [f for f in pending if f.done()]:
+                pending.discard(f)
+                yield futures[f], f.result()
+        self._started.wait()
+        submit_held()
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for f in done:

@@ -73,6 +73,10 @@ def run(args: argparse.Namespace) -> int:
             return 0
         if args.out is None:
             raise ValueError("--out DIR is required")
+        if args.engine == "local":
+            from lab.engines import start_worker_server
+
+            start_worker_server()  # the workers' code loads while this process imports and sets up
         from lab.campaign import CampaignSettings, run_campaign
 
         pipeline = None
