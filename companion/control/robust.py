@@ -555,7 +555,8 @@ class RobustFeedforward:
                 self.onset = g + 1
                 self._replan(f"load late: {abs(self._c_obs):.1f} of the planned {abs(self._c_plan):.1f} N*steps "
                              "seen; plan re-indexed from now")
-        found = det.update(res) if det.armed else None
+        # after the detection the detector's refined fit is not read (the refits fit the record): not fed
+        found = det.update(res) if det.armed and self._detected_at is None else None
         if found is not None:
             self._detected_at = g
             msg = (f"onset detected at step {g}, {found.onset_step} steps after the command, "

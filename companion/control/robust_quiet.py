@@ -1,14 +1,17 @@
 """The robust feed-forward's quiet steps, compiled (numba), for flights stepped in a compiled loop.
 
 Most steps of a flight with :class:`~companion.control.robust.RobustFeedforward` decide nothing:
-the hover before the grasp command (the grasp detector calibrates), the settled carry (the
-release detectors calibrate, the carried load is averaged), the steps after the release's
-refits, and every step once the hypothesis is dropped or the grasp was missed. There the
-feed-forward's value is a read of its arrays (the ideal under the hypothesis plus the
-correction) and its observation a few running sums. This module runs exactly those steps on a
-packed copy of the object's state, value for value (the residual and calibration arithmetic are
-:func:`companion.control.sync.residual_math` and :func:`~companion.control.sync.calibration_math`,
-the very functions the classes call), and gives every other step back to the object:
+the hover before the grasp command (the grasp detector calibrates), the steps between the
+refits after the onset's detection and through the transient (the record grows, the monitor
+compares and finds the hypothesis sound), the settled carry (the release detectors calibrate,
+the carried load is averaged), the steps after the release's refits, and every step once the
+hypothesis is dropped or the grasp was missed. There the feed-forward's value is a read of its
+arrays (the ideal under the hypothesis plus the correction) and its observation a few running
+sums. This module runs exactly those steps on a packed copy of the object's state, value for
+value (the residual, calibration and monitor arithmetic are
+:func:`companion.control.sync.residual_math`, :func:`~companion.control.sync.calibration_math`
+and :func:`~companion.control.sync.harm_kernel`, the very functions the classes call), and gives
+every other step back to the object (a refit, a detection, a monitor that rejects, a release):
 
 * :func:`pack` copies the state into a float array when the object is in a quiet phase at a step
   (else None); :func:`absorb` writes what the compiled steps changed back into the object;
@@ -33,22 +36,24 @@ import numpy as np
 from numba import njit
 
 from companion.control.robust import RobustFeedforward
-from companion.control.sync import calibration_math, residual_math
+from companion.control.sync import calibration_math, harm_kernel, residual_math
 
-__all__ = ["Seen", "absorb", "in_phase", "is_quiet", "pack", "quiet_observe", "quiet_value"]
+__all__ = ["Seen", "absorb", "buffers", "in_phase", "is_quiet", "pack", "quiet_observe", "quiet_value"]
 
 _residual = njit(cache=True)(residual_math)
 _calibration = njit(cache=True)(calibration_math)
 
-# Phases (Q_PHASE).
-INERT, PRE, CARRY, POST = 0, 1, 2, 3
+# Phases (Q_PHASE): nothing to do (no grasp, dropped or missed); the hover before the grasp;
+# the settled carry; after the release's decisions; between the refits after the onset's detection.
+INERT, PRE, CARRY, POST, ADAPT = 0, 1, 2, 3, 4
 # Packed state: the phase, the last step's time and (g, r) (NaN: None), the residual's state,
 # per detector (grasp, release ramp, release step) its calibration, the carry's average, the
 # monitor's and the release's bounds, the counts of values the stretch appended, the pending step.
 (Q_PHASE, Q_LAST_T, Q_LAST_G, Q_LAST_R, Q_RT, Q_RVZ, Q_RLAG, Q_RSENT, Q_MASS, Q_TAU, Q_WEIGHT,
  Q_SETTLED, Q_SETTLE_SUM, Q_SETTLE_N, Q_SETTLE_TARGET, Q_BIAS, Q_MON_ON, Q_MON_SKIP, Q_ONSET_SPAN, Q_DET_REFIT,
  Q_REL_PENDING, Q_KIND_PLAN, Q_REL_UNTIL, Q_NEXT_REL, Q_REL_ONSET_SPAN, Q_N_REL, Q_STEP_MEAN, Q_FIRST,
- Q_N_REL_OUT, Q_PEND_T, Q_PEND_VZ, Q_PEND_UA, Q_PEND_ACTIVE, Q_PEND_VALUE, Q_DET) = range(35)
+ Q_N_REL_OUT, Q_PEND_T, Q_PEND_VZ, Q_PEND_UA, Q_PEND_ACTIVE, Q_PEND_VALUE, Q_NEXT_REFIT, Q_K0, Q_SIGMA, Q_TOL,
+ Q_THRESHOLD, Q_HARM, Q_N_RES, Q_N_RES0, Q_DET) = range(43)
 D_N, D_MEAN, D_VAR, D_FLOOR, D_N_OUT, N_D = range(6)  # per detector, from Q_DET + N_D * index
 N_Q = Q_DET + 3 * N_D
 
@@ -69,7 +74,9 @@ def _phase(ff: RobustFeedforward, g: int | None, r: int | None) -> int:
     if g < 0:
         return PRE
     if r is None:
-        return CARRY if ff._scaled else -1
+        if ff._scaled:
+            return CARRY
+        return ADAPT if ff._detected_at is not None and not ff.grasp_pending else -1
     return POST if ff.release_detected else -1
 
 
@@ -119,16 +126,31 @@ def pack(ff: Any, k: int, k_grasp: int, k_release: int) -> np.ndarray | None:
     q[Q_N_REL] = len(ff._rel_res)
     q[Q_STEP_MEAN] = ff._rel_detectors["step"].mean_n
     q[Q_FIRST] = ff._first
+    q[Q_NEXT_REFIT] = ff._next_refit
+    q[Q_K0] = max(ff.onset, 0)
+    q[Q_SIGMA], q[Q_TOL], q[Q_THRESHOLD] = ff.detector.sigma_n, p.monitor_tolerance, p.monitor_threshold
+    q[Q_HARM] = ff.harm
+    q[Q_N_RES] = q[Q_N_RES0] = len(ff._res)
     return q
+
+
+def buffers(ff: RobustFeedforward, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(cal, rel, res)``: where a stretch of at most ``steps`` steps appends the values it
+    calibrates (per detector), records since the release and records since the grasp (the
+    latter holding the record so far)."""
+    res = np.empty(len(ff._res) + 2 * steps)
+    res[: len(ff._res)] = ff._res
+    return np.empty((3, steps)), np.empty(steps), res
 
 
 def _detectors(ff: RobustFeedforward) -> tuple:
     return ff.detector, ff._rel_detectors["ramp"], ff._rel_detectors["step"]
 
 
-def absorb(ff: RobustFeedforward, q: np.ndarray, cal: np.ndarray, rel: np.ndarray, stepped: bool) -> None:
-    """Write what a compiled stretch changed in ``q`` (and the values it appended to ``cal`` and
-    ``rel``) back into ``ff``; ``stepped``: whether the stretch flew any step."""
+def absorb(ff: RobustFeedforward, q: np.ndarray, cal: np.ndarray, rel: np.ndarray, res_buf: np.ndarray,
+           stepped: bool) -> None:
+    """Write what a compiled stretch changed in ``q`` (and the values it appended to the
+    :func:`buffers`) back into ``ff``; ``stepped``: whether the stretch flew any step."""
     if not stepped:
         return
     ff._t = float(q[Q_LAST_T])
@@ -149,6 +171,10 @@ def absorb(ff: RobustFeedforward, q: np.ndarray, cal: np.ndarray, rel: np.ndarra
     n = int(q[Q_N_REL_OUT])
     if n:
         ff._rel_res.extend(rel[:n].tolist())
+    n0, n = int(q[Q_N_RES0]), int(q[Q_N_RES])
+    if n > n0:
+        ff._res.extend(res_buf[n0:n].tolist())
+    ff.harm = float(q[Q_HARM])
 
 
 def pending(q: np.ndarray) -> tuple[float, Seen]:
@@ -162,7 +188,7 @@ def in_phase(q, has_g, g, r):  # pragma: no cover - compiled
     phase = q[Q_PHASE]
     if phase == PRE:
         return has_g and g < 0
-    if phase == CARRY:
+    if phase == CARRY or phase == ADAPT:
         return r < 0
     if phase == POST:
         return r > 0
@@ -200,10 +226,31 @@ def _calibrate(q, cal, i, x):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def quiet_observe(q, g, r, t, vz, ua, active, cal, rel):  # pragma: no cover - compiled
+def _grasp_monitor(q, res_buf, n_res, load, g, x):  # pragma: no cover - compiled
+    """``RobustFeedforward._monitor`` in the grasp's branch, tentatively: ``(sound, record length,
+    statistic or NaN if none was computed)``; ``sound`` False: the hypothesis would be dropped."""
+    if q[Q_MON_ON] == 0.0 or q[Q_MON_SKIP] != 0.0:
+        return True, n_res, math.nan
+    if g > q[Q_ONSET_SPAN] or g < q[Q_DET_REFIT]:
+        return True, n_res, math.nan
+    if n_res <= g:  # the refits are over: the record goes on
+        res_buf[n_res] = x
+        n_res += 1
+    k0 = int(q[Q_K0])
+    hi = min(g + 1, n_res)
+    lo = min(k0, hi)
+    m = hi - lo                                       # _res[k0:g + 1]
+    n = min(m, max(min(k0 + m, load.shape[0]) - k0, 0))  # load[k0:k0 + m]
+    h = harm_kernel(res_buf[lo:lo + n], load[k0:k0 + n], q[Q_SIGMA], q[Q_TOL])
+    return not h > q[Q_THRESHOLD], n_res, h
+
+
+@njit(cache=True)
+def quiet_observe(q, g, r, t, vz, ua, active, cal, rel, res_buf, load):  # pragma: no cover - compiled
     """``RobustFeedforward.observe(t, output)`` of a valid output, if the step is quiet (True);
     else nothing changes and False is returned. ``g`` and ``r`` as :func:`quiet_value`'s (the
-    phase's: ``g`` is valid outside the inert phase)."""
+    phase's: ``g`` is valid outside the inert phase); ``res_buf`` and ``load`` the record since
+    the grasp (:func:`buffers`) and the feed-forward's load hypothesis."""
     # the residual (ForceResidual.update), committed only if the step is quiet
     have = False
     res = 0.0
@@ -220,14 +267,22 @@ def quiet_observe(q, g, r, t, vz, ua, active, cal, rel):  # pragma: no cover - c
                 update = False
     phase = q[Q_PHASE]
     use = have and active and phase != INERT
-    settle_event = False
-    if use and phase == CARRY:
+    n_res = int(q[Q_N_RES])
+    harm = math.nan
+    if use and phase == ADAPT:     # RobustFeedforward._grasp after the detection, then the monitor
+        x = res - q[Q_BIAS]
+        res_buf[n_res] = x
+        n_res += 1
+        if g >= q[Q_NEXT_REFIT]:
+            return False         # a refit
+        sound, n_res, harm = _grasp_monitor(q, res_buf, n_res, load, g, x)
+        if not sound:
+            return False         # the monitor drops the hypothesis
+    elif use and phase == CARRY:   # RobustFeedforward._carry, then the monitor
         if g >= q[Q_SETTLED] and q[Q_SETTLE_N] < q[Q_SETTLE_TARGET] and q[Q_SETTLE_N] + 1.0 == q[Q_SETTLE_TARGET]:
-            settle_event = True  # the carried load's average is complete: RobustFeedforward._carry decides
-        if q[Q_MON_ON] != 0.0 and q[Q_MON_SKIP] == 0.0:
-            if not (g > q[Q_ONSET_SPAN] or g < q[Q_DET_REFIT]):
-                return False     # the monitor compares
-        if settle_event:
+            return False         # the carried load's average is complete: _carry decides
+        sound, n_res, harm = _grasp_monitor(q, res_buf, n_res, load, g, res - q[Q_BIAS])
+        if not sound:
             return False
     elif use and phase == POST:
         if q[Q_REL_PENDING] == 0.0:
@@ -240,6 +295,9 @@ def quiet_observe(q, g, r, t, vz, ua, active, cal, rel):  # pragma: no cover - c
         q[Q_RT], q[Q_RVZ], q[Q_RSENT], q[Q_RLAG] = t, vz, ua, lag
     if not use:
         return True
+    q[Q_N_RES] = n_res
+    if not math.isnan(harm):
+        q[Q_HARM] = harm
     if phase == PRE:
         _calibrate(q, cal, 0, res)
     elif phase == CARRY:

@@ -29,12 +29,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from mavkit.config import check_ranges, param
 from mavkit.constants import GRAVITY_M_S2
 
 __all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams", "calibration_math", "residual_math",
-           "feedforward_harm", "threshold_for_false_alarm_rate"]
+           "feedforward_harm", "harm_kernel", "threshold_for_false_alarm_rate"]
 
 
 @dataclass(frozen=True)
@@ -366,11 +367,36 @@ def feedforward_harm(change_n: np.ndarray, predicted_n: np.ndarray, sigma_n: flo
     tolerance : float
         Fraction of the baseline's squared innovation the hypothesis may leave, [0, 1]. Default 1.
     """
-    c = np.asarray(change_n, dtype=float)
-    p = np.asarray(predicted_n, dtype=float)
-    if not (np.any(p) and sigma_n > 0 and 0.0 <= tolerance <= 1.0):
+    c = np.ascontiguousarray(change_n, dtype=float).reshape(-1)
+    p = np.ascontiguousarray(predicted_n, dtype=float).reshape(-1)
+    if c.size != p.size:
+        raise ValueError(f"change_n and predicted_n differ in length ({c.size}, {p.size})")
+    return float(harm_kernel(c, p, float(sigma_n), float(tolerance)))
+
+
+@njit(cache=True)
+def harm_kernel(c, p, sigma_n, tolerance):  # pragma: no cover - compiled
+    """:func:`feedforward_harm` on two float64 arrays of one length (sums in index order): the
+    one implementation, which the robust layer's Python steps and its compiled quiet steps
+    (:mod:`companion.control.robust_quiet`) both call."""
+    acts = False
+    for i in range(p.shape[0]):
+        if p[i] != 0.0:
+            acts = True
+            break
+    if not (acts and sigma_n > 0 and 0.0 <= tolerance <= 1.0):
         return 0.0
     s2, q = sigma_n * sigma_n, 1.0 - tolerance
-    d = float(np.sum((c - p) ** 2) - tolerance * np.sum(c * c)) - q * c.size * s2
-    var = 4.0 * s2 * float(np.sum((q * c - p) ** 2)) + 2.0 * c.size * q * q * s2 * s2
+    sum_e2 = 0.0   # sum (c - p)^2
+    sum_c2 = 0.0   # sum c^2
+    sum_q2 = 0.0   # sum (q c - p)^2
+    for i in range(c.shape[0]):
+        e = c[i] - p[i]
+        sum_e2 += e * e
+        sum_c2 += c[i] * c[i]
+        f = q * c[i] - p[i]
+        sum_q2 += f * f
+    n = c.shape[0]
+    d = (sum_e2 - tolerance * sum_c2) - q * n * s2
+    var = 4.0 * s2 * sum_q2 + 2.0 * n * q * q * s2 * s2
     return d / math.sqrt(var) if var > 0 else 0.0

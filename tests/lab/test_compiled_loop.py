@@ -155,6 +155,7 @@ def test_robust_flights_fly_alike_compiled_or_not(robust_tasks, pick):
     for da, db in ((ff_a.detector, ff_b.detector), *zip(ff_a._rel_detectors.values(), ff_b._rel_detectors.values())):
         assert (da._n_cal, da._mean, da._var, da._history) == (db._n_cal, db._mean, db._var, db._history)
     assert ff_a._rel_res == ff_b._rel_res and (ff_a._settle_sum, ff_a._settle_n) == (ff_b._settle_sum, ff_b._settle_n)
+    assert ff_a._res == ff_b._res and ff_a.harm == ff_b.harm
 
 
 def test_a_robust_feedforward_is_quiet_only_where_it_decides_nothing(robust_tasks):
@@ -175,5 +176,5 @@ def test_a_robust_feedforward_is_quiet_only_where_it_decides_nothing(robust_task
     assert q.shape == (robust_quiet.N_Q,) and q[robust_quiet.Q_PHASE] == robust_quiet.PRE
     # and a stretch that flew nothing leaves the object as it was
     before = (ff._t, ff._g, dict(ff.residual.__dict__), ff.detector._n_cal)
-    robust_quiet.absorb(ff, q, np.empty((3, 0)), np.empty(0), stepped=False)
+    robust_quiet.absorb(ff, q, *robust_quiet.buffers(ff, 0), stepped=False)
     assert (ff._t, ff._g, ff.residual.__dict__, ff.detector._n_cal)[1:] == before[1:]
