@@ -506,6 +506,9 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
     kwargs = dict(pipeline_config=options.pipeline, carry_s=carry_s, force_class=args.force_class,
                   min_confidence=args.min_confidence, filter_kind=args.filter,
                   disturbance=getattr(args, "disturbance", "dout"))
+    from companion.control.sync import warm_kernels
+
+    warm_kernels()  # the robust layer's compiled monitor, before take-off (its object is built mid-flight)
     worker = PlanWorker(args.weights, carry_s)
     try:
         worker.warm(**kwargs)

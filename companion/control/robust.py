@@ -83,7 +83,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from companion.control.robust_settings import RobustParams
-from companion.control.sync import ForceResidual, OnsetDetector, feedforward_harm
+from companion.control.sync import ForceResidual, OnsetDetector, feedforward_harm, warm_kernels
 
 if TYPE_CHECKING:  # the loop's responses need python-control: imported only where they are computed
     from companion.control.learning import TrackingLoop
@@ -283,6 +283,7 @@ class RobustFeedforward:
         self.residual = ForceResidual(mass_kg, motor_time_constant_s)
         #: The monitor's last statistic (``feedforward_harm``, standard deviations).
         self.harm = 0.0
+        warm_kernels()  # the monitor's statistic is compiled: not at the grasp, in the middle of the loop
         #: First step after the monitor dropped the hypothesis, None while the hypotheses hold.
         self.faded_at: int | None = None
         self.detector = OnsetDetector(d_p[: self.carry_steps], self.ts_s, self.p.sync)

@@ -35,7 +35,7 @@ from mavkit.config import check_ranges, param
 from mavkit.constants import GRAVITY_M_S2
 
 __all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams", "calibration_math", "residual_math",
-           "feedforward_harm", "harm_kernel", "threshold_for_false_alarm_rate"]
+           "feedforward_harm", "harm_kernel", "threshold_for_false_alarm_rate", "warm_kernels"]
 
 
 @dataclass(frozen=True)
@@ -372,6 +372,13 @@ def feedforward_harm(change_n: np.ndarray, predicted_n: np.ndarray, sigma_n: flo
     if c.size != p.size:
         raise ValueError(f"change_n and predicted_n differ in length ({c.size}, {p.size})")
     return float(harm_kernel(c, p, float(sigma_n), float(tolerance)))
+
+
+def warm_kernels() -> None:
+    """Compile (or load from numba's cache) this module's kernel now: a cold compile takes about
+    0.5 s, once per install; a live flight must not pay it in its control loop (the companion
+    calls this before take-off, :class:`~companion.control.robust.RobustFeedforward` when built)."""
+    harm_kernel(np.zeros(1), np.ones(1), 1.0, 1.0)
 
 
 @njit(cache=True)
