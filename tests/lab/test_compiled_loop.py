@@ -98,16 +98,14 @@ def test_the_pipelines_counters_and_memory_agree_after_a_compiled_stretch():
 
 
 # ----------------------------------------------------------------------------- robust feed-forward
-def _warehouse_samples() -> list[int]:
-    """Samples of the warehouse world (campaign seed 7) that take the robust layer down its paths:
-    a missed grasp, a strap, a late exponential load, a gusty carry, and the first sample."""
-    dist = load_world(None)
-    worlds = [sample_world(dist, 7, i, t_grasp_s=3.5, t_release_s=13.5) for i in range(80)]
-    picks = [0]
-    for want in (lambda w: w.missed_grasp, lambda w: w.shape == "strap" and not w.missed_grasp,
-                 lambda w: w.shape == "exponential" and w.onset_delay_s > 0.25, lambda w: w.gust_peak_m_s > 0.8):
-        picks.append(next(i for i, w in enumerate(worlds) if want(w) and i not in picks))
-    return picks
+#: Warehouse samples (campaign seed 7) whose robust flights go down the layer's paths: a ramp
+#: release after a measured carry, a missed grasp, a strap released as a cut, a release refitted,
+#: a load too small to time. The test checks that the paths are still taken.
+ROBUST_SAMPLES = (0, 1, 3, 5, 7)
+#: Events (substrings) the picked samples must show between them, and the monitor's rejection,
+#: which the warehouse world hardly ever gives: flown with the monitor at its most eager.
+ROBUST_PATHS = ("carried load", ": step, onset", "release refit", "too small", "missed grasp")
+EAGER_MONITOR = {"monitor_threshold": 0.5, "monitor_tolerance": 0.0}
 
 
 @pytest.fixture(scope="module")
@@ -120,36 +118,28 @@ def robust_tasks(tmp_path_factory):
     perception = _Perception(settings)
     dist = load_world(None)
     out = {}
-    for i in _warehouse_samples():
+    for i in ROBUST_SAMPLES:
         w = sample_world(dist, 7, i, t_grasp_s=3.5, t_release_s=13.5)
         out[i] = (w, perception.perceive(7, i, w)[1]["idob"])
     return out
 
 
-@pytest.mark.parametrize("pick", range(5))
-def test_robust_flights_fly_alike_compiled_or_not(robust_tasks, pick):
-    # GIVEN a warehouse sample's no-box run, cdob box run and robust image-based run (one group)
+def _fly_robust(w, plan, i, compiled, params=None):
     from companion.idob import robust_feedforward
     from lab.campaign import flight_seed
 
-    i = sorted(robust_tasks)[pick]
-    w, plan = robust_tasks[i]
-    assert plan is not None
     cfg = config_for_mode("cdob")
-    fly = dict(duration_s=16.0, t_grasp_s=3.5, t_release_s=13.5)
-    runs = {}
-    # WHEN the group is flown with and without the compiled loop
-    for compiled in (True, False):
-        ff = robust_feedforward(plan.feedforward, cfg, kernels=plan.kernels)
-        branches = [(0.0, None), (w.box_mass_kg, None), (w.box_mass_kg, ff)]
-        runs[compiled] = (simulate_payload_hovers(branches, cfg, stub_params_for(w), flight_seed(7, i),
-                                                  compiled=compiled, **fly), ff)
-    # THEN every run is the same flight and the feed-forward took the same decisions at the same times
-    (a, ff_a), (b, ff_b) = runs[True], runs[False]
+    ff = robust_feedforward(plan.feedforward, cfg, params, kernels=plan.kernels)
+    branches = [(0.0, None), (w.box_mass_kg, None), (w.box_mass_kg, ff)]
+    out = simulate_payload_hovers(branches, cfg, stub_params_for(w), flight_seed(7, i), compiled=compiled,
+                                  duration_s=16.0, t_grasp_s=3.5, t_release_s=13.5)
+    return out, ff
+
+
+def _assert_same_robust_flights(a, ff_a, b, ff_b):
     for ra, rb in zip(a, b):
         assert_same_flight(ra, rb)
     assert ff_a.summary() == ff_b.summary()
-    assert ff_a.summary()["events"], "the robust layer saw nothing: the sample does not test it"
     np.testing.assert_array_equal(ff_a._flown, ff_b._flown)
     assert ff_a.residual.__dict__ == ff_b.residual.__dict__
     for da, db in ((ff_a.detector, ff_b.detector), *zip(ff_a._rel_detectors.values(), ff_b._rel_detectors.values())):
@@ -158,12 +148,52 @@ def test_robust_flights_fly_alike_compiled_or_not(robust_tasks, pick):
     assert ff_a._res == ff_b._res and ff_a.harm == ff_b.harm
 
 
+@pytest.fixture(scope="module")
+def robust_flights(robust_tasks):
+    """Each picked sample's group flown compiled and in Python: {sample: ((runs, ff), (runs, ff))}."""
+    return {i: tuple(_fly_robust(w, plan, i, compiled) for compiled in (True, False))
+            for i, (w, plan) in robust_tasks.items()}
+
+
+@pytest.mark.parametrize("i", ROBUST_SAMPLES)
+def test_robust_flights_fly_alike_compiled_or_not(robust_flights, i):
+    # GIVEN a warehouse sample's no-box run, cdob box run and robust image-based run (one group)
+    # WHEN the group is flown with and without the compiled loop
+    (a, ff_a), (b, ff_b) = robust_flights[i]
+    # THEN every run is the same flight and the feed-forward took the same decisions at the same
+    # times, its evidence (records, detectors, residual, monitor) left alike
+    _assert_same_robust_flights(a, ff_a, b, ff_b)
+
+
+def test_the_picked_samples_still_take_the_robust_layers_paths(robust_flights):
+    # GIVEN the picked samples' robust flights WHEN their events are read
+    events = [e for (_, ff), _ in robust_flights.values() for _, e in ff.summary()["events"]]
+    # THEN between them they take every path the comparison is meant to cover
+    for path in ROBUST_PATHS:
+        assert any(path in e for e in events), f"no picked sample takes the path {path!r} any more"
+
+
+def test_a_monitor_that_drops_the_hypothesis_flies_alike_compiled_or_not(robust_tasks):
+    # GIVEN the strap sample with the monitor at its most eager (it rejects hypotheses)
+    import dataclasses as dc
+
+    from companion.control.robust_settings import RobustParams
+
+    w, plan = robust_tasks[3]
+    params = dc.replace(RobustParams(), **EAGER_MONITOR)
+    # WHEN flown compiled and in Python
+    (a, ff_a), (b, ff_b) = (_fly_robust(w, plan, 3, compiled, params) for compiled in (True, False))
+    # THEN the monitor acted, and both flights and their decisions are the same
+    assert any("monitor" in e for _, e in ff_a.summary()["events"])
+    _assert_same_robust_flights(a, ff_a, b, ff_b)
+
+
 def test_a_robust_feedforward_is_quiet_only_where_it_decides_nothing(robust_tasks):
     # GIVEN a fresh robust feed-forward of a sample's plan (grasp command at step 350, release at 1350)
     from companion.control import robust_quiet
     from companion.idob import robust_feedforward
 
-    w, plan = robust_tasks[sorted(robust_tasks)[0]]
+    w, plan = robust_tasks[0]
     ff = robust_feedforward(plan.feedforward, config_for_mode("cdob"), kernels=plan.kernels)
     # WHEN its phases are asked THEN the hover before the grasp is quiet, the commands and the grasp
     # (not yet scaled) are not, and a stretch's packed state is an array only where quiet
