@@ -20,7 +20,7 @@ import copy
 import dataclasses
 import heapq
 import math
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -448,7 +448,7 @@ class _Flight:
                 if k in events or not comp.started or first_values is not None or (ff is not None and packed is None):
                     # Python steps: this one, and while the feed-forward decides (until it is quiet again)
                     values = self._advance_python(k_end if ff is not None else k + 1, payload_mass_kg, ffs,
-                                                  shared=shared, first_values=first_values, until=quiet, events=events)
+                                                  shared=shared, first_values=first_values, until=quiet)
                     first_values = None
                     if values is not None:
                         return values
@@ -463,10 +463,10 @@ class _Flight:
         return self._advance_python(k_end, payload_mass_kg, ffs, shared=shared, first_values=first_values)
 
     def _advance_python(self, k_end: int, payload_mass_kg: float | None, ffs: Sequence[object], *, shared: bool,
-                        first_values: Sequence[float] | None = None, until: Callable[[int], bool] | None = None,
-                        events: Collection[int] = ()) -> list[float] | None:
-        """:meth:`advance`, step by step in Python; after the first step, stops before a step in
-        ``events`` or one at which ``until(k)`` holds (with the compensator started)."""
+                        first_values: Sequence[float] | None = None,
+                        until: Callable[[int], bool] | None = None) -> list[float] | None:
+        """:meth:`advance`, step by step in Python; after the first step, stops before a step at
+        which ``until(k)`` holds (with the compensator started)."""
         from sitl_stub import dynamics as dyn
 
         from lab.compiled_loop import sequence_feedforward
@@ -491,7 +491,7 @@ class _Flight:
         k_first = self.k
         comp = self.pipeline.compensator
         for k in range(self.k, k_end):
-            if until is not None and k > k_first and (k in events or comp.started and until(k)):
+            if until is not None and k > k_first and comp.started and until(k):
                 k_end = k
                 break
             t = k * ts
