@@ -225,9 +225,11 @@ def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plan
 
 def warm_worker() -> None:
     """Import and run the flight code once (numba kernels loaded) so the first task is not slower."""
+    from companion.control.sync import warm_kernels
     from lab.inprocess import simulate_payload_hover
 
     simulate_payload_hover(duration_s=0.05)
+    warm_kernels()  # the robust feed-forward's monitor
 
 
 # ----------------------------------------------------------------------------- perception and plans

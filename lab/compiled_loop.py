@@ -206,6 +206,32 @@ def eligible(flight: object) -> bool:
     return abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1 and sim._remainder_steps == 0.0
 
 
+@njit(cache=True)
+def _intervals(ticks0, m, n_phys, dt_s, last_time_s):  # pragma: no cover - compiled
+    """The intervals (s) between the estimates of the next ``m`` periods, the first from
+    ``last_time_s``, as ``EstimatorNoise.plan`` takes them from the sample times (``(ticks0 +
+    i * n_phys) * dt_s``, i = 1 .. m); returns ``(intervals, index of each in distinct, distinct)``,
+    the distinct values in the order they first appear (a handful: float rounding of the times)."""
+    dts = np.empty(m)
+    which = np.empty(m, np.int64)
+    distinct = np.empty(m)
+    n_distinct = 0
+    prev = last_time_s
+    for i in range(m):
+        t = (ticks0 + (i + 1) * n_phys) * dt_s
+        dt = t - prev
+        prev = t
+        dts[i] = dt
+        j = 0
+        while j < n_distinct and distinct[j] != dt:
+            j += 1
+        if j == n_distinct:
+            distinct[j] = dt
+            n_distinct += 1
+        which[i] = j
+    return dts, which, distinct[:n_distinct].copy()
+
+
 def fly_stretch(flight: object, k0: int, k1: int, ff: object = None, packed: np.ndarray | None = None,
                 shared: bool = False) -> tuple[int, list[float] | None]:
     """Fly steps ``k0 .. k1 - 1`` of ``flight`` in the compiled loop (see the module docstring).
@@ -237,10 +263,8 @@ def fly_stretch(flight: object, k0: int, k1: int, ff: object = None, packed: np.
     if noise._enabled and not noise_on:
         raise RuntimeError("the estimate must be taken once before a compiled stretch")
     if noise_on:
-        t_next = (sim._ticks + np.arange(1, m + 1) * n_phys) * sim.dt_s
-        dts = np.diff(t_next, prepend=noise._last_time_s)
-        uniq, which = np.unique(dts, return_inverse=True)
-        table = [noise.coefficients(float(dt)) for dt in uniq]
+        dts, which, uniq = _intervals(sim._ticks, m, n_phys, sim.dt_s, noise._last_time_s)
+        table = [noise.coefficients(dt) for dt in uniq.tolist()]
         coef_a = np.array([a for a, _ in table])[which]
         coef_b = np.array([b for _, b in table])[which]
     else:

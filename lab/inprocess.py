@@ -408,9 +408,13 @@ class _Flight:
         """An independent flight in the same state (the simulator, the pipeline and the links deep-copied)."""
         new = object.__new__(_Flight)
         new.__dict__.update(self.__dict__)
-        new.sim = copy.deepcopy(self.sim)
-        new.pipeline = copy.deepcopy(self.pipeline)
-        new.links = copy.deepcopy(self.links)
+        # Frozen settings (the simulator's parameters, the pipeline's configuration and reference)
+        # are shared, not copied: they cannot change, and copying them was half of the copy's time.
+        memo = {id(v): v for obj in (self.sim, self.pipeline) for v in vars(obj).values()
+                if dataclasses.is_dataclass(v) and v.__dataclass_params__.frozen}
+        new.sim = copy.deepcopy(self.sim, memo)
+        new.pipeline = copy.deepcopy(self.pipeline, memo)
+        new.links = copy.deepcopy(self.links, memo)
         new.rows = list(self.rows)
         new.ref_pos = self.ref_pos.copy()
         new.ref_vel = self.ref_vel.copy()

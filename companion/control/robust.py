@@ -255,6 +255,7 @@ class RobustFeedforward:
         self._shapes = {"prior": self._grasp_shape, "linear": np.clip(j, 0.0, 1.0),
                         "exponential": 1.0 - np.exp(-3.0 * j)}
         self.shape = "prior"
+        self._templates: dict[tuple[str, float], tuple[np.ndarray, np.ndarray]] = {}  # _template's
         rel = d_p[self.carry_steps:] / self.steady_n
         self._release_shape = rel if rel.size else np.zeros(1)
         step = lambda s: int(round(s / self.ts_s))  # noqa: E731
@@ -714,23 +715,41 @@ class RobustFeedforward:
         v = self._amp_var
         hi = min(self.onset + span, n - 1, self._detected_at if self._detected_at is not None else n - 1)
         ds = np.arange(max(self.onset - span, 0), hi + 1)  # the onset came before its detection
-        k = np.arange(n)
-        fits = []
-        for name, ramp in self._shapes.items():
-            for lam in sorted(set(self.p.refit_stretches) | {1.0, self.stretch}):
-                base = self.steady_n * self._shape(ramp, k / lam, 0.0)
-                c = np.correlate(r, base, "full")[n - 1 + ds]        # <r, base shifted by d>
-                e = np.cumsum(base * base)[n - 1 - ds]
-                a = np.clip((c / sig2 + 1.0 / v) / (e / sig2 + 1.0 / v), 0.0, self.p.scale_hi)
-                cost = (a * a * e - 2.0 * a * c) / sig2 + (a - 1.0) ** 2 / v
-                i = int(np.argmin(cost))
-                fits.append((float(cost[i]), int(ds[i]), lam, name, float(a[i])))
+        combos = [(name, lam) for name in self._shapes
+                  for lam in sorted(set(self.p.refit_stretches) | {1.0, self.stretch})]
+        c = np.empty((len(combos), ds.size))  # row: <r, template shifted by d>, d in ds
+        e = np.empty_like(c)                  # row: the template's energy over the steps it overlaps r
+        for row, (name, lam) in enumerate(combos):
+            base, energy = self._template(name, lam, n)
+            c[row] = np.correlate(r, base, "full")[n - 1 + ds]
+            e[row] = energy[n - 1 - ds]
+        a = np.clip((c / sig2 + 1.0 / v) / (e / sig2 + 1.0 / v), 0.0, self.p.scale_hi)
+        cost = (a * a * e - 2.0 * a * c) / sig2 + (a - 1.0) ** 2 / v
+        best_i = np.argmin(cost, axis=1).tolist()
+        fits = [(float(cost[row, i]), int(ds[i]), lam, name, float(a[row, i]))
+                for row, ((name, lam), i) in enumerate(zip(combos, best_i))]
         best = min(fits)
         # hysteresis: keep the current (stretch, shape) unless another one is clearly better
         current = min(f for f in fits if f[2] == self.stretch and f[3] == self.shape)
         if current[0] - best[0] <= self.p.stretch_evidence:
             best = current
         return best[1], best[2], best[3], best[4]
+
+    def _template(self, name: str, lam: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The refit's template of shape ``name`` at stretch ``lam`` over steps ``0 .. n - 1`` (N, at
+        the predicted amplitude) and the running sum of its square (N^2, at least ``n`` long).
+
+        Both are prefixes of arrays kept per (shape, stretch) and extended as the record grows:
+        the template is evaluated step by step and the running sum is sequential, so a prefix is
+        exactly what the arrays of length ``n`` would be.
+        """
+        kept = self._templates.get((name, lam))
+        if kept is None or kept[0].size < n:
+            size = max(n, 2 * kept[0].size if kept is not None else 128)
+            base = self.steady_n * self._shape(self._shapes[name], np.arange(size) / lam, 0.0)
+            kept = (base, np.cumsum(base * base))
+            self._templates[(name, lam)] = kept
+        return kept[0][:n], kept[1]
 
     def summary(self) -> dict:
         """JSON-ready state: the hypothesis and the events."""

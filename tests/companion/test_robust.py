@@ -209,3 +209,49 @@ def test_the_loop_or_its_kernels_exactly_one_and_of_the_settings_lengths(plan):
         RobustFeedforward(plan.plan, plan.carry_steps, **kw)
     with pytest.raises(ValueError, match="do not fit these settings"):
         RobustFeedforward(plan.plan, plan.carry_steps, kernels=kernels, params=RobustParams(kernel_s=4.0), **kw)
+
+
+def _refit_afresh(ff, span):
+    """The refit's fit with every template made from scratch at the record's length (the
+    arithmetic of RobustFeedforward._refit written plainly, one template at a time)."""
+    r = np.asarray(ff._res)
+    n = r.size
+    sig2, v = ff.detector.sigma_n ** 2, ff._amp_var
+    hi = min(ff.onset + span, n - 1, ff._detected_at if ff._detected_at is not None else n - 1)
+    ds = np.arange(max(ff.onset - span, 0), hi + 1)
+    k = np.arange(n)
+    fits = []
+    for name, ramp in ff._shapes.items():
+        for lam in sorted(set(ff.p.refit_stretches) | {1.0, ff.stretch}):
+            base = ff.steady_n * np.interp(k / lam, np.arange(ramp.size), ramp, left=0.0, right=ramp[-1])
+            c = np.array([np.dot(r[d:], base[:n - d]) for d in ds])
+            e = np.cumsum(base * base)[n - 1 - ds]
+            a = np.clip((c / sig2 + 1.0 / v) / (e / sig2 + 1.0 / v), 0.0, ff.p.scale_hi)
+            cost = (a * a * e - 2.0 * a * c) / sig2 + (a - 1.0) ** 2 / v
+            i = int(np.argmin(cost))
+            fits.append((float(cost[i]), int(ds[i]), lam, name, float(a[i])))
+    best = min(fits)
+    current = min(f for f in fits if f[2] == ff.stretch and f[3] == ff.shape)
+    if current[0] - best[0] <= ff.p.stretch_evidence:
+        best = current
+    return best[1], best[2], best[3], best[4]
+
+
+@pytest.mark.parametrize("stretch", [1.0, 0.7])
+def test_the_refit_is_the_fit_of_templates_made_afresh(plan, stretch):
+    # GIVEN a robust feed-forward and residual records of growing length (a ramp 0.9 of the
+    # predicted load, 0.6 s long, with noise; seed 3), past the length its kept templates start at
+    ff = robust_feedforward(plan, CFG)
+    ff.stretch = stretch
+    rng = np.random.default_rng(3)
+    ramp = 0.9 * ff.steady_n * np.clip((np.arange(400) - 20) / 60.0, 0.0, 1.0)
+    fits = []
+    for n in (40, 127, 128, 129, 260, 400, 90):
+        ff._res = list(ramp[:n] + rng.normal(0.0, 0.05, n))
+        ff.onset = n // 5
+        # WHEN refitted (the templates kept from the refits before)
+        fit = ff._refit(25)
+        # THEN the fit is the one of templates made at this length, bit for bit
+        assert fit == _refit_afresh(ff, 25)
+        fits.append(fit)
+    assert len({f[1] for f in fits}) > 1 and all(0.0 < f[3] <= ff.p.scale_hi for f in fits)

@@ -208,3 +208,19 @@ def test_a_robust_feedforward_is_quiet_only_where_it_decides_nothing(robust_task
     before = (ff._t, ff._g, dict(ff.residual.__dict__), ff.detector._n_cal)
     robust_quiet.absorb(ff, q, *robust_quiet.buffers(ff, 0), stepped=False)
     assert (ff._t, ff._g, ff.residual.__dict__, ff.detector._n_cal)[1:] == before[1:]
+
+
+@pytest.mark.parametrize("ticks0, m, n_phys, dt_s, last_time_s", [
+    (0, 1, 10, 0.001, 0.0), (3500, 1600, 10, 0.001, 3.499), (12345, 700, 4, 0.0025, 30.86), (7, 50, 1, 0.004, -1.0)])
+def test_stretch_intervals_are_the_sample_times_differences(ticks0, m, n_phys, dt_s, last_time_s):
+    from lab.compiled_loop import _intervals
+
+    # GIVEN the sample times of m periods of n_phys physics steps, as the noise model takes them
+    t = (ticks0 + np.arange(1, m + 1) * n_phys) * dt_s
+    # WHEN the compiled stretch computes their intervals and the distinct ones
+    dts, which, distinct = _intervals(ticks0, m, n_phys, dt_s, last_time_s)
+    # THEN the intervals are the differences, bit for bit, each indexes its value, and the distinct
+    # values are those of np.unique (each once)
+    np.testing.assert_array_equal(dts, np.diff(t, prepend=last_time_s))
+    np.testing.assert_array_equal(distinct[which], dts)
+    np.testing.assert_array_equal(np.sort(distinct), np.unique(dts))

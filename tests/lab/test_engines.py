@@ -5,6 +5,8 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import subprocess
+import sys
 
 import pytest
 
@@ -31,6 +33,17 @@ def test_local_workers_are_forked_from_the_server_and_leave_ctrl_c_to_the_parent
     assert len(set(parents.values())) == 1
     assert set(handlers.values()) == {signal.SIG_IGN}
     assert worker_context().get_start_method() == "forkserver"
+
+
+def test_the_servers_preload_leaves_scipy_importable():
+    # GIVEN a fresh process that loads what the fork server loads (the BLAS check answered "no")
+    code = ("import sys, lab.worker_preload; assert 'lab.inprocess' in sys.modules; "
+            "import scipy.linalg.cython_blas as b; from scipy.linalg import solve; print(b.__name__, solve([[2.0]], [4.0])[0])")
+    # WHEN it then imports SciPy's BLAS and linear algebra
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    # THEN both import and work: the hidden entry is gone after the load
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["scipy.linalg.cython_blas", "2.0"]
 
 
 def test_tasks_made_before_the_workers_exist_are_all_run_in_order_of_their_index():
