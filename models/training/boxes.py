@@ -127,29 +127,131 @@ def dataset_classes(n: int, seed: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- textures
-def _smooth_noise(rng: np.random.Generator, h: int, w: int, scales: Iterable[int], amps: Iterable[float]) -> np.ndarray:
-    """Multi-scale value noise in roughly [-1, 1] (float32, h x w)."""
-    out = np.zeros((h, w), np.float32)
+def _smooth_noise(rng: np.random.Generator, h: int, w: int, scales: Iterable[int], amps: Iterable[float],
+                  columns: np.ndarray | None = None) -> np.ndarray:
+    """Multi-scale value noise in roughly [-1, 1] (float32, h x w).
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        Source of the random grids (one per scale, drawn in order).
+    h, w : int
+        Noise field height and width in pixels.
+    scales : iterable of int
+        Grid cell size in pixels of each octave.
+    amps : iterable of float
+        Amplitude of each octave.
+    columns : numpy.ndarray, optional
+        If given, only these columns of the field are accumulated and returned (the values
+        are the same as the full field's; the random draws are unchanged).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(h, w)`` float32 field, or ``(h, len(columns))`` when ``columns`` is given.
+    """
+    out = np.zeros((h, w if columns is None else len(columns)), np.float32)
     for cell, amp in zip(scales, amps):
         gh, gw = max(2, h // cell + 2), max(2, w // cell + 2)
         grid = rng.uniform(-1.0, 1.0, (gh, gw)).astype(np.float32)
-        out += amp * cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
+        layer = cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
+        if columns is not None:
+            layer = layer[:, columns]
+        layer *= amp  # in place: the same float32 product as ``amp * layer``
+        out += layer
     return out
+
+
+@functools.lru_cache(maxsize=8)
+def _grain_columns(w: int) -> np.ndarray:
+    """Columns of a ``6 w`` wide field that a linear resize to width ``w`` reads.
+
+    Parameters
+    ----------
+    w : int
+        Target width in pixels.
+
+    Returns
+    -------
+    numpy.ndarray
+        Read-only indices ``2, 3, 8, 9, ...`` (``6 i + 2`` and ``6 i + 3``): at an exact 6:1
+        ratio ``cv2.INTER_LINEAR`` maps output column ``i`` to source position ``6 i + 2.5``.
+        Resizing just these ``2 w`` columns to width ``w`` (position ``2 i + 0.5``, the same
+        pair and the same 1/2 weights) gives bit-identical output.
+    """
+    cols = (6 * np.arange(w)[:, None] + np.array([2, 3])).ravel()
+    cols.flags.writeable = False
+    return cols
+
+
+def _filled(h: int, w: int, bgr: np.ndarray) -> np.ndarray:
+    """A new ``h x w x 3`` float32 image with every pixel set to the float32 colour ``bgr``.
+
+    Parameters
+    ----------
+    h, w : int
+        Image height and width in pixels.
+    bgr : numpy.ndarray
+        Three float32 channel values.
+
+    Returns
+    -------
+    numpy.ndarray
+        Writable C-contiguous ``(h, w, 3)`` float32 array (bit-identical to
+        ``np.ones((h, w, 3), np.float32) * bgr``, without the full-image multiply).
+    """
+    img = np.empty((h, w, 3), np.float32)
+    img[0] = bgr
+    img[1:] = img[0]  # whole-row copies are much faster than broadcasting a 3-vector per pixel
+    return img
+
+
+def _per_channel(plane: np.ndarray) -> np.ndarray:
+    """``plane`` repeated into three channels: a contiguous ``plane[..., None]`` broadcast.
+
+    Parameters
+    ----------
+    plane : numpy.ndarray
+        ``(h, w)`` float32 array.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(h, w, 3)`` float32 copy. Elementwise NumPy ops with it give the same values as with
+        ``plane[..., None]``, but run over contiguous rows instead of 3-element inner loops.
+    """
+    return cv2.merge([plane, plane, plane])
+
+
+def _add_scaled(img: np.ndarray, noise: np.ndarray, amp: float) -> None:
+    """``img += amp * noise[..., None]`` (float32, in place), reusing ``noise`` as scratch.
+
+    Parameters
+    ----------
+    img : numpy.ndarray
+        ``(h, w, 3)`` float32 image, modified in place.
+    noise : numpy.ndarray
+        ``(h, w)`` float32 field; overwritten with ``amp * noise``.
+    amp : float
+        Scale factor (applied in float32, as the expression would).
+    """
+    noise *= amp
+    img += _per_channel(noise)
 
 
 def _background(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
     kind = rng.integers(0, 4)
     if kind == 0:  # concrete
         base = rng.uniform(105, 185)
-        img = np.full((h, w, 3), base, np.float32) * rng.uniform(0.92, 1.08, 3).astype(np.float32)
-        img += 22 * _smooth_noise(rng, h, w, (64, 16, 4, 1), (0.6, 0.3, 0.2, 0.25))[..., None]
+        img = _filled(h, w, np.float32(base) * rng.uniform(0.92, 1.08, 3).astype(np.float32))
+        _add_scaled(img, _smooth_noise(rng, h, w, (64, 16, 4, 1), (0.6, 0.3, 0.2, 0.25)), 22)
         for _ in range(rng.integers(0, 3)):  # expansion joints
             y0 = int(rng.uniform(0, h))
             cv2.line(img, (0, y0), (w, y0 + int(rng.uniform(-40, 40))), (base * 0.55,) * 3, 2, cv2.LINE_AA)
     elif kind == 1:  # epoxy floor with a safety line
         colour = np.array(rng.choice([(110, 130, 100), (140, 140, 135), (95, 120, 150), (150, 150, 120)]), np.float32)
-        img = np.ones((h, w, 3), np.float32) * colour * rng.uniform(0.85, 1.15)
-        img += 8 * _smooth_noise(rng, h, w, (80, 8, 1), (0.7, 0.3, 0.3))[..., None]
+        img = _filled(h, w, colour * rng.uniform(0.85, 1.15))
+        _add_scaled(img, _smooth_noise(rng, h, w, (80, 8, 1), (0.7, 0.3, 0.3)), 8)
         if rng.random() < 0.8:
             angle = rng.uniform(0, math.pi)
             c = np.array([w * rng.uniform(0, 1), h * rng.uniform(0, 1)])
@@ -158,9 +260,9 @@ def _background(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
             cv2.line(img, tuple((c - d).astype(int)), tuple((c + d).astype(int)), stripe, int(rng.uniform(8, 22)))
     elif kind == 2:  # pallet / wooden floor planks
         wood = np.array((70, 120, 170), np.float32) * rng.uniform(0.75, 1.15, 3).astype(np.float32)
-        img = np.ones((h, w, 3), np.float32) * wood
-        grain = _smooth_noise(rng, h, w * 6, (40, 6, 2), (0.5, 0.4, 0.3))
-        img += 22 * cv2.resize(grain, (w, h))[..., None]
+        img = _filled(h, w, wood)
+        grain = _smooth_noise(rng, h, w * 6, (40, 6, 2), (0.5, 0.4, 0.3), columns=_grain_columns(w))
+        _add_scaled(img, cv2.resize(grain, (w, h)), 22)
         plank = int(rng.uniform(28, 60))
         offset = int(rng.uniform(0, plank))
         for y0 in range(-offset, h, plank):
@@ -170,7 +272,7 @@ def _background(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
             img = cv2.resize(img, (w, h))
     else:  # shelving: dark aisle, orange beams, blue uprights, blurred stock
         img = np.full((h, w, 3), rng.uniform(40, 90), np.float32)
-        img += 12 * _smooth_noise(rng, h, w, (50, 10), (0.7, 0.3))[..., None]
+        _add_scaled(img, _smooth_noise(rng, h, w, (50, 10), (0.7, 0.3)), 12)
         for _ in range(rng.integers(2, 6)):
             x0, y0 = rng.uniform(0, w), rng.uniform(0, h)
             bw, bh = rng.uniform(30, 90), rng.uniform(25, 70)
@@ -188,8 +290,14 @@ def _put_text(img: np.ndarray, text: str, org: tuple[int, int], font: int, scale
     """Anti-aliased text on a float image (OpenCV draws text on 8-bit images only)."""
     mask = np.zeros(img.shape[:2], np.uint8)
     cv2.putText(mask, text, org, font, scale, 255, thick, cv2.LINE_AA)
-    alpha = mask.astype(np.float32)[..., None] / 255.0
-    img[:] = img * (1 - alpha) + np.asarray(colour, np.float32) * alpha
+    # Outside the text's bounding box alpha is 0 and the blend leaves the (positive) pixels as
+    # they are, so only the box is blended.
+    x, y, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
+        return
+    region = img[y:y + bh, x:x + bw]
+    alpha = mask[y:y + bh, x:x + bw].astype(np.float32)[..., None] / 255.0
+    region[:] = region * (1 - alpha) + np.asarray(colour, np.float32) * alpha
 
 
 def _text(img: np.ndarray, text: str, org: tuple[int, int], scale: float, colour, thick: int, bold: bool = True) -> None:
@@ -267,11 +375,12 @@ def _face_texture(rng: np.random.Generator, look: _ClassLook, base: np.ndarray, 
                   w_m: float, h_m: float, px_per_m: float, cls: int) -> np.ndarray:
     """Texture image (float32 BGR) of one box face of size ``w_m`` x ``h_m``."""
     tw, th = max(8, int(w_m * px_per_m)), max(8, int(h_m * px_per_m))
-    tex = np.ones((th, tw, 3), np.float32) * base
-    tex += 9 * _smooth_noise(rng, th, tw, (30, 6, 1), (0.5, 0.3, 0.35))[..., None]
+    tex = _filled(th, tw, base)
+    _add_scaled(tex, _smooth_noise(rng, th, tw, (30, 6, 1), (0.5, 0.3, 0.35)), 9)
     if cls >= 3:  # corrugation flutes faintly visible
         flutes = (np.sin(np.arange(tw if face != "top" else th) * 1.7) * 2.0).astype(np.float32)
-        tex += (flutes[None, :, None] if face != "top" else flutes[:, None, None])
+        # columns: one (tw, 3) row of per-pixel values broadcast down the rows (contiguous loops)
+        tex += (np.repeat(flutes, 3).reshape(1, tw, 3) if face != "top" else flutes[:, None, None])
     tape_w = max(3, int(0.048 * px_per_m))
     if face == "top":
         yc = th // 2
@@ -313,13 +422,32 @@ def _face_texture(rng: np.random.Generator, look: _ClassLook, base: np.ndarray, 
 
 
 # ----------------------------------------------------------------------------- geometry
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two float64 3-vectors.
+
+    Parameters
+    ----------
+    a, b : numpy.ndarray
+        Vectors of shape ``(3,)``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``a x b`` (float64), computed with exactly the products and differences
+        ``numpy.cross`` uses, without its per-call overhead.
+    """
+    a0, a1, a2 = (float(v) for v in a)
+    b0, b1, b2 = (float(v) for v in b)
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def _look_at(cam: np.ndarray, target: np.ndarray) -> np.ndarray:
     f = target - cam
     f /= np.linalg.norm(f)
     up = np.array([0.0, 0.0, 1.0]) if abs(f[2]) < 0.995 else np.array([0.0, 1.0, 0.0])
-    right = np.cross(f, up)
+    right = _cross3(f, up)
     right /= np.linalg.norm(right)
-    down = np.cross(f, right)
+    down = _cross3(f, right)
     return np.stack([right, down, f])
 
 
@@ -359,7 +487,10 @@ def _paste(canvas: np.ndarray, tex: np.ndarray, quad: np.ndarray) -> None:
     mask = np.zeros((y1 - y0, x1 - x0), np.float32)
     cv2.fillConvexPoly(mask, np.round(local * 16).astype(np.int32), 1.0, cv2.LINE_AA, shift=4)
     roi = canvas[y0:y1, x0:x1]
-    roi[:] = roi * (1 - mask[..., None]) + warped * mask[..., None]
+    # roi * (1 - mask) + warped * mask, evaluated in place
+    roi *= _per_channel(1 - mask)
+    warped *= _per_channel(mask)
+    roi += warped
 
 
 def _gripper(rng: np.random.Generator, canvas: np.ndarray, centre: np.ndarray, size_px: float, amount: float) -> None:
@@ -390,10 +521,58 @@ def _gripper(rng: np.random.Generator, canvas: np.ndarray, centre: np.ndarray, s
 # ----------------------------------------------------------------------------- renderer
 @functools.lru_cache(maxsize=8)
 def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    """Read-only float32 pixel coordinates as broadcastable axes.
+
+    Parameters
+    ----------
+    h, w : int
+        Image height and width in pixels.
+
+    Returns
+    -------
+    yy, xx : numpy.ndarray
+        Row indices of shape ``(h, 1)`` and column indices of shape ``(1, w)``. Elementwise
+        expressions broadcast them to ``(h, w)`` and give exactly the values a full
+        ``np.mgrid`` grid would, while per-axis terms are evaluated once per row / column.
+    """
+    yy = np.arange(h, dtype=np.float32)[:, None]
+    xx = np.arange(w, dtype=np.float32)[None, :]
     yy.flags.writeable = False
     xx.flags.writeable = False
     return yy, xx
+
+
+def _blur_shadow(shadow: np.ndarray, sigma: float) -> tuple[np.ndarray, int]:
+    """Gaussian blur of a shadow mask, computed on the band of rows it can reach.
+
+    Parameters
+    ----------
+    shadow : numpy.ndarray
+        ``(h, w)`` float32 mask, zero outside the drawn shadow.
+    sigma : float
+        Gaussian standard deviation in pixels.
+
+    Returns
+    -------
+    band : numpy.ndarray
+        The rows ``row0 : row0 + len(band)`` of ``cv2.GaussianBlur(shadow, (0, 0), sigma)``;
+        every other row of that blur is exactly zero. Empty if ``shadow`` is all zero.
+    row0 : int
+        First image row of ``band``.
+
+    Notes
+    -----
+    The band keeps the full width and adds more than the kernel radius (at most
+    ``4 sigma + 1``) of zero rows on each side that is not an image border, so OpenCV's
+    reflected border reads zeros exactly as the full-image filter does and every output value
+    is bit-identical.
+    """
+    rows = np.flatnonzero(shadow.any(axis=1))
+    if rows.size == 0:
+        return shadow[:0], 0
+    margin = int(4 * sigma) + 3
+    row0, row1 = max(0, int(rows[0]) - margin), min(shadow.shape[0], int(rows[-1]) + 1 + margin)
+    return cv2.GaussianBlur(shadow[row0:row1], (0, 0), sigma), row0
 
 
 def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
@@ -453,8 +632,12 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
     shadow_pts = _project((foot @ cy_rot.T) * 1.08 + np.append(shift, 0), rot, cam, f_px, cx, cy, roll)
     shadow = np.zeros((h_px, w_px), np.float32)
     cv2.fillConvexPoly(shadow, np.round(cv2.convexHull(shadow_pts)[:, 0]).astype(np.int32), 1.0)
-    shadow = cv2.GaussianBlur(shadow, (0, 0), 6 * k_scale)
-    canvas *= 1 - rng.uniform(0.25, 0.5) * shadow[..., None]
+    shadow, row0 = _blur_shadow(shadow, 6 * k_scale)
+    darkness = rng.uniform(0.25, 0.5)
+    cols = np.flatnonzero(shadow.any(axis=0))
+    if cols.size:  # elsewhere the factor is exactly 1
+        c0, c1 = int(cols[0]), int(cols[-1]) + 1
+        canvas[row0:row0 + shadow.shape[0], c0:c1] *= _per_channel(1 - darkness * shadow[:, c0:c1])
 
     base = np.array(look.cardboard_bgr[int(rng.integers(len(look.cardboard_bgr)))], np.float32)
     base = base * rng.uniform(0.95, 1.05, 3).astype(np.float32)
@@ -480,9 +663,18 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
     cast = 1 + rng.uniform(-0.2, 0.2, 3).astype(np.float32) * s
     yy, xx = _pixel_grid(h_px, w_px)
     g_ang = rng.uniform(0, 2 * math.pi)
-    grad = 1 + rng.uniform(0, 0.5) * s * ((xx / w_px - 0.5) * math.cos(g_ang) + (yy / h_px - 0.5) * math.sin(g_ang))
-    vig = 1 - rng.uniform(0, 0.45) * s * (((xx - cx) / w_px) ** 2 + ((yy - cy) / h_px) ** 2) * 2
-    canvas *= (gain * grad * vig)[..., None] * cast
+    # Same float32 operations as ``1 + a * (gx + gy)`` and ``1 - b * (vx + vy) * 2`` on full grids;
+    # the per-axis terms gx, gy, vx, vy are computed once per column / row, the rest in place.
+    grad = (xx / w_px - 0.5) * math.cos(g_ang) + (yy / h_px - 0.5) * math.sin(g_ang)
+    grad *= rng.uniform(0, 0.5) * s
+    grad += 1
+    vig = ((xx - cx) / w_px) ** 2 + ((yy - cy) / h_px) ** 2
+    vig *= rng.uniform(0, 0.45) * s
+    vig *= 2
+    np.subtract(1, vig, out=vig)
+    grad *= gain
+    grad *= vig
+    canvas *= cv2.merge([grad * cast[0], grad * cast[1], grad * cast[2]])  # grad[..., None] * cast
 
     # optics and sensor: blur, noise, JPEG
     if rng.random() < 0.5:
@@ -497,8 +689,10 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
             kern = cv2.warpAffine(kern, cv2.getRotationMatrix2D(centre, rng.uniform(0, 180), 1.0), (length, length))
             kern /= max(kern.sum(), 1e-6)
             canvas = cv2.filter2D(canvas, -1, kern)
-    canvas += rng.standard_normal(canvas.shape, dtype=np.float32) * np.float32(1.0 + 12 * s)
-    img = np.clip(canvas, 0, 255).astype(np.uint8)
+    noise = rng.standard_normal(canvas.shape, dtype=np.float32)
+    noise *= np.float32(1.0 + 12 * s)
+    canvas += noise
+    img = np.clip(canvas, 0, 255, out=canvas).astype(np.uint8)
     quality = int(rng.uniform(95 - 70 * s, 98))
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:  # pragma: no cover - OpenCV always encodes a valid uint8 image
