@@ -89,3 +89,33 @@ def test_write_dataset_files_decode(tmp_path, fmt: str) -> None:
         img = cv2.imread(str(tmp_path / "set" / r["file"]), cv2.IMREAD_COLOR)
         assert img is not None and img.shape == (240, 320, 3)
         assert r["file"].endswith(fmt)
+
+
+@pytest.mark.parametrize("h, w, sigma", [(240, 320, 6.0), (48, 64, 1.2), (480, 640, 12.0), (61, 97, 6.0)])
+def test_shadow_blur_on_its_band_is_the_full_images_blur(h: int, w: int, sigma: float) -> None:
+    from models.training.boxes import _blur_shadow
+
+    # GIVEN shadow masks drawn as random convex polygons, some touching the image's borders (seed 5)
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        mask = np.zeros((h, w), np.float32)
+        pts = rng.uniform([-0.2 * w, -0.2 * h], [1.2 * w, 1.2 * h], (int(rng.integers(3, 7)), 2)).astype(np.float32)
+        cv2.fillConvexPoly(mask, np.round(cv2.convexHull(pts)[:, 0]).astype(np.int32), 1.0)
+        # WHEN blurred on the band of rows the shadow reaches
+        band, row0 = _blur_shadow(mask, sigma)
+        # THEN the band is the full blur's rows, bit for bit, and every other row is zero
+        full = cv2.GaussianBlur(mask, (0, 0), sigma)
+        np.testing.assert_array_equal(band, full[row0:row0 + band.shape[0]])
+        rest = np.delete(full, np.arange(row0, row0 + band.shape[0]), axis=0)
+        assert not rest.any()
+
+
+@pytest.mark.parametrize("h, w", [(240, 320), (48, 64), (61, 97), (32, 4096)])
+def test_wood_grain_from_its_read_columns_is_the_full_fields_resize(h: int, w: int) -> None:
+    from models.training.boxes import _grain_columns, _smooth_noise
+
+    # GIVEN the same grain noise drawn twice (seed 11), in full and only at the columns a 6:1 resize reads
+    full = _smooth_noise(np.random.default_rng(11), h, 6 * w, (40, 6, 2), (0.5, 0.4, 0.3))
+    part = _smooth_noise(np.random.default_rng(11), h, 6 * w, (40, 6, 2), (0.5, 0.4, 0.3), columns=_grain_columns(w))
+    # WHEN both are resized to width w THEN they are the same, bit for bit
+    np.testing.assert_array_equal(cv2.resize(part, (w, h)), cv2.resize(full, (w, h)))
