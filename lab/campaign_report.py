@@ -38,7 +38,7 @@ def _figures(doc: dict, out: Path, ratios: dict, image_modes: tuple[str, ...]) -
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     ax.set_title("CDF of the box-induced peak per mode")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.12, top=0.92)  # fixed: tight_layout took ~1 s a figure
     fig.savefig(out / "fig_cdf.png", dpi=110)
     plt.close(fig)
     names.append("fig_cdf.png")
@@ -58,7 +58,7 @@ def _figures(doc: dict, out: Path, ratios: dict, image_modes: tuple[str, ...]) -
         axes[0, 0].set_ylabel(f"{mode} / best feedback baseline")
         axes[1, 0].set_ylabel(f"{mode} / best feedback baseline")
         fig.suptitle(f"{mode}: paired ratio of box-induced peaks vs each world factor")
-        fig.tight_layout()
+        fig.subplots_adjust(left=0.06, right=0.99, bottom=0.09, top=0.92, wspace=0.08, hspace=0.3)
         name = f"fig_ratio_{mode}.png"
         fig.savefig(out / name, dpi=90)
         plt.close(fig)
