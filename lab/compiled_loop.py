@@ -275,7 +275,7 @@ def fly_stretch(flight: object, k0: int, k1: int, ff: object = None, packed: np.
     pv[PV_LIFTOFF], pv[PV_DROPPED_RUN] = pipe.liftoff.force_n, pipe._dropped_run
     (pv[PV_QW], pv[PV_QX], pv[PV_QY], pv[PV_QZ]), pv[PV_THRUST_SP] = sim._q_sp, sim._thrust_norm_sp
     cnt = np.zeros(N_CNT, dtype=np.int64)
-    rec = np.empty((k1, 10))
+    rec = f.rec  # type: ignore[attr-defined] - the flight's rows: the loop writes steps k0 .. k - 1
     hist = np.empty((k1, 3))
     ticks0 = sim._ticks
     if ff is None:
@@ -310,7 +310,6 @@ def fly_stretch(flight: object, k0: int, k1: int, ff: object = None, packed: np.
     if valid_rows.any():
         rows_hist = hist[k0:k][valid_rows]
         pipe._u_history.extend(map(tuple, rows_hist[-pipe._u_history.maxlen:].tolist()))
-    f.rows.extend(rec[k0:k].tolist())
     if ff is not None:
         rq_.absorb(ff, rq, cal, rel, res_buf, stepped=k > k0 or why == VALUE)  # type: ignore[arg-type]
     if why in (FLAGS, OBSERVE) and dob_flags:

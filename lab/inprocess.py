@@ -387,8 +387,9 @@ class _Flight:
         self.delta = tuple(r - s for r, s in zip(ref_p, start))
         self.yaw_rad = yaw_rad
 
-        # Per step: one row of recorded signals (converted to arrays at the end) and the raw stub state.
-        self.rows: list[tuple] = []
+        # Per step: one row of recorded signals (the compiled loop writes its steps' rows here too)
+        # and the raw stub state.
+        self.rec = np.empty((self.n, 10))
         self.ref_pos = np.empty((self.n, 3))
         self.ref_vel = np.empty((self.n, 3))
         self.xs = np.empty((self.n, dyn.N_STATE))  # raw stub state per step, converted to the paper frame at the end
@@ -415,7 +416,7 @@ class _Flight:
         new.sim = copy.deepcopy(self.sim, memo)
         new.pipeline = copy.deepcopy(self.pipeline, memo)
         new.links = copy.deepcopy(self.links, memo)
-        new.rows = list(self.rows)
+        new.rec = self.rec.copy()
         new.ref_pos = self.ref_pos.copy()
         new.ref_vel = self.ref_vel.copy()
         new.xs = self.xs.copy()
@@ -487,7 +488,7 @@ class _Flight:
         measure = sim.measure_array
         set_target = sim.set_attitude_target
         fly_period = sim.fly_period
-        append = self.rows.append
+        rec = self.rec
         res = self.res
         # The estimate at the next step: flying a period returns it; measuring again at the same
         # time (a flight resumed, or copied, between two steps) draws nothing and gives the same.
@@ -546,10 +547,10 @@ class _Flight:
                     set_target(applied.q_ned_frd, applied.thrust_norm)
                 pd = -x_live[dyn.POS_D]  # no sample this step: the row records the truth's height
             if res is None:
-                append((t, -pd, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, -sim.payload_force_n, False))
+                rec[k] = (t, -pd, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, -sim.payload_force_n, 0.0)
             else:
-                append((t, -pd, res.u_bar_n, res.d_hat_n, res.d_f_n, res.u1_n, res.u_applied_n, res.thrust_norm,
-                        -sim.payload_force_n, res.valid))
+                rec[k] = (t, -pd, res.u_bar_n, res.d_hat_n, res.d_f_n, res.u1_n, res.u_applied_n, res.thrust_norm,
+                          -sim.payload_force_n, 1.0 if res.valid else 0.0)
             if links is None:  # this step's setpoint (if any), the period flown, the next estimate
                 est = (fly_period(res.q_ned_frd, res.thrust_norm, ts) if res.valid
                        else fly_period(None, None, ts)).tolist()
@@ -562,8 +563,8 @@ class _Flight:
         """The recorded signals (call once the flight is flown to its end)."""
         from sitl_stub import dynamics as dyn
 
-        n, xs, ref_pos = self.n, self.xs, self.ref_pos
-        rec = np.array(self.rows, dtype=np.float64).reshape(n, 10)
+        xs, ref_pos = self.xs, self.ref_pos
+        rec = self.rec
         out = {name: rec[:, j].copy() for j, name in enumerate(("t", "zm", "ub", "dh", "df", "u1", "ua", "th", "box"))}
         valid = rec[:, 9] != 0.0
 
