@@ -4,7 +4,8 @@ Most steps of a flight with :class:`~companion.control.robust.RobustFeedforward`
 the hover before the grasp command (the grasp detector calibrates), the steps between the
 refits after the onset's detection and through the transient (the record grows, the monitor
 compares and finds the hypothesis sound), the settled carry (the release detectors calibrate,
-the carried load is averaged), the steps after the release's refits, and every step once the
+the carried load is averaged), the steps after the release's refits (a cut's monitor finding
+it sound included), and every step once the
 hypothesis is dropped or the grasp was missed. There the feed-forward's value is a read of its
 arrays (the ideal under the hypothesis plus the correction) and its observation a few running
 sums. This module runs exactly those steps on a packed copy of the object's state, value for
@@ -48,12 +49,13 @@ _calibration = njit(cache=True)(calibration_math)
 INERT, PRE, CARRY, POST, ADAPT = 0, 1, 2, 3, 4
 # Packed state: the phase, the last step's time and (g, r) (NaN: None), the residual's state,
 # per detector (grasp, release ramp, release step) its calibration, the carry's average, the
-# monitor's and the release's bounds, the counts of values the stretch appended, the pending step.
+# monitor's and the release's bounds, the counts of values the stretch appended, the pending step,
+# the release monitor's start in the record and in the load hypothesis and its noise.
 (Q_PHASE, Q_LAST_T, Q_LAST_G, Q_LAST_R, Q_RT, Q_RVZ, Q_RLAG, Q_RSENT, Q_MASS, Q_TAU, Q_WEIGHT,
  Q_SETTLED, Q_SETTLE_SUM, Q_SETTLE_N, Q_SETTLE_TARGET, Q_BIAS, Q_MON_ON, Q_MON_SKIP, Q_ONSET_SPAN, Q_DET_REFIT,
  Q_REL_PENDING, Q_KIND_PLAN, Q_REL_UNTIL, Q_NEXT_REL, Q_REL_ONSET_SPAN, Q_N_REL, Q_STEP_MEAN, Q_FIRST,
  Q_N_REL_OUT, Q_PEND_T, Q_PEND_VZ, Q_PEND_UA, Q_PEND_ACTIVE, Q_PEND_VALUE, Q_NEXT_REFIT, Q_K0, Q_SIGMA, Q_TOL,
- Q_THRESHOLD, Q_HARM, Q_N_RES, Q_N_RES0, Q_DET) = range(43)
+ Q_THRESHOLD, Q_HARM, Q_N_RES, Q_N_RES0, Q_REL_J0, Q_REL_K, Q_REL_SIGMA, Q_DET) = range(46)
 D_N, D_MEAN, D_VAR, D_FLOOR, D_N_OUT, N_D = range(6)  # per detector, from Q_DET + N_D * index
 N_Q = Q_DET + 3 * N_D
 
@@ -131,16 +133,21 @@ def pack(ff: Any, k: int, k_grasp: int, k_release: int) -> np.ndarray | None:
     q[Q_SIGMA], q[Q_TOL], q[Q_THRESHOLD] = ff.detector.sigma_n, p.monitor_tolerance, p.monitor_threshold
     q[Q_HARM] = ff.harm
     q[Q_N_RES] = q[Q_N_RES0] = len(ff._res)
+    q[Q_REL_J0] = j0 = max(ff.release_onset, 0)
+    q[Q_REL_K] = (ff._g_rel if ff._g_rel is not None else ff.carry_steps) + j0
+    q[Q_REL_SIGMA] = ff._rel_detectors["step"].sigma_n
     return q
 
 
 def buffers(ff: RobustFeedforward, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(cal, rel, res)``: where a stretch of at most ``steps`` steps appends the values it
     calibrates (per detector), records since the release and records since the grasp (the
-    latter holding the record so far)."""
+    latter two holding the records so far)."""
     res = np.empty(len(ff._res) + 2 * steps)
     res[: len(ff._res)] = ff._res
-    return np.empty((3, steps)), np.empty(steps), res
+    rel = np.empty(len(ff._rel_res) + steps)
+    rel[: len(ff._rel_res)] = ff._rel_res
+    return np.empty((3, steps)), rel, res
 
 
 def _detectors(ff: RobustFeedforward) -> tuple:
@@ -168,9 +175,9 @@ def absorb(ff: RobustFeedforward, q: np.ndarray, cal: np.ndarray, rel: np.ndarra
             h.extend(cal[i, :n].tolist())
             del h[: max(0, len(h) - det._lookback)]
     ff._settle_sum, ff._settle_n = float(q[Q_SETTLE_SUM]), int(q[Q_SETTLE_N])
-    n = int(q[Q_N_REL_OUT])
+    n, end = int(q[Q_N_REL_OUT]), int(q[Q_N_REL])
     if n:
-        ff._rel_res.extend(rel[:n].tolist())
+        ff._rel_res.extend(rel[end - n:end].tolist())
     n0, n = int(q[Q_N_RES0]), int(q[Q_N_RES])
     if n > n0:
         ff._res.extend(res_buf[n0:n].tolist())
@@ -246,6 +253,27 @@ def _grasp_monitor(q, res_buf, n_res, load, g, x):  # pragma: no cover - compile
 
 
 @njit(cache=True)
+def _release_monitor(q, rel, load, r, x):  # pragma: no cover - compiled
+    """``RobustFeedforward._monitor`` in the branch of a release taken for a cut, tentatively (the
+    record since the release held in ``rel``, ``x`` its value at this step if the step appends
+    one): ``(sound, statistic)``; ``sound`` False: the monitor would reject the cut."""
+    n_rel = int(q[Q_N_REL])
+    if n_rel <= r:
+        rel[n_rel] = x   # tentative: committed (counted) only if the step is quiet
+        n_rel += 1
+    j0 = int(q[Q_REL_J0])
+    k_rel = int(q[Q_REL_K])
+    m = max(n_rel - j0, 0)                                # _rel_res[j0:]
+    n = min(m, max(min(k_rel + m, load.shape[0]) - k_rel, 0))  # load[k_rel:k_rel + m]
+    base = load[max(k_rel - 1, 0)]
+    predicted = np.empty(n)
+    for i in range(n):
+        predicted[i] = load[k_rel + i] - base
+    h = harm_kernel(rel[j0:j0 + n], predicted, q[Q_REL_SIGMA], q[Q_TOL])
+    return not h > q[Q_THRESHOLD], h
+
+
+@njit(cache=True)
 def quiet_observe(q, g, r, t, vz, ua, active, cal, rel, res_buf, load):  # pragma: no cover - compiled
     """``RobustFeedforward.observe(t, output)`` of a valid output, if the step is quiet (True);
     else nothing changes and False is returned. ``g`` and ``r`` as :func:`quiet_value`'s (the
@@ -289,7 +317,9 @@ def quiet_observe(q, g, r, t, vz, ua, active, cal, rel, res_buf, load):  # pragm
             if q[Q_KIND_PLAN] != 0.0 and not (r > q[Q_REL_UNTIL] or r < q[Q_NEXT_REL]):
                 return False     # a release refit
             if q[Q_MON_ON] != 0.0 and q[Q_MON_SKIP] == 0.0 and q[Q_KIND_PLAN] == 0.0 and not r > q[Q_REL_ONSET_SPAN]:
-                return False     # the monitor judges the cut
+                sound, harm = _release_monitor(q, rel, load, r, res - q[Q_STEP_MEAN])
+                if not sound:
+                    return False  # the monitor rejects the cut: a re-plan or the ramp's hypothesis
     # quiet: commit
     if update:
         q[Q_RT], q[Q_RVZ], q[Q_RSENT], q[Q_RLAG] = t, vz, ua, lag
@@ -309,8 +339,7 @@ def quiet_observe(q, g, r, t, vz, ua, active, cal, rel, res_buf, load):  # pragm
                 q[Q_SETTLE_N] += 1.0
     elif phase == POST:
         if q[Q_REL_PENDING] == 0.0 and q[Q_N_REL] <= r:
-            m = int(q[Q_N_REL_OUT])
-            rel[m] = res - q[Q_STEP_MEAN]
-            q[Q_N_REL_OUT] = m + 1
+            rel[int(q[Q_N_REL])] = res - q[Q_STEP_MEAN]
+            q[Q_N_REL_OUT] += 1.0
             q[Q_N_REL] += 1.0
     return True

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -224,3 +225,55 @@ def test_stretch_intervals_are_the_sample_times_differences(ticks0, m, n_phys, d
     np.testing.assert_array_equal(dts, np.diff(t, prepend=last_time_s))
     np.testing.assert_array_equal(distinct[which], dts)
     np.testing.assert_array_equal(np.sort(distinct), np.unique(dts))
+
+
+def test_the_compiled_cut_monitor_is_the_objects_and_hands_a_rejection_back(robust_tasks):
+    # GIVEN the strap sample flown in Python, and the feed-forward as it was before a step of the
+    # release taken for a cut that the monitor judges (a copy kept, with that step's output)
+    import copy
+
+    from companion.control import robust_quiet as rq
+    from companion.control.robust import RobustFeedforward
+
+    w, plan = robust_tasks[3]
+    seen = []
+    orig = RobustFeedforward.observe
+
+    def observe(self, time_s, output):
+        span = self.stretch * self.transient_steps + self._step(self.p.settle_s)
+        judged = (self.release_detected and not self.release_pending and self.release_kind == "step" and self.present
+                  and self._r is not None and len(self._rel_res) > max(self.release_onset, 0) + 3
+                  and self._r <= self.release_onset + span and getattr(output, "valid", False))
+        before = copy.deepcopy(self) if judged and len(seen) < 3 else None
+        orig(self, time_s, output)
+        if before is not None:
+            seen.append((before, time_s, output, self.harm, list(self._rel_res)))
+
+    RobustFeedforward.observe = observe
+    try:
+        _fly_robust(w, plan, 3, compiled=False)
+    finally:
+        RobustFeedforward.observe = orig
+    assert len(seen) == 3
+    for before, t, out, harm, rel_after in seen:
+        ff = copy.deepcopy(before)
+        r = ff._r + 1
+        g = r + 1000
+        # WHEN the compiled step observes the same output on the packed state
+        q = rq.pack(ff, 350 + g, 350, 1350)
+        assert q is not None and q[rq.Q_PHASE] == rq.POST
+        cal, rel, res_buf = rq.buffers(ff, 1)
+        quiet = rq.quiet_observe(q, g, r, t, out.vz_m_s, out.u_applied_n, out.observer_active, cal, rel, res_buf,
+                                 ff._load_arr)
+        rq.absorb(ff, q, cal, rel, res_buf, stepped=True)
+        # THEN it is quiet, its statistic is the object's, bit for bit, and so is the record
+        assert quiet and math.isfinite(harm) and ff.harm == harm and ff._rel_res == rel_after
+        # and a monitor that would reject it leaves the step, and the packed state, to the object
+        ff = copy.deepcopy(before)
+        q = rq.pack(ff, 350 + g, 350, 1350)
+        q[rq.Q_THRESHOLD] = harm - 1.0
+        kept = q.copy()
+        cal, rel, res_buf = rq.buffers(ff, 1)
+        assert not rq.quiet_observe(q, g, r, t, out.vz_m_s, out.u_applied_n, out.observer_active, cal, rel, res_buf,
+                                    ff._load_arr)
+        np.testing.assert_array_equal(q, kept)
