@@ -20,6 +20,16 @@ def _fmt(v, digits: int = 4) -> str:
     return format_cell(v, digits)
 
 
+def _plain_log_labels(axis: Any) -> None:
+    """Label a log axis with plain numbers (0.4, 2, 10) instead of powers of ten: easier to read,
+    and drawing the default's typeset labels was most of the figures' time."""
+    from matplotlib.ticker import FuncFormatter
+
+    plain = FuncFormatter(lambda v, _pos: f"{v:g}")
+    axis.set_major_formatter(plain)
+    axis.set_minor_formatter(plain)
+
+
 def _figures(doc: dict, out: Path, ratios: dict, image_modes: tuple[str, ...]) -> list[str]:
     from companion.report import _pyplot
 
@@ -33,6 +43,7 @@ def _figures(doc: dict, out: Path, ratios: dict, image_modes: tuple[str, ...]) -
         if v.size:
             ax.step(v * 1000.0, np.arange(1, v.size + 1) / v.size, where="post", label=mode)
     ax.set_xscale("log")
+    _plain_log_labels(ax.xaxis)
     ax.set_xlabel("box-induced peak [mm]")
     ax.set_ylabel("fraction of samples")
     ax.grid(True, which="both", alpha=0.3)
@@ -53,6 +64,7 @@ def _figures(doc: dict, out: Path, ratios: dict, image_modes: tuple[str, ...]) -
             ax.scatter(x[~missed], r[~missed], s=8)
             ax.scatter(x[missed], r[missed], s=14, marker="x", label="missed grasp")
             ax.set_yscale("log")
+            _plain_log_labels(ax.yaxis)
             ax.axhline(1.0, color="k", lw=0.8)
             ax.set_xlabel(fac)
         axes[0, 0].set_ylabel(f"{mode} / best feedback baseline")
