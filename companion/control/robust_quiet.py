@@ -1,7 +1,8 @@
 """The robust feed-forward's quiet steps, compiled (numba), for flights stepped in a compiled loop.
 
 Most steps of a flight with :class:`~companion.control.robust.RobustFeedforward` decide nothing:
-the hover before the grasp command (the grasp detector calibrates), the steps between the
+the hover before the grasp command (the grasp detector calibrates), the wait for the onset after
+it (the armed detector fits its templates and finds nothing yet), the steps between the
 refits after the onset's detection and through the transient (the record grows, the monitor
 compares and finds the hypothesis sound), the settled carry (the release detectors calibrate,
 the carried load is averaged), the steps after the release's refits (a cut's monitor finding
@@ -9,9 +10,10 @@ it sound included), and every step once the
 hypothesis is dropped or the grasp was missed. There the feed-forward's value is a read of its
 arrays (the ideal under the hypothesis plus the correction) and its observation a few running
 sums. This module runs exactly those steps on a packed copy of the object's state, value for
-value (the residual, calibration and monitor arithmetic are
-:func:`companion.control.sync.residual_math`, :func:`~companion.control.sync.calibration_math`
-and :func:`~companion.control.sync.harm_kernel`, the very functions the classes call), and gives
+value (the residual, calibration, detector and monitor arithmetic are
+:func:`companion.control.sync.residual_math`, :func:`~companion.control.sync.calibration_math`,
+:func:`~companion.control.sync.glr_kernel` and :func:`~companion.control.sync.harm_kernel`, the
+very functions the classes call), and gives
 every other step back to the object (a refit, a detection, a monitor that rejects, a release):
 
 * :func:`pack` copies the state into a float array when the object is in a quiet phase at a step
@@ -37,7 +39,7 @@ import numpy as np
 from numba import njit
 
 from companion.control.robust import RobustFeedforward
-from companion.control.sync import calibration_math, harm_kernel, residual_math
+from companion.control.sync import Detection, calibration_math, glr_kernel, harm_kernel, residual_math
 
 __all__ = ["Seen", "absorb", "buffers", "in_phase", "is_quiet", "pack", "quiet_observe", "quiet_value"]
 
@@ -45,17 +47,21 @@ _residual = njit(cache=True)(residual_math)
 _calibration = njit(cache=True)(calibration_math)
 
 # Phases (Q_PHASE): nothing to do (no grasp, dropped or missed); the hover before the grasp;
-# the settled carry; after the release's decisions; between the refits after the onset's detection.
-INERT, PRE, CARRY, POST, ADAPT = 0, 1, 2, 3, 4
+# the settled carry; after the release's decisions; between the refits after the onset's detection;
+# waiting for the onset with the grasp detector armed (the plan held until its evidence).
+INERT, PRE, CARRY, POST, ADAPT, DETECT = 0, 1, 2, 3, 4, 5
 # Packed state: the phase, the last step's time and (g, r) (NaN: None), the residual's state,
 # per detector (grasp, release ramp, release step) its calibration, the carry's average, the
 # monitor's and the release's bounds, the counts of values the stretch appended, the pending step,
-# the release monitor's start in the record and in the load hypothesis and its noise.
+# the release monitor's start in the record and in the load hypothesis and its noise, the
+# missed-grasp step, the armed grasp detector's state and settings and its last best template.
 (Q_PHASE, Q_LAST_T, Q_LAST_G, Q_LAST_R, Q_RT, Q_RVZ, Q_RLAG, Q_RSENT, Q_MASS, Q_TAU, Q_WEIGHT,
  Q_SETTLED, Q_SETTLE_SUM, Q_SETTLE_N, Q_SETTLE_TARGET, Q_BIAS, Q_MON_ON, Q_MON_SKIP, Q_ONSET_SPAN, Q_DET_REFIT,
  Q_REL_PENDING, Q_KIND_PLAN, Q_REL_UNTIL, Q_NEXT_REL, Q_REL_ONSET_SPAN, Q_N_REL, Q_STEP_MEAN, Q_FIRST,
  Q_N_REL_OUT, Q_PEND_T, Q_PEND_VZ, Q_PEND_UA, Q_PEND_ACTIVE, Q_PEND_VALUE, Q_NEXT_REFIT, Q_K0, Q_SIGMA, Q_TOL,
- Q_THRESHOLD, Q_HARM, Q_N_RES, Q_N_RES0, Q_REL_J0, Q_REL_K, Q_REL_SIGMA, Q_DET) = range(46)
+ Q_THRESHOLD, Q_HARM, Q_N_RES, Q_N_RES0, Q_REL_J0, Q_REL_K, Q_REL_SIGMA, Q_MISSED, Q_G_PRE, Q_G_NHIST, Q_G_NHIST0,
+ Q_G_LOOKBACK, Q_G_WINDOW, Q_G_FIT, Q_G_SIG2, Q_G_THRESHOLD, Q_G_MIN_SCALE, Q_G_MAX_SCALE, Q_G_BEST_SET, Q_G_BEST_STAT,
+ Q_G_BEST_ONSET, Q_G_BEST_SCALE, Q_G_BEST_WHICH, Q_G_BEST_N, Q_DET) = range(63)
 D_N, D_MEAN, D_VAR, D_FLOOR, D_N_OUT, N_D = range(6)  # per detector, from Q_DET + N_D * index
 N_Q = Q_DET + 3 * N_D
 
@@ -78,7 +84,9 @@ def _phase(ff: RobustFeedforward, g: int | None, r: int | None) -> int:
     if r is None:
         if ff._scaled:
             return CARRY
-        return ADAPT if ff._detected_at is not None and not ff.grasp_pending else -1
+        if ff._detected_at is not None and not ff.grasp_pending:
+            return ADAPT
+        return DETECT if ff._detected_at is None and ff.grasp_pending and ff.detector.armed and not ff.late else -1
     return POST if ff.release_detected else -1
 
 
@@ -136,18 +144,29 @@ def pack(ff: Any, k: int, k_grasp: int, k_release: int) -> np.ndarray | None:
     q[Q_REL_J0] = j0 = max(ff.release_onset, 0)
     q[Q_REL_K] = (ff._g_rel if ff._g_rel is not None else ff.carry_steps) + j0
     q[Q_REL_SIGMA] = ff._rel_detectors["step"].sigma_n
+    det = ff.detector
+    s = det.params
+    q[Q_MISSED] = ff._missed
+    q[Q_G_PRE] = getattr(det, "_pre", 0)
+    q[Q_G_NHIST] = q[Q_G_NHIST0] = len(det._history)
+    q[Q_G_LOOKBACK], q[Q_G_WINDOW], q[Q_G_FIT] = det._lookback, det._window, det._fit
+    q[Q_G_SIG2], q[Q_G_THRESHOLD], q[Q_G_MIN_SCALE] = det.sigma_n ** 2, s.threshold, s.min_scale
+    q[Q_G_MAX_SCALE] = math.nan if s.max_scale is None else s.max_scale
     return q
 
 
-def buffers(ff: RobustFeedforward, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(cal, rel, res)``: where a stretch of at most ``steps`` steps appends the values it
-    calibrates (per detector), records since the release and records since the grasp (the
-    latter two holding the records so far)."""
+def buffers(ff: RobustFeedforward, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(cal, rel, res, hist)``: where a stretch of at most ``steps`` steps appends the values it
+    calibrates (per detector), records since the release and since the grasp, and the armed
+    grasp detector's history (the last three holding what they hold so far)."""
     res = np.empty(len(ff._res) + 2 * steps)
     res[: len(ff._res)] = ff._res
     rel = np.empty(len(ff._rel_res) + steps)
     rel[: len(ff._rel_res)] = ff._rel_res
-    return np.empty((3, steps)), rel, res
+    h = ff.detector._history
+    hist = np.empty(len(h) + steps)
+    hist[: len(h)] = h
+    return np.empty((3, steps)), rel, res, hist
 
 
 def _detectors(ff: RobustFeedforward) -> tuple:
@@ -155,7 +174,7 @@ def _detectors(ff: RobustFeedforward) -> tuple:
 
 
 def absorb(ff: RobustFeedforward, q: np.ndarray, cal: np.ndarray, rel: np.ndarray, res_buf: np.ndarray,
-           stepped: bool) -> None:
+           hist: np.ndarray, stepped: bool) -> None:
     """Write what a compiled stretch changed in ``q`` (and the values it appended to the
     :func:`buffers`) back into ``ff``; ``stepped``: whether the stretch flew any step."""
     if not stepped:
@@ -182,6 +201,15 @@ def absorb(ff: RobustFeedforward, q: np.ndarray, cal: np.ndarray, rel: np.ndarra
     if n > n0:
         ff._res.extend(res_buf[n0:n].tolist())
     ff.harm = float(q[Q_HARM])
+    det = ff.detector
+    n0, n = int(q[Q_G_NHIST0]), int(q[Q_G_NHIST])
+    if n > n0:  # the armed grasp detector's history and its last fit (OnsetDetector.update's)
+        det._history.extend(hist[n0:n].tolist())
+    if q[Q_G_BEST_SET] != 0.0:
+        pre = int(q[Q_G_PRE])
+        det.best = Detection(onset_step=int(q[Q_G_BEST_ONSET]) - pre, detected_step=int(q[Q_G_BEST_N]) - pre - 1,
+                             scale=float(q[Q_G_BEST_SCALE]), stretch=float(det.params.stretches[int(q[Q_G_BEST_WHICH])]),
+                             statistic=float(q[Q_G_BEST_STAT]))
 
 
 def pending(q: np.ndarray) -> tuple[float, Seen]:
@@ -195,7 +223,7 @@ def in_phase(q, has_g, g, r):  # pragma: no cover - compiled
     phase = q[Q_PHASE]
     if phase == PRE:
         return has_g and g < 0
-    if phase == CARRY or phase == ADAPT:
+    if phase == CARRY or phase == ADAPT or phase == DETECT:
         return r < 0
     if phase == POST:
         return r > 0
@@ -274,7 +302,38 @@ def _release_monitor(q, rel, load, r, x):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def quiet_observe(q, g, r, t, vz, ua, active, cal, rel, res_buf, load):  # pragma: no cover - compiled
+def _grasp_detect(q, hist, tpl, energy, g, x):  # pragma: no cover - compiled
+    """``OnsetDetector.update(x)`` of the armed grasp detector and the missed-grasp check, tentatively:
+    True if the step decides nothing (no detection, not the missed-grasp step); then the history
+    and the last fit are committed to ``q``."""
+    mean = q[Q_DET + D_MEAN]
+    if not math.isfinite(x):
+        x = mean
+    n = int(q[Q_G_NHIST])
+    hist[n] = x
+    n += 1
+    pre = int(q[Q_G_PRE])
+    lookback = int(q[Q_G_LOOKBACK])
+    first = pre - lookback
+    last = pre + min(n - pre - 1, int(q[Q_G_WINDOW]))
+    fitted = not n - first > int(q[Q_G_FIT]) + lookback + int(q[Q_G_WINDOW])  # else frozen
+    stat, onset, scale, which = 0.0, 0, 0.0, 0
+    if fitted:
+        stat, onset, scale, which = glr_kernel(hist[:n], mean, q[Q_G_SIG2], max(first, 0), last, tpl, energy,
+                                               q[Q_G_MIN_SCALE], q[Q_G_MAX_SCALE])
+        if stat > q[Q_G_THRESHOLD] and scale >= q[Q_G_MIN_SCALE]:
+            return False  # the onset's detection
+    if g >= q[Q_MISSED]:
+        return False      # no onset in time: the missed grasp
+    q[Q_G_NHIST] = n
+    if fitted:
+        q[Q_G_BEST_SET], q[Q_G_BEST_STAT], q[Q_G_BEST_ONSET], q[Q_G_BEST_SCALE] = 1.0, stat, onset, scale
+        q[Q_G_BEST_WHICH], q[Q_G_BEST_N] = which, n
+    return True
+
+
+@njit(cache=True)
+def quiet_observe(q, g, r, t, vz, ua, active, cal, rel, res_buf, load, hist, tpl, energy):  # pragma: no cover
     """``RobustFeedforward.observe(t, output)`` of a valid output, if the step is quiet (True);
     else nothing changes and False is returned. ``g`` and ``r`` as :func:`quiet_value`'s (the
     phase's: ``g`` is valid outside the inert phase); ``res_buf`` and ``load`` the record since
@@ -297,7 +356,12 @@ def quiet_observe(q, g, r, t, vz, ua, active, cal, rel, res_buf, load):  # pragm
     use = have and active and phase != INERT
     n_res = int(q[Q_N_RES])
     harm = math.nan
-    if use and phase == ADAPT:     # RobustFeedforward._grasp after the detection, then the monitor
+    if use and phase == DETECT:    # RobustFeedforward._grasp before the detection (the monitor waits)
+        res_buf[n_res] = res - q[Q_BIAS]
+        n_res += 1
+        if not _grasp_detect(q, hist, tpl, energy, g, res):
+            return False         # a detection or the missed grasp; nothing committed
+    elif use and phase == ADAPT:   # RobustFeedforward._grasp after the detection, then the monitor
         x = res - q[Q_BIAS]
         res_buf[n_res] = x
         n_res += 1

@@ -35,7 +35,7 @@ from mavkit.config import check_ranges, param
 from mavkit.constants import GRAVITY_M_S2
 
 __all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams", "calibration_math", "residual_math",
-           "feedforward_harm", "harm_kernel", "threshold_for_false_alarm_rate", "warm_kernels"]
+           "feedforward_harm", "glr_kernel", "harm_kernel", "threshold_for_false_alarm_rate", "warm_kernels"]
 
 
 @dataclass(frozen=True)
@@ -239,6 +239,9 @@ class OnsetDetector:
         idx = np.arange(self._fit + self._lookback + self._window + 1)
         self._templates = [np.interp(idx / lam, np.arange(prof.size), prof, right=prof[-1]) for lam in p.stretches]
         self._energies = [np.cumsum(t * t) for t in self._templates]
+        #: The templates and their running energies as rows (one per stretch), for :func:`glr_kernel`.
+        self._template_rows = np.array(self._templates)
+        self._energy_rows = np.array(self._energies)
         #: Smallest weight of a calibration sample (``ts_s / calibration_tau_s``).
         self.weight_floor = self.ts_s / p.calibration_tau_s
         self._mean = 0.0
@@ -304,29 +307,12 @@ class OnsetDetector:
         last = self._pre + min(self.steps_armed - 1, self._window)
         if n - first > self._fit + self._lookback + self._window:
             return None                                   # beyond the fit span: freeze
-        r = np.asarray(self._history) - self._mean
-        sig2 = self.sigma_n ** 2
-        best = None
-        for lam, tpl, energy in zip(self.params.stretches, self._templates, self._energies):
-            onsets = np.arange(max(first, 0), last + 1)
-            lengths = n - onsets
-            # c[i] = sum_j r[onset_i + j] g[j]; e[i] = sum_j g[j]^2 over the samples seen so far
-            cg = np.correlate(r, tpl[:n], "full")[n - 1 + onsets]
-            eg = energy[lengths - 1]
-            ok = eg > 0
-            safe_eg = np.where(ok, eg, 1.0)
-            if self.params.max_scale is None:
-                stat = np.where(ok & (cg > 0), cg * cg / (sig2 * safe_eg), 0.0)
-                i = int(np.argmax(stat))
-                scale = cg[i] / eg[i] if eg[i] > 0 else 0.0
-            else:  # the likelihood ratio at the amplitude clipped to the allowed range
-                a = np.clip(cg / safe_eg, self.params.min_scale, self.params.max_scale)
-                stat = np.where(ok, (2.0 * a * cg - a * a * eg) / sig2, 0.0)
-                i = int(np.argmax(stat))
-                scale = float(a[i])
-            if best is None or stat[i] > best[0]:
-                best = (float(stat[i]), int(onsets[i]), float(scale), float(lam))
-        stat, onset, scale, lam = best
+        p = self.params
+        max_scale = math.nan if p.max_scale is None else p.max_scale
+        stat, onset, scale, which = glr_kernel(np.asarray(self._history), self._mean, self.sigma_n ** 2,
+                                               max(first, 0), last, self._template_rows, self._energy_rows,
+                                               p.min_scale, max_scale)
+        lam = float(p.stretches[which])
         cand = Detection(onset_step=onset - self._pre, detected_step=self.steps_armed - 1, scale=scale,
                          stretch=lam, statistic=stat)
         self.best = cand
@@ -379,6 +365,39 @@ def warm_kernels() -> None:
     0.5 s, once per install; a live flight must not pay it in its control loop (the companion
     calls this before take-off, :class:`~companion.control.robust.RobustFeedforward` when built)."""
     harm_kernel(np.zeros(1), np.ones(1), 1.0, 1.0)
+    glr_kernel(np.zeros(2), 0.0, 1.0, 0, 1, np.ones((1, 3)), np.ones((1, 3)), 0.3, math.nan)
+
+
+@njit(cache=True)
+def glr_kernel(history, mean_n, sig2, first, last, templates, energies, min_scale, max_scale):  # pragma: no cover
+    """The best template of :meth:`OnsetDetector.update`: ``(statistic, onset index in the
+    history, amplitude, stretch index)`` over the candidate onsets ``first .. last`` (history
+    indices) and the template rows (``max_scale`` NaN: no amplitude bound). The correlation of
+    each candidate, ``sum_j (history[onset + j] - mean) g[j]``, is summed in index order; the
+    one implementation, which the Python detector and the robust layer's compiled quiet steps
+    (:mod:`companion.control.robust_quiet`) both call."""
+    n = history.shape[0]
+    best_stat, best_onset, best_scale, best_which = -math.inf, first, 0.0, -1
+    for s in range(templates.shape[0]):
+        s_stat, s_onset, s_scale = -math.inf, first, 0.0
+        for onset in range(first, last + 1):
+            c = 0.0
+            for j in range(n - onset):
+                c += (history[onset + j] - mean_n) * templates[s, j]
+            e = energies[s, n - onset - 1]
+            ok = e > 0
+            safe_e = e if ok else 1.0
+            if math.isnan(max_scale):
+                stat = c * c / (sig2 * safe_e) if ok and c > 0 else 0.0
+                scale = c / e if ok else 0.0
+            else:  # the likelihood ratio at the amplitude clipped to the allowed range
+                scale = min(max(c / safe_e, min_scale), max_scale)
+                stat = (2.0 * scale * c - scale * scale * e) / sig2 if ok else 0.0
+            if stat > s_stat:  # the first of equal maxima, as np.argmax
+                s_stat, s_onset, s_scale = stat, onset, scale
+        if best_which < 0 or s_stat > best_stat:
+            best_stat, best_onset, best_scale, best_which = s_stat, s_onset, s_scale, s
+    return best_stat, best_onset, best_scale, best_which
 
 
 @njit(cache=True)

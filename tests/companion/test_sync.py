@@ -97,3 +97,52 @@ def test_detector_rejects_a_bad_profile():
         SyncParams(stretches=())
     with pytest.raises(Exception, match="sync.max_scale"):
         SyncParams(max_scale=0.5)
+
+
+def _glr_afresh(history, mean, sig2, first, last, templates, energies, min_scale, max_scale):
+    """The detector's best template written plainly with NumPy (its arithmetic before the kernel)."""
+    r = np.asarray(history) - mean
+    n = r.size
+    best = None
+    for k, (tpl, energy) in enumerate(zip(templates, energies)):
+        onsets = np.arange(first, last + 1)
+        cg = np.correlate(r, tpl[:n], "full")[n - 1 + onsets]
+        eg = energy[n - onsets - 1]
+        ok = eg > 0
+        safe = np.where(ok, eg, 1.0)
+        if max_scale is None:
+            stat = np.where(ok & (cg > 0), cg * cg / (sig2 * safe), 0.0)
+            i = int(np.argmax(stat))
+            scale = cg[i] / eg[i] if eg[i] > 0 else 0.0
+        else:
+            a = np.clip(cg / safe, min_scale, max_scale)
+            stat = np.where(ok, (2.0 * a * cg - a * a * eg) / sig2, 0.0)
+            i = int(np.argmax(stat))
+            scale = float(a[i])
+        if best is None or stat[i] > best[0]:
+            best = (float(stat[i]), int(onsets[i]), float(scale), k)
+    return best
+
+
+@pytest.mark.parametrize("max_scale", [None, 1.5])
+def test_the_glr_kernel_is_the_detectors_numpy_statistic(max_scale):
+    import math
+
+    from companion.control.sync import glr_kernel
+
+    # GIVEN a detector's templates (three stretches) and residual histories of a ramp in noise (seed 4)
+    det = OnsetDetector(-np.clip(np.arange(120) / 80.0, 0.0, 1.0) * 4.9, 0.01,
+                        SyncParams(stretches=(0.7, 1.0, 1.4), max_scale=max_scale))
+    rng = np.random.default_rng(4)
+    for n in (6, 40, 150, 280):
+        h = list(-4.9 * np.clip((np.arange(n) - 10) / 70.0, 0.0, 1.0) + rng.normal(0.0, 0.3, n) + 0.2)
+        first, last = 0, min(n - 1, 80)
+        # WHEN the kernel fits every candidate onset and template
+        got = glr_kernel(np.asarray(h), 0.2, 0.09, first, last, det._template_rows, det._energy_rows, 0.3,
+                         math.nan if max_scale is None else max_scale)
+        want = _glr_afresh(h, 0.2, 0.09, first, last, det._templates, det._energies, 0.3, max_scale)
+        # THEN it picks the same onset and stretch, with the same statistic and amplitude (to rounding)
+        assert (got[1], got[3]) == (want[1], want[3])
+        assert got[0] == pytest.approx(want[0], rel=1e-12, abs=1e-12)
+        assert got[2] == pytest.approx(want[2], rel=1e-12, abs=1e-12)
+    assert got[0] > det.params.threshold  # the longest history holds the ramp: a detection-sized statistic

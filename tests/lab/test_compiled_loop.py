@@ -145,6 +145,7 @@ def _assert_same_robust_flights(a, ff_a, b, ff_b):
     assert ff_a.residual.__dict__ == ff_b.residual.__dict__
     for da, db in ((ff_a.detector, ff_b.detector), *zip(ff_a._rel_detectors.values(), ff_b._rel_detectors.values())):
         assert (da._n_cal, da._mean, da._var, da._history) == (db._n_cal, db._mean, db._var, db._history)
+        assert (da.armed, da.best, da.detection) == (db.armed, db.best, db.detection)
     assert ff_a._rel_res == ff_b._rel_res and (ff_a._settle_sum, ff_a._settle_n) == (ff_b._settle_sum, ff_b._settle_n)
     assert ff_a._res == ff_b._res and ff_a.harm == ff_b.harm
 
@@ -262,10 +263,11 @@ def test_the_compiled_cut_monitor_is_the_objects_and_hands_a_rejection_back(robu
         # WHEN the compiled step observes the same output on the packed state
         q = rq.pack(ff, 350 + g, 350, 1350)
         assert q is not None and q[rq.Q_PHASE] == rq.POST
-        cal, rel, res_buf = rq.buffers(ff, 1)
+        cal, rel, res_buf, hist = rq.buffers(ff, 1)
+        det = ff.detector
         quiet = rq.quiet_observe(q, g, r, t, out.vz_m_s, out.u_applied_n, out.observer_active, cal, rel, res_buf,
-                                 ff._load_arr)
-        rq.absorb(ff, q, cal, rel, res_buf, stepped=True)
+                                 ff._load_arr, hist, det._template_rows, det._energy_rows)
+        rq.absorb(ff, q, cal, rel, res_buf, hist, stepped=True)
         # THEN it is quiet, its statistic is the object's, bit for bit, and so is the record
         assert quiet and math.isfinite(harm) and ff.harm == harm and ff._rel_res == rel_after
         # and a monitor that would reject it leaves the step, and the packed state, to the object
@@ -273,7 +275,8 @@ def test_the_compiled_cut_monitor_is_the_objects_and_hands_a_rejection_back(robu
         q = rq.pack(ff, 350 + g, 350, 1350)
         q[rq.Q_THRESHOLD] = harm - 1.0
         kept = q.copy()
-        cal, rel, res_buf = rq.buffers(ff, 1)
+        cal, rel, res_buf, hist = rq.buffers(ff, 1)
+        det = ff.detector
         assert not rq.quiet_observe(q, g, r, t, out.vz_m_s, out.u_applied_n, out.observer_active, cal, rel, res_buf,
-                                    ff._load_arr)
+                                    ff._load_arr, hist, det._template_rows, det._energy_rows)
         np.testing.assert_array_equal(q, kept)
