@@ -72,7 +72,7 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
           lo, hi, input_code, ts_core, max_ticks, ff_g, ff_r, k_grasp, k_release, lead, x, ticks, n_phys, dt_phys, pp,
           gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work5, kin, pos, vel, est, max_total_thrust_n,
           noise_on, noise, rng, coef_a, coef_b, xs, rec, hist, rq, ideal, corr, flown, cal, rel, res_buf,
-          load, g_hist, g_tpl, g_energy, shared):  # pragma: no cover - compiled
+          load, d_hist, d_tpl, d_energy, shared):  # pragma: no cover - compiled
     """Steps ``k0 .. k1 - 1`` (see the module docstring). Returns ``(next step, ticks, why, DOB flags)``."""
     strap = pay[pl.PL_SHAPE] == float(pl.SHAPE_STRAP)
     nan = math.nan
@@ -169,7 +169,7 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
                 vz_up = -o[sk.O_SAMPLE + 5]
                 active = o[sk.O_ACTIVE] != 0.0
                 if not rq_.quiet_observe(rq, g_k, r_k, t_sim, vz_up, o[sk.O_U_APPLIED], active, cal, rel, res_buf,
-                                         load, g_hist, g_tpl, g_energy):
+                                         load, d_hist, d_tpl, d_energy):
                     observed = True
                     rq[rq_.Q_PEND_T], rq[rq_.Q_PEND_VZ], rq[rq_.Q_PEND_UA] = t_sim, vz_up, o[sk.O_U_APPLIED]
                     rq[rq_.Q_PEND_ACTIVE] = 1.0 if active else 0.0
@@ -191,7 +191,7 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
 
 #: The robust feed-forward's arrays of a stretch without one (empty: the loop skips that part).
 _NO_FF = (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((3, 0)), np.zeros(0), np.zeros(0), np.zeros(0),
-          np.zeros(0), np.zeros((1, 1)), np.zeros((1, 1)))
+          np.zeros((3, 0)), np.zeros((3, 1, 1)), np.zeros((3, 1, 1)))
 
 
 def eligible(flight: object) -> bool:
@@ -280,18 +280,17 @@ def fly_stretch(flight: object, k0: int, k1: int, ff: object = None, packed: np.
     hist = np.empty((k1, 3))
     ticks0 = sim._ticks
     if ff is None:
-        rq, ideal, corr, flown, cal, rel, res_buf, load, g_hist, g_tpl, g_energy = _NO_FF
+        rq, ideal, corr, flown, cal, rel, res_buf, load, d_hist, d_tpl, d_energy = _NO_FF
     else:
         rq, ideal, corr, flown = packed, ff._ideal_arr, ff._corr, ff._flown  # type: ignore[attr-defined]
         load = ff._load_arr  # type: ignore[attr-defined]
-        cal, rel, res_buf, g_hist = rq_.buffers(ff, m)  # type: ignore[arg-type]
-        g_tpl, g_energy = ff.detector._template_rows, ff.detector._energy_rows  # type: ignore[attr-defined]
+        cal, rel, res_buf, d_hist, d_tpl, d_energy = rq_.buffers(ff, m)  # type: ignore[arg-type]
     k, ticks, why, dob_flags = _loop(
         k0, k1, f.ts, pipe._params, pipe._screen_state, pipe._ref, pipe._out, pv, cnt, comp.hover_thrust_norm,
         *comp.kernel_args(), f.ff_g, f.ff_r, f.k_grasp, f.k_release, f.lead, sim._x, ticks0, n_phys, sim.dt_s, sim._pp,
         sim._gains, sim._sp, sim._armed, sim._pay, sim._box, sim._wind, sim._flags, sim._acc, sim._f_cmd, sim._work,
         sim._kin, sim._pos_view, sim._vel_view, sim._est, sim._max_total_thrust_n, noise_on, noise.state, noise._rng,
-        coef_a, coef_b, f.xs, rec, hist, rq, ideal, corr, flown, cal, rel, res_buf, load, g_hist, g_tpl, g_energy,
+        coef_a, coef_b, f.xs, rec, hist, rq, ideal, corr, flown, cal, rel, res_buf, load, d_hist, d_tpl, d_energy,
         shared)
     # The Python objects as the Python loop would have left them after step k - 1.
     done = k - k0
@@ -314,7 +313,7 @@ def fly_stretch(flight: object, k0: int, k1: int, ff: object = None, packed: np.
         rows_hist = hist[k0:k][valid_rows]
         pipe._u_history.extend(map(tuple, rows_hist[-pipe._u_history.maxlen:].tolist()))
     if ff is not None:
-        rq_.absorb(ff, rq, cal, rel, res_buf, g_hist, stepped=k > k0 or why == VALUE)  # type: ignore[arg-type]
+        rq_.absorb(ff, rq, cal, rel, res_buf, d_hist, stepped=k > k0 or why == VALUE)  # type: ignore[arg-type]
     if why in (FLAGS, OBSERVE) and dob_flags:
         comp.end(int(dob_flags), float(pipe._screen_state[sk.S_LAST_VZ]))
     elif why == BAD_INPUT:

@@ -5,7 +5,8 @@ the hover before the grasp command (the grasp detector calibrates), the wait for
 it (the armed detector fits its templates and finds nothing yet), the steps between the
 refits after the onset's detection and through the transient (the record grows, the monitor
 compares and finds the hypothesis sound), the settled carry (the release detectors calibrate,
-the carried load is averaged), the steps after the release's refits (a cut's monitor finding
+the carried load is averaged), the wait for the release's onset after its command (both release
+detectors armed, neither finding it yet), the steps after the release's refits (a cut's monitor finding
 it sound included), and every step once the
 hypothesis is dropped or the grasp was missed. There the feed-forward's value is a read of its
 arrays (the ideal under the hypothesis plus the correction) and its observation a few running
@@ -48,8 +49,9 @@ _calibration = njit(cache=True)(calibration_math)
 
 # Phases (Q_PHASE): nothing to do (no grasp, dropped or missed); the hover before the grasp;
 # the settled carry; after the release's decisions; between the refits after the onset's detection;
-# waiting for the onset with the grasp detector armed (the plan held until its evidence).
-INERT, PRE, CARRY, POST, ADAPT, DETECT = 0, 1, 2, 3, 4, 5
+# waiting for the onset with the grasp detector armed (the plan held until its evidence); waiting
+# for the release's onset with the release detectors armed.
+INERT, PRE, CARRY, POST, ADAPT, DETECT, RELEASE = 0, 1, 2, 3, 4, 5, 6
 # Packed state: the phase, the last step's time and (g, r) (NaN: None), the residual's state,
 # per detector (grasp, release ramp, release step) its calibration, the carry's average, the
 # monitor's and the release's bounds, the counts of values the stretch appended, the pending step,
@@ -59,10 +61,12 @@ INERT, PRE, CARRY, POST, ADAPT, DETECT = 0, 1, 2, 3, 4, 5
  Q_SETTLED, Q_SETTLE_SUM, Q_SETTLE_N, Q_SETTLE_TARGET, Q_BIAS, Q_MON_ON, Q_MON_SKIP, Q_ONSET_SPAN, Q_DET_REFIT,
  Q_REL_PENDING, Q_KIND_PLAN, Q_REL_UNTIL, Q_NEXT_REL, Q_REL_ONSET_SPAN, Q_N_REL, Q_STEP_MEAN, Q_FIRST,
  Q_N_REL_OUT, Q_PEND_T, Q_PEND_VZ, Q_PEND_UA, Q_PEND_ACTIVE, Q_PEND_VALUE, Q_NEXT_REFIT, Q_K0, Q_SIGMA, Q_TOL,
- Q_THRESHOLD, Q_HARM, Q_N_RES, Q_N_RES0, Q_REL_J0, Q_REL_K, Q_REL_SIGMA, Q_MISSED, Q_G_PRE, Q_G_NHIST, Q_G_NHIST0,
- Q_G_LOOKBACK, Q_G_WINDOW, Q_G_FIT, Q_G_SIG2, Q_G_THRESHOLD, Q_G_MIN_SCALE, Q_G_MAX_SCALE, Q_G_BEST_SET, Q_G_BEST_STAT,
- Q_G_BEST_ONSET, Q_G_BEST_SCALE, Q_G_BEST_WHICH, Q_G_BEST_N, Q_DET) = range(63)
-D_N, D_MEAN, D_VAR, D_FLOOR, D_N_OUT, N_D = range(6)  # per detector, from Q_DET + N_D * index
+ Q_THRESHOLD, Q_HARM, Q_N_RES, Q_N_RES0, Q_REL_J0, Q_REL_K, Q_REL_SIGMA, Q_MISSED, Q_REL_WINDOW, Q_DET) = range(48)
+# Per detector, from Q_DET + N_D * index: its calibration, and armed, its history's start and
+# length, its settings, its last fit (OnsetDetector.update's ``best``) and whether it is armed.
+(D_N, D_MEAN, D_VAR, D_FLOOR, D_N_OUT, D_PRE, D_NHIST, D_NHIST0, D_LOOKBACK, D_WINDOW, D_FIT, D_SIG2, D_THRESHOLD,
+ D_MIN_SCALE, D_MAX_SCALE, D_STRETCHES, D_BEST_SET, D_BEST_STAT, D_BEST_ONSET, D_BEST_SCALE, D_BEST_WHICH, D_BEST_N,
+ D_ARMED, N_D) = range(24)
 N_Q = Q_DET + 3 * N_D
 
 
@@ -87,7 +91,10 @@ def _phase(ff: RobustFeedforward, g: int | None, r: int | None) -> int:
         if ff._detected_at is not None and not ff.grasp_pending:
             return ADAPT
         return DETECT if ff._detected_at is None and ff.grasp_pending and ff.detector.armed and not ff.late else -1
-    return POST if ff.release_detected else -1
+    if ff.release_detected:
+        return POST
+    dets = ff._rel_detectors.values()
+    return RELEASE if ff._rel_armed and ff._ramp_hit is None and all(d.detection is None for d in dets) else -1
 
 
 def _steps(k: int, k_grasp: int, k_release: int) -> tuple[int | None, int | None]:
@@ -121,6 +128,13 @@ def pack(ff: Any, k: int, k_grasp: int, k_release: int) -> np.ndarray | None:
     for i, det in enumerate(_detectors(ff)):
         b = Q_DET + N_D * i
         q[b + D_N], q[b + D_MEAN], q[b + D_VAR], q[b + D_FLOOR] = det._n_cal, det._mean, det._var, det.weight_floor
+        s = det.params
+        q[b + D_PRE] = getattr(det, "_pre", 0)
+        q[b + D_NHIST] = q[b + D_NHIST0] = len(det._history)
+        q[b + D_LOOKBACK], q[b + D_WINDOW], q[b + D_FIT] = det._lookback, det._window, det._fit
+        q[b + D_SIG2], q[b + D_THRESHOLD], q[b + D_MIN_SCALE] = det.sigma_n ** 2, s.threshold, s.min_scale
+        q[b + D_MAX_SCALE] = math.nan if s.max_scale is None else s.max_scale
+        q[b + D_STRETCHES], q[b + D_ARMED] = len(s.stretches), 1.0 if det.armed else 0.0
     span = ff.stretch * ff.transient_steps + ff._step(p.settle_s)
     q[Q_SETTLED] = ff.onset + ff.stretch * ff.transient_steps + ff._step(p.settle_s)
     q[Q_SETTLE_SUM], q[Q_SETTLE_N], q[Q_SETTLE_TARGET] = ff._settle_sum, ff._settle_n, ff._step(p.carry_average_s)
@@ -144,29 +158,29 @@ def pack(ff: Any, k: int, k_grasp: int, k_release: int) -> np.ndarray | None:
     q[Q_REL_J0] = j0 = max(ff.release_onset, 0)
     q[Q_REL_K] = (ff._g_rel if ff._g_rel is not None else ff.carry_steps) + j0
     q[Q_REL_SIGMA] = ff._rel_detectors["step"].sigma_n
-    det = ff.detector
-    s = det.params
-    q[Q_MISSED] = ff._missed
-    q[Q_G_PRE] = getattr(det, "_pre", 0)
-    q[Q_G_NHIST] = q[Q_G_NHIST0] = len(det._history)
-    q[Q_G_LOOKBACK], q[Q_G_WINDOW], q[Q_G_FIT] = det._lookback, det._window, det._fit
-    q[Q_G_SIG2], q[Q_G_THRESHOLD], q[Q_G_MIN_SCALE] = det.sigma_n ** 2, s.threshold, s.min_scale
-    q[Q_G_MAX_SCALE] = math.nan if s.max_scale is None else s.max_scale
+    q[Q_MISSED], q[Q_REL_WINDOW] = ff._missed, ff._step(p.release_window_s)
     return q
 
 
-def buffers(ff: RobustFeedforward, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(cal, rel, res, hist)``: where a stretch of at most ``steps`` steps appends the values it
-    calibrates (per detector), records since the release and since the grasp, and the armed
-    grasp detector's history (the last three holding what they hold so far)."""
+def buffers(ff: RobustFeedforward, steps: int) -> tuple[np.ndarray, ...]:
+    """``(cal, rel, res, hist, templates, energies)``: where a stretch of at most ``steps`` steps
+    appends the values it calibrates (per detector), records since the release and since the
+    grasp, and the armed detectors' histories (a row each; these three holding what they hold so
+    far); and the detectors' template and energy rows (zero-padded to one shape)."""
     res = np.empty(len(ff._res) + 2 * steps)
     res[: len(ff._res)] = ff._res
     rel = np.empty(len(ff._rel_res) + steps)
     rel[: len(ff._rel_res)] = ff._rel_res
-    h = ff.detector._history
-    hist = np.empty(len(h) + steps)
-    hist[: len(h)] = h
-    return np.empty((3, steps)), rel, res, hist
+    dets = _detectors(ff)
+    hist = np.empty((3, max(len(d._history) for d in dets) + steps))
+    rows = max(d._template_rows.shape[0] for d in dets)
+    cols = max(d._template_rows.shape[1] for d in dets)
+    templates, energies = np.zeros((3, rows, cols)), np.zeros((3, rows, cols))
+    for i, d in enumerate(dets):
+        hist[i, : len(d._history)] = d._history
+        s, n = d._template_rows.shape
+        templates[i, :s, :n], energies[i, :s, :n] = d._template_rows, d._energy_rows
+    return np.empty((3, steps)), rel, res, hist, templates, energies
 
 
 def _detectors(ff: RobustFeedforward) -> tuple:
@@ -174,7 +188,7 @@ def _detectors(ff: RobustFeedforward) -> tuple:
 
 
 def absorb(ff: RobustFeedforward, q: np.ndarray, cal: np.ndarray, rel: np.ndarray, res_buf: np.ndarray,
-           hist: np.ndarray, stepped: bool) -> None:
+           hist: np.ndarray, stepped: bool) -> None:  # noqa: PLR0913 - the stretch's buffers
     """Write what a compiled stretch changed in ``q`` (and the values it appended to the
     :func:`buffers`) back into ``ff``; ``stepped``: whether the stretch flew any step."""
     if not stepped:
@@ -201,15 +215,17 @@ def absorb(ff: RobustFeedforward, q: np.ndarray, cal: np.ndarray, rel: np.ndarra
     if n > n0:
         ff._res.extend(res_buf[n0:n].tolist())
     ff.harm = float(q[Q_HARM])
-    det = ff.detector
-    n0, n = int(q[Q_G_NHIST0]), int(q[Q_G_NHIST])
-    if n > n0:  # the armed grasp detector's history and its last fit (OnsetDetector.update's)
-        det._history.extend(hist[n0:n].tolist())
-    if q[Q_G_BEST_SET] != 0.0:
-        pre = int(q[Q_G_PRE])
-        det.best = Detection(onset_step=int(q[Q_G_BEST_ONSET]) - pre, detected_step=int(q[Q_G_BEST_N]) - pre - 1,
-                             scale=float(q[Q_G_BEST_SCALE]), stretch=float(det.params.stretches[int(q[Q_G_BEST_WHICH])]),
-                             statistic=float(q[Q_G_BEST_STAT]))
+    for i, det in enumerate(_detectors(ff)):  # the armed detectors' histories and last fits (update's)
+        b = Q_DET + N_D * i
+        n0, n = int(q[b + D_NHIST0]), int(q[b + D_NHIST])
+        if n > n0:
+            det._history.extend(hist[i, n0:n].tolist())
+        if q[b + D_BEST_SET] != 0.0:
+            pre = int(q[b + D_PRE])
+            det.best = Detection(onset_step=int(q[b + D_BEST_ONSET]) - pre,
+                                 detected_step=int(q[b + D_BEST_N]) - pre - 1, scale=float(q[b + D_BEST_SCALE]),
+                                 stretch=float(det.params.stretches[int(q[b + D_BEST_WHICH])]),
+                                 statistic=float(q[b + D_BEST_STAT]))
 
 
 def pending(q: np.ndarray) -> tuple[float, Seen]:
@@ -225,7 +241,7 @@ def in_phase(q, has_g, g, r):  # pragma: no cover - compiled
         return has_g and g < 0
     if phase == CARRY or phase == ADAPT or phase == DETECT:
         return r < 0
-    if phase == POST:
+    if phase == POST or phase == RELEASE:
         return r > 0
     return True
 
@@ -302,33 +318,70 @@ def _release_monitor(q, rel, load, r, x):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _grasp_detect(q, hist, tpl, energy, g, x):  # pragma: no cover - compiled
-    """``OnsetDetector.update(x)`` of the armed grasp detector and the missed-grasp check, tentatively:
-    True if the step decides nothing (no detection, not the missed-grasp step); then the history
-    and the last fit are committed to ``q``."""
-    mean = q[Q_DET + D_MEAN]
+def _detector_update(q, i, hist, tpl, energy, x):  # pragma: no cover - compiled
+    """``OnsetDetector.update(x)`` of armed detector ``i``, tentatively (nothing in ``q`` changes):
+    ``(detected, history length, fitted, statistic, onset, amplitude, stretch index)``; ``fitted``
+    False once the history is past the fit span (the detector frozen)."""
+    b = Q_DET + N_D * i
+    mean = q[b + D_MEAN]
     if not math.isfinite(x):
         x = mean
-    n = int(q[Q_G_NHIST])
-    hist[n] = x
+    n = int(q[b + D_NHIST])
+    hist[i, n] = x
     n += 1
-    pre = int(q[Q_G_PRE])
-    lookback = int(q[Q_G_LOOKBACK])
+    pre = int(q[b + D_PRE])
+    lookback = int(q[b + D_LOOKBACK])
+    window = int(q[b + D_WINDOW])
     first = pre - lookback
-    last = pre + min(n - pre - 1, int(q[Q_G_WINDOW]))
-    fitted = not n - first > int(q[Q_G_FIT]) + lookback + int(q[Q_G_WINDOW])  # else frozen
+    last = pre + min(n - pre - 1, window)
+    fitted = not n - first > int(q[b + D_FIT]) + lookback + window
     stat, onset, scale, which = 0.0, 0, 0.0, 0
+    detected = False
     if fitted:
-        stat, onset, scale, which = glr_kernel(hist[:n], mean, q[Q_G_SIG2], max(first, 0), last, tpl, energy,
-                                               q[Q_G_MIN_SCALE], q[Q_G_MAX_SCALE])
-        if stat > q[Q_G_THRESHOLD] and scale >= q[Q_G_MIN_SCALE]:
-            return False  # the onset's detection
-    if g >= q[Q_MISSED]:
-        return False      # no onset in time: the missed grasp
-    q[Q_G_NHIST] = n
+        rows = int(q[b + D_STRETCHES])
+        stat, onset, scale, which = glr_kernel(hist[i, :n], mean, q[b + D_SIG2], max(first, 0), last, tpl[i, :rows],
+                                               energy[i, :rows], q[b + D_MIN_SCALE], q[b + D_MAX_SCALE])
+        detected = stat > q[b + D_THRESHOLD] and scale >= q[b + D_MIN_SCALE]
+    return detected, n, fitted, stat, onset, scale, which
+
+
+@njit(cache=True)
+def _detector_commit(q, i, n, fitted, stat, onset, scale, which):  # pragma: no cover - compiled
+    """Commit a quiet :func:`_detector_update` of detector ``i``."""
+    b = Q_DET + N_D * i
+    q[b + D_NHIST] = n
     if fitted:
-        q[Q_G_BEST_SET], q[Q_G_BEST_STAT], q[Q_G_BEST_ONSET], q[Q_G_BEST_SCALE] = 1.0, stat, onset, scale
-        q[Q_G_BEST_WHICH], q[Q_G_BEST_N] = which, n
+        q[b + D_BEST_SET], q[b + D_BEST_STAT], q[b + D_BEST_ONSET], q[b + D_BEST_SCALE] = 1.0, stat, onset, scale
+        q[b + D_BEST_WHICH], q[b + D_BEST_N] = which, n
+
+
+@njit(cache=True)
+def _grasp_detect(q, hist, tpl, energy, g, x):  # pragma: no cover - compiled
+    """The armed grasp detector's step and the missed-grasp check (``_grasp`` before the
+    detection): True, with the detector's step committed, if the step decides nothing."""
+    detected, n, fitted, stat, onset, scale, which = _detector_update(q, 0, hist, tpl, energy, x)
+    if detected or g >= q[Q_MISSED]:
+        return False  # the onset's detection, or no onset in time: the missed grasp
+    _detector_commit(q, 0, n, fitted, stat, onset, scale, which)
+    return True
+
+
+@njit(cache=True)
+def _release_detect(q, hist, tpl, energy, r, x):  # pragma: no cover - compiled
+    """The armed release detectors' step and the window's end (``_release`` while neither has
+    found the onset): True, with both detectors' steps committed, if the step decides nothing."""
+    ramp = Q_DET + N_D
+    cut = Q_DET + 2 * N_D
+    a = _detector_update(q, 1, hist, tpl, energy, x) if q[ramp + D_ARMED] != 0.0 else (False, 0, False, 0.0, 0, 0.0, 0)
+    if a[0]:
+        return False  # the ramp's onset found
+    c = _detector_update(q, 2, hist, tpl, energy, x) if q[cut + D_ARMED] != 0.0 else (False, 0, False, 0.0, 0, 0.0, 0)
+    if c[0] or r >= q[Q_REL_WINDOW]:
+        return False  # a cut's onset found (judged over the next steps), or the window is over
+    if q[ramp + D_ARMED] != 0.0:
+        _detector_commit(q, 1, a[1], a[2], a[3], a[4], a[5], a[6])
+    if q[cut + D_ARMED] != 0.0:
+        _detector_commit(q, 2, c[1], c[2], c[3], c[4], c[5], c[6])
     return True
 
 
@@ -376,6 +429,9 @@ def quiet_observe(q, g, r, t, vz, ua, active, cal, rel, res_buf, load, hist, tpl
         sound, n_res, harm = _grasp_monitor(q, res_buf, n_res, load, g, res - q[Q_BIAS])
         if not sound:
             return False
+    elif use and phase == RELEASE:  # RobustFeedforward._release before either onset is found
+        if not _release_detect(q, hist, tpl, energy, r, res):
+            return False
     elif use and phase == POST:
         if q[Q_REL_PENDING] == 0.0:
             if q[Q_KIND_PLAN] != 0.0 and not (r > q[Q_REL_UNTIL] or r < q[Q_NEXT_REL]):
@@ -401,6 +457,10 @@ def quiet_observe(q, g, r, t, vz, ua, active, cal, rel, res_buf, load, hist, tpl
             if q[Q_SETTLE_N] < q[Q_SETTLE_TARGET]:
                 q[Q_SETTLE_SUM] += res - q[Q_BIAS]
                 q[Q_SETTLE_N] += 1.0
+    elif phase == RELEASE:  # the record since the release command (every step here)
+        rel[int(q[Q_N_REL])] = res - q[Q_STEP_MEAN]
+        q[Q_N_REL_OUT] += 1.0
+        q[Q_N_REL] += 1.0
     elif phase == POST:
         if q[Q_REL_PENDING] == 0.0 and q[Q_N_REL] <= r:
             rel[int(q[Q_N_REL])] = res - q[Q_STEP_MEAN]

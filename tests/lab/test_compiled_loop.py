@@ -190,6 +190,21 @@ def test_a_monitor_that_drops_the_hypothesis_flies_alike_compiled_or_not(robust_
     _assert_same_robust_flights(a, ff_a, b, ff_b)
 
 
+def test_a_release_window_that_ends_first_flies_alike_compiled_or_not(robust_tasks):
+    # GIVEN the ramp-release sample with a release window too short to see the onset in
+    import dataclasses as dc
+
+    from companion.control.robust_settings import RobustParams
+
+    w, plan = robust_tasks[0]
+    params = dc.replace(RobustParams(), release_window_s=0.05)
+    # WHEN flown compiled and in Python
+    (a, ff_a), (b, ff_b) = (_fly_robust(w, plan, 0, compiled, params) for compiled in (True, False))
+    # THEN the window ended without a detection, and both flights and their decisions are the same
+    assert any("no release onset detected" in e for _, e in ff_a.summary()["events"])
+    _assert_same_robust_flights(a, ff_a, b, ff_b)
+
+
 def test_a_robust_feedforward_is_quiet_only_where_it_decides_nothing(robust_tasks):
     # GIVEN a fresh robust feed-forward of a sample's plan (grasp command at step 350, release at 1350)
     from companion.control import robust_quiet
@@ -208,7 +223,7 @@ def test_a_robust_feedforward_is_quiet_only_where_it_decides_nothing(robust_task
     assert q.shape == (robust_quiet.N_Q,) and q[robust_quiet.Q_PHASE] == robust_quiet.PRE
     # and a stretch that flew nothing leaves the object as it was
     before = (ff._t, ff._g, dict(ff.residual.__dict__), ff.detector._n_cal)
-    robust_quiet.absorb(ff, q, *robust_quiet.buffers(ff, 0), stepped=False)
+    robust_quiet.absorb(ff, q, *robust_quiet.buffers(ff, 0)[:4], stepped=False)
     assert (ff._t, ff._g, ff.residual.__dict__, ff.detector._n_cal)[1:] == before[1:]
 
 
@@ -263,10 +278,9 @@ def test_the_compiled_cut_monitor_is_the_objects_and_hands_a_rejection_back(robu
         # WHEN the compiled step observes the same output on the packed state
         q = rq.pack(ff, 350 + g, 350, 1350)
         assert q is not None and q[rq.Q_PHASE] == rq.POST
-        cal, rel, res_buf, hist = rq.buffers(ff, 1)
-        det = ff.detector
+        cal, rel, res_buf, hist, tpl, energy = rq.buffers(ff, 1)
         quiet = rq.quiet_observe(q, g, r, t, out.vz_m_s, out.u_applied_n, out.observer_active, cal, rel, res_buf,
-                                 ff._load_arr, hist, det._template_rows, det._energy_rows)
+                                 ff._load_arr, hist, tpl, energy)
         rq.absorb(ff, q, cal, rel, res_buf, hist, stepped=True)
         # THEN it is quiet, its statistic is the object's, bit for bit, and so is the record
         assert quiet and math.isfinite(harm) and ff.harm == harm and ff._rel_res == rel_after
@@ -275,8 +289,7 @@ def test_the_compiled_cut_monitor_is_the_objects_and_hands_a_rejection_back(robu
         q = rq.pack(ff, 350 + g, 350, 1350)
         q[rq.Q_THRESHOLD] = harm - 1.0
         kept = q.copy()
-        cal, rel, res_buf, hist = rq.buffers(ff, 1)
-        det = ff.detector
+        cal, rel, res_buf, hist, tpl, energy = rq.buffers(ff, 1)
         assert not rq.quiet_observe(q, g, r, t, out.vz_m_s, out.u_applied_n, out.observer_active, cal, rel, res_buf,
-                                    ff._load_arr, hist, det._template_rows, det._energy_rows)
+                                    ff._load_arr, hist, tpl, energy)
         np.testing.assert_array_equal(q, kept)
