@@ -56,7 +56,7 @@ INERT, PRE, CARRY, POST, ADAPT, DETECT, RELEASE = 0, 1, 2, 3, 4, 5, 6
 # per detector (grasp, release ramp, release step) its calibration, the carry's average, the
 # monitor's and the release's bounds, the counts of values the stretch appended, the pending step,
 # the release monitor's start in the record and in the load hypothesis and its noise, the
-# missed-grasp step, the armed grasp detector's state and settings and its last best template.
+# missed-grasp step and the release window's end.
 (Q_PHASE, Q_LAST_T, Q_LAST_G, Q_LAST_R, Q_RT, Q_RVZ, Q_RLAG, Q_RSENT, Q_MASS, Q_TAU, Q_WEIGHT,
  Q_SETTLED, Q_SETTLE_SUM, Q_SETTLE_N, Q_SETTLE_TARGET, Q_BIAS, Q_MON_ON, Q_MON_SKIP, Q_ONSET_SPAN, Q_DET_REFIT,
  Q_REL_PENDING, Q_KIND_PLAN, Q_REL_UNTIL, Q_NEXT_REL, Q_REL_ONSET_SPAN, Q_N_REL, Q_STEP_MEAN, Q_FIRST,
@@ -188,7 +188,7 @@ def _detectors(ff: RobustFeedforward) -> tuple:
 
 
 def absorb(ff: RobustFeedforward, q: np.ndarray, cal: np.ndarray, rel: np.ndarray, res_buf: np.ndarray,
-           hist: np.ndarray, stepped: bool) -> None:  # noqa: PLR0913 - the stretch's buffers
+           hist: np.ndarray, stepped: bool) -> None:
     """Write what a compiled stretch changed in ``q`` (and the values it appended to the
     :func:`buffers`) back into ``ff``; ``stepped``: whether the stretch flew any step."""
     if not stepped:
