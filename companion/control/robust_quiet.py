@@ -366,16 +366,20 @@ def _grasp_detect(q, hist, tpl, energy, g, x):  # pragma: no cover - compiled
     return True
 
 
+#: :func:`_detector_update`'s result for a detector that is not armed (nothing detected or fitted).
+_NOT_ARMED = (False, 0, False, 0.0, 0, 0.0, 0)
+
+
 @njit(cache=True)
 def _release_detect(q, hist, tpl, energy, r, x):  # pragma: no cover - compiled
     """The armed release detectors' step and the window's end (``_release`` while neither has
     found the onset): True, with both detectors' steps committed, if the step decides nothing."""
     ramp = Q_DET + N_D
     cut = Q_DET + 2 * N_D
-    a = _detector_update(q, 1, hist, tpl, energy, x) if q[ramp + D_ARMED] != 0.0 else (False, 0, False, 0.0, 0, 0.0, 0)
+    a = _detector_update(q, 1, hist, tpl, energy, x) if q[ramp + D_ARMED] != 0.0 else _NOT_ARMED
     if a[0]:
         return False  # the ramp's onset found
-    c = _detector_update(q, 2, hist, tpl, energy, x) if q[cut + D_ARMED] != 0.0 else (False, 0, False, 0.0, 0, 0.0, 0)
+    c = _detector_update(q, 2, hist, tpl, energy, x) if q[cut + D_ARMED] != 0.0 else _NOT_ARMED
     if c[0] or r >= q[Q_REL_WINDOW]:
         return False  # a cut's onset found (judged over the next steps), or the window is over
     if q[ramp + D_ARMED] != 0.0:

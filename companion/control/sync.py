@@ -237,11 +237,10 @@ class OnsetDetector:
         self._fit = int(round(p.fit_s / ts_s))
         # templates[s][j] = the stretched profile j samples after the onset
         idx = np.arange(self._fit + self._lookback + self._window + 1)
-        self._templates = [np.interp(idx / lam, np.arange(prof.size), prof, right=prof[-1]) for lam in p.stretches]
-        self._energies = [np.cumsum(t * t) for t in self._templates]
         #: The templates and their running energies as rows (one per stretch), for :func:`glr_kernel`.
-        self._template_rows = np.array(self._templates)
-        self._energy_rows = np.array(self._energies)
+        self._template_rows = np.array([np.interp(idx / lam, np.arange(prof.size), prof, right=prof[-1])
+                                        for lam in p.stretches])
+        self._energy_rows = np.cumsum(self._template_rows * self._template_rows, axis=1)
         #: Smallest weight of a calibration sample (``ts_s / calibration_tau_s``).
         self.weight_floor = self.ts_s / p.calibration_tau_s
         self._mean = 0.0

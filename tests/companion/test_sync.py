@@ -140,7 +140,7 @@ def test_the_glr_kernel_is_the_detectors_numpy_statistic(max_scale):
         # WHEN the kernel fits every candidate onset and template
         got = glr_kernel(np.asarray(h), 0.2, 0.09, first, last, det._template_rows, det._energy_rows, 0.3,
                          math.nan if max_scale is None else max_scale)
-        want = _glr_afresh(h, 0.2, 0.09, first, last, det._templates, det._energies, 0.3, max_scale)
+        want = _glr_afresh(h, 0.2, 0.09, first, last, det._template_rows, det._energy_rows, 0.3, max_scale)
         # THEN it picks the same onset and stretch, with the same statistic and amplitude (to rounding)
         assert (got[1], got[3]) == (want[1], want[3])
         assert got[0] == pytest.approx(want[0], rel=1e-12, abs=1e-12)
