@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -253,9 +253,9 @@ def euler_to_quat_float(roll: float, pitch: float, yaw: float) -> tuple[float, f
 
 
 #: The float maps compiled for the control step's kernels (the same source, the same arithmetic).
-q_sandwich_kernel = njit(cache=True)(q_sandwich_components)
-quat_to_euler_kernel = njit(cache=True)(quat_to_euler_float)
-euler_to_quat_kernel = njit(cache=True)(euler_to_quat_float)
+q_sandwich_kernel = kernel(q_sandwich_components)
+quat_to_euler_kernel = kernel(quat_to_euler_float)
+euler_to_quat_kernel = kernel(euler_to_quat_float)
 
 
 def euler_to_quat_components(roll, pitch, yaw, cos=np.cos, sin=np.sin):

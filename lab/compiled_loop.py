@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 
 from companion.control import robust_quiet as rq_
 from companion.control import step_kernel as sk
@@ -64,10 +64,10 @@ def sequence_feedforward(k, k_grasp, k_release, lead, ff_g, ff_r):
 
 
 #: :func:`sequence_feedforward` compiled for the loop.
-_sequence_feedforward_kernel = njit(cache=True)(sequence_feedforward)
+_sequence_feedforward_kernel = kernel(sequence_feedforward)
 
 
-@njit(cache=True)
+@kernel
 def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd, xq, xd, work, dob_out, weight_n,
           lo, hi, input_code, ts_core, max_ticks, ff_g, ff_r, k_grasp, k_release, lead, x, ticks, n_phys, dt_phys, pp,
           gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work5, kin, pos, vel, est, max_total_thrust_n,
@@ -207,7 +207,7 @@ def eligible(flight: object) -> bool:
     return abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1 and sim._remainder_steps == 0.0
 
 
-@njit(cache=True)
+@kernel
 def _intervals(ticks0, m, n_phys, dt_s, last_time_s):  # pragma: no cover - compiled
     """The intervals (s) between the estimates of the next ``m`` periods, the first from
     ``last_time_s``, as ``EstimatorNoise.plan`` takes them from the sample times (``(ticks0 +

@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 
 from sitl_stub.dynamics import (
     P_ARM,
@@ -96,8 +96,8 @@ def _euler_to_quat_math(roll, pitch, yaw):
 
 
 #: The same conversions compiled for kernels (identical arithmetic).
-quat_to_euler_kernel = njit(cache=True)(_quat_to_euler_math)
-euler_to_quat_kernel = njit(cache=True)(_euler_to_quat_math)
+quat_to_euler_kernel = kernel(_quat_to_euler_math)
+euler_to_quat_kernel = kernel(_euler_to_quat_math)
 
 
 def quat_to_euler(q) -> tuple[float, float, float]:
@@ -111,12 +111,12 @@ def euler_to_quat(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[fl
     return _euler_to_quat_math(float(roll_rad), float(pitch_rad), float(yaw_rad))
 
 
-@njit(cache=True)
+@kernel
 def _wrap_pi(a):
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@njit(cache=True)
+@kernel
 def attitude_torques(x, sp, gains, pp):
     """Backstepping laws: returns ``(u2, u3, u4)`` (N, N, N m) for state ``x`` and setpoint ``sp``."""
     jx = pp[P_JX]
@@ -141,7 +141,7 @@ def attitude_torques(x, sp, gains, pp):
     return u2, u3, u4
 
 
-@njit(cache=True)
+@kernel
 def _desired_accel(e_a, rate, ka, kb, rate_max):
     # Virtual rate x* = -ka e_a, limited to +-rate_max; desired acceleration x*' - kb (rate - x*).
     # Unlimited: x*' = -ka e_a' = -ka rate (constant setpoint). Limited: x* is constant, x*' = 0.
@@ -153,7 +153,7 @@ def _desired_accel(e_a, rate, ka, kb, rate_max):
     return -ka * rate - kb * (rate - v)
 
 
-@njit(cache=True)
+@kernel
 def mix(thrust_n, u2, u3, u4, pp, f_cmd):
     """Per-rotor thrust commands (N) into ``f_cmd`` with the saturation priority of the module doc."""
     fmax = pp[P_FMAX]
@@ -179,7 +179,7 @@ def mix(thrust_n, u2, u3, u4, pp, f_cmd):
     f_cmd[3] = min(max(a4 + y, 0.0), fmax)
 
 
-@njit(cache=True)
+@kernel
 def control(x, sp, gains, pp, armed, f_cmd):
     """One attitude-loop update: rotor commands for ``x`` and setpoint ``sp``; zero if disarmed."""
     if not armed:

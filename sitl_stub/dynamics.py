@@ -41,8 +41,8 @@ Ground: the floor is z = 0. On the floor the vehicle rests level, at rest, with 
 holding it, until its thrust exceeds its weight plus the box force. Touching the floor while
 moving down faster than ``crash_speed_m_s`` marks it crashed (sticky).
 
-All kernels are ``numba.njit(cache=True)`` over float64 arrays; :func:`derivative_reference`
-is an independent plain-numpy version used by the tests.
+All kernels are compiled with :data:`mavkit.jit.kernel` (numba, cached, IEEE division) over
+float64 arrays; :func:`derivative_reference` is an independent plain-numpy version used by the tests.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 
 from sitl_stub.params import AirframeParams
 
@@ -90,7 +90,7 @@ def pack_airframe(a: AirframeParams) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def derivative(x, f_cmd, f_ext_d_n, extra_mass_kg, pp, out):
     """Time derivative of the 16-element state ``x`` into ``out``.
 
@@ -150,7 +150,7 @@ def derivative(x, f_cmd, f_ext_d_n, extra_mass_kg, pp, out):
         out[ROTOR0 + i] = (f_cmd[i] - x[ROTOR0 + i]) / tau if tau > 0.0 else 0.0
 
 
-@njit(cache=True)
+@kernel
 def rk4_step(x, f_cmd, f_ext_d_n, extra_mass_kg, pp, dt, k1, k2, k3, k4, tmp):
     """Advance ``x`` in place by one classical RK4 step of ``dt`` (inputs held).
 
@@ -175,7 +175,7 @@ def rk4_step(x, f_cmd, f_ext_d_n, extra_mass_kg, pp, dt, k1, k2, k3, k4, tmp):
         x[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-@njit(cache=True)
+@kernel
 def _rest(x):
     x[ROLL] = 0.0
     x[PITCH] = 0.0
@@ -188,14 +188,14 @@ def _rest(x):
     x[POS_D] = 0.0
 
 
-@njit(cache=True)
+@kernel
 def lifts_off(x, f_ext_d_n, pp):
     """True when the thrust of a level vehicle resting on the floor exceeds its load."""
     u1 = x[ROTOR0] + x[ROTOR0 + 1] + x[ROTOR0 + 2] + x[ROTOR0 + 3]
     return u1 > pp[P_MASS] * pp[P_G] + f_ext_d_n
 
 
-@njit(cache=True)
+@kernel
 def ground_contact(x, on_ground, pp):
     """Apply the floor after a step; returns ``(on_ground, crashed_now)``.
 
@@ -266,7 +266,7 @@ def _body_rates_math(roll, pitch, droll, dpitch, dyaw):
 
 
 #: The same kinematics compiled for kernels.
-body_rates_kernel = njit(cache=True)(_body_rates_math)
+body_rates_kernel = kernel(_body_rates_math)
 
 
 def euler_rates_to_body_rates(roll_rad: float, pitch_rad: float, euler_rates) -> np.ndarray:

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 
 __all__ = ["SHAPES", "load_fraction", "Gripper"]
 
@@ -75,8 +75,8 @@ def _shape_math(t_since_event_s: float, transient_s: float, shape: float) -> flo
 
 
 #: The same functions compiled for the physics kernel (identical arithmetic).
-fraction_kernel = njit(cache=True)(_fraction_math)
-shape_kernel = njit(cache=True)(_shape_math)
+fraction_kernel = kernel(_fraction_math)
+shape_kernel = kernel(_shape_math)
 
 _fraction_vec = np.vectorize(_fraction_math, otypes=[np.float64])
 
@@ -245,7 +245,7 @@ class Gripper:
         self.event_time_s = t_event_s
 
 
-@njit(cache=True)
+@kernel
 def ramp_load(t, pay):
     """Box force (N, NED down) and added mass (kg) of the ramp shapes at ``t`` (kernel)."""
     if t < pay[PL_T_EVENT]:  # the last event is still pending (gripper delay)
@@ -257,7 +257,7 @@ def ramp_load(t, pay):
             pay[PL_M0] + (pay[PL_M1] - pay[PL_M0]) * frac)
 
 
-@njit(cache=True)
+@kernel
 def strap_step(t, dt, z_d, vz_d, g, pay, box):
     """Strap tension (N, >= 0, pulling the vehicle down) over the step from ``t``; advances the box.
 

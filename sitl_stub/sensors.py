@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from numba import njit
+from mavkit.jit import kernel
 
 from sitl_stub.attitude import quat_to_euler_kernel
 from sitl_stub.params import SensorNoise
@@ -67,7 +67,7 @@ def _quat_multiply_math(aw, ax, ay, az, bw, bx, by, bz):
             aw * bz + ax * by - ay * bx + az * bw)
 
 
-_quat_multiply_kernel = njit(cache=True)(_quat_multiply_math)
+_quat_multiply_kernel = kernel(_quat_multiply_math)
 
 
 def quat_multiply(a, b) -> np.ndarray:
@@ -80,7 +80,7 @@ K_EULER, K_Q, K_OMEGA, N_KIN = 0, 3, 7, 10
 E_POS, E_VEL, E_ACC, E_Q, E_EULER, E_OMEGA, N_EST = 0, 3, 6, 9, 13, 16, 19
 
 
-@njit(cache=True)
+@kernel
 def apply_errors(kin, pos, vel, acc, n, out):
     """Estimate array ``out`` (layout ``E_*``) from the truth and the 15 errors ``n``.
 
@@ -112,7 +112,7 @@ def apply_errors(kin, pos, vel, acc, n, out):
     out[E_EULER + 2] = yw
 
 
-@njit(cache=True)
+@kernel
 def advance_apply(state, a, b, w, kin, pos, vel, acc, out):
     """``state = a * state + b * w`` in place (element by element, as numpy does it), then
     :func:`apply_errors` of the new state into ``out``."""
@@ -125,7 +125,7 @@ def advance_apply(state, a, b, w, kin, pos, vel, acc, out):
 NOISE_OFF, NOISE_HOLD, NOISE_ADVANCE = 0, 1, 2
 
 
-@njit(cache=True)
+@kernel
 def estimate_kernel(kind, state, a, b, w, kin, pos, vel, acc, out):
     """The estimate into ``out``: the truth (``NOISE_OFF``), the truth with the current errors
     (``NOISE_HOLD``) or with the errors advanced first (``NOISE_ADVANCE``, :func:`advance_apply`)."""

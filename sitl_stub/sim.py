@@ -26,7 +26,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 
 from sitl_stub import dynamics as dyn
 from sitl_stub.attitude import (
@@ -96,7 +96,7 @@ class TruthState:
     payload_force_n: float
 
 
-@njit(cache=True)
+@kernel
 def _run(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work):
     """``n_steps`` physics steps in place; ``flags`` = [on_ground, crashed], ``acc`` = last accel.
 
@@ -143,7 +143,7 @@ def _run(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, box, wind, flags, acc
     flags[0] = 1 if on_ground else 0
 
 
-@njit(cache=True)
+@kernel
 def _kinematics(x, out):
     """Euler angles (yaw wrapped), quaternion (w >= 0) and body rates of ``x`` (layout ``K_*``)."""
     roll = x[dyn.ROLL]
@@ -165,7 +165,7 @@ def _kinematics(x, out):
     out[K_OMEGA + 2] = r
 
 
-@njit(cache=True)
+@kernel
 def _period(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work, new_target,
             qw, qx, qy, qz, thrust_n, kin, pos, vel, kind, noise, a, b, w, est):
     """One control period in one call: the new attitude setpoint (if ``new_target``), ``n_steps``

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 
 from sitl_stub.params import AirframeParams, WindParams
 
@@ -27,7 +27,7 @@ def _air_speed_math(t_s: float, peak_m_s: float, duration_s: float, start_s: flo
     return 0.5 * peak_m_s * (1.0 - math.cos(2.0 * math.pi * u))
 
 
-_air_speed_kernel = njit(cache=True)(_air_speed_math)
+_air_speed_kernel = kernel(_air_speed_math)
 
 
 def gust_air_speed_m_s(t_s: float, wind: WindParams) -> float:
@@ -46,7 +46,7 @@ def pack_wind(wind: WindParams, airframe: AirframeParams) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def gust_force_kernel(t_s, w):
     """Gust force along NED +z at ``t_s``, N (kernel)."""
     if w[W_PEAK] == 0.0:

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 from numpy.typing import NDArray
 
 from mavkit.config import check_ranges, param
@@ -301,4 +301,4 @@ def backstep_math(kp_xy, kd_xy, kp_z, kd_z, min_accel_up, max_accel_up, max_tilt
 
 
 #: :func:`backstep_math` compiled for the control step's kernels.
-backstep_kernel = njit(cache=True)(backstep_math)
+backstep_kernel = kernel(backstep_math)

@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 
 from mavkit.config import check_ranges, param
 
@@ -167,7 +167,7 @@ def _clock_ticks_math(t_core_s, ts_s, max_ticks, t_s):
 
 
 #: The same clock compiled for :func:`_dob_compensator_step`.
-_clock_ticks_kernel = njit(cache=True)(_clock_ticks_math)
+_clock_ticks_kernel = kernel(_clock_ticks_math)
 
 
 class FixedRateClock:
@@ -208,7 +208,7 @@ _INPUT_CODE = {"height": _IN_HEIGHT, "velocity": _IN_VELOCITY, "acceleration": _
 _ALIGN, _RESTART, _BAD_INPUT = 1, 2, 4
 
 
-@njit(cache=True)
+@kernel
 def _dob_compensator_step(c, aq, bq, cq, ad, bd, cd, dd, xq, xd, work, out, weight_n, lo, hi, input_code, ts_s,
                           max_ticks, first, t_s, dt_s, z_m, vz_m_s, az_m_s2, u_applied_n,
                           active):  # pragma: no cover - compiled
@@ -595,4 +595,4 @@ def liftoff_math(force_n, dt_s, on_ground, enabled, height_below_ref_m, vz_m_s, 
 
 
 #: :func:`liftoff_math` compiled for the control step's kernels.
-liftoff_kernel = njit(cache=True)(liftoff_math)
+liftoff_kernel = kernel(liftoff_math)

@@ -59,7 +59,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 from numpy.polynomial import polynomial as P
 from numpy.typing import NDArray
 
@@ -434,7 +434,7 @@ class ConventionalDob:
                           self.params.d_hat_max_n, self.out)
 
 
-@njit(cache=True)
+@kernel
 def _dob_step(aq, bq, cq, ad, bd, cd, dd, xq, xd, work, z, u_dev):  # pragma: no cover - compiled
     """One DOB period in place: ``xq <- A_Q xq + B_Q u_dev``, ``beta = C_Q xq`` (the new state: Q
     has no feed-through), ``alpha = C_D xd + D_D z`` (the old state), ``xd <- A_D xd + B_D z``.
@@ -467,7 +467,7 @@ def _dob_step(aq, bq, cq, ad, bd, cd, dd, xq, xd, work, z, u_dev):  # pragma: no
 OUT_ALPHA, OUT_BETA, OUT_RAW, OUT_D_HAT, OUT_SATURATED, N_OUT = 0, 1, 2, 3, 4, 5
 
 
-@njit(cache=True)
+@kernel
 def dob_update(aq, bq, cq, ad, bd, cd, dd, xq, xd, work, z, u_dev, lo, hi, out):  # pragma: no cover - compiled
     """One DOB period (:func:`_dob_step`), the estimate ``alpha - beta`` clamped to ``[lo, hi]``;
     writes ``out`` (layout ``OUT_*``) and returns the clamped estimate (N). Inputs finite (the

@@ -37,15 +37,15 @@ import math
 from typing import Any, NamedTuple
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 
 from companion.control.robust import RobustFeedforward
 from companion.control.sync import Detection, calibration_math, glr_kernel, harm_kernel, residual_math
 
 __all__ = ["Seen", "absorb", "buffers", "in_phase", "is_quiet", "pack", "quiet_observe", "quiet_value"]
 
-_residual = njit(cache=True)(residual_math)
-_calibration = njit(cache=True)(calibration_math)
+_residual = kernel(residual_math)
+_calibration = kernel(calibration_math)
 
 # Phases (Q_PHASE): nothing to do (no grasp, dropped or missed); the hover before the grasp;
 # the settled carry; after the release's decisions; between the refits after the onset's detection;
@@ -233,7 +233,7 @@ def pending(q: np.ndarray) -> tuple[float, Seen]:
     return float(q[Q_PEND_T]), Seen(True, float(q[Q_PEND_VZ]), float(q[Q_PEND_UA]), bool(q[Q_PEND_ACTIVE]))
 
 
-@njit(cache=True)
+@kernel
 def in_phase(q, has_g, g, r):  # pragma: no cover - compiled
     """Whether a step with these (g, r) (``r`` < 0: none) belongs to the packed phase."""
     phase = q[Q_PHASE]
@@ -246,7 +246,7 @@ def in_phase(q, has_g, g, r):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
+@kernel
 def quiet_value(q, ideal, corr, flown, has_g, g, r):  # pragma: no cover - compiled
     """``RobustFeedforward.value(g, r)`` (N) on the packed state (``has_g`` False: g None; r < 0: None)."""
     q[Q_LAST_G] = g if has_g else math.nan
@@ -262,7 +262,7 @@ def quiet_value(q, ideal, corr, flown, has_g, g, r):  # pragma: no cover - compi
     return out
 
 
-@njit(cache=True)
+@kernel
 def _calibrate(q, cal, i, x):  # pragma: no cover - compiled
     """``OnsetDetector.calibrate(x)`` of detector ``i``; the value kept for its history."""
     if not math.isfinite(x):
@@ -276,7 +276,7 @@ def _calibrate(q, cal, i, x):  # pragma: no cover - compiled
     q[b + D_N_OUT] = m + 1
 
 
-@njit(cache=True)
+@kernel
 def _grasp_monitor(q, res_buf, n_res, load, g, x):  # pragma: no cover - compiled
     """``RobustFeedforward._monitor`` in the grasp's branch, tentatively: ``(sound, record length,
     statistic or NaN if none was computed)``; ``sound`` False: the hypothesis would be dropped."""
@@ -296,7 +296,7 @@ def _grasp_monitor(q, res_buf, n_res, load, g, x):  # pragma: no cover - compile
     return not h > q[Q_THRESHOLD], n_res, h
 
 
-@njit(cache=True)
+@kernel
 def _release_monitor(q, rel, load, r, x):  # pragma: no cover - compiled
     """``RobustFeedforward._monitor`` in the branch of a release taken for a cut, tentatively (the
     record since the release held in ``rel``, ``x`` its value at this step if the step appends
@@ -317,7 +317,7 @@ def _release_monitor(q, rel, load, r, x):  # pragma: no cover - compiled
     return not h > q[Q_THRESHOLD], h
 
 
-@njit(cache=True)
+@kernel
 def _detector_update(q, i, hist, tpl, energy, x):  # pragma: no cover - compiled
     """``OnsetDetector.update(x)`` of armed detector ``i``, tentatively (nothing in ``q`` changes):
     ``(detected, history length, fitted, statistic, onset, amplitude, stretch index)``; ``fitted``
@@ -345,7 +345,7 @@ def _detector_update(q, i, hist, tpl, energy, x):  # pragma: no cover - compiled
     return detected, n, fitted, stat, onset, scale, which
 
 
-@njit(cache=True)
+@kernel
 def _detector_commit(q, i, n, fitted, stat, onset, scale, which):  # pragma: no cover - compiled
     """Commit a quiet :func:`_detector_update` of detector ``i``."""
     b = Q_DET + N_D * i
@@ -355,7 +355,7 @@ def _detector_commit(q, i, n, fitted, stat, onset, scale, which):  # pragma: no 
         q[b + D_BEST_WHICH], q[b + D_BEST_N] = which, n
 
 
-@njit(cache=True)
+@kernel
 def _grasp_detect(q, hist, tpl, energy, g, x):  # pragma: no cover - compiled
     """The armed grasp detector's step and the missed-grasp check (``_grasp`` before the
     detection): True, with the detector's step committed, if the step decides nothing."""
@@ -370,7 +370,7 @@ def _grasp_detect(q, hist, tpl, energy, g, x):  # pragma: no cover - compiled
 _NOT_ARMED = (False, 0, False, 0.0, 0, 0.0, 0)
 
 
-@njit(cache=True)
+@kernel
 def _release_detect(q, hist, tpl, energy, r, x):  # pragma: no cover - compiled
     """The armed release detectors' step and the window's end (``_release`` while neither has
     found the onset): True, with both detectors' steps committed, if the step decides nothing."""
@@ -389,7 +389,7 @@ def _release_detect(q, hist, tpl, energy, r, x):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
+@kernel
 def quiet_observe(q, g, r, t, vz, ua, active, cal, rel, res_buf, load, hist, tpl, energy):  # pragma: no cover
     """``RobustFeedforward.observe(t, output)`` of a valid output, if the step is quiet (True);
     else nothing changes and False is returned. ``g`` and ``r`` as :func:`quiet_value`'s (the

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 
 from companion.control.baseline import backstep_kernel
 from companion.control.compensators import _ALIGN, _BAD_INPUT, _C_RAW, _dob_compensator_step, liftoff_kernel
@@ -93,18 +93,18 @@ def pack_reference(reference: object, out: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def _f32(x):  # pragma: no cover - compiled
     """``x`` rounded to float32 and back (round to nearest, as MAVLink's float fields)."""
     return np.float64(np.float32(x))
 
 
-@njit(cache=True)
+@kernel
 def _plausible(p, dt, dz, dvz):  # pragma: no cover - compiled
     return abs(dz) <= p[P_MAX_SPEED] * dt + 0.2 and abs(dvz) <= p[P_MAX_ACCEL] * dt + 0.5
 
 
-@njit(cache=True)
+@kernel
 def _accept(p, st, r, o, t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, reference_ok):  # pragma: no cover - compiled
     """Check a sample (ControlPipeline's module docstring, step 1), round it to float32 into
     ``o[O_SAMPLE:]`` and screen it against the accepted stream (``st``). Returns the sample code."""
@@ -161,7 +161,7 @@ def _accept(p, st, r, o, t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, reference_ok
     return kind
 
 
-@njit(cache=True)
+@kernel
 def _accepted(p, st, o, t, enabled):  # pragma: no cover - compiled
     """The interval and the observer's activity of an accepted sample into ``o`` (``O_DT``, ``O_ACTIVE``)."""
     first = st[S_STARTED] == 0.0
@@ -169,7 +169,7 @@ def _accepted(p, st, o, t, enabled):  # pragma: no cover - compiled
     o[O_ACTIVE] = 1.0 if enabled and -o[O_SAMPLE + 2] >= p[P_MIN_HEIGHT] else 0.0
 
 
-@njit(cache=True)
+@kernel
 def accept_kernel(p, st, r, o, t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, reference_ok,
                   enabled):  # pragma: no cover - compiled
     """:func:`_accept`, then (if accepted) the interval and the observer's activity; the sample code."""
@@ -179,7 +179,7 @@ def accept_kernel(p, st, r, o, t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, refere
     return code
 
 
-@njit(cache=True)
+@kernel
 def _front(p, r, o, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz):  # pragma: no cover - compiled
     qnorm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     qw, qx, qy, qz = qw / qnorm, qx / qnorm, qy / qnorm, qz / qnorm
@@ -207,7 +207,7 @@ def _front(p, r, o, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz):  # pragma: no cover
     o[O_VZ] = vz
 
 
-@njit(cache=True)
+@kernel
 def _back(p, r, o, correction_n, hover_thrust_norm, dt_s, active, enabled, liftoff_force_n,
           d_f_n):  # pragma: no cover - compiled
     assist = 0.0
@@ -246,20 +246,20 @@ def _back(p, r, o, correction_n, hover_thrust_norm, dt_s, active, enabled, lifto
     o[O_THRUST_SATURATED] = 1.0 if clipped != raw else 0.0
 
 
-@njit(cache=True)
+@kernel
 def front_kernel(p, r, o, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz):  # pragma: no cover - compiled
     """The sample in the paper frame and the position loop into ``o`` (see the module docstring)."""
     _front(p, r, o, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz)
 
 
-@njit(cache=True)
+@kernel
 def back_kernel(p, r, o, correction_n, hover_thrust_norm, dt_s, active, enabled, liftoff_force_n,
                 d_f_n):  # pragma: no cover - compiled
     """From the compensator's correction to the setpoint sent, into ``o`` (after :func:`front_kernel`)."""
     _back(p, r, o, correction_n, hover_thrust_norm, dt_s, active, enabled, liftoff_force_n, d_f_n)
 
 
-@njit(cache=True)
+@kernel
 def cdob_sample_kernel(p, st, r, o, t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, reference_ok, enabled, az_up,
                        liftoff_force_n, d_f_n, u_applied_prev_n, hover_thrust_norm, c, aq, bq, cq, ad, bd, cd, dd, xq,
                        xd, work, dob_out, weight_n, lo, hi, input_code, ts_s,

@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from mavkit.jit import kernel
 
 from mavkit.config import check_ranges, param
 from mavkit.constants import GRAVITY_M_S2
@@ -367,7 +367,7 @@ def warm_kernels() -> None:
     glr_kernel(np.zeros(2), 0.0, 1.0, 0, 1, np.ones((1, 3)), np.ones((1, 3)), 0.3, math.nan)
 
 
-@njit(cache=True)
+@kernel
 def glr_kernel(history, mean_n, sig2, first, last, templates, energies, min_scale, max_scale):  # pragma: no cover
     """The best template of :meth:`OnsetDetector.update`: ``(statistic, onset index in the
     history, amplitude, stretch index)`` over the candidate onsets ``first .. last`` (history
@@ -399,7 +399,7 @@ def glr_kernel(history, mean_n, sig2, first, last, templates, energies, min_scal
     return best_stat, best_onset, best_scale, best_which
 
 
-@njit(cache=True)
+@kernel
 def harm_kernel(c, p, sigma_n, tolerance):  # pragma: no cover - compiled
     """:func:`feedforward_harm` on two float64 arrays of one length (sums in index order): the
     one implementation, which the robust layer's Python steps and its compiled quiet steps

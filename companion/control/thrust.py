@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from numba import njit
+from mavkit.jit import kernel
 
 from mavkit.config import check_ranges, param
 
@@ -139,4 +139,4 @@ def thrust_command_math(thrust_n: float, newtons_per_norm: float, lo: float, hi:
 
 
 #: :func:`thrust_command_math` compiled for the control step's kernels.
-thrust_command_kernel = njit(cache=True)(thrust_command_math)
+thrust_command_kernel = kernel(thrust_command_math)
