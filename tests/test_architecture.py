@@ -164,3 +164,21 @@ def test_no_code_cites_files_outside_the_repository() -> None:
     hits = [f"{p.relative_to(ROOT)}: {word}" for p in MODULES.values()
             for word in outside if word in p.read_text(encoding="utf-8")]
     assert not hits, hits
+
+
+def test_every_kernel_is_compiled_through_the_one_decorator() -> None:
+    # mavkit.jit.kernel fixes the compile options (cache, IEEE division); a module calling numba's
+    # njit itself would compile with other options (and numba's zero-divisor check) unnoticed.
+    direct = []
+    for name, path in MODULES.items():
+        if name == "mavkit.jit":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.module == "numba":
+                direct += [f"{name}: from numba import {a.name}" for a in node.names if a.name in ("njit", "jit")]
+            elif isinstance(node, ast.Attribute) and node.attr in ("njit", "jit") and \
+                    isinstance(node.value, ast.Name) and node.value.id == "numba":
+                direct.append(f"{name}: numba.{node.attr}")
+    assert not direct, direct
+    users = [n for n, p in MODULES.items() if "from mavkit.jit import kernel" in p.read_text(encoding="utf-8")]
+    assert len(users) >= 10, users  # the contract is over the project's kernels, not over nothing
