@@ -449,7 +449,20 @@ def run_campaign(settings: CampaignSettings) -> dict:
     """Fly the campaign, write ``campaign.json`` and ``report.md``; returns the JSON document.
 
     Ctrl-C stops it: the finished flights are kept and a partial report is written.
+
+    The parent runs its linear algebra (the CNN's products) on one BLAS thread meanwhile: the
+    workers already use every core, and a second OpenBLAS thread in the parent spins between the
+    CNN's small products (measured: 0.7-1.0 s of CPU taken from the workers in a 40-sample
+    campaign on two cores, about a quarter of the parent's CPU).
     """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        return _run_campaign(settings)
+
+
+def _run_campaign(settings: CampaignSettings) -> dict:
+    """:func:`run_campaign`, with the parent's thread pools already limited."""
     from lab.engines import make_engine
     from mavkit.config import to_mapping
 
