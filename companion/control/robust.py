@@ -78,7 +78,7 @@ import dataclasses
 import functools
 import logging
 import math
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, Sequence
 
 import numpy as np
 
@@ -88,9 +88,61 @@ from companion.control.sync import ForceResidual, OnsetDetector, feedforward_har
 if TYPE_CHECKING:  # the loop's responses need python-control: imported only where they are computed
     from companion.control.learning import TrackingLoop
 
-__all__ = ["RobustFeedforward", "RobustKernels", "RobustParams", "correction_least_squares", "robust_kernels"]
+__all__ = ["RobustFeedforward", "RobustKernels", "RobustParams", "best_release_onset", "correction_least_squares",
+           "robust_kernels"]
 
 _LOG = logging.getLogger(__name__)
+
+
+def best_release_onset(residual: np.ndarray, grasp_part: np.ndarray, release_part: np.ndarray | None,
+                       base_n: float, candidates: Sequence[int]) -> tuple[int, np.ndarray]:
+    """The release onset (of ``candidates``) whose predicted change fits ``residual`` best (least squares).
+
+    Candidate ``j`` predicts ``grasp_part`` for the steps before ``j`` (clipped to ``[0, n]``) and
+    ``release_part`` from there, minus ``base_n`` (the load before the command); with no release
+    part (None) every candidate predicts ``grasp_part - base_n``. Of equal costs the first
+    candidate wins.
+
+    Parameters
+    ----------
+    residual : numpy.ndarray
+        The residual change since the release command, N (``n`` steps).
+    grasp_part, release_part : numpy.ndarray
+        The hypothesis' load without a release and the release's load from its onset, N (``n`` each).
+    base_n : float
+        The load the step before the command, N.
+    candidates : sequence of int
+        Onsets to try, steps after the command (not empty).
+
+    Returns
+    -------
+    (int, numpy.ndarray)
+        The best onset and the change it predicts (``n`` steps, N).
+    """
+    n = grasp_part.size
+    if residual.size == n and len(candidates):
+        # every candidate at once; each row's sum is NumPy's pairwise sum over that row, the same
+        # as the row's own sum, so the costs are those of one candidate at a time
+        onsets = np.asarray(candidates)
+        split = np.full(onsets.size, n) if release_part is None else np.clip(onsets, 0, n)
+        m = np.arange(n)
+        if release_part is None:
+            pred = np.broadcast_to(grasp_part, (onsets.size, n)) - base_n
+        else:
+            pred = np.where(m < split[:, None], grasp_part, release_part[np.maximum(m - split[:, None], 0)]) - base_n
+        cost = np.sum((residual - pred) ** 2, axis=1)
+        if not np.isnan(cost).any():  # with a NaN, the loop below (its comparisons skip NaN costs)
+            i = int(np.argmin(cost))  # the first of equal costs
+            return int(onsets[i]), pred[i].copy()
+    best = None
+    for j in candidates:
+        jj = n if release_part is None else min(max(j, 0), n)
+        pred = np.concatenate([grasp_part[:jj], release_part[: n - jj] if release_part is not None
+                               else grasp_part[:0]]) - base_n
+        cost = float(np.sum((residual - pred) ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, j, pred)
+    return best[1], best[2]
 
 
 def correction_least_squares(h: np.ndarray, mismatch: np.ndarray, n_corr: int, n_err: int,
@@ -486,15 +538,7 @@ class RobustFeedforward:
             before = self._grasp_load(np.arange(k0, g_rel + n, dtype=float))
         no_release = not self.present or self.grasp_pending or self.release_pending
         after = self._release_load(np.arange(n, dtype=float)) if not no_release else None
-        best = None
-        for j in candidates:
-            jj = n if no_release else min(max(j, 0), n)
-            pred = np.concatenate([before[g_rel - k0: g_rel - k0 + jj], after[: n - jj] if after is not None
-                                   else before[:0]]) - before[0]
-            cost = float(np.sum((c - pred) ** 2))
-            if best is None or cost < best[0]:
-                best = (cost, j, pred)
-        return best[1], best[2]
+        return best_release_onset(c, before[g_rel - k0: g_rel - k0 + n], after, float(before[0]), candidates)
 
     def _release_as_ramp(self) -> bool:
         """A cut the monitor rejects: try the other release hypothesis, the shape's ramp.

@@ -255,3 +255,49 @@ def test_the_refit_is_the_fit_of_templates_made_afresh(plan, stretch):
         assert fit == _refit_afresh(ff, 25)
         fits.append(fit)
     assert len({f[1] for f in fits}) > 1 and all(0.0 < f[3] <= ff.p.scale_hi for f in fits)
+
+
+def _release_onset_one_by_one(residual, grasp_part, release_part, base_n, candidates):
+    """The release onset fit written candidate by candidate (the reference)."""
+    n = grasp_part.size
+    best = None
+    for j in candidates:
+        jj = n if release_part is None else min(max(j, 0), n)
+        tail = release_part[: n - jj] if release_part is not None else grasp_part[:0]
+        pred = np.concatenate([grasp_part[:jj], tail]) - base_n
+        cost = float(np.sum((residual - pred) ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, j, pred)
+    return best[1], best[2]
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 60, 301])
+@pytest.mark.parametrize("released", [True, False])
+def test_release_onset_fit_is_the_one_by_one_fit(n: int, released: bool) -> None:
+    from companion.control.robust import best_release_onset
+
+    # GIVEN a noisy ramp release, candidates that run past both ends, seed 3
+    rng = np.random.default_rng(3)
+    grasp_part = -4.9 + 0.01 * rng.standard_normal(n)
+    release_part = -4.9 * (1.0 - np.clip(np.arange(n) / 40.0, 0.0, 1.0)) if released else None
+    residual = (release_part if released else grasp_part) + 4.9 + 0.3 * rng.standard_normal(n)
+    candidates = range(-3, n + 4)
+    # WHEN both fits run THEN they take the same onset and predict the same change, bit for bit
+    j, pred = best_release_onset(residual, grasp_part, release_part, -4.9, candidates)
+    j_ref, pred_ref = _release_onset_one_by_one(residual, grasp_part, release_part, -4.9, candidates)
+    assert j == j_ref
+    assert pred.tobytes() == pred_ref.tobytes()
+
+
+def test_release_onset_fit_keeps_the_first_of_equal_costs_and_skips_nan() -> None:
+    from companion.control.robust import best_release_onset
+
+    # GIVEN a release part equal to the grasp part: every onset predicts the same change
+    part = np.full(20, -3.0)
+    residual = np.zeros(20)
+    # WHEN fitted THEN the first candidate wins, as one by one
+    assert best_release_onset(residual, part, part.copy(), -3.0, range(5, 12))[0] == 5
+    # GIVEN a residual with a NaN (every cost NaN) THEN the result is still the one-by-one fit's
+    residual[4] = np.nan
+    got = best_release_onset(residual, part, np.zeros(20), -3.0, range(2, 9))
+    assert got[0] == _release_onset_one_by_one(residual, part, np.zeros(20), -3.0, range(2, 9))[0] == 2
