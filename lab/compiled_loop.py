@@ -71,7 +71,7 @@ _sequence_feedforward_kernel = kernel(sequence_feedforward)
 def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd, xq, xd, work, dob_out, weight_n,
           lo, hi, input_code, ts_core, max_ticks, ff_g, ff_r, k_grasp, k_release, lead, x, ticks, n_phys, dt_phys, pp,
           gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work5, kin, pos, vel, est, max_total_thrust_n,
-          noise_on, noise, rng, coef_a, coef_b, xs, rec, hist, rq, ideal, corr, flown, cal, rel, res_buf,
+          noise_on, noise, rng, coef_a, coef_b, coef_of, xs, rec, hist, rq, ideal, corr, flown, cal, rel, res_buf,
           load, d_hist, d_tpl, d_energy, shared):  # pragma: no cover - compiled
     """Steps ``k0 .. k1 - 1`` (see the module docstring). Returns ``(next step, ticks, why, DOB flags)``."""
     strap = pay[pl.PL_SHAPE] == float(pl.SHAPE_STRAP)
@@ -178,10 +178,11 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
         ticks += n_phys
         _kinematics(x, kin)
         if noise_on:
-            estimate_kernel(NOISE_ADVANCE, noise, coef_a[k - k0], coef_b[k - k0], rng.standard_normal(15), kin, pos,
+            row = coef_of[k - k0]  # the row of this period's interval in the coefficient tables
+            estimate_kernel(NOISE_ADVANCE, noise, coef_a[row], coef_b[row], rng.standard_normal(15), kin, pos,
                             vel, acc, est)
         else:
-            estimate_kernel(NOISE_OFF, noise, coef_a[k - k0], coef_b[k - k0], coef_a[k - k0], kin, pos, vel, acc, est)
+            estimate_kernel(NOISE_OFF, noise, coef_a[0], coef_b[0], coef_a[0], kin, pos, vel, acc, est)
         if observed:
             return k + 1, ticks, OBSERVE, dob_flags if valid else 0
         if valid and dob_flags:
@@ -258,19 +259,21 @@ def fly_stretch(flight: object, k0: int, k1: int, ff: object = None, packed: np.
         sk.pack_reference(f.still, pipe._ref)  # type: ignore[attr-defined]
         pipe._ref_of = f.still  # type: ignore[attr-defined]
     # The noise coefficients each period's sample will use (EstimatorNoise.plan's, period by period:
-    # the same float intervals, each interval's coefficients computed once).
+    # the same float intervals): a table row per distinct interval, computed once, and each
+    # period's row in it.
     m = k1 - k0
     noise_on = noise._enabled and noise._last_time_s is not None
     if noise._enabled and not noise_on:
         raise RuntimeError("the estimate must be taken once before a compiled stretch")
     if noise_on:
-        dts, which, uniq = _intervals(sim._ticks, m, n_phys, sim.dt_s, noise._last_time_s)
+        dts, coef_of, uniq = _intervals(sim._ticks, m, n_phys, sim.dt_s, noise._last_time_s)
         table = [noise.coefficients(dt) for dt in uniq.tolist()]
-        coef_a = np.array([a for a, _ in table])[which]
-        coef_b = np.array([b for _, b in table])[which]
+        coef_a = np.array([a for a, _ in table])
+        coef_b = np.array([b for _, b in table])
     else:
         dts = np.zeros(m)
-        coef_a = coef_b = np.zeros((m, 15))
+        coef_a = coef_b = np.zeros((1, 15))
+        coef_of = np.zeros(m, np.int64)
     pv = np.zeros(N_PV)
     pv[PV_THRUST], pv[PV_TILT], pv[PV_U_APPLIED] = pipe._prev_thrust_norm, pipe._prev_tilt_factor, pipe._prev_u_applied_n
     pv[PV_LIFTOFF], pv[PV_DROPPED_RUN] = pipe.liftoff.force_n, pipe._dropped_run
@@ -290,8 +293,8 @@ def fly_stretch(flight: object, k0: int, k1: int, ff: object = None, packed: np.
         *comp.kernel_args(), f.ff_g, f.ff_r, f.k_grasp, f.k_release, f.lead, sim._x, ticks0, n_phys, sim.dt_s, sim._pp,
         sim._gains, sim._sp, sim._armed, sim._pay, sim._box, sim._wind, sim._flags, sim._acc, sim._f_cmd, sim._work,
         sim._kin, sim._pos_view, sim._vel_view, sim._est, sim._max_total_thrust_n, noise_on, noise.state, noise._rng,
-        coef_a, coef_b, f.xs, rec, hist, rq, ideal, corr, flown, cal, rel, res_buf, load, d_hist, d_tpl, d_energy,
-        shared)
+        coef_a, coef_b, coef_of, f.xs, rec, hist, rq, ideal, corr, flown, cal, rel, res_buf, load, d_hist, d_tpl,
+        d_energy, shared)
     # The Python objects as the Python loop would have left them after step k - 1.
     done = k - k0
     sim._ticks = ticks

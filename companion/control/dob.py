@@ -54,6 +54,7 @@ force actually applied is the anti-windup: Q never integrates a command the vehi
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -243,6 +244,37 @@ def _iir(num_w: NDArray[np.float64], den_w: NDArray[np.float64]) -> StateSpace:
     return a, b, c, d
 
 
+@functools.lru_cache(maxsize=32)
+def _design(p: DobParams, ts: float, m: float) -> tuple[StateSpace, StateSpace]:
+    """Q and the plant inverse D of a DOB (``(A, B, C, D)`` each) for its parameters, period (s) and
+    mass (kg). Kept per design: every flight of a campaign builds the same DOB. The arrays are
+    shared by the callers; :class:`ConventionalDob` copies them."""
+    if p.plant_input == "height":
+        c2 = m / (ts * ts)
+        # Double difference (m/Ts^2)(1 - z^-1)^2 with states [z_{k-1}, z_{k-2}].
+        inv: StateSpace = (np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[1.0], [0.0]]),
+                           np.array([[-2.0 * c2, c2]]), np.array([[c2]]))
+        # w (1 + w)/2 with states [u_{k-1}, u_{k-2}].
+        prefix: StateSpace = (np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[1.0], [0.0]]),
+                              np.array([[0.5, 0.5]]), np.zeros((1, 1)))
+    else:
+        c1 = m / ts if p.plant_input == "velocity" else m
+        # (m/Ts)(1 - z^-1) on the velocity (state v_{k-1}); the bare gain m on the acceleration.
+        inv = (np.zeros((1, 1)), np.ones((1, 1)), np.array([[-c1 if p.plant_input == "velocity" else 0.0]]),
+               np.array([[c1]]))
+        prefix = (np.zeros((1, 1)), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))  # w
+    if p.q_kind == "delay":
+        q: StateSpace = (np.zeros((1, 1)), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))
+        return q, inv
+    den = q_denominator(p.q_kind, p.q_order, p.q_bandwidth_hz, ts)
+    num = q_numerator(den, p.q_type, p.q_nyquist_zeros, Q_PREFIX[p.plant_input])
+    ai, bi, ci, di = _iir(num, den)
+    # B(1)/A(1) = 1 analytically; remove the realisation's rounding so Q(1) = 1 to the last bits.
+    dc = float((ci @ np.linalg.solve(np.eye(ai.shape[0]) - ai, bi) + di)[0, 0])
+    iir: StateSpace = (ai, bi, ci / dc, di / dc)
+    return _series(prefix, iir), _series(inv, iir)
+
+
 class ConventionalDob:
     """Discrete-time conventional DOB on the z channel.
 
@@ -274,7 +306,8 @@ class ConventionalDob:
         self.sample_time_s = float(sample_time_s)
         self.gravity_m_s2 = float(gravity_m_s2)
         self.weight_n = self.mass_kg * self.gravity_m_s2
-        self._q, self._d = self._design()
+        self._q, self._d = (tuple(np.array(m, dtype=np.float64) for m in ss)
+                            for ss in _design(self.params, self.sample_time_s, self.mass_kg))
         self._aq, self._bq, self._cq, _ = (np.ascontiguousarray(m, dtype=np.float64) for m in self._q)
         self._ad, self._bd, self._cd, self._dd = (np.ascontiguousarray(m, dtype=np.float64) for m in self._d)
         self._bq_vec = self._bq[:, 0].copy()
@@ -325,33 +358,6 @@ class ConventionalDob:
                 self._xq, self._xd, self._work)
 
     # ------------------------------------------------------------------ design
-    def _design(self) -> tuple[StateSpace, StateSpace]:
-        p, ts, m = self.params, self.sample_time_s, self.mass_kg
-        if p.plant_input == "height":
-            c2 = m / (ts * ts)
-            # Double difference (m/Ts^2)(1 - z^-1)^2 with states [z_{k-1}, z_{k-2}].
-            inv: StateSpace = (np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[1.0], [0.0]]),
-                               np.array([[-2.0 * c2, c2]]), np.array([[c2]]))
-            # w (1 + w)/2 with states [u_{k-1}, u_{k-2}].
-            prefix: StateSpace = (np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[1.0], [0.0]]),
-                                  np.array([[0.5, 0.5]]), np.zeros((1, 1)))
-        else:
-            c1 = m / ts if p.plant_input == "velocity" else m
-            # (m/Ts)(1 - z^-1) on the velocity (state v_{k-1}); the bare gain m on the acceleration.
-            inv = (np.zeros((1, 1)), np.ones((1, 1)), np.array([[-c1 if p.plant_input == "velocity" else 0.0]]),
-                   np.array([[c1]]))
-            prefix = (np.zeros((1, 1)), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))  # w
-        if p.q_kind == "delay":
-            q: StateSpace = (np.zeros((1, 1)), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))
-            return q, inv
-        den = q_denominator(p.q_kind, p.q_order, p.q_bandwidth_hz, ts)
-        num = q_numerator(den, p.q_type, p.q_nyquist_zeros, Q_PREFIX[p.plant_input])
-        ai, bi, ci, di = _iir(num, den)
-        # B(1)/A(1) = 1 analytically; remove the realisation's rounding so Q(1) = 1 to the last bits.
-        dc = float((ci @ np.linalg.solve(np.eye(ai.shape[0]) - ai, bi) + di)[0, 0])
-        iir: StateSpace = (ai, bi, ci / dc, di / dc)
-        return _series(prefix, iir), _series(inv, iir)
-
     def q_filter(self) -> StateSpace:
         """``(A, B, C, D)`` of Q (input ``u_applied - m g`` in N, output beta in N); ``D = 0``."""
         return tuple(x.copy() for x in self._q)  # type: ignore[return-value]
