@@ -77,6 +77,7 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
     strap = pay[pl.PL_SHAPE] == float(pl.SHAPE_STRAP)
     nan = math.nan
     robust = rq.shape[0] > 0
+    w15 = np.empty(15)  # a period's normal draws (one at a time: no array made per period)
     has_g = k_grasp >= 0
     for k in range(k0, k1):
         t = k * ts
@@ -179,7 +180,9 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
         _kinematics(x, kin)
         if noise_on:
             row = coef_of[k - k0]  # the row of this period's interval in the coefficient tables
-            estimate_kernel(NOISE_ADVANCE, noise, coef_a[row], coef_b[row], rng.standard_normal(15), kin, pos,
+            for j in range(15):  # the generator's next 15 normals, as standard_normal(15) draws them
+                w15[j] = rng.standard_normal()
+            estimate_kernel(NOISE_ADVANCE, noise, coef_a[row], coef_b[row], w15, kin, pos,
                             vel, acc, est)
         else:
             estimate_kernel(NOISE_OFF, noise, coef_a[0], coef_b[0], coef_a[0], kin, pos, vel, acc, est)
