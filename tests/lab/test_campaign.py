@@ -230,3 +230,25 @@ def test_a_worker_flies_its_task_without_the_synthesis_stack(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
     # THEN every flight is flown and none of python-control, scipy.signal, PyTorch or matplotlib is loaded
     assert out[0] == "6" and out[1] == ""
+
+
+def test_the_parent_runs_its_blas_on_one_thread_during_a_campaign(tmp_path, monkeypatch):
+    # GIVEN a campaign (its body replaced by a probe of the parent's thread pools)
+    from threadpoolctl import threadpool_info
+
+    import lab.campaign as campaign
+
+    seen = {}
+
+    def probe(settings):
+        seen["blas"] = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+        return {}
+
+    monkeypatch.setattr(campaign, "_run_campaign", probe)
+    before = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+    # WHEN it runs THEN every BLAS the parent has loaded (NumPy's at least) runs one thread: the
+    # workers have the cores, and a second thread spinning in the parent took them CPU
+    campaign.run_campaign(CampaignSettings(out_dir=tmp_path / "c", n=1, progress=False, figures=False))
+    assert seen["blas"] and set(seen["blas"]) == {1}
+    # and afterwards the process has its own limits back
+    assert [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"] == before
