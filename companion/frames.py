@@ -26,8 +26,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from mavkit.jit import kernel
 from numpy.typing import ArrayLike, NDArray
+
+from mavkit.jit import kernel
 
 __all__ = [
     "ned_to_enu",

@@ -452,8 +452,8 @@ def run_campaign(settings: CampaignSettings) -> dict:
 
     The parent runs its linear algebra (the CNN's products) on one BLAS thread meanwhile: the
     workers already use every core, and a second OpenBLAS thread in the parent spins between the
-    CNN's small products (measured: 0.7-1.0 s of CPU taken from the workers in a 40-sample
-    campaign on two cores, about a quarter of the parent's CPU).
+    CNN's small products (measured: 0.7-1.3 s of CPU taken from the workers in a 40-sample
+    campaign on two cores, about a third of the parent's CPU).
     """
     from threadpoolctl import threadpool_limits
 

@@ -24,10 +24,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from mavkit.jit import kernel
 
 from companion.control import robust_quiet as rq_
 from companion.control import step_kernel as sk
+from mavkit.jit import kernel
 from sitl_stub import payload as pl
 from sitl_stub.attitude import SP_PITCH, SP_ROLL, SP_THRUST, SP_YAW, quat_to_euler_kernel
 from sitl_stub.sensors import E_ACC, E_POS, E_Q, E_VEL, NOISE_ADVANCE, NOISE_OFF, estimate_kernel

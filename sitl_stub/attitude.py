@@ -36,8 +36,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from mavkit.jit import kernel
 
+from mavkit.jit import kernel
 from sitl_stub.dynamics import (
     P_ARM,
     P_FMAX,

@@ -50,8 +50,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from mavkit.jit import kernel
 
+from mavkit.jit import kernel
 from sitl_stub.params import AirframeParams
 
 __all__ = [

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from mavkit.jit import kernel
 
 __all__ = ["SHAPES", "load_fraction", "Gripper"]

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavkit.jit import kernel
-
 from sitl_stub.attitude import quat_to_euler_kernel
 from sitl_stub.params import SensorNoise
 

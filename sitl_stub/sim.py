@@ -26,8 +26,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from mavkit.jit import kernel
 
+from mavkit.jit import kernel
 from sitl_stub import dynamics as dyn
 from sitl_stub.attitude import (
     N_SETPOINT,

@@ -9,8 +9,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from mavkit.jit import kernel
 
+from mavkit.jit import kernel
 from sitl_stub.params import AirframeParams, WindParams
 
 __all__ = ["gust_air_speed_m_s", "pack_wind", "gust_force_kernel"]

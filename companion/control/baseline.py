@@ -35,10 +35,10 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from mavkit.jit import kernel
 from numpy.typing import NDArray
 
 from mavkit.config import check_ranges, param
+from mavkit.jit import kernel
 
 __all__ = [
     "BaselineParams",

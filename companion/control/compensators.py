@@ -48,9 +48,9 @@ from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
 import numpy as np
-from mavkit.jit import kernel
 
 from mavkit.config import check_ranges, param
+from mavkit.jit import kernel
 
 from companion.control.baseline import BaselineParams
 from companion.control.dob import ConventionalDob, DobParams, dob_update

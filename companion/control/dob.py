@@ -60,11 +60,11 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from mavkit.jit import kernel
 from numpy.polynomial import polynomial as P
 from numpy.typing import NDArray
 
 from mavkit.config import check_ranges, param
+from mavkit.jit import kernel
 
 __all__ = ["PLANT_RELATIVE_DEGREE", "max_q_type", "DobParams", "StateSpace", "ConventionalDob", "nominal_plant_zoh",
            "q_denominator", "q_numerator"]

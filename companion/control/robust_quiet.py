@@ -37,10 +37,10 @@ import math
 from typing import Any, NamedTuple
 
 import numpy as np
-from mavkit.jit import kernel
 
 from companion.control.robust import RobustFeedforward
 from companion.control.sync import Detection, calibration_math, glr_kernel, harm_kernel, residual_math
+from mavkit.jit import kernel
 
 __all__ = ["Seen", "absorb", "buffers", "in_phase", "is_quiet", "pack", "quiet_observe", "quiet_value"]
 

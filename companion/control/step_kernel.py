@@ -24,12 +24,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from mavkit.jit import kernel
 
 from companion.control.baseline import backstep_kernel
 from companion.control.compensators import _ALIGN, _BAD_INPUT, _C_RAW, _dob_compensator_step, liftoff_kernel
 from companion.control.thrust import thrust_command_kernel
 from companion.frames import euler_to_quat_kernel, q_sandwich_kernel, quat_to_euler_kernel
+from mavkit.jit import kernel
 
 __all__ = ["pack_params", "pack_reference", "accept_kernel", "front_kernel", "back_kernel", "cdob_sample_kernel",
            "N_PARAMS", "N_REF", "N_OUT", "N_SCREEN"]

@@ -29,10 +29,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from mavkit.jit import kernel
 
 from mavkit.config import check_ranges, param
 from mavkit.constants import GRAVITY_M_S2
+from mavkit.jit import kernel
 
 __all__ = ["Detection", "ForceResidual", "OnsetDetector", "SyncParams", "calibration_math", "residual_math",
            "feedforward_harm", "glr_kernel", "harm_kernel", "threshold_for_false_alarm_rate", "warm_kernels"]

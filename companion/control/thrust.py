@@ -14,9 +14,8 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from mavkit.jit import kernel
-
 from mavkit.config import check_ranges, param
+from mavkit.jit import kernel
 
 __all__ = ["ThrustLimits", "ThrustModel", "ThrustCommand", "thrust_command_math", "thrust_command_kernel"]
 
