@@ -146,18 +146,52 @@ def test_wrap_pi_range(a):
     assert abs(k - round(k)) < 1e-9
 
 
+#: Largest difference allowed between NumPy's array maths and the scalar maths library, in units
+#: in the last place. NumPy's SIMD ``arctan2``/``sin`` are not the C library's: they agree to a
+#: few ULP, and on some CPUs and NumPy builds not to the bit (roll = 2.0 came back as
+#: 2.0000000000000004 from libm and 2.0 from NumPy). Nothing the product promises depends on it:
+#: the control step, replay and every campaign engine call the scalar maps (Python's ``math`` or
+#: the same source compiled by numba, both calling the C library), never the array maps.
+ARRAY_ULP_TOL = 4
+
+
+def _within_ulp(a, b, n_ulp):
+    return all(abs(x - y) <= n_ulp * math.ulp(max(abs(x), abs(y))) for x, y in zip(a, b, strict=True))
+
+
 @settings(deadline=None)  # the first example loads the compiled maps
 @given(angle, pitch, angle)
-def test_float_array_and_compiled_maps_agree_to_the_last_bit(roll, p, yaw):
+def test_float_and_compiled_maps_agree_to_the_last_bit(roll, p, yaw):
     # GIVEN Z-Y-X Euler angles (any pitch up to gimbal lock)
-    # WHEN converted by the float maps, the array maps and the compiled maps the control step uses
+    # WHEN converted by the float maps and by the same source compiled for the control step's
+    # kernels (both call the C library's scalar functions)
+    q_float = frames.euler_to_quat_float(roll, p, yaw)
+    s_float = frames.q_sandwich_components(*q_float)
+    # THEN they give the same floats: the in-process flights and the live loop stay identical
+    assert q_float == frames.euler_to_quat_kernel(roll, p, yaw)
+    assert s_float == frames.q_sandwich_kernel(*q_float)
+    assert frames.quat_to_euler_float(*s_float) == frames.quat_to_euler_kernel(*s_float)
+
+
+@settings(deadline=None)
+@given(angle, pitch, angle)
+def test_array_maps_agree_with_the_float_maps_within_a_few_ulp(roll, p, yaw):
+    # GIVEN Z-Y-X Euler angles
+    # WHEN converted by NumPy's array maps and by the scalar float maps
     q_float = frames.euler_to_quat_float(roll, p, yaw)
     q_array = tuple(float(v) for v in frames.euler_to_quat_components(np.float64(roll), np.float64(p), np.float64(yaw)))
-    q_kernel = frames.euler_to_quat_kernel(roll, p, yaw)
     s_float = frames.q_sandwich_components(*q_float)
     e_float = frames.quat_to_euler_float(*s_float)
     e_array = tuple(float(v) for v in frames.quat_to_euler_components(*(np.float64(v) for v in s_float)))
-    # THEN every form gives the same floats
-    assert q_float == q_array == q_kernel
-    assert s_float == frames.q_sandwich_kernel(*q_float)
-    assert e_float == e_array == frames.quat_to_euler_kernel(*s_float)
+    # THEN they agree within ARRAY_ULP_TOL units in the last place (not necessarily to the bit)
+    assert _within_ulp(q_float, q_array, ARRAY_ULP_TOL)
+    assert _within_ulp(e_float, e_array, ARRAY_ULP_TOL)
+
+
+def test_array_maps_tolerance_catches_a_real_error():
+    # GIVEN the roll angle that differs in the last bit between NumPy and libm on some machines
+    e = frames.quat_to_euler_float(*frames.euler_to_quat_float(2.0, 0.0, 0.0))
+    # WHEN one component is off by far more than rounding (1e-12 rad)
+    # THEN the tolerance rejects it, and accepts a one-ULP difference
+    assert not _within_ulp(e, (e[0] + 1e-12, e[1], e[2]), ARRAY_ULP_TOL)
+    assert _within_ulp(e, (math.nextafter(e[0], 10.0), e[1], e[2]), ARRAY_ULP_TOL)
