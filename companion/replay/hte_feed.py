@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.control.hte import HteParams, MulticopterHoverThrustEstimator, thrust_up_from_body
-from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps
+from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps, step_rate_hz
 from companion.replay.logdata import ReplayError
 
 __all__ = ["AZ_SOURCES", "HteFeed", "HteReplay", "SAME_CYCLE_S", "compare_with_px4", "px4_version", "read_hte_feed",
@@ -109,7 +109,7 @@ class HteFeed:
     az_source_note : str
         How ``az`` was obtained, or why the IMU reconstruction was not used.
     logged_local_position_rate_hz : float
-        Median rate at which ``vehicle_local_position`` was logged, Hz.
+        Mean rate at which ``vehicle_local_position`` was logged, Hz (see :func:`step_rate_hz`).
     """
 
     path: Path
@@ -141,7 +141,7 @@ class HteFeed:
 
     @property
     def local_position_rate_hz(self) -> float:
-        """Median rate of the module's runs (the logged local position, or the rebuilt EKF steps), Hz."""
+        """Mean rate of the module's runs (the logged local position, or the rebuilt EKF steps), Hz."""
         return _rate_hz(self.t_s)
 
 
@@ -223,10 +223,7 @@ def _thrust(ulog: object, t_s: np.ndarray, version: tuple[int, int, int]) -> tup
     return np.full(t_s.shape, np.nan), ""
 
 
-def _rate_hz(t_s: np.ndarray) -> float:
-    dt = np.diff(t_s)
-    dt = dt[dt > 0]
-    return float(1.0 / np.median(dt)) if dt.size else 0.0
+_rate_hz = step_rate_hz
 
 
 def _selected_bias(ulog: object) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -259,7 +256,8 @@ def _imu_steps(ulog: object, lp: dict[str, np.ndarray]):
         imu_t_s=sc["timestamp"] * 1e-6, accel_body_m_s2=np.stack([sc[f"accelerometer_m_s2[{i}]"] for i in range(3)], axis=1),
         att_t_s=att[att_key] * 1e-6, att_q_wxyz=np.stack([att[f"q[{i}]"] for i in range(4)], axis=1),
         bias_t_s=bias_t, accel_bias_m_s2=bias, lpos_sample_t_s=lp["timestamp_sample"] * 1e-6,
-        lpos_az_m_s2=lp["az"], ekf2_predict_us=predict_us)
+        lpos_az_m_s2=lp["az"], ekf2_predict_us=predict_us,
+        imu_integral_dt_s=sc["gyro_integral_dt"] * 1e-6 if "gyro_integral_dt" in sc else None)
 
 
 def _choose_az(ulog: object, lp: dict[str, np.ndarray], az_source: str):
@@ -276,8 +274,10 @@ def _choose_az(ulog: object, lp: dict[str, np.ndarray], az_source: str):
     ekf_hz = steps.imu_rate_hz / steps.imu_steps_per_ekf_step
     if az_source == "auto" and logged_hz >= AUTO_IMU_RATE_SHARE * ekf_hz:
         return None, f"logged vehicle_local_position.az (logged at {logged_hz:.0f} Hz, EKF rate {ekf_hz:.0f} Hz)"
-    note = (f"az rebuilt from sensor_combined at {steps.imu_rate_hz:.0f} Hz, every {steps.imu_steps_per_ekf_step} IMU "
-            f"sample(s) = EKF rate {steps.rate_hz:.0f} Hz (local position logged at {logged_hz:.0f} Hz); "
+    note = (f"az rebuilt from sensor_combined at {steps.imu_rate_hz:.0f} Hz, EKF steps of (median) "
+            f"{steps.imu_steps_per_ekf_step} IMU sample(s) = EKF rate {steps.rate_hz:.0f} Hz (local position logged at "
+            f"{logged_hz:.0f} Hz; the down-sampler model closed {steps.step_model_hit_share:.1%} of the logged steps "
+            f"itself); "
             f"{steps.anchors} logged samples anchor the steps, median |rebuilt - logged az| there "
             f"{steps.anchor_median_abs_diff_m_s2:.1e} m/s^2; {steps.dropped_imu_samples} IMU samples missing from the log")
     return steps, note

@@ -2,7 +2,7 @@
 
 PX4's ``mc_hover_thrust_estimator`` runs on every ``vehicle_local_position`` publication, i.e.
 at EKF2's filter rate (one step every ``N`` IMU samples, PX4's ``ImuDownSampler`` with
-EKF2_PREDICT_US; ``N`` is read from the log, see :func:`_stride_from_anchors`), and reads ``az``. Flight controllers usually log the
+EKF2_PREDICT_US, see :func:`ekf_step_samples`), and reads ``az``. Flight controllers usually log the
 local position at 10 Hz, ten times fewer samples than the module fused; on a vehicle with strong
 vibration each logged ``az`` is an aliased snapshot and a replay on them drifts from PX4.
 
@@ -13,14 +13,19 @@ gravity)::
     az = (R(q) (f_body - b_accel))_z + g
 
 with ``f_body`` ``sensor_combined.accelerometer_m_s2``, ``b_accel``
-``estimator_sensor_bias.accel_bias`` of the selected EKF instance and ``q`` the
-``vehicle_attitude`` quaternion (interpolated to the IMU sample). :func:`imu_accel_steps`
+``estimator_sensor_bias.accel_bias`` of the selected EKF instance (a log without that topic:
+the slowly varying offset of the logged ``az`` from the rebuilt one at the anchors, which is
+the bias's vertical part) and ``q`` the ``vehicle_attitude`` quaternion (interpolated to the
+IMU sample). :func:`imu_accel_steps`
 rebuilds that ``az`` at every EKF step:
 
 * the steps' IMU samples are located exactly: each logged local-position ``timestamp_sample``
-  is the timestamp of the IMU sample it came from (an *anchor*); between two anchors the steps
-  are every ``N``-th IMU sample after the first one. The phase matters: on a vibrating vehicle
-  consecutive IMU samples alternate in sign, and the wrong phase biases the estimate;
+  is the timestamp of the IMU sample it came from (an *anchor*); from each anchor to the next,
+  the steps are where PX4's ``ImuDownSampler`` closes an accumulation (:func:`ekf_step_samples`:
+  ``N = max(roundf(EKF2_PREDICT_US / avg_dt), 1)`` recomputed after every step from a running
+  average of the gyro integration times, so a 250 Hz IMU with a 10 ms target alternates 2- and
+  3-sample steps as its timing jitters). The phase matters: on a vibrating vehicle consecutive
+  IMU samples alternate in sign, and the wrong phase biases the estimate;
 * IMU samples the logger dropped are recognised from the timestamp gaps; a step on one of them
   is skipped (the replay then predicts over one longer step), except at an anchor, which keeps
   its logged ``az``;
@@ -39,7 +44,8 @@ import numpy as np
 
 from companion.frames import quat_to_rotation_matrix
 
-__all__ = ["ANCHOR_CHECK_MAX_M_S2", "ImuAccelSteps", "ImuReconstructionError", "imu_accel_steps"]
+__all__ = ["ANCHOR_CHECK_MAX_M_S2", "ImuAccelSteps", "ImuReconstructionError", "ekf_step_samples", "imu_accel_steps",
+           "step_rate_hz"]
 
 #: Largest median |rebuilt az - logged az| at the anchors for the reconstruction to be used, m/s^2.
 ANCHOR_CHECK_MAX_M_S2 = 0.05
@@ -48,8 +54,13 @@ ANCHOR_CHECK_MAX_M_S2 = 0.05
 ANCHOR_SHARE_MIN = 0.5
 #: Smallest number of such samples (for a meaningful check of the rebuilt ``az``).
 ANCHORS_MIN = 20
-#: Share of anchor intervals that must be whole multiples of the inferred EKF step.
-STRIDE_SHARE_MIN = 0.95
+#: Share of anchors at which the model of PX4's IMU down-sampler must close a step on its own.
+STEP_MODEL_SHARE_MIN = 0.95
+#: Largest |median offset| of the logged az from the rebuilt one taken for an unlogged accelerometer
+#: bias, m/s^2 (EKF2_ABL_LIM, the EKF's accelerometer bias limit, defaults to 0.4).
+ACCEL_BIAS_MAX_M_S2 = 0.4
+#: Anchors in the running median that rebuilds an unlogged accelerometer bias from the offsets.
+ANCHOR_OFFSET_WINDOW = 21
 _PX4_ONE_G_M_S2 = 9.80665  # PX4's CONSTANTS_ONE_G (EKF2's gravity)
 
 
@@ -68,7 +79,9 @@ class ImuAccelSteps:
     accel_z_ned_m_s2 : ndarray
         Rebuilt ``vehicle_local_position.az`` (NED, down positive), m/s^2.
     imu_steps_per_ekf_step : int
-        ``N``: IMU samples per EKF step.
+        ``N``: IMU samples per EKF step (the median; PX4's down-sampler may vary it step by step).
+    step_model_hit_share : float
+        Share of logged local positions on which the down-sampler model closed a step by itself.
     imu_rate_hz : float
         Median rate of the IMU stream, Hz.
     anchors : int
@@ -89,34 +102,92 @@ class ImuAccelSteps:
     anchors_on_logged_imu: int
     anchor_median_abs_diff_m_s2: float
     dropped_imu_samples: int
+    step_model_hit_share: float = 1.0
 
     @property
     def rate_hz(self) -> float:
-        """Median rate of the rebuilt steps, Hz."""
-        dt = np.diff(self.t_s)
-        dt = dt[dt > 0]
-        return float(1.0 / np.median(dt)) if dt.size else 0.0
+        """Mean rate of the rebuilt steps, Hz (gaps over 3 median steps left out)."""
+        return step_rate_hz(self.t_s)
 
 
-def _stride_from_anchors(dv: np.ndarray, ekf2_predict_us: float, imu_dt_s: float) -> int:
-    """IMU samples per EKF step, ``N``.
+#: PX4's initial running average of the gyro integration time in ``ImuDownSampler``, s.
+_DOWNSAMPLER_DT_AVG_INIT_S = 0.005
 
-    PX4's ``ImuDownSampler`` sets ``N = max(roundf(EKF2_PREDICT_US / imu_dt), 1)`` with ``imu_dt``
-    its running average (so ``10 ms / 4 ms`` may round either way). Every logged local position
-    sits on an EKF step, so the IMU-sample intervals between them are multiples of ``N``: the
-    parameter's ``N`` is taken when it divides (almost) all of them, else its neighbour that does
-    (the larger first).
+
+def _roundf(x: np.float32) -> int:
+    """C's ``roundf`` (halves away from zero) of a non-negative float."""
+    return int(np.floor(float(x) + 0.5))
+
+
+def ekf_step_samples(imu_dt_s: np.ndarray, anchors: np.ndarray, ekf2_predict_us: float) -> tuple[np.ndarray, float]:
+    """IMU sample numbers at which EKF2's filter steps, and the share of anchors the model hits.
+
+    A float32 model of PX4's ``ImuDownSampler`` (v1.14 on): a running average
+    ``avg = 0.9 avg + 0.1 dt`` of the gyro integration times; after every step it resets with
+    ``N = max(roundf(target / avg), 1)``, ``target`` EKF2_PREDICT_US (clamped to [1, 100] ms),
+    and closes the next step when ``N`` samples are in and their summed ``dt`` exceeds
+    ``max((N - 1) avg, avg / 2)``, or when the summed ``dt`` exceeds ``N avg``. An anchor (a
+    logged local position, which sits on a step by construction) always closes a step and
+    resynchronises the model.
+
+    Parameters
+    ----------
+    imu_dt_s : ndarray, shape (n,)
+        Gyro integration time of every IMU sample (``sensor_combined.gyro_integral_dt``), s,
+        including the samples the logger dropped (their ``dt`` estimated).
+    anchors : ndarray of int
+        Sample numbers (into ``imu_dt_s``) of the logged local positions, increasing.
+    ekf2_predict_us : float
+        EKF2_PREDICT_US, us.
+
+    Returns
+    -------
+    steps : ndarray of int
+        Sample numbers of the EKF steps from the first anchor to the last, increasing.
+    anchor_hit_share : float
+        Share of anchors after the first at which the model closed a step on its own.
     """
-    dv = dv[dv > 0]
-    if dv.size == 0:
+    f32 = np.float32
+    target = f32(min(max(float(ekf2_predict_us), 1000.0), 100000.0) * 1e-6)
+    dts = np.asarray(imu_dt_s, dtype=np.float32)
+    anchors = np.asarray(anchors, dtype=np.int64)
+    if anchors.size < 2:
         raise ImuReconstructionError("fewer than two distinct logged local-position samples")
-    target_s = min(max(float(ekf2_predict_us), 1000.0), 100000.0) * 1e-6
-    n0 = max(int(np.floor(target_s / imu_dt_s + 0.5)), 1)
-    for n in (n0, n0 + 1, n0 - 1):
-        if n >= 1 and np.mean(dv % n == 0) >= STRIDE_SHARE_MIN:
-            return n
-    raise ImuReconstructionError(f"the logged local-position samples are not every {n0} (+-1) IMU samples "
-                                 f"(EKF2_PREDICT_US {ekf2_predict_us:.0f} us, IMU at {1.0 / imu_dt_s:.0f} Hz)")
+    avg = f32(_DOWNSAMPLER_DT_AVG_INIT_S)
+    for d in dts[:anchors[0] + 1]:  # the running average over the samples before the first step
+        avg = f32(0.9) * avg + f32(0.1) * d
+    is_anchor = np.zeros(dts.shape[0], dtype=bool)
+    is_anchor[anchors] = True
+    steps = [int(anchors[0])]
+    hits = 0
+    n_req, dt_max, dt_min = 1, f32(0.0), f32(0.0)
+    count, acc = 0, f32(0.0)
+
+    def reset() -> tuple[int, np.float32, np.float32]:
+        n = max(_roundf(target / avg), 1)
+        return n, f32(n) * avg, max(avg * f32(n - 1), avg * f32(0.5))
+
+    n_req, dt_max, dt_min = reset()
+    for v in range(int(anchors[0]) + 1, int(anchors[-1]) + 1):
+        d = dts[v]
+        avg = f32(0.9) * avg + f32(0.1) * d
+        acc = f32(acc + d)
+        count += 1
+        closes = (count >= n_req and acc > dt_min) or acc > dt_max
+        if is_anchor[v]:
+            hits += bool(closes)
+            closes = True
+        if closes:
+            steps.append(v)
+            count, acc = 0, f32(0.0)
+            n_req, dt_max, dt_min = reset()
+    return np.asarray(steps, dtype=np.int64), hits / float(anchors.size - 1)
+
+
+def _running_median(x: np.ndarray, window: int) -> np.ndarray:
+    """Centred running median over ``window`` samples (odd; shorter at the ends)."""
+    half = window // 2
+    return np.array([np.median(x[max(0, k - half):k + half + 1]) for k in range(x.shape[0])])
 
 
 def _unwrapped_quats(q: np.ndarray) -> np.ndarray:
@@ -134,9 +205,41 @@ def _virtual_imu_index(t_imu_s: np.ndarray, imu_dt_s: float) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(steps)])
 
 
+def step_rate_hz(t_s: np.ndarray) -> float:
+    """Mean rate of a stream of steps, Hz: 1 / mean interval, leaving out gaps over 3 median intervals
+    (a median alone says 83 Hz for PX4's alternating 8 / 12 ms steps)."""
+    dt = np.diff(np.asarray(t_s, dtype=np.float64))
+    dt = dt[dt > 0]
+    if not dt.size:
+        return 0.0
+    dt = dt[dt <= 3.0 * np.median(dt)]
+    return float(1.0 / np.mean(dt))
+
+
+def _virtual_dt(t_imu_s: np.ndarray, vidx: np.ndarray, imu_dt_s: float,
+                integral_dt_s: np.ndarray | None) -> np.ndarray:
+    """Integration time of every IMU sample (numbered by ``vidx``, dropped ones included).
+
+    A logged sample has its own ``integral_dt_s`` (without it, its share of the timestamp gap
+    before it); the samples the logger dropped share what their gap leaves.
+    """
+    gap = np.diff(t_imu_s)
+    span = np.diff(vidx)
+    dts = np.full(int(vidx[-1]) + 1, imu_dt_s)
+    dts[1:] = np.repeat(gap / span, span)  # every sample of a gap: its even share
+    if integral_dt_s is not None:
+        own = np.asarray(integral_dt_s, dtype=np.float64)
+        dts[vidx] = own
+        for g in np.flatnonzero(span > 1):  # samples vidx[g]+1 .. vidx[g+1]-1 were dropped
+            m = int(span[g] - 1)
+            dts[vidx[g] + 1:vidx[g + 1]] = max(float(gap[g]) - float(own[g + 1]), 0.0) / m
+    return dts
+
+
 def imu_accel_steps(*, imu_t_s: np.ndarray, accel_body_m_s2: np.ndarray, att_t_s: np.ndarray, att_q_wxyz: np.ndarray,
                     bias_t_s: np.ndarray | None, accel_bias_m_s2: np.ndarray | None, lpos_sample_t_s: np.ndarray,
-                    lpos_az_m_s2: np.ndarray, ekf2_predict_us: float) -> ImuAccelSteps:
+                    lpos_az_m_s2: np.ndarray, ekf2_predict_us: float,
+                    imu_integral_dt_s: np.ndarray | None = None) -> ImuAccelSteps:
     """Rebuild ``vehicle_local_position.az`` at every EKF step (see the module docstring).
 
     Parameters
@@ -148,11 +251,16 @@ def imu_accel_steps(*, imu_t_s: np.ndarray, accel_body_m_s2: np.ndarray, att_t_s
     att_t_s, att_q_wxyz : ndarray, shapes (m,), (m, 4)
         ``vehicle_attitude`` sample times (s) and quaternions (w, x, y, z; body to NED).
     bias_t_s, accel_bias_m_s2 : ndarray or None, shapes (k,), (k, 3)
-        ``estimator_sensor_bias`` sample times (s) and accelerometer biases (m/s^2); None: zero bias.
+        ``estimator_sensor_bias`` sample times (s) and accelerometer biases (m/s^2). None (a log
+        without that topic): the vertical bias is taken from the offsets of the logged ``az``
+        from the rebuilt one at the anchors (running median, up to :data:`ACCEL_BIAS_MAX_M_S2`).
     lpos_sample_t_s, lpos_az_m_s2 : ndarray
         The logged local positions' ``timestamp_sample`` (s) and ``az`` (m/s^2).
     ekf2_predict_us : float
         EKF2_PREDICT_US, us (PX4's default 10000).
+    imu_integral_dt_s : ndarray, shape (n,), optional
+        ``sensor_combined.gyro_integral_dt`` (s), what PX4's down-sampler averages; default the
+        timestamp differences.
 
     Raises
     ------
@@ -183,7 +291,12 @@ def imu_accel_steps(*, imu_t_s: np.ndarray, accel_body_m_s2: np.ndarray, att_t_s
     v_lp = vidx[j] + np.rint((t_lp - t_imu[j]) / imu_dt).astype(np.int64)
     v_lp, first = np.unique(v_lp, return_index=True)
     t_lp, lp_az = t_lp[first], lp_az[first]
-    stride = _stride_from_anchors(np.diff(v_lp), ekf2_predict_us, imu_dt)
+    dts = _virtual_dt(t_imu, vidx, imu_dt, imu_integral_dt_s)
+    step_v, hit_share = ekf_step_samples(dts, v_lp, ekf2_predict_us)
+    if hit_share < STEP_MODEL_SHARE_MIN:
+        raise ImuReconstructionError(f"PX4's IMU down-sampler model closes a step at only {hit_share:.0%} of the logged "
+                                     f"local-position samples (need {STEP_MODEL_SHARE_MIN:.0%}; EKF2_PREDICT_US "
+                                     f"{ekf2_predict_us:.0f} us, IMU at {1.0 / imu_dt:.0f} Hz)")
     # specific force -> NED acceleration at every logged IMU sample
     q = _unwrapped_quats(np.asarray(att_q_wxyz, dtype=np.float64))
     q_imu = np.stack([np.interp(t_imu, att_t_s, q[:, i]) for i in range(4)], axis=1)
@@ -195,23 +308,34 @@ def imu_accel_steps(*, imu_t_s: np.ndarray, accel_body_m_s2: np.ndarray, att_t_s
     pos_of_vidx = {int(v): k for k, v in enumerate(vidx)}
     k_lp = np.array([pos_of_vidx.get(int(v), -1) for v in v_lp])
     matched = k_lp >= 0
-    check = float(np.median(np.abs(az_imu[k_lp[matched]] - lp_az[matched])))
+    residual = lp_az[matched] - az_imu[k_lp[matched]]
+    check = float(np.median(np.abs(residual)))
+    bias_from_anchors = bias_t_s is None or accel_bias_m_s2 is None or not len(bias_t_s)
+    if bias_from_anchors and abs(float(np.median(residual))) <= ACCEL_BIAS_MAX_M_S2:
+        # no logged accelerometer bias: its vertical part is the slowly varying offset of the
+        # logged az from the rebuilt one at the anchors (a running median over them)
+        offset = _running_median(residual, ANCHOR_OFFSET_WINDOW)
+        az_imu = az_imu + np.interp(t_imu, t_imu[k_lp[matched]], offset)
+        check = float(np.median(np.abs(residual - offset)))
     if not check <= ANCHOR_CHECK_MAX_M_S2:
         raise ImuReconstructionError(f"the rebuilt az differs from the logged az by {check:.3f} m/s^2 (median) at the "
                                      f"logged samples (limit {ANCHOR_CHECK_MAX_M_S2}): not EKF2's formula/IMU here")
-    # the EKF steps: each anchor, then every stride-th IMU sample after it up to the next anchor;
-    # an anchor whose IMU sample the logger dropped keeps its logged az, another dropped step is skipped
+    # the EKF steps; an anchor keeps its logged time and az (also when the logger dropped its IMU
+    # sample), another step whose IMU sample was dropped is skipped
+    anchor_of_v = {int(v): n for n, v in enumerate(v_lp)}
     t_out: list[float] = []
     az_out: list[float] = []
-    for n, v_a in enumerate(v_lp):
-        t_out.append(float(t_lp[n]))
-        az_out.append(float(lp_az[n]))
-        v_end = int(v_lp[n + 1]) if n + 1 < v_lp.size else int(v_a) + 1
-        for v in range(int(v_a) + stride, v_end, stride):
-            k = pos_of_vidx.get(v)
-            if k is not None:
-                t_out.append(float(t_imu[k]))
-                az_out.append(float(az_imu[k]))
+    for v in step_v:
+        n = anchor_of_v.get(int(v))
+        k = pos_of_vidx.get(int(v))
+        if n is not None:
+            t_out.append(float(t_lp[n]))
+            az_out.append(float(lp_az[n]))
+        elif k is not None:
+            t_out.append(float(t_imu[k]))
+            az_out.append(float(az_imu[k]))
+    stride = int(np.median(np.diff(step_v))) if step_v.size > 1 else 1
     return ImuAccelSteps(t_s=np.asarray(t_out), accel_z_ned_m_s2=np.asarray(az_out), imu_steps_per_ekf_step=stride,
                          imu_rate_hz=1.0 / imu_dt, anchors=int(v_lp.size), anchors_on_logged_imu=int(matched.sum()),
-                         anchor_median_abs_diff_m_s2=check, dropped_imu_samples=int(vidx[-1] + 1 - t_imu.shape[0]))
+                         anchor_median_abs_diff_m_s2=check, dropped_imu_samples=int(vidx[-1] + 1 - t_imu.shape[0]),
+                         step_model_hit_share=hit_share)
