@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.control.hte import HteParams, MulticopterHoverThrustEstimator, thrust_up_from_body
-from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps, step_rate_hz
+from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps, quats_at, step_rate_hz
 from companion.replay.logdata import ReplayError
 
 __all__ = ["AZ_SOURCES", "HteFeed", "HteReplay", "SAME_CYCLE_S", "compare_with_px4", "px4_version", "read_hte_feed",
@@ -186,40 +186,90 @@ def _topic(ulog: object, name: str) -> dict[str, np.ndarray] | None:
     return data if len(data.get("timestamp", ())) else None
 
 
-def _latest_index(t_src_s: np.ndarray, t_s: np.ndarray) -> np.ndarray:
-    """Index of the latest source sample stamped at or before ``t + SAME_CYCLE_S`` (-1 if none)."""
-    return np.searchsorted(t_src_s, t_s + SAME_CYCLE_S, side="right") - 1
+def _latest_index(t_src_s: np.ndarray, t_s: np.ndarray, after_s: float = SAME_CYCLE_S) -> np.ndarray:
+    """Index of the latest source sample stamped at or before ``t + after_s`` (-1 if none)."""
+    return np.searchsorted(t_src_s, t_s + after_s, side="right") - 1
 
 
-def _held(t_src_s: np.ndarray, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:
-    idx = _latest_index(t_src_s, t_s)
+def _held(t_src_s: np.ndarray, values: np.ndarray, t_s: np.ndarray, after_s: float = SAME_CYCLE_S) -> np.ndarray:
+    idx = _latest_index(t_src_s, t_s, after_s)
     out = values[np.clip(idx, 0, None)].astype(np.float64)
     out[idx < 0] = np.nan
     return out
 
 
-def _thrust(ulog: object, t_s: np.ndarray, version: tuple[int, int, int]) -> tuple[np.ndarray, str]:
+def _merged(streams: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Several logged samplings of one signal as one time-ordered stream (times s, values (n, k))."""
+    t = np.concatenate([ts for ts, _ in streams])
+    v = np.concatenate([vs for _, vs in streams])
+    order = np.argsort(t, kind="stable")
+    return t[order], v[order]
+
+
+def _body_thrust_streams(ulog: object) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[str]]:
+    """Every logged sampling of the body thrust setpoint the rate controller publishes.
+
+    ``vehicle_thrust_setpoint.xyz`` is ``vehicle_rates_setpoint.thrust_body``, which is
+    ``vehicle_attitude_setpoint.thrust_body`` (the position controller's output) passed on a
+    tick later; with battery scaling off (MC_BAT_SCALE_EN 0) the three carry the same values, and
+    the logger keeps each at its own phase, so together they sample the thrust ~5x denser.
+    """
+    names = ["vehicle_thrust_setpoint.xyz"]
+    streams = []
     tsp = _topic(ulog, "vehicle_thrust_setpoint")
+    if tsp is None or "xyz[2]" not in tsp:
+        return [], []
+    streams.append((tsp["timestamp"] * 1e-6, np.stack([tsp[f"xyz[{i}]"] for i in range(3)], axis=1)))
+    if not int(ulog.initial_parameters.get("MC_BAT_SCALE_EN", 0)):  # type: ignore[attr-defined]
+        for topic in ("vehicle_rates_setpoint", "vehicle_attitude_setpoint"):
+            d = _topic(ulog, topic)
+            if d is not None and "thrust_body[2]" in d:
+                streams.append((d["timestamp"] * 1e-6, np.stack([d[f"thrust_body[{i}]"] for i in range(3)], axis=1)))
+                names.append(f"{topic}.thrust_body")
+    return streams, names
+
+
+def _thrust(ulog: object, t_s: np.ndarray, version: tuple[int, int, int]) -> tuple[np.ndarray, str]:
+    """Vertical thrust (up positive) the module fused at each step, and where it came from.
+
+    v1.14+: the latest body thrust setpoint published strictly before the step's sample time
+    (the module runs right after EKF2 publishes, so it sees the position controller's output of
+    the step before), minus the allocator's unallocated thrust, rotated by the attitude
+    interpolated to the step. v1.13: the world-frame setpoint of the step itself
+    (``vehicle_local_position_setpoint.thrust[2]``, which the module waits for, merged with
+    ``vehicle_attitude_setpoint`` rotated by its ``q_d``), up to :data:`SAME_CYCLE_S` after.
+    """
     lsp = _topic(ulog, "vehicle_local_position_setpoint")
     if version >= (1, 14, 0) or version == (0, 0, 0):
         att = _topic(ulog, "vehicle_attitude")
-        if tsp is not None and att is not None and "xyz[2]" in tsp:
-            tt = tsp["timestamp"] * 1e-6
-            body = [_held(tt, tsp[f"xyz[{i}]"], t_s) for i in range(3)]
+        streams, names = _body_thrust_streams(ulog)
+        if streams and att is not None:
+            tt, body = _merged(streams)
+            idx = np.searchsorted(tt, t_s, side="left") - 1  # strictly before the step
+            b = body[np.clip(idx, 0, None)].astype(np.float64)
+            b[idx < 0] = np.nan
             cas = _topic(ulog, "control_allocator_status")
+            un = np.zeros_like(b)
             if cas is not None and "unallocated_thrust[2]" in cas:
                 tc = cas["timestamp"] * 1e-6
-                un = [np.nan_to_num(_held(tc, cas[f"unallocated_thrust[{i}]"], t_s)) for i in range(3)]
-            else:
-                un = [np.zeros_like(t_s)] * 3
-            ta = att["timestamp"] * 1e-6
-            q = [_held(ta, att[f"q[{i}]"], t_s) for i in range(4)]
-            out = np.array([thrust_up_from_body((q[0][k], q[1][k], q[2][k], q[3][k]),
-                                                (body[0][k], body[1][k], body[2][k]), (un[0][k], un[1][k], un[2][k]))
-                            for k in range(t_s.shape[0])])
-            return out, "vehicle_thrust_setpoint.xyz - control_allocator_status.unallocated_thrust, rotated by vehicle_attitude"
+                un = np.stack([np.nan_to_num(_held(tc, cas[f"unallocated_thrust[{i}]"], t_s, 0.0)) for i in range(3)],
+                              axis=1)
+            q = quats_at(att["timestamp"] * 1e-6, np.stack([att[f"q[{i}]"] for i in range(4)], axis=1), t_s)
+            out = np.array([thrust_up_from_body(tuple(q[k]), tuple(b[k]), tuple(un[k])) for k in range(t_s.shape[0])])
+            return out, (" / ".join(names) + " (merged) - control_allocator_status.unallocated_thrust, rotated by "
+                         "vehicle_attitude")
     if lsp is not None and "thrust[2]" in lsp:
-        return -_held(lsp["timestamp"] * 1e-6, lsp["thrust[2]"], t_s), "-vehicle_local_position_setpoint.thrust[2]"
+        streams = [(lsp["timestamp"] * 1e-6, -lsp["thrust[2]"].astype(np.float64))]
+        asp = _topic(ulog, "vehicle_attitude_setpoint")
+        source = "-vehicle_local_position_setpoint.thrust[2]"
+        if asp is not None and "q_d[0]" in asp and "thrust_body[2]" in asp:
+            q_d = np.stack([asp[f"q_d[{i}]"] for i in range(4)], axis=1)
+            body = np.stack([asp[f"thrust_body[{i}]"] for i in range(3)], axis=1)
+            up = np.array([thrust_up_from_body(tuple(q_d[k]), tuple(body[k])) for k in range(q_d.shape[0])])
+            streams.append((asp["timestamp"] * 1e-6, up))
+            source += " / vehicle_attitude_setpoint.thrust_body rotated by q_d (merged)"
+        tt, up = _merged(streams)
+        return _held(tt, up, t_s), source
     return np.full(t_s.shape, np.nan), ""
 
 

@@ -45,7 +45,7 @@ import numpy as np
 from companion.frames import quat_to_rotation_matrix
 
 __all__ = ["ANCHOR_CHECK_MAX_M_S2", "ImuAccelSteps", "ImuReconstructionError", "ekf_step_samples", "imu_accel_steps",
-           "step_rate_hz"]
+           "quats_at", "step_rate_hz"]
 
 #: Largest median |rebuilt az - logged az| at the anchors for the reconstruction to be used, m/s^2.
 ANCHOR_CHECK_MAX_M_S2 = 0.05
@@ -199,6 +199,14 @@ def _unwrapped_quats(q: np.ndarray) -> np.ndarray:
     return out
 
 
+def quats_at(t_src_s: np.ndarray, q_wxyz: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """Quaternions (w, x, y, z) interpolated to ``t_s``: component-wise between neighbours put on
+    one hemisphere, then normalised (held at the ends)."""
+    q = _unwrapped_quats(np.asarray(q_wxyz, dtype=np.float64))
+    out = np.stack([np.interp(t_s, t_src_s, q[:, i]) for i in range(4)], axis=-1)
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
 def _virtual_imu_index(t_imu_s: np.ndarray, imu_dt_s: float) -> np.ndarray:
     """IMU sample number of each logged IMU sample, counting the ones the logger dropped."""
     steps = np.maximum(np.rint(np.diff(t_imu_s) / imu_dt_s), 1).astype(np.int64)
@@ -298,8 +306,7 @@ def imu_accel_steps(*, imu_t_s: np.ndarray, accel_body_m_s2: np.ndarray, att_t_s
                                      f"local-position samples (need {STEP_MODEL_SHARE_MIN:.0%}; EKF2_PREDICT_US "
                                      f"{ekf2_predict_us:.0f} us, IMU at {1.0 / imu_dt:.0f} Hz)")
     # specific force -> NED acceleration at every logged IMU sample
-    q = _unwrapped_quats(np.asarray(att_q_wxyz, dtype=np.float64))
-    q_imu = np.stack([np.interp(t_imu, att_t_s, q[:, i]) for i in range(4)], axis=1)
+    q_imu = quats_at(att_t_s, att_q_wxyz, t_imu)
     f = np.asarray(accel_body_m_s2, dtype=np.float64)
     if bias_t_s is not None and accel_bias_m_s2 is not None and len(bias_t_s):
         f = f - np.stack([np.interp(t_imu, bias_t_s, accel_bias_m_s2[:, i]) for i in range(3)], axis=1)
