@@ -4,21 +4,29 @@ For every ``shared/logs/flights/*.ulg`` (the repository's sibling ``shared`` fol
 of :mod:`companion.control.hte` runs on the log's inputs (:mod:`companion.replay.hte_feed`,
 ``az_source="auto"``: one step per EKF step, with ``az`` rebuilt from ``sensor_combined`` where
 the local position was logged at 10 Hz, else one step per logged sample) and is compared with
-the log's ``hover_thrust_estimate.hover_thrust`` where PX4 says ``valid``. Goals per log (the
-project's acceptance): median |diff| <= 0.002, 95th percentile <= 0.01.
+the log's ``hover_thrust_estimate.hover_thrust`` where PX4 says ``valid``: over the whole log,
+over its longest hover and over its fastest thrust change (:mod:`companion.replay.hte_windows`).
+Goals per log and per window (the project's acceptance): median |diff| <= 0.002, 95th
+percentile <= 0.01.
 
 One diagnostic row per log is information only (no goal): for a log whose ``az`` was rebuilt,
 the replay on the logged 10 Hz ``az`` alone (``az_source="logged"``); for a log kept at the EKF
 rate, the replay on the log decimated to ~10 Hz. Both show how much the logged rate alone costs.
 
-Run: ``python -m bench.bench_hte_logs`` (table, JSON in ``bench/results/hte_logs.json``) or
-``python -m bench.run hte_logs``.
+``--before DIR`` also replays every log with the code of another checkout ``DIR`` (run in a
+subprocess with ``PYTHONPATH=DIR``) and prints both, for a before / after comparison.
+
+Run: ``python -m bench.bench_hte_logs [--quick] [--before DIR]`` (table, JSON in
+``bench/results/hte_logs.json`` and ``hte_logs_detail.json``) or ``python -m bench.run hte_logs``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -33,6 +41,17 @@ P95_MAX = 0.01
 _LOG = logging.getLogger(__name__)
 
 _PER_SAMPLE = ("t_s", "accel_z_ned_m_s2", "vx_m_s", "vy_m_s", "vz_ned_m_s", "dist_bottom_m", "thrust_up_norm")
+#: Run in the ``--before`` checkout: its replay of every log, as JSON on stdout.
+_BEFORE_SNIPPET = """
+import json, sys
+from companion.replay.hte_feed import read_hte_feed, run_hte_feed
+out = {}
+for path in sys.argv[1:]:
+    r = run_hte_feed(read_hte_feed(path))
+    out[path] = {"t_s": r.t_s.tolist(), "hover": r.hover_thrust_norm.tolist(), "valid": r.valid.tolist(),
+                 "range": list(r.range_norm)}
+print(json.dumps(out))
+"""
 
 
 def _decimated(feed, step: int):
@@ -51,24 +70,58 @@ def _rows(label: str, cmp: dict, *, goals: bool) -> list[Row]:
     ]
 
 
-def measure(quick: bool = False) -> tuple[list[Row], list[dict]]:
+def _before_replays(root: Path, logs: list[Path]) -> dict:
+    """The replays of ``logs`` by the code in checkout ``root`` (a subprocess on its PYTHONPATH)."""
+    env = dict(os.environ, PYTHONPATH=str(root))
+    done = subprocess.run([sys.executable, "-c", _BEFORE_SNIPPET, *map(str, logs)], env=env, capture_output=True,
+                          text=True, check=True, cwd=str(root))
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _windows(feed) -> list:
+    from companion.replay.hte_windows import fastest_thrust_change, longest_hover
+
+    return [w for w in (longest_hover(feed), fastest_thrust_change(feed)) if w is not None]
+
+
+def _compare_all(feed, replay, windows) -> dict:
+    from companion.replay.hte_feed import compare_with_px4
+
+    out = {"overall": compare_with_px4(feed, replay)}
+    for w in windows:
+        cmp = compare_with_px4(feed, replay, (w.t_start_s, w.t_end_s))
+        cmp.update(t_start_s=w.t_start_s, t_end_s=w.t_end_s, duration_s=w.duration_s, thrust_rate_1_s=w.thrust_rate_1_s)
+        out[w.kind] = cmp
+    return out
+
+
+def measure(quick: bool = False, before: Path | None = None) -> tuple[list[Row], list[dict]]:
     """Rows for the table and one summary dict per log."""
-    from companion.replay.hte_feed import compare_with_px4, read_hte_feed, run_hte_feed
+    from companion.replay.hte_feed import HteReplay, compare_with_px4, read_hte_feed, run_hte_feed
 
     rows: list[Row] = []
     per_log: list[dict] = []
     logs = sorted(FLIGHTS.glob("*.ulg")) if FLIGHTS.is_dir() else []
     if not logs:
         _LOG.warning("no flight logs in %s: nothing measured", FLIGHTS)
+    old = _before_replays(before, logs) if before is not None and logs else {}
     for path in logs:
         feed = read_hte_feed(path)
-        cmp = compare_with_px4(feed, run_hte_feed(feed))
+        windows = _windows(feed)
+        parts = _compare_all(feed, run_hte_feed(feed), windows)
         short = path.stem
-        rows += _rows(f"{short} ({feed.version}, az {feed.az_source}, {feed.local_position_rate_hz:.0f} Hz)", cmp,
-                      goals=True)
+        for part, cmp in parts.items():
+            rows += _rows(f"{short} ({feed.version}, az {feed.az_source}, {feed.local_position_rate_hz:.0f} Hz) {part}",
+                          cmp, goals=True)
         entry = {"log": path.name, "version": feed.version, "local_position_rate_hz": feed.local_position_rate_hz,
                  "logged_local_position_rate_hz": feed.logged_local_position_rate_hz, "az_source": feed.az_source,
-                 "az_source_note": feed.az_source_note, "thrust_source": feed.thrust_source, "replay": cmp}
+                 "az_source_note": feed.az_source_note, "thrust_source": feed.thrust_source, "replay": parts["overall"],
+                 "windows": {k: v for k, v in parts.items() if k != "overall"}}
+        if str(path) in old:
+            o = old[str(path)]
+            rep = HteReplay(np.asarray(o["t_s"]), np.asarray(o["hover"]), np.asarray(o["valid"], dtype=bool),
+                            np.zeros(len(o["t_s"]), dtype=bool), tuple(o["range"]))
+            entry["before"] = _compare_all(feed, rep, windows)
         if not quick:
             if feed.az_source == "imu":
                 logged = read_hte_feed(path, az_source="logged")
@@ -91,37 +144,50 @@ def run(quick: bool) -> list[Row]:
     return measure(quick)[0]
 
 
+def _fmt(c: dict | None) -> tuple[str, str, str]:
+    if not c or not c.get("samples"):
+        return "-", "-", "-"
+    return f"{c['median_abs_diff']:.4f}", f"{c['p95_abs_diff']:.4f}", f"{c['max_abs_diff']:.4f}"
+
+
 def _table(per_log: list[dict]) -> str:
-    header = ("log", "version", "az source", "lpos logged / run Hz", "n valid", "median |diff|", "p95 |diff|",
-              "max |diff|", "pass")
+    with_before = any("before" in e for e in per_log)
+    header = ["log", "version", "az source", "lpos logged / run Hz", "part", "span s", "thrust rate /s", "n valid",
+              "median |diff|", "p95 |diff|", "max |diff|", "pass"]
+    if with_before:
+        header[8:8] = ["before median", "before p95", "before max"]
     body = []
     for e in per_log:
-        c = e["replay"]
-        ok = c["median_abs_diff"] <= MEDIAN_MAX and c["p95_abs_diff"] <= P95_MAX
-        body.append((e["log"], e["version"], e["az_source"],
-                     f"{e['logged_local_position_rate_hz']:.0f} / {e['local_position_rate_hz']:.0f}", str(c["samples"]),
-                     f"{c['median_abs_diff']:.4f}", f"{c['p95_abs_diff']:.4f}", f"{c['max_abs_diff']:.4f}",
-                     "yes" if ok else "NO"))
+        parts = {"overall": e["replay"], **e["windows"]}
+        for part, c in parts.items():
+            ok = c["median_abs_diff"] <= MEDIAN_MAX and c["p95_abs_diff"] <= P95_MAX
+            span = f"{c['duration_s']:.1f}" if "duration_s" in c else "all"
+            rate = f"{c['thrust_rate_1_s']:.2f}" if "thrust_rate_1_s" in c else ""
+            line = [e["log"], e["version"], e["az_source"],
+                    f"{e['logged_local_position_rate_hz']:.0f} / {e['local_position_rate_hz']:.0f}", part, span, rate,
+                    str(c["samples"]), *_fmt(c), "yes" if ok else "NO"]
+            if with_before:
+                line[8:8] = list(_fmt(e.get("before", {}).get(part)))
+            body.append(tuple(line))
     widths = [max(len(x) for x in col) for col in zip(header, *body)]
-    lines = ["  ".join(x.ljust(w) for x, w in zip(line, widths)) for line in [header, *body]]
+    lines = ["  ".join(x.ljust(w) for x, w in zip(line, widths)) for line in [tuple(header), *body]]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
 
 
 def main() -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    rows, per_log = measure(quick="--quick" in sys.argv[1:])
+    args = sys.argv[1:]
+    before = Path(args[args.index("--before") + 1]).resolve() if "--before" in args else None
+    rows, per_log = measure(quick="--quick" in args, before=before)
     print(_table(per_log))
     for e in per_log:
-        print(f"  {e['log']}: {e['az_source_note']}")
+        print(f"  {e['log']}: {e['az_source_note']}; thrust: {e['thrust_source']}")
     print()
     print_table(rows)
     out = Path(__file__).resolve().parent / "results" / f"{NAME}.json"
     write_json(rows, out)
-    detail = out.with_name(f"{NAME}_detail.json")
-    import json
-
-    detail.write_text(json.dumps(per_log, indent=1))
+    out.with_name(f"{NAME}_detail.json").write_text(json.dumps(per_log, indent=1))
     return 0 if all(r.ok is not False for r in rows) else 1
 
 

@@ -459,10 +459,11 @@ def run_hte_feed(feed: HteFeed, *, params: HteParams | None = None, mpc_thr_hove
     return HteReplay(feed.t_s, out, valid, fused, (hte.range_min_norm, hte.range_max_norm))
 
 
-def compare_with_px4(feed: HteFeed, replay: HteReplay) -> dict:
+def compare_with_px4(feed: HteFeed, replay: HteReplay, window_s: tuple[float, float] | None = None) -> dict:
     """|ours - PX4's| at PX4's published samples where PX4 says ``valid``.
 
     Ours is the state after the latest local-position sample at or before each PX4 publication.
+    ``window_s`` (start, end; log clock, s) restricts the comparison to PX4's samples inside it.
 
     Returns
     -------
@@ -474,6 +475,8 @@ def compare_with_px4(feed: HteFeed, replay: HteReplay) -> dict:
         ``logged_local_position_rate_hz``, ``az_source``, ``version``.
     """
     ok = feed.px4_valid & np.isfinite(feed.px4_hover_thrust_norm)
+    if window_s is not None:
+        ok &= (feed.px4_t_s >= window_s[0]) & (feed.px4_t_s <= window_s[1])
     t_px4 = feed.px4_t_s[ok]
     idx = np.searchsorted(replay.t_s, t_px4, side="right") - 1
     inside = idx >= 0
