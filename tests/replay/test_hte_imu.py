@@ -91,3 +91,54 @@ def test_sample_times_off_the_imu_stream_are_refused():
     # WHEN/THEN: the EKF steps cannot be located
     with pytest.raises(ImuReconstructionError, match="cannot be located"):
         _run(t, f, q, bias, t[anchors] + 0.0021, az_true[anchors])
+
+
+# --- PX4's IMU down-sampler (where the EKF steps fall) ----------------------------------------
+
+def _px4_like_steps(dts_s, n_steps_max=10**9):
+    """The steps the model closes on its own from sample 0 (an anchor at 0 and one at the end)."""
+    from companion.replay.hte_imu import ekf_step_samples
+
+    steps, share = ekf_step_samples(dts_s, np.array([0, dts_s.size - 1]), 10000)
+    return steps, share
+
+
+def test_downsampler_model_steps_every_two_samples_at_200_hz():
+    # GIVEN: a 200 Hz IMU (5 ms) and EKF2_PREDICT_US 10 ms
+    dts = np.full(401, 0.005)
+    # WHEN: the EKF steps are modelled THEN every second sample closes a step
+    steps, _ = _px4_like_steps(dts)
+    assert np.all(np.diff(steps)[:-1] == 2)
+
+
+def test_downsampler_model_follows_a_jittering_250_hz_imu():
+    # GIVEN: a 250 Hz IMU whose timing jitters around 4 ms (a 10 ms target is 2.5 samples)
+    rng = np.random.default_rng(3)
+    dts = 0.004 + rng.uniform(-8e-6, 8e-6, 5001)
+    # WHEN: the EKF steps are modelled
+    steps, _ = _px4_like_steps(dts)
+    gaps = np.diff(steps)[:-1]
+    # THEN: steps of 2 and 3 samples both occur (N = roundf(10 ms / running mean dt) flips with
+    # the jitter) and the mean rate stays near PX4's 100 Hz target (8 ms and 12 ms steps)
+    assert set(np.unique(gaps)) == {2, 3}
+    assert 80.0 <= 1.0 / (np.mean(gaps) * 0.004) <= 125.0
+
+
+def test_anchors_the_model_cannot_reach_are_refused():
+    # GIVEN: the 200 Hz stream, its local position logged on odd samples 3 apart (not EKF steps of 2)
+    t, f, q, bias, az_true, anchors = _stream()
+    odd = np.arange(1, t.size, 21)
+    # WHEN/THEN: the reconstruction is refused, naming the down-sampler model
+    with pytest.raises(ImuReconstructionError, match="down-sampler model closes a step at only"):
+        _run(t, f, q, bias, t[odd], az_true[odd])
+
+
+def test_a_missing_accelerometer_bias_is_taken_from_the_anchors():
+    # GIVEN: the stream with a 0.2 m/s^2 vertical bias in the body accelerometer and no logged bias
+    t, f, q, bias, az_true, anchors = _stream()
+    # WHEN: az is rebuilt without the bias topic
+    steps = imu_accel_steps(imu_t_s=t, accel_body_m_s2=f, att_t_s=t, att_q_wxyz=q, bias_t_s=None, accel_bias_m_s2=None,
+                            lpos_sample_t_s=t[anchors], lpos_az_m_s2=az_true[anchors], ekf2_predict_us=10000)
+    # THEN: the offset of the logged az at the anchors removes it between them too
+    idx = np.rint((steps.t_s - t[0]) / IMU_DT_S).astype(int)
+    assert np.max(np.abs(steps.accel_z_ned_m_s2 - az_true[idx])) < 0.02

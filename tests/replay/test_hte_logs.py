@@ -121,3 +121,84 @@ def test_unknown_az_source_is_rejected():
     # GIVEN/WHEN: an unknown az source THEN a one-line ValueError before any file is read
     with pytest.raises(ValueError, match="az_source must be one of"):
         read_hte_feed("does-not-matter.ulg", az_source="vehicle_acceleration")
+
+
+# --- the hardest stretches: the longest hover and the fastest thrust change ------------------
+
+def _feeds_with_windows():
+    from companion.replay.hte_windows import fastest_thrust_change, longest_hover
+
+    out = []
+    for param in _flight_logs():
+        path = param.values[0]
+        if path is None:
+            return [param]
+        feed = read_hte_feed(path)
+        out.append((path, feed, longest_hover(feed), fastest_thrust_change(feed)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def windows():
+    if not FLIGHTS.is_dir() or not sorted(FLIGHTS.glob("*.ulg")):
+        pytest.skip(f"no .ulg in {FLIGHTS}")
+    return _feeds_with_windows()
+
+
+def _window_cmp(feed, window):
+    return compare_with_px4(feed, run_hte_feed(feed), (window.t_start_s, window.t_end_s))
+
+
+def test_longest_hover_of_the_shared_logs_matches_px4(windows):
+    # GIVEN: the longest hover over all shared flight logs (where an estimate that accumulates an
+    # error drifts away from PX4's flat one)
+    hovers = [(w.duration_s, path, feed, w) for path, feed, w, _ in windows if w is not None]
+    assert hovers, "no log hovers while PX4's estimate is valid"
+    duration, path, feed, w = max(hovers, key=lambda h: h[0])
+    assert duration >= 30.0, f"the longest hover is {duration:.1f} s ({path.name}): too short to show a drift"
+    # WHEN: the port runs over the log and is compared inside that hover
+    cmp = _window_cmp(feed, w)
+    # THEN: the issue's thresholds hold, at the start of the hover and at its end alike
+    assert cmp["samples"] >= 5.0 * duration, cmp  # PX4's estimate is logged at ~10 Hz
+    assert cmp["median_abs_diff"] <= MEDIAN_MAX and cmp["p95_abs_diff"] <= P95_MAX, (path.name, cmp)
+    third = duration / 3.0
+    for start in (w.t_start_s, w.t_end_s - third):
+        part = compare_with_px4(feed, run_hte_feed(feed), (start, start + third))
+        assert part["median_abs_diff"] <= MEDIAN_MAX, (path.name, start, part)
+
+
+def test_fastest_thrust_change_of_the_shared_logs_matches_px4(windows):
+    # GIVEN: the fastest vertical thrust change over all shared flight logs (where a thrust or an
+    # acceleration out of step with what PX4 fused shows as a lag)
+    path, feed, _, w = max(windows, key=lambda x: x[3].thrust_rate_1_s)
+    assert w.thrust_rate_1_s >= 0.5, (path.name, w)
+    # WHEN: the port runs over the log and is compared around that change
+    cmp = _window_cmp(feed, w)
+    # THEN: the issue's thresholds hold there too
+    assert cmp["samples"] >= 10, cmp
+    assert cmp["median_abs_diff"] <= MEDIAN_MAX and cmp["p95_abs_diff"] <= P95_MAX, (path.name, cmp)
+
+
+def test_every_log_matches_px4_in_its_hover_and_its_fastest_change(windows):
+    # GIVEN: each shared log's longest hover (if it hovers) and fastest thrust change
+    for path, feed, hover, change in windows:
+        for w in (hover, change):
+            if w is None:
+                continue
+            # WHEN: compared inside the window THEN the thresholds hold
+            cmp = _window_cmp(feed, w)
+            assert cmp["samples"] >= 10, (path.name, w.kind, cmp)
+            assert cmp["median_abs_diff"] <= MEDIAN_MAX and cmp["p95_abs_diff"] <= P95_MAX, (path.name, w.kind, cmp)
+
+
+def test_v117_hitl_log_is_replayed_at_the_ekf_rate():
+    hitl = FLIGHTS / "px4-v1.17-hitl-cubeorange-hover.ulg"
+    _need(hitl)
+    # GIVEN: the v1.17 HITL log (250 Hz IMU, EKF2_PREDICT_US 10 ms: PX4's down-sampler alternates
+    # 2- and 3-sample steps; local position logged at 10 Hz, no estimator_sensor_bias)
+    feed = read_hte_feed(hitl)
+    # THEN: az is rebuilt from the IMU at ~100 Hz, not taken from the 10 Hz log
+    assert feed.az_source == "imu", feed.az_source_note
+    assert 95.0 <= feed.local_position_rate_hz <= 105.0, feed.local_position_rate_hz
+    # AND the thrust is the merged setpoint streams
+    assert "vehicle_rates_setpoint" in feed.thrust_source
