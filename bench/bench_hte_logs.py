@@ -111,9 +111,9 @@ def measure(quick: bool = False, before: Path | None = None) -> tuple[list[Row],
         parts = _compare_all(feed, run_hte_feed(feed), windows)
         short = path.stem
         for part, cmp in parts.items():
-            rows += _rows(f"{short} ({feed.version}, az {feed.az_source}, {feed.local_position_rate_hz:.0f} Hz) {part}",
+            rows += _rows(f"{short} ({feed.version}, az {feed.az_source}, {feed.mean_run_rate_hz:.0f} Hz) {part}",
                           cmp, goals=True)
-        entry = {"log": path.name, "version": feed.version, "local_position_rate_hz": feed.local_position_rate_hz,
+        entry = {"log": path.name, "version": feed.version, "local_position_rate_hz": feed.mean_run_rate_hz,
                  "logged_local_position_rate_hz": feed.logged_local_position_rate_hz, "az_source": feed.az_source,
                  "az_source_note": feed.az_source_note, "thrust_source": feed.thrust_source, "replay": parts["overall"],
                  "windows": {k: v for k, v in parts.items() if k != "overall"}}
@@ -126,7 +126,7 @@ def measure(quick: bool = False, before: Path | None = None) -> tuple[list[Row],
             if feed.az_source == "imu":
                 logged = read_hte_feed(path, az_source="logged")
                 lc = compare_with_px4(logged, run_hte_feed(logged))
-                rows += _rows(f"{short} logged az only, {logged.local_position_rate_hz:.0f} Hz (diagnostic)", lc,
+                rows += _rows(f"{short} logged az only, {logged.mean_run_rate_hz:.0f} Hz (diagnostic)", lc,
                               goals=False)
                 entry["logged_az_only"] = lc
             else:

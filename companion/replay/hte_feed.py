@@ -109,7 +109,7 @@ class HteFeed:
     az_source_note : str
         How ``az`` was obtained, or why the IMU reconstruction was not used.
     logged_local_position_rate_hz : float
-        Mean rate at which ``vehicle_local_position`` was logged, Hz (see :func:`step_rate_hz`).
+        Median rate at which ``vehicle_local_position`` was logged, Hz.
     """
 
     path: Path
@@ -140,8 +140,14 @@ class HteFeed:
     logged_local_position_rate_hz: float = 0.0
 
     @property
+    def mean_run_rate_hz(self) -> float:
+        """Mean rate of the module's runs, Hz (PX4's down-sampler may alternate 8 and 12 ms EKF
+        steps, whose median says 83 Hz; see :func:`companion.replay.hte_imu.step_rate_hz`)."""
+        return step_rate_hz(self.t_s)
+
+    @property
     def local_position_rate_hz(self) -> float:
-        """Mean rate of the module's runs (the logged local position, or the rebuilt EKF steps), Hz."""
+        """Median rate of the module's runs (the logged local position, or the rebuilt EKF steps), Hz."""
         return _rate_hz(self.t_s)
 
 
@@ -273,7 +279,10 @@ def _thrust(ulog: object, t_s: np.ndarray, version: tuple[int, int, int]) -> tup
     return np.full(t_s.shape, np.nan), ""
 
 
-_rate_hz = step_rate_hz
+def _rate_hz(t_s: np.ndarray) -> float:
+    dt = np.diff(t_s)
+    dt = dt[dt > 0]
+    return float(1.0 / np.median(dt)) if dt.size else 0.0
 
 
 def _selected_bias(ulog: object) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -199,6 +199,6 @@ def test_v117_hitl_log_is_replayed_at_the_ekf_rate():
     feed = read_hte_feed(hitl)
     # THEN: az is rebuilt from the IMU at ~100 Hz, not taken from the 10 Hz log
     assert feed.az_source == "imu", feed.az_source_note
-    assert 95.0 <= feed.local_position_rate_hz <= 105.0, feed.local_position_rate_hz
+    assert 95.0 <= feed.mean_run_rate_hz <= 105.0, feed.mean_run_rate_hz
     # AND the thrust is the merged setpoint streams
     assert "vehicle_rates_setpoint" in feed.thrust_source
