@@ -6,6 +6,9 @@ of :mod:`companion.control.hte` runs on the log's inputs (:mod:`companion.replay
 the local position was logged at 10 Hz, else one step per logged sample) and is compared with
 the log's ``hover_thrust_estimate.hover_thrust`` where PX4 says ``valid``: over the whole log,
 over its longest hover and over its fastest thrust change (:mod:`companion.replay.hte_windows`).
+The column ``var / PX4 var`` (median of our estimate's variance over PX4's logged one) checks
+that the replay ran PX4's steps: a replay with the wrong number of steps or the wrong ``dt``
+has another covariance (the 10 Hz logged rate alone gives ~10).
 Goals per log and per window (the project's acceptance): median |diff| <= 0.002, 95th
 percentile <= 0.01.
 
@@ -49,7 +52,7 @@ out = {}
 for path in sys.argv[1:]:
     r = run_hte_feed(read_hte_feed(path))
     out[path] = {"t_s": r.t_s.tolist(), "hover": r.hover_thrust_norm.tolist(), "valid": r.valid.tolist(),
-                 "range": list(r.range_norm)}
+                 "range": list(r.range_norm), "var": list(getattr(r, "hover_thrust_var", []))}
 print(json.dumps(out))
 """
 
@@ -120,7 +123,7 @@ def measure(quick: bool = False, before: Path | None = None) -> tuple[list[Row],
         if str(path) in old:
             o = old[str(path)]
             rep = HteReplay(np.asarray(o["t_s"]), np.asarray(o["hover"]), np.asarray(o["valid"], dtype=bool),
-                            np.zeros(len(o["t_s"]), dtype=bool), tuple(o["range"]))
+                            np.zeros(len(o["t_s"]), dtype=bool), tuple(o["range"]), np.asarray(o.get("var", [])))
             entry["before"] = _compare_all(feed, rep, windows)
         if not quick:
             if feed.az_source == "imu":
@@ -153,7 +156,7 @@ def _fmt(c: dict | None) -> tuple[str, str, str]:
 def _table(per_log: list[dict]) -> str:
     with_before = any("before" in e for e in per_log)
     header = ["log", "version", "az source", "lpos logged / run Hz", "part", "span s", "thrust rate /s", "n valid",
-              "median |diff|", "p95 |diff|", "max |diff|", "pass"]
+              "median |diff|", "p95 |diff|", "max |diff|", "var / PX4 var", "pass"]
     if with_before:
         header[8:8] = ["before median", "before p95", "before max"]
     body = []
@@ -165,7 +168,8 @@ def _table(per_log: list[dict]) -> str:
             rate = f"{c['thrust_rate_1_s']:.2f}" if "thrust_rate_1_s" in c else ""
             line = [e["log"], e["version"], e["az_source"],
                     f"{e['logged_local_position_rate_hz']:.0f} / {e['local_position_rate_hz']:.0f}", part, span, rate,
-                    str(c["samples"]), *_fmt(c), "yes" if ok else "NO"]
+                    str(c["samples"]), *_fmt(c),
+                    f"{c['var_ratio_median']:.3f}" if c.get("var_ratio_median") is not None else "-", "yes" if ok else "NO"]
             if with_before:
                 line[8:8] = list(_fmt(e.get("before", {}).get(part)))
             body.append(tuple(line))

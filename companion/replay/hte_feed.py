@@ -101,8 +101,9 @@ class HteFeed:
         Inputs PX4's module reads that the log lacks (``vehicle_local_position.dist_bottom``...);
         empty for a complete feed. Missing velocities are taken as 0, a missing ``dist_bottom``
         as NaN (the module then never counts as in the air).
-    px4_t_s, px4_hover_thrust_norm, px4_valid : ndarray
-        PX4's own ``hover_thrust_estimate`` (publication time, value, valid flag); for comparison only.
+    px4_t_s, px4_hover_thrust_norm, px4_valid, px4_hover_thrust_var : ndarray
+        PX4's own ``hover_thrust_estimate`` (publication time, value, valid flag, variance); for
+        comparison only.
     az_source : str
         ``"logged"`` (one row per logged local position) or ``"imu"`` (one row per EKF step, ``az``
         rebuilt from ``sensor_combined``).
@@ -110,6 +111,10 @@ class HteFeed:
         How ``az`` was obtained, or why the IMU reconstruction was not used.
     logged_local_position_rate_hz : float
         Median rate at which ``vehicle_local_position`` was logged, Hz.
+    unseen_step_t_s : ndarray
+        (``"imu"`` only) times of EKF steps whose IMU sample the logger dropped: PX4 ran the
+        module there on an ``az`` the log lacks; :func:`run_hte_feed` predicts over them without
+        fusing, as PX4's covariance grew over them.
     """
 
     path: Path
@@ -135,9 +140,11 @@ class HteFeed:
     px4_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     px4_hover_thrust_norm: np.ndarray = field(default_factory=lambda: np.zeros(0))
     px4_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    px4_hover_thrust_var: np.ndarray = field(default_factory=lambda: np.zeros(0))
     az_source: str = "logged"
     az_source_note: str = ""
     logged_local_position_rate_hz: float = 0.0
+    unseen_step_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def mean_run_rate_hz(self) -> float:
@@ -167,6 +174,8 @@ class HteReplay:
         Whether the sample was fused (passed the gate).
     range_norm : tuple of float
         The estimate's range (MPC_THR_HOVER -+ HTE_THR_RANGE, as clamped by PX4).
+    hover_thrust_var : ndarray, optional
+        The estimate's variance after the sample (empty when not recorded).
     """
 
     t_s: np.ndarray
@@ -174,6 +183,7 @@ class HteReplay:
     valid: np.ndarray
     fused: np.ndarray
     range_norm: tuple[float, float]
+    hover_thrust_var: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def px4_version(release: int | None) -> tuple[str, tuple[int, int, int]]:
@@ -330,15 +340,15 @@ def _choose_az(ulog: object, lp: dict[str, np.ndarray], az_source: str):
             raise
         return None, f"logged vehicle_local_position.az (IMU reconstruction not possible: {exc})"
     logged_hz = _rate_hz(lp["timestamp"] * 1e-6)
-    ekf_hz = steps.imu_rate_hz / steps.imu_steps_per_ekf_step
+    ekf_hz = step_rate_hz(np.sort(np.concatenate([steps.t_s, steps.unseen_step_t_s])))
     if az_source == "auto" and logged_hz >= AUTO_IMU_RATE_SHARE * ekf_hz:
         return None, f"logged vehicle_local_position.az (logged at {logged_hz:.0f} Hz, EKF rate {ekf_hz:.0f} Hz)"
     note = (f"az rebuilt from sensor_combined at {steps.imu_rate_hz:.0f} Hz, EKF steps of (median) "
-            f"{steps.imu_steps_per_ekf_step} IMU sample(s) = EKF rate {steps.rate_hz:.0f} Hz (local position logged at "
+            f"{steps.imu_steps_per_ekf_step} IMU sample(s) = EKF rate {ekf_hz:.0f} Hz (local position logged at "
             f"{logged_hz:.0f} Hz; the down-sampler model closed {steps.step_model_hit_share:.1%} of the logged steps "
-            f"itself); "
-            f"{steps.anchors} logged samples anchor the steps, median |rebuilt - logged az| there "
-            f"{steps.anchor_median_abs_diff_m_s2:.1e} m/s^2; {steps.dropped_imu_samples} IMU samples missing from the log")
+            f"itself); {steps.anchors} logged samples anchor the steps, median |rebuilt - logged az| there "
+            f"{steps.anchor_median_abs_diff_m_s2:.1e} m/s^2; {steps.dropped_imu_samples} IMU samples missing from the "
+            f"log, {steps.unseen_step_t_s.size} EKF steps on them predicted over without fusing")
     return steps, note
 
 
@@ -428,8 +438,11 @@ def read_hte_feed(path: str | Path, *, az_source: str = "auto") -> HteFeed:
         px4_t_s=hte["timestamp"] * 1e-6 if hte is not None else empty_f,
         px4_hover_thrust_norm=hte["hover_thrust"].astype(np.float64) if hte is not None else empty_f,
         px4_valid=hte["valid"].astype(bool) if hte is not None else empty_b,
+        px4_hover_thrust_var=hte["hover_thrust_var"].astype(np.float64) if hte is not None and "hover_thrust_var" in hte
+        else empty_f,
         az_source="logged" if steps is None else "imu", az_source_note=az_note,
         logged_local_position_rate_hz=_rate_hz(t_logged),
+        unseen_step_t_s=np.zeros(0) if steps is None else steps.unseen_step_t_s,
     )
 
 
@@ -447,10 +460,11 @@ def run_hte_feed(feed: HteFeed, *, params: HteParams | None = None, mpc_thr_hove
     hte = MulticopterHoverThrustEstimator(params or feed.params,
                                           mpc_thr_hover_norm=mpc_thr_hover_norm or feed.mpc_thr_hover_norm)
     n = feed.t_s.shape[0]
-    out, valid, fused = np.empty(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    out, valid, fused, var = np.empty(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.empty(n)
     # land detector and arming state: the latest message before each run, as the module's
     # subscriptions see them (events at the same time as a sample are taken before it)
-    ia = il = 0
+    ia = il = iu = 0
+    unseen = feed.unseen_step_t_s
     for k in range(n):
         t = float(feed.t_s[k])
         while ia < feed.armed_t_s.shape[0] and feed.armed_t_s[ia] <= t:
@@ -459,13 +473,18 @@ def run_hte_feed(feed: HteFeed, *, params: HteParams | None = None, mpc_thr_hove
         while il < feed.landed_t_s.shape[0] and feed.landed_t_s[il] <= t:
             hte.set_landed(bool(feed.landed[il]))
             il += 1
+        while iu < unseen.shape[0] and unseen[iu] < t:  # an EKF step the log has no az for: predict only
+            if k:
+                hte.update_local_position(float(unseen[iu]), 0.0, thrust_up_norm=None)
+            iu += 1
         thr = float(feed.thrust_up_norm[k])
         status = hte.update_local_position(t, float(feed.accel_z_ned_m_s2[k]),
                                            thrust_up_norm=thr if math.isfinite(thr) else None,
                                            vz_ned_m_s=float(feed.vz_ned_m_s[k]), vx_m_s=float(feed.vx_m_s[k]),
                                            vy_m_s=float(feed.vy_m_s[k]), dist_bottom_m=float(feed.dist_bottom_m[k]))
         out[k], valid[k], fused[k] = hte.hover_thrust_norm, hte.valid, bool(status is not None and status.fused)
-    return HteReplay(feed.t_s, out, valid, fused, (hte.range_min_norm, hte.range_max_norm))
+        var[k] = hte.ekf.hover_thrust_var
+    return HteReplay(feed.t_s, out, valid, fused, (hte.range_min_norm, hte.range_max_norm), var)
 
 
 def compare_with_px4(feed: HteFeed, replay: HteReplay, window_s: tuple[float, float] | None = None) -> dict:
@@ -480,7 +499,8 @@ def compare_with_px4(feed: HteFeed, replay: HteReplay, window_s: tuple[float, fl
         ``samples``, ``median_abs_diff``, ``p95_abs_diff``, ``max_abs_diff`` (None without
         samples), ``valid_agreement`` (share of those samples where ours is valid too),
         ``px4_pinned_at_limit`` (PX4's valid estimate sat at MPC_THR_HOVER +- HTE_THR_RANGE),
-        ``px4_pinned_fraction``, ``local_position_rate_hz`` (the module's runs),
+        ``px4_pinned_fraction``, ``var_ratio_median`` (our variance over PX4's, median),
+        ``local_position_rate_hz`` (the module's runs),
         ``logged_local_position_rate_hz``, ``az_source``, ``version``.
     """
     ok = feed.px4_valid & np.isfinite(feed.px4_hover_thrust_norm)
@@ -501,10 +521,21 @@ def compare_with_px4(feed: HteFeed, replay: HteReplay, window_s: tuple[float, fl
              "p95_abs_diff": float(np.percentile(d, 95)) if d.size else None,
              "max_abs_diff": float(np.max(d)) if d.size else None,
              "valid_agreement": float(np.mean(replay.valid[idx[inside]])) if d.size else None,
+             "var_ratio_median": _var_ratio(feed, replay, ok, idx, inside),
              "px4_pinned_at_limit": bool(pinned.any()),
              "px4_pinned_fraction": float(np.mean(pinned)) if d.size else 0.0,
              "range_norm": [float(lo), float(hi)]}
     return stats
+
+
+def _var_ratio(feed: HteFeed, replay: HteReplay, ok: np.ndarray, idx: np.ndarray, inside: np.ndarray) -> float | None:
+    """Median of our estimate's variance over PX4's at the compared samples (1: the same number
+    of steps and fusions, the same ``dt``), None without both variances."""
+    if not (replay.hover_thrust_var.size and feed.px4_hover_thrust_var.size and inside.any()):
+        return None
+    px4 = feed.px4_hover_thrust_var[ok][inside]
+    good = np.isfinite(px4) & (px4 > 0)
+    return float(np.median(replay.hover_thrust_var[idx[inside]][good] / px4[good])) if good.any() else None
 
 
 def replay_hte_ulog(path: str | Path) -> dict:

@@ -38,7 +38,7 @@ Everything here reads the log's inputs only, never PX4's ``hover_thrust_estimate
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -82,6 +82,9 @@ class ImuAccelSteps:
         ``N``: IMU samples per EKF step (the median; PX4's down-sampler may vary it step by step).
     step_model_hit_share : float
         Share of logged local positions on which the down-sampler model closed a step by itself.
+    unseen_step_t_s : ndarray
+        Times (s) of EKF steps whose IMU sample the logger dropped (PX4 fused an ``az`` the log
+        does not hold; a replay predicts over them without fusing).
     imu_rate_hz : float
         Median rate of the IMU stream, Hz.
     anchors : int
@@ -103,6 +106,7 @@ class ImuAccelSteps:
     anchor_median_abs_diff_m_s2: float
     dropped_imu_samples: int
     step_model_hit_share: float = 1.0
+    unseen_step_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def rate_hz(self) -> float:
@@ -328,10 +332,11 @@ def imu_accel_steps(*, imu_t_s: np.ndarray, accel_body_m_s2: np.ndarray, att_t_s
         raise ImuReconstructionError(f"the rebuilt az differs from the logged az by {check:.3f} m/s^2 (median) at the "
                                      f"logged samples (limit {ANCHOR_CHECK_MAX_M_S2}): not EKF2's formula/IMU here")
     # the EKF steps; an anchor keeps its logged time and az (also when the logger dropped its IMU
-    # sample), another step whose IMU sample was dropped is skipped
+    # sample), another step whose IMU sample was dropped has no az (its time is kept apart)
     anchor_of_v = {int(v): n for n, v in enumerate(v_lp)}
     t_out: list[float] = []
     az_out: list[float] = []
+    t_blind: list[float] = []
     for v in step_v:
         n = anchor_of_v.get(int(v))
         k = pos_of_vidx.get(int(v))
@@ -341,8 +346,10 @@ def imu_accel_steps(*, imu_t_s: np.ndarray, accel_body_m_s2: np.ndarray, att_t_s
         elif k is not None:
             t_out.append(float(t_imu[k]))
             az_out.append(float(az_imu[k]))
+        else:
+            t_blind.append(float(np.interp(v, vidx, t_imu)))
     stride = int(np.median(np.diff(step_v))) if step_v.size > 1 else 1
     return ImuAccelSteps(t_s=np.asarray(t_out), accel_z_ned_m_s2=np.asarray(az_out), imu_steps_per_ekf_step=stride,
                          imu_rate_hz=1.0 / imu_dt, anchors=int(v_lp.size), anchors_on_logged_imu=int(matched.sum()),
                          anchor_median_abs_diff_m_s2=check, dropped_imu_samples=int(vidx[-1] + 1 - t_imu.shape[0]),
-                         step_model_hit_share=hit_share)
+                         step_model_hit_share=hit_share, unseen_step_t_s=np.asarray(t_blind))

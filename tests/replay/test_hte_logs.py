@@ -202,3 +202,19 @@ def test_v117_hitl_log_is_replayed_at_the_ekf_rate():
     assert 95.0 <= feed.mean_run_rate_hz <= 105.0, feed.mean_run_rate_hz
     # AND the thrust is the merged setpoint streams
     assert "vehicle_rates_setpoint" in feed.thrust_source
+
+
+def test_the_replay_runs_pxs_steps_its_variance_matches():
+    hitl = FLIGHTS / "px4-v1.17-hitl-cubeorange-hover.ulg"
+    _need(hitl)
+    _need(V1_15)
+    # GIVEN: logs whose IMU stream is complete enough to rebuild every EKF step (v1.15.1, v1.17 HITL)
+    for path in (V1_15, hitl):
+        feed = read_hte_feed(path)
+        # WHEN: replayed THEN the estimate's variance is PX4's logged one (same steps, same dt)
+        ratio = compare_with_px4(feed, run_hte_feed(feed))["var_ratio_median"]
+        assert ratio == pytest.approx(1.0, abs=0.05), (path.name, ratio)
+    # AND on the 10 Hz logged samples alone (what the HITL log got before its steps were modelled)
+    # the variance is ~10 times PX4's: the check can tell
+    logged = read_hte_feed(hitl, az_source="logged")
+    assert compare_with_px4(logged, run_hte_feed(logged))["var_ratio_median"] > 5.0
