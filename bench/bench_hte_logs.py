@@ -12,7 +12,9 @@ has another covariance (the 10 Hz logged rate alone gives ~10).
 Goals per log and per window (the project's acceptance): median |diff| <= 0.002, 95th
 percentile <= 0.01.
 
-One diagnostic row per log is information only (no goal): for a log whose ``az`` was rebuilt,
+Diagnostics (information only, no goal): the thrust we fused against the one PX4's own logged
+innovation implies (:func:`companion.replay.hte_feed.implied_thrust`), with the thrust topics
+merged and with the one topic PX4 reads alone; and one row per log: for a log whose ``az`` was rebuilt,
 the replay on the logged 10 Hz ``az`` alone (``az_source="logged"``); for a log kept at the EKF
 rate, the replay on the log decimated to ~10 Hz. Both show how much the logged rate alone costs.
 
@@ -87,6 +89,18 @@ def _windows(feed) -> list:
     return [w for w in (longest_hover(feed), fastest_thrust_change(feed)) if w is not None]
 
 
+def _thrust_vs_implied(feed) -> dict:
+    """|vertical thrust we fused - the one PX4's logged innovation implies| (median, p95, n)."""
+    from companion.replay.hte_feed import implied_thrust
+
+    rows, px4 = implied_thrust(feed)
+    d = np.abs(feed.thrust_up_norm[rows] - px4)
+    d = d[np.isfinite(d)]
+    if not d.size:
+        return {"samples": 0, "median_abs_diff": None, "p95_abs_diff": None}
+    return {"samples": int(d.size), "median_abs_diff": float(np.median(d)), "p95_abs_diff": float(np.percentile(d, 95))}
+
+
 def _compare_all(feed, replay, windows) -> dict:
     from companion.replay.hte_feed import compare_with_px4
 
@@ -125,7 +139,13 @@ def measure(quick: bool = False, before: Path | None = None) -> tuple[list[Row],
             rep = HteReplay(np.asarray(o["t_s"]), np.asarray(o["hover"]), np.asarray(o["valid"], dtype=bool),
                             np.zeros(len(o["t_s"]), dtype=bool), tuple(o["range"]), np.asarray(o.get("var", [])))
             entry["before"] = _compare_all(feed, rep, windows)
+        entry["thrust_vs_px4_implied"] = _thrust_vs_implied(feed)
         if not quick:
+            single = read_hte_feed(path, thrust_merged=False)
+            entry["thrust_vs_px4_implied_single_topic"] = _thrust_vs_implied(single)
+            sc = compare_with_px4(single, run_hte_feed(single))
+            rows += _rows(f"{short} thrust from one topic, not merged (diagnostic)", sc, goals=False)
+            entry["single_thrust_topic"] = sc
             if feed.az_source == "imu":
                 logged = read_hte_feed(path, az_source="logged")
                 lc = compare_with_px4(logged, run_hte_feed(logged))
@@ -187,6 +207,15 @@ def main() -> int:
     print(_table(per_log))
     for e in per_log:
         print(f"  {e['log']}: {e['az_source_note']}; thrust: {e['thrust_source']}")
+    print()
+    print("thrust fused vs the thrust PX4's logged innovation implies (|diff|, normalised): merged topics "
+          "(the port) / the one topic PX4 reads alone")
+    for e in per_log:
+        m, one = e["thrust_vs_px4_implied"], e.get("thrust_vs_px4_implied_single_topic")
+        line = f"  {e['log']}: n {m['samples']}, median {m['median_abs_diff']:.2e}, p95 {m['p95_abs_diff']:.2e}"
+        if one:
+            line += f" / median {one['median_abs_diff']:.2e}, p95 {one['p95_abs_diff']:.2e}"
+        print(line)
     print()
     print_table(rows)
     out = Path(__file__).resolve().parent / "results" / f"{NAME}.json"

@@ -9,14 +9,12 @@ per local-position update (PX4 runs on that topic's callback; see "where the acc
 from" below), and
 :func:`compare_with_px4` measures the difference to PX4's estimate where PX4 says ``valid``.
 
-The thrust follows the firmware version (``ver_sw_release``): v1.13 and older use
-``-vehicle_local_position_setpoint.thrust[2]`` (world frame); v1.14 and newer rotate
-``vehicle_thrust_setpoint.xyz - control_allocator_status.unallocated_thrust`` by the
-``vehicle_attitude`` quaternion (:func:`companion.control.hte.thrust_up_from_body`). At each
-local-position sample the latest logged thrust / attitude / allocator sample is taken, where
-"latest" includes samples stamped up to :data:`SAME_CYCLE_S` after it (the controllers publish
-a few hundred microseconds after the estimator in the same cycle). PX4's 20 ms freshness check
-on the thrust and attitude is not applied: the logger keeps only a subsample of those topics.
+The thrust follows the firmware version (``ver_sw_release``; :mod:`companion.replay.hte_thrust`):
+v1.13 and older use ``-vehicle_local_position_setpoint.thrust[2]`` (world frame) of the step;
+v1.14 and newer rotate ``vehicle_thrust_setpoint.xyz - control_allocator_status.unallocated_thrust``
+by the ``vehicle_attitude`` quaternion, the setpoint being the latest published strictly before
+the step (merged from the three topics that carry it). PX4's 20 ms freshness check on the thrust
+and attitude is not applied: the logger keeps only a subsample of those topics.
 
 Where the acceleration comes from (``az_source``, :data:`AZ_SOURCES`): PX4 runs the module on
 every local-position publication (EKF2's filter rate, ~100 Hz), but flight controllers usually
@@ -31,8 +29,10 @@ reconstruction passes its check, else ``"logged"``; :attr:`HteFeed.az_source` an
 :attr:`HteFeed.az_source_note` say which one a log got and why.
 
 Limits, said plainly: a log holds what the logger kept. The thrust is held from its logged
-samples (~50 Hz on recent firmware); a 10 Hz log without a full-rate IMU stream can only be
-replayed at its logged rate, and its estimate then follows PX4's only approximately.
+samples (~220-250 Hz merged on recent firmware, 10-20 Hz on v1.13); EKF steps on IMU samples the
+logger dropped are predicted over without fusing; a 10 Hz log without a full-rate IMU stream can
+only be replayed at its logged rate, and its estimate then follows PX4's only approximately
+(its variance is ~10 times PX4's: :func:`compare_with_px4` reports the ratio).
 """
 
 from __future__ import annotations
@@ -46,17 +46,17 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.control.hte import HteParams, MulticopterHoverThrustEstimator, thrust_up_from_body
-from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps, quats_at, step_rate_hz
+from companion.control.hte import HteParams, MulticopterHoverThrustEstimator
+from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps, step_rate_hz
+from companion.replay.hte_thrust import SAME_CYCLE_S, topic_data, topic_field, vertical_thrust
 from companion.replay.logdata import ReplayError
 
-__all__ = ["AZ_SOURCES", "HteFeed", "HteReplay", "SAME_CYCLE_S", "compare_with_px4", "px4_version", "read_hte_feed",
+__all__ = ["AZ_SOURCES", "HteFeed", "HteReplay", "SAME_CYCLE_S", "compare_with_px4", "implied_thrust", "px4_version",
+           "read_hte_feed",
            "replay_hte_ulog", "run_hte_feed"]
 
 _LOG = logging.getLogger(__name__)
 
-#: A controller output stamped up to this long after a local-position sample belongs to its cycle, s.
-SAME_CYCLE_S = 0.002
 #: |estimate - range limit| below which PX4's estimate counts as pinned at its range limit.
 PINNED_TOL_NORM = 1e-4
 #: Where ``az`` comes from: choose automatically, the logged local position, or rebuilt from the IMU.
@@ -64,6 +64,8 @@ AZ_SOURCES = ("auto", "logged", "imu")
 #: ``"auto"`` rebuilds from the IMU when the local position was logged below this share of the EKF rate.
 AUTO_IMU_RATE_SHARE = 0.5
 _ARMING_STATE_ARMED = 2
+_G_M_S2 = 9.80665  # PX4's CONSTANTS_ONE_G
+_IMPLIED_MAX_LAG_S = 0.003
 _PX4_MPC_THR_HOVER_DEFAULT = 0.5
 _PX4_EKF2_PREDICT_US_DEFAULT = 10000
 
@@ -101,9 +103,9 @@ class HteFeed:
         Inputs PX4's module reads that the log lacks (``vehicle_local_position.dist_bottom``...);
         empty for a complete feed. Missing velocities are taken as 0, a missing ``dist_bottom``
         as NaN (the module then never counts as in the air).
-    px4_t_s, px4_hover_thrust_norm, px4_valid, px4_hover_thrust_var : ndarray
-        PX4's own ``hover_thrust_estimate`` (publication time, value, valid flag, variance); for
-        comparison only.
+    px4_t_s, px4_hover_thrust_norm, px4_valid, px4_hover_thrust_var, px4_accel_innov_m_s2 : ndarray
+        PX4's own ``hover_thrust_estimate`` (publication time, value, valid flag, variance,
+        acceleration innovation); for comparison only.
     az_source : str
         ``"logged"`` (one row per logged local position) or ``"imu"`` (one row per EKF step, ``az``
         rebuilt from ``sensor_combined``).
@@ -141,6 +143,7 @@ class HteFeed:
     px4_hover_thrust_norm: np.ndarray = field(default_factory=lambda: np.zeros(0))
     px4_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     px4_hover_thrust_var: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    px4_accel_innov_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(0))
     az_source: str = "logged"
     az_source_note: str = ""
     logged_local_position_rate_hz: float = 0.0
@@ -194,101 +197,6 @@ def px4_version(release: int | None) -> tuple[str, tuple[int, int, int]]:
     return f"v{v[0]}.{v[1]}.{v[2]}", v
 
 
-def _topic(ulog: object, name: str) -> dict[str, np.ndarray] | None:
-    found = [d for d in ulog.data_list if d.name == name]  # type: ignore[attr-defined]
-    if not found:
-        return None
-    data = min(found, key=lambda d: d.multi_id).data
-    return data if len(data.get("timestamp", ())) else None
-
-
-def _latest_index(t_src_s: np.ndarray, t_s: np.ndarray, after_s: float = SAME_CYCLE_S) -> np.ndarray:
-    """Index of the latest source sample stamped at or before ``t + after_s`` (-1 if none)."""
-    return np.searchsorted(t_src_s, t_s + after_s, side="right") - 1
-
-
-def _held(t_src_s: np.ndarray, values: np.ndarray, t_s: np.ndarray, after_s: float = SAME_CYCLE_S) -> np.ndarray:
-    idx = _latest_index(t_src_s, t_s, after_s)
-    out = values[np.clip(idx, 0, None)].astype(np.float64)
-    out[idx < 0] = np.nan
-    return out
-
-
-def _merged(streams: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """Several logged samplings of one signal as one time-ordered stream (times s, values (n, k))."""
-    t = np.concatenate([ts for ts, _ in streams])
-    v = np.concatenate([vs for _, vs in streams])
-    order = np.argsort(t, kind="stable")
-    return t[order], v[order]
-
-
-def _body_thrust_streams(ulog: object) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[str]]:
-    """Every logged sampling of the body thrust setpoint the rate controller publishes.
-
-    ``vehicle_thrust_setpoint.xyz`` is ``vehicle_rates_setpoint.thrust_body``, which is
-    ``vehicle_attitude_setpoint.thrust_body`` (the position controller's output) passed on a
-    tick later; with battery scaling off (MC_BAT_SCALE_EN 0) the three carry the same values, and
-    the logger keeps each at its own phase, so together they sample the thrust ~5x denser.
-    """
-    names = ["vehicle_thrust_setpoint.xyz"]
-    streams = []
-    tsp = _topic(ulog, "vehicle_thrust_setpoint")
-    if tsp is None or "xyz[2]" not in tsp:
-        return [], []
-    streams.append((tsp["timestamp"] * 1e-6, np.stack([tsp[f"xyz[{i}]"] for i in range(3)], axis=1)))
-    if not int(ulog.initial_parameters.get("MC_BAT_SCALE_EN", 0)):  # type: ignore[attr-defined]
-        for topic in ("vehicle_rates_setpoint", "vehicle_attitude_setpoint"):
-            d = _topic(ulog, topic)
-            if d is not None and "thrust_body[2]" in d:
-                streams.append((d["timestamp"] * 1e-6, np.stack([d[f"thrust_body[{i}]"] for i in range(3)], axis=1)))
-                names.append(f"{topic}.thrust_body")
-    return streams, names
-
-
-def _thrust(ulog: object, t_s: np.ndarray, version: tuple[int, int, int]) -> tuple[np.ndarray, str]:
-    """Vertical thrust (up positive) the module fused at each step, and where it came from.
-
-    v1.14+: the latest body thrust setpoint published strictly before the step's sample time
-    (the module runs right after EKF2 publishes, so it sees the position controller's output of
-    the step before), minus the allocator's unallocated thrust, rotated by the attitude
-    interpolated to the step. v1.13: the world-frame setpoint of the step itself
-    (``vehicle_local_position_setpoint.thrust[2]``, which the module waits for, merged with
-    ``vehicle_attitude_setpoint`` rotated by its ``q_d``), up to :data:`SAME_CYCLE_S` after.
-    """
-    lsp = _topic(ulog, "vehicle_local_position_setpoint")
-    if version >= (1, 14, 0) or version == (0, 0, 0):
-        att = _topic(ulog, "vehicle_attitude")
-        streams, names = _body_thrust_streams(ulog)
-        if streams and att is not None:
-            tt, body = _merged(streams)
-            idx = np.searchsorted(tt, t_s, side="left") - 1  # strictly before the step
-            b = body[np.clip(idx, 0, None)].astype(np.float64)
-            b[idx < 0] = np.nan
-            cas = _topic(ulog, "control_allocator_status")
-            un = np.zeros_like(b)
-            if cas is not None and "unallocated_thrust[2]" in cas:
-                tc = cas["timestamp"] * 1e-6
-                un = np.stack([np.nan_to_num(_held(tc, cas[f"unallocated_thrust[{i}]"], t_s, 0.0)) for i in range(3)],
-                              axis=1)
-            q = quats_at(att["timestamp"] * 1e-6, np.stack([att[f"q[{i}]"] for i in range(4)], axis=1), t_s)
-            out = np.array([thrust_up_from_body(tuple(q[k]), tuple(b[k]), tuple(un[k])) for k in range(t_s.shape[0])])
-            return out, (" / ".join(names) + " (merged) - control_allocator_status.unallocated_thrust, rotated by "
-                         "vehicle_attitude")
-    if lsp is not None and "thrust[2]" in lsp:
-        streams = [(lsp["timestamp"] * 1e-6, -lsp["thrust[2]"].astype(np.float64))]
-        asp = _topic(ulog, "vehicle_attitude_setpoint")
-        source = "-vehicle_local_position_setpoint.thrust[2]"
-        if asp is not None and "q_d[0]" in asp and "thrust_body[2]" in asp:
-            q_d = np.stack([asp[f"q_d[{i}]"] for i in range(4)], axis=1)
-            body = np.stack([asp[f"thrust_body[{i}]"] for i in range(3)], axis=1)
-            up = np.array([thrust_up_from_body(tuple(q_d[k]), tuple(body[k])) for k in range(q_d.shape[0])])
-            streams.append((asp["timestamp"] * 1e-6, up))
-            source += " / vehicle_attitude_setpoint.thrust_body rotated by q_d (merged)"
-        tt, up = _merged(streams)
-        return _held(tt, up, t_s), source
-    return np.full(t_s.shape, np.nan), ""
-
-
 def _rate_hz(t_s: np.ndarray) -> float:
     dt = np.diff(t_s)
     dt = dt[dt > 0]
@@ -297,7 +205,7 @@ def _rate_hz(t_s: np.ndarray) -> float:
 
 def _selected_bias(ulog: object) -> tuple[np.ndarray | None, np.ndarray | None]:
     """``estimator_sensor_bias`` accelerometer bias of the EKF instance the selector chose most."""
-    sel = _topic(ulog, "estimator_selector_status")
+    sel = topic_data(ulog, "estimator_selector_status")
     inst = int(np.bincount(sel["primary_instance"].astype(np.int64)).argmax()) if sel is not None else 0
     found = [d for d in ulog.data_list if d.name == "estimator_sensor_bias"]  # type: ignore[attr-defined]
     found = [d for d in found if d.multi_id == inst] or found
@@ -310,8 +218,8 @@ def _selected_bias(ulog: object) -> tuple[np.ndarray | None, np.ndarray | None]:
 
 def _imu_steps(ulog: object, lp: dict[str, np.ndarray]):
     """The EKF steps with ``az`` rebuilt from ``sensor_combined`` (raises ImuReconstructionError)."""
-    sc = _topic(ulog, "sensor_combined")
-    att = _topic(ulog, "vehicle_attitude")
+    sc = topic_data(ulog, "sensor_combined")
+    att = topic_data(ulog, "vehicle_attitude")
     if sc is None or "accelerometer_m_s2[2]" not in sc:
         raise ImuReconstructionError("no sensor_combined.accelerometer_m_s2 in the log")
     if att is None or "q[0]" not in att:
@@ -352,7 +260,7 @@ def _choose_az(ulog: object, lp: dict[str, np.ndarray], az_source: str):
     return steps, note
 
 
-def read_hte_feed(path: str | Path, *, az_source: str = "auto") -> HteFeed:
+def read_hte_feed(path: str | Path, *, az_source: str = "auto", thrust_merged: bool = True) -> HteFeed:
     """Read the hover-thrust estimator's inputs from a PX4 ULog.
 
     Parameters
@@ -360,6 +268,9 @@ def read_hte_feed(path: str | Path, *, az_source: str = "auto") -> HteFeed:
     path : str or Path
     az_source : {"auto", "logged", "imu"}
         Where ``az`` comes from (see the module docstring). Default ``"auto"``.
+    thrust_merged : bool
+        Merge every logged topic that carries the thrust setpoint (default), or take the one
+        topic PX4 reads alone (:func:`companion.replay.hte_thrust.vertical_thrust`).
 
     Raises
     ------
@@ -384,7 +295,7 @@ def read_hte_feed(path: str | Path, *, az_source: str = "auto") -> HteFeed:
     except Exception as exc:  # pyulog raises its own and struct errors on damaged files
         raise ReplayError(f"{path}: not a readable ULog file ({exc})") from None
     version, vt = px4_version(ulog.msg_info_dict.get("ver_sw_release"))
-    lp = _topic(ulog, "vehicle_local_position")
+    lp = topic_data(ulog, "vehicle_local_position")
     if lp is None or "az" not in lp:
         raise ReplayError(f"{path}: no vehicle_local_position with az: nothing to feed the hover-thrust estimator")
     t_logged = lp["timestamp"] * 1e-6
@@ -406,10 +317,10 @@ def read_hte_feed(path: str | Path, *, az_source: str = "auto") -> HteFeed:
 
         def lp_field(key: str, absent: float) -> np.ndarray:
             return np.interp(t, t_lp, lp[key].astype(np.float64)) if key in lp else np.full(t.shape, absent)
-    thrust, source = _thrust(ulog, t, vt)
-    st = _topic(ulog, "vehicle_status")
-    ld = _topic(ulog, "vehicle_land_detected")
-    hte = _topic(ulog, "hover_thrust_estimate")
+    thrust, source = vertical_thrust(ulog, t, vt, merged=thrust_merged)
+    st = topic_data(ulog, "vehicle_status")
+    ld = topic_data(ulog, "vehicle_land_detected")
+    hte = topic_data(ulog, "hover_thrust_estimate")
     init = ulog.initial_parameters
     hte_names = ("HTE_HT_NOISE", "HTE_ACC_GATE", "HTE_HT_ERR_INIT", "HTE_THR_RANGE", "HTE_VXY_THR", "HTE_VZ_THR")
     from_log = tuple(n for n in ("MPC_THR_HOVER", *hte_names) if n in init)
@@ -438,8 +349,7 @@ def read_hte_feed(path: str | Path, *, az_source: str = "auto") -> HteFeed:
         px4_t_s=hte["timestamp"] * 1e-6 if hte is not None else empty_f,
         px4_hover_thrust_norm=hte["hover_thrust"].astype(np.float64) if hte is not None else empty_f,
         px4_valid=hte["valid"].astype(bool) if hte is not None else empty_b,
-        px4_hover_thrust_var=hte["hover_thrust_var"].astype(np.float64) if hte is not None and "hover_thrust_var" in hte
-        else empty_f,
+        px4_hover_thrust_var=topic_field(hte, "hover_thrust_var"), px4_accel_innov_m_s2=topic_field(hte, "accel_innov"),
         az_source="logged" if steps is None else "imu", az_source_note=az_note,
         logged_local_position_rate_hz=_rate_hz(t_logged),
         unseen_step_t_s=np.zeros(0) if steps is None else steps.unseen_step_t_s,
@@ -526,6 +436,33 @@ def compare_with_px4(feed: HteFeed, replay: HteReplay, window_s: tuple[float, fl
              "px4_pinned_fraction": float(np.mean(pinned)) if d.size else 0.0,
              "range_norm": [float(lo), float(hi)]}
     return stats
+
+
+def implied_thrust(feed: HteFeed) -> tuple[np.ndarray, np.ndarray]:
+    """The vertical thrust PX4 fused, from its own logged innovation, at the feed rows it ran on.
+
+    PX4 publishes ``accel_innov = a_up - (g T / Th - g)`` with the estimate ``Th`` before the
+    update; with ``a_up`` our row's ``-az`` and ``Th`` the published (updated) estimate (they
+    differ by ``K innov``, ~1e-5), ``T = Th (a_up - innov + g) / g``. Only PX4 samples published
+    within 3 ms after a row are used (the row PX4 ran on).
+
+    Returns
+    -------
+    rows : ndarray of int
+        Feed rows.
+    thrust_up_norm : ndarray
+        PX4's fused vertical thrust at those rows.
+    """
+    if not feed.px4_accel_innov_m_s2.size:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    ok = feed.px4_valid & np.isfinite(feed.px4_accel_innov_m_s2) & np.isfinite(feed.px4_hover_thrust_norm)
+    t = feed.px4_t_s[ok]
+    k = np.searchsorted(feed.t_s, t, side="right") - 1
+    near = (k >= 0) & (t - feed.t_s[np.clip(k, 0, None)] < _IMPLIED_MAX_LAG_S)
+    k = k[near]
+    th = feed.px4_hover_thrust_norm[ok][near]
+    innov = feed.px4_accel_innov_m_s2[ok][near]
+    return k, th * (-feed.accel_z_ned_m_s2[k] - innov + _G_M_S2) / _G_M_S2
 
 
 def _var_ratio(feed: HteFeed, replay: HteReplay, ok: np.ndarray, idx: np.ndarray, inside: np.ndarray) -> float | None:
