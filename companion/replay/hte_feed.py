@@ -22,8 +22,8 @@ log ``vehicle_local_position`` at 10 Hz. ``"logged"`` runs one step per logged s
 logged ``az``); ``"imu"`` runs one step per EKF step with ``az`` rebuilt from
 ``sensor_combined`` at the full IMU rate (:mod:`companion.replay.hte_imu`, which locates the EKF
 steps on the IMU stream from the logged samples' ``timestamp_sample`` and refuses a
-reconstruction that does not reproduce the logged ``az``), with the velocities and
-``dist_bottom`` interpolated between the logged samples. ``"auto"`` (the default) takes
+reconstruction that does not reproduce the logged ``az``), with ``vz`` following the rebuilt
+``az`` between the logged samples and ``vx``, ``vy``, ``dist_bottom`` interpolated linearly. ``"auto"`` (the default) takes
 ``"imu"`` when the local position was logged at less than half the EKF rate and the
 reconstruction passes its check, else ``"logged"``; :attr:`HteFeed.az_source` and
 :attr:`HteFeed.az_source_note` say which one a log got and why.
@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.control.hte import HteParams, MulticopterHoverThrustEstimator
-from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps, step_rate_hz
+from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps, step_rate_hz, velocity_between_anchors
 from companion.replay.hte_thrust import SAME_CYCLE_S, topic_data, topic_field, vertical_thrust
 from companion.replay.logdata import ReplayError
 
@@ -316,7 +316,11 @@ def read_hte_feed(path: str | Path, *, az_source: str = "auto", thrust_merged: b
         t_lp = lp["timestamp_sample"] * 1e-6
 
         def lp_field(key: str, absent: float) -> np.ndarray:
-            return np.interp(t, t_lp, lp[key].astype(np.float64)) if key in lp else np.full(t.shape, absent)
+            if key not in lp:
+                return np.full(t.shape, absent)
+            if key == "vz":  # follows the rebuilt az between the logged samples
+                return velocity_between_anchors(t, steps.vz_integral_m_s, t_lp, lp["vz"].astype(np.float64))
+            return np.interp(t, t_lp, lp[key].astype(np.float64))
     thrust, source = vertical_thrust(ulog, t, vt, merged=thrust_merged)
     st = topic_data(ulog, "vehicle_status")
     ld = topic_data(ulog, "vehicle_land_detected")

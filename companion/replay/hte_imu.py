@@ -45,7 +45,7 @@ import numpy as np
 from companion.frames import quat_to_rotation_matrix
 
 __all__ = ["ANCHOR_CHECK_MAX_M_S2", "ImuAccelSteps", "ImuReconstructionError", "ekf_step_samples", "imu_accel_steps",
-           "quats_at", "step_rate_hz"]
+           "quats_at", "step_rate_hz", "velocity_between_anchors"]
 
 #: Largest median |rebuilt az - logged az| at the anchors for the reconstruction to be used, m/s^2.
 ANCHOR_CHECK_MAX_M_S2 = 0.05
@@ -85,6 +85,9 @@ class ImuAccelSteps:
     unseen_step_t_s : ndarray
         Times (s) of EKF steps whose IMU sample the logger dropped (PX4 fused an ``az`` the log
         does not hold; a replay predicts over them without fusing).
+    vz_integral_m_s : ndarray
+        The rebuilt az integrated over every logged IMU sample, at each step, m/s (its changes
+        between two steps are the velocity change; see :func:`velocity_between_anchors`).
     imu_rate_hz : float
         Median rate of the IMU stream, Hz.
     anchors : int
@@ -107,6 +110,7 @@ class ImuAccelSteps:
     dropped_imu_samples: int
     step_model_hit_share: float = 1.0
     unseen_step_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    vz_integral_m_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def rate_hz(self) -> float:
@@ -201,6 +205,20 @@ def _unwrapped_quats(q: np.ndarray) -> np.ndarray:
         if float(np.dot(out[k], out[k - 1])) < 0.0:
             out[k] = -out[k]
     return out
+
+
+def velocity_between_anchors(t_s: np.ndarray, velocity_integral_m_s: np.ndarray, t_anchor_s: np.ndarray,
+                             v_anchor_m_s: np.ndarray) -> np.ndarray:
+    """A velocity at every step from its logged samples and the integrated acceleration.
+
+    Linear interpolation between the logged samples plus what the integrated acceleration
+    (``velocity_integral_m_s``, at the steps) adds beyond its own linear interpolation: the result
+    passes through every logged sample and follows the acceleration in between.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    integral = np.asarray(velocity_integral_m_s, dtype=np.float64)
+    at_anchor = np.interp(t_anchor_s, t, integral)
+    return np.interp(t, t_anchor_s, v_anchor_m_s) + integral - np.interp(t, t_anchor_s, at_anchor)
 
 
 def quats_at(t_src_s: np.ndarray, q_wxyz: np.ndarray, t_s: np.ndarray) -> np.ndarray:
@@ -349,7 +367,11 @@ def imu_accel_steps(*, imu_t_s: np.ndarray, accel_body_m_s2: np.ndarray, att_t_s
         else:
             t_blind.append(float(np.interp(v, vidx, t_imu)))
     stride = int(np.median(np.diff(step_v))) if step_v.size > 1 else 1
+    # vz as EKF2's output predictor integrates it: every logged IMU sample's az over its dt
+    dv = np.concatenate([[0.0], np.cumsum(az_imu[1:] * np.diff(t_imu))])
+    vz_integral = np.interp(np.asarray(t_out), t_imu, dv)
     return ImuAccelSteps(t_s=np.asarray(t_out), accel_z_ned_m_s2=np.asarray(az_out), imu_steps_per_ekf_step=stride,
                          imu_rate_hz=1.0 / imu_dt, anchors=int(v_lp.size), anchors_on_logged_imu=int(matched.sum()),
                          anchor_median_abs_diff_m_s2=check, dropped_imu_samples=int(vidx[-1] + 1 - t_imu.shape[0]),
-                         step_model_hit_share=hit_share, unseen_step_t_s=np.asarray(t_blind))
+                         step_model_hit_share=hit_share, unseen_step_t_s=np.asarray(t_blind),
+                         vz_integral_m_s=vz_integral)

@@ -142,3 +142,21 @@ def test_a_missing_accelerometer_bias_is_taken_from_the_anchors():
     # THEN: the offset of the logged az at the anchors removes it between them too
     idx = np.rint((steps.t_s - t[0]) / IMU_DT_S).astype(int)
     assert np.max(np.abs(steps.accel_z_ned_m_s2 - az_true[idx])) < 0.02
+
+
+def test_vz_follows_the_integrated_acceleration_between_logged_samples():
+    from companion.replay.hte_imu import velocity_between_anchors
+
+    # GIVEN: a vertical velocity with a fast 0.1 s pulse between two 10 Hz logged samples, and the
+    # integral of its acceleration (what the full-rate IMU gives) at 100 Hz steps
+    t = np.arange(0.0, 1.0001, 0.01)
+    vz = 0.5 * np.exp(-((t - 0.55) / 0.03) ** 2)
+    integral = vz - vz[0] + 3.0  # any offset: only its changes count
+    t_logged = np.arange(0.0, 1.0001, 0.1)
+    v_logged = np.interp(t_logged, t, vz)
+    # WHEN: vz is rebuilt at the steps
+    rebuilt = velocity_between_anchors(t, integral, t_logged, v_logged)
+    # THEN: it passes through the logged samples and follows the pulse they miss
+    np.testing.assert_allclose(np.interp(t_logged, t, rebuilt), v_logged, atol=1e-12)
+    assert np.max(np.abs(rebuilt - vz)) < 1e-9
+    assert np.max(np.abs(np.interp(t, t_logged, v_logged) - vz)) > 0.3  # linear interpolation misses it

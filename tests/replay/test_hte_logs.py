@@ -218,3 +218,22 @@ def test_the_replay_runs_pxs_steps_its_variance_matches():
     # the variance is ~10 times PX4's: the check can tell
     logged = read_hte_feed(hitl, az_source="logged")
     assert compare_with_px4(logged, run_hte_feed(logged))["var_ratio_median"] > 5.0
+
+
+def test_the_thrust_fused_is_the_one_pxs_innovation_implies_during_a_fast_change():
+    _need(SITL)
+    from companion.replay.hte_feed import implied_thrust
+
+    # GIVEN: the v1.17 SITL take-off (thrust falling ~0.5 / s; local position at the EKF rate, so
+    # az is PX4's own and the innovation pins down the thrust PX4 fused)
+    def p95_error(feed):
+        rows, px4 = implied_thrust(feed)
+        assert rows.size >= 20
+        return float(np.percentile(np.abs(feed.thrust_up_norm[rows] - px4), 95))
+
+    # WHEN: the thrust is read from the merged setpoint topics, and from vehicle_thrust_setpoint alone
+    merged, alone = p95_error(read_hte_feed(SITL)), p95_error(read_hte_feed(SITL, thrust_merged=False))
+    # THEN: merged, it is PX4's within 0.002 (an input error that size alone would spend the
+    # estimate's median budget); the 50 Hz topic alone lags the change by more than that
+    assert merged <= MEDIAN_MAX, merged
+    assert alone > MEDIAN_MAX, alone
