@@ -47,7 +47,8 @@ from pathlib import Path
 import numpy as np
 
 from companion.control.hte import HteParams, MulticopterHoverThrustEstimator
-from companion.replay.hte_imu import ImuReconstructionError, imu_accel_steps, step_rate_hz, velocity_between_anchors
+from companion.replay.hte_imu import (AZ_FORMULAS, ImuReconstructionError, imu_accel_steps, step_rate_hz,
+                                      velocity_between_anchors)
 from companion.replay.hte_thrust import SAME_CYCLE_S, topic_data, topic_field, vertical_thrust
 from companion.replay.logdata import ReplayError
 
@@ -254,7 +255,8 @@ def _choose_az(ulog: object, lp: dict[str, np.ndarray], az_source: str):
     note = (f"az rebuilt from sensor_combined at {steps.imu_rate_hz:.0f} Hz, EKF steps of (median) "
             f"{steps.imu_steps_per_ekf_step} IMU sample(s) = EKF rate {ekf_hz:.0f} Hz (local position logged at "
             f"{logged_hz:.0f} Hz; the down-sampler model closed {steps.step_model_hit_share:.1%} of the logged steps "
-            f"itself); {steps.anchors} logged samples anchor the steps, median |rebuilt - logged az| there "
+            f"itself); az as EKF2 formed it here: the {AZ_FORMULAS[steps.az_formula]}; "
+            f"{steps.anchors} logged samples anchor the steps, median |rebuilt - logged az| there "
             f"{steps.anchor_median_abs_diff_m_s2:.1e} m/s^2; {steps.dropped_imu_samples} IMU samples missing from the "
             f"log, {steps.unseen_step_t_s.size} EKF steps on them predicted over without fusing")
     return steps, note

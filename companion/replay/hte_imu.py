@@ -44,7 +44,7 @@ import numpy as np
 
 from companion.frames import quat_to_rotation_matrix
 
-__all__ = ["ANCHOR_CHECK_MAX_M_S2", "ImuAccelSteps", "ImuReconstructionError", "ekf_step_samples", "imu_accel_steps",
+__all__ = ["ANCHOR_CHECK_MAX_M_S2", "AZ_FORMULAS", "ImuAccelSteps", "ImuReconstructionError", "ekf_step_samples", "imu_accel_steps",
            "quats_at", "step_rate_hz", "velocity_between_anchors"]
 
 #: Largest median |rebuilt az - logged az| at the anchors for the reconstruction to be used, m/s^2.
@@ -88,6 +88,9 @@ class ImuAccelSteps:
     vz_integral_m_s : ndarray
         The rebuilt az integrated over every logged IMU sample, at each step, m/s (its changes
         between two steps are the velocity change; see :func:`velocity_between_anchors`).
+    az_formula : str
+        Key of :data:`AZ_FORMULAS`: how EKF2 formed the logged ``az`` from the IMU samples (the
+        one that reproduces it at the anchors).
     imu_rate_hz : float
         Median rate of the IMU stream, Hz.
     anchors : int
@@ -111,6 +114,7 @@ class ImuAccelSteps:
     step_model_hit_share: float = 1.0
     unseen_step_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     vz_integral_m_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    az_formula: str = "newest"
 
     @property
     def rate_hz(self) -> float:
@@ -190,6 +194,32 @@ def ekf_step_samples(imu_dt_s: np.ndarray, anchors: np.ndarray, ekf2_predict_us:
             count, acc = 0, f32(0.0)
             n_req, dt_max, dt_min = reset()
     return np.asarray(steps, dtype=np.int64), hits / float(anchors.size - 1)
+
+
+#: How EKF2 forms ``vehicle_local_position.az`` from the IMU samples, as found in the logs: up to
+#: v1.15 from the newest sample of the step (the output predictor's last delta velocity), in v1.17
+#: as the mean over the step's samples (its delta velocity over its dt); the rebuild takes the one
+#: that reproduces the logged ``az`` (v1.17 HITL: median |diff| 0.0140 newest, 0.0005 mean).
+AZ_FORMULAS = {"newest": "newest IMU sample of the EKF step", "step_mean": "mean over the EKF step's IMU samples"}
+
+
+def _step_accels(az_imu: np.ndarray, vidx: np.ndarray, dts: np.ndarray, step_v: np.ndarray) -> dict[str, np.ndarray]:
+    """Each step's ``az`` by every formula of :data:`AZ_FORMULAS` (NaN where its samples were dropped)."""
+    n = int(vidx[-1]) + 1
+    newest = np.full(n, np.nan)
+    newest[vidx] = az_imu
+    weighted = np.zeros(n)
+    weight = np.zeros(n)
+    weighted[vidx] = az_imu * dts[vidx]
+    weight[vidx] = dts[vidx]
+    cum_a = np.concatenate([[0.0], np.cumsum(weighted)])
+    cum_w = np.concatenate([[0.0], np.cumsum(weight)])
+    first = int(step_v[1] - step_v[0]) if step_v.size > 1 else 1
+    prev = np.concatenate([[max(int(step_v[0]) - first, -1)], step_v[:-1]])
+    dw = cum_w[step_v + 1] - cum_w[prev + 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(dw > 0, (cum_a[step_v + 1] - cum_a[prev + 1]) / dw, np.nan)
+    return {"newest": newest[step_v], "step_mean": mean}
 
 
 def _running_median(x: np.ndarray, window: int) -> np.ndarray:
@@ -335,35 +365,46 @@ def imu_accel_steps(*, imu_t_s: np.ndarray, accel_body_m_s2: np.ndarray, att_t_s
     r = quat_to_rotation_matrix(q_imu)
     az_imu = np.einsum("kj,kj->k", r[:, 2, :], f) + _PX4_ONE_G_M_S2
     pos_of_vidx = {int(v): k for k, v in enumerate(vidx)}
-    k_lp = np.array([pos_of_vidx.get(int(v), -1) for v in v_lp])
-    matched = k_lp >= 0
-    residual = lp_az[matched] - az_imu[k_lp[matched]]
+    at_anchor = np.searchsorted(step_v, v_lp)  # every anchor closes a step
+    candidates = _step_accels(az_imu, vidx, dts, step_v)
+    fits = {}
+    for name, series in candidates.items():
+        res = lp_az - series[at_anchor]
+        good = np.isfinite(res)
+        fits[name] = (float(np.median(np.abs(res[good] - np.median(res[good])))) if good.sum() >= ANCHORS_MIN
+                      else np.inf, res, good)
+    formula = min(fits, key=lambda name: fits[name][0])
+    _, residual, matched = fits[formula]
+    residual = residual[matched]
     check = float(np.median(np.abs(residual)))
     bias_from_anchors = bias_t_s is None or accel_bias_m_s2 is None or not len(bias_t_s)
     if bias_from_anchors and abs(float(np.median(residual))) <= ACCEL_BIAS_MAX_M_S2:
         # no logged accelerometer bias: its vertical part is the slowly varying offset of the
         # logged az from the rebuilt one at the anchors (a running median over them)
         offset = _running_median(residual, ANCHOR_OFFSET_WINDOW)
-        az_imu = az_imu + np.interp(t_imu, t_imu[k_lp[matched]], offset)
+        az_imu = az_imu + np.interp(t_imu, t_lp[matched], offset)
         check = float(np.median(np.abs(residual - offset)))
+        candidates = _step_accels(az_imu, vidx, dts, step_v)
     if not check <= ANCHOR_CHECK_MAX_M_S2:
         raise ImuReconstructionError(f"the rebuilt az differs from the logged az by {check:.3f} m/s^2 (median) at the "
-                                     f"logged samples (limit {ANCHOR_CHECK_MAX_M_S2}): not EKF2's formula/IMU here")
+                                     f"logged samples (limit {ANCHOR_CHECK_MAX_M_S2}; best of: "
+                                     f"{', '.join(AZ_FORMULAS.values())}): not EKF2's formula/IMU here")
+    az_step = candidates[formula]
     # the EKF steps; an anchor keeps its logged time and az (also when the logger dropped its IMU
-    # sample), another step whose IMU sample was dropped has no az (its time is kept apart)
+    # samples), another step whose IMU samples were dropped has no az (its time is kept apart)
     anchor_of_v = {int(v): n for n, v in enumerate(v_lp)}
     t_out: list[float] = []
     az_out: list[float] = []
     t_blind: list[float] = []
-    for v in step_v:
+    for i, v in enumerate(step_v):
         n = anchor_of_v.get(int(v))
         k = pos_of_vidx.get(int(v))
         if n is not None:
             t_out.append(float(t_lp[n]))
             az_out.append(float(lp_az[n]))
-        elif k is not None:
+        elif k is not None and np.isfinite(az_step[i]):
             t_out.append(float(t_imu[k]))
-            az_out.append(float(az_imu[k]))
+            az_out.append(float(az_step[i]))
         else:
             t_blind.append(float(np.interp(v, vidx, t_imu)))
     stride = int(np.median(np.diff(step_v))) if step_v.size > 1 else 1
@@ -374,4 +415,4 @@ def imu_accel_steps(*, imu_t_s: np.ndarray, accel_body_m_s2: np.ndarray, att_t_s
                          imu_rate_hz=1.0 / imu_dt, anchors=int(v_lp.size), anchors_on_logged_imu=int(matched.sum()),
                          anchor_median_abs_diff_m_s2=check, dropped_imu_samples=int(vidx[-1] + 1 - t_imu.shape[0]),
                          step_model_hit_share=hit_share, unseen_step_t_s=np.asarray(t_blind),
-                         vz_integral_m_s=vz_integral)
+                         vz_integral_m_s=vz_integral, az_formula=formula)

@@ -160,3 +160,25 @@ def test_vz_follows_the_integrated_acceleration_between_logged_samples():
     np.testing.assert_allclose(np.interp(t_logged, t, rebuilt), v_logged, atol=1e-12)
     assert np.max(np.abs(rebuilt - vz)) < 1e-9
     assert np.max(np.abs(np.interp(t, t_logged, v_logged) - vz)) > 0.3  # linear interpolation misses it
+
+
+def test_az_formed_as_the_step_mean_is_recognised_on_a_vibrating_vehicle():
+    # GIVEN: the vibrating 200 Hz stream (+-6 m/s^2 alternating each sample) logged by a firmware
+    # that publishes az as the mean over each 2-sample EKF step (PX4 v1.17), not its newest sample
+    t, f, q, bias, az_true, anchors = _stream()
+    step_mean = 0.5 * (az_true + np.roll(az_true, 1))
+    # WHEN: az is rebuilt
+    steps = _run(t, f, q, bias, t[anchors], step_mean[anchors])
+    # THEN: the step mean is found and reproduced at every step (the vibration averages out);
+    # the newest-sample formula would be 6 m/s^2 off
+    assert steps.az_formula == "step_mean"
+    idx = np.rint((steps.t_s - t[0]) / IMU_DT_S).astype(int)
+    np.testing.assert_allclose(steps.accel_z_ned_m_s2[1:], step_mean[idx[1:]], atol=1e-9)
+    assert np.median(np.abs(az_true[idx] - step_mean[idx])) > 5.0
+
+
+def test_az_formed_from_the_newest_sample_is_recognised():
+    # GIVEN: the same stream logged with az from the newest IMU sample of each step (PX4 v1.15)
+    t, f, q, bias, az_true, anchors = _stream()
+    # WHEN/THEN: that formula is found
+    assert _run(t, f, q, bias, t[anchors], az_true[anchors]).az_formula == "newest"

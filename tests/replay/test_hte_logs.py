@@ -197,8 +197,10 @@ def test_v117_hitl_log_is_replayed_at_the_ekf_rate():
     # GIVEN: the v1.17 HITL log (250 Hz IMU, EKF2_PREDICT_US 10 ms: PX4's down-sampler alternates
     # 2- and 3-sample steps; local position logged at 10 Hz, no estimator_sensor_bias)
     feed = read_hte_feed(hitl)
-    # THEN: az is rebuilt from the IMU at ~100 Hz, not taken from the 10 Hz log
+    # THEN: az is rebuilt from the IMU at ~100 Hz, not taken from the 10 Hz log, as v1.17's EKF2
+    # forms it (the mean over each EKF step's IMU samples, not the newest sample as up to v1.15)
     assert feed.az_source == "imu", feed.az_source_note
+    assert "mean over the EKF step" in feed.az_source_note, feed.az_source_note
     assert 95.0 <= feed.mean_run_rate_hz <= 105.0, feed.mean_run_rate_hz
     # AND the thrust is the merged setpoint streams
     assert "vehicle_rates_setpoint" in feed.thrust_source
