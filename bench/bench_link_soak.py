@@ -12,6 +12,7 @@ Usage::
 
     python -m bench.bench_link_soak            # 10 seeds of the acceptance case + the others
     python -m bench.bench_link_soak --quick    # 2 seeds
+    python -m bench.bench_link_soak --seeds 100001-100008 --case jitter   # fresh seeds, one case
     python -m bench.run link_soak
 
 Prints one row per flight (seed, outcome, min true height, touchdown speed, exit code) and the
@@ -127,15 +128,18 @@ async def _fly_one(case: str, lockstep: bool, faults: tuple[str, ...], seed: int
                          tuple(e for _t, e in result.events if "failed" in e or "refused" in e))
 
 
-def soak(quick: bool = False, cases: tuple = CASES) -> list[FlightOutcome]:
-    """Fly every case on its seeds (sequentially: the machine is shared); print one line per flight."""
+def soak(quick: bool = False, cases: tuple = CASES, seeds: tuple[int, ...] | None = None) -> list[FlightOutcome]:
+    """Fly every case on its seeds (sequentially: the machine is shared); print one line per flight.
+
+    ``seeds`` replaces every case's own seeds (for a measurement on seeds no tuning looked at).
+    """
     out: list[FlightOutcome] = []
     header = f"{'case':32s} {'seed':>4s}  {'outcome':9s} {'min h m':>7s} {'touch m/s':>9s} {'exit':>4s}  ok"
     print(header)
     print("-" * len(header))
     with tempfile.TemporaryDirectory(prefix="link_soak_") as tmp:
-        for name, lockstep, faults, seeds, quick_seeds in cases:
-            for seed in quick_seeds if quick else seeds:
+        for name, lockstep, faults, case_seeds, quick_seeds in cases:
+            for seed in seeds if seeds is not None else (quick_seeds if quick else case_seeds):
                 f = asyncio.run(_fly_one(name, lockstep, faults, seed, Path(tmp)))
                 out.append(f)
                 print(f"{name:32s} {seed:4d}  {f.phase:9s} {f.min_height_m:7.3f} {f.touchdown_m_s:9.2f} "
@@ -155,6 +159,11 @@ def _rows(flights: list[FlightOutcome]) -> list[Row]:
         rows.append(Row("link_soak", f"{name}: seeds passed", n_ok, f"of {len(fl)}", f"= {len(fl)}", n_ok == len(fl)))
         rows.append(Row("link_soak", f"{name}: min true height", min(f.min_height_m for f in fl), "m",
                         f">= {MIN_HEIGHT_M}", min(f.min_height_m for f in fl) >= MIN_HEIGHT_M))
+        heights = sorted(f.min_height_m for f in fl)
+        rows.append(Row("link_soak", f"{name}: min true height, median of {len(fl)} seeds",
+                        heights[len(heights) // 2] if len(heights) % 2 else
+                        0.5 * (heights[len(heights) // 2 - 1] + heights[len(heights) // 2]), "m", "", None))
+        rows.append(Row("link_soak", f"{name}: min true height, highest seed", heights[-1], "m", "", None))
         rows.append(Row("link_soak", f"{name}: max touchdown", max(f.touchdown_m_s for f in fl), "m/s",
                         f"< {MAX_TOUCHDOWN_M_S}", max(f.touchdown_m_s for f in fl) < MAX_TOUCHDOWN_M_S))
         answered = min(f.stream_setpoints / f.stream_samples for f in fl if f.stream_samples) if fl else math.nan
@@ -163,12 +172,32 @@ def _rows(flights: list[FlightOutcome]) -> list[Row]:
     return rows
 
 
-def run(quick: bool = False) -> list[Row]:
-    """Entry point of ``bench.run``: fly the soak, write the per-flight JSON, return the summary rows."""
-    flights = soak(quick)
+def _seed_range(text: str) -> tuple[int, ...]:
+    """``"A-B"`` (inclusive) or ``"A,B,C"`` as seeds; argparse's type."""
+    try:
+        if "-" in text:
+            lo, hi = (int(x) for x in text.split("-", 1))
+            if hi < lo:
+                raise ValueError
+            return tuple(range(lo, hi + 1))
+        return tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds must be A-B or A,B,C (integers), got {text!r}") from None
+
+
+def run(quick: bool = False, *, seeds: tuple[int, ...] | None = None, case: str | None = None) -> list[Row]:
+    """Entry point of ``bench.run``: fly the soak, write the per-flight JSON, return the summary rows.
+
+    ``case`` keeps the cases whose name contains it; ``seeds`` replaces their seeds.
+    """
+    cases = tuple(c for c in CASES if case is None or case in c[0])
+    if not cases:
+        raise ValueError(f"no case matches {case!r}; cases: {', '.join(c[0] for c in CASES)}")
+    flights = soak(quick, cases, seeds)
     detail = HERE / "results" / "link_soak_detail.json"
     detail.parent.mkdir(parents=True, exist_ok=True)
-    detail.write_text(json.dumps({"quick": quick, "flights": [dict(asdict(f), ok=f.ok) for f in flights]}, indent=2))
+    detail.write_text(json.dumps({"quick": quick, "seeds": seeds, "case": case,
+                                  "flights": [dict(asdict(f), ok=f.ok) for f in flights]}, indent=2))
     return _rows(flights)
 
 
@@ -176,10 +205,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.bench_link_soak", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="2 seeds of the acceptance case, 1-2 of the others")
+    parser.add_argument("--seeds", type=_seed_range, default=None,
+                        help="seeds for every case instead of their own: A-B or A,B,C (fresh seeds for a measurement)")
+    parser.add_argument("--case", default=None, help="only the cases whose name contains this text (e.g. jitter)")
     parser.add_argument("--json", type=Path, default=HERE / "results" / "link_soak.json", help="summary JSON path")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
-    rows = run(quick=args.quick)
+    try:
+        rows = run(quick=args.quick, seeds=args.seeds, case=args.case)
+    except ValueError as exc:
+        parser.error(str(exc))
     print()
     print_table(rows)
     write_json(rows, args.json)
