@@ -28,7 +28,7 @@ import numpy as np
 from companion.control import robust_quiet as rq_
 from companion.control import step_kernel as sk
 from mavkit.jit import kernel
-from sitl_stub import payload as pl
+from sitl_stub import pickup as pk
 from sitl_stub.attitude import SP_PITCH, SP_ROLL, SP_THRUST, SP_YAW, quat_to_euler_kernel
 from sitl_stub.sensors import E_ACC, E_POS, E_Q, E_VEL, NOISE_ADVANCE, NOISE_OFF, estimate_kernel
 from sitl_stub.sim import _kinematics, _run
@@ -74,7 +74,6 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
           noise_on, noise, rng, coef_a, coef_b, coef_of, xs, rec, hist, rq, ideal, corr, flown, cal, rel, res_buf,
           load, d_hist, d_tpl, d_energy, shared):  # pragma: no cover - compiled
     """Steps ``k0 .. k1 - 1`` (see the module docstring). Returns ``(next step, ticks, why, DOB flags)``."""
-    strap = pay[pl.PL_SHAPE] == float(pl.SHAPE_STRAP)
     nan = math.nan
     robust = rq.shape[0] > 0
     w15 = np.empty(15)  # a period's normal draws (one at a time: no array made per period)
@@ -106,7 +105,7 @@ def _loop(k0, k1, ts, p, st, r, o, pv, cnt, hover, c, aq, bq, cq, ad, bd, cd, dd
                                      dd, xq, xd, work, dob_out, weight_n, lo, hi, input_code, ts_core, max_ticks)
         dob_flags = code >> sk.FLAG_SHIFT
         code &= (1 << sk.FLAG_SHIFT) - 1
-        box_n = box[pl.BX_T] if strap else pl.ramp_load(t_sim, pay)[0]
+        box_n = pk.box_force_kernel(t_sim, pay, box)
         rec[k, 0] = t
         rec[k, 1] = -pd
         rec[k, 8] = -box_n

@@ -40,7 +40,6 @@ __all__ = [
 _LOG = logging.getLogger(__name__)
 
 FORCE_MAGIC = 21196
-_GRIPPER_ACTUATION_S = 0.5
 _MIN_SETPOINT_RATE_HZ = 2.0
 _QUAT_TOLERANCE = 1e-3
 
@@ -105,20 +104,22 @@ class AutopilotOptions:
 
     Attributes
     ----------
-    gripper_ack : {"immediate", "px4"}
-        ``immediate`` (default): DO_GRIPPER is ACKed ACCEPTED at once (MAVSDK 4.1's Gripper
-        plugin hangs on IN_PROGRESS). ``px4``: IN_PROGRESS at once, ACCEPTED when actuation ends
-        (0.5 s of simulated time later), as real PX4.
+    gripper_ack : {"immediate", "ardupilot", "px4"}
+        ``immediate`` (default) and ``ardupilot``: DO_GRIPPER is ACKed ACCEPTED at once, as
+        ArduPilot does (and MAVSDK 4.1's Gripper plugin needs: it hangs on IN_PROGRESS). ``px4``:
+        IN_PROGRESS at once, ACCEPTED ``PD_GRIPPER_TO`` of simulated time later
+        (``StubParams.pd_gripper_to_s``), as PX4's payload_deliverer: the timer never reads the
+        jaws, which close (pickup scenario) on their own time.
     payload_mass_kg : float or None
         Box mass passed to ``Simulator.grab``; None uses ``StubParams.payload.mass_kg``. kg.
     """
 
-    gripper_ack: Literal["immediate", "px4"] = "immediate"
+    gripper_ack: Literal["immediate", "ardupilot", "px4"] = "immediate"
     payload_mass_kg: float | None = None
 
     def __post_init__(self) -> None:
-        if self.gripper_ack not in ("immediate", "px4"):
-            raise ValueError(f"gripper_ack = {self.gripper_ack!r}: use 'immediate' or 'px4'")
+        if self.gripper_ack not in ("immediate", "ardupilot", "px4"):
+            raise ValueError(f"gripper_ack = {self.gripper_ack!r}: use 'immediate', 'ardupilot' or 'px4'")
         if self.payload_mass_kg is not None and not (0.0 <= self.payload_mass_kg <= 50.0):
             raise ValueError(f"payload_mass_kg = {self.payload_mass_kg!r} is outside [0, 50] kg")
 
@@ -572,7 +573,7 @@ class Autopilot:
                 self.sim.release()
                 self._text(mav.MAV_SEVERITY_INFO, "Gripper: releasing")
             if px4:
-                self._gripper_done_s = now_s + _GRIPPER_ACTUATION_S
+                self._gripper_done_s = now_s + self.params.pd_gripper_to_s
                 self._gripper_requester = (msg.get_srcSystem(), msg.get_srcComponent())
         if px4 and self._gripper_done_s is not None:
             self._pending.append(self._ack(msg, mav.MAV_CMD_DO_GRIPPER, mav.MAV_RESULT_IN_PROGRESS))

@@ -94,9 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--sensor-noise", choices=("default", "none", "legacy"), default="default",
                      help="estimate noise: the default model (calibrated on a real hover), none (estimates "
                           "equal the truth) or legacy (the earlier model, accel 0.05 m/s^2)")
-    sim.add_argument("--gripper-ack", choices=("immediate", "px4"), default="immediate",
-                     help="DO_GRIPPER acks: ACCEPTED at once (default; MAVSDK-safe) or IN_PROGRESS then "
-                          "ACCEPTED as real PX4")
+    sim.add_argument("--gripper-ack", choices=("immediate", "ardupilot", "px4"), default="immediate",
+                     help="DO_GRIPPER acks: ACCEPTED at once (immediate, the default, MAVSDK-safe; ardupilot "
+                          "is the same, ArduPilot's way) or IN_PROGRESS then ACCEPTED after PD_GRIPPER_TO as "
+                          "real PX4")
+    sim.add_argument("--scenario", choices=("paper", "pickup"), default=None,
+                     help="paper: the box's weight on a clock started by the grab; pickup: the box rests on a "
+                          "shelf and is felt through the gripper's link (default: the --params value, paper)")
     link = p.add_argument_group("link")
     link.add_argument("--instance", type=int, default=0, metavar="N",
                       help="PX4 SITL instance: bind 14580+N and send to 14540+N (default 0)")
@@ -161,6 +165,8 @@ def _stub_params(args):
         payload["transient_s"] = args.payload_transient_s
     if payload:
         params = replace_checked(params, payload=replace_checked(params.payload, **payload))
+    if args.scenario is not None:
+        params = replace_checked(params, scenario=args.scenario)
     if args.sensor_noise == "none":
         params = replace_checked(params, sensors=SensorNoise.none())
     elif args.sensor_noise == "legacy":

@@ -35,6 +35,7 @@ class ParamTable:
         ("MPC_LAND_SPEED", "mpc_land_speed_m_s", mav.MAV_PARAM_TYPE_REAL32, 0.1, 5.0),
         ("MPC_THR_HOVER", "mpc_thr_hover", mav.MAV_PARAM_TYPE_REAL32, 0.1, 0.8),
         ("MPC_TILTMAX_AIR", "mpc_tiltmax_air_deg", mav.MAV_PARAM_TYPE_REAL32, 20.0, 89.0),
+        ("PD_GRIPPER_TO", "pd_gripper_to_s", mav.MAV_PARAM_TYPE_REAL32, 0.0, 60.0),
     )
 
     def __init__(self, params: StubParams) -> None:
@@ -46,6 +47,7 @@ class ParamTable:
         self.mpc_land_speed_m_s = 0.7
         self.mpc_thr_hover = float(params.mpc_thr_hover)
         self.mpc_tiltmax_air_deg = 45.0
+        self.pd_gripper_to_s = float(params.pd_gripper_to_s)
         self._index = {name: i for i, (name, *_rest) in enumerate(self.SPEC)}
 
     def __len__(self) -> int:

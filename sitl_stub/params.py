@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Literal
 
 from mavkit.config import ConfigError, check_ranges, from_mapping, load_toml, param
+from sitl_stub.pickup import LoadCellParams, PickupParams
 
 __all__ = [
     "AirframeParams",
@@ -40,6 +41,8 @@ __all__ = [
     "SensorNoise",
     "SimParams",
     "WindParams",
+    "PickupParams",
+    "LoadCellParams",
     "StubParams",
     "ObLossAction",
     "load_stub_params",
@@ -370,8 +373,16 @@ class StubParams:
 
     Attributes
     ----------
-    airframe, attitude_gains, payload, sensors, wind, sim
-        See the respective classes.
+    airframe, attitude_gains, payload, sensors, wind, sim, pickup, load_cell
+        See the respective classes (``pickup`` and ``load_cell``: :mod:`sitl_stub.pickup`).
+    scenario : {"paper", "pickup"}
+        ``paper`` (default): the box's weight on the clock of :mod:`sitl_stub.payload`, started by
+        the grab command. ``pickup``: the box rests on a shelf and the vehicle feels it through the
+        gripper's link only (:mod:`sitl_stub.pickup`).
+    pd_gripper_to_s : float
+        PX4 ``PD_GRIPPER_TO``: with PX4's gripper acks, ACCEPTED follows IN_PROGRESS this long after
+        a gripper command, whatever the jaws did. Default 0.5, range [0, 60], s (PX4's default is
+        3 s in older releases, about 1 s in newer ones).
     com_of_loss_t_s : float
         PX4 ``COM_OF_LOSS_T``: offboard setpoint timeout. Default 1.0, range (0, 60], s.
     com_obl_rc_act : int
@@ -397,6 +408,10 @@ class StubParams:
     sensors: SensorNoise = field(default_factory=SensorNoise)
     wind: WindParams = field(default_factory=WindParams)
     sim: SimParams = field(default_factory=SimParams)
+    pickup: PickupParams = field(default_factory=PickupParams)
+    load_cell: LoadCellParams = field(default_factory=LoadCellParams)
+    scenario: Literal["paper", "pickup"] = "paper"
+    pd_gripper_to_s: float = param(0.5, "s", 0.0, 60.0)
     com_of_loss_t_s: float = 1.0
     com_obl_rc_act: int = ObLossAction.POSITION
     com_disarm_prflt_s: float = 10.0
@@ -405,6 +420,9 @@ class StubParams:
     lockstep_period_s: float = 0.01
 
     def __post_init__(self) -> None:
+        if self.scenario not in ("paper", "pickup"):
+            raise ConfigError(f"scenario = {self.scenario!r} is not one of paper, pickup")
+        _check("pd_gripper_to_s", self.pd_gripper_to_s, 0.0, 60.0)
         _check("com_of_loss_t_s", self.com_of_loss_t_s, 0.0, 60.0, lo_open=True)
         if self.com_obl_rc_act not in range(8):
             raise ConfigError(f"com_obl_rc_act = {self.com_obl_rc_act!r} is not a PX4 COM_OBL_RC_ACT value (0..7)")

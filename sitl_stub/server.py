@@ -44,6 +44,7 @@ from mavkit.signing import SIGNATURE_REJECTED, advance_timestamp, setup_signing
 from mavkit.tlog import TlogWriter
 from sitl_stub.autopilot import Autopilot, AutopilotOptions
 from sitl_stub.faults import DOWNLINK, UPLINK, FaultConfig, FaultInjector
+from sitl_stub.load_cell import LoadCell
 from sitl_stub.params import StubParams
 from sitl_stub.sim import Simulator
 from sitl_stub.streams import StreamScheduler, Telemetry
@@ -56,6 +57,9 @@ _LOG = logging.getLogger(__name__)
 LOCKSTEP_EPOCH_US = 1_700_000_000_000_000
 _TRUTH_HEADER = ("t_s,pos_n_m,pos_e_m,pos_d_m,vel_n_m_s,vel_e_m_s,vel_d_m_s,roll_rad,pitch_rad,yaw_rad,"
                  "payload_force_n,crashed\n")
+#: Extra truth columns of the pickup scenario (sitl_stub.pickup.PickupTruth).
+_PICKUP_COLUMNS = ("box_pos_d_m,box_vel_d_m_s,linked,support_n,snag_n,lift_off_s,box_touchdown_s,"
+                   "box_touchdown_speed_m_s,box_touchdown_surface_m")
 _SNAPSHOT_IDS = (mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                  mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
                  mav.MAVLINK_MSG_ID_SYS_STATUS, mav.MAVLINK_MSG_ID_HOME_POSITION)
@@ -154,11 +158,14 @@ class StubEndpoint:
             clock = (lambda: LOCKSTEP_EPOCH_US + int(round(self.sim.time_s * 1e6))) if config.lockstep else None
             self._tlog = TlogWriter(config.tlog_path, clock_us=clock)
         self._truth = None
+        self._load_cell = (LoadCell(params.load_cell, params.airframe.gravity_m_s2, config.seed)
+                           if params.load_cell.enabled and params.scenario == "pickup" else None)
         if config.truth_csv_path is not None:
             path = Path(config.truth_csv_path)
             path.parent.mkdir(parents=True, exist_ok=True)
             self._truth = path.open("w", buffering=1 << 16)
-            self._truth.write(_TRUTH_HEADER)
+            self._truth.write(_TRUTH_HEADER if params.scenario != "pickup"
+                              else _TRUTH_HEADER.replace("\n", "," + _PICKUP_COLUMNS + "\n"))
         self.started = False            # lockstep clock running (first setpoint or arming)
         self.finished = False           # duration_s reached
         self.last_setpoint_wall_s = -math.inf
@@ -293,11 +300,21 @@ class StubEndpoint:
             msg = self.telemetry.build(msg_id, ms)
             if msg is not None:
                 self.send(msg)
+        if self._load_cell is not None:
+            reading = self._load_cell.message(now_s, sim.payload_force_n)
+            if reading is not None:
+                self.send(reading)
         if self._truth is not None:
             t = sim.truth()
             p, v, e = t.pos_ned_m, t.vel_ned_m_s, t.euler_rad
-            self._truth.write(f"{now_s:.6f},{p[0]:.9g},{p[1]:.9g},{p[2]:.9g},{v[0]:.9g},{v[1]:.9g},{v[2]:.9g},"
-                              f"{e[0]:.9g},{e[1]:.9g},{e[2]:.9g},{t.payload_force_n:.9g},{int(t.crashed)}\n")
+            row = (f"{now_s:.6f},{p[0]:.9g},{p[1]:.9g},{p[2]:.9g},{v[0]:.9g},{v[1]:.9g},{v[2]:.9g},"
+                   f"{e[0]:.9g},{e[1]:.9g},{e[2]:.9g},{t.payload_force_n:.9g},{int(t.crashed)}")
+            b = sim.pickup_truth()
+            if b is not None:
+                row += (f",{b.box_pos_d_m:.9g},{b.box_vel_d_m_s:.9g},{int(b.linked)},{b.support_n:.9g},{b.snag_n:.9g},"
+                        f"{b.lift_off_s:.9g},{b.touchdown_s:.9g},{b.touchdown_speed_m_s:.9g},"
+                        f"{b.touchdown_surface_m:.9g}")
+            self._truth.write(row + "\n")
         if self.config.duration_s is not None and now_s >= self.config.duration_s - 1e-9:
             self.finished = True
 

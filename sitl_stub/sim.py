@@ -44,6 +44,7 @@ from sitl_stub.attitude import (
 )
 from sitl_stub.params import StubParams
 from sitl_stub import payload as pl
+from sitl_stub import pickup as pk
 from sitl_stub.payload import Gripper
 from sitl_stub.sensors import (E_ACC, E_EULER, E_OMEGA, E_POS, E_Q, E_VEL, K_EULER, K_OMEGA, K_Q, N_EST, N_KIN,
                                EstimateSample, EstimatorNoise, estimate_kernel)
@@ -100,9 +101,10 @@ class TruthState:
 def _run(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, box, wind, flags, acc, f_cmd, work):
     """``n_steps`` physics steps in place; ``flags`` = [on_ground, crashed], ``acc`` = last accel.
 
-    The box force comes from the ramp shapes (``pay``) or the strap (``box`` state, advanced here);
-    the gust force (``wind``) adds to it.
+    The box force comes from the ramp shapes (``pay``), the strap or the pickup world's link (both
+    from the ``box`` state, advanced here); the gust force (``wind``) adds to it.
     """
+    pickup = pay[pk.PK_SCENARIO] != 0.0
     strap = pay[pl.PL_SHAPE] == float(pl.SHAPE_STRAP)
     on_ground = flags[0] != 0
     k1 = work[0]
@@ -112,7 +114,10 @@ def _run(x, n_steps, tick0, dt, pp, gains, sp, armed, pay, box, wind, flags, acc
     tmp = work[4]
     for i in range(n_steps):
         t_mid = (tick0 + i + 0.5) * dt
-        if strap:
+        if pickup:
+            f_ext = pk.pickup_step(t_mid, dt, x, pp[dyn.P_G], pay, box)
+            extra_mass = 0.0
+        elif strap:
             f_ext = pl.strap_step(t_mid, dt, x[dyn.POS_D], x[dyn.VEL_D], pp[dyn.P_G], pay, box)
             extra_mass = 0.0
         else:
@@ -221,8 +226,10 @@ class Simulator:
         self._acc = np.zeros(3)
         self._f_cmd = np.zeros(4)
         self._work = np.zeros((5, dyn.N_STATE))
-        self._pay = np.zeros(pl.N_PAY)
-        self._box = np.zeros(pl.N_BOX)
+        self._pay = np.zeros(pk.N_PAY_ALL)
+        self._box = np.zeros(pk.N_BOX_ALL)
+        self._pickup = params.scenario == "pickup"
+        self._jaws_closed = False
         self._wind = pack_wind(params.wind, params.airframe)
         self._ticks = 0
         self._remainder_steps = 0.0
@@ -236,6 +243,9 @@ class Simulator:
         self._pos_view = self._x[dyn.POS_N:dyn.POS_D + 1:2]
         self._vel_view = self._x[dyn.VEL_N:dyn.VEL_D + 1:2]
         self._sync_payload()
+        if self._pickup:
+            pk.pack_pickup(params.pickup, params.payload.mass_kg, self._pay)
+            pk.rest_box(self._pay, self._box, params.airframe.gravity_m_s2)
 
     def __deepcopy__(self, memo: dict) -> "Simulator":
         """An independent simulator in the same state (the noise sequence included).
@@ -339,18 +349,47 @@ class Simulator:
         """Close the gripper on a box (default mass from ``params.payload``); its weight builds up
         over ``transient_s``.
 
+        In the pickup scenario the jaws close ``pickup.close_time_s`` later on whatever is within
+        reach; the mass, if given, is the resting box's (it must not have been lifted yet).
+
         Raises
         ------
         ValueError
             If the mass is negative or not finite (nothing changes).
         """
+        if self._pickup:
+            self._pickup_grab(payload_mass_kg)
+            return
         self._gripper.grab(self.time_s, payload_mass_kg)
         self._sync_payload()
 
     def release(self) -> None:
-        """Open the gripper; the load falls off over ``transient_s``."""
+        """Open the gripper; the load falls off over ``transient_s`` (pickup: the jaws open
+        ``pickup.open_time_s`` later)."""
+        if self._pickup:
+            if self._jaws_closed:
+                self._jaws_closed = False
+                self._pay[pk.PK_T_OPEN] = self.time_s + self.params.pickup.open_time_s
+            return
         self._gripper.release(self.time_s)
         self._sync_payload()
+
+    def _pickup_grab(self, payload_mass_kg: float | None) -> None:
+        if payload_mass_kg is not None:
+            mass = float(payload_mass_kg)
+            if not (math.isfinite(mass) and mass > 0.0):
+                raise ValueError(f"payload_mass_kg must be a finite number > 0 in the pickup scenario, "
+                                 f"got {payload_mass_kg!r}")
+            if mass != self._pay[pk.PK_MASS] and math.isnan(self._box[pk.BX_LIFTOFF_T]) \
+                    and self._box[pk.BX_LINK] == 0.0:
+                self._pay[pk.PK_MASS] = mass  # the resting box is that heavy: settle it on its shelf
+                pk.rest_box(self._pay, self._box, self.params.airframe.gravity_m_s2)
+        if self._jaws_closed:
+            return
+        self._jaws_closed = True
+        self._pay[pk.PK_T_CLOSE] = self.time_s + self.params.pickup.close_time_s
+        self._pay[pk.PK_T_OPEN] = math.inf
+        self._box[pk.BX_TRIED] = 0.0
 
     def _sync_payload(self) -> None:
         g = self._gripper
@@ -477,15 +516,27 @@ class Simulator:
 
     @property
     def payload_attached(self) -> bool:
-        """The gripper is closed on a box."""
+        """The gripper is closed on a box (pickup: the jaws were commanded closed)."""
+        if self._pickup:
+            return self._jaws_closed
         return self._gripper.attached
 
     @property
     def payload_force_n(self) -> float:
-        """Current box force along NED +z (down), N (the strap's tension over the last physics step)."""
-        if self._gripper.is_strap:
+        """Current box force along NED +z (down), N (the strap's or the pickup link's tension over
+        the last physics step)."""
+        if self._pickup or self._gripper.is_strap:
             return float(self._box[pl.BX_T])
         return self._gripper.force_n(self.time_s)
+
+    @property
+    def scenario(self) -> str:
+        """``paper`` or ``pickup`` (``params.scenario``)."""
+        return self.params.scenario
+
+    def pickup_truth(self) -> pk.PickupTruth | None:
+        """The pickup world's truth now (box, link, support, lift-off, touchdown); None in the paper's."""
+        return pk.truth_of(self._box) if self._pickup else None
 
     @property
     def gust_force_n(self) -> float:
@@ -496,7 +547,7 @@ class Simulator:
     def box_state(self) -> tuple[bool, float, float]:
         """The strap's box: (hanging, NED z in m, NED vz in m/s); (False, nan, nan) otherwise."""
         b = self._box
-        if b[pl.BX_ON] == 0.0:
+        if b[pl.BX_ON] == 0.0 or self._pickup:
             return False, math.nan, math.nan
         return True, float(b[pl.BX_Z]), float(b[pl.BX_VZ])
 
