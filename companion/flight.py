@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Awaitable, Callable, Protocol
 
+import numpy as np
+
 from companion import frames
 from mavkit.config import check_ranges, param, to_mapping
 from companion.control.pipeline import MODES, ControlPipeline, PipelineConfig, VehicleSample
@@ -43,6 +45,8 @@ from companion.mavlink.messages import (
 )
 from companion.mavlink.session import Px4Session, ReconnectPolicy, SessionConfig, SessionError
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase
+from companion.pickup import PickupConfig, PickupMission
+from companion.pickup_metrics import pickup_flight_metrics
 from companion.report import FlightRecord, FlightRecorder, StepRecord, flight_metrics, jsonable
 from companion.sample_lateness import LatenessScreen
 from companion.setpoint_stream import SetpointStream
@@ -136,6 +140,12 @@ class FlightOptions:
     safe_action : {"hold", "land"}
         What an interrupted flight (SIGINT, SIGTERM) requests from the autopilot. Default ``hold``
         (AUTO.LOITER).
+    scenario : {"paper", "pickup"}
+        ``paper`` (default): the paper's clock-driven mission (:class:`DeliveryMission`);
+        ``pickup``: take the box off its shelf, carry it, set it down or drop it
+        (:class:`companion.pickup.PickupMission`; ``mission.target_enu_m`` is the pick point).
+    pickup : PickupConfig
+        The pickup mission's settings (``scenario = "pickup"`` only).
     """
 
     connect_url: str = "udpin:0.0.0.0:14540"
@@ -154,9 +164,13 @@ class FlightOptions:
     max_sample_lateness_s: float = param(0.1, "s", 0.0, 10.0)
     handback_watch_s: float = param(30.0, "s", 0.0, 600.0)
     safe_action: str = "hold"
+    scenario: str = "paper"
+    pickup: PickupConfig = field(default_factory=PickupConfig)
 
     def __post_init__(self) -> None:
         check_ranges(self)
+        if self.scenario not in ("paper", "pickup"):
+            raise ValueError(f"scenario must be paper or pickup, got {self.scenario!r}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         expected = "cdob" if self.mode.startswith(("cdob", "idob")) else self.mode
@@ -199,7 +213,13 @@ class _Flight:
     def __init__(self, session: Px4Session, options: FlightOptions, capture: CaptureHook | None) -> None:
         self.session = session
         self.opt = options
-        self.mission = DeliveryMission(options.mission)
+        if options.scenario == "pickup":
+            v = options.pipeline.vehicle
+            self.mission: DeliveryMission = PickupMission(options.mission, options.pickup, vehicle_mass_kg=v.mass_kg,
+                                                          hover_thrust_norm=v.hover_thrust_norm)
+        else:
+            self.mission = DeliveryMission(options.mission)
+        self.pickup = options.scenario == "pickup"
         self.pipeline = ControlPipeline(options.pipeline)
         self.recorder = FlightRecorder()
         self.capture_hook = capture
@@ -269,6 +289,9 @@ class _Flight:
                     g = self.step_index - self.grasp_step
                 r = None if self.release_step is None else self.step_index - self.release_step
                 d_f = self.feedforward.value(g, r)
+                pull = getattr(self.feedforward, "pull_force_n", None) if self.pickup else None
+                if pull is not None:  # how this mode pulls (companion.pickup.PullPlan)
+                    d_f += pull(m.phase, m.time_in_phase_s(t), m)
             rtt = self.session.round_trip_s
             if rtt != self.round_trip_s and math.isfinite(rtt):  # the observers pair samples with what was flown
                 self.round_trip_s = rtt
@@ -279,6 +302,7 @@ class _Flight:
                 out = self.pipeline.step(t, VehicleSample(tuple(s.pos_ned_m), tuple(s.vel_ned_m_s), tuple(q)), ref, d_f)
             if not out.dropped:  # dropped samples (stale, reordered, time jumps) are not controller failures
                 actions += m.control_valid(out.valid, t, out.reason)
+            m.observe_control(t, out.thrust_norm, out.valid)
             if out.valid:
                 self.stream.control(s.time_boot_ms, out.q_ned_frd, out.thrust_norm)
             elif fresh:  # keep the stream going: hold the last valid output
@@ -569,14 +593,32 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
         m.events.append((flight.last_t_s, flight.hard_touchdown))
     rec = flight.recorder.record()
     mc = options.mission
-    metrics = flight_metrics(rec, mode=options.mode, crashed=crashed, grasp_time_s=m.grasp_at_s,
-                             release_time_s=m.release_at_s, takeoff_duration_s=mc.takeoff_duration_s,
-                             land_time_s=m.land_at_s)
+    if isinstance(m, PickupMission):
+        end = float(np.nanmax(rec["t_mission_s"])) if len(rec) else 0.0
+        release = m.release_at_s if math.isfinite(m.release_at_s) else end
+        land = m.land_at_s if math.isfinite(m.land_at_s) else end
+        metrics = flight_metrics(rec, mode=options.mode, crashed=crashed, grasp_time_s=m.grasp_at_s,
+                                 release_time_s=release, takeoff_duration_s=mc.takeoff_duration_s, land_time_s=land)
+        limits = options.pipeline.thrust_limits
+        metrics.update(pickup_flight_metrics(
+            rec, m.times, lift_speed_m_s=options.pickup.lift_speed_m_s, lift_duration_s=options.pickup.lift_duration_s,
+            delivery=options.pickup.delivery, min_norm=limits.min_thrust_norm, max_norm=limits.max_thrust_norm,
+            sample_time_s=options.pipeline.sample_time_s, settle_tol_m=options.pickup.settle_tol_m,
+            settle_s=options.pickup.settle_s))
+        metrics["outcome"] = m.final_outcome(crashed)
+        metrics["touchdown_detected"] = m.touchdown_how
+    else:
+        metrics = flight_metrics(rec, mode=options.mode, crashed=crashed, grasp_time_s=m.grasp_at_s,
+                                 release_time_s=m.release_at_s, takeoff_duration_s=mc.takeoff_duration_s,
+                                 land_time_s=m.land_at_s)
+        metrics["scenario"] = "paper"
     grasped = bool(flight.grab_ok)
     metrics["final_phase"] = m.phase.value
     metrics["reason"] = m.reason
     metrics["grasped"] = grasped
     metrics["delivered"] = grasped and bool(flight.release_ok) and m.phase is Phase.DONE and not crashed
+    if isinstance(m, PickupMission):
+        metrics["delivered"] = metrics["delivered"] and metrics["outcome"] == "delivered"
     metrics["feedforward_used"] = flight.feedforward is not None
     metrics["plan"] = {"outcome": flight.plan_outcome, "wait_wall_s": flight.plan_wait_wall_s,
                        "ready_mission_s": m.plan_ready_s, "schedule_shift_s": m.schedule_shift_s}

@@ -53,6 +53,13 @@ class Phase(enum.Enum):
     HOVER = "hover"
     PLAN_READY = "plan_ready"
     CARRY = "carry"
+    # the pickup scenario's phases (companion.pickup)
+    GRAB = "grab"
+    PULL = "pull"
+    LIFT = "lift"
+    PLACE = "place"
+    RELEASE = "release"
+    CLIMB = "climb"
     HOVER_AFTER = "hover_after"
     LAND = "land"
     DISARM = "disarm"
@@ -65,7 +72,8 @@ class Phase(enum.Enum):
 
 
 #: Phases in which the companion streams control setpoints computed by the position loop.
-FLYING = frozenset({Phase.TAKEOFF, Phase.HOVER, Phase.PLAN_READY, Phase.CARRY, Phase.HOVER_AFTER, Phase.LAND})
+FLYING = frozenset({Phase.TAKEOFF, Phase.HOVER, Phase.PLAN_READY, Phase.CARRY, Phase.HOVER_AFTER, Phase.LAND,
+                    Phase.GRAB, Phase.PULL, Phase.LIFT, Phase.PLACE, Phase.RELEASE, Phase.CLIMB})
 #: Phases in which the companion streams idle setpoints (level, zero thrust) as proof of life.
 IDLE_STREAM = frozenset({Phase.WAIT_READY, Phase.ARM, Phase.START_OFFBOARD, Phase.DISARM})
 #: Terminal phases.
@@ -284,16 +292,7 @@ class DeliveryMission:
             if self.phase is Phase.HOVER and self.plan_ready_s is None and t >= cfg.capture_time_s:
                 self._go(Phase.PLAN_READY, t_vehicle_s, "")
                 actions += self._issue(Action.CAPTURE)
-            if self.phase is Phase.HOVER and self.plan_ready_s is not None and t >= self.grasp_at_s:
-                self._go(Phase.CARRY, t_vehicle_s)
-                actions += self._issue(Action.GRAB)
-            if self.phase is Phase.CARRY and t >= self.release_at_s:
-                self._go(Phase.HOVER_AFTER, t_vehicle_s)
-                actions += self._issue(Action.RELEASE)
-            if self.phase is Phase.HOVER_AFTER and t >= self.land_at_s:
-                self._land_start = self.reference(t_vehicle_s).pos_m
-                self._land_t_s = t
-                self._go(Phase.LAND, t_vehicle_s)
+            actions += self._deliver(t, t_vehicle_s, pos_enu_m)
             if self.phase is Phase.LAND:
                 low = pos_enu_m[2] < cfg.touchdown_alt_m
                 if low and self._low_since_s is None:
@@ -317,6 +316,29 @@ class DeliveryMission:
         elif ph is Phase.CRASHED:
             pass
         return actions
+
+    def _deliver(self, t: float, t_vehicle_s: float, pos_enu_m: tuple[float, float, float]) -> list[Action]:
+        """The delivery's own phases after the plan (the paper's clock: grasp, carry, release,
+        descent start); a subclass flies another delivery here. Returns the actions to start."""
+        actions: list[Action] = []
+        if self.phase is Phase.HOVER and self.plan_ready_s is not None and t >= self.grasp_at_s:
+            self._go(Phase.CARRY, t_vehicle_s)
+            actions += self._issue(Action.GRAB)
+        if self.phase is Phase.CARRY and t >= self.release_at_s:
+            self._go(Phase.HOVER_AFTER, t_vehicle_s)
+            actions += self._issue(Action.RELEASE)
+        if self.phase is Phase.HOVER_AFTER and t >= self.land_at_s:
+            self.start_landing(t, t_vehicle_s)
+        return actions
+
+    def start_landing(self, t: float, t_vehicle_s: float) -> None:
+        """Start the descent from the current reference (mission time ``t``)."""
+        self._land_start = self.reference(t_vehicle_s).pos_m
+        self._land_t_s = t
+        self._go(Phase.LAND, t_vehicle_s)
+
+    def observe_control(self, t_vehicle_s: float, thrust_norm: float, valid: bool) -> None:
+        """The thrust sent at this step (after the control step); the paper's mission ignores it."""
 
     @property
     def grasp_at_s(self) -> float:

@@ -16,11 +16,12 @@ from companion.control.indi import IndiParams
 from companion.control.settings import PipelineConfig, SafetyLimits, VehicleModel
 from companion.control.thrust import ThrustLimits
 from companion.mission import MissionConfig
+from companion.pickup import PickupConfig
 from mavkit.config import ConfigError
 
 #: The parameter dataclasses whose ranges are declared in field metadata.
 CONVERTED: list[type] = [VehicleModel, SafetyLimits, PipelineConfig, ThrustLimits, BaselineParams, DobParams,
-                         IndiParams, Px4ZLoopParams, LiftoffAssistParams, MissionConfig]
+                         IndiParams, Px4ZLoopParams, LiftoffAssistParams, MissionConfig, PickupConfig]
 
 
 def _ranged_fields() -> list[tuple[type, dataclasses.Field]]:

@@ -45,6 +45,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--grasp-time-s", type=float, default=None, help="mission time of the grasp (default 5)")
     p.add_argument("--release-time-s", type=float, default=None, help="mission time of the release (default 15)")
     p.add_argument("--rate-hz", type=float, default=100.0, help="control / telemetry rate")
+    pk = p.add_argument_group("scenario")
+    pk.add_argument("--scenario", choices=("paper", "pickup"), default="paper",
+                    help="paper: grasp and release on the clock (the paper's mission); pickup: hover over the box "
+                         "on its shelf, grab, pull it up, carry it to the drop point, set it down or drop it, land "
+                         "(settings: [pickup] in --config)")
+    pk.add_argument("--lift-speed-m-s", type=float, default=None, metavar="V",
+                    help="pickup: mean speed of the lift to the carry height (default 0.5)")
+    pk.add_argument("--place-speed-m-s", type=float, default=None, metavar="V",
+                    help="pickup: descent speed of the set-down (default 0.25)")
+    pk.add_argument("--delivery", choices=("set_down", "drop"), default=None,
+                    help="pickup: set the box down on the drop-off surface (default) or release it in hover")
     p.add_argument("--reconnect", choices=("hold", "land", "resume"), default="hold",
                    help="after a link loss: leave the autopilot's failsafe in charge (hold), command "
                         "AUTO.LAND (land), or re-enter offboard (resume, only with --allow-resume)")
@@ -90,10 +101,17 @@ def build_flight_options(args: argparse.Namespace, out_dir: Path):
     from companion.mavlink.session import ReconnectPolicy
     from companion.mission import MissionConfig
 
-    pipeline_table, mission_table = {}, {}
+    from companion.pickup import PickupConfig
+
+    pipeline_table, mission_table, pickup_table = {}, {}, {}
     if args.config is not None:
-        data = read_toml(args.config, tables=("pipeline", "mission"))
+        data = read_toml(args.config, tables=("pipeline", "mission", "pickup"))
         pipeline_table, mission_table = data.get("pipeline", {}), data.get("mission", {})
+        pickup_table = dict(data.get("pickup", {}))
+    for flag, key in (("lift_speed_m_s", "lift_speed_m_s"), ("place_speed_m_s", "place_speed_m_s"),
+                      ("delivery", "delivery")):
+        if getattr(args, flag, None) is not None:
+            pickup_table[key] = getattr(args, flag)
     from companion.control.pipeline import MODE_DOB
     from mavkit.config import to_mapping
 
@@ -114,6 +132,7 @@ def build_flight_options(args: argparse.Namespace, out_dir: Path):
         mission_table["release_time_s"] = args.release_time_s
     pipeline = from_mapping(PipelineConfig, pipeline_table)
     mission = from_mapping(MissionConfig, mission_table)
+    pickup = from_mapping(PickupConfig, pickup_table)
     reconnect = ReconnectPolicy(action=args.reconnect, operator_allows_resume=args.allow_resume)
     extra = {}
     if getattr(args, "plan_timeout_s", None) is not None:
@@ -130,7 +149,8 @@ def build_flight_options(args: argparse.Namespace, out_dir: Path):
     return FlightOptions(connect_url=args.connect, mode=args.dob, pipeline=pipeline, mission=mission,
                          control_rate_hz=args.rate_hz, reconnect=reconnect,
                          tlog_path=str(out_dir / "flight.tlog"), wall_timeout_s=timeout_s,
-                         connect_timeout_s=min(15.0, timeout_s) if timeout_s > 0 else 15.0, **extra)
+                         connect_timeout_s=min(15.0, timeout_s) if timeout_s > 0 else 15.0,
+                         scenario=getattr(args, "scenario", "paper"), pickup=pickup, **extra)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -186,6 +206,13 @@ def run(args: argparse.Namespace) -> int:
     write_flight_outputs(result, out_dir, figures=not args.no_figures and result.signal is None,
                          title=f"companion fly --dob {args.dob}")
     m = result.metrics
+    if m.get("scenario") == "pickup":
+        print(f"{args.dob}: pickup {m['outcome']}; final phase {result.phase}"
+              f"{' (' + result.reason + ')' if result.reason else ''}; crashed={m['crashed']} "
+              f"pickup_duration={m['pickup_duration_s']:.2f} s total_peak_pickup={m['total_peak_pickup_m']:.4f} m "
+              f"total_peak_place={m['total_peak_place_m']:.4f} m saturated={m['saturated_s']:.2f} s "
+              f"touchdown: {m['touchdown_detected'] or '-'} -> {out_dir}")
+        return result.exit_code
     print(f"{args.dob}: final phase {result.phase}{' (' + result.reason + ')' if result.reason else ''}; "
           f"crashed={m['crashed']} grasped={m['grasped']} delivered={m['delivered']} min_z={m['min_z_m']:.3f} m "
           f"peak_err_grasp={m['peak_err_grasp_m']:.4f} m peak_err_release={m['peak_err_release_m']:.4f} m "

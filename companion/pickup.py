@@ -1,0 +1,517 @@
+"""The pickup mission: the box taken from its shelf by the drone's own pull, carried, set down or dropped.
+
+One state machine for every mode (pure: no I/O, no clock; stepped once per telemetry sample on
+vehicle time, like :class:`companion.mission.DeliveryMission`, whose arming, take-off, plan,
+landing and abort paths it keeps). After the plan (PLAN_READY), hovering at the pick height
+above the box::
+
+    HOVER -> GRAB (grab sent at grasp_at_s; waits for the final ack and jaw_close_s)
+          -> PULL (pull_s at the pick height: the link takes the load while the shelf holds the rest)
+          -> LIFT (min-jerk rise of lift_height_m at a peak lift_speed_m_s, then settle)
+          -> CARRY (min-jerk transit to the drop point at the carry height, then carry_hold_s)
+          -> set_down: PLACE (descend at place_speed_m_s until touchdown is seen in the thrust)
+                       -> RELEASE (release sent; waits for the final ack and jaw_open_s) -> CLIMB
+             drop:     RELEASE (in hover)
+          -> HOVER_AFTER (hover_after_s) -> LAND -> DISARM -> DONE
+
+Safety, for every mode:
+
+* **refused**: at the grasp, a box the companion predicts (``set_prediction``; else its expected
+  mass) would need a hover thrust above ``1 - min_thrust_margin`` is not grabbed; the drone lands.
+* **snag**: a pull or lift that stalls (the thrust held at ``stall_thrust_norm`` or more for
+  ``stall_hold_s``, the height lagging the reference by ``stall_error_m``, or the load measured by
+  a load cell above what the airframe carries with the margin) releases, climbs away and lands.
+* **missed**: a settled lift whose thrust shows less than ``missed_load_fraction`` of the
+  expected box's weight (or a load cell reading that little) carried nothing: the drone lands.
+
+Touchdown on set-down (ArduPilot's payload-place rule, made steadier): the reference thrust is
+the mean thrust over the ``touchdown_ref_s`` of settled hover just before the descent (ArduPilot
+takes the lowest thrust over 2 s of the descent itself); once the descent's speed ramp is over,
+touchdown is a thrust below ``touchdown_ratio`` of it for ``touchdown_hold_s`` (ArduPilot's 0.9
+and 0.5 s). A descent ``place_max_descent_m`` below the believed contact height counts as
+touchdown too, and so does a descent that lasted 3 s longer than that depth needs (both
+reported as such).
+
+How a mode pulls is the mode's business: a :class:`PullPlan` may add a feed-forward force in
+any phase (the flight loop asks it each step with the phase and the time in it); feedback modes
+supply none and fly the same references.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+from mavkit.config import ConfigError, check_ranges, param
+
+from companion.control.baseline import Reference
+from companion.mission import Action, DeliveryMission, MissionConfig, Phase, min_jerk
+
+__all__ = ["OUTCOMES", "PickupConfig", "PickupMission", "PullPlan"]
+
+#: Flight outcomes of the pickup scenario.
+OUTCOMES = ("delivered", "refused", "snag", "missed", "crashed", "aborted")
+
+
+class PullPlan(Protocol):
+    """How a mode pulls: a feed-forward force it adds in the pickup's phases.
+
+    The flight loop calls :meth:`pull_force_n` once per control step of a pickup flight with the
+    mission's phase and the time spent in it (vehicle time, s); the value (N, paper sign: z up,
+    a force that carries the box is positive) is added to the step's feed-forward ``d_f``. The
+    mission's context (predicted box mass, the phase's durations) is the mission's attributes.
+    Feedback modes have no plan.
+    """
+
+    def pull_force_n(self, phase: Phase, time_in_phase_s: float, mission: "PickupMission") -> float:
+        """The feed-forward force of this step, N."""
+
+
+@dataclass(frozen=True)
+class PickupConfig:
+    """The pickup mission's geometry, timing and safety rules (the companion's belief).
+
+    The pick point is the mission's ``target_enu_m``: the hover point above the box at the pick
+    height (the believed shelf height plus the gripper's offset to the box's bottom).
+
+    Attributes
+    ----------
+    lift_height_m : float
+        Rise from the pick height to the carry height. Default 0.5, range (0, 3], m.
+    lift_speed_m_s : float
+        Peak climb speed of the min-jerk lift (it lasts 1.875 lift_height_m / lift_speed_m_s).
+        Default 0.5, range (0, 3], m/s.
+    pull_s : float
+        Hover at the pick height between the jaws counted closed and the lift. Default 0.5,
+        range [0, 10], s.
+    jaw_close_s, jaw_open_s : float
+        Wait after the grab / release command before the jaws count as closed / open (besides
+        the final ack). Defaults 0.8 and 0.5 (the slowest jaws of the worlds), range [0, 10], s.
+    settle_tol_m, settle_s : float
+        The box is held at the carry height when |z - z_ref| < settle_tol_m for settle_s after the
+        lift. Defaults 0.02 m and 0.5 s; ranges (0, 1] m and (0, 10] s.
+    settle_timeout_s : float
+        The carry starts this long after the lift ended even if not settled. Default 3, range (0, 60], s.
+    drop_enu_m : tuple of 2 float
+        Horizontal position (ENU east, north) of the drop point. Default (2, 1), m.
+    drop_height_m : float
+        Believed height of the drop-off surface's top. Default 0.7, range [0, 5], m.
+    grip_offset_m : float
+        Believed distance from the vehicle's origin down to the held box's bottom. Default 0.3,
+        range [0, 5], m.
+    carry_s, carry_hold_s : float
+        Transit time to the drop point and hover there before placing. Defaults 3.0 and 1.5,
+        ranges (0, 60] and [0.5, 60], s.
+    delivery : {"set_down", "drop"}
+        Set the box down on the surface, or release it in hover. Default "set_down".
+    place_speed_m_s : float
+        Descent speed of the set-down. Default 0.25, range (0, 1.5], m/s.
+    place_ramp_s : float
+        Smooth start of the descent (its speed ramps in). Default 0.5, range (0, 5], s.
+    place_max_descent_m : float
+        Descent below the believed contact height after which touchdown is assumed. Default 0.15,
+        range (0, 2], m.
+    place_stop_error_m : float
+        The descent's reference stops this far below the vehicle once the vehicle stops following
+        it (the box resting on the surface): it is not pushed into it. Default 0.03, range (0, 1], m.
+    touchdown_ratio, touchdown_hold_s, touchdown_ref_s : float
+        Touchdown: thrust below ``touchdown_ratio`` times the hover thrust before the descent
+        (mean over ``touchdown_ref_s``) for ``touchdown_hold_s``. Defaults 0.9, 0.5 s, 1.0 s;
+        ranges (0, 1), (0, 5] s, (0, 5] s.
+    climb_m, climb_s : float
+        Climb after the release. Defaults 0.3 m and 1.5 s; ranges [0, 3] m and (0, 20] s.
+    hover_after_s : float
+        Hover after the release or climb before landing. Default 1.0, range [0, 60], s.
+    expected_box_mass_kg : float
+        The box's mass the companion expects without a prediction. Default 0.5, range [0, 50], kg.
+    min_thrust_margin : float
+        Fraction of full thrust that must remain at hover with the predicted box; otherwise
+        ``refused``. Default 0.1, range [0, 1).
+    stall_thrust_norm, stall_hold_s : float
+        A pull or lift with the thrust at or above this for ``stall_hold_s`` stalled. Defaults
+        0.97 and 0.3 s; ranges (0, 1] and (0, 10] s.
+    stall_error_m : float
+        A pull or lift with the height this far under the reference stalled. Default 0.15,
+        range (0, 2], m.
+    missed_load_fraction : float
+        A settled lift carrying less than this fraction of the expected weight missed the box.
+        Default 0.3, range [0, 1].
+    """
+
+    lift_height_m: float = param(0.5, "m", 0.0, 3.0, lo_open=True)
+    lift_speed_m_s: float = param(0.5, "m/s", 0.0, 3.0, lo_open=True)
+    pull_s: float = param(0.5, "s", 0.0, 10.0)
+    jaw_close_s: float = param(0.8, "s", 0.0, 10.0)
+    jaw_open_s: float = param(0.5, "s", 0.0, 10.0)
+    settle_tol_m: float = param(0.02, "m", 0.0, 1.0, lo_open=True)
+    settle_s: float = param(0.5, "s", 0.0, 10.0, lo_open=True)
+    settle_timeout_s: float = param(3.0, "s", 0.0, 60.0, lo_open=True)
+    drop_enu_m: tuple[float, float] = (2.0, 1.0)
+    drop_height_m: float = param(0.7, "m", 0.0, 5.0)
+    grip_offset_m: float = param(0.3, "m", 0.0, 5.0)
+    carry_s: float = param(3.0, "s", 0.0, 60.0, lo_open=True)
+    carry_hold_s: float = param(1.5, "s", 0.5, 60.0)
+    delivery: Literal["set_down", "drop"] = "set_down"
+    place_speed_m_s: float = param(0.25, "m/s", 0.0, 1.5, lo_open=True)
+    place_ramp_s: float = param(0.5, "s", 0.0, 5.0, lo_open=True)
+    place_max_descent_m: float = param(0.15, "m", 0.0, 2.0, lo_open=True)
+    place_stop_error_m: float = param(0.03, "m", 0.0, 1.0, lo_open=True)
+    touchdown_ratio: float = param(0.9, "1", 0.0, 1.0, lo_open=True, hi_open=True)
+    touchdown_hold_s: float = param(0.5, "s", 0.0, 5.0, lo_open=True)
+    touchdown_ref_s: float = param(1.0, "s", 0.0, 5.0, lo_open=True)
+    climb_m: float = param(0.3, "m", 0.0, 3.0)
+    climb_s: float = param(1.5, "s", 0.0, 20.0, lo_open=True)
+    hover_after_s: float = param(1.0, "s", 0.0, 60.0)
+    expected_box_mass_kg: float = param(0.5, "kg", 0.0, 50.0)
+    min_thrust_margin: float = param(0.1, "1", 0.0, 1.0, hi_open=True)
+    stall_thrust_norm: float = param(0.97, "1", 0.0, 1.0, lo_open=True)
+    stall_hold_s: float = param(0.3, "s", 0.0, 10.0, lo_open=True)
+    stall_error_m: float = param(0.15, "m", 0.0, 2.0, lo_open=True)
+    missed_load_fraction: float = param(0.3, "1", 0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        check_ranges(self, prefix="pickup.")
+        if len(self.drop_enu_m) != 2 or not all(math.isfinite(v) for v in self.drop_enu_m):
+            raise ConfigError("pickup.drop_enu_m must be two finite numbers (ENU east, north; m)")
+        if self.delivery not in ("set_down", "drop"):
+            raise ConfigError(f"pickup.delivery = {self.delivery!r} is not one of set_down, drop")
+
+    @property
+    def lift_duration_s(self) -> float:
+        """Length of the min-jerk lift (peak speed ``lift_speed_m_s``: 1.875 h / v), s."""
+        return 1.875 * self.lift_height_m / self.lift_speed_m_s
+
+
+class PickupMission(DeliveryMission):
+    """The pickup mission (module docstring).
+
+    Parameters
+    ----------
+    config : MissionConfig
+        Take-off, plan, landing, geofence; ``target_enu_m`` is the pick point at the pick height.
+        Its grasp time is when the grab is sent; its release and land times are not used.
+    pickup : PickupConfig
+    vehicle_mass_kg : float
+        The companion's model of the vehicle's mass (loads from thrust), kg.
+    hover_thrust_norm : float
+        The companion's model of the no-box hover thrust (refusal before any hover is measured).
+    """
+
+    def __init__(self, config: MissionConfig | None = None, pickup: PickupConfig | None = None, *,
+                 vehicle_mass_kg: float = 1.2, hover_thrust_norm: float = 0.5) -> None:
+        super().__init__(config)
+        self.pickup = pickup or PickupConfig()
+        self.vehicle_mass_kg = float(vehicle_mass_kg)
+        self.model_hover_thrust_norm = float(hover_thrust_norm)
+        self.predicted_box_mass_kg: float | None = None
+        self.outcome = ""
+        self._phase_t0_s = 0.0          # mission time the current phase started
+        self._hold = self.config.target_enu_m   # the reference held in hold-type phases
+        self._ack: dict[Action, float] = {}     # mission time of the final ack of GRAB / RELEASE
+        self._sent: dict[Action, float] = {}
+        self._thrust: list[tuple[float, float]] = []   # (mission time, thrust) of recent valid steps
+        self._last_t = math.nan
+        self._z = math.nan
+        self._hover_before_grab = math.nan
+        self._hover_before_place = math.nan
+        self._low_thrust_since: float | None = None
+        self._high_thrust_since: float | None = None
+        self._settled_since: float | None = None
+        self._load_cell_kg: float | None = None
+        self._place_floor_m = -math.inf   # the set-down's reference stops here (m, up)
+        #: Mission times of the pickup's events (s; NaN until they happen).
+        self.times = {k: math.nan for k in ("grab", "pull", "lift", "held", "carry", "place", "touchdown",
+                                            "release", "climb", "land")}
+        self.touchdown_how = ""
+
+    # ------------------------------------------------------------------ inputs
+    def set_prediction(self, box_mass_kg: float) -> None:
+        """The box's predicted mass (from the photograph), kg: the refusal rule uses it."""
+        if math.isfinite(box_mass_kg) and box_mass_kg >= 0.0:
+            self.predicted_box_mass_kg = float(box_mass_kg)
+
+    def observe_load_cell(self, tension_kg: float) -> None:
+        """The load cell's latest reading (WINCH_STATUS tension), kg."""
+        if math.isfinite(tension_kg):
+            self._load_cell_kg = float(tension_kg)
+
+    def observe_control(self, t_vehicle_s: float, thrust_norm: float, valid: bool) -> None:
+        """The thrust sent at this step (after the control step)."""
+        t = self.mission_time_s(t_vehicle_s)
+        if not (valid and math.isfinite(t) and math.isfinite(thrust_norm)):
+            return
+        self._thrust.append((t, float(thrust_norm)))
+        horizon = max(self.pickup.touchdown_ref_s, self.pickup.settle_s, 1.0) + 0.5
+        while self._thrust and self._thrust[0][0] < t - horizon:
+            self._thrust.pop(0)
+
+    def _mean_thrust(self, t: float, span_s: float) -> float:
+        vals = [v for tt, v in self._thrust if tt >= t - span_s]
+        return sum(vals) / len(vals) if vals else math.nan
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def pick_height_m(self) -> float:
+        return self.config.target_enu_m[2]
+
+    @property
+    def carry_height_m(self) -> float:
+        return self.pick_height_m + self.pickup.lift_height_m
+
+    @property
+    def expected_mass_kg(self) -> float:
+        """The predicted box mass, or the expected one without a prediction, kg."""
+        return self.pickup.expected_box_mass_kg if self.predicted_box_mass_kg is None else self.predicted_box_mass_kg
+
+    def time_in_phase_s(self, t_vehicle_s: float) -> float:
+        """Time spent in the current phase, s (vehicle time)."""
+        return self.mission_time_s(t_vehicle_s) - self._phase_t0_s
+
+    def hover_with_box_norm(self, box_mass_kg: float) -> float:
+        """Hover thrust with a box, from the measured no-box hover (or the model), normalised."""
+        base = self._hover_before_grab if math.isfinite(self._hover_before_grab) else self.model_hover_thrust_norm
+        return base * (self.vehicle_mass_kg + box_mass_kg) / self.vehicle_mass_kg
+
+    def _load_kg(self, t: float, span_s: float) -> float:
+        """The carried load, kg: the load cell's if there is one, else from the thrust's rise."""
+        if self._load_cell_kg is not None:
+            return self._load_cell_kg
+        mean = self._mean_thrust(t, span_s)
+        if not (math.isfinite(mean) and math.isfinite(self._hover_before_grab)):
+            return math.nan
+        return self.vehicle_mass_kg * (mean / self._hover_before_grab - 1.0)
+
+    # ------------------------------------------------------------------ references
+    def reference(self, t_vehicle_s: float) -> Reference:
+        ph = self.phase
+        if ph not in (Phase.LIFT, Phase.CARRY, Phase.PLACE, Phase.CLIMB, Phase.GRAB, Phase.PULL, Phase.RELEASE,
+                      Phase.HOVER_AFTER) or self.t0_vehicle_s is None:
+            return super().reference(t_vehicle_s)
+        p = self.pickup
+        tau = self.time_in_phase_s(t_vehicle_s)
+        x, y, z = self._hold
+        if ph is Phase.LIFT:
+            s, ds, dds = min_jerk(tau / p.lift_duration_s)
+            T = p.lift_duration_s
+            h = p.lift_height_m
+            return Reference((x, y, z + h * s), (0.0, 0.0, h * ds / T), (0.0, 0.0, h * dds / (T * T)))
+        if ph is Phase.CARRY:
+            (x1, y1), T = p.drop_enu_m, p.carry_s
+            s, ds, dds = min_jerk(tau / T)
+            dx, dy = x1 - x, y1 - y
+            return Reference((x + dx * s, y + dy * s, z), (dx * ds / T, dy * ds / T, 0.0),
+                             (dx * dds / (T * T), dy * dds / (T * T), 0.0))
+        if ph is Phase.PLACE:
+            v, tr = p.place_speed_m_s, p.place_ramp_s
+            if tau < tr:
+                u = tau / tr
+                ref = Reference((x, y, z - v * tr * (u ** 3 - 0.5 * u ** 4)), (0.0, 0.0, -v * u * u * (3.0 - 2.0 * u)),
+                                (0.0, 0.0, -v * 6.0 * u * (1.0 - u) / tr))
+            else:
+                ref = Reference((x, y, z - v * (0.5 * tr + tau - tr)), (0.0, 0.0, -v))
+            if ref.pos_m[2] <= self._place_floor_m:
+                return Reference((x, y, self._place_floor_m))
+            return ref
+        if ph is Phase.CLIMB:
+            T, h = p.climb_s, p.climb_m
+            s, ds, dds = min_jerk(tau / T)
+            return Reference((x, y, z + h * s), (0.0, 0.0, h * ds / T), (0.0, 0.0, h * dds / (T * T)))
+        return Reference((x, y, z))
+
+    def _enter(self, phase: Phase, t: float, t_vehicle_s: float, reason: str = "") -> None:
+        """Go to ``phase`` holding the reference reached now (the start of the new phase's profile)."""
+        self._hold = self.reference(t_vehicle_s).pos_m
+        if phase is Phase.CLIMB and self.phase is Phase.RELEASE and math.isfinite(self._z):
+            self._hold = (self._hold[0], self._hold[1], max(self._hold[2], self._z))
+        self._phase_t0_s = t
+        self._go(phase, t_vehicle_s, reason)
+
+    # ------------------------------------------------------------------ the delivery
+    def _deliver(self, t: float, t_vehicle_s: float, pos_enu_m: tuple[float, float, float]) -> list[Action]:
+        p = self.pickup
+        self._z = pos_enu_m[2]
+        actions: list[Action] = []
+        ph = self.phase
+        if ph is Phase.HOVER and self.plan_ready_s is not None and t >= self.grasp_at_s:
+            self._hover_before_grab = self._mean_thrust(t, 1.0)
+            need = self.hover_with_box_norm(self.expected_mass_kg)
+            if need > 1.0 - p.min_thrust_margin:
+                self.outcome = "refused"
+                self._enter(Phase.HOVER_AFTER, t, t_vehicle_s,
+                            f"refused: a {self.expected_mass_kg:.2f} kg box needs hover thrust {need:.2f}, "
+                            f"above 1 - margin {1.0 - p.min_thrust_margin:.2f}")
+                return actions
+            self.times["grab"] = t
+            self._sent[Action.GRAB] = t
+            self._enter(Phase.GRAB, t, t_vehicle_s)
+            return actions + self._issue(Action.GRAB)
+        if ph is Phase.GRAB:
+            acked = self._ack.get(Action.GRAB)
+            if acked is not None and t >= self._sent[Action.GRAB] + p.jaw_close_s:
+                self.times["pull"] = t
+                self._enter(Phase.PULL, t, t_vehicle_s)
+        elif ph in (Phase.PULL, Phase.LIFT):
+            if self._stalled(t, t_vehicle_s, pos_enu_m):
+                self.outcome = "snag"
+                self._hold_here(pos_enu_m)
+                self.times["release"] = t
+                self._sent[Action.RELEASE] = t
+                self._go_hold(Phase.RELEASE, t, t_vehicle_s, self.reason)
+                return actions + self._issue(Action.RELEASE)
+            if ph is Phase.PULL and t - self._phase_t0_s >= p.pull_s:
+                self.times["lift"] = t
+                self._enter(Phase.LIFT, t, t_vehicle_s)
+            elif ph is Phase.LIFT:
+                actions += self._lift_end(t, t_vehicle_s, pos_enu_m)
+        elif ph is Phase.CARRY:
+            if t - self._phase_t0_s >= p.carry_s + p.carry_hold_s:
+                self._hover_before_place = self._mean_thrust(t, p.touchdown_ref_s)
+                if p.delivery == "drop":
+                    self.times["release"] = t
+                    self._sent[Action.RELEASE] = t
+                    self._enter(Phase.RELEASE, t, t_vehicle_s)
+                    return actions + self._issue(Action.RELEASE)
+                self.times["place"] = t
+                self._enter(Phase.PLACE, t, t_vehicle_s)
+        elif ph is Phase.PLACE:
+            if self._place_floor_m == -math.inf and t - self._phase_t0_s > p.place_ramp_s + 0.2 \
+                    and pos_enu_m[2] - self.reference(t_vehicle_s).pos_m[2] > p.place_stop_error_m:
+                self._place_floor_m = pos_enu_m[2] - p.place_stop_error_m  # the vehicle stopped: so does the descent
+            how = self._touchdown(t, t_vehicle_s)
+            if how:
+                self.touchdown_how = how
+                self.times["touchdown"] = t
+                self.times["release"] = t
+                self._sent[Action.RELEASE] = t
+                self._hold_here(pos_enu_m)
+                self._go_hold(Phase.RELEASE, t, t_vehicle_s, how)
+                return actions + self._issue(Action.RELEASE)
+        elif ph is Phase.RELEASE:
+            acked = self._ack.get(Action.RELEASE)
+            if acked is not None and t >= self._sent[Action.RELEASE] + p.jaw_open_s:
+                if not self.outcome:
+                    self.outcome = "delivered"
+                if p.delivery == "drop" and self.outcome == "delivered":
+                    self._enter(Phase.HOVER_AFTER, t, t_vehicle_s)
+                else:
+                    self.times["climb"] = t
+                    self._enter(Phase.CLIMB, t, t_vehicle_s)
+        elif ph is Phase.CLIMB:
+            if t - self._phase_t0_s >= p.climb_s:
+                self._enter(Phase.HOVER_AFTER, t, t_vehicle_s)
+        elif ph is Phase.HOVER_AFTER:
+            if t - self._phase_t0_s >= p.hover_after_s:
+                self.times["land"] = t
+                self.start_landing(t, t_vehicle_s)
+        return actions
+
+    def _hold_here(self, pos_enu_m: tuple[float, float, float]) -> None:
+        """Hold the measured height from now (where the vehicle is), at the phase's point."""
+        self._hold = (self._hold[0], self._hold[1], pos_enu_m[2])
+
+    def _go_hold(self, phase: Phase, t: float, t_vehicle_s: float, reason: str = "") -> None:
+        """Go to ``phase`` holding ``self._hold`` (already set)."""
+        ref = self.reference(t_vehicle_s).pos_m
+        self._hold = (ref[0], ref[1], self._hold[2])
+        self._phase_t0_s = t
+        self._go(phase, t_vehicle_s, reason)
+
+    def _stalled(self, t: float, t_vehicle_s: float, pos_enu_m: tuple[float, float, float]) -> bool:
+        p = self.pickup
+        thrust = self._thrust[-1][1] if self._thrust else math.nan
+        if thrust >= p.stall_thrust_norm:
+            if self._high_thrust_since is None:
+                self._high_thrust_since = t
+        else:
+            self._high_thrust_since = None
+        lag = self.reference(t_vehicle_s).pos_m[2] - pos_enu_m[2]
+        load = self._load_cell_kg
+        max_kg = self.vehicle_mass_kg * ((1.0 - p.min_thrust_margin) / self.hover_with_box_norm(0.0) - 1.0)
+        why = ""
+        if self._high_thrust_since is not None and t - self._high_thrust_since >= p.stall_hold_s:
+            why = f"thrust {thrust:.2f} held at the stall limit {p.stall_thrust_norm:.2f}"
+        elif lag > p.stall_error_m:
+            why = f"height {lag * 100:.0f} cm under the lift's reference"
+        elif load is not None and load > max_kg:
+            why = f"load cell {load:.2f} kg above the {max_kg:.2f} kg the airframe carries with its margin"
+        if why:
+            self.reason = f"snag: {why}"
+        return bool(why)
+
+    def _lift_end(self, t: float, t_vehicle_s: float, pos_enu_m: tuple[float, float, float]) -> list[Action]:
+        p = self.pickup
+        tau = t - self._phase_t0_s
+        if tau < p.lift_duration_s:
+            return []
+        ok = abs(self.reference(t_vehicle_s).pos_m[2] - pos_enu_m[2]) < p.settle_tol_m
+        if ok and self._settled_since is None:
+            self._settled_since = t
+        elif not ok:
+            self._settled_since = None
+        held = self._settled_since is not None and t - self._settled_since >= p.settle_s
+        if not held and tau < p.lift_duration_s + p.settle_timeout_s:
+            return []
+        if held:
+            self.times["held"] = self._settled_since
+        load = self._load_kg(t, p.settle_s)
+        if math.isfinite(load) and load < p.missed_load_fraction * self.expected_mass_kg:
+            self.outcome = "missed"
+            self._enter(Phase.HOVER_AFTER, t, t_vehicle_s,
+                        f"missed: carrying {load:.2f} kg, expected {self.expected_mass_kg:.2f} kg")
+            return []
+        self.times["carry"] = t
+        self._enter(Phase.CARRY, t, t_vehicle_s)
+        return []
+
+    def _touchdown(self, t: float, t_vehicle_s: float) -> str:
+        p = self.pickup
+        tau = t - self._phase_t0_s
+        contact_z = p.drop_height_m + p.grip_offset_m
+        if self.reference(t_vehicle_s).pos_m[2] < contact_z - p.place_max_descent_m:
+            return f"touchdown assumed {p.place_max_descent_m * 100:.0f} cm below the believed contact height"
+        depth = self._hold[2] - contact_z + p.place_max_descent_m
+        if tau > p.place_ramp_s + max(depth, 0.0) / p.place_speed_m_s + 3.0:
+            return "touchdown assumed (the descent's time is up)"
+        if tau < p.place_ramp_s + 0.2 or not self._thrust or not math.isfinite(self._hover_before_place):
+            return ""
+        low = self._thrust[-1][1] < p.touchdown_ratio * self._hover_before_place
+        if low and self._low_thrust_since is None:
+            self._low_thrust_since = t
+        elif not low:
+            self._low_thrust_since = None
+        if self._low_thrust_since is not None and t - self._low_thrust_since >= p.touchdown_hold_s:
+            return "touchdown (thrust)"
+        return ""
+
+    # ------------------------------------------------------------------ actions and outcome
+    def action_done(self, action: Action, ok: bool, t_vehicle_s: float, detail: str = "") -> list[Action]:
+        out = super().action_done(action, ok, t_vehicle_s, detail)
+        if action in (Action.GRAB, Action.RELEASE):
+            t = self.mission_time_s(t_vehicle_s)
+            if ok:
+                self._ack[action] = t
+            elif self.phase in (Phase.GRAB, Phase.RELEASE) and not self.finished:
+                self.outcome = self.outcome or "aborted"
+                self._enter(Phase.HOVER_AFTER, t, t_vehicle_s, f"{action.value} refused: {detail}")
+        return out
+
+    @property
+    def release_at_s(self) -> float:
+        """Mission time the release was sent (NaN before)."""
+        return self.times["release"]
+
+    @property
+    def land_at_s(self) -> float:
+        """Mission time the descent started (NaN before)."""
+        return self.times["land"]
+
+    def final_outcome(self, crashed: bool) -> str:
+        """The flight's outcome (one of :data:`OUTCOMES`) once it is over."""
+        if crashed:
+            return "crashed"
+        if self.outcome in ("refused", "snag", "missed"):
+            return self.outcome
+        if self.outcome == "delivered" and self.phase is Phase.DONE:
+            return "delivered"
+        return "aborted"

@@ -1,0 +1,110 @@
+"""The pickup mission's state machine on synthetic telemetry: grab waiting, lift, touchdown, refusal."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from companion.mission import Action, MissionConfig, Phase
+from companion.pickup import PickupConfig, PickupMission
+
+DT = 0.01
+
+
+class Run:
+    """Steps a PickupMission as the flight loop does: the vehicle follows the reference exactly and
+    sends ``thrust(t, phase)``; actions are acknowledged ``ack_after_s`` after they start."""
+
+    def __init__(self, pickup: PickupConfig | None = None, *, ack_after_s: float = 0.0, thrust=None) -> None:
+        self.m = PickupMission(MissionConfig(), pickup or PickupConfig())
+        self.t = 0.0
+        self.ack_after_s = ack_after_s
+        self.thrust = thrust or (lambda t, phase: 0.5)
+        self.pending: list[tuple[float, Action]] = []
+        self.started: list[tuple[float, Action]] = []
+        self.armed, self.offboard = False, False
+
+    def _start(self, actions, now):
+        for a in actions:
+            self.started.append((self.m.mission_time_s(now), a))
+            if a is Action.CAPTURE:
+                self.m.plan_done(now)
+                continue
+            self.pending.append((now + (self.ack_after_s if a in (Action.GRAB, Action.RELEASE) else 0.0), a))
+
+    def until(self, stop, limit_s: float = 60.0) -> None:
+        m = self.m
+        while not stop(self) and self.t < limit_s:
+            now = self.t
+            for due, a in [p for p in self.pending if p[0] <= now]:
+                self.pending.remove((due, a))
+                if a is Action.ARM:
+                    self.armed = True
+                if a is Action.START_OFFBOARD:
+                    self.offboard = True
+                if a is Action.DISARM:
+                    self.armed = False
+                self._start(m.action_done(a, True, now), now)
+            pos = m.reference(now).pos_m if m.t0_vehicle_s is not None else (0.0, 0.0, 0.0)
+            self._start(m.step(now, pos, armed=self.armed, offboard=self.offboard,
+                               on_ground=m.phase is Phase.DISARM), now)
+            if m.flying:
+                m.observe_control(now, self.thrust(m.mission_time_s(now), m.phase), True)
+            self.t = round(self.t + DT, 9)
+
+
+def test_grab_waits_for_the_final_ack_and_the_jaws_then_pulls_and_lifts():
+    # GIVEN PX4-style acks 1.0 s after the grab and jaws counted closed after 0.8 s
+    run = Run(PickupConfig(jaw_close_s=0.8, pull_s=0.5), ack_after_s=1.0)
+    run.until(lambda r: r.m.phase is Phase.PULL)
+    m = run.m
+    # THEN the pull starts with the ack (1.0 s after the grab), not with the jaws' 0.8 s
+    assert m.times["pull"] - m.times["grab"] == pytest.approx(1.0, abs=2 * DT)
+    run.until(lambda r: r.m.phase is Phase.LIFT)
+    assert m.times["lift"] - m.times["pull"] == pytest.approx(0.5, abs=2 * DT)
+    # AND the lift rises lift_height_m on a min-jerk profile of 1.875 h / v
+    t0 = run.t
+    run.until(lambda r: r.t >= t0 + m.pickup.lift_duration_s / 2)
+    assert m.reference(run.t).pos_m[2] == pytest.approx(1.25, abs=0.01)
+    assert m.reference(run.t).vel_m_s[2] == pytest.approx(0.5, abs=0.01)
+
+
+def test_set_down_detects_touchdown_from_the_thrust_and_delivers():
+    # GIVEN a carried box whose weight the thrust shows until the descent reaches the drop shelf
+    def thrust(t, phase):
+        if phase is Phase.PLACE and run.m.reference(run.t).pos_m[2] < 1.0:
+            return 0.5  # the shelf carries the box: the vehicle's own hover thrust
+        return 0.7 if run.m.times["lift"] < t else 0.5
+
+    run = Run(thrust=thrust)
+    run.until(lambda r: r.m.finished)
+    m = run.m
+    # THEN touchdown came from the thrust, 0.5 s after it fell under 0.9 of the hover's, then the
+    # release, the climb, the landing: delivered
+    assert m.touchdown_how == "touchdown (thrust)"
+    assert m.final_outcome(crashed=False) == "delivered"
+    assert [a for _, a in run.started].count(Action.RELEASE) == 1
+    assert m.times["climb"] > m.times["release"] > m.times["place"]
+
+
+def test_a_box_too_heavy_for_the_margin_is_refused_before_the_grab():
+    # GIVEN a 1.2 kg vehicle hovering at 0.5 and a predicted 1.3 kg box (hover 1.04 > 0.9)
+    run = Run()
+    run.m.set_prediction(1.3)
+    run.until(lambda r: r.m.finished)
+    # THEN no grab is sent and the outcome is refused
+    assert Action.GRAB not in [a for _, a in run.started]
+    assert run.m.final_outcome(crashed=False) == "refused"
+
+
+def test_a_lift_held_at_the_thrust_limit_is_a_snag_and_releases():
+    # GIVEN a lift whose thrust sits at full from the pull on (the box will not come)
+    run = Run(thrust=lambda t, phase: 1.0 if phase in (Phase.PULL, Phase.LIFT) else 0.5)
+    run.until(lambda r: r.m.finished)
+    m = run.m
+    # THEN the stall releases within the pull, the drone climbs away and lands: snag
+    assert m.final_outcome(crashed=False) == "snag"
+    assert m.times["release"] - m.times["pull"] == pytest.approx(0.3, abs=3 * DT)
+    assert not math.isnan(m.times["climb"])
+    assert any("snag: thrust" in text for _, text in m.events)
