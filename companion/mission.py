@@ -277,7 +277,7 @@ class DeliveryMission:
             if ph is Phase.START_OFFBOARD and t_vehicle_s - self._armed_at_s >= cfg.offboard_prestream_s:
                 actions += self._issue(Action.START_OFFBOARD)
         elif ph in FLYING:
-            t = t_vehicle_s - (self.t0_vehicle_s or t_vehicle_s)
+            t = t_vehicle_s - (self.t0_vehicle_s if self.t0_vehicle_s is not None else t_vehicle_s)
             if not offboard:
                 self._go(Phase.HANDED_BACK, t_vehicle_s, "autopilot left OFFBOARD (failsafe or pilot)")
                 return actions

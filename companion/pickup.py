@@ -5,7 +5,9 @@ vehicle time, like :class:`companion.mission.DeliveryMission`, whose arming, tak
 landing and abort paths it keeps). After the plan (PLAN_READY), hovering at the pick height
 above the box::
 
-    HOVER -> GRAB (grab sent at grasp_at_s; waits for the final ack and jaw_close_s)
+    HOVER -> GRAB (grab sent at grasp_at_s once the height is within approach_tol_m of the pick
+                   height for approach_hold_s, or after approach_timeout_s; then waits for the
+                   final ack and jaw_close_s)
           -> PULL (pull_s at the pick height: the link takes the load while the shelf holds the rest)
           -> LIFT (min-jerk rise of lift_height_m at a peak lift_speed_m_s, then settle)
           -> CARRY (min-jerk transit to the drop point at the carry height, then carry_hold_s)
@@ -85,6 +87,10 @@ class PickupConfig:
     pull_s : float
         Hover at the pick height between the jaws counted closed and the lift. Default 0.5,
         range [0, 10], s.
+    approach_tol_m, approach_hold_s, approach_timeout_s : float
+        The grab waits for the height to stay within ``approach_tol_m`` of the pick height for
+        ``approach_hold_s`` (the jaws reach a few centimetres), at most ``approach_timeout_s`` after
+        the grasp time. Defaults 0.02 m, 0.5 s, 10 s; ranges (0, 1] m, [0, 10] s, [0, 120] s.
     jaw_close_s, jaw_open_s : float
         Wait after the grab / release command before the jaws count as closed / open (besides
         the final ack). Defaults 0.8 and 0.5 (the slowest jaws of the worlds), range [0, 10], s.
@@ -132,7 +138,7 @@ class PickupConfig:
         A pull or lift with the thrust at or above this for ``stall_hold_s`` stalled. Defaults
         0.97 and 0.3 s; ranges (0, 1] and (0, 10] s.
     stall_error_m : float
-        A pull or lift with the height this far under the reference stalled. Default 0.15,
+        A pull or lift with the height this far under the reference stalled. Default 0.3,
         range (0, 2], m.
     missed_load_fraction : float
         A settled lift carrying less than this fraction of the expected weight missed the box.
@@ -142,6 +148,9 @@ class PickupConfig:
     lift_height_m: float = param(0.5, "m", 0.0, 3.0, lo_open=True)
     lift_speed_m_s: float = param(0.5, "m/s", 0.0, 3.0, lo_open=True)
     pull_s: float = param(0.5, "s", 0.0, 10.0)
+    approach_tol_m: float = param(0.02, "m", 0.0, 1.0, lo_open=True)
+    approach_hold_s: float = param(0.5, "s", 0.0, 10.0)
+    approach_timeout_s: float = param(10.0, "s", 0.0, 120.0)
     jaw_close_s: float = param(0.8, "s", 0.0, 10.0)
     jaw_open_s: float = param(0.5, "s", 0.0, 10.0)
     settle_tol_m: float = param(0.02, "m", 0.0, 1.0, lo_open=True)
@@ -167,7 +176,7 @@ class PickupConfig:
     min_thrust_margin: float = param(0.1, "1", 0.0, 1.0, hi_open=True)
     stall_thrust_norm: float = param(0.97, "1", 0.0, 1.0, lo_open=True)
     stall_hold_s: float = param(0.3, "s", 0.0, 10.0, lo_open=True)
-    stall_error_m: float = param(0.15, "m", 0.0, 2.0, lo_open=True)
+    stall_error_m: float = param(0.3, "m", 0.0, 2.0, lo_open=True)
     missed_load_fraction: float = param(0.3, "1", 0.0, 1.0)
 
     def __post_init__(self) -> None:
@@ -218,6 +227,7 @@ class PickupMission(DeliveryMission):
         self._low_thrust_since: float | None = None
         self._high_thrust_since: float | None = None
         self._settled_since: float | None = None
+        self._approach_since: float | None = None
         self._load_cell_kg: float | None = None
         self._place_floor_m = -math.inf   # the set-down's reference stops here (m, up)
         #: Mission times of the pickup's events (s; NaN until they happen).
@@ -334,6 +344,14 @@ class PickupMission(DeliveryMission):
         actions: list[Action] = []
         ph = self.phase
         if ph is Phase.HOVER and self.plan_ready_s is not None and t >= self.grasp_at_s:
+            near = abs(pos_enu_m[2] - self.pick_height_m) < p.approach_tol_m
+            self._approach_since = (self._approach_since if self._approach_since is not None else t) if near else None
+            steady = self._approach_since is not None and t - self._approach_since >= p.approach_hold_s
+            if not steady and t < self.grasp_at_s + p.approach_timeout_s:
+                return actions
+            if not steady:
+                self.events.append((t_vehicle_s, f"grab after {p.approach_timeout_s:g} s without holding the pick "
+                                                 f"height within {p.approach_tol_m * 100:g} cm"))
             self._hover_before_grab = self._mean_thrust(t, 1.0)
             need = self.hover_with_box_norm(self.expected_mass_kg)
             if need > 1.0 - p.min_thrust_margin:

@@ -195,6 +195,8 @@ class PickupTruth:
     link_tension_n, support_n, snag_n : float
         Link tension (positive: pulling the vehicle down), support and snag forces on the box.
     snag_broken : bool
+    grasped : bool
+        The jaws took the box when they last closed (it was within reach and the grasp not missed).
     lift_off_s : float
         When the box left the surface it rested on, hanging on the link.
     touchdown_s, touchdown_speed_m_s, touchdown_surface_m : float
@@ -208,6 +210,7 @@ class PickupTruth:
     support_n: float
     snag_n: float
     snag_broken: bool
+    grasped: bool
     lift_off_s: float
     touchdown_s: float
     touchdown_speed_m_s: float
@@ -283,6 +286,7 @@ def pickup_step(t, dt, x, g, pay, box):
     # the jaws close: take the box if it is within reach
     if box[BX_TRIED] == 0.0 and t >= pay[PK_T_CLOSE] and t < pay[PK_T_OPEN]:
         box[BX_TRIED] = 1.0
+        box[BX_L0] = 0.0
         sep = box[pl.BX_Z] - z_v
         near = abs(box[BX_N] - x[6]) <= pay[PK_HALF] and abs(box[BX_E] - x[8]) <= pay[PK_HALF]
         if pay[PK_MISSED] == 0.0 and near and abs(sep - pay[PK_OFFSET]) <= pay[PK_REACH]:
@@ -346,5 +350,5 @@ def truth_of(box: np.ndarray) -> PickupTruth:
     return PickupTruth(
         box_pos_d_m=float(box[pl.BX_Z]), box_vel_d_m_s=float(box[pl.BX_VZ]), linked=bool(box[BX_LINK]),
         link_tension_n=float(box[pl.BX_T]), support_n=float(box[pl.BX_SUPPORT]), snag_n=float(box[BX_SNAG]),
-        snag_broken=bool(box[BX_BROKEN]), lift_off_s=float(box[BX_LIFTOFF_T]), touchdown_s=float(box[BX_TOUCH_T]),
+        snag_broken=bool(box[BX_BROKEN]), grasped=bool(box[BX_L0] != 0.0), lift_off_s=float(box[BX_LIFTOFF_T]), touchdown_s=float(box[BX_TOUCH_T]),
         touchdown_speed_m_s=float(box[BX_TOUCH_V]), touchdown_surface_m=float(box[BX_TOUCH_UP]))

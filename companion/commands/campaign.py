@@ -34,8 +34,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--modes", default="cdob,idob", help="comma-separated modes, e.g. "
                    "cdob,idob,idob-scheduled,idob-causal,idob-lstm (default cdob,idob)")
     p.add_argument("--world", type=Path, default=None, metavar="FILE",
-                   help="world distribution TOML, or a shipped world: warehouse (the default) or matched "
-                        "(the world the companion's models assume)")
+                   help="world distribution TOML, or a shipped world: warehouse (the default), matched "
+                        "(the world the companion's models assume), pickup (the box on its shelf, taken by the "
+                        "drone's pull; lab/pickup.py) or heavy (pickup on an airframe with 10-25 %% thrust margin)")
+    p.add_argument("--lift-speeds", default="0.5", metavar="V,V,...",
+                   help="pickup worlds: fly every mode at each of these peak lift speeds, m/s (e.g. 0.25,0.5,1.0); "
+                        "writes the pareto table and figure")
     p.add_argument("--workers", type=int, default=None, help="parallel workers (default: one per core)")
     p.add_argument("--engine", choices=("local", "ray"), default="local", help="local process pool or Ray")
     p.add_argument("--ray-address", default=None, metavar="ADDR", help="join this Ray cluster (default: local Ray)")
@@ -78,6 +82,12 @@ def run(args: argparse.Namespace) -> int:
 
             start_worker_server()  # the workers' code loads while this process imports and sets up
         from lab.campaign import CampaignSettings, run_campaign
+        from lab.pickup import is_pickup_world
+        from lab.world import resolve_world
+
+        world_path = resolve_world(args.world)
+        if is_pickup_world(world_path):
+            return _run_pickup(args, world_path)
 
         pipeline = None
         if args.config is not None:
@@ -113,3 +123,28 @@ def run(args: argparse.Namespace) -> int:
     print(f"{len(doc['flights'])} flights in {doc['elapsed_s']:.1f} s ({doc['flights_per_s']:.1f} flights/s); "
           f"wrote {args.out / 'campaign.json'} and {args.out / 'report.md'}")
     return 0 if not doc["settings"]["interrupted"] else 130
+
+
+def _run_pickup(args: argparse.Namespace, world_path: Path) -> int:
+    """``companion campaign`` over a pickup world (lab.pickup_campaign)."""
+    from lab.pickup_campaign import run_pickup_campaign
+
+    try:
+        speeds = tuple(float(v) for v in args.lift_speeds.split(",") if v.strip())
+    except ValueError:
+        raise ValueError(f"--lift-speeds: expected comma-separated numbers, got {args.lift_speeds!r}") from None
+    modes = tuple(m.strip() for m in args.modes.split(",") if m.strip())
+    doc = run_pickup_campaign(out_dir=args.out, world_path=world_path, n=args.n, seed=args.seed, modes=modes,
+                              lift_speeds=speeds, workers=args.workers, weights=args.weights,
+                              figures=not args.no_figures, plan_cache=not args.no_plan_cache,
+                              plan_cache_dir=args.plan_cache)
+    for key, s in doc["summary"].items():
+        o = s["outcomes"]
+        tp, bi = s["total_peak_pickup_m"], s["box_induced_peak_m"]
+        print(f"{key:14s} n={s['n']:3d} delivered={o['delivered']['k']} snag={o['snag']['k']} missed={o['missed']['k']} "
+              f"refused={o['refused']['k']} crashed={o['crashed']['k']} aborted={o['aborted']['k']} "
+              f"total pickup peak median={1000 * (tp['median'] or 0):.1f} mm p90={1000 * (tp['p90'] or 0):.1f} mm "
+              f"box-induced median={1000 * (bi['median'] or 0):.1f} mm "
+              f"pickup time median={s['pickup_duration_s']['median'] or float('nan'):.2f} s")
+    print(f"wrote {args.out / 'campaign.json'} and {args.out / 'report.md'}")
+    return 0

@@ -1,0 +1,187 @@
+"""Pickup campaigns: every mode picks up, carries and delivers the box in many seeded pickup worlds.
+
+``companion campaign --world pickup`` (or ``heavy``, or any world file with ``scenario =
+"pickup"``): for each sample a world is drawn (:func:`lab.pickup.sample_pickup_world`), the box's
+photo is rendered and classified and the image modes' plans made as in :mod:`lab.campaign`, and
+every mode flies the pickup in-process (:func:`lab.pickup.fly_pickup`) at each lift speed, plus
+each feedback loop's run with an empty gripper (the same world, the jaws closing on nothing; the
+same mission, so the same references up to the lift's settling) for the box-induced peak. ``idob``
+flies its robust feed-forward on the grab command's clock (its behaviour in the paper's
+scenario); no mode supplies a pull plan yet.
+
+Writes ``campaign.json`` (settings, flights, summary per mode and lift speed, ``pareto``) and
+``report.md`` (tables and figures, :mod:`lab.pickup_report`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from pathlib import Path
+import numpy as np
+
+from companion.pickup import OUTCOMES
+from lab.pickup import box_induced_peak_m, fly_pickup, load_pickup_world, sample_pickup_world, stub_params_for_pickup
+
+__all__ = ["run_pickup_campaign", "summarise_pickup", "wilson_interval"]
+
+_LOG = logging.getLogger(__name__)
+
+#: Flight keys copied into campaign.json.
+FLIGHT_KEYS = ("scenario", "outcome", "lift_speed_m_s", "pickup_duration_s", "total_peak_pickup_m",
+               "total_peak_place_m", "saturated_s", "thrust_noise_pct", "crashed", "min_z_m", "reason",
+               "touchdown_detected", "grab_mission_s", "lift_mission_s", "release_mission_s")
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial rate k / n (NaN, NaN for n = 0)."""
+    if n == 0:
+        return math.nan, math.nan
+    p = k / n
+    d = 1.0 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def fly_pickup_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plans: dict,
+                      lift_speeds: tuple[float, ...], predicted_box_mass_kg: float | None = None) -> dict:
+    """Every mode at every lift speed in one world, and each feedback loop's empty-gripper run (a task).
+
+    ``predicted_box_mass_kg`` (the photo's class) is given to every mode's mission: its refusal and
+    missed-grasp rules use it (the photo is taken whatever the mode; only the image modes fly a plan).
+    """
+    from companion.control.pipeline import config_for_mode
+    from companion.pickup import PickupConfig
+    from lab.campaign import IMAGE_MODES, ROBUST_MODES, feedback_mode
+
+    logging.getLogger("companion.control.robust").setLevel(logging.ERROR)
+    flights = []
+    box_params = stub_params_for_pickup(world)
+    empty_params = stub_params_for_pickup(world, empty=True)
+    for speed in lift_speeds:
+        pickup = PickupConfig(lift_speed_m_s=speed, delivery=world["delivery"], missed_load_fraction=0.3)
+        empty = PickupConfig(lift_speed_m_s=speed, delivery=world["delivery"], missed_load_fraction=0.0)
+        nobox = {}
+        for fb in sorted({feedback_mode(m) for m in modes}):
+            _, nobox[fb], _ = fly_pickup(config_for_mode(fb), empty_params, seed, pickup=empty,
+                                         gripper_ack=world["gripper_ack"], predicted_box_mass_kg=predicted_box_mass_kg)
+        for mode in modes:
+            cfg = config_for_mode(feedback_mode(mode))
+            ff = None
+            shipped = plans.get(mode)
+            if mode in IMAGE_MODES and shipped is not None:
+                ff = shipped.feedforward
+                if mode in ROBUST_MODES:
+                    from companion.idob import robust_feedforward
+
+                    ff = robust_feedforward(ff, cfg, kernels=shipped.kernels)
+            metrics, rec, truth = fly_pickup(cfg, box_params, seed, pickup=pickup, feedforward=ff,
+                                             gripper_ack=world["gripper_ack"],
+                                             predicted_box_mass_kg=predicted_box_mass_kg)
+            f = {"mode": mode, "sample": sample, "seed": seed, "world": world, "feedforward": ff is not None,
+                 **{k: metrics.get(k) for k in FLIGHT_KEYS}, **truth}
+            f["box_induced_peak_m"] = box_induced_peak_m(rec, nobox[feedback_mode(mode)], metrics,
+                                                         pickup.lift_duration_s)
+            grab = metrics.get("grab_mission_s", math.nan)
+            f["lift_off_mission_s"] = truth["lift_off_mission_s"]
+            f["lift_off_after_grab_s"] = truth["lift_off_mission_s"] - grab
+            if sample == 0:  # the report's figures: the first world's signals
+                f["signals"] = {k: rec[k].tolist() for k in ("t_mission_s", "ref_z_m", "z_m", "thrust_norm")}
+                f["signals"]["phase"] = rec.phase
+            flights.append(f)
+    return {"sample": sample, "flights": flights}
+
+
+def _stats(v: list[float]) -> dict:
+    a = np.asarray([x for x in v if x is not None and math.isfinite(x)], dtype=float)
+    if not a.size:
+        return {"n": 0, "median": None, "p90": None, "mean": None}
+    return {"n": int(a.size), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
+            "mean": float(np.mean(a))}
+
+
+def summarise_pickup(flights: list[dict]) -> dict:
+    """Per mode and lift speed: outcome rates with 95 % intervals, and the figures' distributions."""
+    out: dict[str, dict] = {}
+    for f in flights:
+        out.setdefault(f"{f['mode']}@{f['lift_speed_m_s']:g}", []).append(f)
+    summary = {}
+    for key, fs in out.items():
+        n = len(fs)
+        rates = {}
+        for o in OUTCOMES:
+            k = sum(1 for f in fs if f["outcome"] == o)
+            lo, hi = wilson_interval(k, n)
+            rates[o] = {"k": k, "rate": k / n, "ci95": [lo, hi]}
+        ok = [f for f in fs if f["outcome"] not in ("missed", "snag", "refused")]
+        summary[key] = {
+            "mode": fs[0]["mode"], "lift_speed_m_s": fs[0]["lift_speed_m_s"], "n": n, "outcomes": rates,
+            **{m: _stats([f[m] for f in fs]) for m in ("total_peak_pickup_m", "total_peak_place_m",
+                                                          "box_induced_peak_m", "pickup_duration_s", "saturated_s",
+                                                          "box_touchdown_speed_m_s", "thrust_noise_pct",
+                                                          "lift_off_after_grab_s")},
+            "lift_off_missing": sum(1 for f in ok if not math.isfinite(f["lift_off_mission_s"])),
+        }
+    return summary
+
+
+def pareto_rows(summary: dict) -> list[dict]:
+    """The ``pareto`` table: per mode and lift speed, the total pickup peak against the pickup time."""
+    rows = []
+    for s in summary.values():
+        rows.append({"mode": s["mode"], "lift_speed_m_s": s["lift_speed_m_s"],
+                     "total_peak_pickup_m_median": s["total_peak_pickup_m"]["median"],
+                     "total_peak_pickup_m_p90": s["total_peak_pickup_m"]["p90"],
+                     "pickup_duration_s_median": s["pickup_duration_s"]["median"],
+                     "crash_rate": s["outcomes"]["crashed"]["rate"], "snag_rate": s["outcomes"]["snag"]["rate"]})
+    return sorted(rows, key=lambda r: (r["mode"], r["lift_speed_m_s"]))
+
+
+def run_pickup_campaign(*, out_dir: Path, world_path: Path, n: int, seed: int, modes: tuple[str, ...],
+                        lift_speeds: tuple[float, ...] = (0.5,), workers: int | None = None, weights: Path | None = None,
+                        figures: bool = True, plan_cache: bool = True, plan_cache_dir: Path | None = None) -> dict:
+    """Run a pickup campaign (module docstring); returns the campaign.json document."""
+    from lab.campaign import CampaignSettings, _clean, _Perception, flight_seed
+    from lab.engines import make_engine
+    from lab.pickup_report import write_pickup_report
+    from lab.world import CLASS_MASS_STEP_KG, sample_world
+
+    dist = load_pickup_world(world_path)
+    if not all(math.isfinite(v) and 0.0 < v <= 3.0 for v in lift_speeds):
+        raise ValueError(f"--lift-speeds must be in (0, 3] m/s, got {lift_speeds}")
+    t0 = time.perf_counter()
+    # every sample's photo is classified (the mission's safety rules use the predicted mass); plans
+    # are made for the image modes only
+    perception = _Perception(CampaignSettings(out_dir=out_dir, n=n, seed=seed, modes=modes, weights=weights,
+                                              plan_cache=plan_cache, plan_cache_dir=plan_cache_dir))
+    args, perceived = [], {}
+    for i in range(n):
+        w = sample_pickup_world(dist, seed, i)
+        ws = dataclasses.replace(sample_world({}, 0, 0), box_class=w["box_class"])
+        perceived[i], plans = perception.perceive(seed, i, ws)
+        mass = None if perceived[i]["fallback"] else CLASS_MASS_STEP_KG * perceived[i]["predicted_class"]
+        args.append((i, w, flight_seed(seed, i), modes, plans, tuple(lift_speeds), mass))
+    engine = make_engine("local", workers)
+    flights = []
+    try:
+        for _, result in engine.run_tasks(fly_pickup_sample, args):
+            for f in result["flights"]:
+                f["perception"] = perceived.get(f["sample"])
+                flights.append(f)
+    finally:
+        engine.shutdown()
+    flights.sort(key=lambda f: (f["sample"], f["mode"], f["lift_speed_m_s"]))
+    summary = summarise_pickup(flights)
+    doc = {"scenario": "pickup", "settings": {"world": str(world_path), "n": n, "seed": seed, "modes": list(modes),
+                                              "lift_speeds_m_s": list(lift_speeds)},
+           "wall_s": time.perf_counter() - t0, "summary": summary, "pareto": pareto_rows(summary),
+           "flights": [{k: v for k, v in f.items() if k != "signals"} for f in flights]}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "campaign.json").write_text(json.dumps(_clean(doc), indent=1))
+    write_pickup_report(doc, [f for f in flights if "signals" in f], out_dir, figures=figures)
+    return doc
+
