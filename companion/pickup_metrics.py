@@ -52,8 +52,7 @@ def saturated_s(t_s: np.ndarray, thrust_norm: np.ndarray, lo_s: float, hi_s: flo
                 max_norm: float, sample_time_s: float) -> float:
     """Time at the thrust limits (within 1e-6 of ``min_norm`` or ``max_norm``) over [lo_s, hi_s], s."""
     t, th = np.asarray(t_s, float), np.asarray(thrust_norm, float)
-    hi = hi_s if math.isfinite(hi_s) else (float(np.nanmax(t)) if t.size else lo_s)
-    sel = (t >= lo_s) & (t <= hi) & np.isfinite(th)
+    sel = (t >= lo_s) & (t <= hi_s) & np.isfinite(th)
     at = (th[sel] >= max_norm - 1e-6) | (th[sel] <= min_norm + 1e-6)
     return float(np.count_nonzero(at)) * sample_time_s
 
@@ -63,11 +62,12 @@ def pickup_flight_metrics(rec, times: dict, *, lift_speed_m_s: float, lift_durat
                           settle_tol_m: float = 0.02, settle_s: float = 0.5) -> dict:
     """The pickup's metrics of one flight (the companion's side).
 
-    Keys: ``scenario`` ("pickup"), ``lift_speed_m_s``, ``pickup_duration_s``,
+    Keys: ``scenario`` ("pickup"), ``lift_speed_m_s``, ``pickup_duration_s`` (NaN unless the mission
+    went on to carry the box),
     ``total_peak_pickup_m`` (peak |e_z| from the grab to ``PICKUP_WINDOW_S`` after the lift's
     end), ``total_peak_place_m`` (from the start of the set-down's descent, or the drop's release,
-    to ``PICKUP_WINDOW_S`` after the release), ``saturated_s`` (time at the thrust limits from the
-    grab to the landing) and the mission's event times (``*_mission_s``).
+    to ``PICKUP_WINDOW_S`` after the release), ``saturated_s`` and ``saturated_place_s`` (time at
+    the thrust limits over the same two windows) and the mission's event times (``*_mission_s``).
     """
     t = rec["t_mission_s"] if len(rec) else np.zeros(0)
     e = rec["e_z_m"] if len(rec) else np.zeros(0)
@@ -79,13 +79,16 @@ def pickup_flight_metrics(rec, times: dict, *, lift_speed_m_s: float, lift_durat
     out = {
         "scenario": "pickup",
         "lift_speed_m_s": float(lift_speed_m_s),
-        "pickup_duration_s": pickup_duration_s(t, e, grab, lift_end, tol_m=settle_tol_m, hold_s=settle_s),
+        # only a lift the mission carried on from (not a snag, a miss or a refusal)
+        "pickup_duration_s": pickup_duration_s(t, e, grab, lift_end, tol_m=settle_tol_m, hold_s=settle_s)
+        if math.isfinite(times.get("carry", math.nan)) else math.nan,
         "total_peak_pickup_m": phase_peak_m(t, e, grab, lift_end + PICKUP_WINDOW_S),
         "total_peak_place_m": phase_peak_m(t, e, place_start, release + PICKUP_WINDOW_S),
-        "saturated_s": saturated_s(t, th, grab if math.isfinite(grab) else 0.0, times.get("land", math.nan),
-                                   min_norm=min_norm, max_norm=max_norm, sample_time_s=sample_time_s)
-        if len(rec) else math.nan,
     }
+    for key, lo, hi in (("saturated_s", grab, lift_end + PICKUP_WINDOW_S),
+                        ("saturated_place_s", place_start, release + PICKUP_WINDOW_S)):
+        out[key] = (saturated_s(t, th, lo, hi, min_norm=min_norm, max_norm=max_norm, sample_time_s=sample_time_s)
+                    if math.isfinite(lo) and math.isfinite(hi) else math.nan)
     for name, value in times.items():
         out[f"{name}_mission_s"] = value
     return out

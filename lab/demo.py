@@ -52,8 +52,13 @@ class DemoSettings:
     figures: bool = True
     progress: Callable[[str], None] | None = None
     signing_key_file: Path | None = None
+    #: ``paper`` (the paper's clock-driven runs), ``pickup`` (the pickup runs of
+    #: :mod:`lab.pickup_demo`, in ``out_dir/pickup``) or ``both``.
+    scenario: str = "paper"
 
     def __post_init__(self) -> None:
+        if self.scenario not in ("paper", "pickup", "both"):
+            raise ValueError(f"scenario must be paper, pickup or both, got {self.scenario!r}")
         bad = [m for m in self.modes if m not in DEMO_MODES]
         if bad:
             raise ValueError(f"unknown mode(s) {', '.join(bad)}; choose from {', '.join(DEMO_MODES)}")
@@ -193,6 +198,46 @@ def _fmt(v: Any, digits: int = 4) -> str:
 def run_demo(settings: DemoSettings) -> dict:
     """Fly every run, write the report, metrics and figures; returns a summary dict."""
     t0 = time.perf_counter()
+    if settings.scenario == "pickup":
+        part = _pickup_part(settings)
+        return {"table": part["table"], "metrics": {"pickup": part["rows"]}, "ok": part["ok"], "t0": t0}
+    summary = _run_paper(settings, t0)
+    if settings.scenario == "both":
+        part = _pickup_part(settings)
+        summary["table"] += "\n\npickup (" + str(settings.out_dir / "pickup" / "report.md") + "):\n" + part["table"]
+        summary["ok"] = summary["ok"] and part["ok"]
+    return summary
+
+
+def _pickup_part(settings: DemoSettings) -> dict:
+    """The pickup runs (:mod:`lab.pickup_demo`) in ``out_dir/pickup``."""
+    from lab.pickup_demo import run_pickup_demo
+
+    out = settings.out_dir / "pickup"
+    hook = None
+    if "idob" in settings.modes:
+        import cv2
+
+        from models.training.boxes import render_box
+
+        out.mkdir(parents=True, exist_ok=True)
+        photo = out / "box.png"
+        if not cv2.imwrite(str(photo), render_box(true_class(0.5), seed=int(settings.seeds[0]) + 1000)):
+            raise RuntimeError(f"could not write {photo}")
+        _progress(settings, "pickup: predicting the box and synthesising the learning filter")
+        base = FlightOptions()
+        carry_s = base.mission.release_time_s - base.mission.grasp_time_s
+        plans = _plan_cache(photo, settings, config_for_mode("idob"), carry_s, {(None, settings.filter_kind)})
+
+        def hook(mode: str, seed: int):
+            return plans(None, settings.filter_kind, DemoRun(f"{mode}-pickup-seed{seed}", mode, seed, True))
+    _progress(settings, "pickup runs")
+    return run_pickup_demo(out, settings.seeds, settings.modes, hook_for=hook, jobs=settings.jobs,
+                           figures=settings.figures)
+
+
+def _run_paper(settings: DemoSettings, t0: float) -> dict:
+    """The paper's runs (every mode with a box and each feedback loop's no-box run)."""
     out = settings.out_dir
     out.mkdir(parents=True, exist_ok=True)
     k_true = true_class(settings.box_mass_kg)

@@ -32,8 +32,8 @@ _LOG = logging.getLogger(__name__)
 
 #: Flight keys copied into campaign.json.
 FLIGHT_KEYS = ("scenario", "outcome", "lift_speed_m_s", "pickup_duration_s", "total_peak_pickup_m",
-               "total_peak_place_m", "saturated_s", "thrust_noise_pct", "crashed", "min_z_m", "reason",
-               "touchdown_detected", "grab_mission_s", "lift_mission_s", "release_mission_s")
+               "total_peak_place_m", "saturated_s", "saturated_place_s", "thrust_noise_pct", "crashed", "min_z_m",
+               "reason", "touchdown_detected", "grab_mission_s", "lift_mission_s", "release_mission_s")
 
 
 def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:

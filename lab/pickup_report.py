@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-__all__ = ["write_pickup_report"]
+__all__ = ["pickup_figure", "write_pickup_report"]
 
 _SHADE = {"grab": "#dddddd", "pull": "#f4d8a8", "lift": "#cfe3f7", "carry": "#e4f2d9", "place": "#f2d9e4",
           "release": "#eeeeaa", "climb": "#e0e0f4"}
@@ -52,7 +52,9 @@ def _tables(doc: dict) -> str:
     return "\n".join(lines)
 
 
-def _pickup_figure(flights: list[dict], out: Path) -> Path:
+def pickup_figure(flights: list[dict], out: Path, *, estimated: bool = False) -> Path:
+    """Height and thrust against time over the pickup, one column per flight (phases shaded, the box's
+    lift-off dashed); ``estimated``: the heights are the companion's estimates, not the truth."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -84,15 +86,20 @@ def _pickup_figure(flights: list[dict], out: Path) -> Path:
             if lift_off is not None and math.isfinite(lift_off):
                 ax.axvline(lift_off, color="k", ls="--", lw=1)
         ax_z.plot(t[sel], np.asarray(s["ref_z_m"])[sel], "k:", lw=1, label="reference")
-        ax_z.plot(t[sel], np.asarray(s["z_m"])[sel], "C0", lw=1.2, label="height (truth)")
+        ax_z.plot(t[sel], np.asarray(s["z_m"])[sel], "C0", lw=1.2,
+                  label="height (estimate)" if estimated else "height (truth)")
         ax_th.plot(t[sel], np.asarray(s["thrust_norm"])[sel], "C3", lw=1)
         ax_z.set_title(f"{f['mode']}: {f['outcome']}, peak {_mm(f['total_peak_pickup_m'])} mm")
         ax_th.set_xlabel("mission time [s]")
         if j == 0:
+            from matplotlib.patches import Patch
+
             ax_z.set_ylabel("height [m]")
             ax_th.set_ylabel("thrust [0..1]")
             ax_z.legend(loc="upper left", fontsize=8)
-    fig.suptitle(f"pickup of sample 0 at {speed:g} m/s (shaded: grab, pull, lift, carry; dashed: the box lifts off)")
+            ax_th.legend(handles=[Patch(color=c, label=p) for p, c in _SHADE.items()], loc="upper left", fontsize=7,
+                         ncol=2)
+    fig.suptitle(f"the pickup at {speed:g} m/s, one flight per mode (phases shaded; dashed: the box lifts off the shelf)")
     fig.tight_layout()
     path = out / "fig_pickup.png"
     fig.savefig(path, dpi=110)
@@ -136,7 +143,7 @@ def write_pickup_report(doc: dict, first: list[dict], out: Path, *, figures: boo
              "", _tables(doc)]
     if figures:
         if first:
-            parts += ["", f"![pickup]({_pickup_figure(first, out).name})"]
+            parts += ["", f"![pickup]({pickup_figure(first, out).name})"]
         parts += ["", f"![pareto]({_pareto_figure(doc, out).name})"]
     path = out / "report.md"
     path.write_text("\n".join(parts) + "\n")

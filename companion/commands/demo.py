@@ -46,6 +46,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--modes", default=",".join(DEMO_MODES), metavar="LIST",
                    help=f"comma-separated runs per seed, from: {', '.join(DEMO_MODES)} (default all)")
     p.add_argument("--jobs", type=int, default=2, help="flights flown at once (default 2)")
+    p.add_argument("--scenario", choices=("paper", "pickup", "both"), default="paper",
+                   help="paper: the paper's clock-driven grasp and release (default); pickup: the box taken off its "
+                        "shelf by each mode's own pull, carried and set down (cdob, hte, indi, idob of --modes; "
+                        "DIR/pickup/report.md); both")
     p.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
@@ -77,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
             vehicle_mass_scale=args.vehicle_mass_scale, filter_kind=args.filter,
             modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()), jobs=args.jobs,
             weights=args.weights, figures=not args.no_figures, signing_key_file=args.signing_key,
+            scenario=args.scenario,
             progress=lambda text: print(f"demo: {text}", file=sys.stderr, flush=True))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -84,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
 
     summary = run_demo(settings)
     print(summary["table"])
-    print(f"\nwrote {settings.out_dir / 'report.md'}, {settings.out_dir / 'metrics.json'} and figures "
+    report = settings.out_dir / ("pickup" if settings.scenario == "pickup" else "") / "report.md"
+    print(f"\nwrote {report}, {report.with_name('metrics.json')} and figures "
           f"in {time.perf_counter() - summary['t0']:.1f} s")
     return 0 if summary["ok"] else 1
