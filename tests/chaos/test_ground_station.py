@@ -22,11 +22,13 @@ from sitl_stub.launch import StubProcess, free_udp_port
 _FTP_OPEN_FILE_RO = 4
 
 
-@pytest.fixture
-def gcs():
-    """A running stub and a pymavlink ground station listening where the stub speaks first."""
+@pytest.fixture(params=["paper", "pickup"])
+def gcs(request):
+    """A running stub (the paper's scenario, then the pickup's) and a pymavlink ground station
+    listening where the stub speaks first."""
     stub_port, gcs_port = free_udp_port(), free_udp_port()
-    with StubProcess(["--bind", f"127.0.0.1:{stub_port}", "--connect", f"udpout:127.0.0.1:{gcs_port}"]):
+    with StubProcess(["--bind", f"127.0.0.1:{stub_port}", "--connect", f"udpout:127.0.0.1:{gcs_port}",
+                      "--scenario", request.param]):
         conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255, source_component=190)
         try:
             assert conn.wait_heartbeat(timeout=10) is not None
@@ -93,13 +95,15 @@ def test_mission_list_is_an_empty_count(gcs):
 
 
 @pytest.mark.slow
-def test_mavproxy_reports_no_fence_breach(tmp_path):
+@pytest.mark.parametrize("scenario", ["paper", "pickup"])
+def test_mavproxy_reports_no_fence_breach(tmp_path, scenario):
     # GIVEN MAVProxy (skipped when it is not installed) connected to a running stub for 8 s
     exe = shutil.which("mavproxy.py")
     if exe is None:
         pytest.skip("MAVProxy is not installed")
     stub_port, gcs_port = free_udp_port(), free_udp_port()
-    with StubProcess(["--bind", f"127.0.0.1:{stub_port}", "--connect", f"udpout:127.0.0.1:{gcs_port}"]):
+    with StubProcess(["--bind", f"127.0.0.1:{stub_port}", "--connect", f"udpout:127.0.0.1:{gcs_port}",
+                      "--scenario", scenario]):
         proc = subprocess.Popen([sys.executable, exe, f"--master=udpin:127.0.0.1:{gcs_port}", "--non-interactive",
                                  "--state-basedir", str(tmp_path), "--default-modules", "fence,param,link"],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)

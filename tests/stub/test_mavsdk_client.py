@@ -157,3 +157,39 @@ async def test_mavsdk_delivery_flight_real_time():
                 assert not any("Crash" in t for t in v.texts)
             finally:
                 await v.stop()
+
+
+@pytest.mark.slow
+async def test_mavsdk_sees_a_plausible_px4_in_the_pickup_scenario():
+    # GIVEN a real-time stub in the pickup scenario (ArduPilot-style acks: MAVSDK 4.1's Gripper plugin
+    # hangs on PX4's IN_PROGRESS) and MAVSDK listening where it speaks first
+    bind, peer = free_udp_port(), free_udp_port()
+    async with StubProcess(["--bind", f"127.0.0.1:{bind}", "--connect", f"udpout:127.0.0.1:{peer}", "--seed", "9",
+                            "--scenario", "pickup", "--gripper-ack", "ardupilot"]):
+        config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        async with Mavsdk(config) as mavsdk:
+            await mavsdk.add_any_connection(f"udpin://0.0.0.0:{peer}")
+            system = await mavsdk.first_autopilot(timeout_s=15.0)
+            assert system is not None
+            v = Vehicle(TelemetryAsync(system))
+            v.start()
+            action, gripper = ActionAsync(system), GripperAsync(system)
+            try:
+                # THEN it reads the same PX4 as in the paper's scenario: on the ground, POSCTL, disarmed
+                await v.until(lambda: None not in (v.pv, v.armed, v.mode, v.landed), 10, "telemetry")
+                assert abs(v.alt_m) < 0.05 and v.armed is False
+                assert v.mode == FlightMode.POSCTL and v.landed == LandedState.ON_GROUND
+                # WHEN it arms and grabs (nothing in reach on the ground) THEN both are accepted, the
+                # gripper says so, and the vehicle stays on the ground: no box weight appears from nowhere
+                await action.arm()
+                await v.until(lambda: v.armed, 3, "armed")
+                await gripper.grab(1)
+                await v.until(lambda: any("Gripper: grabbing" in t for t in v.texts), 3, "the grab's STATUSTEXT")
+                await gripper.release(1)
+                await v.until(lambda: any("Gripper: releasing" in t for t in v.texts), 3, "the release's text")
+                await action.disarm()
+                await v.until(lambda: v.armed is False, 3, "disarmed")
+                assert v.landed == LandedState.ON_GROUND and abs(v.alt_m) < 0.05
+                assert not any("Crash" in t for t in v.texts)
+            finally:
+                await v.stop()
