@@ -26,9 +26,14 @@ import numpy as np
 from companion.pickup import OUTCOMES
 from lab.pickup import box_induced_peak_m, fly_pickup, load_pickup_world, sample_pickup_world, stub_params_for_pickup
 
-__all__ = ["run_pickup_campaign", "summarise_pickup", "wilson_interval"]
+__all__ = ["paired_pickup", "run_pickup_campaign", "summarise_pickup", "wilson_interval"]
 
 _LOG = logging.getLogger(__name__)
+
+#: Floor of the baseline's peak in the paired ratios (a box-induced peak can be ~0), m.
+PAIRED_FLOOR_M = 0.001
+#: The peaks the paired table compares, the user's (total) beside the box-induced one.
+PAIRED_KEYS = ("total_peak_pickup_m", "total_peak_place_m", "box_induced_peak_m")
 
 #: Flight keys copied into campaign.json.
 FLIGHT_KEYS = ("scenario", "outcome", "lift_speed_m_s", "pickup_duration_s", "total_peak_pickup_m",
@@ -125,8 +130,47 @@ def summarise_pickup(flights: list[dict]) -> dict:
                                                           "box_touchdown_speed_m_s", "thrust_noise_pct",
                                                           "lift_off_after_grab_s")},
             "lift_off_missing": sum(1 for f in ok if not math.isfinite(f["lift_off_mission_s"])),
+            # a "missed" the mission called on a light reading while the jaws held the box (truth)
+            "missed_with_box": sum(1 for f in fs if f["outcome"] == "missed" and f.get("jaws_took_box")),
+            "touchdown_detected": {how: sum(1 for f in fs if f.get("touchdown_detected") == how)
+                                   for how in sorted({f.get("touchdown_detected") or "" for f in fs} - {""})},
         }
     return summary
+
+
+def paired_pickup(flights: list[dict], base: str = "cdob") -> dict:
+    """Every other mode against ``base`` world by world, at each lift speed.
+
+    Pairs are the samples where both flights delivered (the same world, the same seed). Per peak of
+    :data:`PAIRED_KEYS`: the median and p90 of the ratio mode / base (the base's peak floored at
+    :data:`PAIRED_FLOOR_M`), the median difference (m) and the fraction of worlds where the mode's
+    peak is the smaller. Empty when ``base`` was not flown.
+    """
+    runs: dict[tuple[str, float], dict[int, dict]] = {}
+    for f in flights:
+        runs.setdefault((f["mode"], f["lift_speed_m_s"]), {})[f["sample"]] = f
+    out = {}
+    for (mode, speed), by_sample in sorted(runs.items()):
+        ref = runs.get((base, speed))
+        if mode == base or ref is None:
+            continue
+        pairs = [(f, ref[s]) for s, f in sorted(by_sample.items())
+                 if s in ref and f["outcome"] == "delivered" and ref[s]["outcome"] == "delivered"]
+        row: dict = {"mode": mode, "base": base, "lift_speed_m_s": speed, "n": len(pairs)}
+        for key in PAIRED_KEYS:
+            ab = np.asarray([(a[key], b[key]) for a, b in pairs if a.get(key) is not None and b.get(key) is not None
+                             and math.isfinite(a[key]) and math.isfinite(b[key])], dtype=float).reshape(-1, 2)
+            if not len(ab):
+                row[key] = {"n": 0, "ratio_median": None, "ratio_p90": None, "diff_median_m": None,
+                            "smaller_fraction": None}
+                continue
+            ratio = ab[:, 0] / np.maximum(ab[:, 1], PAIRED_FLOOR_M)
+            row[key] = {"n": int(len(ab)), "ratio_median": float(np.median(ratio)),
+                        "ratio_p90": float(np.percentile(ratio, 90)),
+                        "diff_median_m": float(np.median(ab[:, 0] - ab[:, 1])),
+                        "smaller_fraction": float(np.mean(ab[:, 0] < ab[:, 1]))}
+        out[f"{mode}@{speed:g}"] = row
+    return out
 
 
 def pareto_rows(summary: dict) -> list[dict]:
@@ -178,7 +222,8 @@ def run_pickup_campaign(*, out_dir: Path, world_path: Path, n: int, seed: int, m
     summary = summarise_pickup(flights)
     doc = {"scenario": "pickup", "settings": {"world": str(world_path), "n": n, "seed": seed, "modes": list(modes),
                                               "lift_speeds_m_s": list(lift_speeds)},
-           "wall_s": time.perf_counter() - t0, "summary": summary, "pareto": pareto_rows(summary),
+           "wall_s": time.perf_counter() - t0, "summary": summary, "paired": paired_pickup(flights),
+           "pareto": pareto_rows(summary),
            "flights": [{k: v for k, v in f.items() if k != "signals"} for f in flights]}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "campaign.json").write_text(json.dumps(_clean(doc), indent=1))

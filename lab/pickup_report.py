@@ -43,6 +43,20 @@ def _tables(doc: dict) -> str:
                      f"{_mm(s['box_induced_peak_m']['median'])} / {_mm(s['box_induced_peak_m']['p90'])} | "
                      f"{_mm(s['total_peak_place_m']['median'])} | {_s(s['pickup_duration_s']['median'])} | "
                      f"{_s(s['saturated_s']['median'])} | {_s(s['box_touchdown_speed_m_s']['median'])} |")
+    lines += ["", "## paired against cdob (worlds where both delivered)", "",
+              "Ratio mode / cdob world by world (cdob's peak floored at 1 mm), median (p90); the fraction of "
+              "worlds where the mode's peak is the smaller.", "",
+              "| mode @ lift speed | pairs | total peak pickup ratio | smaller | total peak place ratio | smaller | "
+              "box-induced ratio | smaller |", "|---|---|---|---|---|---|---|---|"]
+    for key, r in doc.get("paired", {}).items():
+        cells = []
+        for peak in ("total_peak_pickup_m", "total_peak_place_m", "box_induced_peak_m"):
+            p = r[peak]
+            if not p["n"]:
+                cells += ["-", "-"]
+                continue
+            cells += [f"{p['ratio_median']:.2f} ({p['ratio_p90']:.2f})", f"{p['smaller_fraction']:.2f}"]
+        lines.append(f"| {key} | {r['n']} | " + " | ".join(cells) + " |")
     lines += ["", "## pareto", "", "| mode | lift speed (m/s) | total peak pickup median (mm) | p90 (mm) | "
               "pickup time median (s) | crash rate | snag rate |", "|---|---|---|---|---|---|---|"]
     for r in doc["pareto"]:

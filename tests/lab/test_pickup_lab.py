@@ -67,3 +67,33 @@ def test_a_small_pickup_campaign_writes_every_field(tmp_path):
             assert f["lift_off_mission_s"] is not None
     assert set(doc["summary"]) == {"cdob@0.5", "cdob@1", "indi@0.5", "indi@1"}
     assert len(doc["pareto"]) == 4 and "pareto" in (tmp_path / "report.md").read_text()
+    assert set(doc["paired"]) == {"indi@0.5", "indi@1"}
+    assert "paired against cdob" in (tmp_path / "report.md").read_text()
+
+
+def _flight(mode: str, sample: int, outcome: str, total_m: float, induced_m: float) -> dict:
+    return {"mode": mode, "sample": sample, "lift_speed_m_s": 0.5, "outcome": outcome,
+            "total_peak_pickup_m": total_m, "total_peak_place_m": total_m, "box_induced_peak_m": induced_m}
+
+
+def test_the_paired_table_compares_totals_and_box_induced_world_by_world():
+    from lab.pickup_campaign import paired_pickup
+
+    # GIVEN three worlds: idob halves cdob's total peak in two, doubles it in the third; in a fourth
+    # cdob snagged (no pair); cdob's box-induced peak in world 2 is 0 (floored at 1 mm)
+    flights = [_flight("cdob", 0, "delivered", 0.020, 0.010), _flight("idob", 0, "delivered", 0.010, 0.005),
+               _flight("cdob", 1, "delivered", 0.040, 0.020), _flight("idob", 1, "delivered", 0.020, 0.010),
+               _flight("cdob", 2, "delivered", 0.010, 0.0), _flight("idob", 2, "delivered", 0.020, 0.002),
+               _flight("cdob", 3, "snag", 0.300, 0.300), _flight("idob", 3, "delivered", 0.010, 0.010)]
+    # WHEN paired against cdob
+    row = paired_pickup(flights)["idob@0.5"]
+    # THEN three pairs; the total's median ratio 0.5, smaller in 2 of 3
+    assert row["n"] == 3
+    total = row["total_peak_pickup_m"]
+    assert total["ratio_median"] == pytest.approx(0.5) and total["smaller_fraction"] == pytest.approx(2 / 3)
+    assert total["diff_median_m"] == pytest.approx(-0.010)
+    induced = row["box_induced_peak_m"]  # ratios 0.5, 0.5 and 0.002 / 0.001 (the floor) = 2
+    assert induced["ratio_median"] == pytest.approx(0.5) and induced["ratio_p90"] == pytest.approx(1.7)
+    assert "cdob@0.5" not in paired_pickup(flights)
+    # AND without cdob flown there is nothing to pair
+    assert paired_pickup([f for f in flights if f["mode"] == "idob"]) == {}
