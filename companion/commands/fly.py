@@ -51,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          "on its shelf, grab, pull it up, carry it to the drop point, set it down or drop it, land "
                          "(settings: [pickup] in --config)")
     pk.add_argument("--lift-speed-m-s", type=float, default=None, metavar="V",
-                    help="pickup: mean speed of the lift to the carry height (default 0.5)")
+                    help="pickup: peak speed of the smooth (minimum-jerk) lift to the carry height, m/s (default 0.5)")
     pk.add_argument("--place-speed-m-s", type=float, default=None, metavar="V",
                     help="pickup: descent speed of the set-down (default 0.25)")
     pk.add_argument("--delivery", choices=("set_down", "drop"), default=None,
