@@ -106,15 +106,18 @@ def pickup_figure(flights: list[dict], out: Path, *, estimated: bool = False) ->
         ax_z.set_title(f"{f['mode']}: {f['outcome']}, peak {_mm(f['total_peak_pickup_m'])} mm")
         ax_th.set_xlabel("mission time [s]")
         if j == 0:
-            from matplotlib.patches import Patch
-
             ax_z.set_ylabel("height [m]")
             ax_th.set_ylabel("thrust [0..1]")
             ax_z.legend(loc="upper left", fontsize=8)
-            ax_th.legend(handles=[Patch(color=c, label=p) for p, c in _SHADE.items()], loc="upper left", fontsize=7,
-                         ncol=2)
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    # the phases' key below the panels, where it hides no curve
+    fig.legend(handles=[Patch(color=c, label=p) for p, c in _SHADE.items()]
+               + [Line2D([], [], color="k", ls="--", lw=1, label="box lifts off")],
+               loc="lower center", ncol=len(_SHADE) + 1, fontsize=8, frameon=False)
     fig.suptitle(f"the pickup at {speed:g} m/s, one flight per mode (phases shaded; dashed: the box lifts off the shelf)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.05, 1.0, 1.0))
     path = out / "fig_pickup.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
