@@ -274,6 +274,8 @@ class _Flight:
         st = self.session.state
         pos_enu = frames.ned_to_enu_float(*s.pos_ned_m)
         m = self.mission
+        if self.pickup and st.winch_tension_kg is not None:  # a load cell: the mission's load rules read it
+            m.observe_load_cell(st.winch_tension_kg)
         actions = m.step(t, pos_enu, armed=st.armed, offboard=st.mode == PX4_OFFBOARD,
                          on_ground=st.landed_state == LandedState.ON_GROUND)
         self._check_plan(t)

@@ -191,6 +191,10 @@ class VehicleState:
     last_position : TelemetrySample or None
     heartbeats : int
         Autopilot HEARTBEATs received.
+    winch_tension_kg : float or None
+        The latest WINCH_STATUS ``tension`` (a load-sensing airframe's line or gripper load, kg);
+        None until one arrives (most airframes send none). Readings outside [0, 1000) kg or NaN
+        are ignored.
 
     The STATUSTEXT log is ``Px4Session.statustexts`` (a bounded deque).
     """
@@ -206,6 +210,7 @@ class VehicleState:
     q_time_boot_ms: int = 0
     last_position: TelemetrySample | None = None
     heartbeats: int = 0
+    winch_tension_kg: float | None = None
 
 
 # ---------------------------------------------------------------------- events

@@ -74,6 +74,7 @@ _MSG_EXTENDED_SYS_STATE = _ML.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 _MSG_SYS_STATUS = _ML.MAVLINK_MSG_ID_SYS_STATUS
 _MSG_STATUSTEXT = _ML.MAVLINK_MSG_ID_STATUSTEXT
 _MSG_TIMESYNC = _ML.MAVLINK_MSG_ID_TIMESYNC
+_MSG_WINCH_STATUS = _ML.MAVLINK_MSG_ID_WINCH_STATUS
 _IGNORE_BODY_RATES = 1 | 2 | 4
 _STATUSTEXT_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITICAL, 3: logging.ERROR,
                      4: logging.WARNING, 5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
@@ -363,6 +364,9 @@ class Px4Session(VehicleCommands):
             self.state.sys_status = SysStatus(msg.onboard_control_sensors_present, msg.onboard_control_sensors_enabled,
                                               msg.onboard_control_sensors_health, msg.load,
                                               msg.voltage_battery, msg.battery_remaining)
+        elif mid == _MSG_WINCH_STATUS:  # a load-sensing airframe's line tension, kg (NaN: not measured)
+            if math.isfinite(msg.tension) and 0.0 <= msg.tension < 1000.0:
+                self.state.winch_tension_kg = float(msg.tension)
         elif mid == _MSG_STATUSTEXT:
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
             text = text.rstrip("\x00")

@@ -97,3 +97,14 @@ def test_cdob_delivers_in_real_time_judged_from_the_truth(tmp_path):
     assert -truth["box_pos_d_m"][-1] == pytest.approx(0.7, abs=0.002)
     assert not np.any(truth["crashed"])
     assert r.metrics["outcome"] == "delivered", _why(r)
+
+
+def test_a_load_cell_reading_above_the_airframe_s_capacity_is_a_snag(tmp_path):
+    # GIVEN a load-sensing airframe (WINCH_STATUS at 20 Hz) and a box wedged by a 30 N snag
+    r, truth = _fly(tmp_path, world="[pickup]\nsnag_force_n = 30.0\n[load_cell]\nenabled = true\n")
+    # THEN the companion reads the line's tension over MAVLink: the pull's load (box + snag, above the
+    # 0.96 kg the 1.2 kg airframe carries with a 10 % thrust margin) stops it before the lift stalls
+    assert r.metrics["outcome"] == "snag", _why(r)
+    assert any("snag: load cell" in text for _, text in r.events), _why(r)
+    assert r.phase == "done" and not r.crashed
+    assert np.isnan(truth["lift_off_s"][-1])
