@@ -176,7 +176,8 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     -------
     (metrics, record, truth)
         The companion-side metrics (:func:`companion.pickup_metrics.pickup_flight_metrics` plus
-        ``outcome``, ``crashed``, ``thrust_noise_pct``), the record (``z_m`` and ``e_z_m`` from the
+        ``outcome``, ``mission_outcome``, ``crashed``, ``thrust_noise_pct``; ``outcome`` is the
+        mission's call except that a delivery with nothing in the jaws (truth) is ``missed``), the record (``z_m`` and ``e_z_m`` from the
         TRUE height) and the truth (``lift_off_mission_s``, ``box_touchdown_speed_m_s``, ...).
     """
     from companion import frames
@@ -271,10 +272,16 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
         outcome = "delivered"
     else:
         outcome = "aborted"
-    metrics.update(outcome=outcome, crashed=bool(crashed), reason=m.reason, touchdown_detected=m.touchdown_how,
+    tr = sim.pickup_truth()
+    # the outcome the user sees: a "delivery" of jaws that closed on nothing is a missed pickup the
+    # companion did not notice (its own call stays in mission_outcome)
+    mission_outcome = outcome
+    if outcome == "delivered" and not tr.grasped:
+        outcome = "missed"
+    metrics.update(outcome=outcome, mission_outcome=mission_outcome, crashed=bool(crashed), reason=m.reason,
+                   touchdown_detected=m.touchdown_how,
                    thrust_noise_pct=thrust_noise_pct(rec["t_mission_s"], rec["thrust_norm"], m.grasp_at_s),
                    min_z_m=float(np.min(rec["z_m"])) if len(rec) else math.nan)
-    tr = sim.pickup_truth()
     truth = {"lift_off_mission_s": tr.lift_off_s, "box_touchdown_speed_m_s": tr.touchdown_speed_m_s,
              "box_touchdown_surface_m": tr.touchdown_surface_m, "box_final_height_m": -tr.box_pos_d_m,
              "snag_broken": tr.snag_broken, "jaws_took_box": tr.grasped}

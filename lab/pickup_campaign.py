@@ -36,7 +36,7 @@ PAIRED_FLOOR_M = 0.001
 PAIRED_KEYS = ("total_peak_pickup_m", "total_peak_place_m", "box_induced_peak_m")
 
 #: Flight keys copied into campaign.json.
-FLIGHT_KEYS = ("scenario", "outcome", "lift_speed_m_s", "pickup_duration_s", "total_peak_pickup_m",
+FLIGHT_KEYS = ("scenario", "outcome", "mission_outcome", "lift_speed_m_s", "pickup_duration_s", "total_peak_pickup_m",
                "total_peak_place_m", "saturated_s", "saturated_place_s", "thrust_noise_pct", "crashed", "min_z_m",
                "reason", "touchdown_detected", "grab_mission_s", "lift_mission_s", "release_mission_s")
 
@@ -132,6 +132,8 @@ def summarise_pickup(flights: list[dict]) -> dict:
             "lift_off_missing": sum(1 for f in ok if not math.isfinite(f["lift_off_mission_s"])),
             # a "missed" the mission called on a light reading while the jaws held the box (truth)
             "missed_with_box": sum(1 for f in fs if f["outcome"] == "missed" and f.get("jaws_took_box")),
+            # "delivered" by the mission with nothing in the jaws: counted as missed, unnoticed
+            "missed_unnoticed": sum(1 for f in fs if f["outcome"] == "missed" and f.get("mission_outcome") == "delivered"),
             "touchdown_detected": {how: sum(1 for f in fs if f.get("touchdown_detected") == how)
                                    for how in sorted({f.get("touchdown_detected") or "" for f in fs} - {""})},
         }
