@@ -137,12 +137,22 @@ def _pareto_figure(doc: dict, out: Path) -> Path:
                 and r["total_peak_pickup_m_median"] is not None]
         xs = [r["pickup_duration_s_median"] for r in rows]
         ys = [1000 * r["total_peak_pickup_m_median"] for r in rows]
-        ax.plot(xs, ys, "o-", color=f"C{i}", label=mode)
+        # modes that fly alike (idob without a pull plan is cdob) stay visible: own marker and line
+        # style, hollow and smaller markers over the first mode's
+        ax.plot(xs, ys, marker="osD^v<>"[i % 7], ls=("-", "--", ":", "-.")[i % 4], color=f"C{i}", label=mode,
+                mfc=f"C{i}" if i == 0 else "none", ms=max(10 - 2 * i, 4))
         for r, x, y in zip(rows, xs, ys):
-            ax.annotate(f"{r['lift_speed_m_s']:g} m/s", (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+            ax.annotate(f"{r['lift_speed_m_s']:g}", (x, y), fontsize=7, color=f"C{i}",
+                        xytext=(5, 4 if i % 2 == 0 else -10), textcoords="offset points")
+    from matplotlib.ticker import ScalarFormatter
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(ScalarFormatter())
+    ax.yaxis.set_minor_formatter(ScalarFormatter())
     ax.set_xlabel("pickup time, median [s]")
     ax.set_ylabel("total height peak over the pickup, median [mm]")
-    ax.grid(alpha=0.3)
+    ax.set_title("one point per lift speed (m/s, labelled)", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
     path = out / "fig_pareto.png"
