@@ -43,6 +43,8 @@ from typing import Callable, Iterable
 import cv2
 import numpy as np
 
+from models.training.box_label import BoxLabel, add_glare, draw_label, draw_parcel
+
 __all__ = [
     "CLASSES",
     "IMAGE_SIZE_PX",
@@ -51,6 +53,7 @@ __all__ = [
     "dataset_classes",
     "image_seed",
     "nuisance_strength",
+    "parcel_label",
     "render_box",
     "write_dataset",
 ]
@@ -116,6 +119,14 @@ _LOOKS: dict[int, _ClassLook] = {
 def image_seed(seed: int, index: int) -> int:
     """A per-image seed derived from a set seed and an index (stable across runs and platforms)."""
     return int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(index)]).generate_state(1)[0])
+
+
+def parcel_label(seed: int, index: int, class_k: int, *, label_fraction: float = 0.8,
+                 mislabel_fraction: float = 0.0, declared: str = "truth") -> tuple[float, BoxLabel | None, bool]:
+    """``(true mass kg, label or None, mislabelled)`` of image ``index`` of a set seeded ``seed``
+    (:func:`models.training.box_label.draw_parcel` on the stream ``(seed, index)``)."""
+    return draw_parcel((seed, index), class_k, 0.1, len(CLASSES), label_fraction=label_fraction,
+                       mislabel_fraction=mislabel_fraction, declared=declared)
 
 
 def dataset_classes(n: int, seed: int) -> np.ndarray:
@@ -576,7 +587,7 @@ def _blur_shadow(shadow: np.ndarray, sigma: float) -> tuple[np.ndarray, int]:
 
 
 def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
-               size_px: tuple[int, int] = IMAGE_SIZE_PX) -> np.ndarray:
+               size_px: tuple[int, int] = IMAGE_SIZE_PX, label: BoxLabel | None = None) -> np.ndarray:
     """Render one photograph of a box of weight class ``class_k``.
 
     Parameters
@@ -590,6 +601,9 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
         ``default`` 0.5, ``strongest`` 1).
     size_px : (int, int), default (320, 240)
         Image width and height in pixels (each 32..4096).
+    label : BoxLabel, optional
+        A printed shipping label on the top face (:mod:`models.training.box_label`); None: no
+        label, the photo is the same as without the keyword.
 
     Returns
     -------
@@ -650,7 +664,13 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
         if float(n_w @ (cam - c_w.mean(axis=0))) <= 1e-6:
             continue
         tex = _face_texture(rng, look, base, name, tw_m, th_m, px_per_m, class_k)
+        placed = None
+        if label is not None and name == "top":
+            label_rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFFFFFF, class_k, 0x1ABE1]))
+            placed = draw_label(tex, label, label_rng, px_per_m, s)
         tex *= ambient + (1 - ambient) * max(0.0, float(n_w @ light))
+        if placed is not None:
+            add_glare(tex, placed, label_rng, s)
         _paste(canvas, tex, _project(c_w, rot, cam, f_px, cx, cy, roll))
 
     # partial occlusion by the gripper

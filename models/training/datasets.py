@@ -37,7 +37,9 @@ import math
 
 import numpy as np
 
-from models.training.boxes import CLASSES, dataset_classes, image_seed, nuisance_strength, render_box
+from models.training.box_label import BoxLabel
+from models.training.boxes import (CLASSES, dataset_classes, image_seed, nuisance_strength, parcel_label,
+                                   render_box)
 from models.cnn import INPUT_SIZE_PX, decode_image, preprocess
 
 __all__ = ["ImageSet", "SequenceSet", "disturbance_sequence", "image_set", "load_image_dir", "sequence_set"]
@@ -79,11 +81,11 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
-def _render_one(job: tuple[int, int, float, bool]) -> np.ndarray:
+def _render_one(job: tuple[int, int, float, bool, BoxLabel | None]) -> np.ndarray:
     import cv2
 
-    class_k, seed, strength, gray = job
-    img = render_box(class_k, seed, nuisance=strength)
+    class_k, seed, strength, gray, label = job
+    img = render_box(class_k, seed, nuisance=strength, label=label)
     return preprocess(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if gray else img)
 
 
@@ -97,8 +99,8 @@ def _nuisance_values(n: int, seed: int, nuisance: str | float | tuple[float, flo
 
 
 def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] = "default",
-              gray_fraction: float = 0.0, workers: int = 1,
-              progress: Callable[[Iterable], Iterable] | None = None) -> ImageSet:
+              gray_fraction: float = 0.0, workers: int = 1, label_fraction: float = 0.0,
+              declared: str = "truth", progress: Callable[[Iterable], Iterable] | None = None) -> ImageSet:
     """Render a balanced set of ``n`` preprocessed box photos.
 
     Parameters
@@ -116,6 +118,12 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
         monochrome camera would (range [0, 1]).
     workers : int
         Rendering processes (1 = in this process).
+    label_fraction : float
+        Fraction of the boxes carrying a printed shipping label (range [0, 1]; which ones, their
+        true masses and labels as :func:`models.training.boxes.write_dataset` draws them).
+    declared : {"truth", "random"}
+        What the labels declare (:func:`models.training.box_label.draw_parcel`): the true mass, or
+        (training sets) a uniformly drawn class's mass.
     progress : callable, optional
         Wraps the iterable of rendered images (e.g. ``functools.partial(tqdm, total=n)``).
     """
@@ -126,7 +134,9 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
     if not 0.0 <= gray_fraction <= 1.0:
         raise ValueError(f"gray_fraction must be in [0, 1], got {gray_fraction}")
     gray = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x6A4])).random(n) < gray_fraction
-    jobs = [(int(labels[i]), image_seed(seed, i), float(strengths[i]), bool(gray[i])) for i in range(n)]
+    jobs = [(int(labels[i]), image_seed(seed, i), float(strengths[i]), bool(gray[i]),
+             parcel_label(seed, i, int(labels[i]), label_fraction=label_fraction, declared=declared)[1])
+            for i in range(n)]
     x = np.empty((n, 3, INPUT_SIZE_PX, INPUT_SIZE_PX), np.float32)
     if workers > 1:
         with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
@@ -139,6 +149,8 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
             x[i] = arr
     if gray_fraction > 0:
         desc += f", {gray_fraction:g} gray"
+    if label_fraction > 0:
+        desc += f", {label_fraction:g} labelled ({declared})"
     return ImageSet(x=x, y=(labels - 1).astype(np.int64), seed=int(seed), nuisance=desc)
 
 

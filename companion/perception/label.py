@@ -1,0 +1,377 @@
+"""The parcel's shipping label: its QR payload, reading it off a photo, and what to fly from it.
+
+Every parcel may carry a printed label whose QR code holds a parcel id and the weight the
+warehouse system declared for it. Reading it gives the weight itself, not a weight class; the
+CNN stays the fallback for a missing, unreadable or damaged label.
+
+Payload
+-------
+``P<parcel id>/W<declared mass in grams>``, upper-case, in the QR's alphanumeric mode: e.g.
+``P0012345/W0450`` is parcel 12345 declared at 450 g. The id has 1 to 8 digits, the mass 1 to 5
+digits (1 g to 99.999 kg). Fourteen characters fit the smallest QR code (version 1, 21 x 21
+modules) at error-correction level Q (25 % of the code may be lost). Any other text (another
+code, a misread) is not a label: :func:`parse_payload` returns None.
+
+Reading (:func:`read_label`)
+----------------------------
+OpenCV's ``cv2.QRCodeDetector`` (error-corrected, so a decoded payload is the printed one) on,
+in order, until a payload parses:
+
+1. crops around the largest bright, roughly square blobs (the label is white paper; its dark
+   modules closed into it), enlarged ``upscale`` times with cubic interpolation: at 320 x 240
+   a label's modules are 2-3 pixels, below what the detector finds unaided;
+2. the gray photo as it is (a label the blob search missed);
+3. optionally (``clahe``) the crops after a contrast stretch, for labels in low light or glare.
+
+Measured on 100 labelled photos at the default nuisance (each try alone): the first crop at 3x
+read 50 %, at 2x 35 %, the photo 26 %, the photo at 2x 39 %, the crop after CLAHE 40 %; all ten
+tries together 56 %. The default (first crop at 3x, then the photo) read 51 %, in about two
+detector calls.
+
+Nothing is guessed: no payload, no reading (None), and the caller falls back to the CNN.
+
+What is flown (:func:`decide_weight`)
+-------------------------------------
+==========================================  ===============  =====================================
+case                                        weight_source    mass flown
+==========================================  ===============  =====================================
+label read, agrees with the CNN             ``label``        the declared mass
+label read, CNN's class more than one       ``label``        the declared mass (``label_conflict``)
+class away, CNN below ``conflict_confidence``
+label read, CNN's class more than one       ``fallback``     none: conventional DOB
+class away, CNN at or above                                  (``label_conflict``; the pull measures
+``conflict_confidence``                                      the weight)
+no label, CNN at or above its threshold     ``cnn``          the class's mass
+no label, CNN below its threshold           ``fallback``     none: conventional DOB
+==========================================  ===============  =====================================
+
+"More than one class away": ``|declared - m_cnn| > class_step_kg`` (plus 1 g of rounding),
+``m_cnn`` the CNN class's mass. A label within one class of the CNN is flown as declared: the
+CNN cannot tell the weight within a class, and its neighbour-class mistakes are its common ones.
+
+Checking the label in the pull (:func:`label_consistent`)
+---------------------------------------------------------
+The mass the pull measures (``measured_load_n / g``) is consistent with the label when
+``|measured - declared| <= max(tolerance_kg, tolerance_fraction * declared)``; defaults 0.05 kg
+(half a class) and 10 %, so a label off by more than one class (0.1 kg) is caught whenever the
+measurement is within 0.05 kg of the truth.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+__all__ = ["LabelCheck", "LabelCheckParams", "LabelReaderConfig", "LabelReading", "WeightDecision",
+           "WeightDecisionParams", "decide_weight", "format_payload", "label_consistent", "parse_payload",
+           "read_label"]
+
+#: The payload grammar (module docstring).
+PAYLOAD_PATTERN = re.compile(r"^P(\d{1,8})/W(\d{1,5})$")
+#: Largest parcel id and declared mass the payload can carry.
+MAX_PARCEL_ID = 99_999_999
+MAX_DECLARED_MASS_G = 99_999
+
+
+def format_payload(parcel_id: int, declared_mass_kg: float) -> str:
+    """The QR text of a label: ``P<id, 7 digits at least>/W<grams, 4 digits at least>``.
+
+    Raises
+    ------
+    ValueError
+        An id outside 0..99999999 or a mass that does not round to 1..99999 g.
+    """
+    if not (isinstance(parcel_id, (int, np.integer)) and 0 <= int(parcel_id) <= MAX_PARCEL_ID):
+        raise ValueError(f"parcel_id must be an integer in 0..{MAX_PARCEL_ID}, got {parcel_id!r}")
+    grams = round(float(declared_mass_kg) * 1000.0) if math.isfinite(float(declared_mass_kg)) else -1
+    if not 1 <= grams <= MAX_DECLARED_MASS_G:
+        raise ValueError(f"declared_mass_kg must round to 1..{MAX_DECLARED_MASS_G} g, got {declared_mass_kg!r}")
+    return f"P{int(parcel_id):07d}/W{grams:04d}"
+
+
+def parse_payload(text: str) -> tuple[int, float] | None:
+    """``(parcel id, declared mass in kg)`` of a label's QR text, or None if it is not a label."""
+    m = PAYLOAD_PATTERN.match(text.strip()) if isinstance(text, str) else None
+    if m is None:
+        return None
+    grams = int(m.group(2))
+    if grams < 1:
+        return None
+    return int(m.group(1)), grams / 1000.0
+
+
+@dataclass(frozen=True)
+class LabelReaderConfig:
+    """How hard :func:`read_label` looks.
+
+    Attributes
+    ----------
+    upscale : float, default 3.0
+        Enlargement of a candidate crop before decoding (1..6).
+    max_candidates : int, default 1
+        Bright blobs tried as label crops, largest first (0..8; 0: the whole photo only).
+    min_blob_fraction : float, default 0.002
+        Smallest blob tried, as a fraction of the photo's area (0..1).
+    clahe : bool, default False
+        Also try each crop after a CLAHE contrast stretch (one more detector call per crop).
+    """
+
+    upscale: float = 3.0
+    max_candidates: int = 1
+    min_blob_fraction: float = 0.002
+    clahe: bool = False
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.upscale <= 6.0:
+            raise ValueError(f"upscale must be in [1, 6], got {self.upscale}")
+        if not 0 <= self.max_candidates <= 8:
+            raise ValueError(f"max_candidates must be in 0..8, got {self.max_candidates}")
+        if not 0.0 <= self.min_blob_fraction <= 1.0:
+            raise ValueError(f"min_blob_fraction must be in [0, 1], got {self.min_blob_fraction}")
+
+
+@dataclass(frozen=True)
+class LabelReading:
+    """A label read off a photo.
+
+    Attributes
+    ----------
+    text : str
+        The QR payload as decoded.
+    parcel_id : int
+    declared_mass_kg : float
+    attempt : str
+        Which try found it: ``photo``, ``crop`` or ``crop+clahe``.
+    """
+
+    text: str
+    parcel_id: int
+    declared_mass_kg: float
+    attempt: str
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    """8-bit gray copy of a decoded OpenCV image (gray, BGR or BGRA; 8/16-bit or float in [0, 1])."""
+    img = image
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype in (np.float32, np.float64):
+        img = np.clip(np.nan_to_num(img) * 255.0, 0, 255).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise ValueError(f"unsupported pixel type {img.dtype}")
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim == 3:
+        code = {3: cv2.COLOR_BGR2GRAY, 4: cv2.COLOR_BGRA2GRAY}.get(img.shape[2])
+        if code is None:
+            raise ValueError(f"unsupported number of channels ({img.shape[2]})")
+        img = cv2.cvtColor(img, code)
+    elif img.ndim != 2:
+        raise ValueError(f"unsupported image array (shape {img.shape})")
+    return np.ascontiguousarray(img)
+
+
+def _label_crops(gray: np.ndarray, config: LabelReaderConfig) -> list[np.ndarray]:
+    """Crops around the largest bright blobs (the label's paper), each with a margin."""
+    h, w = gray.shape
+    _, bright = cv2.threshold(gray, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    # close the dark modules into the paper, so the code is one blob
+    k = max(3, int(round(min(h, w) / 40)) | 1)
+    bright = cv2.morphologyEx(bright, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
+    n, _, stats, _ = cv2.connectedComponentsWithStats(bright, connectivity=8)
+    min_area = config.min_blob_fraction * h * w
+    blobs = sorted((s for s in stats[1:] if s[cv2.CC_STAT_AREA] >= min_area
+                    and 0.25 <= s[cv2.CC_STAT_WIDTH] / max(1, s[cv2.CC_STAT_HEIGHT]) <= 4.0),
+                   key=lambda s: -int(s[cv2.CC_STAT_AREA]))
+    crops = []
+    for s in blobs[:config.max_candidates]:
+        x, y, bw, bh = (int(s[i]) for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
+                                            cv2.CC_STAT_HEIGHT))
+        m = max(4, int(0.15 * max(bw, bh)))
+        crops.append(gray[max(0, y - m):min(h, y + bh + m), max(0, x - m):min(w, x + bw + m)])
+    return crops
+
+
+def _decode(detector: Any, gray: np.ndarray) -> str:
+    try:
+        text, _points, _ = detector.detectAndDecode(gray)
+    except cv2.error:  # degenerate geometry inside the detector: no code here
+        return ""
+    return text or ""
+
+
+_DETECTOR: list[Any] = []
+
+
+def _detector() -> Any:
+    if not _DETECTOR:
+        _DETECTOR.append(cv2.QRCodeDetector())
+    return _DETECTOR[0]
+
+
+def read_label(image: np.ndarray, config: LabelReaderConfig | None = None) -> LabelReading | None:
+    """Read the parcel's label off one decoded photo (module docstring, "Reading").
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        Decoded OpenCV image: ``(H, W)`` gray, ``(H, W, 3)`` BGR or ``(H, W, 4)`` BGRA; uint8,
+        uint16 or float in [0, 1].
+    config : LabelReaderConfig, optional
+
+    Returns
+    -------
+    LabelReading or None
+        None when no label payload could be decoded (none, unreadable, damaged beyond the
+        code's error correction, or a code that is not a label).
+
+    Raises
+    ------
+    ValueError
+        An array that is not an image (shape, channels, pixel type).
+    """
+    config = config if config is not None else LabelReaderConfig()
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
+        raise ValueError(f"unsupported image array (shape {getattr(image, 'shape', None)})")
+    gray = _gray(image)
+    if min(gray.shape) < 8:
+        return None
+    det = _detector()
+    crops = [cv2.resize(crop, None, fx=config.upscale, fy=config.upscale, interpolation=cv2.INTER_CUBIC)
+             for crop in (_label_crops(gray, config) if config.max_candidates else [])]
+    tries: list[tuple[str, np.ndarray]] = [("crop", c) for c in crops] + [("photo", gray)]
+    if config.clahe:
+        clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(4, 4))
+        tries += [("crop+clahe", clahe.apply(c)) for c in crops]
+    for name, img in tries:
+        text = _decode(det, img)
+        parsed = parse_payload(text) if text else None
+        if parsed is not None:
+            return LabelReading(text=text, parcel_id=parsed[0], declared_mass_kg=parsed[1], attempt=name)
+    return None
+
+
+# ----------------------------------------------------------------------------- what is flown
+@dataclass(frozen=True)
+class WeightDecisionParams:
+    """The rule of :func:`decide_weight` (module docstring, "What is flown").
+
+    Attributes
+    ----------
+    class_step_kg : float, default 0.1
+        Mass between neighbouring weight classes (kg, > 0).
+    conflict_confidence : float, default 0.9
+        CNN confidence at or above which a conflicting label is not flown (range [0, 1]).
+    """
+
+    class_step_kg: float = 0.1
+    conflict_confidence: float = 0.9
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.class_step_kg) and self.class_step_kg > 0):
+            raise ValueError(f"class_step_kg must be positive, got {self.class_step_kg}")
+        if not 0.0 <= self.conflict_confidence <= 1.0:
+            raise ValueError(f"conflict_confidence must be in [0, 1], got {self.conflict_confidence}")
+
+
+@dataclass(frozen=True)
+class WeightDecision:
+    """What is flown: ``weight_source`` (``label`` | ``cnn`` | ``fallback``), ``mass_kg`` (the mass
+    flown: the declared mass or the CNN class's; for ``fallback`` the best guess reported, flown
+    by nobody) and whether label and CNN conflict."""
+
+    weight_source: str
+    mass_kg: float
+    label_conflict: bool
+
+    @property
+    def fallback(self) -> bool:
+        """True when no feed-forward should be flown (conventional DOB)."""
+        return self.weight_source == "fallback"
+
+
+def decide_weight(label: LabelReading | None, cnn_mass_kg: float, cnn_confidence: float, cnn_fallback: bool,
+                  params: WeightDecisionParams | None = None) -> WeightDecision:
+    """The documented rule (module docstring, "What is flown") from a label reading (or None) and
+    the CNN's class mass, confidence and own fallback flag."""
+    p = params if params is not None else WeightDecisionParams()
+    if label is None:
+        return WeightDecision("fallback" if cnn_fallback else "cnn", float(cnn_mass_kg), False)
+    conflict = abs(label.declared_mass_kg - float(cnn_mass_kg)) > p.class_step_kg + 1e-3
+    if conflict and cnn_confidence >= p.conflict_confidence:
+        return WeightDecision("fallback", label.declared_mass_kg, True)
+    return WeightDecision("label", label.declared_mass_kg, conflict)
+
+
+# ----------------------------------------------------------------------------- the pull's check
+@dataclass(frozen=True)
+class LabelCheckParams:
+    """Tolerances of :func:`label_consistent`.
+
+    Attributes
+    ----------
+    tolerance_kg : float, default 0.05
+        Absolute mass tolerance (kg, >= 0): half a weight class.
+    tolerance_fraction : float, default 0.10
+        Relative tolerance, of the declared mass (range [0, 1]).
+    gravity_m_s2 : float, default 9.81
+        Turns the measured load into a mass (m/s^2, > 0).
+    """
+
+    tolerance_kg: float = 0.05
+    tolerance_fraction: float = 0.10
+    gravity_m_s2: float = 9.81
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.tolerance_kg) and self.tolerance_kg >= 0):
+            raise ValueError(f"tolerance_kg must be >= 0, got {self.tolerance_kg}")
+        if not 0.0 <= self.tolerance_fraction <= 1.0:
+            raise ValueError(f"tolerance_fraction must be in [0, 1], got {self.tolerance_fraction}")
+        if not (math.isfinite(self.gravity_m_s2) and self.gravity_m_s2 > 0):
+            raise ValueError(f"gravity_m_s2 must be positive, got {self.gravity_m_s2}")
+
+
+@dataclass(frozen=True)
+class LabelCheck:
+    """The pull's verdict on a label: ``consistent``, the ``measured_mass_kg``, the
+    ``error_kg = measured - declared`` and the ``tolerance_kg`` applied."""
+
+    consistent: bool
+    measured_mass_kg: float
+    error_kg: float
+    tolerance_kg: float
+
+
+def label_consistent(declared_mass_kg: float, measured_load_n: float,
+                     params: LabelCheckParams | None = None) -> LabelCheck:
+    """Whether the load the pull measured agrees with the label (module docstring, "Checking").
+
+    Parameters
+    ----------
+    declared_mass_kg : float
+        The label's mass (kg, > 0).
+    measured_load_n : float
+        The box's weight as the pull measured it once the box hangs free (N, >= 0: gravity's
+        direction; a negative reading is taken as 0).
+    params : LabelCheckParams, optional
+
+    Raises
+    ------
+    ValueError
+        A declared mass that is not positive and finite, or a measured load that is not finite.
+    """
+    p = params if params is not None else LabelCheckParams()
+    declared, load = float(declared_mass_kg), float(measured_load_n)
+    if not (math.isfinite(declared) and declared > 0):
+        raise ValueError(f"declared_mass_kg must be a positive number, got {declared_mass_kg!r}")
+    if not math.isfinite(load):
+        raise ValueError(f"measured_load_n must be a finite number, got {measured_load_n!r}")
+    measured = max(0.0, load) / p.gravity_m_s2
+    tol = max(p.tolerance_kg, p.tolerance_fraction * declared)
+    err = measured - declared
+    return LabelCheck(consistent=abs(err) <= tol, measured_mass_kg=measured, error_kg=err, tolerance_kg=tol)
