@@ -132,8 +132,13 @@ def plan_from_image(image_paths: list[Path], **kwargs: Any) -> ImagePlan:
 
 def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, pipeline_config: Any, carry_s: float,
                      force_class: int | None = None, min_confidence: float | None = None,
-                     filter_kind: str = "causal", disturbance: str = "dout", t0: float | None = None) -> ImagePlan:
+                     filter_kind: str = "causal", disturbance: str = "dout", t0: float | None = None,
+                     read_labels: bool = True, force_mass_kg: float | None = None) -> ImagePlan:
     """Predict from decoded frame(s) and synthesise the certified feed-forward (blocking; ~1-2 s).
+
+    The plan is made for the mass flown: the parcel label's declared mass when it is read and the
+    rule of :func:`companion.perception.label.decide_weight` flies it, else the CNN class's mass.
+    The synthesis runs on that mass's disturbance (the plan scales with it).
 
     Parameters
     ----------
@@ -157,14 +162,25 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
         chain; it measured the same, see :data:`DISTURBANCE_SOURCES`).
     t0 : float, optional
         ``time.perf_counter()`` at the capture (default: now).
+    read_labels : bool, default True
+        Read the parcel's label off the frames (:func:`companion.perception.weight.read_frames_label`).
+    force_mass_kg : float, optional
+        Plan for this mass, whatever was predicted (the campaign's plans, made per mass flown);
+        the prediction's fallback then no longer applies.
     """
     from companion.control.certificate import design_feedforward
     from companion.control.learning import flight_tracking_loop
+    from companion.perception.label import decide_weight
+    from companion.perception.weight import read_frames_label
 
     if disturbance not in DISTURBANCE_SOURCES:
         raise ValueError(f"disturbance must be one of {', '.join(DISTURBANCE_SOURCES)}, got {disturbance!r}")
     t0 = time.perf_counter() if t0 is None else t0
+
     pred = predictor.predict_frames(frames, source=source, _t0=t0)
+    threshold = predictor.config.confidence_threshold if min_confidence is None else min_confidence
+    label = read_frames_label(frames) if read_labels and force_mass_kg is None else None
+    decision = decide_weight(label, pred.mass_kg, pred.confidence, pred.confidence < threshold)
     summary: dict = {
         "source": source,
         "frames": len(frames),
@@ -175,23 +191,35 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
         "probabilities": [float(p) for p in pred.probabilities],
         "prediction_ms": float(pred.latency_ms),
         "disturbance": disturbance,
+        "weight_source": decision.weight_source,
+        "label_text": None if label is None else label.text,
+        "declared_mass_kg": None if label is None else label.declared_mass_kg,
+        "label_conflict": decision.label_conflict,
     }
-    prior = getattr(pipeline_config, "profile", None)
-    d_p = (np.asarray((pred.d_out_n, pred.d_p_n)[disturbance == "lstm"], dtype=float) if prior is None
-           else _planned_disturbance(predictor, pred.mass_kg, pipeline_config, disturbance))
-    if force_class is not None:
+    fallback = decision.fallback
+    if force_mass_kg is not None:
+        mass_flown, fallback = float(force_mass_kg), False
+        summary["flown_class"] = None
+    elif force_class is not None:
         if force_class not in predictor.classes:
             raise ImageFeedforwardError(f"--force-class {force_class}: classes are {list(predictor.classes)}")
-        mass = predictor.class_mass_kg[predictor.classes.index(force_class)]
-        d_p = _planned_disturbance(predictor, mass, pipeline_config, disturbance)
-        summary["flown_class"], summary["flown_mass_kg"] = force_class, float(mass)
-        _LOG.info("class forced to %d (%.2f kg) instead of the predicted %d", force_class, mass, pred.class_k)
+        mass_flown = predictor.class_mass_kg[predictor.classes.index(force_class)]
+        summary["flown_class"] = force_class
+        _LOG.info("class forced to %d (%.2f kg) instead of the predicted %d", force_class, mass_flown, pred.class_k)
+        fallback = pred.confidence < threshold
     else:
-        summary["flown_class"], summary["flown_mass_kg"] = int(pred.class_k), float(pred.mass_kg)
-    threshold = predictor.config.confidence_threshold if min_confidence is None else min_confidence
-    fallback = pred.confidence < threshold
+        mass_flown = decision.mass_kg
+        summary["flown_class"] = int(pred.class_k) if decision.weight_source != "label" else None
+    summary["flown_mass_kg"] = float(mass_flown)
+    prior = getattr(pipeline_config, "profile", None)
+    d_p = (np.asarray((pred.d_out_n, pred.d_p_n)[disturbance == "lstm"], dtype=float)
+           if prior is None and mass_flown == pred.mass_kg
+           else _planned_disturbance(predictor, mass_flown, pipeline_config, disturbance))
     if fallback:
-        reason = (f"prediction confidence {pred.confidence:.2f} below the threshold {threshold:.2f}: "
+        reason = (f"label {label.text} declares {label.declared_mass_kg:.3f} kg, the CNN says class {pred.class_k} "
+                  f"with confidence {pred.confidence:.2f}: flying the conventional DOB"
+                  if decision.label_conflict and force_class is None else
+                  f"prediction confidence {pred.confidence:.2f} below the threshold {threshold:.2f}: "
                   "flying the conventional DOB")
         _LOG.warning(reason)
         return ImagePlan(None, {**summary, "fallback": reason}, reason)
@@ -211,8 +239,9 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
         reason = f"certificate failed ({'; '.join(plan.certificate.failures)}): flying the conventional DOB"
         _LOG.warning(reason)
         return ImagePlan(None, {**summary, "fallback": reason}, reason)
-    _LOG.info("image-based DOB: class %d (%.2f kg, confidence %.2f), %s filter, gamma %.3f, in-band %.4f, "
-              "predicted ratio %.4f, ready in %.2f s", pred.class_k, pred.mass_kg, pred.confidence, filter_kind,
+    _LOG.info("image-based DOB: class %d (confidence %.2f), %.3f kg from the %s, %s filter, gamma %.3f, "
+              "in-band %.4f, predicted ratio %.4f, ready in %.2f s", pred.class_k, pred.confidence,
+              summary["flown_mass_kg"], decision.weight_source, filter_kind,
               plan.certificate.gamma, plan.certificate.in_band_max_abs_e, plan.certificate.predicted_ratio,
               summary["capture_to_plan_s"])
     return ImagePlan(PlanFeedforward(plan, round(carry_s / ts)), summary)

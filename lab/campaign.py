@@ -41,7 +41,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from lab.world import WorldSample, load_world, sample_world, stub_params_for
+from lab.world import CLASS_MASS_STEP_KG, WorldSample, load_world, sample_world, stub_params_for
+
+#: The weight classes the photos are rendered for.
+_CLASSES = (1, 2, 3, 4, 5)
 
 __all__ = ["IMAGE_MODES", "CampaignSettings", "thrust_noise_pct", "fly_sample", "head_to_head", "run_campaign",
            "replay_sample", "summarise"]
@@ -97,12 +100,21 @@ class CampaignSettings:
     #: The base of every mode's configuration (``companion.control.settings.PipelineConfig``; None:
     #: the defaults); each mode sets its observer and, for the DOB modes, its DOB on top.
     pipeline: Any = None
+    #: Fraction of the samples whose box carries a printed shipping label declaring its true mass
+    #: (:func:`parcel_label`; 0: no labels, the photos and plans of the CNN alone), and fraction
+    #: of those labels declaring a wrong weight (another class's). Range [0, 1] each.
+    label_fraction: float = 0.0
+    mislabel_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.n <= 1_000_000:
             raise ValueError(f"--n must be in 1..1000000, got {self.n}")
         if not self.modes:
             raise ValueError("--modes is empty")
+        for name in ("label_fraction", "mislabel_fraction"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {v}")
         if len(set(self.modes)) != len(self.modes):
             raise ValueError(f"--modes lists a mode twice: {','.join(self.modes)}")
         from companion.control.pipeline import config_for_mode
@@ -125,6 +137,18 @@ def flight_seed(seed: int, sample: int) -> int:
 def photo_seed(seed: int, sample: int) -> int:
     """The renderer's scene seed of sample ``sample``."""
     return int(np.random.SeedSequence([int(seed), int(sample), 2]).generate_state(1)[0])
+
+
+def parcel_label(settings: CampaignSettings, sample: int, world: WorldSample) -> tuple[Any, bool]:
+    """``(label or None, mislabelled)`` of sample ``sample``'s box: with probability
+    ``settings.label_fraction`` a label declaring the world's true mass (or, with probability
+    ``settings.mislabel_fraction``, another class's), from the stream ``(seed, sample, 3)``."""
+    from models.training.box_label import draw_parcel
+
+    _, label, wrong = draw_parcel((settings.seed, sample, 3), world.box_class, CLASS_MASS_STEP_KG, len(_CLASSES),
+                                  label_fraction=settings.label_fraction,
+                                  mislabel_fraction=settings.mislabel_fraction, true_mass_kg=world.box_mass_kg)
+    return label, wrong
 
 
 def thrust_noise_pct(t_s: np.ndarray, thrust_norm: np.ndarray, t_grasp_s: float, window_s: float = 2.0) -> float:
@@ -209,6 +233,8 @@ def fly_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plan
                                               "shape", "missed_grasp", "mass_scale", "thrust_scale",
                                               "motor_time_constant_s", "noise_scale", "gust_peak_m_s",
                                               "gust_duration_s", "gust_start_s")}},
+            "perception": {k: perception.get(k) for k in ("weight_source", "planned_mass_kg", "label_read",
+                                                           "declared_mass_kg", "mislabelled", "label_conflict")},
             "feedforward": mode in IMAGE_MODES and plans.get(mode) is not None,
             "crashed": bool(r.crashed), "min_z_m": float(np.min(z)),
             "box_induced_peak_m": float(np.nanmax(diff)) if diff.size else math.nan,
@@ -239,13 +265,18 @@ def _plan_key(mode: str) -> tuple[str, str]:
 
 
 class _Perception:
-    """Renders, classifies and plans in the parent process (plans cached per class and filter kind)."""
+    """Renders, reads the label (when the campaign has labels), classifies and plans in the
+    parent process. A plan is made for the mass flown (the label's declared mass or the CNN
+    class's; :func:`companion.perception.label.decide_weight`), and cached per (mass in grams,
+    filter kind, disturbance source): CNN-only samples share their class's plan, each labelled
+    box has its own (one synthesis per distinct declared mass, about 0.25 s)."""
 
     def __init__(self, settings: CampaignSettings) -> None:
         from companion.control.pipeline import config_for_mode
         from companion.idob import load_classifier
 
         self.carry_s = settings.t_release_s - settings.t_grasp_s
+        self.settings = settings
         self.weights = settings.weights
         self.classifier = load_classifier(settings.weights)
         self._predictor = None
@@ -266,16 +297,23 @@ class _Perception:
 
     def perceive(self, seed: int, sample: int, world: WorldSample) -> tuple[dict, dict]:
         """(perception record, {mode: feed-forward or None}) of one sample."""
+        from companion.perception.label import decide_weight, read_label
         from models.training.boxes import render_box
 
-        frame = render_box(world.box_class, seed=photo_seed(seed, sample))
+        label, wrong = parcel_label(self.settings, sample, world) if self.settings.label_fraction > 0 else (None, False)
+        frame = render_box(world.box_class, seed=photo_seed(seed, sample), label=label)
         pred = self.classifier.classify([frame])
+        reading = read_label(frame) if self.settings.label_fraction > 0 else None
+        decision = decide_weight(reading, pred.mass_kg, pred.confidence, pred.fallback)
         rec = {"predicted_class": int(pred.class_k), "confidence": float(pred.confidence),
-               "fallback": bool(pred.fallback)}
+               "fallback": decision.fallback, "weight_source": decision.weight_source,
+               "planned_mass_kg": float(decision.mass_kg), "label": label is not None, "label_read": reading is not None,
+               "declared_mass_kg": None if label is None else float(label.declared_mass_kg), "mislabelled": wrong,
+               "label_conflict": decision.label_conflict}
         plans: dict[str, Any] = {}
         for mode in self.image_modes:
-            key = (int(pred.class_k), *_plan_key(mode))
-            plans[mode] = None if pred.fallback else self._flight_plan(key, mode, frame)
+            key = (int(round(decision.mass_kg * 1000)), *_plan_key(mode))
+            plans[mode] = None if decision.fallback else self._flight_plan(key, mode, frame)
         return rec, plans
 
     def _flight_plan(self, key: tuple[int, str, str], mode: str, frame: Any) -> "FlightPlan | None":
@@ -318,11 +356,12 @@ class _Perception:
         if key not in self.cache:
             ff = self.disk.get(key) if self.disk is not None else None
             if ff is None:
-                class_k, kind, disturbance = key
-                # the class the key says (the classifier's; PyTorch's could differ in a near-tie)
-                plan = plan_from_frames([frame], source=f"class {class_k}", predictor=self.predictor,
+                mass_g, kind, disturbance = key
+                # the mass the key says (the label's or the classifier's class; PyTorch's could differ
+                # from the classifier's in a near-tie)
+                plan = plan_from_frames([frame], source=f"{mass_g} g", predictor=self.predictor,
                                         pipeline_config=self.pipeline, carry_s=self.carry_s, filter_kind=kind,
-                                        disturbance=disturbance, min_confidence=0.0, force_class=class_k)
+                                        disturbance=disturbance, min_confidence=0.0, force_mass_kg=mass_g / 1000.0)
                 ff = plan.feedforward
                 self.synthesised += 1
                 if self.disk is not None and ff is not None:
@@ -518,6 +557,7 @@ def _run_campaign(settings: CampaignSettings) -> dict:
                      "world_file": str(settings.world_path or "warehouse (default)"), "engine": settings.engine,
                      "workers": engine.workers, "ray_address": settings.ray_address, "t_grasp_s": settings.t_grasp_s,
                      "t_release_s": settings.t_release_s, "duration_s": settings.duration_s,
+                     "label_fraction": settings.label_fraction, "mislabel_fraction": settings.mislabel_fraction,
                      "interrupted": interrupted, "samples_done": len(results),
                      "pipeline": None if settings.pipeline is None else to_mapping(settings.pipeline)},
         "world": dist,
@@ -567,7 +607,8 @@ def replay_sample(run_dir: Path, sample: int, *, weights: Path | None = None) ->
     settings = CampaignSettings(pipeline=pipeline, out_dir=Path(run_dir), n=int(st["n"]), seed=int(st["seed"]), modes=tuple(st["modes"]),
                                 world_path=None if world_file.startswith("warehouse (default)") else Path(world_file),
                                 weights=weights, t_grasp_s=st["t_grasp_s"], t_release_s=st["t_release_s"],
-                                duration_s=st["duration_s"])
+                                duration_s=st["duration_s"], label_fraction=float(st.get("label_fraction", 0.0)),
+                                mislabel_fraction=float(st.get("mislabel_fraction", 0.0)))
     dist = doc["world"]
     w = sample_world(dist, settings.seed, sample, t_grasp_s=settings.t_grasp_s, t_release_s=settings.t_release_s)
     needs_images = any(m in IMAGE_MODES for m in settings.modes)

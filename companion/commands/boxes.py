@@ -1,8 +1,11 @@
 """``companion boxes``: render labelled warehouse box photos to a directory.
 
 Writes ``N`` images (balanced over the weight classes k = 1..5) and ``DIR/labels.csv`` with the
-columns ``file,class,mass_kg``. The same ``--seed`` always writes the same pictures; they are the
-images the CNN is trained and tested on (``models.training.boxes.render_box``).
+columns ``file,class,mass_kg,true_mass_kg,label,declared_mass_kg,mislabelled``. A fraction of the
+boxes (``--label-fraction``) carries a printed shipping label whose QR code holds a parcel id and
+the declared mass in grams; a fraction of those (``--mislabel-fraction``) declares a wrong weight.
+The same ``--seed`` always writes the same pictures; they are the images the CNN is trained and
+tested on (``models.training.boxes.render_box``).
 """
 
 from __future__ import annotations
@@ -26,6 +29,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="nuisance strength: none, mild, default, strongest, or a number in [0, 1]")
     p.add_argument("--format", choices=("jpg", "png"), default="jpg", help="image file format")
     p.add_argument("--size", default="320x240", metavar="WxH", help="image size in pixels")
+    p.add_argument("--label-fraction", type=float, default=0.8,
+                   help="fraction of boxes carrying a printed shipping label (QR: parcel id, declared grams)")
+    p.add_argument("--mislabel-fraction", type=float, default=0.0,
+                   help="fraction of labels declaring a wrong weight (another class's)")
     p.set_defaults(func=run)
 
 
@@ -47,11 +54,16 @@ def run(args: argparse.Namespace) -> int:
     if args.n < 1:
         print(f"error: --n must be >= 1, got {args.n}", file=sys.stderr)
         return 2
+    for flag, v in (("--label-fraction", args.label_fraction), ("--mislabel-fraction", args.mislabel_fraction)):
+        if not 0.0 <= v <= 1.0:
+            print(f"error: {flag} must be in [0, 1], got {v}", file=sys.stderr)
+            return 2
     if not (32 <= w <= 4096 and 32 <= h <= 4096):
         print(f"error: --size must be within 32..4096 per side, got {args.size}", file=sys.stderr)
         return 2
     try:
         csv_path = write_dataset(args.out, args.n, args.seed, nuisance=strength, fmt=args.format, size_px=(w, h),
+                                 label_fraction=args.label_fraction, mislabel_fraction=args.mislabel_fraction,
                                  progress=partial(tqdm, desc="render boxes", unit="img", file=sys.stderr))
     except OSError as exc:
         print(f"error: {exc.strerror or exc}: {getattr(exc, 'filename', '') or args.out}", file=sys.stderr)

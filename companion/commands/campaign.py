@@ -48,6 +48,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "$XDG_CACHE_HOME/companion/plans, else ~/.cache/companion/plans); a plan is reused only "
                         "for the same checkpoints, code, configuration and library versions")
     p.add_argument("--no-plan-cache", action="store_true", help="synthesise every plan, read and write no cache")
+    p.add_argument("--label-fraction", type=float, default=0.0,
+                   help="fraction of boxes carrying a printed shipping label (read first; plans for its mass)")
+    p.add_argument("--mislabel-fraction", type=float, default=0.0,
+                   help="fraction of labels declaring a wrong weight (another class's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="no PNG figures")
     p.add_argument("--replay-sample", nargs=2, metavar=("DIR", "I"), default=None,
@@ -94,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
                                     world_path=args.world, workers=args.workers, engine=args.engine,
                                     ray_address=args.ray_address, weights=args.weights,
                                     progress=not args.no_progress, figures=not args.no_figures,
-                                    plan_cache=not args.no_plan_cache, plan_cache_dir=args.plan_cache)
+                                    plan_cache=not args.no_plan_cache, plan_cache_dir=args.plan_cache,
+                                    label_fraction=args.label_fraction, mislabel_fraction=args.mislabel_fraction)
         doc = run_campaign(settings)
     except (ValueError, WorldError, EngineError) as exc:
         print(f"error: {exc}", file=sys.stderr)

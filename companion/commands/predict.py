@@ -1,10 +1,16 @@
-"""``companion predict``: predict a box's weight class and disturbance from photos or a camera.
+"""``companion predict``: predict a box's weight and disturbance from photos or a camera.
+
+The parcel's printed label is read first (its QR code: parcel id and declared grams); the CNN
+classifies every photo too and is the fallback (``companion.perception.label`` documents the rule,
+``docs/label.md`` the accuracy). Neither needs PyTorch; ``--lstm`` adds the LSTM's ``d_p`` (and
+imports it).
 
 Each ``--image PATH`` may be a file or a directory (its image files, sorted). With ``--json``
-every image gives one JSON object per line (``file``, ``class``, ``mass_kg``, ``probabilities``,
-``confidence``, ``fallback``, ``latency_ms`` ...; ``--sequences`` adds ``d_out_n`` and ``d_p_n``);
-otherwise a table. ``--camera SOURCE`` instead takes ``--frames`` frames from a camera, video or
-stream, drops blurred ones and votes.
+every image gives one JSON object per line (``file``, ``weight_source`` label|cnn|fallback,
+``mass_kg`` flown, ``label_text``, ``declared_mass_kg``, ``label_conflict``, the CNN's ``class``,
+``probabilities`` and ``confidence``, ``fallback``, ``latency_ms`` ...; ``--sequences`` adds
+``d_out_n`` and, with ``--lstm``, ``d_p_n``); otherwise a table. ``--camera SOURCE`` instead takes
+``--frames`` frames from a camera, video or stream, drops blurred ones and votes.
 
 Exit status: 0 when every image was predicted, 1 when any image or the camera failed (each
 failure is one ``error: ...`` line on stderr; the other images are still predicted), 2 on a
@@ -28,10 +34,11 @@ _LOG = logging.getLogger(__name__)
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``predict`` subcommand."""
     p = subparsers.add_parser(
-        "predict", help="predict a box's weight class, mass and disturbance from photos",
-        description=__doc__.split("\n\n")[0].split(": ", 1)[1] + " The CNN gives the class probabilities, the class the mass "
-                    "(0.1 k kg), the mass the output-disturbance profile, and the LSTM the predicted input "
-                    "disturbance d_p (N, z up, 100 Hz, sample 0 = grasp command).",
+        "predict", help="predict a box's weight (label, else CNN class) and disturbance from photos",
+        description=__doc__.split("\n\n")[0].split(": ", 1)[1] + " The label gives the declared mass; the CNN the "
+                    "class probabilities and the class's mass (0.1 k kg); the mass flown the output-disturbance "
+                    "profile d_out, and with --lstm the LSTM the predicted input disturbance d_p (N, z up, 100 Hz, "
+                    "sample 0 = grasp command).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--image", type=Path, nargs="+", metavar="PATH",
@@ -49,7 +56,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="below this confidence the result is flagged fallback (use the conventional DOB)")
     p.add_argument("--t-carry-s", type=float, default=10.0, help="grasp to release time of the profile (s)")
     p.add_argument("--json", action="store_true", help="one JSON object per image per line")
-    p.add_argument("--sequences", action="store_true", help="with --json: include d_out_n and d_p_n")
+    p.add_argument("--sequences", action="store_true", help="with --json: include d_out_n (and d_p_n with --lstm)")
+    p.add_argument("--lstm", action="store_true", help="also run the LSTM for d_p (imports PyTorch)")
     p.set_defaults(func=run)
 
 
@@ -69,9 +77,11 @@ def _expand(paths: list[Path]) -> list[Path]:
 
 
 def _table(rows: list) -> str:
-    head = ("file", "class", "mass_kg", "conf", "fallback", "p(k=1..5)", "min d_p (N)", "ms")
-    body = [(r.source, str(r.class_k), f"{r.mass_kg:.1f}", f"{r.confidence:.3f}", "yes" if r.fallback else "no",
-             " ".join(f"{p:.2f}" for p in r.probabilities), f"{float(r.d_p_n.min()):.3f}", f"{r.latency_ms:.1f}")
+    head = ("file", "class", "mass_kg", "source", "conf", "label", "conflict", "p(k=1..5)", "min d_out (N)", "ms")
+    body = [(r.source, str(r.cnn.class_k), f"{r.mass_kg:.3f}", r.decision.weight_source, f"{r.cnn.confidence:.3f}",
+             "-" if r.label is None else r.label.text, "yes" if r.decision.label_conflict else "no",
+             " ".join(f"{p:.2f}" for p in r.cnn.probabilities), f"{float(r.d_out_n.min()):.3f}",
+             f"{r.latency_ms:.1f}")
             for r in rows]
     widths = [max(len(x) for x in col) for col in zip(head, *body)]
     lines = ["  ".join(x.ljust(w) for x, w in zip(line, widths)) for line in (head, *body)]
@@ -82,7 +92,8 @@ def _table(rows: list) -> str:
 def run(args: argparse.Namespace) -> int:
     """Run ``companion predict``; returns the exit code."""
     from mavkit.config import ConfigError
-    from companion.perception.predictor import Predictor, PredictorConfig
+    from companion.perception.predictor import PredictorConfig
+    from companion.perception.weight import WeightReader
     from models.checkpoint import CheckpointError
     from models.image import ImageError
 
@@ -94,13 +105,14 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    predictor: Predictor | None = None
+    predictor: WeightReader | None = None
 
-    def load() -> Predictor:
-        # Loaded on the first usable frame: refusing bad input never pays for PyTorch (~300 MB).
+    def load() -> WeightReader:
+        # Loaded on the first usable frame: refusing bad input never pays for the checkpoints
+        # (nor, with --lstm, for PyTorch: ~300 MB).
         nonlocal predictor
         if predictor is None:
-            predictor = Predictor.load(args.weights, config)
+            predictor = WeightReader.load(args.weights, config, lstm=args.lstm)
         return predictor
 
     results, failed = [], 0

@@ -29,7 +29,8 @@ import numpy as np
 
 from companion.control.profile import DisturbanceProfile
 
-__all__ = ["Classification", "Classifier", "Prediction", "Predictor", "PredictorConfig", "vote"]
+__all__ = ["Classification", "Classifier", "Prediction", "Predictor", "PredictorConfig", "output_disturbance",
+           "vote"]
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +116,15 @@ class Prediction:
             out["d_out_n"] = [round(float(v), 6) for v in self.d_out_n]
             out["d_p_n"] = [round(float(v), 6) for v in self.d_p_n]
         return out
+
+
+def output_disturbance(config: PredictorConfig, mass_kg: float, *, profile: DisturbanceProfile | None = None
+                       ) -> np.ndarray:
+    """``d_out_n`` of a box of ``mass_kg`` on ``config``'s samples (N, z up, sample 0 = grasp
+    command); ``profile`` replaces the configured prior about the load's shape and timing."""
+    c = config
+    return (profile or c.profile).box_force_n(mass_kg, ts_s=c.sample_time_s, t_carry_s=c.t_carry_s,
+                                              n_samples=c.n_samples, gravity_m_s2=c.gravity_m_s2)
 
 
 def vote(probs: np.ndarray) -> tuple[int, float]:
@@ -268,9 +278,7 @@ class Predictor:
         """
         from models.lstm import predict_sequence
 
-        c = self.config
-        d_out = (profile or c.profile).box_force_n(mass_kg, ts_s=c.sample_time_s, t_carry_s=c.t_carry_s,
-                                      n_samples=c.n_samples, gravity_m_s2=c.gravity_m_s2)
+        d_out = output_disturbance(self.config, mass_kg, profile=profile)
         return d_out, predict_sequence(self.lstm, d_out)
 
     # ------------------------------------------------------------------ whole chain

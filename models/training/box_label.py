@@ -239,5 +239,5 @@ def draw_parcel(seed_words: tuple[int, ...], class_k: int, class_step_kg: float,
         wrong_class = (class_k - 1 + other) % n_classes + 1
         declared_kg = round(mass + class_step_kg * (wrong_class - class_k), 3)
     else:
-        declared_kg = mass
+        declared_kg = round(mass, 3)  # the label prints grams
     return mass, BoxLabel(parcel_id, max(0.001, declared_kg)), wrong

@@ -721,9 +721,10 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
 
 
 def write_dataset(out_dir: str | Path, n: int, seed: int, *, nuisance: str | float = "default",
-                  fmt: str = "jpg", size_px: tuple[int, int] = IMAGE_SIZE_PX,
+                  fmt: str = "jpg", size_px: tuple[int, int] = IMAGE_SIZE_PX, label_fraction: float = 0.8,
+                  mislabel_fraction: float = 0.0,
                   progress: Callable[[Iterable[int]], Iterable[int]] | None = None) -> Path:
-    """Render ``n`` labelled box photos into ``out_dir`` and write ``out_dir/labels.csv``.
+    """Render ``n`` box photos into ``out_dir`` and write ``out_dir/labels.csv``.
 
     Parameters
     ----------
@@ -739,16 +740,27 @@ def write_dataset(out_dir: str | Path, n: int, seed: int, *, nuisance: str | flo
         Image file format.
     size_px : (int, int)
         Image size.
+    label_fraction : float, default 0.8
+        Fraction of the boxes carrying a printed shipping label (range [0, 1]).
+    mislabel_fraction : float, default 0.0
+        Fraction of the labels declaring a wrong weight (another class's, range [0, 1]).
     progress : callable, optional
         Wraps the index iterable (e.g. ``tqdm``).
 
     Returns
     -------
     Path
-        The ``labels.csv`` path (columns ``file,class,mass_kg``).
+        The ``labels.csv`` path. Columns: ``file``, ``class``, ``mass_kg`` (the class's mass),
+        ``true_mass_kg`` (the box's: the class's within +-0.045 kg), ``label`` (``present`` or
+        ``absent``), ``declared_mass_kg`` (the label's, empty without one) and ``mislabelled``
+        (``1`` when the label declares a wrong weight). Image ``i``'s label is
+        :func:`parcel_label` ``(seed, i, ...)``.
     """
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
+    for what, v in (("label_fraction", label_fraction), ("mislabel_fraction", mislabel_fraction)):
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"{what} must be in [0, 1], got {v}")
     if fmt not in ("jpg", "png"):
         raise ValueError(f"fmt must be 'jpg' or 'png', got {fmt!r}")
     strength = nuisance_strength(nuisance)
@@ -761,16 +773,19 @@ def write_dataset(out_dir: str | Path, n: int, seed: int, *, nuisance: str | flo
     rows = []
     for i in indices:
         k = int(labels[i])
-        img = render_box(k, image_seed(seed, i), nuisance=strength, size_px=size_px)
+        true_kg, label, wrong = parcel_label(seed, i, k, label_fraction=label_fraction,
+                                             mislabel_fraction=mislabel_fraction)
+        img = render_box(k, image_seed(seed, i), nuisance=strength, size_px=size_px, label=label)
         name = f"box_{i:05d}.{fmt}"
         params = [cv2.IMWRITE_JPEG_QUALITY, 95] if fmt == "jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 3]
         if not cv2.imwrite(str(out / name), img, params):
             raise OSError(f"could not write {out / name}")
-        rows.append((name, k, f"{class_mass_kg(k):.1f}"))
+        rows.append((name, k, f"{class_mass_kg(k):.1f}", f"{true_kg:.3f}", "absent" if label is None else "present",
+                     "" if label is None else f"{label.declared_mass_kg:.3f}", int(wrong)))
     csv_path = out / "labels.csv"
     with csv_path.open("w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(("file", "class", "mass_kg"))
+        writer.writerow(("file", "class", "mass_kg", "true_mass_kg", "label", "declared_mass_kg", "mislabelled"))
         writer.writerows(rows)
     log.info("wrote %d images and %s", n, csv_path)
     return csv_path
