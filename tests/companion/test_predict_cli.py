@@ -159,13 +159,16 @@ def test_boxes_writes_images_and_labels(tmp_path) -> None:
     proc = _cli("boxes", "--out", str(out), "--n", "7", "--seed", "4", "--strength", "strongest", "--format", "png")
     assert proc.returncode == 0, proc.stderr
     rows = list(csv.DictReader((out / "labels.csv").open()))
-    assert len(rows) == 7 and set(rows[0]) == {"file", "class", "mass_kg"}
+    assert len(rows) == 7 and set(rows[0]) == {"file", "class", "mass_kg", "true_mass_kg", "label",
+                                               "declared_mass_kg", "mislabelled"}
     assert all(cv2.imread(str(out / r["file"])) is not None for r in rows)
     assert "render boxes" in proc.stderr  # the progress bar
 
 
 @pytest.mark.parametrize("args, match", [(["--strength", "loud"], "nuisance must be"),
-                                         (["--n", "0"], "--n must be"), (["--size", "12"], "--size")])
+                                         (["--n", "0"], "--n must be"), (["--size", "12"], "--size"),
+                                         (["--label-fraction", "2"], "--label-fraction must be in [0, 1]"),
+                                         (["--mislabel-fraction", "-0.1"], "--mislabel-fraction")])
 def test_boxes_usage_errors(tmp_path, args, match) -> None:
     proc = _cli("boxes", "--out", str(tmp_path / "x"), *args)
     _assert_one_line_error(proc, match)

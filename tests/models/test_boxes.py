@@ -81,11 +81,14 @@ def test_write_dataset_files_decode(tmp_path, fmt: str) -> None:
     # THEN labels.csv lists every file with its class and mass, and OpenCV decodes each file
     with csv_path.open() as fh:
         rows = list(csv.DictReader(fh))
-    assert [r.keys() for r in rows][0] == {"file", "class", "mass_kg"}
+    assert [r.keys() for r in rows][0] == {"file", "class", "mass_kg", "true_mass_kg", "label", "declared_mass_kg",
+                                           "mislabelled"}
     assert len(rows) == 10
     for r in rows:
         k = int(r["class"])
         assert float(r["mass_kg"]) == pytest.approx(class_mass_kg(k))
+        assert abs(float(r["true_mass_kg"]) - class_mass_kg(k)) <= 0.045 + 1e-9
+        assert r["label"] in ("present", "absent") and (r["declared_mass_kg"] == "") == (r["label"] == "absent")
         img = cv2.imread(str(tmp_path / "set" / r["file"]), cv2.IMREAD_COLOR)
         assert img is not None and img.shape == (240, 320, 3)
         assert r["file"].endswith(fmt)
@@ -119,3 +122,36 @@ def test_wood_grain_from_its_read_columns_is_the_full_fields_resize(h: int, w: i
     part = _smooth_noise(np.random.default_rng(11), h, 6 * w, (40, 6, 2), (0.5, 0.4, 0.3), columns=_grain_columns(w))
     # WHEN both are resized to width w THEN they are the same, bit for bit
     np.testing.assert_array_equal(cv2.resize(part, (w, h)), cv2.resize(full, (w, h)))
+
+
+def test_a_photo_without_a_label_is_the_photo_rendered_before_labels() -> None:
+    # GIVEN a scene rendered without the label keyword and with label=None THEN the same pixels
+    # (the label draws from its own random stream: the unlabelled photos did not change)
+    from models.training.box_label import BoxLabel
+
+    for k in (1, 5):
+        plain = render_box(k, 321, nuisance="strongest")
+        assert np.array_equal(plain, render_box(k, 321, nuisance="strongest", label=None))
+        # AND a labelled one differs only where the label is: in the box's top face
+        labelled = render_box(k, 321, nuisance="none", label=BoxLabel(5, 0.1 * k))
+        diff = np.any(labelled != render_box(k, 321, nuisance="none"), axis=2)
+        assert 0.005 < diff.mean() < 0.25
+
+
+def test_label_and_mislabel_fractions(tmp_path) -> None:
+    # GIVEN 200 boxes, 0.8 labelled, 0.25 of the labels wrong (set seed 8)
+    csv_path = write_dataset(tmp_path / "set", 200, seed=8, label_fraction=0.8, mislabel_fraction=0.25,
+                             size_px=(64, 48))
+    with csv_path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    labelled = [r for r in rows if r["label"] == "present"]
+    wrong = [r for r in labelled if r["mislabelled"] == "1"]
+    # THEN about those fractions (binomial, 4 sigma), right labels declare the true mass to the gram and
+    # wrong ones another class's
+    assert abs(len(labelled) - 160) <= 4 * (200 * 0.8 * 0.2) ** 0.5
+    assert abs(len(wrong) - 40) <= 4 * (160 * 0.25 * 0.75) ** 0.5
+    for r in labelled:
+        off = float(r["declared_mass_kg"]) - float(r["true_mass_kg"])
+        assert (abs(off) >= 0.0995) if r["mislabelled"] == "1" else abs(off) < 1e-9
+    with pytest.raises(ValueError, match="mislabel_fraction"):
+        write_dataset(tmp_path / "bad", 2, seed=0, mislabel_fraction=1.5)
