@@ -110,8 +110,9 @@ def test_confusion_matrix_counts() -> None:
 @pytest.mark.parametrize("strength, seed, n, goal", [("default", FRESH_SEED_DEFAULT, 300, 0.95),
                                                      ("strongest", FRESH_SEED_STRONGEST, 400, 0.90)])
 def test_shipped_cnn_accuracy_on_fresh_photos_from_disk(tmp_path, shipped_cnn, strength, seed, n, goal) -> None:
-    # GIVEN fresh photos (a seed never used in training) written as JPEG files
-    write_dataset(tmp_path / strength, n, seed, nuisance=strength)
+    # GIVEN fresh photos (a seed never used in training) of unlabelled boxes, written as JPEG files
+    # (the shipped CNN's goal is on the box's looks; docs/label.md measures it on labelled boxes)
+    write_dataset(tmp_path / strength, n, seed, nuisance=strength, label_fraction=0.0)
     # WHEN they are decoded from disk with OpenCV and classified
     data = load_image_dir(tmp_path / strength)
     result = evaluate_cnn(shipped_cnn, data)
@@ -123,7 +124,7 @@ def test_shipped_cnn_accuracy_on_fresh_photos_from_disk(tmp_path, shipped_cnn, s
 
 def test_shipped_cnn_reads_gray_photos_from_disk(tmp_path, shipped_cnn) -> None:
     # GIVEN fresh photos saved as single-channel gray PNGs (a monochrome camera)
-    write_dataset(tmp_path / "colour", 200, 616_161, nuisance="default", fmt="png")
+    write_dataset(tmp_path / "colour", 200, 616_161, nuisance="default", fmt="png", label_fraction=0.0)
     (tmp_path / "gray").mkdir()
     for f in (tmp_path / "colour").iterdir():
         if f.suffix == ".png":
