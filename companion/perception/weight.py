@@ -20,8 +20,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from companion.perception.label import (LabelReaderConfig, LabelReading, WeightDecision, WeightDecisionParams,
-                                        decide_weight, read_label)
+from companion.perception.label import (LabelCheck, LabelCheckParams, LabelReaderConfig, LabelReading,
+                                        WeightDecision, WeightDecisionParams, decide_weight, label_consistent,
+                                        read_label)
 from companion.perception.predictor import Classification, Classifier, PredictorConfig, output_disturbance
 
 __all__ = ["WeightPrediction", "WeightReader", "read_frames_label"]
@@ -68,6 +69,28 @@ class WeightPrediction:
     def mass_kg(self) -> float:
         """The mass flown (the declared mass or the CNN class's; see :class:`WeightDecision`)."""
         return self.decision.mass_kg
+
+    def check_pull(self, measured_load_n: float, params: LabelCheckParams | None = None) -> LabelCheck | None:
+        """The pull's verdict on the label read (:func:`companion.perception.label.label_consistent`).
+
+        Call it once the box hangs from the gripper, with the load measured then (N, from the
+        thrust's rise or a load cell). A label that is not ``consistent`` is handled like a wrong
+        prediction: the feed-forward made for :attr:`mass_kg` is not flown.
+
+        Returns
+        -------
+        LabelCheck or None
+            None when no label was read (nothing to check: the CNN's class is checked by the
+            mission's own load rules).
+
+        Raises
+        ------
+        ValueError
+            A measured load that is not a finite number.
+        """
+        if self.label is None:
+            return None
+        return label_consistent(self.label.declared_mass_kg, measured_load_n, params)
 
     def to_json(self, *, sequences: bool = False) -> dict[str, Any]:
         """A JSON-ready dict: ``file``, ``weight_source``, ``mass_kg``, ``fallback``, ``label_text``

@@ -124,3 +124,21 @@ def test_reader_refuses_no_frames_and_non_images() -> None:
         reader.predict_frames([], source="cam")
     with pytest.raises(ImageError, match="unsupported"):
         reader.predict_frames([np.zeros((40, 40, 2), np.uint8)])
+
+
+def test_pull_check_of_a_prediction_catches_a_wrong_label() -> None:
+    # GIVEN a class-5 box (0.47 kg) photographed with a true label and with one declaring 0.21 kg
+    reader = WeightReader.load()
+    true = reader.predict_frames([render_box(5, 96_006, nuisance="none", label=BoxLabel(12, 0.47))])
+    wrong = reader.predict_frames([render_box(5, 96_006, nuisance="none", label=BoxLabel(12, 0.21))])
+    plain = reader.predict_frames([render_box(5, 96_006, nuisance="none")])
+    assert true.label is not None and wrong.label is not None
+    # WHEN the pull measures the box's weight 0.03 kg heavy
+    load_n = (0.47 + 0.03) * 9.81
+    # THEN the true label passes, the wrong one is caught, and an unlabelled box has nothing to check
+    assert true.check_pull(load_n).consistent
+    check = wrong.check_pull(load_n)
+    assert not check.consistent and check.error_kg == pytest.approx(0.29)
+    assert plain.check_pull(load_n) is None
+    with pytest.raises(ValueError, match="measured_load_n"):
+        true.check_pull(float("nan"))
