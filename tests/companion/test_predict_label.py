@@ -142,3 +142,16 @@ def test_pull_check_of_a_prediction_catches_a_wrong_label() -> None:
     assert plain.check_pull(load_n) is None
     with pytest.raises(ValueError, match="measured_load_n"):
         true.check_pull(float("nan"))
+
+
+
+def test_the_cnn_trained_on_labelled_photos_loads_and_names_labelled_boxes() -> None:
+    # GIVEN the alternative checkpoint (models/weights_labelled) and labelled boxes of every class
+    from pathlib import Path
+
+    reader = WeightReader.load(Path(__file__).resolve().parents[2] / "models" / "weights_labelled")
+    for k in (1, 2, 3, 4, 5):
+        img = render_box(k, 96_010 + k, nuisance="none", label=BoxLabel(8, 0.1 * k))
+        # WHEN predicted THEN the checkpoint verified and the CNN names the class under the label
+        res = reader.predict_frames([img])
+        assert res.cnn.class_k == k, (k, res.cnn)
