@@ -43,6 +43,8 @@ from typing import Callable, Iterable
 import cv2
 import numpy as np
 
+from models.training.box_label import BoxLabel, add_glare, draw_label, draw_parcel
+
 __all__ = [
     "CLASSES",
     "IMAGE_SIZE_PX",
@@ -51,6 +53,7 @@ __all__ = [
     "dataset_classes",
     "image_seed",
     "nuisance_strength",
+    "parcel_label",
     "render_box",
     "write_dataset",
 ]
@@ -116,6 +119,14 @@ _LOOKS: dict[int, _ClassLook] = {
 def image_seed(seed: int, index: int) -> int:
     """A per-image seed derived from a set seed and an index (stable across runs and platforms)."""
     return int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(index)]).generate_state(1)[0])
+
+
+def parcel_label(seed: int, index: int, class_k: int, *, label_fraction: float = 0.8,
+                 mislabel_fraction: float = 0.0, declared: str = "truth") -> tuple[float, BoxLabel | None, bool]:
+    """``(true mass kg, label or None, mislabelled)`` of image ``index`` of a set seeded ``seed``
+    (:func:`models.training.box_label.draw_parcel` on the stream ``(seed, index)``)."""
+    return draw_parcel((seed, index), class_k, 0.1, len(CLASSES), label_fraction=label_fraction,
+                       mislabel_fraction=mislabel_fraction, declared=declared)
 
 
 def dataset_classes(n: int, seed: int) -> np.ndarray:
@@ -576,7 +587,7 @@ def _blur_shadow(shadow: np.ndarray, sigma: float) -> tuple[np.ndarray, int]:
 
 
 def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
-               size_px: tuple[int, int] = IMAGE_SIZE_PX) -> np.ndarray:
+               size_px: tuple[int, int] = IMAGE_SIZE_PX, label: BoxLabel | None = None) -> np.ndarray:
     """Render one photograph of a box of weight class ``class_k``.
 
     Parameters
@@ -590,6 +601,9 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
         ``default`` 0.5, ``strongest`` 1).
     size_px : (int, int), default (320, 240)
         Image width and height in pixels (each 32..4096).
+    label : BoxLabel, optional
+        A printed shipping label on the top face (:mod:`models.training.box_label`); None: no
+        label, the photo is the same as without the keyword.
 
     Returns
     -------
@@ -650,7 +664,13 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
         if float(n_w @ (cam - c_w.mean(axis=0))) <= 1e-6:
             continue
         tex = _face_texture(rng, look, base, name, tw_m, th_m, px_per_m, class_k)
+        placed = None
+        if label is not None and name == "top":
+            label_rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFFFFFF, class_k, 0x1ABE1]))
+            placed = draw_label(tex, label, label_rng, px_per_m, s)
         tex *= ambient + (1 - ambient) * max(0.0, float(n_w @ light))
+        if placed is not None:
+            add_glare(tex, placed, label_rng, s)
         _paste(canvas, tex, _project(c_w, rot, cam, f_px, cx, cy, roll))
 
     # partial occlusion by the gripper
@@ -701,9 +721,10 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
 
 
 def write_dataset(out_dir: str | Path, n: int, seed: int, *, nuisance: str | float = "default",
-                  fmt: str = "jpg", size_px: tuple[int, int] = IMAGE_SIZE_PX,
+                  fmt: str = "jpg", size_px: tuple[int, int] = IMAGE_SIZE_PX, label_fraction: float = 0.8,
+                  mislabel_fraction: float = 0.0,
                   progress: Callable[[Iterable[int]], Iterable[int]] | None = None) -> Path:
-    """Render ``n`` labelled box photos into ``out_dir`` and write ``out_dir/labels.csv``.
+    """Render ``n`` box photos into ``out_dir`` and write ``out_dir/labels.csv``.
 
     Parameters
     ----------
@@ -719,16 +740,27 @@ def write_dataset(out_dir: str | Path, n: int, seed: int, *, nuisance: str | flo
         Image file format.
     size_px : (int, int)
         Image size.
+    label_fraction : float, default 0.8
+        Fraction of the boxes carrying a printed shipping label (range [0, 1]).
+    mislabel_fraction : float, default 0.0
+        Fraction of the labels declaring a wrong weight (another class's, range [0, 1]).
     progress : callable, optional
         Wraps the index iterable (e.g. ``tqdm``).
 
     Returns
     -------
     Path
-        The ``labels.csv`` path (columns ``file,class,mass_kg``).
+        The ``labels.csv`` path. Columns: ``file``, ``class``, ``mass_kg`` (the class's mass),
+        ``true_mass_kg`` (the box's: the class's within +-0.045 kg), ``label`` (``present`` or
+        ``absent``), ``declared_mass_kg`` (the label's, empty without one) and ``mislabelled``
+        (``1`` when the label declares a wrong weight). Image ``i``'s label is
+        :func:`parcel_label` ``(seed, i, ...)``.
     """
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
+    for what, v in (("label_fraction", label_fraction), ("mislabel_fraction", mislabel_fraction)):
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"{what} must be in [0, 1], got {v}")
     if fmt not in ("jpg", "png"):
         raise ValueError(f"fmt must be 'jpg' or 'png', got {fmt!r}")
     strength = nuisance_strength(nuisance)
@@ -741,16 +773,19 @@ def write_dataset(out_dir: str | Path, n: int, seed: int, *, nuisance: str | flo
     rows = []
     for i in indices:
         k = int(labels[i])
-        img = render_box(k, image_seed(seed, i), nuisance=strength, size_px=size_px)
+        true_kg, label, wrong = parcel_label(seed, i, k, label_fraction=label_fraction,
+                                             mislabel_fraction=mislabel_fraction)
+        img = render_box(k, image_seed(seed, i), nuisance=strength, size_px=size_px, label=label)
         name = f"box_{i:05d}.{fmt}"
         params = [cv2.IMWRITE_JPEG_QUALITY, 95] if fmt == "jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 3]
         if not cv2.imwrite(str(out / name), img, params):
             raise OSError(f"could not write {out / name}")
-        rows.append((name, k, f"{class_mass_kg(k):.1f}"))
+        rows.append((name, k, f"{class_mass_kg(k):.1f}", f"{true_kg:.3f}", "absent" if label is None else "present",
+                     "" if label is None else f"{label.declared_mass_kg:.3f}", int(wrong)))
     csv_path = out / "labels.csv"
     with csv_path.open("w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(("file", "class", "mass_kg"))
+        writer.writerow(("file", "class", "mass_kg", "true_mass_kg", "label", "declared_mass_kg", "mislabelled"))
         writer.writerows(rows)
     log.info("wrote %d images and %s", n, csv_path)
     return csv_path
