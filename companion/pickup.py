@@ -61,7 +61,8 @@ class PullPlan(Protocol):
 
     The flight loop calls :meth:`pull_force_n` once per control step of a pickup flight with the
     mission's phase and the time spent in it (vehicle time, s); the value (N, paper sign: z up,
-    a force that carries the box is positive) is added to the step's feed-forward ``d_f``. The
+    the disturbance it compensates: a carried box is negative, as ``d_hat``) is added to the step's
+    feed-forward ``d_f`` (``u1 = u_bar - d_hat - d_f``). The
     mission's context (predicted box mass, the phase's durations) is the mission's attributes.
     Feedback modes have no plan.
     """
@@ -143,6 +144,11 @@ class PickupConfig:
     missed_load_fraction : float
         A settled lift carrying less than this fraction of the expected weight missed the box.
         Default 0.3, range [0, 1].
+    grab_hold : {"pick", "measured"}
+        The height held from the grab through the pull: the pick height (``pick``, default), or the
+        vehicle's measured height averaged over the approach's hold (``measured``: a gripper resting
+        on a box that sits higher than believed is not pushed into it, and the support's push does
+        not wind up in the loop's integrators).
     """
 
     lift_height_m: float = param(0.5, "m", 0.0, 3.0, lo_open=True)
@@ -178,11 +184,14 @@ class PickupConfig:
     stall_hold_s: float = param(0.3, "s", 0.0, 10.0, lo_open=True)
     stall_error_m: float = param(0.3, "m", 0.0, 2.0, lo_open=True)
     missed_load_fraction: float = param(0.3, "1", 0.0, 1.0)
+    grab_hold: Literal["pick", "measured"] = "pick"
 
     def __post_init__(self) -> None:
         check_ranges(self, prefix="pickup.")
         if len(self.drop_enu_m) != 2 or not all(math.isfinite(v) for v in self.drop_enu_m):
             raise ConfigError("pickup.drop_enu_m must be two finite numbers (ENU east, north; m)")
+        if self.grab_hold not in ("pick", "measured"):
+            raise ConfigError(f"pickup.grab_hold = {self.grab_hold!r} is not one of pick, measured")
         if self.delivery not in ("set_down", "drop"):
             raise ConfigError(f"pickup.delivery = {self.delivery!r} is not one of set_down, drop")
 
@@ -234,6 +243,8 @@ class PickupMission(DeliveryMission):
         self.times = {k: math.nan for k in ("grab", "pull", "lift", "held", "carry", "place", "touchdown",
                                             "release", "climb", "land")}
         self.touchdown_how = ""
+        self._lift_s: float | None = None   # a pull plan's lift duration (``plan_lift``)
+        self._z_hist: list[tuple[float, float]] = []   # (mission time, measured height) over the approach hold
 
     # ------------------------------------------------------------------ inputs
     def set_prediction(self, box_mass_kg: float) -> None:
@@ -260,7 +271,22 @@ class PickupMission(DeliveryMission):
         vals = [v for tt, v in self._thrust if tt >= t - span_s]
         return sum(vals) / len(vals) if vals else math.nan
 
+    def plan_lift(self, duration_s: float) -> None:
+        """A pull plan's lift duration (at least the configured one; before the lift starts), s."""
+        if self.phase is not Phase.LIFT and math.isfinite(duration_s) and duration_s > 0.0:
+            self._lift_s = max(float(duration_s), self.pickup.lift_duration_s)
+
     # ------------------------------------------------------------------ derived
+    @property
+    def lift_duration_s(self) -> float:
+        """The lift's duration: the configured one, or a pull plan's longer one (``plan_lift``), s."""
+        return self.pickup.lift_duration_s if self._lift_s is None else self._lift_s
+
+    @property
+    def last_mission_time_s(self) -> float:
+        """Mission time of the latest step (NaN before the first), s."""
+        return self._last_t
+
     @property
     def pick_height_m(self) -> float:
         return self.config.target_enu_m[2]
@@ -302,8 +328,8 @@ class PickupMission(DeliveryMission):
         tau = self.time_in_phase_s(t_vehicle_s)
         x, y, z = self._hold
         if ph is Phase.LIFT:
-            s, ds, dds = min_jerk(tau / p.lift_duration_s)
-            T = p.lift_duration_s
+            T = self.lift_duration_s
+            s, ds, dds = min_jerk(tau / T)
             h = p.lift_height_m
             return Reference((x, y, z + h * s), (0.0, 0.0, h * ds / T), (0.0, 0.0, h * dds / (T * T)))
         if ph is Phase.CARRY:
@@ -341,6 +367,10 @@ class PickupMission(DeliveryMission):
     def _deliver(self, t: float, t_vehicle_s: float, pos_enu_m: tuple[float, float, float]) -> list[Action]:
         p = self.pickup
         self._z = pos_enu_m[2]
+        self._last_t = t
+        self._z_hist.append((t, self._z))
+        while self._z_hist and self._z_hist[0][0] < t - max(p.approach_hold_s, 0.1):
+            self._z_hist.pop(0)
         actions: list[Action] = []
         ph = self.phase
         if ph is Phase.HOVER and self.plan_ready_s is not None and t >= self.grasp_at_s:
@@ -363,6 +393,8 @@ class PickupMission(DeliveryMission):
             self.times["grab"] = t
             self._sent[Action.GRAB] = t
             self._enter(Phase.GRAB, t, t_vehicle_s)
+            if p.grab_hold == "measured" and self._z_hist:
+                self._hold = (self._hold[0], self._hold[1], sum(z for _, z in self._z_hist) / len(self._z_hist))
             return actions + self._issue(Action.GRAB)
         if ph is Phase.GRAB:
             acked = self._ack.get(Action.GRAB)
@@ -460,7 +492,7 @@ class PickupMission(DeliveryMission):
     def _lift_end(self, t: float, t_vehicle_s: float, pos_enu_m: tuple[float, float, float]) -> list[Action]:
         p = self.pickup
         tau = t - self._phase_t0_s
-        if tau < p.lift_duration_s:
+        if tau < self.lift_duration_s:
             return []
         ok = abs(self.reference(t_vehicle_s).pos_m[2] - pos_enu_m[2]) < p.settle_tol_m
         if ok and self._settled_since is None:
@@ -468,7 +500,7 @@ class PickupMission(DeliveryMission):
         elif not ok:
             self._settled_since = None
         held = self._settled_since is not None and t - self._settled_since >= p.settle_s
-        if not held and tau < p.lift_duration_s + p.settle_timeout_s:
+        if not held and tau < self.lift_duration_s + p.settle_timeout_s:
             return []
         if held:
             self.times["held"] = self._settled_since

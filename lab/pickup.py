@@ -213,6 +213,8 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     est = sim.measure_array().tolist()
     pull = getattr(feedforward, "pull_force_n", None)
     observe = getattr(feedforward, "observe", None)
+    load_in = getattr(feedforward, "observe_load_kg", None)
+    cell = _LabLoadCell(stub_params, seed) if stub_params.load_cell.enabled else None
 
     def start(actions, k: int, t: float) -> None:
         for a in actions:
@@ -232,6 +234,12 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
             pending.remove((due, a))
             start(m.action_done(a, True, t), k, t)
         pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz = est[:13]
+        if cell is not None:
+            kg = cell.reading_kg(t, sim.payload_force_n)
+            if kg is not None:
+                m.observe_load_cell(kg)
+                if load_in is not None:
+                    load_in(kg)
         start(m.step(t, (pe, pn, -pd), armed=True, offboard=True, on_ground=sim.landed), k, t)
         if stop[0] or m.phase in (Phase.LAND, Phase.CRASHED) or m.finished:
             break
@@ -260,7 +268,7 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     crashed = sim.crashed or m.phase is Phase.CRASHED
     limits = cfg.thrust_limits
     metrics = pickup_flight_metrics(rec, m.times, lift_speed_m_s=pickup.lift_speed_m_s,
-                                    lift_duration_s=pickup.lift_duration_s, delivery=pickup.delivery,
+                                    lift_duration_s=m.lift_duration_s, delivery=pickup.delivery,
                                     min_norm=limits.min_thrust_norm, max_norm=limits.max_thrust_norm,
                                     sample_time_s=ts, settle_tol_m=pickup.settle_tol_m, settle_s=pickup.settle_s)
     if crashed:
@@ -272,6 +280,7 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     else:
         outcome = "aborted"
     metrics.update(outcome=outcome, crashed=bool(crashed), reason=m.reason, touchdown_detected=m.touchdown_how,
+                   lift_duration_s=m.lift_duration_s,
                    thrust_noise_pct=thrust_noise_pct(rec["t_mission_s"], rec["thrust_norm"], m.grasp_at_s),
                    min_z_m=float(np.min(rec["z_m"])) if len(rec) else math.nan)
     tr = sim.pickup_truth()
@@ -279,6 +288,19 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
              "box_touchdown_surface_m": tr.touchdown_surface_m, "box_final_height_m": -tr.box_pos_d_m,
              "snag_broken": tr.snag_broken, "jaws_took_box": tr.grasped}
     return metrics, rec, truth
+
+
+class _LabLoadCell:
+    """The stub's load cell (rate, delay, noise) read in-process: the tension in kg when a reading is due."""
+
+    def __init__(self, stub_params, seed: int) -> None:
+        from sitl_stub.load_cell import LoadCell
+
+        self._cell = LoadCell(stub_params.load_cell, stub_params.airframe.gravity_m_s2, seed)
+
+    def reading_kg(self, t_s: float, link_force_n: float) -> float | None:
+        msg = self._cell.message(t_s, float(link_force_n))
+        return None if msg is None else float(msg.tension)
 
 
 def box_induced_peak_m(rec: FlightRecord, nobox: FlightRecord, metrics: dict, lift_duration_s: float) -> float:
