@@ -79,7 +79,7 @@ class PullParams:
     ramp_fraction : float
         The predicted weight ramps in over this fraction of the mission's ``pull_s``. Default 0.8, range (0, 1].
     residual_n : float
-        Lighter-than-predicted detection: ``d_hat - Q d_pred`` above this. Default 1.5, range (0, 50], N.
+        Lighter-than-predicted detection: ``d_hat - Q d_pred`` above this. Default 5.0, range (0, 50], N.
     rise_m : float
         Lighter detection in the pull: the height this far above the pick height. Default 0.02, range (0, 1], m.
     hold_back_s : float
@@ -88,27 +88,56 @@ class PullParams:
     fade_s : float
         Fade of the feed-forward after a detection outside the pull. Default 0.2, range (0, 5], s.
     release_acc_m_s2 : float
-        The load is gone after a release once the measured vertical acceleration exceeds this. Default 2.0,
+        The load is gone after a release once the measured vertical acceleration exceeds this. Default 3.0,
         range (0, 50], m/s^2.
     release_speed_m_s : float
         ... or the vertical speed exceeds this (telemetry without acceleration). Default 0.1, range (0, 5], m/s.
+    release_samples : int
+        ... in this many consecutive samples. Default 3, range [1, 100].
     open_time_s : float
         Default gripper open time (after the release command) when nothing was learnt. Default 0.5,
         range [0, 5], s.
     link : {"jaw", "strap"}
-        The vehicle's gripper link. A strap's slack lets the vehicle climb in the pull before the load
-        is felt, so the rise rule is off for it (the residual rule stays). Default "jaw".
+        The vehicle's gripper link. A strap's slack (unknown length) is taken up first: the
+        prediction is gated off until the DOB's estimate shows the load (``onset_n`` below its hover
+        level), then ramps in over ``onset_ramp_s``; the rise rule is off for a strap. Default "jaw".
+    onset_n : float
+        A strap's load felt: the estimate this far below its hover level. Default 1.0, range (0, 50], N.
+    onset_ramp_s : float
+        Ramp of a strap's gate once the load is felt. Default 0.4, range (0, 5], s.
+    min_mass_kg : float
+        The feed-forward acts only for a predicted box of at least this mass (below it, the box's
+        effect on the height is under the sensor noise's on the tuning seeds: the plan flies the
+        DOB alone). Default 0.25, range [0, 50], kg.
+    strap_feedforward : bool
+        Feed the prediction forward on a strap link too (gated by the load's onset). Default false:
+        on the tuning seeds it made heavy strap lifts worse (median 1.25x cdob's total peak; the
+        load comes with the unknown slack and stretch), so a strap flies the DOB alone.
+    freeze_contact : bool
+        From the grab command through the pull (the gripper on the box, the box on its shelf: a
+        stiff contact in which the DOB's estimate winds up), the loop's correction is the DOB's
+        hover estimate plus the prediction, not the DOB's running estimate; in the lift it blends
+        back to ``d_hat + d_pred - Q d_pred`` over ``blend_s``. Default false (on the tuning seeds it made the lift far worse: the DOB held out of the contact leaves a slow error after it).
+    blend_s : float
+        The blend back to the DOB in the lift. Default 1.0, range (0, 10], s.
     """
 
     ramp_fraction: float = param(0.8, "1", 0.0, 1.0, lo_open=True)
-    residual_n: float = param(1.5, "N", 0.0, 50.0, lo_open=True)
+    residual_n: float = param(5.0, "N", 0.0, 50.0, lo_open=True)
     rise_m: float = param(0.02, "m", 0.0, 1.0, lo_open=True)
     hold_back_s: float = param(0.1, "s", 0.0, 2.0)
     fade_s: float = param(0.2, "s", 0.0, 5.0, lo_open=True)
-    release_acc_m_s2: float = param(2.0, "m/s^2", 0.0, 50.0, lo_open=True)
+    release_acc_m_s2: float = param(3.0, "m/s^2", 0.0, 50.0, lo_open=True)
     release_speed_m_s: float = param(0.1, "m/s", 0.0, 5.0, lo_open=True)
+    release_samples: int = param(3, "", 1, 100)
     open_time_s: float = param(0.5, "s", 0.0, 5.0)
     link: str = "jaw"
+    onset_n: float = param(1.0, "N", 0.0, 50.0, lo_open=True)
+    onset_ramp_s: float = param(0.4, "s", 0.0, 5.0, lo_open=True)
+    min_mass_kg: float = param(0.25, "kg", 0.0, 50.0)
+    strap_feedforward: bool = False
+    freeze_contact: bool = False
+    blend_s: float = param(1.0, "s", 0.0, 10.0, lo_open=True)
 
     def __post_init__(self) -> None:
         check_ranges(self, prefix="pull.")
@@ -226,6 +255,12 @@ class PredictedPull:
         self._d_hat_base_n = 0.0  # the estimate's level in hover before the grab (low-passed)
         self._z_pull0_m: float | None = None   # the height when the pull started
         self._contact_n: float | None = None   # the support's push on the vehicle when the pull started, N
+        self._gate_s: float | None = None       # a strap: when its load was felt
+        self._up_count = 0                      # consecutive samples showing the load gone after a release
+        p = self.params
+        #: Whether the feed-forward acts in this flight (else the plan only plans the lift).
+        self.active = source == "measured" or (self.mass_kg >= p.min_mass_kg
+                                                and (p.link == "jaw" or p.strap_feedforward))
         #: What the monitor saw: (time, event) pairs.
         self.events: list[tuple[float, str]] = []
         self.lift_duration_s = math.nan
@@ -257,6 +292,10 @@ class PredictedPull:
             self._z_pull0_m = None
         elif self._z_pull0_m is None:
             self._z_pull0_m = z
+        if (p.link == "strap" and self._gate_s is None and ph in (Phase.PULL, Phase.LIFT)
+                and self._d_hat_n - self._d_hat_base_n < -p.onset_n):
+            self._gate_s = self._t
+            self.events.append((self._t, f"strap taut: load felt in the {ph.value}"))
         residual = self._d_hat_n - self._d_hat_base_n - self._shadow_n
         # in the pull the gripper may rest on the box (the estimate sees the support): only the rise counts
         lighter = residual > p.residual_n and ph is not Phase.PULL
@@ -274,8 +313,9 @@ class PredictedPull:
                 self.events.append((self._t, f"lighter than predicted ({ph.value}): feedback alone"))
         if ph is Phase.RELEASE and self._released_s is None and self._release_cmd_s is not None:
             az, vz = float(getattr(out, "az_m_s2", math.nan)), float(getattr(out, "vz_m_s", math.nan))
-            gone = (az > p.release_acc_m_s2) if math.isfinite(az) else (vz > p.release_speed_m_s)
-            if gone:
+            up = (az > p.release_acc_m_s2) if math.isfinite(az) else (vz > p.release_speed_m_s)
+            self._up_count = self._up_count + 1 if up else 0
+            if self._up_count >= p.release_samples:
                 self._released_s = self._t
                 delay = self._t - self._release_cmd_s
                 self.open_times.add(delay)
@@ -308,7 +348,8 @@ class PredictedPull:
             return self._held_level_n
         if phase is Phase.PULL:
             if self._contact_n is None:   # the support's push the estimate holds now (the gripper resting on the box)
-                self._contact_n = max(0.0, self._d_hat_n - self._d_hat_base_n)
+                self._contact_n = (max(0.0, self._d_hat_n - self._d_hat_base_n)
+                                   if p.link == "jaw" and not p.freeze_contact else 0.0)
                 self._x = self._steady_gain * self._contact_n
             ramp_s = max(p.ramp_fraction * mission.pickup.pull_s, self.ts)
             s, _, _ = min_jerk(tau / ramp_s)
@@ -328,12 +369,15 @@ class PredictedPull:
         self._phase = phase
         if self.source == "predicted" and not self._lift_planned and phase in (Phase.GRAB, Phase.PULL):
             self._plan_lift(mission)
-        if self._off:
+        if self._off or not self.active:
             return 0.0
         if phase is Phase.PLACE and self.source == "predicted":
             self._off = True   # a set-down: d_f is 0 by now (the DOB carries the box)
             return 0.0
         d = self._d_pred(phase, time_in_phase_s, mission)
+        if self.source == "predicted" and self.params.link == "strap" and phase in (Phase.PULL, Phase.LIFT):
+            gate = 0.0 if self._gate_s is None else min(1.0, (self._t - self._gate_s) / self.params.onset_ramp_s)
+            d *= gate
         self._d_pred_hist.append((self._t, d))
         if len(self._d_pred_hist) > 400:
             del self._d_pred_hist[:100]
@@ -341,6 +385,11 @@ class PredictedPull:
         self._shadow_n = y
         self._x = self._a @ self._x + self._b * d
         d_f = d - y
+        if self.source == "predicted" and self.params.freeze_contact and phase in (Phase.GRAB, Phase.PULL, Phase.LIFT):
+            beta = 1.0
+            if phase is Phase.LIFT:
+                beta = 1.0 - min_jerk(time_in_phase_s / self.params.blend_s)[0]
+            d_f += beta * (self._d_hat_base_n + y - self._d_hat_n)   # the DOB's running estimate replaced by the hover one
         if self._fade_from_s is not None:
             d_f *= max(0.0, 1.0 - (self._t - self._fade_from_s) / self.params.fade_s)
         return float(d_f)
@@ -359,6 +408,6 @@ class PredictedPull:
 
     def summary(self) -> dict:
         """What the plan did (for metrics.json)."""
-        return {"predicted_box_mass_kg": self.mass_kg, "source": self.source, "lift_duration_s": self.lift_duration_s,
+        return {"predicted_box_mass_kg": self.mass_kg, "source": self.source, "active": self.active, "lift_duration_s": self.lift_duration_s,
                 "open_time_s": self.open_times.open_time_s, "events": [f"{t:.2f} s: {e}" for t, e in self.events],
                 "params": asdict(self.params)}

@@ -46,11 +46,15 @@ PICKUP_SCHEMA: dict[str, dict[str, Any]] = {
     "airframe": {"mass_scale": 1.0, "thrust_scale": 1.0, "motor_time_constant_s": 0.03},
     "sensors": {"noise_scale": 1.0},
     "wind": {"gust_peak_m_s": 0.0, "gust_duration_s": 1.0},
+    "load_cell": {"load_cell_probability": 0.0, "load_cell_rate_hz": 20.0, "load_cell_delay_s": 0.05,
+                  "load_cell_noise_kg": 0.0},
 }
 _CHOICES = {"link": ("jaw", "strap"), "delivery": ("set_down", "drop"), "gripper_ack": ("px4", "ardupilot")}
 _LIMITS = {"jaw_stiffness_n_m": (100.0, 1e5), "strap_stiffness_n_m": (10.0, 1e5), "strap_slack_m": (0.0, 2.0),
            "close_time_s": (0.0, 5.0), "open_time_s": (0.0, 5.0), "shelf_height_error_m": (-0.2, 0.2),
-           "snag_probability": (0.0, 1.0), "snag_force_n": (0.0, 1000.0), "pd_gripper_to_s": (0.0, 60.0)}
+           "snag_probability": (0.0, 1.0), "snag_force_n": (0.0, 1000.0), "pd_gripper_to_s": (0.0, 60.0),
+           "load_cell_probability": (0.0, 1.0), "load_cell_rate_hz": (1.0, 200.0), "load_cell_delay_s": (0.0, 1.0),
+           "load_cell_noise_kg": (0.0, 1.0)}
 
 
 def is_pickup_world(path: Path) -> bool:
@@ -119,6 +123,8 @@ def sample_pickup_world(dist: dict[str, dict[str, Any]], seed: int, index: int) 
     v["gust_start_s"] = PICKUP_MISSION.grasp_time_s + float(rng.uniform()) * 8.0
     v["box_class"] = int(v["box_class"])
     v["box_mass_kg"] = max(0.05, CLASS_MASS_STEP_KG * v["box_class"] + float(v.pop("mass_offset_kg")))
+    p_cell = float(v.pop("load_cell_probability"))   # drawn last: the worlds without a load cell keep their draws
+    v["load_cell"] = bool(p_cell > 0.0 and rng.uniform() < p_cell)
     return v
 
 
@@ -139,8 +145,12 @@ def stub_params_for_pickup(world: dict[str, Any], *, empty: bool = False):
         shelf_height_m=p.shelf_height_m + world["shelf_height_error_m"],
         drop_height_m=p.drop_height_m + world["shelf_height_error_m"],
         snag_force_n=world["snag_force_n"], missed_grasp=bool(world["missed_grasp"] or empty))
+    cell = dataclasses.replace(base.load_cell, enabled=bool(world.get("load_cell", False)),
+                               rate_hz=world.get("load_cell_rate_hz", base.load_cell.rate_hz),
+                               delay_s=world.get("load_cell_delay_s", base.load_cell.delay_s),
+                               noise_kg=world.get("load_cell_noise_kg", base.load_cell.noise_kg))
     return dataclasses.replace(
-        base, airframe=airframe, pickup=pickup, pd_gripper_to_s=world["pd_gripper_to_s"],
+        base, airframe=airframe, pickup=pickup, pd_gripper_to_s=world["pd_gripper_to_s"], load_cell=cell,
         payload=dataclasses.replace(base.payload, mass_kg=world["box_mass_kg"]),
         sensors=dataclasses.replace(base.sensors, noise_scale=world["noise_scale"]),
         wind=dataclasses.replace(base.wind, gust_peak_m_s=world["gust_peak_m_s"],

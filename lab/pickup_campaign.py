@@ -6,8 +6,11 @@ photo is rendered and classified and the image modes' plans made as in :mod:`lab
 every mode flies the pickup in-process (:func:`lab.pickup.fly_pickup`) at each lift speed, plus
 each feedback loop's run with an empty gripper (the same world, the jaws closing on nothing; the
 same mission, so the same references up to the lift's settling) for the box-induced peak. ``idob``
-flies its robust feed-forward on the grab command's clock (its behaviour in the paper's
-scenario); no mode supplies a pull plan yet.
+flies the predicted pull (:class:`companion.pickup_pull.PredictedPull`: the photo's predicted
+weight ramped in during the pull, the lift planned against the thrust margin, the monitor); the
+other image modes fly their clock-driven plans as in the paper's scenario; ``cdob-loadcell`` flies
+cdob with the load cell's tension fed forward the same way (worlds with a load cell; elsewhere it
+is cdob).
 
 Writes ``campaign.json`` (settings, flights, summary per mode and lift speed, ``pareto``) and
 ``report.md`` (tables and figures, :mod:`lab.pickup_report`).
@@ -24,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.pickup import OUTCOMES
+from companion.pickup_pull import PredictedPull, PullParams
 from lab.pickup import box_induced_peak_m, fly_pickup, load_pickup_world, sample_pickup_world, stub_params_for_pickup
 
 __all__ = ["run_pickup_campaign", "summarise_pickup", "wilson_interval"]
@@ -47,6 +51,22 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return max(0.0, c - h), min(1.0, c + h)
 
 
+#: Modes that fly the predicted pull (companion.pickup_pull) in a pickup world rather than their
+#: clock-driven plan; the others of lab.campaign.IMAGE_MODES keep their paper-scenario behaviour.
+PULL_MODES = ("idob",)
+
+#: Every mode's grab holds the vehicle's measured height over the approach (not the believed pick
+#: height): a gripper resting on a box that sits higher than believed is not pushed into it.
+GRAB_HOLD = "measured"
+
+
+def _loop(mode: str) -> str:
+    """The feedback loop a pickup mode flies (``cdob-loadcell``: cdob, the load cell's tension fed forward)."""
+    from lab.campaign import feedback_mode
+
+    return "cdob" if mode == "cdob-loadcell" else feedback_mode(mode)
+
+
 def fly_pickup_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plans: dict,
                       lift_speeds: tuple[float, ...], predicted_box_mass_kg: float | None = None) -> dict:
     """Every mode at every lift speed in one world, and each feedback loop's empty-gripper run (a task).
@@ -56,24 +76,31 @@ def fly_pickup_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...
     """
     from companion.control.pipeline import config_for_mode
     from companion.pickup import PickupConfig
-    from lab.campaign import IMAGE_MODES, ROBUST_MODES, feedback_mode
+    from lab.campaign import IMAGE_MODES, ROBUST_MODES
 
     logging.getLogger("companion.control.robust").setLevel(logging.ERROR)
     flights = []
     box_params = stub_params_for_pickup(world)
     empty_params = stub_params_for_pickup(world, empty=True)
     for speed in lift_speeds:
-        pickup = PickupConfig(lift_speed_m_s=speed, delivery=world["delivery"], missed_load_fraction=0.3)
-        empty = PickupConfig(lift_speed_m_s=speed, delivery=world["delivery"], missed_load_fraction=0.0)
+        pickup = PickupConfig(lift_speed_m_s=speed, delivery=world["delivery"], missed_load_fraction=0.3,
+                              grab_hold=GRAB_HOLD)
+        empty = PickupConfig(lift_speed_m_s=speed, delivery=world["delivery"], missed_load_fraction=0.0,
+                             grab_hold=GRAB_HOLD)
         nobox = {}
-        for fb in sorted({feedback_mode(m) for m in modes}):
+        for fb in sorted({_loop(m) for m in modes}):
             _, nobox[fb], _ = fly_pickup(config_for_mode(fb), empty_params, seed, pickup=empty,
                                          gripper_ack=world["gripper_ack"], predicted_box_mass_kg=predicted_box_mass_kg)
         for mode in modes:
-            cfg = config_for_mode(feedback_mode(mode))
+            cfg = config_for_mode(_loop(mode))
             ff = None
             shipped = plans.get(mode)
-            if mode in IMAGE_MODES and shipped is not None:
+            if mode == "cdob-loadcell":
+                ff = PredictedPull(0.0, cfg, source="measured") if world.get("load_cell") else None
+            elif mode in PULL_MODES:
+                if predicted_box_mass_kg is not None:
+                    ff = PredictedPull(predicted_box_mass_kg, cfg, PullParams(link=world["link"]))
+            elif mode in IMAGE_MODES and shipped is not None:
                 ff = shipped.feedforward
                 if mode in ROBUST_MODES:
                     from companion.idob import robust_feedforward
@@ -84,8 +111,11 @@ def fly_pickup_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...
                                              predicted_box_mass_kg=predicted_box_mass_kg)
             f = {"mode": mode, "sample": sample, "seed": seed, "world": world, "feedforward": ff is not None,
                  **{k: metrics.get(k) for k in FLIGHT_KEYS}, **truth}
-            f["box_induced_peak_m"] = box_induced_peak_m(rec, nobox[feedback_mode(mode)], metrics,
-                                                         pickup.lift_duration_s)
+            f["box_induced_peak_m"] = box_induced_peak_m(rec, nobox[_loop(mode)], metrics,
+                                                         metrics["lift_duration_s"])
+            f["lift_duration_s"] = metrics["lift_duration_s"]
+            if isinstance(ff, PredictedPull):
+                f["pull"] = {k: v for k, v in ff.summary().items() if k != "params"}
             grab = metrics.get("grab_mission_s", math.nan)
             f["lift_off_mission_s"] = truth["lift_off_mission_s"]
             f["lift_off_after_grab_s"] = truth["lift_off_mission_s"] - grab

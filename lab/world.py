@@ -87,7 +87,7 @@ def default_world_path() -> Path:
 
 #: The worlds shipped in ``lab/worlds``: ``warehouse`` (the default: the uncertainty of a real
 #: warehouse) and ``matched`` (the world the companion's models assume; only the class is drawn).
-SHIPPED_WORLDS = ("warehouse", "matched", "pickup", "heavy")
+SHIPPED_WORLDS = ("warehouse", "matched", "pickup", "heavy", "pickup_loadcell")
 
 
 def shipped_world_path(name: str) -> Path:
