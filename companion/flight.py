@@ -346,6 +346,9 @@ class _Flight:
                 self.plan_outcome = f"planner failed: {exc}"
                 _LOG.warning("plan failed (%s): flying the conventional DOB", exc)
             self.observe = getattr(self.feedforward, "observe", None)
+            mass = getattr(self.feedforward, "mass_kg", None) if self.pickup else None
+            if mass is not None:  # the pull plan's prediction: the mission's refusal and missed-grasp rules use it
+                m.set_prediction(mass)
         elif waited >= self.opt.plan_timeout_s:
             self.plan_wait_wall_s = waited
             task.cancel()

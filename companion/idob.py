@@ -132,7 +132,8 @@ def plan_from_image(image_paths: list[Path], **kwargs: Any) -> ImagePlan:
 
 def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, pipeline_config: Any, carry_s: float,
                      force_class: int | None = None, min_confidence: float | None = None,
-                     filter_kind: str = "causal", disturbance: str = "dout", t0: float | None = None) -> ImagePlan:
+                     filter_kind: str = "causal", disturbance: str = "dout", t0: float | None = None,
+                     synthesise: bool = True) -> ImagePlan:
     """Predict from decoded frame(s) and synthesise the certified feed-forward (blocking; ~1-2 s).
 
     Parameters
@@ -157,6 +158,9 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
         chain; it measured the same, see :data:`DISTURBANCE_SOURCES`).
     t0 : float, optional
         ``time.perf_counter()`` at the capture (default: now).
+    synthesise : bool, default True
+        False: stop after the prediction (the plan has no feed-forward; its summary has the
+        flown class and mass), for the pickup's pull plan.
     """
     from companion.control.certificate import design_feedforward
     from companion.control.learning import flight_tracking_loop
@@ -195,6 +199,8 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
                   "flying the conventional DOB")
         _LOG.warning(reason)
         return ImagePlan(None, {**summary, "fallback": reason}, reason)
+    if not synthesise:  # the prediction alone (the pickup's pull plan needs no learning filter)
+        return ImagePlan(None, summary)
     loop = flight_tracking_loop(pipeline_config,
                                 actuator_time_constant_s=pipeline_config.vehicle.motor_time_constant_s)
     ts = loop.ts_s
@@ -489,7 +495,9 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
     """The capture hook for ``companion fly --dob idob|idob-scheduled``, a getter of its summary, and its worker.
 
     ``--dob idob`` flies the robust feed-forward (:func:`robust_feedforward`), ``idob-scheduled``
-    the plan on schedule; the summary of ``idob`` holds the robust feed-forward's events.
+    the plan on schedule; the summary of ``idob`` holds the robust feed-forward's events. In the
+    pickup scenario ``idob`` flies the predicted pull (:class:`companion.pickup_pull.PredictedPull`)
+    with the prediction's mass instead.
 
     The worker process is started and warmed here (torch imported, checkpoints loaded, the learning
     filter's programmes solved: :func:`presynthesise`), before take-off; the hook sends the
@@ -517,11 +525,13 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
         raise
     state: dict = {}
     scheduled = getattr(args, "dob", "idob") == "idob-scheduled"
+    pickup = getattr(options, "scenario", "paper") == "pickup" and not scheduled
     keep = str(Path(options.tlog_path).parent / "capture")
 
     async def capture():
         try:
-            result, kernels = await worker.plan(args.image, args.camera, keep, robust=not scheduled, **kwargs)
+            result, kernels = await worker.plan(args.image, args.camera, keep, robust=not (scheduled or pickup),
+                                                **kwargs, **({"synthesise": False} if pickup else {}))
         except asyncio.CancelledError:
             state["summary"] = {"fallback": "no plan within the plan timeout"}
             raise
@@ -532,6 +542,14 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
         state["summary"] = result.summary
         if result.reason:
             _LOG.warning(result.reason)
+        if pickup and "fallback" not in result.summary and "flown_mass_kg" in result.summary:
+            # the pickup scenario: the predicted weight taken over in the pull (companion.pickup_pull)
+            from companion.pickup_pull import PredictedPull, PullParams
+
+            pull = PredictedPull(float(result.summary["flown_mass_kg"]), options.pipeline,
+                                 PullParams(link=options.pickup.gripper_link))
+            state["pull"] = pull
+            return pull
         if result.feedforward is None or scheduled:
             return result.feedforward
         # on the kernels the planner computed: nothing here imports python-control mid-flight
@@ -543,6 +561,8 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
         out = state.get("summary")
         if out is not None and "robust" in state:
             out = {**out, "robust": state["robust"].summary()}
+        if out is not None and "pull" in state:
+            out = {**out, "pull": state["pull"].summary()}
         return out
 
     return capture, summary, worker

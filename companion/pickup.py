@@ -144,6 +144,8 @@ class PickupConfig:
     missed_load_fraction : float
         A settled lift carrying less than this fraction of the expected weight missed the box.
         Default 0.3, range [0, 1].
+    gripper_link : {"jaw", "strap"}
+        The vehicle's gripper link (what a pull plan assumes). Default "jaw".
     grab_hold : {"pick", "measured"}
         The height held from the grab through the pull: the pick height (``pick``, default), or the
         vehicle's measured height averaged over the approach's hold (``measured``: a gripper resting
@@ -184,12 +186,15 @@ class PickupConfig:
     stall_hold_s: float = param(0.3, "s", 0.0, 10.0, lo_open=True)
     stall_error_m: float = param(0.3, "m", 0.0, 2.0, lo_open=True)
     missed_load_fraction: float = param(0.3, "1", 0.0, 1.0)
+    gripper_link: Literal["jaw", "strap"] = "jaw"
     grab_hold: Literal["pick", "measured"] = "pick"
 
     def __post_init__(self) -> None:
         check_ranges(self, prefix="pickup.")
         if len(self.drop_enu_m) != 2 or not all(math.isfinite(v) for v in self.drop_enu_m):
             raise ConfigError("pickup.drop_enu_m must be two finite numbers (ENU east, north; m)")
+        if self.gripper_link not in ("jaw", "strap"):
+            raise ConfigError(f"pickup.gripper_link = {self.gripper_link!r} is not one of jaw, strap")
         if self.grab_hold not in ("pick", "measured"):
             raise ConfigError(f"pickup.grab_hold = {self.grab_hold!r} is not one of pick, measured")
         if self.delivery not in ("set_down", "drop"):
