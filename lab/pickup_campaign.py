@@ -55,6 +55,9 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 #: clock-driven plan; the others of lab.campaign.IMAGE_MODES keep their paper-scenario behaviour.
 PULL_MODES = ("idob",)
 
+#: Modes that exist only in the pickup campaign.
+PICKUP_ONLY_MODES = ("cdob-loadcell",)
+
 #: Every mode's grab holds the vehicle's measured height over the approach (not the believed pick
 #: height): a gripper resting on a box that sits higher than believed is not pushed into it.
 GRAB_HOLD = "measured"
@@ -186,7 +189,8 @@ def run_pickup_campaign(*, out_dir: Path, world_path: Path, n: int, seed: int, m
     t0 = time.perf_counter()
     # every sample's photo is classified (the mission's safety rules use the predicted mass); plans
     # are made for the image modes only
-    perception = _Perception(CampaignSettings(out_dir=out_dir, n=n, seed=seed, modes=modes, weights=weights,
+    checked = tuple(m for m in modes if m not in PICKUP_ONLY_MODES) or ("cdob",)  # checked as the paper's modes
+    perception = _Perception(CampaignSettings(out_dir=out_dir, n=n, seed=seed, modes=checked, weights=weights,
                                               plan_cache=plan_cache, plan_cache_dir=plan_cache_dir))
     args, perceived = [], {}
     for i in range(n):
