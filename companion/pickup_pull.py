@@ -33,11 +33,13 @@ whose predicted hover thrust leaves less than the margin.
 
 The monitor (fed each step's :class:`~companion.control.pipeline.ControlOutput` by ``observe``):
 
-* **lighter, or missed**: the DOB's estimate ``d_hat`` rises above the shadow ``Q d_pred`` by
-  ``residual_n`` (the box weighs less than predicted, or nothing came with the jaws), or the
-  vehicle climbs off the pick height by ``rise_m`` during the pull. In the pull the prediction is
-  held at its level ``hold_back_s`` before (the lift-off level: about the box's true weight);
-  after it the feed-forward fades out over ``fade_s`` (feedback alone from then on).
+* **lighter, or missed**: in the pull (a jaw), the vehicle climbs off its height at the pull's
+  start by ``rise_m`` (or 0.4 of it at more than ``rise_speed_m_s``): a box lighter than
+  predicted has left the shelf, or nothing came with the jaws. The prediction is held at its level
+  ``hold_back_s`` before (the lift-off level: about the box's true weight). In the carry, the DOB's
+  estimate ``d_hat`` above the shadow ``Q d_pred`` by ``residual_n``: the feed-forward fades out
+  over ``fade_s`` (feedback alone from then on). The lift is not judged (the box's inertia and the
+  support's release move the estimate there; a fade in the lift made it worse on the tuning seeds).
 * **heavier, or snagged**: nothing to do: the feed-forward is a part of the weight and the DOB
   takes the rest; the mission's stall rule releases a snag.
 * **release** (a drop, a snag's or a missed grasp's release): at the companion's release command
@@ -79,9 +81,13 @@ class PullParams:
     ramp_fraction : float
         The predicted weight ramps in over this fraction of the mission's ``pull_s``. Default 0.8, range (0, 1].
     residual_n : float
-        Lighter-than-predicted detection: ``d_hat - Q d_pred`` above this. Default 5.0, range (0, 50], N.
+        Lighter-than-predicted detection in the carry: ``d_hat - Q d_pred`` above this. Default 5.0,
+        range (0, 50], N.
     rise_m : float
-        Lighter detection in the pull: the height this far above the pick height. Default 0.02, range (0, 1], m.
+        Lighter detection in the pull (a jaw): the height this far above its value at the pull's start, or
+        0.4 of it while climbing faster than ``rise_speed_m_s``. Default 0.02, range (0, 1], m.
+    rise_speed_m_s : float
+        See ``rise_m``. Default 0.06, range (0, 5], m/s.
     hold_back_s : float
         On a lighter detection in the pull, the prediction is held at its level this long before. Default 0.1,
         range [0, 2], s.
@@ -125,6 +131,7 @@ class PullParams:
     ramp_fraction: float = param(0.8, "1", 0.0, 1.0, lo_open=True)
     residual_n: float = param(5.0, "N", 0.0, 50.0, lo_open=True)
     rise_m: float = param(0.02, "m", 0.0, 1.0, lo_open=True)
+    rise_speed_m_s: float = param(0.06, "m/s", 0.0, 5.0, lo_open=True)
     hold_back_s: float = param(0.1, "s", 0.0, 2.0)
     fade_s: float = param(0.2, "s", 0.0, 5.0, lo_open=True)
     release_acc_m_s2: float = param(3.0, "m/s^2", 0.0, 50.0, lo_open=True)
@@ -298,10 +305,13 @@ class PredictedPull:
             self.events.append((self._t, f"strap taut: load felt in the {ph.value}"))
         residual = self._d_hat_n - self._d_hat_base_n - self._shadow_n
         # in the pull the gripper may rest on the box (the estimate sees the support): only the rise counts
-        lighter = residual > p.residual_n and ph is not Phase.PULL
-        if (ph is Phase.PULL and p.link == "jaw" and self._z_pull0_m is not None
-                and z - self._z_pull0_m > p.rise_m):
-            lighter = True
+        # after the pull, only a settled carry is judged: in the lift the box's inertia and the
+        # support's release move the estimate, and the part of the prediction that is right still helps
+        lighter = residual > p.residual_n and ph is Phase.CARRY
+        if ph is Phase.PULL and p.link == "jaw" and self._z_pull0_m is not None:
+            rise, vz = z - self._z_pull0_m, float(getattr(out, "vz_m_s", math.nan))
+            if rise > p.rise_m or (rise > 0.4 * p.rise_m and vz > p.rise_speed_m_s):
+                lighter = True
         if lighter and self._held_level_n is None and self._fade_from_s is None and ph in (Phase.PULL, Phase.LIFT,
                                                                                          Phase.CARRY):
             if ph is Phase.PULL:
