@@ -82,17 +82,21 @@ def test_a_missed_grasp_holds_the_feed_forward_at_the_lift_off_level(tmp_path):
 
 
 def test_the_lift_is_slowed_to_keep_the_thrust_margin_on_a_weak_airframe(tmp_path):
-    # GIVEN an airframe whose hover thrust with the 0.5 kg box is about 0.8 and a requested 2 m/s lift
-    world = _world(tmp_path, thrust_scale=0.8)
-    m_i, rec, _, ff = _fly(world, "idob", lift_speed_m_s=2.0)
-    # THEN the lift lasts longer than requested, by the margin rule's formula
+    # GIVEN an airframe whose hover thrust with the 0.5 kg box is about 0.83 and a requested 2 m/s lift
+    world = _world(tmp_path, thrust_scale=0.85)
+    m_i, rec_i, _, ff = _fly(world, "idob", lift_speed_m_s=2.0)
+    m_c, _, _, _ = _fly(world, "cdob", lift_speed_m_s=2.0)
+    # THEN idob's lift lasts longer than requested (the margin rule) ...
     requested = PickupConfig(lift_speed_m_s=2.0).lift_duration_s
     assert ff.lift_duration_s > requested + 0.1
     assert any("lift slowed" in e for _, e in ff.events)
-    # AND the thrust stays off its limit during the lift; the box is delivered, no crash
+    # ... its thrust never reaches the limit and the box is delivered
     assert m_i["outcome"] == "delivered" and m_i["saturated_s"] == 0.0
-    # and the formula: the peak thrust of the planned lift is 1 - margin
-    hover = 0.8 / 0.8 * 0.5 * (1.2 + 0.5) / 1.2 / 1.0   # the model's hover (0.5) scaled by the box
+    assert float(np.max(rec_i["thrust_norm"])) < 1.0
+    # while feedback alone at the requested speed runs into the thrust limit
+    assert m_c["saturated_s"] > 0.0
+    # AND the formula: the peak thrust of the planned lift is 1 - margin
+    hover = 0.8
     T = lift_duration_for_margin(0.5, hover, 0.1, 0.0)
     assert hover * (1.0 + 5.7735 * 0.5 / T ** 2 / 9.81) == pytest.approx(0.9, rel=1e-3)
 
