@@ -230,7 +230,19 @@ def _pickup_part(settings: DemoSettings) -> dict:
         plans = _plan_cache(photo, settings, config_for_mode("idob"), carry_s, {(None, settings.filter_kind)})
 
         def hook(mode: str, seed: int):
-            return plans(None, settings.filter_kind, DemoRun(f"{mode}-pickup-seed{seed}", mode, seed, True))
+            """idob's capture in the pickup: the photo's prediction flies the predicted pull."""
+            from companion.pickup_pull import PredictedPull
+
+            run = DemoRun(f"{mode}-pickup-seed{seed}", mode, seed, True)
+            inner = plans(None, settings.filter_kind, run)
+
+            async def capture():
+                await inner()
+                summary = run.plan_summary or {}
+                if "fallback" in summary or "flown_mass_kg" not in summary:
+                    return None
+                return PredictedPull(float(summary["flown_mass_kg"]), config_for_mode("idob"))
+            return capture
     _progress(settings, "pickup runs")
     return run_pickup_demo(out, settings.seeds, settings.modes, hook_for=hook, jobs=settings.jobs,
                            figures=settings.figures)

@@ -3,8 +3,8 @@
 For each seed and mode a lockstep stub in the pickup scenario (``sitl-stub --scenario pickup``, a
 0.5 kg box on its 0.7 m shelf, a stiff jaw, PX4's gripper acks) is started as its own process and
 ``companion fly --scenario pickup`` flies it; each feedback loop also flies with an empty gripper
-(the jaws closing on nothing) for the box-induced figure. ``idob`` flies the robust feed-forward
-the paper's demo plans (on the grab command's clock; no pull plan yet). Writes
+(the jaws closing on nothing) for the box-induced figure. ``idob`` flies the predicted pull
+(:class:`companion.pickup_pull.PredictedPull`, with the demo photo's predicted mass). Writes
 ``DIR/pickup/report.md`` (the table and the pickup figure: height and thrust against time per mode,
 phases shaded, the box's lift-off marked) and each flight's folder.
 """

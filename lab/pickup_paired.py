@@ -36,8 +36,30 @@ def _finite(*arrays: np.ndarray) -> np.ndarray:
     return np.all([np.isfinite(a) for a in arrays], axis=0)
 
 
-def paired_table(flights: list[dict], *, mode: str = "idob", baselines: tuple[str, ...] = ("cdob", "indi")) -> list[dict]:
-    """One row per lift speed (module docstring)."""
+def _margin(by: dict, min_thrust_margin: float) -> dict:
+    """Per mode: the samples whose TRUE box leaves less than the thrust margin at hover, and what was done."""
+    from lab.pickup import stub_params_for_pickup
+
+    out = {}
+    for m, flights in sorted(by.items()):
+        under = refused_under = refused_ok = crashed = saturated_under = 0
+        for f in flights.values():
+            a = stub_params_for_pickup(f["world"]).airframe
+            need = a.hover_thrust_norm * (a.mass_kg + f["world"]["box_mass_kg"]) / a.mass_kg
+            bad = need > 1.0 - min_thrust_margin
+            under += bad
+            refused_under += bad and f["outcome"] == "refused"
+            refused_ok += (not bad) and f["outcome"] == "refused"
+            crashed += f["outcome"] == "crashed"
+            saturated_under += bad and (f.get("saturated_s") or 0.0) > 0.0
+        out[m] = {"true_under_margin": under, "refused_of_those": refused_under, "refused_with_margin": refused_ok,
+                  "saturated_of_those": saturated_under, "crashed": crashed}
+    return out
+
+
+def paired_table(flights: list[dict], *, mode: str = "idob", baselines: tuple[str, ...] = ("cdob", "indi"),
+                 min_thrust_margin: float = 0.1) -> list[dict]:
+    """One row per lift speed (module docstring); ``margin``: :func:`_margin` with ``min_thrust_margin``."""
     rows = []
     for speed in sorted({f["lift_speed_m_s"] for f in flights}):
         by = {}
@@ -89,6 +111,7 @@ def paired_table(flights: list[dict], *, mode: str = "idob", baselines: tuple[st
                              for o in ("delivered", "refused", "snag", "missed", "crashed", "aborted")}
                          for m in sorted(by)},
         }
+        row["margin"] = _margin(by, min_thrust_margin)
         for key in ("pickup_duration_s", "saturated_s"):
             row[f"{key}_median"] = {m: float(np.nanmedian(np.asarray([by[m][s].get(key) for s in common], float)))
                                     for m in sorted(by) if all(s in by[m] for s in common) and common}
@@ -109,7 +132,7 @@ def _fmt(r: dict) -> str:
             f"post-release peak median {mm(r['drop_post_release_median_mode_m'])} vs "
             f"{mm(r['drop_post_release_median_baseline_m'])} mm (ratio {r['drop_post_release_median_ratio']:.3f}); "
             f"pickup time median {r['pickup_duration_s_median']}; saturated s median {r['saturated_s_median']}; "
-            f"outcomes {r['outcomes']}")
+            f"outcomes {r['outcomes']}; thrust margin (true box): {r['margin']}")
 
 
 def main(argv: list[str] | None = None) -> int:
