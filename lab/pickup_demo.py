@@ -4,7 +4,8 @@ For each seed and mode a lockstep stub in the pickup scenario (``sitl-stub --sce
 0.5 kg box on its 0.7 m shelf, a stiff jaw, PX4's gripper acks) is started as its own process and
 ``companion fly --scenario pickup`` flies it; each feedback loop also flies with an empty gripper
 (the jaws closing on nothing) for the box-induced figure. ``idob`` flies the predicted pull
-(:class:`companion.pickup_pull.PredictedPull`, with the demo photo's predicted mass). Writes
+(:class:`companion.pickup_pull.PredictedPull`, with the demo photo's predicted mass). Every mode's
+grab holds the measured height (``grab_hold = "measured"``, as in the pickup campaigns). Writes
 ``DIR/pickup/report.md`` (the table and the pickup figure: height and thrust against time per mode,
 phases shaded, the box's lift-off marked) and each flight's folder.
 """
@@ -54,7 +55,8 @@ async def _fly(run_dir: Path, mode: str, seed: int, *, empty: bool, capture=None
         flight_mode = "idob" if mode == "idob" else mode
         pipeline = config_for_mode("idob" if mode == "idob" else mode)
         options = FlightOptions(mode=flight_mode, pipeline=pipeline, scenario="pickup",
-                                pickup=PickupConfig(missed_load_fraction=0.0 if empty else 0.3),
+                                pickup=PickupConfig(missed_load_fraction=0.0 if empty else 0.3,
+                                                    grab_hold="measured"),
                                 tlog_path=str(run_dir / "flight.tlog"))
         stub = StubSettings(seed=seed, params_toml=str(params),
                             extra_args=("--scenario", "pickup", "--gripper-ack", "px4"))
