@@ -43,6 +43,20 @@ def _tables(doc: dict) -> str:
                      f"{_mm(s['box_induced_peak_m']['median'])} / {_mm(s['box_induced_peak_m']['p90'])} | "
                      f"{_mm(s['total_peak_place_m']['median'])} | {_s(s['pickup_duration_s']['median'])} | "
                      f"{_s(s['saturated_s']['median'])} | {_s(s['box_touchdown_speed_m_s']['median'])} |")
+    lines += ["", "## paired against cdob (worlds where both delivered)", "",
+              "Ratio mode / cdob world by world (cdob's peak floored at 1 mm), median (p90); the fraction of "
+              "worlds where the mode's peak is the smaller.", "",
+              "| mode @ lift speed | pairs | total peak pickup ratio | smaller | total peak place ratio | smaller | "
+              "box-induced ratio | smaller |", "|---|---|---|---|---|---|---|---|"]
+    for key, r in doc.get("paired", {}).items():
+        cells = []
+        for peak in ("total_peak_pickup_m", "total_peak_place_m", "box_induced_peak_m"):
+            p = r[peak]
+            if not p["n"]:
+                cells += ["-", "-"]
+                continue
+            cells += [f"{p['ratio_median']:.2f} ({p['ratio_p90']:.2f})", f"{p['smaller_fraction']:.2f}"]
+        lines.append(f"| {key} | {r['n']} | " + " | ".join(cells) + " |")
     lines += ["", "## pareto", "", "| mode | lift speed (m/s) | total peak pickup median (mm) | p90 (mm) | "
               "pickup time median (s) | crash rate | snag rate |", "|---|---|---|---|---|---|---|"]
     for r in doc["pareto"]:
@@ -92,15 +106,18 @@ def pickup_figure(flights: list[dict], out: Path, *, estimated: bool = False) ->
         ax_z.set_title(f"{f['mode']}: {f['outcome']}, peak {_mm(f['total_peak_pickup_m'])} mm")
         ax_th.set_xlabel("mission time [s]")
         if j == 0:
-            from matplotlib.patches import Patch
-
             ax_z.set_ylabel("height [m]")
             ax_th.set_ylabel("thrust [0..1]")
             ax_z.legend(loc="upper left", fontsize=8)
-            ax_th.legend(handles=[Patch(color=c, label=p) for p, c in _SHADE.items()], loc="upper left", fontsize=7,
-                         ncol=2)
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    # the phases' key below the panels, where it hides no curve
+    fig.legend(handles=[Patch(color=c, label=p) for p, c in _SHADE.items()]
+               + [Line2D([], [], color="k", ls="--", lw=1, label="box lifts off")],
+               loc="lower center", ncol=len(_SHADE) + 1, fontsize=8, frameon=False)
     fig.suptitle(f"the pickup at {speed:g} m/s, one flight per mode (phases shaded; dashed: the box lifts off the shelf)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.05, 1.0, 1.0))
     path = out / "fig_pickup.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -120,12 +137,22 @@ def _pareto_figure(doc: dict, out: Path) -> Path:
                 and r["total_peak_pickup_m_median"] is not None]
         xs = [r["pickup_duration_s_median"] for r in rows]
         ys = [1000 * r["total_peak_pickup_m_median"] for r in rows]
-        ax.plot(xs, ys, "o-", color=f"C{i}", label=mode)
+        # modes that fly alike (idob without a pull plan is cdob) stay visible: own marker and line
+        # style, hollow and smaller markers over the first mode's
+        ax.plot(xs, ys, marker="osD^v<>"[i % 7], ls=("-", "--", ":", "-.")[i % 4], color=f"C{i}", label=mode,
+                mfc=f"C{i}" if i == 0 else "none", ms=max(10 - 2 * i, 4))
         for r, x, y in zip(rows, xs, ys):
-            ax.annotate(f"{r['lift_speed_m_s']:g} m/s", (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+            ax.annotate(f"{r['lift_speed_m_s']:g}", (x, y), fontsize=7, color=f"C{i}",
+                        xytext=(5, 4 if i % 2 == 0 else -10), textcoords="offset points")
+    from matplotlib.ticker import ScalarFormatter
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(ScalarFormatter())
+    ax.yaxis.set_minor_formatter(ScalarFormatter())
     ax.set_xlabel("pickup time, median [s]")
     ax.set_ylabel("total height peak over the pickup, median [mm]")
-    ax.grid(alpha=0.3)
+    ax.set_title("one point per lift speed (m/s, labelled)", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
     path = out / "fig_pareto.png"
