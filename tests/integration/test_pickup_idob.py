@@ -27,7 +27,11 @@ def _fly(tmp_path, dob: str, seed: int = 4):
     photo = tmp_path / "box.png"
     assert cv2.imwrite(str(photo), render_box(5, seed=77))
     world = tmp_path / "world.toml"
-    world.write_text(f"scenario = \"pickup\"\n[payload]\nmass_kg = {BOX_KG}\n[pickup]\nclose_time_s = {CLOSE_S}\n")
+    # without sensor noise: the contact's wind-up (a per-flight spread of the noise) does not blur the pull
+    world.write_text(f"scenario = \"pickup\"\n[payload]\nmass_kg = {BOX_KG}\n[pickup]\nclose_time_s = {CLOSE_S}\n"
+                     "[sensors]\nnoise_scale = 0.0\n")
+    config = tmp_path / "companion.toml"  # the campaigns' grab hold, for both modes
+    config.write_text("[pickup]\ngrab_hold = \"measured\"\n")
     truth_csv = tmp_path / f"truth-{dob}.csv"
     port_stub, port_companion = free_udp_port(), free_udp_port()
     out = tmp_path / dob
@@ -38,7 +42,7 @@ def _fly(tmp_path, dob: str, seed: int = 4):
         extra = ["--image", str(photo)] if dob == "idob" else []
         proc = subprocess.run([sys.executable, "-m", "companion.cli", "fly", "--scenario", "pickup", "--connect",
                                f"udpin://127.0.0.1:{port_companion}", "--dob", dob, "--out", str(out),
-                               "--no-figures", *extra], capture_output=True, text=True, timeout=240)
+                               "--config", str(config), "--no-figures", *extra], capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     return metrics, np.genfromtxt(truth_csv, delimiter=",", names=True)
@@ -53,7 +57,7 @@ def _support_at_lift_start_n(metrics: dict, truth) -> float:
 
 
 def test_idob_takes_the_predicted_weight_over_in_the_pull_and_delivers(tmp_path):
-    # GIVEN the 0.5 kg box on its shelf, a jaw gripper and the box's photo on disk
+    # GIVEN the 0.5 kg box on its shelf, a jaw gripper, noise-free sensors and the box's photo on disk
     # WHEN idob and cdob each fly the pickup against a lockstep stub
     m_idob, truth_idob = _fly(tmp_path, "idob")
     m_cdob, truth_cdob = _fly(tmp_path, "cdob")

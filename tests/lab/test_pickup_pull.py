@@ -147,3 +147,25 @@ def test_a_light_or_strap_box_flies_the_dob_alone(tmp_path):
     cfg = config_for_mode("cdob")
     m_c, rec_c, _, _ = _fly(world, "cdob", predicted_kg=0.2)
     assert np.array_equal(rec_i["z_m"], rec_c["z_m"])
+
+
+def test_with_sensor_noise_the_pull_carries_most_of_the_weight_at_the_lift_start_over_seeds():
+    # GIVEN the stub's default pickup (0.5 kg box, jaw) with the calibrated sensor noise, 12 seeds
+    import dataclasses
+
+    from sitl_stub.params import StubParams
+
+    sp = StubParams(scenario="pickup")
+    sp = dataclasses.replace(sp, payload=dataclasses.replace(sp.payload, mass_kg=0.5))
+    share = {"idob": [], "cdob": []}
+    for seed in range(12):
+        for mode in share:
+            cfg = config_for_mode("cdob")
+            ff = PredictedPull(0.5, cfg) if mode == "idob" else None
+            m, rec, _ = fly_pickup(cfg, sp, seed, pickup=PickupConfig(grab_hold="measured"), feedforward=ff,
+                                   gripper_ack="ardupilot", predicted_box_mass_kg=0.5)
+            share[mode].append(np.interp(m["lift_mission_s"], rec["t_mission_s"], rec["link_force_n"]) / (0.5 * 9.81))
+    # THEN at the lift's start idob's link carries most of the weight in the median flight, cdob's little of it
+    # (the contact's wind-up spreads single flights: these are medians)
+    assert np.median(share["idob"]) > 0.5, share
+    assert np.median(share["cdob"]) < 0.3, share
