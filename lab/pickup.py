@@ -46,11 +46,15 @@ PICKUP_SCHEMA: dict[str, dict[str, Any]] = {
     "airframe": {"mass_scale": 1.0, "thrust_scale": 1.0, "motor_time_constant_s": 0.03},
     "sensors": {"noise_scale": 1.0},
     "wind": {"gust_peak_m_s": 0.0, "gust_duration_s": 1.0},
+    "load_cell": {"load_cell_probability": 0.0, "load_cell_rate_hz": 20.0, "load_cell_delay_s": 0.05,
+                  "load_cell_noise_kg": 0.0},
 }
 _CHOICES = {"link": ("jaw", "strap"), "delivery": ("set_down", "drop"), "gripper_ack": ("px4", "ardupilot")}
 _LIMITS = {"jaw_stiffness_n_m": (100.0, 1e5), "strap_stiffness_n_m": (10.0, 1e5), "strap_slack_m": (0.0, 2.0),
            "close_time_s": (0.0, 5.0), "open_time_s": (0.0, 5.0), "shelf_height_error_m": (-0.2, 0.2),
-           "snag_probability": (0.0, 1.0), "snag_force_n": (0.0, 1000.0), "pd_gripper_to_s": (0.0, 60.0)}
+           "snag_probability": (0.0, 1.0), "snag_force_n": (0.0, 1000.0), "pd_gripper_to_s": (0.0, 60.0),
+           "load_cell_probability": (0.0, 1.0), "load_cell_rate_hz": (1.0, 200.0), "load_cell_delay_s": (0.0, 1.0),
+           "load_cell_noise_kg": (0.0, 1.0)}
 
 
 def is_pickup_world(path: Path) -> bool:
@@ -119,6 +123,8 @@ def sample_pickup_world(dist: dict[str, dict[str, Any]], seed: int, index: int) 
     v["gust_start_s"] = PICKUP_MISSION.grasp_time_s + float(rng.uniform()) * 8.0
     v["box_class"] = int(v["box_class"])
     v["box_mass_kg"] = max(0.05, CLASS_MASS_STEP_KG * v["box_class"] + float(v.pop("mass_offset_kg")))
+    p_cell = float(v.pop("load_cell_probability"))   # drawn last: the worlds without a load cell keep their draws
+    v["load_cell"] = bool(p_cell > 0.0 and rng.uniform() < p_cell)
     return v
 
 
@@ -139,8 +145,12 @@ def stub_params_for_pickup(world: dict[str, Any], *, empty: bool = False):
         shelf_height_m=p.shelf_height_m + world["shelf_height_error_m"],
         drop_height_m=p.drop_height_m + world["shelf_height_error_m"],
         snag_force_n=world["snag_force_n"], missed_grasp=bool(world["missed_grasp"] or empty))
+    cell = dataclasses.replace(base.load_cell, enabled=bool(world.get("load_cell", False)),
+                               rate_hz=world.get("load_cell_rate_hz", base.load_cell.rate_hz),
+                               delay_s=world.get("load_cell_delay_s", base.load_cell.delay_s),
+                               noise_kg=world.get("load_cell_noise_kg", base.load_cell.noise_kg))
     return dataclasses.replace(
-        base, airframe=airframe, pickup=pickup, pd_gripper_to_s=world["pd_gripper_to_s"],
+        base, airframe=airframe, pickup=pickup, pd_gripper_to_s=world["pd_gripper_to_s"], load_cell=cell,
         payload=dataclasses.replace(base.payload, mass_kg=world["box_mass_kg"]),
         sensors=dataclasses.replace(base.sensors, noise_scale=world["noise_scale"]),
         wind=dataclasses.replace(base.wind, gust_peak_m_s=world["gust_peak_m_s"],
@@ -214,6 +224,8 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     est = sim.measure_array().tolist()
     pull = getattr(feedforward, "pull_force_n", None)
     observe = getattr(feedforward, "observe", None)
+    load_in = getattr(feedforward, "observe_load_kg", None)
+    cell = _LabLoadCell(stub_params, seed) if stub_params.load_cell.enabled else None
 
     def start(actions, k: int, t: float) -> None:
         for a in actions:
@@ -233,6 +245,12 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
             pending.remove((due, a))
             start(m.action_done(a, True, t), k, t)
         pn, pe, pd, vn, ve, vd, an, ae, ad, qw, qx, qy, qz = est[:13]
+        if cell is not None:
+            kg = cell.reading_kg(t, sim.payload_force_n)
+            if kg is not None:
+                m.observe_load_cell(kg)
+                if load_in is not None:
+                    load_in(kg)
         start(m.step(t, (pe, pn, -pd), armed=True, offboard=True, on_ground=sim.landed), k, t)
         if stop[0] or m.phase in (Phase.LAND, Phase.CRASHED) or m.finished:
             break
@@ -261,7 +279,7 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     crashed = sim.crashed or m.phase is Phase.CRASHED
     limits = cfg.thrust_limits
     metrics = pickup_flight_metrics(rec, m.times, lift_speed_m_s=pickup.lift_speed_m_s,
-                                    lift_duration_s=pickup.lift_duration_s, delivery=pickup.delivery,
+                                    lift_duration_s=m.lift_duration_s, delivery=pickup.delivery,
                                     min_norm=limits.min_thrust_norm, max_norm=limits.max_thrust_norm,
                                     sample_time_s=ts, settle_tol_m=pickup.settle_tol_m, settle_s=pickup.settle_s)
     if crashed:
@@ -279,13 +297,26 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     if outcome == "delivered" and not tr.grasped:
         outcome = "missed"
     metrics.update(outcome=outcome, mission_outcome=mission_outcome, crashed=bool(crashed), reason=m.reason,
-                   touchdown_detected=m.touchdown_how,
+                   touchdown_detected=m.touchdown_how, lift_duration_s=m.lift_duration_s,
                    thrust_noise_pct=thrust_noise_pct(rec["t_mission_s"], rec["thrust_norm"], m.grasp_at_s),
                    min_z_m=float(np.min(rec["z_m"])) if len(rec) else math.nan)
     truth = {"lift_off_mission_s": tr.lift_off_s, "box_touchdown_speed_m_s": tr.touchdown_speed_m_s,
              "box_touchdown_surface_m": tr.touchdown_surface_m, "box_final_height_m": -tr.box_pos_d_m,
              "snag_broken": tr.snag_broken, "jaws_took_box": tr.grasped}
     return metrics, rec, truth
+
+
+class _LabLoadCell:
+    """The stub's load cell (rate, delay, noise) read in-process: the tension in kg when a reading is due."""
+
+    def __init__(self, stub_params, seed: int) -> None:
+        from sitl_stub.load_cell import LoadCell
+
+        self._cell = LoadCell(stub_params.load_cell, stub_params.airframe.gravity_m_s2, seed)
+
+    def reading_kg(self, t_s: float, link_force_n: float) -> float | None:
+        msg = self._cell.message(t_s, float(link_force_n))
+        return None if msg is None else float(msg.tension)
 
 
 def box_induced_peak_m(rec: FlightRecord, nobox: FlightRecord, metrics: dict, lift_duration_s: float) -> float:
