@@ -35,12 +35,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Awaitable, Callable, Protocol
 
-from companion import frames
+from companion import end_cause, frames
 from mavkit.config import check_ranges, param, to_mapping
 from companion.control.pipeline import MODES, ControlPipeline, PipelineConfig, VehicleSample
 from companion.mavlink.messages import (
     PX4_OFFBOARD, AutopilotLost, Failsafe, LandedState, LinkLost, LinkRestored, SessionEvent, TelemetrySample,
 )
+from companion.end_cause import StallWatch
 from companion.mavlink.session import Px4Session, ReconnectPolicy, SessionConfig, SessionError
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase
 from companion.report import FlightRecord, FlightRecorder, StepRecord, flight_metrics, jsonable
@@ -117,7 +118,10 @@ class FlightOptions:
         (the look-ahead plan takes about 1.7 s on an idle 2-core machine, 3-5 s against a
         lockstep simulator, whose free-running loop competes with the planner for the CPU).
     link_loss_timeout_s : float
-        Silence of the autopilot that counts as link loss, s. Default 0.5, range (0, 60].
+        Silence of the autopilot that counts as link loss, s. Default 0: the autopilot's own
+        offboard-loss time ``COM_OF_LOSS_T``, read from the vehicle (PARAM_REQUEST_READ; 1 s if it
+        does not answer), so that a cut the autopilot rides out in OFFBOARD does not end the
+        mission: through the gap the held setpoint goes on streaming. Range [0, 60].
     link_lost_grace_s : float
         After a link loss, wall time to wait for the link to come back before the flight ends
         (the autopilot's own failsafe flies the vehicle), s. Default 2.5 (3 s in all with the
@@ -149,7 +153,7 @@ class FlightOptions:
     wall_timeout_s: float = param(300.0, "s", 0.0, 86400.0, lo_open=True)
     plan_timeout_s: float = param(10.0, "s", 0.0, 60.0, lo_open=True)
     signing_key: bytes = field(default=b"", repr=False)
-    link_loss_timeout_s: float = param(0.5, "s", 0.0, 60.0, lo_open=True)
+    link_loss_timeout_s: float = param(0.0, "s", 0.0, 60.0)
     link_lost_grace_s: float = param(2.5, "s", 0.0, 60.0)
     max_sample_lateness_s: float = param(0.1, "s", 0.0, 10.0)
     handback_watch_s: float = param(30.0, "s", 0.0, 600.0)
@@ -168,7 +172,12 @@ class FlightOptions:
 
 @dataclass
 class FlightResult:
-    """What a flight produced."""
+    """What a flight produced.
+
+    ``reason`` is the sentence that says how the flight ended; ``end_reason`` its code (an
+    :mod:`companion.end_cause` value such as ``external_disarm``, or the final phase), which is
+    the ``reason`` of ``metrics.json`` and ``events.json`` (the sentence is their ``reason_detail``).
+    """
 
     record: FlightRecord
     recorder: FlightRecorder
@@ -184,6 +193,7 @@ class FlightResult:
     stats: dict
     pipeline: PipelineConfig | None = None
     signal: int | None = None
+    end_reason: str = ""
 
     @property
     def exit_code(self) -> int:
@@ -224,8 +234,36 @@ class _Flight:
         self.link_lost_monotonic: float | None = None
         self.signal: int | None = None
         self.hard_touchdown = ""
-        self.stream = SetpointStream(session.send_attitude_target)
+        self.stream = SetpointStream(self._send)
         self.lateness = LatenessScreen(options.max_sample_lateness_s)
+        self.cause = ""                         # end_cause code, once the flight's end is named
+        self.link_cause: tuple[str, str] | None = None   # what a link loss was (link or own stall)
+        self.stall = StallWatch()
+        self.offboard_loss_s = 1.0              # the autopilot's COM_OF_LOSS_T (read at the start)
+        self.last_setpoint_monotonic = -math.inf
+
+    def _send(self, time_boot_ms: int, q_ned_frd, thrust_norm: float) -> bool:
+        sent = self.session.send_attitude_target(time_boot_ms, q_ned_frd, thrust_norm)
+        if sent:
+            self.last_setpoint_monotonic = time.monotonic()
+        return sent
+
+    def end(self, cause: str, detail: str, phase: Phase = Phase.FAILED) -> None:
+        """End the flight now for a named ``cause`` (an :mod:`companion.end_cause` code)."""
+        if not self.mission.finished:
+            self.mission._go(phase, self.last_t_s, f"{cause}: {detail}")
+            self.cause = self.cause or cause
+        self.done.set()
+
+    def _check_disarmed(self) -> bool:
+        """A vehicle disarmed while the companion flies it was disarmed by someone else: end at once."""
+        m = self.mission
+        if not (m.flying or m.phase is Phase.LINK_LOST) or self.session.state.armed:
+            return False
+        said = next((t.text for t in reversed(self.session.statustexts) if "disarm" in t.text.lower()), "")
+        self.end(end_cause.EXTERNAL_DISARM, f"the vehicle was disarmed by someone else in {m.phase.value}"
+                 + (f" ({said})" if said else ""))
+        return True
 
     # ------------------------------------------------------------------ telemetry
     def on_sample(self, s: TelemetrySample) -> None:
@@ -233,8 +271,7 @@ class _Flight:
             self._step(s)
         except Exception:  # a bug must not kill the read handler: hand back, say why
             _LOG.exception("control step failed; handing back to the autopilot")
-            self.mission._go(Phase.FAILED, self.last_t_s, "internal error in the control step")
-            self.done.set()
+            self.end(end_cause.INTERNAL_ERROR, "internal error in the control step")
 
     def _attitude(self, s: TelemetrySample) -> tuple[float, float, float, float] | None:
         if s.q_ned_frd is not None:
@@ -248,7 +285,7 @@ class _Flight:
         t = s.time_boot_ms / 1000.0
         self.last_t_s = t
         q = self._attitude(s)
-        if q is None or self.done.is_set():
+        if q is None or self.done.is_set() or self._check_disarmed():
             return  # no attitude yet / the flight is over: stop commanding
         late = self.lateness.is_late(t, s.received_monotonic_s)
         st = self.session.state
@@ -395,25 +432,48 @@ class _Flight:
 
     # ------------------------------------------------------------------ events
     def on_event(self, event: SessionEvent) -> None:
+        now = time.monotonic()
         if isinstance(event, LinkLost):
-            _LOG.error("link lost (%.2f s of silence); commanding stopped", event.silence_s)
-            self.link_lost_monotonic = time.monotonic()
+            stall_s = self.stall.recent_s(now)
+            if stall_s >= 0.5 * event.silence_s:
+                self.link_cause = (end_cause.COMPANION_STALL, f"the companion's own process stalled for {stall_s:.2f} s "
+                                   f"(its own clock), not the link")
+            else:
+                self.link_cause = (end_cause.LINK_LOST, f"no packet from the autopilot for {event.silence_s:.2f} s")
+            _LOG.error("link lost (%.2f s of silence; %s); commanding stopped", event.silence_s, self.link_cause[1])
+            self.link_lost_monotonic = now
             self.mission.link_lost(self.last_t_s)
         elif isinstance(event, LinkRestored):
             _LOG.warning("link restored after %.2f s; policy action: %s", event.outage_s, event.action)
             self.link_lost_monotonic = None
             self.mission.link_restored(self.last_t_s, resumed=event.action == "resume")
+            if self.mission.finished and self.link_cause is not None:
+                self.cause = self.cause or self.link_cause[0]
         elif isinstance(event, Failsafe):
             _LOG.error("autopilot failsafe: %s -> %s (%s)", event.old, event.new, event.reason)
+            self._offboard_taken(event, now)
         elif isinstance(event, AutopilotLost):
             self._autopilot_lost(event.silence_s)
         if self.mission.finished:
             self.done.set()
 
+    def _offboard_taken(self, event: Failsafe, now: float) -> None:
+        """OFFBOARD was left without the companion asking: name who took it, end the flight."""
+        m = self.mission
+        if m.finished or not (m.flying or m.phase is Phase.LINK_LOST):
+            return
+        recent = [t.text for t in self.session.statustexts if now - t.received_monotonic_s <= 2.0]
+        cause, detail = end_cause.mode_loss_cause(
+            event.new.name, own_stall_s=self.stall.recent_s(now), setpoint_gap_s=now - self.last_setpoint_monotonic,
+            offboard_loss_s=self.offboard_loss_s, system_status=event.system_status,
+            failsafe_text=next((t for t in reversed(recent) if "failsafe" in t.lower()), ""))
+        _LOG.error("offboard lost: %s (%s)", detail, cause)
+        self.end(cause, detail, Phase.HANDED_BACK)
+
     def _autopilot_lost(self, silence_s: float) -> None:
         if not self.mission.finished:
             _LOG.error("autopilot lost: no packet for %.1f s; the flight ends (its failsafe flies)", silence_s)
-            self.mission._go(Phase.FAILED, self.last_t_s, f"autopilot lost ({silence_s:.1f} s of silence)")
+            self.end(end_cause.AUTOPILOT_LOST, f"autopilot lost ({silence_s:.1f} s of silence)")
         self.done.set()
 
     def on_signal(self, signum: int) -> None:
@@ -422,14 +482,18 @@ class _Flight:
         self.signal = signum
         name = signal.Signals(signum).name
         _LOG.warning("%s: stopping the flight (%s requested)", name, self.opt.safe_action)
-        if not self.mission.finished:
-            self.mission._go(Phase.FAILED, self.last_t_s, f"interrupted by {name}")
-        self.done.set()
+        self.end(end_cause.INTERRUPTED, f"interrupted by {name}")
 
     async def supervise(self) -> None:
         """Wall-clock watchdogs: the plan's timeout when telemetry is sparse, the lost-link grace."""
         while not self.done.is_set():
-            await asyncio.sleep(0.05)
+            await asyncio.sleep(self.stall.period_s)
+            stalled_s = self.stall.tick(time.monotonic())
+            if stalled_s:
+                _LOG.warning("the companion's own process stalled for %.2f s (its own clock)", stalled_s)
+                self.mission.events.append((self.last_t_s, f"companion stalled {stalled_s:.2f} s (own clock)"))
+            if self._check_disarmed():
+                return
             if self.mission.phase is Phase.PLAN_READY:
                 self._check_plan(self.last_t_s)
             lost = self.link_lost_monotonic
@@ -497,7 +561,7 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
         If no autopilot answers within ``options.connect_timeout_s``.
     """
     cfg = SessionConfig(url=options.connect_url, tlog_path=options.tlog_path, reconnect=options.reconnect,
-                        link_loss_timeout_s=options.link_loss_timeout_s, signing_key=options.signing_key)
+                        link_loss_timeout_s=options.link_loss_timeout_s or 1.0, signing_key=options.signing_key)
     session = Px4Session(cfg)
     flight = _Flight(session, options, capture)
     loop = asyncio.get_running_loop()
@@ -512,6 +576,7 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
             for msg_id in (_MSG_LOCAL_POSITION_NED, _MSG_ATTITUDE, _MSG_ATTITUDE_QUATERNION):
                 await session.set_message_interval(msg_id, options.control_rate_hz)
             await session.set_message_interval(_MSG_EXTENDED_SYS_STATE, 10.0)
+            await _read_offboard_loss(flight, session, options)
             session.add_event_callback(flight.on_event)
             session.add_telemetry_callback(flight.on_sample)
             supervisor = loop.create_task(flight.supervise())
@@ -524,8 +589,7 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
                 await asyncio.wait_for(flight.done.wait(), options.wall_timeout_s)
             except TimeoutError:
                 _LOG.error("flight did not finish within %.0f s of wall time; handing back", options.wall_timeout_s)
-                flight.mission._go(Phase.FAILED, flight.last_t_s, "wall-clock timeout")
-                flight.done.set()
+                flight.end(end_cause.WALL_TIMEOUT, f"no end within {options.wall_timeout_s:g} s of wall time")
             session.remove_telemetry_callback(flight.on_sample)
             await _hand_back(flight, session, options)
         for task in list(flight.tasks) + ([flight.capture_task] if flight.capture_task else []):
@@ -537,6 +601,18 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
             loop.remove_signal_handler(sig)
         await session.close()
     return _result(flight, session, options)
+
+
+async def _read_offboard_loss(flight: _Flight, session: Px4Session, options: FlightOptions) -> None:
+    """The autopilot's ``COM_OF_LOSS_T`` (1 s if it does not answer); the link-loss time unless set."""
+    value = await session.read_param("COM_OF_LOSS_T")
+    if value is not None and math.isfinite(value) and 0.0 < value <= 60.0:
+        flight.offboard_loss_s = value
+        _LOG.info("autopilot COM_OF_LOSS_T = %.3g s", value)
+    else:
+        _LOG.warning("COM_OF_LOSS_T not readable from the autopilot; assuming %.3g s", flight.offboard_loss_s)
+    if options.link_loss_timeout_s == 0.0:
+        session.set_link_loss_timeout(flight.offboard_loss_s)
 
 
 async def _hand_back(flight: _Flight, session: Px4Session, options: FlightOptions) -> None:
@@ -574,9 +650,12 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
                              land_time_s=m.land_at_s)
     grasped = bool(flight.grab_ok)
     metrics["final_phase"] = m.phase.value
-    metrics["reason"] = m.reason
     metrics["grasped"] = grasped
     metrics["delivered"] = grasped and bool(flight.release_ok) and m.phase is Phase.DONE and not crashed
+    metrics["reason"] = flight.cause or end_cause.cause_of_phase(m.phase.value, metrics["delivered"], crashed)
+    metrics["reason_detail"] = m.reason
+    metrics["offboard_loss_s"] = flight.offboard_loss_s
+    metrics["longest_own_stall_s"] = flight.stall.longest_s
     metrics["feedforward_used"] = flight.feedforward is not None
     metrics["plan"] = {"outcome": flight.plan_outcome, "wait_wall_s": flight.plan_wait_wall_s,
                        "ready_mission_s": m.plan_ready_s, "schedule_shift_s": m.schedule_shift_s}
@@ -589,6 +668,7 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
     st = session.stats
     return FlightResult(
         record=rec, recorder=flight.recorder, metrics=metrics, phase=m.phase.value, reason=m.reason,
+        end_reason=metrics["reason"],
         crashed=crashed, events=list(m.events), statustexts=texts,
         feedforward_used=flight.feedforward is not None, grasp_sent_s=flight.grasp_sent_s,
         release_sent_s=flight.release_sent_s,
@@ -609,7 +689,7 @@ def write_flight_outputs(result: FlightResult, out_dir: Path, *, figures: bool =
         (out_dir / "pipeline.json").write_text(json.dumps(to_mapping(result.pipeline), indent=2))
     (out_dir / "metrics.json").write_text(json.dumps(jsonable(result.metrics), indent=2))
     (out_dir / "events.json").write_text(json.dumps({
-        "phase": result.phase, "reason": result.reason, "events": result.events,
+        "phase": result.phase, "reason": result.end_reason, "reason_detail": result.reason, "events": result.events,
         "statustexts": result.statustexts, "grasp_sent_s": result.grasp_sent_s,
         "release_sent_s": result.release_sent_s, "grasped": result.metrics.get("grasped"),
         "delivered": result.metrics.get("delivered"), "plan": result.metrics.get("plan"),

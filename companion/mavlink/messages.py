@@ -349,9 +349,15 @@ class SessionConfig:
     autopilot_lost_s : float
         Total silence after which the autopilot counts as gone (:class:`AutopilotLost`;
         commanding stays stopped). Default 3.0, range [link_loss_timeout_s, 3600].
-    max_time_jump_s : float
-        A LOCAL_POSITION_NED whose ``time_boot_ms`` jumps further forward than this from the
-        previous one is hostile: dropped and counted (``stats.rx_time_jumps``). Default 10.0.
+    max_time_lead_s : float
+        A LOCAL_POSITION_NED further ahead than this of what the stream's fastest delivery and the
+        wall clock since explain is out of the stream: dropped and counted (``stats.rx_time_jumps``;
+        :class:`~companion.mavlink.stream_clock.StreamClock`). Default 0.1, range (0, 60].
+    max_time_lag_s : float
+        ... or further behind the newest sample than this. Default 1.0, range (0, 3600].
+    time_resync_samples : int
+        Out-of-stream samples in a row, consistent with each other, that move the stream (a
+        reboot, a real clock jump). Default 3, range 1..1000.
     command_total_s : float
         Bound on the retries of one COMMAND_LONG (backoff from ``command_timeout_s``, x1.5 per
         attempt, up to ``command_attempts`` sends). Default 5.0.
@@ -396,7 +402,9 @@ class SessionConfig:
     link_loss_timeout_s: float = 0.5
     reconnect_heartbeat_wait_s: float = 2.0
     autopilot_lost_s: float = 3.0
-    max_time_jump_s: float = 10.0
+    max_time_lead_s: float = 0.1
+    max_time_lag_s: float = 1.0
+    time_resync_samples: int = 3
     command_total_s: float = 5.0
     signing_key: bytes = field(default=b"", repr=False)
     signing_link_id: int = 0
@@ -425,9 +433,11 @@ class SessionConfig:
             raise ValueError(f"link_loss_timeout_s must be in (0, 60] s, got {self.link_loss_timeout_s}")
         if not self.link_loss_timeout_s <= self.autopilot_lost_s <= 3600.0:
             raise ValueError(f"autopilot_lost_s must be in [link_loss_timeout_s, 3600] s, got {self.autopilot_lost_s}")
-        for name in ("max_time_jump_s", "command_total_s"):
-            if not 0.0 < getattr(self, name) <= 3600.0:
-                raise ValueError(f"{name} must be in (0, 3600] s, got {getattr(self, name)}")
+        for name, hi in (("max_time_lead_s", 60.0), ("max_time_lag_s", 3600.0), ("command_total_s", 3600.0)):
+            if not 0.0 < getattr(self, name) <= hi:
+                raise ValueError(f"{name} must be in (0, {hi:g}] s, got {getattr(self, name)}")
+        if not 1 <= self.time_resync_samples <= 1000:
+            raise ValueError(f"time_resync_samples must be in 1..1000, got {self.time_resync_samples}")
         if self.signing_key and len(self.signing_key) != 32:
             raise ValueError(f"signing_key must be 32 bytes, got {len(self.signing_key)}")
         if not 0 <= self.signing_link_id <= 255:
@@ -457,6 +467,7 @@ class SessionStats:
     message_interval_failures: int = 0
     rx_foreign_dropped: int = 0
     rx_time_jumps: int = 0
+    rx_time_resyncs: int = 0
     rx_unsigned_dropped: int = 0
     timesync_answered: int = 0
     timesync_rejected: int = 0

@@ -21,8 +21,11 @@ Peer discipline
 The first PX4 HEARTBEAT from ``(autopilot_system_id, autopilot_component_id)`` identifies the
 autopilot and locks the link onto its address: datagrams from anyone else are dropped (counted
 in ``stats.rx_foreign_dropped``, as are packets from other ids). A LOCAL_POSITION_NED whose
-vehicle time jumps more than ``max_time_jump_s`` beyond what the wall clock explains is dropped
-(``stats.rx_time_jumps``). With ``signing_key`` every packet is signed and unsigned, wrongly
+vehicle time is out of the stream (:class:`~companion.mavlink.stream_clock.StreamClock`: more than
+``max_time_lead_s`` ahead of what the fastest delivery and the wall clock explain, or more than
+``max_time_lag_s`` behind the newest sample) is dropped (``stats.rx_time_jumps``) unless
+``time_resync_samples`` such samples in a row agree with each other (``stats.rx_time_resyncs``):
+one forged sample, in the past or the future, costs only itself. With ``signing_key`` every packet is signed and unsigned, wrongly
 signed or replayed packets are dropped (``stats.rx_unsigned_dropped``).
 
 Commands
@@ -36,6 +39,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import dataclasses
 import logging
 import math
 from typing import AsyncIterator, Callable
@@ -49,6 +53,7 @@ from companion.mavlink.messages import (
 )
 from companion.mavlink.commands import CommandChannel
 from companion.mavlink.fanout import Fanout
+from companion.mavlink.stream_clock import StreamClock
 from companion.mavlink.timesync import RoundTripEstimator
 from companion.mavlink.supervisor import (
     Closed, Emit, Heartbeat, OffboardSupervisor,
@@ -74,6 +79,10 @@ _MSG_EXTENDED_SYS_STATE = _ML.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 _MSG_SYS_STATUS = _ML.MAVLINK_MSG_ID_SYS_STATUS
 _MSG_STATUSTEXT = _ML.MAVLINK_MSG_ID_STATUSTEXT
 _MSG_TIMESYNC = _ML.MAVLINK_MSG_ID_TIMESYNC
+_MSG_PARAM_VALUE = _ML.MAVLINK_MSG_ID_PARAM_VALUE
+#: A supervision timer that fires this much later than due means this process did not run
+#: (a stall of its own): the queued datagrams are read before the silence is judged.
+_LATE_TIMER_S = 0.2
 _IGNORE_BODY_RATES = 1 | 2 | 4
 _STATUSTEXT_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITICAL, 3: logging.ERROR,
                      4: logging.WARNING, 5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
@@ -120,8 +129,12 @@ class Px4Session(VehicleCommands):
         self._closed = False
         self._sup = OffboardSupervisor(self.config)
         self._timer: asyncio.TimerHandle | None = None
+        self._timer_due_s = math.inf
+        self._param_waiters: dict[str, list[asyncio.Future]] = {}
         self._foreign_ids = 0
         self._timesync = RoundTripEstimator(self.config.timesync)
+        self._clock = StreamClock(self.config.max_time_lead_s, self.config.max_time_lag_s,
+                                  self.config.time_resync_samples)
 
     # ================================================================== lifecycle
     async def start(self) -> None:
@@ -236,6 +249,7 @@ class Px4Session(VehicleCommands):
             self._stats.rx_foreign_dropped = self._foreign_ids + ls.rx_foreign_peer
             self._stats.rx_unsigned_dropped = ls.rx_signature_rejected
         self._stats.timesync_answered = self._timesync.answered
+        self._stats.rx_time_resyncs = self._clock.resyncs
         self._stats.timesync_rejected = self._timesync.rejected
         return self._stats
 
@@ -280,6 +294,31 @@ class Px4Session(VehicleCommands):
             self._drive(self._loop.time(), OperatorAllows())
         except ValueError as exc:
             raise SessionError(str(exc)) from None
+
+    def set_link_loss_timeout(self, timeout_s: float) -> None:
+        """Change ``link_loss_timeout_s`` (e.g. to the autopilot's ``COM_OF_LOSS_T``); ``autopilot_lost_s``
+        is raised to it if lower."""
+        cfg = dataclasses.replace(self.config, link_loss_timeout_s=float(timeout_s),
+                                  autopilot_lost_s=max(self.config.autopilot_lost_s, float(timeout_s)))
+        self.config = cfg
+        self._sup.config = cfg
+
+    async def read_param(self, name: str, timeout_s: float = 0.5, attempts: int = 3) -> float | None:
+        """The autopilot's parameter ``name`` (PARAM_REQUEST_READ; the float field of PARAM_VALUE), or
+        None if no answer came in ``attempts`` tries of ``timeout_s`` each."""
+        if self._transport is None or self._closed:
+            return None
+        cfg = self.config
+        for _ in range(attempts):
+            fut = self._loop.create_future()
+            self._param_waiters.setdefault(name, []).append(fut)
+            self._transport.send(self._transport.mav.param_request_read_encode(
+                cfg.autopilot_system_id, cfg.autopilot_component_id, name.encode("ascii"), -1))
+            try:
+                return await asyncio.wait_for(fut, timeout_s)
+            except TimeoutError:
+                continue
+        return None
 
     # ================================================================== subscriptions
     def add_telemetry_callback(self, callback: TelemetryCallback) -> None:
@@ -354,6 +393,11 @@ class Px4Session(VehicleCommands):
             self._commands.on_ack(msg)
         elif mid == _MSG_TIMESYNC:
             self._on_timesync(msg, now)
+        elif mid == _MSG_PARAM_VALUE:
+            name = msg.param_id if isinstance(msg.param_id, str) else bytes(msg.param_id).decode("ascii", "replace")
+            for fut in self._param_waiters.pop(name.rstrip("\x00"), []):
+                if not fut.done():
+                    fut.set_result(float(msg.param_value))
         elif mid == _MSG_EXTENDED_SYS_STATE:
             try:
                 self.state.landed_state = LandedState(msg.landed_state)
@@ -376,17 +420,16 @@ class Px4Session(VehicleCommands):
         self._timesync.on_answer(msg.tc1, msg.ts1, now)
 
     def _plausible_time(self, time_boot_ms: int, now: float) -> bool:
-        """Drop a position whose vehicle time jumps further ahead than the wall time explains (hostile)."""
-        last = self.state.last_position
-        if last is None:
+        """Drop a position out of the stream's consensus on vehicle time (a forgery, or a stream that
+        moved on: accepted after ``time_resync_samples`` consistent ones)."""
+        if self._clock.accept(time_boot_ms, now):
             return True
-        jump_s = (int(time_boot_ms) - last.time_boot_ms) / 1000.0
-        if jump_s <= self.config.max_time_jump_s + (now - last.received_monotonic_s):
-            return True
-        self._stats.rx_time_jumps += 1
-        if self._stats.rx_time_jumps == 1 or self._stats.rx_time_jumps % 100 == 0:
-            _LOG.warning("LOCAL_POSITION_NED dropped: time_boot_ms jumps %.3g s ahead (%d so far)",
-                         jump_s, self._stats.rx_time_jumps)
+        self._stats.rx_time_jumps = self._clock.dropped
+        n = self._clock.dropped
+        if n == 1 or n % 100 == 0:
+            last = self.state.last_position
+            jump_s = math.nan if last is None else (int(time_boot_ms) - last.time_boot_ms) / 1000.0
+            _LOG.warning("LOCAL_POSITION_NED dropped: time_boot_ms %+.3g s from the stream's (%d so far)", jump_s, n)
         return False
 
     def _on_position(self, msg: mavlink2.MAVLink_message, now: float) -> None:
@@ -444,11 +487,18 @@ class Px4Session(VehicleCommands):
         if timer is None or timer.cancelled() or deadline < timer.when():
             if timer is not None:
                 timer.cancel()
+            self._timer_due_s = deadline
             self._timer = self._loop.call_at(deadline, self._on_timer)
 
     def _on_timer(self) -> None:
         self._timer = None
-        self._drive(self._loop.time(), Tick())
+        now = self._loop.time()
+        if now - self._timer_due_s > _LATE_TIMER_S:
+            # this process did not run (its own stall): read what queued meanwhile, then judge
+            self._timer_due_s = now + 0.05
+            self._timer = self._loop.call_at(self._timer_due_s, self._on_timer)
+            return
+        self._drive(now, Tick())
 
     def _spawn(self, coro, name: str) -> None:
         task = self._loop.create_task(coro, name=f"px4-session-{name}")

@@ -124,7 +124,7 @@ def test_killed_autopilot_ends_the_flight_non_zero_with_every_output(tmp_path):
     for name in OUTPUTS:
         assert (out / name).stat().st_size > 0, name
     m = json.loads((out / "metrics.json").read_text())
-    assert m["final_phase"] == "failed" and "autopilot lost" in m["reason"]
+    assert m["final_phase"] == "failed" and m["reason"] == "autopilot_lost" and "autopilot lost" in m["reason_detail"]
     assert m["delivered"] is False
     # THEN the last recorded control step is within 3.5 s (vehicle time) of the last truth sample
     t = _truth(truth)

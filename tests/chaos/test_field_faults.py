@@ -1,0 +1,137 @@
+"""Faults a field flight meets, flown against the real-time stub and judged from its truth.
+
+A relay on loopback stands between the stub and the companion (both talk to it as to each
+other, so it *is* the peer address each side locked onto) and forges packets from there: a
+LOCAL_POSITION_NED 10 s in the past or the future, a forced disarm, a HEARTBEAT in POSCTL. This is
+what a spoofer on an unsigned link can do. Each flight is bounded by the mission itself, the stub's
+``--duration-s`` or the flight's wall timeout.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+
+import pytest
+from pymavlink.dialects.v20 import common as ml
+
+from companion.control.pipeline import config_for_mode
+from companion.flight import FlightOptions, FlightResult, fly
+from lab.udpflight import StubSettings
+from sitl_stub.launch import StubProcess, free_udp_port
+from test_link_chaos import BOX_KG, _truth
+
+#: Vehicle-time budget from a forced disarm to the flight's end (the requirement).
+DISARM_END_BUDGET_S = 1.0
+
+
+class _Relay(asyncio.DatagramProtocol):
+    """Forwards datagrams between the stub and the companion and forges packets in either direction."""
+
+    def __init__(self, companion_port: int) -> None:
+        self.companion = ("127.0.0.1", companion_port)
+        self.stub_addr: tuple | None = None
+        self.to_companion: asyncio.DatagramTransport | None = None   # its address is the "stub" the companion hears
+        self.to_stub: asyncio.DatagramTransport | None = None        # its address is the "companion" the stub hears
+        self.parser = ml.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.uplink = ml.MAVLink(None)
+        self.uplink.robust_parsing = True
+        self.forger = ml.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.last_position: ml.MAVLink_local_position_ned_message | None = None
+        self.grab_vehicle_ms: int | None = None
+
+    # the side that faces the stub
+    def stub_datagram(self, data: bytes, addr: tuple) -> None:
+        self.stub_addr = addr
+        for m in self.parser.parse_buffer(data) or []:
+            if m.get_type() == "LOCAL_POSITION_NED":
+                self.last_position = m
+        self.to_companion.sendto(data, self.companion)
+
+    # the side that faces the companion
+    def companion_datagram(self, data: bytes) -> None:
+        for m in self.uplink.parse_buffer(data) or []:
+            if (m.get_type() == "COMMAND_LONG" and m.command == ml.MAV_CMD_DO_GRIPPER and m.param2 == 1
+                    and self.grab_vehicle_ms is None and self.last_position is not None):
+                self.grab_vehicle_ms = self.last_position.time_boot_ms
+        if self.stub_addr is not None:
+            self.to_stub.sendto(data, self.stub_addr)
+
+    def forge_to_companion(self, msg) -> None:
+        self.to_companion.sendto(bytes(msg.pack(self.forger)), self.companion)
+        self.forger.seq = (self.forger.seq + 1) & 0xFF
+
+    def forge_to_stub(self, msg) -> None:
+        codec = ml.MAVLink(None, srcSystem=1, srcComponent=191)
+        self.to_stub.sendto(bytes(msg.pack(codec)), self.stub_addr)
+
+    async def carrying_for(self, vehicle_s: float) -> int:
+        """Wait until ``vehicle_s`` of vehicle time after the grab command; the vehicle time then, ms."""
+        while True:
+            p = self.last_position
+            if self.grab_vehicle_ms is not None and p is not None and p.time_boot_ms >= self.grab_vehicle_ms + 1000 * vehicle_s:
+                return p.time_boot_ms
+            await asyncio.sleep(0.01)
+
+
+class _Side(asyncio.DatagramProtocol):
+    def __init__(self, handler) -> None:
+        self.handler = handler
+
+    def datagram_received(self, data: bytes, addr: tuple) -> None:
+        self.handler(data, addr)
+
+
+async def _fly_relayed(tmp_path, stub: StubSettings, during, **opts) -> tuple[FlightResult, dict, str, _Relay]:
+    """Fly the cdob mission through the relay; ``during(relay)`` runs alongside."""
+    loop = asyncio.get_running_loop()
+    stub_port, relay_port, companion_port = free_udp_port(), free_udp_port(), free_udp_port()
+    relay = _Relay(companion_port)
+    relay.to_companion, _ = await loop.create_datagram_endpoint(
+        lambda: _Side(lambda d, _a: relay.companion_datagram(d)), local_addr=("127.0.0.1", 0))
+    relay.to_stub, _ = await loop.create_datagram_endpoint(
+        lambda: _Side(relay.stub_datagram), local_addr=("127.0.0.1", relay_port))
+    truth = tmp_path / "truth.csv"
+    args = stub.args(stub_port, relay_port) + ["--truth-csv", str(truth)]
+    options = FlightOptions(mode="cdob", pipeline=config_for_mode("cdob"),
+                            connect_url=f"udpin:127.0.0.1:{companion_port}", wall_timeout_s=120.0, **opts)
+    proc = StubProcess(args).start()
+    side = asyncio.create_task(during(relay))
+    try:
+        result = await fly(options)
+    finally:
+        side.cancel()
+        await asyncio.gather(side, return_exceptions=True)
+        log = proc.stderr_text()
+        proc.stop()
+        proc.cleanup()
+        relay.to_companion.close()
+        relay.to_stub.close()
+    return result, _truth(truth), log, relay
+
+
+def _forged_position(relay: _Relay, shift_ms: int) -> ml.MAVLink_local_position_ned_message:
+    p = relay.last_position
+    return ml.MAVLink_local_position_ned_message((p.time_boot_ms + shift_ms) % 2**32, p.x, p.y, p.z, p.vx, p.vy, p.vz)
+
+
+@pytest.mark.slow
+async def test_forged_past_and_future_samples_cost_one_sample_each_and_the_mission_completes(tmp_path):
+    # GIVEN a real-time flight on an unsigned link carrying the box
+    async def forge(relay: _Relay) -> None:
+        await relay.carrying_for(2.0)
+        # WHEN a LOCAL_POSITION_NED 10 s in the past comes from the stub's own address, then one 10 s ahead
+        relay.forge_to_companion(_forged_position(relay, -10_000))
+        await relay.carrying_for(4.0)
+        relay.forge_to_companion(_forged_position(relay, +10_000))
+
+    result, truth, _log, relay = await _fly_relayed(tmp_path, StubSettings(lockstep=False, seed=3, payload_mass_kg=BOX_KG),
+                                                   forge)
+    # THEN exactly the two forged samples were dropped, and the mission completed without a failsafe
+    assert relay.grab_vehicle_ms is not None
+    st = result.stats
+    assert st["rx_time_jumps"] == 2 and st["rx_time_resyncs"] == 0, st
+    assert result.phase == "done" and result.metrics["delivered"], (result.phase, result.reason)
+    assert st["failsafes"] == 0
+    assert not truth["crashed"] and truth["final_alt_m"] < 0.05
