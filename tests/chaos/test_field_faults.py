@@ -40,14 +40,18 @@ class _Relay(asyncio.DatagramProtocol):
         self.forger = ml.MAVLink(None, srcSystem=1, srcComponent=1)
         self.last_position: ml.MAVLink_local_position_ned_message | None = None
         self.grab_vehicle_ms: int | None = None
+        self.withhold_positions = False
 
     # the side that faces the stub
     def stub_datagram(self, data: bytes, addr: tuple) -> None:
         self.stub_addr = addr
+        positions = 0
         for m in self.parser.parse_buffer(data) or []:
             if m.get_type() == "LOCAL_POSITION_NED":
                 self.last_position = m
-        self.to_companion.sendto(data, self.companion)
+                positions += 1
+        if not (positions and self.withhold_positions):
+            self.to_companion.sendto(data, self.companion)
 
     # the side that faces the companion
     def companion_datagram(self, data: bytes) -> None:
@@ -135,3 +139,61 @@ async def test_forged_past_and_future_samples_cost_one_sample_each_and_the_missi
     assert result.phase == "done" and result.metrics["delivered"], (result.phase, result.reason)
     assert st["failsafes"] == 0
     assert not truth["crashed"] and truth["final_alt_m"] < 0.05
+
+
+def _end_event(result: FlightResult, code: str) -> float:
+    """Vehicle time (s) of the mission event that ended the flight with ``code``."""
+    return next(t for t, text in result.events if f": {code}:" in text)
+
+
+@pytest.mark.slow
+async def test_forced_disarm_ends_the_flight_as_external_disarm_within_a_second(tmp_path):
+    # GIVEN a real-time flight on an unsigned link carrying the box
+    sent_at_ms: list[int] = []
+
+    async def disarm(relay: _Relay) -> None:
+        sent_at_ms.append(await relay.carrying_for(2.0))
+        # WHEN a forced MAV_CMD_COMPONENT_ARM_DISARM (21196) reaches the stub from the companion's address
+        relay.forge_to_stub(ml.MAVLink_command_long_message(1, 1, ml.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                            0.0, 21196.0, 0, 0, 0, 0, 0))
+
+    stub = StubSettings(lockstep=False, seed=5, payload_mass_kg=BOX_KG, extra_args=("--duration-s", "60"))
+    result, _truth_, _log, _relay = await _fly_relayed(tmp_path, stub, disarm)
+    # THEN the flight ends named external_disarm (metrics and events), within 1 s of vehicle time
+    assert result.end_reason == "external_disarm" and result.metrics["reason"] == "external_disarm", result.reason
+    assert result.phase == "failed" and "unplanned ground contact" not in result.reason
+    assert _end_event(result, "external_disarm") - sent_at_ms[0] / 1000.0 <= DISARM_END_BUDGET_S
+    assert result.exit_code == 1
+
+
+@pytest.mark.slow
+async def test_spoofed_posctl_heartbeat_is_named_a_mode_change_by_someone_else(tmp_path):
+    # GIVEN a real-time flight carrying the box
+    async def spoof(relay: _Relay) -> None:
+        await relay.carrying_for(2.0)
+        # WHEN a HEARTBEAT in POSCTL comes from the stub's address (the vehicle itself stays in OFFBOARD)
+        relay.forge_to_companion(ml.MAVLink_heartbeat_message(ml.MAV_TYPE_QUADROTOR, ml.MAV_AUTOPILOT_PX4, 129,
+                                                              3 << 16, ml.MAV_STATE_ACTIVE, 3))
+
+    stub = StubSettings(lockstep=False, seed=6, payload_mass_kg=BOX_KG, extra_args=("--duration-s", "45"))
+    result, truth, _log, _relay = await _fly_relayed(tmp_path, stub, spoof)
+    # THEN the flight ends named external_mode_change, and the vehicle (its own failsafe) did not crash
+    assert result.end_reason == "external_mode_change", result.reason
+    assert "POSCTL" in result.reason
+    assert not truth["crashed"]
+
+
+@pytest.mark.slow
+async def test_a_failsafe_seen_without_telemetry_ends_the_flight_at_once(tmp_path):
+    # GIVEN a real-time flight carrying the box
+    async def starve(relay: _Relay) -> None:
+        await relay.carrying_for(2.0)
+        # WHEN every LOCAL_POSITION_NED is withheld from then on (the setpoints stop, the stub fails safe)
+        relay.withhold_positions = True
+
+    stub = StubSettings(lockstep=False, seed=7, payload_mass_kg=BOX_KG, extra_args=("--duration-s", "45"))
+    result, truth, _log, _relay = await _fly_relayed(tmp_path, stub, starve)
+    # THEN the companion, which heard the failsafe, ends named failsafe long before its wall timeout
+    # (the stub's 45 s ends the flight otherwise: autopilot_lost)
+    assert result.end_reason == "failsafe", (result.end_reason, result.reason)
+    assert not truth["crashed"]
