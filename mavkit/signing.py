@@ -8,7 +8,9 @@ same secret and be newer than the last one of their stream (pymavlink rejects re
 ``(link_id, system, component)``); like PX4 (``mavlink_sign_control.cpp``), only RADIO_STATUS,
 ADSB_VEHICLE and COLLISION are accepted unsigned.
 
-The secret never appears in a ``repr``, a log line or an error message.
+The secret never appears in a ``repr``, a log line or an error message. As ssh does for a private
+key, a key file that its group or others may read or write (any of the mode bits 0o077) is refused,
+with the fix in the message (``chmod 600 FILE``): a secret others can read signs nothing.
 """
 
 from __future__ import annotations
@@ -76,14 +78,22 @@ def advance_timestamp(codec: mav.MAVLink) -> None:
 
 
 def read_key_file(path: str | Path) -> bytes:
-    """Read a key file (64 hex characters, surrounding whitespace ignored).
+    """Read a key file (64 hex characters, surrounding whitespace ignored; mode 0600 or stricter).
 
     Raises
     ------
     SigningKeyError
-        Missing or unreadable file, or content that is not 64 hex characters.
+        Missing or unreadable file, a file its group or others may access (the message names
+        ``chmod 600``), or content that is not 64 hex characters.
     """
     path = Path(path)
+    try:
+        mode = path.stat().st_mode
+    except OSError as exc:
+        raise SigningKeyError(f"cannot read signing key file {path}: {exc.strerror}") from None
+    if mode & 0o077:
+        raise SigningKeyError(f"signing key file {path} is accessible by group or others (mode {mode & 0o777:04o}); "
+                              f"a shared secret must be private: run 'chmod 600 {path}'")
     try:
         text = path.read_text(encoding="ascii").strip()
     except (OSError, UnicodeDecodeError) as exc:

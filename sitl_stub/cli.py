@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--truth-csv", type=Path, default=None, metavar="PATH",
                       help="write the simulated truth (t, pos, vel, euler, payload force, crashed) every 0.01 s")
     link.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
-                      help="MAVLink 2 signing: sign everything, drop unsigned packets (FILE: 64 hex characters, "
+                      help="MAVLink 2 signing: sign everything, drop unsigned packets (FILE: 64 hex characters, mode 0600, "
                            "see 'companion keygen')")
     faults = p.add_argument_group("faults (seeded, both directions)")
     faults.add_argument("--loss", type=_probability, default=0.0, metavar="P", help="packet loss probability")
