@@ -59,7 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "(default 0.1; 0: off; acts only while the vehicle's clock runs in real time)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
-                   help="MAVLink 2 signing key file (64 hex characters, mode 0600: refused if group or others may read it; see 'companion keygen')")
+                   help="MAVLink 2 signing key file (64 hex characters, mode 0600: refused if group or others "
+                        "may read it; see 'companion keygen')")
     idob = p.add_argument_group("image-based DOB (--dob idob)")
     idob.add_argument("--image", action="append", default=[], metavar="PATH",
                       help="photo(s) of the box, or a folder of them (repeatable)")
