@@ -33,7 +33,7 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Awaitable, Callable, Protocol
+from typing import Any, Awaitable, Callable, Protocol
 
 from companion import end_cause, frames
 from mavkit.config import check_ranges, param, to_mapping
@@ -45,6 +45,7 @@ from companion.end_cause import StallWatch
 from companion.mavlink.session import Px4Session, ReconnectPolicy, SessionConfig, SessionError
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase
 from companion.report import FlightRecord, FlightRecorder, StepRecord, flight_metrics, jsonable
+from companion.handback import hand_back, read_offboard_loss
 from companion.sample_lateness import LatenessScreen
 from companion.setpoint_stream import SetpointStream
 
@@ -132,9 +133,11 @@ class FlightOptions:
         with (:mod:`companion.sample_lateness`; only while the vehicle's clock runs in real time).
         0 turns it off. Default 0.1, range [0, 10], s.
     handback_watch_s : float
-        After handing the vehicle back (failsafe, geofence...), keep watching its telemetry until
-        it is landed and disarmed, at most this wall time, s, so that a later crash is reported.
-        Default 30, range [0, 600].
+        After handing the vehicle back (failsafe, link cut, geofence...), keep watching its
+        telemetry until it is landed and disarmed, the autopilot is lost or the operator ends it
+        (SIGINT, SIGTERM), so that a later crash is reported and a vehicle left hovering (with the
+        box, maybe) is not left unwatched (:mod:`companion.handback`); at most this wall time, s.
+        Default 0: no bound but the flight's ``wall_timeout_s``. Range [0, 86400].
     signing_key : bytes
         MAVLink 2 signing secret (32 bytes, ``b""``: unsigned link); never logged.
     safe_action : {"hold", "land"}
@@ -156,7 +159,7 @@ class FlightOptions:
     link_loss_timeout_s: float = param(0.0, "s", 0.0, 60.0)
     link_lost_grace_s: float = param(2.5, "s", 0.0, 60.0)
     max_sample_lateness_s: float = param(0.1, "s", 0.0, 10.0)
-    handback_watch_s: float = param(30.0, "s", 0.0, 600.0)
+    handback_watch_s: float = param(0.0, "s", 0.0, 86400.0)
     safe_action: str = "hold"
 
     def __post_init__(self) -> None:
@@ -240,7 +243,15 @@ class _Flight:
         self.link_cause: tuple[str, str] | None = None   # what a link loss was (link or own stall)
         self.stall = StallWatch()
         self.offboard_loss_s = 1.0              # the autopilot's COM_OF_LOSS_T (read at the start)
+        self.offboard_loss_read = False
+        self.watch: dict[str, Any] = {}         # the watch after hand-back (companion.handback)
+        self.keepalives = 0                     # held setpoints streamed through telemetry gaps
         self.last_setpoint_monotonic = -math.inf
+
+    @property
+    def box_attached(self) -> bool:
+        """The grab was acknowledged and no release was: the box hangs from the vehicle."""
+        return bool(self.grab_ok) and not self.release_ok
 
     def _send(self, time_boot_ms: int, q_ned_frd, thrust_norm: float) -> bool:
         sent = self.session.send_attitude_target(time_boot_ms, q_ned_frd, thrust_norm)
@@ -462,6 +473,10 @@ class _Flight:
         m = self.mission
         if m.finished or not (m.flying or m.phase is Phase.LINK_LOST):
             return
+        if m.phase is Phase.LINK_LOST and self.link_cause is not None:  # the failsafe the link loss caused
+            cause, detail = self.link_cause
+            self.end(cause, f"{detail}; the autopilot failed safe to {event.new.name}", Phase.HANDED_BACK)
+            return
         recent = [t.text for t in self.session.statustexts if now - t.received_monotonic_s <= 2.0]
         cause, detail = end_cause.mode_loss_cause(
             event.new.name, own_stall_s=self.stall.recent_s(now), setpoint_gap_s=now - self.last_setpoint_monotonic,
@@ -484,16 +499,30 @@ class _Flight:
         _LOG.warning("%s: stopping the flight (%s requested)", name, self.opt.safe_action)
         self.end(end_cause.INTERRUPTED, f"interrupted by {name}")
 
+    def _keep_alive(self, now: float) -> None:
+        """Through a telemetry gap, keep streaming the held setpoint (the autopilot stays in OFFBOARD
+        for a gap shorter than its COM_OF_LOSS_T; the session stops commanding after it). Only while
+        the vehicle's clock runs in real time: a lockstep simulator's clock waits for setpoints."""
+        last = self.session.state.last_position
+        if not (self.mission.flying and self.session.commanding and self.lateness.real_time) or last is None:
+            return
+        after_s = min(0.2, self.offboard_loss_s / 4.0)
+        if now - last.received_monotonic_s >= after_s and now - self.last_setpoint_monotonic >= after_s / 2.0:
+            if self.stream.hold(last.time_boot_ms):
+                self.keepalives += 1
+
     async def supervise(self) -> None:
         """Wall-clock watchdogs: the plan's timeout when telemetry is sparse, the lost-link grace."""
-        while not self.done.is_set():
+        while True:  # until cancelled: the stall watch goes on through the watch after hand-back
             await asyncio.sleep(self.stall.period_s)
             stalled_s = self.stall.tick(time.monotonic())
             if stalled_s:
                 _LOG.warning("the companion's own process stalled for %.2f s (its own clock)", stalled_s)
                 self.mission.events.append((self.last_t_s, f"companion stalled {stalled_s:.2f} s (own clock)"))
-            if self._check_disarmed():
-                return
+            if self.done.is_set() or self._check_disarmed():
+                continue
+            if not stalled_s:  # after a stall of this loop, the queued telemetry is read first
+                self._keep_alive(time.monotonic())
             if self.mission.phase is Phase.PLAN_READY:
                 self._check_plan(self.last_t_s)
             lost = self.link_lost_monotonic
@@ -515,35 +544,8 @@ async def _until(coro, stop: asyncio.Event):
     return None
 
 
-async def _watch_after_handback(flight: _Flight, session: Px4Session, limit_s: float) -> None:
-    """Watch the handed-back vehicle until it is landed and disarmed (bounded), for a later crash."""
-    if limit_s <= 0.0 or session.link_lost or not session.state.armed:
-        return
-    _LOG.info("watching the vehicle after hand-back until landed and disarmed (at most %.0f s)", limit_s)
-    descent = [0.0]
-
-    def watch(s: TelemetrySample) -> None:
-        z_up_m, vz_up = -s.pos_ned_m[2], -s.vel_ned_m_s[2]
-        if z_up_m > 0.2:
-            descent[0] = max(0.0, -vz_up)
-        elif descent[0] > 2.0 and not flight.hard_touchdown:  # hit the ground faster than 2 m/s
-            flight.hard_touchdown = f"hit the ground at {descent[0]:.1f} m/s after hand-back"
-
-    session.add_telemetry_callback(watch)
-    try:
-        def landed(st) -> bool:
-            return not st.armed and st.landed_state == LandedState.ON_GROUND
-
-        deadline = time.monotonic() + limit_s
-        while not landed(session.state) and not session.link_lost and time.monotonic() < deadline \
-                and flight.signal is None:
-            await asyncio.sleep(0.05)
-    finally:
-        session.remove_telemetry_callback(watch)
-
-
 async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
-              handle_signals: bool = False) -> FlightResult:
+              handle_signals: bool = False, progress: Callable[[FlightResult], None] | None = None) -> FlightResult:
     """Fly the delivery mission once; returns the record and metrics (never raises on flight faults).
 
     Parameters
@@ -554,6 +556,9 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
     handle_signals : bool
         Take SIGINT and SIGTERM (main thread only): the flight stops, requests
         ``options.safe_action``, and :attr:`FlightResult.signal` says which signal ended it.
+    progress : callable, optional
+        Called with the result so far while the handed-back vehicle is watched (every 2 s), to keep
+        the outputs current; it must not raise.
 
     Raises
     ------
@@ -562,6 +567,7 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
     """
     cfg = SessionConfig(url=options.connect_url, tlog_path=options.tlog_path, reconnect=options.reconnect,
                         link_loss_timeout_s=options.link_loss_timeout_s or 1.0, signing_key=options.signing_key)
+    started = time.monotonic()
     session = Px4Session(cfg)
     flight = _Flight(session, options, capture)
     loop = asyncio.get_running_loop()
@@ -576,7 +582,7 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
             for msg_id in (_MSG_LOCAL_POSITION_NED, _MSG_ATTITUDE, _MSG_ATTITUDE_QUATERNION):
                 await session.set_message_interval(msg_id, options.control_rate_hz)
             await session.set_message_interval(_MSG_EXTENDED_SYS_STATE, 10.0)
-            await _read_offboard_loss(flight, session, options)
+            await read_offboard_loss(flight, session, options.link_loss_timeout_s)
             session.add_event_callback(flight.on_event)
             session.add_telemetry_callback(flight.on_sample)
             supervisor = loop.create_task(flight.supervise())
@@ -591,7 +597,8 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
                 _LOG.error("flight did not finish within %.0f s of wall time; handing back", options.wall_timeout_s)
                 flight.end(end_cause.WALL_TIMEOUT, f"no end within {options.wall_timeout_s:g} s of wall time")
             session.remove_telemetry_callback(flight.on_sample)
-            await _hand_back(flight, session, options)
+            report = None if progress is None else (lambda: progress(_result(flight, session, options)))
+            await hand_back(flight, session, options, started + options.wall_timeout_s, report)
         for task in list(flight.tasks) + ([flight.capture_task] if flight.capture_task else []):
             task.cancel()
     finally:
@@ -603,46 +610,14 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
     return _result(flight, session, options)
 
 
-async def _read_offboard_loss(flight: _Flight, session: Px4Session, options: FlightOptions) -> None:
-    """The autopilot's ``COM_OF_LOSS_T`` (1 s if it does not answer); the link-loss time unless set."""
-    value = await session.read_param("COM_OF_LOSS_T")
-    if value is not None and math.isfinite(value) and 0.0 < value <= 60.0:
-        flight.offboard_loss_s = value
-        _LOG.info("autopilot COM_OF_LOSS_T = %.3g s", value)
-    else:
-        _LOG.warning("COM_OF_LOSS_T not readable from the autopilot; assuming %.3g s", flight.offboard_loss_s)
-    if options.link_loss_timeout_s == 0.0:
-        session.set_link_loss_timeout(flight.offboard_loss_s)
-
-
-async def _hand_back(flight: _Flight, session: Px4Session, options: FlightOptions) -> None:
-    """Leave the vehicle to the autopilot the right way for how the flight ended."""
-    m = flight.mission
-    if flight.signal is not None:
-        if session.state.armed and not session.link_lost:
-            try:  # stop offboard into the configured safe mode
-                if options.safe_action == "land":
-                    await asyncio.wait_for(session.land(), 5.0)
-                else:
-                    await asyncio.wait_for(session.stop_offboard(), 5.0)
-            except (SessionError, TimeoutError) as exc:
-                _LOG.error("could not request %s: %s", options.safe_action, exc)
-        return
-    if m.phase in (Phase.FAILED, Phase.ABORT_LAND) and session.state.armed and not session.link_lost:
-        try:  # hand the vehicle back to the autopilot's landing
-            await session.land()
-        except SessionError as exc:
-            _LOG.error("could not request AUTO.LAND: %s", exc)
-    if m.phase in (Phase.FAILED, Phase.ABORT_LAND, Phase.HANDED_BACK):
-        await _watch_after_handback(flight, session, options.handback_watch_s)
-
-
 def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> FlightResult:
     texts = [t.text for t in session.statustexts]
     m = flight.mission
     crashed = m.phase is Phase.CRASHED or any("crash" in t.lower() for t in texts) or bool(flight.hard_touchdown)
     if flight.hard_touchdown:
         m.events.append((flight.last_t_s, flight.hard_touchdown))
+    if flight.box_attached and m.finished and m.phase is not Phase.DONE:
+        m.events.append((flight.last_t_s, "the box is still attached to the vehicle (grabbed, never released)"))
     rec = flight.recorder.record()
     mc = options.mission
     metrics = flight_metrics(rec, mode=options.mode, crashed=crashed, grasp_time_s=m.grasp_at_s,
@@ -655,6 +630,10 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
     metrics["reason"] = flight.cause or end_cause.cause_of_phase(m.phase.value, metrics["delivered"], crashed)
     metrics["reason_detail"] = m.reason
     metrics["offboard_loss_s"] = flight.offboard_loss_s
+    metrics["offboard_loss_read"] = flight.offboard_loss_read
+    metrics["box_attached"] = flight.box_attached
+    metrics["after_handback"] = dict(flight.watch) or None
+    metrics["gap_keepalives"] = flight.keepalives
     metrics["longest_own_stall_s"] = flight.stall.longest_s
     metrics["feedforward_used"] = flight.feedforward is not None
     metrics["plan"] = {"outcome": flight.plan_outcome, "wait_wall_s": flight.plan_wait_wall_s,

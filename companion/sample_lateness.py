@@ -76,7 +76,8 @@ class LatenessScreen:
     rebaselines : int
         References taken again after a run of late samples (a changed latency).
     real_time : bool
-        Whether the vehicle clock was last measured to run in real time (the screen is acting).
+        Whether the vehicle clock was last measured to run in real time (the screen is acting, if
+        on; measured with the screen off too).
     longest_decode_gap_s : float
         The longest companion time between two consecutive samples' decoding, s (0 before the
         second sample): how long the companion's loop (or the link) was silent at worst. Kept
@@ -117,15 +118,15 @@ class LatenessScreen:
         dd = decoded_s - self._prev_decoded_s
         if dd > self.longest_decode_gap_s:
             self.longest_decode_gap_s = dd
-        if self.max_lateness_s == 0.0:
-            self._prev_decoded_s = decoded_s
-            return False
         offset = vehicle_time_s - decoded_s
         dv = vehicle_time_s - self._prev_vehicle_s
         self._prev_vehicle_s, self._prev_decoded_s = vehicle_time_s, decoded_s
         if not 0.0 < dv <= self.max_vehicle_step_s:  # the first sample, not newer, or a jump: start again
             self._ref_offset_s, self._late_since = offset, None
             self._anchor = (vehicle_time_s, decoded_s)
+            return False
+        if self.max_lateness_s == 0.0:  # off: the clock's speed is still measured (``real_time``)
+            self._measure_rate(vehicle_time_s, decoded_s)
             return False
         # Age the reference by the time both clocks saw pass since the previous sample (late or
         # not): neither the stall (the companion's clock only) nor the queue drained after it

@@ -19,7 +19,7 @@ from companion.control.pipeline import config_for_mode
 from companion.flight import FlightOptions, FlightResult, fly
 from lab.udpflight import StubSettings
 from sitl_stub.launch import StubProcess, free_udp_port
-from test_link_chaos import BOX_KG, _truth
+from test_link_chaos import BOX_KG, _fly, _truth
 
 #: Vehicle-time budget from a forced disarm to the flight's end (the requirement).
 DISARM_END_BUDGET_S = 1.0
@@ -41,6 +41,7 @@ class _Relay(asyncio.DatagramProtocol):
         self.last_position: ml.MAVLink_local_position_ned_message | None = None
         self.grab_vehicle_ms: int | None = None
         self.withhold_positions = False
+        self.withhold_all = False
 
     # the side that faces the stub
     def stub_datagram(self, data: bytes, addr: tuple) -> None:
@@ -50,7 +51,7 @@ class _Relay(asyncio.DatagramProtocol):
             if m.get_type() == "LOCAL_POSITION_NED":
                 self.last_position = m
                 positions += 1
-        if not (positions and self.withhold_positions):
+        if not (positions and self.withhold_positions) and not self.withhold_all:
             self.to_companion.sendto(data, self.companion)
 
     # the side that faces the companion
@@ -196,4 +197,57 @@ async def test_a_failsafe_seen_without_telemetry_ends_the_flight_at_once(tmp_pat
     # THEN the companion, which heard the failsafe, ends named failsafe long before its wall timeout
     # (the stub's 45 s ends the flight otherwise: autopilot_lost)
     assert result.end_reason == "failsafe", (result.end_reason, result.reason)
+    assert not truth["crashed"]
+
+
+@pytest.mark.slow
+async def test_a_cut_shorter_than_com_of_loss_t_mid_carry_completes_the_mission(tmp_path):
+    # GIVEN a real-time flight whose link is cut both ways for 0.8 s at t = 9 s (carrying the box);
+    # the stub's COM_OF_LOSS_T is 1 s, which the companion reads from it
+    stub = StubSettings(lockstep=False, seed=4, payload_mass_kg=BOX_KG, extra_args=("--cut-at-s", "9", "--cut-for-s", "0.8"))
+    # WHEN it flies
+    result, truth, log = await _fly(tmp_path, stub)
+    # THEN no link loss was declared, the autopilot never failed safe, and the mission completed
+    assert result.metrics["offboard_loss_s"] == 1.0 and result.metrics["offboard_loss_read"]
+    assert result.stats["link_losses"] == 0 and result.stats["failsafes"] == 0, result.stats
+    assert not any("failsafe" in t.lower() for t in result.statustexts), result.statustexts
+    assert result.phase == "done" and result.metrics["delivered"], (result.phase, result.reason)
+    assert not truth["crashed"] and truth["final_alt_m"] < 0.05
+
+
+@pytest.mark.slow
+async def test_a_two_second_cut_hands_over_and_reports_the_box_still_attached(tmp_path):
+    # GIVEN a real-time flight whose link is cut for 2 s at t = 9 s, carrying the box, policy hold;
+    # the stub runs 40 s in all (its hold hovers until then)
+    stub = StubSettings(lockstep=False, seed=4, payload_mass_kg=BOX_KG,
+                        extra_args=("--cut-at-s", "9", "--cut-for-s", "2", "--duration-s", "40"))
+    # WHEN it flies
+    result, truth, _log = await _fly(tmp_path, stub)
+    # THEN the companion handed over after COM_OF_LOSS_T, did not resume, and watched the hovering
+    # vehicle until the stub ended (not 30 s and out), saying the box is still attached
+    assert result.phase == "handed_back" and result.end_reason == "link_lost", (result.end_reason, result.reason)
+    m = result.metrics
+    assert m["box_attached"] is True
+    assert any("box is still attached" in text for _t, text in result.events)
+    assert m["after_handback"]["watched"] and m["after_handback"]["ended"] == "autopilot lost", m["after_handback"]
+    # (truth) the vehicle was still in the air, carrying the box, when the stub stopped
+    assert not truth["crashed"] and truth["final_alt_m"] > 0.5
+
+
+@pytest.mark.slow
+async def test_a_telemetry_gap_keeps_the_held_setpoint_streaming(tmp_path):
+    # GIVEN a real-time flight carrying the box
+    async def gap(relay: _Relay) -> None:
+        await relay.carrying_for(2.0)
+        # WHEN the downlink alone goes silent for 0.9 s (the setpoints would still reach the stub)
+        relay.withhold_all = True
+        await asyncio.sleep(0.9)
+        relay.withhold_all = False
+
+    stub = StubSettings(lockstep=False, seed=8, payload_mass_kg=BOX_KG, extra_args=("--duration-s", "60"))
+    result, truth, _log, _relay = await _fly_relayed(tmp_path, stub, gap)
+    # THEN the held setpoint streamed through the gap, the stub never failed safe, the mission completed
+    assert result.metrics["gap_keepalives"] > 0
+    assert result.stats["link_losses"] == 0 and result.stats["failsafes"] == 0, result.stats
+    assert result.phase == "done" and result.metrics["delivered"], (result.phase, result.reason)
     assert not truth["crashed"]

@@ -106,10 +106,10 @@ def test_link_cut_is_detected_and_offboard_not_resumed():
     # GIVEN a real-time flight whose link the stub cuts for 2 s at t = 9 s of vehicle time
     stub = StubSettings(lockstep=False, seed=4, payload_mass_kg=BOX_KG, extra_args=("--cut-at-s", "9", "--cut-for-s", "2"))
     t0 = time.monotonic()
-    r = _fly("cdob", stub)
+    r = _fly("cdob", stub, handback_watch_s=5.0)  # the stub's hold hovers on: watch it 5 s
     # THEN the companion reported the loss, stopped commanding, and handed back (default policy hold)
     assert r.phase == "handed_back", _why(r)
-    assert "offboard not resumed" in r.reason or "left OFFBOARD" in r.reason
+    assert r.end_reason == "link_lost", r.reason  # named: the link, not a failsafe of its own
     assert r.stats["link_losses"] >= 1
     # the last control step came at the cut; nothing was flown by the companion after it
     last_t = r.record["time_s"][-1]
