@@ -26,17 +26,15 @@ is landed and disarmed (bounded), so a crash after the hand-back is still report
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import math
 import signal
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Awaitable, Callable, Protocol
 
 from companion import end_cause, frames
-from mavkit.config import check_ranges, param, to_mapping
+from mavkit.config import check_ranges, param
 from companion.control.pipeline import MODES, ControlPipeline, PipelineConfig, VehicleSample
 from companion.mavlink.messages import (
     PX4_OFFBOARD, AutopilotLost, Failsafe, LandedState, LinkLost, LinkRestored, SessionEvent, TelemetrySample,
@@ -44,8 +42,9 @@ from companion.mavlink.messages import (
 from companion.end_cause import StallWatch
 from companion.mavlink.session import Px4Session, ReconnectPolicy, SessionConfig, SessionError
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase
-from companion.report import FlightRecord, FlightRecorder, StepRecord, flight_metrics, jsonable
+from companion.report import FlightRecord, FlightRecorder, StepRecord, flight_metrics
 from companion.handback import hand_back, read_offboard_loss
+from companion.outputs import write_flight_outputs
 from companion.sample_lateness import LatenessScreen
 from companion.setpoint_stream import SetpointStream
 
@@ -246,6 +245,7 @@ class _Flight:
         self.offboard_loss_read = False
         self.watch: dict[str, Any] = {}         # the watch after hand-back (companion.handback)
         self.keepalives = 0                     # held setpoints streamed through telemetry gaps
+        self.tlog_stop_seen = False             # the tlog's write error is in the events
         self.last_setpoint_monotonic = -math.inf
 
     @property
@@ -519,6 +519,10 @@ class _Flight:
             if stalled_s:
                 _LOG.warning("the companion's own process stalled for %.2f s (its own clock)", stalled_s)
                 self.mission.events.append((self.last_t_s, f"companion stalled {stalled_s:.2f} s (own clock)"))
+            if not self.tlog_stop_seen and self.session.tlog_error:
+                self.tlog_stop_seen = True  # the recording stopped; the flight goes on
+                self.mission.events.append((self.last_t_s, f"flight.tlog stopped: {self.session.tlog_error} "
+                                                            f"(the flight goes on)"))
             if self.done.is_set() or self._check_disarmed():
                 continue
             if not stalled_s:  # after a stall of this loop, the queued telemetry is read first
@@ -634,6 +638,7 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
     metrics["box_attached"] = flight.box_attached
     metrics["after_handback"] = dict(flight.watch) or None
     metrics["gap_keepalives"] = flight.keepalives
+    metrics["tlog_error"] = session.tlog_error
     metrics["longest_own_stall_s"] = flight.stall.longest_s
     metrics["feedforward_used"] = flight.feedforward is not None
     metrics["plan"] = {"outcome": flight.plan_outcome, "wait_wall_s": flight.plan_wait_wall_s,
@@ -656,23 +661,3 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
                    lateness_rebaselines=flight.lateness.rebaselines,
                    longest_sample_gap_wall_s=flight.lateness.longest_decode_gap_s),
         pipeline=options.pipeline, signal=flight.signal)
-
-
-def write_flight_outputs(result: FlightResult, out_dir: Path, *, figures: bool = True, title: str = "") -> None:
-    """Write ``signals.csv``, ``metrics.json``, ``events.json`` and the figures for a finished flight."""
-    from companion.report import plot_flight
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    result.recorder.write_csv(out_dir / "signals.csv")
-    if result.pipeline is not None:  # the control law flown, so that replay rebuilds it exactly
-        (out_dir / "pipeline.json").write_text(json.dumps(to_mapping(result.pipeline), indent=2))
-    (out_dir / "metrics.json").write_text(json.dumps(jsonable(result.metrics), indent=2))
-    (out_dir / "events.json").write_text(json.dumps({
-        "phase": result.phase, "reason": result.end_reason, "reason_detail": result.reason, "events": result.events,
-        "statustexts": result.statustexts, "grasp_sent_s": result.grasp_sent_s,
-        "release_sent_s": result.release_sent_s, "grasped": result.metrics.get("grasped"),
-        "delivered": result.metrics.get("delivered"), "plan": result.metrics.get("plan"),
-        "interrupted_by": result.metrics.get("interrupted_by"), "stats": result.stats}, indent=2))
-    if figures and len(result.record):
-        plot_flight(result.record, out_dir, title=title or result.metrics.get("mode", ""))
-

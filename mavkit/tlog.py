@@ -16,6 +16,8 @@ from typing import BinaryIO, Callable, Iterator
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavkit.background_writer import BackgroundWriter
+
 __all__ = ["TlogWriter", "frame_records", "looks_like_tlog"]
 
 _LOG = logging.getLogger(__name__)
@@ -33,29 +35,57 @@ class TlogWriter:
         Returns the timestamp in microseconds for each record. Default: the wall clock
         (as MAVProxy writes). A simulator in lockstep may pass its own clock so that
         two runs with one seed write identical files.
+    background : bool
+        Write through a :class:`~mavkit.background_writer.BackgroundWriter` (a thread and a bounded
+        queue): :meth:`write` never blocks and never raises, a full disk ends the file (its error in
+        :attr:`error`) and nothing else. Default False (direct writes; an OSError reaches the caller).
     """
 
-    def __init__(self, path: str | Path, clock_us: Callable[[], int] | None = None) -> None:
+    def __init__(self, path: str | Path, clock_us: Callable[[], int] | None = None, *, background: bool = False) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: BinaryIO | None = self.path.open("wb")
         self._clock_us = clock_us or (lambda: int(time.time() * 1e6))
         self.count = 0
+        self._bg = BackgroundWriter(self.path) if background else None
+        self._fh: BinaryIO | None = None
+        if self._bg is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = self.path.open("wb")
+
+    @property
+    def error(self) -> str:
+        """The background writer's first error (``""``: none, or not in the background)."""
+        return self._bg.error if self._bg is not None else ""
+
+    @property
+    def dropped_bytes(self) -> int:
+        """Bytes the background writer dropped (after an error, or a full queue)."""
+        return self._bg.dropped_bytes if self._bg is not None else 0
 
     def write(self, packet: bytes, timestamp_us: int | None = None) -> None:
         """Record one raw MAVLink packet (no-op after :meth:`close`)."""
-        if self._fh is None or not packet:
+        if not packet:
             return
         stamp = self._clock_us() if timestamp_us is None else timestamp_us
+        if self._bg is not None:
+            if self._bg.write(_STAMP.pack(max(0, int(stamp))) + bytes(packet)):
+                self.count += 1
+            return
+        if self._fh is None:
+            return
         self._fh.write(_STAMP.pack(max(0, int(stamp))) + bytes(packet))
         self.count += 1
 
     def flush(self) -> None:
-        if self._fh is not None:
+        if self._bg is not None:
+            self._bg.flush()
+        elif self._fh is not None:
             self._fh.flush()
 
     def close(self) -> None:
         """Flush and close; safe to call twice."""
+        if self._bg is not None:
+            self._bg.close()
+            return
         if self._fh is not None:
             try:
                 self._fh.close()

@@ -138,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
     from mavkit.config import ConfigError
     from companion.flight import fly, write_flight_outputs
     from companion.mavlink.session import ConnectTimeout
+    from companion.outputs import OutputError, OutputFolder, expected_output_bytes, write_progress
     from mavkit.url import UrlError, parse_url
 
     try:
@@ -157,6 +158,14 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    # before arming (before even connecting): can the folder hold what this flight writes?
+    folder = OutputFolder(out_dir)
+    flight_s = options.mission.land_time_s + options.plan_timeout_s + 10.0  # arming, take-off lead, landing
+    try:
+        folder.prepare(expected_output_bytes(flight_s, options.control_rate_hz, figures=not args.no_figures))
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     capture = None
     certificate = None
     worker = None
@@ -167,14 +176,16 @@ def run(args: argparse.Namespace) -> int:
         try:
             capture, certificate, worker = prepare_image_dob(args, options)
         except ImageFeedforwardError as exc:
+            folder.release_reserve()
             print(f"error: {exc}", file=sys.stderr)
             return 1
-    out_dir.mkdir(parents=True, exist_ok=True)
     print(f"waiting for PX4 heartbeat on {args.connect} (up to {options.connect_timeout_s:g} s)...",
           file=sys.stderr, flush=True)
     try:
-        result = asyncio.run(fly(options, capture=capture, handle_signals=True))
+        result = asyncio.run(fly(options, capture=capture, handle_signals=True,
+                                 progress=lambda r: write_progress(folder, r)))
     except ConnectTimeout as exc:
+        folder.release_reserve()
         print(f"error: {exc}", file=sys.stderr)
         return 1
     finally:
@@ -184,11 +195,18 @@ def run(args: argparse.Namespace) -> int:
         summary = certificate() or {}
         result.metrics["image_dob"] = {k: v for k, v in summary.items() if k != "certificate"}
         result.metrics["certificate"] = summary.get("certificate")
-    write_flight_outputs(result, out_dir, figures=not args.no_figures and result.signal is None,
-                         title=f"companion fly --dob {args.dob}")
+    write_flight_outputs(result, folder, figures=not args.no_figures, title=f"companion fly --dob {args.dob}")
     m = result.metrics
-    print(f"{args.dob}: final phase {result.phase}{' (' + result.reason + ')' if result.reason else ''}; "
+    said = result.reason if result.reason.startswith(m["reason"]) else f"{m['reason']}: {result.reason}"
+    print(f"{args.dob}: final phase {result.phase} ({said.rstrip(': ')}); "
           f"crashed={m['crashed']} grasped={m['grasped']} delivered={m['delivered']} min_z={m['min_z_m']:.3f} m "
           f"peak_err_grasp={m['peak_err_grasp_m']:.4f} m peak_err_release={m['peak_err_release_m']:.4f} m "
           f"rms_err={m['rms_err_m']:.4f} m plan: {m['plan']['outcome']} -> {out_dir}")
+    if m.get("box_attached") and not m.get("delivered"):
+        print("WARNING: the box is still attached to the vehicle (grabbed, never released)")
+    if m.get("tlog_error"):
+        print(f"WARNING: flight.tlog stopped during the flight: {m['tlog_error']} (the flight went on)")
+    if folder.errors:
+        moved = f"; {', '.join(folder.moved)} written instead to {folder.fallback}" if folder.moved else ""
+        print(f"WARNING: {out_dir} could not take every output ({'; '.join(folder.errors)}){moved}")
     return result.exit_code

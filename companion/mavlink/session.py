@@ -254,6 +254,11 @@ class Px4Session(VehicleCommands):
         return self._stats
 
     @property
+    def tlog_error(self) -> str:
+        """The tlog's write error (``""``: none); the link and the flight go on without the file."""
+        return self._transport.tlog_error if self._transport is not None else ""
+
+    @property
     def round_trip_s(self) -> float:
         """The link's round trip in vehicle time (s): a sample's age when what answers it arrives
         (a low quantile of recent TIMESYNC exchanges; :mod:`companion.mavlink.timesync`); NaN until measured."""

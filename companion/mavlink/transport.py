@@ -36,7 +36,9 @@ parser is reset after each datagram), so a garbage datagram cannot swallow the n
 A send on a closed link, or one the OS refuses, is counted in ``tx_errors`` and does not raise.
 
 Every packet sent and every packet received can be recorded to a ``.tlog``
-(:class:`mavkit.tlog.TlogWriter`) stamped with the wall clock, as .tlog readers expect.
+(:class:`mavkit.tlog.TlogWriter`) stamped with the wall clock, as .tlog readers expect; it is
+written by a background thread through a bounded queue, so a slow or full disk never blocks or
+raises into the read handler or a send (the error is kept in ``tlog_error``).
 """
 
 from __future__ import annotations
@@ -167,6 +169,11 @@ class MavlinkTransport:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    @property
+    def tlog_error(self) -> str:
+        """The tlog's write error (``""``: none, or no tlog), e.g. ``"No space left on device"``."""
+        return self._tlog.error if self._tlog is not None else ""
 
     @property
     def last_rx_ns(self) -> int:
@@ -443,7 +450,7 @@ async def open_transport(url: str | ConnectionUrl, on_message: MessageCallback, 
         If the socket cannot be bound, the host not resolved, or the serial port not opened.
     """
     parsed = parse_url(url) if isinstance(url, str) else url
-    tlog = TlogWriter(tlog_path) if tlog_path else None
+    tlog = TlogWriter(tlog_path, background=True) if tlog_path else None  # never blocks or raises here
     try:
         transport = MavlinkTransport(parsed, source_system, source_component, on_message, tlog,
                                      signing_key, signing_link_id)
