@@ -69,7 +69,8 @@ def read_ulog(path: str | Path) -> LogData:
     Raises
     ------
     ReplayError
-        If the file is missing, empty or not a readable ULog.
+        If the file is missing, empty or not a readable ULog, or holds no data message at all
+        (a header followed by garbage).
     """
     path = Path(path)
     try:
@@ -96,6 +97,9 @@ def read_ulog(path: str | Path) -> LogData:
     counts: dict[str, int] = {}
     for d in inventory.data_list:
         counts[d.name] = counts.get(d.name, 0) + len(d.data["timestamp"])
+    if not any(counts.values()):  # a header, then nothing pyulog could read: not a flight log at all
+        damage = "; the rest is damaged" if out.warnings else ""
+        raise ReplayError(f"{path}: a ULog header but no data messages after it{damage} (not a readable flight log)")
     out.message_counts = dict(sorted(counts.items()))
     out.t_first_s = inventory.start_timestamp * 1e-6
     out.t_last_s = inventory.last_timestamp * 1e-6

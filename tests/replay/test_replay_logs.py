@@ -126,6 +126,10 @@ def _bad(tmp_path: Path, kind: str) -> Path:
         path.write_bytes(bytes(data))
     elif kind == "ulog_header_only":
         path.write_bytes(ulog[:10])
+    elif kind == "ulog_header_then_zeros":  # the full 16-byte header, then nothing pyulog can read
+        path.write_bytes(ulog[:16] + b"\0" * 20000)
+    elif kind == "ulog_header_then_nothing":
+        path.write_bytes(ulog[:16])
     elif kind == "folder_without_tlog":
         path = tmp_path / "not_a_flight"
         path.mkdir()
@@ -140,6 +144,8 @@ def _bad(tmp_path: Path, kind: str) -> Path:
     ("text", 1, "unknown log format"),
     ("random", 1, "unknown log format"),
     ("ulog_header_only", 1, "not a readable ULog"),
+    ("ulog_header_then_zeros", 1, "a ULog header but no data messages after it; the rest is damaged"),
+    ("ulog_header_then_nothing", 1, "a ULog header but no data messages after it (not a readable flight log)"),
     ("folder_without_tlog", 1, "holding flight.tlog"),
     ("missing", 1, "no such file"),
     ("tlog_truncated", 0, "truncated record"),
