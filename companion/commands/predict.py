@@ -54,17 +54,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _expand(paths: list[Path]) -> list[Path]:
-    from companion.perception.camera import IMAGE_EXTENSIONS
+    """Files as given, folders replaced by their image files (an empty folder stays, reported later)."""
+    from companion.perception.camera import image_files_in
 
     out: list[Path] = []
     for path in paths:
-        if path.is_dir():
-            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
-            if not found:
-                out.append(path)  # reported as an error by the predictor
-            out.extend(found)
-        else:
-            out.append(path)
+        found = image_files_in(path) if path.is_dir() else []
+        out.extend(found or [path])
     return out
 
 
@@ -118,10 +114,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 1
     else:
-        from companion.perception.camera import read_image_file
+        from companion.perception.camera import no_image_files, read_image_file
 
         for path in _expand(list(args.image)):
             t0 = time.perf_counter()
+            if path.is_dir():  # a folder with no image in it
+                print(f"error: {no_image_files(path)}", file=sys.stderr)
+                failed += 1
+                continue
             try:
                 frame = read_image_file(path)
             except ImageError as exc:

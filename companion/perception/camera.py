@@ -37,7 +37,8 @@ import cv2
 import numpy as np
 
 __all__ = ["Capture", "CaptureConfig", "CameraError", "FrameSource", "MAX_IMAGE_BYTES", "MAX_IMAGE_PIXELS",
-           "capture", "image_size_from_header", "open_source", "read_image_file", "sharpness"]
+           "capture", "image_files_in", "image_size_from_header", "no_image_files", "open_source", "read_image_file",
+           "sharpness"]
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +105,16 @@ def image_size_from_header(head: bytes) -> tuple[int, int] | None:
         if len(fields) >= 2:
             return int(fields[0]), int(fields[1])
     return None
+
+
+def image_files_in(folder: Path) -> list[Path]:
+    """The image files (by extension, :data:`IMAGE_EXTENSIONS`) directly in ``folder``, sorted."""
+    return sorted(p for p in Path(folder).iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+
+
+def no_image_files(folder: Path) -> str:
+    """The one-line error for a folder given as images that holds none."""
+    return f"{folder}: no image files ({', '.join(IMAGE_EXTENSIONS)}) in this directory"
 
 
 def read_image_file(path: str | Path, *, max_bytes: int = MAX_IMAGE_BYTES,
@@ -373,9 +384,9 @@ def open_source(spec: str | int | Path, config: CaptureConfig | None = None) -> 
             raise CameraError(f"no files match {text}")
         return _FileSource(paths, f"{len(paths)} files matching {text}")
     if path.is_dir():
-        paths = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+        paths = image_files_in(path)
         if not paths:
-            raise CameraError(f"{path}: no image files ({', '.join(IMAGE_EXTENSIONS)}) in this directory")
+            raise CameraError(no_image_files(path))
         return _FileSource(paths, f"{len(paths)} images in {path}")
     if not path.exists():
         raise CameraError(f"{path}: no such file, directory or device")

@@ -77,6 +77,20 @@ def test_bad_images_give_one_error_line_and_nonzero_exit(tmp_path, photo_dir, ki
     assert [json.loads(line)["class"] for line in proc.stdout.splitlines()] == [3]
 
 
+def test_an_empty_folder_is_named_as_holding_no_images(tmp_path) -> None:
+    # GIVEN an empty folder (and one holding only a text file) given as --image
+    empty, texts = tmp_path / "empty", tmp_path / "texts"
+    empty.mkdir()
+    texts.mkdir()
+    (texts / "notes.txt").write_text("not an image\n")
+    for folder in (empty, texts):
+        # WHEN predicted
+        proc = _cli("predict", "--image", str(folder))
+        # THEN one line saying the folder holds no image files (not "is a directory"), exit 1
+        _assert_one_line_error(proc, f"{folder}: no image files (.jpg")
+        assert "is a directory" not in proc.stderr and proc.returncode == 1
+
+
 def _png_header_only(path, width: int, height: int) -> None:
     """A PNG whose IHDR claims width x height (no pixel data worth decoding)."""
     import struct
