@@ -468,8 +468,8 @@ def _run_campaign(settings: CampaignSettings) -> dict:
 
     t0 = time.perf_counter()
     out = settings.out_dir
+    dist = load_world(settings.world_path)  # a bad world file is refused before --out is made
     out.mkdir(parents=True, exist_ok=True)
-    dist = load_world(settings.world_path)
     engine = make_engine(settings.engine, settings.workers, settings.ray_address)
     engine.warm(warm_worker)  # workers start up while the parent does perception and plans
     needs_images = any(m in IMAGE_MODES for m in settings.modes)

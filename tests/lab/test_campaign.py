@@ -208,6 +208,19 @@ def test_bad_config_file_is_refused_with_its_name(tmp_path, text, match):
     assert not (tmp_path / "x" / "campaign.json").exists()
 
 
+@pytest.mark.parametrize("text, match", [("[payload\n", "invalid TOML"), ("[cargo]\nx = 1\n", "unknown table")])
+def test_a_bad_world_file_is_refused_before_the_out_folder_is_made(tmp_path, text, match):
+    # GIVEN a bad world file WHEN a campaign is started with it
+    world = tmp_path / "world.toml"
+    world.write_text(text)
+    out = tmp_path / "camp"
+    proc = _cli("--out", out, "--n", "1", "--world", world, "--workers", "1", "--no-progress", "--no-figures")
+    # THEN one line naming the file, exit 2, and no (empty) --out folder left behind
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and "world.toml" in lines[0] and match in lines[0], proc.stderr
+    assert not out.exists()
+
+
 def test_a_worker_flies_its_task_without_the_synthesis_stack(tmp_path):
     # GIVEN a sample's task (perception and plans done in this process), pickled as an engine ships it
     import pickle
