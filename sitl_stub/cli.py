@@ -107,7 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--tlog", type=Path, default=None, metavar="PATH",
                       help="record every MAVLink packet sent and received (.tlog; sim-time stamps in lockstep)")
     link.add_argument("--truth-csv", type=Path, default=None, metavar="PATH",
-                      help="write the simulated truth (t, pos, vel, euler, payload force, crashed) every 0.01 s")
+                      help="write the simulated truth (t, pos, vel, euler, payload force, crashed) every 0.01 s; "
+                           "flushed every 0.2 s of wall time, so a killed stub loses at most that")
     link.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                       help="MAVLink 2 signing: sign everything, drop unsigned packets (FILE: 64 hex characters, mode 0600, "
                            "see 'companion keygen')")

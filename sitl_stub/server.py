@@ -54,6 +54,8 @@ _LOG = logging.getLogger(__name__)
 
 #: tlog timestamps in lockstep: this fixed epoch (2023-11-14T22:13:20Z) plus simulated time.
 LOCKSTEP_EPOCH_US = 1_700_000_000_000_000
+#: Wall time between two flushes of the truth CSV, s: what a SIGKILL of the stub can lose.
+TRUTH_FLUSH_S = 0.2
 _TRUTH_HEADER = ("t_s,pos_n_m,pos_e_m,pos_d_m,vel_n_m_s,vel_e_m_s,vel_d_m_s,roll_rad,pitch_rad,yaw_rad,"
                  "payload_force_n,crashed\n")
 _SNAPSHOT_IDS = (mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
@@ -159,6 +161,7 @@ class StubEndpoint:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._truth = path.open("w", buffering=1 << 16)
             self._truth.write(_TRUTH_HEADER)
+        self._truth_flushed_s = -math.inf
         self.started = False            # lockstep clock running (first setpoint or arming)
         self.finished = False           # duration_s reached
         self.last_setpoint_wall_s = -math.inf
@@ -298,6 +301,10 @@ class StubEndpoint:
             p, v, e = t.pos_ned_m, t.vel_ned_m_s, t.euler_rad
             self._truth.write(f"{now_s:.6f},{p[0]:.9g},{p[1]:.9g},{p[2]:.9g},{v[0]:.9g},{v[1]:.9g},{v[2]:.9g},"
                               f"{e[0]:.9g},{e[1]:.9g},{e[2]:.9g},{t.payload_force_n:.9g},{int(t.crashed)}\n")
+            wall_s = time.monotonic()
+            if wall_s - self._truth_flushed_s >= TRUTH_FLUSH_S:  # a SIGKILL loses at most this much
+                self._truth.flush()
+                self._truth_flushed_s = wall_s
         if self.config.duration_s is not None and now_s >= self.config.duration_s - 1e-9:
             self.finished = True
 

@@ -65,3 +65,43 @@ def test_free_udp_port_never_hands_out_a_port_it_just_returned(monkeypatch):
     first, second = launch.free_udp_port(), launch.free_udp_port()
     # THEN they differ (the repeated offer is skipped)
     assert (first, second) == (47001, 47002)
+
+
+def test_a_sigkilled_stub_keeps_its_truth_csv_up_to_the_last_moments(tmp_path):
+    # GIVEN a real-time stub writing its truth CSV, and a listener decoding its telemetry
+    import csv
+    import os
+    import socket
+
+    from pymavlink.dialects.v20 import common as mav
+
+    from sitl_stub.launch import StubProcess
+
+    truth = tmp_path / "truth.csv"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(0.2)
+        listen_port = sock.getsockname()[1]
+        stub = StubProcess(["--seed", "1", "--bind", f"127.0.0.1:{free_udp_port()}", "--connect",
+                            f"udpout:127.0.0.1:{listen_port}", "--truth-csv", str(truth)]).start()
+        parser = mav.MAVLink(None)
+        parser.robust_parsing = True
+        last_ms = 0
+        try:
+            # WHEN 3 s of vehicle time have been received, and the stub is killed (no chance to flush)
+            while last_ms < 3000:
+                try:
+                    data = sock.recv(65536)
+                except TimeoutError:
+                    continue
+                for msg in parser.parse_buffer(data) or []:
+                    if msg.get_type() == "LOCAL_POSITION_NED":
+                        last_ms = max(last_ms, msg.time_boot_ms)
+            os.kill(stub.pid, signal.SIGKILL)
+        finally:
+            stub.stop()
+            stub.cleanup()
+    # THEN the truth CSV holds the vehicle's time up to within 0.5 s of the last sample it sent
+    # (it lost the last ~5 s when it was only flushed at exit)
+    rows = [r for r in csv.DictReader(truth.open()) if None not in r.values()]
+    assert rows and float(rows[-1]["t_s"]) >= last_ms / 1000.0 - 0.5, (rows[-1]["t_s"] if rows else None, last_ms)
