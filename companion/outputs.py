@@ -19,17 +19,20 @@ what it found. :class:`OutputFolder`:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import shutil
+import signal
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Callable
 
 __all__ = ["OutputError", "OutputFolder", "RESERVE_BYTES", "events_payload", "expected_output_bytes",
-           "write_flight_outputs", "write_progress"]
+           "signals_deferred", "write_flight_outputs", "write_progress"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -199,8 +202,8 @@ class OutputFolder:
         return [label for label, where in self.written.items() if where != self.path]
 
     def write_text(self, name: str, text: str) -> Path | None:
-        """:meth:`write` for a text file."""
-        return self.write(name, lambda p: p.write_text(text))
+        """:meth:`write` for a text file, atomically: a reader (or a kill) never sees half of it."""
+        return self.write(name, lambda p: _write_atomic(p, text))
 
     def write_json(self, name: str, data: object) -> Path | None:
         """:meth:`write` for a JSON file."""
@@ -210,6 +213,35 @@ class OutputFolder:
         """Where each file went and what failed (for ``metrics.json`` and the CLI)."""
         return {"dir": str(self.path), "fallback": None if self.fallback is None else str(self.fallback),
                 "errors": list(self.errors)}
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    part = path.with_name(path.name + ".part")
+    try:
+        part.write_text(text)
+        os.replace(part, path)
+    except OSError:
+        part.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """SIGINT and SIGTERM wait while the end's files are written (main thread only): a Ctrl-C then
+    does not leave half the outputs; a signal that came meanwhile is logged and dropped."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came: list[int] = []
+    previous = {sig: signal.signal(sig, lambda n, _f: came.append(n)) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if came:
+            _LOG.warning("%s came while the outputs were written: they were finished first",
+                         ", ".join(signal.Signals(n).name for n in came))
 
 
 def _remove(folder: Path, names: tuple[str, ...]) -> None:

@@ -138,7 +138,8 @@ def run(args: argparse.Namespace) -> int:
     from mavkit.config import ConfigError
     from companion.flight import fly, write_flight_outputs
     from companion.mavlink.session import ConnectTimeout
-    from companion.outputs import OutputError, OutputFolder, expected_output_bytes, write_progress
+    from companion.outputs import (OutputError, OutputFolder, expected_output_bytes, signals_deferred,
+                                  write_progress)
     from mavkit.url import UrlError, parse_url
 
     try:
@@ -195,7 +196,8 @@ def run(args: argparse.Namespace) -> int:
         summary = certificate() or {}
         result.metrics["image_dob"] = {k: v for k, v in summary.items() if k != "certificate"}
         result.metrics["certificate"] = summary.get("certificate")
-    write_flight_outputs(result, folder, figures=not args.no_figures, title=f"companion fly --dob {args.dob}")
+    with signals_deferred():
+        write_flight_outputs(result, folder, figures=not args.no_figures, title=f"companion fly --dob {args.dob}")
     m = result.metrics
     said = result.reason if result.reason.startswith(m["reason"]) else f"{m['reason']}: {result.reason}"
     print(f"{args.dob}: final phase {result.phase} ({said.rstrip(': ')}); "

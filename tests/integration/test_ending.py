@@ -31,9 +31,9 @@ def _truth(path: Path) -> dict[str, np.ndarray]:
     return {k: np.array([float(r[k]) for r in rows]) for k in ("t_s", "pos_d_m", "payload_force_n")}
 
 
-def _companion(port: int, out: Path, *extra: str) -> subprocess.Popen:
+def _companion(port: int, out: Path, *extra: str, figures: bool = False) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "companion.cli", "fly", "--connect", f"udpin://127.0.0.1:{port}",
-                             *extra, "--out", str(out), "--no-figures"],
+                             *extra, "--out", str(out), *([] if figures else ["--no-figures"])],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -68,6 +68,17 @@ def test_readme_two_terminal_idob_example_grasps_with_the_feedforward(tmp_path, 
     assert m["peak_err_grasp_m"] < 0.04
 
 
+def _wait_airborne(truth: Path, alt_m: float, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if truth.exists():
+            lines = truth.read_text().splitlines()[1:]
+            if any(-float(line.split(",")[3]) > alt_m for line in lines[-20:] if line.count(",") >= 11):
+                return
+        time.sleep(0.1)
+    raise AssertionError(f"the vehicle never climbed above {alt_m} m")
+
+
 def _wait_carrying(truth: Path, timeout_s: float = 120.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -86,15 +97,15 @@ def test_signal_requests_hold_writes_every_output_and_exits_128_plus_signal(tmp_
     truth = tmp_path / "truth.csv"
     out = tmp_path / "run"
     with StubProcess(_stub_args(port, truth)):
-        proc = _companion(port, out, "--dob", "cdob")
+        proc = _companion(port, out, "--dob", "cdob", figures=True)
         _wait_carrying(truth)
         # WHEN the companion gets the signal
         proc.send_signal(sig)
         _stdout, stderr = proc.communicate(timeout=60)
         time.sleep(2.0)  # the stub flies on by itself (its hold) for 2 s
-    # THEN it exits 128 + signal with every output written and the interruption recorded
+    # THEN it exits 128 + signal with every output written, the figures too, and the interruption recorded
     assert proc.returncode == code, stderr[-3000:]
-    for name in OUTPUTS:
+    for name in (*OUTPUTS, "z.png", "disturbance.png"):
         assert (out / name).stat().st_size > 0, name
     m = json.loads((out / "metrics.json").read_text())
     assert m["interrupted_by"] == signal.Signals(sig).name and m["delivered"] is False
@@ -102,6 +113,47 @@ def test_signal_requests_hold_writes_every_output_and_exits_128_plus_signal(tmp_
     t = _truth(truth)
     assert -t["pos_d_m"][-50:].max() > 0.7
     assert "Traceback" not in stderr
+
+
+def test_a_stopped_companion_process_is_reported_as_its_own_stall_not_a_lost_link(tmp_path):
+    # GIVEN a real-time flight in its hover before the grasp (no box: the autopilot's failsafe hold
+    # then holds the vehicle up by itself)
+    port = free_udp_port()
+    truth = tmp_path / "truth.csv"
+    out = tmp_path / "run"
+    with StubProcess(_stub_args(port, truth)):
+        proc = _companion(port, out, "--dob", "cdob")
+        _wait_airborne(truth, 0.9)
+        # WHEN the companion's own process is stopped for 1.5 s (SIGSTOP, then SIGCONT): longer than
+        # the autopilot's 1 s offboard-loss time, so the autopilot fails safe meanwhile
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(1.5)
+        os.kill(proc.pid, signal.SIGCONT)
+        # (the autopilot's failsafe holds the vehicle in the air; the companion, having handed
+        # back, watches it and keeps metrics.json current until the operator ends it)
+        deadline = time.monotonic() + 60.0
+        while proc.poll() is None and time.monotonic() < deadline and not _watching(out):
+            time.sleep(0.2)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        _stdout, stderr = proc.communicate(timeout=60)
+    # THEN the flight ended with the cause named as the companion's own stall (its own clock), not
+    # a lost link, and the vehicle did not fall (truth)
+    assert proc.returncode in (1, 130), stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["reason"] == "companion_stall", (m["reason"], m["reason_detail"])
+    assert m["after_handback"]["watched"]
+    assert m["longest_own_stall_s"] >= 1.0
+    assert json.loads((out / "events.json").read_text())["reason"] == "companion_stall"
+    assert not m["crashed"] and "Traceback" not in stderr
+
+
+def _watching(out: Path) -> bool:
+    """metrics.json says the handed-back vehicle is being watched (it is written atomically)."""
+    try:
+        return bool((json.loads((out / "metrics.json").read_text()).get("after_handback") or {}).get("watched"))
+    except (OSError, ValueError):
+        return False
 
 
 def test_killed_autopilot_ends_the_flight_non_zero_with_every_output(tmp_path):
