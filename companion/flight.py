@@ -502,12 +502,15 @@ class _Flight:
     def _keep_alive(self, now: float) -> None:
         """Through a telemetry gap, keep streaming the held setpoint (the autopilot stays in OFFBOARD
         for a gap shorter than its COM_OF_LOSS_T; the session stops commanding after it). Only while
-        the vehicle's clock runs in real time: a lockstep simulator's clock waits for setpoints."""
+        the vehicle's clock runs in real time: a lockstep simulator's clock waits for setpoints.
+        Never past COM_OF_LOSS_T without a position: a held thrust flown blind for longer (the
+        positions lost while other messages still arrive) is worse than the autopilot's failsafe."""
         last = self.session.state.last_position
         if not (self.mission.flying and self.session.commanding and self.lateness.real_time) or last is None:
             return
         after_s = min(0.2, self.offboard_loss_s / 4.0)
-        if now - last.received_monotonic_s >= after_s and now - self.last_setpoint_monotonic >= after_s / 2.0:
+        gap_s = now - last.received_monotonic_s
+        if after_s <= gap_s < self.offboard_loss_s and now - self.last_setpoint_monotonic >= after_s / 2.0:
             if self.stream.hold(last.time_boot_ms):
                 self.keepalives += 1
 
