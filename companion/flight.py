@@ -26,28 +26,29 @@ is landed and disarmed (bounded), so a crash after the hand-back is still report
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import math
 import signal
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Awaitable, Callable, Protocol
+from typing import Any, Awaitable, Callable, Protocol
 
 import numpy as np
 
-from companion import frames
-from mavkit.config import check_ranges, param, to_mapping
+from companion import end_cause, frames
+from mavkit.config import check_ranges, param
 from companion.control.pipeline import MODES, ControlPipeline, PipelineConfig, VehicleSample
 from companion.mavlink.messages import (
     PX4_OFFBOARD, AutopilotLost, Failsafe, LandedState, LinkLost, LinkRestored, SessionEvent, TelemetrySample,
 )
+from companion.end_cause import StallWatch
 from companion.mavlink.session import Px4Session, ReconnectPolicy, SessionConfig, SessionError
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase
 from companion.pickup import PickupConfig, PickupMission
 from companion.pickup_metrics import pickup_flight_metrics
-from companion.report import FlightRecord, FlightRecorder, StepRecord, flight_metrics, jsonable
+from companion.report import FlightRecord, FlightRecorder, StepRecord, flight_metrics
+from companion.handback import hand_back, read_offboard_loss
+from companion.outputs import write_flight_outputs
 from companion.sample_lateness import LatenessScreen
 from companion.setpoint_stream import SetpointStream
 
@@ -121,7 +122,10 @@ class FlightOptions:
         (the look-ahead plan takes about 1.7 s on an idle 2-core machine, 3-5 s against a
         lockstep simulator, whose free-running loop competes with the planner for the CPU).
     link_loss_timeout_s : float
-        Silence of the autopilot that counts as link loss, s. Default 0.5, range (0, 60].
+        Silence of the autopilot that counts as link loss, s. Default 0: the autopilot's own
+        offboard-loss time ``COM_OF_LOSS_T``, read from the vehicle (PARAM_REQUEST_READ; 1 s if it
+        does not answer), so that a cut the autopilot rides out in OFFBOARD does not end the
+        mission: through the gap the held setpoint goes on streaming. Range [0, 60].
     link_lost_grace_s : float
         After a link loss, wall time to wait for the link to come back before the flight ends
         (the autopilot's own failsafe flies the vehicle), s. Default 2.5 (3 s in all with the
@@ -132,9 +136,11 @@ class FlightOptions:
         with (:mod:`companion.sample_lateness`; only while the vehicle's clock runs in real time).
         0 turns it off. Default 0.1, range [0, 10], s.
     handback_watch_s : float
-        After handing the vehicle back (failsafe, geofence...), keep watching its telemetry until
-        it is landed and disarmed, at most this wall time, s, so that a later crash is reported.
-        Default 30, range [0, 600].
+        After handing the vehicle back (failsafe, link cut, geofence...), keep watching its
+        telemetry until it is landed and disarmed, the autopilot is lost or the operator ends it
+        (SIGINT, SIGTERM), so that a later crash is reported and a vehicle left hovering (with the
+        box, maybe) is not left unwatched (:mod:`companion.handback`); at most this wall time, s.
+        Default 0: no bound but the flight's ``wall_timeout_s``. Range [0, 86400].
     signing_key : bytes
         MAVLink 2 signing secret (32 bytes, ``b""``: unsigned link); never logged.
     safe_action : {"hold", "land"}
@@ -159,10 +165,10 @@ class FlightOptions:
     wall_timeout_s: float = param(300.0, "s", 0.0, 86400.0, lo_open=True)
     plan_timeout_s: float = param(10.0, "s", 0.0, 60.0, lo_open=True)
     signing_key: bytes = field(default=b"", repr=False)
-    link_loss_timeout_s: float = param(0.5, "s", 0.0, 60.0, lo_open=True)
+    link_loss_timeout_s: float = param(0.0, "s", 0.0, 60.0)
     link_lost_grace_s: float = param(2.5, "s", 0.0, 60.0)
     max_sample_lateness_s: float = param(0.1, "s", 0.0, 10.0)
-    handback_watch_s: float = param(30.0, "s", 0.0, 600.0)
+    handback_watch_s: float = param(0.0, "s", 0.0, 86400.0)
     safe_action: str = "hold"
     scenario: str = "paper"
     pickup: PickupConfig = field(default_factory=PickupConfig)
@@ -182,7 +188,12 @@ class FlightOptions:
 
 @dataclass
 class FlightResult:
-    """What a flight produced."""
+    """What a flight produced.
+
+    ``reason`` is the sentence that says how the flight ended; ``end_reason`` its code (an
+    :mod:`companion.end_cause` value such as ``external_disarm``, or the final phase), which is
+    the ``reason`` of ``metrics.json`` and ``events.json`` (the sentence is their ``reason_detail``).
+    """
 
     record: FlightRecord
     recorder: FlightRecorder
@@ -198,6 +209,7 @@ class FlightResult:
     stats: dict
     pipeline: PipelineConfig | None = None
     signal: int | None = None
+    end_reason: str = ""
 
     @property
     def exit_code(self) -> int:
@@ -244,8 +256,45 @@ class _Flight:
         self.link_lost_monotonic: float | None = None
         self.signal: int | None = None
         self.hard_touchdown = ""
-        self.stream = SetpointStream(session.send_attitude_target)
+        self.stream = SetpointStream(self._send)
         self.lateness = LatenessScreen(options.max_sample_lateness_s)
+        self.cause = ""                         # end_cause code, once the flight's end is named
+        self.link_cause: tuple[str, str] | None = None   # what a link loss was (link or own stall)
+        self.stall = StallWatch()
+        self.offboard_loss_s = 1.0              # the autopilot's COM_OF_LOSS_T (read at the start)
+        self.offboard_loss_read = False
+        self.watch: dict[str, Any] = {}         # the watch after hand-back (companion.handback)
+        self.keepalives = 0                     # held setpoints streamed through telemetry gaps
+        self.tlog_stop_seen = False             # the tlog's write error is in the events
+        self.last_setpoint_monotonic = -math.inf
+
+    @property
+    def box_attached(self) -> bool:
+        """The grab was acknowledged and no release was: the box hangs from the vehicle."""
+        return bool(self.grab_ok) and not self.release_ok
+
+    def _send(self, time_boot_ms: int, q_ned_frd, thrust_norm: float) -> bool:
+        sent = self.session.send_attitude_target(time_boot_ms, q_ned_frd, thrust_norm)
+        if sent:
+            self.last_setpoint_monotonic = time.monotonic()
+        return sent
+
+    def end(self, cause: str, detail: str, phase: Phase = Phase.FAILED) -> None:
+        """End the flight now for a named ``cause`` (an :mod:`companion.end_cause` code)."""
+        if not self.mission.finished:
+            self.mission._go(phase, self.last_t_s, f"{cause}: {detail}")
+            self.cause = self.cause or cause
+        self.done.set()
+
+    def _check_disarmed(self) -> bool:
+        """A vehicle disarmed while the companion flies it was disarmed by someone else: end at once."""
+        m = self.mission
+        if not (m.flying or m.phase is Phase.LINK_LOST) or self.session.state.armed:
+            return False
+        said = next((t.text for t in reversed(self.session.statustexts) if "disarm" in t.text.lower()), "")
+        self.end(end_cause.EXTERNAL_DISARM, f"the vehicle was disarmed by someone else in {m.phase.value}"
+                 + (f" ({said})" if said else ""))
+        return True
 
     # ------------------------------------------------------------------ telemetry
     def on_sample(self, s: TelemetrySample) -> None:
@@ -253,8 +302,7 @@ class _Flight:
             self._step(s)
         except Exception:  # a bug must not kill the read handler: hand back, say why
             _LOG.exception("control step failed; handing back to the autopilot")
-            self.mission._go(Phase.FAILED, self.last_t_s, "internal error in the control step")
-            self.done.set()
+            self.end(end_cause.INTERNAL_ERROR, "internal error in the control step")
 
     def _attitude(self, s: TelemetrySample) -> tuple[float, float, float, float] | None:
         if s.q_ned_frd is not None:
@@ -268,7 +316,7 @@ class _Flight:
         t = s.time_boot_ms / 1000.0
         self.last_t_s = t
         q = self._attitude(s)
-        if q is None or self.done.is_set():
+        if q is None or self.done.is_set() or self._check_disarmed():
             return  # no attitude yet / the flight is over: stop commanding
         late = self.lateness.is_late(t, s.received_monotonic_s)
         st = self.session.state
@@ -424,25 +472,52 @@ class _Flight:
 
     # ------------------------------------------------------------------ events
     def on_event(self, event: SessionEvent) -> None:
+        now = time.monotonic()
         if isinstance(event, LinkLost):
-            _LOG.error("link lost (%.2f s of silence); commanding stopped", event.silence_s)
-            self.link_lost_monotonic = time.monotonic()
+            stall_s = self.stall.recent_s(now)
+            if stall_s >= 0.5 * event.silence_s:
+                self.link_cause = (end_cause.COMPANION_STALL, f"the companion's own process stalled for {stall_s:.2f} s "
+                                   f"(its own clock), not the link")
+            else:
+                self.link_cause = (end_cause.LINK_LOST, f"no packet from the autopilot for {event.silence_s:.2f} s")
+            _LOG.error("link lost (%.2f s of silence; %s); commanding stopped", event.silence_s, self.link_cause[1])
+            self.link_lost_monotonic = now
             self.mission.link_lost(self.last_t_s)
         elif isinstance(event, LinkRestored):
             _LOG.warning("link restored after %.2f s; policy action: %s", event.outage_s, event.action)
             self.link_lost_monotonic = None
             self.mission.link_restored(self.last_t_s, resumed=event.action == "resume")
+            if self.mission.finished and self.link_cause is not None:
+                self.cause = self.cause or self.link_cause[0]
         elif isinstance(event, Failsafe):
             _LOG.error("autopilot failsafe: %s -> %s (%s)", event.old, event.new, event.reason)
+            self._offboard_taken(event, now)
         elif isinstance(event, AutopilotLost):
             self._autopilot_lost(event.silence_s)
         if self.mission.finished:
             self.done.set()
 
+    def _offboard_taken(self, event: Failsafe, now: float) -> None:
+        """OFFBOARD was left without the companion asking: name who took it, end the flight."""
+        m = self.mission
+        if m.finished or not (m.flying or m.phase is Phase.LINK_LOST):
+            return
+        if m.phase is Phase.LINK_LOST and self.link_cause is not None:  # the failsafe the link loss caused
+            cause, detail = self.link_cause
+            self.end(cause, f"{detail}; the autopilot failed safe to {event.new.name}", Phase.HANDED_BACK)
+            return
+        recent = [t.text for t in self.session.statustexts if now - t.received_monotonic_s <= 2.0]
+        cause, detail = end_cause.mode_loss_cause(
+            event.new.name, own_stall_s=self.stall.recent_s(now), setpoint_gap_s=now - self.last_setpoint_monotonic,
+            offboard_loss_s=self.offboard_loss_s, system_status=event.system_status,
+            failsafe_text=next((t for t in reversed(recent) if "failsafe" in t.lower()), ""))
+        _LOG.error("offboard lost: %s (%s)", detail, cause)
+        self.end(cause, detail, Phase.HANDED_BACK)
+
     def _autopilot_lost(self, silence_s: float) -> None:
         if not self.mission.finished:
             _LOG.error("autopilot lost: no packet for %.1f s; the flight ends (its failsafe flies)", silence_s)
-            self.mission._go(Phase.FAILED, self.last_t_s, f"autopilot lost ({silence_s:.1f} s of silence)")
+            self.end(end_cause.AUTOPILOT_LOST, f"autopilot lost ({silence_s:.1f} s of silence)")
         self.done.set()
 
     def on_signal(self, signum: int) -> None:
@@ -451,14 +526,39 @@ class _Flight:
         self.signal = signum
         name = signal.Signals(signum).name
         _LOG.warning("%s: stopping the flight (%s requested)", name, self.opt.safe_action)
-        if not self.mission.finished:
-            self.mission._go(Phase.FAILED, self.last_t_s, f"interrupted by {name}")
-        self.done.set()
+        self.end(end_cause.INTERRUPTED, f"interrupted by {name}")
+
+    def _keep_alive(self, now: float) -> None:
+        """Through a telemetry gap, keep streaming the held setpoint (the autopilot stays in OFFBOARD
+        for a gap shorter than its COM_OF_LOSS_T; the session stops commanding after it). Only while
+        the vehicle's clock runs in real time: a lockstep simulator's clock waits for setpoints.
+        Never past COM_OF_LOSS_T without a position: a held thrust flown blind for longer (the
+        positions lost while other messages still arrive) is worse than the autopilot's failsafe."""
+        last = self.session.state.last_position
+        if not (self.mission.flying and self.session.commanding and self.lateness.real_time) or last is None:
+            return
+        after_s = min(0.2, self.offboard_loss_s / 4.0)
+        gap_s = now - last.received_monotonic_s
+        if after_s <= gap_s < self.offboard_loss_s and now - self.last_setpoint_monotonic >= after_s / 2.0:
+            if self.stream.hold(last.time_boot_ms):
+                self.keepalives += 1
 
     async def supervise(self) -> None:
         """Wall-clock watchdogs: the plan's timeout when telemetry is sparse, the lost-link grace."""
-        while not self.done.is_set():
-            await asyncio.sleep(0.05)
+        while True:  # until cancelled: the stall watch goes on through the watch after hand-back
+            await asyncio.sleep(self.stall.period_s)
+            stalled_s = self.stall.tick(time.monotonic())
+            if stalled_s:
+                _LOG.warning("the companion's own process stalled for %.2f s (its own clock)", stalled_s)
+                self.mission.events.append((self.last_t_s, f"companion stalled {stalled_s:.2f} s (own clock)"))
+            if not self.tlog_stop_seen and self.session.tlog_error:
+                self.tlog_stop_seen = True  # the recording stopped; the flight goes on
+                self.mission.events.append((self.last_t_s, f"flight.tlog stopped: {self.session.tlog_error} "
+                                                            f"(the flight goes on)"))
+            if self.done.is_set() or self._check_disarmed():
+                continue
+            if not stalled_s:  # after a stall of this loop, the queued telemetry is read first
+                self._keep_alive(time.monotonic())
             if self.mission.phase is Phase.PLAN_READY:
                 self._check_plan(self.last_t_s)
             lost = self.link_lost_monotonic
@@ -480,35 +580,8 @@ async def _until(coro, stop: asyncio.Event):
     return None
 
 
-async def _watch_after_handback(flight: _Flight, session: Px4Session, limit_s: float) -> None:
-    """Watch the handed-back vehicle until it is landed and disarmed (bounded), for a later crash."""
-    if limit_s <= 0.0 or session.link_lost or not session.state.armed:
-        return
-    _LOG.info("watching the vehicle after hand-back until landed and disarmed (at most %.0f s)", limit_s)
-    descent = [0.0]
-
-    def watch(s: TelemetrySample) -> None:
-        z_up_m, vz_up = -s.pos_ned_m[2], -s.vel_ned_m_s[2]
-        if z_up_m > 0.2:
-            descent[0] = max(0.0, -vz_up)
-        elif descent[0] > 2.0 and not flight.hard_touchdown:  # hit the ground faster than 2 m/s
-            flight.hard_touchdown = f"hit the ground at {descent[0]:.1f} m/s after hand-back"
-
-    session.add_telemetry_callback(watch)
-    try:
-        def landed(st) -> bool:
-            return not st.armed and st.landed_state == LandedState.ON_GROUND
-
-        deadline = time.monotonic() + limit_s
-        while not landed(session.state) and not session.link_lost and time.monotonic() < deadline \
-                and flight.signal is None:
-            await asyncio.sleep(0.05)
-    finally:
-        session.remove_telemetry_callback(watch)
-
-
 async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
-              handle_signals: bool = False) -> FlightResult:
+              handle_signals: bool = False, progress: Callable[[FlightResult], None] | None = None) -> FlightResult:
     """Fly the delivery mission once; returns the record and metrics (never raises on flight faults).
 
     Parameters
@@ -519,6 +592,9 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
     handle_signals : bool
         Take SIGINT and SIGTERM (main thread only): the flight stops, requests
         ``options.safe_action``, and :attr:`FlightResult.signal` says which signal ended it.
+    progress : callable, optional
+        Called with the result so far while the handed-back vehicle is watched (every 2 s), to keep
+        the outputs current; it must not raise.
 
     Raises
     ------
@@ -526,7 +602,8 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
         If no autopilot answers within ``options.connect_timeout_s``.
     """
     cfg = SessionConfig(url=options.connect_url, tlog_path=options.tlog_path, reconnect=options.reconnect,
-                        link_loss_timeout_s=options.link_loss_timeout_s, signing_key=options.signing_key)
+                        link_loss_timeout_s=options.link_loss_timeout_s or 1.0, signing_key=options.signing_key)
+    started = time.monotonic()
     session = Px4Session(cfg)
     flight = _Flight(session, options, capture)
     loop = asyncio.get_running_loop()
@@ -541,6 +618,7 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
             for msg_id in (_MSG_LOCAL_POSITION_NED, _MSG_ATTITUDE, _MSG_ATTITUDE_QUATERNION):
                 await session.set_message_interval(msg_id, options.control_rate_hz)
             await session.set_message_interval(_MSG_EXTENDED_SYS_STATE, 10.0)
+            await read_offboard_loss(flight, session, options.link_loss_timeout_s)
             session.add_event_callback(flight.on_event)
             session.add_telemetry_callback(flight.on_sample)
             supervisor = loop.create_task(flight.supervise())
@@ -553,10 +631,10 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
                 await asyncio.wait_for(flight.done.wait(), options.wall_timeout_s)
             except TimeoutError:
                 _LOG.error("flight did not finish within %.0f s of wall time; handing back", options.wall_timeout_s)
-                flight.mission._go(Phase.FAILED, flight.last_t_s, "wall-clock timeout")
-                flight.done.set()
+                flight.end(end_cause.WALL_TIMEOUT, f"no end within {options.wall_timeout_s:g} s of wall time")
             session.remove_telemetry_callback(flight.on_sample)
-            await _hand_back(flight, session, options)
+            report = None if progress is None else (lambda: progress(_result(flight, session, options)))
+            await hand_back(flight, session, options, started + options.wall_timeout_s, report)
         for task in list(flight.tasks) + ([flight.capture_task] if flight.capture_task else []):
             task.cancel()
     finally:
@@ -568,34 +646,14 @@ async def fly(options: FlightOptions, *, capture: CaptureHook | None = None,
     return _result(flight, session, options)
 
 
-async def _hand_back(flight: _Flight, session: Px4Session, options: FlightOptions) -> None:
-    """Leave the vehicle to the autopilot the right way for how the flight ended."""
-    m = flight.mission
-    if flight.signal is not None:
-        if session.state.armed and not session.link_lost:
-            try:  # stop offboard into the configured safe mode
-                if options.safe_action == "land":
-                    await asyncio.wait_for(session.land(), 5.0)
-                else:
-                    await asyncio.wait_for(session.stop_offboard(), 5.0)
-            except (SessionError, TimeoutError) as exc:
-                _LOG.error("could not request %s: %s", options.safe_action, exc)
-        return
-    if m.phase in (Phase.FAILED, Phase.ABORT_LAND) and session.state.armed and not session.link_lost:
-        try:  # hand the vehicle back to the autopilot's landing
-            await session.land()
-        except SessionError as exc:
-            _LOG.error("could not request AUTO.LAND: %s", exc)
-    if m.phase in (Phase.FAILED, Phase.ABORT_LAND, Phase.HANDED_BACK):
-        await _watch_after_handback(flight, session, options.handback_watch_s)
-
-
 def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> FlightResult:
     texts = [t.text for t in session.statustexts]
     m = flight.mission
     crashed = m.phase is Phase.CRASHED or any("crash" in t.lower() for t in texts) or bool(flight.hard_touchdown)
     if flight.hard_touchdown:
         m.events.append((flight.last_t_s, flight.hard_touchdown))
+    if flight.box_attached and m.finished and m.phase is not Phase.DONE:
+        m.events.append((flight.last_t_s, "the box is still attached to the vehicle (grabbed, never released)"))
     rec = flight.recorder.record()
     mc = options.mission
     if isinstance(m, PickupMission):
@@ -619,11 +677,19 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
         metrics["scenario"] = "paper"
     grasped = bool(flight.grab_ok)
     metrics["final_phase"] = m.phase.value
-    metrics["reason"] = m.reason
     metrics["grasped"] = grasped
     metrics["delivered"] = grasped and bool(flight.release_ok) and m.phase is Phase.DONE and not crashed
     if isinstance(m, PickupMission):
         metrics["delivered"] = metrics["delivered"] and metrics["outcome"] == "delivered"
+    metrics["reason"] = flight.cause or end_cause.cause_of_phase(m.phase.value, metrics["delivered"], crashed)
+    metrics["reason_detail"] = m.reason
+    metrics["offboard_loss_s"] = flight.offboard_loss_s
+    metrics["offboard_loss_read"] = flight.offboard_loss_read
+    metrics["box_attached"] = flight.box_attached
+    metrics["after_handback"] = dict(flight.watch) or None
+    metrics["gap_keepalives"] = flight.keepalives
+    metrics["tlog_error"] = session.tlog_error
+    metrics["longest_own_stall_s"] = flight.stall.longest_s
     metrics["feedforward_used"] = flight.feedforward is not None
     metrics["plan"] = {"outcome": flight.plan_outcome, "wait_wall_s": flight.plan_wait_wall_s,
                        "ready_mission_s": m.plan_ready_s, "schedule_shift_s": m.schedule_shift_s}
@@ -636,6 +702,7 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
     st = session.stats
     return FlightResult(
         record=rec, recorder=flight.recorder, metrics=metrics, phase=m.phase.value, reason=m.reason,
+        end_reason=metrics["reason"],
         crashed=crashed, events=list(m.events), statustexts=texts,
         feedforward_used=flight.feedforward is not None, grasp_sent_s=flight.grasp_sent_s,
         release_sent_s=flight.release_sent_s,
@@ -644,23 +711,3 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
                    lateness_rebaselines=flight.lateness.rebaselines,
                    longest_sample_gap_wall_s=flight.lateness.longest_decode_gap_s),
         pipeline=options.pipeline, signal=flight.signal)
-
-
-def write_flight_outputs(result: FlightResult, out_dir: Path, *, figures: bool = True, title: str = "") -> None:
-    """Write ``signals.csv``, ``metrics.json``, ``events.json`` and the figures for a finished flight."""
-    from companion.report import plot_flight
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    result.recorder.write_csv(out_dir / "signals.csv")
-    if result.pipeline is not None:  # the control law flown, so that replay rebuilds it exactly
-        (out_dir / "pipeline.json").write_text(json.dumps(to_mapping(result.pipeline), indent=2))
-    (out_dir / "metrics.json").write_text(json.dumps(jsonable(result.metrics), indent=2))
-    (out_dir / "events.json").write_text(json.dumps({
-        "phase": result.phase, "reason": result.reason, "events": result.events,
-        "statustexts": result.statustexts, "grasp_sent_s": result.grasp_sent_s,
-        "release_sent_s": result.release_sent_s, "grasped": result.metrics.get("grasped"),
-        "delivered": result.metrics.get("delivered"), "plan": result.metrics.get("plan"),
-        "interrupted_by": result.metrics.get("interrupted_by"), "stats": result.stats}, indent=2))
-    if figures and len(result.record):
-        plot_flight(result.record, out_dir, title=title or result.metrics.get("mode", ""))
-

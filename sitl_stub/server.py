@@ -55,6 +55,8 @@ _LOG = logging.getLogger(__name__)
 
 #: tlog timestamps in lockstep: this fixed epoch (2023-11-14T22:13:20Z) plus simulated time.
 LOCKSTEP_EPOCH_US = 1_700_000_000_000_000
+#: Wall time between two flushes of the truth CSV, s: what a SIGKILL of the stub can lose.
+TRUTH_FLUSH_S = 0.2
 _TRUTH_HEADER = ("t_s,pos_n_m,pos_e_m,pos_d_m,vel_n_m_s,vel_e_m_s,vel_d_m_s,roll_rad,pitch_rad,yaw_rad,"
                  "payload_force_n,crashed\n")
 #: Extra truth columns of the pickup scenario (sitl_stub.pickup.PickupTruth).
@@ -166,6 +168,7 @@ class StubEndpoint:
             self._truth = path.open("w", buffering=1 << 16)
             self._truth.write(_TRUTH_HEADER if params.scenario != "pickup"
                               else _TRUTH_HEADER.replace("\n", "," + _PICKUP_COLUMNS + "\n"))
+        self._truth_flushed_s = -math.inf
         self.started = False            # lockstep clock running (first setpoint or arming)
         self.finished = False           # duration_s reached
         self.last_setpoint_wall_s = -math.inf
@@ -315,6 +318,10 @@ class StubEndpoint:
                         f"{b.lift_off_s:.9g},{b.touchdown_s:.9g},{b.touchdown_speed_m_s:.9g},"
                         f"{b.touchdown_surface_m:.9g}")
             self._truth.write(row + "\n")
+            wall_s = time.monotonic()
+            if wall_s - self._truth_flushed_s >= TRUTH_FLUSH_S:  # a SIGKILL loses at most this much
+                self._truth.flush()
+                self._truth_flushed_s = wall_s
         if self.config.duration_s is not None and now_s >= self.config.duration_s - 1e-9:
             self.finished = True
 

@@ -70,7 +70,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "(default 0.1; 0: off; acts only while the vehicle's clock runs in real time)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
-                   help="MAVLink 2 signing key file (64 hex characters, see 'companion keygen')")
+                   help="MAVLink 2 signing key file (64 hex characters, mode 0600: refused if group or others "
+                        "may read it; see 'companion keygen')")
     idob = p.add_argument_group("image-based DOB (--dob idob)")
     idob.add_argument("--image", action="append", default=[], metavar="PATH",
                       help="photo(s) of the box, or a folder of them (repeatable)")
@@ -157,6 +158,8 @@ def run(args: argparse.Namespace) -> int:
     from mavkit.config import ConfigError
     from companion.flight import fly, write_flight_outputs
     from companion.mavlink.session import ConnectTimeout
+    from companion.outputs import (OutputError, OutputFolder, expected_output_bytes, signals_deferred,
+                                  write_progress)
     from mavkit.url import UrlError, parse_url
 
     try:
@@ -176,6 +179,14 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    # before arming (before even connecting): can the folder hold what this flight writes?
+    folder = OutputFolder(out_dir)
+    flight_s = options.mission.land_time_s + options.plan_timeout_s + 10.0  # arming, take-off lead, landing
+    try:
+        folder.prepare(expected_output_bytes(flight_s, options.control_rate_hz, figures=not args.no_figures))
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     capture = None
     certificate = None
     worker = None
@@ -186,14 +197,16 @@ def run(args: argparse.Namespace) -> int:
         try:
             capture, certificate, worker = prepare_image_dob(args, options)
         except ImageFeedforwardError as exc:
+            folder.release_reserve()
             print(f"error: {exc}", file=sys.stderr)
             return 1
-    out_dir.mkdir(parents=True, exist_ok=True)
     print(f"waiting for PX4 heartbeat on {args.connect} (up to {options.connect_timeout_s:g} s)...",
           file=sys.stderr, flush=True)
     try:
-        result = asyncio.run(fly(options, capture=capture, handle_signals=True))
+        result = asyncio.run(fly(options, capture=capture, handle_signals=True,
+                                 progress=lambda r: write_progress(folder, r)))
     except ConnectTimeout as exc:
+        folder.release_reserve()
         print(f"error: {exc}", file=sys.stderr)
         return 1
     finally:
@@ -203,18 +216,26 @@ def run(args: argparse.Namespace) -> int:
         summary = certificate() or {}
         result.metrics["image_dob"] = {k: v for k, v in summary.items() if k != "certificate"}
         result.metrics["certificate"] = summary.get("certificate")
-    write_flight_outputs(result, out_dir, figures=not args.no_figures and result.signal is None,
-                         title=f"companion fly --dob {args.dob}")
+    with signals_deferred():
+        write_flight_outputs(result, folder, figures=not args.no_figures, title=f"companion fly --dob {args.dob}")
     m = result.metrics
+    said = result.reason if result.reason.startswith(m["reason"]) else f"{m['reason']}: {result.reason}"
     if m.get("scenario") == "pickup":
-        print(f"{args.dob}: pickup {m['outcome']}; final phase {result.phase}"
-              f"{' (' + result.reason + ')' if result.reason else ''}; crashed={m['crashed']} "
+        print(f"{args.dob}: pickup {m['outcome']}; final phase {result.phase} ({said.rstrip(': ')}); "
+              f"crashed={m['crashed']} "
               f"pickup_duration={m['pickup_duration_s']:.2f} s total_peak_pickup={m['total_peak_pickup_m']:.4f} m "
               f"total_peak_place={m['total_peak_place_m']:.4f} m saturated={m['saturated_s']:.2f} s "
               f"touchdown: {m['touchdown_detected'] or '-'} -> {out_dir}")
         return result.exit_code
-    print(f"{args.dob}: final phase {result.phase}{' (' + result.reason + ')' if result.reason else ''}; "
+    print(f"{args.dob}: final phase {result.phase} ({said.rstrip(': ')}); "
           f"crashed={m['crashed']} grasped={m['grasped']} delivered={m['delivered']} min_z={m['min_z_m']:.3f} m "
           f"peak_err_grasp={m['peak_err_grasp_m']:.4f} m peak_err_release={m['peak_err_release_m']:.4f} m "
           f"rms_err={m['rms_err_m']:.4f} m plan: {m['plan']['outcome']} -> {out_dir}")
+    if m.get("box_attached") and not m.get("delivered"):
+        print("WARNING: the box is still attached to the vehicle (grabbed, never released)")
+    if m.get("tlog_error"):
+        print(f"WARNING: flight.tlog stopped during the flight: {m['tlog_error']} (the flight went on)")
+    if folder.errors:
+        moved = f"; {', '.join(folder.moved)} written instead to {folder.fallback}" if folder.moved else ""
+        print(f"WARNING: {out_dir} could not take every output ({'; '.join(folder.errors)}){moved}")
     return result.exit_code
