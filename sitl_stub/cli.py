@@ -124,7 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep = p.add_argument_group("replay")
     rep.add_argument("--replay", type=Path, default=None, metavar="LOG",
                      help="instead of simulating, play a recorded flight (.tlog/.ulg) out over MAVLink")
-    rep.add_argument("--speed", type=_positive, default=1.0, metavar="X", help="replay speed factor (default 1)")
+    rep.add_argument("--speed", type=_positive, default=1.0, metavar="X",
+                     help="replay speed factor on the recorded vehicle time (default 1; 2 plays a 21 s flight in 10.5 s)")
+    rep.add_argument("--replay-clock", choices=("vehicle", "stamps"), default="vehicle",
+                     help="pace the replay by the vehicle clock, time_boot_ms (default), or by the recording stamps")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v: statustexts and debug)")
     sub = p.add_subparsers(dest="command", metavar="[bench]", title="optional command")
     bench = sub.add_parser("bench", help="real-time factor of the bare physics (no MAVLink)")
@@ -183,20 +186,13 @@ def _run_bench(args) -> int:
 
 def _run_replay(args, bind, remote) -> int:
     try:
-        from sitl_stub.playback import PlaybackError, run_playback
+        from sitl_stub.playback import play_until_signalled
     except ImportError as exc:
         print(f"error: --replay is not available in this build ({exc})", file=sys.stderr)
         return 1
     connect = args.connect or f"udpout:{remote[0]}:{remote[1]}"
-    try:
-        stats = run_playback(args.replay, speed=args.speed, connect_url=connect, bind=f"{bind[0]}:{bind[1]}")
-    except PlaybackError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        return 0
-    _LOG.info("replay done: %s", stats)
-    return 0
+    return play_until_signalled(args.replay, speed=args.speed, connect_url=connect, bind=f"{bind[0]}:{bind[1]}",
+                                clock=args.replay_clock)
 
 
 def main(argv: list[str] | None = None) -> int:

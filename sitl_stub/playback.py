@@ -1,7 +1,10 @@
 """Serve a recorded ``.tlog`` as a live MAVLink vehicle on UDP.
 
 The vehicle's own packets (system 1, component 1: heartbeats, telemetry, acks) are sent again,
-byte for byte as recorded, re-timed by their recording stamps divided by ``speed``. Like PX4's
+byte for byte as recorded, re-timed by the vehicle's own clock (the ``time_boot_ms`` they carry)
+divided by ``speed``, whatever the recording's wall pace: a lockstep flight recorded in a fraction
+of its flight time plays for its flight time (``clock="stamps"`` paces by the recording stamps
+instead). Like PX4's
 offboard link, the player binds a local port and speaks first to ``connect_url``; once a peer
 talks to it, it answers that peer instead. Packets the peer sends are read and counted, never
 acted on: a recording cannot obey commands, so a COMMAND_LONG / COMMAND_INT addressed to the
@@ -18,6 +21,7 @@ import argparse
 import logging
 import math
 import select
+import signal
 import socket
 import struct
 import sys
@@ -28,7 +32,8 @@ from pathlib import Path
 
 from mavkit.url import UrlError, parse_url
 
-__all__ = ["PlaybackError", "PlaybackStats", "load_vehicle_packets", "main", "run_playback"]
+__all__ = ["PlaybackError", "PlaybackStats", "load_vehicle_packets", "main", "play_until_signalled", "playback_schedule",
+           "run_playback"]
 
 _LOG = logging.getLogger(__name__)
 _STAMP = struct.Struct(">Q")
@@ -62,6 +67,14 @@ class PlaybackStats:
         The last address the player sent to, ``host:port``.
     stopped : bool
         True if stopped early (``stop`` event or interrupt).
+    clock : str
+        The clock the playback was paced by: ``"vehicle"`` or ``"stamps"``.
+    speed : float
+        Playback rate asked for (2: twice as fast as recorded).
+    played_span_s : float
+        Span of the paced clock covered by the packets sent (``log_span_s`` when not stopped), s.
+    max_late_s : float
+        Largest delay of a send after its due time (a loaded machine), s.
     """
 
     sent: int
@@ -72,6 +85,20 @@ class PlaybackStats:
     log_span_s: float
     peer: str
     stopped: bool
+    clock: str = "vehicle"
+    speed: float = 1.0
+    played_span_s: float = 0.0
+    max_late_s: float = 0.0
+
+    def summary(self) -> str:
+        """One line for a person: what was played, how fast, to whom."""
+        clock = "vehicle time" if self.clock == "vehicle" else "recording time"
+        rate = self.played_span_s / self.wall_s if self.wall_s > 0.0 else math.inf
+        end = "stopped early" if self.stopped else "played to the end"
+        return (f"replay {end}: {self.played_span_s:.1f} s of {self.log_span_s:.1f} s of {clock} in "
+                f"{self.wall_s:.1f} s wall ({rate:.2f}x, asked {self.speed:g}x), {self.sent} packets sent "
+                f"({self.heartbeats} heartbeats) to {self.peer or 'nobody'}, {self.received} packets received, "
+                f"{self.skipped} records skipped, latest send {1e3 * self.max_late_s:.0f} ms after its time")
 
 
 def load_vehicle_packets(log_path: str | Path) -> tuple[list[tuple[int, bytes, int, int]], int, list[str]]:
@@ -130,6 +157,33 @@ def load_vehicle_packets(log_path: str | Path) -> tuple[list[tuple[int, bytes, i
     return packets, skipped, warnings
 
 
+def playback_schedule(packets: list[tuple[int, bytes, int, int]], speed: float, clock: str) -> list[float]:
+    """When each packet is due, seconds after the first, for a playback at ``speed``.
+
+    Parameters
+    ----------
+    packets : list of (stamp_us, packet, msgid, vehicle_us)
+        As :func:`load_vehicle_packets` returns them.
+    speed : float
+        Playback rate (2: twice as fast as recorded), > 0.
+    clock : {"vehicle", "stamps"}
+        Pace by the vehicle clock (``vehicle_us``) or the recording stamps (``stamp_us``).
+
+    Returns
+    -------
+    list of float
+        Due times, non-decreasing: a clock that goes back (a reboot, a stamp out of order) sends
+        its packets at once instead of waiting for it to come round again.
+    """
+    col = 0 if clock == "stamps" else 3
+    t0 = packets[0][col] if packets else 0
+    due, out = 0.0, []
+    for item in packets:
+        due = max(due, (item[col] - t0) * 1e-6 / speed)
+        out.append(due)
+    return out
+
+
 def _parse_bind(bind: str) -> tuple[str, int]:
     """``HOST:PORT`` (or ``udpin:HOST:PORT``) to a socket address; port 0 picks a free port."""
     text = bind.strip()
@@ -149,7 +203,7 @@ def _parse_bind(bind: str) -> tuple[str, int]:
 
 def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str = "udpout:127.0.0.1:14540",
                  bind: str = "0.0.0.0:14580", stop: threading.Event | None = None,
-                 clock: str = "stamps") -> PlaybackStats:
+                 clock: str = "vehicle") -> PlaybackStats:
     """Play a recorded ``.tlog`` as a live vehicle until its end.
 
     Parameters
@@ -165,10 +219,11 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
         ``HOST:PORT`` the player sends from and listens on (port 0: any free port).
     stop : threading.Event, optional
         Set it to end the playback early.
-    clock : {"stamps", "vehicle"}
-        Pace by the recording stamps (default: the wall clock of the recording) or by the
-        vehicle's own clock (``time_boot_ms``): use ``"vehicle"`` for a recording made in lockstep,
-        whose wall-clock stamps run faster than the flight.
+    clock : {"vehicle", "stamps"}
+        Pace by the vehicle's own clock (default: ``time_boot_ms``, so a recording made in
+        lockstep, whose wall stamps ran faster than the flight, plays at its flight's pace) or by
+        the recording stamps (the wall clock of the recording). A recording with no
+        ``time_boot_ms`` at all is paced by its stamps, with a warning.
 
     Returns
     -------
@@ -183,7 +238,6 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
         raise PlaybackError(f"speed must be in (0, 1000], got {speed!r}")
     if clock not in ("stamps", "vehicle"):
         raise PlaybackError(f"clock must be 'stamps' or 'vehicle', got {clock!r}")
-    col = 0 if clock == "stamps" else 3
     try:
         url = parse_url(connect_url)
     except UrlError as exc:
@@ -195,6 +249,11 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
         _LOG.warning("%s: %s", log_path, w)
     if not any(p[2] == _HEARTBEAT_ID for p in packets):
         _LOG.warning("%s: the recording holds no vehicle HEARTBEAT; clients may not see a vehicle", log_path)
+    if clock == "vehicle" and packets[-1][3] == packets[0][3] and packets[-1][0] != packets[0][0]:
+        _LOG.warning("%s: no vehicle time (time_boot_ms) in the recording; paced by its stamps", log_path)
+        clock = "stamps"
+    col = 0 if clock == "stamps" else 3
+    schedule = playback_schedule(packets, speed, clock)
 
     if url.kind == "udpin":
         local, peer = (url.host, url.port), None
@@ -214,14 +273,12 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
     denier = _CommandDenier()
     sent = heartbeats = received = 0
     stopped = False
+    max_late = 0.0
+    played = 0  # packets whose due time was reached
     t_wall0 = time.monotonic()
-    stamp0 = packets[0][col]
-    due_prev = 0.0
     try:
-        for item in packets:
-            stamp, raw, msgid = item[col], item[1], item[2]
-            due = max(due_prev, (stamp - stamp0) * 1e-6 / speed)  # stamps that go back: send at once
-            due_prev = due
+        for item, due in zip(packets, schedule):
+            raw, msgid = item[1], item[2]
             while True:
                 if stop is not None and stop.is_set():
                     stopped = True
@@ -235,6 +292,8 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
                     break
             if stopped:
                 break
+            played += 1
+            max_late = max(max_late, -wait)
             if peer is None:
                 continue  # udpin: nobody to speak to yet
             try:
@@ -249,8 +308,10 @@ def run_playback(log_path: str | Path, *, speed: float = 1.0, connect_url: str =
     finally:
         sock.close()
     return PlaybackStats(sent=sent, heartbeats=heartbeats, skipped=skipped, received=received,
-                         wall_s=time.monotonic() - t_wall0, log_span_s=(packets[-1][col] - stamp0) * 1e-6,
-                         peer="" if peer is None else f"{peer[0]}:{peer[1]}", stopped=stopped)
+                         wall_s=time.monotonic() - t_wall0, log_span_s=(packets[-1][col] - packets[0][col]) * 1e-6,
+                         peer="" if peer is None else f"{peer[0]}:{peer[1]}", stopped=stopped, clock=clock,
+                         speed=float(speed), played_span_s=schedule[played - 1] * speed if played else 0.0,
+                         max_late_s=max_late)
 
 
 class _CommandDenier:
@@ -314,18 +375,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--connect", default="udpout:127.0.0.1:14540",
                         help="where to speak first (default udpout:127.0.0.1:14540), or udpin:HOST:PORT to wait")
     parser.add_argument("--bind", default="0.0.0.0:14580", help="local HOST:PORT (default 0.0.0.0:14580)")
-    parser.add_argument("--clock", choices=("stamps", "vehicle"), default="stamps",
-                        help="pace by the recording stamps (default) or by the vehicle clock (lockstep recordings)")
+    parser.add_argument("--clock", choices=("vehicle", "stamps"), default="vehicle",
+                        help="pace by the vehicle clock, time_boot_ms (default), or by the recording stamps")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return play_until_signalled(args.log, speed=args.speed, connect_url=args.connect, bind=args.bind,
+                                clock=args.clock)
+
+
+def play_until_signalled(log_path: str | Path, **kwargs) -> int:
+    """:func:`run_playback` for a command line: SIGINT and SIGTERM end it early, the summary line
+    is printed either way. Returns the exit code (0 played or stopped, 1 unplayable)."""
+    stop = threading.Event()
+    signals = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.getsignal(sig) for sig in signals}
+    for sig in signals:
+        signal.signal(sig, lambda *_: stop.set())
     try:
-        stats = run_playback(args.log, speed=args.speed, connect_url=args.connect, bind=args.bind, clock=args.clock)
+        stats = run_playback(log_path, stop=stop, **kwargs)
     except PlaybackError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    print(f"played {stats.sent} packets ({stats.heartbeats} heartbeats) of {stats.log_span_s:.1f} s "
-          f"in {stats.wall_s:.1f} s to {stats.peer or 'nobody'}; {stats.skipped} records skipped, "
-          f"{stats.received} packets received")
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print(stats.summary(), flush=True)
     return 0
 
 

@@ -16,7 +16,7 @@ from replay_logbuild import Hover, write_hover_tlog
 
 from companion.replay.sources import open_log
 from sitl_stub.launch import StubProcess, free_udp_port
-from sitl_stub.playback import PlaybackError, load_vehicle_packets, run_playback
+from sitl_stub.playback import PlaybackError, load_vehicle_packets, playback_schedule, run_playback
 
 
 def _start_playback(log_path, peer: int, speed: float, clock: str = "stamps") -> subprocess.Popen:
@@ -221,3 +221,96 @@ def test_playback_paces_by_the_chosen_clock(tmp_path, clock, span_s):
     # THEN the span it paced by is that clock's, and every vehicle packet was sent
     assert stats.log_span_s == pytest.approx(span_s, abs=0.006)
     assert stats.sent == len(load_vehicle_packets(log_path)[0]) and not stats.stopped
+
+
+def test_a_lockstep_recording_is_scheduled_on_its_vehicle_time(tmp_path):
+    # GIVEN a 21 s flight recorded in lockstep, its wall stamps 100 times faster than the flight
+    log_path = write_hover_tlog(tmp_path / "rec.tlog", Hover(duration_s=21.0, land_s=20.0, stamp_scale=0.01))
+    packets = load_vehicle_packets(log_path)[0]
+    vehicle_s = [p[3] * 1e-6 for p in packets]
+    # WHEN it is scheduled at --speed 2 on the default clock and on the stamps
+    due = playback_schedule(packets, 2.0, "vehicle")
+    due_stamps = playback_schedule(packets, 2.0, "stamps")
+    # THEN every packet is due at its vehicle time halved: the last at 21 s / 2 (within one sample)
+    assert due == [(v - vehicle_s[0]) / 2.0 for v in vehicle_s]
+    assert due[-1] == pytest.approx(10.5, abs=0.01)
+    # AND the stamps would have played it in a hundredth of that
+    assert due_stamps[-1] == pytest.approx(due[-1] / 100.0, rel=0.01)
+
+
+def test_a_vehicle_clock_that_goes_back_sends_at_once():
+    # GIVEN packets whose vehicle clock steps back (a reboot mid-recording)
+    packets = [(0, b"", 0, 1_000_000), (1, b"", 0, 2_000_000), (2, b"", 0, 500_000), (3, b"", 0, 3_000_000)]
+    # WHEN scheduled THEN the late-comer goes out at once and the clock is never waited for again
+    assert playback_schedule(packets, 1.0, "vehicle") == [0.0, 1.0, 1.0, 2.0]
+
+
+def test_playback_sends_no_packet_before_its_vehicle_time(tmp_path):
+    import threading
+
+    # GIVEN 2 s of flight recorded in lockstep (stamps 100 times faster than the flight) and a listener
+    log_path = write_hover_tlog(tmp_path / "rec.tlog", Hover(duration_s=2.0, arm_s=0.2, takeoff_s=0.5, land_s=1.5,
+                                                              stamp_scale=0.01))
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    listener.settimeout(5.0)
+    listener.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    parser = mav.MAVLink(None)
+    result = {}
+    # WHEN it is played at --speed 4 (the default vehicle clock)
+    t_start = time.monotonic()
+    player = threading.Thread(target=lambda: result.update(stats=run_playback(
+        log_path, speed=4.0, connect_url=f"udpout:127.0.0.1:{listener.getsockname()[1]}", bind="127.0.0.1:0")))
+    player.start()
+    arrivals = []
+    try:
+        while player.is_alive() or not arrivals:
+            try:
+                data = listener.recv(65535)
+            except socket.timeout:
+                break
+            now = time.monotonic()
+            boot_ms = getattr(parser.decode(bytearray(data)), "time_boot_ms", None)
+            if boot_ms is not None:
+                arrivals.append((now - t_start, boot_ms / 1000.0))
+            if not player.is_alive():
+                listener.settimeout(0.2)
+    finally:
+        player.join(timeout=30)
+        listener.close()
+    # THEN no packet arrives before its vehicle time (since the first) / 4: the recording's stamps
+    # would have sent them all within 20 ms
+    first_vehicle_s = arrivals[0][1]
+    assert len(arrivals) > 300
+    assert all(t >= (v - first_vehicle_s) / 4.0 for t, v in arrivals)
+    # AND the summary speaks of the vehicle clock and the whole flight
+    stats = result["stats"]
+    assert stats.clock == "vehicle" and not stats.stopped
+    assert stats.played_span_s == stats.log_span_s == pytest.approx(1.99, abs=0.011)
+    assert "replay played to the end: 2.0 s of 2.0 s of vehicle time" in stats.summary()
+    assert "asked 4x" in stats.summary()
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_ends_the_replay_with_its_summary(tmp_path, sig):
+    import signal
+
+    # GIVEN `sitl-stub --replay` playing a 30 s recording
+    log_path = write_hover_tlog(tmp_path / "rec.tlog", Hover(duration_s=30.0, land_s=29.0))
+    proc = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--replay", str(log_path), "--bind",
+                             f"127.0.0.1:{free_udp_port()}", "--connect", f"udpout:127.0.0.1:{free_udp_port()}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stderr.readline()
+        assert "listening on" in line, line
+        # WHEN it is sent the signal
+        proc.send_signal(getattr(signal, sig))
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # THEN it stops cleanly and prints one readable summary line
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+    assert out.startswith("replay stopped early: ") and out.count("\n") == 1
+    assert "of 30.0 s of vehicle time" in out and "PlaybackStats" not in out
