@@ -372,12 +372,12 @@ class _Flight:
 
         self.sim = sim = Simulator(params, seed)
         self.pipeline = ControlPipeline(cfg)
-        q_hold = tuple(float(v) for v in frames.q_enu_flu_to_ned_frd(frames.euler_to_quat(0.0, 0.0, yaw_rad)))
+        # the C library's maps (the kernels'), not NumPy's vectorised ones, whose last bit depends on the CPU
+        q_hold = tuple(float(v) for v in frames.q_enu_flu_to_ned_frd(frames.euler_to_quat_float(0.0, 0.0, yaw_rad)))
         sim.set_armed(True)
         if takeoff_s is None:
             sim.set_attitude_target(q_hold, params.airframe.hover_thrust_norm)
-            sim.place(tuple(frames.enu_to_ned(ref_p)), (0.0, 0.0, 0.0),
-                      tuple(float(v) for v in frames.quat_to_euler(q_hold)))
+            sim.place(tuple(frames.enu_to_ned(ref_p)), (0.0, 0.0, 0.0), frames.quat_to_euler_float(*q_hold))
             start = ref_p
         else:
             sim.set_attitude_target(q_hold, 0.0)

@@ -219,7 +219,9 @@ class EstimatorNoise:
         if dt_s != self._coef_dt:
             coef = self._coef_cache.get(dt_s)
             if coef is None:
-                a = np.exp(-dt_s / self._tau)
+                # the C library's exp, as the kernels use: NumPy's vectorised exp differs from it in
+                # the last bit for some arguments, and by CPU, which flights must not depend on
+                a = np.array([math.exp(-dt_s / tau) for tau in self._tau.tolist()])
                 coef = (a, self._sigma * np.sqrt(1.0 - a * a))
                 if len(self._coef_cache) >= 64:
                     self._coef_cache.clear()

@@ -180,6 +180,21 @@ def test_gauss_markov_errors_have_the_documented_sigma_and_correlation(sigma, ta
     assert lag1 == pytest.approx([math.exp(-0.5)] * 3, abs=0.03)
 
 
+def test_noise_coefficients_are_the_c_librarys_exp_whatever_numpys_simd_gives():
+    # GIVEN the default estimator noise and intervals where NumPy's vectorised exp (CPU-dependent)
+    # and the C library's differ in the last bit, where this machine has any
+    noise = EstimatorNoise(SensorNoise(), seed=1)
+    taus = noise._tau.tolist()
+    intervals = [0.001 * k for k in range(1, 400)]
+    differing = [dt for dt in intervals if any(float(np.exp(-dt / t)) != math.exp(-dt / t) for t in taus)]
+    # WHEN the step coefficients are computed THEN a is exp(-dt / tau) as the C library (and the
+    # kernels) compute it, bit for bit, so flights do not depend on NumPy's build or the CPU
+    for dt in differing[:20] or intervals[:5]:
+        a, b = noise.coefficients(dt)
+        assert a.tolist() == [math.exp(-dt / t) for t in taus]
+        np.testing.assert_array_equal(b, noise._sigma * np.sqrt(1.0 - a * a))
+
+
 def test_repeated_estimate_at_the_same_time_is_the_same():
     # GIVEN a simulator WHEN two estimates are taken without stepping THEN they are equal
     sim = Simulator(StubParams(), seed=3)
