@@ -20,7 +20,8 @@ import numpy as np
 __all__ = [
     "COLUMNS", "StepRecord", "FlightRecord", "FlightRecorder", "box_induced_peak", "box_induced_peaks", "flight_metrics",
     "thrust_noise_pct",
-    "jsonable", "plot_flight", "plot_comparison", "read_signals_csv",
+    "all_event_times", "event_times", "zoom_limits", "jsonable", "plot_flight", "plot_comparison", "plot_event_windows",
+    "read_signals_csv",
 ]
 
 _LOG = logging.getLogger(__name__)
@@ -285,48 +286,123 @@ def event_times(rec: FlightRecord) -> dict[str, float]:
     return out
 
 
+def _longest(records: dict[str, FlightRecord]) -> FlightRecord | None:
+    """The record that covers the most mission time (a crashed run stops early)."""
+    spans = [(float(r["t_mission_s"][-1] - r["t_mission_s"][0]), i, r) for i, r in enumerate(records.values()) if len(r)]
+    return max(spans)[2] if spans else None
+
+
+def all_event_times(records: Iterable[FlightRecord]) -> dict[str, float]:
+    """:func:`event_times` of the first record that has each event (grasp, release)."""
+    out: dict[str, float] = {}
+    for rec in records:
+        if len(rec):
+            for name, t_ev in event_times(rec).items():
+                out.setdefault(name, t_ev)
+    return out
+
+
+def _mark_events(ax, events: dict[str, float]) -> None:
+    for name, t_ev in events.items():
+        ax.axvline(t_ev, color="0.4", lw=0.8, ls=":")
+        ax.text(t_ev, 1.0, f" {name}", transform=ax.get_xaxis_transform(), fontsize=7, va="top")
+
+
+def zoom_limits(shown: list[tuple[np.ndarray, np.ndarray]], lo_t: float, hi_t: float,
+                min_span: float = 1e-3) -> tuple[float, float] | None:
+    """y limits that hold the curves ``(t, y)`` inside ``[lo_t, hi_t]`` with a 10 % margin (None: no data there)."""
+    inside = [y[(x >= lo_t) & (x <= hi_t) & np.isfinite(y)] for x, y in shown]
+    inside = [v for v in inside if v.size]
+    if not inside:
+        return None
+    lo, hi = min(float(v.min()) for v in inside), max(float(v.max()) for v in inside)
+    pad = 0.1 * max(hi - lo, min_span)
+    return lo - pad, hi + pad
+
+
+def _zoom_y(ax, shown: list[tuple[np.ndarray, np.ndarray]], lo_t: float, hi_t: float) -> None:
+    limits = zoom_limits(shown, lo_t, hi_t)
+    if limits is not None:
+        ax.set_ylim(*limits)
+
+
 def plot_comparison(records: dict[str, FlightRecord], out_path: Path, *, signals: Iterable[str],
                     title: str, ylabel: str = "", truth: tuple[np.ndarray, np.ndarray] | None = None,
                     xlim: tuple[float, float] | None = None, zoom: bool = False) -> Path:
-    """One figure, one subplot per signal, one line per labelled record.
+    """One figure, one subplot per signal, one line per labelled record, a legend in every panel.
 
-    Positions get the first record's reference as a dashed line; the grasp and release of the
-    first record are marked; with ``zoom`` each axis is scaled to the data inside ``xlim`` (so a
-    few-centimetre dip of a 1 m hover shows). Labels are in the paper's frame (z up).
+    Positions get the reference of the record that flew longest (a crashed run's stops early) as
+    a dashed line; the grasp and release are marked wherever any record has them; with ``zoom``
+    each axis is scaled to the data inside ``xlim``. Labels are in the paper's frame (z up).
     """
     plt = _pyplot()
     signals = list(signals)
-    first = next(iter(records.values()), None)
-    events = event_times(first) if first is not None and len(first) else {}
+    ref_rec = _longest(records)
+    events = all_event_times(records.values())
     fig, axes = plt.subplots(len(signals), 1, figsize=(8, 2.6 * len(signals)), sharex=True, squeeze=False)
     for ax, sig in zip(axes[:, 0], signals):
         shown = []
         if truth is not None and sig.startswith("d_"):
             ax.plot(truth[0], truth[1], "k--", lw=1, label="actual disturbance")
             shown.append((truth[0], truth[1]))
-        if first is not None and sig in _REFERENCE and len(first):
-            ax.plot(first["t_mission_s"], first[_REFERENCE[sig]], "k--", lw=0.9, label="reference")
-            shown.append((first["t_mission_s"], first[_REFERENCE[sig]]))
+        if ref_rec is not None and sig in _REFERENCE:
+            ax.plot(ref_rec["t_mission_s"], ref_rec[_REFERENCE[sig]], "k--", lw=0.9, label="reference")
+            shown.append((ref_rec["t_mission_s"], ref_rec[_REFERENCE[sig]]))
         for label, rec in records.items():
             ax.plot(rec["t_mission_s"], rec[sig], lw=1.1, label=label)
             shown.append((rec["t_mission_s"], rec[sig]))
-        for name, t_ev in events.items():
-            ax.axvline(t_ev, color="0.4", lw=0.8, ls=":")
-            ax.text(t_ev, 1.0, f" {name}", transform=ax.get_xaxis_transform(), fontsize=7, va="top")
+        _mark_events(ax, events)
         ax.set_ylabel(SIGNAL_LABELS.get(sig, f"{sig} {ylabel}".strip()))
         ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=7)
         if xlim:
             ax.set_xlim(*xlim)
             if zoom:
-                inside = [y[(x >= xlim[0]) & (x <= xlim[1]) & np.isfinite(y)] for x, y in shown]
-                inside = [v for v in inside if v.size]
-                if inside:
-                    lo, hi = min(float(v.min()) for v in inside), max(float(v.max()) for v in inside)
-                    pad = 0.1 * max(hi - lo, 1e-3)
-                    ax.set_ylim(lo - pad, hi + pad)
+                _zoom_y(ax, shown, *xlim)
     axes[0, 0].set_title(title)
-    axes[0, 0].legend(loc="best", fontsize=8)
     axes[-1, 0].set_xlabel("mission time [s]")
+    fig.tight_layout()
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+    return out_path
+
+
+def plot_event_windows(records: dict[str, FlightRecord], out_path: Path, *, title: str, signal: str = "z_m",
+                       before_s: float = 0.5, after_s: float = 3.0,
+                       styles: dict[str, dict] | None = None) -> Path:
+    """The grasp and the release side by side, each panel zoomed on its window.
+
+    One panel per event (``[t_event - before_s, t_event + after_s]``), its y axis scaled to the
+    data inside that window only (a few centimetres around a 1 m hover, so millimetre dips show),
+    the reference of the longest record dashed, the event marked, a legend in each panel.
+    ``styles`` gives per-label line keyword arguments (e.g. a thin grey no-box run).
+    """
+    plt = _pyplot()
+    styles = styles or {}
+    events = all_event_times(records.values())
+    ref_rec = _longest(records)
+    names = [n for n in ("grasp", "release") if n in events]
+    fig, axes = plt.subplots(1, max(len(names), 1), figsize=(10, 3.6), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        t_ev = events[name]
+        lo, hi = t_ev - before_s, t_ev + after_s
+        shown = []
+        if ref_rec is not None and signal in _REFERENCE:
+            ax.plot(ref_rec["t_mission_s"], ref_rec[_REFERENCE[signal]], "k--", lw=0.9, label="reference")
+            shown.append((ref_rec["t_mission_s"], ref_rec[_REFERENCE[signal]]))
+        for label, rec in records.items():
+            ax.plot(rec["t_mission_s"], rec[signal], **{"lw": 1.2, **styles.get(label, {})}, label=label)
+            shown.append((rec["t_mission_s"], rec[signal]))
+        _mark_events(ax, {name: t_ev})
+        ax.set_xlim(lo, hi)
+        _zoom_y(ax, shown, lo, hi)
+        ax.set_title(f"{name} at {t_ev:.1f} s", fontsize=9)
+        ax.set_xlabel("mission time [s]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=7)
+    axes[0, 0].set_ylabel(SIGNAL_LABELS.get(signal, signal))
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_path, dpi=110)

@@ -21,7 +21,8 @@ import numpy as np
 
 from companion.control.pipeline import config_for_mode, PipelineConfig, VehicleModel
 from companion.flight import FlightOptions, FlightResult, write_flight_outputs
-from companion.report import FlightRecord, box_induced_peaks, format_cell, jsonable, plot_comparison
+from companion.report import (FlightRecord, box_induced_peaks, format_cell, jsonable, plot_comparison,
+                              plot_event_windows)
 from lab.modes import DEMO_MODES, ROBUST_DEMO_MODES
 from lab.udpflight import StubSettings, fly_against_stub
 from mavkit.signing import read_key_file
@@ -325,10 +326,60 @@ def _figures(runs: list[DemoRun], out: Path) -> list[Path]:
         figs.append(plot_comparison(compare, out / "fig_velocity.png", signals=["vx_m_s", "vy_m_s", "vz_m_s"],
                                     title="Linear velocity response (z up)", xlim=(0, 20)))
         close = {k: v for k, v in compare.items() if k in ("CDOB", "IDOB")}
-        figs.append(plot_comparison(close, out / "fig_z_cdob_idob.png", signals=["z_m"],
-                                    title="Height through grasp and release: CDOB vs IDOB (zoomed)", xlim=(3, 19),
-                                    zoom=True))
+        nobox = by.get(f"cdob-nobox-seed{seed0}")
+        if nobox is not None:  # the sensor noise's own motion, same seed: what no feed-forward removes
+            close["CDOB, no box (same seed)"] = nobox.result.record
+        figs.append(plot_event_windows(close, out / "fig_z_cdob_idob.png",
+                                       title="Height at the grasp and the release: CDOB vs IDOB",
+                                       styles={"CDOB, no box (same seed)": {"color": "0.6", "lw": 0.9}}))
     return figs
+
+
+#: One line per certificate row of the report (what it is, what passing needs).
+CERTIFICATE_ITEMS = {
+    "filter_kind": "causal (uses e_p up to now) or lookahead (uses e_p ahead of now: e_p is known before the flight)",
+    "taps": "length of the FIR learning filter L (samples)",
+    "lookahead_steps": "how many samples ahead of now L reads e_p (0 for the causal filter)",
+    "stable": "E = 1 + T L (the error system from e_p to the error left) has every pole inside the unit circle",
+    "max_abs_eig": "largest |eigenvalue| of E's state matrix A_E (stable when < 1)",
+    "gamma": "H-infinity norm of E, the worst gain over all frequencies, used for pass/fail (<= 1.25)",
+    "gamma_slycot": "the same norm from python-control's linfnorm (slycot's ab13dd solver)",
+    "gamma_grid": "the same norm as the peak of |E| over a dense frequency grid (a cross-check of gamma_slycot)",
+    "band_low_hz": "lower edge of the band that holds 99.9 % (causal: 99.5 %) of e_p's energy, Hz",
+    "band_high_hz": "upper edge of that band, Hz",
+    "in_band_max_abs_e": "largest |E| inside that band: the fraction of e_p the plan can leave at worst (<= 0.05)",
+    "predicted_ratio": "||e|| / ||e_p|| on the nominal system: the box-induced error predicted to remain (<= 0.05)",
+    "e_at_minus_one": "E(-1), E at the Nyquist frequency (1 for any L on the bare double integrator)",
+    "passed": "every check above holds: the plan is flown; otherwise the conventional DOB flies alone",
+    "synthesis_time_s": "wall time of the linear programme plus the certificate, s",
+}
+
+#: Terms of the report.
+GLOSSARY = {
+    "e_p": "the height error the nominal tracking system (the companion's model of vehicle, DOB and loop) "
+           "predicts the box will cause, before the flight",
+    "L": "the learning filter: turns e_p into the feed-forward d_f that cancels it",
+    "E": "the error system 1 + T L from e_p to the error that remains with the feed-forward (T: the loop's "
+         "response to d_f)",
+    "D_E": "E's direct term: 1 for a causal L, so |E| tends to 1 at high frequency and gamma < 1 cannot hold",
+    "box-induced error": "|e_z(t) - e_z_nobox(t)|: a box run's height error minus its no-box run's (same seed), "
+                         "which removes the take-off transient and most of the sensor noise",
+    "d_hat": "the DOB's disturbance estimate, N (z up; a hanging box is negative)",
+    "d_f": "the feed-forward the plan adds to the DOB's command, N",
+}
+
+#: Why a run's measured ratio differs from the certificate's prediction, by mode.
+_MEASURED_VS_PREDICTED = {
+    "idob": "the robust feed-forward waits for the load's detected onset (0.1-0.5 s of evidence) and re-times "
+            "the plan to it; the certificate predicts the plan flown on schedule, and what the DOB absorbed "
+            "before the detection is not the plan's to remove, so measured is well above predicted",
+    "idob-misclassified": "the plan of a box one class off: the prediction assumes the right mass, and the "
+                          "missing 0.1 kg is left to the DOB (and the wait for the onset, as for idob)",
+    "idob-scheduled": "the certified plan on schedule in a world that matches the prior: measured near "
+                      "predicted; the gap is what the nominal model leaves out (the stub's thrust curve, "
+                      "drag and motor limits, and the sensor noise the no-box run cancels only in part)",
+    "idob-causal": "as idob-scheduled, with the causal filter's own certificate",
+}
 
 
 def _report_md(settings: DemoSettings, table: str, certs: dict, figures: list[Path], rows: list[dict],
@@ -344,23 +395,25 @@ def _report_md(settings: DemoSettings, table: str, certs: dict, figures: list[Pa
     shown = {k: v for k, v in certs.items() if v}
     if shown:
         names = list(shown)
-        lines += ["## Learning-filter certificates", "", "| item | " + " | ".join(names) + " |",
-                  "|---|" + "---|" * len(names)]
-        for k in ("filter_kind", "taps", "lookahead_steps", "stable", "max_abs_eig", "gamma", "gamma_slycot", "gamma_grid",
-                  "band_low_hz", "band_high_hz", "in_band_max_abs_e", "predicted_ratio", "e_at_minus_one", "passed",
-                  "synthesis_time_s"):
-            lines.append(f"| {k} | " + " | ".join(_fmt(shown[n].get(k), 5) for n in names) + " |")
+        lines += ["## Learning-filter certificates", "", "| item | " + " | ".join(names) + " | what it is |",
+                  "|---|" + "---|" * len(names) + "---|"]
+        for k, meaning in CERTIFICATE_ITEMS.items():
+            cell = meaning.replace("|", "\\|")  # a bar inside a table cell ends it
+            lines.append(f"| {k} | " + " | ".join(_fmt(shown[n].get(k), 5) for n in names) + f" | {cell} |")
         lines += ["", next(iter(shown.values())).get("note", ""), ""]
-        measured = [(r["run"], r.get("measured_ratio"), r.get("predicted_ratio")) for r in rows if r.get("measured_ratio")]
+        measured = [r for r in rows if r.get("measured_ratio")]
         if measured:
-            lines += ["Measured in flight, ||e|| / ||e_p|| (box-induced error over the plan against the nominal "
-                      "system's predicted error) vs the certificate's prediction:", ""]
-            lines += [f"- {n}: measured {_fmt(mr)} , predicted {_fmt(pr)}" for n, mr, pr in measured]
+            lines += ["Measured in flight, ||e|| / ||e_p|| (the box-induced error over the plan against the nominal "
+                      "system's predicted error) vs the certificate's prediction, and why they differ:", "",
+                      "| run | measured | predicted | why |", "|---|---|---|---|"]
+            lines += [f"| {r['run']} | {_fmt(r['measured_ratio'])} | {_fmt(r.get('predicted_ratio'))} | "
+                      f"{_MEASURED_VS_PREDICTED.get(r['mode'], '')} |" for r in measured]
             lines.append("")
     fallbacks = [r for r in rows if r.get("fallback")]
     for r in fallbacks:
         lines.append(f"- {r['run']}: {r['fallback']}")
     for f in figures:
         lines += [f"![{f.stem}]({f.name})", ""]
+    lines += ["## Glossary", ""] + [f"- **{term}**: {text}" for term, text in GLOSSARY.items()]
     return "\n".join(lines) + "\n"
 

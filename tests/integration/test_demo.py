@@ -45,7 +45,11 @@ def test_demo_writes_report_metrics_and_figures(default_demo):
     assert metrics["certificate"]["gamma"] > 0.0
     report = (out / "report.md").read_text()
     assert "| run |" in report and "gamma" in report
-    for name in ("fig_disturbance_cdob.png", "fig_disturbance_idob.png", "fig_position.png", "fig_velocity.png"):
+    # AND every certificate row and every measured-vs-predicted row says what it is, with a glossary
+    assert "| gamma_slycot |" in report and "slycot's ab13dd" in report and "## Glossary" in report
+    assert "| idob-seed1 |" in report and "detected onset" in report
+    for name in ("fig_disturbance_cdob.png", "fig_disturbance_idob.png", "fig_position.png", "fig_velocity.png",
+                 "fig_z_cdob_idob.png"):
         img = cv2.imread(str(out / name))
         assert img is not None and img.shape[1] > 400, name
 
