@@ -26,7 +26,7 @@ from typing import Any, Callable
 import numpy as np
 
 __all__ = ["DISTURBANCE_SOURCES", "IDOB_MODES", "ImageFeedforwardError", "ImagePlan", "PlanFeedforward", "PlanWorker",
-           "load_classifier", "load_predictor", "plan_from_frames", "plan_from_image", "prepare_image_dob",
+           "certified_plan", "load_classifier", "load_predictor", "plan_from_frames", "plan_from_image", "prepare_image_dob",
            "presynthesise", "robust_feedforward", "synthesis_params"]
 
 #: The image-based modes: ``idob`` flies the robust feed-forward (:mod:`companion.control.robust`:
@@ -158,9 +158,6 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
     t0 : float, optional
         ``time.perf_counter()`` at the capture (default: now).
     """
-    from companion.control.certificate import design_feedforward
-    from companion.control.learning import flight_tracking_loop
-
     if disturbance not in DISTURBANCE_SOURCES:
         raise ValueError(f"disturbance must be one of {', '.join(DISTURBANCE_SOURCES)}, got {disturbance!r}")
     t0 = time.perf_counter() if t0 is None else t0
@@ -195,27 +192,57 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
                   "flying the conventional DOB")
         _LOG.warning(reason)
         return ImagePlan(None, {**summary, "fallback": reason}, reason)
-    loop = flight_tracking_loop(pipeline_config,
-                                actuator_time_constant_s=pipeline_config.vehicle.motor_time_constant_s)
-    ts = loop.ts_s
-    try:
-        plan = design_feedforward(d_p, loop, params=synthesis_params(filter_kind, pipeline_config))
-    except ValueError as exc:
-        reason = f"learning-filter synthesis failed ({exc}): flying the conventional DOB"
+    ff, cert, reason = certified_plan(d_p, pipeline_config=pipeline_config, carry_s=carry_s, filter_kind=filter_kind)
+    if cert is not None:
+        summary["certificate"] = cert
+        summary["capture_to_plan_s"] = time.perf_counter() - t0
+    if ff is None:
         _LOG.warning(reason)
         return ImagePlan(None, {**summary, "fallback": reason}, reason)
-    cert = plan.certificate.to_dict()
-    summary["certificate"] = cert
-    summary["capture_to_plan_s"] = time.perf_counter() - t0
-    if not plan.certificate.passed:
-        reason = f"certificate failed ({'; '.join(plan.certificate.failures)}): flying the conventional DOB"
-        _LOG.warning(reason)
-        return ImagePlan(None, {**summary, "fallback": reason}, reason)
+    c = ff.plan.certificate
     _LOG.info("image-based DOB: class %d (%.2f kg, confidence %.2f), %s filter, gamma %.3f, in-band %.4f, "
               "predicted ratio %.4f, ready in %.2f s", pred.class_k, pred.mass_kg, pred.confidence, filter_kind,
-              plan.certificate.gamma, plan.certificate.in_band_max_abs_e, plan.certificate.predicted_ratio,
-              summary["capture_to_plan_s"])
-    return ImagePlan(PlanFeedforward(plan, round(carry_s / ts)), summary)
+              c.gamma, c.in_band_max_abs_e, c.predicted_ratio, summary["capture_to_plan_s"])
+    return ImagePlan(ff, summary)
+
+
+def certified_plan(d_p_n: np.ndarray, *, pipeline_config: Any, carry_s: float,
+                   filter_kind: str) -> tuple[PlanFeedforward | None, dict | None, str]:
+    """Synthesise and certify the feed-forward against a disturbance (no perception needed).
+
+    Parameters
+    ----------
+    d_p_n : numpy.ndarray
+        The disturbance the plan cancels, N (z up, sample 0 at the grasp command).
+    pipeline_config : companion.control.pipeline.PipelineConfig
+        The flight's control law (the nominal tracking system is built from it).
+    carry_s : float
+        Planned time between the grasp and the release commands, s.
+    filter_kind : {"causal", "lookahead"}
+
+    Returns
+    -------
+    feedforward : PlanFeedforward or None
+        None when the synthesis failed or the certificate did not pass.
+    certificate : dict or None
+        The certificate (None if the synthesis failed).
+    reason : str
+        Why there is no feed-forward (``""`` when there is one).
+    """
+    from companion.control.certificate import design_feedforward
+    from companion.control.learning import flight_tracking_loop
+
+    loop = flight_tracking_loop(pipeline_config,
+                                actuator_time_constant_s=pipeline_config.vehicle.motor_time_constant_s)
+    try:
+        plan = design_feedforward(np.asarray(d_p_n, dtype=float), loop,
+                                  params=synthesis_params(filter_kind, pipeline_config))
+    except ValueError as exc:
+        return None, None, f"learning-filter synthesis failed ({exc}): flying the conventional DOB"
+    cert = plan.certificate
+    if not cert.passed:
+        return None, cert.to_dict(), f"certificate failed ({'; '.join(cert.failures)}): flying the conventional DOB"
+    return PlanFeedforward(plan, round(carry_s / loop.ts_s)), cert.to_dict(), ""
 
 
 def _planned_disturbance(predictor: Any, mass_kg: float, pipeline_config: Any, disturbance: str) -> np.ndarray:

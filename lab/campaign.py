@@ -4,7 +4,7 @@ For each sample ``i`` of a campaign seeded ``S``, one world is drawn (:mod:`lab.
 from ``SeedSequence([S, i])``), a photo of the box is rendered from the TRUE class with nuisance
 (:func:`models.training.boxes.render_box`, as the demo does) and classified by the shipped CNN
 (:class:`companion.perception.predictor.Classifier`: its checkpoint and forward pass in NumPy,
-so the parent imports PyTorch only to synthesise a plan the cache lacks; misclassifications and
+so the parent imports PyTorch only to synthesise an LSTM plan the cache lacks; misclassifications and
 low-confidence fallbacks included). Every mode is then flown in that world in-process (:func:`lab.inprocess.simulate_payload_hover`:
 the companion's ControlPipeline on the stub's Simulator), and so is each feedback loop without a
 box, same world and seed. Each mode flies :func:`companion.control.pipeline.config_for_mode` (so
@@ -304,7 +304,7 @@ class _Perception:
 
     @property
     def predictor(self) -> Any:
-        """The whole perception chain (PyTorch), loaded when a plan is first synthesised."""
+        """The whole perception chain (PyTorch), loaded when an LSTM plan is first synthesised."""
         if self._predictor is None:
             from companion.idob import load_predictor
 
@@ -312,18 +312,32 @@ class _Perception:
         return self._predictor
 
     def _plan(self, key: tuple[int, str, str], frame: Any) -> Any:
-        """The full plan (``PlanFeedforward``, or None if it failed) of a key: memory, disk, or synthesised."""
-        from companion.idob import plan_from_frames
+        """The full plan (``PlanFeedforward``, or None if it failed) of a key: memory, disk, or synthesised.
+
+        A plan against the class's ``d_out`` is synthesised from the class's mass and the prior
+        alone (what :func:`companion.idob.plan_from_frames` does with the class forced, without
+        PyTorch, whose import cost a first campaign about 2 s); one against the LSTM's ``d_p``
+        goes through the whole perception chain.
+        """
+        from companion.idob import certified_plan, plan_from_frames
 
         if key not in self.cache:
             ff = self.disk.get(key) if self.disk is not None else None
             if ff is None:
                 class_k, kind, disturbance = key
-                # the class the key says (the classifier's; PyTorch's could differ in a near-tie)
-                plan = plan_from_frames([frame], source=f"class {class_k}", predictor=self.predictor,
-                                        pipeline_config=self.pipeline, carry_s=self.carry_s, filter_kind=kind,
-                                        disturbance=disturbance, min_confidence=0.0, force_class=class_k)
-                ff = plan.feedforward
+                if disturbance == "dout":
+                    from companion.perception.predictor import PredictorConfig
+
+                    mass = self.classifier.class_mass_kg[self.classifier.classes.index(class_k)]
+                    d_out = PredictorConfig(t_carry_s=self.carry_s).output_disturbance(
+                        mass, getattr(self.pipeline, "profile", None))
+                    ff = certified_plan(d_out, pipeline_config=self.pipeline, carry_s=self.carry_s,
+                                        filter_kind=kind)[0]
+                else:
+                    # the class the key says (the classifier's; PyTorch's could differ in a near-tie)
+                    ff = plan_from_frames([frame], source=f"class {class_k}", predictor=self.predictor,
+                                          pipeline_config=self.pipeline, carry_s=self.carry_s, filter_kind=kind,
+                                          disturbance=disturbance, min_confidence=0.0, force_class=class_k).feedforward
                 self.synthesised += 1
                 if self.disk is not None and ff is not None:
                     self.disk.put(key, ff)

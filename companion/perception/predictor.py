@@ -77,6 +77,14 @@ class PredictorConfig:
         p = self.profile
         return int(round((self.t_carry_s + p.release_delay_s + p.transient_s) / self.sample_time_s))
 
+    def output_disturbance(self, mass_kg: float, profile: DisturbanceProfile | None = None) -> np.ndarray:
+        """``d_out_n`` of a box of ``mass_kg`` (N, z up, sample 0 = grasp command; no network needed).
+
+        ``profile`` replaces the configured prior about the load's shape and timing.
+        """
+        return (profile or self.profile).box_force_n(mass_kg, ts_s=self.sample_time_s, t_carry_s=self.t_carry_s,
+                                                     n_samples=self.n_samples, gravity_m_s2=self.gravity_m_s2)
+
 
 @dataclass(frozen=True)
 class Prediction:
@@ -268,9 +276,7 @@ class Predictor:
         """
         from models.lstm import predict_sequence
 
-        c = self.config
-        d_out = (profile or c.profile).box_force_n(mass_kg, ts_s=c.sample_time_s, t_carry_s=c.t_carry_s,
-                                      n_samples=c.n_samples, gravity_m_s2=c.gravity_m_s2)
+        d_out = self.config.output_disturbance(mass_kg, profile)
         return d_out, predict_sequence(self.lstm, d_out)
 
     # ------------------------------------------------------------------ whole chain

@@ -142,6 +142,31 @@ def test_plan_from_d_out_is_synthesised_against_d_out_not_the_lstms_d_p():
         plan_from_frames([frame], disturbance="cnn", **kw)
 
 
+def test_the_campaigns_d_out_plan_is_the_perception_chains_plan_to_the_bit(tmp_path):
+    # GIVEN a campaign's planner (no plan cache) and the whole perception chain (PyTorch), same weights
+    import numpy as np
+
+    from companion.idob import load_predictor, plan_from_frames
+    from lab.campaign import _Perception
+    from models.training.boxes import render_box
+
+    settings = CampaignSettings(out_dir=tmp_path, n=1, modes=("cdob", "idob"), plan_cache=False)
+    planner = _Perception(settings)
+    frame = render_box(2, seed=9)
+    # WHEN both plan a class-2 box against d_out (the campaign without loading PyTorch)
+    got = planner._plan((2, "lookahead", "dout"), frame)
+    want = plan_from_frames([frame], source="t", predictor=load_predictor(None, planner.carry_s),
+                            pipeline_config=planner.pipeline, carry_s=planner.carry_s, filter_kind="lookahead",
+                            min_confidence=0.0, force_class=2).feedforward
+    # THEN the plans are the same numbers, and the campaign's planner never loaded the predictor
+    assert planner._predictor is None
+    assert got.carry_steps == want.carry_steps
+    for name in ("d_p_n", "d_f_n", "e_m"):
+        assert np.array_equal(getattr(got.plan, name), getattr(want.plan, name)), name
+    assert got.plan.certificate.to_dict() == {**want.plan.certificate.to_dict(),
+                                              "synthesis_time_s": got.plan.certificate.synthesis_time_s}
+
+
 def test_head_to_head_pairs_two_modes_sample_by_sample():
     # GIVEN three samples of idob and idob-dout (sample 2 a missed grasp: peak_err_m is compared)
     from lab.campaign import head_to_head

@@ -128,7 +128,9 @@ def test_a_campaign_on_cached_plans_never_imports_the_synthesis_stack_or_torch(t
         return out.stdout.split()
 
     cold, warm = run("cold"), run("warm")
+    # THEN the first synthesises its plans against d_out without PyTorch (the class's mass and the
+    # prior are all a d_out plan needs)
+    assert cold[0] == cold[2] and cold[3] == "True" and cold[4] == "False"
     # WHEN the second campaign runs THEN its plans all come from the cache and neither python-control
     # nor PyTorch (the photos are classified without it) is ever loaded
-    assert cold[0] == cold[2] and cold[3] == "True" and cold[4] == "True"
     assert warm[0] == "0" and warm[1] == warm[2] == cold[2] and warm[3] == "False" and warm[4] == "False"
