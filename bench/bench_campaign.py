@@ -4,7 +4,8 @@ Figures per worker count, each campaign the command as a user runs it, in its ow
 fresh fork server, nothing warm but the numba cache on disk): flights per second over the
 campaign (``flights_per_s`` of ``campaign.json``: box flights of every mode per second from the
 campaign's start; the no-box runs, perception, plan synthesis and worker start-up included;
-goal >= 20 on this 2-core machine with the default two workers and the plans already cached)
+goals on this 2-core machine with the default two workers: >= 20 with the plans already cached,
+>= 30 on a first campaign, every plan synthesised)
 and the command's wall time (interpreter start, imports and the report included, figures off),
 with an empty plan cache (every plan synthesised) and with
 the previous run's plans in the cache (``lab.plan_cache``), alternating; the simulated runs per
@@ -55,17 +56,23 @@ def run(quick: bool) -> list[Row]:
         for (workers, state), got in runs.items():
             fps = statistics.median(doc["flights_per_s"] for doc, _ in got)
             label = f"{workers} worker(s), {state} plan cache"
-            # The goal is the command as a user runs it: one worker per core (2 here) and the plans
-            # it cached before (the cold run, which synthesises every plan, and 1 worker are context).
-            goal = workers == 2 and state == "warm"
+            # The goals are the command as a user runs it: one worker per core (2 here), with the
+            # plans it cached before (>= 20) and on a first campaign, every plan synthesised (>= 30);
+            # 1 worker is context.
+            target = {"warm": 20.0, "cold": 30.0}[state] if workers == 2 else None
             rows.append(Row(BENCH, f"campaign n={n} cdob,idob, {label}: flights/s overall", fps, "1/s",
-                            ">= 20" if goal else "", fps >= 20.0 if goal else None))
+                            f">= {target:g}" if target else "", fps >= target if target else None))
             rows.append(Row(BENCH, f"  {label}: the command's wall time", statistics.median(w for _, w in got), "s"))
             rows.append(Row(BENCH, f"  {label}: simulated runs/s while flying", statistics.median(
                 doc["timing"]["simulated_runs_per_s_while_flying"] for doc, _ in got), "1/s"))
             rows.append(Row(BENCH, f"  {label}: perception + plans ({got[0][0]['timing']['plans_synthesised']} "
                                    "synthesised)", statistics.median(
                                        doc["timing"]["perception_and_plans_s"] for doc, _ in got), "s"))
+        for workers in (1, 2):
+            pairs = [cold[0]["flights_per_s"] / warm[0]["flights_per_s"]
+                     for cold, warm in zip(runs[(workers, "cold")], runs[(workers, "warm")])]
+            rows.append(Row(BENCH, f"  {workers} worker(s): empty cache / cached, flights/s (median of adjacent pairs)",
+                            statistics.median(pairs), "x"))
     rows += _scaling(n)
     return rows
 

@@ -103,3 +103,87 @@ def test_stub_help_has_no_markup_and_its_command_is_optional():
     assert "(default: None)" not in text
     usage = text.split("\n\n", 1)[0]
     assert "[bench]" in usage and "{bench}" not in usage
+
+
+# ----------------------------------------------------------------------------- figures and their sources
+#: The user's guide's length limit (its history lives in docs/).
+GUIDE_MAX_LINES = 250
+#: A quoted figure: a number with a unit, a percentage or a ratio, or any decimal number.
+_FIGURE = re.compile(r"(?<![\w.-])\d+(?:\.\d+)?\s?(?:mm|cm|ms|s|m|%|x|kg|Hz|MB|GB|N|flights/s|msg/s|runs/s)(?![\w])"
+                     r"|(?<![\w.-])\d+\.\d+(?![\w.])")
+#: What makes a block's figures reproducible: a link into docs/, or a command in a code span.
+_SOURCE = re.compile(r"\]\((?:\.\./)?docs/[^)]*\)|\]\((?!https?:)[\w.-]+\.md[^)]*\)"
+                     r"|`(?:companion|sitl-stub|python -m (?:bench|pytest|companion)|python bench/)[^`]*`")
+
+
+def _guide_blocks(text: str) -> list[tuple[int, str]]:
+    """(first line number, text) of each paragraph, list or table outside code blocks and headings."""
+    blocks, current, start, fenced = [], [], 0, False
+    for n, line in enumerate(text.splitlines(), 1):
+        if line.startswith("```"):
+            fenced = not fenced
+            line = ""
+        if fenced or line.startswith("#") or not line.strip():
+            if current:
+                blocks.append((start, "\n".join(current)))
+            current = []
+            continue
+        if not current:
+            start = n
+        current.append(line)
+    if current:
+        blocks.append((start, "\n".join(current)))
+    return blocks
+
+
+def unsourced_figures(text: str) -> list[str]:
+    """Figures in ``text`` whose block neither links to docs/ nor names a command, nor follows a
+    caption (a block ending in ':') that does."""
+    missing, previous = [], ""
+    for start, block in _guide_blocks(text):
+        # figures inside code spans are commands and flags, and a link's target is not a figure
+        plain = re.sub(r"`[^`]*`", "", re.sub(r"\]\([^)]*\)", "]", block))
+        plain = re.sub(r"Python \d+\.\d+", "Python", plain)
+        figures = _FIGURE.findall(plain)
+        caption = previous.rstrip().endswith(":") and _SOURCE.search(previous)
+        if figures and not (_SOURCE.search(block) or caption):
+            missing.append(f"line {start}: {', '.join(figures[:4])} in {block[:80]!r}")
+        previous = block
+    return missing
+
+
+GUIDES = [REPO / "README.md", REPO / "docs" / "README.draft.md"]
+
+
+@pytest.mark.parametrize("path", GUIDES, ids=lambda p: p.name)
+def test_every_figure_in_the_guide_is_made_by_a_command_or_points_to_a_doc(path):
+    text = path.read_text()
+    if path.name == "README.md" and len(text.splitlines()) > GUIDE_MAX_LINES:
+        pytest.skip("README.md is still the long notebook form; docs/README.draft.md is the guide it becomes")
+    # GIVEN the guide THEN it is short, every figure sits in a block that names the command that
+    # makes it or links to the doc that dates it, and every doc it links to exists
+    assert len(text.splitlines()) <= GUIDE_MAX_LINES
+    assert not unsourced_figures(text), unsourced_figures(text)
+    for target in re.findall(r"\]\(((?:docs/)?[\w./-]+\.(?:md|png))(?:#[^)]*)?\)", text):
+        assert (path.parent / target).is_file() or (REPO / target).is_file(), target
+
+
+def test_the_figure_check_catches_an_unsourced_figure_and_accepts_a_sourced_one():
+    # GIVEN blocks with figures, with and without a source
+    bare = "The drone dips 8.9 mm at the grasp.\n"
+    linked = "The drone dips 8.9 mm at the grasp ([results](docs/results.md)).\n"
+    command = "`companion demo` measures a dip of 8.9 mm.\n"
+    captioned = "From `companion demo`:\n\n| run | dip |\n|---|---|\n| cdob | 8.9 mm |\n"
+    plain = "Python 3.11, two terminals, port 14540 (`--speed 2`).\n"
+    # THEN only the bare one is reported
+    assert unsourced_figures(bare) and not unsourced_figures(linked)
+    assert not unsourced_figures(command) and not unsourced_figures(captioned) and not unsourced_figures(plain)
+    assert unsourced_figures("A ratio of 0.70 at the median.\n")
+
+
+def test_the_guide_draft_shows_the_offline_commands_and_the_two_setup_commands_first():
+    text = (REPO / "docs" / "README.draft.md").read_text()
+    shown = [line.split("  #", 1)[0].strip() for block in re.findall(r"```sh\n(.*?)```", text, flags=re.S)
+             for line in block.splitlines() if line.strip()]
+    assert [c for c in OFFLINE if c not in shown] == []
+    assert shown[0].endswith("companion demo") and shown[1].endswith("python -m pytest -q")

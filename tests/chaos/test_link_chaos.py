@@ -74,12 +74,14 @@ async def _fly(tmp_path: Path, stub: StubSettings, *, during=None, killed: bool 
     # the acceptance (all 10 seeds: bench/bench_link_soak.py); seed 2 lost every HEARTBEAT
     # confirming OFFBOARD before the session requested them
     ("loss 0.3 + 20 ms latency + 5 ms jitter", False, 7, ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5")),
-    ("loss 0.3 + 20 ms latency + 5 ms jitter", False, 2, ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5")),
+    pytest.param("loss 0.3 + 20 ms latency + 5 ms jitter", False, 2,
+                 ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5"), marks=pytest.mark.soak),
     # 80 ms of jitter each way is, in effect, a 0-160 ms round trip with reordering: the velocity
     # DOB flies it because the session measures the round trip (TIMESYNC, vehicle time) and the
     # DOB pairs samples with the force flown then (before that: min height 0.57-0.73 m, one crash)
     ("80 ms jitter", False, 7, ("--jitter-ms", "80")),
-    ("duplication 0.2", False, 7, ("--duplicate", "0.2")),
+    # (duplicates in real time: the lockstep case below covers the path in the default run)
+    pytest.param("duplication 0.2", False, 7, ("--duplicate", "0.2"), marks=pytest.mark.soak),
     ("duplication 0.2, lockstep", True, 2, ("--duplicate", "0.2")),
 ])
 async def test_degraded_link_flies_the_mission_without_a_crash(tmp_path, name, lockstep, seed, faults):
@@ -105,7 +107,7 @@ async def test_degraded_link_flies_the_mission_without_a_crash(tmp_path, name, l
     assert st["setpoints_sent"] <= st["telemetry_samples"] - st["duplicate_samples_unanswered"] + 1, (name, st)
 
 
-@pytest.mark.slow
+@pytest.mark.soak  # a 40 s real-time flight; tests/integration/test_fly.py flies the cut in the default run
 async def test_two_second_cut_hands_back_and_the_stub_lands_safely(tmp_path):
     # GIVEN a real-time flight whose link is cut for 2 s at t = 9 s (carrying the box)
     stub = StubSettings(lockstep=False, seed=4, payload_mass_kg=BOX_KG,

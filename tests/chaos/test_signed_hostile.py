@@ -108,7 +108,8 @@ def _airborne_alt_m(truth_csv: Path) -> tuple[bool, float, float, float]:
     return crashed, min(alt[first:last + 1]), min(inner, default=float("nan")), max(alt)
 
 
-@pytest.mark.slow
+# a real-time soak: test_hostile.py flies the signed mission and the unsigned drops in the default run
+@pytest.mark.soak
 async def test_signed_mission_survives_unsigned_hostile_traffic(tmp_path):
     # GIVEN a signed real-time stub and a signed companion flying the cdob mission with a 0.5 kg box
     key_file = write_key_file(tmp_path / "link.key")

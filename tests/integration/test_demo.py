@@ -15,7 +15,8 @@ import pytest
 
 from lab.demo import DEMO_MODES, DemoSettings, run_demo
 
-SEEDS = (1, 2, 3)
+#: The default run flies seed 1; the soak run seeds 2 and 3 (the same acceptance on other noise).
+SEED_SETS = [pytest.param((1,), id="seed1"), pytest.param((2, 3), id="seeds2-3", marks=pytest.mark.soak)]
 
 
 def _runs(metrics: dict, mode: str) -> list[dict]:
@@ -26,18 +27,19 @@ def _by_seed(metrics: dict, mode: str) -> dict[int, dict]:
     return {r["seed"]: r for r in _runs(metrics, mode)}
 
 
-@pytest.fixture(scope="module")
-def default_demo(tmp_path_factory):
+@pytest.fixture(scope="module", params=SEED_SETS)
+def default_demo(request, tmp_path_factory):
+    """``(out_dir, metrics, seeds)`` of one demo over a set of seeds (module-wide: every check reads it)."""
     out = tmp_path_factory.mktemp("demo")
-    run_demo(DemoSettings(out_dir=out, seeds=SEEDS))
-    return out, json.loads((out / "metrics.json").read_text())
+    run_demo(DemoSettings(out_dir=out, seeds=request.param))
+    return out, json.loads((out / "metrics.json").read_text()), request.param
 
 
 def test_demo_writes_report_metrics_and_figures(default_demo):
-    out, metrics = default_demo
+    out, metrics, seeds = default_demo
     # THEN every run is there, with the documented keys
     assert {r["mode"] for r in metrics["runs"]} == set(DEMO_MODES)
-    assert len(metrics["runs"]) == len(DEMO_MODES) * len(SEEDS)
+    assert len(metrics["runs"]) == len(DEMO_MODES) * len(seeds)
     for r in metrics["runs"]:
         for key in ("mode", "true_class", "predicted_class", "seed", "crashed", "min_z_m", "peak_err_grasp_m",
                     "peak_err_release_m", "rms_err_m", "box_induced_peak_grasp_m", "box_induced_peak_release_m"):
@@ -55,13 +57,13 @@ def test_demo_writes_report_metrics_and_figures(default_demo):
 
 
 def test_no_dob_crashes(default_demo):
-    _, metrics = default_demo
+    _, metrics, seeds = default_demo
     for r in _runs(metrics, "none"):
         assert r["crashed"] or r["min_z_m"] < 0.0
 
 
 def test_the_cnn_recognises_the_stubs_box(default_demo):
-    _, metrics = default_demo
+    _, metrics, seeds = default_demo
     for r in _runs(metrics, "idob"):
         assert r["predicted_class"] == r["true_class"] == 5
         assert r["feedforward_used"]
@@ -72,36 +74,36 @@ def test_idob_box_induced_peak_is_a_tenth_of_the_conventional_dobs(default_demo,
     # the demo's world is the plan's own (no onset delay): the plan flown on schedule (the paper's
     # case 3, idob-scheduled) takes 90 % away; the robust idob waits for the detected onset and
     # still takes more than half away
-    _, metrics = default_demo
+    _, metrics, seeds = default_demo
     cdob, sched, idob = (_by_seed(metrics, m) for m in ("cdob", "idob-scheduled", "idob"))
     key = f"box_induced_peak_{window}_m"
-    for seed in SEEDS:
+    for seed in seeds:
         assert sched[seed][key] <= 0.10 * cdob[seed][key], (seed, sched[seed][key], cdob[seed][key])
         assert idob[seed][key] <= 0.60 * cdob[seed][key], (seed, idob[seed][key], cdob[seed][key])
 
 
 @pytest.mark.parametrize("window", ["grasp", "release"])
 def test_idob_against_px4_hover_thrust_estimator(default_demo, window):
-    _, metrics = default_demo
+    _, metrics, seeds = default_demo
     hte, idob = _by_seed(metrics, "hte"), _by_seed(metrics, "idob")
     key = f"box_induced_peak_{window}_m"
-    for seed in SEEDS:
+    for seed in seeds:
         assert not hte[seed]["crashed"]
         assert idob[seed][key] <= 0.05 * hte[seed][key]
 
 
 @pytest.mark.parametrize("window", ["grasp", "release"])
 def test_misclassified_box_still_beats_the_conventional_dob(default_demo, window):
-    _, metrics = default_demo
+    _, metrics, seeds = default_demo
     cdob, wrong = _by_seed(metrics, "cdob"), _by_seed(metrics, "idob-misclassified")
     key = f"box_induced_peak_{window}_m"
-    for seed in SEEDS:
+    for seed in seeds:
         assert wrong[seed]["flown_class"] == 4
         assert wrong[seed][key] <= 0.70 * cdob[seed][key]
 
 
 def test_causal_certificate_and_its_prediction(default_demo):
-    _, metrics = default_demo
+    _, metrics, seeds = default_demo
     cert = metrics["certificates"]["idob-causal"]
     assert cert["filter_kind"] == "causal" and cert["passed"]
     assert cert["gamma"] <= 1.25
@@ -115,7 +117,7 @@ def test_causal_certificate_and_its_prediction(default_demo):
 
 
 def test_lookahead_certificate(default_demo):
-    _, metrics = default_demo
+    _, metrics, seeds = default_demo
     cert = metrics["certificate"]
     assert cert["filter_kind"] == "lookahead" and cert["passed"]
     assert cert["gamma"] <= 1.25 and cert["predicted_ratio"] <= 0.05
@@ -133,16 +135,16 @@ def test_noise_free_idob_is_within_three_percent(tmp_path):
         assert idob[key] <= 0.05 * cdob[key], (w, idob[key], cdob[key])
 
 
-def test_vehicle_20_percent_heavier_than_the_model(tmp_path):
-    run_demo(DemoSettings(out_dir=tmp_path, seeds=(1, 2), vehicle_mass_scale=1.2, modes=("cdob", "idob-scheduled"),
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.soak)])
+def test_vehicle_20_percent_heavier_than_the_model(tmp_path, seed):
+    run_demo(DemoSettings(out_dir=tmp_path, seeds=(seed,), vehicle_mass_scale=1.2, modes=("cdob", "idob-scheduled"),
                           figures=False))
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    cdob, idob = _by_seed(metrics, "cdob"), _by_seed(metrics, "idob-scheduled")
-    for seed in (1, 2):
-        assert not idob[seed]["crashed"]
-        for w in ("grasp", "release"):
-            key = f"box_induced_peak_{w}_m"
-            assert idob[seed][key] <= 0.10 * cdob[seed][key], (seed, w, idob[seed][key], cdob[seed][key])
+    cdob, idob = _by_seed(metrics, "cdob")[seed], _by_seed(metrics, "idob-scheduled")[seed]
+    assert not idob["crashed"]
+    for w in ("grasp", "release"):
+        key = f"box_induced_peak_{w}_m"
+        assert idob[key] <= 0.10 * cdob[key], (seed, w, idob[key], cdob[key])
 
 
 @pytest.mark.parametrize("argv, match", [

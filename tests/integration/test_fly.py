@@ -43,7 +43,7 @@ def _why(r) -> dict:
     return {"phase": r.phase, "reason": r.reason, **{k: r.stats.get(k) for k in keys}}
 
 
-@pytest.mark.parametrize("seed", [3, 11])
+@pytest.mark.parametrize("seed", [3, pytest.param(11, marks=pytest.mark.soak)])
 def test_no_dob_crashes_as_the_papers_case_1(seed):
     # GIVEN the paper's baseline controller with no disturbance compensation and a 0.5 kg box
     # WHEN it flies the mission in lockstep
@@ -54,7 +54,7 @@ def test_no_dob_crashes_as_the_papers_case_1(seed):
     assert r.phase == "crashed", _why(r)
 
 
-@pytest.mark.parametrize("seed", [3, 11])
+@pytest.mark.parametrize("seed", [3, pytest.param(11, marks=pytest.mark.soak)])
 def test_conventional_dob_holds_altitude_through_grasp_and_release(seed):
     # GIVEN the conventional DOB (default low-pass Q) and a 0.5 kg box
     r = _fly("cdob", StubSettings(seed=seed, payload_mass_kg=BOX_KG))
@@ -124,7 +124,7 @@ def test_link_cut_is_detected_and_offboard_not_resumed():
     assert time.monotonic() - t0 < 60
 
 
-@pytest.mark.slow
+@pytest.mark.soak  # 60 s of real time; the default run's real-time flights cover the path
 def test_real_time_60_s_flight_streams_setpoints_without_gaps(tmp_path):
     # GIVEN a 60 s mission flown against the real-time stub at 100 Hz
     mission = MissionConfig(grasp_time_s=5.0, release_time_s=15.0, land_time_s=55.0)

@@ -44,8 +44,8 @@ from companion.mission import MissionConfig
     3,
     # seed 11 passes alone; it failed once with a 2-worker campaign running beside it (idob 109 mm
     # against cdob's 20 mm then: the stub process starved of CPU). Kept visible, not hidden.
-    pytest.param(11, marks=pytest.mark.xfail(strict=False, reason="fails when the real-time stub is starved of "
-                                                                   "CPU (see the comment)")),
+    pytest.param(11, marks=[pytest.mark.soak, pytest.mark.xfail(strict=False, reason="fails when the real-time stub "
+                                                                                     "is starved of CPU (see the comment)")]),
 ])
 def test_late_onset_over_real_time_udp_shows_the_in_process_result(tmp_path, seed):
     # GIVEN the box's onset 0.3 s after the grasp command, in one world file for both transports,
