@@ -34,7 +34,7 @@ def test_80_ms_round_trip_sinks_the_unpaired_dob_and_the_paired_one_holds():
     assert not crashed and low > MIN_HEIGHT_M
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.soak), pytest.param(3, marks=pytest.mark.soak)])
 def test_80_ms_jitter_each_way_with_reordering_holds(seed):
     # GIVEN 0-80 ms of uniform jitter each way (packets reordered), mean round trip 80 ms
     # WHEN the DOB is told the mean round trip THEN no crash and the floor holds
