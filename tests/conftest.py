@@ -6,6 +6,8 @@ import os
 import shutil
 import tempfile
 
+import pytest
+
 _CACHE: list[str] = []
 
 
@@ -19,3 +21,11 @@ def pytest_configure(config):
 def pytest_unconfigure(config):
     for path in _CACHE:
         shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def shipped_predictor():
+    """The shipped CNN and LSTM (PyTorch) for a 10 s carry, loaded once for the whole run (read-only)."""
+    from companion.idob import load_predictor
+
+    return load_predictor(None, 10.0)

@@ -10,12 +10,12 @@ import pytest
 
 from companion.control import synthesis
 from companion.control.pipeline import config_for_mode
-from companion.idob import load_predictor, plan_from_frames, presynthesise
+from companion.idob import plan_from_frames, presynthesise
 
 
 @pytest.fixture(scope="module")
-def predictor():
-    return load_predictor(None, 10.0)
+def predictor(shipped_predictor):
+    return shipped_predictor
 
 
 @pytest.fixture

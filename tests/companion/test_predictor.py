@@ -18,8 +18,8 @@ G = 9.81
 
 
 @pytest.fixture(scope="module")
-def predictor() -> Predictor:
-    return Predictor.load()
+def predictor(shipped_predictor):
+    return shipped_predictor
 
 
 def _write(path, img) -> str:

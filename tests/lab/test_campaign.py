@@ -116,15 +116,15 @@ def test_idob_dout_flies_the_robust_plan_synthesised_against_d_out(tmp_path):
     assert "What the LSTM adds" in (tmp_path / "d" / "report.md").read_text()
 
 
-def test_plan_from_d_out_is_synthesised_against_d_out_not_the_lstms_d_p():
+def test_plan_from_d_out_is_synthesised_against_d_out_not_the_lstms_d_p(shipped_predictor):
     # GIVEN the shipped predictor and one rendered photo of a class-3 box
     import numpy as np
 
     from companion.control.pipeline import config_for_mode
-    from companion.idob import load_predictor, plan_from_frames
+    from companion.idob import plan_from_frames
     from models.training.boxes import render_box
 
-    predictor = load_predictor(None, 10.0)
+    predictor = shipped_predictor
     frame = render_box(3, seed=4)
     kw = dict(source="t", predictor=predictor, pipeline_config=config_for_mode("cdob"), carry_s=10.0,
               filter_kind="lookahead", min_confidence=0.0, force_class=3)
@@ -142,11 +142,11 @@ def test_plan_from_d_out_is_synthesised_against_d_out_not_the_lstms_d_p():
         plan_from_frames([frame], disturbance="cnn", **kw)
 
 
-def test_the_campaigns_d_out_plan_is_the_perception_chains_plan_to_the_bit(tmp_path):
+def test_the_campaigns_d_out_plan_is_the_perception_chains_plan_to_the_bit(tmp_path, shipped_predictor):
     # GIVEN a campaign's planner (no plan cache) and the whole perception chain (PyTorch), same weights
     import numpy as np
 
-    from companion.idob import load_predictor, plan_from_frames
+    from companion.idob import plan_from_frames
     from lab.campaign import _Perception
     from models.training.boxes import render_box
 
@@ -155,7 +155,7 @@ def test_the_campaigns_d_out_plan_is_the_perception_chains_plan_to_the_bit(tmp_p
     frame = render_box(2, seed=9)
     # WHEN both plan a class-2 box against d_out (the campaign without loading PyTorch)
     got = planner._plan((2, "lookahead", "dout"), frame)
-    want = plan_from_frames([frame], source="t", predictor=load_predictor(None, planner.carry_s),
+    want = plan_from_frames([frame], source="t", predictor=shipped_predictor,
                             pipeline_config=planner.pipeline, carry_s=planner.carry_s, filter_kind="lookahead",
                             min_confidence=0.0, force_class=2).feedforward
     # THEN the plans are the same numbers, and the campaign's planner never loaded the predictor

@@ -19,10 +19,8 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def predictor():
-    from companion.perception.predictor import Predictor
-
-    return Predictor.load()
+def predictor(shipped_predictor):
+    return shipped_predictor
 
 
 def test_the_checkpoint_reads_the_same_tensors_without_torch():
