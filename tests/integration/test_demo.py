@@ -16,7 +16,7 @@ import pytest
 from lab.demo import DEMO_MODES, DemoSettings, run_demo
 
 #: The default run flies seed 1; the soak run seeds 2 and 3 (the same acceptance on other noise).
-SEED_SETS = [pytest.param((1,), id="seed1"), pytest.param((2, 3), id="seeds2-3", marks=pytest.mark.soak)]
+SEED_SETS = [pytest.param((1,), id="seed1"), pytest.param((2, 3), id="seeds2-3", marks=[pytest.mark.soak, pytest.mark.timeout(900)])]
 
 
 def _runs(metrics: dict, mode: str) -> list[dict]:
@@ -123,6 +123,7 @@ def test_lookahead_certificate(default_demo):
     assert cert["gamma"] <= 1.25 and cert["predicted_ratio"] <= 0.05
 
 
+@pytest.mark.soak  # a further demo (noise off); the seed-1 demo covers the path
 def test_noise_free_idob_is_within_three_percent(tmp_path):
     # the plan on schedule in its own world (the robust idob waits for the detected onset)
     run_demo(DemoSettings(out_dir=tmp_path, seeds=(1,), sensor_noise="none", modes=("cdob", "idob-scheduled"),

@@ -42,7 +42,8 @@ def _stub_args(port_companion: int, truth: Path, *extra: str) -> list[str]:
             "--truth-csv", str(truth), *extra]
 
 
-@pytest.mark.parametrize("clock", [["--lockstep"], []], ids=["lockstep", "realtime"])
+@pytest.mark.parametrize("clock", [["--lockstep"], pytest.param([], marks=pytest.mark.soak)],
+                         ids=["lockstep", "realtime"])
 def test_readme_two_terminal_idob_example_grasps_with_the_feedforward(tmp_path, clock):
     # GIVEN `sitl-stub [--lockstep] --seed 1` (the README's terminal 1; its default 0.5 kg box)
     port = free_udp_port()
@@ -79,7 +80,8 @@ def _wait_carrying(truth: Path, timeout_s: float = 120.0) -> None:
     raise AssertionError("the vehicle never carried the box")
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("sig, code", [pytest.param(signal.SIGINT, 130, marks=pytest.mark.soak), (signal.SIGTERM, 143)],
+                         ids=["SIGINT", "SIGTERM"])
 def test_signal_requests_hold_writes_every_output_and_exits_128_plus_signal(tmp_path, sig, code):
     # GIVEN a real-time flight carrying the box
     port = free_udp_port()

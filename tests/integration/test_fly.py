@@ -95,6 +95,7 @@ def test_lockstep_flights_repeat_bit_for_bit():
         assert np.array_equal(a.record[name], b.record[name]), (name, _why(a), _why(b))
 
 
+@pytest.mark.soak  # real time; tests/chaos/test_link_chaos.py flies 30 % loss with latency by default
 def test_conventional_dob_completes_with_loss_and_latency():
     # GIVEN a lossy, late link (10 % loss each way, 20 ms latency with jitter), real time
     stub = StubSettings(lockstep=False, seed=2, payload_mass_kg=BOX_KG,

@@ -39,7 +39,9 @@ from companion.mission import MissionConfig
 
 
 
-@pytest.mark.slow
+# Real-time soaks (about 30 s each): the late onset is flown in-process by the default run
+# (tests/companion/test_robust*.py, tests/lab/), and idob over real-time UDP by test_ending.py.
+@pytest.mark.soak
 @pytest.mark.parametrize("seed", [
     3,
     # seed 11 passes alone; it failed once with a 2-worker campaign running beside it (idob 109 mm

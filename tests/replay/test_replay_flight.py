@@ -53,6 +53,7 @@ def test_replay_reproduces_the_live_d_hat_of_companion_fly(flown):
     assert "replayed d_hat (cdob) vs live signals.csv" in stdout
 
 
+@pytest.mark.soak  # a second flight and replay; the cdob one (default) covers the path
 def test_replay_reproduces_the_live_estimate_of_an_hte_flight(tmp_path):
     # GIVEN a flight recorded by `companion fly --dob hte` (PX4's hover-thrust estimator in the loop)
     from companion.report import COLUMNS
