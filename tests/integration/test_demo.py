@@ -49,7 +49,7 @@ def test_demo_writes_report_metrics_and_figures(default_demo):
     assert "| run |" in report and "gamma" in report
     # AND every certificate row and every measured-vs-predicted row says what it is, with a glossary
     assert "| gamma_slycot |" in report and "slycot's ab13dd" in report and "## Glossary" in report
-    assert "| idob-seed1 |" in report and "detected onset" in report
+    assert f"| idob-seed{seeds[0]} |" in report and "detected onset" in report
     for name in ("fig_disturbance_cdob.png", "fig_disturbance_idob.png", "fig_position.png", "fig_velocity.png",
                  "fig_z_cdob_idob.png"):
         img = cv2.imread(str(out / name))
