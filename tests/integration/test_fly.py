@@ -43,7 +43,7 @@ def _why(r) -> dict:
     return {"phase": r.phase, "reason": r.reason, **{k: r.stats.get(k) for k in keys}}
 
 
-@pytest.mark.parametrize("seed", [3, 11])
+@pytest.mark.parametrize("seed", [3, pytest.param(11, marks=pytest.mark.soak)])
 def test_no_dob_crashes_as_the_papers_case_1(seed):
     # GIVEN the paper's baseline controller with no disturbance compensation and a 0.5 kg box
     # WHEN it flies the mission in lockstep
@@ -54,7 +54,7 @@ def test_no_dob_crashes_as_the_papers_case_1(seed):
     assert r.phase == "crashed", _why(r)
 
 
-@pytest.mark.parametrize("seed", [3, 11])
+@pytest.mark.parametrize("seed", [3, pytest.param(11, marks=pytest.mark.soak)])
 def test_conventional_dob_holds_altitude_through_grasp_and_release(seed):
     # GIVEN the conventional DOB (default low-pass Q) and a 0.5 kg box
     r = _fly("cdob", StubSettings(seed=seed, payload_mass_kg=BOX_KG))
@@ -70,6 +70,9 @@ def test_conventional_dob_holds_altitude_through_grasp_and_release(seed):
     carry = (rec["t_mission_s"] > 11.0) & (rec["t_mission_s"] < 14.5)
     assert np.isfinite(rec["d_hat_n"][carry]).all(), _why(r)  # lockstep: every sample stepped
     assert np.mean(rec["d_hat_n"][carry]) == pytest.approx(-BOX_KG * 9.81, rel=0.1)
+    # AND the link's round trip is measured in vehicle time: a lockstep stub waits for the
+    # companion, so at most the one period the vehicle flies a setpoint before answering
+    assert 0.0 <= m["link_round_trip_s"] <= 0.011
 
 
 def test_px4_style_hover_thrust_estimator_flies_the_mission():
@@ -79,6 +82,7 @@ def test_px4_style_hover_thrust_estimator_flies_the_mission():
     assert r.phase == "done" and not r.crashed, _why(r)
     assert r.metrics["peak_err_grasp_m"] > 0.2
     assert np.isfinite(r.metrics["peak_err_release_m"])
+    assert 0.0 <= r.metrics["link_round_trip_s"] <= 0.011  # measured in every mode
 
 
 def test_lockstep_flights_repeat_bit_for_bit():
@@ -91,6 +95,7 @@ def test_lockstep_flights_repeat_bit_for_bit():
         assert np.array_equal(a.record[name], b.record[name]), (name, _why(a), _why(b))
 
 
+@pytest.mark.soak  # real time; tests/chaos/test_link_chaos.py flies 30 % loss with latency by default
 def test_conventional_dob_completes_with_loss_and_latency():
     # GIVEN a lossy, late link (10 % loss each way, 20 ms latency with jitter), real time
     stub = StubSettings(lockstep=False, seed=2, payload_mass_kg=BOX_KG,
@@ -120,7 +125,7 @@ def test_link_cut_is_detected_and_offboard_not_resumed():
     assert time.monotonic() - t0 < 60
 
 
-@pytest.mark.slow
+@pytest.mark.soak  # 60 s of real time; the default run's real-time flights cover the path
 def test_real_time_60_s_flight_streams_setpoints_without_gaps(tmp_path):
     # GIVEN a 60 s mission flown against the real-time stub at 100 Hz
     mission = MissionConfig(grasp_time_s=5.0, release_time_s=15.0, land_time_s=55.0)

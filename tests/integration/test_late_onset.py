@@ -39,13 +39,15 @@ from companion.mission import MissionConfig
 
 
 
-@pytest.mark.slow
+# Real-time soaks (about 30 s each): the late onset is flown in-process by the default run
+# (tests/companion/test_robust*.py, tests/lab/), and idob over real-time UDP by test_ending.py.
+@pytest.mark.soak
 @pytest.mark.parametrize("seed", [
     3,
     # seed 11 passes alone; it failed once with a 2-worker campaign running beside it (idob 109 mm
     # against cdob's 20 mm then: the stub process starved of CPU). Kept visible, not hidden.
-    pytest.param(11, marks=pytest.mark.xfail(strict=False, reason="fails when the real-time stub is starved of "
-                                                                   "CPU (see the comment)")),
+    pytest.param(11, marks=[pytest.mark.soak, pytest.mark.xfail(strict=False, reason="fails when the real-time stub "
+                                                                                     "is starved of CPU (see the comment)")]),
 ])
 def test_late_onset_over_real_time_udp_shows_the_in_process_result(tmp_path, seed):
     # GIVEN the box's onset 0.3 s after the grasp command, in one world file for both transports,
