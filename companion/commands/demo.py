@@ -46,10 +46,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--modes", default=",".join(DEMO_MODES), metavar="LIST",
                    help=f"comma-separated runs per seed, from: {', '.join(DEMO_MODES)} (default all)")
     p.add_argument("--jobs", type=int, default=2, help="flights flown at once (default 2)")
-    p.add_argument("--scenario", choices=("paper", "pickup", "both"), default="paper",
-                   help="paper: the paper's clock-driven grasp and release (default); pickup: the box taken off its "
-                        "shelf by each mode's own pull, carried and set down (cdob, hte, indi, idob of --modes; "
-                        "DIR/pickup/report.md); both")
+    p.add_argument("--scenario", choices=("paper", "pickup", "both"), default="both",
+                   help="paper: the paper's clock-driven grasp and release (DIR/report.md); pickup: the box taken "
+                        "off its shelf by each mode's own pull, carried and set down (cdob, hte, indi, idob of "
+                        "--modes; DIR/pickup/report.md); both (default)")
     p.add_argument("--weights", type=Path, default=None, metavar="DIR", help="checkpoint folder (default: shipped)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
@@ -89,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
 
     summary = run_demo(settings)
     print(summary["table"])
-    report = settings.out_dir / ("pickup" if settings.scenario == "pickup" else "") / "report.md"
-    print(f"\nwrote {report}, {report.with_name('metrics.json')} and figures "
+    reports = [settings.out_dir / part / "report.md" for part in
+               {"paper": ("",), "pickup": ("pickup",), "both": ("", "pickup")}[settings.scenario]]
+    print(f"\nwrote {', '.join(str(r) for r in reports)} (with metrics.json and figures beside each) "
           f"in {time.perf_counter() - summary['t0']:.1f} s")
     return 0 if summary["ok"] else 1
