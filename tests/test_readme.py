@@ -152,14 +152,12 @@ def unsourced_figures(text: str) -> list[str]:
     return missing
 
 
-GUIDES = [REPO / "README.md", REPO / "docs" / "README.draft.md"]
+GUIDES = [REPO / "README.md"]
 
 
 @pytest.mark.parametrize("path", GUIDES, ids=lambda p: p.name)
 def test_every_figure_in_the_guide_is_made_by_a_command_or_points_to_a_doc(path):
     text = path.read_text()
-    if path.name == "README.md" and len(text.splitlines()) > GUIDE_MAX_LINES:
-        pytest.skip("README.md is still the long notebook form; docs/README.draft.md is the guide it becomes")
     # GIVEN the guide THEN it is short, every figure sits in a block that names the command that
     # makes it or links to the doc that dates it, and every doc it links to exists
     assert len(text.splitlines()) <= GUIDE_MAX_LINES
@@ -181,8 +179,8 @@ def test_the_figure_check_catches_an_unsourced_figure_and_accepts_a_sourced_one(
     assert unsourced_figures("A ratio of 0.70 at the median.\n")
 
 
-def test_the_guide_draft_shows_the_offline_commands_and_the_two_setup_commands_first():
-    text = (REPO / "docs" / "README.draft.md").read_text()
+def test_the_guide_shows_the_offline_commands_and_the_two_setup_commands_first():
+    text = README
     shown = [line.split("  #", 1)[0].strip() for block in re.findall(r"```sh\n(.*?)```", text, flags=re.S)
              for line in block.splitlines() if line.strip()]
     assert [c for c in OFFLINE if c not in shown] == []
