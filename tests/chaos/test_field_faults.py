@@ -167,6 +167,7 @@ async def test_forced_disarm_ends_the_flight_as_external_disarm_within_a_second(
     assert result.exit_code == 1
 
 
+@pytest.mark.soak  # over 20 s; the forced disarm's test covers an external end in the default run
 @pytest.mark.slow
 async def test_spoofed_posctl_heartbeat_is_named_a_mode_change_by_someone_else(tmp_path):
     # GIVEN a real-time flight carrying the box
@@ -184,6 +185,7 @@ async def test_spoofed_posctl_heartbeat_is_named_a_mode_change_by_someone_else(t
     assert not truth["crashed"]
 
 
+@pytest.mark.soak  # over 20 s; the forced disarm's test covers an external end in the default run
 @pytest.mark.slow
 async def test_a_failsafe_seen_without_telemetry_ends_the_flight_at_once(tmp_path):
     # GIVEN a real-time flight carrying the box
@@ -234,6 +236,7 @@ async def test_a_two_second_cut_hands_over_and_reports_the_box_still_attached(tm
     assert not truth["crashed"] and truth["final_alt_m"] > 0.5
 
 
+@pytest.mark.soak  # over 20 s; the short cut's test flies the held setpoint in the default run
 @pytest.mark.slow
 async def test_a_telemetry_gap_keeps_the_held_setpoint_streaming(tmp_path):
     # GIVEN a real-time flight carrying the box

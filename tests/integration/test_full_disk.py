@@ -195,6 +195,7 @@ def _alt(truth: Path) -> float:
     return 0.0
 
 
+@pytest.mark.soak  # over 20 s; the disk filled mid-flight is in the default run
 @pytest.mark.slow
 def test_a_file_size_limit_stops_the_tlog_mid_flight_and_the_flight_completes(tmp_path):
     # GIVEN a companion process that may not grow any file past 300 KB (RLIMIT_FSIZE: the tlog, at

@@ -87,6 +87,7 @@ def test_a_box_predicted_too_heavy_is_refused_before_the_pull(tmp_path):
     assert np.all(truth["linked"] == 0)
 
 
+@pytest.mark.soak  # over 20 s; the lockstep pickup flights cover the path in the default run
 def test_cdob_delivers_in_real_time_judged_from_the_truth(tmp_path):
     # GIVEN a real-time stub (PX4 acks) WHEN cdob flies the pickup (about 30 s of wall time)
     r, truth = _fly(tmp_path, lockstep=False, seed=7)
