@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 __all__ = [
+    "eight_bit",
     "CHANNEL_MEAN",
     "CHANNEL_STD",
     "INPUT_SIZE_PX",
@@ -42,6 +43,26 @@ MIN_SIDE_PX = 8
 
 class ImageError(ValueError):
     """An image cannot be used (missing, empty, not an image, too small or too large)."""
+
+
+def eight_bit(img: np.ndarray) -> np.ndarray:
+    """A decoded image as 8-bit pixels (16-bit shifted down, float in [0, 1] scaled; a single
+    channel squeezed to 2-D); the channels are left as they are.
+
+    Raises
+    ------
+    ImageError
+        A pixel type other than uint8, uint16, float32 or float64.
+    """
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype in (np.float32, np.float64):
+        img = np.clip(np.nan_to_num(img) * 255.0, 0, 255).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise ImageError(f"unsupported pixel type {img.dtype}")
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    return img
 
 
 def decode_image(data: bytes, *, name: str = "image") -> np.ndarray:
@@ -93,14 +114,7 @@ def preprocess(img: np.ndarray, *, input_px: int = INPUT_SIZE_PX) -> np.ndarray:
         raise ImageError(f"image too small ({w}x{h} px; at least {MIN_SIDE_PX} px per side needed)")
     if h * w > MAX_PIXELS:
         raise ImageError(f"image too large ({w}x{h} px; at most {MAX_PIXELS // 1_000_000} Mpx)")
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    elif img.dtype in (np.float32, np.float64):
-        img = np.clip(np.nan_to_num(img) * 255.0, 0, 255).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise ImageError(f"unsupported pixel type {img.dtype}")
-    if img.ndim == 3 and img.shape[2] == 1:
-        img = img[:, :, 0]
+    img = eight_bit(img)
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     elif img.shape[2] == 4:

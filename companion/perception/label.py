@@ -157,15 +157,9 @@ class LabelReading:
 
 def _gray(image: np.ndarray) -> np.ndarray:
     """8-bit gray copy of a decoded OpenCV image (gray, BGR or BGRA; 8/16-bit or float in [0, 1])."""
-    img = image
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    elif img.dtype in (np.float32, np.float64):
-        img = np.clip(np.nan_to_num(img) * 255.0, 0, 255).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise ValueError(f"unsupported pixel type {img.dtype}")
-    if img.ndim == 3 and img.shape[2] == 1:
-        img = img[:, :, 0]
+    from models.image import eight_bit
+
+    img = eight_bit(image)
     if img.ndim == 3:
         code = {3: cv2.COLOR_BGR2GRAY, 4: cv2.COLOR_BGRA2GRAY}.get(img.shape[2])
         if code is None:
