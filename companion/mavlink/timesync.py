@@ -41,7 +41,8 @@ class TimesyncParams:
     Attributes
     ----------
     rate_hz : float
-        TIMESYNC requests per second (0 disables). Default 5.0, range [0, 50], Hz.
+        TIMESYNC requests per second of vehicle time, each sent on the arrival of a position
+        sample (0 disables). Default 5.0, range [0, 50], Hz.
     window : int
         Round trips the estimate is taken over. Default 15, range [1, 1000].
     quantile : float

@@ -70,9 +70,9 @@ def test_conventional_dob_holds_altitude_through_grasp_and_release(seed):
     carry = (rec["t_mission_s"] > 11.0) & (rec["t_mission_s"] < 14.5)
     assert np.isfinite(rec["d_hat_n"][carry]).all(), _why(r)  # lockstep: every sample stepped
     assert np.mean(rec["d_hat_n"][carry]) == pytest.approx(-BOX_KG * 9.81, rel=0.1)
-    # AND the link's round trip, where the 5 Hz wall-clock TIMESYNC requests measured it in this
-    # short lockstep flight, is at most the one period the vehicle flies a setpoint before answering
-    assert m["link_round_trip_s"] is None or 0.0 <= m["link_round_trip_s"] <= 0.011
+    # AND the link's round trip is measured in vehicle time: a lockstep stub waits for the
+    # companion, so at most the one period the vehicle flies a setpoint before answering
+    assert 0.0 <= m["link_round_trip_s"] <= 0.011
 
 
 def test_px4_style_hover_thrust_estimator_flies_the_mission():
@@ -82,7 +82,7 @@ def test_px4_style_hover_thrust_estimator_flies_the_mission():
     assert r.phase == "done" and not r.crashed, _why(r)
     assert r.metrics["peak_err_grasp_m"] > 0.2
     assert np.isfinite(r.metrics["peak_err_release_m"])
-    assert r.metrics["link_round_trip_s"] is None or 0.0 <= r.metrics["link_round_trip_s"] <= 0.011
+    assert 0.0 <= r.metrics["link_round_trip_s"] <= 0.011  # measured in every mode
 
 
 def test_lockstep_flights_repeat_bit_for_bit():
