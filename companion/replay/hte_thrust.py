@@ -25,6 +25,7 @@ import numpy as np
 
 from companion.control.hte import thrust_up_from_body
 from companion.replay.hte_imu import quats_at
+from companion.replay.ulog import _first as _first_instance
 
 __all__ = ["SAME_CYCLE_S", "topic_data", "topic_field", "vertical_thrust"]
 
@@ -32,12 +33,8 @@ __all__ = ["SAME_CYCLE_S", "topic_data", "topic_field", "vertical_thrust"]
 SAME_CYCLE_S = 0.002
 
 
-def topic_data(ulog: object, name: str) -> dict[str, np.ndarray] | None:
-    found = [d for d in ulog.data_list if d.name == name]  # type: ignore[attr-defined]
-    if not found:
-        return None
-    data = min(found, key=lambda d: d.multi_id).data
-    return data if len(data.get("timestamp", ())) else None
+#: Instance 0 of a logged topic (the lowest multi id), or None: the ULog reader's own.
+topic_data = _first_instance
 
 
 def topic_field(topic: dict[str, np.ndarray] | None, key: str) -> np.ndarray:
