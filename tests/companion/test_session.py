@@ -356,9 +356,13 @@ async def test_non_px4_autopilot_is_not_accepted(peer_factory):
     # GIVEN an autopilot announcing ArduPilot (3) WHEN waiting THEN the session does not call it ready
     peer = peer_factory("--autopilot", "3")
     async with Px4Session(_config(peer.port)) as s:
+        # (the peer is heard first: on a loaded machine its process can take seconds to start)
+        deadline = time.monotonic() + 30.0
+        while s.transport.stats.rx_packets == 0 and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        assert s.transport.stats.rx_packets > 0
         with pytest.raises(ConnectTimeout):
             await s.wait_ready(1.5)
-        assert s.transport.stats.rx_packets > 0
 
 
 @pytest.mark.parametrize("drop,attempts_expected", [(0, 1), (2, 3)])

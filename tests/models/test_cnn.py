@@ -80,6 +80,7 @@ def test_huge_image_is_predicted(shipped_cnn: BoxCnn) -> None:
                      interpolation=cv2.INTER_LINEAR)
     ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     assert ok
+    del img  # 192 MB: only the decoded copy is held from here on (the suite's peak memory)
     # WHEN decoded and preprocessed THEN the network still sees the heavy box
     p = predict_proba(shipped_cnn, preprocess(decode_image(buf.tobytes())))
     assert p.shape == (1, 5) and int(p.argmax()) == 4
