@@ -26,6 +26,14 @@ Safety, for every mode:
 * **missed**: a settled lift whose thrust shows less than ``missed_load_fraction`` of the
   expected box's weight (or a load cell reading that little) carried nothing: the drone lands.
 
+The label's check (``set_label``): once the lift has settled and the box hangs from the gripper,
+the load measured then (the thrust's rise, or the load cell) is checked against the parcel label's
+declared mass (:func:`companion.perception.label.label_consistent`), before the missed rule. A
+label that fails it is handled like a wrong prediction: the mission's prediction falls back to
+the CNN's class mass (``set_label``'s ``fallback_mass_kg``; none: ``expected_box_mass_kg``), the
+missed rule judges against that, and a pull plan sees ``label_refused`` and withdraws the
+feed-forward it built for the declared mass (feedback alone from then on). The flight goes on.
+
 Touchdown on set-down (ArduPilot's payload-place rule, made steadier): the reference thrust is
 the mean thrust over the ``touchdown_ref_s`` of settled hover just before the descent (ArduPilot
 takes the lowest thrust over 2 s of the descent itself); once the descent's speed ramp is over,
@@ -50,10 +58,15 @@ from mavkit.config import ConfigError, check_ranges, param
 from companion.control.baseline import Reference
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase, min_jerk
 
-__all__ = ["OUTCOMES", "PickupConfig", "PickupMission", "PullPlan"]
+__all__ = ["LABEL_CHECK_OUTCOMES", "OUTCOMES", "PickupConfig", "PickupMission", "PullPlan"]
 
 #: Flight outcomes of the pickup scenario.
 OUTCOMES = ("delivered", "refused", "snag", "missed", "crashed", "aborted")
+
+#: The label check's outcome per flight (:attr:`PickupMission.label_check_outcome`): no label was
+#: read, the flight ended before the check (refused, snag, aborted), the load agreed with the
+#: label, or it did not (the label refused).
+LABEL_CHECK_OUTCOMES = ("no_label", "not_checked", "consistent", "refused")
 
 
 class PullPlan(Protocol):
@@ -250,12 +263,76 @@ class PickupMission(DeliveryMission):
         self.touchdown_how = ""
         self._lift_s: float | None = None   # a pull plan's lift duration (``plan_lift``)
         self._z_hist: list[tuple[float, float]] = []   # (mission time, measured height) over the approach hold
+        self.label_declared_kg: float | None = None   # the parcel label's declared mass (``set_label``)
+        self._label_fallback_kg: float | None = None
+        self._label_params = None
+        #: The pull's verdict on the label (``companion.perception.label.LabelCheck``; None until checked).
+        self.label_check = None
 
     # ------------------------------------------------------------------ inputs
     def set_prediction(self, box_mass_kg: float) -> None:
         """The box's predicted mass (from the photograph), kg: the refusal rule uses it."""
         if math.isfinite(box_mass_kg) and box_mass_kg >= 0.0:
             self.predicted_box_mass_kg = float(box_mass_kg)
+
+    def set_label(self, declared_mass_kg: float, *, fallback_mass_kg: float | None = None,
+                  params=None) -> None:
+        """The parcel label's declared mass, checked against the load once the box hangs (module docstring).
+
+        Parameters
+        ----------
+        declared_mass_kg : float
+            The mass the label read off the photo declares, kg (> 0, finite).
+        fallback_mass_kg : float, optional
+            The prediction the mission falls back to if the label fails the check (the CNN's class
+            mass, kg, >= 0). Default None: no prediction (``expected_box_mass_kg``).
+        params : companion.perception.label.LabelCheckParams, optional
+            The check's tolerances. Default: ``LabelCheckParams()`` (0.05 kg or 10 %).
+
+        Raises
+        ------
+        ValueError
+            A declared mass that is not positive and finite, or a fallback mass that is negative
+            or not finite.
+        """
+        declared = float(declared_mass_kg)
+        if not (math.isfinite(declared) and declared > 0.0):
+            raise ValueError(f"declared_mass_kg must be a positive number, got {declared_mass_kg!r}")
+        if fallback_mass_kg is not None and not (math.isfinite(float(fallback_mass_kg)) and fallback_mass_kg >= 0.0):
+            raise ValueError(f"fallback_mass_kg must be finite and >= 0, got {fallback_mass_kg!r}")
+        self.label_declared_kg = declared
+        self._label_fallback_kg = None if fallback_mass_kg is None else float(fallback_mass_kg)
+        self._label_params = params
+
+    @property
+    def label_refused(self) -> bool:
+        """True once the pull's check found the load inconsistent with the label."""
+        return self.label_check is not None and not self.label_check.consistent
+
+    @property
+    def label_check_outcome(self) -> str:
+        """One of :data:`LABEL_CHECK_OUTCOMES`."""
+        if self.label_declared_kg is None:
+            return "no_label"
+        if self.label_check is None:
+            return "not_checked"
+        return "consistent" if self.label_check.consistent else "refused"
+
+    def _check_label(self, load_kg: float, t_vehicle_s: float) -> None:
+        """The label's check on the load measured with the box hanging (module docstring)."""
+        from companion.perception.label import LabelCheckParams, label_consistent
+
+        if self.label_declared_kg is None or self.label_check is not None or not math.isfinite(load_kg):
+            return
+        p = self._label_params if self._label_params is not None else LabelCheckParams()
+        self.label_check = label_consistent(self.label_declared_kg, load_kg * p.gravity_m_s2, p)
+        if self.label_check.consistent:
+            return
+        self.predicted_box_mass_kg = self._label_fallback_kg
+        self.events.append((t_vehicle_s, f"label refused: carrying {self.label_check.measured_mass_kg:.2f} kg, "
+                                         f"the label declares {self.label_declared_kg:.3f} kg "
+                                         f"(tolerance {self.label_check.tolerance_kg:.2f} kg); expecting "
+                                         f"{self.expected_mass_kg:.2f} kg, no feed-forward for the declared mass"))
 
     def observe_load_cell(self, tension_kg: float) -> None:
         """The load cell's latest reading (WINCH_STATUS tension), kg."""
@@ -510,6 +587,7 @@ class PickupMission(DeliveryMission):
         if held:
             self.times["held"] = self._settled_since
         load = self._load_kg(t, p.settle_s)
+        self._check_label(load, t_vehicle_s)
         if math.isfinite(load) and load < p.missed_load_fraction * self.expected_mass_kg:
             self.outcome = "missed"
             self._enter(Phase.HOVER_AFTER, t, t_vehicle_s,

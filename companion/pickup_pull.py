@@ -48,6 +48,9 @@ The monitor (fed each step's :class:`~companion.control.pipeline.ControlOutput` 
   (``open_time_s``: learnt across flights with :class:`OpenTimeLearner`) or as soon as the
   measured vertical acceleration (or speed) shows the load gone, whichever comes first.
 * **set-down**: the plan switches off when the descent starts (``d_f`` is 0 by then).
+* **a label refused**: once the mission's check of the parcel label against the measured load
+  fails (``mission.label_refused``), the feed-forward built for the declared mass fades out over
+  ``fade_s`` and the plan stays off (feedback alone), whatever the phase.
 """
 
 from __future__ import annotations
@@ -92,7 +95,8 @@ class PullParams:
         On a lighter detection in the pull, the prediction is held at its level this long before. Default 0.1,
         range [0, 2], s.
     fade_s : float
-        Fade of the feed-forward after a detection outside the pull. Default 0.2, range (0, 5], s.
+        Fade of the feed-forward after a detection outside the pull, or after the mission refused
+        the parcel's label. Default 0.2, range (0, 5], s.
     release_acc_m_s2 : float
         The load is gone after a release once the measured vertical acceleration exceeds this. Default 3.0,
         range (0, 50], m/s^2.
@@ -264,6 +268,7 @@ class PredictedPull:
         self._contact_n: float | None = None   # the support's push on the vehicle when the pull started, N
         self._gate_s: float | None = None       # a strap: when its load was felt
         self._up_count = 0                      # consecutive samples showing the load gone after a release
+        self._withdrawn_s: float | None = None  # the mission refused the label: fade out from here
         p = self.params
         #: Whether the feed-forward acts in this flight (else the plan only plans the lift).
         self.active = source == "measured" or (self.mass_kg >= p.min_mass_kg
@@ -381,6 +386,9 @@ class PredictedPull:
             self._plan_lift(mission)
         if self._off or not self.active:
             return 0.0
+        if self._withdrawn_s is None and self.source == "predicted" and getattr(mission, "label_refused", False):
+            self._withdrawn_s = self._t
+            self.events.append((self._t, "label refused by the pull's check: feed-forward withdrawn, feedback alone"))
         if phase is Phase.PLACE and self.source == "predicted":
             self._off = True   # a set-down: d_f is 0 by now (the DOB carries the box)
             return 0.0
@@ -402,6 +410,12 @@ class PredictedPull:
             d_f += beta * (self._d_hat_base_n + y - self._d_hat_n)   # the DOB's running estimate replaced by the hover one
         if self._fade_from_s is not None:
             d_f *= max(0.0, 1.0 - (self._t - self._fade_from_s) / self.params.fade_s)
+        if self._withdrawn_s is not None:
+            left = 1.0 - (self._t - self._withdrawn_s) / self.params.fade_s
+            if left <= 0.0:
+                self._off = True
+                return 0.0
+            d_f *= left
         return float(d_f)
 
     def _plan_lift(self, mission) -> None:
@@ -418,6 +432,7 @@ class PredictedPull:
 
     def summary(self) -> dict:
         """What the plan did (for metrics.json)."""
-        return {"predicted_box_mass_kg": self.mass_kg, "source": self.source, "active": self.active, "lift_duration_s": self.lift_duration_s,
+        return {"predicted_box_mass_kg": self.mass_kg, "source": self.source, "active": self.active,
+                "withdrawn": self._withdrawn_s is not None, "lift_duration_s": self.lift_duration_s,
                 "open_time_s": self.open_times.open_time_s, "events": [f"{t:.2f} s: {e}" for t, e in self.events],
                 "params": asdict(self.params)}

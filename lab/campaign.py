@@ -309,7 +309,9 @@ class _Perception:
                "fallback": decision.fallback, "weight_source": decision.weight_source,
                "planned_mass_kg": float(decision.mass_kg), "label": label is not None, "label_read": reading is not None,
                "declared_mass_kg": None if label is None else float(label.declared_mass_kg), "mislabelled": wrong,
-               "label_conflict": decision.label_conflict}
+               "label_conflict": decision.label_conflict,
+               "label_read_mass_kg": None if reading is None else float(reading.declared_mass_kg),
+               "cnn_mass_kg": float(pred.mass_kg), "cnn_fallback": bool(pred.fallback)}
         plans: dict[str, Any] = {}
         for mode in self.image_modes:
             key = (int(round(decision.mass_kg * 1000)), *_plan_key(mode))

@@ -29,7 +29,7 @@ from companion.pickup_metrics import PICKUP_WINDOW_S, pickup_flight_metrics
 from companion.report import FlightRecord, thrust_noise_pct
 from lab.world import CLASS_MASS_STEP_KG, WorldError, _check_value, _draw
 
-__all__ = ["PICKUP_SCHEMA", "PICKUP_MISSION", "fly_pickup", "is_pickup_world", "load_pickup_world",
+__all__ = ["PICKUP_SCHEMA", "PICKUP_MISSION", "fly_pickup", "is_pickup_world", "label_check_record", "load_pickup_world",
            "sample_pickup_world", "stub_params_for_pickup"]
 
 #: The in-process pickup's mission timing: 1.5 s of settling and 2 s of hover (the thrust-noise
@@ -159,7 +159,8 @@ def stub_params_for_pickup(world: dict[str, Any], *, empty: bool = False):
 
 def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig | None = None,
                mission: MissionConfig = PICKUP_MISSION, feedforward: Any = None, gripper_ack: str = "px4",
-               predicted_box_mass_kg: float | None = None, max_time_s: float = 45.0) -> tuple[dict, FlightRecord, dict]:
+               predicted_box_mass_kg: float | None = None, label_declared_kg: float | None = None,
+               label_fallback_kg: float | None = None, max_time_s: float = 45.0) -> tuple[dict, FlightRecord, dict]:
     """Fly one pickup in-process (module docstring).
 
     Parameters
@@ -179,6 +180,13 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
         When the final ack of a gripper command arrives (PX4: ``pd_gripper_to_s`` later).
     predicted_box_mass_kg : float, optional
         The companion's prediction of the box's mass (its refusal and missed-grasp rules use it).
+    label_declared_kg : float, optional
+        The mass the parcel's label declares (read off the photo), kg: the mission checks it against
+        the load once the box hangs (:meth:`companion.pickup.PickupMission.set_label`). Default None:
+        no label read.
+    label_fallback_kg : float, optional
+        The prediction the mission falls back to when the label fails its check (the CNN's class
+        mass), kg. Default None: no prediction.
     max_time_s : float
         Mission time after which the flight stops (outcome ``aborted`` if not done).
 
@@ -186,7 +194,7 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     -------
     (metrics, record, truth)
         The companion-side metrics (:func:`companion.pickup_metrics.pickup_flight_metrics` plus
-        ``outcome``, ``mission_outcome``, ``crashed``, ``thrust_noise_pct``; ``outcome`` is the
+        ``outcome``, ``mission_outcome``, ``crashed``, ``thrust_noise_pct``, ``label_check``; ``outcome`` is the
         mission's call except that a delivery with nothing in the jaws (truth) is ``missed``), the record (``z_m`` and ``e_z_m`` from the
         TRUE height) and the truth (``lift_off_mission_s``, ``box_touchdown_speed_m_s``, ...).
     """
@@ -213,6 +221,8 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     m.t0_vehicle_s, m.start_enu_m = 0.0, target
     if predicted_box_mass_kg is not None:
         m.set_prediction(predicted_box_mass_kg)
+    if label_declared_kg is not None:
+        m.set_label(label_declared_kg, fallback_mass_kg=label_fallback_kg)
     m._go(Phase.HOVER, 0.0)
     ack_delay = stub_params.pd_gripper_to_s if gripper_ack == "px4" else 0.0
     pending: list[tuple[float, Action]] = []
@@ -299,11 +309,24 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     metrics.update(outcome=outcome, mission_outcome=mission_outcome, crashed=bool(crashed), reason=m.reason,
                    touchdown_detected=m.touchdown_how, lift_duration_s=m.lift_duration_s,
                    thrust_noise_pct=thrust_noise_pct(rec["t_mission_s"], rec["thrust_norm"], m.grasp_at_s),
-                   min_z_m=float(np.min(rec["z_m"])) if len(rec) else math.nan)
+                   min_z_m=float(np.min(rec["z_m"])) if len(rec) else math.nan,
+                   label_check=label_check_record(m))
     truth = {"lift_off_mission_s": tr.lift_off_s, "box_touchdown_speed_m_s": tr.touchdown_speed_m_s,
              "box_touchdown_surface_m": tr.touchdown_surface_m, "box_final_height_m": -tr.box_pos_d_m,
              "snag_broken": tr.snag_broken, "jaws_took_box": tr.grasped}
     return metrics, rec, truth
+
+
+def label_check_record(mission: PickupMission) -> dict | None:
+    """The label check of a flown mission as a JSON-ready dict (None without a label): ``outcome``
+    (:data:`companion.pickup.LABEL_CHECK_OUTCOMES`), ``declared_mass_kg``, and once checked
+    ``measured_mass_kg``, ``error_kg`` and ``tolerance_kg``."""
+    if mission.label_declared_kg is None:
+        return None
+    c = mission.label_check
+    return {"outcome": mission.label_check_outcome, "declared_mass_kg": mission.label_declared_kg,
+            "measured_mass_kg": None if c is None else c.measured_mass_kg,
+            "error_kg": None if c is None else c.error_kg, "tolerance_kg": None if c is None else c.tolerance_kg}
 
 
 class _LabLoadCell:

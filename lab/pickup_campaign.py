@@ -30,7 +30,8 @@ from companion.pickup import OUTCOMES
 from companion.pickup_pull import PredictedPull, PullParams
 from lab.pickup import box_induced_peak_m, fly_pickup, load_pickup_world, sample_pickup_world, stub_params_for_pickup
 
-__all__ = ["paired_pickup", "run_pickup_campaign", "summarise_pickup", "wilson_interval"]
+__all__ = ["LABEL_CATEGORIES", "label_check_summary", "label_error_classes", "paired_pickup", "run_pickup_campaign",
+           "summarise_pickup", "wilson_interval"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -42,7 +43,8 @@ PAIRED_KEYS = ("total_peak_pickup_m", "total_peak_place_m", "box_induced_peak_m"
 #: Flight keys copied into campaign.json.
 FLIGHT_KEYS = ("scenario", "outcome", "mission_outcome", "lift_speed_m_s", "pickup_duration_s", "total_peak_pickup_m",
                "total_peak_place_m", "saturated_s", "saturated_place_s", "thrust_noise_pct", "crashed", "min_z_m",
-               "reason", "touchdown_detected", "grab_mission_s", "lift_mission_s", "release_mission_s")
+               "reason", "touchdown_detected", "grab_mission_s", "lift_mission_s", "release_mission_s",
+               "label_check")
 
 
 def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -76,11 +78,16 @@ def _loop(mode: str) -> str:
 
 
 def fly_pickup_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plans: dict,
-                      lift_speeds: tuple[float, ...], predicted_box_mass_kg: float | None = None) -> dict:
+                      lift_speeds: tuple[float, ...], predicted_box_mass_kg: float | None = None,
+                      label_declared_kg: float | None = None, label_fallback_kg: float | None = None) -> dict:
     """Every mode at every lift speed in one world, and each feedback loop's empty-gripper run (a task).
 
-    ``predicted_box_mass_kg`` (the photo's class) is given to every mode's mission: its refusal and
-    missed-grasp rules use it (the photo is taken whatever the mode; only the image modes fly a plan).
+    ``predicted_box_mass_kg`` (the mass flown: the label's declared mass or the CNN class's, per
+    :func:`companion.perception.label.decide_weight`) is given to every mode's mission: its refusal
+    and missed-grasp rules use it (the photo is taken whatever the mode; only the image modes fly a
+    plan). ``label_declared_kg`` (a label read off the photo) is checked by every mode's mission
+    against the load once the box hangs; ``label_fallback_kg`` (the CNN's class mass, None when
+    the CNN was unsure) is what a refused label falls back to (:meth:`companion.pickup.PickupMission.set_label`).
     """
     from companion.control.pipeline import config_for_mode
     from companion.pickup import PickupConfig
@@ -116,7 +123,9 @@ def fly_pickup_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...
                     ff = robust_feedforward(ff, cfg, kernels=shipped.kernels)
             metrics, rec, truth = fly_pickup(cfg, box_params, seed, pickup=pickup, feedforward=ff,
                                              gripper_ack=world["gripper_ack"],
-                                             predicted_box_mass_kg=predicted_box_mass_kg)
+                                             predicted_box_mass_kg=predicted_box_mass_kg,
+                                             label_declared_kg=label_declared_kg,
+                                             label_fallback_kg=label_fallback_kg)
             f = {"mode": mode, "sample": sample, "seed": seed, "world": world, "feedforward": ff is not None,
                  **{k: metrics.get(k) for k in FLIGHT_KEYS}, **truth}
             f["box_induced_peak_m"] = box_induced_peak_m(rec, nobox[_loop(mode)], metrics,
@@ -208,6 +217,74 @@ def paired_pickup(flights: list[dict], base: str = "cdob") -> dict:
     return out
 
 
+#: The label check's truth categories (:func:`label_error_classes`): a true label, one class off,
+#: more than one class off.
+LABEL_CATEGORIES = ("true", "one_class_off", "more_than_one_class_off")
+
+
+def label_error_classes(declared_kg: float, true_kg: float, class_step_kg: float = 0.1) -> int:
+    """How many weight classes a declared mass is off the true one (0: the true label), from the truth."""
+    return int(round(abs(float(declared_kg) - float(true_kg)) / class_step_kg))
+
+
+def _label_category(f: dict) -> str | None:
+    """The truth category of a flight whose label was read (None: no label read)."""
+    check = f.get("label_check")
+    if not check:
+        return None
+    off = label_error_classes(check["declared_mass_kg"], f["world"]["box_mass_kg"])
+    return LABEL_CATEGORIES[min(off, 2)]
+
+
+def _rate(k: int, n: int) -> dict:
+    lo, hi = wilson_interval(k, n)
+    return {"k": k, "n": n, "rate": k / n if n else None, "ci95": [lo, hi]}
+
+
+def label_check_summary(flights: list[dict], base: str = "cdob") -> dict:
+    """Per mode and lift speed, the pull's label check judged from the truth (empty without labels).
+
+    Per truth category of :data:`LABEL_CATEGORIES` (flights whose label was read): ``refused`` (a
+    wrong label caught; a true label falsely refused) of the flights the check ran in, and of all
+    of them (``refused_of_all``: a flight that ended before the check counts as not caught), the
+    ``not_checked`` count, outcome counts and crashes; and, for the mislabelled boxes (one class
+    off or more), the total pickup peak (median, p90) against ``base``'s in the same worlds.
+    """
+    out: dict[str, dict] = {}
+    runs: dict[tuple[str, float], dict[int, dict]] = {}
+    for f in flights:
+        runs.setdefault((f["mode"], f["lift_speed_m_s"]), {})[f["sample"]] = f
+    for (mode, speed), by_sample in sorted(runs.items()):
+        fs = [f for f in by_sample.values() if _label_category(f) is not None]
+        if not fs:
+            continue
+        row: dict = {"mode": mode, "lift_speed_m_s": speed, "labels_read": len(fs)}
+        for cat in LABEL_CATEGORIES:
+            cf = [f for f in fs if _label_category(f) == cat]
+            checked = [f for f in cf if f["label_check"]["outcome"] in ("consistent", "refused")]
+            refused = sum(1 for f in checked if f["label_check"]["outcome"] == "refused")
+            row[cat] = {"n": len(cf), "checked": len(checked), "not_checked": len(cf) - len(checked),
+                        "refused": _rate(refused, len(checked)), "refused_of_all": _rate(refused, len(cf)),
+                        "crashed": sum(1 for f in cf if f["outcome"] == "crashed"),
+                        "outcomes": {o: sum(1 for f in cf if f["outcome"] == o) for o in OUTCOMES}}
+        ref = runs.get((base, speed), {})
+        wrong = [f for f in fs if _label_category(f) != "true"]
+        pairs = np.asarray([(f["total_peak_pickup_m"], ref[f["sample"]]["total_peak_pickup_m"]) for f in wrong
+                            if f["sample"] in ref and f.get("total_peak_pickup_m") is not None
+                            and ref[f["sample"]].get("total_peak_pickup_m") is not None
+                            and math.isfinite(f["total_peak_pickup_m"])
+                            and math.isfinite(ref[f["sample"]]["total_peak_pickup_m"])], dtype=float).reshape(-1, 2)
+        row["mislabelled_total_peak_pickup_m"] = {
+            "n": int(len(pairs)), "base": base,
+            "median": float(np.median(pairs[:, 0])) if len(pairs) else None,
+            "p90": float(np.percentile(pairs[:, 0], 90)) if len(pairs) else None,
+            "base_median": float(np.median(pairs[:, 1])) if len(pairs) else None,
+            "base_p90": float(np.percentile(pairs[:, 1], 90)) if len(pairs) else None,
+            "ratio_median": float(np.median(pairs[:, 0] / np.maximum(pairs[:, 1], PAIRED_FLOOR_M))) if len(pairs) else None}
+        out[f"{mode}@{speed:g}"] = row
+    return out
+
+
 def pareto_rows(summary: dict) -> list[dict]:
     """The ``pareto`` table: per mode and lift speed, the total pickup peak against the pickup time."""
     rows = []
@@ -222,8 +299,23 @@ def pareto_rows(summary: dict) -> list[dict]:
 
 def run_pickup_campaign(*, out_dir: Path, world_path: Path, n: int, seed: int, modes: tuple[str, ...],
                         lift_speeds: tuple[float, ...] = (0.5,), workers: int | None = None, weights: Path | None = None,
-                        figures: bool = True, plan_cache: bool = True, plan_cache_dir: Path | None = None) -> dict:
-    """Run a pickup campaign (module docstring); returns the campaign.json document."""
+                        figures: bool = True, plan_cache: bool = True, plan_cache_dir: Path | None = None,
+                        label_fraction: float = 0.0, mislabel_fraction: float = 0.0) -> dict:
+    """Run a pickup campaign (module docstring); returns the campaign.json document.
+
+    ``label_fraction`` (range [0, 1], default 0: no labels) of the boxes carry a printed label
+    declaring their true mass, ``mislabel_fraction`` (range [0, 1], default 0) of those another
+    class's (:func:`lab.campaign.parcel_label`); the photo shows it, the mass flown is decided by
+    :func:`companion.perception.label.decide_weight`, and a label read is checked by the mission
+    in the pull (``label_check`` per flight; ``label_checks`` in the document).
+
+    Raises
+    ------
+    ValueError
+        A lift speed outside (0, 3] m/s, a fraction outside [0, 1], an unknown mode.
+    lab.world.WorldError
+        An unreadable or invalid world file.
+    """
     from lab.campaign import CampaignSettings, _clean, _Perception, flight_seed
     from lab.engines import make_engine
     from lab.pickup_report import write_pickup_report
@@ -237,14 +329,24 @@ def run_pickup_campaign(*, out_dir: Path, world_path: Path, n: int, seed: int, m
     # are made for the image modes only
     checked = tuple(m for m in modes if m not in PICKUP_ONLY_MODES) or ("cdob",)  # checked as the paper's modes
     perception = _Perception(CampaignSettings(out_dir=out_dir, n=n, seed=seed, modes=checked, weights=weights,
-                                              plan_cache=plan_cache, plan_cache_dir=plan_cache_dir))
+                                              plan_cache=plan_cache, plan_cache_dir=plan_cache_dir,
+                                              label_fraction=label_fraction, mislabel_fraction=mislabel_fraction))
     args, perceived = [], {}
     for i in range(n):
         w = sample_pickup_world(dist, seed, i)
-        ws = dataclasses.replace(sample_world({}, 0, 0), box_class=w["box_class"])
+        # the label declares the pickup world's true mass (or, mislabelled, another class's)
+        ws = dataclasses.replace(sample_world({}, 0, 0), box_class=w["box_class"], box_mass_kg=w["box_mass_kg"])
         perceived[i], plans = perception.perceive(seed, i, ws)
-        mass = None if perceived[i]["fallback"] else CLASS_MASS_STEP_KG * perceived[i]["predicted_class"]
-        args.append((i, w, flight_seed(seed, i), modes, plans, tuple(lift_speeds), mass))
+        pr = perceived[i]
+        if pr["fallback"]:
+            mass = None
+        elif pr["weight_source"] == "label":
+            mass = pr["planned_mass_kg"]
+        else:
+            mass = CLASS_MASS_STEP_KG * pr["predicted_class"]
+        fallback_kg = None if pr["cnn_fallback"] else CLASS_MASS_STEP_KG * pr["predicted_class"]
+        args.append((i, w, flight_seed(seed, i), modes, plans, tuple(lift_speeds), mass, pr["label_read_mass_kg"],
+                     fallback_kg))
     engine = make_engine("local", workers)
     flights = []
     try:
@@ -257,9 +359,10 @@ def run_pickup_campaign(*, out_dir: Path, world_path: Path, n: int, seed: int, m
     flights.sort(key=lambda f: (f["sample"], f["mode"], f["lift_speed_m_s"]))
     summary = summarise_pickup(flights)
     doc = {"scenario": "pickup", "settings": {"world": str(world_path), "n": n, "seed": seed, "modes": list(modes),
-                                              "lift_speeds_m_s": list(lift_speeds)},
+                                              "lift_speeds_m_s": list(lift_speeds), "label_fraction": label_fraction,
+                                              "mislabel_fraction": mislabel_fraction},
            "wall_s": time.perf_counter() - t0, "summary": summary, "paired": paired_pickup(flights),
-           "pareto": pareto_rows(summary),
+           "pareto": pareto_rows(summary), "label_checks": label_check_summary(flights),
            "flights": [{k: v for k, v in f.items() if k != "signals"} for f in flights]}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "campaign.json").write_text(json.dumps(_clean(doc), indent=1))

@@ -142,7 +142,8 @@ def _run_pickup(args: argparse.Namespace, world_path: Path) -> int:
     doc = run_pickup_campaign(out_dir=args.out, world_path=world_path, n=args.n, seed=args.seed, modes=modes,
                               lift_speeds=speeds, workers=args.workers, weights=args.weights,
                               figures=not args.no_figures, plan_cache=not args.no_plan_cache,
-                              plan_cache_dir=args.plan_cache)
+                              plan_cache_dir=args.plan_cache, label_fraction=args.label_fraction,
+                              mislabel_fraction=args.mislabel_fraction)
     for key, s in doc["summary"].items():
         o = s["outcomes"]
         tp, bi = s["total_peak_pickup_m"], s["box_induced_peak_m"]
@@ -151,5 +152,12 @@ def _run_pickup(args: argparse.Namespace, world_path: Path) -> int:
               f"total pickup peak median={1000 * (tp['median'] or 0):.1f} mm p90={1000 * (tp['p90'] or 0):.1f} mm "
               f"box-induced median={1000 * (bi['median'] or 0):.1f} mm "
               f"pickup time median={s['pickup_duration_s']['median'] or float('nan'):.2f} s")
+    for key, row in doc.get("label_checks", {}).items():
+        cells = []
+        for cat in ("more_than_one_class_off", "one_class_off", "true"):
+            r = row[cat]["refused"]
+            cells.append(f"{cat}: refused {r['k']}/{r['n']} (not checked {row[cat]['not_checked']}, "
+                         f"crashed {row[cat]['crashed']})")
+        print(f"{key:14s} labels read={row['labels_read']} " + "; ".join(cells))
     print(f"wrote {args.out / 'campaign.json'} and {args.out / 'report.md'}")
     return 0
