@@ -228,10 +228,13 @@ def label_error_classes(declared_kg: float, true_kg: float, class_step_kg: float
 
 
 def _label_category(f: dict) -> str | None:
-    """The truth category of a flight whose label was read (None: no label read)."""
+    """The truth category of a flight whose label was read (None: no label read; ``jaws_empty``: the
+    jaws closed on nothing, so no box's weight could agree with any label)."""
     check = f.get("label_check")
     if not check:
         return None
+    if f.get("jaws_took_box") is False:
+        return "jaws_empty"
     off = label_error_classes(check["declared_mass_kg"], f["world"]["box_mass_kg"])
     return LABEL_CATEGORIES[min(off, 2)]
 
@@ -244,7 +247,8 @@ def _rate(k: int, n: int) -> dict:
 def label_check_summary(flights: list[dict], base: str = "cdob") -> dict:
     """Per mode and lift speed, the pull's label check judged from the truth (empty without labels).
 
-    Per truth category of :data:`LABEL_CATEGORIES` (flights whose label was read): ``refused`` (a
+    Per truth category of :data:`LABEL_CATEGORIES` (flights whose label was read and whose jaws took
+    the box; ``jaws_empty``: the missed grasps, counted apart, with their refusals): ``refused`` (a
     wrong label caught; a true label falsely refused) of the flights the check ran in, and of all
     of them (``refused_of_all``: a flight that ended before the check counts as not caught), the
     ``not_checked`` count, outcome counts and crashes; and, for the mislabelled boxes (one class
@@ -258,7 +262,10 @@ def label_check_summary(flights: list[dict], base: str = "cdob") -> dict:
         fs = [f for f in by_sample.values() if _label_category(f) is not None]
         if not fs:
             continue
-        row: dict = {"mode": mode, "lift_speed_m_s": speed, "labels_read": len(fs)}
+        empty = [f for f in fs if _label_category(f) == "jaws_empty"]
+        row: dict = {"mode": mode, "lift_speed_m_s": speed, "labels_read": len(fs),
+                     "jaws_empty": {"n": len(empty), "refused": sum(1 for f in empty
+                                                                    if f["label_check"]["outcome"] == "refused")}}
         for cat in LABEL_CATEGORIES:
             cf = [f for f in fs if _label_category(f) == cat]
             checked = [f for f in cf if f["label_check"]["outcome"] in ("consistent", "refused")]
@@ -268,7 +275,7 @@ def label_check_summary(flights: list[dict], base: str = "cdob") -> dict:
                         "crashed": sum(1 for f in cf if f["outcome"] == "crashed"),
                         "outcomes": {o: sum(1 for f in cf if f["outcome"] == o) for o in OUTCOMES}}
         ref = runs.get((base, speed), {})
-        wrong = [f for f in fs if _label_category(f) != "true"]
+        wrong = [f for f in fs if _label_category(f) in LABEL_CATEGORIES[1:]]
         pairs = np.asarray([(f["total_peak_pickup_m"], ref[f["sample"]]["total_peak_pickup_m"]) for f in wrong
                             if f["sample"] in ref and f.get("total_peak_pickup_m") is not None
                             and ref[f["sample"]].get("total_peak_pickup_m") is not None

@@ -158,6 +158,6 @@ def _run_pickup(args: argparse.Namespace, world_path: Path) -> int:
             r = row[cat]["refused"]
             cells.append(f"{cat}: refused {r['k']}/{r['n']} (not checked {row[cat]['not_checked']}, "
                          f"crashed {row[cat]['crashed']})")
-        print(f"{key:14s} labels read={row['labels_read']} " + "; ".join(cells))
+        print(f"{key:14s} labels read={row['labels_read']} (missed grasps {row['jaws_empty']['n']}) " + "; ".join(cells))
     print(f"wrote {args.out / 'campaign.json'} and {args.out / 'report.md'}")
     return 0

@@ -14,19 +14,23 @@ code, a misread) is not a label: :func:`parse_payload` returns None.
 
 Reading (:func:`read_label`)
 ----------------------------
-OpenCV's ``cv2.QRCodeDetector`` (error-corrected, so a decoded payload is the printed one) on,
-in order, until a payload parses:
+A QR decoder (error-corrected, so a decoded payload is the printed one) on, in order, until a
+payload parses:
 
 1. crops around the largest bright, roughly square blobs (the label is white paper; its dark
    modules closed into it), enlarged ``upscale`` times with cubic interpolation: at 320 x 240
-   a label's modules are 2-3 pixels, below what the detector finds unaided;
-2. the gray photo as it is (a label the blob search missed);
-3. optionally (``clahe``) the crops after a contrast stretch, for labels in low light or glare.
+   a label's modules are 2-3 pixels, below what a detector finds unaided;
+2. the gray photo (enlarged ``upscale`` times for zxing-cpp; as it is for OpenCV, whose detector
+   takes about ten times longer on the enlarged photo): a label the blob search missed;
+3. (``sharpen``, zxing-cpp only) the first crop, enlarged, after an unsharp mask: blurred labels;
+4. optionally (``clahe``) the crops after a contrast stretch, for labels in low light or glare.
 
-Measured on 100 labelled photos at the default nuisance (each try alone): the first crop at 3x
-read 50 %, at 2x 35 %, the photo 26 %, the photo at 2x 39 %, the crop after CLAHE 40 %; all ten
-tries together 56 %. The default (first crop at 3x, then the photo) read 51 %, in about two
-detector calls.
+The decoder (``decoder``): zxing-cpp (``zxingcpp.read_barcodes``, QR only) when installed, else
+OpenCV's ``cv2.QRCodeDetector``. Measured on 150 tuning photos per level (seeds 804-809, each
+try alone and cumulated, CPU time per labelled photo): at the default nuisance zxing-cpp read 62 %
+of the labels off the first crop (OpenCV 44-51 %), 63 % adding the photo, 71 % adding the
+sharpened crop, in 2-4 ms (OpenCV's two tries: 18-22 ms); OpenCV after all of zxing-cpp's tries
+read none more. At the strongest nuisance 26 % / 29 % / 29 % (OpenCV about 15 %).
 
 Nothing is guessed: no payload, no reading (None), and the caller falls back to the CNN.
 
@@ -119,14 +123,24 @@ class LabelReaderConfig:
         Smallest blob tried, as a fraction of the photo's area (0..1).
     clahe : bool, default False
         Also try each crop after a CLAHE contrast stretch (one more detector call per crop).
+    sharpen : bool, default True
+        With zxing-cpp, also try the first crop, enlarged, after an unsharp mask (amount 2, Gaussian
+        sigma 3 pixels of the enlarged crop): one more decoder call, about 1 ms.
+    decoder : {"auto", "zxing", "opencv"}, default "auto"
+        The QR decoder: ``zxing`` (zxing-cpp, the ``zxingcpp`` module), ``opencv``
+        (``cv2.QRCodeDetector``), or ``auto``: zxing-cpp when it is installed, else OpenCV.
     """
 
     upscale: float = 3.0
     max_candidates: int = 1
     min_blob_fraction: float = 0.002
     clahe: bool = False
+    sharpen: bool = True
+    decoder: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got {self.decoder!r}")
         if not 1.0 <= self.upscale <= 6.0:
             raise ValueError(f"upscale must be in [1, 6], got {self.upscale}")
         if not 0 <= self.max_candidates <= 8:
@@ -146,7 +160,7 @@ class LabelReading:
     parcel_id : int
     declared_mass_kg : float
     attempt : str
-        Which try found it: ``photo``, ``crop`` or ``crop+clahe``.
+        Which try found it: ``crop``, ``photo``, ``crop+sharpen`` or ``crop+clahe``.
     """
 
     text: str
@@ -191,21 +205,55 @@ def _label_crops(gray: np.ndarray, config: LabelReaderConfig) -> list[np.ndarray
     return crops
 
 
-def _decode(detector: Any, gray: np.ndarray) -> str:
+#: The QR decoders :class:`LabelReaderConfig` can name.
+DECODERS = ("auto", "zxing", "opencv")
+
+
+def _opencv_texts(detector: Any, gray: np.ndarray) -> list[str]:
     try:
         text, _points, _ = detector.detectAndDecode(gray)
     except cv2.error:  # degenerate geometry inside the detector: no code here
-        return ""
-    return text or ""
+        return []
+    return [text] if text else []
 
 
-_DETECTOR: list[Any] = []
+def _zxing_texts(zxingcpp: Any, gray: np.ndarray) -> list[str]:
+    try:
+        found = zxingcpp.read_barcodes(np.ascontiguousarray(gray), formats=zxingcpp.BarcodeFormat.QRCode)
+    except (ValueError, RuntimeError):  # an image the decoder cannot take: no code here
+        return []
+    return [r.text for r in found if r.text]
 
 
-def _detector() -> Any:
-    if not _DETECTOR:
-        _DETECTOR.append(cv2.QRCodeDetector())
-    return _DETECTOR[0]
+_DECODER: dict[str, Any] = {}
+
+
+def _decoder(name: str) -> tuple[str, Any]:
+    """``(kind, decoder)`` of a :data:`DECODERS` name: ``("zxing", module)`` or ``("opencv", detector)``.
+
+    Raises
+    ------
+    ValueError
+        ``zxing`` asked for but zxing-cpp is not installed.
+    """
+    if name in ("auto", "zxing") and "zxing" not in _DECODER:
+        try:
+            import zxingcpp
+        except ImportError:
+            if name == "zxing":
+                raise ValueError("the zxing decoder needs zxing-cpp (pip install zxing-cpp)") from None
+        else:
+            _DECODER["zxing"] = zxingcpp
+    if name in ("auto", "zxing") and "zxing" in _DECODER:
+        return "zxing", _DECODER["zxing"]
+    if "opencv" not in _DECODER:
+        _DECODER["opencv"] = cv2.QRCodeDetector()
+    return "opencv", _DECODER["opencv"]
+
+
+def _unsharp(gray: np.ndarray, amount: float = 2.0, sigma_px: float = 3.0) -> np.ndarray:
+    """``gray + amount (gray - blur(gray))``, clipped to 8 bits (an unsharp mask)."""
+    return cv2.addWeighted(gray, 1.0 + amount, cv2.GaussianBlur(gray, (0, 0), sigma_px), -amount, 0.0)
 
 
 def read_label(image: np.ndarray, config: LabelReaderConfig | None = None) -> LabelReading | None:
@@ -235,18 +283,26 @@ def read_label(image: np.ndarray, config: LabelReaderConfig | None = None) -> La
     gray = _gray(image)
     if min(gray.shape) < 8:
         return None
-    det = _detector()
-    crops = [cv2.resize(crop, None, fx=config.upscale, fy=config.upscale, interpolation=cv2.INTER_CUBIC)
-             for crop in (_label_crops(gray, config) if config.max_candidates else [])]
-    tries: list[tuple[str, np.ndarray]] = [("crop", c) for c in crops] + [("photo", gray)]
+    kind, dec = _decoder(config.decoder)
+    texts = (lambda img: _zxing_texts(dec, img)) if kind == "zxing" else (lambda img: _opencv_texts(dec, img))
+
+    def enlarged(img: np.ndarray) -> np.ndarray:
+        return cv2.resize(img, None, fx=config.upscale, fy=config.upscale, interpolation=cv2.INTER_CUBIC)
+
+    crops = [enlarged(crop) for crop in (_label_crops(gray, config) if config.max_candidates else [])]
+    # lazily: each try is made only if the ones before it found nothing
+    tries: list[tuple[str, Any]] = [("crop", lambda c=c: c) for c in crops]
+    tries.append(("photo", (lambda: enlarged(gray)) if kind == "zxing" and config.upscale > 1.0 else (lambda: gray)))
+    if kind == "zxing" and config.sharpen and crops:
+        tries.append(("crop+sharpen", lambda: _unsharp(crops[0])))
     if config.clahe:
         clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(4, 4))
-        tries += [("crop+clahe", clahe.apply(c)) for c in crops]
-    for name, img in tries:
-        text = _decode(det, img)
-        parsed = parse_payload(text) if text else None
-        if parsed is not None:
-            return LabelReading(text=text, parcel_id=parsed[0], declared_mass_kg=parsed[1], attempt=name)
+        tries += [("crop+clahe", lambda c=c: clahe.apply(c)) for c in crops]
+    for name, make in tries:
+        for text in texts(make()):
+            parsed = parse_payload(text)
+            if parsed is not None:
+                return LabelReading(text=text, parcel_id=parsed[0], declared_mass_kg=parsed[1], attempt=name)
     return None
 
 

@@ -108,3 +108,62 @@ def test_a_lift_held_at_the_thrust_limit_is_a_snag_and_releases():
     assert m.times["release"] - m.times["pull"] == pytest.approx(0.3, abs=3 * DT)
     assert not math.isnan(m.times["climb"])
     assert any("snag: thrust" in text for _, text in m.events)
+
+
+# ----------------------------------------------------------------------------- the label's check
+def _carrying(box_kg: float):
+    """Thrust of a 1.2 kg vehicle hovering at 0.5 that carries ``box_kg`` from the lift on."""
+    return lambda t, phase: 0.5 * (1.0 + box_kg / 1.2) if phase in (Phase.LIFT, Phase.CARRY) else 0.5
+
+
+@pytest.mark.parametrize("declared_kg, outcome", [(0.48, "consistent"), (0.45, "consistent"), (0.2, "refused"),
+                                                  (0.8, "refused")])
+def test_the_label_is_checked_against_the_load_once_the_box_hangs(declared_kg, outcome):
+    # GIVEN a 0.48 kg box the thrust shows once lifted, its label declaring declared_kg
+    run = Run(thrust=_carrying(0.48))
+    run.m.set_prediction(declared_kg)
+    run.m.set_label(declared_kg, fallback_mass_kg=0.5)
+    assert run.m.label_check_outcome == "not_checked"
+    # WHEN the lift has settled
+    run.until(lambda r: r.m.phase is Phase.CARRY)
+    # THEN the check agrees with a label within max(0.05 kg, 10 %), refuses one more than a class off
+    assert run.m.label_check_outcome == outcome
+    assert run.m.label_check.measured_mass_kg == pytest.approx(0.48, abs=0.01)
+    assert run.m.label_refused is (outcome == "refused")
+    # AND a refused label leaves the prediction to the fallback (the CNN's class), the flight goes on
+    assert run.m.expected_mass_kg == pytest.approx(0.5 if outcome == "refused" else declared_kg)
+
+
+def test_a_label_declaring_a_heavy_box_is_refused_rather_than_calling_a_light_box_missed():
+    # GIVEN a 0.1 kg box whose label declares 0.5 kg; the CNN said class 1 (0.1 kg)
+    run = Run(thrust=_carrying(0.1))
+    run.m.set_prediction(0.5)
+    run.m.set_label(0.5, fallback_mass_kg=0.1)
+    run.until(lambda r: r.m.finished)
+    # THEN the label is refused and the missed rule judges against the CNN's 0.1 kg, not the label's
+    # 0.5 kg (0.1 < 0.3 x 0.5 would have called the box in the jaws missed): delivered
+    assert run.m.label_check_outcome == "refused"
+    assert run.m.final_outcome(crashed=False) == "delivered"
+    # AND without the label the same flight is called missed (the rule trusts the prediction)
+    ref = Run(thrust=_carrying(0.1))
+    ref.m.set_prediction(0.5)
+    ref.until(lambda r: r.m.finished)
+    assert ref.m.final_outcome(crashed=False) == "missed" and ref.m.label_check_outcome == "no_label"
+
+
+def test_a_flight_refused_at_the_grab_never_checks_its_label():
+    # GIVEN a label declaring a box too heavy for the margin
+    run = Run()
+    run.m.set_prediction(1.3)
+    run.m.set_label(1.3)
+    run.until(lambda r: r.m.finished)
+    # THEN refused before the grab; the label was never checked
+    assert run.m.final_outcome(crashed=False) == "refused" and run.m.label_check_outcome == "not_checked"
+
+
+@pytest.mark.parametrize("declared, fallback, match", [(0.0, None, "declared_mass_kg"), (math.nan, None, "declared"),
+                                                        (0.3, -0.1, "fallback_mass_kg"),
+                                                        (0.3, math.inf, "fallback_mass_kg")])
+def test_set_label_refuses_bad_masses(declared, fallback, match):
+    with pytest.raises(ValueError, match=match):
+        PickupMission(MissionConfig(), PickupConfig()).set_label(declared, fallback_mass_kg=fallback)

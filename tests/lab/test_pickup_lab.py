@@ -100,3 +100,95 @@ def test_the_paired_table_compares_totals_and_box_induced_world_by_world():
     assert "cdob@0.5" not in paired_pickup(flights)
     # AND without cdob flown there is nothing to pair
     assert paired_pickup([f for f in flights if f["mode"] == "idob"]) == {}
+
+
+# ----------------------------------------------------------------------------- the label's check in flight
+def _idob_flight(world: dict, declared_kg: float | None, seed: int = 3):
+    """idob's pull made for ``declared_kg`` (the label read), the label checked by the mission (CNN: 0.5 kg)."""
+    from companion.pickup_pull import PredictedPull, PullParams
+
+    cfg = config_for_mode("cdob")
+    mass = 0.5 if declared_kg is None else declared_kg
+    ff = PredictedPull(mass, cfg, PullParams(link=world["link"]))
+    m, rec, truth = fly_pickup(cfg, stub_params_for_pickup(world), seed, pickup=PickupConfig(grab_hold="measured"),
+                               feedforward=ff, predicted_box_mass_kg=mass, label_declared_kg=declared_kg,
+                               label_fallback_kg=0.5)
+    return m, ff, truth
+
+
+@pytest.mark.parametrize("box_class, declared_kg", [(5, 0.2), (5, 0.3), (2, 0.5)])
+def test_a_mislabelled_box_is_caught_by_the_pull_and_flown_safely(box_class, declared_kg):
+    # GIVEN a box on a stiff jaw whose label is off by more than one class (lighter or heavier), and
+    # idob's pull made for the label's declared mass
+    world = sample_pickup_world({"payload": {"box_class": box_class}}, 0, 0)
+    m, ff, truth = _idob_flight(world, declared_kg)
+    # THEN the check refused the label against the load measured with the box hanging
+    check = m["label_check"]
+    assert check["outcome"] == "refused"
+    assert check["measured_mass_kg"] == pytest.approx(world["box_mass_kg"], abs=0.05)
+    # AND the feed-forward made for the declared mass was withdrawn (or never acted: a box predicted
+    # under the plan's threshold), and the box was delivered without a crash (the stub's truth)
+    assert ff.summary()["withdrawn"] or not ff.active
+    assert not m["crashed"] and m["outcome"] == "delivered"
+    assert truth["jaws_took_box"] and truth["box_final_height_m"] == pytest.approx(0.7, abs=0.01)
+
+
+def test_a_true_label_passes_the_check_and_changes_nothing_in_the_flight():
+    # GIVEN the default 0.5 kg box WHEN idob flies it with a true label, and with no label at all
+    world = sample_pickup_world({}, 0, 0)
+    with_label, ff, _ = _idob_flight(world, world["box_mass_kg"])
+    without, _, _ = _idob_flight(world, None)
+    # THEN the label agrees with the load, the feed-forward is kept, and the flight is the same one
+    assert with_label["label_check"]["outcome"] == "consistent" and not ff.summary()["withdrawn"]
+    assert without["label_check"] is None
+    assert with_label["total_peak_pickup_m"] == without["total_peak_pickup_m"]
+    assert with_label["outcome"] == without["outcome"] == "delivered"
+
+
+def test_a_labelled_pickup_campaign_records_the_check_per_flight_judged_from_the_truth(tmp_path):
+    from lab.pickup_campaign import label_error_classes, run_pickup_campaign
+
+    # GIVEN four worlds whose boxes are all labelled, every label wrong (seed 11: four labels read,
+    # one of them on a missed grasp) WHEN cdob and idob fly them
+    doc = run_pickup_campaign(out_dir=tmp_path, world_path=shipped_world_path("pickup"), n=4, seed=11,
+                              modes=("cdob", "idob"), workers=1, figures=False, label_fraction=1.0,
+                              mislabel_fraction=1.0)
+    flights = json.loads((tmp_path / "campaign.json").read_text())["flights"]
+    assert doc["settings"]["label_fraction"] == 1.0
+    # THEN each flight with a label read checked that label (the one read off the photo), none crashed
+    for f in flights:
+        read = f["perception"]["label_read_mass_kg"]
+        assert (f["label_check"] is None) == (read is None)
+        if read is not None:
+            assert f["label_check"]["declared_mass_kg"] == read
+        assert f["outcome"] != "crashed"
+    # AND every wrong label more than one class off on a box the jaws took was refused
+    far = [f for f in flights if f["label_check"] and f["jaws_took_box"]
+           and label_error_classes(f["label_check"]["declared_mass_kg"], f["world"]["box_mass_kg"]) > 1]
+    assert far and all(f["label_check"]["outcome"] == "refused" for f in far)
+    # AND the summary counts the flights by their truth: the missed grasps apart from the labels
+    for key, row in doc["label_checks"].items():
+        mode = key.split("@")[0]
+        mine = [f for f in flights if f["mode"] == mode and f["label_check"]]
+        assert row["labels_read"] == len(mine)
+        assert row["jaws_empty"]["n"] == sum(1 for f in mine if not f["jaws_took_box"])
+        assert row["more_than_one_class_off"]["n"] == len([f for f in far if f["mode"] == mode])
+        assert row["more_than_one_class_off"]["refused"]["rate"] == 1.0
+        assert row["true"]["n"] == 0
+
+
+def test_label_check_summary_rates_carry_wilson_intervals():
+    from lab.pickup_campaign import label_check_summary
+
+    # GIVEN 20 flights of one mode: 10 labels two classes off (9 refused), 10 true labels (1 refused)
+    def f(sample, declared, outcome):
+        return {"mode": "idob", "sample": sample, "lift_speed_m_s": 0.5, "outcome": "delivered", "jaws_took_box": True,
+                "world": {"box_mass_kg": 0.3}, "total_peak_pickup_m": 0.02,
+                "label_check": {"outcome": outcome, "declared_mass_kg": declared}}
+    flights = [f(i, 0.5, "refused" if i < 9 else "consistent") for i in range(10)]
+    flights += [f(10 + i, 0.3, "refused" if i == 0 else "consistent") for i in range(10)]
+    row = label_check_summary(flights)["idob@0.5"]
+    # THEN 9/10 caught with the 95 % Wilson interval, 1/10 true labels refused
+    far = row["more_than_one_class_off"]["refused"]
+    assert (far["k"], far["n"]) == (9, 10) and far["ci95"][0] == pytest.approx(0.596, abs=1e-3)
+    assert row["true"]["refused"]["k"] == 1 and row["one_class_off"]["n"] == 0
