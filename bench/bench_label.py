@@ -183,7 +183,7 @@ def run(quick: bool, n_accuracy: int | None = None, weights: Path | None = None,
         out_json: Path = RESULTS / "label_accuracy.json") -> list[Row]:
     """Measure and return the rows (``quick``: fewer photos; ``weights``: a checkpoint directory
     other than the shipped one), writing the detail to ``out_json``."""
-    from companion.perception.label import read_label
+    from companion.perception.label import LabelReaderConfig, read_label
     from companion.perception.weight import WeightReader
 
     cv2.setNumThreads(1)
@@ -191,11 +191,15 @@ def run(quick: bool, n_accuracy: int | None = None, weights: Path | None = None,
     photos = list(_photos(10 if quick else 40, SPEED_SEED, "default"))
     jpegs = [cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1] for *_, img in photos]
     reader.predict_frames([photos[0][-1]])  # warm-up
-    t_label, t_full, cpu_full = [], [], []
+    t_label, t_full, cpu_full, t_opencv = [], [], [], []
+    opencv = LabelReaderConfig(decoder="opencv")
     for (*_, img), jpeg in zip(photos, jpegs):
         t0 = time.perf_counter()
         read_label(img)
         t_label.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        read_label(img, opencv)
+        t_opencv.append(time.perf_counter() - t0)
         t0, c0 = time.perf_counter(), time.process_time()
         reader.predict_frames([cv2.imdecode(jpeg, cv2.IMREAD_UNCHANGED)])
         t_full.append(time.perf_counter() - t0)
@@ -203,6 +207,8 @@ def run(quick: bool, n_accuracy: int | None = None, weights: Path | None = None,
     ms_label, ms_full = statistics.median(t_label) * 1e3, statistics.median(t_full) * 1e3
     torch_free = _torch_free()
     rows = [Row(NAME, "read the label, 320x240 photo (median)", ms_label, "ms"),
+            Row(NAME, "read the label with OpenCV's decoder instead (median)", statistics.median(t_opencv) * 1e3,
+                "ms"),
             Row(NAME, "predict with label reading: decode, label, CNN, d_out (median)", ms_full, "ms", "<= 20",
                 ms_full <= 20.0),
             Row(NAME, "p90 of the same", float(np.percentile(t_full, 90) * 1e3), "ms"),
@@ -254,7 +260,8 @@ def run(quick: bool, n_accuracy: int | None = None, weights: Path | None = None,
     out_json.parent.mkdir(parents=True, exist_ok=True)
     out_json.write_text(json.dumps(
         {"photos_per_level": n, "weights": str(weights or "shipped"),
-         "speed_ms": {"label_median": ms_label, "predict_median": ms_full,
+         "speed_ms": {"label_median": ms_label, "label_opencv_median": statistics.median(t_opencv) * 1e3,
+                      "predict_median": ms_full,
                                     "predict_cpu_median": statistics.median(cpu_full) * 1e3}, "torch_free": torch_free, "levels": detail, "pull_check": pull}, indent=1))
     return rows
 

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.perception.label import (LabelCheckParams, LabelReading, WeightDecisionParams, decide_weight,
-                                        format_payload, label_consistent, parse_payload, read_label)
+from companion.perception.label import (LabelCheckParams, LabelReaderConfig, LabelReading, WeightDecisionParams,
+                                        decide_weight, format_payload, label_consistent, parse_payload, read_label)
 from models.training.box_label import BoxLabel, qr_modules
 from models.training.boxes import render_box
 
@@ -141,6 +141,23 @@ def test_label_on_a_tiny_photo_reads_nothing_and_does_not_fail(tmp_path, size) -
     # THEN its modules are under a pixel: no reading, no exception
     assert read_label(img) is None
     assert read_label(np.zeros((5, 5), np.uint8)) is None
+
+
+@pytest.mark.parametrize("decoder", ["zxing", "opencv", "auto"])
+def test_each_decoder_reads_the_label_from_a_real_file_and_misreads_nothing(tmp_path, decoder: str) -> None:
+    # GIVEN a labelled photo (a real JPEG file) and an unlabelled one
+    img = _round_trip(tmp_path / "box.jpg", render_box(3, 96_001, nuisance="none", label=LABEL))
+    bare = _round_trip(tmp_path / "bare.jpg", render_box(3, 96_001, nuisance="none"))
+    config = LabelReaderConfig(decoder=decoder)
+    # WHEN read with either QR decoder THEN the printed payload, and nothing off the bare box
+    r = read_label(img, config)
+    assert r is not None and r.text == LABEL.payload and r.attempt in ("crop", "photo", "crop+sharpen")
+    assert read_label(bare, config) is None
+
+
+def test_an_unknown_decoder_is_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="decoder must be one of auto, zxing, opencv"):
+        LabelReaderConfig(decoder="zbar")
 
 
 def test_not_an_image_array_is_a_clear_error() -> None:
