@@ -192,3 +192,20 @@ def test_label_check_summary_rates_carry_wilson_intervals():
     far = row["more_than_one_class_off"]["refused"]
     assert (far["k"], far["n"]) == (9, 10) and far["ci95"][0] == pytest.approx(0.596, abs=1e-3)
     assert row["true"]["refused"]["k"] == 1 and row["one_class_off"]["n"] == 0
+
+
+@pytest.mark.soak
+def test_mislabelled_boxes_are_caught_in_at_least_95_percent_of_checked_pulls(tmp_path):
+    from lab.pickup_campaign import run_pickup_campaign
+
+    # GIVEN 60 pickup worlds, every box labelled and every label wrong (seed 13) WHEN idob flies them
+    doc = run_pickup_campaign(out_dir=tmp_path, world_path=shipped_world_path("pickup"), n=60, seed=13,
+                              modes=("idob",), workers=1, figures=False, label_fraction=1.0, mislabel_fraction=1.0)
+    row = doc["label_checks"]["idob@0.5"]
+    far = row["more_than_one_class_off"]
+    # THEN (the requirement) labels more than one class off are caught in >= 95 % of the pulls that
+    # reached the check, and no flight crashed
+    assert far["checked"] >= 10
+    assert far["refused"]["rate"] >= 0.95
+    assert all(row[cat]["crashed"] == 0 for cat in ("true", "one_class_off", "more_than_one_class_off"))
+    assert doc["summary"]["idob@0.5"]["outcomes"]["crashed"]["k"] == 0
