@@ -399,6 +399,9 @@ class _Flight:
             mass = getattr(self.feedforward, "mass_kg", None) if self.pickup else None
             if mass is not None:  # the pull plan's prediction: the mission's refusal and missed-grasp rules use it
                 m.set_prediction(mass)
+                declared = getattr(self.feedforward, "label_declared_kg", None)
+                if declared is not None:  # the label read: checked against the load once the box hangs
+                    m.set_label(declared, fallback_mass_kg=getattr(self.feedforward, "label_fallback_kg", None))
         elif waited >= self.opt.plan_timeout_s:
             self.plan_wait_wall_s = waited
             task.cancel()
@@ -670,6 +673,7 @@ def _result(flight: _Flight, session: Px4Session, options: FlightOptions) -> Fli
             settle_s=options.pickup.settle_s))
         metrics["outcome"] = m.final_outcome(crashed)
         metrics["touchdown_detected"] = m.touchdown_how
+        metrics["label_check"] = m.label_check_record()
     else:
         metrics = flight_metrics(rec, mode=options.mode, crashed=crashed, grasp_time_s=m.grasp_at_s,
                                  release_time_s=m.release_at_s, takeoff_duration_s=mc.takeoff_duration_s,

@@ -190,6 +190,7 @@ def plan_from_frames(frames: list[np.ndarray], *, source: str, predictor: Any, p
         "forced_class": force_class,
         "mass_kg": float(pred.mass_kg),
         "confidence": float(pred.confidence),
+        "cnn_fallback": bool(pred.confidence < threshold),
         "probabilities": [float(p) for p in pred.probabilities],
         "prediction_ms": float(pred.latency_ms),
         "disturbance": disturbance,
@@ -603,8 +604,13 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
             # the pickup scenario: the predicted weight taken over in the pull (companion.pickup_pull)
             from companion.pickup_pull import PredictedPull, PullParams
 
-            pull = PredictedPull(float(result.summary["flown_mass_kg"]), options.pipeline,
-                                 PullParams(link=options.pickup.gripper_link))
+            sm = result.summary
+            from_label = sm.get("weight_source") == "label"
+            pull = PredictedPull(float(sm["flown_mass_kg"]), options.pipeline,
+                                 PullParams(link=options.pickup.gripper_link),
+                                 label_declared_kg=sm.get("declared_mass_kg") if from_label else None,
+                                 label_fallback_kg=sm.get("mass_kg") if from_label and not sm.get("cnn_fallback")
+                                 else None)
             state["pull"] = pull
             return pull
         if result.feedforward is None or scheduled:

@@ -318,6 +318,17 @@ class PickupMission(DeliveryMission):
             return "not_checked"
         return "consistent" if self.label_check.consistent else "refused"
 
+    def label_check_record(self) -> dict | None:
+        """The label check as a JSON-ready dict (None without a label): ``outcome`` (one of
+        :data:`LABEL_CHECK_OUTCOMES`), ``declared_mass_kg`` (kg), and once checked
+        ``measured_mass_kg``, ``error_kg`` (measured - declared) and ``tolerance_kg`` (kg; else None)."""
+        if self.label_declared_kg is None:
+            return None
+        c = self.label_check
+        return {"outcome": self.label_check_outcome, "declared_mass_kg": self.label_declared_kg,
+                "measured_mass_kg": None if c is None else c.measured_mass_kg,
+                "error_kg": None if c is None else c.error_kg, "tolerance_kg": None if c is None else c.tolerance_kg}
+
     def _check_label(self, load_kg: float, t_vehicle_s: float) -> None:
         """The label's check on the load measured with the box hanging (module docstring)."""
         from companion.perception.label import LabelCheckParams, label_consistent

@@ -228,10 +228,17 @@ class PredictedPull:
     source : {"predicted", "measured"}
         ``measured``: the same feed-forward structure on a load cell's tension (``observe_load_kg``)
         instead of the prediction (the ``cdob-loadcell`` baseline: no ramp, no lift plan, no monitor).
+    label_declared_kg : float, optional
+        The parcel label's declared mass when the prediction came from it (kg, > 0): the flight
+        gives it to the mission's label check (``PickupMission.set_label``). Default None: no label.
+    label_fallback_kg : float, optional
+        The CNN's class mass, what the mission falls back to if the label is refused (kg, >= 0).
+        Default None: no prediction then.
     """
 
     def __init__(self, predicted_box_mass_kg: float, pipeline_config, params: PullParams | None = None, *,
-                 open_times: OpenTimeLearner | None = None, source: str = "predicted") -> None:
+                 open_times: OpenTimeLearner | None = None, source: str = "predicted",
+                 label_declared_kg: float | None = None, label_fallback_kg: float | None = None) -> None:
         from companion.control.dob import ConventionalDob
 
         if source not in ("predicted", "measured"):
@@ -239,6 +246,8 @@ class PredictedPull:
         if not (math.isfinite(predicted_box_mass_kg) and predicted_box_mass_kg >= 0.0):
             raise ValueError(f"predicted_box_mass_kg must be finite and >= 0, got {predicted_box_mass_kg}")
         self.mass_kg = float(predicted_box_mass_kg)
+        self.label_declared_kg = None if label_declared_kg is None else float(label_declared_kg)
+        self.label_fallback_kg = None if label_fallback_kg is None else float(label_fallback_kg)
         self.params = params or PullParams()
         self.source = source
         self.open_times = open_times or OpenTimeLearner(default_s=self.params.open_time_s)

@@ -29,7 +29,7 @@ from companion.pickup_metrics import PICKUP_WINDOW_S, pickup_flight_metrics
 from companion.report import FlightRecord, thrust_noise_pct
 from lab.world import CLASS_MASS_STEP_KG, WorldError, _check_value, _draw
 
-__all__ = ["PICKUP_SCHEMA", "PICKUP_MISSION", "fly_pickup", "is_pickup_world", "label_check_record", "load_pickup_world",
+__all__ = ["PICKUP_SCHEMA", "PICKUP_MISSION", "fly_pickup", "is_pickup_world", "load_pickup_world",
            "sample_pickup_world", "stub_params_for_pickup"]
 
 #: The in-process pickup's mission timing: 1.5 s of settling and 2 s of hover (the thrust-noise
@@ -310,23 +310,11 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
                    touchdown_detected=m.touchdown_how, lift_duration_s=m.lift_duration_s,
                    thrust_noise_pct=thrust_noise_pct(rec["t_mission_s"], rec["thrust_norm"], m.grasp_at_s),
                    min_z_m=float(np.min(rec["z_m"])) if len(rec) else math.nan,
-                   label_check=label_check_record(m))
+                   label_check=m.label_check_record())
     truth = {"lift_off_mission_s": tr.lift_off_s, "box_touchdown_speed_m_s": tr.touchdown_speed_m_s,
              "box_touchdown_surface_m": tr.touchdown_surface_m, "box_final_height_m": -tr.box_pos_d_m,
              "snag_broken": tr.snag_broken, "jaws_took_box": tr.grasped}
     return metrics, rec, truth
-
-
-def label_check_record(mission: PickupMission) -> dict | None:
-    """The label check of a flown mission as a JSON-ready dict (None without a label): ``outcome``
-    (:data:`companion.pickup.LABEL_CHECK_OUTCOMES`), ``declared_mass_kg``, and once checked
-    ``measured_mass_kg``, ``error_kg`` and ``tolerance_kg``."""
-    if mission.label_declared_kg is None:
-        return None
-    c = mission.label_check
-    return {"outcome": mission.label_check_outcome, "declared_mass_kg": mission.label_declared_kg,
-            "measured_mass_kg": None if c is None else c.measured_mass_kg,
-            "error_kg": None if c is None else c.error_kg, "tolerance_kg": None if c is None else c.tolerance_kg}
 
 
 class _LabLoadCell:

@@ -21,11 +21,11 @@ BOX_KG = 0.5
 CLOSE_S = 0.5  # the stub's default jaw closing time after the grab command
 
 
-def _fly(tmp_path, dob: str, seed: int = 4):
+def _fly(tmp_path, dob: str, seed: int = 4, label=None, photo_seed: int = 77, nuisance: str = "default"):
     from models.training.boxes import render_box
 
     photo = tmp_path / "box.png"
-    assert cv2.imwrite(str(photo), render_box(5, seed=77))
+    assert cv2.imwrite(str(photo), render_box(5, seed=photo_seed, label=label, nuisance=nuisance))
     world = tmp_path / "world.toml"
     # without sensor noise: the contact's wind-up (a per-flight spread of the noise) does not blur the pull
     world.write_text(f"scenario = \"pickup\"\n[payload]\nmass_kg = {BOX_KG}\n[pickup]\nclose_time_s = {CLOSE_S}\n"
@@ -74,3 +74,23 @@ def test_idob_takes_the_predicted_weight_over_in_the_pull_and_delivers(tmp_path)
     # (the support carries under 30 % of it), while cdob's shelf still carries most of it
     assert _support_at_lift_start_n(m_idob, truth_idob) < 0.3 * weight_n
     assert _support_at_lift_start_n(m_cdob, truth_cdob) > 0.7 * weight_n
+
+
+def test_a_label_the_pull_refuses_withdraws_the_feed_forward_and_the_box_is_delivered(tmp_path):
+    from models.training.box_label import BoxLabel
+
+    # GIVEN the 0.5 kg box whose printed label declares 0.4 kg (the photo reads it; the CNN names
+    # class 5, within one class: the label is flown) WHEN idob flies the pickup over MAVLink
+    m, truth = _fly(tmp_path, "idob", label=BoxLabel(4242, 0.4), photo_seed=78, nuisance="none")
+    # THEN the pull plan was made for the label's 0.4 kg, and the mission refused the label against
+    # the load it measured with the box hanging (0.5 kg, more than 0.05 kg off)
+    assert m["image_dob"]["weight_source"] == "label"
+    assert m["image_dob"]["pull"]["predicted_box_mass_kg"] == pytest.approx(0.4)
+    check = m["label_check"]
+    assert check["outcome"] == "refused" and check["declared_mass_kg"] == pytest.approx(0.4)
+    assert check["measured_mass_kg"] == pytest.approx(BOX_KG, abs=0.05)
+    # AND the feed-forward was withdrawn, and the box was delivered onto the drop shelf, no crash (truth)
+    assert m["image_dob"]["pull"]["withdrawn"]
+    assert m["outcome"] == "delivered", m.get("reason")
+    assert not np.any(truth["crashed"])
+    assert -truth["box_pos_d_m"][-1] == pytest.approx(0.7, abs=0.005)
