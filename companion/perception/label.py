@@ -117,6 +117,9 @@ class LabelReaderConfig:
     ----------
     upscale : float, default 3.0
         Enlargement of a candidate crop before decoding (1..6).
+    max_enlarged_px : int, default 2048
+        Longest side of an enlarged crop or photo, pixels (>= 64): a large photo is enlarged less
+        (never shrunk), so that a 7000 x 7000 photo's reading does not hold a gigabyte.
     max_candidates : int, default 1
         Bright blobs tried as label crops, largest first (0..8; 0: the whole photo only).
     min_blob_fraction : float, default 0.002
@@ -132,6 +135,7 @@ class LabelReaderConfig:
     """
 
     upscale: float = 3.0
+    max_enlarged_px: int = 2048
     max_candidates: int = 1
     min_blob_fraction: float = 0.002
     clahe: bool = False
@@ -143,6 +147,8 @@ class LabelReaderConfig:
             raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got {self.decoder!r}")
         if not 1.0 <= self.upscale <= 6.0:
             raise ValueError(f"upscale must be in [1, 6], got {self.upscale}")
+        if not (isinstance(self.max_enlarged_px, int) and self.max_enlarged_px >= 64):
+            raise ValueError(f"max_enlarged_px must be an integer >= 64, got {self.max_enlarged_px!r}")
         if not 0 <= self.max_candidates <= 8:
             raise ValueError(f"max_candidates must be in 0..8, got {self.max_candidates}")
         if not 0.0 <= self.min_blob_fraction <= 1.0:
@@ -287,7 +293,10 @@ def read_label(image: np.ndarray, config: LabelReaderConfig | None = None) -> La
     texts = (lambda img: _zxing_texts(dec, img)) if kind == "zxing" else (lambda img: _opencv_texts(dec, img))
 
     def enlarged(img: np.ndarray) -> np.ndarray:
-        return cv2.resize(img, None, fx=config.upscale, fy=config.upscale, interpolation=cv2.INTER_CUBIC)
+        factor = min(config.upscale, config.max_enlarged_px / max(img.shape[:2]))
+        if factor <= 1.0:
+            return img
+        return cv2.resize(img, None, fx=factor, fy=factor, interpolation=cv2.INTER_CUBIC)
 
     crops = [enlarged(crop) for crop in (_label_crops(gray, config) if config.max_candidates else [])]
     # lazily: each try is made only if the ones before it found nothing

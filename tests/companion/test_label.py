@@ -245,3 +245,28 @@ def test_label_check_refuses_bad_numbers(declared, load, match) -> None:
         label_consistent(declared, load)
     with pytest.raises(ValueError, match="tolerance_fraction"):
         LabelCheckParams(tolerance_fraction=2.0)
+
+
+def test_a_large_photo_is_read_without_enlarging_it_past_the_bound(tmp_path) -> None:
+    # GIVEN a 4800 x 3600 photo of a labelled box (a rendered photo scaled up 15 times), from a
+    # file, read as a whole photo (the path a photo takes when its label crop does not decode)
+    import tracemalloc
+
+    small = render_box(3, 7, nuisance="none", label=LABEL)
+    img = _round_trip(tmp_path / "big.png", cv2.resize(small, None, fx=15, fy=15, interpolation=cv2.INTER_CUBIC))
+    # WHEN its label is read
+    tracemalloc.start()
+    try:
+        reading = read_label(img, LabelReaderConfig(max_candidates=0))
+        _, peak_b = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    # THEN the label is read, and the reading held no enlarged copy of the photo: the gray photo
+    # is 17 MB, enlarged 3 times 156 MB
+    assert reading is not None and reading.declared_mass_kg == pytest.approx(0.512)
+    assert peak_b < 60e6
+
+
+def test_max_enlarged_px_is_checked() -> None:
+    with pytest.raises(ValueError, match="max_enlarged_px"):
+        LabelReaderConfig(max_enlarged_px=10)
