@@ -73,10 +73,12 @@ def test_decode_rejects_empty_and_non_images() -> None:
 
 
 def test_huge_image_is_predicted(shipped_cnn: BoxCnn) -> None:
-    # GIVEN an 8000 x 8000 photo (a rendered box scaled up), encoded and decoded as PNG
+    # GIVEN a 6000 x 6000 photo (36 Mpx, a rendered box scaled up), encoded and decoded as PNG
+    # (decoding takes about 4 bytes a pixel at its peak; `companion predict` on a 49 Mpx file,
+    # in its own process, is tests/companion/test_predict_cli.py's)
     from models.training.boxes import render_box
 
-    img = cv2.resize(render_box(5, 77, nuisance="none", size_px=(640, 480)), (8000, 8000),
+    img = cv2.resize(render_box(5, 77, nuisance="none", size_px=(640, 480)), (6000, 6000),
                      interpolation=cv2.INTER_LINEAR)
     ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     assert ok
