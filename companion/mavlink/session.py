@@ -136,7 +136,6 @@ class Px4Session(VehicleCommands):
         self._timesync = RoundTripEstimator(self.config.timesync)
         self._clock = StreamClock(self.config.max_time_lead_s, self.config.max_time_lag_s,
                                   self.config.time_resync_samples)
-        self._timesync_due_s = -math.inf  # vehicle time of the next TIMESYNC request
 
     # ================================================================== lifecycle
     async def start(self) -> None:
@@ -157,6 +156,8 @@ class Px4Session(VehicleCommands):
             tlog_path=cfg.tlog_path or None, signing_key=cfg.signing_key, signing_link_id=cfg.signing_link_id)
         self._commands = CommandChannel(cfg, self._transport, self._stats)
         self._tasks.append(self._loop.create_task(self._heartbeat_loop(), name="px4-session-heartbeat"))
+        if cfg.timesync.rate_hz > 0:
+            self._tasks.append(self._loop.create_task(self._timesync_loop(), name="px4-session-timesync"))
 
     async def wait_ready(self, timeout_s: float | None = None) -> VehicleState:
         """Wait for the autopilot's first HEARTBEAT.
@@ -446,7 +447,6 @@ class Px4Session(VehicleCommands):
                                  st.attitude, st.q_ned_frd, st.q_time_boot_ms, now)
         st.last_position = sample
         self._stats.telemetry_samples += 1
-        self._request_timesync(msg.time_boot_ms / 1000.0, now)
         self._telemetry.publish(sample)
         self._stats.telemetry_queue_overflows = self._telemetry.overflows
 
@@ -530,20 +530,16 @@ class Px4Session(VehicleCommands):
                                                       0, 0, _ML.MAV_STATE_ACTIVE))
             await asyncio.sleep(period)
 
-    def _request_timesync(self, sample_s: float, now: float) -> None:
-        """Send a TIMESYNC request every ``1 / rate_hz`` of vehicle time, on the arrival of the
-        sample it measures from, before anything answers it (vehicle time, so a lockstep flight
-        that runs many times faster than real time is measured as often as a real one)."""
-        rate = self.config.timesync.rate_hz
-        if rate <= 0.0:
-            return
-        period = 1.0 / rate
-        if sample_s < self._timesync_due_s and sample_s >= self._timesync_due_s - 2.0 * period:
-            return  # not due yet (a clock that went back, a reboot, is due at once)
-        self._timesync_due_s = sample_s + period
-        ts1 = self._timesync.request(now, sample_s)
-        if ts1 is not None:
-            self._transport.send(self._transport.mav.timesync_encode(0, ts1))
+    async def _timesync_loop(self) -> None:
+        """TIMESYNC requests paced by vehicle time, sent on a wall-clock poll measured from the
+        stream's newest sample (never on a sample's arrival: :mod:`companion.mavlink.timesync`)."""
+        period = 1.0 / self.config.timesync.poll_hz
+        mav = self._transport.mav
+        while True:
+            ts1 = self._timesync.poll(self._loop.time(), self._clock.newest_s)
+            if ts1 is not None:
+                self._transport.send(mav.timesync_encode(0, ts1))
+            await asyncio.sleep(period)
 
     def send_attitude_target(self, time_boot_ms: int, q_ned_frd: tuple[float, float, float, float],
                              thrust_norm: float) -> bool:

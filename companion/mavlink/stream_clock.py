@@ -82,6 +82,12 @@ class StreamClock:
         self._cand: tuple[float, float, float] | None = None
         self._cand_count = 0
 
+    @property
+    def newest_s(self) -> float:
+        """Vehicle time (s) of the newest sample in the stream; NaN before the first one. After a
+        resync it is the new stream's (it may then be older than before)."""
+        return self._ref[0] if self._ref is not None else math.nan
+
     def _in_stream(self, ref: tuple[float, float, float], t_s: float, now_s: float) -> bool:
         newest_s, offset_s, offset_at_s = ref
         lead_s = (t_s - now_s) - offset_s - self.rate_tolerance * max(now_s - offset_at_s, 0.0)

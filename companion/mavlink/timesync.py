@@ -3,11 +3,26 @@
 The companion sends ``TIMESYNC(tc1=0, ts1=t)`` with ``t`` its own monotonic time in ns; PX4 (and
 the stub) answer ``TIMESYNC(tc1=their boot time in ns, ts1=t)`` at once. What the controller needs
 is how much *vehicle* time passes between a sample's measurement and the arrival of what the
-companion sends in answer to it: the newest sample's downlink delay plus the uplink delay. One
-exchange measures exactly that: ``tc1`` (vehicle time when the request arrived) minus the vehicle
+companion sends in answer to it: the age of the newest sample the companion holds (its downlink
+delay and the time since it arrived) plus the uplink delay. One exchange measures exactly that: ``tc1`` (vehicle time when the request arrived) minus the vehicle
 time of the newest sample the companion held when it sent the request. In vehicle time, a
 lockstep simulator (which waits for the companion) shows no round trip however slow the wall
 clock is, and a real-time one shows the link's.
+
+When a request goes out matters as much as what it measures from. The vehicle flies whichever
+setpoint arrived last, so the delay the observers must pair with is the age of the newest sample's
+answer at *any* instant: the age at arrival plus the time until the next newer sample replaces
+it. Requests are therefore paced by vehicle time (``rate_hz``: a lockstep flight, many times
+faster than the wall clock, is measured as often as a real one) but sent on a wall-clock poll
+(``poll_hz``) whose instants are unrelated to the samples' arrival (:meth:`RoundTripEstimator.poll`).
+A request sent on a sample's arrival measures from a sample that has only just arrived (none of
+the time until it is replaced), and with jitter the first due sample to arrive is the one with the
+shortest downlink delay of the several in flight. Under 80 ms of jitter each way such estimates
+came out 11-17 ms short on average of the flown setpoints' 50 ms (the seeded link model of
+``tests/companion/test_timesync.py``), and 25-40 ms against 45-60 ms polled at the end of the
+real-time chaos flight; the observers paired their samples with too recent a force, and that
+flight sank into the ground or touched down hard in most runs. In lockstep the vehicle waits for
+each setpoint, so a poll at any instant measures at most one period.
 
 Only answers to a request still outstanding count (each ``ts1`` once), so a replayed, duplicated
 or forged answer cannot shorten or stretch the estimate; answers later than ``max_round_trip_s``
@@ -41,8 +56,11 @@ class TimesyncParams:
     Attributes
     ----------
     rate_hz : float
-        TIMESYNC requests per second of vehicle time, each sent on the arrival of a position
-        sample (0 disables). Default 5.0, range [0, 50], Hz.
+        TIMESYNC requests per second of vehicle time (0 disables). Default 5.0, range [0, 50], Hz.
+    poll_hz : float
+        How often per second of wall time a due request may go out (:meth:`RoundTripEstimator.poll`):
+        at most once per poll, at instants unrelated to the samples' arrival. Default 50.0,
+        range [1, 1000], Hz.
     window : int
         Round trips the estimate is taken over. Default 15, range [1, 1000].
     quantile : float
@@ -55,6 +73,7 @@ class TimesyncParams:
     """
 
     rate_hz: float = param(5.0, "Hz", 0.0, 50.0)
+    poll_hz: float = param(50.0, "Hz", 1.0, 1000.0)
     window: int = param(15, "", 1, 1000)
     quantile: float = param(0.25, "1", 0.0, 1.0)
     min_samples: int = param(3, "", 1, 1000)
@@ -77,8 +96,36 @@ class RoundTripEstimator:
         # ts1 (ns) -> (sent at, monotonic s; vehicle time of the newest sample then, s)
         self._outstanding: OrderedDict[int, tuple[float, float]] = OrderedDict()
         self._round_trips: deque[float] = deque(maxlen=self.params.window)
+        self._due_s = -math.inf  # vehicle time from which the next request is due (s)
         self.answered = 0
         self.rejected = 0
+
+    def poll(self, now_s: float, newest_sample_s: float) -> int | None:
+        """Register a request if one is due; call it on a wall-clock poll, not on a sample's arrival.
+
+        A request is due ``1 / rate_hz`` of vehicle time after the previous one, and at once if the
+        vehicle clock went back by more than two periods (a reboot, a new stream).
+
+        Parameters
+        ----------
+        now_s : float
+            Monotonic time of sending (s).
+        newest_sample_s : float
+            Vehicle time (s) of the newest sample held (NaN: none yet, nothing is sent).
+
+        Returns
+        -------
+        int or None
+            The request's ``ts1`` (ns) to send, or None (not due, disabled, or no sample yet).
+        """
+        rate = self.params.rate_hz
+        if rate <= 0.0 or not math.isfinite(newest_sample_s):
+            return None
+        period = 1.0 / rate
+        if self._due_s - 2.0 * period <= newest_sample_s < self._due_s:
+            return None
+        self._due_s = newest_sample_s + period
+        return self.request(now_s, newest_sample_s)
 
     def request(self, now_s: float, sample_time_s: float) -> int | None:
         """Register a request sent at ``now_s`` (monotonic s) while the newest sample held is from

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import math
 
+import numpy as np
 import pytest
 
 from mavkit.config import ConfigError
@@ -93,7 +94,77 @@ def test_old_requests_are_forgotten():
     assert len(est._outstanding) <= 11
 
 
+def test_requests_are_paced_by_vehicle_time_at_most_once_per_poll():
+    # GIVEN the default estimator (5 Hz of vehicle time), polled at 50 Hz of wall time
+    est = RoundTripEstimator()
+    # WHEN the vehicle clock runs with the wall clock for 2 s THEN one request per 0.2 s
+    real = [est.poll(0.02 * k, 0.02 * k) for k in range(100)]
+    assert sum(ts1 is not None for ts1 in real) == 10
+    # WHEN it runs 20 times faster (lockstep) THEN every poll asks, and never more than once
+    fast = [est.poll(2.0 + 0.02 * k, 2.0 + 0.4 * k) for k in range(1, 51)]
+    assert all(ts1 is not None for ts1 in fast)
+    # WHEN the vehicle clock goes back (a reboot) THEN a request is due at once
+    assert est.poll(3.1, 0.5) is not None
+    # AND nothing is asked before a sample, or when disabled
+    assert RoundTripEstimator().poll(0.0, math.nan) is None
+    assert RoundTripEstimator(TimesyncParams(rate_hz=0.0)).poll(0.0, 1.0) is None
+
+
+def _jittered_link(seed: int, jitter_s: float = 0.08, period_s: float = 0.01, n: int = 3000):
+    """A seeded real-time link: samples every ``period_s``, each way a uniform delay in [0, jitter_s]
+    (reordered); the companion answers the newest sample it holds on each arrival and the vehicle
+    flies the setpoint that arrived last. Returns (sample times, arrival times, flown age at each
+    vehicle period, uplink delay draws)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * period_s
+    arrive = t + rng.uniform(0.0, jitter_s, n)
+    order = np.argsort(arrive, kind="stable")
+    newest = np.maximum.accumulate(t[order])
+    at_vehicle = arrive[order] + rng.uniform(0.0, jitter_s, n)
+    flown = np.argsort(at_vehicle, kind="stable")
+    ticks = t[200:-200]
+    last = np.searchsorted(at_vehicle[flown], ticks, side="right") - 1
+    age = ticks - newest[flown][last]
+    return t, arrive, order, newest, age, rng.uniform(0.0, jitter_s, n)
+
+
+def _estimate(est: RoundTripEstimator, sent: np.ndarray, sample: np.ndarray, up: np.ndarray,
+              period_s: float = 0.01) -> list[float]:
+    """Feed the exchanges (sent at ``sent`` from ``sample``; the vehicle's clock ticks every period)."""
+    out = []
+    for now, s, u in zip(sent, sample, up):
+        ts1 = est.request(float(now), float(s))
+        est.on_answer(int(np.floor((now + u) / period_s) * period_s * 1e9), ts1, float(now + u))
+        out.append(est.round_trip_s)
+    return [v for v in out if math.isfinite(v)]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_requests_at_instants_unrelated_to_arrivals_measure_the_flown_setpoints_age(seed):
+    # GIVEN 80 ms of jitter each way (the chaos flight's link) and the flown setpoints' age
+    t, arrive, order, newest, age, up = _jittered_link(seed)
+    target = float(np.quantile(age, TimesyncParams().quantile))
+    # WHEN requests go out every 0.2 s on a poll unrelated to the arrivals, from the newest sample
+    polls = np.arange(3.0, float(t[-1]) - 3.0, 0.2) + 0.0037
+    held = newest[np.searchsorted(arrive[order], polls, side="right") - 1]
+    polled = _estimate(RoundTripEstimator(), polls, held, up)
+    # THEN the estimate is that age's quantile on average over the flight, within half a sample
+    # period (the observers pair with the force of a whole period: rounding)
+    assert abs(float(np.mean(polled)) - target) <= 0.005, (target, float(np.mean(polled)))
+    # AND on the first due sample's arrival instead (the first of several in flight to get
+    # through: the one with the shortest delay) it comes out more than a period short
+    due, sent, sample = -math.inf, [], []
+    for i in order:
+        if t[i] >= due and 3.0 <= t[i] <= t[-1] - 3.0:
+            due = t[i] + 0.2
+            sent.append(arrive[i])
+            sample.append(t[i])
+    on_arrival = _estimate(RoundTripEstimator(), np.array(sent), np.array(sample), up)
+    assert float(np.mean(on_arrival)) < target - 0.01, (target, float(np.mean(on_arrival)))
+
+
 @pytest.mark.parametrize("kwargs, match", [({"rate_hz": -1.0}, "rate_hz"), ({"window": 0}, "window"),
+                                           ({"poll_hz": 0.0}, "poll_hz"),
                                            ({"max_round_trip_s": 0.0}, "max_round_trip_s")])
 def test_bad_parameters_are_refused(kwargs, match):
     with pytest.raises((ValueError, ConfigError), match=match):
