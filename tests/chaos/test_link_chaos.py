@@ -78,13 +78,10 @@ async def _fly(tmp_path: Path, stub: StubSettings, *, during=None, killed: bool 
                  ("--loss", "0.3", "--latency-ms", "20", "--jitter-ms", "5"), marks=pytest.mark.soak),
     # 80 ms of jitter each way is, in effect, a 0-160 ms round trip with reordering: the velocity
     # DOB flies it because the session measures the round trip (TIMESYNC, vehicle time) and the
-    # DOB pairs samples with the force flown then (before that: min height 0.57-0.73 m, one crash)
-    # Known open regression: since the TIMESYNC requests are paced by vehicle time (sent on a
-    # sample's arrival, so that lockstep flights measure their round trip) this flight crashed in
-    # 2 of 4 runs (0 of 4 on the old wall-clock timer, which measures nonsense in lockstep).
-    pytest.param("80 ms jitter", False, 7, ("--jitter-ms", "80"),
-                 marks=[pytest.mark.soak, pytest.mark.xfail(reason="80 ms jitter with arrival-paced TIMESYNC: "
-                                                                   "crashed in 2 of 4 runs (open)", strict=False)]),
+    # DOB pairs samples with the force flown then (before that: min height 0.57-0.73 m, one crash).
+    # The requests must go out at instants unrelated to the samples' arrival (sent on arrival they
+    # measured the round trip short, and this flight sank or touched down hard in 6 of 6 runs)
+    pytest.param("80 ms jitter", False, 7, ("--jitter-ms", "80"), marks=pytest.mark.soak),
     # (duplicates in real time: the lockstep case below covers the path in the default run)
     pytest.param("duplication 0.2", False, 7, ("--duplicate", "0.2"), marks=pytest.mark.soak),
     ("duplication 0.2, lockstep", True, 2, ("--duplicate", "0.2")),
@@ -99,7 +96,7 @@ async def test_degraded_link_flies_the_mission_without_a_crash(tmp_path, name, l
     assert result.phase == "done" and result.exit_code == 0, (name, result.phase, result.reason)
     assert truth["max_alt_m"] > 0.8 and truth["final_alt_m"] < 0.05
     assert truth["touchdown_m_s"] < MAX_TOUCHDOWN_M_S, (name, truth)
-    # AND the round trip the DOB was told is the link's (TIMESYNC median, vehicle time): no less than
+    # AND the round trip the DOB was told is the link's (TIMESYNC, vehicle time): no less than
     # the fixed latency both ways, and, with 80 ms of jitter, well past the 40 ms the DOB flies unpaired
     rtt = result.metrics["link_round_trip_s"]
     assert rtt >= 2 * float(dict(zip(faults, faults[1:])).get("--latency-ms", 0.0)) / 1000 - 0.002, rtt

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import random
 
 import pytest
@@ -51,6 +52,8 @@ def test_a_stream_that_really_jumped_is_followed_after_the_resync_samples(jump_m
     # THEN the first two samples of the new stream are dropped and the rest accepted
     assert after[:2] == [False, False] and all(after[2:])
     assert clock.resyncs == 1
+    # AND the stream's newest vehicle time is the new stream's
+    assert clock.newest_s == pytest.approx((80_500 + jump_ms + 490) / 1000.0)
 
 
 def test_a_lockstep_stream_faster_than_the_wall_clock_is_in_the_stream():
@@ -67,8 +70,10 @@ def test_jitter_reordering_and_a_link_cut_stay_in_the_stream():
     clock = StreamClock()
     before = _real_time(clock, 1_000, 500, wall0_s=0.0, jitter_s=0.08, rng=rng)
     after = _real_time(clock, 8_000, 500, wall0_s=7.0, jitter_s=0.08, rng=rng)
-    # THEN nothing is dropped
+    # THEN nothing is dropped, and the newest vehicle time is the newest sample's, not the last to arrive
     assert all(before) and all(after)
+    assert clock.newest_s == pytest.approx(12.99)
+    assert math.isnan(StreamClock().newest_s)
 
 
 def test_a_sample_just_ahead_of_the_fastest_delivery_is_dropped():

@@ -128,39 +128,39 @@ def _jittered_link(seed: int, jitter_s: float = 0.08, period_s: float = 0.01, n:
     return t, arrive, order, newest, age, rng.uniform(0.0, jitter_s, n)
 
 
-def _estimate(est: RoundTripEstimator, sent: np.ndarray, sample: np.ndarray, up: np.ndarray,
-              period_s: float = 0.01) -> list[float]:
-    """Feed the exchanges (sent at ``sent`` from ``sample``; the vehicle's clock ticks every period)."""
+def _exchanges(sent: np.ndarray, sample: np.ndarray, up: np.ndarray, period_s: float = 0.01) -> np.ndarray:
+    """Each exchange's round trip (sent at ``sent`` from ``sample``; the vehicle's clock ticks every period)."""
+    est = RoundTripEstimator()
     out = []
     for now, s, u in zip(sent, sample, up):
         ts1 = est.request(float(now), float(s))
-        est.on_answer(int(np.floor((now + u) / period_s) * period_s * 1e9), ts1, float(now + u))
-        out.append(est.round_trip_s)
-    return [v for v in out if math.isfinite(v)]
+        out.append(est.on_answer(int(np.floor((now + u) / period_s) * period_s * 1e9), ts1, float(now + u)))
+    return np.array(out, dtype=float)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_requests_at_instants_unrelated_to_arrivals_measure_the_flown_setpoints_age(seed):
-    # GIVEN 80 ms of jitter each way (the chaos flight's link) and the flown setpoints' age
+    # GIVEN 80 ms of jitter each way (the chaos flight's link) and the flown setpoints' mean age
     t, arrive, order, newest, age, up = _jittered_link(seed)
-    target = float(np.quantile(age, TimesyncParams().quantile))
+    flown = float(np.mean(age))
     # WHEN requests go out every 0.2 s on a poll unrelated to the arrivals, from the newest sample
     polls = np.arange(3.0, float(t[-1]) - 3.0, 0.2) + 0.0037
     held = newest[np.searchsorted(arrive[order], polls, side="right") - 1]
-    polled = _estimate(RoundTripEstimator(), polls, held, up)
-    # THEN the estimate is that age's quantile on average over the flight, within half a sample
-    # period (the observers pair with the force of a whole period: rounding)
-    assert abs(float(np.mean(polled)) - target) <= 0.005, (target, float(np.mean(polled)))
-    # AND on the first due sample's arrival instead (the first of several in flight to get
-    # through: the one with the shortest delay) it comes out more than a period short
+    polled = float(np.mean(_exchanges(polls, held, up)))
+    # THEN their round trips measure that age, within one period (the resolution of the vehicle
+    # clock that answers)
+    assert abs(polled - flown) <= 0.0101, (flown, polled)
+    # AND sent on the first due sample's arrival instead (the first of several in flight to get
+    # through: the one with the shortest delay) they come out short by more than that resolution
+    # and half a period more
     due, sent, sample = -math.inf, [], []
     for i in order:
         if t[i] >= due and 3.0 <= t[i] <= t[-1] - 3.0:
             due = t[i] + 0.2
             sent.append(arrive[i])
             sample.append(t[i])
-    on_arrival = _estimate(RoundTripEstimator(), np.array(sent), np.array(sample), up)
-    assert float(np.mean(on_arrival)) < target - 0.01, (target, float(np.mean(on_arrival)))
+    on_arrival = float(np.mean(_exchanges(np.array(sent), np.array(sample), up)))
+    assert on_arrival < flown - 0.015, (flown, on_arrival)
 
 
 @pytest.mark.parametrize("kwargs, match", [({"rate_hz": -1.0}, "rate_hz"), ({"window": 0}, "window"),
