@@ -9,16 +9,23 @@ the case's round-trip distribution, what the session's TIMESYNC estimate converg
 mean round trip. The rule is judged by a figure that survives noise: on every case
 it must not crash and must be within 25 % of the better of the other two (or under 60 mm).
 
+The session's estimate is no longer that 25th percentile: it is the median of TIMESYNC exchanges
+sent at instants unrelated to the samples' arrival (``companion/mavlink/timesync.py``), which over
+80 ms of jitter each way measured 40-80 ms in real-time flights. ``--sweep`` shows why an estimate
+on the long side is the safe one: it flies one case with the pairing told a range of round trips.
+
 Usage::
 
     python -m bench.run link_delay            # all cases, seeds 1-2
     python -m bench.run link_delay --quick    # four cases, seed 1
+    python -m bench.bench_link_delay --sweep  # 80 ms jitter each way, told 0-100 ms, seeds 1-3
 
 Prints one line per case and writes ``bench/results/link_delay_detail.json``.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -28,7 +35,7 @@ from bench.common import Row
 from companion.control.pipeline import PipelineConfig, config_for_mode
 from lab.inprocess import simulate_payload_hover
 
-__all__ = ["CASES", "run"]
+__all__ = ["CASES", "run", "sweep"]
 
 HERE = Path(__file__).resolve().parent
 BOX_KG = 0.5
@@ -91,3 +98,48 @@ def run(quick: bool = False) -> list[Row]:
             Row("link_delay", "cases crashed by pairing with the previous command", crashes_prev, f"of {len(detail)}"),
             Row("link_delay", "cases crashed by the rule", sum(d["rule_crashed"] for d in detail), f"of {len(detail)}",
                 "= 0", not any(d["rule_crashed"] for d in detail))]
+
+
+def sweep(told_s: tuple[float, ...] = (0.0, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.10),
+          jitter: tuple[int, int] = (8, 8), seeds: tuple[int, ...] = (1, 2, 3)) -> list[dict]:
+    """Peak height error of ``cdob`` with the pairing told each round trip in ``told_s`` (s).
+
+    Parameters
+    ----------
+    told_s : tuple of float, optional
+        Round trips the pipeline is told (``link_delay_s``, s, each in [0, 0.5]). Default 0-100 ms.
+    jitter : tuple of 2 int, optional
+        Jitter each way in control periods (no fixed delay). Default (8, 8): 0-80 ms each way.
+    seeds : tuple of int, optional
+        Default (1, 2, 3).
+
+    Returns
+    -------
+    list of dict
+        One per told round trip: ``told_s``, ``peaks_m`` (one per seed), ``crashed`` (any seed).
+    """
+    rows = []
+    print(f"jitter 0..{jitter} steps each way; peak height error per seed (X: crashed)")
+    for told in told_s:
+        runs = [_peak(config_for_mode("cdob", link_delay_s=told), seed, (0, 0), jitter) for seed in seeds]
+        rows.append({"told_s": told, "peaks_m": [p for p, _ in runs], "crashed": any(c for _, c in runs)})
+        print(f"told {1000 * told:5.0f} ms: " + "  ".join(f"{1000 * p:6.0f} mm{' X' if c else '  '}" for p, c in runs),
+              flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.bench_link_delay", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="four cases, seed 1")
+    parser.add_argument("--sweep", action="store_true", help="the pairing told 0-100 ms over 80 ms of jitter each way")
+    args = parser.parse_args(argv)
+    if args.sweep:
+        sweep()
+        return 0
+    rows = run(quick=args.quick)
+    return 0 if all(r.ok is not False for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

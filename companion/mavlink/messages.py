@@ -389,7 +389,7 @@ class SessionConfig:
         Behaviour after a link loss during OFFBOARD. Default ``hold``.
     timesync : TimesyncParams
         TIMESYNC requests measuring the link's round trip (:attr:`Px4Session.round_trip_s`).
-        Default 5 Hz, 25th percentile of the last 15.
+        Default 5 Hz of vehicle time, the median of the last 30.
     """
 
     url: str = "udpin:0.0.0.0:14540"

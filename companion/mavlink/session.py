@@ -262,7 +262,7 @@ class Px4Session(VehicleCommands):
     @property
     def round_trip_s(self) -> float:
         """The link's round trip in vehicle time (s): a sample's age when what answers it arrives
-        (a low quantile of recent TIMESYNC exchanges; :mod:`companion.mavlink.timesync`); NaN until measured."""
+        (the median of recent TIMESYNC exchanges; :mod:`companion.mavlink.timesync`); NaN until measured."""
         return self._timesync.round_trip_s
 
     @property

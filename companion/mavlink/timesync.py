@@ -26,12 +26,15 @@ each setpoint, so a poll at any instant measures at most one period.
 
 Only answers to a request still outstanding count (each ``ts1`` once), so a replayed, duplicated
 or forged answer cannot shorten or stretch the estimate; answers later than ``max_round_trip_s``
-(wall or vehicle time) are dropped. The estimate is a low quantile (default the 25th percentile)
-of the last ``window`` round trips: with jitter one exchange says little; and with reordering the
-vehicle flies whichever setpoint arrived last and the companion answers only samples newer than
-any before, so the delay the control loop actually lives with sits low in the distribution (the
-25th percentile beat the median on every jitter case of ``python -m bench.run link_delay``, and
-equals it on a fixed delay).
+(wall or vehicle time) are dropped. The estimate is a quantile (default the median) of the last
+``window`` round trips (default 30, 6 s at 5 Hz): with jitter one exchange says little. What the
+observers pair with forgives an estimate that is too long far more than one that is too short:
+in-process under 80 ms of jitter each way (``python -m bench.bench_link_delay --sweep``) a pairing
+told 40-50 ms left the least peak height error (83-120 mm), 60 ms 128-137 mm and 80 ms
+175-198 mm, but 30 ms sank by 0.36-0.86 m and 20 ms or less crashed. The 25th percentile of 15, the earlier estimate, wandered over
+20-60 ms in real-time flights over that link and spent stretches on the short side; the median
+of 30 stayed within 40-80 ms on the same recorded exchanges. On a fixed delay every quantile is
+the delay itself.
 """
 
 from __future__ import annotations
@@ -62,9 +65,9 @@ class TimesyncParams:
         at most once per poll, at instants unrelated to the samples' arrival. Default 50.0,
         range [1, 1000], Hz.
     window : int
-        Round trips the estimate is taken over. Default 15, range [1, 1000].
+        Round trips the estimate is taken over. Default 30, range [1, 1000].
     quantile : float
-        Which quantile of them is the estimate. Default 0.25, range [0, 1] (0.5: the median).
+        Which quantile of them is the estimate. Default 0.5 (the median), range [0, 1].
     min_samples : int
         Round trips needed before an estimate is given. Default 3, range [1, 1000].
     max_round_trip_s : float
@@ -74,8 +77,8 @@ class TimesyncParams:
 
     rate_hz: float = param(5.0, "Hz", 0.0, 50.0)
     poll_hz: float = param(50.0, "Hz", 1.0, 1000.0)
-    window: int = param(15, "", 1, 1000)
-    quantile: float = param(0.25, "1", 0.0, 1.0)
+    window: int = param(30, "", 1, 1000)
+    quantile: float = param(0.5, "1", 0.0, 1.0)
     min_samples: int = param(3, "", 1, 1000)
     max_round_trip_s: float = param(2.0, "s", 0.0, 60.0, lo_open=True)
 
@@ -84,7 +87,7 @@ class TimesyncParams:
 
 
 class RoundTripEstimator:
-    """Vehicle-time round trip of recent TIMESYNC exchanges (a low quantile of them).
+    """Vehicle-time round trip of recent TIMESYNC exchanges (a quantile of them, default the median).
 
     Parameters
     ----------

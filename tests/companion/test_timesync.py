@@ -34,13 +34,13 @@ def test_round_trip_is_vehicle_time_from_the_newest_sample_to_the_request_arriva
     assert est.answered == 4 and est.rejected == 0
 
 
-def test_default_estimate_sits_low_in_a_jittered_distribution():
+def test_default_estimate_is_the_median_of_a_jittered_distribution():
     # GIVEN round trips 0..150 ms in 10 ms steps (a jittered link) through the default estimator
     est = RoundTripEstimator(TimesyncParams(window=16))
     for i, rtt in enumerate([0.01 * k for k in (9, 2, 14, 5, 0, 11, 7, 3, 15, 1, 12, 6, 8, 4, 13, 10)]):
         _exchange(est, float(i), 100.0 + i, 100.0 + i + rtt, i + 0.2)
-    # THEN the estimate is their 25th percentile, below the median
-    assert est.round_trip_s == pytest.approx(0.0375)
+    # THEN the estimate is their median (a pairing too short costs far more than one too long)
+    assert est.round_trip_s == pytest.approx(0.075)
     # AND a fixed delay is estimated as itself
     fixed = RoundTripEstimator()
     for i in range(5):
