@@ -4,37 +4,37 @@ The companion sends ``TIMESYNC(tc1=0, ts1=t)`` with ``t`` its own monotonic time
 the stub) answer ``TIMESYNC(tc1=their boot time in ns, ts1=t)`` at once. What the controller needs
 is how much *vehicle* time passes between a sample's measurement and the arrival of what the
 companion sends in answer to it: the age of the newest sample the companion holds (its downlink
-delay and the time since it arrived) plus the uplink delay. One exchange measures exactly that: ``tc1`` (vehicle time when the request arrived) minus the vehicle
-time of the newest sample the companion held when it sent the request. In vehicle time, a
-lockstep simulator (which waits for the companion) shows no round trip however slow the wall
-clock is, and a real-time one shows the link's.
+delay and the time since it arrived) plus the uplink delay. One exchange measures exactly that:
+``tc1`` (vehicle time when the request arrived) minus the vehicle time of the newest sample the
+companion held when it sent the request. In vehicle time, a lockstep simulator (which waits for
+the companion) shows no round trip however slow the wall clock is, and a real-time one shows the
+link's.
 
 When a request goes out matters as much as what it measures from. The vehicle flies whichever
-setpoint arrived last, so the delay the observers must pair with is the age of the newest sample's
-answer at *any* instant: the age at arrival plus the time until the next newer sample replaces
-it. Requests are therefore paced by vehicle time (``rate_hz``: a lockstep flight, many times
-faster than the wall clock, is measured as often as a real one) but sent on a wall-clock poll
-(``poll_hz``) whose instants are unrelated to the samples' arrival (:meth:`RoundTripEstimator.poll`).
-A request sent on a sample's arrival measures from a sample that has only just arrived (none of
-the time until it is replaced), and with jitter the first due sample to arrive is the one with the
-shortest downlink delay of the several in flight. Under 80 ms of jitter each way such estimates
-came out 11-17 ms short on average of the flown setpoints' 50 ms (the seeded link model of
-``tests/companion/test_timesync.py``), and 25-40 ms against 45-60 ms polled at the end of the
-real-time chaos flight; the observers paired their samples with too recent a force, and that
-flight sank into the ground or touched down hard in most runs. In lockstep the vehicle waits for
-each setpoint, so a poll at any instant measures at most one period.
+setpoint arrived last, so the delay the observers must pair with is the age of the newest
+sample's answer at *any* instant: its age on arrival plus the time until a newer one replaces it.
+Requests are therefore paced by vehicle time (``rate_hz``: a lockstep flight, many times faster
+than the wall clock, is measured as often as a real one) but sent on a wall-clock poll
+(``poll_hz``) whose instants are unrelated to the samples' arrival
+(:meth:`RoundTripEstimator.poll`). A request sent on a sample's arrival measures from a sample
+that has only just arrived (none of the time until it is replaced), and with jitter the first due
+sample to arrive is the one with the shortest downlink delay of the several in flight. Under
+80 ms of jitter each way such exchanges came out 18-22 ms short of the flown setpoints' mean age
+of 73 ms (the seeded link model of ``tests/companion/test_timesync.py``; polled: within 7 ms), and
+the real-time chaos flight over that link failed in 6 of 6 test runs (sank to the ground, touched
+down hard, or was told 40 ms or less). In lockstep the vehicle waits for each setpoint, so a poll
+at any instant measures at most one period.
 
 Only answers to a request still outstanding count (each ``ts1`` once), so a replayed, duplicated
 or forged answer cannot shorten or stretch the estimate; answers later than ``max_round_trip_s``
 (wall or vehicle time) are dropped. The estimate is a quantile (default the median) of the last
-``window`` round trips (default 30, 6 s at 5 Hz): with jitter one exchange says little. What the
-observers pair with forgives an estimate that is too long far more than one that is too short:
-in-process under 80 ms of jitter each way (``python -m bench.bench_link_delay --sweep``) a pairing
-told 40-50 ms left the least peak height error (83-120 mm), 60 ms 128-137 mm and 80 ms
-175-198 mm, but 30 ms sank by 0.36-0.86 m and 20 ms or less crashed. The 25th percentile of 15, the earlier estimate, wandered over
-20-60 ms in real-time flights over that link and spent stretches on the short side; the median
-of 30 stayed within 40-80 ms on the same recorded exchanges. On a fixed delay every quantile is
-the delay itself.
+``window`` round trips (default 30, 6 s at 5 Hz): with jitter one exchange says little. The
+observers forgive an estimate that is too long far more than one that is too short: in-process
+under 80 ms of jitter each way (``python -m bench.bench_link_delay --sweep``) a pairing told
+40-50 ms left the least peak height error (83-120 mm), 60 ms 128-137 mm and 80 ms 175-198 mm,
+but 30 ms sank by 0.36-0.86 m and 20 ms or less crashed. The earlier estimate, the 25th percentile
+of 15, wandered over 20-60 ms in real-time flights over that link; the median of 30 stayed within
+40-80 ms on the same recorded exchanges. On a fixed delay every quantile is the delay itself.
 """
 
 from __future__ import annotations
