@@ -113,8 +113,9 @@ def test_requests_are_paced_by_vehicle_time_at_most_once_per_poll():
 def _jittered_link(seed: int, jitter_s: float = 0.08, period_s: float = 0.01, n: int = 3000):
     """A seeded real-time link: samples every ``period_s``, each way a uniform delay in [0, jitter_s]
     (reordered); the companion answers the newest sample it holds on each arrival and the vehicle
-    flies the setpoint that arrived last. Returns (sample times, arrival times, flown age at each
-    vehicle period, uplink delay draws)."""
+    flies the setpoint that arrived last. Returns the sample times, their arrival times, the
+    arrival order, the newest sample time held after each arrival (in that order), the flown
+    setpoint's age at each vehicle period, and uplink delay draws for requests (all s)."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) * period_s
     arrive = t + rng.uniform(0.0, jitter_s, n)
