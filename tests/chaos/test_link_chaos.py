@@ -80,7 +80,7 @@ async def _fly(tmp_path: Path, stub: StubSettings, *, during=None, killed: bool 
     # DOB flies it because the session measures the round trip (TIMESYNC, vehicle time) and the
     # DOB pairs samples with the force flown then (before that: min height 0.57-0.73 m, one crash).
     # The requests must go out at instants unrelated to the samples' arrival (sent on arrival they
-    # measured the round trip short, and this flight sank or touched down hard in 6 of 6 runs)
+    # measured the round trip short, and this flight failed in 6 of 6 runs: docs/field-faults.md)
     pytest.param("80 ms jitter", False, 7, ("--jitter-ms", "80"), marks=pytest.mark.soak),
     # (duplicates in real time: the lockstep case below covers the path in the default run)
     pytest.param("duplication 0.2", False, 7, ("--duplicate", "0.2"), marks=pytest.mark.soak),
