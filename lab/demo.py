@@ -400,7 +400,7 @@ CERTIFICATE_ITEMS = {
     "stable": "E = 1 + T L (the error system from e_p to the error left) has every pole inside the unit circle",
     "max_abs_eig": "largest |eigenvalue| of E's state matrix A_E (stable when < 1)",
     "gamma": "H-infinity norm of E, the worst gain over all frequencies, used for pass/fail (<= 1.25)",
-    "gamma_slycot": "the same norm from python-control's linfnorm (slycot's ab13dd solver)",
+    "gamma_slycot": "the same norm from slycot's ab13dd solver",
     "gamma_grid": "the same norm as the peak of |E| over a dense frequency grid (a cross-check of gamma_slycot)",
     "band_low_hz": "lower edge of the band that holds 99.9 % (causal: 99.5 %) of e_p's energy, Hz",
     "band_high_hz": "upper edge of that band, Hz",

@@ -12,8 +12,8 @@ move; ``E(-1)`` and ``gamma`` are then reported as they are, see :func:`paper_co
 and what matters for the flight:
 
 * ``E`` is stable (largest ``|eig(A_E)|`` < 1);
-* ``gamma = ||E||_inf`` is modest (default <= 1.25), by slycot's ``ab13dd`` through
-  ``control.linfnorm`` and independently by a dense frequency grid with local refinement
+* ``gamma = ||E||_inf`` is modest (default <= 1.25), by slycot's ``ab13dd``
+  (:func:`companion.control.lti.hinf_norm_slycot`) and independently by a dense frequency grid with local refinement
   (the two must agree within 1e-3; if slycot fails the grid value is used and the
   certificate says so);
 * ``|E| <= epsilon`` (default 0.05) over the band holding ``energy_fraction`` (99.9 %) of
@@ -39,10 +39,10 @@ import json
 import logging
 import math
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
-import control
 import numpy as np
 from scipy.optimize import minimize_scalar
 
@@ -64,6 +64,7 @@ from companion.control.learning import (
     predicted_error,
     simulate,
 )
+from companion.control.lti import StateSpace, digest, hinf_norm_slycot
 from companion.control.plan_sequence import PlanSequence
 from companion.control.synthesis import SynthesisParams, synthesize_filter
 
@@ -146,7 +147,7 @@ class Certificate:
         The H-infinity norm used for pass/fail (``gamma_slycot`` when it agrees with the grid,
         the larger of the two otherwise, the grid value if slycot failed).
     gamma_slycot : float or None
-        ``control.linfnorm`` (slycot ``ab13dd``); None if it failed.
+        slycot ``ab13dd`` (:func:`companion.control.lti.hinf_norm_slycot`); None if it failed.
     gamma_grid : float
         Peak of ``|E|`` over the dense grid after local refinement.
     gamma_method : str
@@ -217,7 +218,7 @@ class Certificate:
         return json.dumps(self.to_dict(), indent=2, allow_nan=False)
 
 
-def _grid_peak(sys: control.StateSpace, omega: np.ndarray) -> tuple[float, float]:
+def _grid_peak(sys: StateSpace, omega: np.ndarray) -> tuple[float, float]:
     """Peak of ``|sys|`` over ``omega`` (rad/sample) refined locally around the best grid points."""
     mag = np.abs(freq_response(sys, omega))
     best_val, best_w = float(mag.max()), float(omega[int(mag.argmax())])
@@ -232,26 +233,44 @@ def _grid_peak(sys: control.StateSpace, omega: np.ndarray) -> tuple[float, float
     return best_val, best_w
 
 
-def hinf_norm(sys: control.StateSpace) -> tuple[float, float | None, float, str, float]:
-    """``(gamma, gamma_slycot, gamma_grid, method, peak_rad_per_sample)`` of a stable SISO system."""
+#: Norms already computed in this process, by system: the box classes' plans share one filter
+#: (:func:`~companion.control.synthesis.synthesize_filter`), hence one ``E`` (bounded).
+_NORMS: OrderedDict[bytes, tuple[float, float | None, float, str, float]] = OrderedDict()
+_NORMS_MAX = 32
+
+
+def hinf_norm(sys: StateSpace) -> tuple[float, float | None, float, str, float]:
+    """``(gamma, gamma_slycot, gamma_grid, method, peak_rad_per_sample)`` of a stable SISO system.
+
+    Computed once per system per process (memoised by its matrices).
+    """
+    key = digest(sys)
+    if key not in _NORMS:
+        _NORMS[key] = _hinf_norm(sys)
+        if len(_NORMS) > _NORMS_MAX:
+            _NORMS.popitem(last=False)
+    _NORMS.move_to_end(key)
+    return _NORMS[key]
+
+
+def _hinf_norm(sys: StateSpace) -> tuple[float, float | None, float, str, float]:
     gamma_grid, w_grid = _grid_peak(sys, dense_grid())
     try:
-        g_sly, w_sly = control.linfnorm(sys)
-        g_sly = float(g_sly)
+        g_sly, w_sly = hinf_norm_slycot(sys)
         if not math.isfinite(g_sly):
             raise ValueError("non-finite result")
     except Exception as exc:  # slycot raises its own error classes
         log.warning("slycot H-infinity norm failed (%s); using the grid", exc)
         return gamma_grid, None, gamma_grid, f"grid only (slycot ab13dd failed: {exc})", w_grid
     if abs(g_sly - gamma_grid) <= GAMMA_AGREEMENT:
-        w = float(w_sly) * sys.dt if math.isfinite(float(w_sly)) else w_grid
-        return g_sly, g_sly, gamma_grid, "slycot ab13dd (control.linfnorm), grid agrees within 1e-3", w
+        w = w_sly if math.isfinite(w_sly) else w_grid
+        return g_sly, g_sly, gamma_grid, "slycot ab13dd, grid agrees within 1e-3", w
     log.warning("H-infinity norm: slycot %.6g and grid %.6g disagree; keeping the larger", g_sly, gamma_grid)
     gamma = max(g_sly, gamma_grid)
     return gamma, g_sly, gamma_grid, "max of slycot and grid (they disagree by more than 1e-3)", w_grid
 
 
-def error_sequence(e_sys: control.StateSpace, filt: LearningFilter, e_p_m: np.ndarray, *,
+def error_sequence(e_sys: StateSpace, filt: LearningFilter, e_p_m: np.ndarray, *,
                    tail: str = "zero") -> np.ndarray:
     """Predicted ``e`` from step ``-p`` to the end of ``e_p``: ``E_p`` run on ``e_p`` padded by ``p``.
 
@@ -265,7 +284,7 @@ def error_sequence(e_sys: control.StateSpace, filt: LearningFilter, e_p_m: np.nd
 def certify(loop: TrackingLoop, filt: LearningFilter, e_p_m: np.ndarray, *,
             energy_fraction: float = 0.999,
             thresholds: CertificateThresholds | None = None,
-            e_sys: control.StateSpace | None = None, tail: str = "zero") -> Certificate:
+            e_sys: StateSpace | None = None, tail: str = "zero") -> Certificate:
     """Build ``E`` for ``filt`` (unless given as ``e_sys``) and check it against ``e_p``.
 
     See the module docstring for what is checked. ``tail`` is how ``e_p`` continues past its

@@ -292,9 +292,9 @@ class DobCompensator:
 
     def __init__(self, params: DobParams | None = None, *, mass_kg: float = 1.2, gravity_m_s2: float = 9.81,
                  sample_time_s: float = 0.01, hover_thrust_norm: float = 0.5, max_bridge_s: float = 0.5,
-                 dob: ConventionalDob | None = None) -> None:
+                 dob: ConventionalDob | None = None, warm: bool = True) -> None:
         self.dob = dob if dob is not None else ConventionalDob(params, mass_kg=mass_kg, sample_time_s=sample_time_s,
-                                                               gravity_m_s2=gravity_m_s2)
+                                                               gravity_m_s2=gravity_m_s2, warm=warm)
         self._input = self.dob.params.plant_input
         # Without an acceleration in the telemetry the acceleration DOB would differentiate the
         # velocity at its own (wider) bandwidth: fly the paper's height DOB (DobParams defaults) then.
@@ -302,16 +302,18 @@ class DobCompensator:
         if self._input == "acceleration":
             d = self.dob
             self._fallback = ConventionalDob(DobParams(), mass_kg=d.mass_kg, sample_time_s=d.sample_time_s,
-                                             gravity_m_s2=d.gravity_m_s2)
+                                             gravity_m_s2=d.gravity_m_s2, warm=warm)
         self._primary = self.dob
         self._hover = float(hover_thrust_norm)
         self._ts_s = self.dob.sample_time_s
         self._max_ticks = int(round(max(max_bridge_s, self._ts_s) / self._ts_s))
         self._c = np.zeros(_N_C)
         self._code = _INPUT_CODE[self._input]
-        # Compile (or load from numba's cache) the step now, not on the flight's first sample.
-        _dob_compensator_step(*(a.copy() if isinstance(a, np.ndarray) else a for a in self.kernel_args()), True,
-                              0.0, self._ts_s, 0.0, 0.0, 0.0, self.dob.weight_n, False)
+        # Compile (or load from numba's cache) the step now, not on the flight's first sample
+        # (``warm=False``: on it; see ControlPipeline).
+        if warm:
+            _dob_compensator_step(*(a.copy() if isinstance(a, np.ndarray) else a for a in self.kernel_args()), True,
+                                  0.0, self._ts_s, 0.0, 0.0, 0.0, self.dob.weight_n, False)
         self.reset()
 
     def reset(self) -> None:

@@ -288,6 +288,9 @@ class ConventionalDob:
         Control period ``Ts`` (s). Default 0.01.
     gravity_m_s2 : float
         Gravity (m/s^2), for the nominal weight subtracted from the applied force. Default 9.81.
+    warm : bool
+        Compile (or load from numba's cache) the step now (default True; see
+        :class:`~companion.control.pipeline.ControlPipeline`).
     """
 
     def __init__(
@@ -297,6 +300,7 @@ class ConventionalDob:
         mass_kg: float = 1.2,
         sample_time_s: float = 0.01,
         gravity_m_s2: float = 9.81,
+        warm: bool = True,
     ) -> None:
         for name, v in (("mass_kg", mass_kg), ("sample_time_s", sample_time_s), ("gravity_m_s2", gravity_m_s2)):
             if not (math.isfinite(v) and v > 0.0):
@@ -323,8 +327,9 @@ class ConventionalDob:
         #: The latest step's alpha, beta, raw estimate, clamped estimate (N) and saturation flag,
         #: in the array the compiled step writes (layout ``OUT_*``; read them by name below).
         self.out = np.zeros(N_OUT)
-        dob_update(self._aq, self._bq_vec, self._cq_vec, self._ad, self._bd_vec, self._cd_vec, self._dd_scalar,
-                   self._xq.copy(), self._xd.copy(), self._work, 0.0, 0.0, -1.0, 1.0, np.zeros(N_OUT))
+        if warm:
+            dob_update(self._aq, self._bq_vec, self._cq_vec, self._ad, self._bd_vec, self._cd_vec, self._dd_scalar,
+                       self._xq.copy(), self._xd.copy(), self._work, 0.0, 0.0, -1.0, 1.0, np.zeros(N_OUT))
 
     @property
     def last_alpha_n(self) -> float:

@@ -42,12 +42,15 @@ from __future__ import annotations
 import functools
 import logging
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
-import control
 import numpy as np
 import scipy.linalg
+
+from companion.control import lti
+from companion.control.lti import StateSpace
 
 
 log = logging.getLogger(__name__)
@@ -74,17 +77,17 @@ __all__ = [
 # Systems
 # ---------------------------------------------------------------------------
 
-def as_discrete_ss(sys: Any, ts_s: float, *, name: str) -> control.StateSpace:
-    """Return ``sys`` as a discrete python-control state space at ``ts_s``.
+def as_discrete_ss(sys: Any, ts_s: float, *, name: str) -> StateSpace:
+    """Return ``sys`` as a discrete :class:`~companion.control.lti.StateSpace` at ``ts_s``.
 
     Parameters
     ----------
-    sys : tuple (A, B, C, D) of array-likes, or control.StateSpace / TransferFunction
+    sys : tuple (A, B, C, D) of array-likes, a state space (this package's or python-control's), or a python-control TransferFunction
         The system. Tuples are taken to be at sample time ``ts_s``.
     ts_s : float
         Sample time, s (> 0).
     name : str
-        Name used in error messages and as the python-control system name.
+        Name used in error messages and as the system's name.
 
     Raises
     ------
@@ -105,17 +108,19 @@ def as_discrete_ss(sys: Any, ts_s: float, *, name: str) -> control.StateSpace:
                 raise ValueError(f"{name}: {label} holds non-finite values")
         if b.shape[1] != d.shape[1] or c.shape[0] != d.shape[0]:
             raise ValueError(f"{name}: inconsistent shapes A{a.shape} B{b.shape} C{c.shape} D{d.shape}")
-        return control.ss(a, b, c, d, ts_s, name=name)
-    if isinstance(sys, control.TransferFunction):
+        return lti.ss(a, b, c, d, ts_s, name=name)
+    if not hasattr(sys, "A") and hasattr(sys, "num") and hasattr(sys, "den"):
+        import control  # a python-control transfer function: only its own toolbox converts it
+
         sys = control.tf2ss(sys)
-    if not isinstance(sys, control.StateSpace):
-        raise ValueError(f"{name}: expected (A, B, C, D) or a python-control system, got {type(sys).__name__}")
+    if not all(hasattr(sys, k) for k in ("A", "B", "C", "D", "dt")):
+        raise ValueError(f"{name}: expected (A, B, C, D) or a state space, got {type(sys).__name__}")
     if sys.dt is None or sys.dt == 0 or (sys.dt is not True and not math.isclose(sys.dt, ts_s, rel_tol=1e-9)):
         raise ValueError(f"{name}: sample time {sys.dt!r} differs from {ts_s} s")
-    return control.ss(sys.A, sys.B, sys.C, sys.D, ts_s, name=name)
+    return lti.ss(sys.A, sys.B, sys.C, sys.D, ts_s, name=name)
 
 
-def nominal_plant(mass_kg: float, ts_s: float, actuator_time_constant_s: float = 0.0) -> control.StateSpace:
+def nominal_plant(mass_kg: float, ts_s: float, actuator_time_constant_s: float = 0.0) -> StateSpace:
     """ZOH-discretised vertical dynamics ``G_n``: force (N) -> [z (m), vz (m/s)].
 
     Without actuator lag (the paper): ``m z'' = f``, one input ``f = u + d``,
@@ -131,19 +136,19 @@ def nominal_plant(mass_kg: float, ts_s: float, actuator_time_constant_s: float =
     if actuator_time_constant_s == 0:
         a = np.array([[1.0, ts_s], [0.0, 1.0]])
         b = np.array([[ts_s**2 / (2.0 * mass_kg)], [ts_s / mass_kg]])
-        return control.ss(a, b, np.eye(2), np.zeros((2, 1)), ts_s, name="G_n")
+        return lti.ss(a, b, np.eye(2), np.zeros((2, 1)), ts_s, name="G_n")
     tau = actuator_time_constant_s
     ac = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0 / mass_kg], [0.0, 0.0, -1.0 / tau]])
     bc = np.array([[0.0, 0.0], [0.0, 1.0 / mass_kg], [1.0 / tau, 0.0]])
     big = np.zeros((5, 5))
     big[:3, :3], big[:3, 3:] = ac * ts_s, bc * ts_s
     e = scipy.linalg.expm(big)
-    return control.ss(e[:3, :3], e[:3, 3:], np.eye(3)[:2], np.zeros((2, 2)), ts_s, name="G_n")
+    return lti.ss(e[:3, :3], e[:3, 3:], np.eye(3)[:2], np.zeros((2, 2)), ts_s, name="G_n")
 
 
-def linearised_z_controller(mass_kg: float, kp_1_s2: float, kd_1_s: float, ts_s: float) -> control.StateSpace:
+def linearised_z_controller(mass_kg: float, kp_1_s2: float, kd_1_s: float, ts_s: float) -> StateSpace:
     """The baseline's z channel about hover, ``u_bar = m (kp e_z + kd e_vz)``: [e_z, e_vz] -> N."""
-    return control.ss(np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)),
+    return lti.ss(np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)),
                       [[mass_kg * kp_1_s2, mass_kg * kd_1_s]], ts_s, name="C")
 
 
@@ -153,14 +158,14 @@ class TrackingLoop:
 
     Attributes
     ----------
-    plant : control.StateSpace
+    plant : StateSpace
         ``G_n``: force ``f = u + d`` (N), or ``[u, d]`` (N, N) when the actuator is modelled,
         -> position z (m) as output 0 [, vz (m/s) as output 1].
-    controller : control.StateSpace
+    controller : StateSpace
         ``C``: error(s) -> ``u_bar`` (N). One input: ``e_z``; two inputs: ``[e_z, e_vz]``.
-    q_filter : control.StateSpace
+    q_filter : StateSpace
         DOB ``Q``: applied thrust deviation (N) -> ``beta`` (N).
-    plant_inverse : control.StateSpace
+    plant_inverse : StateSpace
         DOB ``D``: position z (m) -> ``alpha`` (N), or vz (m/s) when ``dob_input`` is ``"vz"``.
     ts_s : float
         Sample time, s.
@@ -168,10 +173,10 @@ class TrackingLoop:
         The plant output ``D`` reads: ``"z"`` (default) or ``"vz"`` (velocity DOB; needs ``G_n``'s vz).
     """
 
-    plant: control.StateSpace
-    controller: control.StateSpace
-    q_filter: control.StateSpace
-    plant_inverse: control.StateSpace
+    plant: StateSpace
+    controller: StateSpace
+    q_filter: StateSpace
+    plant_inverse: StateSpace
     ts_s: float
     dob_input: str = "z"
 
@@ -195,41 +200,35 @@ class TrackingLoop:
             raise ValueError(f"dob_input {dob_input!r}: 'z', or 'vz' with G_n providing vz")
         return cls(g, c, q, d, float(ts_s), dob_input)
 
-    def interconnect(self, extra: list[control.StateSpace], inplist: list[str], outlist: list[str]) -> control.StateSpace:
+    def interconnect(self, extra: list[StateSpace], inplist: list[str], outlist: list[str]) -> StateSpace:
         """The DOB loop with named signals, plus ``extra`` blocks feeding ``df``/reading ``e``.
 
         Signals: ``f = u + w`` into ``G_n``; ``u = u_bar - alpha + beta - df``;
-        ``e = -z`` (deviation of ``r - z``) and ``ev = -vz``.
+        ``e = -z`` (deviation of ``r - z``) and ``ev = -vz``. The states are ``G_n``'s, ``C``'s,
+        ``Q``'s, ``D``'s, then the ``extra`` blocks' (see :func:`companion.control.lti.interconnect`).
         """
         ts = self.ts_s
         nz = self.plant.noutputs
         g_in = ["f"] if self.plant.ninputs == 1 else ["u", "w"]
-        g = control.ss(self.plant.A, self.plant.B, self.plant.C, self.plant.D, ts, inputs=g_in,
-                       outputs=["z", "vz"][:nz] + [f"gy{i}" for i in range(2, nz)], name="G")
-        cin = ["e", "ev"][: self.controller.ninputs]
-        c = control.ss(self.controller.A, self.controller.B, self.controller.C, self.controller.D, ts,
-                       inputs=cin, outputs=["ubar"], name="C")
-        q = control.ss(self.q_filter.A, self.q_filter.B, self.q_filter.C, self.q_filter.D, ts,
-                       inputs=["u"], outputs=["beta"], name="Q")
-        d = control.ss(self.plant_inverse.A, self.plant_inverse.B, self.plant_inverse.C, self.plant_inverse.D,
-                       ts, inputs=[self.dob_input], outputs=["alpha"], name="D")
+        g = self.plant.renamed(inputs=g_in, outputs=["z", "vz"][:nz] + [f"gy{i}" for i in range(2, nz)], name="G")
+        c = self.controller.renamed(inputs=["e", "ev"][: self.controller.ninputs], outputs=["ubar"], name="C")
+        q = self.q_filter.renamed(inputs=["u"], outputs=["beta"], name="Q")
+        d = self.plant_inverse.renamed(inputs=[self.dob_input], outputs=["alpha"], name="D")
         sums = [
-            control.summing_junction(["ubar", "-alpha", "beta", "-df"], "u", dt=ts, name="sum_u"),
-            control.summing_junction(["-z"], "e", dt=ts, name="neg_z"),
+            lti.summing_junction(["ubar", "-alpha", "beta", "-df"], "u", ts, name="sum_u"),
+            lti.summing_junction(["-z"], "e", ts, name="neg_z"),
         ]
         if self.plant.ninputs == 1:
-            sums.append(control.summing_junction(["u", "w"], "f", dt=ts, name="sum_f"))
+            sums.append(lti.summing_junction(["u", "w"], "f", ts, name="sum_f"))
         if nz >= 2:
-            sums.append(control.summing_junction(["-vz"], "ev", dt=ts, name="neg_vz"))
-        return control.interconnect([g, c, q, d, *sums, *extra], inplist=inplist, outlist=outlist,
-                                    check_unused=False, dt=ts)
+            sums.append(lti.summing_junction(["-vz"], "ev", ts, name="neg_vz"))
+        return lti.interconnect([g, c, q, d, *sums, *extra], inplist, outlist)
 
     @functools.cached_property
-    def _closed_loop(self) -> control.StateSpace:
-        sys = self.interconnect([], ["w", "df"], ["e", "u"])
-        return control.ss(sys.A, sys.B, sys.C, sys.D, self.ts_s, name="nominal")
+    def _closed_loop(self) -> StateSpace:
+        return self.interconnect([], ["w", "df"], ["e", "u"]).renamed(name="nominal")
 
-    def closed_loop(self) -> control.StateSpace:
+    def closed_loop(self) -> StateSpace:
         """The nominal tracking system: inputs ``[w, df]`` (N) -> outputs ``[e (m), u (N)]``."""
         return self._closed_loop
 
@@ -241,7 +240,8 @@ def flight_tracking_loop(config: Any = None, *, actuator_time_constant_s: float 
     ``Q`` and ``D`` are :meth:`ConventionalDob.q_filter` / :meth:`ConventionalDob.plant_inverse`
     of the DOB that :class:`~companion.control.pipeline.ControlPipeline` builds from
     ``config``, and ``G_n`` is the ZOH double integrator of the DOB's nominal mass with
-    outputs ``[z, vz]``.
+    outputs ``[z, vz]``. Built once per configuration per process (the loop is immutable; a
+    campaign asks for it once per plan).
 
     Parameters
     ----------
@@ -252,9 +252,16 @@ def flight_tracking_loop(config: Any = None, *, actuator_time_constant_s: float 
         default airframe's motors have 0.03).  The lag is the largest gap between the
         double integrator and the vehicle; modelling it makes ``d_f`` lead the motors.
     """
-    from companion.control.pipeline import ControlPipeline, PipelineConfig
+    from companion.control.pipeline import PipelineConfig
 
-    pipe = ControlPipeline(config if config is not None else PipelineConfig())
+    return _flight_tracking_loop(config if config is not None else PipelineConfig(), float(actuator_time_constant_s))
+
+
+@functools.lru_cache(maxsize=8)
+def _flight_tracking_loop(config: Any, actuator_time_constant_s: float) -> TrackingLoop:
+    from companion.control.pipeline import ControlPipeline
+
+    pipe = ControlPipeline(config, warm=False)  # its blocks only: it is never stepped
     ts = pipe.config.sample_time_s
     return TrackingLoop.build(
         plant=nominal_plant(pipe.dob.mass_kg, ts, actuator_time_constant_s),
@@ -263,7 +270,7 @@ def flight_tracking_loop(config: Any = None, *, actuator_time_constant_s: float 
         dob_input="vz" if pipe.dob.params.plant_input == "velocity" else "z")
 
 
-def simulate(sys: control.StateSpace, u: np.ndarray) -> np.ndarray:
+def simulate(sys: StateSpace, u: np.ndarray) -> np.ndarray:
     """Zero-initial-state response of a discrete state space (inputs: rows of ``u``)."""
     u = np.asarray(u, dtype=float)
     u2 = u.reshape(-1, 1) if u.ndim == 1 else u
@@ -285,14 +292,13 @@ def predicted_error(loop: TrackingLoop, d_p_n: np.ndarray) -> np.ndarray:
     if d_p_n.ndim != 1 or d_p_n.size == 0 or not np.all(np.isfinite(d_p_n)):
         raise ValueError("d_p must be a non-empty 1-D sequence of finite newtons")
     cl = loop.closed_loop()
-    w_only = control.ss(cl.A, cl.B[:, :1], cl.C[:1, :], cl.D[:1, :1], loop.ts_s)
-    return simulate(w_only, d_p_n)
+    return simulate(cl.subsystem([0], [0]), d_p_n)
 
 
-def feedback_response(loop: TrackingLoop) -> control.StateSpace:
+def feedback_response(loop: TrackingLoop) -> StateSpace:
     """``T``: the closed-loop map from ``d_f`` (N) to ``e`` (m), so that ``E = 1 + T L``."""
     cl = loop.closed_loop()
-    return control.ss(cl.A, cl.B[:, 1:2], cl.C[:1, :], cl.D[:1, 1:2], loop.ts_s, name="T")
+    return cl.subsystem([1], [0], name="T")
 
 
 def dense_grid(points: int = 3000) -> np.ndarray:
@@ -300,13 +306,32 @@ def dense_grid(points: int = 3000) -> np.ndarray:
     return np.unique(np.concatenate([np.geomspace(1e-5, math.pi, points), np.linspace(0.0, math.pi, points // 2)]))
 
 
-def freq_response(sys: control.StateSpace, omega_rad: np.ndarray) -> np.ndarray:
-    """Complex response of a SISO discrete system at ``omega_rad`` (rad per sample)."""
+#: Responses already computed in this process, by system and frequencies: a campaign certifies
+#: one filter per box class on one loop, with the same grids (bounded; the arrays are read-only).
+_RESPONSES: OrderedDict[bytes, np.ndarray] = OrderedDict()
+_RESPONSES_MAX = 32
+
+
+def freq_response(sys: StateSpace, omega_rad: np.ndarray) -> np.ndarray:
+    """Complex response of a SISO discrete system at ``omega_rad`` (rad per sample).
+
+    Laub's method (:meth:`~companion.control.lti.StateSpace.frequency_response`), evaluated in
+    increasing frequency; a grid of more than 64 points is memoised per process (the result is
+    read-only).
+    """
     omega = np.asarray(omega_rad, dtype=float).reshape(-1)
-    order = np.argsort(omega, kind="stable")       # python-control returns sorted frequencies
-    fr = np.asarray(sys.frequency_response(omega[order] / sys.dt).complex).reshape(-1)
+    key = lti.digest(sys, omega) if omega.size > 64 else None
+    if key is not None and key in _RESPONSES:
+        _RESPONSES.move_to_end(key)
+        return _RESPONSES[key]
+    order = np.argsort(omega, kind="stable")
     out = np.empty(omega.size, dtype=complex)
-    out[order] = fr
+    out[order] = sys.frequency_response(omega[order])[0, 0]
+    if key is not None:
+        out.flags.writeable = False
+        _RESPONSES[key] = out
+        if len(_RESPONSES) > _RESPONSES_MAX:
+            _RESPONSES.popitem(last=False)
     return out
 
 
@@ -345,7 +370,7 @@ class LearningFilter:
         """``"causal"`` or ``"lookahead"``."""
         return "lookahead" if self.lookahead_steps else "causal"
 
-    def causal_part(self) -> control.StateSpace:
+    def causal_part(self) -> StateSpace:
         """``F(z)`` and ``z^-p`` sharing one shift register: input ``ep``, outputs ``[df, ep_delayed]``.
 
         ``df = F ep`` is ``L`` without its ``z^p`` advance; ``ep_delayed = z^-p ep``.
@@ -362,7 +387,7 @@ class LearningFilter:
         d = np.array([[taps[0]], [1.0 if p == 0 else 0.0]])
         if p:
             c[1, p - 1] = 1.0
-        return control.ss(a, b, c, d, self.ts_s, inputs=["ep"], outputs=["df", "ep_delayed"], name="L")
+        return lti.ss(a, b, c, d, self.ts_s, inputs=["ep"], outputs=["df", "ep_delayed"], name="L")
 
     def apply(self, e_p_m: np.ndarray, *, extra_samples: int = 0, tail: str = "zero") -> tuple[int, np.ndarray]:
         """The feed-forward ``d_f(k) = sum_j taps[j] e_p(k + p - j)`` (N).
@@ -401,19 +426,18 @@ def _tail_padding(e_p_m: np.ndarray, n: int, tail: str) -> np.ndarray:
     raise ValueError(f"tail must be 'zero' or 'hold', got {tail!r}")
 
 
-def error_system(loop: TrackingLoop, filt: LearningFilter) -> control.StateSpace:
-    """``E_p = z^-p E`` from ``e_p`` to ``e`` by interconnection (python-control).
+def error_system(loop: TrackingLoop, filt: LearningFilter) -> StateSpace:
+    """``E_p = z^-p E`` from ``e_p`` to ``e`` by interconnection (:func:`companion.control.lti.interconnect`).
 
     The deviation loop (``G_n``, ``C``, ``Q``, ``D``) is driven by ``-d_f`` with
     ``d_f = F e_p`` (the look-ahead advance moved onto the direct path as a
     ``p``-step delay), and ``e = z^-p e_p + e~``.  For a causal filter this is ``E``.
     """
-    tot = control.summing_junction(["ep_delayed", "e"], "e_total", dt=loop.ts_s, name="sum_e")
-    sys = loop.interconnect([filt.causal_part(), tot], ["ep"], ["e_total"])
-    return control.ss(sys.A, sys.B, sys.C, sys.D, loop.ts_s, name="E")
+    tot = lti.summing_junction(["ep_delayed", "e"], "e_total", loop.ts_s, name="sum_e")
+    return loop.interconnect([filt.causal_part(), tot], ["ep"], ["e_total"]).renamed(name="E")
 
 
-def error_system_paper(loop: TrackingLoop, l_filter: "LearningFilter | control.StateSpace") -> control.StateSpace:
+def error_system_paper(loop: TrackingLoop, l_filter: "LearningFilter | StateSpace") -> StateSpace:
     """``E`` from the paper's closed form (section 5), for a causal ``L`` (filter or SISO state space).
 
     Generalised to a controller acting on several plant outputs: ``C_G`` in the
@@ -424,7 +448,7 @@ def error_system_paper(loop: TrackingLoop, l_filter: "LearningFilter | control.S
         if l_filter.lookahead_steps:
             raise ValueError("the paper's closed form is for a causal L (lookahead_steps = 0)")
         full = l_filter.causal_part()
-        filt_ss = control.ss(full.A, full.B, full.C[:1, :], full.D[:1, :], loop.ts_s)
+        filt_ss = full.subsystem([0], [0])
     else:
         filt_ss = as_discrete_ss(l_filter, loop.ts_s, name="L")
     if filt_ss.ninputs != 1 or filt_ss.noutputs != 1:
@@ -458,7 +482,7 @@ def error_system_paper(loop: TrackingLoop, l_filter: "LearningFilter | control.S
     a_e = np.vstack(rows)
     b_e = np.vstack([-bg @ dl, z((nd, 1)), -bq @ dl, z((nc, 1)), bl])
     c_e = np.hstack([-cgz, z((1, nd + nq + nc + nl))])
-    return control.ss(a_e, b_e, c_e, [[1.0]], loop.ts_s, name="E_paper")
+    return lti.ss(a_e, b_e, c_e, [[1.0]], loop.ts_s, name="E_paper")
 
 
 # ---------------------------------------------------------------------------

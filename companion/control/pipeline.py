@@ -210,19 +210,24 @@ class ControlPipeline:
     ----------
     config : PipelineConfig
         Defaults if omitted.
+    warm : bool
+        Compile (or load from numba's cache) the compiled steps now (default True). False for a
+        pipeline that only lends its blocks (the learning-filter synthesis reads its DOB and
+        baseline, :func:`companion.control.learning.flight_tracking_loop`): loading them cost the
+        synthesis about 0.3 s; such a pipeline compiles them on its first step.
     """
 
-    def __init__(self, config: PipelineConfig | None = None) -> None:
+    def __init__(self, config: PipelineConfig | None = None, *, warm: bool = True) -> None:
         self.config = cfg = config if config is not None else PipelineConfig()
         v = cfg.vehicle
         self.thrust_model = ThrustModel(v.mass_kg, v.hover_thrust_norm, v.gravity_m_s2, limits=cfg.thrust_limits)
-        self.compensator: Compensator = self._build_compensator(cfg)
+        self.compensator: Compensator = self._build_compensator(cfg, warm)
         baseline = self.compensator.baseline_params(cfg.baseline)
         self.baseline = BacksteppingPositionController(baseline, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2)
         # The DOB the learning-filter synthesis models (the compensator's own in ``cdob``).
         comp = self.compensator
         self.dob = comp.dob if isinstance(comp, DobCompensator) else ConventionalDob(
-            cfg.dob, mass_kg=v.mass_kg, sample_time_s=cfg.sample_time_s, gravity_m_s2=v.gravity_m_s2)
+            cfg.dob, mass_kg=v.mass_kg, sample_time_s=cfg.sample_time_s, gravity_m_s2=v.gravity_m_s2, warm=warm)
         self._weight_n = v.mass_kg * v.gravity_m_s2
         self.liftoff = LiftoffAssist(cfg.liftoff, weight_n=self._weight_n)
         self._use_liftoff = cfg.observer != "none"
@@ -241,7 +246,8 @@ class ControlPipeline:
         self._out = np.zeros(sk.N_OUT)
         #: The conventional DOB runs inside the compiled step; other compensators between its halves.
         self._fused = isinstance(comp, DobCompensator)
-        self._warm_kernels()
+        if warm:
+            self._warm_kernels()
         self.reset()
 
     def _warm_kernels(self) -> None:
@@ -258,11 +264,12 @@ class ControlPipeline:
             sk.cdob_sample_kernel(p, st, r, o, 0.0, *sample, True, True, _NAN, 0.0, 0.0, 11.0, 0.5, *args)
 
     @staticmethod
-    def _build_compensator(cfg: PipelineConfig) -> Compensator:
+    def _build_compensator(cfg: PipelineConfig, warm: bool) -> Compensator:
         v = cfg.vehicle
         if cfg.observer == "cdob":
             return DobCompensator(cfg.dob, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2, sample_time_s=cfg.sample_time_s,
-                                  hover_thrust_norm=v.hover_thrust_norm, max_bridge_s=cfg.safety.max_sample_gap_s)
+                                  hover_thrust_norm=v.hover_thrust_norm, max_bridge_s=cfg.safety.max_sample_gap_s,
+                                  warm=warm)
         if cfg.observer == "hte":
             return Px4HoverThrustCompensator(cfg.hte, cfg.px4_z, mass_kg=v.mass_kg, gravity_m_s2=v.gravity_m_s2,
                                              hover_thrust_norm=v.hover_thrust_norm)

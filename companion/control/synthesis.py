@@ -12,6 +12,7 @@ import logging
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linprog
@@ -128,6 +129,32 @@ def _fir_response(omega: np.ndarray, taps: int, lookahead: int) -> np.ndarray:
     return np.exp(1j * omega[:, None] * (lookahead - np.arange(taps)[None, :]))
 
 
+def _sparse_sides(points: int, sides: int) -> np.ndarray:
+    """Mask of every fourth side of each of ``points`` consecutive ``sides``-gons (:func:`_polygon_rows`)."""
+    return np.tile(np.arange(sides) % max(sides // 4, 1) == 0, points)
+
+
+def _linprog_rows(cost: np.ndarray, a_ub: np.ndarray, b_ub: np.ndarray, bounds: list, start: np.ndarray) -> Any:
+    """``min cost @ x`` subject to ``a_ub @ x <= b_ub`` and ``bounds``, by cutting planes.
+
+    The programme is first solved on the rows ``start`` selects (every fourth side of each
+    frequency's polygon, :func:`_sparse_sides`), then the rows the solution violates (beyond 1e-9) are
+    added and it is solved again, until it violates none: the solution is then feasible for the
+    whole programme, and optimal for it (it is optimal for a relaxation of it). A tenth of the
+    rows or fewer reach HiGHS, which solves the whole programme in several times longer.
+    Returns scipy's ``OptimizeResult`` (``status`` 0 on success).
+    """
+    active = start.copy()
+    while True:
+        res = linprog(cost, A_ub=a_ub[active], b_ub=b_ub[active], bounds=bounds, method="highs")
+        if res.status != 0:
+            return res
+        violated = (a_ub @ res.x - b_ub > 1e-9) & ~active
+        if not violated.any():
+            return res
+        active |= violated
+
+
 def _solve_on_grid(t_resp: np.ndarray, omega: np.ndarray, nb: int, params: SynthesisParams) -> tuple[np.ndarray, float]:
     """Both LP stages on one grid (the first ``nb`` points are the band); returns taps and t."""
     a = t_resp[:, None] * _fir_response(omega, params.taps, params.lookahead)
@@ -145,21 +172,23 @@ def _solve_on_grid(t_resp: np.ndarray, omega: np.ndarray, nb: int, params: Synth
     # only needs to be safe here: M-gon outside, tightened by cos(pi/M)).
     rows_b, rc_b = _polygon_rows(a[:nb], m)
     rows_o, rc_o = _polygon_rows(a[nb:], m)
-    res = linprog(np.r_[np.zeros(n_var), 1.0],
-                  A_ub=np.block([[rows_b, -np.ones((rows_b.shape[0], 1))], [rows_o, np.zeros((rows_o.shape[0], 1))]]),
-                  b_ub=np.r_[-rc_b, params.gamma_cap * math.cos(math.pi / m) - rc_o], bounds=[*free, (0, None)],
-                  method="highs")
+    res = _linprog_rows(np.r_[np.zeros(n_var), 1.0],
+                        np.block([[rows_b, -np.ones((rows_b.shape[0], 1))], [rows_o, np.zeros((rows_o.shape[0], 1))]]),
+                        np.r_[-rc_b, params.gamma_cap * math.cos(math.pi / m) - rc_o], [*free, (0, None)],
+                        _sparse_sides(omega.size, m))
     if res.status != 0:
         raise ValueError(f"learning-filter synthesis failed: {res.message}")
     t_band = float(res.x[-1])
     # Stage 2: the smallest out-of-band peak (2M-gon) keeping the in-band bound within band_slack
     # (M/2-gon: a relaxed bound, its polygon error is part of the slack).
-    rows_b, rc_b = _polygon_rows(a[:nb], max(m // 2, 4))
+    mb = max(m // 2, 4)
+    rows_b, rc_b = _polygon_rows(a[:nb], mb)
     rows_o, rc_o = _polygon_rows(a[nb:], 2 * m)
     cap = params.gamma_cap * math.cos(math.pi / (2 * m))
-    res2 = linprog(np.r_[np.zeros(n_var), 1.0],
-                   A_ub=np.block([[rows_b, np.zeros((rows_b.shape[0], 1))], [rows_o, -np.ones((rows_o.shape[0], 1))]]),
-                   b_ub=np.r_[params.band_slack * t_band + 1e-9 - rc_b, -rc_o], bounds=[*free, (0, cap)], method="highs")
+    res2 = _linprog_rows(np.r_[np.zeros(n_var), 1.0],
+                         np.block([[rows_b, np.zeros((rows_b.shape[0], 1))], [rows_o, -np.ones((rows_o.shape[0], 1))]]),
+                         np.r_[params.band_slack * t_band + 1e-9 - rc_b, -rc_o], [*free, (0, cap)],
+                         np.r_[_sparse_sides(nb, mb), _sparse_sides(omega.size - nb, 2 * m)])
     if res2.status == 0:
         res = res2
     else:

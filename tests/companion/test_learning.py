@@ -28,6 +28,7 @@ from companion.control.learning import (
     predicted_error,
     simulate,
 )
+from companion.control.lti import hinf_norm_slycot
 from companion.control.synthesis import SynthesisParams
 
 M_KG = 1.2
@@ -150,6 +151,84 @@ def test_feedforward_bypasses_the_dob_but_the_disturbance_does_not():
     # THEN a constant disturbance leaves no error (DOB) while a constant d_f acts through C only
     assert abs(dc[0, 0]) < 1e-6
     assert dc[0, 1] == pytest.approx(1.0 / M_KG, rel=1e-6)
+
+
+# --------------------------------------------------------------------------- python-control as the reference
+def python_control_system(loop: TrackingLoop, filt: LearningFilter | None) -> control.StateSpace:
+    """The nominal loop (``filt`` None: inputs [w, df], outputs [e, u]) or ``E_p`` for ``filt``, built
+    by python-control's ``interconnect`` from the same blocks and signal names."""
+    ts = loop.ts_s
+
+    def named(sys, inputs, outputs, name):
+        return control.ss(sys.A, sys.B, sys.C, sys.D, ts, inputs=inputs, outputs=outputs, name=name)
+
+    nz = loop.plant.noutputs
+    blocks = [
+        named(loop.plant, ["f"] if loop.plant.ninputs == 1 else ["u", "w"], ["z", "vz"][:nz], "G"),
+        named(loop.controller, ["e", "ev"][: loop.controller.ninputs], ["ubar"], "C"),
+        named(loop.q_filter, ["u"], ["beta"], "Q"),
+        named(loop.plant_inverse, [loop.dob_input], ["alpha"], "D"),
+        control.summing_junction(["ubar", "-alpha", "beta", "-df"], "u", dt=ts, name="sum_u"),
+        control.summing_junction(["-z"], "e", dt=ts, name="neg_z"),
+    ]
+    if loop.plant.ninputs == 1:
+        blocks.append(control.summing_junction(["u", "w"], "f", dt=ts, name="sum_f"))
+    if nz >= 2:
+        blocks.append(control.summing_junction(["-vz"], "ev", dt=ts, name="neg_vz"))
+    if filt is None:
+        return control.interconnect(blocks, inplist=["w", "df"], outlist=["e", "u"], check_unused=False, dt=ts)
+    part = filt.causal_part()
+    blocks += [named(part, ["ep"], ["df", "ep_delayed"], "L"),
+               control.summing_junction(["ep_delayed", "e"], "e_total", dt=ts, name="sum_e")]
+    return control.interconnect(blocks, inplist=["ep"], outlist=["e_total"], check_unused=False, dt=ts)
+
+
+def assert_same_realisation(got, want, rtol: float = 1e-12) -> None:
+    for g, w in zip((got.A, got.B, got.C, got.D), (want.A, want.B, want.C, want.D)):
+        w = np.asarray(w)
+        np.testing.assert_allclose(g, w, rtol=0, atol=rtol * max(np.abs(w).max(), 1.0))
+
+
+@pytest.mark.parametrize("loop_kind", ["delay", "lowpass", "siso_pd", "flight", "flight_lag"])
+@pytest.mark.parametrize("seed,taps,lookahead", [(0, 1, 0), (8, 30, 0), (9, 60, 30)])
+def test_the_loop_and_error_system_are_python_controls_interconnection(loop_kind, seed, taps, lookahead):
+    # GIVEN a loop (with the motor lag in G_n for "flight_lag") and a causal or look-ahead filter
+    loop = (flight_tracking_loop(actuator_time_constant_s=0.03) if loop_kind == "flight_lag"
+            else make_loop(loop_kind))
+    filt = random_filter(seed, taps, lookahead)
+    # WHEN the nominal loop and E_p are built here and by python-control's interconnect
+    cl, e_sys = loop.closed_loop(), error_system(loop, filt)
+    cl_ref, e_ref = python_control_system(loop, None), python_control_system(loop, filt)
+    # THEN they are the same realisations (same states in the same order) to rounding
+    assert_same_realisation(cl, cl_ref)
+    assert_same_realisation(e_sys, e_ref)
+    # AND the same frequency responses on a dense grid (Laub's evaluation turns the realisations'
+    # last-bit differences into ~1e-8 of the peak on the flight loop), and the same value at z = -1
+    omega = np.geomspace(1e-5, math.pi, 500)
+    want = np.asarray(e_ref.frequency_response(omega / TS_S).complex).reshape(-1)
+    np.testing.assert_allclose(freq_response(e_sys, omega), want, rtol=0, atol=1e-7 * np.abs(want).max())
+    t_want = np.asarray(control.ss(*(np.asarray(m) for m in (cl_ref.A, cl_ref.B[:, 1:], cl_ref.C[:1], cl_ref.D[:1, 1:])),
+                                   TS_S).frequency_response(omega / TS_S).complex).reshape(-1)
+    np.testing.assert_allclose(freq_response(feedback_response(loop), omega), t_want, rtol=0,
+                               atol=1e-7 * np.abs(t_want).max())
+    assert complex(e_sys(-1.0)) == pytest.approx(complex(np.asarray(e_ref(-1.0)).reshape(-1)[0]), abs=1e-7)
+
+
+@pytest.mark.parametrize("seed,taps,lookahead", [(10, 40, 20), (11, 60, 0)])
+def test_the_slycot_norm_is_python_controls_linfnorm(seed, taps, lookahead):
+    # GIVEN the flight loop's error system for a filter with small random taps (a stable E)
+    loop = flight_tracking_loop(actuator_time_constant_s=0.03)
+    rng = np.random.default_rng(seed)
+    filt = LearningFilter(taps=tuple(float(x) for x in rng.normal(0.0, 0.5, taps)), lookahead_steps=lookahead,
+                          ts_s=loop.ts_s)
+    e_sys = error_system(loop, filt)
+    # WHEN its H-infinity norm is taken here and by control.linfnorm
+    gamma, w_peak = hinf_norm_slycot(e_sys)
+    g_ref, f_ref = control.linfnorm(python_control_system(loop, filt))
+    # THEN the same norm, at the same frequency (rad/sample here, rad/s there; a flat peak, located
+    # to about 1e-6 of it)
+    assert gamma == pytest.approx(float(g_ref), rel=1e-9)
+    assert w_peak == pytest.approx(float(f_ref) * loop.ts_s, rel=1e-4)
 
 
 # --------------------------------------------------------------------------- error system
@@ -289,7 +368,8 @@ def test_slycot_failure_falls_back_to_the_grid(monkeypatch, causal_plan):
     def broken(*args, **kwargs):
         raise RuntimeError("ab13dd: simulated failure")
 
-    monkeypatch.setattr(cert_mod.control, "linfnorm", broken)
+    monkeypatch.setattr(cert_mod, "hinf_norm_slycot", broken)
+    monkeypatch.setattr(cert_mod, "_NORMS", type(cert_mod._NORMS)())  # nothing computed before
     # WHEN certified
     c = certify(flight_tracking_loop(), causal_plan.filter, np.asarray(causal_plan.e_p_m))
     # THEN gamma comes from the grid, and the certificate says so

@@ -121,7 +121,7 @@ def test_a_campaign_on_cached_plans_never_imports_the_synthesis_stack_or_torch(t
             "modes=('cdob', 'idob'), workers=1, progress=False, figures=False, "
             f"plan_cache_dir=Path({str(tmp_path)!r}) / 'cache')); "
             "print(doc['timing']['plans_synthesised'], doc['timing']['plans_from_disk_cache'], doc['timing']['plans'], "
-            "'control' in sys.modules, 'torch' in sys.modules)")
+            "'companion.control.synthesis' in sys.modules, 'torch' in sys.modules, 'control' in sys.modules)")
 
     def run(name):
         out = subprocess.run([sys.executable, "-c", code, name], capture_output=True, text=True, check=True)
@@ -129,8 +129,9 @@ def test_a_campaign_on_cached_plans_never_imports_the_synthesis_stack_or_torch(t
 
     cold, warm = run("cold"), run("warm")
     # THEN the first synthesises its plans against d_out without PyTorch (the class's mass and the
-    # prior are all a d_out plan needs)
-    assert cold[0] == cold[2] and cold[3] == "True" and cold[4] == "False"
-    # WHEN the second campaign runs THEN its plans all come from the cache and neither python-control
+    # prior are all a d_out plan needs) and without python-control (the plan's systems are the
+    # package's own, companion.control.lti)
+    assert cold[0] == cold[2] and cold[3] == "True" and cold[4] == "False" and cold[5] == "False"
+    # WHEN the second campaign runs THEN its plans all come from the cache and neither the synthesis
     # nor PyTorch (the photos are classified without it) is ever loaded
     assert warm[0] == "0" and warm[1] == warm[2] == cold[2] and warm[3] == "False" and warm[4] == "False"
