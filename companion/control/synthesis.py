@@ -130,25 +130,30 @@ def _fir_response(omega: np.ndarray, taps: int, lookahead: int) -> np.ndarray:
 
 
 def _sparse_sides(points: int, sides: int) -> np.ndarray:
-    """Mask of every fourth side of each of ``points`` consecutive ``sides``-gons (:func:`_polygon_rows`)."""
-    return np.tile(np.arange(sides) % max(sides // 4, 1) == 0, points)
+    """Mask of every fourth side of every other one of ``points`` consecutive ``sides``-gons
+    (the rows of :func:`_polygon_rows`): where :func:`_linprog_rows` starts."""
+    side = np.arange(sides) % max(sides // 4, 1) == 0
+    return (np.arange(points)[:, None] % 2 == 0) & side[None, :]
 
 
 def _linprog_rows(cost: np.ndarray, a_ub: np.ndarray, b_ub: np.ndarray, bounds: list, start: np.ndarray) -> Any:
     """``min cost @ x`` subject to ``a_ub @ x <= b_ub`` and ``bounds``, by cutting planes.
 
-    The programme is first solved on the rows ``start`` selects (every fourth side of each
-    frequency's polygon, :func:`_sparse_sides`), then the rows the solution violates (beyond 1e-9) are
-    added and it is solved again, until it violates none: the solution is then feasible for the
-    whole programme, and optimal for it (it is optimal for a relaxation of it). A tenth of the
-    rows or fewer reach HiGHS, which solves the whole programme in several times longer.
-    Returns scipy's ``OptimizeResult`` (``status`` 0 on success).
+    The programme is first solved on the rows ``start`` selects (:func:`_sparse_sides`), then
+    the rows the solution violates (beyond 1e-9) are added and it is solved again, until it
+    violates none: the solution is then feasible for the whole programme, and optimal for it
+    (it is optimal for a relaxation of it). A fifth of the rows or fewer reach HiGHS, in 4-5
+    solves that take about a third of the whole programme's time. Should a reduced programme
+    fail (unbounded on too few rows), the whole programme is solved. Returns scipy's
+    ``OptimizeResult`` (``status`` 0 on success).
     """
-    active = start.copy()
+    active = np.asarray(start, dtype=bool).reshape(-1).copy()
     while True:
         res = linprog(cost, A_ub=a_ub[active], b_ub=b_ub[active], bounds=bounds, method="highs")
         if res.status != 0:
-            return res
+            log.debug("synthesis: the reduced programme (%d rows) failed (%s); solving all %d rows",
+                      int(active.sum()), res.message, active.size)
+            return linprog(cost, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
         violated = (a_ub @ res.x - b_ub > 1e-9) & ~active
         if not violated.any():
             return res
@@ -188,7 +193,7 @@ def _solve_on_grid(t_resp: np.ndarray, omega: np.ndarray, nb: int, params: Synth
     res2 = _linprog_rows(np.r_[np.zeros(n_var), 1.0],
                          np.block([[rows_b, np.zeros((rows_b.shape[0], 1))], [rows_o, -np.ones((rows_o.shape[0], 1))]]),
                          np.r_[params.band_slack * t_band + 1e-9 - rc_b, -rc_o], [*free, (0, cap)],
-                         np.r_[_sparse_sides(nb, mb), _sparse_sides(omega.size - nb, 2 * m)])
+                         np.r_[_sparse_sides(nb, mb).ravel(), _sparse_sides(omega.size - nb, 2 * m).ravel()])
     if res2.status == 0:
         res = res2
     else:
