@@ -2,7 +2,7 @@
 
 Subcommands live in :mod:`companion.commands`, one module each, exposing
 ``register(subparsers)`` and ``run(args) -> int``. Heavy imports (torch, OpenCV,
-python-control) happen inside ``run`` so that ``companion --help`` stays fast.
+scipy) happen inside ``run`` so that ``companion --help`` stays fast.
 """
 
 from __future__ import annotations

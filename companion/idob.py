@@ -86,7 +86,7 @@ def robust_feedforward(feedforward: PlanFeedforward, pipeline_config: Any, param
     One per flight (it keeps the flight's evidence). ``pipeline_config`` is the flight's (the
     plan's nominal loop, the vehicle's mass and motor lag); ``params`` a ``RobustParams`` (default:
     the configuration's ``robust``). ``kernels`` (:func:`robust_kernels_for`, same configuration
-    and params) replace the loop: the plan may then be its sequences alone and python-control is
+    and params) replace the loop: the plan may then be its sequences alone and the synthesis stack is
     not needed here.
     """
     from companion.control.robust import RobustFeedforward
@@ -297,8 +297,9 @@ def presynthesise(predictor: Any, *, pipeline_config: Any, filter_kind: str = "c
     process. The programme depends on the loop and on ``e_p``'s energy band, which the box's mass
     only scales for ``d_out``: one solve (the heaviest class's) then serves every class; the
     LSTM's ``d_p`` is solved for each class. The capture then pays for the prediction and the
-    plan, not the linear programmes (seconds on a small companion board: 6.6 s for the first plan
-    against 0.55 s for the next, measured on a 2-core 2 GHz machine).
+    plan, not the linear programmes (the first plan in a fresh process took 0.8-0.9 CPU-seconds,
+    the next 0.02 s each, on a 2-core 2 GHz machine in December 2026; 6.6 s against 0.55 s when the
+    synthesis used python-control and solved the whole programmes).
 
     The keyword arguments are :func:`plan_from_frames`'s; ``carry_s``, ``force_class`` and
     ``min_confidence`` do not change the programmes and are accepted for that. A class whose
@@ -438,8 +439,9 @@ def _plan_job(image: list[str], camera: str | None, keep_dir: str, kwargs: dict,
 
     The plan's feed-forward is sent back in its light form (:func:`light_feedforward`) and, for the
     robust feed-forward, with the loop's responses (:func:`robust_kernels_for`) computed here:
-    unpickling a full plan, or computing them, in the flight process would import python-control
-    there (2.6 s on a 2-core 2 GHz board) and stall its 100 Hz loop.
+    unpickling a full plan, or computing them, in the flight process would import the synthesis stack
+    there (scipy.optimize and slycot; python-control, which it used before, took 2.6 s on a 2-core
+    2 GHz board) and stall its 100 Hz loop.
     """
     plan = _capture_and_plan(image, camera, keep_dir, kwargs)
     if plan.feedforward is None:
@@ -609,7 +611,7 @@ def prepare_image_dob(args: Any, options: Any) -> tuple[Callable, Callable[[], d
             return pull
         if result.feedforward is None or scheduled:
             return result.feedforward
-        # on the kernels the planner computed: nothing here imports python-control mid-flight
+        # on the kernels the planner computed: nothing here imports the synthesis stack mid-flight
         robust = robust_feedforward(result.feedforward, options.pipeline, kernels=kernels)
         state["robust"] = robust
         return robust

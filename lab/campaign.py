@@ -269,7 +269,8 @@ class _Perception:
     parent process. A plan is made for the mass flown (the label's declared mass or the CNN
     class's; :func:`companion.perception.label.decide_weight`), and cached per (mass in grams,
     filter kind, disturbance source): CNN-only samples share their class's plan, each labelled
-    box has its own (one synthesis per distinct declared mass, about 0.25 s)."""
+    box has its own (one synthesis per distinct declared mass; after the first plan, which solves the
+    linear programme the classes share, about 0.03 s each)."""
 
     def __init__(self, settings: CampaignSettings) -> None:
         from companion.control.pipeline import config_for_mode
@@ -318,7 +319,7 @@ class _Perception:
 
     def _flight_plan(self, key: tuple[int, str, str], mode: str, frame: Any) -> "FlightPlan | None":
         """The :class:`FlightPlan` of a plan key and mode: from memory, else from the disk cache (which
-        keeps it beside the full plan: read back, it needs no python-control here either), else made
+        keeps it beside the full plan: read back, it needs nothing of the synthesis here either), else made
         from the full plan (:meth:`_plan`)."""
         from companion.control.pipeline import config_for_mode
         from companion.idob import light_feedforward, robust_kernels_for
@@ -389,7 +390,8 @@ class FlightPlan:
     """An image mode's plan as a task carries it to a worker: the feed-forward over the plan's
     sequences (``companion.idob.light_feedforward``) and, for the robust modes, the loop's
     responses (``companion.control.robust.robust_kernels``). No synthesis objects: a worker
-    unpickles it without importing python-control (which cost each worker about 1 s)."""
+    unpickles it without importing the synthesis stack (python-control, which it used before, cost
+    each worker about 1 s)."""
 
     feedforward: Any
     kernels: Any = None

@@ -1,15 +1,16 @@
 """Feed-forward plans kept on disk between campaigns.
 
 A campaign needs one certified plan per predicted class and filter kind; synthesising the five
-classes' plans costs about 3 s (one linear programme shared by the classes, then about 0.25 s per
-class), which is most of a small campaign's wall time. The plans depend only on what made them,
+classes' plans costs about 1.3 CPU-seconds (the imports and one linear programme shared by the
+classes, then about 0.03 s per class; 4.4-5 s before December 2026), a third of a small campaign's
+wall time. The plans depend only on what made them,
 so they are kept in a cache folder keyed by a fingerprint of all of it:
 
 * the perception checkpoints (the CNN's and the LSTM's weights and cards, by content),
 * the source of the code that turns a class into a plan (every ``.py`` file of the ``companion``
   and ``models`` packages: any change of that code is a new fingerprint),
 * the pipeline configuration the plans are designed on and the carry time,
-* the versions of the numerical libraries (NumPy, SciPy, python-control, PyTorch).
+* the versions of the numerical libraries (NumPy, SciPy, slycot, PyTorch).
 
 A plan read back is therefore the plan the same code would synthesise now. Files are written
 atomically (a concurrent campaign sees a whole file or none); a file that cannot be read (torn,
@@ -70,7 +71,7 @@ def plan_fingerprint(weights_dir: Path | None, pipeline_config: Any, carry_s: fl
         except PackageNotFoundError:
             return "absent"
 
-    libraries = "; ".join(f"{name} {installed(name)}" for name in ("numpy", "scipy", "control", "torch"))
+    libraries = "; ".join(f"{name} {installed(name)}" for name in ("numpy", "scipy", "slycot", "torch"))
     h = hashlib.sha256()
     h.update(f"format {FORMAT}; {libraries}; carry {float(carry_s)!r}; config {pipeline_config!r}".encode())
     folder = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR

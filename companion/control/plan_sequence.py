@@ -2,7 +2,7 @@
 
 :class:`~companion.control.certificate.FeedforwardPlan` is a :class:`PlanSequence` plus what its
 synthesis produced (the learning filter, its certificate, the predicted errors), whose modules
-import python-control. A flight needs only the sequences: :meth:`PlanSequence.sequence` strips
+import scipy.optimize and slycot. A flight needs only the sequences: :meth:`PlanSequence.sequence` strips
 the rest, so a campaign worker that receives a plan never imports the synthesis stack (about 1 s
 of start-up per worker).
 """

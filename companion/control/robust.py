@@ -85,7 +85,7 @@ import numpy as np
 from companion.control.robust_settings import RobustParams
 from companion.control.sync import ForceResidual, OnsetDetector, feedforward_harm, warm_kernels
 
-if TYPE_CHECKING:  # the loop's responses need python-control: imported only where they are computed
+if TYPE_CHECKING:  # the loop's responses need the synthesis stack (scipy, slycot): imported only where computed
     from companion.control.learning import TrackingLoop
 
 __all__ = ["RobustFeedforward", "RobustKernels", "RobustParams", "best_release_onset", "correction_least_squares",
@@ -250,7 +250,7 @@ def robust_kernels(plan: Any, loop: "TrackingLoop", params: RobustParams | None 
 
     Computed once per loop and plan (memoised; the loop is compared by identity). A process that
     is given them (:class:`RobustFeedforward`'s ``kernels``) needs neither the loop nor the plan's
-    synthesis objects, nor python-control.
+    synthesis objects, nor the synthesis stack (scipy.optimize, slycot).
     """
     p = params if params is not None else RobustParams()
     n_h, n_k = _kernel_lengths(float(plan.ts_s), p)

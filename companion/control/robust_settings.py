@@ -1,7 +1,7 @@
 """Settings of the robust feed-forward (``[pipeline.robust]`` in a ``companion fly --config`` TOML file).
 
 Kept apart from :mod:`companion.control.robust` so that the pipeline's configuration can hold them
-without importing the feed-forward's numerics (python-control among them).
+without importing the feed-forward's numerics (scipy and slycot among them).
 """
 
 from __future__ import annotations
