@@ -254,11 +254,15 @@ def flight_tracking_loop(config: Any = None, *, actuator_time_constant_s: float 
     """
     from companion.control.pipeline import PipelineConfig
 
-    return _flight_tracking_loop(config if config is not None else PipelineConfig(), float(actuator_time_constant_s))
+    cfg = config if config is not None else PipelineConfig()
+    try:
+        hash(cfg)
+    except TypeError:  # a configuration that cannot be a key is built every time
+        return _build_flight_tracking_loop(cfg, float(actuator_time_constant_s))
+    return _flight_tracking_loop(cfg, float(actuator_time_constant_s))
 
 
-@functools.lru_cache(maxsize=8)
-def _flight_tracking_loop(config: Any, actuator_time_constant_s: float) -> TrackingLoop:
+def _build_flight_tracking_loop(config: Any, actuator_time_constant_s: float) -> TrackingLoop:
     from companion.control.pipeline import ControlPipeline
 
     pipe = ControlPipeline(config, warm=False)  # its blocks only: it is never stepped
@@ -268,6 +272,9 @@ def _flight_tracking_loop(config: Any, actuator_time_constant_s: float) -> Track
         controller=pipe.baseline.z_channel().controller_matrices(),
         q_filter=pipe.dob.q_filter(), plant_inverse=pipe.dob.plant_inverse(), ts_s=ts,
         dob_input="vz" if pipe.dob.params.plant_input == "velocity" else "z")
+
+
+_flight_tracking_loop = functools.lru_cache(maxsize=8)(_build_flight_tracking_loop)
 
 
 def simulate(sys: StateSpace, u: np.ndarray) -> np.ndarray:
