@@ -136,14 +136,21 @@ def _sparse_sides(points: int, sides: int) -> np.ndarray:
     return (np.arange(points)[:, None] % 2 == 0) & side[None, :]
 
 
+def _near_largest(values: np.ndarray, sides: int, fraction: float = 0.05) -> np.ndarray:
+    """Mask of each ``sides``-gon's rows whose ``values`` are within ``fraction`` of the polygon's
+    largest magnitude from its largest value (``values`` in :func:`_polygon_rows`' order)."""
+    v = values.reshape(-1, sides)
+    return (v >= v.max(axis=1, keepdims=True) - fraction * np.abs(v).max(axis=1, keepdims=True)).ravel()
+
+
 def _linprog_rows(cost: np.ndarray, a_ub: np.ndarray, b_ub: np.ndarray, bounds: list, start: np.ndarray) -> Any:
     """``min cost @ x`` subject to ``a_ub @ x <= b_ub`` and ``bounds``, by cutting planes.
 
     The programme is first solved on the rows ``start`` selects (:func:`_sparse_sides`), then
     the rows the solution violates (beyond 1e-9) are added and it is solved again, until it
     violates none: the solution is then feasible for the whole programme, and optimal for it
-    (it is optimal for a relaxation of it). A fifth of the rows or fewer reach HiGHS, in 4-5
-    solves that take about a third of the whole programme's time. Should a reduced programme
+    (it is optimal for a relaxation of it). A fifth of the rows or fewer reach HiGHS, in 1-5
+    solves that take a fifth to a third of the whole programme's time. Should a reduced programme
     fail (unbounded on too few rows), the whole programme is solved. Returns scipy's
     ``OptimizeResult`` (``status`` 0 on success).
     """
@@ -186,14 +193,18 @@ def _solve_on_grid(t_resp: np.ndarray, omega: np.ndarray, nb: int, params: Synth
     t_band = float(res.x[-1])
     # Stage 2: the smallest out-of-band peak (2M-gon) keeping the in-band bound within band_slack
     # (M/2-gon: a relaxed bound, its polygon error is part of the slack).
+    # The cutting planes start from the sparse sides and each polygon's sides that are (nearly) the
+    # largest at stage 1's solution: where |E| will bind, so that 1-3 solves remain instead of 4-5.
     mb = max(m // 2, 4)
     rows_b, rc_b = _polygon_rows(a[:nb], mb)
     rows_o, rc_o = _polygon_rows(a[nb:], 2 * m)
+    y1 = res.x[:-1]
+    start = np.r_[_sparse_sides(nb, mb).ravel() | _near_largest(rc_b + rows_b @ y1, mb),
+                  _sparse_sides(omega.size - nb, 2 * m).ravel() | _near_largest(rc_o + rows_o @ y1, 2 * m)]
     cap = params.gamma_cap * math.cos(math.pi / (2 * m))
     res2 = _linprog_rows(np.r_[np.zeros(n_var), 1.0],
                          np.block([[rows_b, np.zeros((rows_b.shape[0], 1))], [rows_o, -np.ones((rows_o.shape[0], 1))]]),
-                         np.r_[params.band_slack * t_band + 1e-9 - rc_b, -rc_o], [*free, (0, cap)],
-                         np.r_[_sparse_sides(nb, mb).ravel(), _sparse_sides(omega.size - nb, 2 * m).ravel()])
+                         np.r_[params.band_slack * t_band + 1e-9 - rc_b, -rc_o], [*free, (0, cap)], start)
     if res2.status == 0:
         res = res2
     else:
