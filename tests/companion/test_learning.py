@@ -287,6 +287,42 @@ def test_lookahead_error_system_matches_the_time_shifted_filter(box_dp):
 
 
 # --------------------------------------------------------------------------- synthesis and certificate
+@pytest.mark.parametrize("kind", ["causal", "lookahead"])
+def test_the_cutting_planes_reach_the_whole_programmes_optimum(monkeypatch, box_dp, kind):
+    # GIVEN the linear programmes of a synthesis as the flights make it (the loop with the motor lag,
+    # 60 taps: companion.idob.synthesis_params), nothing solved before. (On the lag-free loop the
+    # look-ahead's in-band optimum, about 2e-8, is within HiGHS's tolerances: there the cutting
+    # planes find another optimal point of the same bound; docs/benchmarks.md.)
+    from scipy.optimize import linprog
+
+    from companion.control import synthesis
+
+    monkeypatch.setattr(synthesis, "_SOLVED", type(synthesis._SOLVED)())
+    programmes = []
+    solve = synthesis._linprog_rows
+
+    def recorded(*args):
+        res = solve(*args)
+        programmes.append((args, res))
+        return res
+
+    monkeypatch.setattr(synthesis, "_linprog_rows", recorded)
+    loop = flight_tracking_loop(actuator_time_constant_s=0.03)
+    params = (SynthesisParams(kind="causal", taps=60, gamma_cap=1.24, band_slack=1.0, energy_fraction=0.995)
+              if kind == "causal" else SynthesisParams(kind=kind, taps=60))
+    synthesis.synthesize_filter(loop, predicted_error(loop, box_dp), params)
+    assert len(programmes) >= 2
+    for (cost, a_ub, b_ub, bounds, start), res in programmes:
+        # WHEN each is solved on all its rows
+        whole = linprog(cost, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+        # THEN the cutting planes found a point feasible for every row (within HiGHS's primal
+        # feasibility tolerance, 1e-7, as the whole programme's own solution), with the same optimum
+        # to that tolerance (the objective is a bound in those rows)
+        assert res.status == 0 and whole.status == 0 and start.sum() < a_ub.shape[0] / 4
+        assert np.max(a_ub @ res.x - b_ub) <= 1e-7
+        assert res.fun == pytest.approx(whole.fun, rel=1e-8, abs=1e-7)
+
+
 def test_causal_certificate_meets_the_acceptance_thresholds(causal_plan):
     c = causal_plan.certificate
     assert c.filter_kind == "causal" and c.lookahead_steps == 0
