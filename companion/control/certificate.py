@@ -39,7 +39,6 @@ import json
 import logging
 import math
 import time
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -64,7 +63,7 @@ from companion.control.learning import (
     predicted_error,
     simulate,
 )
-from companion.control.lti import StateSpace, digest, hinf_norm_slycot
+from companion.control.lti import DigestMemo, StateSpace, digest, hinf_norm_slycot
 from companion.control.plan_sequence import PlanSequence
 from companion.control.synthesis import SynthesisParams, synthesize_filter
 
@@ -235,8 +234,7 @@ def _grid_peak(sys: StateSpace, omega: np.ndarray) -> tuple[float, float]:
 
 #: Norms already computed in this process, by system: the box classes' plans share one filter
 #: (:func:`~companion.control.synthesis.synthesize_filter`), hence one ``E`` (bounded).
-_NORMS: OrderedDict[bytes, tuple[float, float | None, float, str, float]] = OrderedDict()
-_NORMS_MAX = 32
+_NORMS = DigestMemo(32)
 
 
 def hinf_norm(sys: StateSpace) -> tuple[float, float | None, float, str, float]:
@@ -245,12 +243,8 @@ def hinf_norm(sys: StateSpace) -> tuple[float, float | None, float, str, float]:
     Computed once per system per process (memoised by its matrices).
     """
     key = digest(sys)
-    if key not in _NORMS:
-        _NORMS[key] = _hinf_norm(sys)
-        if len(_NORMS) > _NORMS_MAX:
-            _NORMS.popitem(last=False)
-    _NORMS.move_to_end(key)
-    return _NORMS[key]
+    norm = _NORMS.get(key)
+    return norm if norm is not None else _NORMS.put(key, _hinf_norm(sys))
 
 
 def _hinf_norm(sys: StateSpace) -> tuple[float, float | None, float, str, float]:

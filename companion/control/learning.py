@@ -42,7 +42,6 @@ from __future__ import annotations
 import functools
 import logging
 import math
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -315,8 +314,7 @@ def dense_grid(points: int = 3000) -> np.ndarray:
 
 #: Responses already computed in this process, by system and frequencies: a campaign certifies
 #: one filter per box class on one loop, with the same grids (bounded; the arrays are read-only).
-_RESPONSES: OrderedDict[bytes, np.ndarray] = OrderedDict()
-_RESPONSES_MAX = 32
+_RESPONSES = lti.DigestMemo(32)
 
 
 def freq_response(sys: StateSpace, omega_rad: np.ndarray) -> np.ndarray:
@@ -328,17 +326,15 @@ def freq_response(sys: StateSpace, omega_rad: np.ndarray) -> np.ndarray:
     """
     omega = np.asarray(omega_rad, dtype=float).reshape(-1)
     key = lti.digest(sys, omega) if omega.size > 64 else None
-    if key is not None and key in _RESPONSES:
-        _RESPONSES.move_to_end(key)
-        return _RESPONSES[key]
+    known = _RESPONSES.get(key) if key is not None else None
+    if known is not None:
+        return known
     order = np.argsort(omega, kind="stable")
     out = np.empty(omega.size, dtype=complex)
     out[order] = sys.frequency_response(omega[order])[0, 0]
     if key is not None:
         out.flags.writeable = False
-        _RESPONSES[key] = out
-        if len(_RESPONSES) > _RESPONSES_MAX:
-            _RESPONSES.popitem(last=False)
+        _RESPONSES.put(key, out)
     return out
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -28,7 +29,7 @@ import numpy as np
 # with its default threads ab13dd took 3-4 times longer on two cores (0.04 against 0.014 s).
 import slycot
 
-__all__ = ["StateSpace", "digest", "hinf_norm_slycot", "interconnect", "ss", "summing_junction"]
+__all__ = ["DigestMemo", "StateSpace", "digest", "hinf_norm_slycot", "interconnect", "ss", "summing_junction"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -214,6 +215,39 @@ def hinf_norm_slycot(sys: StateSpace, tol: float = 1e-10) -> tuple[float, float]
     gpeak, fpeak = slycot.ab13dd("D", "I", "S", jobd, n, m, p, sys.A.copy(), np.eye(n), sys.B.copy(), sys.C.copy(),
                           sys.D.copy(), tol)
     return float(gpeak), float(fpeak)
+
+
+class DigestMemo:
+    """Results already computed in this process, keyed by a :func:`digest`; bounded, the least
+    recently used dropped first. The values are shared, so they must be immutable (frozen
+    dataclasses, tuples, read-only arrays).
+
+    Parameters
+    ----------
+    max_items : int
+        Entries kept, default 32, >= 1.
+    """
+
+    def __init__(self, max_items: int = 32) -> None:
+        if not (isinstance(max_items, int) and max_items >= 1):
+            raise ValueError(f"max_items must be an integer >= 1, got {max_items!r}")
+        self.max_items = max_items
+        self._items: OrderedDict[bytes, Any] = OrderedDict()
+
+    def get(self, key: bytes) -> Any | None:
+        """The value stored under ``key``, or None."""
+        value = self._items.get(key)
+        if value is not None:
+            self._items.move_to_end(key)
+        return value
+
+    def put(self, key: bytes, value: Any) -> Any:
+        """Store ``value`` under ``key`` and return it."""
+        self._items[key] = value
+        self._items.move_to_end(key)
+        if len(self._items) > self.max_items:
+            self._items.popitem(last=False)
+        return value
 
 
 def digest(*items: Any) -> bytes:

@@ -7,10 +7,8 @@ energy (see :mod:`companion.control.learning` for the tracking loop and the erro
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,6 +16,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from mavkit.config import ConfigError
+from companion.control import lti
 from companion.control.learning import (LearningFilter, TrackingLoop, dense_grid, energy_band, feedback_response,
                                         freq_response)
 
@@ -29,8 +28,7 @@ log = logging.getLogger(__name__)
 #: it and on the check grid, settings): profiles of one shape but another scale (the box classes'
 #: d_out) have the same energy band and so the same programme; a campaign solved it once per
 #: class (0.85 s each). Bounded; the filters are frozen, so sharing one is safe.
-_SOLVED: OrderedDict[bytes, LearningFilter] = OrderedDict()
-_SOLVED_MAX = 32
+_SOLVED = lti.DigestMemo(32)
 
 
 @dataclass(frozen=True)
@@ -239,10 +237,10 @@ def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisPa
     check = dense_grid()
     check = check[(check < w_lo) | (check > w_hi)]
     t_check = freq_response(t_sys, check)
-    key = _programme_key(ts, params, omega, t_resp, t_check)
-    if key in _SOLVED:
-        _SOLVED.move_to_end(key)
-        return _SOLVED[key]
+    key = lti.digest(ts, params, omega, t_resp, t_check)  # everything the programme depends on
+    known = _SOLVED.get(key)
+    if known is not None:
+        return known
     for round_ in range(params.repair_rounds + 1):
         taps, t_band = _solve_on_grid(t_resp, omega, band.size, params)
         mag = np.abs(1.0 + t_check * (_fir_response(check, params.taps, params.lookahead) @ taps))
@@ -258,15 +256,5 @@ def synthesize_filter(loop: TrackingLoop, e_p_m: np.ndarray, params: SynthesisPa
     log.debug("synthesised %s filter: %d taps, p=%d, in-band bound %.4g", params.kind, params.taps,
               params.lookahead, t_band)
     filt = LearningFilter(taps=tuple(float(v) for v in taps), lookahead_steps=params.lookahead, ts_s=ts)
-    _SOLVED[key] = filt
-    if len(_SOLVED) > _SOLVED_MAX:
-        _SOLVED.popitem(last=False)
-    return filt
+    return _SOLVED.put(key, filt)
 
-
-def _programme_key(ts_s: float, params: SynthesisParams, *arrays: np.ndarray) -> bytes:
-    """Digest of everything :func:`synthesize_filter`'s programme depends on."""
-    h = hashlib.sha256(repr((ts_s, params)).encode())
-    for a in arrays:
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.digest()

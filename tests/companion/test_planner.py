@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from pathlib import Path
 
 import pytest
@@ -28,7 +27,7 @@ def solves(monkeypatch):
         calls.append(1)
         return solve(*args, **kwargs)
 
-    monkeypatch.setattr(synthesis, "_SOLVED", OrderedDict())
+    monkeypatch.setattr(synthesis, "_SOLVED", type(synthesis._SOLVED)())
     monkeypatch.setattr(synthesis, "_solve_on_grid", counted)
     return calls
 
