@@ -613,6 +613,12 @@ def replay_sample(run_dir: Path, sample: int, *, weights: Path | None = None) ->
         st = doc["settings"]
     except (OSError, ValueError, KeyError) as exc:
         raise ValueError(f"{run_dir}: not a campaign folder ({exc})") from None
+    if doc.get("scenario") == "pickup":
+        from lab.pickup_campaign import replay_pickup_sample
+
+        return replay_pickup_sample(Path(run_dir), sample, weights=weights)
+    if "world_file" not in st:
+        raise ValueError(f"{run_dir}: campaign.json has no world_file setting (not a campaign of this version)")
     if not 0 <= sample < int(st["n"]):
         raise ValueError(f"sample {sample} is outside 0..{int(st['n']) - 1}")
     world_file = st["world_file"]

@@ -30,8 +30,8 @@ from companion.pickup import OUTCOMES
 from companion.pickup_pull import PredictedPull, PullParams
 from lab.pickup import box_induced_peak_m, fly_pickup, load_pickup_world, sample_pickup_world, stub_params_for_pickup
 
-__all__ = ["LABEL_CATEGORIES", "label_check_summary", "label_error_classes", "paired_pickup", "run_pickup_campaign",
-           "summarise_pickup", "wilson_interval"]
+__all__ = ["LABEL_CATEGORIES", "label_check_summary", "label_error_classes", "paired_pickup", "replay_pickup_sample",
+           "run_pickup_campaign", "summarise_pickup", "wilson_interval"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -79,8 +79,12 @@ def _loop(mode: str) -> str:
 
 def fly_pickup_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...], plans: dict,
                       lift_speeds: tuple[float, ...], predicted_box_mass_kg: float | None = None,
-                      label_declared_kg: float | None = None, label_fallback_kg: float | None = None) -> dict:
+                      label_declared_kg: float | None = None, label_fallback_kg: float | None = None,
+                      keep_signals: bool = False) -> dict:
     """Every mode at every lift speed in one world, and each feedback loop's empty-gripper run (a task).
+
+    ``keep_signals``: every flight keeps its whole record under ``signals`` (a replay); by default
+    only sample 0's flights keep the few the report's figure draws.
 
     ``predicted_box_mass_kg`` (the mass flown: the label's declared mass or the CNN class's, per
     :func:`companion.perception.label.decide_weight`) is given to every mode's mission: its refusal
@@ -136,7 +140,9 @@ def fly_pickup_sample(sample: int, world: dict, seed: int, modes: tuple[str, ...
             grab = metrics.get("grab_mission_s", math.nan)
             f["lift_off_mission_s"] = truth["lift_off_mission_s"]
             f["lift_off_after_grab_s"] = truth["lift_off_mission_s"] - grab
-            if sample == 0:  # the report's figures: the first world's signals
+            if keep_signals:
+                f["signals"] = {**{k: rec[k].tolist() for k in rec.data}, "phase": list(rec.phase)}
+            elif sample == 0:  # the report's figures: the first world's signals
                 f["signals"] = {k: rec[k].tolist() for k in ("t_mission_s", "ref_z_m", "z_m", "thrust_norm")}
                 f["signals"]["phase"] = rec.phase
             flights.append(f)
@@ -304,6 +310,71 @@ def pareto_rows(summary: dict) -> list[dict]:
     return sorted(rows, key=lambda r: (r["mode"], r["lift_speed_m_s"]))
 
 
+def _sample_task(perception, dist: dict, seed: int, i: int, modes: tuple[str, ...],
+                 lift_speeds: tuple[float, ...]) -> tuple[dict, tuple]:
+    """Sample ``i``'s world, its photo perceived, and the arguments of :func:`fly_pickup_sample`."""
+    from lab.campaign import flight_seed
+    from lab.world import CLASS_MASS_STEP_KG, sample_world
+
+    w = sample_pickup_world(dist, seed, i)
+    # the label declares the pickup world's true mass (or, mislabelled, another class's)
+    ws = dataclasses.replace(sample_world({}, 0, 0), box_class=w["box_class"], box_mass_kg=w["box_mass_kg"])
+    pr, plans = perception.perceive(seed, i, ws)
+    if pr["fallback"]:
+        mass = None
+    elif pr["weight_source"] == "label":
+        mass = pr["planned_mass_kg"]
+    else:
+        mass = CLASS_MASS_STEP_KG * pr["predicted_class"]
+    fallback_kg = None if pr["cnn_fallback"] else CLASS_MASS_STEP_KG * pr["predicted_class"]
+    return pr, (i, w, flight_seed(seed, i), modes, plans, tuple(lift_speeds), mass, pr["label_read_mass_kg"],
+                fallback_kg)
+
+
+def replay_pickup_sample(run_dir: Path, sample: int, *, weights: Path | None = None) -> Path:
+    """Fly sample ``sample`` of the pickup campaign in ``run_dir`` again alone; writes its signals.
+
+    The world, photo, label and plans are drawn again from the campaign's settings (the same
+    seeds), so the flights are the campaign's. Returns the folder written (``run_dir/sample_<I>``:
+    one ``<mode>@<lift speed>.csv`` per flight, with the mission phase per step, and
+    ``flights.json`` with each flight's metrics, the pull's events and the perception).
+
+    Raises
+    ------
+    ValueError
+        No readable pickup ``campaign.json`` in ``run_dir``, or a sample outside the campaign.
+    """
+    from lab.campaign import CampaignSettings, _clean, _Perception
+
+    try:
+        doc = json.loads((Path(run_dir) / "campaign.json").read_text())
+        st = doc["settings"]
+        world_path, n, seed = Path(st["world"]), int(st["n"]), int(st["seed"])
+        modes, speeds = tuple(st["modes"]), tuple(float(v) for v in st["lift_speeds_m_s"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{run_dir}: not a pickup campaign folder ({exc})") from None
+    if not 0 <= sample < n:
+        raise ValueError(f"sample {sample} is outside 0..{n - 1}")
+    dist = load_pickup_world(world_path)
+    checked = tuple(m for m in modes if m not in PICKUP_ONLY_MODES) or ("cdob",)
+    perception = _Perception(CampaignSettings(out_dir=Path(run_dir), n=n, seed=seed, modes=checked, weights=weights,
+                                              label_fraction=float(st.get("label_fraction", 0.0)),
+                                              mislabel_fraction=float(st.get("mislabel_fraction", 0.0))))
+    pr, task = _sample_task(perception, dist, seed, sample, modes, speeds)
+    res = fly_pickup_sample(*task, keep_signals=True)
+    folder = Path(run_dir) / f"sample_{sample}"
+    folder.mkdir(parents=True, exist_ok=True)
+    for f in res["flights"]:
+        sig = f.pop("signals")
+        names = [k for k in sig if k != "phase"]
+        with open(folder / f"{f['mode']}@{f['lift_speed_m_s']:g}.csv", "w", encoding="utf-8") as fh:
+            fh.write(",".join(names + ["phase"]) + "\n")
+            for row in zip(*(sig[k] for k in names), sig["phase"]):
+                fh.write(",".join(f"{v:.9g}" for v in row[:-1]) + f",{row[-1]}\n")
+    (folder / "flights.json").write_text(json.dumps(_clean({"perception": pr, "flights": res["flights"]}), indent=1))
+    return folder
+
+
 def run_pickup_campaign(*, out_dir: Path, world_path: Path, n: int, seed: int, modes: tuple[str, ...],
                         lift_speeds: tuple[float, ...] = (0.5,), workers: int | None = None, weights: Path | None = None,
                         figures: bool = True, plan_cache: bool = True, plan_cache_dir: Path | None = None,
@@ -323,10 +394,9 @@ def run_pickup_campaign(*, out_dir: Path, world_path: Path, n: int, seed: int, m
     lab.world.WorldError
         An unreadable or invalid world file.
     """
-    from lab.campaign import CampaignSettings, _clean, _Perception, flight_seed
+    from lab.campaign import CampaignSettings, _clean, _Perception
     from lab.engines import make_engine
     from lab.pickup_report import write_pickup_report
-    from lab.world import CLASS_MASS_STEP_KG, sample_world
 
     dist = load_pickup_world(world_path)
     if not all(math.isfinite(v) and 0.0 < v <= 3.0 for v in lift_speeds):
@@ -340,20 +410,8 @@ def run_pickup_campaign(*, out_dir: Path, world_path: Path, n: int, seed: int, m
                                               label_fraction=label_fraction, mislabel_fraction=mislabel_fraction))
     args, perceived = [], {}
     for i in range(n):
-        w = sample_pickup_world(dist, seed, i)
-        # the label declares the pickup world's true mass (or, mislabelled, another class's)
-        ws = dataclasses.replace(sample_world({}, 0, 0), box_class=w["box_class"], box_mass_kg=w["box_mass_kg"])
-        perceived[i], plans = perception.perceive(seed, i, ws)
-        pr = perceived[i]
-        if pr["fallback"]:
-            mass = None
-        elif pr["weight_source"] == "label":
-            mass = pr["planned_mass_kg"]
-        else:
-            mass = CLASS_MASS_STEP_KG * pr["predicted_class"]
-        fallback_kg = None if pr["cnn_fallback"] else CLASS_MASS_STEP_KG * pr["predicted_class"]
-        args.append((i, w, flight_seed(seed, i), modes, plans, tuple(lift_speeds), mass, pr["label_read_mass_kg"],
-                     fallback_kg))
+        perceived[i], task = _sample_task(perception, dist, seed, i, modes, lift_speeds)
+        args.append(task)
     engine = make_engine("local", workers)
     flights = []
     try:

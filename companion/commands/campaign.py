@@ -59,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true", help="no PNG figures")
     p.add_argument("--replay-sample", nargs=2, metavar=("DIR", "I"), default=None,
-                   help="fly sample I of the campaign in DIR again and write its signals")
+                   help="fly sample I of the campaign in DIR again (hover or pickup campaign) and write its signals")
     p.set_defaults(func=run)
 
 

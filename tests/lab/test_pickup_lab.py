@@ -74,6 +74,38 @@ def test_a_small_pickup_campaign_writes_every_field(tmp_path):
     assert "paired against cdob" in (tmp_path / "report.md").read_text()
 
 
+def test_a_pickup_sample_replays_with_its_signals_and_the_campaigns_metrics(tmp_path):
+    # GIVEN a finished two-world pickup campaign with labels (idob flies the predicted pull)
+    from lab.campaign import replay_sample
+    from lab.pickup_campaign import run_pickup_campaign
+
+    doc = run_pickup_campaign(out_dir=tmp_path, world_path=shipped_world_path("pickup"), n=2, seed=5,
+                              modes=("cdob", "idob"), workers=1, figures=False, label_fraction=1.0,
+                              mislabel_fraction=0.5)
+    # WHEN sample 1 is flown again (the campaign command's --replay-sample goes through replay_sample)
+    folder = replay_sample(tmp_path, 1)
+    # THEN every mode's flight is the campaign's (the same world, photo and seeds) ...
+    again = json.loads((folder / "flights.json").read_text())["flights"]
+    before = {f["mode"]: f for f in doc["flights"] if f["sample"] == 1}
+    assert {f["mode"] for f in again} == set(before)
+    for f in again:
+        assert f["outcome"] == before[f["mode"]]["outcome"]
+        assert f["total_peak_pickup_m"] == pytest.approx(before[f["mode"]]["total_peak_pickup_m"], rel=1e-9)
+        assert f["label_check"] == before[f["mode"]]["label_check"]
+    # ... with its signals per step, the mission phase included
+    lines = (folder / "idob@0.5.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    assert header[0] == "t_mission_s" and header[-1] == "phase" and "d_f_n" in header
+    assert {row.split(",")[-1] for row in lines[1:]} >= {"hover", "pull", "lift"}
+    # AND a sample outside the campaign, or a folder that is not one, is a clear error
+    with pytest.raises(ValueError, match="outside 0..1"):
+        replay_sample(tmp_path, 2)
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "campaign.json").write_text(json.dumps({"scenario": "pickup", "settings": {}}))
+    with pytest.raises(ValueError, match="not a pickup campaign"):
+        replay_sample(tmp_path / "bad", 0)
+
+
 def _flight(mode: str, sample: int, outcome: str, total_m: float, induced_m: float) -> dict:
     return {"mode": mode, "sample": sample, "lift_speed_m_s": 0.5, "outcome": outcome,
             "total_peak_pickup_m": total_m, "total_peak_place_m": total_m, "box_induced_peak_m": induced_m}
