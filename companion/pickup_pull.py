@@ -4,7 +4,8 @@ A :class:`~companion.pickup.PullPlan` for the pickup mission (:mod:`companion.pi
 photo's predicted box mass ``m_pred`` gives the disturbance the box will cause, in the paper's
 sign (z up; a carried box is negative)::
 
-    PULL   d_pred = -m_pred g * ramp(tau / ramp_s)        (the jaws counted closed: the shelf holds the rest)
+    PULL   d_pred = c0 + (-m_pred g - c0) * ramp(tau / ramp_s)   (the jaws counted closed: the shelf holds the rest;
+                                                               c0 the DOB's estimate over hover at the pull's start)
     LIFT   d_pred = -m_pred (g + a_ref(t))                 (the min-jerk lift's reference acceleration)
     CARRY  d_pred = -m_pred g
     drop   d_pred steps to 0 when the jaws open (below)
@@ -274,7 +275,7 @@ class PredictedPull:
         self._d_hat_n = 0.0
         self._d_hat_base_n = 0.0  # the estimate's level in hover before the grab (low-passed)
         self._z_pull0_m: float | None = None   # the height when the pull started
-        self._contact_n: float | None = None   # the support's push on the vehicle when the pull started, N
+        self._contact_n: float | None = None   # the DOB's estimate (over hover) when the pull started, N
         self._gate_s: float | None = None       # a strap: when its load was felt
         self._up_count = 0                      # consecutive samples showing the load gone after a release
         self._withdrawn_s: float | None = None  # the mission refused the label: fade out from here
@@ -371,8 +372,11 @@ class PredictedPull:
         if self._held_level_n is not None and phase in (Phase.PULL, Phase.LIFT, Phase.CARRY):
             return self._held_level_n
         if phase is Phase.PULL:
-            if self._contact_n is None:   # the support's push the estimate holds now (the gripper resting on the box)
-                self._contact_n = (max(0.0, self._d_hat_n - self._d_hat_base_n)
+            if self._contact_n is None:
+                # what the estimate holds now, either sign: the support's push (the gripper resting on the
+                # box: > 0) or the part of the box the closed jaws already hang on the vehicle (< 0); the
+                # ramp takes over only the rest, else that part would be counted twice and lift the box early
+                self._contact_n = ((self._d_hat_n - self._d_hat_base_n)
                                    if p.link == "jaw" and not p.freeze_contact else 0.0)
                 self._x = self._steady_gain * self._contact_n
             ramp_s = max(p.ramp_fraction * mission.pickup.pull_s, self.ts)
