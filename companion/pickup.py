@@ -156,7 +156,8 @@ class PickupConfig:
         range (0, 2], m.
     missed_load_fraction : float
         A settled lift carrying less than this fraction of the expected weight missed the box.
-        Default 0.3, range [0, 1].
+        Default 0.3, range [0, 1]; 0 turns the rule off (a load measured a little under zero is
+        then not a miss: the lab's empty-gripper runs use it).
     gripper_link : {"jaw", "strap"}
         The vehicle's gripper link (what a pull plan assumes). Default "jaw".
     grab_hold : {"pick", "measured"}
@@ -599,7 +600,7 @@ class PickupMission(DeliveryMission):
             self.times["held"] = self._settled_since
         load = self._load_kg(t, p.settle_s)
         self._check_label(load, t_vehicle_s)
-        if math.isfinite(load) and load < p.missed_load_fraction * self.expected_mass_kg:
+        if p.missed_load_fraction > 0.0 and math.isfinite(load) and load < p.missed_load_fraction * self.expected_mass_kg:
             self.outcome = "missed"
             self._enter(Phase.HOVER_AFTER, t, t_vehicle_s,
                         f"missed: carrying {load:.2f} kg, expected {self.expected_mass_kg:.2f} kg")

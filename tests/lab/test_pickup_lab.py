@@ -34,9 +34,21 @@ def test_an_empty_gripper_is_no_box_to_the_vehicle():
     # THEN the link never carried anything and the box stayed on its shelf
     assert not truth["jaws_took_box"] and math.isnan(truth["lift_off_mission_s"])
     assert float(abs(rec["link_force_n"]).max()) == 0.0
-    # AND whatever the mission called (its missed rule is off here: it may fly on as if delivering),
-    # the outcome the user sees is a missed pickup
-    assert m["mission_outcome"] in ("delivered", "missed") and m["outcome"] == "missed"
+    # AND the mission, its missed rule off, flies the whole delivery (a load measured a little under zero
+    # is no miss), while the outcome the user sees is a missed pickup
+    assert m["mission_outcome"] == "delivered" and m["outcome"] == "missed"
+    assert math.isfinite(m["total_peak_place_m"])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_with_the_missed_rule_off_an_empty_drop_flies_to_its_release(seed):
+    # GIVEN the empty gripper on a drop, the missed rule off (the campaigns' empty-gripper runs)
+    world = dict(WORLD, delivery="drop")
+    m, _, _ = fly_pickup(config_for_mode("cdob"), stub_params_for_pickup(world, empty=True), seed,
+                         pickup=PickupConfig(missed_load_fraction=0.0, delivery="drop"))
+    # THEN the mission reaches the release, so the post-release peak exists to compare against
+    assert m["mission_outcome"] == "delivered", m["reason"]
+    assert math.isfinite(m["release_mission_s"]) and math.isfinite(m["total_peak_place_m"])
 
 
 def test_shipped_pickup_worlds_load_and_unknown_keys_are_errors(tmp_path):
