@@ -614,9 +614,7 @@ def replay_sample(run_dir: Path, sample: int, *, weights: Path | None = None) ->
     except (OSError, ValueError, KeyError) as exc:
         raise ValueError(f"{run_dir}: not a campaign folder ({exc})") from None
     if doc.get("scenario") == "pickup":
-        from lab.pickup_campaign import replay_pickup_sample
-
-        return replay_pickup_sample(Path(run_dir), sample, weights=weights)
+        raise ValueError(f"{run_dir} is a pickup campaign: lab.pickup_campaign.replay_pickup_sample replays it")
     if "world_file" not in st:
         raise ValueError(f"{run_dir}: campaign.json has no world_file setting (not a campaign of this version)")
     if not 0 <= sample < int(st["n"]):

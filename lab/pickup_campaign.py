@@ -30,7 +30,8 @@ from companion.pickup import OUTCOMES
 from companion.pickup_pull import PredictedPull, PullParams
 from lab.pickup import box_induced_peak_m, fly_pickup, load_pickup_world, sample_pickup_world, stub_params_for_pickup
 
-__all__ = ["LABEL_CATEGORIES", "label_check_summary", "label_error_classes", "paired_pickup", "replay_pickup_sample",
+__all__ = ["LABEL_CATEGORIES", "is_pickup_campaign", "label_check_summary", "label_error_classes", "paired_pickup",
+           "replay_pickup_sample",
            "run_pickup_campaign", "summarise_pickup", "wilson_interval"]
 
 _LOG = logging.getLogger(__name__)
@@ -329,6 +330,14 @@ def _sample_task(perception, dist: dict, seed: int, i: int, modes: tuple[str, ..
     fallback_kg = None if pr["cnn_fallback"] else CLASS_MASS_STEP_KG * pr["predicted_class"]
     return pr, (i, w, flight_seed(seed, i), modes, plans, tuple(lift_speeds), mass, pr["label_read_mass_kg"],
                 fallback_kg)
+
+
+def is_pickup_campaign(run_dir: Path) -> bool:
+    """Whether ``run_dir/campaign.json`` is a pickup campaign's (False when unreadable: the caller's error)."""
+    try:
+        return json.loads((Path(run_dir) / "campaign.json").read_text()).get("scenario") == "pickup"
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def replay_pickup_sample(run_dir: Path, sample: int, *, weights: Path | None = None) -> Path:

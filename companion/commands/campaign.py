@@ -70,13 +70,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.replay_sample:
             from lab.campaign import replay_sample
+            from lab.pickup_campaign import is_pickup_campaign, replay_pickup_sample
 
             run_dir, text = args.replay_sample
             try:
                 index = int(text)
             except ValueError:
                 raise ValueError(f"--replay-sample: I must be an integer, got {text!r}") from None
-            folder = replay_sample(Path(run_dir), index, weights=args.weights)
+            replay = replay_pickup_sample if is_pickup_campaign(Path(run_dir)) else replay_sample
+            folder = replay(Path(run_dir), index, weights=args.weights)
             print(f"wrote {folder}")
             return 0
         if args.out is None:

@@ -88,14 +88,16 @@ def test_a_small_pickup_campaign_writes_every_field(tmp_path):
 
 def test_a_pickup_sample_replays_with_its_signals_and_the_campaigns_metrics(tmp_path):
     # GIVEN a finished two-world pickup campaign with labels (idob flies the predicted pull)
+    from companion.cli import main as cli_main
     from lab.campaign import replay_sample
-    from lab.pickup_campaign import run_pickup_campaign
+    from lab.pickup_campaign import replay_pickup_sample, run_pickup_campaign
 
     doc = run_pickup_campaign(out_dir=tmp_path, world_path=shipped_world_path("pickup"), n=2, seed=5,
                               modes=("cdob", "idob"), workers=1, figures=False, label_fraction=1.0,
                               mislabel_fraction=0.5)
-    # WHEN sample 1 is flown again (the campaign command's --replay-sample goes through replay_sample)
-    folder = replay_sample(tmp_path, 1)
+    # WHEN sample 1 is flown again through the campaign command's --replay-sample
+    assert cli_main(["campaign", "--replay-sample", str(tmp_path), "1"]) == 0
+    folder = tmp_path / "sample_1"
     # THEN every mode's flight is the campaign's (the same world, photo and seeds) ...
     again = json.loads((folder / "flights.json").read_text())["flights"]
     before = {f["mode"]: f for f in doc["flights"] if f["sample"] == 1}
@@ -111,11 +113,14 @@ def test_a_pickup_sample_replays_with_its_signals_and_the_campaigns_metrics(tmp_
     assert {row.split(",")[-1] for row in lines[1:]} >= {"hover", "pull", "lift"}
     # AND a sample outside the campaign, or a folder that is not one, is a clear error
     with pytest.raises(ValueError, match="outside 0..1"):
-        replay_sample(tmp_path, 2)
+        replay_pickup_sample(tmp_path, 2)
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "campaign.json").write_text(json.dumps({"scenario": "pickup", "settings": {}}))
     with pytest.raises(ValueError, match="not a pickup campaign"):
-        replay_sample(tmp_path / "bad", 0)
+        replay_pickup_sample(tmp_path / "bad", 0)
+    # AND the hover campaigns' replay names the pickup one instead of failing on a missing key
+    with pytest.raises(ValueError, match="replay_pickup_sample"):
+        replay_sample(tmp_path, 0)
 
 
 def _flight(mode: str, sample: int, outcome: str, total_m: float, induced_m: float) -> dict:
