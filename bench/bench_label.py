@@ -30,6 +30,7 @@ Usage::
 
     python -m bench.run label               # speed and accuracy rows (300 photos per level)
     python -m bench.bench_label --n 300     # the same, standalone, with the accuracy table
+    python -m bench.bench_label --seed 131000 --json bench/results/label_accuracy_131000.json  # a second fresh set
 """
 
 from __future__ import annotations
@@ -180,9 +181,10 @@ def pull_check(n: int = PULL_N, seed: int = PULL_SEED) -> list[dict[str, Any]]:
 
 
 def run(quick: bool, n_accuracy: int | None = None, weights: Path | None = None,
-        out_json: Path = RESULTS / "label_accuracy.json") -> list[Row]:
+        out_json: Path = RESULTS / "label_accuracy.json", accuracy_seed: int = ACCURACY_SEED) -> list[Row]:
     """Measure and return the rows (``quick``: fewer photos; ``weights``: a checkpoint directory
-    other than the shipped one), writing the detail to ``out_json``."""
+    other than the shipped one; ``accuracy_seed``: the held-out photo sets' base seed, one set per
+    level at ``accuracy_seed + index``), writing the detail to ``out_json``."""
     from companion.perception.label import LabelReaderConfig, read_label
     from companion.perception.weight import WeightReader
 
@@ -221,7 +223,7 @@ def run(quick: bool, n_accuracy: int | None = None, weights: Path | None = None,
     jobs = [(i, level, (320, 240), n) for i, level in enumerate(LEVELS)]
     jobs += [(len(LEVELS) + i, level, LARGE_SIZE_PX, max(20, n // 3)) for i, level in enumerate(LARGE_LEVELS)]
     for idx, level, size, n_level in jobs:
-        acc = accuracy(reader, n_level, ACCURACY_SEED + idx, level, size_px=size)
+        acc = accuracy(reader, n_level, accuracy_seed + idx, level, size_px=size)
         detail.append(acc)
         r, where = acc["rates"], f"{level} {size[0]}x{size[1]}"
         strongest = level == "strongest" and size == (320, 240)
@@ -241,7 +243,7 @@ def run(quick: bool, n_accuracy: int | None = None, weights: Path | None = None,
                      ">= 97" if strongest else "", r["combined_right"]["rate"] >= 0.97 if strongest else None),
                  Row(NAME, f"{where}: wrong class flown", 100 * r["wrong_flown"]["rate"], "%"),
                  Row(NAME, f"{where}: fallback (no feed-forward)", 100 * r["fallback"]["rate"], "%")]
-    mis = accuracy(reader, n, ACCURACY_SEED + 10, "default", mislabel_fraction=0.2)
+    mis = accuracy(reader, n, accuracy_seed + 10, "default", mislabel_fraction=0.2)
     detail.append(mis)
     rows += [Row(NAME, "default, 0.2 mislabelled: wrong labels flagged (of read)",
                  100 * mis["rates"]["mislabel_flagged_of_read"]["rate"], "%"),
@@ -259,7 +261,7 @@ def run(quick: bool, n_accuracy: int | None = None, weights: Path | None = None,
                      100 * r["true_label_refused"]["rate"], "%")]
     out_json.parent.mkdir(parents=True, exist_ok=True)
     out_json.write_text(json.dumps(
-        {"photos_per_level": n, "weights": str(weights or "shipped"),
+        {"photos_per_level": n, "weights": str(weights or "shipped"), "accuracy_seed": accuracy_seed,
          "speed_ms": {"label_median": ms_label, "label_opencv_median": statistics.median(t_opencv) * 1e3,
                       "predict_median": ms_full,
                                     "predict_cpu_median": statistics.median(cpu_full) * 1e3}, "torch_free": torch_free, "levels": detail, "pull_check": pull}, indent=1))
@@ -299,11 +301,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer photos")
     parser.add_argument("--n", type=int, default=None, help="photos per nuisance level (default 300; quick 60)")
     parser.add_argument("--weights", type=Path, default=None, help="checkpoint directory (default: the shipped one)")
+    parser.add_argument("--seed", type=int, default=ACCURACY_SEED,
+                        help=f"held-out photo sets' base seed (default {ACCURACY_SEED}; a second fresh set: 131000)")
     parser.add_argument("--json", type=Path, default=RESULTS / "label_accuracy.json", help="detail JSON output path")
     args = parser.parse_args(argv)
     if args.n is not None and args.n < 1:
         parser.error(f"--n must be >= 1, got {args.n}")
-    rows = run(args.quick, args.n, args.weights, args.json)
+    if args.seed < 1000:
+        parser.error(f"--seed must be a held-out seed (>= 1000; below are tuning seeds), got {args.seed}")
+    rows = run(args.quick, args.n, args.weights, args.json, args.seed)
     print_table(rows)
     write_json(rows, args.json.with_name(args.json.stem + "_rows.json"))
     print()

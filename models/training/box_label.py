@@ -90,8 +90,10 @@ def qr_modules(payload: str) -> np.ndarray:
     return code
 
 
-def _label_image(label: BoxLabel, side_px: int, rng: np.random.Generator, strength: float) -> np.ndarray:
-    """The label (float32 BGR, ``1.3 side`` tall, ``side`` wide): code on top, print below, damage."""
+def _label_image(label: BoxLabel, side_px: int, rng: np.random.Generator, strength: float,
+                 damage: bool = True) -> np.ndarray:
+    """The label (float32 BGR, ``1.3 side`` tall, ``side`` wide): code on top, print below, damage
+    (drawn from ``rng`` either way; with ``damage`` False onto a discarded copy)."""
     code = qr_modules(label.payload)
     n = code.shape[0]
     fine = cv2.resize(code, (n * 8, n * 8), interpolation=cv2.INTER_NEAREST)
@@ -112,6 +114,8 @@ def _label_image(label: BoxLabel, side_px: int, rng: np.random.Generator, streng
     a = strip.astype(np.float32)[..., None] / 255.0
     out[side_px:] = out[side_px:] * (1 - a) + ink * a
     module = side_px / n
+    label_img = out
+    out = out if damage else out.copy()  # the damage's draws are made either way
     if rng.random() < 0.25 * strength:  # damage
         if rng.random() < 0.5:  # scuff strokes across the code
             for _ in range(int(rng.integers(2, 5))):
@@ -128,11 +132,11 @@ def _label_image(label: BoxLabel, side_px: int, rng: np.random.Generator, streng
             inward = np.sign(np.array([side_px / 2, side_px / 2]) - corner)
             tri = np.array([corner, corner + [inward[0] * cut, 0], corner + [0, inward[1] * cut]], np.int32)
             cv2.fillConvexPoly(out, tri, (-1.0, -1.0, -1.0))  # marked: the face shows through
-    return out
+    return out if damage else label_img
 
 
 def draw_label(tex: np.ndarray, label: BoxLabel, rng: np.random.Generator, px_per_m: float,
-               strength: float) -> LabelPlacement:
+               strength: float, damage: bool = True) -> LabelPlacement:
     """Paste ``label`` on a top-face texture ``tex`` (float32 BGR, in place; module docstring).
 
     Parameters
@@ -146,6 +150,8 @@ def draw_label(tex: np.ndarray, label: BoxLabel, rng: np.random.Generator, px_pe
         Texture resolution.
     strength : float
         Nuisance strength in [0, 1].
+    damage : bool, default True
+        Diagnostic: False draws the damage's random numbers but leaves the label undamaged.
 
     Returns
     -------
@@ -155,7 +161,7 @@ def draw_label(tex: np.ndarray, label: BoxLabel, rng: np.random.Generator, px_pe
     th, tw = tex.shape[:2]
     side_m = min(_MAX_SIDE_M, max(_MIN_SIDE_M, _SIDE_FRACTION * min(th, tw) / px_per_m))
     side = max(12, int(round(side_m * px_per_m)))
-    img = _label_image(label, side, rng, strength)
+    img = _label_image(label, side, rng, strength, damage=damage)
     lh, lw = img.shape[:2]
     angle = 90.0 * int(rng.integers(4)) + rng.uniform(-12.0, 12.0)
     rad = math.radians(angle)
@@ -174,12 +180,14 @@ def draw_label(tex: np.ndarray, label: BoxLabel, rng: np.random.Generator, px_pe
     return LabelPlacement(float(code_centre[0]), float(code_centre[1]), float(side))
 
 
-def add_glare(tex: np.ndarray, where: LabelPlacement, rng: np.random.Generator, strength: float) -> None:
+def add_glare(tex: np.ndarray, where: LabelPlacement, rng: np.random.Generator, strength: float,
+              apply: bool = True) -> None:
     """A specular spot on the label (in place, after shading; module docstring). Draws its random
-    numbers whatever the outcome, so the label's stream is consumed the same way."""
+    numbers whatever the outcome, so the label's stream is consumed the same way; ``apply`` False
+    (a diagnostic) draws them and adds nothing."""
     hit, u, v, width, amp = rng.random(), rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(0.15, 0.35), \
         rng.uniform(0.4, 1.0)
-    if hit >= 0.6 * strength:
+    if hit >= 0.6 * strength or not apply:
         return
     th, tw = tex.shape[:2]
     sigma = max(1.0, width * where.side_px)

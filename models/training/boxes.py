@@ -48,6 +48,7 @@ from models.training.box_label import BoxLabel, add_glare, draw_label, draw_parc
 __all__ = [
     "CLASSES",
     "IMAGE_SIZE_PX",
+    "NUISANCE_COMPONENTS",
     "NUISANCE_LEVELS",
     "class_mass_kg",
     "dataset_classes",
@@ -66,6 +67,12 @@ CLASSES: tuple[int, ...] = (1, 2, 3, 4, 5)
 IMAGE_SIZE_PX: tuple[int, int] = (320, 240)
 #: Named nuisance strengths.
 NUISANCE_LEVELS: dict[str, float] = {"none": 0.0, "mild": 0.25, "default": 0.5, "strongest": 1.0}
+#: Nuisance components :func:`render_box` can switch off one by one (``nuisance_off``, a diagnostic):
+#: blur (Gaussian or motion), angle (the camera's elevation: perspective), size (the distance's
+#: spread), occlusion (the gripper), light (gain, colour cast, gradient, vignette), noise, jpeg
+#: (the photo's own compression: quality 97 instead), glare and damage (the label's own).
+NUISANCE_COMPONENTS: tuple[str, ...] = ("blur", "angle", "size", "occlusion", "light", "noise", "jpeg", "glare",
+                                        "damage")
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _FONT_BOLD = cv2.FONT_HERSHEY_DUPLEX
@@ -587,7 +594,8 @@ def _blur_shadow(shadow: np.ndarray, sigma: float) -> tuple[np.ndarray, int]:
 
 
 def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
-               size_px: tuple[int, int] = IMAGE_SIZE_PX, label: BoxLabel | None = None) -> np.ndarray:
+               size_px: tuple[int, int] = IMAGE_SIZE_PX, label: BoxLabel | None = None,
+               nuisance_off: frozenset[str] = frozenset()) -> np.ndarray:
     """Render one photograph of a box of weight class ``class_k``.
 
     Parameters
@@ -604,6 +612,10 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
     label : BoxLabel, optional
         A printed shipping label on the top face (:mod:`models.training.box_label`); None: no
         label, the photo is the same as without the keyword.
+    nuisance_off : frozenset of str, default empty
+        Diagnostic: nuisance components (:data:`NUISANCE_COMPONENTS`) not applied. Their random
+        numbers are still drawn, so the rest of the scene is the same photo; ``angle`` maps the
+        elevation drawn into the no-nuisance range, ``size`` drops the distance's spread.
 
     Returns
     -------
@@ -613,6 +625,9 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
     if class_k not in CLASSES:
         raise ValueError(f"class_k must be one of {CLASSES}, got {class_k!r}")
     s = nuisance_strength(nuisance)
+    off = frozenset(nuisance_off)
+    if not off <= set(NUISANCE_COMPONENTS):
+        raise ValueError(f"nuisance_off must name components of {NUISANCE_COMPONENTS}, got {sorted(off)}")
     w_px, h_px = (int(v) for v in size_px)
     if not (32 <= w_px <= 4096 and 32 <= h_px <= 4096):
         raise ValueError(f"size_px must be within 32..4096 per side, got {size_px!r}")
@@ -625,9 +640,15 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
     w_m, d_m = edge * rng.uniform(0.85, 1.2), edge * rng.uniform(0.75, 1.05)
     h_m = edge * rng.uniform(0.6, 0.95)
     # camera: elevation (perspective), azimuth, distance (scale), small aim offset (pose)
-    elev = math.radians(rng.uniform(90 - 35 * s - 5, 90))
+    elev_deg = rng.uniform(90 - 35 * s - 5, 90)
+    if "angle" in off:  # the same draw, mapped into the no-nuisance range (85..90 degrees)
+        elev_deg = 90 - (90 - elev_deg) * 5 / (35 * s + 5)
+    elev = math.radians(elev_deg)
     azim = rng.uniform(0, 2 * math.pi)
-    dist = rng.uniform(0.72, 0.82) * (1 + rng.uniform(-0.3, 0.3) * s)
+    dist = rng.uniform(0.72, 0.82)
+    spread = 1 + rng.uniform(-0.3, 0.3) * s
+    if "size" not in off:
+        dist *= spread
     yaw = rng.uniform(0, 2 * math.pi)
     roll = rng.uniform(-math.pi, math.pi)
     target = np.array([0.0, 0.0, h_m]) + np.append(rng.uniform(-0.25, 0.25, 2) * s * edge, 0)
@@ -667,16 +688,16 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
         placed = None
         if label is not None and name == "top":
             label_rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFFFFFF, class_k, 0x1ABE1]))
-            placed = draw_label(tex, label, label_rng, px_per_m, s)
+            placed = draw_label(tex, label, label_rng, px_per_m, s, damage="damage" not in off)
         tex *= ambient + (1 - ambient) * max(0.0, float(n_w @ light))
         if placed is not None:
-            add_glare(tex, placed, label_rng, s)
+            add_glare(tex, placed, label_rng, s, apply="glare" not in off)
         _paste(canvas, tex, _project(c_w, rot, cam, f_px, cx, cy, roll))
 
     # partial occlusion by the gripper
     box_px = f_px * edge / dist
     if rng.random() < 0.15 + 0.6 * s:
-        _gripper(rng, canvas, centre_px, box_px, rng.uniform(0, 1) * s)
+        _gripper(rng, canvas if "occlusion" not in off else canvas.copy(), centre_px, box_px, rng.uniform(0, 1) * s)
 
     # lighting: gain, colour cast, gradient, vignette
     gain = 1 + rng.uniform(-0.45, 0.35) * s
@@ -694,12 +715,14 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
     np.subtract(1, vig, out=vig)
     grad *= gain
     grad *= vig
-    canvas *= cv2.merge([grad * cast[0], grad * cast[1], grad * cast[2]])  # grad[..., None] * cast
+    if "light" not in off:
+        canvas *= cv2.merge([grad * cast[0], grad * cast[1], grad * cast[2]])  # grad[..., None] * cast
 
     # optics and sensor: blur, noise, JPEG
     if rng.random() < 0.5:
         sigma = rng.uniform(0.3, 0.6 + 1.6 * s) * k_scale
-        canvas = cv2.GaussianBlur(canvas, (0, 0), sigma)
+        if "blur" not in off:
+            canvas = cv2.GaussianBlur(canvas, (0, 0), sigma)
     elif s > 0:
         length = int(round(rng.uniform(1, 1 + 8 * s) * k_scale))
         if length >= 2:
@@ -708,12 +731,16 @@ def render_box(class_k: int, seed: int, *, nuisance: str | float = "default",
             centre = (length / 2 - 0.5, length / 2 - 0.5)
             kern = cv2.warpAffine(kern, cv2.getRotationMatrix2D(centre, rng.uniform(0, 180), 1.0), (length, length))
             kern /= max(kern.sum(), 1e-6)
-            canvas = cv2.filter2D(canvas, -1, kern)
+            if "blur" not in off:
+                canvas = cv2.filter2D(canvas, -1, kern)
     noise = rng.standard_normal(canvas.shape, dtype=np.float32)
     noise *= np.float32(1.0 + 12 * s)
-    canvas += noise
+    if "noise" not in off:
+        canvas += noise
     img = np.clip(canvas, 0, 255, out=canvas).astype(np.uint8)
     quality = int(rng.uniform(95 - 70 * s, 98))
+    if "jpeg" in off:
+        quality = 97
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:  # pragma: no cover - OpenCV always encodes a valid uint8 image
         raise RuntimeError("JPEG encoding failed")

@@ -155,3 +155,23 @@ def test_label_and_mislabel_fractions(tmp_path) -> None:
         assert (abs(off) >= 0.0995) if r["mislabelled"] == "1" else abs(off) < 1e-9
     with pytest.raises(ValueError, match="mislabel_fraction"):
         write_dataset(tmp_path / "bad", 2, seed=0, mislabel_fraction=1.5)
+
+
+def test_switching_a_nuisance_component_off_keeps_the_rest_of_the_photo() -> None:
+    # GIVEN a labelled box at the strongest nuisance (scene seed 4321)
+    from models.training.boxes import NUISANCE_COMPONENTS
+    from models.training.box_label import BoxLabel
+
+    label = BoxLabel(12, 0.3)
+    full = render_box(3, 4321, nuisance="strongest", label=label)
+    # WHEN nothing is switched off THEN it is the same photo, bit for bit
+    assert np.array_equal(full, render_box(3, 4321, nuisance="strongest", label=label, nuisance_off=frozenset()))
+    # WHEN the noise alone is off THEN the photo is the same up to the noise (same scene: same random draws)
+    quiet = render_box(3, 4321, nuisance="strongest", label=label, nuisance_off=frozenset({"noise"}))
+    assert not np.array_equal(full, quiet)
+    assert np.abs(full.astype(float) - quiet.astype(float)).mean() < 20.0
+    # WHEN everything is off THEN the photo differs from the full one, and an unknown name is refused
+    bare = render_box(3, 4321, nuisance="strongest", label=label, nuisance_off=frozenset(NUISANCE_COMPONENTS))
+    assert not np.array_equal(full, bare)
+    with pytest.raises(ValueError, match="nuisance_off"):
+        render_box(3, 4321, nuisance_off=frozenset({"fog"}))
