@@ -23,7 +23,9 @@ payload parses:
 2. the gray photo (enlarged ``upscale`` times for zxing-cpp; as it is for OpenCV, whose detector
    takes about ten times longer on the enlarged photo): a label the blob search missed;
 3. (``sharpen``, zxing-cpp only) the first crop, enlarged, after an unsharp mask: blurred labels;
-4. optionally (``clahe``) the crops after a contrast stretch, for labels in low light or glare.
+4. (``deblur``, zxing-cpp only) the first crop after a Wiener deconvolution for a Gaussian blur,
+   then enlarged: one try per ``(sigma, noise-to-signal, enlargement)``; blurred labels again;
+5. optionally (``clahe``) the crops after a contrast stretch, for labels in low light or glare.
 
 The decoder (``decoder``): zxing-cpp (``zxingcpp.read_barcodes``, QR only) when installed, else
 OpenCV's ``cv2.QRCodeDetector``. Measured on 150 tuning photos per level (seeds 804-809, each
@@ -31,6 +33,12 @@ try alone and cumulated, CPU time per labelled photo): at the default nuisance z
 of the labels off the first crop (OpenCV 44-51 %), 63 % adding the photo, 71 % adding the
 sharpened crop, in 2-4 ms (OpenCV's two tries: 18-22 ms); OpenCV after all of zxing-cpp's tries
 read none more. At the strongest nuisance 26 % / 29 % / 29 % (OpenCV about 15 %).
+
+At the strongest nuisance the photo's blur is what stops the reader: on 150 tuning photos (seed
+807) it read 23 % of the labels with every nuisance on, 61 % with the blur alone switched off,
+and within 5 points of 23 % with any other component off (``bench.bench_label_nuisance``). The
+Wiener tries (4.) took the first three tries' 91 reads of 400 tuning photos (seeds 805-806) to
+111; a second blob, other binarizers, denoising and motion-blur kernels added 0-3 each.
 
 Nothing is guessed: no payload, no reading (None), and the caller falls back to the CNN.
 
@@ -63,6 +71,7 @@ measurement is within 0.05 kg of the truth.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from dataclasses import dataclass
@@ -132,6 +141,11 @@ class LabelReaderConfig:
     decoder : {"auto", "zxing", "opencv"}, default "auto"
         The QR decoder: ``zxing`` (zxing-cpp, the ``zxingcpp`` module), ``opencv``
         (``cv2.QRCodeDetector``), or ``auto``: zxing-cpp when it is installed, else OpenCV.
+    deblur : tuple of (float, float, float), default ((1.0, 0.1, 4.0), (1.6, 0.005, 3.0))
+        With zxing-cpp, tries on the first crop after a Wiener deconvolution, each
+        ``(sigma_px, noise_to_signal, upscale)``: the Gaussian blur's sigma in the photo's pixels
+        (0.3..4), the deconvolution's noise-to-signal ratio (1e-4..1), the enlargement after it
+        (1..6). About 1-2 ms each, made only when the tries before found no label; ``()``: none.
     """
 
     upscale: float = 3.0
@@ -141,8 +155,16 @@ class LabelReaderConfig:
     clahe: bool = False
     sharpen: bool = True
     decoder: str = "auto"
+    deblur: tuple[tuple[float, float, float], ...] = ((1.0, 0.1, 4.0), (1.6, 0.005, 3.0))
 
     def __post_init__(self) -> None:
+        for entry in self.deblur:
+            if len(entry) != 3:
+                raise ValueError(f"deblur entries must be (sigma_px, noise_to_signal, upscale), got {entry!r}")
+            sigma, nsr, up = (float(v) for v in entry)
+            if not (0.3 <= sigma <= 4.0 and 1e-4 <= nsr <= 1.0 and 1.0 <= up <= 6.0):
+                raise ValueError(f"deblur entry {entry!r} outside sigma 0.3..4 px, noise_to_signal 1e-4..1, "
+                                 "upscale 1..6")
         if self.decoder not in DECODERS:
             raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got {self.decoder!r}")
         if not 1.0 <= self.upscale <= 6.0:
@@ -166,7 +188,7 @@ class LabelReading:
     parcel_id : int
     declared_mass_kg : float
     attempt : str
-        Which try found it: ``crop``, ``photo``, ``crop+sharpen`` or ``crop+clahe``.
+        Which try found it: ``crop``, ``photo``, ``crop+sharpen``, ``crop+wiener`` or ``crop+clahe``.
     """
 
     text: str
@@ -257,6 +279,31 @@ def _decoder(name: str) -> tuple[str, Any]:
     return "opencv", _DECODER["opencv"]
 
 
+@functools.lru_cache(maxsize=16)
+def _wiener_kernel(sigma_px: float, noise_to_signal: float) -> np.ndarray:
+    """The spatial impulse response of the Wiener deconvolution filter for a Gaussian blur of
+    ``sigma_px``: ``conj(H) / (|H|^2 + noise_to_signal)`` on a 64 x 64 grid, its centre
+    ``(12 sigma + 9)`` pixels square kept (read-only float32; for sigma 1 to 1.6 px and
+    noise-to-signal 0.005 to 0.1 what is cut off is below 1e-3 of the peak)."""
+    n = 64
+    ax = np.fft.fftfreq(n)
+    h1 = np.exp(-2.0 * (math.pi * sigma_px * ax) ** 2)         # the Gaussian's transfer function, per axis
+    h = np.outer(h1, h1)
+    kernel = np.fft.fftshift(np.real(np.fft.ifft2(h / (h * h + noise_to_signal))))
+    half = min(n // 2 - 1, int(math.ceil(6.0 * sigma_px)) + 4)
+    out = kernel[n // 2 - half:n // 2 + half + 1, n // 2 - half:n // 2 + half + 1].astype(np.float32)
+    out.flags.writeable = False
+    return out
+
+
+def _wiener(gray: np.ndarray, sigma_px: float, noise_to_signal: float) -> np.ndarray:
+    """Wiener deconvolution of an 8-bit image for a Gaussian blur of ``sigma_px`` (its spatial
+    kernel, :func:`_wiener_kernel`, edges reflected), clipped to 8 bits."""
+    out = cv2.filter2D(gray.astype(np.float32), -1, _wiener_kernel(float(sigma_px), float(noise_to_signal)),
+                       borderType=cv2.BORDER_REFLECT)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
 def _unsharp(gray: np.ndarray, amount: float = 2.0, sigma_px: float = 3.0) -> np.ndarray:
     """``gray + amount (gray - blur(gray))``, clipped to 8 bits (an unsharp mask)."""
     return cv2.addWeighted(gray, 1.0 + amount, cv2.GaussianBlur(gray, (0, 0), sigma_px), -amount, 0.0)
@@ -292,18 +339,22 @@ def read_label(image: np.ndarray, config: LabelReaderConfig | None = None) -> La
     kind, dec = _decoder(config.decoder)
     texts = (lambda img: _zxing_texts(dec, img)) if kind == "zxing" else (lambda img: _opencv_texts(dec, img))
 
-    def enlarged(img: np.ndarray) -> np.ndarray:
-        factor = min(config.upscale, config.max_enlarged_px / max(img.shape[:2]))
+    def enlarged(img: np.ndarray, upscale: float = config.upscale) -> np.ndarray:
+        factor = min(upscale, config.max_enlarged_px / max(img.shape[:2]))
         if factor <= 1.0:
             return img
         return cv2.resize(img, None, fx=factor, fy=factor, interpolation=cv2.INTER_CUBIC)
 
-    crops = [enlarged(crop) for crop in (_label_crops(gray, config) if config.max_candidates else [])]
+    raw_crops = _label_crops(gray, config) if config.max_candidates else []
+    crops = [enlarged(crop) for crop in raw_crops]
     # lazily: each try is made only if the ones before it found nothing
     tries: list[tuple[str, Any]] = [("crop", lambda c=c: c) for c in crops]
     tries.append(("photo", (lambda: enlarged(gray)) if kind == "zxing" and config.upscale > 1.0 else (lambda: gray)))
     if kind == "zxing" and config.sharpen and crops:
         tries.append(("crop+sharpen", lambda: _unsharp(crops[0])))
+    if kind == "zxing" and raw_crops:
+        tries += [("crop+wiener", lambda sigma=float(sg), nsr=float(ns), up=float(u):
+                   enlarged(_wiener(raw_crops[0], sigma, nsr), up)) for sg, ns, u in config.deblur]
     if config.clahe:
         clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(4, 4))
         tries += [("crop+clahe", lambda c=c: clahe.apply(c)) for c in crops]

@@ -94,6 +94,29 @@ def test_blurred_label_is_unreadable_not_misread(tmp_path) -> None:
     assert read_label(_round_trip(tmp_path / "blur.jpg", img)) is None
 
 
+def test_deblurring_reads_blurred_labels_the_other_tries_miss_and_misreads_none(tmp_path) -> None:
+    # GIVEN ten labelled photos under a Gaussian blur of 1.5 pixels (the strongest nuisance's blur is
+    # 0.3-2.2 pixels), as real JPEG files
+    photos = [_round_trip(tmp_path / f"b{seed}.jpg",
+                          cv2.GaussianBlur(render_box(3, seed, nuisance="none", label=LABEL), (0, 0), 1.5))
+              for seed in range(96_010, 96_020)]
+    # WHEN read with and without the Wiener tries
+    plain = [read_label(img, LabelReaderConfig(deblur=())) for img in photos]
+    deblurred = [read_label(img) for img in photos]
+    # THEN the deblurring reader reads more of them, every reading is the printed payload, and it
+    # reads every label the plain reader read
+    assert sum(r is not None for r in deblurred) > sum(r is not None for r in plain)
+    assert all(r is None or r.text == LABEL.payload for r in plain + deblurred)
+    assert all(d is not None for p, d in zip(plain, deblurred) if p is not None)
+    assert any(r is not None and r.attempt == "crop+wiener" for r in deblurred)
+
+
+@pytest.mark.parametrize("entry", [(0.1, 0.1, 3.0), (1.0, 0.0, 3.0), (1.0, 0.1, 8.0), (1.0, 0.1)])
+def test_bad_deblur_settings_are_refused(entry) -> None:
+    with pytest.raises(ValueError, match="deblur"):
+        LabelReaderConfig(deblur=(entry,))
+
+
 def test_damage_within_the_error_correction_still_reads_and_beyond_it_does_not(tmp_path) -> None:
     # GIVEN the printed code (8 px per module) with a scuff over a few modules of its data area
     code = _code_image(LABEL.payload)
@@ -151,7 +174,7 @@ def test_each_decoder_reads_the_label_from_a_real_file_and_misreads_nothing(tmp_
     config = LabelReaderConfig(decoder=decoder)
     # WHEN read with either QR decoder THEN the printed payload, and nothing off the bare box
     r = read_label(img, config)
-    assert r is not None and r.text == LABEL.payload and r.attempt in ("crop", "photo", "crop+sharpen")
+    assert r is not None and r.text == LABEL.payload and r.attempt in ("crop", "photo", "crop+sharpen", "crop+wiener")
     assert read_label(bare, config) is None
 
 
