@@ -108,6 +108,9 @@ class CnnRuntime:
         ``fc.bias`` ``(n,)`` (the checkpoint's tensors).
     config : mapping
         The card's ``config`` (``kernel_px``, ``pool_px``, ``input_px``, as :class:`models.cnn.CnnConfig`).
+    flip_average : bool, default False
+        Average the probabilities over :data:`models.image.FLIP_VIEWS` of each input (the card's
+        ``inference.flip_average``: a checkpoint trained and selected that way).
 
     Raises
     ------
@@ -115,7 +118,7 @@ class CnnRuntime:
         If the tensors do not fit that architecture.
     """
 
-    def __init__(self, state: dict[str, np.ndarray], config: dict[str, Any]) -> None:
+    def __init__(self, state: dict[str, np.ndarray], config: dict[str, Any], flip_average: bool = False) -> None:
         try:
             k, pool, side = int(config.get("kernel_px", 5)), int(config.get("pool_px", 8)), int(config.get("input_px", 64))
             cw, cb = (np.asarray(state[n], np.float32) for n in ("conv.weight", "conv.bias"))
@@ -127,6 +130,7 @@ class CnnRuntime:
                 or fw.shape[1:] != (c * (side // pool) ** 2,) or fb.shape != fw.shape[:1]):
             raise ValueError("the CNN's tensors do not fit its card's architecture")
         self.kernel_px, self.pool_px, self.input_px = k, pool, side
+        self.flip_average = bool(flip_average)
         self._w = cw.reshape(c, -1).T.copy()      # (3 k k, C), rows ordered (channel, row, column)
         self._b, self._fw, self._fb = cb, fw.T.copy(), fb
 
@@ -144,6 +148,15 @@ class CnnRuntime:
         side, k, pool = self.input_px, self.kernel_px, self.pool_px
         if x.shape[1:] != (3, side, side):
             raise ValueError(f"inputs must be (batch, 3, {side}, {side}), got {x.shape}")
+        if self.flip_average:
+            from models.image import average_views, flip_views
+
+            return average_views(self._forward(flip_views(x)), x.shape[0])
+        return self._forward(x)
+
+    def _forward(self, x: np.ndarray) -> np.ndarray:
+        """Softmax probabilities of inputs ``(n, 3, H, W)`` (float32), one forward pass."""
+        side, k, pool = self.input_px, self.kernel_px, self.pool_px
         n, p = x.shape[0], k // 2
         padded = np.pad(x, ((0, 0), (0, 0), (p, p), (p, p)))
         windows = np.lib.stride_tricks.sliding_window_view(padded, (k, k), axis=(2, 3))  # (n, 3, H, W, k, k)

@@ -19,7 +19,10 @@ import cv2
 import numpy as np
 
 __all__ = [
+    "FLIP_VIEWS",
     "eight_bit",
+    "average_views",
+    "flip_views",
     "CHANNEL_MEAN",
     "CHANNEL_STD",
     "INPUT_SIZE_PX",
@@ -127,3 +130,26 @@ def preprocess(img: np.ndarray, *, input_px: int = INPUT_SIZE_PX) -> np.ndarray:
     x = small.astype(np.float32) * (1.0 / 255.0)
     x = (x - np.asarray(CHANNEL_MEAN, np.float32)) / np.asarray(CHANNEL_STD, np.float32)
     return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+#: The views of a preprocessed input a checkpoint whose card sets ``inference.flip_average``
+#: averages its probabilities over: the input, mirrored left-right, mirrored top-bottom, turned by
+#: 180 degrees (each keeps the resize's aspect squeeze, which a quarter turn would not).
+FLIP_VIEWS: tuple[str, ...] = ("identity", "horizontal flip", "vertical flip", "180-degree rotation")
+
+
+def flip_views(batch: np.ndarray) -> np.ndarray:
+    """The :data:`FLIP_VIEWS` of preprocessed inputs ``(n, C, H, W)``: ``(4 n, C, H, W)``, view-major
+    (rows ``v n .. v n + n - 1`` are view ``v`` of every input)."""
+    x = np.asarray(batch)
+    if x.ndim != 4:
+        raise ValueError(f"inputs must be (n, C, H, W), got shape {x.shape}")
+    return np.ascontiguousarray(np.concatenate([x, x[:, :, :, ::-1], x[:, :, ::-1, :], x[:, :, ::-1, ::-1]]))
+
+
+def average_views(probs: np.ndarray, n: int) -> np.ndarray:
+    """Mean over the :data:`FLIP_VIEWS` of probabilities ``(4 n, classes)`` from :func:`flip_views`: ``(n, classes)``."""
+    p = np.asarray(probs)
+    if p.shape[0] != len(FLIP_VIEWS) * n:
+        raise ValueError(f"expected {len(FLIP_VIEWS) * n} rows, got {p.shape[0]}")
+    return p.reshape(len(FLIP_VIEWS), n, -1).mean(axis=0)

@@ -160,6 +160,17 @@ class Classification:
     fallback: bool
 
 
+def flip_average(cnn_card: dict[str, Any]) -> bool:
+    """Whether a CNN card asks for its probabilities averaged over :data:`models.image.FLIP_VIEWS`
+    (``inference.flip_average``; absent: False, one view)."""
+    inference = cnn_card.get("inference")
+    if inference is None:
+        return False
+    if not isinstance(inference, dict) or not isinstance(inference.get("flip_average", False), bool):
+        raise ValueError("the card's inference must be an object with a boolean flip_average")
+    return bool(inference.get("flip_average", False))
+
+
 class Classifier:
     """The weight-class CNN alone, without PyTorch (:class:`models.cnn_runtime.CnnRuntime` on the
     verified ``cnn`` checkpoint). Its classes and confidences are :class:`Predictor`'s to about 1e-6.
@@ -188,7 +199,7 @@ class Classifier:
         config = config if config is not None else PredictorConfig()
         state, card = load_checkpoint_arrays(weights_dir, "cnn")
         try:
-            runtime = CnnRuntime(state, dict(card["config"]))
+            runtime = CnnRuntime(state, dict(card["config"]), flip_average=flip_average(card))
             if len(card["classes"]) != runtime.n_classes or len(card["mass_kg"]) != runtime.n_classes:
                 raise ValueError("classes/mass_kg do not match the network's outputs")
         except (KeyError, TypeError, ValueError) as exc:
@@ -256,6 +267,7 @@ class Predictor:
         state, cnn_card = load_checkpoint(weights_dir, "cnn")
         try:
             cnn = BoxCnn(CnnConfig(**cnn_card["config"]))
+            flip_average(cnn_card)  # a malformed inference entry is a bad card
             if len(cnn_card["classes"]) != cnn.config.n_classes or len(cnn_card["mass_kg"]) != cnn.config.n_classes:
                 raise ValueError("classes/mass_kg do not match n_classes")
         except (KeyError, TypeError, ValueError) as exc:
@@ -275,6 +287,10 @@ class Predictor:
         from models.cnn import predict_proba, preprocess
 
         batch = np.stack([preprocess(img) for img in images])
+        if flip_average(self.cnn_card):
+            from models.image import average_views, flip_views
+
+            return average_views(predict_proba(self.cnn, flip_views(batch)), batch.shape[0])
         return predict_proba(self.cnn, batch)
 
     def disturbance(self, mass_kg: float, *, profile: DisturbanceProfile | None = None

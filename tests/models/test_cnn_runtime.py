@@ -112,3 +112,40 @@ def test_tensors_that_do_not_fit_the_architecture_are_refused():
         CnnRuntime({k: v for k, v in arrays.items() if k != "conv.bias"}, card["config"])
     with pytest.raises(ValueError, match="inputs must be"):
         CnnRuntime(arrays, card["config"]).probabilities(np.zeros((1, 3, 32, 32)))
+
+
+def test_flip_average_is_the_mean_over_the_four_views_and_agrees_with_torch(tmp_path):
+    # GIVEN a copy of the shipped weights whose card asks for the flip average
+    import json
+    import shutil
+
+    from companion.perception.predictor import Classifier, Predictor
+    from models.image import FLIP_VIEWS, preprocess
+    from models.training.boxes import render_box
+
+    shutil.copytree(REPO / "models" / "weights", tmp_path / "w")
+    card_path = tmp_path / "w" / "cnn.json"
+    card = json.loads(card_path.read_text())
+    card["inference"] = {"flip_average": True, "views": list(FLIP_VIEWS)}
+    card_path.write_text(json.dumps(card))
+    frames = [render_box(k, seed=40 + k, nuisance="strongest") for k in range(1, 6)]
+    x = np.stack([preprocess(f) for f in frames])
+    arrays, _ = load_checkpoint_arrays(None, "cnn")
+    plain = CnnRuntime(arrays, card["config"])
+    # WHEN classified with the flip average THEN each photo's probabilities are the mean of its
+    # four views' (mirrored left-right, top-bottom, both), each a distribution
+    averaged = CnnRuntime(arrays, card["config"], flip_average=True).probabilities(x)
+    views = [x, x[:, :, :, ::-1], x[:, :, ::-1, :], x[:, :, ::-1, ::-1]]
+    want = np.mean([plain.probabilities(np.ascontiguousarray(v)) for v in views], axis=0)
+    np.testing.assert_allclose(averaged, want, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(averaged.sum(axis=1), 1.0, atol=1e-5)
+    # AND the card's flag reaches both loaders: NumPy and PyTorch agree on it
+    ours = Classifier.load(tmp_path / "w").classify(frames[:1])
+    theirs = Predictor.load(tmp_path / "w").predict_frames(frames[:1])
+    np.testing.assert_allclose(ours.probabilities, averaged[0], atol=1e-5, rtol=0)
+    np.testing.assert_allclose(theirs.probabilities, averaged[0], atol=1e-5, rtol=0)
+    # AND a malformed inference entry is a bad card
+    card["inference"] = {"flip_average": "yes"}
+    card_path.write_text(json.dumps(card))
+    with pytest.raises(CheckpointError, match="invalid architecture"):
+        Classifier.load(tmp_path / "w")
