@@ -9,6 +9,7 @@ round trip ``companion boxes`` gives it. Reports the share of labels read (95 % 
 
 Usage::
 
+    python -m bench.run label_nuisance                   # the rows (150 photos; --quick: 30)
     python -m bench.bench_label_nuisance                 # 150 photos, strongest nuisance
     python -m bench.bench_label_nuisance --n 150 --level default --json bench/results/label_nuisance.json
 """
@@ -24,8 +25,11 @@ from typing import Any, Iterable
 import cv2
 
 from bench.bench_label import RESULTS, wilson
+from bench.common import Row
 
 log = logging.getLogger(__name__)
+
+NAME = "label_nuisance"
 
 #: Seed of the tuning photos (below 1000: tuning seeds, never a held-out set).
 TUNING_SEED = 807
@@ -93,6 +97,20 @@ def table(rows: list[dict[str, Any]]) -> str:
         lines.append(f"| {name} | {100 * r['rate']:.1f} ({100 * lo:.1f}-{100 * hi:.1f}) [{r['read']}/{r['n']}] | "
                      f"{100 * (r['rate'] - base):+.1f} | {r['misread']} |")
     return "\n".join(lines)
+
+
+def run(quick: bool) -> list[Row]:
+    """``bench.run``'s rows: labels read at the strongest nuisance, every component on, each off
+    in turn and all off (``quick``: 30 photos, else 150), and the misreads (must be 0)."""
+    cv2.setNumThreads(1)
+    rows = diagnose(30 if quick else 150, TUNING_SEED, "strongest")
+    out = []
+    for r in rows:
+        name = ", ".join(r["off"]) if 0 < len(r["off"]) < 3 else ("none" if not r["off"] else "all")
+        out.append(Row(NAME, f"strongest, off: {name}: label read", 100 * r["rate"], "%"))
+    misread = sum(r["misread"] for r in rows)
+    out.append(Row(NAME, "misread labels, all configurations", float(misread), "photos", "== 0", misread == 0))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
