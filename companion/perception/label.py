@@ -38,7 +38,9 @@ At the strongest nuisance the photo's blur is what stops the reader: on 150 tuni
 807) it read 23 % of the labels with every nuisance on, 61 % with the blur alone switched off,
 and within 5 points of 23 % with any other component off (``bench.bench_label_nuisance``). The
 Wiener tries (4.) took the first three tries' 91 reads of 400 tuning photos (seeds 805-806) to
-111; a second blob, other binarizers, denoising and motion-blur kernels added 0-3 each.
+111; a second blob, other binarizers, denoising, a 4x enlargement and motion-blur kernels added
+0-4 each. On held-out photos (``docs/label.md``) they read 3 and 6 labels of about 250 more at the
+strongest nuisance: most of the blurred labels stay unread.
 
 Nothing is guessed: no payload, no reading (None), and the caller falls back to the CNN.
 
