@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lab.pickup_campaign import PAIRED_FLOOR_M
+from lab.pickup_campaign import GRAB_HOLD, PAIRED_FLOOR_M
 
 __all__ = ["FloorSample", "fly_floor", "floor_table", "main"]
 
@@ -73,9 +73,8 @@ def fly_floor(world_path: Path, seed: int, n: int, *, lift_speed_m_s: float = 0.
     """
     from companion.control.pipeline import config_for_mode
     from companion.pickup import PickupConfig
-    from lab.campaign import flight_seed
+    from lab.campaign import _bar, flight_seed
     from lab.pickup import fly_pickup, load_pickup_world, sample_pickup_world, stub_params_for_pickup
-    from lab.pickup_campaign import GRAB_HOLD
     from lab.world import CLASS_MASS_STEP_KG
 
     if n < 1:
@@ -84,14 +83,7 @@ def fly_floor(world_path: Path, seed: int, n: int, *, lift_speed_m_s: float = 0.
         raise ValueError(f"lift speed must be in (0, 3] m/s, got {lift_speed_m_s}")
     dist = load_pickup_world(world_path)
     cfg = config_for_mode("cdob")
-    bar = None
-    if progress:
-        try:
-            from tqdm import tqdm
-
-            bar = tqdm(total=n, unit="world", desc="floor")
-        except ImportError:
-            bar = None
+    bar = _bar(n, progress)
     out: list[FloorSample] = []
     for i in range(n):
         w = sample_pickup_world(dist, seed, i)
@@ -103,15 +95,13 @@ def fly_floor(world_path: Path, seed: int, n: int, *, lift_speed_m_s: float = 0.
                                   missed_load_fraction=fraction, grab_hold=GRAB_HOLD)
             runs[empty], _, _ = fly_pickup(cfg, stub_params_for_pickup(w, empty=empty), s, pickup=pickup,
                                            gripper_ack=w["gripper_ack"], predicted_box_mass_kg=predicted)
-        if bar is not None:
-            bar.update(1)
+        bar.update(1)
         if runs[False]["outcome"] != "delivered":
             continue
         out.append(FloorSample(i, w["link"], w["delivery"], float(w["box_mass_kg"]),
                                _peak(runs[False], "total_peak_pickup_m"), _peak(runs[True], "total_peak_pickup_m"),
                                _peak(runs[False], "total_peak_place_m"), _peak(runs[True], "total_peak_place_m")))
-    if bar is not None:
-        bar.close()
+    bar.close()
     return out
 
 

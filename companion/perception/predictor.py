@@ -232,6 +232,7 @@ class Predictor:
                  config: PredictorConfig) -> None:
         self.cnn, self.lstm = cnn, lstm
         self.cnn_card, self.lstm_card = cnn_card, lstm_card
+        self._flip_average = flip_average(cnn_card)
         self.config = config
         self.classes: tuple[int, ...] = tuple(int(k) for k in cnn_card["classes"])
         self.class_mass_kg: tuple[float, ...] = tuple(float(m) for m in cnn_card["mass_kg"])
@@ -287,7 +288,7 @@ class Predictor:
         from models.cnn import predict_proba, preprocess
 
         batch = np.stack([preprocess(img) for img in images])
-        if flip_average(self.cnn_card):
+        if self._flip_average:
             from models.image import average_views, flip_views
 
             return average_views(predict_proba(self.cnn, flip_views(batch)), batch.shape[0])

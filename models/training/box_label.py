@@ -114,8 +114,7 @@ def _label_image(label: BoxLabel, side_px: int, rng: np.random.Generator, streng
     a = strip.astype(np.float32)[..., None] / 255.0
     out[side_px:] = out[side_px:] * (1 - a) + ink * a
     module = side_px / n
-    label_img = out
-    out = out if damage else out.copy()  # the damage's draws are made either way
+    marked = out if damage else out.copy()  # the damage's draws are made either way
     if rng.random() < 0.25 * strength:  # damage
         if rng.random() < 0.5:  # scuff strokes across the code
             for _ in range(int(rng.integers(2, 5))):
@@ -123,7 +122,7 @@ def _label_image(label: BoxLabel, side_px: int, rng: np.random.Generator, streng
                 ang = rng.uniform(0, math.pi)
                 d = np.array([math.cos(ang), math.sin(ang)]) * side_px * rng.uniform(0.15, 0.4)
                 colour = _INK_BGR if rng.random() < 0.5 else _PAPER_BGR
-                cv2.line(out, tuple(int(v) for v in p0 - d), tuple(int(v) for v in p0 + d), colour,
+                cv2.line(marked, tuple(int(v) for v in p0 - d), tuple(int(v) for v in p0 + d), colour,
                          max(1, int(round(module * rng.uniform(1.0, 2.0)))), cv2.LINE_AA)
         else:  # a torn corner
             c = int(rng.integers(4))
@@ -131,8 +130,8 @@ def _label_image(label: BoxLabel, side_px: int, rng: np.random.Generator, streng
             corner = np.array([[0, 0], [side_px, 0], [side_px, side_px], [0, side_px]], np.float32)[c]
             inward = np.sign(np.array([side_px / 2, side_px / 2]) - corner)
             tri = np.array([corner, corner + [inward[0] * cut, 0], corner + [0, inward[1] * cut]], np.int32)
-            cv2.fillConvexPoly(out, tri, (-1.0, -1.0, -1.0))  # marked: the face shows through
-    return out if damage else label_img
+            cv2.fillConvexPoly(marked, tri, (-1.0, -1.0, -1.0))  # marked: the face shows through
+    return out
 
 
 def draw_label(tex: np.ndarray, label: BoxLabel, rng: np.random.Generator, px_per_m: float,
