@@ -26,13 +26,32 @@ Safety, for every mode:
 * **missed**: a settled lift whose thrust shows less than ``missed_load_fraction`` of the
   expected box's weight (or a load cell reading that little) carried nothing: the drone lands.
 
-The label's check (``set_label``): once the lift has settled and the box hangs from the gripper,
-the load measured then (the thrust's rise, or the load cell) is checked against the parcel label's
-declared mass (:func:`companion.perception.label.label_consistent`), before the missed rule. A
-label that fails it is handled like a wrong prediction: the mission's prediction falls back to
+The label's check (``set_label``), at three moments, the first that refuses deciding:
+
+* **before lift-off** (``label_early``): from the grab through the pull (the vehicle holding the
+  pick height), while the vehicle is within ``label_early_rise_m`` above its height when the grab
+  was sent, the load the gripper carries (the mean thrust's rise over ``label_early_span_s``
+  ending ``label_early_delay_s`` before, or the load cell then) is at most the box's weight (the
+  shelf carries the rest): above the declared mass by more than the label's tolerance plus
+  ``label_early_margin_kg``, the box is heavier than its label, and the label is refused there
+  (:func:`companion.perception.label.label_bound_check`, ``"at_least"``). A snag (below) is
+  judged the same way on the load it held when the stall rule fired: a wedged box cannot be told
+  from a heavier one, so a label under that load is refused, true or not. The lift is not judged
+  early: there the thrust also accelerates the vehicle and the box, and the motors' lag puts the
+  commanded thrust ahead of the load (judged in the lift, true labels were refused just after
+  lift-off on the tuning seeds);
+* **at lift-off**, by a pull plan that pulls with the declared mass (:meth:`PickupMission.bound_label`):
+  the pull force at which the box left the shelf is at least its weight; under the declared mass
+  by more than the tolerance, the box is lighter than its label (``"at_most"``);
+* **hanging**: once the lift has settled, the load measured then (the thrust's rise, or the load
+  cell) against the declared mass (:func:`companion.perception.label.label_consistent`), before
+  the missed rule.
+
+A label refused is handled like a wrong prediction: the mission's prediction falls back to
 the CNN's class mass (``set_label``'s ``fallback_mass_kg``; none: ``expected_box_mass_kg``), the
 missed rule judges against that, and a pull plan sees ``label_refused`` and withdraws the
-feed-forward it built for the declared mass (feedback alone from then on). The flight goes on.
+feed-forward it built for the declared mass (feedback alone from then on; a plan that found the
+box lighter itself keeps its lift-off level, a measurement). The flight goes on.
 
 Touchdown on set-down (ArduPilot's payload-place rule, made steadier): the reference thrust is
 the mean thrust over the ``touchdown_ref_s`` of settled hover just before the descent (ArduPilot
@@ -58,7 +77,7 @@ from mavkit.config import ConfigError, check_ranges, param
 from companion.control.baseline import Reference
 from companion.mission import Action, DeliveryMission, MissionConfig, Phase, min_jerk
 
-__all__ = ["LABEL_CHECK_OUTCOMES", "OUTCOMES", "PickupConfig", "PickupMission", "PullPlan"]
+__all__ = ["LABEL_CHECK_OUTCOMES", "LABEL_CHECK_STAGES", "OUTCOMES", "PickupConfig", "PickupMission", "PullPlan"]
 
 #: Flight outcomes of the pickup scenario.
 OUTCOMES = ("delivered", "refused", "snag", "missed", "crashed", "aborted")
@@ -67,6 +86,11 @@ OUTCOMES = ("delivered", "refused", "snag", "missed", "crashed", "aborted")
 #: read, the flight ended before the check (refused, snag, aborted), the load agreed with the
 #: label, or it did not (the label refused).
 LABEL_CHECK_OUTCOMES = ("no_label", "not_checked", "consistent", "refused")
+
+#: Where the label check decided (:attr:`PickupMission.label_check_at`): before lift-off in the
+#: grab, the pull or the lift (the load held, a lower bound), at the pull plan's lift-off (its
+#: pull, an upper bound), at a snag (the load held), or on the hanging box.
+LABEL_CHECK_STAGES = ("grab", "pull", "lift", "lift_off", "snag", "held")
 
 
 class PullPlan(Protocol):
@@ -165,6 +189,20 @@ class PickupConfig:
         vehicle's measured height averaged over the approach's hold (``measured``: a gripper resting
         on a box that sits higher than believed is not pushed into it, and the support's push does
         not wind up in the loop's integrators).
+    label_early : bool
+        Check the label before lift-off too (module docstring). Default true.
+    label_early_span_s : float
+        The early check's thrust mean, s. Default 0.2, range (0, 2].
+    label_early_rise_m : float
+        The early check runs while the vehicle is within this above its height when the grab was
+        sent. Default 0.01, range (0, 0.5], m.
+    label_early_margin_kg : float
+        Added to the label's tolerance in the early check (the thrust's rise also holds the
+        loop's transients). Default 0.03, range [0, 1], kg.
+    label_early_delay_s : float
+        The early check's thrust mean (or load cell reading) ends this long before the step judged,
+        so that it holds no thrust spent accelerating the vehicle and the box once the box has
+        left (the height gate closes later than the lift-off). Default 0.1, range [0, 1], s.
     """
 
     lift_height_m: float = param(0.5, "m", 0.0, 3.0, lo_open=True)
@@ -202,6 +240,11 @@ class PickupConfig:
     missed_load_fraction: float = param(0.3, "1", 0.0, 1.0)
     gripper_link: Literal["jaw", "strap"] = "jaw"
     grab_hold: Literal["pick", "measured"] = "pick"
+    label_early: bool = True
+    label_early_span_s: float = param(0.2, "s", 0.0, 2.0, lo_open=True)
+    label_early_rise_m: float = param(0.01, "m", 0.0, 0.5, lo_open=True)
+    label_early_margin_kg: float = param(0.05, "kg", 0.0, 1.0)
+    label_early_delay_s: float = param(0.1, "s", 0.0, 1.0)
 
     def __post_init__(self) -> None:
         check_ranges(self, prefix="pickup.")
@@ -269,6 +312,11 @@ class PickupMission(DeliveryMission):
         self._label_params = None
         #: The pull's verdict on the label (``companion.perception.label.LabelCheck``; None until checked).
         self.label_check = None
+        #: When (mission time, s) and where (one of :data:`LABEL_CHECK_STAGES`) the verdict was made.
+        self.label_check_at: tuple[float, str] | None = None
+        self._z_grab0: float | None = None   # measured height when the grab was sent (the early check's gate)
+        self._early_open = True              # the early check still runs (the gate not yet left)
+        self._load_cell_hist: list[tuple[float, float]] = []   # (mission time, kg) of recent load cell readings
 
     # ------------------------------------------------------------------ inputs
     def set_prediction(self, box_mass_kg: float) -> None:
@@ -326,30 +374,96 @@ class PickupMission(DeliveryMission):
         if self.label_declared_kg is None:
             return None
         c = self.label_check
+        at = self.label_check_at
         return {"outcome": self.label_check_outcome, "declared_mass_kg": self.label_declared_kg,
                 "measured_mass_kg": None if c is None else c.measured_mass_kg,
-                "error_kg": None if c is None else c.error_kg, "tolerance_kg": None if c is None else c.tolerance_kg}
+                "error_kg": None if c is None else c.error_kg, "tolerance_kg": None if c is None else c.tolerance_kg,
+                "bound": None if c is None else c.bound, "stage": None if at is None else at[1],
+                "mission_s": None if at is None else at[0]}
+
+    def _label_check_params(self):
+        from companion.perception.label import LabelCheckParams
+
+        return self._label_params if self._label_params is not None else LabelCheckParams()
+
+    def _judge_label(self, check, t_vehicle_s: float, stage: str) -> None:
+        """Keep a verdict on the label (None: no verdict yet); a refusal falls back (module docstring)."""
+        if check is None:
+            return
+        self.label_check = check
+        self.label_check_at = (self.mission_time_s(t_vehicle_s), stage)
+        if check.consistent:
+            return
+        self.predicted_box_mass_kg = self._label_fallback_kg
+        what = {"value": "carrying", "at_least": "carrying at least", "at_most": "the box left its shelf at"}[check.bound]
+        self.events.append((t_vehicle_s, f"label refused ({stage}): {what} {check.measured_mass_kg:.2f} kg, "
+                                         f"the label declares {self.label_declared_kg:.3f} kg "
+                                         f"(tolerance {check.tolerance_kg:.2f} kg); expecting "
+                                         f"{self.expected_mass_kg:.2f} kg, no feed-forward for the declared mass"))
 
     def _check_label(self, load_kg: float, t_vehicle_s: float) -> None:
         """The label's check on the load measured with the box hanging (module docstring)."""
-        from companion.perception.label import LabelCheckParams, label_consistent
+        from companion.perception.label import label_consistent
 
         if self.label_declared_kg is None or self.label_check is not None or not math.isfinite(load_kg):
             return
-        p = self._label_params if self._label_params is not None else LabelCheckParams()
-        self.label_check = label_consistent(self.label_declared_kg, load_kg * p.gravity_m_s2, p)
-        if self.label_check.consistent:
+        p = self._label_check_params()
+        self._judge_label(label_consistent(self.label_declared_kg, load_kg * p.gravity_m_s2, p), t_vehicle_s, "held")
+
+    def _check_label_early(self, t: float, t_vehicle_s: float, z_m: float) -> None:
+        """Before lift-off: the load the gripper carries is at most the box's weight (module docstring)."""
+        from companion.perception.label import label_bound_check
+
+        p = self.pickup
+        if not (p.label_early and self._early_open) or self.label_declared_kg is None or self.label_check is not None:
             return
-        self.predicted_box_mass_kg = self._label_fallback_kg
-        self.events.append((t_vehicle_s, f"label refused: carrying {self.label_check.measured_mass_kg:.2f} kg, "
-                                         f"the label declares {self.label_declared_kg:.3f} kg "
-                                         f"(tolerance {self.label_check.tolerance_kg:.2f} kg); expecting "
-                                         f"{self.expected_mass_kg:.2f} kg, no feed-forward for the declared mass"))
+        if not math.isfinite(z_m):
+            return
+        if self._z_grab0 is None:
+            self._z_grab0 = z_m
+        if z_m - self._z_grab0 > p.label_early_rise_m:
+            self._early_open = False   # the vehicle climbs: the box may hang now, and the thrust lifts it too
+            return
+        if t - self.times["grab"] < p.label_early_span_s + p.label_early_delay_s:
+            return   # the window must lie after the grab was sent
+        load = self._load_kg(t, p.label_early_span_s, p.label_early_delay_s)
+        if math.isfinite(load):
+            self._judge_label(label_bound_check(self.label_declared_kg, load, "at_least", self._label_check_params(),
+                                                p.label_early_margin_kg), t_vehicle_s, self.phase.value)
+
+    def _check_label_snag(self, t: float, t_vehicle_s: float) -> None:
+        """At a snag: the load held is at least what the label may declare (a wedged box and a heavier
+        one look the same: a label under the load held is refused either way)."""
+        from companion.perception.label import label_bound_check
+
+        p = self.pickup
+        if not p.label_early or self.label_declared_kg is None or self.label_check is not None:
+            return
+        load = self._load_kg(t, p.label_early_span_s, p.label_early_delay_s)
+        if math.isfinite(load):
+            self._judge_label(label_bound_check(self.label_declared_kg, load, "at_least", self._label_check_params(),
+                                                p.label_early_margin_kg), t_vehicle_s, "snag")
+
+    def bound_label(self, box_mass_at_most_kg: float) -> None:
+        """A pull plan's bound on the box's mass at its lift-off (this step): the pull force, as a mass,
+        at which the box left its shelf (kg). Refuses a label that declares more than that by more
+        than the tolerance (module docstring); else nothing is decided."""
+        from companion.perception.label import label_bound_check
+
+        if (self.label_declared_kg is None or self.label_check is not None or not math.isfinite(box_mass_at_most_kg)
+                or self.t0_vehicle_s is None or not math.isfinite(self._last_t)):
+            return
+        t_vehicle_s = self._last_t + self.t0_vehicle_s
+        self._judge_label(label_bound_check(self.label_declared_kg, box_mass_at_most_kg, "at_most",
+                                            self._label_check_params()), t_vehicle_s, "lift_off")
 
     def observe_load_cell(self, tension_kg: float) -> None:
         """The load cell's latest reading (WINCH_STATUS tension), kg."""
         if math.isfinite(tension_kg):
             self._load_cell_kg = float(tension_kg)
+            self._load_cell_hist.append((self._last_t, self._load_cell_kg))
+            while len(self._load_cell_hist) > 1 and self._load_cell_hist[1][0] < self._last_t - 1.0:
+                self._load_cell_hist.pop(0)
 
     def observe_control(self, t_vehicle_s: float, thrust_norm: float, valid: bool) -> None:
         """The thrust sent at this step (after the control step)."""
@@ -361,8 +475,10 @@ class PickupMission(DeliveryMission):
         while self._thrust and self._thrust[0][0] < t - horizon:
             self._thrust.pop(0)
 
-    def _mean_thrust(self, t: float, span_s: float) -> float:
-        vals = [v for tt, v in self._thrust if tt >= t - span_s]
+    def _mean_thrust(self, t: float, span_s: float, delay_s: float = 0.0) -> float:
+        """Mean thrust over ``[t - delay_s - span_s, t - delay_s]`` (mission time, s)."""
+        t1 = t - delay_s
+        vals = [v for tt, v in self._thrust if t1 - span_s <= tt <= t1]
         return sum(vals) / len(vals) if vals else math.nan
 
     def plan_lift(self, duration_s: float) -> None:
@@ -403,11 +519,15 @@ class PickupMission(DeliveryMission):
         base = self._hover_before_grab if math.isfinite(self._hover_before_grab) else self.model_hover_thrust_norm
         return base * (self.vehicle_mass_kg + box_mass_kg) / self.vehicle_mass_kg
 
-    def _load_kg(self, t: float, span_s: float) -> float:
-        """The carried load, kg: the load cell's if there is one, else from the thrust's rise."""
+    def _load_kg(self, t: float, span_s: float, delay_s: float = 0.0) -> float:
+        """The carried load, kg: the load cell's if there is one (its latest), else from the thrust's
+        rise (mean over ``span_s`` ending ``delay_s`` ago)."""
         if self._load_cell_kg is not None:
-            return self._load_cell_kg
-        mean = self._mean_thrust(t, span_s)
+            if delay_s <= 0.0:
+                return self._load_cell_kg
+            old = [kg for tt, kg in self._load_cell_hist if tt <= t - delay_s]
+            return old[-1] if old else math.nan
+        mean = self._mean_thrust(t, span_s, delay_s)
         if not (math.isfinite(mean) and math.isfinite(self._hover_before_grab)):
             return math.nan
         return self.vehicle_mass_kg * (mean / self._hover_before_grab - 1.0)
@@ -490,6 +610,8 @@ class PickupMission(DeliveryMission):
             if p.grab_hold == "measured" and self._z_hist:
                 self._hold = (self._hold[0], self._hold[1], sum(z for _, z in self._z_hist) / len(self._z_hist))
             return actions + self._issue(Action.GRAB)
+        if ph in (Phase.GRAB, Phase.PULL):
+            self._check_label_early(t, t_vehicle_s, pos_enu_m[2])
         if ph is Phase.GRAB:
             acked = self._ack.get(Action.GRAB)
             if acked is not None and t >= self._sent[Action.GRAB] + p.jaw_close_s:
@@ -497,6 +619,7 @@ class PickupMission(DeliveryMission):
                 self._enter(Phase.PULL, t, t_vehicle_s)
         elif ph in (Phase.PULL, Phase.LIFT):
             if self._stalled(t, t_vehicle_s, pos_enu_m):
+                self._check_label_snag(t, t_vehicle_s)
                 self.outcome = "snag"
                 self._hold_here(pos_enu_m)
                 self.times["release"] = t

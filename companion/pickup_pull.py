@@ -51,7 +51,11 @@ The monitor (fed each step's :class:`~companion.control.pipeline.ControlOutput` 
 * **set-down**: the plan switches off when the descent starts (``d_f`` is 0 by then).
 * **a label refused**: once the mission's check of the parcel label against the measured load
   fails (``mission.label_refused``), the feed-forward built for the declared mass fades out over
-  ``fade_s`` and the plan stays off (feedback alone), whatever the phase.
+  ``fade_s`` and the plan stays off (feedback alone), whatever the phase. A plan that has found
+  the box lighter in the pull tells the mission: the pull level at the rise (no hold-back) is at
+  least the box's weight, which the mission checks the label against (``mission.bound_label``);
+  a label refused on that finding leaves the plan holding its lift-off level (a measurement, not
+  the label's).
 """
 
 from __future__ import annotations
@@ -279,6 +283,8 @@ class PredictedPull:
         self._gate_s: float | None = None       # a strap: when its load was felt
         self._up_count = 0                      # consecutive samples showing the load gone after a release
         self._withdrawn_s: float | None = None  # the mission refused the label: fade out from here
+        self._lift_off_bound_kg: float | None = None   # the pull's level when the box left early, for the mission
+        self._refused_by_lift_off = False   # the mission refused the label on that level: the plan holds it
         p = self.params
         #: Whether the feed-forward acts in this flight (else the plan only plans the lift).
         self.active = source == "measured" or (self.mass_kg >= p.min_mass_kg
@@ -331,6 +337,8 @@ class PredictedPull:
                                                                                          Phase.CARRY):
             if ph is Phase.PULL:
                 self._held_level_n = self._d_pred_at(self._t - p.hold_back_s)
+                if self.active and self._d_pred_hist:
+                    self._lift_off_bound_kg = -self._d_pred_at(self._t) / self.g
                 self.events.append((self._t, f"lighter than predicted in the pull: weight held at "
                                              f"{-self._held_level_n / self.g:.2f} kg"))
             else:
@@ -399,7 +407,14 @@ class PredictedPull:
             self._plan_lift(mission)
         if self._off or not self.active:
             return 0.0
-        if self._withdrawn_s is None and self.source == "predicted" and getattr(mission, "label_refused", False):
+        if self._lift_off_bound_kg is not None:
+            bound = getattr(mission, "bound_label", None)
+            if bound is not None and not getattr(mission, "label_refused", False):
+                bound(self._lift_off_bound_kg)   # the box left its shelf at no more than this pull
+                self._refused_by_lift_off = bool(getattr(mission, "label_refused", False))
+            self._lift_off_bound_kg = None
+        if (self._withdrawn_s is None and not self._refused_by_lift_off and self.source == "predicted"
+                and getattr(mission, "label_refused", False)):
             self._withdrawn_s = self._t
             self.events.append((self._t, "label refused by the pull's check: feed-forward withdrawn, feedback alone"))
         if phase is Phase.PLACE and self.source == "predicted":

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 import numpy as np
 
-from companion.pickup import OUTCOMES
+from companion.pickup import LABEL_CHECK_STAGES, OUTCOMES
 from companion.pickup_pull import PredictedPull, PullParams
 from lab.pickup import box_induced_peak_m, fly_pickup, load_pickup_world, sample_pickup_world, stub_params_for_pickup
 
@@ -246,6 +246,13 @@ def _label_category(f: dict) -> str | None:
     return LABEL_CATEGORIES[min(off, 2)]
 
 
+def _before_lift_off(f: dict) -> bool:
+    """Whether the flight's label verdict came before the box left its shelf (the truth's lift-off;
+    a box that never left: any verdict)."""
+    at, lift_off = f["label_check"].get("mission_s"), f.get("lift_off_mission_s")
+    return at is not None and (lift_off is None or not math.isfinite(lift_off) or at < lift_off)
+
+
 def _rate(k: int, n: int) -> dict:
     lo, hi = wilson_interval(k, n)
     return {"k": k, "n": n, "rate": k / n if n else None, "ci95": [lo, hi]}
@@ -257,9 +264,12 @@ def label_check_summary(flights: list[dict], base: str = "cdob") -> dict:
     Per truth category of :data:`LABEL_CATEGORIES` (flights whose label was read and whose jaws took
     the box; ``jaws_empty``: the missed grasps, counted apart, with their refusals): ``refused`` (a
     wrong label caught; a true label falsely refused) of the flights the check ran in, and of all
-    of them (``refused_of_all``: a flight that ended before the check counts as not caught), the
-    ``not_checked`` count, outcome counts and crashes; and, for the mislabelled boxes (one class
-    off or more), the total pickup peak (median, p90) against ``base``'s in the same worlds.
+    of them (``refused_of_all``: a flight that ended before the check counts as not caught), and of
+    all of them before the box left its shelf (``refused_before_lift_off``, from the truth's
+    lift-off time), the refusals per stage (:data:`LABEL_CHECK_STAGES`), the flights that ended on
+    a snag and how many of their labels were refused (a wedged box's load refuses any label under
+    it), the ``not_checked`` count, outcome counts and crashes; and, for the mislabelled boxes (one
+    class off or more), the total pickup peak (median, p90) against ``base``'s in the same worlds.
     """
     out: dict[str, dict] = {}
     runs: dict[tuple[str, float], dict[int, dict]] = {}
@@ -277,8 +287,15 @@ def label_check_summary(flights: list[dict], base: str = "cdob") -> dict:
             cf = [f for f in fs if _label_category(f) == cat]
             checked = [f for f in cf if f["label_check"]["outcome"] in ("consistent", "refused")]
             refused = sum(1 for f in checked if f["label_check"]["outcome"] == "refused")
+            refusals = [f for f in checked if f["label_check"]["outcome"] == "refused"]
+            snags = [f for f in cf if f["outcome"] == "snag"]
             row[cat] = {"n": len(cf), "checked": len(checked), "not_checked": len(cf) - len(checked),
                         "refused": _rate(refused, len(checked)), "refused_of_all": _rate(refused, len(cf)),
+                        "refused_before_lift_off": _rate(sum(1 for f in refusals if _before_lift_off(f)), len(cf)),
+                        "refused_by_stage": {st: sum(1 for f in refusals if f["label_check"].get("stage", "held") == st)
+                                             for st in LABEL_CHECK_STAGES},
+                        "snags": {"n": len(snags), "refused": sum(1 for f in snags
+                                                                  if f["label_check"]["outcome"] == "refused")},
                         "crashed": sum(1 for f in cf if f["outcome"] == "crashed"),
                         "outcomes": {o: sum(1 for f in cf if f["outcome"] == o) for o in OUTCOMES}}
         ref = runs.get((base, speed), {})

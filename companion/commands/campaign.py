@@ -158,8 +158,10 @@ def _run_pickup(args: argparse.Namespace, world_path: Path) -> int:
         cells = []
         for cat in ("more_than_one_class_off", "one_class_off", "true"):
             r = row[cat]["refused"]
-            cells.append(f"{cat}: refused {r['k']}/{r['n']} (not checked {row[cat]['not_checked']}, "
-                         f"crashed {row[cat]['crashed']})")
+            early = row[cat].get("refused_before_lift_off", {}).get("k", 0)
+            snags = row[cat].get("snags", {"n": 0, "refused": 0})
+            cells.append(f"{cat}: refused {r['k']}/{r['n']} ({early} before lift-off; snags {snags['refused']}/"
+                         f"{snags['n']}; not checked {row[cat]['not_checked']}, crashed {row[cat]['crashed']})")
         print(f"{key:14s} labels read={row['labels_read']} (missed grasps {row['jaws_empty']['n']}) " + "; ".join(cells))
     print(f"wrote {args.out / 'campaign.json'} and {args.out / 'report.md'}")
     return 0

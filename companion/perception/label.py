@@ -83,8 +83,8 @@ import cv2
 import numpy as np
 
 __all__ = ["LabelCheck", "LabelCheckParams", "LabelReaderConfig", "LabelReading", "WeightDecision",
-           "WeightDecisionParams", "decide_weight", "format_payload", "label_consistent", "parse_payload",
-           "read_label"]
+           "WeightDecisionParams", "decide_weight", "format_payload", "label_bound_check", "label_consistent",
+           "parse_payload", "read_label"]
 
 #: The payload grammar (module docstring).
 PAYLOAD_PATTERN = re.compile(r"^P(\d{1,8})/W(\d{1,5})$")
@@ -447,16 +447,26 @@ class LabelCheckParams:
         if not (math.isfinite(self.gravity_m_s2) and self.gravity_m_s2 > 0):
             raise ValueError(f"gravity_m_s2 must be positive, got {self.gravity_m_s2}")
 
+    def tolerance_for(self, declared_mass_kg: float) -> float:
+        """The tolerance for a declared mass: ``max(tolerance_kg, tolerance_fraction x declared)``, kg."""
+        return max(self.tolerance_kg, self.tolerance_fraction * float(declared_mass_kg))
+
 
 @dataclass(frozen=True)
 class LabelCheck:
     """The pull's verdict on a label: ``consistent``, the ``measured_mass_kg``, the
-    ``error_kg = measured - declared`` and the ``tolerance_kg`` applied."""
+    ``error_kg = measured - declared`` and the ``tolerance_kg`` applied.
+
+    ``bound`` says what the measurement is: ``"value"`` (the box's weight, measured hanging free:
+    :func:`label_consistent`), ``"at_least"`` or ``"at_most"`` (a bound on it, measured before the box
+    hung free: :func:`label_bound_check`).
+    """
 
     consistent: bool
     measured_mass_kg: float
     error_kg: float
     tolerance_kg: float
+    bound: str = "value"
 
 
 def label_consistent(declared_mass_kg: float, measured_load_n: float,
@@ -484,6 +494,56 @@ def label_consistent(declared_mass_kg: float, measured_load_n: float,
     if not math.isfinite(load):
         raise ValueError(f"measured_load_n must be a finite number, got {measured_load_n!r}")
     measured = max(0.0, load) / p.gravity_m_s2
-    tol = max(p.tolerance_kg, p.tolerance_fraction * declared)
+    tol = p.tolerance_for(declared)
     err = measured - declared
     return LabelCheck(consistent=abs(err) <= tol, measured_mass_kg=measured, error_kg=err, tolerance_kg=tol)
+
+
+def label_bound_check(declared_mass_kg: float, bound_kg: float, bound: str,
+                      params: LabelCheckParams | None = None, margin_kg: float = 0.0) -> LabelCheck | None:
+    """An early verdict from a bound on the box's mass: a refusal, or None (no verdict yet).
+
+    Before the box hangs free the pull cannot measure its weight, only bound it: a load the
+    gripper already carries while the shelf still holds the box is at most the box's weight
+    (``bound = "at_least"``: the box weighs at least ``bound_kg``), and the pull force at which the
+    box left its shelf is at least its weight (``"at_most"``). A bound that contradicts the label
+    by more than the tolerance of :func:`label_consistent` plus ``margin_kg`` refuses it now; one
+    that does not says nothing (the check on the hanging box decides later).
+
+    Parameters
+    ----------
+    declared_mass_kg : float
+        The label's mass (kg, > 0).
+    bound_kg : float
+        The bound, kg (finite; a negative one is taken as 0).
+    bound : {"at_least", "at_most"}
+    params : LabelCheckParams, optional
+    margin_kg : float
+        Added to the tolerance for the bound's own measurement error (kg, >= 0). Default 0.
+
+    Returns
+    -------
+    LabelCheck or None
+        A refusing check (``consistent`` false, ``bound`` set), or None.
+
+    Raises
+    ------
+    ValueError
+        A declared mass that is not positive and finite, a bound that is not finite, an unknown
+        ``bound`` or a negative margin.
+    """
+    p = params if params is not None else LabelCheckParams()
+    declared, value = float(declared_mass_kg), float(bound_kg)
+    if not (math.isfinite(declared) and declared > 0):
+        raise ValueError(f"declared_mass_kg must be a positive number, got {declared_mass_kg!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"bound_kg must be a finite number, got {bound_kg!r}")
+    if bound not in ("at_least", "at_most"):
+        raise ValueError(f"bound must be at_least or at_most, got {bound!r}")
+    if not (math.isfinite(margin_kg) and margin_kg >= 0.0):
+        raise ValueError(f"margin_kg must be >= 0, got {margin_kg!r}")
+    value = max(0.0, value)
+    tol = p.tolerance_for(declared) + float(margin_kg)
+    err = value - declared
+    wrong = err > tol if bound == "at_least" else err < -tol
+    return LabelCheck(consistent=False, measured_mass_kg=value, error_kg=err, tolerance_kg=tol, bound=bound) if wrong else None

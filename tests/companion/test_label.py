@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from companion.perception.label import (LabelCheckParams, LabelReaderConfig, LabelReading, WeightDecisionParams,
-                                        decide_weight, format_payload, label_consistent, parse_payload, read_label)
+                                        decide_weight, format_payload, label_bound_check, label_consistent, parse_payload,
+                                        read_label)
 from models.training.box_label import BoxLabel, qr_modules
 from models.training.boxes import render_box
 
@@ -268,6 +269,39 @@ def test_label_check_refuses_bad_numbers(declared, load, match) -> None:
         label_consistent(declared, load)
     with pytest.raises(ValueError, match="tolerance_fraction"):
         LabelCheckParams(tolerance_fraction=2.0)
+
+
+@pytest.mark.parametrize("declared, bound_kg, bound, margin, refused", [
+    (0.20, 0.31, "at_least", 0.0, True),     # the gripper already holds more than the label + 0.05
+    (0.20, 0.24, "at_least", 0.0, False),    # within the tolerance: no verdict yet
+    (0.20, 0.29, "at_least", 0.05, False),   # the early margin widens it (0.29 alone: refused)
+    (0.20, 0.05, "at_least", 0.0, False),    # a small lower bound says nothing about a light label
+    (0.45, 0.30, "at_most", 0.0, True),      # the box left its shelf at a pull under the label
+    (0.45, 0.42, "at_most", 0.0, False),
+    (0.45, 0.90, "at_most", 0.0, False),     # a large upper bound says nothing
+    (0.60, 0.67, "at_least", 0.0, True),     # 10 % of 0.6 kg: 0.06 kg
+    (0.60, 0.65, "at_least", 0.0, False),
+])
+def test_a_bound_on_the_mass_refuses_a_label_only_beyond_the_tolerance(declared, bound_kg, bound, margin,
+                                                                       refused) -> None:
+    check = label_bound_check(declared, bound_kg, bound, margin_kg=margin)
+    if not refused:
+        assert check is None
+        return
+    assert not check.consistent and check.bound == bound
+    assert check.measured_mass_kg == pytest.approx(bound_kg)
+    assert check.error_kg == pytest.approx(bound_kg - declared)
+    assert check.tolerance_kg == pytest.approx(max(0.05, 0.1 * declared) + margin)
+
+
+@pytest.mark.parametrize("args, match", [((0.0, 0.3, "at_least"), "declared_mass_kg"),
+                                         ((0.3, float("nan"), "at_least"), "bound_kg"),
+                                         ((0.3, 0.3, "equal"), "at_least or at_most")])
+def test_a_bound_check_refuses_bad_numbers(args, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        label_bound_check(*args)
+    with pytest.raises(ValueError, match="margin_kg"):
+        label_bound_check(0.3, 0.3, "at_least", margin_kg=-0.1)
 
 
 def test_a_large_photo_is_read_without_enlarging_it_past_the_bound(tmp_path) -> None:

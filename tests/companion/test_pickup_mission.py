@@ -119,8 +119,9 @@ def _carrying(box_kg: float):
 @pytest.mark.parametrize("declared_kg, outcome", [(0.48, "consistent"), (0.45, "consistent"), (0.2, "refused"),
                                                   (0.8, "refused")])
 def test_the_label_is_checked_against_the_load_once_the_box_hangs(declared_kg, outcome):
-    # GIVEN a 0.48 kg box the thrust shows once lifted, its label declaring declared_kg
-    run = Run(thrust=_carrying(0.48))
+    # GIVEN a 0.48 kg box the thrust shows once lifted, its label declaring declared_kg (the check
+    # before lift-off off: its own tests are below)
+    run = Run(PickupConfig(label_early=False), thrust=_carrying(0.48))
     run.m.set_prediction(declared_kg)
     run.m.set_label(declared_kg, fallback_mass_kg=0.5)
     assert run.m.label_check_outcome == "not_checked"
@@ -149,6 +150,110 @@ def test_a_label_declaring_a_heavy_box_is_refused_rather_than_calling_a_light_bo
     ref.m.set_prediction(0.5)
     ref.until(lambda r: r.m.finished)
     assert ref.m.final_outcome(crashed=False) == "missed" and ref.m.label_check_outcome == "no_label"
+
+
+def _anchored(load_kg: float, *, from_phase: Phase = Phase.PULL):
+    """Thrust of a 1.2 kg vehicle hovering at 0.5 holding ``load_kg`` from ``from_phase`` on."""
+    order = (Phase.GRAB, Phase.PULL, Phase.LIFT, Phase.CARRY)
+    return lambda t, phase: (0.5 * (1.0 + load_kg / 1.2) if phase in order[order.index(from_phase):] else 0.5)
+
+
+class HeldRun(Run):
+    """A Run whose vehicle stays at the pick height through the pull and the lift (the box, or a
+    wedge, holds it down) until ``released_s`` into the lift, then follows the reference."""
+
+    def __init__(self, *args, released_s: float = math.inf, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.released_s = released_s
+
+    def until(self, stop, limit_s: float = 60.0) -> None:
+        m = self.m
+        reference = m.reference
+
+        def held(t_vehicle_s):
+            ref = reference(t_vehicle_s)
+            if m.phase is Phase.LIFT and m.time_in_phase_s(t_vehicle_s) < self.released_s:
+                return type(ref)((ref.pos_m[0], ref.pos_m[1], m.pick_height_m))
+            return ref
+
+        m.reference = held
+        try:
+            super().until(stop, limit_s)
+        finally:
+            del m.reference
+
+
+@pytest.mark.parametrize("declared_kg, refused", [(0.2, True), (0.3, True), (0.38, False), (0.48, False)])
+def test_a_load_above_the_label_before_lift_off_refuses_it_there(declared_kg, refused):
+    # GIVEN the vehicle held at the pick height through the pull and 0.6 s of the lift while its
+    # thrust shows 0.48 kg on the gripper from the pull on (a box still on its shelf can hang no
+    # more than its weight on the gripper)
+    run = HeldRun(thrust=_anchored(0.48), released_s=0.6)
+    run.m.set_label(declared_kg, fallback_mass_kg=0.5)
+    # WHEN the lift has settled
+    run.until(lambda r: r.m.phase is Phase.CARRY)
+    m = run.m
+    # THEN a label more than its tolerance plus the early margin (0.05 + 0.05 kg) under the load is
+    # refused before the box could have left, in the pull, with the load as a lower bound
+    if refused:
+        assert m.label_check_outcome == "refused" and m.label_check.bound == "at_least"
+        at_s, stage = m.label_check_at
+        assert stage == "pull" and at_s < m.times["lift"]
+        assert declared_kg + 0.1 < m.label_check.measured_mass_kg <= 0.48 + 1e-9   # the first mean over the bound
+        assert any("label refused (pull)" in text for _, text in m.events)
+    # AND a label within that is left to the check on the hanging box (which agrees or refuses it
+    # by the tolerance alone)
+    else:
+        assert m.label_check_at[1] == "held" and m.label_check.bound == "value"
+
+
+def test_the_early_check_ends_with_the_pull():
+    # GIVEN a label declaring 0.2 kg and a thrust showing 0.48 kg only from the lift on (the vehicle
+    # climbing as the load comes: its thrust also accelerates it and the box)
+    run = Run(thrust=_anchored(0.48, from_phase=Phase.LIFT))
+    run.m.set_label(0.2, fallback_mass_kg=0.5)
+    run.until(lambda r: r.m.phase is Phase.CARRY)
+    # THEN no early verdict judged the lift: the hanging box's check refused the label, on its weight
+    assert run.m.label_check_at[1] == "held" and run.m.label_check.bound == "value"
+    assert run.m.label_check.measured_mass_kg == pytest.approx(0.48, abs=0.01)
+    assert run.m.label_check_at[0] > run.m.times["lift"] + run.m.lift_duration_s
+
+
+def test_a_snag_refuses_a_label_under_the_load_it_held():
+    # GIVEN a wedged box: the thrust at full from the pull on, the vehicle held at the pick height;
+    # the label declares 0.4 kg (the load held is the wedge's, far above any box)
+    run = HeldRun(thrust=lambda t, phase: 1.0 if phase in (Phase.PULL, Phase.LIFT) else 0.5,
+                  pickup=PickupConfig(label_early_rise_m=0.5))
+    run.m.set_label(0.4, fallback_mass_kg=0.5)
+    run.until(lambda r: r.m.finished)
+    # THEN the stall released it (snag) and the label was refused on the load held
+    assert run.m.final_outcome(crashed=False) == "snag"
+    assert run.m.label_check_outcome == "refused" and run.m.label_check.bound == "at_least"
+    assert run.m.label_check_at[1] in ("pull", "snag")
+    assert run.m.label_check.measured_mass_kg > 0.4 + 0.1
+
+
+def test_a_pull_plans_lift_off_bound_refuses_a_label_declaring_more():
+    # GIVEN a mission in the pull with a 0.45 kg label
+    run = Run()
+    run.m.set_label(0.45, fallback_mass_kg=0.3)
+    run.until(lambda r: r.m.phase is Phase.PULL)
+    # WHEN the pull plan reports the box left its shelf at a pull of no more than 0.42 kg: nothing
+    # (within the tolerance); then at no more than 0.3 kg: refused, the prediction the CNN's
+    run.m.bound_label(0.42)
+    assert run.m.label_check is None
+    run.m.bound_label(0.3)
+    assert run.m.label_check_outcome == "refused" and run.m.label_check.bound == "at_most"
+    assert run.m.label_check_at[1] == "lift_off" and run.m.expected_mass_kg == pytest.approx(0.3)
+    # AND a later bound or check changes nothing (the first refusal decides)
+    run.m.bound_label(0.1)
+    assert run.m.label_check.measured_mass_kg == pytest.approx(0.3)
+    # AND bad input decides nothing
+    other = Run()
+    other.m.set_label(0.45)
+    other.until(lambda r: r.m.phase is Phase.PULL)
+    other.m.bound_label(math.nan)
+    assert other.m.label_check is None
 
 
 def test_a_flight_refused_at_the_grab_never_checks_its_label():

@@ -171,13 +171,24 @@ def test_a_mislabelled_box_is_caught_by_the_pull_and_flown_safely(box_class, dec
     # idob's pull made for the label's declared mass
     world = sample_pickup_world({"payload": {"box_class": box_class}}, 0, 0)
     m, ff, truth = _idob_flight(world, declared_kg)
-    # THEN the check refused the label against the load measured with the box hanging
+    # THEN the check refused the label: against the load measured with the box hanging, or earlier
+    # against a bound on it the truth respects (a load held before lift-off is at most the weight,
+    # the pull at lift-off at least it)
     check = m["label_check"]
     assert check["outcome"] == "refused"
-    assert check["measured_mass_kg"] == pytest.approx(world["box_mass_kg"], abs=0.05)
+    true_kg = world["box_mass_kg"]
+    if check["bound"] == "value":
+        assert check["stage"] == "held" and check["measured_mass_kg"] == pytest.approx(true_kg, abs=0.05)
+    elif check["bound"] == "at_least":
+        assert check["stage"] in ("grab", "pull", "lift") and declared_kg < check["measured_mass_kg"] <= true_kg + 0.05
+        assert check["mission_s"] < truth["lift_off_mission_s"] + 0.15   # judged on the load before the box left
+    else:
+        assert check["stage"] == "lift_off" and true_kg - 0.05 <= check["measured_mass_kg"] < declared_kg
     # AND the feed-forward made for the declared mass was withdrawn (or never acted: a box predicted
     # under the plan's threshold), and the box was delivered without a crash (the stub's truth)
-    assert ff.summary()["withdrawn"] or not ff.active
+    # (or, refused at the lift-off by the plan's own pull, it keeps the lift-off level it measured)
+    held_level = any("lighter than predicted in the pull" in e for e in ff.summary()["events"])
+    assert ff.summary()["withdrawn"] or not ff.active or (check["stage"] == "lift_off" and held_level)
     assert not m["crashed"] and m["outcome"] == "delivered"
     assert truth["jaws_took_box"] and truth["box_final_height_m"] == pytest.approx(0.7, abs=0.01)
 
