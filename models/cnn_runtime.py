@@ -2,7 +2,8 @@
 
 Importing PyTorch costs a process 2-3 s and about 300 MB of resident memory on a 2-core
 companion board; classifying one photo with this network (:class:`models.cnn.BoxCnn`: one 5x5
-convolution, ReLU, 8x8 max-pooling, one fully connected layer) costs a few milliseconds. A
+convolution, ReLU, 8x8 max-pooling, one fully connected layer; optionally a second convolution
+block) costs a few milliseconds. A
 campaign classifies every sample's photo in its parent process, which then never imports
 PyTorch on cached plans.
 
@@ -104,10 +105,13 @@ class CnnRuntime:
     Parameters
     ----------
     state : mapping of str to numpy.ndarray
-        ``conv.weight`` ``(C, 3, k, k)``, ``conv.bias`` ``(C,)``, ``fc.weight`` ``(n, C * s * s)``,
-        ``fc.bias`` ``(n,)`` (the checkpoint's tensors).
+        ``conv.weight`` ``(C, 3, k, k)``, ``conv.bias`` ``(C,)``, with a second block
+        ``conv2.weight`` ``(C2, C, k2, k2)`` and ``conv2.bias`` ``(C2,)``, then ``fc.weight``
+        ``(n, C_last * s * s)``, ``fc.bias`` ``(n,)`` (the checkpoint's tensors).
     config : mapping
-        The card's ``config`` (``kernel_px``, ``pool_px``, ``input_px``, as :class:`models.cnn.CnnConfig`).
+        The card's ``config`` (``kernel_px``, ``pool_px``, ``input_px`` and, for a second block,
+        ``conv2_channels``, ``conv2_kernel_px``, ``pool2_px``, as :class:`models.cnn.CnnConfig`;
+        missing keys take that class's defaults).
     flip_average : bool, default False
         Average the probabilities over :data:`models.image.FLIP_VIEWS` of each input (the card's
         ``inference.flip_average``: a checkpoint trained and selected that way).
@@ -121,18 +125,28 @@ class CnnRuntime:
     def __init__(self, state: dict[str, np.ndarray], config: dict[str, Any], flip_average: bool = False) -> None:
         try:
             k, pool, side = int(config.get("kernel_px", 5)), int(config.get("pool_px", 8)), int(config.get("input_px", 64))
+            c2 = int(config.get("conv2_channels", 0))
+            k2, pool2 = int(config.get("conv2_kernel_px", 3)), int(config.get("pool2_px", 2))
             cw, cb = (np.asarray(state[n], np.float32) for n in ("conv.weight", "conv.bias"))
             fw, fb = (np.asarray(state[n], np.float32) for n in ("fc.weight", "fc.bias"))
+            blocks = [(cw, cb, k, pool)]
+            if c2:
+                blocks.append((*(np.asarray(state[n], np.float32) for n in ("conv2.weight", "conv2.bias")), k2, pool2))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"the CNN's tensors or card are incomplete ({exc})") from None
-        c = cw.shape[0]
-        if (cw.shape != (c, 3, k, k) or cb.shape != (c,) or pool < 1 or side % pool
-                or fw.shape[1:] != (c * (side // pool) ** 2,) or fb.shape != fw.shape[:1]):
+        c_in, s = 3, side
+        for w, b, kk, pp in blocks:
+            c = w.shape[0]
+            if w.shape != (c, c_in, kk, kk) or b.shape != (c,) or pp < 1 or s % pp:
+                raise ValueError("the CNN's tensors do not fit its card's architecture")
+            c_in, s = c, s // pp
+        if fw.shape[1:] != (c_in * s * s,) or fb.shape != fw.shape[:1]:
             raise ValueError("the CNN's tensors do not fit its card's architecture")
-        self.kernel_px, self.pool_px, self.input_px = k, pool, side
+        self.input_px = side
         self.flip_average = bool(flip_average)
-        self._w = cw.reshape(c, -1).T.copy()      # (3 k k, C), rows ordered (channel, row, column)
-        self._b, self._fw, self._fb = cb, fw.T.copy(), fb
+        # per block: weights (C_in k k, C_out), rows ordered (channel, row, column); bias; kernel; pool
+        self._blocks = [(w.reshape(w.shape[0], -1).T.copy(), b, kk, pp) for w, b, kk, pp in blocks]
+        self._fw, self._fb = fw.T.copy(), fb
 
     @property
     def n_classes(self) -> int:
@@ -145,7 +159,7 @@ class CnnRuntime:
         x = np.asarray(batch, dtype=np.float32)
         if x.ndim == 3:
             x = x[None]
-        side, k, pool = self.input_px, self.kernel_px, self.pool_px
+        side = self.input_px
         if x.shape[1:] != (3, side, side):
             raise ValueError(f"inputs must be (batch, 3, {side}, {side}), got {x.shape}")
         if self.flip_average:
@@ -156,16 +170,43 @@ class CnnRuntime:
 
     def _forward(self, x: np.ndarray) -> np.ndarray:
         """Softmax probabilities of inputs ``(n, 3, H, W)`` (float32), one forward pass."""
-        side, k, pool = self.input_px, self.kernel_px, self.pool_px
-        n, p = x.shape[0], k // 2
-        padded = np.pad(x, ((0, 0), (0, 0), (p, p), (p, p)))
-        windows = np.lib.stride_tricks.sliding_window_view(padded, (k, k), axis=(2, 3))  # (n, 3, H, W, k, k)
-        cols = windows.transpose(0, 2, 3, 1, 4, 5).reshape(n * side * side, 3 * k * k)
-        conv = np.maximum(cols @ self._w + self._b, 0.0)                                   # ReLU, (n H W, C)
-        c = conv.shape[1]
-        s = side // pool
-        pooled = conv.reshape(n, s, pool, s, pool, c).max(axis=(2, 4))                    # (n, s, s, C)
-        logits = pooled.transpose(0, 3, 1, 2).reshape(n, c * s * s) @ self._fw + self._fb  # torch.flatten order
+        n = x.shape[0]
+        h = x.transpose(0, 2, 3, 1)                                                          # (n, H, W, C)
+        for w, b, k, pool in self._blocks:
+            h = _conv_relu_pool(h, w, b, k, pool)
+        c, s = h.shape[3], h.shape[1]
+        logits = h.transpose(0, 3, 1, 2).reshape(n, c * s * s) @ self._fw + self._fb          # torch.flatten order
         logits -= logits.max(axis=1, keepdims=True)
         e = np.exp(logits)
         return e / e.sum(axis=1, keepdims=True)
+
+
+def _conv_relu_pool(h: np.ndarray, w: np.ndarray, b: np.ndarray, k: int, pool: int) -> np.ndarray:
+    """One block: 'same' convolution, ReLU, max-pooling, on feature maps ``(n, H, W, C_in)``.
+
+    Parameters
+    ----------
+    h : numpy.ndarray
+        ``float32`` ``(n, H, W, C_in)``; ``H`` and ``W`` divisible by ``pool``.
+    w : numpy.ndarray
+        ``(C_in k k, C_out)``, rows ordered (channel, row, column).
+    b : numpy.ndarray
+        ``(C_out,)`` bias.
+    k : int
+        Odd kernel side (px).
+    pool : int
+        Pooling window and stride (px, >= 1).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(n, H // pool, W // pool, C_out)``.
+    """
+    n, side_h, side_w, c_in = h.shape
+    p = k // 2
+    padded = np.pad(h, ((0, 0), (p, p), (p, p), (0, 0)))
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (k, k), axis=(1, 2))       # (n, H, W, C_in, k, k)
+    cols = windows.reshape(n * side_h * side_w, c_in * k * k)
+    conv = np.maximum(cols @ w + b, 0.0)                                                     # ReLU, (n H W, C_out)
+    c = conv.shape[1]
+    return conv.reshape(n, side_h // pool, pool, side_w // pool, pool, c).max(axis=(2, 4))

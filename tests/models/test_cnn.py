@@ -99,10 +99,26 @@ def test_forward_shapes_and_softmax() -> None:
 
 
 @pytest.mark.parametrize("kwargs, match", [({"n_classes": 1}, "n_classes"), ({"kernel_px": 4}, "kernel_px"),
-                                           ({"pool_px": 5}, "pool_px")])
+                                           ({"pool_px": 5}, "pool_px"), ({"conv2_channels": -1}, "conv2_channels"),
+                                           ({"conv2_channels": 300}, "conv2_channels"),
+                                           ({"conv2_channels": 8, "conv2_kernel_px": 2}, "conv2_kernel_px"),
+                                           ({"conv2_channels": 8, "pool_px": 4, "pool2_px": 3}, "pool2_px"),
+                                           ({"conv2_channels": 8, "pool_px": 8, "pool2_px": 16}, "pool2_px")])
 def test_config_validation(kwargs, match) -> None:
     with pytest.raises(ValueError, match=match):
         CnnConfig(**kwargs)
+
+
+def test_the_paper_network_has_one_block_and_a_second_block_is_optional() -> None:
+    # GIVEN the default network and one with a second block of 24 filters after a 4x4 pool
+    one, two = BoxCnn(CnnConfig()), BoxCnn(CnnConfig(conv_channels=8, pool_px=4, conv2_channels=24, pool2_px=2))
+    # THEN the default's tensors are the paper's (the shipped checkpoints load unchanged)
+    assert set(one.state_dict()) == {"conv.weight", "conv.bias", "fc.weight", "fc.bias"}
+    # AND the second block reads the first's 8 maps and feeds 24 maps of 8x8 px to the classifier
+    assert tuple(two.conv2.weight.shape) == (24, 8, 3, 3)
+    assert tuple(two.fc.weight.shape) == (5, 24 * 8 * 8)
+    p = predict_proba(two.eval(), np.zeros((2, 3, 64, 64), np.float32))
+    assert p.shape == (2, 5) and np.allclose(p.sum(axis=1), 1.0, atol=1e-5)
 
 
 def test_confusion_matrix_counts() -> None:

@@ -56,6 +56,57 @@ def test_probabilities_agree_with_torch_on_rendered_and_decoded_photos(predictor
     assert ours.class_k == theirs.class_k and ours.confidence == pytest.approx(theirs.confidence, abs=1e-5)
 
 
+@pytest.mark.parametrize("config", [{"conv_channels": 12, "pool_px": 4, "conv2_channels": 20, "pool2_px": 2},
+                                    {"conv_channels": 6, "pool_px": 2, "conv2_channels": 10, "conv2_kernel_px": 5,
+                                     "pool2_px": 4}])
+@pytest.mark.parametrize("flips", [False, True])
+def test_a_two_block_network_agrees_with_torch_on_rendered_photos(config, flips):
+    # GIVEN a network with a second convolution block (seeded weights) and photos of every class,
+    # rendered at the strongest nuisance with a label, JPEG-decoded and preprocessed
+    import cv2
+    import torch
+
+    from models.cnn import BoxCnn, CnnConfig, preprocess
+    from models.image import average_views, flip_views
+    from models.training.boxes import parcel_label, render_box
+
+    torch.manual_seed(5)
+    model = BoxCnn(CnnConfig(**config)).eval()
+    photos = []
+    for k in range(1, 6):
+        _, label, _ = parcel_label(17, k, k, label_fraction=1.0)
+        img = render_box(k, seed=40 + k, nuisance="strongest", label=label, size_px=(320, 240))
+        photos.append(preprocess(cv2.imdecode(cv2.imencode(".jpg", img)[1], cv2.IMREAD_UNCHANGED)))
+    x = np.stack(photos)
+    state = {name: t.numpy() for name, t in model.state_dict().items()}
+    # WHEN classified by the NumPy runtime and by PyTorch
+    ours = CnnRuntime(state, config, flip_average=flips).probabilities(x)
+    with torch.inference_mode():
+        views = flip_views(x) if flips else x
+        theirs = torch.softmax(model(torch.from_numpy(views)), dim=1).numpy()
+    theirs = average_views(theirs, len(x)) if flips else theirs
+    # THEN the probabilities agree to float32 rounding
+    np.testing.assert_allclose(ours, theirs, atol=1e-5, rtol=0)
+    assert ours.shape == (5, 5) and np.allclose(ours.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_a_card_naming_a_second_block_needs_its_tensors():
+    # GIVEN a one-block network's tensors
+    from models.cnn import BoxCnn, CnnConfig
+
+    state = {name: t.numpy() for name, t in BoxCnn(CnnConfig(pool_px=4)).state_dict().items()}
+    # WHEN the card says there is a second block THEN the runtime refuses the checkpoint
+    with pytest.raises(ValueError, match="incomplete"):
+        CnnRuntime(state, {"pool_px": 4, "conv2_channels": 16})
+    # AND tensors of a second block that do not fit the card are refused too
+    two = BoxCnn(CnnConfig(pool_px=4, conv2_channels=16)).state_dict()
+    state2 = {name: t.numpy() for name, t in two.items()}
+    with pytest.raises(ValueError, match="do not fit"):
+        CnnRuntime(state2, {"pool_px": 4, "conv2_channels": 16, "conv2_kernel_px": 5})
+    with pytest.raises(ValueError, match="do not fit"):
+        CnnRuntime(state2, {"pool_px": 4, "conv2_channels": 16, "pool2_px": 4})
+
+
 def test_classifying_never_imports_torch():
     code = ("import sys; from companion.perception.predictor import Classifier; "
             "from models.training.boxes import render_box; "

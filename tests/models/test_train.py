@@ -57,3 +57,42 @@ def test_cli_rejects_a_bad_setting(tmp_path) -> None:
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
     assert proc.stderr.strip().splitlines()[-1].startswith("error: epochs must be >= 1")
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["cnn", "--conv2-channels", "16", "--pool-px", "4", "--pool2-px", "3"],
+     "error: pool2_px (3) must divide input_px // pool_px (16)"),
+    (["cnn", "--conv2-channels", "-2"], "error: conv2_channels must be in 0..256"),
+    (["cnn", "--pool-px", "5"], "error: pool_px (5) must divide input_px (64)"),
+    (["cnn", "--batch-size", "0"], "error: batch_size must be >= 1"),
+])
+def test_cli_rejects_an_impossible_architecture(tmp_path, flags, message) -> None:
+    # GIVEN a network the CLI cannot build WHEN asked to train it THEN it stops at once, naming the setting
+    proc = subprocess.run([sys.executable, "-m", "models.training.train", *flags, "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert proc.stderr.strip().splitlines()[-1].startswith(message)
+    assert not (tmp_path / "cnn.pt").exists()
+
+
+def test_cli_refuses_cnn_flags_for_the_lstm(tmp_path) -> None:
+    proc = subprocess.run([sys.executable, "-m", "models.training.train", "lstm", "--conv2-channels", "8",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--conv2-channels: for the CNN only" in proc.stderr
+
+
+def test_a_two_block_network_trains_and_its_card_describes_it(tmp_path) -> None:
+    # GIVEN a tiny training of a network with a second block, mini-batches and Adam
+    cfg = CnnTrainConfig(seed=4, epochs=1, n_train=24, n_val=5, n_test=5, workers=1, conv_channels=8, pool_px=4,
+                         conv2_channels=12, pool2_px=2, optimizer="adam", batch_size=8, flip_average=True)
+    train_cnn(cfg, tmp_path)
+    card = json.loads((tmp_path / "cnn.json").read_text())
+    # THEN the card's config names the second block and the predictor (NumPy, no PyTorch) loads it
+    assert card["config"]["conv2_channels"] == 12 and card["config"]["pool2_px"] == 2
+    assert card["tensor_shapes"]["conv2.weight"] == [12, 8, 3, 3]
+    assert any("two of them" in note for note in card["notes"])
+    assert any("adam with mini-batches of 8" in note for note in card["notes"])
+    from companion.perception.predictor import Classifier
+
+    result = Classifier.load(tmp_path).classify([render_box(3, 2)])
+    assert result.class_k in (1, 2, 3, 4, 5) and len(result.probabilities) == 5
