@@ -44,7 +44,7 @@ class CnnConfig:
     n_classes : int, default 5
         Output classes (weight classes k = 1..5). Range >= 2.
     conv_channels : int, default 16
-        Filters of the convolution layer. Range 1..256.
+        Filters of the (first) convolution layer. Range 1..256.
     kernel_px : int, default 5
         Convolution kernel side (odd, 'same' padding). Range 1..11.
     pool_px : int, default 8
