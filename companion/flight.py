@@ -228,7 +228,8 @@ class _Flight:
         if options.scenario == "pickup":
             v = options.pipeline.vehicle
             self.mission: DeliveryMission = PickupMission(options.mission, options.pickup, vehicle_mass_kg=v.mass_kg,
-                                                          hover_thrust_norm=v.hover_thrust_norm)
+                                                          hover_thrust_norm=v.hover_thrust_norm,
+                                                          motor_time_constant_s=v.motor_time_constant_s)
         else:
             self.mission = DeliveryMission(options.mission)
         self.pickup = options.scenario == "pickup"

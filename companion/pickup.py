@@ -34,6 +34,9 @@ The label's check (``set_label``), at three moments, the first that refuses deci
   ending ``label_early_delay_s`` before, or the load cell then) is at most the box's weight (the
   shelf carries the rest): above the declared mass by more than the label's tolerance plus
   ``label_early_margin_kg``, the box is heavier than its label, and the label is refused there
+  (judged only while the measured height stays within ``label_early_still_m`` over the window:
+  the thrust of a vehicle that moves also accelerates it; the motors' lag modelled:
+  ``motor_time_constant_s``)
   (:func:`companion.perception.label.label_bound_check`, ``"at_least"``). A snag (below) is
   judged the same way on the load it held when the stall rule fired: a wedged box cannot be told
   from a heavier one, so a label under that load is refused, true or not. The lift is not judged
@@ -203,6 +206,11 @@ class PickupConfig:
         The early check's thrust mean (or load cell reading) ends this long before the step judged,
         so that it holds no thrust spent accelerating the vehicle and the box once the box has
         left (the height gate closes later than the lift-off). Default 0.1, range [0, 1], s.
+    label_early_still_m : float
+        The early check judges a step only if the measured height stayed within this over the
+        check's window and up to the step (``label_early_span_s + label_early_delay_s``): a vehicle
+        that moves spends thrust accelerating itself and the box. Default 0.006 (over the
+        height's sensor noise in that time), range (0, 0.1], m.
     """
 
     lift_height_m: float = param(0.5, "m", 0.0, 3.0, lo_open=True)
@@ -245,6 +253,7 @@ class PickupConfig:
     label_early_rise_m: float = param(0.01, "m", 0.0, 0.5, lo_open=True)
     label_early_margin_kg: float = param(0.05, "kg", 0.0, 1.0)
     label_early_delay_s: float = param(0.1, "s", 0.0, 1.0)
+    label_early_still_m: float = param(0.006, "m", 0.0, 0.1, lo_open=True)
 
     def __post_init__(self) -> None:
         check_ranges(self, prefix="pickup.")
@@ -276,14 +285,23 @@ class PickupMission(DeliveryMission):
         The companion's model of the vehicle's mass (loads from thrust), kg.
     hover_thrust_norm : float
         The companion's model of the no-box hover thrust (refusal before any hover is measured).
+    motor_time_constant_s : float
+        The companion's model of the motors' first-order lag, s (>= 0; default 0.03): the label's
+        early check reads the load from the thrust the motors have made by then, not the thrust
+        commanded (which leads it while the thrust rises).
     """
 
     def __init__(self, config: MissionConfig | None = None, pickup: PickupConfig | None = None, *,
-                 vehicle_mass_kg: float = 1.2, hover_thrust_norm: float = 0.5) -> None:
+                 vehicle_mass_kg: float = 1.2, hover_thrust_norm: float = 0.5,
+                 motor_time_constant_s: float = 0.03) -> None:
         super().__init__(config)
         self.pickup = pickup or PickupConfig()
         self.vehicle_mass_kg = float(vehicle_mass_kg)
         self.model_hover_thrust_norm = float(hover_thrust_norm)
+        if not (math.isfinite(motor_time_constant_s) and motor_time_constant_s >= 0.0):
+            raise ConfigError(f"motor_time_constant_s must be >= 0 s, got {motor_time_constant_s!r}")
+        self.motor_time_constant_s = float(motor_time_constant_s)
+        self._made: list[tuple[float, float]] = []   # (mission time, thrust the motor model has made)
         self.predicted_box_mass_kg: float | None = None
         self.outcome = ""
         self._phase_t0_s = 0.0          # mission time the current phase started
@@ -317,6 +335,7 @@ class PickupMission(DeliveryMission):
         self._z_grab0: float | None = None   # measured height when the grab was sent (the early check's gate)
         self._early_open = True              # the early check still runs (the gate not yet left)
         self._load_cell_hist: list[tuple[float, float]] = []   # (mission time, kg) of recent load cell readings
+        self._z_early: list[tuple[float, float]] = []   # (mission time, height) over the early check's window
 
     # ------------------------------------------------------------------ inputs
     def set_prediction(self, box_mass_kg: float) -> None:
@@ -424,9 +443,16 @@ class PickupMission(DeliveryMission):
         if z_m - self._z_grab0 > p.label_early_rise_m:
             self._early_open = False   # the vehicle climbs: the box may hang now, and the thrust lifts it too
             return
-        if t - self.times["grab"] < p.label_early_span_s + p.label_early_delay_s:
+        window_s = p.label_early_span_s + p.label_early_delay_s
+        self._z_early.append((t, z_m))
+        while self._z_early[0][0] < t - window_s:
+            self._z_early.pop(0)
+        if t - self.times["grab"] < window_s:
             return   # the window must lie after the grab was sent
-        load = self._load_kg(t, p.label_early_span_s, p.label_early_delay_s)
+        zs = [z for _, z in self._z_early]
+        if max(zs) - min(zs) > p.label_early_still_m:
+            return   # the vehicle moved in the window: its thrust also accelerated it (and the box)
+        load = self._load_kg(t, p.label_early_span_s, p.label_early_delay_s, made=True)
         if math.isfinite(load):
             self._judge_label(label_bound_check(self.label_declared_kg, load, "at_least", self._label_check_params(),
                                                 p.label_early_margin_kg), t_vehicle_s, self.phase.value)
@@ -439,7 +465,7 @@ class PickupMission(DeliveryMission):
         p = self.pickup
         if not p.label_early or self.label_declared_kg is None or self.label_check is not None:
             return
-        load = self._load_kg(t, p.label_early_span_s, p.label_early_delay_s)
+        load = self._load_kg(t, p.label_early_span_s, p.label_early_delay_s, made=True)
         if math.isfinite(load):
             self._judge_label(label_bound_check(self.label_declared_kg, load, "at_least", self._label_check_params(),
                                                 p.label_early_margin_kg), t_vehicle_s, "snag")
@@ -470,15 +496,23 @@ class PickupMission(DeliveryMission):
         t = self.mission_time_s(t_vehicle_s)
         if not (valid and math.isfinite(t) and math.isfinite(thrust_norm)):
             return
+        made = float(thrust_norm)
+        if self._made and self.motor_time_constant_s > 0.0:
+            t_prev, u_prev = self._made[-1]
+            made = u_prev + (1.0 - math.exp(-max(t - t_prev, 0.0) / self.motor_time_constant_s)) * (made - u_prev)
         self._thrust.append((t, float(thrust_norm)))
+        self._made.append((t, made))
         horizon = max(self.pickup.touchdown_ref_s, self.pickup.settle_s, 1.0) + 0.5
         while self._thrust and self._thrust[0][0] < t - horizon:
             self._thrust.pop(0)
+        while len(self._made) > 1 and self._made[0][0] < t - horizon:
+            self._made.pop(0)
 
-    def _mean_thrust(self, t: float, span_s: float, delay_s: float = 0.0) -> float:
-        """Mean thrust over ``[t - delay_s - span_s, t - delay_s]`` (mission time, s)."""
+    def _mean_thrust(self, t: float, span_s: float, delay_s: float = 0.0, made: bool = False) -> float:
+        """Mean thrust over ``[t - delay_s - span_s, t - delay_s]`` (mission time, s): the commanded
+        thrust, or (``made``) the thrust the motor model has made."""
         t1 = t - delay_s
-        vals = [v for tt, v in self._thrust if t1 - span_s <= tt <= t1]
+        vals = [v for tt, v in (self._made if made else self._thrust) if t1 - span_s <= tt <= t1]
         return sum(vals) / len(vals) if vals else math.nan
 
     def plan_lift(self, duration_s: float) -> None:
@@ -519,15 +553,16 @@ class PickupMission(DeliveryMission):
         base = self._hover_before_grab if math.isfinite(self._hover_before_grab) else self.model_hover_thrust_norm
         return base * (self.vehicle_mass_kg + box_mass_kg) / self.vehicle_mass_kg
 
-    def _load_kg(self, t: float, span_s: float, delay_s: float = 0.0) -> float:
-        """The carried load, kg: the load cell's if there is one (its latest), else from the thrust's
-        rise (mean over ``span_s`` ending ``delay_s`` ago)."""
+    def _load_kg(self, t: float, span_s: float, delay_s: float = 0.0, made: bool = False) -> float:
+        """The carried load, kg: the load cell's if there is one (its latest, or its reading
+        ``delay_s`` ago), else from the thrust's rise (mean over ``span_s`` ending ``delay_s`` ago;
+        ``made``: of the thrust the motor model has made)."""
         if self._load_cell_kg is not None:
             if delay_s <= 0.0:
                 return self._load_cell_kg
             old = [kg for tt, kg in self._load_cell_hist if tt <= t - delay_s]
             return old[-1] if old else math.nan
-        mean = self._mean_thrust(t, span_s, delay_s)
+        mean = self._mean_thrust(t, span_s, delay_s, made)
         if not (math.isfinite(mean) and math.isfinite(self._hover_before_grab)):
             return math.nan
         return self.vehicle_mass_kg * (mean / self._hover_before_grab - 1.0)

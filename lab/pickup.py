@@ -212,7 +212,8 @@ def fly_pickup(pipeline_config, stub_params, seed: int, *, pickup: PickupConfig 
     sim = Simulator(stub_params, seed)
     pipe = ControlPipeline(cfg)
     m = PickupMission(mission, pickup, vehicle_mass_kg=cfg.vehicle.mass_kg,
-                      hover_thrust_norm=cfg.vehicle.hover_thrust_norm)
+                      hover_thrust_norm=cfg.vehicle.hover_thrust_norm,
+                      motor_time_constant_s=cfg.vehicle.motor_time_constant_s)
     target = mission.target_enu_m
     q_hold = tuple(float(v) for v in frames.q_enu_flu_to_ned_frd(frames.euler_to_quat(0.0, 0.0, 0.0)))
     sim.set_armed(True)

@@ -25,6 +25,10 @@ class Run:
         self.started: list[tuple[float, Action]] = []
         self.armed, self.offboard = False, False
 
+    def z_offset_m(self, t_vehicle_s: float) -> float:
+        """The vehicle's height off the reference (m; here none: it follows exactly)."""
+        return 0.0
+
     def _start(self, actions, now):
         for a in actions:
             self.started.append((self.m.mission_time_s(now), a))
@@ -47,6 +51,8 @@ class Run:
                     self.armed = False
                 self._start(m.action_done(a, True, now), now)
             pos = m.reference(now).pos_m if m.t0_vehicle_s is not None else (0.0, 0.0, 0.0)
+            if m.t0_vehicle_s is not None:
+                pos = (pos[0], pos[1], pos[2] + self.z_offset_m(now))
             self._start(m.step(now, pos, armed=self.armed, offboard=self.offboard,
                                on_ground=m.phase is Phase.DISARM), now)
             if m.flying:
@@ -160,27 +166,21 @@ def _anchored(load_kg: float, *, from_phase: Phase = Phase.PULL):
 
 class HeldRun(Run):
     """A Run whose vehicle stays at the pick height through the pull and the lift (the box, or a
-    wedge, holds it down) until ``released_s`` into the lift, then follows the reference."""
+    wedge, holds it down) until ``released_s`` into the lift, then follows the reference; plus
+    ``bob_m`` of a 4 Hz sine in the grab and the pull."""
 
-    def __init__(self, *args, released_s: float = math.inf, **kw) -> None:
+    def __init__(self, *args, released_s: float = math.inf, bob_m: float = 0.0, **kw) -> None:
         super().__init__(*args, **kw)
         self.released_s = released_s
+        self.bob_m = bob_m
 
-    def until(self, stop, limit_s: float = 60.0) -> None:
+    def z_offset_m(self, t_vehicle_s: float) -> float:
         m = self.m
-        reference = m.reference
-
-        def held(t_vehicle_s):
-            ref = reference(t_vehicle_s)
-            if m.phase is Phase.LIFT and m.time_in_phase_s(t_vehicle_s) < self.released_s:
-                return type(ref)((ref.pos_m[0], ref.pos_m[1], m.pick_height_m))
-            return ref
-
-        m.reference = held
-        try:
-            super().until(stop, limit_s)
-        finally:
-            del m.reference
+        if m.phase is Phase.LIFT and m.time_in_phase_s(t_vehicle_s) < self.released_s:
+            return m.pick_height_m - m.reference(t_vehicle_s).pos_m[2]
+        if m.phase in (Phase.GRAB, Phase.PULL):
+            return self.bob_m * math.sin(2.0 * math.pi * 4.0 * t_vehicle_s)
+        return 0.0
 
 
 @pytest.mark.parametrize("declared_kg, refused", [(0.2, True), (0.3, True), (0.38, False), (0.48, False)])
@@ -217,6 +217,27 @@ def test_the_early_check_ends_with_the_pull():
     assert run.m.label_check_at[1] == "held" and run.m.label_check.bound == "value"
     assert run.m.label_check.measured_mass_kg == pytest.approx(0.48, abs=0.01)
     assert run.m.label_check_at[0] > run.m.times["lift"] + run.m.lift_duration_s
+
+
+def test_the_early_check_does_not_judge_a_vehicle_that_moves():
+    # GIVEN the load of test_a_load_above_the_label_before_lift_off_refuses_it_there (0.48 kg from
+    # the pull on, a 0.2 kg label) but the vehicle bobbing 8 mm peak to peak at 4 Hz about the pick
+    # height through the grab and the pull: its thrust then also accelerates it
+    run = HeldRun(thrust=_anchored(0.48), released_s=0.6, bob_m=0.004)
+    run.m.set_label(0.2, fallback_mass_kg=0.5)
+    run.until(lambda r: r.m.phase is Phase.CARRY)
+    # THEN no verdict in the grab or the pull (the hanging check decides)
+    assert run.m.label_check_at[1] not in ("grab", "pull")
+    # AND with the stillness threshold above the bobbing, the same flight is judged in the pull
+    loose = HeldRun(PickupConfig(label_early_still_m=0.009), thrust=_anchored(0.48), released_s=0.6, bob_m=0.004)
+    loose.m.set_label(0.2, fallback_mass_kg=0.5)
+    loose.until(lambda r: r.m.phase is Phase.CARRY)
+    assert loose.m.label_check_at[1] == "pull"
+
+
+def test_the_mission_refuses_a_bad_motor_model():
+    with pytest.raises(Exception, match="motor_time_constant_s"):
+        PickupMission(MissionConfig(), PickupConfig(), motor_time_constant_s=-0.01)
 
 
 def test_a_snag_refuses_a_label_under_the_load_it_held():
