@@ -469,6 +469,16 @@ class LabelCheck:
     bound: str = "value"
 
 
+def _checked_pair(declared_mass_kg: float, measured: float, measured_name: str) -> tuple[float, float]:
+    """The declared mass (positive, finite) and a measurement (finite) as floats, or a ValueError."""
+    declared, value = float(declared_mass_kg), float(measured)
+    if not (math.isfinite(declared) and declared > 0):
+        raise ValueError(f"declared_mass_kg must be a positive number, got {declared_mass_kg!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{measured_name} must be a finite number, got {measured!r}")
+    return declared, value
+
+
 def label_consistent(declared_mass_kg: float, measured_load_n: float,
                      params: LabelCheckParams | None = None) -> LabelCheck:
     """Whether the load the pull measured agrees with the label (module docstring, "Checking").
@@ -488,11 +498,7 @@ def label_consistent(declared_mass_kg: float, measured_load_n: float,
         A declared mass that is not positive and finite, or a measured load that is not finite.
     """
     p = params if params is not None else LabelCheckParams()
-    declared, load = float(declared_mass_kg), float(measured_load_n)
-    if not (math.isfinite(declared) and declared > 0):
-        raise ValueError(f"declared_mass_kg must be a positive number, got {declared_mass_kg!r}")
-    if not math.isfinite(load):
-        raise ValueError(f"measured_load_n must be a finite number, got {measured_load_n!r}")
+    declared, load = _checked_pair(declared_mass_kg, measured_load_n, "measured_load_n")
     measured = max(0.0, load) / p.gravity_m_s2
     tol = p.tolerance_for(declared)
     err = measured - declared
@@ -533,11 +539,7 @@ def label_bound_check(declared_mass_kg: float, bound_kg: float, bound: str,
         ``bound`` or a negative margin.
     """
     p = params if params is not None else LabelCheckParams()
-    declared, value = float(declared_mass_kg), float(bound_kg)
-    if not (math.isfinite(declared) and declared > 0):
-        raise ValueError(f"declared_mass_kg must be a positive number, got {declared_mass_kg!r}")
-    if not math.isfinite(value):
-        raise ValueError(f"bound_kg must be a finite number, got {bound_kg!r}")
+    declared, value = _checked_pair(declared_mass_kg, bound_kg, "bound_kg")
     if bound not in ("at_least", "at_most"):
         raise ValueError(f"bound must be at_least or at_most, got {bound!r}")
     if not (math.isfinite(margin_kg) and margin_kg >= 0.0):
