@@ -487,9 +487,10 @@ class PickupMission(DeliveryMission):
         """The load cell's latest reading (WINCH_STATUS tension), kg."""
         if math.isfinite(tension_kg):
             self._load_cell_kg = float(tension_kg)
-            self._load_cell_hist.append((self._last_t, self._load_cell_kg))
-            while len(self._load_cell_hist) > 1 and self._load_cell_hist[1][0] < self._last_t - 1.0:
-                self._load_cell_hist.pop(0)
+            if math.isfinite(self._last_t):   # kept from the first step on (for the delayed reading)
+                self._load_cell_hist.append((self._last_t, self._load_cell_kg))
+                while len(self._load_cell_hist) > 1 and self._load_cell_hist[1][0] < self._last_t - 1.0:
+                    self._load_cell_hist.pop(0)
 
     def observe_control(self, t_vehicle_s: float, thrust_norm: float, valid: bool) -> None:
         """The thrust sent at this step (after the control step)."""

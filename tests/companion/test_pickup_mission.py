@@ -24,6 +24,7 @@ class Run:
         self.pending: list[tuple[float, Action]] = []
         self.started: list[tuple[float, Action]] = []
         self.armed, self.offboard = False, False
+        self.load_cell_kg = None   # a load cell's reading per phase (kg), or none
 
     def z_offset_m(self, t_vehicle_s: float) -> float:
         """The vehicle's height off the reference (m; here none: it follows exactly)."""
@@ -53,6 +54,8 @@ class Run:
             pos = m.reference(now).pos_m if m.t0_vehicle_s is not None else (0.0, 0.0, 0.0)
             if m.t0_vehicle_s is not None:
                 pos = (pos[0], pos[1], pos[2] + self.z_offset_m(now))
+            if self.load_cell_kg is not None:
+                m.observe_load_cell(self.load_cell_kg(m.phase))
             self._start(m.step(now, pos, armed=self.armed, offboard=self.offboard,
                                on_ground=m.phase is Phase.DISARM), now)
             if m.flying:
@@ -233,6 +236,20 @@ def test_the_early_check_does_not_judge_a_vehicle_that_moves():
     loose.m.set_label(0.2, fallback_mass_kg=0.5)
     loose.until(lambda r: r.m.phase is Phase.CARRY)
     assert loose.m.label_check_at[1] == "pull"
+
+
+def test_a_load_cell_reading_refuses_a_label_before_lift_off():
+    # GIVEN a load cell read from before the mission's first step on (0 until the pull, then
+    # 0.48 kg), the thrust showing nothing (the cell is what the mission trusts), a 0.2 kg label
+    run = HeldRun(released_s=0.6)
+    run.load_cell_kg = lambda phase: 0.48 if phase in (Phase.PULL, Phase.LIFT, Phase.CARRY) else 0.0
+    run.m.observe_load_cell(0.0)
+    run.m.set_label(0.2, fallback_mass_kg=0.5)
+    run.until(lambda r: r.m.phase is Phase.CARRY)
+    # THEN the cell's delayed reading refused the label in the pull, at the cell's load
+    assert run.m.label_check_at[1] == "pull" and run.m.label_check.bound == "at_least"
+    assert run.m.label_check.measured_mass_kg == pytest.approx(0.48)
+    assert run.m.label_check_at[0] >= run.m.times["pull"] + run.m.pickup.label_early_delay_s - 1e-9
 
 
 def test_the_mission_refuses_a_bad_motor_model():
