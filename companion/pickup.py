@@ -91,9 +91,9 @@ OUTCOMES = ("delivered", "refused", "snag", "missed", "crashed", "aborted")
 LABEL_CHECK_OUTCOMES = ("no_label", "not_checked", "consistent", "refused")
 
 #: Where the label check decided (:attr:`PickupMission.label_check_at`): before lift-off in the
-#: grab, the pull or the lift (the load held, a lower bound), at the pull plan's lift-off (its
-#: pull, an upper bound), at a snag (the load held), or on the hanging box.
-LABEL_CHECK_STAGES = ("grab", "pull", "lift", "lift_off", "snag", "held")
+#: grab or the pull (the load held, a lower bound), at the pull plan's lift-off (its pull, an
+#: upper bound), at a snag (the load held), or on the hanging box.
+LABEL_CHECK_STAGES = ("grab", "pull", "lift_off", "snag", "held")
 
 
 class PullPlan(Protocol):
@@ -195,13 +195,14 @@ class PickupConfig:
     label_early : bool
         Check the label before lift-off too (module docstring). Default true.
     label_early_span_s : float
-        The early check's thrust mean, s. Default 0.2, range (0, 2].
+        The early check's thrust mean (of the thrust the motor model has made), s. Default 0.2,
+        range (0, 2].
     label_early_rise_m : float
         The early check runs while the vehicle is within this above its height when the grab was
         sent. Default 0.01, range (0, 0.5], m.
     label_early_margin_kg : float
         Added to the label's tolerance in the early check (the thrust's rise also holds the
-        loop's transients). Default 0.03, range [0, 1], kg.
+        loop's transients). Default 0.05, range [0, 1], kg.
     label_early_delay_s : float
         The early check's thrust mean (or load cell reading) ends this long before the step judged,
         so that it holds no thrust spent accelerating the vehicle and the box once the box has
@@ -431,8 +432,6 @@ class PickupMission(DeliveryMission):
 
     def _check_label_early(self, t: float, t_vehicle_s: float, z_m: float) -> None:
         """Before lift-off: the load the gripper carries is at most the box's weight (module docstring)."""
-        from companion.perception.label import label_bound_check
-
         p = self.pickup
         if not (p.label_early and self._early_open) or self.label_declared_kg is None or self.label_check is not None:
             return
@@ -452,23 +451,24 @@ class PickupMission(DeliveryMission):
         zs = [z for _, z in self._z_early]
         if max(zs) - min(zs) > p.label_early_still_m:
             return   # the vehicle moved in the window: its thrust also accelerated it (and the box)
-        load = self._load_kg(t, p.label_early_span_s, p.label_early_delay_s, made=True)
-        if math.isfinite(load):
-            self._judge_label(label_bound_check(self.label_declared_kg, load, "at_least", self._label_check_params(),
-                                                p.label_early_margin_kg), t_vehicle_s, self.phase.value)
+        self._judge_load_held(t, t_vehicle_s, self.phase.value)
 
     def _check_label_snag(self, t: float, t_vehicle_s: float) -> None:
         """At a snag: the load held is at least what the label may declare (a wedged box and a heavier
         one look the same: a label under the load held is refused either way)."""
+        if self.pickup.label_early and self.label_declared_kg is not None and self.label_check is None:
+            self._judge_load_held(t, t_vehicle_s, "snag")
+
+    def _judge_load_held(self, t: float, t_vehicle_s: float, stage: str) -> None:
+        """The early checks' verdict: the load held (delayed, through the motor model) as a lower
+        bound on the box's mass."""
         from companion.perception.label import label_bound_check
 
         p = self.pickup
-        if not p.label_early or self.label_declared_kg is None or self.label_check is not None:
-            return
         load = self._load_kg(t, p.label_early_span_s, p.label_early_delay_s, made=True)
         if math.isfinite(load):
             self._judge_label(label_bound_check(self.label_declared_kg, load, "at_least", self._label_check_params(),
-                                                p.label_early_margin_kg), t_vehicle_s, "snag")
+                                                p.label_early_margin_kg), t_vehicle_s, stage)
 
     def bound_label(self, box_mass_at_most_kg: float) -> None:
         """A pull plan's bound on the box's mass at its lift-off (this step): the pull force, as a mass,

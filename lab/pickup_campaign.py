@@ -286,8 +286,8 @@ def label_check_summary(flights: list[dict], base: str = "cdob") -> dict:
         for cat in LABEL_CATEGORIES:
             cf = [f for f in fs if _label_category(f) == cat]
             checked = [f for f in cf if f["label_check"]["outcome"] in ("consistent", "refused")]
-            refused = sum(1 for f in checked if f["label_check"]["outcome"] == "refused")
             refusals = [f for f in checked if f["label_check"]["outcome"] == "refused"]
+            refused = len(refusals)
             snags = [f for f in cf if f["outcome"] == "snag"]
             row[cat] = {"n": len(cf), "checked": len(checked), "not_checked": len(cf) - len(checked),
                         "refused": _rate(refused, len(checked)), "refused_of_all": _rate(refused, len(cf)),
