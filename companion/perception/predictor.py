@@ -218,7 +218,8 @@ class Classifier:
 
         if len(images) == 0:
             raise ImageError("no frames to classify")
-        probs = self.runtime.probabilities(np.stack([preprocess(img) for img in images]))
+        side = self.runtime.input_px
+        probs = self.runtime.probabilities(np.stack([preprocess(img, input_px=side) for img in images]))
         best, confidence = vote(probs)
         return Classification(class_k=self.classes[best], mass_kg=self.class_mass_kg[best],
                               probabilities=tuple(float(p) for p in probs.mean(axis=0)), confidence=confidence,
@@ -287,7 +288,7 @@ class Predictor:
         """Softmax probabilities ``(n_frames, n_classes)`` for decoded OpenCV images."""
         from models.cnn import predict_proba, preprocess
 
-        batch = np.stack([preprocess(img) for img in images])
+        batch = np.stack([preprocess(img, input_px=self.cnn.config.input_px) for img in images])
         if self._flip_average:
             from models.image import average_views, flip_views
 

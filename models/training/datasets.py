@@ -54,7 +54,8 @@ class ImageSet:
     Attributes
     ----------
     x : numpy.ndarray
-        ``float32`` ``(n, 3, INPUT_SIZE_PX, INPUT_SIZE_PX)`` network inputs.
+        ``float32`` ``(n, 3, input_px, input_px)`` network inputs (:data:`models.image.INPUT_SIZE_PX`
+        unless asked otherwise).
     y : numpy.ndarray
         ``int64`` ``(n,)`` class indices 0..4 (weight class ``k = y + 1``).
     seed : int
@@ -81,12 +82,12 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
-def _render_one(job: tuple[int, int, float, bool, BoxLabel | None]) -> np.ndarray:
+def _render_one(job: tuple[int, int, float, bool, BoxLabel | None, int]) -> np.ndarray:
     import cv2
 
-    class_k, seed, strength, gray, label = job
+    class_k, seed, strength, gray, label, input_px = job
     img = render_box(class_k, seed, nuisance=strength, label=label)
-    return preprocess(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if gray else img)
+    return preprocess(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if gray else img, input_px=input_px)
 
 
 def _nuisance_values(n: int, seed: int, nuisance: str | float | tuple[float, float]) -> tuple[np.ndarray, str]:
@@ -100,7 +101,8 @@ def _nuisance_values(n: int, seed: int, nuisance: str | float | tuple[float, flo
 
 def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] = "default",
               gray_fraction: float = 0.0, workers: int = 1, label_fraction: float = 0.0,
-              declared: str = "truth", progress: Callable[[Iterable], Iterable] | None = None) -> ImageSet:
+              declared: str = "truth", progress: Callable[[Iterable], Iterable] | None = None,
+              input_px: int = INPUT_SIZE_PX) -> ImageSet:
     """Render a balanced set of ``n`` preprocessed box photos.
 
     Parameters
@@ -126,6 +128,9 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
         (training sets) a uniformly drawn class's mass.
     progress : callable, optional
         Wraps the iterable of rendered images (e.g. ``functools.partial(tqdm, total=n)``).
+    input_px : int, default :data:`models.image.INPUT_SIZE_PX`
+        Side of the network input each photo is preprocessed to (px; the CNN's
+        ``CnnConfig.input_px``).
     """
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
@@ -135,9 +140,9 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
         raise ValueError(f"gray_fraction must be in [0, 1], got {gray_fraction}")
     gray = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x6A4])).random(n) < gray_fraction
     jobs = [(int(labels[i]), image_seed(seed, i), float(strengths[i]), bool(gray[i]),
-             parcel_label(seed, i, int(labels[i]), label_fraction=label_fraction, declared=declared)[1])
-            for i in range(n)]
-    x = np.empty((n, 3, INPUT_SIZE_PX, INPUT_SIZE_PX), np.float32)
+             parcel_label(seed, i, int(labels[i]), label_fraction=label_fraction, declared=declared)[1],
+             int(input_px)) for i in range(n)]
+    x = np.empty((n, 3, int(input_px), int(input_px)), np.float32)
     if workers > 1:
         with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
             it: Iterable = pool.imap(_render_one, jobs, chunksize=32)
@@ -154,7 +159,7 @@ def image_set(n: int, seed: int, *, nuisance: str | float | tuple[float, float] 
     return ImageSet(x=x, y=(labels - 1).astype(np.int64), seed=int(seed), nuisance=desc)
 
 
-def load_image_dir(directory: str | Path) -> ImageSet:
+def load_image_dir(directory: str | Path, *, input_px: int = INPUT_SIZE_PX) -> ImageSet:
     """Read a directory written by ``companion boxes`` (images + ``labels.csv``) from disk.
 
     Every file is decoded by OpenCV (:func:`models.cnn.decode_image`) and preprocessed exactly as
@@ -182,7 +187,7 @@ def load_image_dir(directory: str | Path) -> ImageSet:
             if k not in CLASSES:
                 raise ValueError(f"{csv_path}:{line_no}: unknown class {k}")
             path = directory / name
-            xs.append(preprocess(decode_image(path.read_bytes(), name=str(path))))
+            xs.append(preprocess(decode_image(path.read_bytes(), name=str(path)), input_px=input_px))
             ys.append(k - 1)
     if not xs:
         raise ValueError(f"{csv_path}: no images listed")

@@ -65,6 +65,9 @@ def test_cli_rejects_a_bad_setting(tmp_path) -> None:
     (["cnn", "--conv2-channels", "-2"], "error: conv2_channels must be in 0..256"),
     (["cnn", "--pool-px", "5"], "error: pool_px (5) must divide input_px (64)"),
     (["cnn", "--batch-size", "0"], "error: batch_size must be >= 1"),
+    (["cnn", "--input-px", "90"], "error: pool_px (8) must divide input_px (90)"),
+    (["cnn", "--input-px", "512"], "error: input_px must be an integer in 16..256"),
+    (["cnn", "--train-nuisance", "0.6", "0.2"], "error: train_nuisance must be (lo, hi) with 0 <= lo <= hi <= 1"),
 ])
 def test_cli_rejects_an_impossible_architecture(tmp_path, flags, message) -> None:
     # GIVEN a network the CLI cannot build WHEN asked to train it THEN it stops at once, naming the setting
@@ -96,3 +99,32 @@ def test_a_two_block_network_trains_and_its_card_describes_it(tmp_path) -> None:
 
     result = Classifier.load(tmp_path).classify([render_box(3, 2)])
     assert result.class_k in (1, 2, 3, 4, 5) and len(result.probabilities) == 5
+
+
+def test_a_larger_input_trains_and_both_runtimes_classify_at_that_size(tmp_path) -> None:
+    # GIVEN a tiny training of a two-block network on a 32 px input, from strong-nuisance photos only
+    import numpy as np
+
+    from companion.perception.predictor import Classifier
+
+    cfg = CnnTrainConfig(seed=5, epochs=1, n_train=20, n_val=5, n_test=5, workers=1, conv_channels=6, pool_px=4,
+                         conv2_channels=8, pool2_px=2, input_px=32, train_nuisance=(0.5, 1.0))
+    train_cnn(cfg, tmp_path)
+    card = json.loads((tmp_path / "cnn.json").read_text())
+    # THEN the card records the input size and the nuisance range, and the FC layer reads a 4 x 4 map
+    assert card["config"]["input_px"] == 32 and card["input"]["size_px"] == 32
+    assert card["data"]["train_nuisance"] == [0.5, 1.0]
+    assert card["tensor_shapes"]["fc.weight"] == [5, 8 * 4 * 4]
+    assert any("32 x 32 pixels" in note for note in card["notes"])
+    # AND the NumPy classifier and the PyTorch predictor both preprocess to 32 px and agree
+    import shutil
+
+    from models.checkpoint import WEIGHTS_DIR
+
+    for name in ("lstm.pt", "lstm.json"):  # the predictor loads both networks
+        shutil.copy(WEIGHTS_DIR / name, tmp_path / name)
+    photos = [render_box(k, 60 + k, nuisance="strongest") for k in (1, 3, 5)]
+    ours = Classifier.load(tmp_path).classify(photos)
+    theirs = Predictor.load(tmp_path).predict_frames(photos)
+    assert ours.class_k == theirs.class_k
+    np.testing.assert_allclose(ours.probabilities, theirs.probabilities, atol=1e-5, rtol=0)
