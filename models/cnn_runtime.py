@@ -147,6 +147,7 @@ class CnnRuntime:
         # per block: weights (C_in k k, C_out), rows ordered (channel, row, column); bias; kernel; pool
         self._blocks = [(w.reshape(w.shape[0], -1).T.copy(), b, kk, pp) for w, b, kk, pp in blocks]
         self._fw, self._fb = fw.T.copy(), fb
+        self._flipped_w: np.ndarray | None = None  # the first block's four flipped kernels, made on first use
 
     @property
     def n_classes(self) -> int:
@@ -162,17 +163,40 @@ class CnnRuntime:
         side = self.input_px
         if x.shape[1:] != (3, side, side):
             raise ValueError(f"inputs must be (batch, 3, {side}, {side}), got {x.shape}")
-        if self.flip_average:
-            from models.image import average_views, flip_views
-
-            return average_views(self._forward(flip_views(x)), x.shape[0])
-        return self._forward(x)
-
-    def _forward(self, x: np.ndarray) -> np.ndarray:
-        """Softmax probabilities of inputs ``(n, 3, H, W)`` (float32), one forward pass."""
-        n = x.shape[0]
         h = x.transpose(0, 2, 3, 1)                                                          # (n, H, W, C)
-        for w, b, k, pool in self._blocks:
+        if self.flip_average:
+            from models.image import average_views
+
+            return average_views(self._forward(self._first_block_views(h)), x.shape[0])
+        w, b, k, pool = self._blocks[0]
+        return self._forward(_conv_relu_pool(h, w, b, k, pool))
+
+    def _first_block_views(self, h: np.ndarray) -> np.ndarray:
+        """The first block's output for the :data:`models.image.FLIP_VIEWS` of inputs ``(n, H, W, C)``,
+        view-major ``(4 n, H', W', C')`` as :func:`models.image.flip_views` orders them.
+
+        A convolution of a flipped image is the flipped convolution, with the flipped kernel, of
+        the image ('same' padding, odd kernel); max-pooling over windows that tile the map, the
+        bias and the ReLU commute with the flip. So one im2col of the photo and one matrix product
+        with the four flipped kernels give all four views (the photo's columns are built once, not
+        four times)."""
+        w, b, k, pool = self._blocks[0]
+        if self._flipped_w is None:
+            c_in, c_out = w.shape[0] // (k * k), w.shape[1]
+            kern = w.reshape(c_in, k, k, c_out)
+            self._flipped_w = np.ascontiguousarray(np.concatenate(
+                [kern, kern[:, :, ::-1], kern[:, ::-1, :], kern[:, ::-1, ::-1]], axis=3).reshape(c_in * k * k, -1))
+        c_out = w.shape[1]
+        pooled = _conv_relu_pool(h, self._flipped_w, np.tile(b, 4), k, pool)              # (n, H', W', 4 C')
+        views = [pooled[..., v * c_out:(v + 1) * c_out] for v in range(4)]
+        # back to each view's own orientation: identity, horizontal, vertical, both
+        return np.ascontiguousarray(np.concatenate([views[0], views[1][:, :, ::-1], views[2][:, ::-1, :],
+                                                    views[3][:, ::-1, ::-1]]))
+
+    def _forward(self, h: np.ndarray) -> np.ndarray:
+        """Softmax probabilities from the first block's output ``(n, H', W', C)`` (float32)."""
+        n = h.shape[0]
+        for w, b, k, pool in self._blocks[1:]:
             h = _conv_relu_pool(h, w, b, k, pool)
         c, s = h.shape[3], h.shape[1]
         logits = h.transpose(0, 3, 1, 2).reshape(n, c * s * s) @ self._fw + self._fb          # torch.flatten order
@@ -207,6 +231,11 @@ def _conv_relu_pool(h: np.ndarray, w: np.ndarray, b: np.ndarray, k: int, pool: i
     padded = np.pad(h, ((0, 0), (p, p), (p, p), (0, 0)))
     windows = np.lib.stride_tricks.sliding_window_view(padded, (k, k), axis=(1, 2))       # (n, H, W, C_in, k, k)
     cols = windows.reshape(n * side_h * side_w, c_in * k * k)
-    conv = np.maximum(cols @ w + b, 0.0)                                                     # ReLU, (n H W, C_out)
+    conv = cols @ w                                                                          # (n H W, C_out)
     c = conv.shape[1]
-    return conv.reshape(n, side_h // pool, pool, side_w // pool, pool, c).max(axis=(2, 4))
+    # pool first, in two passes (rows, then columns): the bias and the ReLU are monotonic per channel,
+    # so they commute with the max and are applied to the pooled map, pool^2 times fewer values
+    rows = conv.reshape(n * (side_h // pool), pool, side_w * c).max(axis=1)
+    pooled = rows.reshape(n, side_h // pool, side_w // pool, pool, c).max(axis=3)
+    pooled += b
+    return np.maximum(pooled, 0.0, out=pooled)
