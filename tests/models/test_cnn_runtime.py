@@ -58,7 +58,9 @@ def test_probabilities_agree_with_torch_on_rendered_and_decoded_photos(predictor
 
 @pytest.mark.parametrize("config", [{"conv_channels": 12, "pool_px": 4, "conv2_channels": 20, "pool2_px": 2},
                                     {"conv_channels": 6, "pool_px": 2, "conv2_channels": 10, "conv2_kernel_px": 5,
-                                     "pool2_px": 4}])
+                                     "pool2_px": 4},
+                                    {"conv_channels": 8, "pool_px": 4, "conv2_channels": 8, "pool2_px": 2,
+                                     "input_px": 96}])
 @pytest.mark.parametrize("flips", [False, True])
 def test_a_two_block_network_agrees_with_torch_on_rendered_photos(config, flips):
     # GIVEN a network with a second convolution block (seeded weights) and photos of every class,
@@ -76,7 +78,8 @@ def test_a_two_block_network_agrees_with_torch_on_rendered_photos(config, flips)
     for k in range(1, 6):
         _, label, _ = parcel_label(17, k, k, label_fraction=1.0)
         img = render_box(k, seed=40 + k, nuisance="strongest", label=label, size_px=(320, 240))
-        photos.append(preprocess(cv2.imdecode(cv2.imencode(".jpg", img)[1], cv2.IMREAD_UNCHANGED)))
+        photos.append(preprocess(cv2.imdecode(cv2.imencode(".jpg", img)[1], cv2.IMREAD_UNCHANGED),
+                                 input_px=config.get("input_px", 64)))
     x = np.stack(photos)
     state = {name: t.numpy() for name, t in model.state_dict().items()}
     # WHEN classified by the NumPy runtime and by PyTorch
