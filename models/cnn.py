@@ -50,7 +50,9 @@ class CnnConfig:
     pool_px : int, default 8
         Max-pooling window and stride. Must divide ``input_px``.
     input_px : int, default 64
-        Input image side (must equal :data:`INPUT_SIZE_PX` for the shipped preprocessing).
+        Input image side (px). :func:`models.image.preprocess` resizes a photo to it
+        (``input_px=``); both classifiers pass the card's value. The paper's network takes
+        :data:`INPUT_SIZE_PX`.
     conv2_channels : int, default 0
         Filters of an optional second convolution block (convolution -> ReLU -> max-pool) after
         the first one's pooling; 0 (the paper's network) leaves it out. Range 0..256.
