@@ -147,7 +147,8 @@ class CnnRuntime:
         # per block: weights (C_in k k, C_out), rows ordered (channel, row, column); bias; kernel; pool
         self._blocks = [(w.reshape(w.shape[0], -1).T.copy(), b, kk, pp) for w, b, kk, pp in blocks]
         self._fw, self._fb = fw.T.copy(), fb
-        self._flipped_w: np.ndarray | None = None  # the first block's four flipped kernels, made on first use
+        # the first block's four flipped kernels and their biases (:meth:`_first_block_views`), made on first use
+        self._flipped: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def n_classes(self) -> int:
@@ -181,13 +182,12 @@ class CnnRuntime:
         with the four flipped kernels give all four views (the photo's columns are built once, not
         four times)."""
         w, b, k, pool = self._blocks[0]
-        if self._flipped_w is None:
-            c_in, c_out = w.shape[0] // (k * k), w.shape[1]
-            kern = w.reshape(c_in, k, k, c_out)
-            self._flipped_w = np.ascontiguousarray(np.concatenate(
-                [kern, kern[:, :, ::-1], kern[:, ::-1, :], kern[:, ::-1, ::-1]], axis=3).reshape(c_in * k * k, -1))
         c_out = w.shape[1]
-        pooled = _conv_relu_pool(h, self._flipped_w, np.tile(b, 4), k, pool)              # (n, H', W', 4 C')
+        if self._flipped is None:
+            kern = w.reshape(w.shape[0] // (k * k), k, k, c_out)
+            flipped = np.concatenate([kern, kern[:, :, ::-1], kern[:, ::-1, :], kern[:, ::-1, ::-1]], axis=3)
+            self._flipped = (np.ascontiguousarray(flipped.reshape(w.shape[0], 4 * c_out)), np.tile(b, 4))
+        pooled = _conv_relu_pool(h, *self._flipped, k, pool)                                # (n, H', W', 4 C')
         views = [pooled[..., v * c_out:(v + 1) * c_out] for v in range(4)]
         # back to each view's own orientation: identity, horizontal, vertical, both
         return np.ascontiguousarray(np.concatenate([views[0], views[1][:, :, ::-1], views[2][:, ::-1, :],

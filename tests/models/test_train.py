@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from companion.perception.predictor import Predictor
 from models.training.boxes import render_box
-from models.checkpoint import file_sha256
+from models.checkpoint import WEIGHTS_DIR, file_sha256
 from models.training.train import CnnTrainConfig, LstmTrainConfig, train_cnn, train_lstm
 
 
@@ -103,8 +105,6 @@ def test_a_two_block_network_trains_and_its_card_describes_it(tmp_path) -> None:
 
 def test_a_larger_input_trains_and_both_runtimes_classify_at_that_size(tmp_path) -> None:
     # GIVEN a tiny training of a two-block network on a 32 px input, from strong-nuisance photos only
-    import numpy as np
-
     from companion.perception.predictor import Classifier
 
     cfg = CnnTrainConfig(seed=5, epochs=1, n_train=20, n_val=5, n_test=5, workers=1, conv_channels=6, pool_px=4,
@@ -117,10 +117,6 @@ def test_a_larger_input_trains_and_both_runtimes_classify_at_that_size(tmp_path)
     assert card["tensor_shapes"]["fc.weight"] == [5, 8 * 4 * 4]
     assert any("32 x 32 pixels" in note for note in card["notes"])
     # AND the NumPy classifier and the PyTorch predictor both preprocess to 32 px and agree
-    import shutil
-
-    from models.checkpoint import WEIGHTS_DIR
-
     for name in ("lstm.pt", "lstm.json"):  # the predictor loads both networks
         shutil.copy(WEIGHTS_DIR / name, tmp_path / name)
     photos = [render_box(k, 60 + k, nuisance="strongest") for k in (1, 3, 5)]
