@@ -124,3 +124,48 @@ def test_a_larger_input_trains_and_both_runtimes_classify_at_that_size(tmp_path)
     theirs = Predictor.load(tmp_path).predict_frames(photos)
     assert ours.class_k == theirs.class_k
     np.testing.assert_allclose(ours.probabilities, theirs.probabilities, atol=1e-5, rtol=0)
+
+
+def test_random_training_flips_are_the_four_views_and_seeded() -> None:
+    # GIVEN a batch of distinct inputs and a seeded generator
+    import torch
+
+    from models.training.train import _random_flips
+
+    x = torch.arange(64 * 2 * 3 * 4, dtype=torch.float32).reshape(64, 2, 3, 4)
+    a = _random_flips(x, torch.Generator().manual_seed(9))
+    b = _random_flips(x, torch.Generator().manual_seed(9))
+    # THEN each output is one of the input's four views, the draw repeats for a seed, and all four occur
+    views = [x, x.flip(3), x.flip(2), x.flip((2, 3))]
+    seen = set()
+    for i in range(64):
+        match = [v for v in range(4) if torch.equal(a[i], views[v][i])]
+        assert match, f"input {i} is not one of its flipped views"
+        seen.add(match[0])
+    assert torch.equal(a, b) and seen == {0, 1, 2, 3}
+    assert torch.equal(x, torch.arange(64 * 2 * 3 * 4, dtype=torch.float32).reshape(64, 2, 3, 4))  # input untouched
+
+
+def test_fine_tuning_starts_from_the_source_and_records_it(tmp_path) -> None:
+    # GIVEN a tiny trained checkpoint
+    import torch
+
+    small = dict(n_train=16, n_val=5, n_test=5, workers=1, conv_channels=6, pool_px=4, conv2_channels=8,
+                 pool2_px=2, input_px=32)
+    train_cnn(CnnTrainConfig(seed=5, epochs=1, **small), tmp_path / "src")
+    src_card = json.loads((tmp_path / "src" / "cnn.json").read_text())
+    src = torch.load(tmp_path / "src" / "cnn.pt", weights_only=True)
+    # WHEN it is fine-tuned on new photos with a tiny learning rate, with random flips
+    model, card = train_cnn(CnnTrainConfig(seed=6, epochs=1, lr=1e-9, train_flips=True, init=tmp_path / "src",
+                                           **small), tmp_path / "ft")
+    # THEN the weights stay next to the source's (they started there) and the card names the source
+    for name, value in model.state_dict().items():
+        np.testing.assert_allclose(value.numpy(), src[name].numpy(), atol=1e-6, rtol=0)
+    assert card["training"]["init"] == {"dir": str(tmp_path / "src"), "sha256": src_card["sha256"]}
+    assert card["training"]["train_flips"] is True
+    assert any(note.startswith("Fine-tuned from the checkpoint in") for note in card["notes"])
+    # AND a source of another network is refused, naming the difference, before any training
+    with pytest.raises(ValueError, match=r"init: .* holds another network: conv2_channels 8 \(here 4\)"):
+        train_cnn(CnnTrainConfig(seed=6, epochs=1, init=tmp_path / "src", **{**small, "conv2_channels": 4}))
+    with pytest.raises(ValueError, match="init: cnn checkpoint"):
+        train_cnn(CnnTrainConfig(seed=6, epochs=1, init=tmp_path / "nowhere", **small))
