@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 import subprocess
 import sys
@@ -146,7 +147,7 @@ def test_random_training_flips_are_the_four_views_and_seeded() -> None:
     assert torch.equal(x, torch.arange(64 * 2 * 3 * 4, dtype=torch.float32).reshape(64, 2, 3, 4))  # input untouched
 
 
-def test_fine_tuning_starts_from_the_source_and_records_it(tmp_path) -> None:
+def test_fine_tuning_starts_from_the_source_and_records_it(tmp_path, caplog) -> None:
     # GIVEN a tiny trained checkpoint
     import torch
 
@@ -164,6 +165,10 @@ def test_fine_tuning_starts_from_the_source_and_records_it(tmp_path) -> None:
     assert card["training"]["init"] == {"dir": str(tmp_path / "src"), "sha256": src_card["sha256"]}
     assert card["training"]["train_flips"] is True
     assert any(note.startswith("Fine-tuned from the checkpoint in") for note in card["notes"])
+    # AND fine-tuning on the source's own photos is warned about
+    with caplog.at_level(logging.WARNING, logger="models.training.train"):
+        train_cnn(CnnTrainConfig(seed=5, epochs=1, lr=1e-9, init=tmp_path / "src", **small))
+    assert "was trained on the photos of seed 5 too" in caplog.text
     # AND a source of another network is refused, naming the difference, before any training
     with pytest.raises(ValueError, match=r"init: .* holds another network: conv2_channels 8 \(here 4\)"):
         train_cnn(CnnTrainConfig(seed=6, epochs=1, init=tmp_path / "src", **{**small, "conv2_channels": 4}))
