@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 __all__ = [
+    "FLIP_AXES",
     "FLIP_VIEWS",
     "eight_bit",
     "average_views",
@@ -136,6 +137,8 @@ def preprocess(img: np.ndarray, *, input_px: int = INPUT_SIZE_PX) -> np.ndarray:
 #: averages its probabilities over: the input, mirrored left-right, mirrored top-bottom, turned by
 #: 180 degrees (each keeps the resize's aspect squeeze, which a quarter turn would not).
 FLIP_VIEWS: tuple[str, ...] = ("identity", "horizontal flip", "vertical flip", "180-degree rotation")
+#: The axes each of :data:`FLIP_VIEWS` mirrors, counted from the end (-1 the width, -2 the height).
+FLIP_AXES: tuple[tuple[int, ...], ...] = ((), (-1,), (-2,), (-2, -1))
 
 
 def flip_views(batch: np.ndarray) -> np.ndarray:
@@ -144,7 +147,7 @@ def flip_views(batch: np.ndarray) -> np.ndarray:
     x = np.asarray(batch)
     if x.ndim != 4:
         raise ValueError(f"inputs must be (n, C, H, W), got shape {x.shape}")
-    return np.ascontiguousarray(np.concatenate([x, x[:, :, :, ::-1], x[:, :, ::-1, :], x[:, :, ::-1, ::-1]]))
+    return np.ascontiguousarray(np.concatenate([np.flip(x, axis=axes) if axes else x for axes in FLIP_AXES]))
 
 
 def average_views(probs: np.ndarray, n: int) -> np.ndarray:
